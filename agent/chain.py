@@ -1,0 +1,510 @@
+"""Per-topic fault chains and the agent's fault table.
+
+A topic's chain applies its active faults in a fixed order: drop, then corrupt, then
+delay (so a dropped message is never mutated or held, and a held message is already
+corrupted). A chain sits either at this process's publishers of the topic (placement
+``publisher``) or at its subscriptions (placement ``subscriber``, used when some publisher
+of the topic has no agent); the coordinator decides, so each message is faulted once.
+
+Idle cost: every publisher gets an instance-level ``publish`` that numbers the message
+and, when no fault is active on its topic, calls the original at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import traceback
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from .interceptors.corrupt import Corruptor, MutatorError, load_mutator
+from .interceptors.delay import MAX_TOTAL_DELAY_MS, DelayLine
+from .interceptors.drop import DropDecider
+from .protocol import FaultSpec
+from .registry import PublisherEntry, Registry, SubscriptionEntry
+
+log = logging.getLogger("faultplane.agent.chain")
+
+KINDS = ("drop", "corrupt", "delay")
+MAX_DROP_DELAY_PER_TOPIC = 8
+MAX_CORRUPT_PER_TOPIC = 4
+
+EventSink = Callable[[dict[str, Any]], None]
+
+
+class FaultLimitError(ValueError):
+    """More concurrent faults on one topic than the documented limits allow."""
+
+
+# ---------------------------------------------------------------------- publishers
+
+
+def attach_publisher(publisher: Any, entry: PublisherEntry) -> None:
+    """Give ``publisher`` its numbered ``publish`` (an instance attribute; idempotent)."""
+    if "publish" in vars(publisher):
+        return
+    original = type(publisher).publish.__get__(publisher)
+    next_seq = entry.next_seq
+
+    def publish(msg: Any) -> None:
+        seq = next_seq()
+        chain = entry.interceptor
+        if chain is None:
+            return original(msg)  # type: ignore[no-any-return]
+        return chain.on_publish(entry, seq, msg, original)  # type: ignore[no-any-return]
+
+    publish.__doc__ = original.__doc__
+    publish.__faultplane__ = True  # type: ignore[attr-defined]
+    publisher.publish = publish
+
+
+def detach_publisher(publisher: Any) -> None:
+    """Restore the class's ``publish`` on ``publisher``."""
+    bound = vars(publisher).get("publish")
+    if bound is not None and getattr(bound, "__faultplane__", False):
+        del publisher.publish
+
+
+# ---------------------------------------------------------------------- faults
+
+
+@dataclass(eq=False)
+class InstalledFault:
+    spec: FaultSpec
+    drop: DropDecider | None = None
+    corrupt: Corruptor | None = None
+    counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
+        ("seen", "dropped", "mutated", "delayed", "overflowed", "errors"), 0))
+    overflow_warned: bool = False
+
+    def applies_to(self, node: str) -> bool:
+        nodes = self.spec.target_nodes
+        return not nodes or node in nodes
+
+
+def _message_info_key(info: Any) -> tuple[int, int]:
+    if isinstance(info, dict):
+        return int(info.get("source_timestamp", 0)), int(info.get("publication_sequence_number", 0))
+    return (int(getattr(info, "source_timestamp", 0)),
+            int(getattr(info, "publication_sequence_number", 0)))
+
+
+class TopicChain:
+    """The active faults of one topic at one placement, in this process."""
+
+    def __init__(self, topic: str, placement: str, events: EventSink) -> None:
+        self.topic = topic
+        self.placement = placement
+        self._events = events
+        self._lock = threading.Lock()
+        self.faults: list[InstalledFault] = []
+        self.stages: tuple[tuple[InstalledFault, ...], ...] = ((), (), ())
+        self.line = DelayLine(topic, on_overflow=self._overflowed)
+        self.wrapped_subscriptions: dict[int, tuple[Any, Any]] = {}
+
+    def rebuild(self) -> None:
+        self.stages = tuple(tuple(f for f in self.faults if f.spec.kind == k) for k in KINDS)
+
+    def _count(self, fault: InstalledFault, name: str) -> None:
+        with self._lock:
+            fault.counters[name] += 1
+
+    def _overflowed(self) -> None:
+        delays = self.stages[2]
+        if not delays:
+            return
+        first = delays[0]
+        self._count(first, "overflowed")
+        if not first.overflow_warned:
+            first.overflow_warned = True
+            log.warning("faultplane: more than %d messages held on %s; dropping the excess",
+                        self.line.in_flight(), self.topic)
+            self._events({"event": "delay_overflow", "topic": self.topic,
+                          "fault_id": first.spec.fault_id})
+
+    def _corrupt(self, fault: InstalledFault, msg: Any) -> Any:
+        assert fault.corrupt is not None
+        try:
+            out = fault.corrupt.apply(msg)
+        except Exception as exc:
+            self._count(fault, "errors")
+            self._events({"event": "mutator_error", "topic": self.topic,
+                          "fault_id": fault.spec.fault_id,
+                          "error": f"{type(exc).__name__}: {exc}",
+                          "traceback": traceback.format_exc()})
+            raise
+        self._count(fault, "mutated")
+        return out
+
+    def _delay_total(self, node: str) -> tuple[float, float, InstalledFault | None]:
+        ms = jitter = 0.0
+        first = None
+        for f in self.stages[2]:
+            if f.applies_to(node):
+                ms += float(f.spec.params.get("ms", 0))
+                jitter += float(f.spec.params.get("jitter_ms", 0))
+                first = first or f
+        return ms, jitter, first
+
+    # -- at a publisher
+    def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> None:
+        drops, corrupts, delays = self.stages
+        node = entry.node
+        for f in drops:
+            if f.applies_to(node):
+                assert f.drop is not None
+                self._count(f, "seen")
+                if f.drop.drops_published(entry.identity, seq):
+                    self._count(f, "dropped")
+                    return
+        if corrupts:
+            applicable = [f for f in corrupts if f.applies_to(node)]
+            if applicable:
+                publisher = entry.ref()
+                msg_type = publisher.msg_type if publisher is not None else None
+                if isinstance(msg, bytes) and msg_type is not None:
+                    from rclpy.serialization import deserialize_message
+                    msg = deserialize_message(msg, msg_type)
+                for f in applicable:
+                    self._count(f, "seen")
+                    msg = self._corrupt(f, msg)
+        if delays:
+            ms, jitter, first = self._delay_total(node)
+            if first is not None:
+                self._count(first, "seen")
+                data = msg
+                if not isinstance(msg, bytes):
+                    # Copy now: publishers often reuse and mutate one message object.
+                    from rclpy.serialization import serialize_message
+                    data = serialize_message(msg)
+                if self.line.hold(ms, jitter, _safe_release(publish, data, self.topic)):
+                    self._count(first, "delayed")
+                return
+        publish(msg)
+
+    # -- at a subscription
+    def on_receive(self, entry: SubscriptionEntry, msg: Any, info: Any,
+                   deliver: Callable[[Any], Any], defer: Callable[[Callable[[], None]], None],
+                   msg_type: Any) -> Any:
+        drops, corrupts, delays = self.stages
+        node = entry.node
+        if drops:
+            source_ts, pub_seq = _message_info_key(info)
+            for f in drops:
+                if f.applies_to(node):
+                    assert f.drop is not None
+                    self._count(f, "seen")
+                    if f.drop.drops_received(source_ts, pub_seq):
+                        self._count(f, "dropped")
+                        return None
+        applicable = [f for f in corrupts if f.applies_to(node)]
+        if applicable:
+            raw = isinstance(msg, bytes)
+            if raw:
+                from rclpy.serialization import deserialize_message
+                msg = deserialize_message(msg, msg_type)
+            for f in applicable:
+                self._count(f, "seen")
+                msg = self._corrupt(f, msg)
+            if raw:
+                from rclpy.serialization import serialize_message
+                msg = serialize_message(msg)
+        if delays:
+            ms, jitter, first = self._delay_total(node)
+            if first is not None:
+                self._count(first, "seen")
+                held = msg
+
+                def release() -> None:
+                    defer(lambda: deliver(held))
+
+                if self.line.hold(ms, jitter, _safe_release(lambda _m: release(), None,
+                                                            self.topic)):
+                    self._count(first, "delayed")
+                return None
+        return deliver(msg)
+
+
+def _safe_release(publish: Callable[[Any], Any], data: Any, topic: str) -> Callable[[], None]:
+    def release() -> None:
+        try:
+            publish(data)
+        except Exception:  # e.g. the publisher was destroyed while the message was held
+            log.warning("faultplane: could not release a held message on %s", topic,
+                        exc_info=True)
+    return release
+
+
+# ---------------------------------------------------------------------- subscriptions
+
+
+class _Deferred:
+    """Runs released callbacks of one subscription in its node's executor thread."""
+
+    def __init__(self, node: Any) -> None:
+        from collections import deque
+
+        self._ready: Any = deque()
+        self._guard = node.create_guard_condition(self._drain)
+
+    def __call__(self, fn: Callable[[], None]) -> None:
+        self._ready.append(fn)
+        self._guard.trigger()
+
+    def _drain(self) -> None:
+        while self._ready:
+            fn = self._ready.popleft()
+            try:
+                fn()
+            except Exception:
+                log.exception("faultplane: a delayed subscription callback failed")
+
+
+def _wrap_subscription(subscription: Any, entry: SubscriptionEntry, chain: TopicChain,
+                       node: Any) -> tuple[Any, Any]:
+    import inspect
+
+    from rclpy.subscription import Subscription
+
+    original = subscription.callback
+    takes_info = subscription._callback_type == Subscription.CallbackType.WithMessageInfo
+    deferred = _Deferred(node) if node is not None else None
+
+    def deliver(msg: Any, info: Any) -> Any:
+        return original(msg, info) if takes_info else original(msg)
+
+    def defer(fn: Callable[[], None]) -> None:
+        if deferred is not None:
+            deferred(fn)
+        else:
+            fn()
+
+    if inspect.iscoroutinefunction(original):
+        async def faulted_async(msg: Any, info: Any) -> Any:
+            result = chain.on_receive(entry, msg, info, lambda m: deliver(m, info), defer,
+                                      subscription.msg_type)
+            if inspect.isawaitable(result):
+                return await result
+            return result
+        subscription.callback = faulted_async
+    else:
+        def faulted(msg: Any, info: Any) -> Any:
+            return chain.on_receive(entry, msg, info, lambda m: deliver(m, info), defer,
+                                    subscription.msg_type)
+        subscription.callback = faulted
+    return original, deferred
+
+
+# ---------------------------------------------------------------------- the table
+
+
+class FaultTable:
+    """Every fault installed in this process, keyed by fault id; idempotent operations.
+
+    Removed fault ids are remembered (with their generation), so an install that arrives
+    after its removal (reordered or replayed) is refused: no fault outlives its block.
+    """
+
+    def __init__(self, registry: Registry, events: EventSink) -> None:
+        self._registry = registry
+        self._events = events
+        self._lock = threading.RLock()
+        self._faults: dict[str, InstalledFault] = {}
+        self._removed: OrderedDict[str, int] = OrderedDict()
+        self._chains: dict[tuple[str, str], TopicChain] = {}
+
+    # ------------------------------------------------------------------ commands
+    def install(self, spec: FaultSpec, mutator_blob: str | None = None) -> dict[str, Any]:
+        with self._lock:
+            if spec.fault_id in self._removed and self._removed[spec.fault_id] >= spec.generation:
+                return {"fault_id": spec.fault_id, "status": "already_removed"}
+            current = self._faults.get(spec.fault_id)
+            if current is not None:
+                if current.spec.generation >= spec.generation:
+                    return dict(self._matches(current), status="already_installed")
+                self._uninstall(current)  # newer generation: e.g. a new placement
+            fault = self._build(spec, mutator_blob)
+            chain = self._chains.get((spec.topic, spec.placement))
+            if chain is None:
+                chain = self._chains[(spec.topic, spec.placement)] = TopicChain(
+                    spec.topic, spec.placement, self._events)
+            self._check_limits(chain, spec)
+            chain.faults.append(fault)
+            chain.rebuild()
+            self._faults[spec.fault_id] = fault
+            self._apply(chain)
+            return dict(self._matches(fault), status="installed")
+
+    def remove(self, fault_id: str, generation: int = 0) -> dict[str, Any]:
+        with self._lock:
+            previous = self._removed.get(fault_id, -1)
+            self._removed[fault_id] = max(previous, generation)
+            self._removed.move_to_end(fault_id)
+            while len(self._removed) > 10_000:
+                self._removed.popitem(last=False)
+            fault = self._faults.get(fault_id)
+            if fault is None:
+                return {"fault_id": fault_id, "status": "absent"}
+            counters = dict(fault.counters)
+            released = self._uninstall(fault)
+            return {"fault_id": fault_id, "status": "removed", "counters": counters,
+                    "released": released}
+
+    def sync(self, specs: list[FaultSpec], mutators: dict[str, str]) -> dict[str, Any]:
+        """Converge to exactly ``specs`` (a coordinator's active set after a (re)connect)."""
+        wanted = {s.fault_id: s for s in specs}
+        removed, installed, failed = [], [], {}
+        with self._lock:
+            for fault_id in [f for f in self._faults if f not in wanted]:
+                self.remove(fault_id, self._faults[fault_id].spec.generation)
+                removed.append(fault_id)
+            for spec in specs:
+                try:
+                    result = self.install(spec, mutators.get(spec.fault_id))
+                except Exception as exc:
+                    failed[spec.fault_id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                if result.get("status") == "installed":
+                    installed.append(spec.fault_id)
+        return {"removed": removed, "installed": installed, "failed": failed}
+
+    def clear(self) -> int:
+        """Remove every fault (the fail-safe when the coordinator is lost)."""
+        with self._lock:
+            ids = list(self._faults)
+            for fault_id in ids:
+                fault = self._faults.get(fault_id)
+                if fault is not None:
+                    self._uninstall(fault)
+            return len(ids)
+
+    # ------------------------------------------------------------------ queries
+    def describe(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [dict(f.spec.to_wire(), counters=dict(f.counters), **self._matches(f))
+                    for f in self._faults.values()]
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {fid: dict(f.counters) for fid, f in self._faults.items()}
+
+    def active_ids(self) -> list[str]:
+        with self._lock:
+            return list(self._faults)
+
+    # ------------------------------------------------------------------ endpoints
+    def endpoint_added(self) -> None:
+        """A publisher or subscription appeared: give it the active faults of its topic."""
+        with self._lock:
+            for chain in list(self._chains.values()):
+                self._apply(chain)
+
+    def subscription_removed(self, subscription: Any) -> None:
+        with self._lock:
+            for chain in self._chains.values():
+                chain.wrapped_subscriptions.pop(id(subscription), None)
+
+    def forget_in_forked_child(self) -> None:
+        # Called in a forked child with one thread: no locks (they may be held forever).
+        for chain in list(self._chains.values()):
+            for entry in self._registry._publishers.values():
+                if entry.interceptor is chain:
+                    entry.interceptor = None
+            for sub_id, (original, _) in list(chain.wrapped_subscriptions.items()):
+                for entry_key, sub_entry in self._registry._subscriptions.items():
+                    sub = sub_entry.ref()
+                    if entry_key == sub_id and sub is not None:
+                        sub._callback = original
+        self._faults.clear()
+        self._chains.clear()
+
+    # ------------------------------------------------------------------ internals
+    def _build(self, spec: FaultSpec, mutator_blob: str | None) -> InstalledFault:
+        params = spec.params
+        if spec.kind == "drop":
+            rate = float(params["rate"])
+            if not 0.0 <= rate <= 1.0:
+                raise ValueError(f"drop rate must be within [0, 1], got {rate!r}")
+            return InstalledFault(spec, drop=DropDecider(rate, int(params["seed"]), spec.topic,
+                                                         int(params.get("salt", 0))))
+        if spec.kind == "corrupt":
+            if not mutator_blob:
+                raise MutatorError("corrupt command carries no mutator")
+            return InstalledFault(spec, corrupt=Corruptor(load_mutator(mutator_blob)))
+        if spec.kind == "delay":
+            ms, jitter = float(params["ms"]), float(params.get("jitter_ms", 0))
+            if ms < 0 or jitter < 0 or ms + jitter / 2 > MAX_TOTAL_DELAY_MS:
+                raise ValueError(f"invalid delay ms={ms} jitter_ms={jitter}")
+            return InstalledFault(spec)
+        raise ValueError(f"unknown fault kind {spec.kind!r}")
+
+    def _check_limits(self, chain: TopicChain, spec: FaultSpec) -> None:
+        kinds = [f.spec.kind for f in chain.faults] + [spec.kind]
+        if kinds.count("corrupt") > MAX_CORRUPT_PER_TOPIC:
+            raise FaultLimitError(f"more than {MAX_CORRUPT_PER_TOPIC} corrupt faults on "
+                                  f"{spec.topic}")
+        for kind in ("drop", "delay"):
+            if kinds.count(kind) > MAX_DROP_DELAY_PER_TOPIC:
+                raise FaultLimitError(f"more than {MAX_DROP_DELAY_PER_TOPIC} {kind} faults on "
+                                      f"{spec.topic}")
+        total_ms = sum(float(f.spec.params.get("ms", 0)) + float(f.spec.params.get(
+            "jitter_ms", 0)) / 2 for f in [*chain.faults, InstalledFault(spec)]
+            if f.spec.kind == "delay")
+        if total_ms > MAX_TOTAL_DELAY_MS:
+            raise ValueError(f"total delay on {spec.topic} would exceed "
+                             f"{MAX_TOTAL_DELAY_MS} ms")
+
+    def _pid_targeted(self, spec: FaultSpec) -> bool:
+        return not spec.target_pids or os.getpid() in spec.target_pids
+
+    def _apply(self, chain: TopicChain) -> None:
+        active = bool(chain.faults) and any(self._pid_targeted(f.spec) for f in chain.faults)
+        if chain.placement == "publisher":
+            for entry in self._registry.publishers(chain.topic):
+                entry.interceptor = chain if active else None
+            return
+        for sub_entry in self._registry.subscriptions(chain.topic):
+            sub = sub_entry.ref()
+            if sub is None:
+                continue
+            key = id(sub)
+            if active and key not in chain.wrapped_subscriptions:
+                node = self._node_of(sub_entry)
+                chain.wrapped_subscriptions[key] = _wrap_subscription(sub, sub_entry, chain, node)
+            elif not active and key in chain.wrapped_subscriptions:
+                original, _ = chain.wrapped_subscriptions.pop(key)
+                sub.callback = original
+
+    def _node_of(self, entry: SubscriptionEntry) -> Any:
+        return self._registry.node_object(entry.node)
+
+    def _uninstall(self, fault: InstalledFault) -> int:
+        spec = fault.spec
+        self._faults.pop(spec.fault_id, None)
+        chain = self._chains.get((spec.topic, spec.placement))
+        if chain is None:
+            return 0
+        released = 0
+        if spec.kind == "delay":
+            released = chain.line.flush()  # held messages go out now, in order
+        chain.faults = [f for f in chain.faults if f is not fault]
+        chain.rebuild()
+        self._apply(chain)
+        if not chain.faults:
+            del self._chains[(spec.topic, spec.placement)]
+        return released
+
+    def _matches(self, fault: InstalledFault) -> dict[str, Any]:
+        spec = fault.spec
+        if not self._pid_targeted(spec):
+            return {"publishers": 0, "subscriptions": 0}
+        pubs = [e for e in self._registry.publishers(spec.topic) if fault.applies_to(e.node)]
+        subs = [e for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node)]
+        if spec.placement == "publisher":
+            return {"publishers": len(pubs), "subscriptions": 0}
+        return {"publishers": 0, "subscriptions": len(subs)}

@@ -1,0 +1,264 @@
+"""The wire protocol shared by the coordinator and every agent.
+
+One module, imported by both sides (the coordinator imports it from here, never the
+reverse): the environment variables that hand a run to a child process, the Zenoh key
+space, the signed envelope every message travels in, and the fault description.
+
+Everything on the wire is JSON inside a signed envelope::
+
+    {"env": {"v": 1, "sid": ..., "id": ..., "ts": ..., "kind": ..., "body": {...}},
+     "sig": hex(HMAC-SHA256(secret, canonical_json(env)))}
+
+ROS names never appear in key expressions (they are not valid keys: leading ``/``,
+``//``, ``*``...); they travel only inside payloads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+PROTOCOL_VERSION = 1
+
+# Environment handed to a child: the agent does nothing unless ENV_SESSION and
+# ENV_ENDPOINT are both set.
+ENV_ENDPOINT = "FAULTPLANE_ENDPOINT"
+ENV_SESSION = "FAULTPLANE_SESSION"
+ENV_SECRET = "FAULTPLANE_SECRET"
+ENV_SECRET_FILE = "FAULTPLANE_SECRET_FILE"
+ENV_DISABLE = "FAULTPLANE_DISABLE"
+ENV_LOG_LEVEL = "FAULTPLANE_LOG_LEVEL"
+# Comma-separated extra executable names the agent stays out of.
+ENV_DENY = "FAULTPLANE_DENY"
+
+# Commands older (or further in the future) than this are rejected as stale.
+MAX_COMMAND_AGE_S = 30.0
+
+KEY_ROOT = "faultplane"
+
+
+class ProtocolError(ValueError):
+    """A message that is malformed, unsigned, mis-signed, replayed, stale or foreign."""
+
+
+# --------------------------------------------------------------------------- keys
+
+
+def key_prefix(session_id: str) -> str:
+    return f"{KEY_ROOT}/{session_id}"
+
+
+def coordinator_token_key(session_id: str) -> str:
+    """Liveliness token of the coordinator; agents treat its loss as fail-safe."""
+    return f"{key_prefix(session_id)}/alive/coordinator"
+
+
+def agent_token_key(session_id: str, agent_id: str) -> str:
+    """Liveliness token of one agent (``agent_id`` is ``<pid>-<nonce>``)."""
+    return f"{key_prefix(session_id)}/alive/agent/{agent_id}"
+
+
+def agent_tokens_selector(session_id: str) -> str:
+    return f"{key_prefix(session_id)}/alive/agent/*"
+
+
+def agent_command_key(session_id: str, agent_id: str = "*") -> str:
+    """Queryable each agent serves for commands; ``*`` addresses all of them."""
+    return f"{key_prefix(session_id)}/agent/{agent_id}/cmd"
+
+
+def agent_state_key(session_id: str, agent_id: str = "*") -> str:
+    """Queryable (full state on request) and publication (state on change) of an agent."""
+    return f"{key_prefix(session_id)}/agent/{agent_id}/state"
+
+
+def agent_event_key(session_id: str, agent_id: str = "*") -> str:
+    """Publication of agent-side events (mutator errors, overflow warnings)."""
+    return f"{key_prefix(session_id)}/agent/{agent_id}/event"
+
+
+def fault_set_key(session_id: str) -> str:
+    """Coordinator queryable: the active fault set, for agents that (re)connect."""
+    return f"{key_prefix(session_id)}/coordinator/faults"
+
+
+def agent_id_from_key(key: str) -> str:
+    """The agent id inside any agent key (token, cmd, state, event)."""
+    parts = key.split("/")
+    if "agent" not in parts:
+        raise ProtocolError(f"not an agent key: {key!r}")
+    i = parts.index("agent")
+    if i + 1 >= len(parts):
+        raise ProtocolError(f"not an agent key: {key!r}")
+    return parts[i + 1]
+
+
+def new_agent_id(pid: int | None = None) -> str:
+    return f"{os.getpid() if pid is None else pid}-{secrets.token_hex(4)}"
+
+
+def new_session_id() -> str:
+    return secrets.token_hex(8)
+
+
+def new_secret() -> bytes:
+    return secrets.token_bytes(32)
+
+
+def read_secret(environ: dict[str, str] | os._Environ[str] | None = None) -> bytes | None:
+    """The session secret from ``FAULTPLANE_SECRET`` (hex) or ``FAULTPLANE_SECRET_FILE``."""
+    env = os.environ if environ is None else environ
+    value = env.get(ENV_SECRET)
+    if value:
+        return bytes.fromhex(value.strip())
+    path = env.get(ENV_SECRET_FILE)
+    if path:
+        with open(path, encoding="ascii") as fh:
+            return bytes.fromhex(fh.read().strip())
+    return None
+
+
+# --------------------------------------------------------------------------- envelope
+
+
+def _canonical(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """One verified message: who sent it for which session, when, and what."""
+
+    sid: str
+    id: str
+    ts: float
+    kind: str
+    body: dict[str, Any]
+
+
+class ReplayGuard:
+    """Remembers recently seen message ids so a replayed message is refused."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self._seen: OrderedDict[str, float] = OrderedDict()
+        self._capacity = capacity
+        self._lock = threading.Lock()
+
+    def check_and_remember(self, msg_id: str) -> bool:
+        """True the first time ``msg_id`` is seen, False on a replay."""
+        with self._lock:
+            if msg_id in self._seen:
+                return False
+            self._seen[msg_id] = time.time()
+            while len(self._seen) > self._capacity:
+                self._seen.popitem(last=False)
+            return True
+
+
+def sign(secret: bytes, session_id: str, kind: str, body: dict[str, Any],
+         msg_id: str | None = None, ts: float | None = None) -> bytes:
+    """Serialise and sign a message for ``session_id``."""
+    env = {
+        "v": PROTOCOL_VERSION,
+        "sid": session_id,
+        "id": msg_id or secrets.token_hex(8),
+        "ts": time.time() if ts is None else ts,
+        "kind": kind,
+        "body": body,
+    }
+    sig = hmac.new(secret, _canonical(env), hashlib.sha256).hexdigest()
+    return _canonical({"env": env, "sig": sig})
+
+
+def verify(secret: bytes, session_id: str, payload: bytes, *,
+           replay_guard: ReplayGuard | None = None,
+           max_age_s: float | None = MAX_COMMAND_AGE_S) -> Envelope:
+    """Check a payload's signature, session, age and novelty; return its envelope.
+
+    Raises ProtocolError naming the first check that failed; nothing in the payload is
+    trusted (or unpickled by callers) before this returns.
+    """
+    try:
+        outer = json.loads(payload)
+        env = outer["env"]
+        sig = outer["sig"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ProtocolError(f"malformed message: {exc}") from None
+    if not isinstance(env, dict) or not isinstance(sig, str):
+        raise ProtocolError("malformed message: envelope or signature of wrong type")
+    expected = hmac.new(secret, _canonical(env), hashlib.sha256).hexdigest()
+    if not hmac.compare_digest(expected, sig):
+        raise ProtocolError("bad signature")
+    if env.get("v") != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}")
+    if env.get("sid") != session_id:
+        raise ProtocolError(f"message for another session {env.get('sid')!r}")
+    ts = float(env.get("ts", 0.0))
+    if max_age_s is not None and abs(time.time() - ts) > max_age_s:
+        raise ProtocolError(f"stale message (age {time.time() - ts:.1f} s)")
+    msg_id = str(env.get("id", ""))
+    if replay_guard is not None and not replay_guard.check_and_remember(msg_id):
+        raise ProtocolError(f"replayed message {msg_id}")
+    body = env.get("body")
+    if not isinstance(body, dict):
+        raise ProtocolError("malformed message: body is not an object")
+    return Envelope(sid=str(env["sid"]), id=msg_id, ts=ts, kind=str(env["kind"]), body=body)
+
+
+# --------------------------------------------------------------------------- kinds
+
+# coordinator -> agent (queries on agent_command_key)
+CMD_INSTALL = "install"
+CMD_REMOVE = "remove"
+CMD_SYNC = "sync"          # the full active fault set; the agent converges to it
+CMD_COUNTERS = "counters"  # read counters of installed faults
+# agent -> coordinator
+MSG_ACK = "ack"
+MSG_STATE = "state"
+MSG_EVENT = "event"
+MSG_FAULT_SET = "fault_set"
+QUERY_FAULT_SET = "get_fault_set"
+
+
+@dataclass
+class FaultSpec:
+    """A fault as it travels to the agents.
+
+    ``placement`` is ``"publisher"`` (fault inside the publishing process) or
+    ``"subscriber"`` (fault at every agent-equipped subscription, because some publisher
+    of the topic has no agent). ``targets`` narrows the fault to some nodes (fully
+    qualified names) or pids; empty means the whole graph.
+    """
+
+    fault_id: str
+    kind: str
+    topic: str
+    params: dict[str, Any] = field(default_factory=dict)
+    placement: str = "publisher"
+    target_nodes: list[str] = field(default_factory=list)
+    target_pids: list[int] = field(default_factory=list)
+    generation: int = 0
+
+    def to_wire(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_wire(cls, data: dict[str, Any]) -> FaultSpec:
+        return cls(
+            fault_id=str(data["fault_id"]),
+            kind=str(data["kind"]),
+            topic=str(data["topic"]),
+            params=dict(data.get("params", {})),
+            placement=str(data.get("placement", "publisher")),
+            target_nodes=[str(n) for n in data.get("target_nodes", [])],
+            target_pids=[int(p) for p in data.get("target_pids", [])],
+            generation=int(data.get("generation", 0)),
+        )

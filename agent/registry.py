@@ -1,0 +1,194 @@
+"""This process's ROS nodes, publishers and subscriptions, as the rclpy patches see them.
+
+The registry holds weak references only: it never keeps a destroyed node alive. Every
+change calls the listeners (the agent uses one to republish its state), outside the lock.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import weakref
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+log = logging.getLogger("faultplane.agent.registry")
+
+# Nodes the coordinator creates for its own graph queries are not user nodes.
+INTERNAL_NODE_PREFIX = "_faultplane"
+
+
+def type_name(msg_type: Any) -> str:
+    """``std_msgs/msg/String`` for the class ``std_msgs.msg.String``."""
+    module = getattr(msg_type, "__module__", "") or ""
+    package = module.split(".")[0] if module else "?"
+    return f"{package}/msg/{getattr(msg_type, '__name__', repr(msg_type))}"
+
+
+@dataclass(eq=False)
+class PublisherEntry:
+    """One publisher, with its stable identity (node name + index on the topic).
+
+    ``next_seq()`` numbers every publish since creation, from 1, as DDS numbers the
+    writer's samples; ``interceptor`` is the topic's fault chain while one is active.
+    """
+
+    node: str
+    topic: str
+    type: str
+    index: int
+    ref: weakref.ReferenceType[Any]
+    next_seq: Callable[[], int] = field(default_factory=lambda: itertools.count(1).__next__)
+    interceptor: Any = None
+
+    @property
+    def identity(self) -> str:
+        return f"{self.node}#{self.index}"
+
+    def describe(self) -> dict[str, Any]:
+        return {"node": self.node, "topic": self.topic, "type": self.type, "index": self.index}
+
+
+@dataclass(eq=False)
+class SubscriptionEntry:
+    node: str
+    topic: str
+    type: str
+    index: int
+    ref: weakref.ReferenceType[Any]
+    raw: bool = False
+
+    def describe(self) -> dict[str, Any]:
+        return {"node": self.node, "topic": self.topic, "type": self.type, "index": self.index,
+                "raw": self.raw}
+
+
+class Registry:
+    """Thread-safe record of the process's nodes and their endpoints."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self._nodes: dict[int, tuple[str, weakref.ReferenceType[Any]]] = {}
+        self._publishers: dict[int, PublisherEntry] = {}
+        self._subscriptions: dict[int, SubscriptionEntry] = {}
+        self._listeners: list[Callable[[], None]] = []
+
+    # -- listeners
+    def add_listener(self, fn: Callable[[], None]) -> None:
+        with self._lock:
+            self._listeners.append(fn)
+
+    def _changed(self) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn()
+            except Exception:  # a listener must never break the host's rclpy call
+                log.exception("registry listener failed")
+
+    # -- nodes
+    def add_node(self, node: Any) -> None:
+        name = str(node.get_fully_qualified_name())
+        if name.rsplit("/", 1)[-1].startswith(INTERNAL_NODE_PREFIX):
+            return
+        with self._lock:
+            self._nodes[id(node)] = (name, weakref.ref(node))
+        self._changed()
+
+    def remove_node(self, node: Any) -> None:
+        with self._lock:
+            found = self._nodes.pop(id(node), None) is not None
+            for table in (self._publishers, self._subscriptions):
+                for key in [k for k, e in table.items() if e.ref() is None]:
+                    del table[key]
+        if found:
+            self._changed()
+
+    def node_name(self, node: Any) -> str | None:
+        with self._lock:
+            entry = self._nodes.get(id(node))
+            return entry[0] if entry else None
+
+    def node_object(self, name: str) -> Any:
+        """The live node object called ``name`` in this process, or None."""
+        with self._lock:
+            for node_name, ref in self._nodes.values():
+                if node_name == name:
+                    return ref()
+        return None
+
+    def nodes(self) -> list[str]:
+        with self._lock:
+            return sorted(name for name, ref in self._nodes.values() if ref() is not None)
+
+    # -- publishers
+    def add_publisher(self, node: Any, publisher: Any) -> PublisherEntry | None:
+        node_name = self.node_name(node)
+        if node_name is None:
+            return None
+        topic = str(publisher.topic_name)
+        with self._lock:
+            index = sum(1 for e in self._publishers.values()
+                        if e.node == node_name and e.topic == topic)
+            entry = PublisherEntry(node=node_name, topic=topic, type=type_name(publisher.msg_type),
+                                   index=index, ref=weakref.ref(publisher))
+            self._publishers[id(publisher)] = entry
+        self._changed()
+        return entry
+
+    def remove_publisher(self, publisher: Any) -> PublisherEntry | None:
+        with self._lock:
+            entry = self._publishers.pop(id(publisher), None)
+        if entry is not None:
+            self._changed()
+        return entry
+
+    def publisher_entry(self, publisher: Any) -> PublisherEntry | None:
+        with self._lock:
+            return self._publishers.get(id(publisher))
+
+    def publishers(self, topic: str | None = None) -> list[PublisherEntry]:
+        with self._lock:
+            return [e for e in self._publishers.values()
+                    if e.ref() is not None and (topic is None or e.topic == topic)]
+
+    # -- subscriptions
+    def add_subscription(self, node: Any, subscription: Any, raw: bool = False) -> None:
+        node_name = self.node_name(node)
+        if node_name is None:
+            return
+        topic = str(subscription.topic_name)
+        with self._lock:
+            index = sum(1 for e in self._subscriptions.values()
+                        if e.node == node_name and e.topic == topic)
+            self._subscriptions[id(subscription)] = SubscriptionEntry(
+                node=node_name, topic=topic, type=type_name(subscription.msg_type), index=index,
+                ref=weakref.ref(subscription), raw=raw)
+        self._changed()
+
+    def remove_subscription(self, subscription: Any) -> None:
+        with self._lock:
+            found = self._subscriptions.pop(id(subscription), None) is not None
+        if found:
+            self._changed()
+
+    def subscriptions(self, topic: str | None = None) -> list[SubscriptionEntry]:
+        with self._lock:
+            return [e for e in self._subscriptions.values()
+                    if e.ref() is not None and (topic is None or e.topic == topic)]
+
+    def subscription_entry(self, subscription: Any) -> SubscriptionEntry | None:
+        with self._lock:
+            return self._subscriptions.get(id(subscription))
+
+    def topics(self) -> Iterator[str]:
+        seen = {e.topic for e in self.publishers()} | {e.topic for e in self.subscriptions()}
+        return iter(sorted(seen))
+
+    def snapshot(self) -> dict[str, Any]:
+        return {
+            "nodes": self.nodes(),
+            "publishers": [e.describe() for e in self.publishers()],
+            "subscriptions": [e.describe() for e in self.subscriptions()],
+        }

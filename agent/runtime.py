@@ -1,0 +1,210 @@
+"""The agent of one process: registry + fault table + session, and the start/stop API.
+
+There is at most one agent per process. ``start`` is what the bootstrap calls (from the
+environment) and what the coordinator calls for the in-process agent of the test process.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import sys
+import threading
+from typing import Any
+
+from . import patches, protocol
+from .chain import FaultTable, attach_publisher, detach_publisher
+from .registry import Registry
+from .session import AgentSession
+
+log = logging.getLogger("faultplane.agent")
+
+# Executables that inherit a coordinator's environment but are not nodes under test.
+DENIED_EXECUTABLES = frozenset({
+    "ros2", "_ros2_daemon", "pip", "pip3", "colcon", "rosdep", "faultplane", "ruff", "mypy",
+})
+DENIED_MODULES = frozenset({"pip", "ros2cli.daemon", "mypy", "ruff", "venv", "ensurepip"})
+
+_agent: Agent | None = None
+_agent_lock = threading.Lock()
+
+
+class Agent:
+    """Everything the agent does inside one host process."""
+
+    def __init__(self, endpoint: str, session_id: str, secret: bytes, *,
+                 in_process: bool = False) -> None:
+        self.agent_id = protocol.new_agent_id()
+        self.session_id = session_id
+        self.in_process = in_process
+        self.registry = Registry()
+        self.session = AgentSession(endpoint, session_id, secret, self.agent_id,
+                                    on_command=self.handle_command, state=self.state,
+                                    on_coordinator=self.coordinator_changed)
+        self.faults = FaultTable(self.registry, events=self.session.publish_event)
+        self.registry.add_listener(self.session.mark_state_dirty)
+        self.coordinator_seen = threading.Event()
+
+    def start(self) -> None:
+        patches.install(self)
+        self.session.start()
+        os.register_at_fork(after_in_child=self._after_fork_in_child)
+
+    def stop(self) -> None:
+        self.faults.clear()
+        self.session.close()
+        patches.uninstall()
+
+    def _after_fork_in_child(self) -> None:
+        # A forked child cannot talk to the coordinator, so it must not stay faulted.
+        # No locks here: threads that held them did not survive the fork.
+        patches._observer = None
+        self.faults.forget_in_forked_child()
+
+    # ------------------------------------------------------------------ rclpy observer
+    def node_created(self, node: Any) -> None:
+        self.registry.add_node(node)
+
+    def node_destroyed(self, node: Any) -> None:
+        for entry in self.registry.publishers():
+            if entry.node == self.registry.node_name(node):
+                publisher = entry.ref()
+                if publisher is not None:
+                    detach_publisher(publisher)
+        self.registry.remove_node(node)
+
+    def publisher_created(self, node: Any, publisher: Any) -> None:
+        entry = self.registry.add_publisher(node, publisher)
+        if entry is not None:
+            attach_publisher(publisher, entry)
+            self.faults.endpoint_added()
+
+    def publisher_destroyed(self, node: Any, publisher: Any) -> None:
+        if publisher is not None:
+            detach_publisher(publisher)
+            self.registry.remove_publisher(publisher)
+
+    def subscription_created(self, node: Any, subscription: Any, raw: bool) -> None:
+        self.registry.add_subscription(node, subscription, raw)
+        self.faults.endpoint_added()
+
+    def subscription_destroyed(self, node: Any, subscription: Any) -> None:
+        if subscription is not None:
+            self.faults.subscription_removed(subscription)
+            self.registry.remove_subscription(subscription)
+
+    # ------------------------------------------------------------------ control plane
+    def handle_command(self, env: protocol.Envelope) -> dict[str, Any]:
+        body = env.body
+        if env.kind == protocol.CMD_INSTALL:
+            spec = protocol.FaultSpec.from_wire(body["fault"])
+            return self.faults.install(spec, mutator_blob=body.get("mutator"))
+        if env.kind == protocol.CMD_REMOVE:
+            return self.faults.remove(str(body["fault_id"]), int(body.get("generation", 0)))
+        if env.kind == protocol.CMD_SYNC:
+            specs = [protocol.FaultSpec.from_wire(f) for f in body.get("faults", [])]
+            return self.faults.sync(specs, body.get("mutators", {}))
+        if env.kind == protocol.CMD_COUNTERS:
+            return {"counters": self.faults.counters()}
+        raise ValueError(f"unknown command kind {env.kind!r}")
+
+    def coordinator_changed(self, alive: bool) -> None:
+        if not alive:
+            removed = self.faults.clear()
+            if removed:
+                log.warning("faultplane coordinator lost: removed %d fault(s) (fail-safe)",
+                            removed)
+            return
+        self.coordinator_seen.set()
+        fault_set = self.session.fetch_fault_set()
+        if fault_set is None:
+            log.warning("faultplane coordinator did not send its fault set")
+            return
+        # The fault set carries its mutators; faults whose mutator is missing are skipped.
+        self.faults.sync(fault_set[0], fault_set[1])
+
+    def state(self) -> dict[str, Any]:
+        snap = self.registry.snapshot()
+        snap.update({
+            "agent": self.agent_id,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "argv": list(sys.argv),
+            "in_process": self.in_process,
+            "faults": self.faults.describe(),
+        })
+        return snap
+
+
+# ---------------------------------------------------------------------- module API
+
+
+def current() -> Agent | None:
+    """The agent of this process, if one was started."""
+    return _agent
+
+
+def start(endpoint: str, session_id: str, secret: bytes, *, in_process: bool = False) -> Agent:
+    """Start this process's agent (idempotent: a second call returns the first agent)."""
+    global _agent
+    with _agent_lock:
+        if _agent is not None:
+            return _agent
+        agent = Agent(endpoint, session_id, secret, in_process=in_process)
+        agent.start()
+        _agent = agent
+        return agent
+
+
+def stop() -> None:
+    """Stop this process's agent, restoring every fault and rclpy patch."""
+    global _agent
+    with _agent_lock:
+        agent, _agent = _agent, None
+    if agent is not None:
+        agent.stop()
+
+
+def _denied() -> str | None:
+    exe = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
+    if exe in DENIED_EXECUTABLES:
+        return exe
+    orig = list(getattr(sys, "orig_argv", []))
+    if "-m" in orig:
+        i = orig.index("-m")
+        if i + 1 < len(orig) and orig[i + 1] in DENIED_MODULES:
+            return orig[i + 1]
+    extra = os.environ.get(protocol.ENV_DENY, "")
+    if exe and exe in {e.strip() for e in extra.split(",") if e.strip()}:
+        return exe
+    return None
+
+
+def _configure_logging() -> None:
+    level = os.environ.get(protocol.ENV_LOG_LEVEL)
+    if level:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("[faultplane %(levelname)s %(name)s] %(message)s"))
+        root = logging.getLogger("faultplane")
+        root.addHandler(handler)
+        root.setLevel(level.upper())
+
+
+def start_from_environment() -> Agent | None:
+    """What the bootstrap runs: start an agent if this process was handed a run."""
+    env = os.environ
+    endpoint, session_id = env.get(protocol.ENV_ENDPOINT), env.get(protocol.ENV_SESSION)
+    if not endpoint or not session_id or env.get(protocol.ENV_DISABLE):
+        return None
+    _configure_logging()
+    denied = _denied()
+    if denied:
+        log.debug("faultplane agent stays out of %s", denied)
+        return None
+    secret = protocol.read_secret(env)
+    if secret is None:
+        log.warning("faultplane: %s is set but no secret was given; agent not started",
+                    protocol.ENV_SESSION)
+        return None
+    return start(endpoint, session_id, secret)

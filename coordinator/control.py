@@ -1,0 +1,352 @@
+"""The coordinator's side of the Zenoh control plane.
+
+It listens (agents dial in), holds the coordinator's liveliness token, tracks agents by
+their tokens and state publications, sends signed commands and counts explicit acks (a
+``get`` to an agent that is not connected yet returns no reply at once, not a timeout),
+and serves the active fault set to agents that (re)connect.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from faultplane_agent import protocol
+from faultplane_agent.zenoh_config import peer_config
+
+log = logging.getLogger("faultplane.control")
+
+FaultSetProvider = Callable[[], tuple[list[dict[str, Any]], dict[str, str]]]
+EventListener = Callable[[dict[str, Any]], None]
+
+
+@dataclass
+class AgentInfo:
+    """One connected agent, as its latest state publication describes it."""
+
+    agent_id: str
+    pid: int = 0
+    host: str = ""
+    nodes: list[str] = field(default_factory=list)
+    publishers: list[dict[str, Any]] = field(default_factory=list)
+    subscriptions: list[dict[str, Any]] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    argv: list[str] = field(default_factory=list)
+    in_process: bool = False
+    joined_at: float = 0.0
+    has_state: bool = False
+
+    def update(self, body: dict[str, Any]) -> None:
+        self.pid = int(body.get("pid", self.pid))
+        self.host = str(body.get("host", self.host))
+        self.nodes = list(body.get("nodes", []))
+        self.publishers = list(body.get("publishers", []))
+        self.subscriptions = list(body.get("subscriptions", []))
+        self.faults = list(body.get("faults", []))
+        self.argv = list(body.get("argv", []))
+        self.in_process = bool(body.get("in_process", False))
+        self.has_state = True
+
+    def topics(self) -> set[str]:
+        return {e["topic"] for e in self.publishers} | {e["topic"] for e in self.subscriptions}
+
+
+@dataclass
+class CommandResult:
+    """What a barrier command got back: acks per agent, and who did not answer."""
+
+    acks: dict[str, dict[str, Any]]
+    missing: set[str]
+    lost: set[str]
+
+
+class ControlPlane:
+    """The coordinator's Zenoh session and everything that runs on it."""
+
+    def __init__(self, session_id: str, secret: bytes, listen: str) -> None:
+        self.session_id = session_id
+        self.listen = listen
+        self._secret = secret
+        self._session: Any = None
+        self._declared: list[Any] = []
+        self._agents: dict[str, AgentInfo] = {}
+        self._lost: dict[str, AgentInfo] = {}
+        self._cond = threading.Condition()
+        self._closed = threading.Event()
+        self._listeners: list[EventListener] = []
+        self._fault_set: FaultSetProvider = lambda: ([], {})
+        self._status: Callable[[], dict[str, Any]] = lambda: {}
+        self._replay = protocol.ReplayGuard()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        import zenoh
+
+        sid = self.session_id
+        self._session = session = zenoh.open(peer_config(listen=[self.listen]))
+        fifo = zenoh.handlers.FifoChannel
+        tokens = session.liveliness().declare_subscriber(
+            protocol.agent_tokens_selector(sid), fifo(1024), history=True)
+        states = session.declare_subscriber(protocol.agent_state_key(sid), fifo(1024))
+        events = session.declare_subscriber(protocol.agent_event_key(sid), fifo(4096))
+        fault_set = session.declare_queryable(protocol.fault_set_key(sid), fifo(256))
+        status = session.declare_queryable(f"{protocol.key_prefix(sid)}/coordinator/status",
+                                           fifo(16))
+        token = session.liveliness().declare_token(protocol.coordinator_token_key(sid))
+        self._declared = [tokens, states, events, fault_set, status, token]
+        for target, name in ((lambda: self._watch_tokens(tokens), "tokens"),
+                             (lambda: self._watch_states(states), "states"),
+                             (lambda: self._watch_events(events), "events"),
+                             (lambda: self._serve_fault_set(fault_set), "faultset"),
+                             (lambda: self._serve_status(status), "status")):
+            threading.Thread(target=self._guarded, args=(target,),
+                             name=f"faultplane-coord-{name}", daemon=True).start()
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        session, self._session = self._session, None
+        if session is None:
+            return
+        try:
+            for entity in reversed(self._declared):
+                entity.undeclare()
+            session.close()
+        except Exception:
+            log.debug("error while closing the coordinator session", exc_info=True)
+        with self._cond:
+            self._cond.notify_all()
+
+    def _guarded(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception:
+            if not self._closed.is_set():
+                log.exception("faultplane coordinator thread failed")
+
+    def set_fault_set_provider(self, provider: FaultSetProvider) -> None:
+        self._fault_set = provider
+
+    def set_status_provider(self, provider: Callable[[], dict[str, Any]]) -> None:
+        self._status = provider
+
+    def add_listener(self, listener: EventListener) -> None:
+        """``listener(event)`` for agent events, joins (``agent_joined``) and losses."""
+        self._listeners.append(listener)
+
+    def _emit(self, event: dict[str, Any]) -> None:
+        event.setdefault("time", time.time())
+        for listener in list(self._listeners):
+            try:
+                listener(event)
+            except Exception:
+                log.exception("faultplane event listener failed")
+
+    # ------------------------------------------------------------------ agents
+    def agents(self) -> list[AgentInfo]:
+        with self._cond:
+            return [a for a in self._agents.values() if a.has_state]
+
+    def agent_ids(self) -> set[str]:
+        with self._cond:
+            return set(self._agents)
+
+    def lost_agents(self) -> dict[str, AgentInfo]:
+        with self._cond:
+            return dict(self._lost)
+
+    def wait(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Wait until ``predicate()`` (re-checked on every agent change) or the timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not predicate():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._closed.is_set():
+                    return predicate()
+                self._cond.wait(min(remaining, 0.1))
+            return True
+
+    def _watch_tokens(self, subscriber: Any) -> None:
+        import zenoh
+
+        while not self._closed.is_set():
+            try:
+                sample = subscriber.recv()
+            except Exception:
+                return
+            try:
+                agent_id = protocol.agent_id_from_key(str(sample.key_expr))
+            except protocol.ProtocolError:
+                continue
+            if sample.kind == zenoh.SampleKind.PUT:
+                with self._cond:
+                    self._agents.setdefault(agent_id, AgentInfo(agent_id, joined_at=time.time()))
+                threading.Thread(target=self._guarded, args=(lambda: self._fetch_state(agent_id),),
+                                 name="faultplane-coord-fetch", daemon=True).start()
+            else:
+                with self._cond:
+                    info = self._agents.pop(agent_id, None)
+                    if info is not None:
+                        self._lost[agent_id] = info
+                    self._cond.notify_all()
+                if info is not None:
+                    self._emit({"event": "agent_lost", "agent": agent_id, "pid": info.pid,
+                                "nodes": info.nodes})
+
+    def _fetch_state(self, agent_id: str) -> None:
+        import zenoh
+
+        session = self._session
+        if session is None:
+            return
+        replies = session.get(protocol.agent_state_key(self.session_id, agent_id),
+                              zenoh.handlers.FifoChannel(4), timeout=5.0)
+        for reply in replies:
+            if reply.ok is not None:
+                self._accept_state(agent_id, reply.ok.payload.to_bytes(), joined=True)
+
+    def _accept_state(self, agent_id: str, payload: bytes, joined: bool = False) -> None:
+        try:
+            env = protocol.verify(self._secret, self.session_id, payload, max_age_s=None)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane coordinator rejected a state from %s: %s", agent_id, exc)
+            return
+        if env.body.get("agent") != agent_id:
+            return
+        with self._cond:
+            info = self._agents.get(agent_id)
+            if info is None:
+                return
+            first = not info.has_state
+            info.update(env.body)
+            self._cond.notify_all()
+        if first:
+            self._emit({"event": "agent_joined", "agent": agent_id, "pid": info.pid,
+                        "nodes": info.nodes})
+
+    def _watch_states(self, subscriber: Any) -> None:
+        while not self._closed.is_set():
+            try:
+                sample = subscriber.recv()
+            except Exception:
+                return
+            try:
+                agent_id = protocol.agent_id_from_key(str(sample.key_expr))
+            except protocol.ProtocolError:
+                continue
+            self._accept_state(agent_id, sample.payload.to_bytes())
+
+    def _watch_events(self, subscriber: Any) -> None:
+        while not self._closed.is_set():
+            try:
+                sample = subscriber.recv()
+            except Exception:
+                return
+            try:
+                env = protocol.verify(self._secret, self.session_id, sample.payload.to_bytes(),
+                                      max_age_s=None)
+            except protocol.ProtocolError as exc:
+                log.warning("faultplane coordinator rejected an event: %s", exc)
+                continue
+            self._emit(dict(env.body))
+
+    def _serve_fault_set(self, queryable: Any) -> None:
+        while not self._closed.is_set():
+            try:
+                query = queryable.recv()
+            except Exception:
+                return
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                protocol.verify(self._secret, self.session_id, payload,
+                                replay_guard=self._replay)
+            except protocol.ProtocolError as exc:
+                log.warning("faultplane coordinator refused a fault-set query: %s", exc)
+                continue
+            faults, mutators = self._fault_set()
+            query.reply(protocol.fault_set_key(self.session_id),
+                        protocol.sign(self._secret, self.session_id, protocol.MSG_FAULT_SET,
+                                      {"faults": faults, "mutators": mutators}))
+
+    def _serve_status(self, queryable: Any) -> None:
+        while not self._closed.is_set():
+            try:
+                query = queryable.recv()
+            except Exception:
+                return
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                protocol.verify(self._secret, self.session_id, payload,
+                                replay_guard=self._replay)
+            except protocol.ProtocolError as exc:
+                log.warning("faultplane coordinator refused a status query: %s", exc)
+                continue
+            query.reply(f"{protocol.key_prefix(self.session_id)}/coordinator/status",
+                        protocol.sign(self._secret, self.session_id, "status", self._status()))
+
+    # ------------------------------------------------------------------ commands
+    def command(self, kind: str, body: dict[str, Any], expected: set[str],
+                timeout: float) -> CommandResult:
+        """Send ``kind`` to every agent and wait for an ack from each of ``expected``.
+
+        Agents that leave meanwhile are reported as lost, not waited for. Unanswered
+        agents are asked again individually until the timeout.
+        """
+        import zenoh
+
+        deadline = time.monotonic() + timeout
+        acks: dict[str, dict[str, Any]] = {}
+        selector = protocol.agent_command_key(self.session_id, "*")
+        while True:
+            session = self._session
+            if session is None:
+                raise RuntimeError("the coordinator is closed")
+            remaining = deadline - time.monotonic()
+            pending = expected - set(acks) - self._lost_now(expected)
+            if acks and not pending:
+                break
+            if remaining <= 0:
+                break
+            targets = [selector] if not acks else [
+                protocol.agent_command_key(self.session_id, a) for a in sorted(pending)]
+            for key in targets:
+                payload = protocol.sign(self._secret, self.session_id, kind, body)
+                replies = session.get(key, zenoh.handlers.FifoChannel(1024), payload=payload,
+                                      target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE,
+                                      timeout=max(0.05, min(remaining, 2.0)))
+                for reply in replies:
+                    sample = reply.ok if reply.ok is not None else reply.err
+                    if sample is None:
+                        continue
+                    try:
+                        env = protocol.verify(self._secret, self.session_id,
+                                              sample.payload.to_bytes(), max_age_s=None)
+                    except protocol.ProtocolError as exc:
+                        log.warning("faultplane coordinator rejected an ack: %s", exc)
+                        continue
+                    agent = str(env.body.get("agent", ""))
+                    if agent:
+                        acks[agent] = env.body
+            if not expected:
+                break
+            pending = expected - set(acks) - self._lost_now(expected)
+            if not pending:
+                break
+            # Do not spin: an agent that is still connecting gets a moment.
+            self._closed.wait(min(0.02, max(0.0, deadline - time.monotonic())))
+        lost = self._lost_now(expected)
+        missing = expected - set(acks) - lost
+        return CommandResult(acks=acks, missing=missing, lost=lost)
+
+    def _lost_now(self, expected: set[str]) -> set[str]:
+        with self._cond:
+            return {a for a in expected if a not in self._agents}
+
+    def query_status(self) -> dict[str, Any]:
+        return self._status()

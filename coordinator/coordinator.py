@@ -1,0 +1,472 @@
+"""Coordinator: one fault-injection run (a session id, a secret, a domain, a graph).
+
+It listens on loopback (embedded Zenoh: no router or daemon), hands children the
+environment that gives them an agent, launches and tears down processes, and knows which
+agents are connected and which nodes are up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import os
+import random
+import shutil
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+import faultplane_agent
+from faultplane_agent import protocol
+
+from .control import AgentInfo, ControlPlane
+from .graph import GraphView
+from .launcher import ChildProcess, Launcher
+
+log = logging.getLogger("faultplane.coordinator")
+
+_current: list[Coordinator] = []
+_current_lock = threading.Lock()
+
+# ROS_DOMAIN_ID values a coordinator may pick (each reserved with a lock file).
+DOMAIN_RANGE = range(1, 101)
+_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
+
+
+def current_coordinator() -> Coordinator:
+    """The innermost started coordinator of this process.
+
+    Raises RuntimeError when none is running (start one with ``with Coordinator():`` or
+    the ``faultplane`` pytest fixture).
+    """
+    with _current_lock:
+        if not _current:
+            raise RuntimeError("no faultplane Coordinator is running: use `with "
+                               "Coordinator():` or the `faultplane` pytest fixture")
+        return _current[-1]
+
+
+def resolve_coordinator(coordinator: Coordinator | None) -> Coordinator:
+    """``coordinator`` if given (and started), else the current one."""
+    if coordinator is None:
+        return current_coordinator()
+    if not isinstance(coordinator, Coordinator):
+        raise TypeError(f"coordinator must be a Coordinator, got {type(coordinator).__name__}")
+    if not coordinator.started:
+        raise RuntimeError("that Coordinator is not started")
+    return coordinator
+
+
+def _free_loopback_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class _DomainReservation:
+    """An exclusive ROS_DOMAIN_ID on this machine, held by a flock'ed file."""
+
+    def __init__(self, requested: int | None) -> None:
+        _DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+        self._file: IO[str] | None = None
+        if requested is not None:
+            if not 0 <= requested <= 232:
+                raise ValueError(f"domain_id must be within 0..232, got {requested}")
+            self.domain_id = requested
+            self._try(requested)  # best effort: an explicit id is used even if taken
+            return
+        candidates = list(DOMAIN_RANGE)
+        random.shuffle(candidates)
+        for domain in candidates:
+            if self._try(domain):
+                self.domain_id = domain
+                return
+        raise RuntimeError("no free ROS_DOMAIN_ID in 1..100 on this machine")
+
+    def _try(self, domain: int) -> bool:
+        fh = open(_DOMAIN_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 (held open)
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            return False
+        self._file = fh
+        return True
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+class Coordinator:
+    """A fault-injection run: use as a context manager (or ``start()`` / ``stop()``).
+
+    Parameters:
+        listen: Zenoh endpoint to listen on; default ``tcp/127.0.0.1:<free port>``
+            (loopback only: listening on other interfaces must be asked for).
+        domain_id: ROS_DOMAIN_ID for the graph; default: a free one in 1..100, reserved
+            on this machine for the run.
+        run_dir: where logs, the secret and the session file go; default: a new
+            temporary directory, removed at stop unless ``keep_run_dir``.
+        in_process_agent: give the test process its own agent (default True), so its
+            publishers and subscriptions are faulted too.
+        transport: ``"udp"`` (default: Fast DDS without shared memory, so killed
+            processes leave nothing in /dev/shm) or ``"default"`` (Fast DDS defaults).
+        ack_timeout: bound in seconds of each install/removal barrier.
+    """
+
+    def __init__(self, *, listen: str | None = None, domain_id: int | None = None,
+                 run_dir: str | os.PathLike[str] | None = None, keep_run_dir: bool = False,
+                 in_process_agent: bool = True, transport: str = "udp",
+                 ack_timeout: float = 10.0) -> None:
+        if transport not in ("udp", "default"):
+            raise ValueError(f"transport must be 'udp' or 'default', got {transport!r}")
+        if not ack_timeout > 0:
+            raise ValueError(f"ack_timeout must be > 0, got {ack_timeout!r}")
+        self._requested_listen = listen
+        self._requested_domain = domain_id
+        self._requested_run_dir = Path(run_dir) if run_dir is not None else None
+        self._keep_run_dir = keep_run_dir or run_dir is not None
+        self._in_process_agent = in_process_agent
+        self.transport = transport
+        self.ack_timeout = ack_timeout
+        self.session_id = protocol.new_session_id()
+        self._secret = protocol.new_secret()
+        self.started = False
+        self._control: ControlPlane | None = None
+        self._graph: GraphView | None = None
+        self._launcher: Launcher | None = None
+        self._domain: _DomainReservation | None = None
+        self._saved_environ: dict[str, str | None] = {}
+        self._active_faults: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
+        self._faults_lock = threading.RLock()
+        self._event_listeners: list[Any] = []
+        self.endpoint = ""
+        self.run_dir = Path()
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> Coordinator:
+        self.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+    def start(self) -> Coordinator:
+        """Open the control plane, reserve a domain, start the in-process agent."""
+        if self.started:
+            return self
+        try:
+            self._start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _start(self) -> None:
+        self.started = True
+        self.run_dir = self._requested_run_dir or Path(
+            tempfile.mkdtemp(prefix=f"faultplane-{self.session_id}-"))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        secret_file = self.run_dir / "secret"
+        fd = os.open(secret_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(self._secret.hex())
+        self.secret_file = secret_file
+        self._domain = _DomainReservation(self._requested_domain)
+        self.domain_id = self._domain.domain_id
+        self._launcher = Launcher(self.run_dir / "logs")
+        self._open_control_plane()
+        (self.run_dir / "session.json").write_text(json.dumps({
+            "endpoint": self.endpoint, "session": self.session_id,
+            "secret_file": str(secret_file), "domain_id": self.domain_id,
+        }))
+        self._export_to_test_process()
+        with _current_lock:
+            _current.append(self)
+        if self._in_process_agent:
+            faultplane_agent.start(self.endpoint, self.session_id, self._secret,
+                                   in_process=True)
+        self._graph = GraphView(self.domain_id, self.session_id)
+        log.info("faultplane coordinator %s listening on %s (domain %d)", self.session_id,
+                 self.endpoint, self.domain_id)
+
+    def _open_control_plane(self) -> None:
+        last_error: Exception | None = None
+        for _ in range(5):  # a free port can be taken between probing and listening
+            listen = self._requested_listen or f"tcp/127.0.0.1:{_free_loopback_port()}"
+            control = ControlPlane(self.session_id, self._secret, listen)
+            try:
+                control.start()
+            except Exception as exc:
+                last_error = exc
+                control.close()
+                if self._requested_listen:
+                    break
+                continue
+            self._control, self.endpoint = control, listen
+            control.set_fault_set_provider(self._fault_set)
+            control.set_status_provider(self.status)
+            control.add_listener(self._on_event)
+            return
+        raise RuntimeError(f"could not listen for agents: {last_error}")
+
+    def _export_to_test_process(self) -> None:
+        # The test process is a node process of this graph too: its rclpy contexts must
+        # join the run's domain (set before the test calls rclpy.init()).
+        for key, value in self._ros_environment().items():
+            self._saved_environ[key] = os.environ.get(key)
+            os.environ[key] = value
+
+    def stop(self) -> None:
+        """End every child, remove every fault, close the control plane. Idempotent."""
+        if not self.started:
+            return
+        self.started = False
+        if self._launcher is not None:
+            self._launcher.stop_all()
+        with self._faults_lock:
+            self._active_faults.clear()
+        if self._in_process_agent:
+            agent = faultplane_agent.current()
+            if agent is not None and agent.session_id == self.session_id:
+                faultplane_agent.stop()
+        if self._graph is not None:
+            try:
+                self._graph.close()
+            except Exception:
+                log.debug("graph close failed", exc_info=True)
+            self._graph = None
+        if self._control is not None:
+            self._control.close()
+            self._control = None
+        with _current_lock:
+            if self in _current:
+                _current.remove(self)
+        for key, old in self._saved_environ.items():
+            if old is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = old
+        self._saved_environ.clear()
+        if self._domain is not None:
+            self._domain.release()
+            self._domain = None
+        if not self._keep_run_dir and self.run_dir != Path():
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+
+    # ------------------------------------------------------------------ environment
+    def _ros_environment(self) -> dict[str, str]:
+        env = {
+            "ROS_DOMAIN_ID": str(self.domain_id),
+            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+            "AMENT_PREFIX_PATH": os.environ.get("AMENT_PREFIX_PATH") or sys.prefix,
+        }
+        if self.transport == "udp":
+            env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
+        return env
+
+    def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True) -> dict[str, str]:
+        """The environment a child needs to join this run.
+
+        ``base`` defaults to this process's environment. With ``agent=False`` the child
+        joins the ROS domain but gets no agent (a publisher "outside faultplane").
+        """
+        self._require_started()
+        env = dict(os.environ if base is None else base)
+        for key in (protocol.ENV_ENDPOINT, protocol.ENV_SESSION, protocol.ENV_SECRET,
+                    protocol.ENV_SECRET_FILE):
+            env.pop(key, None)
+        env.update(self._ros_environment())
+        # The ROS wheels re-exec Python with LD_LIBRARY_PATH and mark the child; a child
+        # with the mark but not the path cannot load rclpy, so keep both or neither.
+        libdir = os.path.join(sys.prefix, "lib")
+        if env.get("_ROS_WHEELS_BOOTSTRAP_COMPLETE") and libdir not in env.get(
+                "LD_LIBRARY_PATH", "").split(os.pathsep):
+            env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE")
+        bootstrap = faultplane_agent.bootstrap_dir()
+        path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != bootstrap]
+        if agent:
+            env["PYTHONPATH"] = os.pathsep.join([bootstrap, *path])
+            env[protocol.ENV_ENDPOINT] = self.endpoint
+            env[protocol.ENV_SESSION] = self.session_id
+            env[protocol.ENV_SECRET_FILE] = str(self.secret_file)
+        elif path:
+            env["PYTHONPATH"] = os.pathsep.join(path)
+        else:
+            env.pop("PYTHONPATH", None)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        return env
+
+    # ------------------------------------------------------------------ processes
+    def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
+              respawn_delay: float = 1.0, agent: bool = True,
+              env: Mapping[str, str] | None = None,
+              cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
+        """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
+
+        Output goes to ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is
+        restarted ``respawn_delay`` seconds after each exit, like launch_ros
+        ``Node(respawn=True)``; every run gets an agent and the active faults.
+        """
+        self._require_started()
+        assert self._launcher is not None
+        return self._launcher.spawn(argv, self.env(env, agent=agent), name=name,
+                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd)
+
+    def children(self) -> list[ChildProcess]:
+        """Every child this coordinator started (with their runs)."""
+        return self._launcher.children() if self._launcher is not None else []
+
+    @property
+    def launcher(self) -> Launcher:
+        self._require_started()
+        assert self._launcher is not None
+        return self._launcher
+
+    # ------------------------------------------------------------------ agents & graph
+    @property
+    def control(self) -> ControlPlane:
+        self._require_started()
+        assert self._control is not None
+        return self._control
+
+    @property
+    def graph(self) -> GraphView:
+        self._require_started()
+        assert self._graph is not None
+        return self._graph
+
+    def agents(self) -> list[AgentInfo]:
+        """The agents connected now: pid, host, nodes (fully qualified) and endpoints."""
+        return self.control.agents()
+
+    def wait_for(self, nodes: Iterable[str] = (), timeout: float = 30.0, *,
+                 agents: int = 0) -> list[AgentInfo]:
+        """Wait until every named node is up on Zenoh (an agent hosts it) and on the graph.
+
+        ``nodes`` are fully-qualified names; ``agents`` waits for at least that many
+        agents as well. Raises TimeoutError listing what is missing and the tail of each
+        child's log. For nodes that have no agent, use :meth:`wait_for_graph`.
+        """
+        from .names import validate_node_name
+
+        wanted = [validate_node_name(n) for n in nodes]
+        control = self.control
+        deadline = time.monotonic() + timeout
+
+        def missing_on_zenoh() -> list[str]:
+            hosted = {n for a in control.agents() for n in a.nodes}
+            return [n for n in wanted if n not in hosted]
+
+        control.wait(lambda: not missing_on_zenoh() and len(control.agents()) >= agents,
+                     timeout)
+        zenoh_missing = missing_on_zenoh()
+        graph_missing = self._wait_graph(wanted, deadline)
+        if zenoh_missing or graph_missing or len(control.agents()) < agents:
+            raise TimeoutError(self._missing_report(zenoh_missing, graph_missing, agents,
+                                                    timeout))
+        return control.agents()
+
+    def wait_for_graph(self, nodes: Iterable[str], timeout: float = 30.0) -> None:
+        """Wait until every named node is visible on the ROS graph (agent or not)."""
+        from .names import validate_node_name
+
+        wanted = [validate_node_name(n) for n in nodes]
+        missing = self._wait_graph(wanted, time.monotonic() + timeout)
+        if missing:
+            raise TimeoutError(self._missing_report([], missing, 0, timeout))
+
+    def _wait_graph(self, wanted: list[str], deadline: float) -> list[str]:
+        graph = self.graph
+        while True:
+            visible = graph.node_names()
+            missing = [n for n in wanted if n not in visible]
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.05)  # the graph cache has no change notification here
+
+    def _missing_report(self, zenoh_missing: list[str], graph_missing: list[str],
+                        agents: int, timeout: float) -> str:
+        lines = [f"faultplane: not ready after {timeout:.1f} s"]
+        if zenoh_missing:
+            lines.append(f"  nodes no agent reports: {', '.join(zenoh_missing)}")
+        if graph_missing:
+            lines.append(f"  nodes not on the ROS graph: {', '.join(graph_missing)}")
+        connected = self.control.agents()
+        if agents and len(connected) < agents:
+            lines.append(f"  agents connected: {len(connected)} of {agents}")
+        lines.append("  agents: " + (", ".join(
+            f"pid {a.pid} {a.nodes}" for a in connected) or "none"))
+        for child in self.children():
+            state = "running" if child.is_running() else f"exited {child.returncode}"
+            lines.append(f"  --- {child.name} (pid {child.pid}, {state}), log tail:")
+            lines.extend("    " + line for line in child.log_tail(15).splitlines())
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------------ fault set
+    def _fault_set(self) -> tuple[list[dict[str, Any]], dict[str, str]]:
+        with self._faults_lock:
+            faults = [spec.to_wire() for spec, _ in self._active_faults.values()]
+            mutators = {fid: blob for fid, (_, blob) in self._active_faults.items() if blob}
+        return faults, mutators
+
+    def _register_fault(self, spec: protocol.FaultSpec, mutator_blob: str | None) -> None:
+        with self._faults_lock:
+            self._active_faults[spec.fault_id] = (spec, mutator_blob)
+
+    def _unregister_fault(self, fault_id: str) -> None:
+        with self._faults_lock:
+            self._active_faults.pop(fault_id, None)
+
+    def active_faults(self) -> list[protocol.FaultSpec]:
+        """The faults whose blocks are open now."""
+        with self._faults_lock:
+            return [spec for spec, _ in self._active_faults.values()]
+
+    # ------------------------------------------------------------------ events
+    def add_event_listener(self, listener: Any) -> None:
+        """``listener(event_dict)`` for agent, process and fault events of this run."""
+        self._event_listeners.append(listener)
+
+    def remove_event_listener(self, listener: Any) -> None:
+        with contextlib.suppress(ValueError):
+            self._event_listeners.remove(listener)
+
+    def _on_event(self, event: dict[str, Any]) -> None:
+        for listener in list(self._event_listeners):
+            try:
+                listener(event)
+            except Exception:
+                log.exception("faultplane event listener failed")
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """A JSON-able snapshot: session, agents, children, active faults."""
+        agents = self._control.agents() if self._control is not None else []
+        return {
+            "session": self.session_id,
+            "endpoint": self.endpoint,
+            "domain_id": getattr(self, "domain_id", None),
+            "agents": [{"agent": a.agent_id, "pid": a.pid, "host": a.host, "nodes": a.nodes,
+                        "publishers": a.publishers, "subscriptions": a.subscriptions,
+                        "faults": a.faults, "in_process": a.in_process} for a in agents],
+            "children": [{"name": c.name, "pid": c.pid, "running": c.is_running(),
+                          "restarts": c.restarts, "log": str(c.log_path)}
+                         for c in self.children()],
+            "faults": [s.to_wire() for s in self.active_faults()],
+        }
+
+    def _require_started(self) -> None:
+        if not self.started:
+            raise RuntimeError("the Coordinator is not started (use `with Coordinator():`)")

@@ -1,0 +1,72 @@
+"""The coordinator's own rclpy node, for ROS graph queries only.
+
+It lives in a private rclpy ``Context`` on the run's domain, so it never touches the
+test's default context, installs no signal handlers, and needs no spinning (the graph
+cache is filled by the middleware's discovery threads). Its name starts with
+``_faultplane`` so the in-process agent does not count it as a user node.
+
+The graph is slow to forget: a SIGKILLed node stays listed for about 20 s (the DDS
+participant lease). Use it for visibility, and agent tokens or psutil for life and death.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+log = logging.getLogger("faultplane.graph")
+
+
+def fully_qualified(name: str, namespace: str) -> str:
+    namespace = namespace.rstrip("/")
+    return f"{namespace}/{name}" if namespace else f"/{name}"
+
+
+class GraphView:
+    """Read-only view of the ROS graph of one domain."""
+
+    def __init__(self, domain_id: int, session_id: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.signals import SignalHandlerOptions
+
+        self._context = Context()
+        rclpy.init(context=self._context, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self._node = rclpy.create_node(f"_faultplane_graph_{session_id}",
+                                       context=self._context, enable_rosout=False,
+                                       start_parameter_services=False)
+
+    @property
+    def node(self) -> Any:
+        return self._node
+
+    def node_names(self) -> set[str]:
+        """Fully-qualified names of the nodes visible now (ours excluded)."""
+        names = set()
+        for name, namespace in self._node.get_node_names_and_namespaces():
+            if not name.startswith("_faultplane"):
+                names.add(fully_qualified(name, namespace))
+        return names
+
+    def publishers(self, topic: str) -> list[dict[str, Any]]:
+        """Publishers of ``topic``: node (fully qualified), type and GID."""
+        infos = self._node.get_publishers_info_by_topic(topic)
+        return [{"node": fully_qualified(i.node_name, i.node_namespace),
+                 "type": i.topic_type, "gid": bytes(i.endpoint_gid).hex()}
+                for i in infos if not i.node_name.startswith("_faultplane")]
+
+    def subscriptions(self, topic: str) -> list[dict[str, Any]]:
+        infos = self._node.get_subscriptions_info_by_topic(topic)
+        return [{"node": fully_qualified(i.node_name, i.node_namespace),
+                 "type": i.topic_type, "gid": bytes(i.endpoint_gid).hex()}
+                for i in infos if not i.node_name.startswith("_faultplane")]
+
+    def topics(self) -> dict[str, list[str]]:
+        return {name: list(types) for name, types in self._node.get_topic_names_and_types()}
+
+    def close(self) -> None:
+        try:
+            self._node.destroy_node()
+        finally:
+            self._context.try_shutdown()

@@ -1,0 +1,261 @@
+"""Child processes of a coordinator: spawn, per-process logs, respawn, teardown.
+
+Each child runs in its own session (process group), so teardown reaches whatever it
+started too. Teardown escalates SIGINT, then SIGTERM, then SIGKILL, with bounded waits,
+and reaps everything: no orphan survives a test, also when the test fails.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import psutil
+
+log = logging.getLogger("faultplane.launcher")
+
+# Bounded waits of the teardown escalation (seconds).
+SIGINT_GRACE_S = 3.0
+SIGTERM_GRACE_S = 2.0
+SIGKILL_GRACE_S = 2.0
+
+ProcessListener = Callable[[dict[str, Any]], None]
+
+
+@dataclass
+class ProcessRun:
+    """One run of a child: a pid, when it started and ended, how it ended."""
+
+    pid: int
+    started_at: float
+    ended_at: float | None = None
+    returncode: int | None = None
+
+
+@dataclass(eq=False)
+class ChildProcess:
+    """A process started by :meth:`Coordinator.spawn`; its pid changes when it respawns."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    respawn: bool = False
+    respawn_delay: float = 1.0
+    runs: list[ProcessRun] = field(default_factory=list)
+    _popen: subprocess.Popen[bytes] | None = None
+    _changed: threading.Condition = field(default_factory=threading.Condition)
+
+    @property
+    def pid(self) -> int:
+        """Pid of the current (latest) run."""
+        return self.runs[-1].pid if self.runs else -1
+
+    @property
+    def process(self) -> psutil.Process:
+        """psutil view of the current run."""
+        return psutil.Process(self.pid)
+
+    @property
+    def returncode(self) -> int | None:
+        """Exit code of the latest run (negative: killed by that signal), None if running."""
+        return self.runs[-1].returncode if self.runs else None
+
+    @property
+    def restarts(self) -> int:
+        return max(0, len(self.runs) - 1)
+
+    def is_running(self) -> bool:
+        return bool(self.runs) and self.runs[-1].ended_at is None
+
+    def wait_for_run(self, count: int, timeout: float) -> bool:
+        """Wait until the child has started ``count`` runs (a respawn adds one)."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while len(self.runs) < count:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._changed.wait(remaining)
+            return True
+
+    def wait(self, timeout: float) -> int | None:
+        """Wait for the current run to end; its return code, or None on timeout."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while self.is_running():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._changed.wait(remaining)
+            return self.returncode
+
+    def log_tail(self, lines: int = 20) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.splitlines()[-lines:])
+
+
+class Launcher:
+    """Starts, supervises and tears down a coordinator's children."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self._children: list[ChildProcess] = []
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._listeners: list[ProcessListener] = []
+
+    def add_listener(self, listener: ProcessListener) -> None:
+        """``listener(event)`` on every child exit and (re)start."""
+        self._listeners.append(listener)
+
+    def _emit(self, event: dict[str, Any]) -> None:
+        event.setdefault("time", time.time())
+        for listener in list(self._listeners):
+            try:
+                listener(event)
+            except Exception:
+                log.exception("faultplane process listener failed")
+
+    def children(self) -> list[ChildProcess]:
+        with self._lock:
+            return list(self._children)
+
+    def child_by_pid(self, pid: int) -> ChildProcess | None:
+        for child in self.children():
+            if any(run.pid == pid for run in child.runs):
+                return child
+        return None
+
+    def spawn(self, argv: Sequence[str], env: dict[str, str], *, name: str | None = None,
+              respawn: bool = False, respawn_delay: float = 1.0,
+              cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
+        if isinstance(argv, str) or not argv or not all(isinstance(a, str) for a in argv):
+            raise TypeError("argv must be a non-empty sequence of strings")
+        if respawn_delay < 0:
+            raise ValueError(f"respawn_delay must be >= 0, got {respawn_delay!r}")
+        if self._stopping.is_set():
+            raise RuntimeError("the coordinator is shutting down")
+        with self._lock:
+            base = name or Path(argv[0]).name
+            taken = {c.name for c in self._children}
+            unique, n = base, 1
+            while unique in taken:
+                n += 1
+                unique = f"{base}-{n}"
+            child = ChildProcess(name=unique, argv=list(argv),
+                                 log_path=self.log_dir / f"{unique}.log",
+                                 respawn=respawn, respawn_delay=respawn_delay)
+            self._start_run(child, env, cwd)
+            self._children.append(child)
+        threading.Thread(target=self._supervise, args=(child, env, cwd),
+                         name=f"faultplane-supervise-{unique}", daemon=True).start()
+        return child
+
+    def _start_run(self, child: ChildProcess, env: dict[str, str],
+                   cwd: str | os.PathLike[str] | None) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        logfile: IO[bytes] = open(child.log_path, "ab")  # noqa: SIM115 (handed to the child)
+        try:
+            header = f"--- faultplane: run {len(child.runs) + 1} of {child.argv!r}\n"
+            logfile.write(header.encode())
+            logfile.flush()
+            popen = subprocess.Popen(child.argv, env=env, cwd=cwd, stdin=subprocess.DEVNULL,
+                                     stdout=logfile, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        finally:
+            logfile.close()
+        with child._changed:
+            child._popen = popen
+            child.runs.append(ProcessRun(pid=popen.pid, started_at=time.time()))
+            child._changed.notify_all()
+        self._emit({"event": "process_started", "name": child.name, "pid": popen.pid,
+                    "run": len(child.runs)})
+
+    def _supervise(self, child: ChildProcess, env: dict[str, str],
+                   cwd: str | os.PathLike[str] | None) -> None:
+        while True:
+            popen = child._popen
+            assert popen is not None
+            code = popen.wait()
+            with child._changed:
+                run = child.runs[-1]
+                run.ended_at, run.returncode = time.time(), code
+                child._changed.notify_all()
+            self._emit({"event": "process_exited", "name": child.name, "pid": run.pid,
+                        "returncode": code})
+            if not child.respawn or self._stopping.wait(child.respawn_delay):
+                return
+            with self._lock:
+                if self._stopping.is_set():
+                    return
+                try:
+                    self._start_run(child, env, cwd)
+                except OSError:
+                    log.exception("faultplane could not respawn %s", child.name)
+                    return
+
+    def stop_all(self) -> None:
+        """End every child: SIGINT, SIGTERM, SIGKILL with bounded waits; reap them all."""
+        self._stopping.set()
+        with self._lock:
+            children = list(self._children)
+        for child in children:
+            if child.is_running():
+                _signal_group(child.pid, signal.SIGINT)
+        _wait_all(children, SIGINT_GRACE_S)
+        for sig, grace in ((signal.SIGTERM, SIGTERM_GRACE_S), (signal.SIGKILL, SIGKILL_GRACE_S)):
+            alive = [c for c in children if c.is_running()]
+            if not alive:
+                break
+            for child in alive:
+                log.info("faultplane: %s (pid %d) still running, sending %s", child.name,
+                         child.pid, sig.name)
+                _signal_group(child.pid, sig)
+            _wait_all(alive, grace)
+        # Whatever the children left in their process groups goes too (only processes
+        # created after that run started: a group id alone could have been reused).
+        runs = {run.pid: run.started_at for child in children for run in child.runs}
+        if runs:
+            _kill_group_leftovers(runs)
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _kill_group_leftovers(runs: dict[int, float]) -> None:
+    leftovers = []
+    for proc in psutil.process_iter(["pid", "create_time"]):
+        try:
+            pgid = os.getpgid(proc.pid)
+        except (ProcessLookupError, PermissionError):
+            continue
+        started = runs.get(pgid)
+        if started is not None and proc.info["create_time"] >= started - 1.0:
+            leftovers.append(proc)
+    for proc in leftovers:
+        try:
+            proc.kill()
+        except psutil.Error:
+            pass
+    psutil.wait_procs(leftovers, timeout=SIGKILL_GRACE_S)
+
+
+def _wait_all(children: list[ChildProcess], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    for child in children:
+        child.wait(max(0.0, deadline - time.monotonic()))
