@@ -90,6 +90,11 @@ def fault_set_key(session_id: str) -> str:
     return f"{key_prefix(session_id)}/coordinator/faults"
 
 
+def status_key(session_id: str) -> str:
+    """Coordinator queryable: a status snapshot, for ``faultplane status``."""
+    return f"{key_prefix(session_id)}/coordinator/status"
+
+
 def agent_id_from_key(key: str) -> str:
     """The agent id inside any agent key (token, cmd, state, event)."""
     parts = key.split("/")
@@ -226,6 +231,8 @@ MSG_STATE = "state"
 MSG_EVENT = "event"
 MSG_FAULT_SET = "fault_set"
 QUERY_FAULT_SET = "get_fault_set"
+QUERY_STATUS = "get_status"
+MSG_STATUS = "status"
 
 
 @dataclass

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import protocol
-from .zenoh_config import peer_config
+from .zenoh_link import ChannelWorkers, peer_config
 
 log = logging.getLogger("faultplane.agent.session")
 
@@ -51,27 +51,22 @@ class AgentSession:
         self._on_coordinator = on_coordinator
         self._replay = protocol.ReplayGuard()
         self._session: Any = None
-        self._closed = threading.Event()
+        self._workers = ChannelWorkers("faultplane-agent")
         self._dormant = False
         self._state_dirty = threading.Event()
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self.connected = threading.Event()
 
+    @property
+    def _closed(self) -> threading.Event:
+        return self._workers.closed
+
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        threading.Thread(target=self._guarded, args=(self._open,),
-                         name="faultplane-agent-open", daemon=True).start()
+        self._workers.spawn(self._open, "open")
         atexit.register(self.close)
         os.register_at_fork(after_in_child=self._after_fork_in_child)
-
-    def _guarded(self, fn: Callable[[], None]) -> None:
-        try:
-            fn()
-        except Exception:
-            if not self._closed.is_set():
-                log.exception("faultplane agent thread %s failed; the agent stays inert",
-                              threading.current_thread().name)
 
     def _open(self) -> None:
         import zenoh
@@ -84,44 +79,33 @@ class AgentSession:
                 return
             self._session = session
             sid, aid = self.session_id, self.agent_id
-            commands = session.declare_queryable(protocol.agent_command_key(sid, aid),
-                                                 zenoh.handlers.FifoChannel(256))
-            states = session.declare_queryable(protocol.agent_state_key(sid, aid),
-                                               zenoh.handlers.FifoChannel(64))
+            fifo = zenoh.handlers.FifoChannel
+            commands = session.declare_queryable(protocol.agent_command_key(sid, aid), fifo(256))
+            states = session.declare_queryable(protocol.agent_state_key(sid, aid), fifo(64))
             coordinator = session.liveliness().declare_subscriber(
-                protocol.coordinator_token_key(sid), zenoh.handlers.FifoChannel(64),
-                history=True)
+                protocol.coordinator_token_key(sid), fifo(64), history=True)
             token = session.liveliness().declare_token(protocol.agent_token_key(sid, aid))
             self._declared = [commands, states, coordinator, token]
-        for target, name in ((lambda: self._serve_commands(commands), "cmd"),
-                             (lambda: self._serve_states(states), "state"),
-                             (lambda: self._watch_coordinator(coordinator), "coord"),
-                             (self._publish_states, "pub")):
-            threading.Thread(target=self._guarded, args=(target,),
-                             name=f"faultplane-agent-{name}", daemon=True).start()
+            self._workers.drain(commands, self._serve_command, "cmd")
+            self._workers.drain(states, self._serve_state, "state")
+            self._workers.drain(coordinator, self._coordinator_sample, "coord")
+            self._workers.spawn(self._publish_states, "pub")
         self.connected.set()
         self.mark_state_dirty()
         log.debug("agent %s opened its zenoh session towards %s", aid, self.endpoint)
 
     def close(self) -> None:
-        """Close the session (at exit, or when the agent is stopped). Idempotent."""
+        """Close the session and join its threads (at exit, or on stop). Idempotent."""
         if self._dormant:  # forked child: locks may be held by threads that are gone
             return
         with self._lock:
             if self._closed.is_set():
                 return
-            self._closed.set()
-            self._state_dirty.set()
             session, self._session = self._session, None
             declared, self._declared = self._declared, []
-        if session is None:
-            return
-        try:
-            for entity in reversed(declared):
-                entity.undeclare()
-            session.close()
-        except Exception:
-            log.debug("error while closing the agent session", exc_info=True)
+            self._closed.set()
+            self._state_dirty.set()
+        self._workers.close(declared, session)
 
     def _after_fork_in_child(self) -> None:
         # Touching the inherited session in a forked child hangs: keep it, stay dormant.
@@ -136,61 +120,39 @@ class AgentSession:
         return self._dormant
 
     # ------------------------------------------------------------------ receivers
-    def _serve_commands(self, queryable: Any) -> None:
+    def _serve_command(self, query: Any) -> None:
         import zenoh
 
-        while not self._closed.is_set():
-            try:
-                query = queryable.recv()
-            except Exception:  # channel closed: the session is going away
-                return
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                env = protocol.verify(self._secret, self.session_id, payload,
-                                      replay_guard=self._replay)
-            except protocol.ProtocolError as exc:
-                log.warning("faultplane agent rejected a command: %s", exc)
-                query.reply_err(zenoh.ZBytes(protocol.sign(
-                    self._secret, self.session_id, protocol.MSG_ACK,
-                    {"agent": self.agent_id, "ok": False, "error": f"rejected: {exc}"})))
-                continue
-            try:
-                body = self._on_command(env)
-                body.setdefault("ok", True)
-            except Exception as exc:  # a bad command must not kill the receiver
-                log.exception("faultplane agent failed to execute %s", env.kind)
-                body = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-            body["agent"] = self.agent_id
-            body["pid"] = os.getpid()
-            body["cmd"] = env.id
-            query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
-                        protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body))
-            self.mark_state_dirty()
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            env = protocol.verify(self._secret, self.session_id, payload,
+                                  replay_guard=self._replay)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane agent rejected a command: %s", exc)
+            query.reply_err(zenoh.ZBytes(protocol.sign(
+                self._secret, self.session_id, protocol.MSG_ACK,
+                {"agent": self.agent_id, "ok": False, "error": f"rejected: {exc}"})))
+            return
+        try:
+            body = self._on_command(env)
+            body.setdefault("ok", True)
+        except Exception as exc:  # a bad command must not kill the receiver
+            log.warning("faultplane agent could not execute %s: %s", env.kind, exc)
+            body = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        body.update(agent=self.agent_id, pid=os.getpid(), cmd=env.id)
+        query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body))
+        self.mark_state_dirty()
 
-    def _serve_states(self, queryable: Any) -> None:
-        while not self._closed.is_set():
-            try:
-                query = queryable.recv()
-            except Exception:
-                return
-            query.reply(protocol.agent_state_key(self.session_id, self.agent_id),
-                        protocol.sign(self._secret, self.session_id, protocol.MSG_STATE,
-                                      self._state()))
+    def _serve_state(self, query: Any) -> None:
+        query.reply(protocol.agent_state_key(self.session_id, self.agent_id),
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_STATE,
+                                  self._state()))
 
-    def _watch_coordinator(self, subscriber: Any) -> None:
+    def _coordinator_sample(self, sample: Any) -> None:
         import zenoh
 
-        while not self._closed.is_set():
-            try:
-                sample = subscriber.recv()
-            except Exception:
-                return
-            alive = sample.kind == zenoh.SampleKind.PUT
-            try:
-                self._on_coordinator(alive)
-            except Exception:
-                log.exception("faultplane agent failed to handle coordinator %s",
-                              "arrival" if alive else "loss")
+        self._on_coordinator(sample.kind == zenoh.SampleKind.PUT)
 
     # ------------------------------------------------------------------ outgoing
     def mark_state_dirty(self) -> None:

@@ -11,16 +11,37 @@ from faultplane_agent import __version__
 
 from .control import AgentInfo
 from .coordinator import Coordinator, current_coordinator
+from .errors import (
+    BarrierTimeout,
+    FaultInstallError,
+    FaultLimitError,
+    MutatorError,
+    RemoteMutatorError,
+)
+from .faults.block import FaultCounters, FaultHandle
+from .faults.corrupt import corrupt_topic
+from .faults.delay import delay_messages
+from .faults.drop import drop_messages
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_topic_name
 
 __all__ = [
     "AgentInfo",
+    "BarrierTimeout",
     "ChildProcess",
     "Coordinator",
+    "FaultCounters",
+    "FaultHandle",
+    "FaultInstallError",
+    "FaultLimitError",
+    "MutatorError",
     "ProcessRun",
+    "RemoteMutatorError",
     "__version__",
+    "corrupt_topic",
     "current_coordinator",
+    "delay_messages",
+    "drop_messages",
     "validate_node_name",
     "validate_topic_name",
 ]

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from faultplane_agent import protocol
-from faultplane_agent.zenoh_config import peer_config
+from faultplane_agent.zenoh_link import ChannelWorkers, peer_config
 
 log = logging.getLogger("faultplane.control")
 
@@ -76,7 +76,8 @@ class ControlPlane:
         self._agents: dict[str, AgentInfo] = {}
         self._lost: dict[str, AgentInfo] = {}
         self._cond = threading.Condition()
-        self._closed = threading.Event()
+        self._workers = ChannelWorkers("faultplane-coord")
+        self._closed = self._workers.closed
         self._listeners: list[EventListener] = []
         self._fault_set: FaultSetProvider = lambda: ([], {})
         self._status: Callable[[], dict[str, Any]] = lambda: {}
@@ -94,40 +95,23 @@ class ControlPlane:
         states = session.declare_subscriber(protocol.agent_state_key(sid), fifo(1024))
         events = session.declare_subscriber(protocol.agent_event_key(sid), fifo(4096))
         fault_set = session.declare_queryable(protocol.fault_set_key(sid), fifo(256))
-        status = session.declare_queryable(f"{protocol.key_prefix(sid)}/coordinator/status",
-                                           fifo(16))
+        status = session.declare_queryable(protocol.status_key(sid), fifo(16))
         token = session.liveliness().declare_token(protocol.coordinator_token_key(sid))
         self._declared = [tokens, states, events, fault_set, status, token]
-        for target, name in ((lambda: self._watch_tokens(tokens), "tokens"),
-                             (lambda: self._watch_states(states), "states"),
-                             (lambda: self._watch_events(events), "events"),
-                             (lambda: self._serve_fault_set(fault_set), "faultset"),
-                             (lambda: self._serve_status(status), "status")):
-            threading.Thread(target=self._guarded, args=(target,),
-                             name=f"faultplane-coord-{name}", daemon=True).start()
+        self._workers.drain(tokens, self._token_sample, "tokens")
+        self._workers.drain(states, self._state_sample, "states")
+        self._workers.drain(events, self._event_sample, "events")
+        self._workers.drain(fault_set, self._serve_fault_set, "faultset")
+        self._workers.drain(status, self._serve_status, "status")
 
     def close(self) -> None:
         if self._closed.is_set():
             return
-        self._closed.set()
         session, self._session = self._session, None
-        if session is None:
-            return
-        try:
-            for entity in reversed(self._declared):
-                entity.undeclare()
-            session.close()
-        except Exception:
-            log.debug("error while closing the coordinator session", exc_info=True)
+        declared, self._declared = self._declared, []
+        self._workers.close(declared, session)
         with self._cond:
             self._cond.notify_all()
-
-    def _guarded(self, fn: Callable[[], None]) -> None:
-        try:
-            fn()
-        except Exception:
-            if not self._closed.is_set():
-                log.exception("faultplane coordinator thread failed")
 
     def set_fault_set_provider(self, provider: FaultSetProvider) -> None:
         self._fault_set = provider
@@ -171,32 +155,26 @@ class ControlPlane:
                 self._cond.wait(min(remaining, 0.1))
             return True
 
-    def _watch_tokens(self, subscriber: Any) -> None:
+    def _token_sample(self, sample: Any) -> None:
         import zenoh
 
-        while not self._closed.is_set():
-            try:
-                sample = subscriber.recv()
-            except Exception:
-                return
-            try:
-                agent_id = protocol.agent_id_from_key(str(sample.key_expr))
-            except protocol.ProtocolError:
-                continue
-            if sample.kind == zenoh.SampleKind.PUT:
-                with self._cond:
-                    self._agents.setdefault(agent_id, AgentInfo(agent_id, joined_at=time.time()))
-                threading.Thread(target=self._guarded, args=(lambda: self._fetch_state(agent_id),),
-                                 name="faultplane-coord-fetch", daemon=True).start()
-            else:
-                with self._cond:
-                    info = self._agents.pop(agent_id, None)
-                    if info is not None:
-                        self._lost[agent_id] = info
-                    self._cond.notify_all()
-                if info is not None:
-                    self._emit({"event": "agent_lost", "agent": agent_id, "pid": info.pid,
-                                "nodes": info.nodes})
+        try:
+            agent_id = protocol.agent_id_from_key(str(sample.key_expr))
+        except protocol.ProtocolError:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._cond:
+                self._agents.setdefault(agent_id, AgentInfo(agent_id, joined_at=time.time()))
+            self._workers.spawn(lambda: self._fetch_state(agent_id), "fetch")
+            return
+        with self._cond:
+            info = self._agents.pop(agent_id, None)
+            if info is not None:
+                self._lost[agent_id] = info
+            self._cond.notify_all()
+        if info is not None:
+            self._emit({"event": "agent_lost", "agent": agent_id, "pid": info.pid,
+                        "nodes": info.nodes})
 
     def _fetch_state(self, agent_id: str) -> None:
         import zenoh
@@ -229,65 +207,45 @@ class ControlPlane:
             self._emit({"event": "agent_joined", "agent": agent_id, "pid": info.pid,
                         "nodes": info.nodes})
 
-    def _watch_states(self, subscriber: Any) -> None:
-        while not self._closed.is_set():
-            try:
-                sample = subscriber.recv()
-            except Exception:
-                return
-            try:
-                agent_id = protocol.agent_id_from_key(str(sample.key_expr))
-            except protocol.ProtocolError:
-                continue
-            self._accept_state(agent_id, sample.payload.to_bytes())
+    def _state_sample(self, sample: Any) -> None:
+        try:
+            agent_id = protocol.agent_id_from_key(str(sample.key_expr))
+        except protocol.ProtocolError:
+            return
+        self._accept_state(agent_id, sample.payload.to_bytes())
 
-    def _watch_events(self, subscriber: Any) -> None:
-        while not self._closed.is_set():
-            try:
-                sample = subscriber.recv()
-            except Exception:
-                return
-            try:
-                env = protocol.verify(self._secret, self.session_id, sample.payload.to_bytes(),
-                                      max_age_s=None)
-            except protocol.ProtocolError as exc:
-                log.warning("faultplane coordinator rejected an event: %s", exc)
-                continue
-            self._emit(dict(env.body))
+    def _event_sample(self, sample: Any) -> None:
+        try:
+            env = protocol.verify(self._secret, self.session_id, sample.payload.to_bytes(),
+                                  max_age_s=None)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane coordinator rejected an event: %s", exc)
+            return
+        self._emit(dict(env.body))
 
-    def _serve_fault_set(self, queryable: Any) -> None:
-        while not self._closed.is_set():
-            try:
-                query = queryable.recv()
-            except Exception:
-                return
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                protocol.verify(self._secret, self.session_id, payload,
-                                replay_guard=self._replay)
-            except protocol.ProtocolError as exc:
-                log.warning("faultplane coordinator refused a fault-set query: %s", exc)
-                continue
-            faults, mutators = self._fault_set()
-            query.reply(protocol.fault_set_key(self.session_id),
-                        protocol.sign(self._secret, self.session_id, protocol.MSG_FAULT_SET,
-                                      {"faults": faults, "mutators": mutators}))
+    def _verified_query(self, query: Any, what: str) -> bool:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            protocol.verify(self._secret, self.session_id, payload, replay_guard=self._replay)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane coordinator refused a %s query: %s", what, exc)
+            return False
+        return True
 
-    def _serve_status(self, queryable: Any) -> None:
-        while not self._closed.is_set():
-            try:
-                query = queryable.recv()
-            except Exception:
-                return
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                protocol.verify(self._secret, self.session_id, payload,
-                                replay_guard=self._replay)
-            except protocol.ProtocolError as exc:
-                log.warning("faultplane coordinator refused a status query: %s", exc)
-                continue
-            query.reply(f"{protocol.key_prefix(self.session_id)}/coordinator/status",
-                        protocol.sign(self._secret, self.session_id, "status", self._status()))
+    def _serve_fault_set(self, query: Any) -> None:
+        if not self._verified_query(query, "fault-set"):
+            return
+        faults, mutators = self._fault_set()
+        query.reply(protocol.fault_set_key(self.session_id),
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_FAULT_SET,
+                                  {"faults": faults, "mutators": mutators}))
+
+    def _serve_status(self, query: Any) -> None:
+        if not self._verified_query(query, "status"):
+            return
+        query.reply(protocol.status_key(self.session_id),
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_STATUS,
+                                  self._status()))
 
     # ------------------------------------------------------------------ commands
     def command(self, kind: str, body: dict[str, Any], expected: set[str],

@@ -150,6 +150,7 @@ class Coordinator:
         self._active_faults: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
         self._faults_lock = threading.RLock()
         self._event_listeners: list[Any] = []
+        self._placement_watch: Any = None
         self.endpoint = ""
         self.run_dir = Path()
 
@@ -237,6 +238,9 @@ class Coordinator:
             self._launcher.stop_all()
         with self._faults_lock:
             self._active_faults.clear()
+            if self._placement_watch is not None:
+                self._placement_watch.stop()
+                self._placement_watch = None
         if self._in_process_agent:
             agent = faultplane_agent.current()
             if agent is not None and agent.session_id == self.session_id:
@@ -428,6 +432,17 @@ class Coordinator:
     def _unregister_fault(self, fault_id: str) -> None:
         with self._faults_lock:
             self._active_faults.pop(fault_id, None)
+
+    def _active_fault_entries(self) -> list[tuple[protocol.FaultSpec, str | None]]:
+        with self._faults_lock:
+            return list(self._active_faults.values())
+
+    def _ensure_placement_watch(self) -> None:
+        from .faults.placement import PlacementWatch
+
+        with self._faults_lock:
+            if self._placement_watch is None:
+                self._placement_watch = PlacementWatch(self)
 
     def active_faults(self) -> list[protocol.FaultSpec]:
         """The faults whose blocks are open now."""

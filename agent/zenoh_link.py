@@ -1,0 +1,111 @@
+"""Zenoh plumbing both sides share: the session configuration and channel workers.
+
+Peer mode everywhere: a peer that connects retries in the background (client mode cannot:
+its ``open()`` fails or blocks), so a node that starts before the coordinator listens still
+joins. Multicast and gossip scouting are off, so runs never find each other by accident.
+
+Receivers use FIFO channels drained by daemon threads of ours (a Python callback would
+own a non-daemon thread that hangs the process at exit). Those threads are joined when
+the session closes: a thread that woke up in Zenoh's code during interpreter
+finalisation would abort the process ("FATAL: exception not rethrown").
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+log = logging.getLogger("faultplane.zenoh")
+
+# A 1 s lease: a hung or SIGSTOPped peer is noticed in about a second (a SIGKILLed one in
+# milliseconds, when its socket closes).
+LEASE_MS = 1000
+
+
+def peer_config(listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
+    """A ``zenoh.Config`` for a peer that listens on ``listen`` and dials ``connect``."""
+    import zenoh
+
+    conf = {
+        "mode": "peer",
+        "listen": {"endpoints": list(listen or [])},
+        "connect": {
+            "endpoints": list(connect or []),
+            "timeout_ms": -1,
+            "exit_on_failure": False,
+            "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
+        },
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0},
+        "transport": {"link": {"tx": {"lease": LEASE_MS}}},
+    }
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+class ChannelWorkers:
+    """Daemon threads that drain Zenoh channels, stopped and joined on ``close``."""
+
+    def __init__(self, prefix: str) -> None:
+        self._prefix = prefix
+        self._threads: list[threading.Thread] = []
+        self.closed = threading.Event()
+
+    def spawn(self, fn: Callable[[], None], name: str) -> None:
+        def run() -> None:
+            try:
+                fn()
+            except Exception:
+                if not self.closed.is_set():
+                    log.exception("faultplane thread %s failed", name)
+
+        thread = threading.Thread(target=run, name=f"{self._prefix}-{name}", daemon=True)
+        self._threads = [t for t in self._threads if t.is_alive()]
+        self._threads.append(thread)
+        thread.start()
+
+    def drain(self, receiver: Any, handle: Callable[[Any], None], name: str) -> None:
+        """Call ``handle(item)`` for every item of ``receiver`` (subscriber/queryable).
+
+        A query is dropped after its handler, which is what sends the final reply: a
+        query kept alive makes the querier wait for its whole timeout.
+        """
+        def loop() -> None:
+            while not self.closed.is_set():
+                try:
+                    item = receiver.recv()
+                except Exception:  # channel closed: the entity was undeclared
+                    return
+                try:
+                    handle(item)
+                except Exception:
+                    if not self.closed.is_set():
+                        log.exception("faultplane handler %s failed", name)
+                finally:
+                    drop = getattr(item, "drop", None)
+                    if drop is not None:
+                        try:
+                            drop()
+                        except Exception:
+                            pass
+
+        self.spawn(loop, name)
+
+    def close(self, entities: list[Any], session: Any, timeout: float = 2.0) -> None:
+        """Undeclare ``entities``, close ``session`` and join the worker threads."""
+        self.closed.set()
+        for entity in reversed(entities):
+            try:
+                entity.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        if session is not None:
+            try:
+                session.close()
+            except Exception:
+                log.debug("session close failed", exc_info=True)
+        current = threading.current_thread()
+        for thread in self._threads:
+            if thread is not current:
+                thread.join(timeout)

@@ -1,0 +1,1 @@
+"""One module per fault kind (the context managers), and the shared block."""

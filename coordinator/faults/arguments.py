@@ -1,0 +1,48 @@
+"""Argument checks shared by the fault context managers (clear errors, nothing installed)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+
+def finite_number(name: str, value: object) -> float:
+    """``value`` as a float if it is a finite int or float (not a bool), else an error."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return number
+
+
+def optional_int(name: str, value: object) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int or None, got {type(value).__name__}")
+    return value
+
+
+def targets(nodes: Iterable[str] | None,
+            pids: Iterable[int] | None) -> tuple[list[str] | None, list[int] | None]:
+    """Validate the ``nodes=`` / ``pids=`` narrowing keywords."""
+    from ..names import validate_node_name
+
+    node_list = None
+    if nodes is not None:
+        if isinstance(nodes, str):
+            raise TypeError("nodes must be a list of fully-qualified node names, not a str")
+        node_list = [validate_node_name(n) for n in nodes]
+        if not node_list:
+            raise ValueError("nodes is empty: omit it to fault the whole graph")
+    pid_list = None
+    if pids is not None:
+        pid_list = []
+        for pid in pids:
+            if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+                raise ValueError(f"pids must be positive ints, got {pid!r}")
+            pid_list.append(pid)
+        if not pid_list:
+            raise ValueError("pids is empty: omit it to fault the whole graph")
+    return node_list, pid_list

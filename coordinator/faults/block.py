@@ -1,0 +1,247 @@
+"""The shared fault block: install barrier, acks, removal, and the handle bound by ``as``.
+
+Entry returns only after every connected agent acknowledged the install; exit returns
+only after every agent still connected acknowledged the removal. Any refusal or missing
+ack at entry rolls the fault back everywhere before the error is raised, so a failed
+entry leaves nothing installed.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+
+from faultplane_agent import protocol
+from faultplane_agent.chain import (
+    MAX_CORRUPT_PER_TOPIC,
+    MAX_DROP_DELAY_PER_TOPIC,
+    FaultLimitError,
+)
+
+from ..coordinator import Coordinator, resolve_coordinator
+from ..errors import BarrierTimeout, FaultInstallError, RemoteMutatorError
+from .placement import placement_for
+
+log = logging.getLogger("faultplane.faults")
+
+COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors")
+
+
+@dataclass
+class FaultCounters:
+    """Counters of one fault: ``total`` over all agents, and per process (by pid)."""
+
+    total: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
+    per_process: dict[int, dict[str, int]] = field(default_factory=dict)
+
+    def __getattr__(self, name: str) -> int:
+        if name in COUNTER_NAMES:
+            return self.total.get(name, 0)
+        raise AttributeError(name)
+
+    @classmethod
+    def from_acks(cls, fault_id: str, acks: dict[str, dict[str, Any]]) -> FaultCounters:
+        out = cls()
+        for ack in acks.values():
+            counters = ack.get("counters", {})
+            if fault_id in counters and isinstance(counters[fault_id], dict):
+                counters = counters[fault_id]
+            if not isinstance(counters, dict) or not counters:
+                continue
+            pid = int(ack.get("pid", 0))
+            row = out.per_process.setdefault(pid, dict.fromkeys(COUNTER_NAMES, 0))
+            for name in COUNTER_NAMES:
+                value = int(counters.get(name, 0))
+                row[name] += value
+                out.total[name] += value
+        return out
+
+
+class FaultHandle:
+    """What ``with drop_messages(...) as handle:`` binds.
+
+    ``counters`` is live while the block is open (it asks every agent) and final after
+    exit. ``agents`` are the agents that acknowledged the install, ``lost_agents`` those
+    that disappeared while the block was open.
+    """
+
+    def __init__(self, block: FaultBlock) -> None:
+        self._block = block
+        self.fault_id = block.spec.fault_id
+        self.kind = block.spec.kind
+        self.topic = block.spec.topic
+        self.params = dict(block.spec.params)
+        self.seed: int | None = block.spec.params.get("seed")
+        self.agents: list[dict[str, Any]] = []
+        self.lost_agents: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        self.installed_at: float | None = None
+        self.removed_at: float | None = None
+        self._final: FaultCounters | None = None
+
+    @property
+    def placement(self) -> str:
+        """Where the fault sits now: ``publisher`` or ``subscriber``."""
+        return self._block.spec.placement
+
+    @property
+    def active(self) -> bool:
+        return self.installed_at is not None and self.removed_at is None
+
+    @property
+    def counters(self) -> FaultCounters:
+        if self._final is not None or not self.active:
+            return self._final or FaultCounters()
+        coord = self._block.coordinator
+        result = coord.control.command(protocol.CMD_COUNTERS, {}, coord.control.agent_ids(),
+                                       coord.ack_timeout)
+        return FaultCounters.from_acks(self.fault_id, result.acks)
+
+    def __repr__(self) -> str:
+        return (f"<FaultHandle {self.kind} {self.topic} {self.params} "
+                f"placement={self.placement} active={self.active}>")
+
+
+class FaultBlock:
+    """A topic fault as a ``with`` block (what drop/delay/corrupt return)."""
+
+    def __init__(self, kind: str, topic: str, params: dict[str, Any], *,
+                 coordinator: Coordinator | None, nodes: list[str] | None,
+                 pids: list[int] | None, mutator_blob: str | None = None) -> None:
+        self.kind = kind
+        self._requested_coordinator = coordinator
+        self.spec = protocol.FaultSpec(
+            fault_id=secrets.token_hex(8), kind=kind, topic=topic, params=params,
+            target_nodes=list(nodes or []), target_pids=list(pids or []))
+        self.mutator_blob = mutator_blob
+        self.handle = FaultHandle(self)
+        self._entered = False
+        self._errors: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ entry
+    def __enter__(self) -> FaultHandle:
+        if self._entered:
+            raise RuntimeError("a fault block can be entered only once")
+        self._entered = True
+        coord = self.coordinator = resolve_coordinator(self._requested_coordinator)
+        self._check_limits(coord)
+        self.spec.placement = placement_for(coord, self.spec.topic)
+        coord.add_event_listener(self._on_event)
+        coord._register_fault(self.spec, self.mutator_blob)
+        coord._ensure_placement_watch()
+        body = {"fault": self.spec.to_wire(), "mutator": self.mutator_blob}
+        started = time.time()
+        result = coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
+                                       coord.ack_timeout)
+        refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
+        if refused or result.missing:
+            self._rollback(coord)
+            if refused:
+                agent, ack = next(iter(refused.items()))
+                raise FaultInstallError(
+                    f"{self.kind} on {self.spec.topic}: agent {agent} (pid {ack.get('pid')}) "
+                    f"refused: {ack.get('error')}")
+            raise BarrierTimeout(
+                f"{self.kind} on {self.spec.topic}: no ack within {coord.ack_timeout} s from "
+                f"{self._describe_agents(coord, result.missing)}", sorted(result.missing))
+        self.handle.agents = [{"agent": a, "pid": ack.get("pid"),
+                               "publishers": ack.get("publishers", 0),
+                               "subscriptions": ack.get("subscriptions", 0)}
+                              for a, ack in sorted(result.acks.items())]
+        self.handle.installed_at = time.time()
+        coord._on_event({"event": "fault_installed", "fault_id": self.spec.fault_id,
+                         "kind": self.kind, "topic": self.spec.topic,
+                         "params": self._public_params(), "placement": self.spec.placement,
+                         "agents": [a["agent"] for a in self.handle.agents],
+                         "requested_at": started, "time": self.handle.installed_at})
+        return self.handle
+
+    def _public_params(self) -> dict[str, Any]:
+        return dict(self.spec.params)
+
+    def _check_limits(self, coord: Coordinator) -> None:
+        same_topic = [s for s in coord.active_faults() if s.topic == self.spec.topic]
+        count = sum(1 for s in same_topic if s.kind == self.kind) + 1
+        limit = MAX_CORRUPT_PER_TOPIC if self.kind == "corrupt" else MAX_DROP_DELAY_PER_TOPIC
+        if count > limit:
+            raise FaultLimitError(f"{count} concurrent {self.kind} blocks on "
+                                  f"{self.spec.topic}: at most {limit} are allowed")
+        self.check_against(same_topic)
+
+    def check_against(self, same_topic: list[protocol.FaultSpec]) -> None:
+        """Kind-specific checks against the faults already open on the topic."""
+
+    def _describe_agents(self, coord: Coordinator, agent_ids: set[str]) -> str:
+        known = {a.agent_id: a for a in coord.agents()}
+        parts = []
+        for agent_id in sorted(agent_ids):
+            info = known.get(agent_id)
+            parts.append(f"{agent_id} (pid {info.pid}, nodes {info.nodes})" if info
+                         else agent_id)
+        return ", ".join(parts)
+
+    def _rollback(self, coord: Coordinator) -> None:
+        coord._unregister_fault(self.spec.fault_id)
+        coord.remove_event_listener(self._on_event)
+        coord.control.command(protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
+                                                    "generation": self.spec.generation},
+                              coord.control.agent_ids(), coord.ack_timeout)
+
+    # ------------------------------------------------------------------ events
+    def _on_event(self, event: dict[str, Any]) -> None:
+        if event.get("fault_id") == self.spec.fault_id:
+            with self._lock:
+                self.handle.events.append(event)
+                if event.get("event") == "mutator_error":
+                    self._errors.append(event)
+        elif event.get("event") == "agent_lost":
+            with self._lock:
+                self.handle.lost_agents.append(event)
+
+    # ------------------------------------------------------------------ exit
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        coord = self.coordinator
+        coord._unregister_fault(self.spec.fault_id)
+        try:
+            result = coord.control.command(
+                protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
+                                      "generation": self.spec.generation},
+                coord.control.agent_ids(), coord.ack_timeout)
+        finally:
+            coord.remove_event_listener(self._on_event)
+        self.handle.removed_at = time.time()
+        self.handle._final = FaultCounters.from_acks(self.spec.fault_id, result.acks)
+        coord._on_event({"event": "fault_removed", "fault_id": self.spec.fault_id,
+                         "kind": self.kind, "topic": self.spec.topic,
+                         "agents": sorted(result.acks), "counters": self.handle._final.total,
+                         "time": self.handle.removed_at})
+        if self.handle.lost_agents:
+            log.warning("faultplane: %s on %s: agents lost during the block: %s", self.kind,
+                        self.spec.topic, ", ".join(
+                            f"pid {e.get('pid')} {e.get('nodes')}" for e in
+                            self.handle.lost_agents))
+        if exc_type is not None:
+            return  # never mask the body's own exception
+        if result.missing:
+            raise BarrierTimeout(
+                f"{self.kind} on {self.spec.topic}: removal not acknowledged within "
+                f"{coord.ack_timeout} s by {self._describe_agents(coord, result.missing)}",
+                sorted(result.missing))
+        if self.handle._final.total.get("errors", 0) and not self._errors:
+            # The error event and the removal ack travel separately: give it a moment.
+            deadline = time.monotonic() + 2.0
+            while not self._errors and time.monotonic() < deadline:
+                time.sleep(0.01)
+        if self._errors:
+            first = self._errors[0]
+            raise RemoteMutatorError(
+                f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
+                f"{first.get('error')} ({len(self._errors)} error(s) in all)",
+                str(first.get("traceback", "")), int(first.get("pid", 0)))

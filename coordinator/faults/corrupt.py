@@ -1,0 +1,67 @@
+"""corrupt_topic: run a mutator on every message of a topic, in the publishing process."""
+
+from __future__ import annotations
+
+import base64
+import os
+import sys
+import sysconfig
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from ..coordinator import Coordinator
+from ..names import validate_topic_name
+from .arguments import targets
+from .block import FaultBlock
+
+_INSTALLED_ROOTS = tuple(os.path.realpath(p) for p in {
+    sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"],
+    sysconfig.get_paths()["stdlib"]})
+
+
+def _ship(mutator: Callable[[Any], Any]) -> str:
+    """Pickle ``mutator`` by value (cloudpickle) for the agents, or raise TypeError."""
+    import cloudpickle
+
+    module = sys.modules.get(getattr(mutator, "__module__", "") or "")
+    by_value = False
+    path = os.path.realpath(getattr(module, "__file__", "") or "") if module else ""
+    # A function from a test file must travel by value: agents cannot import the test.
+    if module is not None and module.__name__ != "__main__" and path and \
+            not path.startswith(_INSTALLED_ROOTS):
+        cloudpickle.register_pickle_by_value(module)
+        by_value = True
+    try:
+        blob = cloudpickle.dumps(mutator)
+    except Exception as exc:
+        raise TypeError(f"mutator cannot be shipped to the node processes (not picklable "
+                        f"by cloudpickle): {exc}") from exc
+    finally:
+        if by_value and module is not None:
+            cloudpickle.unregister_pickle_by_value(module)
+    return base64.b64encode(blob).decode("ascii")
+
+
+def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
+                  nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
+                  coordinator: Coordinator | None = None) -> FaultBlock:
+    """Apply ``mutator`` to every message on ``topic``, between publisher and subscribers.
+
+    The mutator receives the deserialised message and must return a message of the same
+    type (it may mutate in place and return it). It is shipped by value (cloudpickle)
+    inside a command signed with the run's secret, so lambdas and closures from the
+    test file work. If it raises (or returns another type), the exception propagates in
+    the node's publishing thread and is raised in the test, with the remote traceback,
+    at the latest at block exit (RemoteMutatorError).
+
+    Raises TypeError (not callable, not picklable), ValueError (bad topic),
+    FaultLimitError (more than 4 corrupt blocks) at entry, nothing installed.
+    """
+    validate_topic_name(topic)
+    if not callable(mutator):
+        raise TypeError(f"mutator must be callable, got {type(mutator).__name__}")
+    blob = _ship(mutator)
+    node_list, pid_list = targets(nodes, pids)
+    name = getattr(mutator, "__qualname__", repr(mutator))
+    return FaultBlock("corrupt", topic, {"mutator": name}, coordinator=coordinator,
+                      nodes=node_list, pids=pid_list, mutator_blob=blob)
