@@ -1,0 +1,18 @@
+"""pytest configuration of faultplane's own tests (the soak switch)."""
+
+from __future__ import annotations
+
+import pytest
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--run-soak", action="store_true", help="also run the long soak tests")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--run-soak"):
+        return
+    skip = pytest.mark.skip(reason="soak test: run with --run-soak")
+    for item in items:
+        if "soak" in item.keywords:
+            item.add_marker(skip)

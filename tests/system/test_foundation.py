@@ -1,0 +1,252 @@
+"""The foundation, with real parts: node processes, Fast DDS, Zenoh, child processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+import faultplane_agent
+from faultplane import Coordinator
+from faultplane_agent import protocol
+
+from tests.helpers import PYTHON, node_script, wait_until
+
+pytestmark = pytest.mark.system
+
+# A script that reports, into a JSON file, whether it got an agent and what it imported.
+PROBE = textwrap.dedent("""
+    import json, sys, time
+    import rclpy
+    rclpy.init()
+    node = rclpy.create_node(sys.argv[2])
+    agent_loaded = "faultplane_agent" in sys.modules
+    agent = None
+    if agent_loaded:
+        import faultplane_agent
+        agent = faultplane_agent.current()
+    json.dump({"agent_loaded": agent_loaded, "agent": agent is not None,
+               "modules": sorted(m for m in sys.modules if m.startswith("faultplane")),
+               "chained": "chained_marker" in sys.modules}, open(sys.argv[1], "w"))
+    deadline = time.monotonic() + float(sys.argv[3]) if len(sys.argv) > 3 else None
+    while rclpy.ok() and (deadline is None or time.monotonic() < deadline):
+        rclpy.spin_once(node, timeout_sec=0.1)
+""")
+
+
+def _probe(tmp_path: Path, name: str) -> tuple[Path, Path]:
+    script = tmp_path / f"probe_{name}.py"
+    script.write_text(PROBE)
+    return script, tmp_path / f"{name}.json"
+
+
+def test_plain_rclpy_child_shows_up_with_pid_and_nodes(faultplane: Coordinator) -> None:
+    child = faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "chatter",
+                              "--ros-args", "-r",
+                              "__node:=plain_talker", "-r", "__ns:=/robot"])
+    agents = faultplane.wait_for(["/robot/plain_talker"], timeout=30)
+    mine = [a for a in agents if a.pid == child.pid]
+    assert len(mine) == 1, f"no agent with pid {child.pid} in {agents}"
+    assert mine[0].nodes == ["/robot/plain_talker"]
+    assert mine[0].host
+    assert [p["topic"] for p in mine[0].publishers] == ["/robot/chatter"]
+
+
+def test_child_without_env_has_no_agent(faultplane: Coordinator, tmp_path: Path) -> None:
+    script, out = _probe(tmp_path, "bare")
+    child = faultplane.spawn([PYTHON, str(script), str(out), "bare"], agent=False)
+    faultplane.wait_for_graph(["/bare"], timeout=30)
+    data = json.loads(wait_until(lambda: out.exists() and out.read_text(), 10, "probe file"))
+    assert data == {"agent_loaded": False, "agent": False, "modules": [], "chained": False}
+    assert all(a.pid != child.pid for a in faultplane.agents())
+
+
+def test_sitecustomize_chains_and_gates_on_the_environment(tmp_path: Path) -> None:
+    other = tmp_path / "other_site"
+    other.mkdir()
+    (other / "sitecustomize.py").write_text("import sys; sys.modules['chained_marker'] = sys\n")
+    with Coordinator() as coord:
+        script, out = _probe(tmp_path, "chained")
+        env = coord.env()
+        env["PYTHONPATH"] = os.pathsep.join([faultplane_agent.bootstrap_dir(), str(other)])
+        proc = subprocess.Popen([PYTHON, str(script), str(out), "chained", "30"], env=env)
+        try:
+            coord.wait_for(["/chained"], timeout=30)
+            data = json.loads(wait_until(lambda: out.exists() and out.read_text(), 10, "probe"))
+            assert data["chained"] and data["agent"]
+        finally:
+            proc.terminate()
+            proc.wait(10)
+    # Same path, no faultplane variables: the chained sitecustomize runs, nothing of ours.
+    script, out = _probe(tmp_path, "ungated")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE")}
+    env["PYTHONPATH"] = os.pathsep.join([faultplane_agent.bootstrap_dir(), str(other)])
+    subprocess.run([PYTHON, str(script), str(out), "ungated", "0"], env=env, check=True,
+                   timeout=60)
+    data = json.loads(out.read_text())
+    assert data == {"agent_loaded": False, "agent": False, "modules": [], "chained": True}
+
+
+def test_child_started_before_the_coordinator_joins_once_it_listens(tmp_path: Path) -> None:
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    coord = Coordinator(listen=endpoint, domain_id=_free_domain())
+    script, out = _probe(tmp_path, "early")
+    env = dict(os.environ)
+    env.update({protocol.ENV_ENDPOINT: endpoint, protocol.ENV_SESSION: coord.session_id,
+                protocol.ENV_SECRET: coord._secret.hex(), "ROS_DOMAIN_ID": str(coord._requested_domain),
+                "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                "PYTHONPATH": faultplane_agent.bootstrap_dir()})
+    proc = subprocess.Popen([PYTHON, str(script), str(out), "early", "60"], env=env)
+    try:
+        wait_until(out.exists, 30, "the early child to start its node")
+        with coord:
+            started = time.monotonic()
+            coord.wait_for(["/early"], timeout=10)
+            joined_after = time.monotonic() - started
+        assert joined_after < 10
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+def test_teardown_leaves_no_process_behind_even_if_signals_are_ignored() -> None:
+    with Coordinator() as coord:
+        stubborn = coord.spawn([PYTHON, node_script("talker.py"), "--ignore-sigterm",
+                                "--ignore-sigint", "--name", "stubborn"])
+        polite = coord.spawn([PYTHON, node_script("talker.py"), "--name", "polite"])
+        coord.wait_for(["/stubborn", "/polite"], timeout=30)
+        pids = [stubborn.pid, polite.pid]
+    for pid in pids:
+        assert not psutil.pid_exists(pid), f"pid {pid} survived teardown"
+    assert stubborn.returncode == -signal.SIGKILL
+    assert polite.returncode is not None
+
+
+def test_teardown_after_a_failing_test_body() -> None:
+    pid = -1
+    with pytest.raises(AssertionError), Coordinator() as coord:
+        pid = coord.spawn([PYTHON, node_script("talker.py"), "--name", "doomed"]).pid
+        coord.wait_for(["/doomed"], timeout=30)
+        raise AssertionError("the test failed")
+    assert not psutil.pid_exists(pid)
+
+
+def test_two_coordinators_do_not_see_each_other() -> None:
+    with Coordinator(in_process_agent=False) as one, Coordinator(in_process_agent=False) as two:
+        assert one.domain_id != two.domain_id
+        a = one.spawn([PYTHON, node_script("talker.py"), "--name", "iso_one"])
+        b = two.spawn([PYTHON, node_script("talker.py"), "--name", "iso_two"])
+        one.wait_for(["/iso_one"], timeout=30)
+        two.wait_for(["/iso_two"], timeout=30)
+        assert {x.pid for x in one.agents()} == {a.pid}
+        assert {x.pid for x in two.agents()} == {b.pid}
+        assert "/iso_two" not in one.graph.node_names()
+
+
+def test_node_with_agent_exits_promptly_on_sigint_and_on_return(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    child = faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "interrupted"])
+    faultplane.wait_for(["/interrupted"], timeout=30)
+    os.kill(child.pid, signal.SIGINT)
+    assert child.wait(10) is not None, "node with an agent did not exit on SIGINT"
+    script, out = _probe(tmp_path, "returns")
+    done = faultplane.spawn([PYTHON, str(script), str(out), "returns", "2"])
+    assert done.wait(30) == 0, f"did not return promptly: {done.log_tail()}"
+    assert json.loads(out.read_text())["agent"]
+
+
+def test_fork_after_agent_start_does_not_hang(faultplane: Coordinator, tmp_path: Path) -> None:
+    script = tmp_path / "forker.py"
+    out = tmp_path / "fork.json"
+    script.write_text(textwrap.dedent(f"""
+        import json, os, sys, time
+        import rclpy, faultplane_agent
+        rclpy.init()
+        node = rclpy.create_node("forker")
+        agent = faultplane_agent.current()
+        agent.session.connected.wait(10)
+        pid = os.fork()
+        if pid == 0:
+            # A forked child: dormant agent, must neither hang nor crash.
+            dormant = faultplane_agent.current().session.dormant
+            os._exit(0 if dormant else 3)
+        _, status = os.waitpid(pid, 0)
+        json.dump({{"child_status": status}}, open({str(out)!r}, "w"))
+        rclpy.shutdown()
+    """))
+    child = faultplane.spawn([PYTHON, str(script)])
+    assert child.wait(30) == 0, child.log_tail()
+    assert json.loads(out.read_text()) == {"child_status": 0}
+
+
+def test_cli_status_and_run_end_to_end(faultplane: Coordinator, tmp_path: Path) -> None:
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "cli_talker"])
+    faultplane.wait_for(["/cli_talker"], timeout=30)
+    session_file = faultplane.run_dir / "session.json"
+    cli = [PYTHON, "-m", "faultplane.cli"]
+    table = subprocess.run([*cli, "status", "--session-file", str(session_file)],
+                           capture_output=True, text=True, timeout=60)
+    assert table.returncode == 0, table.stderr
+    assert "/cli_talker" in table.stdout and "/chatter" in table.stdout
+    as_json = subprocess.run([*cli, "status", "--json", "--session-file", str(session_file)],
+                             capture_output=True, text=True, timeout=60)
+    status = json.loads(as_json.stdout)
+    assert status["session"] == faultplane.session_id
+    assert any("/cli_talker" in a["nodes"] for a in status["agents"])
+
+    # `faultplane run` equips a process the coordinator did not start.
+    script, out = _probe(tmp_path, "run_cli")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE")}
+    proc = subprocess.Popen([*cli, "run", "--session-file", str(session_file), "--",
+                             PYTHON, str(script), str(out), "run_cli", "60"], env=env)
+    try:
+        faultplane.wait_for(["/run_cli"], timeout=30)
+        assert any(a.pid == proc.pid for a in faultplane.agents())
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run"], "run needs a command"),
+    (["status", "--session", "x", "--connect", "tcp/127.0.0.1:1", "--secret-file", "/nope"],
+     "secret file /nope does not exist"),
+    (["status", "--session-file", "/nope.json"], "cannot read session file"),
+    (["frobnicate"], "invalid choice"),
+    ([], "a command is needed"),
+])
+def test_cli_mistakes_are_one_line_errors(argv: list[str], message: str) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE")}
+    result = subprocess.run([PYTHON, "-m", "faultplane.cli", *argv], capture_output=True,
+                            text=True, env=env, timeout=60)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _free_domain() -> int:
+    import random
+
+    return random.randint(150, 230)
+
+
+if sys.platform != "linux":  # pragma: no cover
+    pytest.skip("faultplane's system tests need Linux", allow_module_level=True)

@@ -1,0 +1,51 @@
+"""The signed envelope: what agents accept and what they refuse."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from faultplane_agent import protocol
+
+SECRET = b"k" * 32
+
+
+def test_round_trip() -> None:
+    payload = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {"x": 1})
+    env = protocol.verify(SECRET, "s1", payload)
+    assert (env.sid, env.kind, env.body) == ("s1", protocol.CMD_INSTALL, {"x": 1})
+
+
+@pytest.mark.parametrize("mangle, reason", [
+    (lambda p: p.replace(b'"x":1', b'"x":2'), "bad signature"),
+    (lambda p: b"not json", "malformed"),
+    (lambda p: json.dumps({"env": {}}).encode(), "malformed"),
+])
+def test_tampered_messages_are_refused(mangle, reason) -> None:  # type: ignore[no-untyped-def]
+    payload = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {"x": 1})
+    with pytest.raises(protocol.ProtocolError, match=reason):
+        protocol.verify(SECRET, "s1", mangle(payload))
+
+
+def test_other_secret_other_session_stale_and_replay_are_refused() -> None:
+    payload = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {})
+    with pytest.raises(protocol.ProtocolError, match="bad signature"):
+        protocol.verify(b"other" * 8, "s1", payload)
+    with pytest.raises(protocol.ProtocolError, match="another session"):
+        protocol.verify(SECRET, "s2", payload)
+    old = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {}, ts=time.time() - 120)
+    with pytest.raises(protocol.ProtocolError, match="stale"):
+        protocol.verify(SECRET, "s1", old)
+    guard = protocol.ReplayGuard()
+    protocol.verify(SECRET, "s1", payload, replay_guard=guard)
+    with pytest.raises(protocol.ProtocolError, match="replayed"):
+        protocol.verify(SECRET, "s1", payload, replay_guard=guard)
+
+
+def test_keys_are_scoped_by_session_and_parse_back() -> None:
+    key = protocol.agent_command_key("abc", "12-ff")
+    assert key.startswith("faultplane/abc/")
+    assert protocol.agent_id_from_key(key) == "12-ff"
+    assert protocol.agent_id_from_key(protocol.agent_token_key("abc", "7-aa")) == "7-aa"
