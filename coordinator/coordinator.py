@@ -187,6 +187,7 @@ class Coordinator:
         self._domain = _DomainReservation(self._requested_domain)
         self.domain_id = self._domain.domain_id
         self._launcher = Launcher(self.run_dir / "logs")
+        self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
         (self.run_dir / "session.json").write_text(json.dumps({
             "endpoint": self.endpoint, "session": self.session_id,
