@@ -69,6 +69,37 @@ def detach_publisher(publisher: Any) -> None:
         del publisher.publish
 
 
+class StartupGate:
+    """Holds a new process's first publishes until the agent has synced the fault set.
+
+    A process that starts while a fault block is open should not get messages through
+    unfaulted before its agent learnt of the block. Each new publisher starts behind
+    this gate; it waits at most until ``deadline`` (so a process whose coordinator is
+    unreachable is delayed once, boundedly), then gets out of the way for good.
+    """
+
+    def __init__(self, synced: threading.Event, deadline: float) -> None:
+        self.synced = synced
+        self.deadline = deadline
+
+    def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> None:
+        import time
+
+        remaining = self.deadline - time.monotonic()
+        if remaining > 0 and not self.synced.is_set():
+            self.synced.wait(remaining)
+        current = entry.interceptor
+        if current is self:
+            entry.interceptor = None
+            publish(msg)
+            return
+        if current is None:
+            publish(msg)
+            return
+        current.on_publish(entry, seq, msg, publish)
+
+
 # ---------------------------------------------------------------------- faults
 
 
@@ -411,10 +442,9 @@ class FaultTable:
 
     def forget_in_forked_child(self) -> None:
         # Called in a forked child with one thread: no locks (they may be held forever).
+        for entry in self._registry._publishers.values():
+            entry.interceptor = None
         for chain in list(self._chains.values()):
-            for entry in self._registry._publishers.values():
-                if entry.interceptor is chain:
-                    entry.interceptor = None
             for sub_id, (original, _) in list(chain.wrapped_subscriptions.items()):
                 for entry_key, sub_entry in self._registry._subscriptions.items():
                     sub = sub_entry.ref()
@@ -462,11 +492,20 @@ class FaultTable:
     def _pid_targeted(self, spec: FaultSpec) -> bool:
         return not spec.target_pids or os.getpid() in spec.target_pids
 
+    def release_gate(self, gate: StartupGate) -> None:
+        """The fault set is synced: publishers still behind ``gate`` go straight through."""
+        for entry in self._registry.publishers():
+            if entry.interceptor is gate:
+                entry.interceptor = None
+
     def _apply(self, chain: TopicChain) -> None:
         active = bool(chain.faults) and any(self._pid_targeted(f.spec) for f in chain.faults)
         if chain.placement == "publisher":
             for entry in self._registry.publishers(chain.topic):
-                entry.interceptor = chain if active else None
+                if active:
+                    entry.interceptor = chain
+                elif entry.interceptor is chain:
+                    entry.interceptor = None
             return
         for sub_entry in self._registry.subscriptions(chain.topic):
             sub = sub_entry.ref()

@@ -11,10 +11,11 @@ import os
 import socket
 import sys
 import threading
+import time
 from typing import Any
 
 from . import patches, protocol
-from .chain import FaultTable, attach_publisher, detach_publisher
+from .chain import FaultTable, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry
 from .session import AgentSession
 
@@ -25,6 +26,10 @@ DENIED_EXECUTABLES = frozenset({
     "ros2", "_ros2_daemon", "pip", "pip3", "colcon", "rosdep", "faultplane", "ruff", "mypy",
 })
 DENIED_MODULES = frozenset({"pip", "ros2cli.daemon", "mypy", "ruff", "venv", "ensurepip"})
+
+# How long a new process's first publishes may wait for the agent to learn the active
+# faults (see StartupGate).
+STARTUP_GATE_S = 2.0
 
 _agent: Agent | None = None
 _agent_lock = threading.Lock()
@@ -45,6 +50,8 @@ class Agent:
         self.faults = FaultTable(self.registry, events=self.session.publish_event)
         self.registry.add_listener(self.session.mark_state_dirty)
         self.coordinator_seen = threading.Event()
+        self.synced = threading.Event()
+        self.gate = StartupGate(self.synced, time.monotonic() + STARTUP_GATE_S)
 
     def start(self) -> None:
         patches.install(self)
@@ -78,6 +85,8 @@ class Agent:
         entry = self.registry.add_publisher(node, publisher)
         if entry is not None:
             attach_publisher(publisher, entry)
+            if not self.synced.is_set():
+                entry.interceptor = self.gate
             self.faults.endpoint_added()
 
     def publisher_destroyed(self, node: Any, publisher: Any) -> None:
@@ -117,12 +126,15 @@ class Agent:
                             removed)
             return
         self.coordinator_seen.set()
-        fault_set = self.session.fetch_fault_set()
-        if fault_set is None:
-            log.warning("faultplane coordinator did not send its fault set")
-            return
-        # The fault set carries its mutators; faults whose mutator is missing are skipped.
-        self.faults.sync(fault_set[0], fault_set[1])
+        try:
+            fault_set = self.session.fetch_fault_set()
+            if fault_set is None:
+                log.warning("faultplane coordinator did not send its fault set")
+            else:
+                self.faults.sync(fault_set[0], fault_set[1])
+        finally:
+            self.synced.set()
+            self.faults.release_gate(self.gate)
 
     def state(self) -> dict[str, Any]:
         snap = self.registry.snapshot()

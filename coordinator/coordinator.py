@@ -445,6 +445,18 @@ class Coordinator:
             if self._placement_watch is None:
                 self._placement_watch = PlacementWatch(self)
 
+    def installed_faults(self, timeout: float | None = None) -> dict[str, list[str]]:
+        """Ask every agent which fault ids it has installed now: ``{agent_id: [ids]}``.
+
+        After a block's exit, or a failed entry, every list is empty.
+        """
+        control = self.control
+        result = control.command(protocol.CMD_COUNTERS, {}, control.agent_ids(),
+                                 timeout or self.ack_timeout)
+        if result.missing:
+            raise TimeoutError(f"agents did not answer: {sorted(result.missing)}")
+        return {agent: sorted(ack.get("counters", {})) for agent, ack in result.acks.items()}
+
     def active_faults(self) -> list[protocol.FaultSpec]:
         """The faults whose blocks are open now."""
         with self._faults_lock:
