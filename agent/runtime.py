@@ -186,7 +186,7 @@ def _denied() -> str | None:
     if "-m" in orig:
         i = orig.index("-m")
         if i + 1 < len(orig) and orig[i + 1] in DENIED_MODULES:
-            return orig[i + 1]
+            return str(orig[i + 1])
     extra = os.environ.get(protocol.ENV_DENY, "")
     if exe and exe in {e.strip() for e in extra.split(",") if e.strip()}:
         return exe

@@ -75,7 +75,7 @@ class AgentSession:
         with self._lock:
             if self._closed.is_set() or self._dormant:
                 if not self._dormant:
-                    session.close()
+                    session.close()  # type: ignore[no-untyped-call]
                 return
             self._session = session
             sid, aid = self.session_id, self.agent_id

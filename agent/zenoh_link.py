@@ -12,6 +12,7 @@ finalisation would abort the process ("FATAL: exception not rethrown").
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -85,10 +86,8 @@ class ChannelWorkers:
                 finally:
                     drop = getattr(item, "drop", None)
                     if drop is not None:
-                        try:
+                        with contextlib.suppress(Exception):
                             drop()
-                        except Exception:
-                            pass
 
         self.spawn(loop, name)
 

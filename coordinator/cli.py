@@ -120,7 +120,7 @@ def fetch_status(endpoint: str, session: str, secret: bytes, timeout: float) -> 
                 return env.body
             time.sleep(0.05)  # not connected yet: a get then returns no reply at once
     finally:
-        zsession.close()
+        zsession.close()  # type: ignore[no-untyped-call]
     raise TimeoutError(f"no coordinator answered at {endpoint} for session {session} within "
                        f"{timeout:g} s")
 
@@ -138,11 +138,11 @@ def render_status(status: dict[str, Any]) -> None:
     for agent in sorted(status.get("agents", []), key=lambda a: a.get("pid", 0)):
         pubs = sorted({p["topic"] for p in agent.get("publishers", [])})
         subs = sorted({s["topic"] for s in agent.get("subscriptions", [])})
-        faults = [f"{f['kind']} {f['topic']}" for f in agent.get("faults", [])]
+        installed = [f"{f['kind']} {f['topic']}" for f in agent.get("faults", [])]
         label = " (test process)" if agent.get("in_process") else ""
         agents.add_row(f"{agent.get('pid')}{label}", str(agent.get("host", "")),
                        "\n".join(agent.get("nodes", [])) or "-", "\n".join(pubs) or "-",
-                       "\n".join(subs) or "-", "\n".join(faults) or "-")
+                       "\n".join(subs) or "-", "\n".join(installed) or "-")
     console.print(agents)
     faults = Table(title="active faults")
     for column in ("kind", "topic", "parameters", "placement"):

@@ -67,6 +67,6 @@ class GraphView:
 
     def close(self) -> None:
         try:
-            self._node.destroy_node()
+            self._node.destroy_node()  # type: ignore[no-untyped-call]
         finally:
             self._context.try_shutdown()

@@ -7,6 +7,7 @@ and reaps everything: no orphan survives a test, also when the test fails.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -231,10 +232,8 @@ class Launcher:
 
 
 def _signal_group(pid: int, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
 
 
 def _kill_group_leftovers(runs: dict[int, float]) -> None:
@@ -248,10 +247,8 @@ def _kill_group_leftovers(runs: dict[int, float]) -> None:
         if started is not None and proc.info["create_time"] >= started - 1.0:
             leftovers.append(proc)
     for proc in leftovers:
-        try:
+        with contextlib.suppress(psutil.Error):
             proc.kill()
-        except psutil.Error:
-            pass
     psutil.wait_procs(leftovers, timeout=SIGKILL_GRACE_S)
 
 

@@ -17,7 +17,6 @@ import pytest
 import faultplane_agent
 from faultplane import Coordinator
 from faultplane_agent import protocol
-
 from tests.helpers import PYTHON, node_script, wait_until
 
 pytestmark = pytest.mark.system
@@ -102,7 +101,8 @@ def test_child_started_before_the_coordinator_joins_once_it_listens(tmp_path: Pa
     script, out = _probe(tmp_path, "early")
     env = dict(os.environ)
     env.update({protocol.ENV_ENDPOINT: endpoint, protocol.ENV_SESSION: coord.session_id,
-                protocol.ENV_SECRET: coord._secret.hex(), "ROS_DOMAIN_ID": str(coord._requested_domain),
+                protocol.ENV_SECRET: coord._secret.hex(),
+                "ROS_DOMAIN_ID": str(coord._requested_domain),
                 "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
                 "PYTHONPATH": faultplane_agent.bootstrap_dir()})
     proc = subprocess.Popen([PYTHON, str(script), str(out), "early", "60"], env=env)

@@ -249,9 +249,8 @@ def test_bad_input_raises_and_installs_nothing(faultplane: Coordinator, tmp_path
         (lambda: corrupt_topic("/chatter", _unpicklable_mutator()), TypeError, "picklable"),
     ]
     for make, error, text in cases:
-        with pytest.raises(error, match=text):
-            with make():
-                pytest.fail("the block body must not run")
+        with pytest.raises(error, match=text), make():
+            pytest.fail("the block body must not run")
     # Limits: the 9th drop on one topic is refused, the 8 others stay until their exit.
     with pytest.raises(FaultLimitError, match="at most 8"):
         with _nested(8, lambda: drop_messages("/chatter", 0.0)):
