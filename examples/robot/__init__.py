@@ -1,0 +1,1 @@
+"""The example mobile-robot graph (plain rclpy nodes that know nothing of faultplane)."""
