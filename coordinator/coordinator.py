@@ -36,6 +36,8 @@ log = logging.getLogger("faultplane.coordinator")
 _current: list[Coordinator] = []
 _current_lock = threading.Lock()
 
+DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
+
 # ROS_DOMAIN_ID values a coordinator may pick (each reserved with a lock file).
 DOMAIN_RANGE = range(1, 101)
 _DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
@@ -121,15 +123,22 @@ class Coordinator:
             publishers and subscriptions are faulted too.
         transport: ``"udp"`` (default: Fast DDS without shared memory, so killed
             processes leave nothing in /dev/shm) or ``"default"`` (Fast DDS defaults).
+        discovery_range: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` of the graph: ``LOCALHOST``
+            (default: tests stay on this machine), ``SUBNET`` for a multi-host graph,
+            ``OFF`` or ``SYSTEM_DEFAULT``.
         ack_timeout: bound in seconds of each install/removal barrier.
     """
 
     def __init__(self, *, listen: str | None = None, domain_id: int | None = None,
                  run_dir: str | os.PathLike[str] | None = None, keep_run_dir: bool = False,
                  in_process_agent: bool = True, transport: str = "udp",
-                 ack_timeout: float = 10.0) -> None:
+                 ack_timeout: float = 10.0, discovery_range: str = "LOCALHOST") -> None:
         if transport not in ("udp", "default"):
             raise ValueError(f"transport must be 'udp' or 'default', got {transport!r}")
+        if discovery_range not in DISCOVERY_RANGES:
+            raise ValueError(f"discovery_range must be one of {', '.join(DISCOVERY_RANGES)}, "
+                             f"got {discovery_range!r}")
+        self.discovery_range = discovery_range
         if not ack_timeout > 0:
             raise ValueError(f"ack_timeout must be > 0, got {ack_timeout!r}")
         self._requested_listen = listen
@@ -180,7 +189,11 @@ class Coordinator:
             tempfile.mkdtemp(prefix=f"faultplane-{self.session_id}-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         secret_file = self.run_dir / "secret"
-        fd = os.open(secret_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        # Never write the secret through a file (or symlink) that is already there: its
+        # mode (or target) would be someone else's choice. O_EXCL: ours, 0600, or fail.
+        with contextlib.suppress(FileNotFoundError):
+            secret_file.unlink()
+        fd = os.open(secret_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
         with os.fdopen(fd, "w") as fh:
             fh.write(self._secret.hex())
         self.secret_file = secret_file
@@ -274,7 +287,7 @@ class Coordinator:
     def _ros_environment(self) -> dict[str, str]:
         env = {
             "ROS_DOMAIN_ID": str(self.domain_id),
-            "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+            "ROS_AUTOMATIC_DISCOVERY_RANGE": self.discovery_range,
             "AMENT_PREFIX_PATH": os.environ.get("AMENT_PREFIX_PATH") or sys.prefix,
         }
         if self.transport == "udp":
