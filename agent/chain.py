@@ -42,6 +42,9 @@ class FaultLimitError(ValueError):
 
 # ---------------------------------------------------------------------- publishers
 
+# Set by tap.py while a capture taps the published stream (before the faults); else None.
+publish_tap: Callable[[PublisherEntry, int, Any], None] | None = None
+
 
 def attach_publisher(publisher: Any, entry: PublisherEntry) -> None:
     """Give ``publisher`` its numbered ``publish`` (an instance attribute; idempotent)."""
@@ -52,6 +55,8 @@ def attach_publisher(publisher: Any, entry: PublisherEntry) -> None:
 
     def publish(msg: Any) -> None:
         seq = next_seq()
+        if publish_tap is not None:
+            publish_tap(entry, seq, msg)
         chain = entry.interceptor
         if chain is None:
             return original(msg)  # type: ignore[no-any-return]
@@ -111,6 +116,10 @@ class InstalledFault:
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
         ("seen", "dropped", "mutated", "delayed", "overflowed", "errors"), 0))
     overflow_warned: bool = False
+    # Set (under the chain's lock) when the fault is uninstalled: a publish that read
+    # the chain's stages before then no longer applies it, so the counters taken at
+    # removal are final and no message is faulted after the removal's ack.
+    removed: bool = False
 
     def applies_to(self, node: str) -> bool:
         nodes = self.spec.target_nodes
@@ -140,9 +149,13 @@ class TopicChain:
     def rebuild(self) -> None:
         self.stages = tuple(tuple(f for f in self.faults if f.spec.kind == k) for k in KINDS)
 
-    def _count(self, fault: InstalledFault, name: str) -> None:
+    def _count(self, fault: InstalledFault, name: str) -> bool:
+        """Count one event of ``fault``; False (nothing counted) once it is removed."""
         with self._lock:
+            if fault.removed:
+                return False
             fault.counters[name] += 1
+            return True
 
     def _overflowed(self) -> None:
         delays = self.stages[2]
@@ -159,16 +172,19 @@ class TopicChain:
 
     def _corrupt(self, fault: InstalledFault, msg: Any) -> Any:
         assert fault.corrupt is not None
+        if not self._count(fault, "mutated"):  # removed since this message came in
+            return msg
         try:
             out = fault.corrupt.apply(msg)
         except Exception as exc:
-            self._count(fault, "errors")
+            with self._lock:
+                fault.counters["mutated"] -= 1
+                fault.counters["errors"] += 1
             self._events({"event": "mutator_error", "topic": self.topic,
                           "fault_id": fault.spec.fault_id,
                           "error": f"{type(exc).__name__}: {exc}",
                           "traceback": traceback.format_exc()})
             raise
-        self._count(fault, "mutated")
         return out
 
     def _delay_total(self, node: str) -> tuple[float, float, InstalledFault | None]:
@@ -190,8 +206,7 @@ class TopicChain:
             if f.applies_to(node):
                 assert f.drop is not None
                 self._count(f, "seen")
-                if f.drop.drops_published(entry.identity, seq):
-                    self._count(f, "dropped")
+                if f.drop.drops_published(entry.identity, seq) and self._count(f, "dropped"):
                     return
         if corrupts:
             applicable = [f for f in corrupts if f.applies_to(node)]
@@ -230,8 +245,7 @@ class TopicChain:
                 if f.applies_to(node):
                     assert f.drop is not None
                     self._count(f, "seen")
-                    if f.drop.drops_received(source_ts, pub_seq):
-                        self._count(f, "dropped")
+                    if f.drop.drops_received(source_ts, pub_seq) and self._count(f, "dropped"):
                         return None
         applicable = [f for f in corrupts if f.applies_to(node)]
         if applicable:
@@ -365,6 +379,8 @@ class FaultTable:
                 chain = self._chains[(spec.topic, spec.placement)] = TopicChain(
                     spec.topic, spec.placement, self._events)
             self._check_limits(chain, spec)
+            if spec.kind == "delay":
+                chain.line.reopen()
             chain.faults.append(fault)
             chain.rebuild()
             self._faults[spec.fault_id] = fault
@@ -381,17 +397,23 @@ class FaultTable:
             fault = self._faults.get(fault_id)
             if fault is None:
                 return {"fault_id": fault_id, "status": "absent"}
-            counters = dict(fault.counters)
             released = self._uninstall(fault)
+            counters = dict(fault.counters)  # final: nothing counts once it is uninstalled
             return {"fault_id": fault_id, "status": "removed", "counters": counters,
                     "released": released}
 
-    def sync(self, specs: list[FaultSpec], mutators: dict[str, str]) -> dict[str, Any]:
-        """Converge to exactly ``specs`` (a coordinator's active set after a (re)connect)."""
+    def sync(self, specs: list[FaultSpec], mutators: dict[str, str],
+             removable: set[str] | None = None) -> dict[str, Any]:
+        """Converge to exactly ``specs`` (a coordinator's active set after a (re)connect).
+
+        With ``removable``, only those fault ids may be removed: the ones installed when
+        ``specs`` was asked for (a fault installed since is newer than ``specs``).
+        """
         wanted = {s.fault_id: s for s in specs}
         removed, installed, failed = [], [], {}
         with self._lock:
-            for fault_id in [f for f in self._faults if f not in wanted]:
+            for fault_id in [f for f in self._faults if f not in wanted
+                             and (removable is None or f in removable)]:
                 self.remove(fault_id, self._faults[fault_id].spec.generation)
                 removed.append(fault_id)
             for spec in specs:
@@ -527,10 +549,16 @@ class FaultTable:
         self._faults.pop(spec.fault_id, None)
         chain = self._chains.get((spec.topic, spec.placement))
         if chain is None:
+            fault.removed = True
             return 0
+        with chain._lock:
+            fault.removed = True
         released = 0
         if spec.kind == "delay":
-            released = chain.line.flush()  # held messages go out now, in order
+            # Held messages go out now, in order. With no other delay left, the line
+            # closes: a publish under way sends at once rather than hold past the removal.
+            others = any(f.spec.kind == "delay" and f is not fault for f in chain.faults)
+            released = chain.line.flush() if others else chain.line.close()
         chain.faults = [f for f in chain.faults if f is not fault]
         chain.rebuild()
         self._apply(chain)

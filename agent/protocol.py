@@ -85,6 +85,11 @@ def agent_event_key(session_id: str, agent_id: str = "*") -> str:
     return f"{key_prefix(session_id)}/agent/{agent_id}/event"
 
 
+def agent_tap_key(session_id: str, agent_id: str = "*") -> str:
+    """Publication of tapped messages (as published, before any fault; see tap.py)."""
+    return f"{key_prefix(session_id)}/agent/{agent_id}/tap"
+
+
 def fault_set_key(session_id: str) -> str:
     """Coordinator queryable: the active fault set, for agents that (re)connect."""
     return f"{key_prefix(session_id)}/coordinator/faults"
@@ -150,21 +155,30 @@ class Envelope:
 
 
 class ReplayGuard:
-    """Remembers recently seen message ids so a replayed message is refused."""
+    """Remembers recently seen message ids so a replayed message is refused.
+
+    At most ``capacity`` ids are kept. Forgetting one raises a floor to its message's
+    timestamp, and a message no newer than the floor is refused as well: a replay is
+    never accepted, however many messages came in between (within the staleness window,
+    only a message overtaken by ``capacity`` newer ones would be refused wrongly).
+    """
 
     def __init__(self, capacity: int = 4096) -> None:
-        self._seen: OrderedDict[str, float] = OrderedDict()
+        self._seen: OrderedDict[str, float] = OrderedDict()  # id -> the message's ts
         self._capacity = capacity
+        self._floor = float("-inf")
         self._lock = threading.Lock()
 
-    def check_and_remember(self, msg_id: str) -> bool:
-        """True the first time ``msg_id`` is seen, False on a replay."""
+    def check_and_remember(self, msg_id: str, ts: float | None = None) -> bool:
+        """True the first time ``msg_id`` (sent at ``ts``) is seen, False on a replay."""
+        stamp = time.time() if ts is None else ts
         with self._lock:
-            if msg_id in self._seen:
+            if msg_id in self._seen or stamp <= self._floor:
                 return False
-            self._seen[msg_id] = time.time()
+            self._seen[msg_id] = stamp
             while len(self._seen) > self._capacity:
-                self._seen.popitem(last=False)
+                _, forgotten = self._seen.popitem(last=False)
+                self._floor = max(self._floor, forgotten)
             return True
 
 
@@ -210,12 +224,44 @@ def verify(secret: bytes, session_id: str, payload: bytes, *,
     if max_age_s is not None and abs(time.time() - ts) > max_age_s:
         raise ProtocolError(f"stale message (age {time.time() - ts:.1f} s)")
     msg_id = str(env.get("id", ""))
-    if replay_guard is not None and not replay_guard.check_and_remember(msg_id):
+    if replay_guard is not None and not replay_guard.check_and_remember(msg_id, ts):
         raise ProtocolError(f"replayed message {msg_id}")
     body = env.get("body")
     if not isinstance(body, dict):
         raise ProtocolError("malformed message: body is not an object")
     return Envelope(sid=str(env["sid"]), id=msg_id, ts=ts, kind=str(env["kind"]), body=body)
+
+
+# --------------------------------------------------------------------------- frames
+
+# A binary message (a tapped ROS message: raw CDR that JSON would bloat), signed too:
+# magic, 4-byte big-endian header length, canonical JSON header (with the session id),
+# the data, then HMAC-SHA256(secret, everything before it).
+FRAME_MAGIC = b"FPF1"
+
+
+def sign_frame(secret: bytes, session_id: str, header: dict[str, Any], data: bytes) -> bytes:
+    """Serialise and sign a binary frame for ``session_id``."""
+    head = _canonical(dict(header, sid=session_id))
+    body = b"".join((FRAME_MAGIC, len(head).to_bytes(4, "big"), head, data))
+    return body + hmac.new(secret, body, hashlib.sha256).digest()
+
+
+def verify_frame(secret: bytes, session_id: str, payload: bytes) -> tuple[dict[str, Any], bytes]:
+    """Check a frame's signature and session; return its header and data."""
+    if len(payload) < 40 or payload[:4] != FRAME_MAGIC:
+        raise ProtocolError("malformed frame")
+    body, sig = payload[:-32], payload[-32:]
+    if not hmac.compare_digest(hmac.new(secret, body, hashlib.sha256).digest(), sig):
+        raise ProtocolError("bad frame signature")
+    size = int.from_bytes(body[4:8], "big")
+    try:
+        header = json.loads(body[8:8 + size])
+    except ValueError as exc:
+        raise ProtocolError(f"malformed frame header: {exc}") from None
+    if not isinstance(header, dict) or header.get("sid") != session_id:
+        raise ProtocolError("frame for another session")
+    return header, body[8 + size:]
 
 
 # --------------------------------------------------------------------------- kinds
@@ -225,6 +271,7 @@ CMD_INSTALL = "install"
 CMD_REMOVE = "remove"
 CMD_SYNC = "sync"          # the full active fault set; the agent converges to it
 CMD_COUNTERS = "counters"  # read counters of installed faults
+CMD_TAP = "tap"            # forward what is published, before the faults (mcap_capture)
 # agent -> coordinator
 MSG_ACK = "ack"
 MSG_STATE = "state"

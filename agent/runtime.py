@@ -18,6 +18,7 @@ from . import patches, protocol
 from .chain import FaultTable, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry
 from .session import AgentSession
+from .tap import Tap
 
 log = logging.getLogger("faultplane.agent")
 
@@ -48,6 +49,7 @@ class Agent:
                                     on_command=self.handle_command, state=self.state,
                                     on_coordinator=self.coordinator_changed)
         self.faults = FaultTable(self.registry, events=self.session.publish_event)
+        self.tap = Tap(self.session, secret)
         self.registry.add_listener(self.session.mark_state_dirty)
         self.coordinator_seen = threading.Event()
         self.synced = threading.Event()
@@ -60,6 +62,7 @@ class Agent:
 
     def stop(self) -> None:
         self.faults.clear()
+        self.tap.stop()
         self.session.close()
         patches.uninstall()
 
@@ -116,10 +119,13 @@ class Agent:
             return self.faults.sync(specs, body.get("mutators", {}))
         if env.kind == protocol.CMD_COUNTERS:
             return {"counters": self.faults.counters()}
+        if env.kind == protocol.CMD_TAP:
+            return self.tap.command(body)
         raise ValueError(f"unknown command kind {env.kind!r}")
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:
+            self.tap.clear()
             removed = self.faults.clear()
             if removed:
                 log.warning("faultplane coordinator lost: removed %d fault(s) (fail-safe)",
@@ -127,11 +133,13 @@ class Agent:
             return
         self.coordinator_seen.set()
         try:
+            # A fault installed by a command while the set is on its way is newer than it.
+            before = set(self.faults.active_ids())
             fault_set = self.session.fetch_fault_set()
             if fault_set is None:
                 log.warning("faultplane coordinator did not send its fault set")
             else:
-                self.faults.sync(fault_set[0], fault_set[1])
+                self.faults.sync(fault_set[0], fault_set[1], removable=before)
         finally:
             self.synced.set()
             self.faults.release_gate(self.gate)

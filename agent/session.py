@@ -198,8 +198,12 @@ class AgentSession:
             return None
         request = protocol.sign(self._secret, self.session_id, protocol.QUERY_FAULT_SET,
                                 {"agent": self.agent_id})
+        # Every reply, unconsolidated: with the default consolidation one reply per key is
+        # kept, and a stranger's (refused below) could hide the coordinator's.
         replies = session.get(protocol.fault_set_key(self.session_id),
-                              zenoh.handlers.FifoChannel(8), payload=request, timeout=timeout)
+                              zenoh.handlers.FifoChannel(8), payload=request, timeout=timeout,
+                              target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE)
         for reply in replies:
             if reply.ok is None:
                 continue

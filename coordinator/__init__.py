@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from faultplane_agent import __version__
 
+from .capture import Capture, mcap_capture
 from .control import AgentInfo
 from .coordinator import Coordinator, current_coordinator
 from .errors import (
@@ -22,12 +23,15 @@ from .faults.block import FaultCounters, FaultHandle
 from .faults.corrupt import corrupt_topic
 from .faults.delay import delay_messages
 from .faults.drop import drop_messages
+from .faults.kill import NodeKilledHandle, kill_node
+from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_topic_name
 
 __all__ = [
     "AgentInfo",
     "BarrierTimeout",
+    "Capture",
     "ChildProcess",
     "Coordinator",
     "FaultCounters",
@@ -35,6 +39,8 @@ __all__ = [
     "FaultInstallError",
     "FaultLimitError",
     "MutatorError",
+    "NodeKilledHandle",
+    "NodeProcess",
     "ProcessRun",
     "RemoteMutatorError",
     "__version__",
@@ -42,6 +48,9 @@ __all__ = [
     "current_coordinator",
     "delay_messages",
     "drop_messages",
+    "kill_node",
+    "launch",
+    "mcap_capture",
     "validate_node_name",
     "validate_topic_name",
 ]

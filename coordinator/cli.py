@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import sys
@@ -48,6 +49,8 @@ def _connection(args: argparse.Namespace) -> tuple[str, str, dict[str, str]]:
             data = json.loads(Path(args.session_file).read_text())
         except (OSError, ValueError) as exc:
             raise UsageError(f"cannot read session file {args.session_file}: {exc}") from None
+        if not isinstance(data, dict):
+            raise UsageError(f"cannot read session file {args.session_file}: not a JSON object")
         endpoint = endpoint or data.get("endpoint")
         session = session or data.get("session")
         secret_file = secret_file or data.get("secret_file")
@@ -56,6 +59,7 @@ def _connection(args: argparse.Namespace) -> tuple[str, str, dict[str, str]]:
     if not endpoint:
         raise UsageError(f"no coordinator endpoint: pass --connect or set "
                          f"{protocol.ENV_ENDPOINT}")
+    _check_endpoint(endpoint)
     if not session:
         raise UsageError(f"no session id: pass --session or set {protocol.ENV_SESSION}")
     secret_env: dict[str, str] = {}
@@ -70,6 +74,20 @@ def _connection(args: argparse.Namespace) -> tuple[str, str, dict[str, str]]:
     else:
         raise UsageError(f"no secret: pass --secret-file or set {protocol.ENV_SECRET_FILE}")
     return endpoint, session, secret_env
+
+
+def _check_endpoint(endpoint: object) -> None:
+    """A UsageError unless Zenoh accepts ``endpoint`` as an endpoint to connect to."""
+    from faultplane_agent.zenoh_link import peer_config
+
+    if isinstance(endpoint, str):
+        try:
+            peer_config(connect=[endpoint])
+            return
+        except Exception:
+            pass
+    raise UsageError(f"invalid coordinator endpoint {endpoint!r}: expected "
+                     f"<protocol>/<address>, e.g. tcp/127.0.0.1:7447")
 
 
 # ---------------------------------------------------------------------- run
@@ -161,8 +179,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         raise UsageError(f"cannot read the secret: {exc}") from None
     assert secret is not None
-    if args.timeout <= 0:
-        raise UsageError("--timeout must be > 0")
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise UsageError(f"--timeout must be > 0 and finite, got {args.timeout:g}")
     try:
         status = fetch_status(endpoint, session, secret, args.timeout)
     except TimeoutError as exc:

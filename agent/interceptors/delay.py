@@ -84,22 +84,33 @@ class DelayLine:
         self._last_due = 0.0
         self._rng = random.Random()
         self._on_overflow = on_overflow
+        # Set by close() when the topic's last delay fault goes: a publish that was
+        # already under way then sends its message at once instead of holding it.
+        self._closed = False
         self.lateness: deque[float] = deque(maxlen=4096)  # seconds, for benchmarks
 
     def in_flight(self) -> int:
         return len(self._queue)
 
     def hold(self, ms: float, jitter_ms: float, release: Callable[[], None]) -> bool:
-        """Schedule ``release`` after ``ms ± jitter_ms/2``; False if the line is full."""
+        """Schedule ``release`` after ``ms ± jitter_ms/2``; False if the line is full.
+
+        On a closed line ``release`` runs now, in the caller's thread (False too).
+        """
         offset = ms + (self._rng.uniform(-jitter_ms / 2, jitter_ms / 2) if jitter_ms else 0.0)
         with self._lock:
-            if len(self._queue) >= MAX_IN_FLIGHT:
-                overflow = True
+            if self._closed:
+                closed, overflow = True, False
+            elif len(self._queue) >= MAX_IN_FLIGHT:
+                closed, overflow = False, True
             else:
-                overflow = False
+                closed = overflow = False
                 due = max(time.monotonic() + max(offset, 0.0) / 1000.0, self._last_due)
                 self._last_due = due
                 self._queue.append((due, due, release))
+        if closed:  # after the close's flush: still in order
+            release()
+            return False
         if overflow:
             if self._on_overflow is not None:
                 self._on_overflow()
@@ -117,8 +128,22 @@ class DelayLine:
     def flush(self) -> int:
         """Release everything still held, in order, now (the fault is being removed)."""
         with self._lock:
-            count = len(self._queue)
-            while self._queue:
-                _, _, release = self._queue.popleft()
-                release()
-            return count
+            return self._flush_locked()
+
+    def _flush_locked(self) -> int:
+        count = len(self._queue)
+        while self._queue:
+            _, _, release = self._queue.popleft()
+            release()
+        return count
+
+    def close(self) -> int:
+        """Flush, and hold nothing more until :meth:`reopen` (the last delay goes)."""
+        with self._lock:
+            self._closed = True
+            return self._flush_locked()
+
+    def reopen(self) -> None:
+        """Hold messages again (a delay fault is installed on the topic)."""
+        with self._lock:
+            self._closed = False

@@ -33,11 +33,16 @@ def targets(nodes: Iterable[str] | None,
     if nodes is not None:
         if isinstance(nodes, str):
             raise TypeError("nodes must be a list of fully-qualified node names, not a str")
+        if not isinstance(nodes, Iterable):
+            raise TypeError(f"nodes must be a list of fully-qualified node names, got "
+                            f"{type(nodes).__name__}")
         node_list = [validate_node_name(n) for n in nodes]
         if not node_list:
             raise ValueError("nodes is empty: omit it to fault the whole graph")
     pid_list = None
     if pids is not None:
+        if not isinstance(pids, Iterable):
+            raise TypeError(f"pids must be a list of positive ints, got {type(pids).__name__}")
         pid_list = []
         for pid in pids:
             if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:

@@ -30,6 +30,8 @@ from .placement import placement_for
 log = logging.getLogger("faultplane.faults")
 
 COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors")
+# How long a block's entry waits for a topic nobody uses yet to appear (then ValueError).
+UNKNOWN_TOPIC_GRACE_S = 1.0
 
 
 @dataclass
@@ -130,6 +132,7 @@ class FaultBlock:
             raise RuntimeError("a fault block can be entered only once")
         self._entered = True
         coord = self.coordinator = resolve_coordinator(self._requested_coordinator)
+        self._check_known_topic(coord)
         self._check_limits(coord)
         self.spec.placement = placement_for(coord, self.spec.topic)
         coord.add_event_listener(self._on_event)
@@ -165,6 +168,27 @@ class FaultBlock:
     def _public_params(self) -> dict[str, Any]:
         return dict(self.spec.params)
 
+    def _check_known_topic(self, coord: Coordinator) -> None:
+        """ValueError if no node (on the ROS graph or in an agent) uses the topic.
+
+        A typo in a topic name would otherwise fault nothing, silently. Endpoints created
+        just before the block get ``UNKNOWN_TOPIC_GRACE_S`` to be discovered.
+        """
+        topic = self.spec.topic
+        deadline = time.monotonic() + UNKNOWN_TOPIC_GRACE_S
+        while True:
+            known = set(coord.graph.topics()) | {t for a in coord.agents() for t in a.topics()}
+            if topic in known:
+                return
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)  # graph discovery has no change notification here
+        listed = sorted(known)
+        more = f", ... ({len(listed) - 20} more)" if len(listed) > 20 else ""
+        raise ValueError(f"topic {topic!r} is unknown: no node on the ROS graph or in an agent "
+                         f"publishes or subscribes to it (known: "
+                         f"{', '.join(listed[:20]) or 'none'}{more})")
+
     def _check_limits(self, coord: Coordinator) -> None:
         same_topic = [s for s in coord.active_faults() if s.topic == self.spec.topic]
         count = sum(1 for s in same_topic if s.kind == self.kind) + 1
@@ -186,11 +210,21 @@ class FaultBlock:
                          else agent_id)
         return ", ".join(parts)
 
+    def _unregister(self, coord: Coordinator) -> int:
+        """Unregister the fault; the generation its removal must carry.
+
+        Under the coordinator's fault lock, as a placement move is: no install with a
+        newer generation than the removal's can be sent after this.
+        """
+        with coord._faults_lock:
+            coord._unregister_fault(self.spec.fault_id)
+            return self.spec.generation
+
     def _rollback(self, coord: Coordinator) -> None:
-        coord._unregister_fault(self.spec.fault_id)
+        generation = self._unregister(coord)
         coord.remove_event_listener(self._on_event)
         coord.control.command(protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                                    "generation": self.spec.generation},
+                                                    "generation": generation},
                               coord.control.agent_ids(), coord.ack_timeout)
 
     # ------------------------------------------------------------------ events
@@ -204,18 +238,31 @@ class FaultBlock:
             with self._lock:
                 self.handle.lost_agents.append(event)
 
+    def _note_lost(self, coord: Coordinator, agent_ids: set[str]) -> None:
+        """Report ``agent_ids`` as lost, also if their agent_lost event is still on its way."""
+        infos = coord.control.lost_agents()
+        with self._lock:
+            known = {e.get("agent") for e in self.handle.lost_agents}
+            for agent_id in sorted(agent_ids - known):
+                info = infos.get(agent_id)
+                self.handle.lost_agents.append({
+                    "event": "agent_lost", "agent": agent_id, "time": time.time(),
+                    "pid": info.pid if info else 0, "nodes": info.nodes if info else []})
+
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         coord = self.coordinator
-        coord._unregister_fault(self.spec.fault_id)
+        generation = self._unregister(coord)
         try:
             result = coord.control.command(
                 protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                      "generation": self.spec.generation},
+                                      "generation": generation},
                 coord.control.agent_ids(), coord.ack_timeout)
         finally:
             coord.remove_event_listener(self._on_event)
+        acked_install = {a["agent"] for a in self.handle.agents}
+        self._note_lost(coord, result.lost | (acked_install - coord.control.agent_ids()))
         self.handle.removed_at = time.time()
         self.handle._final = FaultCounters.from_acks(self.spec.fault_id, result.acks)
         coord._on_event({"event": "fault_removed", "fault_id": self.spec.fault_id,

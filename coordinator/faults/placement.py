@@ -77,12 +77,17 @@ class PlacementWatch:
             log.info("faultplane: moving %d fault(s) on %s to the %ss", len(moved), topic,
                      wanted)
             for spec, blob in moved:
-                spec.placement = wanted
-                spec.generation += 1
-                coord._register_fault(spec, blob)
-                coord.control.command(protocol.CMD_INSTALL,
-                                      {"fault": spec.to_wire(), "mutator": blob},
-                                      coord.control.agent_ids(), coord.ack_timeout)
+                # Atomic with a block's exit (same lock): a fault whose block ended is
+                # never moved (re-registered or re-installed with a newer generation).
+                with coord._faults_lock:
+                    if spec.fault_id not in {s.fault_id for s in coord.active_faults()}:
+                        continue
+                    spec.placement = wanted
+                    spec.generation += 1
+                    coord._register_fault(spec, blob)
+                    body = {"fault": spec.to_wire(), "mutator": blob}
+                coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
+                                      coord.ack_timeout)
                 coord._on_event({"event": "fault_moved", "fault_id": spec.fault_id,
                                  "topic": topic, "placement": wanted,
                                  "generation": spec.generation})
