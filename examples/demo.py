@@ -76,6 +76,7 @@ def topic_step(robot: RobotProbe, requirement: str, fault: str, expected: str,
     counters = handle.counters.total
     after = scan_rate(robot, 1.0)
     shown = ", ".join(f"{k} {v}" for k, v in counters.items() if v and k != "seen")
+    shown = f"{shown} of {counters['seen']} seen" if shown else ""
     return Outcome(requirement, fault, expected, observed, passed, reaction,
                    (before, during, after), shown or "-")
 
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="faultplane-runs",
                         help="directory for the run (logs, MCAP); default ./faultplane-runs")
     args = parser.parse_args(argv)
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 150)
     run_dir = Path(args.out).resolve() / time.strftime("demo-%Y%m%d-%H%M%S")
     outcomes: list[Outcome] = []
     with Coordinator(run_dir=run_dir) as coord:
