@@ -89,8 +89,12 @@ def keeps_moving(robot: RobotProbe) -> tuple[str, bool, float | None]:
 def kill_step(robot: RobotProbe) -> Outcome:
     with kill_node(DRIVER, expect_respawn=True) as killed:
         stopped = robot.time_to_stop(time.monotonic(), timeout=2.0)
-        robot.wait(lambda: killed.respawned, timeout=15)
-        recovery = robot.time_to_move(time.monotonic(), timeout=5.0) if killed.respawned else None
+        # respawned: a new driver process started; respawned_at: its node is visible again.
+        robot.wait(lambda: killed.respawned_at is not None, timeout=15)
+        recovery = None
+        if killed.respawned_at is not None:
+            back = time.monotonic() - (time.time() - killed.respawned_at)
+            recovery = robot.time_to_move(back, timeout=5.0)
     passed = stopped is not None and recovery is not None and recovery <= 2.0
     observed = (f"stopped, respawned as pid {killed.respawned_pid}, moving "
                 f"{recovery:.2f} s later" if recovery is not None else "did not recover")

@@ -67,8 +67,11 @@ def test_recovers_within_2_s_after_the_driver_is_killed_and_respawned(
         robot: RobotProbe) -> None:
     with mcap_capture(), kill_node(DRIVER, expect_respawn=True) as killed:
         assert robot.time_to_stop(time.monotonic(), timeout=2.0) is not None
-        assert robot.wait(lambda: killed.respawned, timeout=15), "the driver never came back"
-        back = time.monotonic()
+        # respawned: a new driver process started; respawned_at: its node is visible again.
+        assert robot.wait(lambda: killed.respawned_at is not None, timeout=15), \
+            "the driver never came back"
+        assert killed.respawned_at is not None
+        back = time.monotonic() - (time.time() - killed.respawned_at)
         recovery = robot.time_to_move(back, timeout=5.0)
     assert recovery is not None and recovery <= 2.0, f"moving again after {recovery} s"
 
