@@ -356,3 +356,21 @@ class _nested:
     def __exit__(self, *exc) -> None:  # type: ignore[no-untyped-def]
         for block in reversed(self._blocks):
             block.__exit__(None, None, None)
+
+
+def test_placement_moves_when_a_publisher_without_agent_appears(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    graph = Graph(faultplane, tmp_path, listeners=1, count=100000, rate=100)
+    graph.start_file.touch()
+    with drop_messages("/chatter", 1.0) as handle:
+        assert handle.placement == "publisher"
+        faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
+                          "intruder", "--prefix", "x"], agent=False)
+        wait_until(lambda: handle.placement == "subscriber", 30,
+                   "the fault to move to the subscribers once a bare publisher appeared")
+        moved = len(received(graph.outs[0]))
+        # From now on the intruder's messages are dropped at the (agent-equipped) listener.
+        wait_until(lambda: handle.counters.dropped >= 50, 30, "50 drops at the subscribers")
+        assert [d for d in received(graph.outs[0])[moved:] if d.startswith("x:")] == []
+    assert any(e.get("event") == "fault_moved" and e.get("placement") == "subscriber"
+               for e in handle.events)
