@@ -1,0 +1,124 @@
+"""2. Publish-path cost with a fault active: µs per message added over the bare publish.
+
+A node process with an agent (``nodes/fault_probe.py``) publishes std_msgs/String with
+no subscriber, in rounds that time the class's ``publish`` (bare) against the hooked one
+on the same publisher, while this process cycles the faults: none, drop 0.0 / 0.5 / 1.0,
+corrupt with a trivial mutator, delay 0 ms. Each round is labelled with the fault its
+agent had before and after it, so the phases are told apart in the node process itself.
+
+Reported per fault: wall µs per ``publish`` call (on the publishing thread) and process
+CPU µs per message (every thread of the node process: a delay's release runs on the
+scheduler thread), each as added over the bare publish. For drop, the cost of the
+decision is the hooked time minus the bare publishes that still happen:
+``hooked - (1 - rate) * bare``.
+
+Target: drop decision ≤ 2 µs per message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from graphs import PYTHON, bench_node, wait_for_agents
+from report import Report
+
+from faultplane import Coordinator, corrupt_topic, delay_messages, drop_messages
+
+TOPIC = "/cost"
+
+
+def _identity(msg: Any) -> Any:
+    return msg
+
+
+PHASES: dict[str, Callable[[], Any] | None] = {
+    "none": None,
+    "drop 0.0": lambda: drop_messages(TOPIC, 0.0, seed=1),
+    "drop 0.5": lambda: drop_messages(TOPIC, 0.5, seed=1),
+    "drop 1.0": lambda: drop_messages(TOPIC, 1.0, seed=1),
+    "corrupt": lambda: corrupt_topic(TOPIC, _identity),
+    "delay 0": lambda: delay_messages(TOPIC, 0),
+}
+DROP_RATES = {"drop 0.0": 0.0, "drop 0.5": 0.5, "drop 1.0": 1.0}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    cycles, phase_s = (2, 0.5) if args.quick else (6, 1.0)
+    report = Report("fault_cost", "2. Publish-path cost with a fault active", quick=args.quick)
+    counters: dict[str, dict[str, int]] = {}
+    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
+        out, stop = Path(tmp) / "rounds.json", Path(tmp) / "stop"
+        child = coord.spawn([PYTHON, bench_node("fault_probe.py"), "--out", str(out),
+                             "--stop-file", str(stop), "--topic", TOPIC], name="fault-probe")
+        wait_for_agents(coord, ["/fault_probe"], TOPIC, 60)
+        names = list(PHASES)
+        for cycle in range(cycles):
+            order = names if cycle % 2 == 0 else names[::-1]
+            for phase in order:
+                make = PHASES[phase]
+                if make is None:
+                    time.sleep(phase_s)
+                    continue
+                with make() as handle:
+                    if handle.placement != "publisher":
+                        raise RuntimeError(f"{phase} sits at the {handle.placement}s")
+                    time.sleep(phase_s)
+                total = counters.setdefault(phase, {})
+                for key, value in handle.counters.total.items():
+                    total[key] = total.get(key, 0) + value
+        stop.touch()
+        if child.wait(60) != 0:
+            raise RuntimeError(f"fault_probe failed:\n{child.log_tail(30)}")
+        rounds = json.loads(out.read_text())["rounds"]
+
+    by_label: dict[str, list[dict[str, float]]] = {}
+    for r in rounds:
+        by_label.setdefault(r["label"], []).append(r)
+    rows = []
+    summary: dict[str, dict[str, float]] = {}
+    for phase in PHASES:
+        rs = by_label.get(phase, [])
+        if not rs:
+            report.note(f"no rounds were measured under {phase}")
+            continue
+        bare = statistics.median(r["bare_us"] for r in rs)
+        hooked = statistics.median(r["hooked_us"] for r in rs)
+        added = statistics.median(r["hooked_us"] - r["bare_us"] for r in rs)
+        cpu_added = statistics.median(r["hooked_cpu_us"] - r["bare_cpu_us"] for r in rs)
+        rate = DROP_RATES.get(phase)
+        decision = (statistics.median(r["hooked_us"] - (1 - rate) * r["bare_us"] for r in rs)
+                    if rate is not None else float("nan"))
+        summary[phase] = {"rounds": len(rs), "bare_us": bare, "hooked_us": hooked,
+                          "added_us": added, "cpu_added_us": cpu_added,
+                          "decision_us": decision}
+        c = counters.get(phase, {})
+        rows.append([phase, len(rs), bare, hooked, added, cpu_added, decision,
+                     f"{c.get('seen', 0)}/{c.get('dropped', 0)}/{c.get('mutated', 0)}/"
+                     f"{c.get('delayed', 0)}/{c.get('overflowed', 0)}" if c else "-"])
+    report.table("µs per message, String, no subscriber (medians over rounds; added = "
+                 "hooked - bare in the same round)",
+                 ["fault", "rounds", "bare", "hooked", "added (wall)", "added (CPU)",
+                  "drop decision", "seen/dropped/mutated/delayed/overflowed"], rows)
+    report.data.update(summary=summary, counters=counters, cycles=cycles, phase_s=phase_s,
+                       rounds=rounds)
+    if "drop 0.5" in summary:
+        report.target("drop 0.5: decision cost per message", summary["drop 0.5"]["decision_us"],
+                      2.0, "µs")
+    if "drop 0.0" in summary:
+        report.target("drop 0.0 (decision, every message kept): added per message",
+                      summary["drop 0.0"]["added_us"], 2.0, "µs")
+    report.save()
+
+
+if __name__ == "__main__":
+    main()

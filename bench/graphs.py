@@ -1,0 +1,95 @@
+"""The process graphs the benchmarks build, and the bounded waits that synchronise them.
+
+Node scripts live in ``bench/nodes/`` (benchmark-only nodes) and ``examples/nodes/``
+(the talker and listener the system tests use too).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
+
+import psutil
+
+if TYPE_CHECKING:
+    from faultplane import ChildProcess, Coordinator
+
+BENCH = Path(__file__).resolve().parent
+ROOT = BENCH.parent
+PYTHON = sys.executable
+
+T = TypeVar("T")
+
+
+def bench_node(name: str) -> str:
+    return str(BENCH / "nodes" / name)
+
+
+def example_node(name: str) -> str:
+    return str(ROOT / "examples" / "nodes" / name)
+
+
+def wait_until(condition: Callable[[], T], timeout: float, what: str,
+               interval: float = 0.02) -> T:
+    """Poll ``condition`` until it returns something truthy; TimeoutError naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f"timed out after {timeout:.1f} s waiting for {what}")
+        time.sleep(interval)
+
+
+def spawn_idle_nodes(coord: Coordinator, count: int, *, topic: str = "/bench", start: int = 0,
+                     agent: bool = True) -> list[ChildProcess]:
+    """``count`` processes, each one node with one publisher on ``topic``, spinning idle."""
+    return [coord.spawn([PYTHON, bench_node("idle_node.py"), "--name", f"idle{i}",
+                         "--topic", topic], name=f"idle{i}", agent=agent)
+            for i in range(start, start + count)]
+
+
+def wait_for_agents(coord: Coordinator, names: list[str], topic: str, timeout: float) -> None:
+    """Wait until every node is up (agent and graph) and its publisher is announced.
+
+    The placement of a fault is decided from the agents' announced publishers and the
+    graph: a block entered before both agree would sit at the subscribers and then move.
+    """
+    coord.wait_for(names, timeout)
+
+    def announced() -> bool:
+        pubs = {p["node"] for a in coord.agents() for p in a.publishers if p["topic"] == topic}
+        return all(n in pubs for n in names)
+
+    wait_until(announced, timeout, f"{len(names)} agents to announce their publishers")
+    wait_until(lambda: len({p["node"] for p in coord.graph.publishers(topic)}) >= len(names),
+               timeout, f"{len(names)} publishers of {topic} on the graph")
+
+
+def tree_memory(pids: list[int]) -> dict[str, float]:
+    """Summed RSS and USS (MiB) of ``pids`` (processes that are gone count 0)."""
+    rss = uss = 0.0
+    for pid in pids:
+        try:
+            info = psutil.Process(pid).memory_full_info()
+        except psutil.Error:
+            continue
+        rss += info.rss
+        uss += info.uss
+    return {"rss_mib": rss / 2**20, "uss_mib": uss / 2**20}
+
+
+def cpu_seconds(pids: list[int]) -> float:
+    """Summed user+system CPU seconds of ``pids`` so far."""
+    total = 0.0
+    for pid in pids:
+        try:
+            times = psutil.Process(pid).cpu_times()
+        except psutil.Error:
+            continue
+        total += times.user + times.system
+    return total
