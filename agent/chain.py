@@ -157,6 +157,15 @@ class TopicChain:
             fault.counters[name] += 1
             return True
 
+    def _count_drop(self, fault: InstalledFault) -> bool:
+        """Count one seen-and-dropped message under one lock; False once removed."""
+        with self._lock:
+            if fault.removed:
+                return False
+            fault.counters["seen"] += 1
+            fault.counters["dropped"] += 1
+            return True
+
     def _overflowed(self) -> None:
         delays = self.stages[2]
         if not delays:
@@ -205,9 +214,11 @@ class TopicChain:
         for f in drops:
             if f.applies_to(node):
                 assert f.drop is not None
-                self._count(f, "seen")
-                if f.drop.drops_published(entry.identity, seq) and self._count(f, "dropped"):
-                    return
+                if f.drop.drops_published(entry.identity, seq):
+                    if self._count_drop(f):
+                        return
+                else:
+                    self._count(f, "seen")
         if corrupts:
             applicable = [f for f in corrupts if f.applies_to(node)]
             if applicable:
@@ -244,9 +255,11 @@ class TopicChain:
             for f in drops:
                 if f.applies_to(node):
                     assert f.drop is not None
-                    self._count(f, "seen")
-                    if f.drop.drops_received(source_ts, pub_seq) and self._count(f, "dropped"):
-                        return None
+                    if f.drop.drops_received(source_ts, pub_seq):
+                        if self._count_drop(f):
+                            return None
+                    else:
+                        self._count(f, "seen")
         applicable = [f for f in corrupts if f.applies_to(node)]
         if applicable:
             raw = isinstance(msg, bytes)

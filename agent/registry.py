@@ -42,10 +42,10 @@ class PublisherEntry:
     ref: weakref.ReferenceType[Any]
     next_seq: Callable[[], int] = field(default_factory=lambda: itertools.count(1).__next__)
     interceptor: Any = None
+    identity: str = ""  # "<node>#<index>": stable across runs (a GID is not)
 
-    @property
-    def identity(self) -> str:
-        return f"{self.node}#{self.index}"
+    def __post_init__(self) -> None:
+        self.identity = f"{self.node}#{self.index}"
 
     def describe(self) -> dict[str, Any]:
         return {"node": self.node, "topic": self.topic, "type": self.type, "index": self.index}

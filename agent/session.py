@@ -142,7 +142,8 @@ class AgentSession:
         body.update(agent=self.agent_id, pid=os.getpid(), cmd=env.id)
         query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
                     protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body))
-        self.mark_state_dirty()
+        if env.kind != protocol.CMD_COUNTERS:  # reading counters changes no state
+            self.mark_state_dirty()
 
     def _serve_state(self, query: Any) -> None:
         query.reply(protocol.agent_state_key(self.session_id, self.agent_id),
