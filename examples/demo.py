@@ -21,12 +21,12 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from rich.console import Console  # noqa: E402
-from rich.progress import Progress  # noqa: E402
-from rich.table import Table  # noqa: E402
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
 
-from examples.robot.graph import DRIVER, RobotProbe, robot_graph  # noqa: E402
-from faultplane import (  # noqa: E402
+from examples.robot.graph import DRIVER, RobotProbe, robot_graph
+from faultplane import (
     Coordinator,
     corrupt_topic,
     delay_messages,

@@ -23,20 +23,19 @@ def main() -> None:
     args = parser.parse_args(argv[1:])
     rclpy.init(args=sys.argv)
     node = Node(args.name)
-    out = open(args.out, "a", buffering=1)
+    with open(args.out, "a", buffering=1) as out:
 
-    def on_message(msg: String) -> None:
-        out.write(f"{msg.data} {time.time_ns()}\n")
+        def on_message(msg: String) -> None:
+            out.write(f"{msg.data} {time.time_ns()}\n")
 
-    node.create_subscription(String, args.topic, on_message, 1000)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        out.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        node.create_subscription(String, args.topic, on_message, 1000)
+        try:
+            rclpy.spin(node)
+        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+            pass
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
 
 
 if __name__ == "__main__":
