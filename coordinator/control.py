@@ -39,6 +39,7 @@ class AgentInfo:
     in_process: bool = False
     joined_at: float = 0.0
     has_state: bool = False
+    lost_at: float = 0.0  # time.monotonic() when its token went (0: not lost)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -170,6 +171,7 @@ class ControlPlane:
         with self._cond:
             info = self._agents.pop(agent_id, None)
             if info is not None:
+                info.lost_at = time.monotonic()
                 self._lost[agent_id] = info
             self._cond.notify_all()
         if info is not None:

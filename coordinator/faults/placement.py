@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import Counter
 from typing import TYPE_CHECKING
 
@@ -27,13 +28,20 @@ if TYPE_CHECKING:
 log = logging.getLogger("faultplane.placement")
 
 PERIOD_S = 0.1
+# An agent that is cut off still applies its faults until it notices (after its 1 s
+# lease, later if its process is starved): its publishers count as covered this long
+# after its loss, so the faults do not also move to the subscribers (faulted twice).
+LOST_AGENT_GRACE_S = 3.0
 
 
 def placement_for(coord: Coordinator, topic: str) -> str:
     """``publisher`` when every graph publisher of ``topic`` has an agent, else ``subscriber``."""
     graph = Counter(p["node"] for p in coord.graph.publishers(topic))
     announced: Counter[str] = Counter()
-    for agent in coord.agents():
+    now = time.monotonic()
+    recently_lost = [a for a in coord.control.lost_agents().values()
+                     if now - a.lost_at < LOST_AGENT_GRACE_S]
+    for agent in [*coord.agents(), *recently_lost]:
         for pub in agent.publishers:
             if pub.get("topic") == topic:
                 announced[pub["node"]] += 1
