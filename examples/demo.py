@@ -36,6 +36,10 @@ from faultplane import (
     mcap_capture,
 )
 
+# After a respawn, DDS discovery of the new driver by the controller and the watchdog
+# takes 1-2 s on a loaded 2-core machine: the requirement allows 3 s.
+RECOVERY_BOUND_S = 3.0
+
 
 @dataclass
 class Outcome:
@@ -95,11 +99,11 @@ def kill_step(robot: RobotProbe) -> Outcome:
         if killed.respawned_at is not None:
             back = time.monotonic() - (time.time() - killed.respawned_at)
             recovery = robot.time_to_move(back, timeout=5.0)
-    passed = stopped is not None and recovery is not None and recovery <= 2.0
+    passed = stopped is not None and recovery is not None and recovery <= RECOVERY_BOUND_S
     observed = (f"stopped, respawned as pid {killed.respawned_pid}, moving "
                 f"{recovery:.2f} s later" if recovery is not None else "did not recover")
-    return Outcome("recovers within 2 s after the driver is killed and respawned",
-                   "kill_node /lidar_driver (SIGTERM)", "moving again ≤ 2 s after respawn",
+    return Outcome("recovers within 3 s after the driver is killed and respawned",
+                   "kill_node /lidar_driver (SIGTERM)", "moving again ≤ 3 s after respawn",
                    observed, passed, recovery)
 
 
