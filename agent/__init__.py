@@ -7,7 +7,7 @@ environment; the coordinator starts one in the test process with :func:`start`.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
@@ -24,11 +24,12 @@ def bootstrap_dir() -> str:
     return os.path.join(os.path.dirname(os.path.abspath(__file__)), "bootstrap")
 
 
-def start(endpoint: str, session_id: str, secret: bytes, *, in_process: bool = False) -> Agent:
-    """Start this process's agent (idempotent)."""
+def start(endpoint: str, session_id: str, secret: bytes, *, in_process: bool = False,
+          tls: dict[str, Any] | None = None) -> Agent:
+    """Start this process's agent (idempotent); ``tls``: Zenoh ``transport.link.tls``."""
     from .runtime import start as _start
 
-    return _start(endpoint, session_id, secret, in_process=in_process)
+    return _start(endpoint, session_id, secret, in_process=in_process, tls=tls)
 
 
 def stop() -> None:

@@ -36,6 +36,8 @@ ENV_SECRET = "FAULTPLANE_SECRET"
 ENV_SECRET_FILE = "FAULTPLANE_SECRET_FILE"
 ENV_DISABLE = "FAULTPLANE_DISABLE"
 ENV_LOG_LEVEL = "FAULTPLANE_LOG_LEVEL"
+# A JSON file with Zenoh's transport.link.tls settings for the agent's connection.
+ENV_TLS_CONFIG = "FAULTPLANE_TLS_CONFIG"
 # Comma-separated extra executable names the agent stays out of.
 ENV_DENY = "FAULTPLANE_DENY"
 

@@ -40,14 +40,14 @@ class Agent:
     """Everything the agent does inside one host process."""
 
     def __init__(self, endpoint: str, session_id: str, secret: bytes, *,
-                 in_process: bool = False) -> None:
+                 in_process: bool = False, tls: dict[str, Any] | None = None) -> None:
         self.agent_id = protocol.new_agent_id()
         self.session_id = session_id
         self.in_process = in_process
         self.registry = Registry()
         self.session = AgentSession(endpoint, session_id, secret, self.agent_id,
                                     on_command=self.handle_command, state=self.state,
-                                    on_coordinator=self.coordinator_changed)
+                                    on_coordinator=self.coordinator_changed, tls=tls)
         self.faults = FaultTable(self.registry, events=self.session.publish_event)
         self.tap = Tap(self.session, secret)
         self.registry.add_listener(self.session.mark_state_dirty)
@@ -165,13 +165,14 @@ def current() -> Agent | None:
     return _agent
 
 
-def start(endpoint: str, session_id: str, secret: bytes, *, in_process: bool = False) -> Agent:
+def start(endpoint: str, session_id: str, secret: bytes, *, in_process: bool = False,
+          tls: dict[str, Any] | None = None) -> Agent:
     """Start this process's agent (idempotent: a second call returns the first agent)."""
     global _agent
     with _agent_lock:
         if _agent is not None:
             return _agent
-        agent = Agent(endpoint, session_id, secret, in_process=in_process)
+        agent = Agent(endpoint, session_id, secret, in_process=in_process, tls=tls)
         agent.start()
         _agent = agent
         return agent

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import protocol
-from .zenoh_link import ChannelWorkers, peer_config
+from .zenoh_link import ChannelWorkers, peer_config, tls_from_environment
 
 log = logging.getLogger("faultplane.agent.session")
 
@@ -41,7 +41,8 @@ class AgentSession:
 
     def __init__(self, endpoint: str, session_id: str, secret: bytes, agent_id: str, *,
                  on_command: CommandHandler, state: Callable[[], dict[str, Any]],
-                 on_coordinator: Callable[[bool], None]) -> None:
+                 on_coordinator: Callable[[bool], None],
+                 tls: dict[str, Any] | None = None) -> None:
         self.endpoint = endpoint
         self.session_id = session_id
         self.agent_id = agent_id
@@ -57,6 +58,7 @@ class AgentSession:
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self.connected = threading.Event()
+        self.tls = tls  # transport.link.tls settings (else FAULTPLANE_TLS_CONFIG's)
 
     @property
     def _closed(self) -> threading.Event:
@@ -71,7 +73,8 @@ class AgentSession:
     def _open(self) -> None:
         import zenoh
 
-        session = zenoh.open(peer_config(connect=[self.endpoint]))
+        session = zenoh.open(peer_config(connect=[self.endpoint],
+                                         tls=self.tls or tls_from_environment()))
         with self._lock:
             if self._closed.is_set() or self._dormant:
                 if not self._dormant:

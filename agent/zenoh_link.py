@@ -26,8 +26,28 @@ log = logging.getLogger("faultplane.zenoh")
 LEASE_MS = 1000
 
 
-def peer_config(listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
-    """A ``zenoh.Config`` for a peer that listens on ``listen`` and dials ``connect``."""
+def tls_from_environment() -> dict[str, Any] | None:
+    """The ``transport.link.tls`` settings named by ``FAULTPLANE_TLS_CONFIG`` (a JSON file)."""
+    import os
+
+    path = os.environ.get("FAULTPLANE_TLS_CONFIG")
+    if not path:
+        return None
+    with open(path, encoding="utf-8") as fh:
+        settings = json.load(fh)
+    if not isinstance(settings, dict):
+        raise ValueError(f"{path}: TLS settings must be a JSON object")
+    return settings
+
+
+def peer_config(listen: list[str] | None = None, connect: list[str] | None = None,
+                tls: dict[str, Any] | None = None) -> Any:
+    """A ``zenoh.Config`` for a peer that listens on ``listen`` and dials ``connect``.
+
+    ``tls`` is Zenoh's ``transport.link.tls`` section (``root_ca_certificate``,
+    ``listen_certificate`` / ``listen_private_key``, ``connect_certificate`` /
+    ``connect_private_key``, ``enable_mtls``), for ``tls/`` endpoints.
+    """
     import zenoh
 
     conf = {
@@ -42,7 +62,10 @@ def peer_config(listen: list[str] | None = None, connect: list[str] | None = Non
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0},
         "transport": {"link": {"tx": {"lease": LEASE_MS}}},
     }
-    return zenoh.Config.from_json5(json.dumps(conf))
+    config = zenoh.Config.from_json5(json.dumps(conf))
+    if tls:
+        config.insert_json5("transport/link/tls", json.dumps(tls))
+    return config
 
 
 class ChannelWorkers:

@@ -42,7 +42,10 @@ def _connection_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _connection(args: argparse.Namespace) -> tuple[str, str, dict[str, str]]:
-    """(endpoint, session id, secret env) from flags, a session file, or the environment."""
+    """(endpoint, session id, env) from flags, a session file, or the environment.
+
+    The env holds the secret's variable and, for a TLS run, FAULTPLANE_TLS_CONFIG.
+    """
     endpoint, session, secret_file = args.connect, args.session, args.secret_file
     if args.session_file:
         try:
@@ -54,6 +57,10 @@ def _connection(args: argparse.Namespace) -> tuple[str, str, dict[str, str]]:
         endpoint = endpoint or data.get("endpoint")
         session = session or data.get("session")
         secret_file = secret_file or data.get("secret_file")
+        tls_config = data.get("tls_config")
+    else:
+        tls_config = None
+    tls_config = tls_config or os.environ.get(protocol.ENV_TLS_CONFIG)
     endpoint = endpoint or os.environ.get(protocol.ENV_ENDPOINT)
     session = session or os.environ.get(protocol.ENV_SESSION)
     if not endpoint:
@@ -73,6 +80,10 @@ def _connection(args: argparse.Namespace) -> tuple[str, str, dict[str, str]]:
         secret_env[protocol.ENV_SECRET] = os.environ[protocol.ENV_SECRET]
     else:
         raise UsageError(f"no secret: pass --secret-file or set {protocol.ENV_SECRET_FILE}")
+    if tls_config:
+        if not Path(tls_config).is_file():
+            raise UsageError(f"TLS settings file {tls_config} does not exist")
+        secret_env[protocol.ENV_TLS_CONFIG] = str(tls_config)
     return endpoint, session, secret_env
 
 
@@ -117,14 +128,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------- status
 
 
-def fetch_status(endpoint: str, session: str, secret: bytes, timeout: float) -> dict[str, Any]:
+def fetch_status(endpoint: str, session: str, secret: bytes, timeout: float,
+                 tls: dict[str, Any] | None = None) -> dict[str, Any]:
     """Ask a running coordinator for its status (retrying while the link comes up)."""
     import zenoh
 
     from faultplane_agent.zenoh_link import peer_config
 
     deadline = time.monotonic() + timeout
-    zsession = zenoh.open(peer_config(connect=[endpoint]))
+    zsession = zenoh.open(peer_config(connect=[endpoint], tls=tls))
     try:
         while time.monotonic() < deadline:
             request = protocol.sign(secret, session, protocol.QUERY_STATUS, {})
@@ -182,7 +194,11 @@ def cmd_status(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.timeout) and args.timeout > 0):
         raise UsageError(f"--timeout must be > 0 and finite, got {args.timeout:g}")
     try:
-        status = fetch_status(endpoint, session, secret, args.timeout)
+        tls = None
+        if protocol.ENV_TLS_CONFIG in secret_env:
+            with open(secret_env[protocol.ENV_TLS_CONFIG], encoding="utf-8") as fh:
+                tls = json.load(fh)
+        status = fetch_status(endpoint, session, secret, args.timeout, tls=tls)
     except TimeoutError as exc:
         print(f"faultplane: {exc}", file=sys.stderr)
         return 1

@@ -68,9 +68,11 @@ class CommandResult:
 class ControlPlane:
     """The coordinator's Zenoh session and everything that runs on it."""
 
-    def __init__(self, session_id: str, secret: bytes, listen: str) -> None:
+    def __init__(self, session_id: str, secret: bytes, listen: str,
+                 tls: dict[str, Any] | None = None) -> None:
         self.session_id = session_id
         self.listen = listen
+        self._tls = tls
         self._secret = secret
         self._session: Any = None
         self._declared: list[Any] = []
@@ -89,7 +91,7 @@ class ControlPlane:
         import zenoh
 
         sid = self.session_id
-        self._session = session = zenoh.open(peer_config(listen=[self.listen]))
+        self._session = session = zenoh.open(peer_config(listen=[self.listen], tls=self._tls))
         fifo = zenoh.handlers.FifoChannel
         tokens = session.liveliness().declare_subscriber(
             protocol.agent_tokens_selector(sid), fifo(1024), history=True)

@@ -126,13 +126,28 @@ class Coordinator:
         discovery_range: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` of the graph: ``LOCALHOST``
             (default: tests stay on this machine), ``SUBNET`` for a multi-host graph,
             ``OFF`` or ``SYSTEM_DEFAULT``.
+        tls: Zenoh ``transport.link.tls`` settings of the coordinator's listener
+            (``root_ca_certificate``, ``listen_certificate``, ``listen_private_key``,
+            ``enable_mtls``); the default endpoint becomes ``tls/127.0.0.1:<port>``.
+        agent_tls: the settings agents connect with (``root_ca_certificate``, and for
+            mTLS ``connect_certificate``, ``connect_private_key``, ``enable_mtls``);
+            written to ``<run_dir>/tls.json`` and handed to children as
+            ``FAULTPLANE_TLS_CONFIG``.
         ack_timeout: bound in seconds of each install/removal barrier.
     """
 
     def __init__(self, *, listen: str | None = None, domain_id: int | None = None,
                  run_dir: str | os.PathLike[str] | None = None, keep_run_dir: bool = False,
                  in_process_agent: bool = True, transport: str = "udp",
-                 ack_timeout: float = 10.0, discovery_range: str = "LOCALHOST") -> None:
+                 ack_timeout: float = 10.0, discovery_range: str = "LOCALHOST",
+                 tls: dict[str, Any] | None = None,
+                 agent_tls: dict[str, Any] | None = None) -> None:
+        for name, value in (("tls", tls), ("agent_tls", agent_tls)):
+            if value is not None and not isinstance(value, dict):
+                raise TypeError(f"{name} must be a dict of transport.link.tls settings")
+        if agent_tls is not None and tls is None:
+            raise ValueError("agent_tls needs tls: the coordinator must listen with TLS")
+        self.tls, self.agent_tls = tls, agent_tls
         if transport not in ("udp", "default"):
             raise ValueError(f"transport must be 'udp' or 'default', got {transport!r}")
         if discovery_range not in DISCOVERY_RANGES:
@@ -199,19 +214,24 @@ class Coordinator:
         self.secret_file = secret_file
         self._domain = _DomainReservation(self._requested_domain)
         self.domain_id = self._domain.domain_id
+        self.tls_file: Path | None = None
+        if self.agent_tls is not None:
+            self.tls_file = self.run_dir / "tls.json"
+            self.tls_file.write_text(json.dumps(self.agent_tls))
         self._launcher = Launcher(self.run_dir / "logs")
         self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
         (self.run_dir / "session.json").write_text(json.dumps({
             "endpoint": self.endpoint, "session": self.session_id,
             "secret_file": str(secret_file), "domain_id": self.domain_id,
+            "tls_config": str(self.tls_file) if self.tls_file else None,
         }))
         self._export_to_test_process()
         with _current_lock:
             _current.append(self)
         if self._in_process_agent:
             faultplane_agent.start(self.endpoint, self.session_id, self._secret,
-                                   in_process=True)
+                                   in_process=True, tls=self.agent_tls)
         self._graph = GraphView(self.domain_id, self.session_id)
         log.info("faultplane coordinator %s listening on %s (domain %d)", self.session_id,
                  self.endpoint, self.domain_id)
@@ -219,8 +239,9 @@ class Coordinator:
     def _open_control_plane(self) -> None:
         last_error: Exception | None = None
         for _ in range(5):  # a free port can be taken between probing and listening
-            listen = self._requested_listen or f"tcp/127.0.0.1:{_free_loopback_port()}"
-            control = ControlPlane(self.session_id, self._secret, listen)
+            scheme = "tls" if self.tls else "tcp"
+            listen = self._requested_listen or f"{scheme}/127.0.0.1:{_free_loopback_port()}"
+            control = ControlPlane(self.session_id, self._secret, listen, tls=self.tls)
             try:
                 control.start()
             except Exception as exc:
@@ -303,7 +324,7 @@ class Coordinator:
         self._require_started()
         env = dict(os.environ if base is None else base)
         for key in (protocol.ENV_ENDPOINT, protocol.ENV_SESSION, protocol.ENV_SECRET,
-                    protocol.ENV_SECRET_FILE):
+                    protocol.ENV_SECRET_FILE, protocol.ENV_TLS_CONFIG):
             env.pop(key, None)
         env.update(self._ros_environment())
         # The ROS wheels re-exec Python with LD_LIBRARY_PATH and mark the child; a child
@@ -319,6 +340,8 @@ class Coordinator:
             env[protocol.ENV_ENDPOINT] = self.endpoint
             env[protocol.ENV_SESSION] = self.session_id
             env[protocol.ENV_SECRET_FILE] = str(self.secret_file)
+            if self.tls_file is not None:
+                env[protocol.ENV_TLS_CONFIG] = str(self.tls_file)
         elif path:
             env["PYTHONPATH"] = os.pathsep.join(path)
         else:

@@ -425,3 +425,33 @@ def test_mutual_tls_between_peers_with_faultplanes_config(tmp_path: Path) -> Non
         queryable.undeclare()
         server.close()  # type: ignore[no-untyped-call]
 
+
+
+def test_a_whole_run_over_mutual_tls(tmp_path: Path) -> None:
+    """Coordinator, child agents and `faultplane status` all talk over mTLS."""
+    from faultplane import drop_messages
+    from tests.helpers import received
+    certs = _make_certs(tmp_path)
+    listen_tls = {"root_ca_certificate": str(certs["ca"]),
+                  "listen_certificate": str(certs["server"]),
+                  "listen_private_key": str(certs["server_key"]), "enable_mtls": True}
+    agent_tls = {"root_ca_certificate": str(certs["ca"]),
+                 "connect_certificate": str(certs["client"]),
+                 "connect_private_key": str(certs["client_key"]), "enable_mtls": True}
+    out = tmp_path / "tls_listener.txt"
+    with Coordinator(tls=listen_tls, agent_tls=agent_tls, run_dir=tmp_path / "run") as coord:
+        assert coord.endpoint.startswith("tls/127.0.0.1:")
+        talker = coord.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
+                              "--name", "tls_talker"])
+        coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out),
+                     "--name", "tls_listener"])
+        agents = coord.wait_for(["/tls_talker", "/tls_listener"], timeout=60)
+        assert any(a.pid == talker.pid for a in agents)
+        with drop_messages("/chatter", 1.0) as dropped:
+            wait_until(lambda: dropped.counters.dropped >= 20, 30, "20 drops over TLS")
+        status = subprocess.run([PYTHON, "-m", "faultplane.cli", "status", "--json",
+                                 "--session-file", str(coord.run_dir / "session.json")],
+                                capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0, status.stderr
+        assert any("/tls_talker" in a["nodes"] for a in json.loads(status.stdout)["agents"])
+        wait_until(lambda: len(received(out)) > 0, 30, "messages after the drop")
