@@ -27,6 +27,7 @@ from typing import IO, Any
 import faultplane_agent
 from faultplane_agent import protocol
 
+from . import shm
 from .control import AgentInfo, ControlPlane
 from .graph import GraphView
 from .launcher import ChildProcess, Launcher
@@ -121,8 +122,10 @@ class Coordinator:
             temporary directory, removed at stop unless ``keep_run_dir``.
         in_process_agent: give the test process its own agent (default True), so its
             publishers and subscriptions are faulted too.
-        transport: ``"udp"`` (default: Fast DDS without shared memory, so killed
-            processes leave nothing in /dev/shm) or ``"default"`` (Fast DDS defaults).
+        transport: ``"udp"`` (default: ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``; note that
+            rmw_fastrtps adds shared memory anyway with the LOCALHOST discovery range,
+            so the segments SIGKILLed processes leave are removed at stop) or
+            ``"default"``.
         discovery_range: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` of the graph: ``LOCALHOST``
             (default: tests stay on this machine), ``SUBNET`` for a multi-host graph,
             ``OFF`` or ``SYSTEM_DEFAULT``.
@@ -177,6 +180,7 @@ class Coordinator:
         self._placement_watch: Any = None
         self.endpoint = ""
         self.run_dir = Path()
+        self._shm_at_start: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Coordinator:
@@ -218,6 +222,7 @@ class Coordinator:
         if self.agent_tls is not None:
             self.tls_file = self.run_dir / "tls.json"
             self.tls_file.write_text(json.dumps(self.agent_tls))
+        self._shm_at_start = shm.snapshot()
         self._launcher = Launcher(self.run_dir / "logs")
         self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
@@ -289,6 +294,8 @@ class Coordinator:
         if self._control is not None:
             self._control.close()
             self._control = None
+        # What the graph's SIGKILLed processes left in /dev/shm (dead owners only).
+        shm.remove_zombie_segments(shm.snapshot() - self._shm_at_start)
         with _current_lock:
             if self in _current:
                 _current.remove(self)

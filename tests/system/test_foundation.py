@@ -250,3 +250,17 @@ def _free_domain() -> int:
 
 if sys.platform != "linux":  # pragma: no cover
     pytest.skip("faultplane's system tests need Linux", allow_module_level=True)
+
+
+def test_sigkilled_children_leave_no_fast_dds_segments() -> None:
+    def segments() -> set[str]:
+        return {n for n in os.listdir("/dev/shm")
+                if n.startswith("fastrtps_") and not n.startswith("fastrtps_port")}
+
+    before = segments()
+    with Coordinator() as coord:
+        child = coord.spawn([PYTHON, node_script("talker.py"), "--name", "shm_victim"])
+        coord.wait_for(["/shm_victim"], timeout=30)
+        os.kill(child.pid, signal.SIGKILL)
+        assert child.wait(10) == -signal.SIGKILL
+    assert segments() - before == set(), "the graph left Fast DDS segments in /dev/shm"
