@@ -96,14 +96,22 @@ class Registry:
             self._nodes[id(node)] = (name, weakref.ref(node))
         self._changed()
 
-    def remove_node(self, node: Any) -> None:
+    def remove_node(self, node: Any) -> list[PublisherEntry]:
+        """Forget ``node`` and its endpoints (and dead ones); its publisher entries."""
         with self._lock:
-            found = self._nodes.pop(id(node), None) is not None
-            for table in (self._publishers, self._subscriptions):
-                for key in [k for k, e in table.items() if e.ref() is None]:
-                    del table[key]
-        if found:
+            found = self._nodes.pop(id(node), None)
+            name = found[0] if found is not None else None
+            removed: list[PublisherEntry] = []
+            tables: tuple[dict[int, Any], ...] = (self._publishers, self._subscriptions)
+            for table in tables:
+                for key, entry in list(table.items()):
+                    if entry.ref() is None or entry.node == name:
+                        del table[key]
+                        if isinstance(entry, PublisherEntry):
+                            removed.append(entry)
+        if found is not None:
             self._changed()
+        return removed
 
     def node_name(self, node: Any) -> str | None:
         with self._lock:

@@ -77,12 +77,10 @@ class Agent:
         self.registry.add_node(node)
 
     def node_destroyed(self, node: Any) -> None:
-        for entry in self.registry.publishers():
-            if entry.node == self.registry.node_name(node):
-                publisher = entry.ref()
-                if publisher is not None:
-                    detach_publisher(publisher)
-        self.registry.remove_node(node)
+        for entry in self.registry.remove_node(node):
+            publisher = entry.ref()
+            if publisher is not None:
+                detach_publisher(publisher)
 
     def publisher_created(self, node: Any, publisher: Any) -> None:
         entry = self.registry.add_publisher(node, publisher)
