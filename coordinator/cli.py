@@ -1,4 +1,4 @@
-"""The ``faultplane`` command line: run, status.
+"""The ``faultplane`` command line: run, status, capture.
 
 A user mistake is one line on stderr and exit status 2, never a traceback.
 """
@@ -228,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("--timeout", type=float, default=5.0,
                         help="seconds to wait for the coordinator (default 5)")
     status.set_defaults(func=cmd_status)
+    from .capture_inspect import add_capture_parser  # capture info|cat|recover FILE
+
+    add_capture_parser(sub)
     return parser
 
 
@@ -236,7 +239,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
-            raise UsageError("a command is needed: run or status (see --help)")
+            raise UsageError("a command is needed: run, status or capture (see --help)")
         return int(args.func(args))
     except UsageError as exc:
         print(f"faultplane: error: {exc}", file=sys.stderr)
