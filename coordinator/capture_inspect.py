@@ -557,8 +557,9 @@ def _exit(event: dict[str, Any]) -> str:
 
 _DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "capture_started": lambda e: (
-        f"capture started: {'all topics' if e.get('topics') is None else e['topics']}, "
-        f"{e.get('active_faults', 0)} fault(s) already active"),
+        f"capture started: "
+        f"{'all topics' if e.get('topics') is None else ' '.join(e['topics']) or 'no topic'}"
+        f", {e.get('active_faults', 0)} fault(s) already active"),
     "fault_active": lambda e: f"{_fault(e)} already active{_placement(e)}",
     "agent_present": lambda e: f"agent {e['agent']} (pid {e['pid']}){_nodes(e)}",
     "capture_topic": lambda e: (
