@@ -7,8 +7,8 @@ with the venv activated, after what the document says comes first, and nothing e
   environment without the variables a coordinator exports), after the document's setup
   block (the python block right after a ``<!-- setup -->`` line) and followed by its
   teardown block (after ``<!-- teardown -->``), when it has them. Blocks that define
-  pytest tests (``def test_``) are saved as a test file and run with
-  ``python -m pytest FILE`` from the root.
+  pytest tests (``def test_``) are saved as a test file (in a temporary directory) and
+  run with ``python -m pytest FILE`` from the root.
 - ``sh`` blocks: each through ``bash -e`` in the root, after ``. .venv/bin/activate``.
   Where a block uses ``$RUN`` it is the run directory of a running coordinator (the
   example talker and listener up), ``$CAPTURE`` a capture file that coordinator
@@ -153,13 +153,13 @@ def test_every_block_has_a_known_language_and_marker() -> None:
                                                    f"block must be python"
         for name in ("setup", "teardown"):
             assert sum(b.marker == name for b in found) <= 1, f"{doc.name}: several {name}"
-        python = [b for b in found if b.language == "python" and not b.is_pytest]
-        if python and python[0].marker != "setup":
-            assert _special(doc, "setup") is None, (
+        setup = _special(doc, "setup")
+        if setup is not None:
+            python = [b for b in found if b.language == "python" and not b.is_pytest]
+            assert python[0] is setup, (
                 f"{doc.name}: the setup block must come before every other python block")
-        if _special(doc, "setup") is not None:
-            assert _special(doc, "teardown") is not None or "coord" not in \
-                _special(doc, "setup").code, f"{doc.name}: a setup without its teardown"  # type: ignore[union-attr]
+            assert "start()" not in setup.code or _special(doc, "teardown") is not None, (
+                f"{doc.name}: a setup that starts a coordinator needs a teardown")
 
 
 def test_blocks_that_are_not_run_compile() -> None:

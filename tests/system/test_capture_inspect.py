@@ -142,6 +142,10 @@ def test_info_and_cat_show_what_a_real_run_recorded(faultplane: Coordinator,
     assert len(json_lines(result.stdout)) == 3
     result = faultplane_cli("capture", "cat", str(path))
     assert len(json_lines(result.stdout)) == info["messages"]
+    result = faultplane_cli("capture", "cat", str(path), "--topic", "/nope")
+    assert result.returncode == 2 and result.stderr == (
+        f"faultplane: error: {path} has no channel /nope; its channels: "
+        f"{EVENTS_TOPIC}, /scan\n") and not result.stdout
 
 
 def test_bad_input_is_one_line_and_exit_status_2(tmp_path: Path) -> None:
