@@ -156,7 +156,7 @@ def test_every_block_has_a_known_language_and_marker() -> None:
         setup = _special(doc, "setup")
         if setup is not None:
             python = [b for b in found if b.language == "python" and not b.is_pytest]
-            assert python[0] is setup, (
+            assert python[0] == setup, (
                 f"{doc.name}: the setup block must come before every other python block")
             assert "start()" not in setup.code or _special(doc, "teardown") is not None, (
                 f"{doc.name}: a setup that starts a coordinator needs a teardown")
