@@ -118,8 +118,10 @@ def _summary(fh: IO[bytes]) -> Any:
     from mcap.reader import SeekingReader
 
     size = fh.seek(0, os.SEEK_END)
+    if size < 2 * len(_MAGIC):
+        return None
     fh.seek(size - len(_MAGIC))
-    if size < 2 * len(_MAGIC) or fh.read(len(_MAGIC)) != _MAGIC:
+    if fh.read(len(_MAGIC)) != _MAGIC:
         return None
     try:
         fh.seek(0)
@@ -157,7 +159,7 @@ def _salvage(fh: IO[bytes], state: _Salvaged) -> Iterator[Any]:
         except StopIteration:
             return
         except Exception as exc:  # a truncated or garbled record: the damage starts here
-            state.damage = _damage(exc, state.readable_bytes)
+            state.damage = _damage(exc, max(state.readable_bytes, len(_MAGIC)))
             return
         if isinstance(record, Chunk):
             try:
