@@ -284,6 +284,11 @@ QUERY_STATUS = "get_status"
 MSG_STATUS = "status"
 
 
+# Parameters the coordinator adds for the agents (drop's per-block salt, whether the seed
+# was chosen by the user): not part of what the user asked for, so not shown to them.
+INTERNAL_PARAMS = frozenset({"salt", "seed_given"})
+
+
 @dataclass
 class FaultSpec:
     """A fault as it travels to the agents.
@@ -305,6 +310,10 @@ class FaultSpec:
 
     def to_wire(self) -> dict[str, Any]:
         return asdict(self)
+
+    def public_params(self) -> dict[str, Any]:
+        """The parameters as the user sees them (the seed included), internal ones left out."""
+        return {k: v for k, v in self.params.items() if k not in INTERNAL_PARAMS}
 
     @classmethod
     def from_wire(cls, data: dict[str, Any]) -> FaultSpec:

@@ -19,6 +19,7 @@ from .chain import FaultTable, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry
 from .session import AgentSession
 from .tap import Tap
+from .zenoh_link import check_endpoint
 
 log = logging.getLogger("faultplane.agent")
 
@@ -27,6 +28,10 @@ DENIED_EXECUTABLES = frozenset({
     "ros2", "_ros2_daemon", "pip", "pip3", "colcon", "rosdep", "faultplane", "ruff", "mypy",
 })
 DENIED_MODULES = frozenset({"pip", "ros2cli.daemon", "mypy", "ruff", "venv", "ensurepip"})
+
+# What the agent cannot run without (imported lazily, so the bootstrap checks first).
+# cloudpickle is needed by corrupt_topic only: without it that install is refused.
+AGENT_DEPENDENCIES = ("zenoh", "wrapt")
 
 # How long a new process's first publishes may wait for the agent to learn the active
 # faults (see StartupGate).
@@ -200,6 +205,21 @@ def _denied() -> str | None:
     return None
 
 
+def missing_dependencies() -> list[str]:
+    """The agent's dependencies this interpreter cannot import (found, not imported)."""
+    import importlib.util
+
+    missing = []
+    for name in AGENT_DEPENDENCIES:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            missing.append(name)
+    return missing
+
+
 def _configure_logging() -> None:
     level = os.environ.get(protocol.ENV_LOG_LEVEL)
     if level:
@@ -220,6 +240,18 @@ def start_from_environment() -> Agent | None:
     denied = _denied()
     if denied:
         log.debug("faultplane agent stays out of %s", denied)
+        return None
+    try:
+        check_endpoint(endpoint, ask_zenoh=False)
+    except ValueError as exc:
+        log.warning("faultplane: no agent in this process: %s: %s", protocol.ENV_ENDPOINT, exc)
+        return None
+    missing = missing_dependencies()
+    if missing:
+        log.warning("faultplane: no agent in this process (%s, Python %d.%d): it cannot "
+                    "import %s; install faultplane for this interpreter, or start the "
+                    "command with the Python faultplane is installed for", sys.executable,
+                    *sys.version_info[:2], ", ".join(missing))
         return None
     secret = protocol.read_secret(env)
     if secret is None:

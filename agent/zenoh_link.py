@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -38,6 +39,51 @@ def tls_from_environment() -> dict[str, Any] | None:
     if not isinstance(settings, dict):
         raise ValueError(f"{path}: TLS settings must be a JSON object")
     return settings
+
+
+# Zenoh link protocols whose address is <host>:<port>, and those whose address is a path.
+HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+PATH_PROTOCOLS = ("unixsock-stream",)
+
+
+def check_endpoint(endpoint: object, *, ask_zenoh: bool = True) -> str:
+    """``endpoint`` if it is an endpoint a peer can dial, else ValueError saying why.
+
+    Zenoh itself accepts ``tcp/127.0.0.1:99999`` or an unknown protocol and then retries
+    the connection forever, silently: the mistake must be caught before that. With
+    ``ask_zenoh=False`` zenoh is not imported (an agent's start stays light).
+    """
+    form = "expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(f"invalid endpoint {endpoint!r}: {form}")
+    protocol, _, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if protocol in PATH_PROTOCOLS:
+        if not address:
+            raise ValueError(f"invalid endpoint {endpoint!r}: no address (a socket path)")
+    elif protocol in HOST_PORT_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        if not colon or (host.startswith("[") and not host.endswith("]")):
+            raise ValueError(f"invalid endpoint {endpoint!r}: no port ({form})")
+        if not host.strip("[]"):
+            raise ValueError(f"invalid endpoint {endpoint!r}: no host ({form})")
+        if not re.fullmatch(r"[+-]?[0-9]+", port):
+            raise ValueError(f"invalid endpoint {endpoint!r}: port {port!r} is not a number")
+        if not 1 <= int(port) <= 65535:
+            raise ValueError(f"invalid endpoint {endpoint!r}: port {port} is not within "
+                             f"1..65535")
+    else:
+        known = ", ".join((*HOST_PORT_PROTOCOLS, *PATH_PROTOCOLS))
+        raise ValueError(f"invalid endpoint {endpoint!r}: unknown protocol {protocol!r} "
+                         f"(known: {known})")
+    if not ask_zenoh:
+        return endpoint
+    try:
+        peer_config(connect=[endpoint])
+    except Exception as exc:  # what Zenoh refuses beyond the above (metadata syntax)
+        reason = re.sub(r" at \S+\.rs:[0-9]+\.?$", "", str(exc))  # Zenoh's source line
+        raise ValueError(f"invalid endpoint {endpoint!r}: {reason}") from None
+    return endpoint
 
 
 def peer_config(listen: list[str] | None = None, connect: list[str] | None = None,

@@ -39,6 +39,13 @@ _current_lock = threading.Lock()
 
 DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
 
+# Middleware settings of the coordinator's process that its children inherit and that
+# decide which graph a node joins: session.json hands them to processes started elsewhere.
+INHERITED_GRAPH_VARIABLES = (
+    "RMW_IMPLEMENTATION", "ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS", "FASTDDS_BUILTIN_TRANSPORTS",
+    "FASTDDS_DEFAULT_PROFILES_FILE", "FASTRTPS_DEFAULT_PROFILES_FILE", "CYCLONEDDS_URI",
+)
+
 # ROS_DOMAIN_ID values a coordinator may pick (each reserved with a lock file).
 DOMAIN_RANGE = range(1, 101)
 _DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
@@ -226,11 +233,7 @@ class Coordinator:
         self._launcher = Launcher(self.run_dir / "logs")
         self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
-        (self.run_dir / "session.json").write_text(json.dumps({
-            "endpoint": self.endpoint, "session": self.session_id,
-            "secret_file": str(secret_file), "domain_id": self.domain_id,
-            "tls_config": str(self.tls_file) if self.tls_file else None,
-        }))
+        (self.run_dir / "session.json").write_text(json.dumps(self.session_description()))
         self._export_to_test_process()
         with _current_lock:
             _current.append(self)
@@ -321,6 +324,22 @@ class Coordinator:
         if self.transport == "udp":
             env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
         return env
+
+    def session_description(self) -> dict[str, Any]:
+        """What ``<run_dir>/session.json`` holds: how a process started elsewhere joins.
+
+        ``environment`` is the graph's part of what :meth:`env` gives a child (domain,
+        discovery range, transports, and this process's middleware settings if set);
+        ``faultplane run`` exports it, so a node started from another shell joins the
+        graph and not domain 0.
+        """
+        self._require_started()
+        environment = {k: os.environ[k] for k in INHERITED_GRAPH_VARIABLES if k in os.environ}
+        environment.update(self._ros_environment())
+        return {"endpoint": self.endpoint, "session": self.session_id,
+                "secret_file": str(self.secret_file), "domain_id": self.domain_id,
+                "tls_config": str(self.tls_file) if self.tls_file else None,
+                "environment": environment}
 
     def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True) -> dict[str, str]:
         """The environment a child needs to join this run.
@@ -523,19 +542,29 @@ class Coordinator:
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
-        """A JSON-able snapshot: session, agents, children, active faults."""
+        """A JSON-able snapshot: session, agents, children, active faults.
+
+        Faults carry their public parameters and counters read from the agents now.
+        """
+        from . import status
+
         agents = self._control.agents() if self._control is not None else []
+        active = self.active_faults()
+        acks = {} if self._control is None else status.read_counters(self._control, agents,
+                                                                     active)
         return {
             "session": self.session_id,
             "endpoint": self.endpoint,
             "domain_id": getattr(self, "domain_id", None),
             "agents": [{"agent": a.agent_id, "pid": a.pid, "host": a.host, "nodes": a.nodes,
                         "publishers": a.publishers, "subscriptions": a.subscriptions,
-                        "faults": a.faults, "in_process": a.in_process} for a in agents],
+                        "faults": [status.installed_fault(f, acks.get(a.agent_id))
+                                   for f in a.faults],
+                        "in_process": a.in_process} for a in agents],
             "children": [{"name": c.name, "pid": c.pid, "running": c.is_running(),
                           "restarts": c.restarts, "log": str(c.log_path)}
                          for c in self.children()],
-            "faults": [s.to_wire() for s in self.active_faults()],
+            "faults": [status.active_fault(s, acks) for s in active],
         }
 
     def _require_started(self) -> None:

@@ -91,10 +91,11 @@ def test_status_shows_public_parameters_and_live_counters(faultplane: Coordinato
     assert installed["counters"]["seen"] > 0  # live, per agent
     assert table.returncode == 0, table.stderr
     assert "salt" not in table.stdout and "seed_given" not in table.stdout
-    assert '"seed": 3' in table.stdout and "dropped" in table.stdout, table.stdout
+    assert "seed=3" in table.stdout and "dropped" in table.stdout, table.stdout
 
 
-def _run_with(python: str, session_file: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+def _run_with(python: str, session_file: Path,
+              env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     return subprocess.run([FAULTPLANE, "run", "--session-file", str(session_file), "--",
                            python, "-c", "print('the command ran')"],
                           capture_output=True, text=True, timeout=120, env=env)
@@ -119,6 +120,22 @@ def test_a_python_without_the_agents_dependencies_warns_in_one_line(tmp_path: Pa
             lines = result.stderr.strip().splitlines()
             assert len(lines) == 1, f"not one line:\n{result.stderr}"
             assert "Traceback" not in result.stderr
-            assert "no faultplane agent" in lines[0] and f"cannot import {missing}" in lines[0]
+            assert lines[0].startswith("faultplane: no agent in this process"), lines[0]
+            assert f"cannot import {missing};" in lines[0], lines[0]
             assert python in lines[0], lines[0]
         assert coord.agents() == []
+
+
+def test_an_agent_handed_an_invalid_endpoint_says_so_in_one_line() -> None:
+    import faultplane_agent
+
+    env = shell_env()
+    env.update({"FAULTPLANE_ENDPOINT": "tcp/127.0.0.1:99999", "FAULTPLANE_SESSION": "s",
+                "FAULTPLANE_SECRET": "00" * 32, "PYTHONPATH": faultplane_agent.bootstrap_dir()})
+    result = subprocess.run([PYTHON, "-c", "print('the command ran')"], env=env,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and result.stdout == "the command ran\n", result
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("faultplane: no agent in this process"), lines[0]
+    assert "port 99999 is not within 1..65535" in lines[0], lines[0]
