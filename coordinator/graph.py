@@ -12,9 +12,29 @@ participant lease). Use it for visibility, and agent tokens or psutil for life a
 from __future__ import annotations
 
 import logging
+import sys
 from typing import Any
 
 log = logging.getLogger("faultplane.graph")
+
+
+def import_rclpy() -> Any:
+    """``rclpy``, or an ImportError that says how to get it.
+
+    faultplane does not pull rclpy in by itself: it comes from a sourced ROS 2 Jazzy
+    install or from the PyPI wheels of the ``wheels`` extra.
+    """
+    try:
+        import rclpy
+    except ImportError as exc:
+        version = f"{sys.version_info[0]}.{sys.version_info[1]}"
+        raise ImportError(
+            f"faultplane needs rclpy (ROS 2 Jazzy), and this Python ({sys.executable}, "
+            f"{version}) cannot import it ({exc}). Either source a ROS 2 Jazzy install "
+            f"first (`source /opt/ros/jazzy/setup.bash`; Ubuntu 24.04's packages are for its "
+            f"Python 3.12) or install the PyPI wheels with faultplane: "
+            f"pip install 'faultplane[wheels]'") from None
+    return rclpy
 
 
 def fully_qualified(name: str, namespace: str) -> str:
@@ -26,7 +46,7 @@ class GraphView:
     """Read-only view of the ROS graph of one domain."""
 
     def __init__(self, domain_id: int, session_id: str) -> None:
-        import rclpy
+        rclpy = import_rclpy()
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -13,6 +14,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 NODES = ROOT / "examples" / "nodes"
 PYTHON = sys.executable
+# The console script pip installed next to this interpreter.
+FAULTPLANE = str(Path(PYTHON).parent / "faultplane")
 
 T = TypeVar("T")
 
@@ -40,3 +43,11 @@ def received(path: Path) -> list[str]:
         return []
     lines = path.read_text().splitlines()
     return [line.split(" ", 1)[0] for line in lines if line.strip()]
+
+
+def shell_env() -> dict[str, str]:
+    """The environment of a fresh shell: none of what a coordinator exports to its process."""
+    return {k: v for k, v in os.environ.items()
+            if not k.startswith(("FAULTPLANE_", "ROS_", "FASTDDS_"))
+            and k not in ("AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
+                          "LD_LIBRARY_PATH")}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,21 +10,9 @@ from pathlib import Path
 import pytest
 
 from faultplane import Coordinator, drop_messages
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
 
 pytestmark = pytest.mark.system
-
-# The console script pip installed next to this interpreter.
-FAULTPLANE = str(Path(PYTHON).parent / "faultplane")
-
-
-def shell_env() -> dict[str, str]:
-    """The environment of a fresh shell: none of what a coordinator exports to its process."""
-    return {k: v for k, v in os.environ.items()
-            if not k.startswith(("FAULTPLANE_", "ROS_", "FASTDDS_"))
-            and k not in ("AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
-                          "LD_LIBRARY_PATH")}
-
 
 def bare_python(directory: Path) -> str:
     """A Python of this version without any package (no zenoh, wrapt, rclpy, faultplane)."""
