@@ -3,7 +3,9 @@
 - ``python`` blocks run, in order, in one process per document, inside a running
   Coordinator bound to ``coord`` whose graph holds the example talker (``/talker`` on
   ``/chatter``) and listener (``/listener``); blocks that define pytest tests
-  (``def test_``) run under pytest instead, with the faultplane plugin.
+  (``def test_``) run under pytest instead, with the faultplane plugin. A document with a
+  ``python setup`` block sets itself up: its blocks run as they are, from the
+  repository root, and a ``coord`` they leave started is stopped at the end.
 - ``sh`` blocks: every ``faultplane`` command line must parse, every other command must
   exist in the repository (or be a venv tool the set-up installs); the README's test
   command must be what ``.ci/run`` runs.
@@ -47,6 +49,23 @@ PREAMBLE = textwrap.dedent("""
 """)
 
 
+SELF_SET_UP = textwrap.dedent("""
+    import sys
+    namespace = {"__name__": "__main__"}
+    try:
+        for number, block in enumerate(BLOCKS, 1):
+            try:
+                exec(compile(block, f"{DOC}: python block {number}", "exec"), namespace)
+            except BaseException:
+                print(f"--- {DOC}: python block {number} failed:\\n{block}", file=sys.stderr)
+                raise
+    finally:
+        if "coord" in namespace:
+            namespace["coord"].stop()
+""")
+SETUP_FENCE = re.compile(r"^```python setup$", re.M)
+
+
 def blocks(path: Path) -> list[tuple[str, str]]:
     return [(m.group(1), m.group(2)) for m in FENCE.finditer(path.read_text())]
 
@@ -63,7 +82,8 @@ def test_every_block_has_a_known_language() -> None:
     ids=lambda d: d.name)
 def test_python_blocks_run(doc: Path) -> None:
     code = [c for lang, c in blocks(doc) if lang == "python" and "def test_" not in c]
-    script = f"BLOCKS = {code!r}\nDOC = {doc.name!r}\n{PREAMBLE}"
+    runner = SELF_SET_UP if SETUP_FENCE.search(doc.read_text()) else PREAMBLE
+    script = f"BLOCKS = {code!r}\nDOC = {doc.name!r}\n{runner}"
     result = subprocess.run([PYTHON, "-c", script], cwd=ROOT, capture_output=True, text=True,
                             timeout=240)
     assert result.returncode == 0, result.stderr[-4000:]
