@@ -46,35 +46,36 @@ HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 PATH_PROTOCOLS = ("unixsock-stream",)
 
 
-def check_endpoint(endpoint: object, *, ask_zenoh: bool = True) -> str:
+def check_endpoint(endpoint: object, *, ask_zenoh: bool = True, what: str = "endpoint") -> str:
     """``endpoint`` if it is an endpoint a peer can dial, else ValueError saying why.
 
     Zenoh itself accepts ``tcp/127.0.0.1:99999`` or an unknown protocol and then retries
     the connection forever, silently: the mistake must be caught before that. With
-    ``ask_zenoh=False`` zenoh is not imported (an agent's start stays light).
+    ``ask_zenoh=False`` zenoh is not imported (an agent's start stays light). ``what``
+    names the endpoint in the message ("invalid <what> ...").
     """
     form = "expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
     if not isinstance(endpoint, str) or "/" not in endpoint:
-        raise ValueError(f"invalid endpoint {endpoint!r}: {form}")
+        raise ValueError(f"invalid {what} {endpoint!r}: {form}")
     protocol, _, rest = endpoint.partition("/")
     address = rest.split("?", 1)[0].split("#", 1)[0]
     if protocol in PATH_PROTOCOLS:
         if not address:
-            raise ValueError(f"invalid endpoint {endpoint!r}: no address (a socket path)")
+            raise ValueError(f"invalid {what} {endpoint!r}: no address (a socket path)")
     elif protocol in HOST_PORT_PROTOCOLS:
         host, colon, port = address.rpartition(":")
         if not colon or (host.startswith("[") and not host.endswith("]")):
-            raise ValueError(f"invalid endpoint {endpoint!r}: no port ({form})")
+            raise ValueError(f"invalid {what} {endpoint!r}: no port ({form})")
         if not host.strip("[]"):
-            raise ValueError(f"invalid endpoint {endpoint!r}: no host ({form})")
+            raise ValueError(f"invalid {what} {endpoint!r}: no host ({form})")
         if not re.fullmatch(r"[+-]?[0-9]+", port):
-            raise ValueError(f"invalid endpoint {endpoint!r}: port {port!r} is not a number")
+            raise ValueError(f"invalid {what} {endpoint!r}: port {port!r} is not a number")
         if not 1 <= int(port) <= 65535:
-            raise ValueError(f"invalid endpoint {endpoint!r}: port {port} is not within "
+            raise ValueError(f"invalid {what} {endpoint!r}: port {port} is not within "
                              f"1..65535")
     else:
         known = ", ".join((*HOST_PORT_PROTOCOLS, *PATH_PROTOCOLS))
-        raise ValueError(f"invalid endpoint {endpoint!r}: unknown protocol {protocol!r} "
+        raise ValueError(f"invalid {what} {endpoint!r}: unknown protocol {protocol!r} "
                          f"(known: {known})")
     if not ask_zenoh:
         return endpoint
@@ -82,7 +83,7 @@ def check_endpoint(endpoint: object, *, ask_zenoh: bool = True) -> str:
         peer_config(connect=[endpoint])
     except Exception as exc:  # what Zenoh refuses beyond the above (metadata syntax)
         reason = re.sub(r" at \S+\.rs:[0-9]+\.?$", "", str(exc))  # Zenoh's source line
-        raise ValueError(f"invalid endpoint {endpoint!r}: {reason}") from None
+        raise ValueError(f"invalid {what} {endpoint!r}: {reason}") from None
     return endpoint
 
 

@@ -87,15 +87,10 @@ def add_number_option(parser: argparse.ArgumentParser, flag: str, **kwargs: Any)
         parser.number_flags.add(flag)
 
 
-def positive_seconds(text: str) -> float:
-    """argparse type: a finite number of seconds > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+def check_seconds(flag: str, value: float) -> float:
+    """``value`` if it is a finite number of seconds > 0, else UsageError."""
     if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got "
-                                         f"{text!r}")
+        raise UsageError(f"{flag} must be > 0 and finite, got {value:g}")
     return value
 
 
@@ -170,7 +165,7 @@ def _connection(args: argparse.Namespace) -> Connection:
         raise UsageError(f"no coordinator endpoint: pass --connect or set "
                          f"{protocol.ENV_ENDPOINT}")
     try:
-        check_endpoint(endpoint)
+        check_endpoint(endpoint, what="coordinator endpoint")
     except ValueError as exc:
         raise UsageError(f"{endpoint_from}: {exc}") from None
     if not session or not isinstance(session, str):
@@ -359,6 +354,7 @@ def render_status(status: dict[str, Any]) -> None:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    timeout = check_seconds("--timeout", args.timeout)
     connection = _connection(args)
     try:
         secret = protocol.read_secret(connection.agent_env)
@@ -374,7 +370,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             raise UsageError(f"cannot read TLS settings file {path}: {exc}") from None
     try:
-        status = fetch_status(connection.endpoint, connection.session, secret, args.timeout,
+        status = fetch_status(connection.endpoint, connection.session, secret, timeout,
                               tls=tls)
     except TimeoutError as exc:
         print(f"faultplane: {exc}", file=sys.stderr)
@@ -393,7 +389,7 @@ def add_status_command(add_parser: AddParser) -> None:
     status = add_parser("status", help="agents, nodes, topics and faults of a run")
     _connection_args(status)
     status.add_argument("--json", action="store_true", help="print JSON instead of tables")
-    add_number_option(status, "--timeout", type=positive_seconds, default=5.0,
+    add_number_option(status, "--timeout", type=float, default=5.0,
                       help="seconds to wait for the coordinator (default 5)")
     status.set_defaults(func=cmd_status)
 

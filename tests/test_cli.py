@@ -94,14 +94,18 @@ def test_valid_endpoints_pass(endpoint: str) -> None:
     assert check_endpoint(endpoint) == endpoint
 
 
-@pytest.mark.parametrize("value", ["-inf", "inf", "nan", "-nan", "0", "-1", "-1e3", "-.5",
-                                   "soon"])
-def test_a_bad_timeout_names_the_value(value: str, secret_file: str, nothing_starts: None,
+@pytest.mark.parametrize("value, shown", [
+    ("-inf", "got -inf"), ("inf", "got inf"), ("nan", "got nan"), ("-nan", "got nan"),
+    ("0", "got 0"), ("-1", "got -1"), ("-1e3", "got -1000"), ("-.5", "got -0.5"),
+    ("soon", "invalid float value: 'soon'"),
+])
+def test_a_bad_timeout_names_the_value(value: str, shown: str, secret_file: str,
+                                       nothing_starts: None,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     for argv in (["status", "--timeout", value], ["status", f"--timeout={value}"]):
         line = _mistake([*argv, "--connect", "tcp/127.0.0.1:7447", "--session", "s",
                          "--secret-file", secret_file], capsys)
-        assert "--timeout" in line and repr(value) in line, line
+        assert "--timeout" in line and shown in line, line
 
 
 def test_a_negative_number_after_the_command_is_left_to_the_command(
