@@ -601,9 +601,9 @@ _DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
 # ---------------------------------------------------------------------- command line
 
 
-def add_capture_parser(commands: Any) -> None:
-    """Add ``capture info|cat|recover`` to the ``faultplane`` command's subparsers."""
-    capture = commands.add_parser("capture", help="read a capture (.mcap) file: info, cat, "
+def add_capture_parser(add_parser: Any) -> None:
+    """Add ``capture info|cat|recover`` with the ``faultplane`` subparsers' ``add_parser``."""
+    capture = add_parser("capture", help="read a capture (.mcap) file: info, cat, "
                                                   "recover")
     capture.set_defaults(func=_needs_action)
     actions = capture.add_subparsers(dest="capture_action", parser_class=type(capture))
