@@ -6,8 +6,15 @@ space, the signed envelope every message travels in, and the fault description.
 
 Everything on the wire is JSON inside a signed envelope::
 
-    {"env": {"v": 1, "sid": ..., "id": ..., "ts": ..., "kind": ..., "body": {...}},
+    {"env": {"v": 2, "sid": ..., "id": ..., "ts": ..., "kind": ..., "body": {...},
+             "to": [agent ids], "re": "<id of the message answered>"},
      "sig": hex(HMAC-SHA256(secret, canonical_json(env)))}
+
+``to`` (commands) names the agents a command is for, ``re`` (replies) the message a
+reply answers: a command captured on the wire is refused by every agent it did not name
+(e.g. one that joined later), and a reply is accepted only as the answer to its request.
+The Zenoh transport itself is authenticated with a password derived from the same secret
+(:func:`transport_password`), so a process without the secret cannot even connect.
 
 ROS names never appear in key expressions (they are not valid keys: leading ``/``,
 ``//``, ``*``...); they travel only inside payloads.
@@ -23,10 +30,12 @@ import secrets
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Container, Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-PROTOCOL_VERSION = 1
+# 2: commands name their recipients (``to``), replies the message they answer (``re``).
+PROTOCOL_VERSION = 2
 
 # Environment handed to a child: the agent does nothing unless ENV_SESSION and
 # ENV_ENDPOINT are both set.
@@ -48,7 +57,16 @@ KEY_ROOT = "faultplane"
 
 
 class ProtocolError(ValueError):
-    """A message that is malformed, unsigned, mis-signed, replayed, stale or foreign."""
+    """A message that is malformed, unsigned, mis-signed, replayed, stale or foreign.
+
+    ``msg_id`` is the refused message's id when its signature was valid (the message is
+    genuine, e.g. stale or not addressed to us), so a refusal can name what it answers;
+    None when nothing in the message can be trusted.
+    """
+
+    def __init__(self, reason: str, msg_id: str | None = None) -> None:
+        super().__init__(reason)
+        self.msg_id = msg_id
 
 
 # --------------------------------------------------------------------------- keys
@@ -125,6 +143,16 @@ def new_secret() -> bytes:
     return secrets.token_bytes(32)
 
 
+# The Zenoh transport's user/password authentication (transport.auth.usrpwd): every
+# party that holds the run's secret derives the same password; nobody else can.
+TRANSPORT_USER = "faultplane"
+
+
+def transport_password(secret: bytes) -> str:
+    """The run's Zenoh transport password: HMAC-SHA256(secret, "zenoh-auth"), hex."""
+    return hmac.new(secret, b"zenoh-auth", hashlib.sha256).hexdigest()
+
+
 def read_secret(environ: dict[str, str] | os._Environ[str] | None = None) -> bytes | None:
     """The session secret from ``FAULTPLANE_SECRET`` (hex) or ``FAULTPLANE_SECRET_FILE``."""
     env = os.environ if environ is None else environ
@@ -154,6 +182,8 @@ class Envelope:
     ts: float
     kind: str
     body: dict[str, Any]
+    to: tuple[str, ...] | None = None  # a command's recipients (agent ids)
+    re: str | None = None  # the id of the message a reply answers
 
 
 class ReplayGuard:
@@ -184,26 +214,43 @@ class ReplayGuard:
             return True
 
 
+def new_message_id() -> str:
+    return secrets.token_hex(8)
+
+
 def sign(secret: bytes, session_id: str, kind: str, body: dict[str, Any],
-         msg_id: str | None = None, ts: float | None = None) -> bytes:
-    """Serialise and sign a message for ``session_id``."""
-    env = {
+         msg_id: str | None = None, ts: float | None = None, *,
+         to: Iterable[str] | None = None, re: str | None = None) -> bytes:
+    """Serialise and sign a message for ``session_id``.
+
+    ``to``: the agent ids a command is for (agents refuse commands that do not name
+    them); ``re``: the id of the message this one answers.
+    """
+    env: dict[str, Any] = {
         "v": PROTOCOL_VERSION,
         "sid": session_id,
-        "id": msg_id or secrets.token_hex(8),
+        "id": msg_id or new_message_id(),
         "ts": time.time() if ts is None else ts,
         "kind": kind,
         "body": body,
     }
+    if to is not None:
+        env["to"] = sorted(to)
+    if re is not None:
+        env["re"] = re
     sig = hmac.new(secret, _canonical(env), hashlib.sha256).hexdigest()
     return _canonical({"env": env, "sig": sig})
 
 
 def verify(secret: bytes, session_id: str, payload: bytes, *,
            replay_guard: ReplayGuard | None = None,
-           max_age_s: float | None = MAX_COMMAND_AGE_S) -> Envelope:
-    """Check a payload's signature, session, age and novelty; return its envelope.
+           max_age_s: float | None = MAX_COMMAND_AGE_S,
+           recipient: str | None = None,
+           reply_to: Container[str] | None = None) -> Envelope:
+    """Check a payload's signature, session, age, addressing and novelty; return it.
 
+    ``recipient``: the message must name it in ``to`` (a command for this agent);
+    ``reply_to``: the message must answer (``re``) one of these message ids.
     Raises ProtocolError naming the first check that failed; nothing in the payload is
     trusted (or unpickled by callers) before this returns.
     """
@@ -218,20 +265,32 @@ def verify(secret: bytes, session_id: str, payload: bytes, *,
     expected = hmac.new(secret, _canonical(env), hashlib.sha256).hexdigest()
     if not hmac.compare_digest(expected, sig):
         raise ProtocolError("bad signature")
+    msg_id = str(env.get("id", ""))  # genuine from here on: refusals may name it
     if env.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}")
+        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}", msg_id)
     if env.get("sid") != session_id:
-        raise ProtocolError(f"message for another session {env.get('sid')!r}")
+        raise ProtocolError(f"message for another session {env.get('sid')!r}", msg_id)
     ts = float(env.get("ts", 0.0))
     if max_age_s is not None and abs(time.time() - ts) > max_age_s:
-        raise ProtocolError(f"stale message (age {time.time() - ts:.1f} s)")
-    msg_id = str(env.get("id", ""))
+        raise ProtocolError(f"stale message (age {time.time() - ts:.1f} s)", msg_id)
+    to = env.get("to")
+    if to is not None and not (isinstance(to, list) and all(isinstance(a, str) for a in to)):
+        raise ProtocolError("malformed message: recipients are not a list of ids", msg_id)
+    if recipient is not None and recipient not in (to or ()):
+        raise ProtocolError("not addressed to this agent", msg_id)
+    re = env.get("re")
+    if reply_to is not None and (not isinstance(re, str) or re not in reply_to):
+        raise ProtocolError("reply to another request", msg_id)
     if replay_guard is not None and not replay_guard.check_and_remember(msg_id, ts):
+        # Not named: the first copy was the one answered; a refusal bound to it would
+        # let whoever replays a command fail the barrier its genuine copy belongs to.
         raise ProtocolError(f"replayed message {msg_id}")
     body = env.get("body")
     if not isinstance(body, dict):
-        raise ProtocolError("malformed message: body is not an object")
-    return Envelope(sid=str(env["sid"]), id=msg_id, ts=ts, kind=str(env["kind"]), body=body)
+        raise ProtocolError("malformed message: body is not an object", msg_id)
+    return Envelope(sid=str(env["sid"]), id=msg_id, ts=ts, kind=str(env["kind"]), body=body,
+                    to=tuple(to) if to is not None else None,
+                    re=re if isinstance(re, str) else None)
 
 
 # --------------------------------------------------------------------------- frames

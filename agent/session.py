@@ -21,7 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import protocol
-from .zenoh_link import ChannelWorkers, peer_config, tls_from_environment
+from .zenoh_link import ChannelWorkers, connect_auth, peer_config, tls_from_environment
 
 log = logging.getLogger("faultplane.agent.session")
 
@@ -74,7 +74,8 @@ class AgentSession:
         import zenoh
 
         session = zenoh.open(peer_config(connect=[self.endpoint],
-                                         tls=self.tls or tls_from_environment()))
+                                         tls=self.tls or tls_from_environment(),
+                                         auth=connect_auth(self._secret)))
         with self._lock:
             if self._closed.is_set() or self._dormant:
                 if not self._dormant:
@@ -87,6 +88,9 @@ class AgentSession:
             states = session.declare_queryable(protocol.agent_state_key(sid, aid), fifo(64))
             coordinator = session.liveliness().declare_subscriber(
                 protocol.coordinator_token_key(sid), fifo(64), history=True)
+            # Declared before the coordinator watch is drained (its first sample fetches
+            # the fault set): the coordinator answers that fetch only once it knows this
+            # token, so every command sent after the answer names this agent.
             token = session.liveliness().declare_token(protocol.agent_token_key(sid, aid))
             self._declared = [commands, states, coordinator, token]
             self._workers.drain(commands, self._serve_command, "cmd")
@@ -129,12 +133,13 @@ class AgentSession:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
             env = protocol.verify(self._secret, self.session_id, payload,
-                                  replay_guard=self._replay)
+                                  replay_guard=self._replay, recipient=self.agent_id)
         except protocol.ProtocolError as exc:
             log.warning("faultplane agent rejected a command: %s", exc)
             query.reply_err(zenoh.ZBytes(protocol.sign(
                 self._secret, self.session_id, protocol.MSG_ACK,
-                {"agent": self.agent_id, "ok": False, "error": f"rejected: {exc}"})))
+                {"agent": self.agent_id, "ok": False, "error": f"rejected: {exc}"},
+                re=exc.msg_id)))
             return
         try:
             body = self._on_command(env)
@@ -142,9 +147,10 @@ class AgentSession:
         except Exception as exc:  # a bad command must not kill the receiver
             log.warning("faultplane agent could not execute %s: %s", env.kind, exc)
             body = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        body.update(agent=self.agent_id, pid=os.getpid(), cmd=env.id)
+        body.update(agent=self.agent_id, pid=os.getpid())
         query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
-                    protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body))
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body,
+                                  re=env.id))
         if env.kind != protocol.CMD_COUNTERS:  # reading counters changes no state
             self.mark_state_dirty()
 
@@ -193,15 +199,18 @@ class AgentSession:
     ) -> tuple[list[protocol.FaultSpec], dict[str, str]] | None:
         """Ask the coordinator for the active fault set (and the mutators it carries).
 
-        None if it did not answer.
+        Only the coordinator's answer to this very request counts (a genuine fault set
+        captured earlier, e.g. one naming a fault that has ended since, is refused). None
+        if it did not answer.
         """
         import zenoh
 
         session = self._session
         if session is None:
             return None
+        request_id = protocol.new_message_id()
         request = protocol.sign(self._secret, self.session_id, protocol.QUERY_FAULT_SET,
-                                {"agent": self.agent_id})
+                                {"agent": self.agent_id}, msg_id=request_id)
         # Every reply, unconsolidated: with the default consolidation one reply per key is
         # kept, and a stranger's (refused below) could hide the coordinator's.
         replies = session.get(protocol.fault_set_key(self.session_id),
@@ -213,7 +222,8 @@ class AgentSession:
                 continue
             try:
                 env = protocol.verify(self._secret, self.session_id, reply.ok.payload.to_bytes(),
-                                      replay_guard=self._replay)
+                                      replay_guard=self._replay, recipient=self.agent_id,
+                                      reply_to={request_id})
             except protocol.ProtocolError as exc:
                 log.warning("faultplane agent rejected a fault set: %s", exc)
                 continue

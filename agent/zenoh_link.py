@@ -3,6 +3,10 @@
 Peer mode everywhere: a peer that connects retries in the background (client mode cannot:
 its ``open()`` fails or blocks), so a node that starts before the coordinator listens still
 joins. Multicast and gossip scouting are off, so runs never find each other by accident.
+Every transport is authenticated (Zenoh's ``transport.auth.usrpwd``): the coordinator
+listens with a dictionary holding the run's password, every other party connects with
+the password it derives from the run's secret (:func:`connect_auth`); a process without
+the secret cannot open a session with the run at all.
 
 Receivers use FIFO channels drained by daemon threads of ours (a Python callback would
 own a non-daemon thread that hangs the process at exit). Those threads are joined when
@@ -18,6 +22,8 @@ import logging
 import threading
 from collections.abc import Callable
 from typing import Any
+
+from . import protocol
 
 log = logging.getLogger("faultplane.zenoh")
 
@@ -40,13 +46,30 @@ def tls_from_environment() -> dict[str, Any] | None:
     return settings
 
 
+def connect_auth(secret: bytes) -> dict[str, str]:
+    """The ``transport.auth.usrpwd`` section of a party that connects to the run."""
+    return {"user": protocol.TRANSPORT_USER, "password": protocol.transport_password(secret)}
+
+
+def listen_auth(dictionary_file: str) -> dict[str, str]:
+    """The ``transport.auth.usrpwd`` section of the listener (the coordinator)."""
+    return {"dictionary_file": dictionary_file}
+
+
+def auth_dictionary(secret: bytes) -> str:
+    """The listener's dictionary file content: the one user the run accepts."""
+    return f"{protocol.TRANSPORT_USER}:{protocol.transport_password(secret)}\n"
+
+
 def peer_config(listen: list[str] | None = None, connect: list[str] | None = None,
-                tls: dict[str, Any] | None = None) -> Any:
+                tls: dict[str, Any] | None = None,
+                auth: dict[str, str] | None = None) -> Any:
     """A ``zenoh.Config`` for a peer that listens on ``listen`` and dials ``connect``.
 
     ``tls`` is Zenoh's ``transport.link.tls`` section (``root_ca_certificate``,
     ``listen_certificate`` / ``listen_private_key``, ``connect_certificate`` /
-    ``connect_private_key``, ``enable_mtls``), for ``tls/`` endpoints.
+    ``connect_private_key``, ``enable_mtls``), for ``tls/`` endpoints. ``auth`` is its
+    ``transport.auth.usrpwd`` section (:func:`connect_auth`, :func:`listen_auth`).
     """
     import zenoh
 
@@ -65,6 +88,8 @@ def peer_config(listen: list[str] | None = None, connect: list[str] | None = Non
     config = zenoh.Config.from_json5(json.dumps(conf))
     if tls:
         config.insert_json5("transport/link/tls", json.dumps(tls))
+    if auth:
+        config.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     return config
 
 

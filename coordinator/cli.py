@@ -133,20 +133,22 @@ def fetch_status(endpoint: str, session: str, secret: bytes, timeout: float,
     """Ask a running coordinator for its status (retrying while the link comes up)."""
     import zenoh
 
-    from faultplane_agent.zenoh_link import peer_config
+    from faultplane_agent.zenoh_link import connect_auth, peer_config
 
     deadline = time.monotonic() + timeout
-    zsession = zenoh.open(peer_config(connect=[endpoint], tls=tls))
+    zsession = zenoh.open(peer_config(connect=[endpoint], tls=tls, auth=connect_auth(secret)))
     try:
         while time.monotonic() < deadline:
-            request = protocol.sign(secret, session, protocol.QUERY_STATUS, {})
+            request_id = protocol.new_message_id()
+            request = protocol.sign(secret, session, protocol.QUERY_STATUS, {},
+                                    msg_id=request_id)
             replies = zsession.get(protocol.status_key(session), zenoh.handlers.FifoChannel(4),
                                    payload=request, timeout=max(0.1, deadline - time.monotonic()))
             for reply in replies:
                 if reply.ok is None:
                     continue
                 env = protocol.verify(secret, session, reply.ok.payload.to_bytes(),
-                                      max_age_s=None)
+                                      max_age_s=None, reply_to={request_id})
                 return env.body
             time.sleep(0.05)  # not connected yet: a get then returns no reply at once
     finally:

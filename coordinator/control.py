@@ -1,9 +1,11 @@
 """The coordinator's side of the Zenoh control plane.
 
-It listens (agents dial in), holds the coordinator's liveliness token, tracks agents by
-their tokens and state publications, sends signed commands and counts explicit acks (a
-``get`` to an agent that is not connected yet returns no reply at once, not a timeout),
-and serves the active fault set to agents that (re)connect.
+It listens (agents dial in; the transport accepts only parties that hold the run's
+secret, see ``zenoh_link``), holds the coordinator's liveliness token, tracks agents by
+their tokens and state publications, sends signed commands addressed to the agents it
+expects and counts their explicit acks to those very commands (a ``get`` to an agent
+that is not connected yet returns no reply at once, not a timeout), and serves the active
+fault set to agents that (re)connect.
 """
 
 from __future__ import annotations
@@ -16,12 +18,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from faultplane_agent import protocol
-from faultplane_agent.zenoh_link import ChannelWorkers, peer_config
+from faultplane_agent.zenoh_link import ChannelWorkers, listen_auth, peer_config
 
 log = logging.getLogger("faultplane.control")
 
 FaultSetProvider = Callable[[], tuple[list[dict[str, Any]], dict[str, str]]]
 EventListener = Callable[[dict[str, Any]], None]
+
+# How long a fault-set request waits for its agent's liveliness token to reach us: the
+# fault set is read only once the agent is known, so the installs sent after it name it.
+FAULT_SET_JOIN_WAIT_S = 1.0
 
 
 @dataclass
@@ -68,11 +74,13 @@ class CommandResult:
 class ControlPlane:
     """The coordinator's Zenoh session and everything that runs on it."""
 
-    def __init__(self, session_id: str, secret: bytes, listen: str,
+    def __init__(self, session_id: str, secret: bytes, listen: str, *, auth_file: str,
                  tls: dict[str, Any] | None = None) -> None:
+        """``auth_file``: the Zenoh user/password dictionary (``zenoh_link.auth_dictionary``)."""
         self.session_id = session_id
         self.listen = listen
         self._tls = tls
+        self._auth_file = auth_file
         self._secret = secret
         self._session: Any = None
         self._declared: list[Any] = []
@@ -91,7 +99,8 @@ class ControlPlane:
         import zenoh
 
         sid = self.session_id
-        self._session = session = zenoh.open(peer_config(listen=[self.listen], tls=self._tls))
+        self._session = session = zenoh.open(peer_config(
+            listen=[self.listen], tls=self._tls, auth=listen_auth(self._auth_file)))
         fifo = zenoh.handlers.FifoChannel
         tokens = session.liveliness().declare_subscriber(
             protocol.agent_tokens_selector(sid), fifo(1024), history=True)
@@ -178,7 +187,7 @@ class ControlPlane:
             self._cond.notify_all()
         if info is not None:
             self._emit({"event": "agent_lost", "agent": agent_id, "pid": info.pid,
-                        "nodes": info.nodes})
+                        "nodes": info.nodes, "topics": sorted(info.topics())})
 
     def _fetch_state(self, agent_id: str) -> None:
         import zenoh
@@ -227,57 +236,78 @@ class ControlPlane:
             return
         self._emit(dict(env.body))
 
-    def _verified_query(self, query: Any, what: str) -> bool:
+    def _verified_query(self, query: Any, what: str) -> protocol.Envelope | None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            protocol.verify(self._secret, self.session_id, payload, replay_guard=self._replay)
+            return protocol.verify(self._secret, self.session_id, payload,
+                                   replay_guard=self._replay)
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator refused a %s query: %s", what, exc)
-            return False
-        return True
+            return None
 
     def _serve_fault_set(self, query: Any) -> None:
-        if not self._verified_query(query, "fault-set"):
+        request = self._verified_query(query, "fault-set")
+        if request is None:
             return
+        agent = str(request.body.get("agent", ""))
+        # Read the set only once the agent's token is in: a fault registered after this
+        # read is installed by a command whose recipients include the agent (the blocks
+        # register first, then address every known agent), so no fault falls between.
+        if not self.wait(lambda: agent in self._agents, FAULT_SET_JOIN_WAIT_S):
+            log.warning("faultplane coordinator: agent %s asked for the fault set but its "
+                        "token did not arrive within %.1f s", agent, FAULT_SET_JOIN_WAIT_S)
         faults, mutators = self._fault_set()
         query.reply(protocol.fault_set_key(self.session_id),
                     protocol.sign(self._secret, self.session_id, protocol.MSG_FAULT_SET,
-                                  {"faults": faults, "mutators": mutators}))
+                                  {"faults": faults, "mutators": mutators},
+                                  to=[agent], re=request.id))
 
     def _serve_status(self, query: Any) -> None:
-        if not self._verified_query(query, "status"):
+        request = self._verified_query(query, "status")
+        if request is None:
             return
         query.reply(protocol.status_key(self.session_id),
                     protocol.sign(self._secret, self.session_id, protocol.MSG_STATUS,
-                                  self._status()))
+                                  self._status(), re=request.id))
 
     # ------------------------------------------------------------------ commands
     def command(self, kind: str, body: dict[str, Any], expected: set[str],
-                timeout: float) -> CommandResult:
-        """Send ``kind`` to every agent and wait for an ack from each of ``expected``.
+                timeout: float, *, also_to: set[str] | None = None) -> CommandResult:
+        """Send ``kind`` to the agents ``expected`` and wait for an ack from each.
 
-        Agents that leave meanwhile are reported as lost, not waited for. Unanswered
-        agents are asked again individually until the timeout.
+        Every command names its recipients (an agent that joined after it was sent
+        refuses it, so a captured command cannot be replayed into it), and only acks that
+        answer one of this call's commands, from an expected agent, count. ``also_to``
+        are named in the first send too, but not waited for. Agents that leave meanwhile
+        are reported as lost, not waited for. Unanswered agents are asked again
+        individually until the timeout.
         """
         import zenoh
 
         deadline = time.monotonic() + timeout
         acks: dict[str, dict[str, Any]] = {}
+        sent: set[str] = set()  # ids of this call's commands: the acks must answer one
         selector = protocol.agent_command_key(self.session_id, "*")
-        while True:
+        pending = set(expected)
+        first = bool(expected or also_to)
+        while first or (pending and deadline > time.monotonic()):
             session = self._session
             if session is None:
                 raise RuntimeError("the coordinator is closed")
             remaining = deadline - time.monotonic()
-            pending = expected - set(acks) - self._lost_now(expected)
-            if acks and not pending:
-                break
-            if remaining <= 0:
-                break
-            targets = [selector] if not acks else [
-                protocol.agent_command_key(self.session_id, a) for a in sorted(pending)]
-            for key in targets:
-                payload = protocol.sign(self._secret, self.session_id, kind, body)
+            if first:
+                targets = [(selector, pending | (also_to or set()))]
+            elif not acks:
+                targets = [(selector, pending)]
+            else:
+                targets = [(protocol.agent_command_key(self.session_id, a), {a})
+                           for a in sorted(pending)]
+            first = False
+            for key, recipients in targets:
+                msg_id = protocol.new_message_id()
+                sent.add(msg_id)
+                payload = protocol.sign(self._secret, self.session_id, kind, body,
+                                        msg_id=msg_id, to=recipients)
                 replies = session.get(key, zenoh.handlers.FifoChannel(1024), payload=payload,
                                       target=zenoh.QueryTarget.ALL,
                                       consolidation=zenoh.ConsolidationMode.NONE,
@@ -288,20 +318,20 @@ class ControlPlane:
                         continue
                     try:
                         env = protocol.verify(self._secret, self.session_id,
-                                              sample.payload.to_bytes(), max_age_s=None)
+                                              sample.payload.to_bytes(), max_age_s=None,
+                                              reply_to=sent)
                     except protocol.ProtocolError as exc:
                         log.warning("faultplane coordinator rejected an ack: %s", exc)
                         continue
                     agent = str(env.body.get("agent", ""))
-                    if agent:
+                    # Not expected: e.g. an agent that joined since, refusing a command
+                    # that does not name it (it gets the fault set when it joins).
+                    if agent in expected:
                         acks[agent] = env.body
-            if not expected:
-                break
             pending = expected - set(acks) - self._lost_now(expected)
-            if not pending:
-                break
-            # Do not spin: an agent that is still connecting gets a moment.
-            self._closed.wait(min(0.02, max(0.0, deadline - time.monotonic())))
+            if pending:
+                # Do not spin: an agent that is still connecting gets a moment.
+                self._closed.wait(min(0.02, max(0.0, deadline - time.monotonic())))
         lost = self._lost_now(expected)
         missing = expected - set(acks) - lost
         return CommandResult(acks=acks, missing=missing, lost=lost)

@@ -15,6 +15,7 @@ import os
 import random
 import shutil
 import socket
+import stat
 import sys
 import tempfile
 import threading
@@ -26,6 +27,7 @@ from typing import IO, Any
 
 import faultplane_agent
 from faultplane_agent import protocol
+from faultplane_agent.zenoh_link import auth_dictionary
 
 from . import shm
 from .control import AgentInfo, ControlPlane
@@ -66,6 +68,35 @@ def resolve_coordinator(coordinator: Coordinator | None) -> Coordinator:
     if not coordinator.started:
         raise RuntimeError("that Coordinator is not started")
     return coordinator
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to a new 0600 file at ``path``, never through what was there.
+
+    A file (or symlink) already at that path, e.g. planted in a reused run directory,
+    could choose its mode or redirect the write: it is removed, and O_EXCL makes the
+    file ours, 0600, or fails.
+    """
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+
+
+def _private_directory(path: Path) -> None:
+    """Create ``path`` (or take it over) as a directory of ours with mode 0700.
+
+    Raises ValueError if it is a symlink or another user's: the run's secret and
+    credentials go there.
+    """
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    info = os.lstat(path)
+    if not stat.S_ISDIR(info.st_mode):
+        raise ValueError(f"run_dir {path} is not a directory (a symlink?)")
+    if info.st_uid != os.getuid():
+        raise ValueError(f"run_dir {path} belongs to another user (uid {info.st_uid})")
+    os.chmod(path, 0o700)
 
 
 def _free_loopback_port() -> int:
@@ -204,31 +235,30 @@ class Coordinator:
 
     def _start(self) -> None:
         self.started = True
-        self.run_dir = self._requested_run_dir or Path(
-            tempfile.mkdtemp(prefix=f"faultplane-{self.session_id}-"))
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        secret_file = self.run_dir / "secret"
-        # Never write the secret through a file (or symlink) that is already there: its
-        # mode (or target) would be someone else's choice. O_EXCL: ours, 0600, or fail.
-        with contextlib.suppress(FileNotFoundError):
-            secret_file.unlink()
-        fd = os.open(secret_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(self._secret.hex())
-        self.secret_file = secret_file
+        # Private to the user: the directory 0700 and every file in it 0600. The name of
+        # a default one does not carry the session id (/tmp is listable by anyone).
+        self.run_dir = self._requested_run_dir or Path(tempfile.mkdtemp(prefix="faultplane-"))
+        _private_directory(self.run_dir)
+        self.secret_file = self.run_dir / "secret"
+        _write_private(self.secret_file, self._secret.hex())
+        # The Zenoh listener's user/password dictionary (the password derives from the
+        # secret): only parties holding the secret can open a session with the run.
+        self.auth_file = self.run_dir / "zenoh-auth"
+        _write_private(self.auth_file, auth_dictionary(self._secret))
         self._domain = _DomainReservation(self._requested_domain)
         self.domain_id = self._domain.domain_id
         self.tls_file: Path | None = None
         if self.agent_tls is not None:
             self.tls_file = self.run_dir / "tls.json"
-            self.tls_file.write_text(json.dumps(self.agent_tls))
+            _write_private(self.tls_file, json.dumps(self.agent_tls))
         self._shm_at_start = shm.snapshot()
+        _private_directory(self.run_dir / "logs")
         self._launcher = Launcher(self.run_dir / "logs")
         self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
-        (self.run_dir / "session.json").write_text(json.dumps({
+        _write_private(self.run_dir / "session.json", json.dumps({
             "endpoint": self.endpoint, "session": self.session_id,
-            "secret_file": str(secret_file), "domain_id": self.domain_id,
+            "secret_file": str(self.secret_file), "domain_id": self.domain_id,
             "tls_config": str(self.tls_file) if self.tls_file else None,
         }))
         self._export_to_test_process()
@@ -237,7 +267,8 @@ class Coordinator:
         if self._in_process_agent:
             faultplane_agent.start(self.endpoint, self.session_id, self._secret,
                                    in_process=True, tls=self.agent_tls)
-        self._graph = GraphView(self.domain_id, self.session_id)
+        # Not the session id: any local process can list the ROS graph's node names.
+        self._graph = GraphView(self.domain_id, protocol.new_message_id())
         log.info("faultplane coordinator %s listening on %s (domain %d)", self.session_id,
                  self.endpoint, self.domain_id)
 
@@ -246,7 +277,8 @@ class Coordinator:
         for _ in range(5):  # a free port can be taken between probing and listening
             scheme = "tls" if self.tls else "tcp"
             listen = self._requested_listen or f"{scheme}/127.0.0.1:{_free_loopback_port()}"
-            control = ControlPlane(self.session_id, self._secret, listen, tls=self.tls)
+            control = ControlPlane(self.session_id, self._secret, listen,
+                                   auth_file=str(self.auth_file), tls=self.tls)
             try:
                 control.start()
             except Exception as exc:

@@ -25,7 +25,7 @@ def fully_qualified(name: str, namespace: str) -> str:
 class GraphView:
     """Read-only view of the ROS graph of one domain."""
 
-    def __init__(self, domain_id: int, session_id: str) -> None:
+    def __init__(self, domain_id: int, name_suffix: str) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
@@ -33,7 +33,7 @@ class GraphView:
         self._context = Context()
         rclpy.init(context=self._context, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)
-        self._node = rclpy.create_node(f"_faultplane_graph_{session_id}",
+        self._node = rclpy.create_node(f"_faultplane_graph_{name_suffix}",
                                        context=self._context, enable_rosout=False,
                                        start_parameter_services=False)
 

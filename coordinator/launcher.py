@@ -165,8 +165,11 @@ class Launcher:
 
     def _start_run(self, child: ChildProcess, env: dict[str, str],
                    cwd: str | os.PathLike[str] | None) -> None:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        logfile: IO[bytes] = open(child.log_path, "ab")  # noqa: SIM115 (handed to the child)
+        self.log_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        # Private to the user (0600), like everything in the run directory.
+        fd = os.open(child.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+        os.fchmod(fd, 0o600)
+        logfile: IO[bytes] = os.fdopen(fd, "ab")  # handed to the child
         try:
             header = f"--- faultplane: run {len(child.runs) + 1} of {child.argv!r}\n"
             logfile.write(header.encode())

@@ -144,7 +144,7 @@ class FaultBlock:
                                        coord.ack_timeout)
         refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
         if refused or result.missing:
-            self._rollback(coord)
+            self._rollback(coord, set(result.acks))
             if refused:
                 agent, ack = next(iter(refused.items()))
                 raise FaultInstallError(
@@ -220,12 +220,18 @@ class FaultBlock:
             coord._unregister_fault(self.spec.fault_id)
             return self.spec.generation
 
-    def _rollback(self, coord: Coordinator) -> None:
+    def _rollback(self, coord: Coordinator, answered: set[str]) -> None:
+        """Remove the fault everywhere; wait only for the agents that answered the install.
+
+        The silent ones are sent the removal too (after the install, in order), but not
+        waited for again: the entry already waited ``ack_timeout`` for them.
+        """
         generation = self._unregister(coord)
         coord.remove_event_listener(self._on_event)
+        known = coord.control.agent_ids()
         coord.control.command(protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
                                                     "generation": generation},
-                              coord.control.agent_ids(), coord.ack_timeout)
+                              answered & known, coord.ack_timeout, also_to=known - answered)
 
     # ------------------------------------------------------------------ events
     def _on_event(self, event: dict[str, Any]) -> None:
@@ -247,7 +253,8 @@ class FaultBlock:
                 info = infos.get(agent_id)
                 self.handle.lost_agents.append({
                     "event": "agent_lost", "agent": agent_id, "time": time.time(),
-                    "pid": info.pid if info else 0, "nodes": info.nodes if info else []})
+                    "pid": info.pid if info else 0, "nodes": info.nodes if info else [],
+                    "topics": sorted(info.topics()) if info else []})
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -269,11 +276,11 @@ class FaultBlock:
                          "kind": self.kind, "topic": self.spec.topic,
                          "agents": sorted(result.acks), "counters": self.handle._final.total,
                          "time": self.handle.removed_at})
-        if self.handle.lost_agents:
-            log.warning("faultplane: %s on %s: agents lost during the block: %s", self.kind,
-                        self.spec.topic, ", ".join(
-                            f"pid {e.get('pid')} {e.get('nodes')}" for e in
-                            self.handle.lost_agents))
+        on_topic = [e for e in self.handle.lost_agents if self.spec.topic in e.get("topics", ())]
+        if on_topic:  # the others' loss did not change what this fault did
+            log.warning("faultplane: %s on %s: agents with endpoints on the topic lost during "
+                        "the block: %s", self.kind, self.spec.topic, ", ".join(
+                            f"pid {e.get('pid')} {e.get('nodes')}" for e in on_topic))
         if exc_type is not None:
             return  # never mask the body's own exception
         if result.missing:

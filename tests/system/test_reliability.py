@@ -841,14 +841,19 @@ class Stranger:
     """A Zenoh session of the test's own on a coordinator's endpoint, in client mode.
 
     A client is what can reach the agents through the coordinator's peer (a second peer
-    connected to it does not get its queries routed to the agents).
+    connected to it does not get its queries routed to the agents). The transport admits
+    only holders of the run's secret: ``secret`` is the one its credentials derive from
+    (a party with transport access, e.g. one that stole them; see test_security.py).
     """
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, secret: bytes) -> None:
         import zenoh
 
+        from faultplane_agent.zenoh_link import connect_auth
+
         conf = {"mode": "client", "connect": {"endpoints": [endpoint]},
-                "scouting": {"multicast": {"enabled": False}}}
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {"auth": {"usrpwd": connect_auth(secret)}}}
         self._zenoh = zenoh
         self.session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
@@ -885,8 +890,8 @@ class Stranger:
 
 
 @contextlib.contextmanager
-def stranger(endpoint: str) -> Iterator[Stranger]:
-    client = Stranger(endpoint)
+def stranger(endpoint: str, secret: bytes) -> Iterator[Stranger]:
+    client = Stranger(endpoint, secret)
     try:
         yield client
     finally:
@@ -907,13 +912,13 @@ def test_duplicated_reordered_and_late_commands_are_idempotent(
                                   generation=generation).to_wire()
 
     def install(fault: dict[str, Any]) -> bytes:
-        return protocol.sign(secret, sid, protocol.CMD_INSTALL, {"fault": fault})
+        return protocol.sign(secret, sid, protocol.CMD_INSTALL, {"fault": fault}, to=agents)
 
     def remove(fault_id: str, generation: int = 0) -> bytes:
         return protocol.sign(secret, sid, protocol.CMD_REMOVE,
-                             {"fault_id": fault_id, "generation": generation})
+                             {"fault_id": fault_id, "generation": generation}, to=agents)
 
-    with stranger(faultplane.endpoint) as client:
+    with stranger(faultplane.endpoint, secret) as client:
         client.wait_for_agents(sid, len(agents))
 
         def statuses(payload: bytes) -> set[str]:
@@ -941,7 +946,7 @@ def test_duplicated_reordered_and_late_commands_are_idempotent(
         with drop_messages(s.topic, 1.0) as handle:
             ended = handle._block.spec.to_wire()
         assert statuses(install(ended)) == {"already_removed"}
-        sync = protocol.sign(secret, sid, protocol.CMD_SYNC, {"faults": [ended]})
+        sync = protocol.sign(secret, sid, protocol.CMD_SYNC, {"faults": [ended]}, to=agents)
         assert all(a["installed"] == [] for a in client.command(sid, sync))
     assert_nothing_installed(faultplane)
     got = s.tails[0].after(blocked_ns)

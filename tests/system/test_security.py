@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import hmac
 import json
@@ -10,23 +11,27 @@ import logging
 import os
 import pickle
 import shutil
+import signal
 import socket
 import stat
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from faultplane import ChildProcess, Coordinator, corrupt_topic
+from faultplane import ChildProcess, Coordinator, corrupt_topic, drop_messages
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import peer_config
 from tests.helpers import PYTHON, node_script, wait_until
 from tests.system.test_reliability import (
+    Stranger,
     Stream,
+    agent_of,
     assert_nothing_installed,
     marker,
     start_streams,
@@ -81,7 +86,8 @@ def test_stranger_commands_are_rejected_logged_and_never_executed(
     signed = protocol.sign(secret, sid, protocol.CMD_INSTALL, body)
     tampered = signed.replace(b'"fault_id":"x"', b'"fault_id":"y"')
     assert tampered != signed
-    v2 = {"v": 2, "sid": sid, "id": "v2", "ts": now, "kind": protocol.CMD_INSTALL, "body": body}
+    # The previous protocol version: no recipients.
+    v1 = {"v": 1, "sid": sid, "id": "v1", "ts": now, "kind": protocol.CMD_INSTALL, "body": body}
     cases: list[tuple[str, bytes, str]] = [
         ("empty", b"", "malformed"),
         ("not-json", b"\x80garbage", "malformed"),
@@ -97,16 +103,20 @@ def test_stranger_commands_are_rejected_logged_and_never_executed(
                                           ts=now + 3600), "stale"),
         ("foreign-session", protocol.sign(secret, "0123456789abcdef", protocol.CMD_INSTALL,
                                           body), "another session"),
-        ("other-version", _sign_raw(secret, v2), "unsupported protocol version"),
+        ("other-version", _sign_raw(secret, v1), "unsupported protocol version"),
+        ("unaddressed", signed, "not addressed to this agent"),
+        ("addressed-to-another", protocol.sign(secret, sid, protocol.CMD_INSTALL, body,
+                                               to=["1-00000000"]),
+         "not addressed to this agent"),
     ]
     caplog.set_level(logging.WARNING, logger="faultplane.agent.session")
-    with stranger(faultplane.endpoint) as client:
+    with stranger(faultplane.endpoint, secret) as client:
         client.wait_for_agents(sid, len(agents))
         for name, payload, reason in cases:
             errors = _rejections(client.command(sid, payload))
             assert all(reason in e for e in errors), (name, errors)
         # Replay: a valid command (here a harmless one) works once, never twice.
-        noop = protocol.sign(secret, sid, protocol.CMD_COUNTERS, {})
+        noop = protocol.sign(secret, sid, protocol.CMD_COUNTERS, {}, to=agents)
         assert {a["agent"] for a in client.command(sid, noop) if a["reply_ok"]} == agents
         errors = _rejections(client.command(sid, noop))
         assert all("replayed" in e for e in errors), errors
@@ -114,7 +124,8 @@ def test_stranger_commands_are_rejected_logged_and_never_executed(
         assert_nothing_installed(faultplane)
         # Positive control: the same blob, signed with the run's secret, is unpickled.
         talker = next(a.agent_id for a in faultplane.agents() if a.pid == s.talker.pid)
-        acks = client.command(sid, signed, agent=talker)
+        acks = client.command(sid, protocol.sign(secret, sid, protocol.CMD_INSTALL, body,
+                                                 to=[talker]), agent=talker)
         assert [a.get("ok") for a in acks] == [False], acks  # unpickled, then refused
         assert bomb_file.exists(), "the detector does not work: nothing was unpickled"
     assert_nothing_installed(faultplane)
@@ -132,11 +143,68 @@ def test_stranger_commands_are_rejected_logged_and_never_executed(
     s.assert_intact_after(time.time_ns())
 
 
+@contextlib.contextmanager
+def _answering_fault_set_queries_first(coord: Coordinator, payloads: list[bytes],
+                                       joining: list[ChildProcess]) -> Iterator[None]:
+    """A party with transport access answers every fault-set query with ``payloads``.
+
+    The coordinator's own answer goes out only once the joining agent (``joining[0]``,
+    spawned inside) has refused them all (within its 2 s fetch timeout), so they are
+    surely looked at before the genuine one.
+    """
+    import zenoh
+
+    sid = coord.session_id
+    answered = threading.Event()
+    real_provider = coord._fault_set
+
+    def after_the_stranger() -> tuple[list[dict[str, Any]], dict[str, str]]:
+        deadline = time.monotonic() + 1.5
+        while _fault_set_rejections(joining) < len(payloads) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return real_provider()
+
+    coord.control.set_fault_set_provider(after_the_stranger)
+    try:
+        with stranger(coord.endpoint, coord._secret) as client:
+            queryable = client.session.declare_queryable(protocol.fault_set_key(sid),
+                                                         zenoh.handlers.FifoChannel(16))
+            stop = threading.Event()
+
+            def serve() -> None:
+                while not stop.is_set():
+                    query = queryable.try_recv()
+                    if query is None:
+                        stop.wait(0.005)
+                        continue
+                    for payload in payloads:
+                        query.reply(protocol.fault_set_key(sid), payload)
+                    query.drop()
+                    answered.set()
+
+            server = threading.Thread(target=serve, daemon=True)
+            server.start()
+            try:
+                yield
+                assert answered.is_set(), "the stranger's queryable never got the query"
+                wait_until(lambda: _fault_set_rejections(joining) >= len(payloads), 20,
+                           f"the joining agent's {len(payloads)} rejections of the "
+                           f"stranger's fault sets")
+            finally:
+                stop.set()
+                server.join(5)
+                queryable.undeclare()
+    finally:
+        coord.control.set_fault_set_provider(real_provider)
+
+
+def _fault_set_rejections(joining: list[ChildProcess]) -> int:
+    return joining[0].log_tail(50).count("rejected a fault set") if joining else 0
+
+
 def test_a_forged_fault_set_is_refused_before_anything_is_unpickled(
         faultplane: Coordinator, tmp_path: Path) -> None:
     """A stranger answers the fault-set query of a joining agent first; it is ignored."""
-    import zenoh
-
     s = Stream(faultplane, tmp_path, "forged")
     start_streams(faultplane, s)
     sid = faultplane.session_id
@@ -145,57 +213,61 @@ def test_a_forged_fault_set_is_refused_before_anything_is_unpickled(
                                       params={"rate": 1.0, "seed": 1}).to_wire()
     forged = {"faults": [forged_fault], "mutators": {"forged": pickle_bomb(bomb_file)}}
     payloads = [
-        json.dumps({"env": {"v": 1, "sid": sid, "id": "f1", "ts": time.time(),
-                            "kind": protocol.MSG_FAULT_SET, "body": forged}}).encode(),
+        json.dumps({"env": {"v": protocol.PROTOCOL_VERSION, "sid": sid, "id": "f1",
+                            "ts": time.time(), "kind": protocol.MSG_FAULT_SET,
+                            "body": forged}}).encode(),
         protocol.sign(b"\x01" * 32, sid, protocol.MSG_FAULT_SET, forged),
     ]
-    answered = threading.Event()
-    real_provider = faultplane._fault_set
     joining: list[ChildProcess] = []
-
-    def rejections() -> int:
-        return joining[0].log_tail(50).count("rejected a fault set") if joining else 0
-
-    def after_the_stranger() -> tuple[list[dict[str, Any]], dict[str, str]]:
-        # The genuine answer goes out once the joining agent has refused both forged ones
-        # (within its 2 s fetch timeout): so the forged answers are surely looked at.
-        deadline = time.monotonic() + 1.5
-        while rejections() < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        return real_provider()
-
-    faultplane.control.set_fault_set_provider(after_the_stranger)
-    with stranger(faultplane.endpoint) as client:
-        queryable = client.session.declare_queryable(protocol.fault_set_key(sid),
-                                                     zenoh.handlers.FifoChannel(16))
-
-        stop = threading.Event()
-
-        def serve() -> None:
-            while not stop.is_set():
-                query = queryable.try_recv()
-                if query is None:
-                    stop.wait(0.005)
-                    continue
-                for payload in payloads:
-                    query.reply(protocol.fault_set_key(sid), payload)
-                query.drop()
-                answered.set()
-
-        server = threading.Thread(target=serve, daemon=True)
-        server.start()
+    with _answering_fault_set_queries_first(faultplane, payloads, joining):
         joining.append(faultplane.spawn([PYTHON, node_script("talker.py"), "--topic",
                                          s.topic, "--name", "forged_late"]))
         faultplane.wait_for(["/forged_late"], 60)
-        assert answered.is_set(), "the stranger's queryable never got the fault-set query"
-        wait_until(lambda: rejections() >= 2, 20,
-                   "the joining agent's two rejections of the forged fault sets")
-        stop.set()
-        server.join(5)
-        queryable.undeclare()
-    faultplane.control.set_fault_set_provider(real_provider)
     assert not bomb_file.exists(), "a forged mutator was unpickled"
     assert_nothing_installed(faultplane)
+
+
+def test_a_joining_agent_refuses_a_genuine_fault_set_captured_earlier(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """The coordinator's real answer to another agent's request, replayed, is refused.
+
+    A party that reads the wire (plain TCP, or transport access) keeps a genuine fault
+    set sent while a drop was open, and answers a later agent's fetch with it after the
+    block ended: that agent takes its faults only from the answer to its own request.
+    (Before, it installed the ended drop: its talker's stream went to nothing.)
+    """
+    s = Stream(faultplane, tmp_path, "replayed_set")
+    start_streams(faultplane, s)
+    sid, secret = faultplane.session_id, faultplane._secret
+    talker = next(a.agent_id for a in faultplane.agents() if a.pid == s.talker.pid)
+    with drop_messages(s.topic, 1.0) as handle, stranger(faultplane.endpoint, secret) as tap:
+        # What an agent's fetch and the coordinator's answer look like on the wire.
+        request = protocol.sign(secret, sid, protocol.QUERY_FAULT_SET, {"agent": talker})
+        answers = [raw for ok, raw in tap.get(protocol.fault_set_key(sid), request) if ok]
+    assert answers, "the coordinator did not answer the fault-set request"
+    captured = answers[0]
+    assert handle.fault_id in {f["fault_id"] for f in protocol.verify(
+        secret, sid, captured, max_age_s=None).body["faults"]}
+    joining: list[ChildProcess] = []
+    with _answering_fault_set_queries_first(faultplane, [captured], joining):
+        joining.append(faultplane.spawn(
+            [PYTHON, node_script("talker.py"), "--stamp", "--prefix", "late", "--rate", "100",
+             "--topic", s.topic, "--name", "replayed_set_late"]))
+        faultplane.wait_for(["/replayed_set_late"], 60)
+    logged = joining[0].log_tail(50)
+    assert "rejected a fault set: not addressed to this agent" in logged, logged
+    assert_nothing_installed(faultplane)
+    _assert_flowing(s, "late", time.time_ns())
+
+
+def _assert_flowing(s: Stream, prefix: str, t_ns: int, count: int = 20) -> None:
+    """``count`` consecutive messages of talker ``prefix`` published after ``t_ns`` arrive."""
+    def enough() -> list[Any]:
+        got = [m for m in s.tails[0].after(t_ns) if m.prefix == prefix]
+        return got if len(got) >= count else []
+    got = wait_until(enough, 30, f"{count} messages of talker {prefix!r} on {s.topic}")
+    seqs = [m.seq for m in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{prefix}: gaps in {seqs}"
 
 
 def test_two_concurrent_runs_cannot_drive_each_other(tmp_path: Path) -> None:
@@ -209,7 +281,12 @@ def test_two_concurrent_runs_cannot_drive_each_other(tmp_path: Path) -> None:
         start_streams(two, s2)
         one_agents = one.control.agent_ids()
         captured: list[bytes] = []
-        with stranger(two.endpoint) as tap, stranger(one.endpoint) as attacker:
+        # Run two's credentials do not even open a transport to run one.
+        with pytest.raises(zenoh.ZError):
+            Stranger(one.endpoint, two._secret)
+        # Past that layer (a party with run one's transport credentials), the signatures.
+        with stranger(two.endpoint, two._secret) as tap, \
+                stranger(one.endpoint, one._secret) as attacker:
             # A client on run two's network sees what run two's coordinator sends.
             queryable = tap.session.declare_queryable(
                 protocol.agent_command_key(two.session_id, "*"), zenoh.handlers.FifoChannel(64))
@@ -455,3 +532,288 @@ def test_a_whole_run_over_mutual_tls(tmp_path: Path) -> None:
         assert status.returncode == 0, status.stderr
         assert any("/tls_talker" in a["nodes"] for a in json.loads(status.stdout)["agents"])
         wait_until(lambda: len(received(out)) > 0, 30, "messages after the drop")
+
+
+# ---------------------------------------------------------------------- transport
+
+
+class _Eavesdropper:
+    """Liveliness, publications and commands of run ``sid``, as a party on the wire sees
+    them (drained by a thread of its own, queries dropped unanswered at once)."""
+
+    def __init__(self, session: Any, sid: str) -> None:
+        import zenoh
+
+        fifo = zenoh.handlers.FifoChannel
+        self.session = session
+        self.seen: dict[str, list[Any]] = {"tokens": [], "publications": [], "commands": []}
+        self._receivers = {
+            "tokens": session.liveliness().declare_subscriber(f"faultplane/{sid}/**",
+                                                              fifo(256), history=True),
+            "publications": session.declare_subscriber(f"faultplane/{sid}/**", fifo(4096)),
+            "commands": session.declare_queryable(protocol.agent_command_key(sid, "*"),
+                                                  fifo(256)),
+        }
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while not self._stop.wait(0.005):
+            for name, receiver in self._receivers.items():
+                while (item := receiver.try_recv()) is not None:
+                    self.seen[name].append(item)
+                    drop = getattr(item, "drop", None)
+                    if drop is not None:
+                        drop()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        for receiver in self._receivers.values():
+            receiver.undeclare()
+        self.session.close()
+
+
+def test_a_process_without_the_runs_secret_cannot_open_a_session(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """No credentials, or another run's: no session, no liveliness, no state, no commands.
+
+    Before, a Zenoh client with no credentials at all opened a session on the loopback
+    endpoint, read the agents' ids from liveliness and their state (argv included), and
+    received every signed command through a queryable on ``agent/*/cmd``.
+    """
+    import zenoh
+
+    from faultplane_agent.zenoh_link import connect_auth
+
+    s = Stream(faultplane, tmp_path, "auth")
+    start_streams(faultplane, s)
+    sid = faultplane.session_id
+
+    def client(auth: dict[str, str] | None) -> Any:
+        conf: dict[str, Any] = {"mode": "client",
+                                "connect": {"endpoints": [faultplane.endpoint]},
+                                "scouting": {"multicast": {"enabled": False}}}
+        if auth is not None:
+            conf["transport"] = {"auth": {"usrpwd": auth}}
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+    # A client's open needs the transport: refused with no, wrong or another run's
+    # credentials.
+    for auth in (None, {"user": protocol.TRANSPORT_USER, "password": "guess"},
+                 connect_auth(os.urandom(32))):
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            client(auth).close()
+    # A peer's open returns at once (it keeps retrying): it never gets a transport and
+    # sees nothing, while a client with the run's credentials, opened after it, sees
+    # everything.
+    outsiders = [_Eavesdropper(zenoh.open(peer_config(connect=[faultplane.endpoint])), sid),
+                 _Eavesdropper(zenoh.open(peer_config(connect=[faultplane.endpoint],
+                                                      auth=connect_auth(os.urandom(32)))),
+                               sid)]
+    opened = time.monotonic()
+    insider = _Eavesdropper(client(connect_auth(faultplane._secret)), sid)
+    try:
+        wait_until(lambda: insider.seen["tokens"], 10, "the insider's view of the tokens")
+        with drop_messages(s.topic, 1.0):
+            pass
+        # By then the outsiders have had 3 s of connect retries (0.1-0.5 s apart).
+        wait_until(lambda: all(insider.seen.values()) and time.monotonic() - opened > 3.0,
+                   20, "the insider's tokens, publications and commands")
+        assert [ok for ok, _ in _get(insider.session, protocol.agent_state_key(sid, "*"))
+                if ok], "the authenticated party does not reach the agents' states"
+        for outsider in outsiders:
+            assert not outsider.session.info.peers_zid(), "an outsider has a transport"
+            assert not outsider.session.info.routers_zid(), "an outsider has a transport"
+            assert not any(outsider.seen.values()), \
+                f"an outsider saw { {k: len(v) for k, v in outsider.seen.items()} }"
+            assert not _get(outsider.session, protocol.agent_state_key(sid, "*"))
+            assert not _get(outsider.session, protocol.status_key(sid))
+    finally:
+        for party in [*outsiders, insider]:
+            party.close()
+    assert_nothing_installed(faultplane)
+
+
+def _get(session: Any, key: str, payload: bytes | None = None) -> list[tuple[bool, bytes]]:
+    import zenoh
+
+    out = []
+    for reply in session.get(key, zenoh.handlers.FifoChannel(64), payload=payload,
+                             target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0):
+        sample = reply.ok if reply.ok is not None else reply.err
+        if sample is not None:
+            out.append((reply.ok is not None, sample.payload.to_bytes()))
+    return out
+
+
+def test_a_captured_install_replayed_into_an_agent_that_joined_later_is_refused(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """Second layer: a party with transport access captures an install and replays it.
+
+    Every command names its recipients: the agents that got it refuse the replay as
+    replayed, one that joined after the block refuses it as not addressed to it. (Before,
+    the later agent installed the ended fault: ``installed_faults()`` listed it while
+    ``active_faults()`` was empty, and the new talker's stream went from 100 messages a
+    second to none until the coordinator stopped.)
+    """
+    import zenoh
+
+    s = Stream(faultplane, tmp_path, "capture")
+    start_streams(faultplane, s)
+    sid, secret = faultplane.session_id, faultplane._secret
+    captured: list[bytes] = []
+    with stranger(faultplane.endpoint, secret) as attacker:
+        queryable = attacker.session.declare_queryable(protocol.agent_command_key(sid, "*"),
+                                                       zenoh.handlers.FifoChannel(256))
+        attacker.wait_for_agents(sid, len(faultplane.control.agent_ids()))
+        stop = threading.Event()
+
+        def capture() -> None:  # answers nothing: the barrier does not wait for it
+            while not stop.is_set():
+                query = queryable.try_recv()
+                if query is None:
+                    stop.wait(0.005)
+                    continue
+                if query.payload is not None:
+                    captured.append(query.payload.to_bytes())
+                query.drop()
+
+        thread = threading.Thread(target=capture, daemon=True)
+        thread.start()
+        try:
+            with drop_messages(s.topic, 1.0) as handle:
+                pass
+            installs = wait_until(lambda: [p for p in captured if b'"install"' in p], 10,
+                                  "the block's install command, captured")
+        finally:
+            stop.set()
+            thread.join(5)
+            queryable.undeclare()
+        before = faultplane.control.agent_ids()
+        late = faultplane.spawn([PYTHON, node_script("talker.py"), "--stamp", "--prefix",
+                                 "late", "--rate", "100", "--topic", s.topic, "--name",
+                                 "capture_late"])
+        faultplane.wait_for(["/capture_late"], 60)
+        late_agent = next(a.agent_id for a in faultplane.agents() if a.pid == late.pid)
+        _assert_flowing(s, "late", time.time_ns())
+        replayed_ns = time.time_ns()
+        acks = {a["agent"]: a for a in attacker.command(sid, installs[0])}
+        assert set(acks) == before | {late_agent}, acks
+        assert not [a for a in acks.values() if a["reply_ok"] or a.get("ok")], acks
+        for agent, ack in acks.items():
+            reason = "not addressed to this agent" if agent == late_agent else "replayed"
+            assert reason in ack["error"], (agent, ack)
+    assert handle.fault_id not in {f.fault_id for f in faultplane.active_faults()}
+    assert_nothing_installed(faultplane)
+    _assert_flowing(s, "late", replayed_ns)
+    assert "rejected a command: not addressed to this agent" in late.log_tail(50)
+
+
+def test_a_fake_agent_token_fails_a_block_within_one_ack_timeout(tmp_path: Path) -> None:
+    """A token with no agent behind it: BarrierTimeout after ack_timeout, not twice that.
+
+    Before, the rollback of the failed install waited for the fake agent again, as long.
+    """
+    from faultplane import BarrierTimeout
+
+    ack_timeout = 2.0
+    with Coordinator(in_process_agent=False, ack_timeout=ack_timeout) as coord:
+        s = Stream(coord, tmp_path, "fake")
+        start_streams(coord, s)
+        real = coord.control.agent_ids()
+        fake = "1-fakefake"
+        with stranger(coord.endpoint, coord._secret) as party:
+            token = party.session.liveliness().declare_token(
+                protocol.agent_token_key(coord.session_id, fake))
+            wait_until(lambda: fake in coord.control.agent_ids(), 10, "the fake agent's token")
+            started = time.monotonic()
+            with pytest.raises(BarrierTimeout) as failed, \
+                    drop_messages(s.topic, 1.0, coordinator=coord):
+                pass
+            failed_s = time.monotonic() - started
+            token.undeclare()
+        print(f"block failed {failed_s:.2f} s after entry (ack_timeout {ack_timeout} s)")
+        assert failed.value.missing == [fake], failed.value
+        assert failed_s < 1.5 * ack_timeout, (
+            f"the failed entry took {failed_s:.2f} s with ack_timeout {ack_timeout} s")
+        coord.control.wait(lambda: fake not in coord.control.agent_ids(), 10)
+        assert coord.control.agent_ids() == real
+        assert_nothing_installed(coord)
+        s.assert_intact_after(time.time_ns())
+
+
+def test_the_lost_agents_warning_names_only_agents_on_the_topic(
+        faultplane: Coordinator, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """An agent of another topic lost during a block is listed, but not warned about."""
+    on_topic = Stream(faultplane, tmp_path, "warn_on")
+    elsewhere = Stream(faultplane, tmp_path, "warn_off")
+    start_streams(faultplane, on_topic, elsewhere)
+    victims = {c.pid: agent_of(faultplane, c.pid)
+               for c in (on_topic.listeners[0], elsewhere.talker)}
+    caplog.set_level(logging.WARNING, logger="faultplane.faults")
+    with drop_messages(on_topic.topic, 0.0) as handle:
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+        faultplane.control.wait(lambda: not set(victims.values()) &
+                                faultplane.control.agent_ids(), 10)
+    assert set(victims) <= {int(e["pid"]) for e in handle.lost_agents}, handle.lost_agents
+    warnings = [r.getMessage() for r in caplog.records if "lost during the block" in
+                r.getMessage()]
+    assert len(warnings) == 1, warnings
+    assert f"pid {on_topic.listeners[0].pid} " in warnings[0], warnings
+    assert f"pid {elsewhere.talker.pid} " not in warnings[0], warnings
+    assert "/warn_off_talker" not in warnings[0], warnings
+
+
+# ---------------------------------------------------------------------- files
+
+
+def test_the_run_directory_and_everything_in_it_are_private(tmp_path: Path) -> None:
+    """0700 directories and 0600 files, in a given run_dir too; the session id is in
+    nothing another local user can read (file names in /tmp, the ROS graph).
+
+    Before, ``session.json`` (with the session id) and the logs were 0644 in a given
+    run_dir, a default run_dir was named after the session id, and so was the
+    coordinator's node on the ROS graph.
+    """
+    run_dir = tmp_path / "run"
+    run_dir.mkdir(mode=0o755)
+    run_dir.chmod(0o755)
+    (run_dir / "session.json").write_text("planted")
+    (run_dir / "session.json").chmod(0o644)
+
+    def modes(root: Path) -> dict[str, str]:
+        out = {".": f"{stat.S_IMODE(os.lstat(root).st_mode):o}"}
+        for path in root.rglob("*"):
+            out[str(path.relative_to(root))] = f"{stat.S_IMODE(os.lstat(path).st_mode):o}"
+        return out
+
+    with Coordinator(run_dir=run_dir, in_process_agent=False) as coord:
+        child = coord.spawn([PYTHON, "-c", "print('hello')"], name="short", agent=False)
+        assert child.wait(30) == 0
+        found = modes(run_dir)
+        wrong = {p: m for p, m in found.items()
+                 if m != ("700" if (run_dir / p).is_dir() else "600")}
+        assert not wrong, f"not private: {wrong}"
+        for name in ("secret", "zenoh-auth", "session.json", "logs/short.log"):
+            assert name in found, found
+        assert json.loads((run_dir / "session.json").read_text())["session"] == \
+            coord.session_id
+        graph_names = [n for n, _ in coord.graph.node.get_node_names_and_namespaces()]
+        assert any(n.startswith("_faultplane_graph_") for n in graph_names), graph_names
+        assert not [n for n in graph_names if coord.session_id in n], graph_names
+    with Coordinator(in_process_agent=False) as coord:
+        assert coord.session_id not in str(coord.run_dir), coord.run_dir
+        found = modes(coord.run_dir)
+        wrong = {p: m for p, m in found.items()
+                 if m != ("700" if (coord.run_dir / p).is_dir() else "600")}
+        assert not wrong, f"not private: {wrong}"
+    # A run_dir that is not a directory of ours is an error, not taken over.
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "elsewhere_dir", target_is_directory=True)
+    (tmp_path / "elsewhere_dir").mkdir()
+    with pytest.raises(ValueError, match="not a directory"):
+        Coordinator(run_dir=link, in_process_agent=False).start()
