@@ -712,6 +712,61 @@ def test_a_captured_install_replayed_into_an_agent_that_joined_later_is_refused(
     assert "rejected a command: not addressed to this agent" in late.log_tail(50)
 
 
+def test_an_agent_joining_as_a_block_opens_gets_the_fault_its_install_did_not_name(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The race the recipients list opens, closed: the install names only known agents.
+
+    The joining agent's token is held back at the coordinator while its fault-set request
+    is in and a block enters: the install does not name it (it refuses it), and the fault
+    set it gets, read only once its token is in, has the fault.
+    """
+    from faultplane.control import ControlPlane
+
+    hold_tokens, release = threading.Event(), threading.Event()
+    fetch_arrived = threading.Event()
+    real_token_sample = ControlPlane._token_sample
+    real_verified_query = ControlPlane._verified_query
+
+    def held_token_sample(self: ControlPlane, sample: Any) -> None:
+        import zenoh
+
+        if hold_tokens.is_set() and sample.kind == zenoh.SampleKind.PUT:
+            release.wait(10)
+        real_token_sample(self, sample)
+
+    def noted_query(self: ControlPlane, query: Any, what: str) -> Any:
+        if what == "fault-set" and hold_tokens.is_set():
+            fetch_arrived.set()
+        return real_verified_query(self, query, what)
+
+    monkeypatch.setattr(ControlPlane, "_token_sample", held_token_sample)
+    monkeypatch.setattr(ControlPlane, "_verified_query", noted_query)
+    with Coordinator(in_process_agent=False) as coord:
+        s = Stream(coord, tmp_path, "joining")
+        start_streams(coord, s)
+        hold_tokens.set()
+        # A listener: a new publisher would make the placement watch move the fault (a
+        # new install, naming every agent known by then), which would hide the race.
+        late = coord.spawn([PYTHON, node_script("listener.py"), "--out",
+                            str(tmp_path / "joining_late.txt"), "--topic", s.topic,
+                            "--name", "joining_late"])
+        try:
+            wait_until(fetch_arrived.is_set, 60, "the joining agent's fault-set request")
+            with drop_messages(s.topic, 1.0, coordinator=coord) as handle:
+                release.set()
+                hold_tokens.clear()
+                coord.wait_for(["/joining_late"], 30)
+                late_agent = next(a.agent_id for a in coord.agents() if a.pid == late.pid)
+                assert late_agent not in {a["agent"] for a in handle.agents}
+                assert coord.installed_faults()[late_agent] == [handle.fault_id]
+                assert (handle.placement, handle._block.spec.generation) == ("publisher", 0)
+            assert "rejected a command: not addressed to this agent" in late.log_tail(50)
+        finally:
+            release.set()
+        assert_nothing_installed(coord)
+        s.assert_intact_after(time.time_ns())
+
+
 def test_a_fake_agent_token_fails_a_block_within_one_ack_timeout(tmp_path: Path) -> None:
     """A token with no agent behind it: BarrierTimeout after ack_timeout, not twice that.
 
