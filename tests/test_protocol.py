@@ -49,3 +49,33 @@ def test_keys_are_scoped_by_session_and_parse_back() -> None:
     assert key.startswith("faultplane/abc/")
     assert protocol.agent_id_from_key(key) == "12-ff"
     assert protocol.agent_id_from_key(protocol.agent_token_key("abc", "7-aa")) == "7-aa"
+
+
+def test_commands_name_their_recipients_and_replies_their_request() -> None:
+    command = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {}, to=["a", "b"])
+    assert protocol.verify(SECRET, "s1", command, recipient="b").to == ("a", "b")
+    with pytest.raises(protocol.ProtocolError, match="not addressed") as refused:
+        protocol.verify(SECRET, "s1", command, recipient="c")
+    assert refused.value.msg_id == json.loads(command)["env"]["id"]  # genuine: named
+    unaddressed = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {})
+    with pytest.raises(protocol.ProtocolError, match="not addressed"):
+        protocol.verify(SECRET, "s1", unaddressed, recipient="a")
+    reply = protocol.sign(SECRET, "s1", protocol.MSG_ACK, {}, re="q1")
+    assert protocol.verify(SECRET, "s1", reply, reply_to={"q1"}).re == "q1"
+    with pytest.raises(protocol.ProtocolError, match="another request"):
+        protocol.verify(SECRET, "s1", reply, reply_to={"q2"})
+    forged = protocol.sign(b"other" * 8, "s1", protocol.CMD_INSTALL, {}, to=["a"])
+    with pytest.raises(protocol.ProtocolError, match="bad signature") as refused:
+        protocol.verify(SECRET, "s1", forged, recipient="a")
+    assert refused.value.msg_id is None  # nothing in it can be trusted, not even its id
+    guard = protocol.ReplayGuard()
+    protocol.verify(SECRET, "s1", command, recipient="a", replay_guard=guard)
+    with pytest.raises(protocol.ProtocolError, match="replayed") as refused:
+        protocol.verify(SECRET, "s1", command, recipient="a", replay_guard=guard)
+    assert refused.value.msg_id is None  # a replay's refusal answers nothing
+
+
+def test_the_transport_password_derives_from_the_secret() -> None:
+    assert protocol.transport_password(SECRET) == protocol.transport_password(SECRET)
+    assert protocol.transport_password(SECRET) != protocol.transport_password(b"j" * 32)
+    assert SECRET.hex() not in protocol.transport_password(SECRET)
