@@ -6,15 +6,24 @@ corrupted). A chain sits either at this process's publishers of the topic (place
 ``publisher``) or at its subscriptions (placement ``subscriber``, used when some publisher
 of the topic has no agent); the coordinator decides, so each message is faulted once.
 
+A fault narrowed with ``pids=`` to other processes is installed here (for its ack and
+its tombstone) but never applied: only faults targeting this process are in the chain's
+stages. At a publisher, a mutator gets a copy of the message (the node may reuse its
+object) and a held message is a serialized snapshot. At a subscription, a message
+published before the fault was installed here passes unfaulted, as it did at a
+publisher (a latched sample a late joiner receives, messages in flight at entry).
+
 Idle cost: every publisher gets an instance-level ``publish`` that numbers the message
 and, when no fault is active on its topic, calls the original at once.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import threading
+import time
 import traceback
 from collections import OrderedDict
 from collections.abc import Callable
@@ -22,7 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .interceptors.corrupt import Corruptor, MutatorError, load_mutator
-from .interceptors.delay import MAX_TOTAL_DELAY_MS, DelayLine
+from .interceptors.delay import DEFAULT_MAX_DRAIN_MS, MAX_TOTAL_DELAY_MS, DelayLine
 from .interceptors.drop import DropDecider
 from .protocol import FaultSpec
 from .registry import PublisherEntry, Registry, SubscriptionEntry
@@ -32,6 +41,16 @@ log = logging.getLogger("faultplane.agent.chain")
 KINDS = ("drop", "corrupt", "delay")
 MAX_DROP_DELAY_PER_TOPIC = 8
 MAX_CORRUPT_PER_TOPIC = 4
+# corrupt_topic(on_error=): a failing mutator's message is not published (the node goes
+# on), or the exception propagates in the node's publish()/callback.
+ON_ERROR_DROP = "drop"
+ON_ERROR_RAISE_IN_NODE = "raise_in_node"
+ON_ERROR_CHOICES = (ON_ERROR_DROP, ON_ERROR_RAISE_IN_NODE)
+# Mutator errors sent as events per fault and process (with their traceback); every
+# error is counted, but a mutator failing at 1 kHz must not flood the control plane.
+MAX_ERROR_EVENTS = 10
+# How much longer than its max_drain_ms a delay's removal waits for the drain to end.
+DRAIN_SLACK_S = 1.0
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -108,13 +127,22 @@ class StartupGate:
 # ---------------------------------------------------------------------- faults
 
 
+# A failing mutator's message under on_error="drop": not published, not delivered.
+_REFUSED: Any = object()
+
+
 @dataclass(eq=False)
 class InstalledFault:
     spec: FaultSpec
     drop: DropDecider | None = None
     corrupt: Corruptor | None = None
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ("seen", "dropped", "mutated", "delayed", "overflowed", "errors"), 0))
+        ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained"), 0))
+    # False when ``pids=`` names other processes only: installed, never applied here.
+    here: bool = True
+    # time.time_ns() at installation: at a subscription, messages published (source
+    # timestamp) before it pass unfaulted, as they did at a publisher.
+    since_ns: int = 0
     overflow_warned: bool = False
     # Set (under the chain's lock) when the fault is uninstalled: a publish that read
     # the chain's stages before then no longer applies it, so the counters taken at
@@ -124,6 +152,13 @@ class InstalledFault:
     def applies_to(self, node: str) -> bool:
         nodes = self.spec.target_nodes
         return not nodes or node in nodes
+
+    def applies(self, node: str, source_ts: int) -> bool:
+        """At a subscription: also not to a message published before the installation.
+
+        A source timestamp of 0 (unknown) counts as after it.
+        """
+        return self.applies_to(node) and not 0 < source_ts < self.since_ns
 
 
 def _message_info_key(info: Any) -> tuple[int, int]:
@@ -136,18 +171,23 @@ def _message_info_key(info: Any) -> tuple[int, int]:
 class TopicChain:
     """The active faults of one topic at one placement, in this process."""
 
-    def __init__(self, topic: str, placement: str, events: EventSink) -> None:
+    def __init__(self, topic: str, placement: str, events: EventSink,
+                 on_drained: Callable[[TopicChain], None] | None = None) -> None:
         self.topic = topic
         self.placement = placement
         self._events = events
         self._lock = threading.Lock()
         self.faults: list[InstalledFault] = []
         self.stages: tuple[tuple[InstalledFault, ...], ...] = ((), (), ())
-        self.line = DelayLine(topic, on_overflow=self._overflowed)
+        # While a removed delay's backlog drains, the chain stays attached (with or
+        # without faults) so that new messages queue behind it: see ``_pass``.
+        self.line = DelayLine(topic, on_overflow=self._overflowed,
+                              on_drained=(lambda: on_drained(self)) if on_drained else None)
         self.wrapped_subscriptions: dict[int, tuple[Any, Any]] = {}
 
     def rebuild(self) -> None:
-        self.stages = tuple(tuple(f for f in self.faults if f.spec.kind == k) for k in KINDS)
+        self.stages = tuple(tuple(f for f in self.faults if f.spec.kind == k and f.here)
+                            for k in KINDS)
 
     def _count(self, fault: InstalledFault, name: str) -> bool:
         """Count one event of ``fault``; False (nothing counted) once it is removed."""
@@ -180,31 +220,47 @@ class TopicChain:
                           "fault_id": first.spec.fault_id})
 
     def _corrupt(self, fault: InstalledFault, msg: Any) -> Any:
+        """The mutated message; ``_REFUSED`` if the mutator failed (unless it must raise)."""
         assert fault.corrupt is not None
         if not self._count(fault, "mutated"):  # removed since this message came in
             return msg
         try:
-            out = fault.corrupt.apply(msg)
+            return fault.corrupt.apply(msg)
         except Exception as exc:
             with self._lock:
                 fault.counters["mutated"] -= 1
                 fault.counters["errors"] += 1
-            self._events({"event": "mutator_error", "topic": self.topic,
-                          "fault_id": fault.spec.fault_id,
-                          "error": f"{type(exc).__name__}: {exc}",
-                          "traceback": traceback.format_exc()})
-            raise
-        return out
+                errors = fault.counters["errors"]
+            raise_in_node = fault.spec.params.get("on_error") == ON_ERROR_RAISE_IN_NODE
+            if errors == 1:
+                log.warning("faultplane: the corrupt_topic mutator on %s raised %s: %s; %s",
+                            self.topic, type(exc).__name__, exc,
+                            "raising it here (on_error=raise_in_node)" if raise_in_node
+                            else "its messages are not delivered while it fails")
+            if errors <= MAX_ERROR_EVENTS:
+                self._events({"event": "mutator_error", "topic": self.topic,
+                              "fault_id": fault.spec.fault_id, "count": errors,
+                              "error": f"{type(exc).__name__}: {exc}",
+                              "traceback": traceback.format_exc()})
+            if raise_in_node:
+                raise
+            return _REFUSED
 
-    def _delay_total(self, node: str) -> tuple[float, float, InstalledFault | None]:
+    def _delays(self, node: str, source_ts: int = 0) -> tuple[float, float,
+                                                                list[InstalledFault]]:
+        """Total ms and jitter of the delays that apply, and those delays."""
         ms = jitter = 0.0
-        first = None
+        applicable = []
         for f in self.stages[2]:
-            if f.applies_to(node):
+            if f.applies(node, source_ts):
                 ms += float(f.spec.params.get("ms", 0))
                 jitter += float(f.spec.params.get("jitter_ms", 0))
-                first = first or f
-        return ms, jitter, first
+                applicable.append(f)
+        return ms, jitter, applicable
+
+    def _count_delay(self, delays: list[InstalledFault], name: str) -> None:
+        for f in delays:
+            self._count(f, name)
 
     # -- at a publisher
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
@@ -222,26 +278,39 @@ class TopicChain:
         if corrupts:
             applicable = [f for f in corrupts if f.applies_to(node)]
             if applicable:
-                publisher = entry.ref()
-                msg_type = publisher.msg_type if publisher is not None else None
-                if isinstance(msg, bytes) and msg_type is not None:
-                    from rclpy.serialization import deserialize_message
-                    msg = deserialize_message(msg, msg_type)
+                if isinstance(msg, bytes):
+                    publisher = entry.ref()
+                    if publisher is not None:
+                        from rclpy.serialization import deserialize_message
+                        msg = deserialize_message(msg, publisher.msg_type)
+                else:
+                    # The node may reuse this object: the mutator must not edit it. A
+                    # deepcopy is the cheapest copy measured (a 4 MB cloud: 0.4 ms,
+                    # serialize + deserialize: 6.6 ms; equal for small messages).
+                    msg = copy.deepcopy(msg)
                 for f in applicable:
                     self._count(f, "seen")
                     msg = self._corrupt(f, msg)
+                    if msg is _REFUSED:
+                        return
         if delays:
-            ms, jitter, first = self._delay_total(node)
-            if first is not None:
-                self._count(first, "seen")
+            ms, jitter, held_by = self._delays(node)
+            if held_by:
+                self._count_delay(held_by, "seen")
                 data = msg
                 if not isinstance(msg, bytes):
-                    # Copy now: publishers often reuse and mutate one message object.
+                    # A snapshot now: publishers often reuse and mutate one message object.
                     from rclpy.serialization import serialize_message
                     data = serialize_message(msg)
                 if self.line.hold(ms, jitter, _safe_release(publish, data, self.topic)):
-                    self._count(first, "delayed")
+                    self._count_delay(held_by, "delayed")
                 return
+        if self.line.draining:  # behind the backlog a removed delay is draining
+            if not isinstance(msg, bytes):
+                from rclpy.serialization import serialize_message
+                msg = serialize_message(msg)
+            self.line.hold(0.0, 0.0, _safe_release(publish, msg, self.topic))
+            return
         publish(msg)
 
     # -- at a subscription
@@ -250,32 +319,33 @@ class TopicChain:
                    msg_type: Any) -> Any:
         drops, corrupts, delays = self.stages
         node = entry.node
-        if drops:
-            source_ts, pub_seq = _message_info_key(info)
-            for f in drops:
-                if f.applies_to(node):
-                    assert f.drop is not None
-                    if f.drop.drops_received(source_ts, pub_seq):
-                        if self._count_drop(f):
-                            return None
-                    else:
-                        self._count(f, "seen")
-        applicable = [f for f in corrupts if f.applies_to(node)]
+        source_ts, pub_seq = _message_info_key(info)
+        for f in drops:
+            if f.applies(node, source_ts):
+                assert f.drop is not None
+                if f.drop.drops_received(source_ts, pub_seq):
+                    if self._count_drop(f):
+                        return None
+                else:
+                    self._count(f, "seen")
+        applicable = [f for f in corrupts if f.applies(node, source_ts)]
         if applicable:
             raw = isinstance(msg, bytes)
             if raw:
                 from rclpy.serialization import deserialize_message
                 msg = deserialize_message(msg, msg_type)
-            for f in applicable:
+            for f in applicable:  # msg is this callback's own object: no copy needed
                 self._count(f, "seen")
                 msg = self._corrupt(f, msg)
+                if msg is _REFUSED:
+                    return None
             if raw:
                 from rclpy.serialization import serialize_message
                 msg = serialize_message(msg)
         if delays:
-            ms, jitter, first = self._delay_total(node)
-            if first is not None:
-                self._count(first, "seen")
+            ms, jitter, held_by = self._delays(node, source_ts)
+            if held_by:
+                self._count_delay(held_by, "seen")
                 held = msg
 
                 def release() -> None:
@@ -283,8 +353,13 @@ class TopicChain:
 
                 if self.line.hold(ms, jitter, _safe_release(lambda _m: release(), None,
                                                             self.topic)):
-                    self._count(first, "delayed")
+                    self._count_delay(held_by, "delayed")
                 return None
+        if self.line.draining:  # behind the backlog a removed delay is draining
+            behind = msg
+            self.line.hold(0.0, 0.0, _safe_release(
+                lambda _m: defer(lambda: deliver(behind)), None, self.topic))
+            return None
         return deliver(msg)
 
 
@@ -390,9 +465,9 @@ class FaultTable:
             chain = self._chains.get((spec.topic, spec.placement))
             if chain is None:
                 chain = self._chains[(spec.topic, spec.placement)] = TopicChain(
-                    spec.topic, spec.placement, self._events)
+                    spec.topic, spec.placement, self._events, on_drained=self._drained)
             self._check_limits(chain, spec)
-            if spec.kind == "delay":
+            if spec.kind == "delay" and fault.here:
                 chain.line.reopen()
             chain.faults.append(fault)
             chain.rebuild()
@@ -401,6 +476,23 @@ class FaultTable:
             return dict(self._matches(fault), status="installed")
 
     def remove(self, fault_id: str, generation: int = 0) -> dict[str, Any]:
+        """Remove a fault; a delay's removal returns once its backlog has drained.
+
+        The wait (at most the delay's ``max_drain_ms`` plus ``DRAIN_SLACK_S``) is outside
+        the table's lock: publishes, new endpoints and other commands go on meanwhile.
+        """
+        result, drain = self._remove(fault_id, generation)
+        if drain is not None:
+            line, max_drain_s = drain
+            started = time.monotonic()
+            if not line.wait_drained(max_drain_s + DRAIN_SLACK_S):
+                log.warning("faultplane: %s still held messages %.1f s after its delay "
+                            "was removed", line.topic, max_drain_s + DRAIN_SLACK_S)
+            result["drain_s"] = round(time.monotonic() - started, 4)
+        return result
+
+    def _remove(self, fault_id: str,
+                generation: int) -> tuple[dict[str, Any], tuple[DelayLine, float] | None]:
         with self._lock:
             previous = self._removed.get(fault_id, -1)
             self._removed[fault_id] = max(previous, generation)
@@ -409,11 +501,13 @@ class FaultTable:
                 self._removed.popitem(last=False)
             fault = self._faults.get(fault_id)
             if fault is None:
-                return {"fault_id": fault_id, "status": "absent"}
-            released = self._uninstall(fault)
+                return {"fault_id": fault_id, "status": "absent"}, None
+            released, line = self._uninstall(fault)
             counters = dict(fault.counters)  # final: nothing counts once it is uninstalled
-            return {"fault_id": fault_id, "status": "removed", "counters": counters,
-                    "released": released}
+            result = {"fault_id": fault_id, "status": "removed", "counters": counters,
+                      "released": released, "drain_s": 0.0}
+            drain = (line, _max_drain_s(fault.spec)) if released and line is not None else None
+            return result, drain
 
     def sync(self, specs: list[FaultSpec], mutators: dict[str, str],
              removable: set[str] | None = None) -> dict[str, Any]:
@@ -427,7 +521,7 @@ class FaultTable:
         with self._lock:
             for fault_id in [f for f in self._faults if f not in wanted
                              and (removable is None or f in removable)]:
-                self.remove(fault_id, self._faults[fault_id].spec.generation)
+                self._remove(fault_id, self._faults[fault_id].spec.generation)  # drains unwaited
                 removed.append(fault_id)
             for spec in specs:
                 try:
@@ -490,6 +584,12 @@ class FaultTable:
 
     # ------------------------------------------------------------------ internals
     def _build(self, spec: FaultSpec, mutator_blob: str | None) -> InstalledFault:
+        fault = self._build_kind(spec, mutator_blob)
+        fault.here = self._pid_targeted(spec)
+        fault.since_ns = time.time_ns()
+        return fault
+
+    def _build_kind(self, spec: FaultSpec, mutator_blob: str | None) -> InstalledFault:
         params = spec.params
         if spec.kind == "drop":
             rate = float(params["rate"])
@@ -500,11 +600,16 @@ class FaultTable:
         if spec.kind == "corrupt":
             if not mutator_blob:
                 raise MutatorError("corrupt command carries no mutator")
+            on_error = params.get("on_error", ON_ERROR_DROP)
+            if on_error not in ON_ERROR_CHOICES:
+                raise ValueError(f"unknown on_error {on_error!r}")
             return InstalledFault(spec, corrupt=Corruptor(load_mutator(mutator_blob)))
         if spec.kind == "delay":
             ms, jitter = float(params["ms"]), float(params.get("jitter_ms", 0))
-            if ms < 0 or jitter < 0 or ms + jitter / 2 > MAX_TOTAL_DELAY_MS:
+            if ms < 0 or jitter < 0 or jitter > 2 * ms or ms + jitter / 2 > MAX_TOTAL_DELAY_MS:
                 raise ValueError(f"invalid delay ms={ms} jitter_ms={jitter}")
+            if _max_drain_s(spec) < 0:
+                raise ValueError(f"invalid max_drain_ms {params.get('max_drain_ms')!r}")
             return InstalledFault(spec)
         raise ValueError(f"unknown fault kind {spec.kind!r}")
 
@@ -533,8 +638,18 @@ class FaultTable:
             if entry.interceptor is gate:
                 entry.interceptor = None
 
+    def _drained(self, chain: TopicChain) -> None:
+        """A removed delay's backlog is out: a chain left without faults detaches now."""
+        with self._lock:
+            if chain.faults or chain.line.draining:
+                return
+            self._apply(chain)
+            key = (chain.topic, chain.placement)
+            if self._chains.get(key) is chain:
+                del self._chains[key]
+
     def _apply(self, chain: TopicChain) -> None:
-        active = bool(chain.faults) and any(self._pid_targeted(f.spec) for f in chain.faults)
+        active = any(f.here for f in chain.faults) or chain.line.draining
         if chain.placement == "publisher":
             for entry in self._registry.publishers(chain.topic):
                 if active:
@@ -557,34 +672,47 @@ class FaultTable:
     def _node_of(self, entry: SubscriptionEntry) -> Any:
         return self._registry.node_object(entry.node)
 
-    def _uninstall(self, fault: InstalledFault) -> int:
+    def _uninstall(self, fault: InstalledFault) -> tuple[int, DelayLine | None]:
+        """Detach ``fault``; how many held messages its removal drains, and their line."""
         spec = fault.spec
         self._faults.pop(spec.fault_id, None)
         chain = self._chains.get((spec.topic, spec.placement))
         if chain is None:
             fault.removed = True
-            return 0
+            return 0, None
         with chain._lock:
             fault.removed = True
         released = 0
-        if spec.kind == "delay":
-            # Held messages go out now, in order. With no other delay left, the line
-            # closes: a publish under way sends at once rather than hold past the removal.
-            others = any(f.spec.kind == "delay" and f is not fault for f in chain.faults)
-            released = chain.line.flush() if others else chain.line.close()
+        if spec.kind == "delay" and fault.here:
+            # With another delay left, the line eases into the smaller delay; else it
+            # closes: the backlog drains paced (a burst overruns KEEP_LAST queues), and
+            # a publish under way queues behind it rather than hold past the removal.
+            others = any(f.spec.kind == "delay" and f.here and f is not fault
+                         for f in chain.faults)
+            if others:
+                chain.line.ease(float(spec.params.get("ms", 0))
+                                + float(spec.params.get("jitter_ms", 0)) / 2,
+                                _max_drain_s(spec))
+            else:
+                released = chain.line.close(_max_drain_s(spec))
+            fault.counters["drained"] = released
         chain.faults = [f for f in chain.faults if f is not fault]
         chain.rebuild()
         self._apply(chain)
-        if not chain.faults:
+        if not chain.faults and not chain.line.draining:
             del self._chains[(spec.topic, spec.placement)]
-        return released
+        return released, chain.line
 
     def _matches(self, fault: InstalledFault) -> dict[str, Any]:
         spec = fault.spec
-        if not self._pid_targeted(spec):
+        if not fault.here:
             return {"publishers": 0, "subscriptions": 0}
         pubs = [e for e in self._registry.publishers(spec.topic) if fault.applies_to(e.node)]
         subs = [e for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node)]
         if spec.placement == "publisher":
             return {"publishers": len(pubs), "subscriptions": 0}
         return {"publishers": 0, "subscriptions": len(subs)}
+
+
+def _max_drain_s(spec: FaultSpec) -> float:
+    return float(spec.params.get("max_drain_ms", DEFAULT_MAX_DRAIN_MS)) / 1000.0

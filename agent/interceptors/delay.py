@@ -3,7 +3,8 @@
 One ``DelayScheduler`` thread per process serves every delayed topic from a heap, instead
 of a ``threading.Timer`` per message (which falls behind by ~100 ms at 2 kHz). Each topic
 has a ``DelayLine``: a FIFO of held messages whose release times never decrease, so jitter
-never reorders a topic (a message is released no earlier than its predecessor).
+never reorders a topic (a message is released no earlier than its predecessor). When the
+delay is removed, the backlog drains paced (``DelayLine.close``), not in one burst.
 """
 
 from __future__ import annotations
@@ -21,6 +22,13 @@ log = logging.getLogger("faultplane.agent.delay")
 
 MAX_IN_FLIGHT = 1024
 MAX_TOTAL_DELAY_MS = 60_000
+# A delay's exit releases what is still held paced, over at most this long (the default
+# of ``delay_messages(max_drain_ms=)``); the upper limit keeps it under the exit barrier.
+DEFAULT_MAX_DRAIN_MS = 2_000
+MAX_DRAIN_LIMIT_MS = 5_000
+# Released at least this many times faster than published: the backlog shrinks as fast
+# as the stream comes, so a drain lasts at most as long as the backlog it sheds.
+MIN_DRAIN_SPEEDUP = 2.0
 
 
 class DelayScheduler:
@@ -75,18 +83,38 @@ def scheduler() -> DelayScheduler:
 
 
 class DelayLine:
-    """The held messages of one topic (in one process), released in order."""
+    """The held messages of one topic (in one process), released in order.
 
-    def __init__(self, topic: str, on_overflow: Callable[[], None] | None = None) -> None:
+    When delay goes away (:meth:`close`, the topic's last delay fault is removed) or
+    shrinks (:meth:`ease`, a nested one is removed), the backlog is not released in one
+    burst, which would overrun the KEEP_LAST queues of publishers and subscribers: it is
+    released on a *pace*, the messages' own publish spacing divided by a speed-up of at
+    least 2, chosen so that the line has caught up with real time within ``max_drain_s``.
+    Messages published meanwhile queue behind on the same pace, so order holds.
+    """
+
+    def __init__(self, topic: str, on_overflow: Callable[[], None] | None = None,
+                 on_drained: Callable[[], None] | None = None) -> None:
         self.topic = topic
+        # (due, held at, release); both times monotonic, neither ever decreases.
         self._queue: deque[tuple[float, float, Callable[[], None]]] = deque()
         self._lock = threading.Lock()
         self._last_due = 0.0
         self._rng = random.Random()
         self._on_overflow = on_overflow
         # Set by close() when the topic's last delay fault goes: a publish that was
-        # already under way then sends its message at once instead of holding it.
+        # already under way then sends its message at once (or, while the backlog
+        # drains, behind it) instead of holding it.
         self._closed = False
+        # While easing or draining: (anchor due, anchor held-at, speed-up); a message
+        # held at p is due no earlier than anchor_due + (p - anchor_held) / speed.
+        self._pace: tuple[float, float, float] | None = None
+        self._drained = threading.Event()
+        self._drained.set()
+        # True from close() until its backlog is out: messages must still queue behind it
+        # (read without the lock on the publish path). ``on_drained`` runs at its end.
+        self.draining = False
+        self._on_drained = on_drained
         self.lateness: deque[float] = deque(maxlen=4096)  # seconds, for benchmarks
 
     def in_flight(self) -> int:
@@ -95,20 +123,26 @@ class DelayLine:
     def hold(self, ms: float, jitter_ms: float, release: Callable[[], None]) -> bool:
         """Schedule ``release`` after ``ms ± jitter_ms/2``; False if the line is full.
 
-        On a closed line ``release`` runs now, in the caller's thread (False too).
+        On a closed line with nothing left to drain ``release`` runs now, in the
+        caller's thread (False too).
         """
         offset = ms + (self._rng.uniform(-jitter_ms / 2, jitter_ms / 2) if jitter_ms else 0.0)
         with self._lock:
-            if self._closed:
+            now = time.monotonic()
+            if self._closed and not self._queue:
                 closed, overflow = True, False
             elif len(self._queue) >= MAX_IN_FLIGHT:
                 closed, overflow = False, True
             else:
                 closed = overflow = False
-                due = max(time.monotonic() + max(offset, 0.0) / 1000.0, self._last_due)
+                due = max(now + (0.0 if self._closed else max(offset, 0.0) / 1000.0),
+                          self._last_due)
+                pace = self._pace
+                if pace is not None:
+                    due = max(due, pace[0] + (now - pace[1]) / pace[2])
                 self._last_due = due
-                self._queue.append((due, due, release))
-        if closed:  # after the close's flush: still in order
+                self._queue.append((due, now, release))
+        if closed:  # after the close's drain: still in order
             release()
             return False
         if overflow:
@@ -124,11 +158,27 @@ class DelayLine:
                 due, _, release = self._queue.popleft()
                 self.lateness.append(time.monotonic() - due)
                 release()
+            drained = not self._queue and self._end_drain_locked()
+        if drained and self._on_drained is not None:
+            self._on_drained()  # outside the lock: it takes the fault table's
+
+    def _end_drain_locked(self) -> bool:
+        """The queue is empty: the pace ends; True if a drain just ended."""
+        self._pace = None  # nothing left to queue behind
+        if not self._closed:
+            return False
+        self._drained.set()
+        ended, self.draining = self.draining, False
+        return ended
 
     def flush(self) -> int:
-        """Release everything still held, in order, now (the fault is being removed)."""
+        """Release everything still held, in order, now."""
         with self._lock:
-            return self._flush_locked()
+            count = self._flush_locked()
+            drained = self._end_drain_locked()
+        if drained and self._on_drained is not None:
+            self._on_drained()
+        return count
 
     def _flush_locked(self) -> int:
         count = len(self._queue)
@@ -137,13 +187,63 @@ class DelayLine:
             release()
         return count
 
-    def close(self) -> int:
-        """Flush, and hold nothing more until :meth:`reopen` (the last delay goes)."""
+    def close(self, max_drain_s: float) -> int:
+        """Hold nothing more until :meth:`reopen`; drain the backlog; how many were held.
+
+        The held messages go out on a pace (see the class) that ends within
+        ``max_drain_s`` (0: all at once, now). :meth:`wait_drained` waits for the end.
+        """
         with self._lock:
             self._closed = True
-            return self._flush_locked()
+            count = len(self._queue)
+            if not count or max_drain_s <= 0:
+                self._flush_locked()
+                self._end_drain_locked()  # no drain under way: no callback
+                return count
+            now = time.monotonic()
+            first_held = self._queue[0][1]
+            speed = _speed(now - first_held, max_drain_s)
+            self._pace = (now, first_held, speed)
+            # Each message moves to its place on the pace, never later than it was due.
+            self._queue = deque((min(due, now + (held - first_held) / speed), held, release)
+                                for due, held, release in self._queue)
+            self._last_due = self._queue[-1][0]
+            self._drained.clear()
+            self.draining = True
+            dues = [due for due, _, _ in self._queue]
+        for due in dues:  # the earlier wake-ups; the old ones find nothing due
+            scheduler().wake_at(due, self)
+        return count
+
+    def ease(self, shed_ms: float, max_drain_s: float) -> None:
+        """The delay shrinks by ``shed_ms`` (a nested delay is removed; others remain).
+
+        Held messages keep their release times; the next ones queue behind them on a pace
+        that catches up with the smaller delay within ``max_drain_s``, instead of all
+        falling due together when the last held one goes.
+        """
+        with self._lock:
+            if not self._queue or shed_ms <= 0 or max_drain_s <= 0:
+                return
+            last_due, last_held, _ = self._queue[-1]
+            self._pace = (last_due, last_held, _speed(shed_ms / 1000.0, max_drain_s))
+
+    def wait_drained(self, timeout: float) -> bool:
+        """Wait until a closed line has released its backlog (True), at most ``timeout``."""
+        return self._drained.wait(timeout)
 
     def reopen(self) -> None:
         """Hold messages again (a delay fault is installed on the topic)."""
         with self._lock:
             self._closed = False
+            self._drained.set()  # a drain under way is over: the new delay holds the rest
+            self.draining = False
+
+
+def _speed(backlog_s: float, max_drain_s: float) -> float:
+    """Speed-up of a drain: at least 2, enough to shed ``backlog_s`` within ``max_drain_s``.
+
+    Released at ``speed`` times their publish rate while new messages keep coming at
+    1x, a backlog shrinks by ``speed - 1`` seconds per second.
+    """
+    return max(MIN_DRAIN_SPEEDUP, 1.0 + backlog_s / max_drain_s)

@@ -29,17 +29,22 @@ from .placement import placement_for
 
 log = logging.getLogger("faultplane.faults")
 
-COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors")
+COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
 # How long a block's entry waits for a topic nobody uses yet to appear (then ValueError).
 UNKNOWN_TOPIC_GRACE_S = 1.0
 
 
 @dataclass
 class FaultCounters:
-    """Counters of one fault: ``total`` over all agents, and per process (by pid)."""
+    """Counters of one fault: ``total`` over all agents, and per process (by pid).
+
+    ``drained`` counts the messages a delay still held at exit (released paced);
+    ``drain_s`` is the longest such drain of one process (0 while the block is open).
+    """
 
     total: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
     per_process: dict[int, dict[str, int]] = field(default_factory=dict)
+    drain_s: float = 0.0
 
     def __getattr__(self, name: str) -> int:
         if name in COUNTER_NAMES:
@@ -50,6 +55,7 @@ class FaultCounters:
     def from_acks(cls, fault_id: str, acks: dict[str, dict[str, Any]]) -> FaultCounters:
         out = cls()
         for ack in acks.values():
+            out.drain_s = max(out.drain_s, float(ack.get("drain_s", 0.0)))
             counters = ack.get("counters", {})
             if fault_id in counters and isinstance(counters[fault_id], dict):
                 counters = counters[fault_id]
@@ -69,7 +75,9 @@ class FaultHandle:
 
     ``counters`` is live while the block is open (it asks every agent) and final after
     exit. ``agents`` are the agents that acknowledged the install, ``lost_agents`` those
-    that disappeared while the block was open.
+    that disappeared while the block was open. Once a mutator error has reached the
+    coordinator, the next ``counters``, ``placement``, ``active`` or ``check()`` raises
+    ``RemoteMutatorError`` (once per block; else the exit raises it).
     """
 
     def __init__(self, block: FaultBlock) -> None:
@@ -77,7 +85,6 @@ class FaultHandle:
         self.fault_id = block.spec.fault_id
         self.kind = block.spec.kind
         self.topic = block.spec.topic
-        self.params = dict(block.spec.params)
         self.seed: int | None = block.spec.params.get("seed")
         self.agents: list[dict[str, Any]] = []
         self.lost_agents: list[dict[str, Any]] = []
@@ -87,17 +94,34 @@ class FaultHandle:
         self._final: FaultCounters | None = None
 
     @property
+    def params(self) -> dict[str, Any]:
+        """The fault's parameters as sent (a copy; a drop's ``salt`` is set at entry)."""
+        return dict(self._block.spec.params)
+
+    @property
     def placement(self) -> str:
         """Where the fault sits now: ``publisher`` or ``subscriber``."""
+        self.check()
         return self._block.spec.placement
 
     @property
     def active(self) -> bool:
+        self.check()
+        return self._open()
+
+    def _open(self) -> bool:
         return self.installed_at is not None and self.removed_at is None
+
+    def check(self) -> None:
+        """Raise ``RemoteMutatorError`` if a mutator failed in a node (once per block)."""
+        error = self._block.take_mutator_error()
+        if error is not None:
+            raise error
 
     @property
     def counters(self) -> FaultCounters:
-        if self._final is not None or not self.active:
+        self.check()
+        if self._final is not None or not self._open():
             return self._final or FaultCounters()
         coord = self._block.coordinator
         result = coord.control.command(protocol.CMD_COUNTERS, {}, coord.control.agent_ids(),
@@ -106,7 +130,7 @@ class FaultHandle:
 
     def __repr__(self) -> str:
         return (f"<FaultHandle {self.kind} {self.topic} {self.params} "
-                f"placement={self.placement} active={self.active}>")
+                f"placement={self._block.spec.placement} active={self._open()}>")
 
 
 class FaultBlock:
@@ -124,6 +148,7 @@ class FaultBlock:
         self.handle = FaultHandle(self)
         self._entered = False
         self._errors: list[dict[str, Any]] = []
+        self._error_raised = False
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ entry
@@ -286,9 +311,20 @@ class FaultBlock:
             deadline = time.monotonic() + 2.0
             while not self._errors and time.monotonic() < deadline:
                 time.sleep(0.01)
-        if self._errors:
+        self.handle.check()
+
+    def take_mutator_error(self) -> RemoteMutatorError | None:
+        """The ``RemoteMutatorError`` to raise, the first time one is due (else None)."""
+        with self._lock:
+            if self._error_raised or not self._errors:
+                return None
+            self._error_raised = True
             first = self._errors[0]
-            raise RemoteMutatorError(
-                f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
-                f"{first.get('error')} ({len(self._errors)} error(s) in all)",
-                str(first.get("traceback", "")), int(first.get("pid", 0)))
+            count = max(len(self._errors), max(int(e.get("count", 0)) for e in self._errors))
+        final = self.handle._final
+        if final is not None:
+            count = max(count, final.total.get("errors", 0))
+        return RemoteMutatorError(
+            f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
+            f"{first.get('error')} ({count} error(s) so far)",
+            str(first.get("traceback", "")), int(first.get("pid", 0)))

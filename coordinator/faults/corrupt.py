@@ -9,6 +9,8 @@ import sysconfig
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from faultplane_agent.chain import ON_ERROR_CHOICES, ON_ERROR_DROP
+
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
 from .arguments import targets
@@ -43,25 +45,38 @@ def _ship(mutator: Callable[[Any], Any]) -> str:
 
 
 def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
+                  on_error: str = ON_ERROR_DROP,
                   nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                   coordinator: Coordinator | None = None) -> FaultBlock:
     """Apply ``mutator`` to every message on ``topic``, between publisher and subscribers.
 
-    The mutator receives the deserialised message and must return a message of the same
-    type (it may mutate in place and return it). It is shipped by value (cloudpickle)
-    inside a command signed with the run's secret, so lambdas and closures from the
-    test file work. If it raises (or returns another type), the exception propagates in
-    the node's publishing thread and is raised in the test, with the remote traceback,
-    at the latest at block exit (RemoteMutatorError).
+    The mutator receives a deserialised copy of the message (the node's own object is
+    never touched, even when the node reuses it) and must return a message of the same
+    type (it may mutate the copy in place and return it). It is shipped by value
+    (cloudpickle) inside a command signed with the run's secret, so lambdas and closures
+    from the test file work.
 
-    Raises TypeError (not callable, not picklable), ValueError (bad topic),
-    FaultLimitError (more than 4 corrupt blocks) at entry, nothing installed.
+    If it raises (or returns another type), ``on_error`` decides what the node sees:
+    ``"drop"`` (default): that message is not published (or, at subscriber placement,
+    not delivered) and the node goes on; ``"raise_in_node"``: the exception propagates in
+    the node's ``publish()`` (or subscription callback), which ends a node that does not
+    catch it. Either way the test gets ``RemoteMutatorError``, with the remote traceback,
+    at its first ``handle.counters`` / ``.placement`` / ``.active`` / ``.check()`` after
+    the error reached the coordinator, and at the latest at block exit (once per block).
+
+    Raises TypeError (not callable, not picklable), ValueError (bad topic, unknown
+    ``on_error``), FaultLimitError (more than 4 corrupt blocks) at entry, nothing
+    installed.
     """
     validate_topic_name(topic)
     if not callable(mutator):
         raise TypeError(f"mutator must be callable, got {type(mutator).__name__}")
+    if on_error not in ON_ERROR_CHOICES:
+        raise ValueError(f"on_error must be one of {', '.join(map(repr, ON_ERROR_CHOICES))}, "
+                         f"got {on_error!r}")
     blob = _ship(mutator)
     node_list, pid_list = targets(nodes, pids)
     name = getattr(mutator, "__qualname__", repr(mutator))
-    return FaultBlock("corrupt", topic, {"mutator": name}, coordinator=coordinator,
-                      nodes=node_list, pids=pid_list, mutator_blob=blob)
+    return FaultBlock("corrupt", topic, {"mutator": name, "on_error": on_error},
+                      coordinator=coordinator, nodes=node_list, pids=pid_list,
+                      mutator_blob=blob)

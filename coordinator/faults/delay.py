@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from faultplane_agent.interceptors.delay import MAX_TOTAL_DELAY_MS
+from faultplane_agent.interceptors.delay import (
+    DEFAULT_MAX_DRAIN_MS,
+    MAX_DRAIN_LIMIT_MS,
+    MAX_TOTAL_DELAY_MS,
+)
 from faultplane_agent.protocol import FaultSpec
 
 from ..coordinator import Coordinator
@@ -15,6 +19,12 @@ from .block import FaultBlock
 
 class DelayBlock(FaultBlock):
     def check_against(self, same_topic: list[FaultSpec]) -> None:
+        drain_s = float(self.spec.params["max_drain_ms"]) / 1000.0
+        ack_timeout = self.coordinator.ack_timeout
+        if drain_s + 1.0 >= ack_timeout:
+            raise ValueError(f"max_drain_ms={self.spec.params['max_drain_ms']:.0f} does not fit "
+                             f"the exit barrier: the drain (plus 1 s) must end within the "
+                             f"coordinator's ack_timeout of {ack_timeout} s")
         total = sum(float(s.params["ms"]) + float(s.params.get("jitter_ms", 0)) / 2
                     for s in same_topic if s.kind == "delay")
         mine = float(self.spec.params["ms"]) + float(self.spec.params["jitter_ms"]) / 2
@@ -24,6 +34,7 @@ class DelayBlock(FaultBlock):
 
 
 def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
+                   max_drain_ms: int = DEFAULT_MAX_DRAIN_MS,
                    nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                    coordinator: Coordinator | None = None) -> FaultBlock:
     """Hold every message on ``topic`` for ``ms ± jitter_ms/2`` ms, then release it.
@@ -31,21 +42,36 @@ def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
     Per-topic FIFO order is kept even with jitter (a message is never released before
     its predecessor). At most 1024 messages are held per topic and process; the excess
     is dropped, counted (``overflowed``) and warned about once per block. Nested delays
-    add. At exit, messages still held are released at once, in order: none is lost.
+    add.
 
-    Raises ValueError (``ms < 0``, ``jitter_ms < 0``, a total over 60 s, bad topic),
-    TypeError, FaultLimitError (more than 8 delay blocks) at entry, nothing installed.
+    At exit, messages still held drain paced, in order, at least twice as fast as they
+    were published and fast enough to be done within ``max_drain_ms`` (0: all at once,
+    which overruns KEEP_LAST queues shallower than the backlog); exit returns once they
+    are out, and ``handle.counters.drained`` / ``.drain_s`` say how many and how long.
+
+    Raises ValueError (``ms < 0``, ``jitter_ms < 0`` or over ``2 * ms`` (the hold would
+    be negative), a total over 60 s, ``max_drain_ms`` outside [0, 5000] or not within
+    the coordinator's ``ack_timeout`` less 1 s, bad topic), TypeError, FaultLimitError
+    (more than 8 delay blocks) at entry, nothing installed.
     """
     validate_topic_name(topic)
     ms_value = finite_number("ms", ms)
     jitter = finite_number("jitter_ms", jitter_ms)
+    drain = finite_number("max_drain_ms", max_drain_ms)
     if ms_value < 0:
         raise ValueError(f"ms must be >= 0, got {ms!r}")
     if jitter < 0:
         raise ValueError(f"jitter_ms must be >= 0, got {jitter_ms!r}")
+    if jitter > 2 * ms_value:
+        raise ValueError(f"jitter_ms must be at most 2 * ms ({2 * ms_value:g}), got "
+                         f"{jitter_ms!r}: the hold ms ± jitter_ms/2 would go below 0")
     if ms_value + jitter / 2 > MAX_TOTAL_DELAY_MS:
         raise ValueError(f"delay of {ms_value + jitter / 2:.0f} ms exceeds the maximum of "
                          f"{MAX_TOTAL_DELAY_MS} ms")
+    if not 0 <= drain <= MAX_DRAIN_LIMIT_MS:
+        raise ValueError(f"max_drain_ms must be within [0, {MAX_DRAIN_LIMIT_MS}], got "
+                         f"{max_drain_ms!r}")
     node_list, pid_list = targets(nodes, pids)
-    return DelayBlock("delay", topic, {"ms": ms_value, "jitter_ms": jitter},
+    return DelayBlock("delay", topic, {"ms": ms_value, "jitter_ms": jitter,
+                                       "max_drain_ms": drain},
                       coordinator=coordinator, nodes=node_list, pids=pid_list)

@@ -2,12 +2,14 @@
 
 Usage: talker.py [--topic /chatter] [--rate 50] [--count 0] [--name talker]
                  [--prefix P] [--stamp] [--start-file F] [--done-file F]
-                 [--wait-subscribers N] [--ros-args ...]
+                 [--wait-subscribers N] [--depth N] [--transient-local] [--ros-args ...]
 
 Publishes std_msgs/String messages whose data is ``[P:]<n>[:<publish time ns>]`` with n
 counting from 1 (the publisher's sequence number). With --start-file it publishes only
 once that file exists; with --count it stops after n messages and then writes
---done-file. Exits on SIGINT/SIGTERM (unless told to ignore them).
+--done-file. ``--depth`` is the publisher's KEEP_LAST depth (1000; a stock node uses 10),
+``--transient-local`` makes it latch its last ``--depth`` messages for late joiners.
+Exits on SIGINT/SIGTERM (unless told to ignore them).
 """
 
 import argparse
@@ -18,6 +20,7 @@ import time
 
 import rclpy
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_msgs.msg import String
 
 
@@ -34,6 +37,8 @@ def main() -> None:
     parser.add_argument("--done-file")
     parser.add_argument("--wait-subscribers", type=int, default=0,
                         help="publish only once this many subscriptions are matched")
+    parser.add_argument("--depth", type=int, default=1000)
+    parser.add_argument("--transient-local", action="store_true")
     parser.add_argument("--ignore-sigterm", action="store_true")
     parser.add_argument("--ignore-sigint", action="store_true")
     args = parser.parse_args(argv[1:])
@@ -43,7 +48,10 @@ def main() -> None:
     if args.ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     node = Node(args.name)
-    pub = node.create_publisher(String, args.topic, 1000)
+    qos = QoSProfile(depth=args.depth)
+    if args.transient_local:
+        qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+    pub = node.create_publisher(String, args.topic, qos)
     sent = 0
     msg = String()  # reused on purpose: publishers commonly do this
 

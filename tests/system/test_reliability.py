@@ -1208,9 +1208,12 @@ def test_a_failing_mutator_is_reported_and_leaves_nothing_behind(
              (_raises, "ValueError: mutator refused")]
     for mutator, text in cases:
         with pytest.raises(RemoteMutatorError, match=text) as info:
-            with corrupt_topic("/mut", mutator) as handle:
-                wait_until(lambda handle=handle: handle.counters.errors >= 3, 20,
-                           f"{mutator.__name__} to fail in the node")
+            # raise_in_node: the error reaches publish(), which this node handles.
+            with corrupt_topic("/mut", mutator, on_error="raise_in_node") as handle:
+                # (handle.counters would raise at the first error: count the events.)
+                wait_until(lambda handle=handle: len([
+                    e for e in handle.events if e.get("event") == "mutator_error"]) >= 3, 20,
+                    f"{mutator.__name__} to fail in the node")
         assert info.value.pid == talker.pid
         assert mutator.__name__ in info.value.remote_traceback
         assert_nothing_installed(faultplane)

@@ -173,7 +173,8 @@ def test_a_raising_mutator_fails_the_test_with_the_remote_traceback(
     def explode(msg):  # type: ignore[no-untyped-def]
         raise ZeroDivisionError("mutator blew up on " + msg.data)
 
-    with pytest.raises(RemoteMutatorError) as info, corrupt_topic("/chatter", explode):
+    with pytest.raises(RemoteMutatorError) as info, corrupt_topic("/chatter", explode,
+                                                                  on_error="raise_in_node"):
         graph.start_file.touch()
         wait_until(lambda: not graph.talker.is_running(), 30,
                    "the talker to die of its mutator's exception")
@@ -245,6 +246,13 @@ def test_bad_input_raises_and_installs_nothing(faultplane: Coordinator, tmp_path
         (lambda: delay_messages("/chatter", 10, -5), ValueError, "jitter_ms"),
         (lambda: delay_messages("/chatter", 60_001), ValueError, "maximum"),
         (lambda: delay_messages("/chatter", float("nan")), ValueError, "finite"),
+        (lambda: delay_messages("/chatter", 100, 201), ValueError, "at most 2 \\* ms"),
+        (lambda: delay_messages("/chatter", 0, 1), ValueError, "would go below 0"),
+        (lambda: delay_messages("/chatter", 10, max_drain_ms=-1), ValueError, "max_drain_ms"),
+        (lambda: delay_messages("/chatter", 10, max_drain_ms=5001), ValueError,
+         "max_drain_ms"),
+        (lambda: corrupt_topic("/chatter", _mark_mutator, on_error="ignore"), ValueError,
+         "on_error"),
         (lambda: corrupt_topic("/chatter", 42), TypeError, "callable"),  # type: ignore[arg-type]
         (lambda: corrupt_topic("/chatter", _unpicklable_mutator()), TypeError, "picklable"),
     ]
@@ -334,6 +342,10 @@ def test_coordinator_sigkill_restores_the_stream(tmp_path: Path) -> None:
             if proc.poll() is None:
                 proc.kill()
             proc.wait(10)
+
+
+def _mark_mutator(msg):  # type: ignore[no-untyped-def]
+    return msg
 
 
 def _unpicklable_mutator():  # type: ignore[no-untyped-def]
