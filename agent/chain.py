@@ -19,7 +19,6 @@ and, when no fault is active on its topic, calls the original at once.
 
 from __future__ import annotations
 
-import copy
 import logging
 import os
 import threading
@@ -30,7 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from .interceptors.corrupt import Corruptor, MutatorError, load_mutator
+from .interceptors.corrupt import Corruptor, MutatorError, copy_message, load_mutator
 from .interceptors.delay import DEFAULT_MAX_DRAIN_MS, MAX_TOTAL_DELAY_MS, DelayLine
 from .interceptors.drop import DropDecider
 from .protocol import FaultSpec
@@ -283,11 +282,8 @@ class TopicChain:
                     if publisher is not None:
                         from rclpy.serialization import deserialize_message
                         msg = deserialize_message(msg, publisher.msg_type)
-                else:
-                    # The node may reuse this object: the mutator must not edit it. A
-                    # deepcopy is the cheapest copy measured (a 4 MB cloud: 0.4 ms,
-                    # serialize + deserialize: 6.6 ms; equal for small messages).
-                    msg = copy.deepcopy(msg)
+                else:  # the node may reuse this object: the mutator must not edit it
+                    msg = copy_message(msg)
                 for f in applicable:
                     self._count(f, "seen")
                     msg = self._corrupt(f, msg)
@@ -297,19 +293,16 @@ class TopicChain:
             ms, jitter, held_by = self._delays(node)
             if held_by:
                 self._count_delay(held_by, "seen")
-                data = msg
-                if not isinstance(msg, bytes):
-                    # A snapshot now: publishers often reuse and mutate one message object.
-                    from rclpy.serialization import serialize_message
-                    data = serialize_message(msg)
+                # A snapshot now: publishers often reuse and mutate one message object.
+                # (A copy costs the publishing thread less than serializing; the release
+                # serializes, in the scheduler thread.)
+                data = msg if isinstance(msg, bytes) else copy_message(msg)
                 if self.line.hold(ms, jitter, _safe_release(publish, data, self.topic)):
                     self._count_delay(held_by, "delayed")
                 return
         if self.line.draining:  # behind the backlog a removed delay is draining
-            if not isinstance(msg, bytes):
-                from rclpy.serialization import serialize_message
-                msg = serialize_message(msg)
-            self.line.hold(0.0, 0.0, _safe_release(publish, msg, self.topic))
+            data = msg if isinstance(msg, bytes) else copy_message(msg)
+            self.line.hold(0.0, 0.0, _safe_release(publish, data, self.topic))
             return
         publish(msg)
 

@@ -82,3 +82,106 @@ def test_delay_is_not_early() -> None:
     line.hold(50, 0, lambda: (times.append(time.monotonic()), ev.set()))
     assert ev.wait(5)
     assert times[0] - start >= 0.050
+
+
+def _recorder(released: list[tuple[int, float]]):  # type: ignore[no-untyped-def]
+    def make(i: int):  # type: ignore[no-untyped-def]
+        return lambda: released.append((i, time.monotonic()))
+    return make
+
+
+def test_delay_line_close_drains_the_backlog_paced_in_order() -> None:
+    line = DelayLine("/t")
+    released: list[tuple[int, float]] = []
+    make = _recorder(released)
+    held_at = []
+    for i in range(40):
+        held_at.append(time.monotonic())
+        assert line.hold(10_000, 0, make(i))
+        time.sleep(0.005)
+    closed_at = time.monotonic()
+    assert line.close(max_drain_s=1.0) == 40 and line.draining
+    # A message published while the backlog drains queues behind it.
+    assert line.hold(0, 0, make(40))
+    assert line.wait_drained(5), f"only {len(released)} of 41 released"
+    assert not line.draining
+    assert [i for i, _ in released] == list(range(41))
+    # Released at twice the publish rate (the backlog is under max_drain_s): never due
+    # earlier than its place on that pace, so the drain cannot be one burst.
+    for (i, at), held in zip(released, held_at, strict=False):
+        assert at >= closed_at + (held - held_at[0]) / 2 - 0.001, i
+    assert released[-1][1] - closed_at < 5.0
+    # Drained and closed: the next message goes out at once, in the caller's thread.
+    assert not line.hold(10_000, 0, make(41)) and released[-1][0] == 41
+
+
+def test_delay_line_drain_speeds_up_to_end_within_max_drain() -> None:
+    line = DelayLine("/t")
+    released: list[tuple[int, float]] = []
+    make = _recorder(released)
+    for i in range(20):
+        assert line.hold(10_000, 0, make(i))
+        time.sleep(0.01)
+    # A 0.2 s backlog in at most 0.05 s: a speed-up of 5, not 2.
+    started = time.monotonic()
+    line.close(max_drain_s=0.05)
+    assert line.wait_drained(5)
+    assert [i for i, _ in released] == list(range(20))
+    assert released[-1][1] - started >= 0.19 / 5 - 0.001
+
+
+def test_delay_line_close_without_drain_releases_at_once() -> None:
+    line = DelayLine("/t")
+    released: list[tuple[int, float]] = []
+    make = _recorder(released)
+    for i in range(5):
+        line.hold(10_000, 0, make(i))
+    assert line.close(max_drain_s=0) == 5
+    assert [i for i, _ in released] == list(range(5)) and not line.draining
+
+
+def test_delay_line_ease_keeps_the_held_and_paces_the_next() -> None:
+    line = DelayLine("/t")
+    released: list[tuple[int, float]] = []
+    make = _recorder(released)
+    for i in range(10):
+        last_held = time.monotonic()
+        assert line.hold(300, 0, make(i))
+        time.sleep(0.005)
+    line.ease(shed_ms=250, max_drain_s=1.0)  # the delay goes from 300 to 50 ms
+    time.sleep(0.04)
+    held = time.monotonic()
+    assert line.hold(50, 0, make(10))
+    deadline = time.monotonic() + 5
+    while len(released) < 11 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [i for i, _ in released] == list(range(11))
+    # Not due with the last held one (a burst), but on a pace of twice the publish rate.
+    assert released[10][1] >= last_held + 0.3 + (held - last_held) / 2 - 0.001
+
+
+def test_copy_message_is_deep_and_equal() -> None:
+    import numpy as np
+    from geometry_msgs.msg import PoseWithCovariance
+    from sensor_msgs.msg import LaserScan, PointCloud2, PointField
+    from std_msgs.msg import String
+
+    from faultplane_agent.interceptors.corrupt import copy_message
+
+    scan = LaserScan(ranges=[5.0] * 8, intensities=[1.0] * 8)
+    scan.header.frame_id = "laser"
+    cloud = PointCloud2(fields=[PointField(name="x")], data=bytes(8))
+    pose = PoseWithCovariance(covariance=np.arange(36, dtype=float))
+    for original in (String(data="a"), scan, cloud, pose):
+        copied = copy_message(original)
+        assert copied == original and copied is not original
+    copied_scan, copied_cloud, copied_pose = (copy_message(m) for m in (scan, cloud, pose))
+    copied_scan.ranges[0] = 9.0
+    copied_scan.header.frame_id = "other"
+    copied_cloud.fields[0].name = "CORRUPT"
+    copied_cloud.data[0] = 7
+    copied_pose.covariance[0] = 99.0
+    copied_pose.pose.position.x = 3.0
+    assert scan.ranges[0] == 5.0 and scan.header.frame_id == "laser"
+    assert cloud.fields[0].name == "x" and cloud.data[0] == 0
+    assert pose.covariance[0] == 0.0 and pose.pose.position.x == 0.0

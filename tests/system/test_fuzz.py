@@ -86,7 +86,8 @@ class NestedFaults(RuleBasedStateMachine):
         if kind == "drop":
             block = drop_messages(topic, rate, seed=pick, **target)
         elif kind == "delay":
-            block = delay_messages(topic, ms, jitter_ms=jitter, **target)
+            # jitter_ms over 2 * ms is refused (a negative hold): keep the draw valid.
+            block = delay_messages(topic, ms, jitter_ms=min(jitter, 2 * ms), **target)
         else:
             block = corrupt_topic(topic, marker(tag), **target)
         refused = self._count(kind, topic) >= LIMITS[kind]

@@ -298,8 +298,8 @@ class _Churn:
             block = drop_messages(self.topic, self.rng.uniform(0.05, 0.5),
                                   seed=self.rng.randrange(1 << 32))
         elif kind == "delay":
-            block = delay_messages(self.topic, self.rng.randint(1, 20),
-                                   jitter_ms=self.rng.randint(0, 10))
+            ms = self.rng.randint(1, 20)
+            block = delay_messages(self.topic, ms, jitter_ms=self.rng.randint(0, min(10, 2 * ms)))
         else:
             block = corrupt_topic(self.topic, marker(tag))
         started = time.monotonic()
