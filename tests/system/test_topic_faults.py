@@ -267,6 +267,14 @@ def test_bad_input_raises_and_installs_nothing(faultplane: Coordinator, tmp_path
     with pytest.raises(ValueError, match="nested delays add"):
         with delay_messages("/chatter", 40_000), delay_messages("/chatter", 30_000):
             pytest.fail("the body must not run")
+    # A drain that could outlast the exit barrier is refused at entry (a run of its own,
+    # whose graph knows /parameter_events only).
+    with Coordinator(ack_timeout=5.0, in_process_agent=False) as short:
+        with pytest.raises(ValueError, match="does not fit the exit barrier"):
+            with delay_messages("/parameter_events", 10, max_drain_ms=4_500,
+                                coordinator=short):
+                pytest.fail("the body must not run")
+        assert short.active_faults() == []
     assert all(ids == [] for ids in faultplane.installed_faults().values())
     graph.run()
     (got,) = graph.settle(expected=100)
