@@ -114,7 +114,8 @@ class FaultHandle:
 
     def check(self) -> None:
         """Raise ``RemoteMutatorError`` if a mutator failed in a node (once per block)."""
-        error = self._block.take_mutator_error()
+        final = self._final.total.get("errors", 0) if self._final is not None else 0
+        error = self._block.take_mutator_error(final)
         if error is not None:
             raise error
 
@@ -313,17 +314,18 @@ class FaultBlock:
                 time.sleep(0.01)
         self.handle.check()
 
-    def take_mutator_error(self) -> RemoteMutatorError | None:
-        """The ``RemoteMutatorError`` to raise, the first time one is due (else None)."""
+    def take_mutator_error(self, final_errors: int = 0) -> RemoteMutatorError | None:
+        """The ``RemoteMutatorError`` to raise, the first time one is due (else None).
+
+        ``final_errors``: the errors counted by the agents at exit, if known.
+        """
         with self._lock:
             if self._error_raised or not self._errors:
                 return None
             self._error_raised = True
             first = self._errors[0]
-            count = max(len(self._errors), max(int(e.get("count", 0)) for e in self._errors))
-        final = self.handle._final
-        if final is not None:
-            count = max(count, final.total.get("errors", 0))
+            count = max(len(self._errors), final_errors,
+                        max(int(e.get("count", 0)) for e in self._errors))
         return RemoteMutatorError(
             f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
             f"{first.get('error')} ({count} error(s) so far)",

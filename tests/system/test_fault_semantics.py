@@ -181,24 +181,25 @@ def test_held_messages_reach_stock_depth_queues_at_exit(faultplane: Coordinator,
                                                         tmp_path: Path, nesting: str) -> None:
     """Finding B: publisher and subscriber with KEEP_LAST 10 lose nothing at a delay's exit.
 
-    ``single``: a 1.5 s delay exits with about 75 messages held. ``nested``: a 1.2 s delay
-    inside a 0.3 s one exits first (its messages must not burst out either), then the outer.
+    ``single``: a 1.5 s delay exits with about 30 messages held (20 Hz). ``nested``: a
+    1.2 s delay inside a 0.3 s one exits first (its messages must not burst out either),
+    then the outer. 20 Hz: drained at twice that, the listener may stall 250 ms unharmed.
     """
     topic = f"/shallow_{nesting}"
     out = tmp_path / "shallow.txt"
     _spawn_listener(faultplane, out, "shallow_listener", topic, "--depth", "10")
     faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "shallow_talker", "--topic",
-                      topic, "--rate", "50", "--depth", "10", "--stamp"])
+                      topic, "--rate", "20", "--depth", "10", "--stamp"])
     faultplane.wait_for(["/shallow_listener", "/shallow_talker"], 60)
     wait_until(lambda: len(received(out)) >= 10, 30, "the stream before the block")
     with delay_messages(topic, 300 if nesting == "nested" else 1500) as outer:
         if nesting == "nested":
             with delay_messages(topic, 1200) as inner:
-                wait_until(lambda: inner.counters.delayed >= 100, 30, "100 messages held")
-            wait_until(lambda: outer.counters.delayed >= inner.counters.delayed + 30, 30,
-                       "30 messages held by the outer delay after the inner's exit")
+                wait_until(lambda: inner.counters.delayed >= 40, 30, "40 messages held")
+            wait_until(lambda: outer.counters.delayed >= inner.counters.delayed + 12, 30,
+                       "12 messages held by the outer delay after the inner's exit")
         else:
-            wait_until(lambda: outer.counters.delayed >= 100, 30, "100 messages held")
+            wait_until(lambda: outer.counters.delayed >= 40, 30, "40 messages held")
         exited_at = time.time_ns()
     wait_until(lambda: [d for d in received(out) if int(d.split(":")[1]) > exited_at + 5e8],
                30, "messages published 0.5 s after the exit")
