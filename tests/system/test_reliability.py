@@ -298,8 +298,8 @@ class _Churn:
             block = drop_messages(self.topic, self.rng.uniform(0.05, 0.5),
                                   seed=self.rng.randrange(1 << 32))
         elif kind == "delay":
-            block = delay_messages(self.topic, self.rng.randint(1, 20),
-                                   jitter_ms=self.rng.randint(0, 10))
+            ms = self.rng.randint(1, 20)
+            block = delay_messages(self.topic, ms, jitter_ms=self.rng.randint(0, min(10, 2 * ms)))
         else:
             block = corrupt_topic(self.topic, marker(tag))
         started = time.monotonic()
@@ -1213,9 +1213,12 @@ def test_a_failing_mutator_is_reported_and_leaves_nothing_behind(
              (_raises, "ValueError: mutator refused")]
     for mutator, text in cases:
         with pytest.raises(RemoteMutatorError, match=text) as info:
-            with corrupt_topic("/mut", mutator) as handle:
-                wait_until(lambda handle=handle: handle.counters.errors >= 3, 20,
-                           f"{mutator.__name__} to fail in the node")
+            # raise_in_node: the error reaches publish(), which this node handles.
+            with corrupt_topic("/mut", mutator, on_error="raise_in_node") as handle:
+                # (handle.counters would raise at the first error: count the events.)
+                wait_until(lambda handle=handle: len([
+                    e for e in handle.events if e.get("event") == "mutator_error"]) >= 3, 20,
+                    f"{mutator.__name__} to fail in the node")
         assert info.value.pid == talker.pid
         assert mutator.__name__ in info.value.remote_traceback
         assert_nothing_installed(faultplane)
