@@ -25,6 +25,8 @@ recorder is faulted like every other subscriber and records the degraded stream.
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import itertools
 import json
 import logging
@@ -36,7 +38,9 @@ import socket
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -60,6 +64,7 @@ QOS_DEPTH = 10000  # a cap on the backlog, not an allocation: 10 s at 1 kHz
 DISCOVERY_PERIOD_S = 0.1
 FLUSH_PERIOD_S = 1.0
 MATCH_TIMEOUT_S = 3.0
+RECENT_KEYS = 10000  # per topic with several subscriptions: 10 s of keys at 1 kHz
 COMPRESSIONS = ("zstd", "lz4", "none")
 
 # The timeline's JSON schema (draft 2020-12). Every event has ``event``, ``time`` and
@@ -102,10 +107,57 @@ EVENT_JSON_SCHEMA: dict[str, Any] = {
 _counter = itertools.count(1)
 _registry_lock = threading.Lock()
 _unreported: list[Capture] = []
+_writing: dict[tuple[int, int], Path] = {}  # (st_dev, st_ino) -> path, captures open here
 
 
 class CaptureError(RuntimeError):
-    """The capture could not write its file (raised at exit if the block did not raise)."""
+    """The capture could not write its file: raised at entry when the file is already being
+    written by another capture (of this process or another), at exit when writing failed
+    (unless the block itself raised)."""
+
+
+# ---------------------------------------------------------------------- one writer per file
+
+
+def _claim_file(path: Path) -> IO[bytes]:
+    """Open ``path`` for writing, empty, holding an exclusive ``flock`` until it is closed.
+
+    The lock is on the file (any name or link of it), per open file description: a second
+    capture to the same file is refused whether it runs in this process, in a thread or
+    in another process (pytest-xdist workers, two runs). The file is emptied only once
+    the lock is held, so a refused capture leaves the other's file untouched.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        info = os.fstat(fd)
+        key = (info.st_dev, info.st_ino)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                raise
+            with _registry_lock:
+                holder = _writing.get(key)
+            by = (f"the capture to {holder} in this process" if holder is not None
+                  else "a capture in another process")
+            raise CaptureError(f"faultplane capture {path}: the file is already being "
+                               f"written by {by}; two captures cannot share a file "
+                               "(give each its own path)") from None
+        os.ftruncate(fd, 0)
+        with _registry_lock:
+            _writing[key] = path
+        return open(fd, "wb", closefd=True)  # closed by _finish
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _release_file(fh: IO[bytes]) -> None:
+    """Forget ``fh``'s file as written here (its lock goes with its descriptor)."""
+    with contextlib.suppress(OSError, ValueError):
+        info = os.fstat(fh.fileno())
+        with _registry_lock:
+            _writing.pop((info.st_dev, info.st_ino), None)
 
 
 # ---------------------------------------------------------------------- pytest glue
@@ -196,7 +248,7 @@ class Capture:
         with self._cond:
             while self._counts.get(topic, 0) < count:
                 remaining = deadline - time.monotonic()
-                if remaining <= 0 or self.finished:
+                if remaining <= 0 or self.finished or self.error is not None:
                     return self._counts.get(topic, 0) >= count
                 self._cond.wait(remaining)
             return True
@@ -206,6 +258,19 @@ class Capture:
         return f"<Capture {self.path} {state} topics={sorted(self.topics)}>"
 
     # -- filled by the recorder
+    def _fail(self, error: str) -> None:
+        with self._cond:
+            if self.error is None:
+                self.error = error
+            self._cond.notify_all()
+
+    def _set_final_counts(self, stopped: dict[str, Any], events_topic: str) -> None:
+        """Put the file's final counts, ``stopped`` itself included, into it."""
+        with self._lock:
+            counts = dict(self._counts)
+            counts[events_topic] = counts.get(events_topic, 0) + 1
+            stopped["counts"] = counts
+
     def _add_count(self, topic: str) -> None:
         with self._cond:
             self._counts[topic] = self._counts.get(topic, 0) + 1
@@ -224,6 +289,34 @@ class Capture:
 
 
 _STOP = object()
+
+
+@dataclass
+class _TopicRecording:
+    """One recorded topic and its subscriptions: the one chosen at discovery and, when
+    publishers with an incompatible QoS join, more relaxed ones next to it. With more
+    than one, a message may arrive once per subscription: each is recorded once, by
+    its key (the publisher's source timestamp and sequence number).
+
+    Touched only by the recording thread (callbacks and discovery run there).
+    """
+
+    msg_type: Any
+    subscriptions: list[Any] = field(default_factory=list)
+    qos: list[Any] = field(default_factory=list)  # of each subscription
+    incompatible: set[str] = field(default_factory=set)  # policies reported since the last
+    recent: deque[tuple[int, int]] = field(default_factory=deque)
+    recent_keys: set[tuple[int, int]] = field(default_factory=set)
+
+    def duplicate(self, key: tuple[int, int]) -> bool:
+        """True for a message key seen already; else remember it (the last RECENT_KEYS)."""
+        if key in self.recent_keys:
+            return True
+        self.recent_keys.add(key)
+        self.recent.append(key)
+        if len(self.recent) > RECENT_KEYS:
+            self.recent_keys.discard(self.recent.popleft())
+        return False
 
 
 class CaptureBlock:
@@ -260,10 +353,11 @@ class CaptureBlock:
         self._entered = False
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._stop = threading.Event()
-        self._subscriptions: dict[str, Any] = {}
+        self._recordings: dict[str, _TopicRecording] = {}
         self._fault_info: dict[str, dict[str, Any]] = {}
         self._event_seq = itertools.count(1)
         self._seq_lock = threading.Lock()
+        self._timeline_closed = False
         self._node: Any = None
         self._executor: Any = None
         self._spin_thread: threading.Thread | None = None
@@ -308,7 +402,7 @@ class CaptureBlock:
 
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                        "none": CompressionType.NONE}[self._compression]
-        self._file = open(path, "wb")  # noqa: SIM115 (closed by _finish)
+        self._file = _claim_file(path)
         self._writer = Writer(self._file, compression=compression)
         self._writer.start(profile="ros2", library=f"faultplane/{__version__}")
         schema_id = 0
@@ -352,7 +446,7 @@ class CaptureBlock:
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self._node)
         self._discover()
-        self._wait_matched(list(self._subscriptions))
+        self._wait_matched(list(self._recordings))
         self._spin_thread = threading.Thread(target=self._spin_loop,
                                              name="faultplane-capture-spin", daemon=True)
         self._spin_thread.start()
@@ -375,6 +469,7 @@ class CaptureBlock:
                 next_discovery = now + DISCOVERY_PERIOD_S
                 try:
                     self._discover()
+                    self._review_subscriptions()
                 except Exception:
                     if not self._stop.is_set():
                         log.exception("faultplane capture: topic discovery failed")
@@ -389,15 +484,14 @@ class CaptureBlock:
         node = self._node
         skipped = self.capture.skipped
         for topic, types in node.get_topic_names_and_types():
-            if topic in self._subscriptions or topic in skipped:
+            if topic in self._recordings or topic in skipped:
                 continue
             if self._topics is not None:
                 if topic not in self._topics:
                     continue
             elif _hidden(topic) or topic.startswith("/faultplane/"):
                 continue
-            publishers = [i for i in node.get_publishers_info_by_topic(topic)
-                          if not self._own_publisher(i)]
+            publishers = self._publishers(topic)
             if not publishers:
                 continue
             self._subscribe(topic, list(types), publishers)
@@ -418,16 +512,79 @@ class CaptureBlock:
             return
         qos = self._qos_for(publishers)
         self._queue.put(("channel", topic, schema_name(type_name), definition, qos))
-        callback = self._make_callback(topic)
-        subscription = self._node.create_subscription(msg_type, topic, callback, qos,
-                                                      raw=True)
-        self._subscriptions[topic] = subscription
+        recording = self._recordings[topic] = _TopicRecording(msg_type)
+        self._open_subscription(topic, recording, qos)
         with self.capture._lock:
             self.capture._topics[topic] = schema_name(type_name)
         self._record({"event": "capture_topic", "time": time.time(), "topic": topic,
                       "type": schema_name(type_name), "publishers": len(publishers),
                       "reliability": qos.reliability.name.lower(),
                       "durability": qos.durability.name.lower()})
+
+    def _open_subscription(self, topic: str, recording: _TopicRecording, qos: Any) -> None:
+        """Add a subscription with ``qos`` to ``recording`` (the others stay)."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from rclpy.qos import QoSPolicyKind
+
+        def on_incompatible(event: Any) -> None:
+            # Instead of rclpy's default (a console warning): record that publisher too.
+            recording.incompatible.add(QoSPolicyKind(event.last_policy_kind).name)
+
+        recording.subscriptions.append(self._node.create_subscription(
+            recording.msg_type, topic, self._make_callback(topic, recording), qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=on_incompatible)))
+        recording.qos.append(qos)
+
+    def _review_subscriptions(self) -> None:
+        """Record publishers that joined with a QoS a recording subscription does not
+        match (a BEST_EFFORT one on a RELIABLE recording, a VOLATILE one on a
+        TRANSIENT_LOCAL one) with a second, relaxed subscription next to the first: the
+        publishers matched so far keep the QoS chosen for them."""
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        for topic, recording in self._recordings.items():
+            if not recording.incompatible:
+                continue
+            policies, recording.incompatible = sorted(recording.incompatible), set()
+            last = recording.qos[-1]
+            publishers = self._publishers(topic)
+            wanted = self._qos_for(publishers)
+            # Relax the most relaxed subscription on what the event names (the graph may
+            # not list the new publisher yet) and on what the graph says.
+            best_effort = "RELIABILITY" in policies or \
+                ReliabilityPolicy.BEST_EFFORT in (last.reliability, wanted.reliability)
+            volatile = "DURABILITY" in policies or \
+                DurabilityPolicy.VOLATILE in (last.durability, wanted.durability)
+            reliability = ReliabilityPolicy.BEST_EFFORT if best_effort \
+                else ReliabilityPolicy.RELIABLE
+            durability = DurabilityPolicy.VOLATILE if volatile \
+                else DurabilityPolicy.TRANSIENT_LOCAL
+            if any((q.reliability, q.durability) == (reliability, durability)
+                   for q in recording.qos):
+                if (last.reliability, last.durability) == \
+                        (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE):
+                    self._warn(topic, f"a publisher of {topic} offers a QoS incompatible "
+                               f"even with best_effort/volatile ({', '.join(policies)}): "
+                               "its messages are not recorded")
+                continue  # covered already (a late event of an older subscription)
+            qos = QoSProfile(history=last.history, depth=last.depth,
+                             reliability=reliability,
+                             durability=durability)  # type: ignore[no-untyped-call]
+            self._open_subscription(topic, recording, qos)
+            log.info("faultplane capture: %s: a publisher with an incompatible QoS (%s) "
+                     "joined; also recording it %s/%s", topic, ", ".join(policies),
+                     reliability.name.lower(), durability.name.lower())
+            self._record({"event": "capture_qos_mismatch", "time": time.time(),
+                          "topic": topic, "policies": policies,
+                          "publishers": len(publishers),
+                          "reliability": reliability.name.lower(),
+                          "durability": durability.name.lower(),
+                          "subscriptions": len(recording.subscriptions)})
+
+    def _publishers(self, topic: str) -> list[Any]:
+        """The graph's publishers of ``topic``, faultplane's and the recorder's excepted."""
+        return [i for i in self._node.get_publishers_info_by_topic(topic)
+                if not self._own_publisher(i)]
 
     def _qos_for(self, publishers: list[Any]) -> Any:
         from rclpy.qos import (
@@ -449,7 +606,7 @@ class CaptureBlock:
             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
             else DurabilityPolicy.VOLATILE)  # type: ignore[no-untyped-call]
 
-    def _make_callback(self, topic: str) -> Any:
+    def _make_callback(self, topic: str, recording: _TopicRecording) -> Any:
         put = self._queue.put
         time_ns = time.time_ns
 
@@ -457,6 +614,11 @@ class CaptureBlock:
             stamp = time_ns()
             source = info.get("source_timestamp") if isinstance(info, dict) else None
             seq = info.get("publication_sequence_number") if isinstance(info, dict) else None
+            # Several subscriptions (mixed QoS) may each deliver one message: a
+            # publisher's (source timestamp, sequence number) identifies it.
+            if source and seq and len(recording.subscriptions) > 1 and \
+                    recording.duplicate((int(source), int(seq))):
+                return
             put(("msg", topic, data, stamp, int(source) if source else stamp,
                  int(seq) & 0xFFFFFFFF if seq else 0))
 
@@ -467,12 +629,11 @@ class CaptureBlock:
         if not topics or self._match_timeout == 0:
             return
         deadline = time.monotonic() + self._match_timeout
-        node = self._node
         pending = list(topics)
         while pending and time.monotonic() < deadline:
-            pending = [t for t in pending if self._subscriptions[t].get_publisher_count() <
-                       len([i for i in node.get_publishers_info_by_topic(t)
-                            if not self._own_publisher(i)])]
+            pending = [t for t in pending
+                       if self._recordings[t].subscriptions[0].get_publisher_count() <
+                       len(self._publishers(t))]
             if pending:
                 self._stop.wait(0.01)
         if pending:
@@ -605,11 +766,16 @@ class CaptureBlock:
 
     def _record(self, event: dict[str, Any]) -> None:
         assert self.capture is not None
-        with self._seq_lock:
+        with self._seq_lock:  # queued in seq order; nothing after capture_stopped
+            if self._timeline_closed:
+                log.debug("faultplane capture: %s after capture_stopped, not recorded",
+                          event.get("event"))
+                return
+            self._timeline_closed = event.get("event") == "capture_stopped"
             seq = next(self._event_seq)
             record = self._enrich(event, seq)
-        self.capture._add_event(record)
-        self._queue.put(("event", record))
+            self.capture._add_event(record)
+            self._queue.put(("event", record))
 
     def _enrich(self, event: dict[str, Any], seq: int) -> dict[str, Any]:
         record = dict(event)
@@ -638,7 +804,7 @@ class CaptureBlock:
         cap = self.capture
         writer = self._writer
         last_flush = time.monotonic()
-        failed = False
+        failed = ended = False
         while True:
             try:
                 item = self._queue.get(timeout=FLUSH_PERIOD_S)
@@ -646,21 +812,27 @@ class CaptureBlock:
                 item = None
             if item is _STOP:
                 return
-            if failed:
+            if failed or ended:
                 continue  # keep draining, so memory does not grow
             try:
                 if item is not None:
-                    self._write(writer, cap, item)
+                    ended = self._write(writer, cap, item)
                 now = time.monotonic()
                 if now - last_flush >= FLUSH_PERIOD_S:
                     writer.flush()  # a crash leaves at most a second unrecoverable
                     last_flush = now
             except Exception as exc:
                 failed = True
-                cap.error = f"{type(exc).__name__}: {exc}"
-                log.exception("faultplane capture: writing %s failed", cap.path)
+                cap._fail(f"{type(exc).__name__}: {exc}")
+                if isinstance(exc, OSError):  # disk full, quota, file size limit: no bug
+                    log.error("faultplane capture: writing %s failed: %s; recording "
+                              "stopped, the file is incomplete (%d messages written)",
+                              cap.path, exc, sum(cap.counts.values()))
+                else:
+                    log.exception("faultplane capture: writing %s failed", cap.path)
 
-    def _write(self, writer: Any, cap: Capture, item: tuple[Any, ...]) -> None:
+    def _write(self, writer: Any, cap: Capture, item: tuple[Any, ...]) -> bool:
+        """Write one queued item; True once it was the last (``capture_stopped``)."""
         kind = item[0]
         if kind == "msg":
             _, topic, data, log_time, publish_time, seq = item
@@ -669,11 +841,15 @@ class CaptureBlock:
             cap._add_count(topic)
         elif kind == "event":
             record = item[1]
+            last = bool(record.get("event") == "capture_stopped")
+            if last:  # the file's final counts: everything queued before it is written
+                cap._set_final_counts(record, EVENTS_TOPIC)
             stamp = int(float(record["time"]) * 1e9)
             data = json.dumps(record, default=str, sort_keys=True).encode()
             writer.add_message(self._events_channel, log_time=stamp, data=data,
                                publish_time=stamp, sequence=int(record["seq"]) & 0xFFFFFFFF)
             cap._add_count(EVENTS_TOPIC)
+            return last
         elif kind == "channel":
             _, topic, name, definition, qos = item
             schema_id = self._schemas.get(name)
@@ -683,6 +859,7 @@ class CaptureBlock:
             metadata = {"offered_qos_profiles": _qos_yaml(qos)} if qos is not None else {
                 "faultplane_published": "true"}
             self._channels[topic] = writer.register_channel(topic, "cdr", schema_id, metadata)
+        return False
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -710,10 +887,11 @@ class CaptureBlock:
         coord = getattr(self, "_coord", None)
         if coord is not None:
             coord.remove_event_listener(self._on_event)
-        if cap is not None and self._writer is not None:
+        opened = self._writer is not None
+        if cap is not None and opened:
             cap.stopped_at = time.time()
             stopped: dict[str, Any] = {"event": "capture_stopped", "time": cap.stopped_at,
-                                       "counts": cap.counts}
+                                       "counts": {}}  # filled in when it is written
             if exc is not None:
                 stopped["exception"] = f"{type(exc).__name__}: {exc}"[:2000]
             self._record(stopped)
@@ -722,18 +900,15 @@ class CaptureBlock:
             self._writer_thread.join()
         if cap is not None and cap.error:
             errors.append(cap.error)
-        try:
-            self._finish(exc)
-        except Exception as e:
-            log.exception("faultplane capture: could not finish %s",
-                          cap.path if cap else "the file")
-            errors.append(f"{type(e).__name__}: {e}")
-        if cap is not None:
+        finish_error = self._finish(exc, write=cap is None or cap.error is None)
+        if finish_error is not None:
+            errors.append(finish_error)
+        if cap is not None and opened:
             with cap._cond:
                 cap.finished = not errors
+                if errors and cap.error is None:
+                    cap.error = errors[0]
                 cap._cond.notify_all()
-            if errors and cap.error is None:
-                cap.error = errors[0]
             log.info("faultplane: capture %s: %s", cap.path, cap.counts)
         return errors[0] if errors else None
 
@@ -741,10 +916,11 @@ class CaptureBlock:
         executor, node = self._executor, self._node
         self._executor = self._node = None
         if node is not None:
-            for subscription in self._subscriptions.values():
-                with contextlib.suppress(Exception):
-                    node.destroy_subscription(subscription)
-            self._subscriptions.clear()
+            for recording in self._recordings.values():
+                for subscription in recording.subscriptions:
+                    with contextlib.suppress(Exception):
+                        node.destroy_subscription(subscription)
+            self._recordings.clear()
         if executor is not None:
             with contextlib.suppress(Exception):
                 executor.remove_node(node)
@@ -752,32 +928,56 @@ class CaptureBlock:
         if node is not None:
             node.destroy_node()
 
-    def _finish(self, exc: BaseException | None) -> None:
+    def _finish(self, exc: BaseException | None, *, write: bool) -> str | None:
+        """Write the summary and close the file (only close it when ``write`` is False:
+        the writer failed already); the error, logged once, or None."""
         cap, writer, fh = self.capture, self._writer, self._file
         self._writer = self._file = None
+        if fh is None:
+            return None
+        where = cap.path if cap is not None else "the file"
+        error: str | None = None
         try:
-            if writer is not None and cap is not None:
-                coord = getattr(self, "_coord", None)
-                writer.add_metadata(METADATA_NAME, {
-                    "faultplane_version": __version__,
-                    "session_id": cap.session_id,
-                    "test_id": cap.test_id or "",
-                    "seeds": json.dumps(cap.seeds),
-                    "started_at": _iso(cap.started_at),
-                    "stopped_at": _iso(cap.stopped_at),
-                    "topics": json.dumps(cap.topics, sort_keys=True),
-                    "skipped_topics": json.dumps(cap.skipped, sort_keys=True),
-                    "domain_id": str(getattr(coord, "domain_id", "")),
-                    "recorder_node": cap.recorder_node,
-                    "include_published": json.dumps(self._include_published),
-                    "host": socket.gethostname(),
-                    "pid": str(os.getpid()),
-                    "outcome": "ok" if exc is None else f"{type(exc).__name__}: {exc}"[:2000],
-                })
-                writer.finish()
+            if write and writer is not None and cap is not None:
+                self._write_summary(writer, cap, exc)
+        except OSError as e:  # disk full, quota, file size limit: no bug
+            error = f"{type(e).__name__}: {e}"
+            log.error("faultplane capture: could not finish %s: %s; the file is incomplete",
+                      where, e)
+        except Exception as e:
+            error = f"{type(e).__name__}: {e}"
+            log.exception("faultplane capture: could not finish %s", where)
         finally:
-            if fh is not None:
-                fh.close()
+            _release_file(fh)
+            try:
+                fh.close()  # flushes: a full disk may show only here
+            except OSError as e:
+                # After an error, what is still buffered cannot be written either.
+                if write and error is None:
+                    error = f"{type(e).__name__}: {e}"
+                    log.error("faultplane capture: could not finish %s: %s; the file is "
+                              "incomplete", where, e)
+        return error
+
+    def _write_summary(self, writer: Any, cap: Capture, exc: BaseException | None) -> None:
+        coord = getattr(self, "_coord", None)
+        writer.add_metadata(METADATA_NAME, {
+            "faultplane_version": __version__,
+            "session_id": cap.session_id,
+            "test_id": cap.test_id or "",
+            "seeds": json.dumps(cap.seeds),
+            "started_at": _iso(cap.started_at),
+            "stopped_at": _iso(cap.stopped_at),
+            "topics": json.dumps(cap.topics, sort_keys=True),
+            "skipped_topics": json.dumps(cap.skipped, sort_keys=True),
+            "domain_id": str(getattr(coord, "domain_id", "")),
+            "recorder_node": cap.recorder_node,
+            "include_published": json.dumps(self._include_published),
+            "host": socket.gethostname(),
+            "pid": str(os.getpid()),
+            "outcome": "ok" if exc is None else f"{type(exc).__name__}: {exc}"[:2000],
+        })
+        writer.finish()
 
 
 def mcap_capture(path: str | os.PathLike[str] | None = None,

@@ -9,7 +9,6 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -201,7 +200,8 @@ def test_a_capture_to_a_path_another_process_writes_is_refused(
     assert data.events[-1]["event"] == "capture_stopped"
     assert read_stream(path)[EVENTS_TOPIC] == len(data.events)
     from rosbags.highlevel import AnyReader
-    with AnyReader([path]) as reader:
+    from rosbags.typesys import Stores, get_typestore
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         assert reader.message_count == len(data.events)
 
 
@@ -238,12 +238,13 @@ def test_a_publisher_joining_with_incompatible_qos_is_recorded(
         assert mine == [f"{pub.name}:{n}" for n in range(1, pub.count + 1)], pub.name
     assert len(values) == first.count + joining.count
     assert len(read_rosbags(cap.path, topic)) == len(values)
-    changed = of_kind(data.events, "capture_qos_changed")
-    assert len(changed) == 1, [e["event"] for e in data.events]
-    assert changed[0]["topic"] == topic
-    assert (changed[0]["reliability"], changed[0]["durability"]) == \
-        ("best_effort" if "best_effort" in (first_qos[0], joining_qos[0]) else "reliable",
-         "volatile")
+    # The first publisher keeps the subscription chosen for it; a second one, relaxed on
+    # the conflicting policy, records the joining publisher.
+    [mismatch] = of_kind(data.events, "capture_qos_mismatch")
+    assert mismatch["topic"] == topic and mismatch["subscriptions"] == 2
+    relaxed = ("best_effort" if joining_qos[0] == "best_effort" else first_qos[0],
+               "volatile")
+    assert (mismatch["reliability"], mismatch["durability"]) == relaxed
     assert not cap.skipped
 
 
