@@ -124,30 +124,38 @@ def _claim_file(path: Path) -> IO[bytes]:
 
     The lock is on the file (any name or link of it), per open file description: a second
     capture to the same file is refused whether it runs in this process, in a thread or
-    in another process (pytest-xdist workers, two runs). The file is emptied only once
-    the lock is held, so a refused capture leaves the other's file untouched.
+    in another process (pytest-xdist workers, two runs); the registry of this process's
+    files also covers file systems that emulate ``flock`` per process. The file is
+    emptied only once the lock is held, so a refused capture leaves the other's file
+    untouched.
     """
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    key: tuple[int, int] | None = None
     try:
         info = os.fstat(fd)
-        key = (info.st_dev, info.st_ino)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
-                raise
-            with _registry_lock:
-                holder = _writing.get(key)
-            by = (f"the capture to {holder} in this process" if holder is not None
-                  else "a capture in another process")
-            raise CaptureError(f"faultplane capture {path}: the file is already being "
-                               f"written by {by}; two captures cannot share a file "
-                               "(give each its own path)") from None
-        os.ftruncate(fd, 0)
         with _registry_lock:
-            _writing[key] = path
+            holder = _writing.get((info.st_dev, info.st_ino))
+            writer = f"the capture to {holder} in this process" if holder else None
+            if writer is None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError as exc:
+                    if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                        raise
+                    writer = "a capture in another process"
+                else:
+                    key = (info.st_dev, info.st_ino)
+                    _writing[key] = path
+        if writer is not None:
+            raise CaptureError(f"faultplane capture {path}: the file is already being "
+                               f"written by {writer}; two captures cannot share a file "
+                               "(give each its own path)")
+        os.ftruncate(fd, 0)
         return open(fd, "wb", closefd=True)  # closed by _finish
     except BaseException:
+        if key is not None:
+            with _registry_lock:
+                _writing.pop(key, None)
         os.close(fd)
         raise
 
@@ -169,6 +177,20 @@ def current_test_id() -> str | None:
     if not value:
         return None
     return value.rsplit(" (", 1)[0] if value.endswith(")") else value
+
+
+def take_all_captures() -> list[Capture]:
+    """Every capture not handed out yet (their tests never reported: an interruption)."""
+    with _registry_lock:
+        mine = list(_unreported)
+        _unreported.clear()
+    return mine
+
+
+def has_captures(test_id: str) -> bool:
+    """Whether captures started under ``test_id`` wait to be handed out."""
+    with _registry_lock:
+        return any(c.test_id == test_id for c in _unreported)
 
 
 def take_captures(test_id: str) -> list[Capture]:

@@ -233,4 +233,4 @@ def test_markers_that_cannot_take_effect_fail_and_say_why(tmp_path: Path) -> Non
     good = cases["test_function_marker_with_the_test_fixture"]
     assert not [c for c in good if c.tag in ("error", "failure")], output
     # A module-level marker no test of the module uses: a warning.
-    assert "test_unused.py" in output and "uses neither" in output, output
+    assert "test_unused.py" in output and "none of its tests uses" in output, output
