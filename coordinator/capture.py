@@ -65,6 +65,7 @@ DISCOVERY_PERIOD_S = 0.1
 FLUSH_PERIOD_S = 1.0
 MATCH_TIMEOUT_S = 3.0
 RECENT_KEYS = 10000  # per topic with several subscriptions: 10 s of keys at 1 kHz
+HOLD_S = 1.0  # what only a relaxed subscription got waits this long for the primary's copy
 COMPRESSIONS = ("zstd", "lz4", "none")
 
 # The timeline's JSON schema (draft 2020-12). Every event has ``event``, ``time`` and
@@ -315,30 +316,60 @@ _STOP = object()
 
 @dataclass
 class _TopicRecording:
-    """One recorded topic and its subscriptions: the one chosen at discovery and, when
-    publishers with an incompatible QoS join, more relaxed ones next to it. With more
-    than one, a message may arrive once per subscription: each is recorded once, by
-    its key (the publisher's source timestamp and sequence number).
+    """One recorded topic and its subscriptions: the one chosen at discovery (the
+    primary) and, when publishers with an incompatible QoS join, more relaxed ones next
+    to it. With more than one, a message may arrive once per subscription; it is
+    written once, by its key (the publisher's source timestamp and sequence number).
+    What only a relaxed subscription delivered is held ``HOLD_S`` first: if the primary
+    delivers it too (a reliable repair, later), the primary's copy is written, so a
+    compatible publisher's messages stay in the order a subscriber with the primary's
+    QoS saw them.
 
     Touched only by the recording thread (callbacks and discovery run there).
     """
 
     msg_type: Any
+    remember: bool = False  # remember keys from the start (see _subscribe)
     subscriptions: list[Any] = field(default_factory=list)
     qos: list[Any] = field(default_factory=list)  # of each subscription
     incompatible: set[str] = field(default_factory=set)  # policies reported since the last
     recent: deque[tuple[int, int]] = field(default_factory=deque)
     recent_keys: set[tuple[int, int]] = field(default_factory=set)
+    held: dict[tuple[int, int], tuple[float, tuple[Any, ...]]] = field(default_factory=dict)
 
-    def duplicate(self, key: tuple[int, int]) -> bool:
-        """True for a message key seen already; else remember it (the last RECENT_KEYS)."""
+    def deduplicating(self) -> bool:
+        return self.remember or len(self.subscriptions) > 1
+
+    def accept(self, primary: bool, key: tuple[int, int], item: tuple[Any, ...],
+               put: Any) -> None:
+        """Write ``item`` (via ``put``), hold it, or drop it as a copy."""
+        if primary:
+            if self.held.pop(key, None) is not None:
+                put(item)  # a relaxed subscription had it first: this copy is written
+            elif self._remember(key):
+                put(item)
+        elif self._remember(key):
+            self.held[key] = (time.monotonic() + HOLD_S, item)
+
+    def release(self, put: Any, everything: bool = False) -> None:
+        """Write the held messages whose time is up (all of them with ``everything``)."""
+        now = time.monotonic()
+        while self.held:
+            key, (due, item) = next(iter(self.held.items()))  # held in arrival order
+            if due > now and not everything:
+                return
+            del self.held[key]
+            put(item)
+
+    def _remember(self, key: tuple[int, int]) -> bool:
+        """False for a key seen already; else remember it (the last RECENT_KEYS)."""
         if key in self.recent_keys:
-            return True
+            return False
         self.recent_keys.add(key)
         self.recent.append(key)
         if len(self.recent) > RECENT_KEYS:
             self.recent_keys.discard(self.recent.popleft())
-        return False
+        return True
 
 
 class CaptureBlock:
@@ -376,6 +407,7 @@ class CaptureBlock:
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._recordings: dict[str, _TopicRecording] = {}
+        self._held: list[_TopicRecording] = []  # those with relaxed subscriptions
         self._fault_info: dict[str, dict[str, Any]] = {}
         self._event_seq = itertools.count(1)
         self._seq_lock = threading.Lock()
@@ -474,6 +506,13 @@ class CaptureBlock:
         self._spin_thread.start()
 
     def _spin_loop(self) -> None:
+        try:
+            self._spin()
+        finally:  # what relaxed subscriptions hold goes in before capture_stopped
+            for recording in list(self._recordings.values()):
+                recording.release(self._queue.put, everything=True)
+
+    def _spin(self) -> None:
         next_discovery = time.monotonic() + DISCOVERY_PERIOD_S
         while not self._stop.is_set():
             try:
@@ -486,6 +525,8 @@ class CaptureBlock:
                                 "%s was recording", self.capture.path if self.capture else "")
                     return
                 log.exception("faultplane capture: a recording callback failed")
+            for recording in self._held:
+                recording.release(self._queue.put)
             now = time.monotonic()
             if now >= next_discovery:
                 next_discovery = now + DISCOVERY_PERIOD_S
@@ -534,7 +575,13 @@ class CaptureBlock:
             return
         qos = self._qos_for(publishers)
         self._queue.put(("channel", topic, schema_name(type_name), definition, qos))
-        recording = self._recordings[topic] = _TopicRecording(msg_type)
+        from rclpy.qos import DurabilityPolicy
+
+        # A latched topic's stored history comes again to any later latched subscription:
+        # remember its keys from the start, to write each message once (such topics are
+        # rarely fast).
+        recording = self._recordings[topic] = _TopicRecording(
+            msg_type, remember=qos.durability == DurabilityPolicy.TRANSIENT_LOCAL)
         self._open_subscription(topic, recording, qos)
         with self.capture._lock:
             self.capture._topics[topic] = schema_name(type_name)
@@ -552,10 +599,13 @@ class CaptureBlock:
             # Instead of rclpy's default (a console warning): record that publisher too.
             recording.incompatible.add(QoSPolicyKind(event.last_policy_kind).name)
 
+        callback = self._make_callback(topic, recording, not recording.subscriptions)
         recording.subscriptions.append(self._node.create_subscription(
-            recording.msg_type, topic, self._make_callback(topic, recording), qos, raw=True,
+            recording.msg_type, topic, callback, qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=on_incompatible)))
         recording.qos.append(qos)
+        if len(recording.subscriptions) == 2:
+            self._held.append(recording)
 
     def _review_subscriptions(self) -> None:
         """Record publishers that joined with a QoS a recording subscription does not
@@ -628,7 +678,7 @@ class CaptureBlock:
             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
             else DurabilityPolicy.VOLATILE)  # type: ignore[no-untyped-call]
 
-    def _make_callback(self, topic: str, recording: _TopicRecording) -> Any:
+    def _make_callback(self, topic: str, recording: _TopicRecording, primary: bool) -> Any:
         put = self._queue.put
         time_ns = time.time_ns
 
@@ -636,13 +686,14 @@ class CaptureBlock:
             stamp = time_ns()
             source = info.get("source_timestamp") if isinstance(info, dict) else None
             seq = info.get("publication_sequence_number") if isinstance(info, dict) else None
+            item = ("msg", topic, data, stamp, int(source) if source else stamp,
+                    int(seq) & 0xFFFFFFFF if seq else 0)
             # Several subscriptions (mixed QoS) may each deliver one message: a
             # publisher's (source timestamp, sequence number) identifies it.
-            if source and seq and len(recording.subscriptions) > 1 and \
-                    recording.duplicate((int(source), int(seq))):
-                return
-            put(("msg", topic, data, stamp, int(source) if source else stamp,
-                 int(seq) & 0xFFFFFFFF if seq else 0))
+            if source and seq and recording.deduplicating():
+                recording.accept(primary, (int(source), int(seq)), item, put)
+            else:
+                put(item)
 
         return on_message
 

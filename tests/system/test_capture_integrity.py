@@ -211,7 +211,10 @@ def test_a_capture_to_a_path_another_process_writes_is_refused(
 @pytest.mark.parametrize(("first_qos", "joining_qos"), [
     (("reliable", "volatile"), ("best_effort", "volatile")),
     (("reliable", "transient_local"), ("reliable", "volatile")),
-], ids=["best_effort_joins_reliable", "volatile_joins_transient_local"])
+    # The relaxed subscription is latched too: the stored history must not come twice.
+    (("reliable", "transient_local"), ("best_effort", "transient_local")),
+], ids=["best_effort_joins_reliable", "volatile_joins_transient_local",
+        "best_effort_joins_latched"])
 def test_a_publisher_joining_with_incompatible_qos_is_recorded(
         faultplane: Coordinator, tmp_path: Path, first_qos: tuple[str, str],
         joining_qos: tuple[str, str]) -> None:
@@ -243,7 +246,8 @@ def test_a_publisher_joining_with_incompatible_qos_is_recorded(
     [mismatch] = of_kind(data.events, "capture_qos_mismatch")
     assert mismatch["topic"] == topic and mismatch["subscriptions"] == 2
     relaxed = ("best_effort" if joining_qos[0] == "best_effort" else first_qos[0],
-               "volatile")
+               "volatile" if "volatile" in (first_qos[1], joining_qos[1])
+               else "transient_local")
     assert (mismatch["reliability"], mismatch["durability"]) == relaxed
     assert not cap.skipped
 
