@@ -961,10 +961,11 @@ class CaptureBlock:
         if coord is not None:
             coord.remove_event_listener(self._on_event)
         opened = self._writer is not None
+        stopped: dict[str, Any] = {}
         if cap is not None and opened:
             cap.stopped_at = time.time()
-            stopped: dict[str, Any] = {"event": "capture_stopped", "time": cap.stopped_at,
-                                       "counts": {}}  # filled in when it is written
+            stopped = {"event": "capture_stopped", "time": cap.stopped_at,
+                       "counts": {}}  # filled in when it is written
             if exc is not None:
                 stopped["exception"] = f"{type(exc).__name__}: {exc}"[:2000]
             self._record(stopped)
@@ -973,6 +974,8 @@ class CaptureBlock:
             self._writer_thread.join()
         if cap is not None and cap.error:
             errors.append(cap.error)
+            with cap._lock:  # not written: the handle still says what the file holds
+                stopped.setdefault("counts", {}).update(cap._counts)
         finish_error = self._finish(exc, write=cap is None or cap.error is None)
         if finish_error is not None:
             errors.append(finish_error)

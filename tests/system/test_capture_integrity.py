@@ -4,10 +4,12 @@ final counts, failures reported once (real node processes, real files, read back
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -279,8 +281,9 @@ def test_capture_stopped_counts_are_the_counts_of_the_finished_file(
 # ---------------------------------------------------------------------- a full disk
 
 
-# A run whose process may not write files larger than `limit` bytes (RLIMIT_FSIZE, as a
-# full disk: writes fail with an OSError), recording 256 KiB clouds uncompressed.
+# A run recording 256 KiB clouds uncompressed to a file that cannot grow past a point:
+# with `limit` > 0 this process may not write files larger than `limit` bytes
+# (RLIMIT_FSIZE: writes fail with EFBIG); with 0 the file is on a small full file system.
 FULL_DISK = textwrap.dedent("""
     import logging, resource, signal, sys, time
     from pathlib import Path
@@ -298,10 +301,11 @@ FULL_DISK = textwrap.dedent("""
         deadline = time.monotonic() + 30
         while not coord.graph.publishers("/fill") and time.monotonic() < deadline:
             time.sleep(0.02)
-        # From here on this process (not its children, started already) cannot write
-        # past `limit`; SIGXFSZ would kill it instead of failing the write.
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))
+        if limit:
+            # From here on this process (not its children, started already) cannot
+            # write past `limit`; SIGXFSZ would kill it instead of failing the write.
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))
         try:
             with mcap_capture(path, topics=["/fill"], compression="none") as cap:
                 go.touch()
@@ -315,30 +319,53 @@ FULL_DISK = textwrap.dedent("""
 """)
 
 
-def test_a_full_disk_is_one_clear_error(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def small_file_system(where: Path, size: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` mounted at ``where`` (needs root; skips otherwise)."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    where.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs",
+                              str(where)], capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], check=True)
+
+
+@pytest.mark.parametrize("limit", ["file_size_limit", "full_file_system"])
+def test_a_full_disk_is_one_clear_error(tmp_path: Path, limit: str) -> None:
     script, publisher = tmp_path / "full_disk.py", tmp_path / "publisher.py"
     script.write_text(FULL_DISK)
     publisher.write_text(PUBLISHER)
-    path, limit = tmp_path / "full.mcap", 3 * 1024 * 1024
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE")}
-    result = subprocess.run([PYTHON, str(script), str(path), str(publisher), str(tmp_path),
-                             str(limit)], capture_output=True, text=True, cwd=ROOT, env=env,
-                            timeout=240)
+    with contextlib.ExitStack() as stack:
+        if limit == "file_size_limit":
+            path, size_limit, reason = tmp_path / "full.mcap", 3 * 1024 * 1024, \
+                "File too large"
+        else:
+            disk = stack.enter_context(small_file_system(tmp_path / "disk", "3m"))
+            path, size_limit, reason = disk / "full.mcap", 0, "No space left on device"
+        env = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE")}
+        result = subprocess.run([PYTHON, str(script), str(path), str(publisher),
+                                 str(tmp_path), str(size_limit)], capture_output=True,
+                                text=True, cwd=ROOT, env=env, timeout=240)
+        assert path.stat().st_size <= 3 * 1024 * 1024
     out, err = result.stdout, result.stderr
     assert result.returncode == 0, out + err
     assert "ERROR_SEEN True" in out, out + err
     # The block did not raise: exit raises CaptureError, naming the file and the reason.
     raised = [line for line in out.splitlines() if line.startswith("CAPTURE_ERROR")]
     assert len(raised) == 1, out
-    assert str(path) in raised[0] and "File too large" in raised[0], raised
+    assert str(path) in raised[0] and reason in raised[0], raised
     finished = [line for line in out.splitlines() if line.startswith("FINISHED")]
     assert finished and finished[0].startswith("FINISHED False ERROR"), out
-    assert "File too large" in finished[0], finished
+    assert reason in finished[0], finished
     # One condition, one log line: no traceback, one error from the capture.
     assert "Traceback" not in err, err
     errors = [line for line in err.splitlines()
               if line.startswith(("LOG ERROR", "LOG CRITICAL", "LOG WARNING"))
               and "faultplane.capture" in line]
     assert len(errors) == 1, "\n".join(errors) or err
-    assert str(path) in errors[0] and "File too large" in errors[0], errors
-    assert path.stat().st_size <= limit
+    assert str(path) in errors[0] and reason in errors[0], errors
