@@ -16,10 +16,16 @@ exception, so a failed test leaves a file Foxglove, the ``mcap`` CLI,
 How it records: a node of its own (``faultplane_capture_<session>_<n>``) in the
 coordinator's private rclpy context, with raw subscriptions (nothing is deserialised),
 spun by an executor thread of the capture; a writer thread owns the MCAP writer and
-takes messages and events from a queue. The node's name deliberately does not start
-with ``_faultplane``: the in-process agent registers its subscriptions like any other,
-so when a topic's faults sit at the subscriptions (a publisher without an agent), the
-recorder is faulted like every other subscriber and records the degraded stream.
+takes messages and events from a queue. The file is claimed with an exclusive ``flock``
+at entry (one capture per file, across processes); a publisher joining with a QoS the
+recording subscription does not match gets a second, relaxed subscription (messages
+deduplicated by key); ``capture_stopped``, the last event, carries the finished file's
+counts; a write failure is one error line and ``CaptureError`` at exit.
+
+The node's name deliberately does not start with ``_faultplane``: the in-process agent
+registers its subscriptions like any other, so when a topic's faults sit at the
+subscriptions (a publisher without an agent), the recorder is faulted like every other
+subscriber and records the degraded stream.
 """
 
 from __future__ import annotations
@@ -1093,6 +1099,7 @@ def mcap_capture(path: str | os.PathLike[str] | None = None,
     subscriber sees; when they sit at the subscriptions, the in-process agent faults the
     recorder's subscriptions too. The file is finished when the block exits, however
     it exits. Raises ValueError/TypeError for bad arguments, at creation; CaptureError at
+    entry if another capture (of this process or another) is writing the file, and at
     exit if the file could not be written (unless the block itself raised).
     """
     return CaptureBlock(path, topics, coordinator=coordinator,
