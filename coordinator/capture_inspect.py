@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from faultplane_agent import protocol
+
 from .capture import EVENTS_TOPIC, METADATA_NAME
 from .cli import UsageError
 
@@ -517,7 +519,7 @@ def _short(value: Any) -> str:
 
 def _fault(event: dict[str, Any]) -> str:
     params = {k: v for k, v in (event.get("params") or {}).items()
-              if k not in ("seed_given", "salt")}
+              if k not in protocol.INTERNAL_PARAMS}
     if event.get("seed") is not None and "seed" not in params:
         params["seed"] = event["seed"]
     text = f"{event.get('kind', '?')} {event.get('topic', '?')}"

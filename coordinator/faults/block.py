@@ -186,13 +186,10 @@ class FaultBlock:
         self.handle.installed_at = time.time()
         coord._on_event({"event": "fault_installed", "fault_id": self.spec.fault_id,
                          "kind": self.kind, "topic": self.spec.topic,
-                         "params": self._public_params(), "placement": self.spec.placement,
+                         "params": self.spec.public_params(), "placement": self.spec.placement,
                          "agents": [a["agent"] for a in self.handle.agents],
                          "requested_at": started, "time": self.handle.installed_at})
         return self.handle
-
-    def _public_params(self) -> dict[str, Any]:
-        return dict(self.spec.params)
 
     def _check_known_topic(self, coord: Coordinator) -> None:
         """ValueError if no node (on the ROS graph or in an agent) uses the topic.

@@ -100,8 +100,9 @@ def test_info_and_cat_show_what_a_real_run_recorded(faultplane: Coordinator,
     assert len(lines) == len(data.events)
     corrupt_off, drop_off = (e["counters"] for e in of_kind(data.events, "fault_removed"))
     dropped = f"dropped {drop_off['dropped']}, " if drop_off["dropped"] else ""
-    for expected in ("corrupt /scan mutator=nan_ranges installed at the publishers",
-                     f"corrupt /scan mutator=nan_ranges removed: mutated "
+    for expected in ("corrupt /scan mutator=nan_ranges on_error=drop installed at the "
+                     "publishers",
+                     f"corrupt /scan mutator=nan_ranges on_error=drop removed: mutated "
                      f"{corrupt_off['mutated']}, seen {corrupt_off['seen']}",
                      "drop /scan rate=0.5 seed=7 installed at the publishers",
                      f"drop /scan rate=0.5 seed=7 removed: {dropped}seen {drop_off['seen']}",
