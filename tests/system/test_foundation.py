@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -264,3 +265,52 @@ def test_sigkilled_children_leave_no_fast_dds_segments() -> None:
         os.kill(child.pid, signal.SIGKILL)
         assert child.wait(10) == -signal.SIGKILL
     assert segments() - before == set(), "the graph left Fast DDS segments in /dev/shm"
+
+
+# ---------------------------------------------------------------------- /dev/shm
+# Other runs on this machine create and remove Fast DDS files all the time, so a test
+# judges only the files its own processes used: those that stay, with nobody using them.
+
+
+def _shm_names_used_by(pids: list[int]) -> set[str]:
+    """Fast DDS files in /dev/shm that ``pids`` hold open or mapped, with their companions."""
+    names: set[str] = set()
+    for pid in pids:
+        paths = []
+        with contextlib.suppress(OSError):
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                with contextlib.suppress(OSError):
+                    paths.append(os.readlink(f"/proc/{pid}/fd/{fd}"))
+        with contextlib.suppress(OSError), open(f"/proc/{pid}/maps") as maps:
+            paths.extend(line.split(None, 5)[-1].strip() for line in maps if "/dev/shm/" in line)
+        names.update(p.removeprefix("/dev/shm/").split(" ")[0] for p in paths
+                     if p.startswith("/dev/shm/fastrtps_"))
+    for name in list(names):
+        if name.startswith("fastrtps_port"):  # the port's mutex and lock file go with it
+            port = name.removesuffix("_el").removesuffix("_sl")
+            names.update({port, f"sem.{port}_mutex"})
+    return names
+
+
+def shm_leftovers(used: set[str], before: set[str]) -> set[str]:
+    """Files of ``used`` that were not there ``before``, still exist and nobody uses."""
+    alive = _shm_names_used_by([p.pid for p in psutil.process_iter()])
+    return {n for n in used - before if os.path.exists(f"/dev/shm/{n}") and n not in alive
+            and not (n.startswith("sem.") and n[4:].removesuffix("_mutex") in alive)}
+
+
+def test_sigkilled_node_leaves_no_fast_dds_port_behind() -> None:
+    """Ports (``fastrtps_port<n>``, its lock, ``sem.fastrtps_port<n>_mutex``) too."""
+    from faultplane import kill_node
+
+    before = set(os.listdir("/dev/shm"))
+    with Coordinator() as coord:
+        child = coord.spawn([PYTHON, node_script("talker.py"), "--name", "port_victim"])
+        coord.wait_for(["/port_victim"], timeout=30)
+        used = _shm_names_used_by([os.getpid(), child.pid])
+        assert any(n.startswith("fastrtps_port") for n in used), used
+        with kill_node("/port_victim", signal.SIGKILL) as killed:
+            pass
+        assert killed.returncode == -signal.SIGKILL
+    left = shm_leftovers(used, before)
+    assert not left, f"the SIGKILLed node's Fast DDS files stayed in /dev/shm: {sorted(left)}"
