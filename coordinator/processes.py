@@ -9,9 +9,10 @@ This is the process side of :func:`faultplane.kill_node`:
   this host that hosts it: the agent registry first, then the coordinator's children,
   then a psutil scan of this host's processes (same ROS domain) whose command line names
   the node. More than one live process is an :class:`AmbiguousNodeError`, never a guess.
-- :func:`wait_for_exit` waits for that process to exit (our children are reaped by the
-  launcher's supervisor; foreign processes are waited for with psutil, a zombie counts as
-  exited).
+- :func:`wait_for_exit` waits for that process to exit (the coordinator's children are
+  reaped by the launcher's supervisor; the test's own children are never reaped, so their
+  owner keeps their exit status; foreign processes are polled with psutil, a zombie counts
+  as exited).
 - :class:`RespawnWatch` watches, after a kill, for a new process hosting the same node:
   a new agent, a new run of a spawned child, or a psutil hit. The ROS graph is never
   evidence of life (a SIGKILLed node stays listed for about 20 s, the DDS participant
@@ -464,9 +465,10 @@ class ExitInfo:
 def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
     """Wait up to ``timeout`` s for ``host`` to exit; None if it is still alive then.
 
-    A coordinator child is waited for through its run (its supervisor reaps it); any
-    other process with psutil (which reaps it if it is a child of this process), and a
-    zombie counts as exited.
+    A coordinator child is waited for through its run (its supervisor reaps it). A child
+    of this process that the coordinator did not start (the test's own
+    ``subprocess.Popen``) is waited for without reaping it, so its owner still gets its
+    exit status. Any other process is polled with psutil; a zombie counts as exited.
     """
     deadline = time.monotonic() + timeout
     child = host.child
@@ -480,31 +482,42 @@ def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
                         return None
                     child._changed.wait(remaining)
             return ExitInfo(exited_at=run.ended_at, returncode=run.returncode)
+    if _parent_of(host.pid) == os.getpid():
+        return _wait_without_reaping(host.pid, deadline)
     proc = host.process
     while True:
         remaining = deadline - time.monotonic()
         try:
-            code = proc.wait(timeout=max(0.0, min(0.1, remaining)))
-            return ExitInfo(exited_at=time.time(), returncode=None if code is None
-                            else int(code))
+            proc.wait(timeout=max(0.0, min(0.1, remaining)))
+            return ExitInfo(exited_at=time.time(), returncode=None)
         except psutil.NoSuchProcess:
             return ExitInfo(exited_at=time.time(), returncode=None)
         except psutil.TimeoutExpired:
             pass
         try:
             if proc.status() == psutil.STATUS_ZOMBIE:
-                # Exited meanwhile: reap it if it is our child, else its parent will.
-                exited_at, reaped = time.time(), None
-                with contextlib.suppress(psutil.Error):
-                    reaped = proc.wait(timeout=0)
-                return ExitInfo(exited_at=exited_at, returncode=None if reaped is None
-                                else int(reaped))
+                return ExitInfo(exited_at=time.time(), returncode=None)  # its parent reaps it
         except psutil.NoSuchProcess:
             return ExitInfo(exited_at=time.time(), returncode=None)
         except psutil.Error:
             pass
         if remaining <= 0:
             return None
+
+
+def _wait_without_reaping(pid: int, deadline: float) -> ExitInfo | None:
+    """Wait for our own child ``pid`` to exit, leaving it for its owner to reap (WNOWAIT)."""
+    while True:
+        try:
+            info = os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT | os.WNOHANG)
+        except ChildProcessError:  # reaped meanwhile by its owner: its status is gone
+            return ExitInfo(exited_at=time.time(), returncode=None)
+        if info is not None:
+            code = info.si_status if info.si_code == os.CLD_EXITED else -info.si_status
+            return ExitInfo(exited_at=time.time(), returncode=code)
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.01)  # waitid has no timeout; a child's exit has no other notification
 
 
 def describe_state(proc: psutil.Process) -> str:

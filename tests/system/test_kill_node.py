@@ -162,8 +162,10 @@ def test_node_without_an_agent_is_found_and_killed(faultplane: Coordinator) -> N
         with kill_node("/bare_popen", signal.SIGINT) as handle:
             assert handle.source == "cmdline" and handle.pid == proc.pid
             assert handle.hosted_nodes == ["/bare_popen"]
-            assert handle.returncode is not None  # our child: psutil reaped it
-            assert not psutil.pid_exists(proc.pid)
+            assert handle.returncode is not None  # our child: read, not reaped
+            assert psutil.Process(proc.pid).status() == psutil.STATUS_ZOMBIE
+        assert proc.wait(10) == handle.returncode  # the test reaps its own child
+        assert not psutil.pid_exists(proc.pid)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -304,3 +306,26 @@ def test_a_node_of_the_test_process_itself_is_refused(faultplane: Coordinator) -
     finally:
         node.destroy_node()
         context.try_shutdown()
+
+
+@pytest.mark.parametrize("agent", [True, False], ids=["agent", "no-agent"])
+def test_a_child_the_test_started_itself_keeps_its_exit_status(faultplane: Coordinator,
+                                                              agent: bool) -> None:
+    """kill_node must not reap a ``subprocess.Popen`` child: its status is the test's."""
+    name = f"own_popen_{'agent' if agent else 'bare'}"
+    proc = subprocess.Popen(talker(name), env=faultplane.env(agent=agent),
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        if agent:
+            faultplane.wait_for([f"/{name}"], timeout=30)
+        else:
+            faultplane.wait_for_graph([f"/{name}"], timeout=30)
+        with kill_node(f"/{name}", signal.SIGKILL) as handle:
+            assert handle.pid == proc.pid
+        assert handle.returncode == -signal.SIGKILL
+        assert proc.wait(10) == -signal.SIGKILL, "kill_node reaped the test's own child"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
