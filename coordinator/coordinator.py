@@ -36,6 +36,9 @@ log = logging.getLogger("faultplane.coordinator")
 
 _current: list[Coordinator] = []
 _current_lock = threading.Lock()
+# What the variables a coordinator exports held before the first coordinator of the
+# process set them (cleared when the last one stops).
+_environment_before: dict[str, str | None] = {}
 
 DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
 
@@ -55,6 +58,28 @@ def current_coordinator() -> Coordinator:
             raise RuntimeError("no faultplane Coordinator is running: use `with "
                                "Coordinator():` or the `faultplane` pytest fixture")
         return _current[-1]
+
+
+def _export_current_environment() -> None:
+    """Give ``os.environ`` the innermost running coordinator's ROS environment.
+
+    With none running, every variable gets back what it held before the first one
+    started. Called with ``_current_lock`` held, whenever ``_current`` changes, so that
+    coordinators stopped in any order leave the environment right.
+    """
+    wanted = _current[-1]._run_environment if _current else {}
+    for key, old in _environment_before.items():
+        if key in wanted:
+            continue
+        if old is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = old
+    for key, value in wanted.items():
+        _environment_before.setdefault(key, os.environ.get(key))
+        os.environ[key] = value
+    if not _current:
+        _environment_before.clear()
 
 
 def resolve_coordinator(coordinator: Coordinator | None) -> Coordinator:
@@ -173,7 +198,7 @@ class Coordinator:
         self._graph: GraphView | None = None
         self._launcher: Launcher | None = None
         self._domain: _DomainReservation | None = None
-        self._saved_environ: dict[str, str | None] = {}
+        self._run_environment: dict[str, str] = {}
         self._active_faults: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
         self._faults_lock = threading.RLock()
         self._event_listeners: list[Any] = []
@@ -231,9 +256,12 @@ class Coordinator:
             "secret_file": str(secret_file), "domain_id": self.domain_id,
             "tls_config": str(self.tls_file) if self.tls_file else None,
         }))
-        self._export_to_test_process()
+        # The test process is a node process of this graph too: its rclpy contexts must
+        # join the run's domain (set before the test calls rclpy.init()).
+        self._run_environment = self._ros_environment()
         with _current_lock:
             _current.append(self)
+            _export_current_environment()
         if self._in_process_agent:
             faultplane_agent.start(self.endpoint, self.session_id, self._secret,
                                    in_process=True, tls=self.agent_tls)
@@ -261,13 +289,6 @@ class Coordinator:
             control.add_listener(self._on_event)
             return
         raise RuntimeError(f"could not listen for agents: {last_error}")
-
-    def _export_to_test_process(self) -> None:
-        # The test process is a node process of this graph too: its rclpy contexts must
-        # join the run's domain (set before the test calls rclpy.init()).
-        for key, value in self._ros_environment().items():
-            self._saved_environ[key] = os.environ.get(key)
-            os.environ[key] = value
 
     def stop(self) -> None:
         """End every child, remove every fault, close the control plane. Idempotent."""
@@ -299,12 +320,7 @@ class Coordinator:
         with _current_lock:
             if self in _current:
                 _current.remove(self)
-        for key, old in self._saved_environ.items():
-            if old is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = old
-        self._saved_environ.clear()
+                _export_current_environment()
         if self._domain is not None:
             self._domain.release()
             self._domain = None

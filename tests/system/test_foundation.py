@@ -11,6 +11,7 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import psutil
 import pytest
@@ -314,3 +315,41 @@ def test_sigkilled_node_leaves_no_fast_dds_port_behind() -> None:
         assert killed.returncode == -signal.SIGKILL
     left = shm_leftovers(used, before)
     assert not left, f"the SIGKILLed node's Fast DDS files stayed in /dev/shm: {sorted(left)}"
+
+
+RUN_ENVIRONMENT = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                   "FASTDDS_BUILTIN_TRANSPORTS", "AMENT_PREFIX_PATH")
+
+
+def _node_in_this_process(name: str) -> tuple[Any, Any]:
+    """An rclpy node of the test process, in a context of its own (joins $ROS_DOMAIN_ID)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    return context, rclpy.create_node(name, context=context)
+
+
+def test_nested_coordinators_stopped_out_of_order_leave_the_environment_right() -> None:
+    before = {k: os.environ.get(k) for k in RUN_ENVIRONMENT}
+    outer = Coordinator(in_process_agent=False).start()
+    inner = Coordinator(in_process_agent=False, transport="default").start()
+    try:
+        assert os.environ["ROS_DOMAIN_ID"] == str(inner.domain_id)
+        # transport="default": the outer run's UDPv4 choice is not the inner run's
+        assert (os.environ.get("FASTDDS_BUILTIN_TRANSPORTS")
+                == before["FASTDDS_BUILTIN_TRANSPORTS"])
+        outer.stop()  # out of order: the inner run is still the current one
+        assert os.environ["ROS_DOMAIN_ID"] == str(inner.domain_id)
+        context, node = _node_in_this_process("env_probe")
+        try:
+            inner.wait_for_graph(["/env_probe"], timeout=30)
+        finally:
+            node.destroy_node()
+            context.try_shutdown()
+    finally:
+        outer.stop()
+        inner.stop()
+    assert {k: os.environ.get(k) for k in RUN_ENVIRONMENT} == before
