@@ -30,7 +30,7 @@ from faultplane_agent import protocol
 from . import shm
 from .control import AgentInfo, ControlPlane
 from .graph import GraphView
-from .launcher import ChildProcess, Launcher
+from .launcher import SIGINT_GRACE_S, SIGKILL_GRACE_S, SIGTERM_GRACE_S, ChildProcess, Launcher
 
 log = logging.getLogger("faultplane.coordinator")
 
@@ -44,7 +44,10 @@ DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
 
 # ROS_DOMAIN_ID values a coordinator may pick (each reserved with a lock file).
 DOMAIN_RANGE = range(1, 101)
-_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
+# The longest a teardown takes: the launcher's SIGINT, SIGTERM and SIGKILL graces, the
+# leftover kill, and closing the sessions.
+TEARDOWN_BOUND_S = SIGINT_GRACE_S + SIGTERM_GRACE_S + 2 * SIGKILL_GRACE_S + 5.0
+DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
 
 
 def current_coordinator() -> Coordinator:
@@ -103,7 +106,7 @@ class _DomainReservation:
     """An exclusive ROS_DOMAIN_ID on this machine, held by a flock'ed file."""
 
     def __init__(self, requested: int | None) -> None:
-        _DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+        DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
         self._file: IO[str] | None = None
         if requested is not None:
             if not 0 <= requested <= 232:
@@ -120,7 +123,7 @@ class _DomainReservation:
         raise RuntimeError("no free ROS_DOMAIN_ID in 1..100 on this machine")
 
     def _try(self, domain: int) -> bool:
-        fh = open(_DOMAIN_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 (held open)
+        fh = open(DOMAIN_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 (held open)
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -214,7 +217,8 @@ class Coordinator:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.stop()
+        # A Ctrl-C during the teardown of a block that a Ctrl-C ended: one is enough.
+        self._stop(raise_interrupt=not isinstance(exc, KeyboardInterrupt))
 
     def start(self) -> Coordinator:
         """Open the control plane, reserve a domain, start the in-process agent."""
@@ -223,7 +227,8 @@ class Coordinator:
         try:
             self._start()
         except BaseException:
-            self.stop()
+            with contextlib.suppress(Exception):  # the start's own error is the one to see
+                self._stop(raise_interrupt=False)
             raise
         return self
 
@@ -291,39 +296,117 @@ class Coordinator:
         raise RuntimeError(f"could not listen for agents: {last_error}")
 
     def stop(self) -> None:
-        """End every child, remove every fault, close the control plane. Idempotent."""
+        """End every child, remove every fault, close the control plane. Idempotent.
+
+        The teardown always runs to its end: a KeyboardInterrupt (a second Ctrl-C) that
+        arrives meanwhile is raised once it is done, and a step that fails does not skip
+        the others (the first error is raised at the end).
+        """
+        self._stop(raise_interrupt=True)
+
+    def _stop(self, *, raise_interrupt: bool) -> None:
         if not self.started:
             return
         self.started = False
+        errors: list[BaseException] = []
+        if threading.current_thread() is not threading.main_thread():
+            self._teardown(errors)  # KeyboardInterrupt is raised in the main thread only
+        else:
+            self._teardown_uninterrupted(errors, raise_interrupt)
+        if errors:
+            raise errors[0]
+
+    def _teardown_uninterrupted(self, errors: list[BaseException],
+                                raise_interrupt: bool) -> None:
+        # A KeyboardInterrupt in the middle of the teardown would leave children running
+        # and Zenoh threads alive at interpreter exit (which aborts it). So the teardown
+        # runs in a thread of its own, non-daemon (the interpreter's exit waits for it
+        # too), and an interrupt here only waits for it to finish.
+        # Its end is an Event of our own: a Thread.join() that an interrupt cut short marks
+        # the thread as ended although it still runs (CPython 3.11).
+        done = threading.Event()
+
+        def teardown() -> None:
+            try:
+                self._teardown(errors)
+            finally:
+                done.set()
+
+        worker = threading.Thread(target=teardown, name=f"faultplane-teardown-{self.session_id}")
+        try:
+            worker.start()
+        except RuntimeError:  # no thread to be had: tear down here
+            teardown()
+            return
+        interrupt: KeyboardInterrupt | None = None
+        while not done.is_set():
+            try:
+                done.wait()
+            except KeyboardInterrupt as exc:
+                interrupt = exc
+                log.warning("faultplane: interrupted while run %s tears down: finishing the "
+                            "teardown first (at most ~%.0f s)", self.session_id,
+                            TEARDOWN_BOUND_S)
+        if interrupt is not None and raise_interrupt:
+            raise interrupt
+
+    def _teardown(self, errors: list[BaseException]) -> None:
+        """Every step of the teardown, each one even if an earlier one failed."""
+        for step in (self._end_children, self._forget_faults, self._stop_in_process_agent,
+                     self._close_graph, self._close_control_plane, self._remove_zombie_shm,
+                     self._leave_current, self._release_domain, self._remove_run_dir):
+            try:
+                step()
+            except BaseException as exc:
+                log.debug("faultplane teardown step %s failed", step.__name__, exc_info=True)
+                errors.append(exc)
+
+    def _end_children(self) -> None:
         if self._launcher is not None:
             self._launcher.stop_all()
+
+    def _forget_faults(self) -> None:
         with self._faults_lock:
             self._active_faults.clear()
             if self._placement_watch is not None:
                 self._placement_watch.stop()
                 self._placement_watch = None
+
+    def _stop_in_process_agent(self) -> None:
         if self._in_process_agent:
             agent = faultplane_agent.current()
             if agent is not None and agent.session_id == self.session_id:
                 faultplane_agent.stop()
-        if self._graph is not None:
+
+    def _close_graph(self) -> None:
+        graph, self._graph = self._graph, None
+        if graph is not None:
             try:
-                self._graph.close()
+                graph.close()
             except Exception:
                 log.debug("graph close failed", exc_info=True)
-            self._graph = None
-        if self._control is not None:
-            self._control.close()
-            self._control = None
+
+    def _close_control_plane(self) -> None:
+        control, self._control = self._control, None
+        if control is not None:
+            control.close()
+
+    def _remove_zombie_shm(self) -> None:
         # What the graph's SIGKILLed processes left in /dev/shm (dead owners only).
         shm.remove_zombie_segments(shm.snapshot() - self._shm_at_start)
+
+    def _leave_current(self) -> None:
         with _current_lock:
             if self in _current:
                 _current.remove(self)
                 _export_current_environment()
-        if self._domain is not None:
-            self._domain.release()
-            self._domain = None
+
+    def _release_domain(self) -> None:
+        domain, self._domain = self._domain, None
+        if domain is not None:
+            domain.release()
+
+    def _remove_run_dir(self) -> None:
         if not self._keep_run_dir and self.run_dir != Path():
             shutil.rmtree(self.run_dir, ignore_errors=True)
 

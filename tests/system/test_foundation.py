@@ -254,20 +254,6 @@ if sys.platform != "linux":  # pragma: no cover
     pytest.skip("faultplane's system tests need Linux", allow_module_level=True)
 
 
-def test_sigkilled_children_leave_no_fast_dds_segments() -> None:
-    def segments() -> set[str]:
-        return {n for n in os.listdir("/dev/shm")
-                if n.startswith("fastrtps_") and not n.startswith("fastrtps_port")}
-
-    before = segments()
-    with Coordinator() as coord:
-        child = coord.spawn([PYTHON, node_script("talker.py"), "--name", "shm_victim"])
-        coord.wait_for(["/shm_victim"], timeout=30)
-        os.kill(child.pid, signal.SIGKILL)
-        assert child.wait(10) == -signal.SIGKILL
-    assert segments() - before == set(), "the graph left Fast DDS segments in /dev/shm"
-
-
 # ---------------------------------------------------------------------- /dev/shm
 # Other runs on this machine create and remove Fast DDS files all the time, so a test
 # judges only the files its own processes used: those that stay, with nobody using them.
@@ -298,6 +284,19 @@ def shm_leftovers(used: set[str], before: set[str]) -> set[str]:
     alive = _shm_names_used_by([p.pid for p in psutil.process_iter()])
     return {n for n in used - before if os.path.exists(f"/dev/shm/{n}") and n not in alive
             and not (n.startswith("sem.") and n[4:].removesuffix("_mutex") in alive)}
+
+
+def test_sigkilled_children_leave_no_fast_dds_segments() -> None:
+    before = set(os.listdir("/dev/shm"))
+    with Coordinator() as coord:
+        child = coord.spawn([PYTHON, node_script("talker.py"), "--name", "shm_victim"])
+        coord.wait_for(["/shm_victim"], timeout=30)
+        used = _shm_names_used_by([os.getpid(), child.pid])
+        assert any(n.startswith("fastrtps_") and "port" not in n for n in used), used
+        os.kill(child.pid, signal.SIGKILL)
+        assert child.wait(10) == -signal.SIGKILL
+    left = shm_leftovers(used, before)
+    assert not left, f"the graph left Fast DDS segments in /dev/shm: {sorted(left)}"
 
 
 def test_sigkilled_node_leaves_no_fast_dds_port_behind() -> None:
@@ -353,3 +352,80 @@ def test_nested_coordinators_stopped_out_of_order_leave_the_environment_right() 
         outer.stop()
         inner.stop()
     assert {k: os.environ.get(k) for k in RUN_ENVIRONMENT} == before
+
+
+# A coordinator in its own process, interrupted (Ctrl-C) by the test.
+INTERRUPTED_COORDINATOR = textwrap.dedent("""
+    import json, os, pathlib, sys, threading
+    from faultplane import Coordinator
+    out, talker = pathlib.Path(sys.argv[1]), sys.argv[2]
+    with Coordinator() as coord:
+        polite = coord.spawn([sys.executable, talker, "--name", "polite"])
+        stubborn = coord.spawn([sys.executable, talker, "--name", "stubborn", "--ignore-sigint"])
+        coord.wait_for(["/polite", "/stubborn"], timeout=60)
+        out.write_text(json.dumps({"run_dir": str(coord.run_dir), "domain": coord.domain_id,
+                                   "pids": [os.getpid(), polite.pid, stubborn.pid]}))
+        threading.Event().wait()
+""")
+
+
+def domain_is_reserved(domain: int) -> bool:
+    """Whether a coordinator (or what it left running) still holds ``domain``'s lock file."""
+    import fcntl
+
+    from faultplane.coordinator import DOMAIN_LOCK_DIR
+
+    with open(DOMAIN_LOCK_DIR / f"{domain}.lock", "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        return False
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def _kill_leftovers(proc: subprocess.Popen[bytes], run_file: Path) -> None:
+    """End a coordinator process and the children it reported (if a test failed)."""
+    pids = json.loads(run_file.read_text())["pids"] if run_file.exists() else []
+    for pid in [proc.pid, *pids]:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    proc.wait(10)
+
+
+def test_a_second_ctrl_c_during_teardown_still_ends_cleanly(tmp_path: Path) -> None:
+    """The first Ctrl-C ends the test body; a second one lands in ``Coordinator.stop``."""
+    script, out, log = tmp_path / "interrupted.py", tmp_path / "run.json", tmp_path / "log"
+    script.write_text(INTERRUPTED_COORDINATOR)
+    before = set(os.listdir("/dev/shm"))
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen([PYTHON, str(script), str(out), node_script("talker.py")],
+                                stdout=sink, stderr=subprocess.STDOUT)
+    try:
+        run = json.loads(wait_until(lambda: out.exists() and out.read_text(), 60,
+                                    "the coordinator process to start its graph"))
+        _, polite, stubborn = run["pids"]
+        used = _shm_names_used_by(run["pids"])
+        proc.send_signal(signal.SIGINT)
+        # The teardown has begun: it ended the polite node, it waits for the stubborn one.
+        wait_until(lambda: _gone(polite), 10, "the teardown to end the polite node")
+        assert not _gone(stubborn)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(60)
+    finally:
+        _kill_leftovers(proc, out)
+    output = log.read_text(errors="replace")
+    assert code == -signal.SIGINT, f"exit status {code}:\n{output[-3000:]}"
+    assert "FATAL" not in output and output.count("KeyboardInterrupt") >= 1, output[-3000:]
+    assert _gone(stubborn), "the stubborn node survived the interrupted teardown"
+    assert not Path(run["run_dir"]).exists(), "the run directory (with its secret) stayed"
+    assert not domain_is_reserved(run["domain"])
+    left = shm_leftovers(used, before)
+    assert not left, f"Fast DDS files stayed in /dev/shm: {sorted(left)}"
