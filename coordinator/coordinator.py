@@ -132,6 +132,13 @@ class _DomainReservation:
         self._file = fh
         return True
 
+    def descriptors(self) -> list[int]:
+        """The lock's file descriptor (none if an explicit domain was taken already).
+
+        Every process that inherits it holds the reservation until it exits.
+        """
+        return [self._file.fileno()] if self._file is not None else []
+
     def release(self) -> None:
         if self._file is not None:
             self._file.close()
@@ -253,7 +260,8 @@ class Coordinator:
             self.tls_file = self.run_dir / "tls.json"
             self.tls_file.write_text(json.dumps(self.agent_tls))
         self._shm_at_start = shm.snapshot()
-        self._launcher = Launcher(self.run_dir / "logs")
+        # The children hold the domain lock too: what outlives us keeps the domain taken.
+        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors())
         self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
         (self.run_dir / "session.json").write_text(json.dumps({

@@ -2,7 +2,10 @@
 
 Each child runs in its own session (process group), so teardown reaches whatever it
 started too. Teardown escalates SIGINT, then SIGTERM, then SIGKILL, with bounded waits,
-and reaps everything: no orphan survives a test, also when the test fails.
+and reaps everything: no orphan survives a test, also when the test fails. When the test
+process dies without its teardown (SIGKILL), the guardian (``guardian.py``) does it.
+Children hold the descriptors ``hold_fds`` (the domain lock): whatever survives keeps
+the domain reserved.
 """
 
 from __future__ import annotations
@@ -10,8 +13,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import secrets
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -21,6 +26,8 @@ from typing import IO, Any
 
 import psutil
 
+from . import guardian
+
 log = logging.getLogger("faultplane.launcher")
 
 # Bounded waits of the teardown escalation (seconds).
@@ -29,6 +36,11 @@ SIGTERM_GRACE_S = 2.0
 SIGKILL_GRACE_S = 2.0
 
 ProcessListener = Callable[[dict[str, Any]], None]
+
+# Every child's environment carries ``FAULTPLANE_LAUNCH=<launcher id>`` (and so do the
+# processes it starts): how the guardian tells the coordinator's processes.
+ENV_LAUNCH = "FAULTPLANE_LAUNCH"
+GUARDIAN_EXIT_S = 5.0
 
 
 @dataclass
@@ -106,15 +118,78 @@ class ChildProcess:
         return "\n".join(text.splitlines()[-lines:])
 
 
-class Launcher:
-    """Starts, supervises and tears down a coordinator's children."""
+class Guardian:
+    """The launcher's side of the guardian process: its pipe, which the guardian reads.
 
-    def __init__(self, log_dir: Path) -> None:
+    Started with the first child. The guardian learns each run's process group; a
+    ``release`` at the launcher's teardown lets it exit, an end of file without one (the
+    test process died) makes it end the children (see ``guardian.py``).
+    """
+
+    def __init__(self, log_dir: Path, mark: str, hold_fds: Sequence[int]) -> None:
+        script = Path(guardian.__file__)
+        graces = ",".join(str(g) for g in (SIGINT_GRACE_S, SIGTERM_GRACE_S, SIGKILL_GRACE_S))
+        with open(log_dir / "faultplane-guardian.log", "ab") as sink:
+            # -S -E: no site (no agent, no ROS wheel re-exec), no PYTHON* variables.
+            self._proc = subprocess.Popen(
+                [sys.executable, "-S", "-E", str(script), "--mark", mark, "--graces", graces],
+                stdin=subprocess.PIPE, stdout=sink, stderr=subprocess.STDOUT,
+                pass_fds=tuple(hold_fds), start_new_session=True)
+        self._lock = threading.Lock()
+        self.pid = self._proc.pid
+
+    def _send(self, line: str) -> bool:
+        with self._lock:
+            pipe = self._proc.stdin
+            if pipe is None or pipe.closed:
+                return False
+            try:
+                pipe.write(line.encode() + b"\n")
+                pipe.flush()
+                return True
+            except OSError:
+                log.warning("faultplane: the guardian (pid %d) is gone: children would "
+                            "outlive a crash of this process", self.pid)
+                return False
+
+    def watch_group(self, pid: int) -> None:
+        """Tell the guardian about the process group a new run leads."""
+        stat = guardian.process_stat(pid)
+        if stat is not None:  # else it is gone already; its mark still names its children
+            self._send(f"{guardian.GROUP} {stat[1]} {stat[2]}")
+
+    def release(self) -> None:
+        """The children are ended: let the guardian exit, and reap it."""
+        if self._send(guardian.RELEASE):
+            with self._lock:
+                assert self._proc.stdin is not None
+                with contextlib.suppress(OSError):
+                    self._proc.stdin.close()
+        try:
+            self._proc.wait(GUARDIAN_EXIT_S)
+        except subprocess.TimeoutExpired:
+            log.warning("faultplane: the guardian (pid %d) did not exit: killing it",
+                        self.pid)
+            self._proc.kill()
+            self._proc.wait()
+
+
+class Launcher:
+    """Starts, supervises and tears down a coordinator's children.
+
+    ``hold_fds``: descriptors every child (and the guardian) inherits; the coordinator's
+    domain lock, so that the domain stays reserved while any of them lives.
+    """
+
+    def __init__(self, log_dir: Path, *, hold_fds: Sequence[int] = ()) -> None:
         self.log_dir = log_dir
         self._children: list[ChildProcess] = []
         self._lock = threading.Lock()
         self._stopping = threading.Event()
         self._listeners: list[ProcessListener] = []
+        self._hold_fds = tuple(hold_fds)
+        self.mark = f"{ENV_LAUNCH}={secrets.token_hex(8)}"
+        self._guardian: Guardian | None = None
 
     def add_listener(self, listener: ProcessListener) -> None:
         """``listener(event)`` on every child exit and (re)start."""
@@ -147,7 +222,12 @@ class Launcher:
             raise ValueError(f"respawn_delay must be >= 0, got {respawn_delay!r}")
         if self._stopping.is_set():
             raise RuntimeError("the coordinator is shutting down")
+        key, value = self.mark.split("=", 1)
+        env = {**env, key: value}
         with self._lock:
+            if self._guardian is None:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+                self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds)
             base = name or Path(argv[0]).name
             taken = {c.name for c in self._children}
             unique, n = base, 1
@@ -173,9 +253,11 @@ class Launcher:
             logfile.flush()
             popen = subprocess.Popen(child.argv, env=env, cwd=cwd, stdin=subprocess.DEVNULL,
                                      stdout=logfile, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+                                     start_new_session=True, pass_fds=self._hold_fds)
         finally:
             logfile.close()
+        if self._guardian is not None:
+            self._guardian.watch_group(popen.pid)
         with child._changed:
             child._popen = popen
             child.runs.append(ProcessRun(pid=popen.pid, started_at=time.time()))
@@ -229,6 +311,10 @@ class Launcher:
         runs = {run.pid: run.started_at for child in children for run in child.runs}
         if runs:
             _kill_group_leftovers(runs)
+        with self._lock:
+            keeper, self._guardian = self._guardian, None
+        if keeper is not None:
+            keeper.release()
 
 
 def _signal_group(pid: int, sig: int) -> None:

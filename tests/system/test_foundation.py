@@ -429,3 +429,57 @@ def test_a_second_ctrl_c_during_teardown_still_ends_cleanly(tmp_path: Path) -> N
     assert not domain_is_reserved(run["domain"])
     left = shm_leftovers(used, before)
     assert not left, f"Fast DDS files stayed in /dev/shm: {sorted(left)}"
+
+
+# A coordinator in its own process with three children, SIGKILLed by the test.
+KILLED_COORDINATOR = textwrap.dedent("""
+    import json, os, pathlib, sys, threading
+    from faultplane import Coordinator
+    out, talker = pathlib.Path(sys.argv[1]), sys.argv[2]
+    coord = Coordinator().start()
+    polite = coord.spawn([sys.executable, talker, "--name", "k_polite"])
+    stubborn = coord.spawn([sys.executable, talker, "--name", "k_stubborn",
+                            "--ignore-sigint", "--ignore-sigterm"])
+    phoenix = coord.spawn([sys.executable, talker, "--name", "k_phoenix"], respawn=True,
+                          respawn_delay=0.1)
+    coord.wait_for(["/k_polite", "/k_stubborn", "/k_phoenix"], timeout=60)
+    os.kill(phoenix.pid, 9)  # its second run: respawned children are guarded too
+    assert phoenix.wait_for_run(2, 30)
+    coord.wait_for(["/k_phoenix"], timeout=60)
+    out.write_text(json.dumps({"domain": coord.domain_id,
+                               "pids": [polite.pid, stubborn.pid, phoenix.pid]}))
+    threading.Event().wait()
+""")
+
+
+def test_children_die_with_a_sigkilled_test_process_and_hold_the_domain_until_then(
+        tmp_path: Path) -> None:
+    script, out, log = tmp_path / "killed.py", tmp_path / "run.json", tmp_path / "log"
+    script.write_text(KILLED_COORDINATOR)
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen([PYTHON, str(script), str(out), node_script("talker.py")],
+                                stdout=sink, stderr=subprocess.STDOUT)
+    try:
+        run = json.loads(wait_until(lambda: out.exists() and out.read_text(), 90,
+                                    "the coordinator process to start its graph"))
+        domain, pids = run["domain"], run["pids"]
+        proc.kill()
+        proc.wait(10)
+        # The stubborn node ignores SIGINT and SIGTERM: it lives until the SIGKILL.
+        assert not _gone(pids[1]) and domain_is_reserved(domain), (
+            "the domain was released while the coordinator's children still ran")
+        freed_early: list[list[int]] = []
+
+        def released() -> bool:
+            if domain_is_reserved(domain):
+                return False
+            alive = [pid for pid in pids if not _gone(pid)]
+            if alive:
+                freed_early.append(alive)
+            return True
+
+        wait_until(released, 30, f"domain {domain} to be released")
+        assert not freed_early, f"domain {domain} free while {freed_early[0]} still ran"
+        assert all(_gone(pid) for pid in pids), "orphans of the SIGKILLed test process"
+    finally:
+        _kill_leftovers(proc, out)

@@ -1,0 +1,148 @@
+"""The guardian: ends a coordinator's children when the coordinator's process dies.
+
+A coordinator's children run in sessions of their own, so nothing ends them when the
+test process is SIGKILLed (or dies any other way without its teardown). The launcher
+starts this guardian with its first child: a small process, in a session of its own, that
+reads the launcher's pipe. A clean stop writes ``release`` and the guardian exits. An
+end of file without it means the coordinator is gone: the guardian then ends the
+coordinator's processes as the launcher's teardown would (SIGINT, SIGTERM, SIGKILL with
+the same graces), removes the Fast DDS files their deaths left, and exits.
+
+The coordinator's processes are those that carry the launcher's mark in their
+environment (every child gets it, and their own children inherit it), and those of the
+children's process groups that started after their group's leader. The guardian holds
+the coordinator's domain lock (an inherited descriptor), so the ``ROS_DOMAIN_ID`` stays
+reserved until they are gone.
+
+It runs as ``python -S -E guardian.py`` (standard library only: no site, no agent) and
+never imports the rest of faultplane; the launcher imports :func:`process_stat` from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+# Messages on the launcher's pipe, one per line.
+GROUP = "group"  # group <pgid> <start time in clock ticks since boot>
+RELEASE = "release"  # a clean stop: the launcher ended its children itself
+
+_POLL_S = 0.05
+
+
+def process_stat(pid: int) -> tuple[str, int, int] | None:
+    """``(state, process group, start time in clock ticks)`` of ``pid``; None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            raw = fh.read()
+    except OSError:
+        return None
+    fields = raw[raw.rfind(b")") + 2:].split()  # the name in parentheses may hold spaces
+    return fields[0].decode(), int(fields[2]), int(fields[19])
+
+
+def _has_mark(pid: int, mark: bytes) -> bool:
+    try:
+        with open(f"/proc/{pid}/environ", "rb") as fh:
+            return mark in fh.read().split(b"\0")
+    except OSError:
+        return False
+
+
+def coordinator_processes(mark: bytes, groups: dict[int, int]) -> list[int]:
+    """Live processes carrying ``mark``, or in one of ``groups`` and started after it."""
+    me = os.getpid()
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == me:
+            continue
+        pid = int(entry)
+        stat = process_stat(pid)
+        if stat is None or stat[0] in ("Z", "X"):
+            continue
+        _, pgid, started = stat
+        if (pgid in groups and started >= groups[pgid]) or _has_mark(pid, mark):
+            found.append(pid)
+    return found
+
+
+def end_processes(mark: bytes, groups: dict[int, int], graces: list[float]) -> int:
+    """SIGINT, SIGTERM, SIGKILL with ``graces``; how many processes were still there."""
+    first = coordinator_processes(mark, groups)
+    for sig, grace in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), graces,
+                          strict=True):
+        alive = coordinator_processes(mark, groups)
+        if not alive:
+            break
+        for pid in alive:
+            with contextlib.suppress(OSError):
+                os.kill(pid, sig)
+        deadline = time.monotonic() + grace
+        while coordinator_processes(mark, groups) and time.monotonic() < deadline:
+            time.sleep(_POLL_S)  # their parent is gone: nothing else tells us they ended
+    return len(first)
+
+
+def _remove_zombie_shm(at_start: set[str]) -> None:
+    # shm.py is stdlib-only too, but importing it through its package would import the
+    # whole coordinator: load the file itself.
+    spec = importlib.util.spec_from_file_location("faultplane_guardian_shm",
+                                                  Path(__file__).with_name("shm.py"))
+    if spec is None or spec.loader is None:
+        return
+    shm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(shm)
+    shm.remove_zombie_segments(shm.snapshot() - at_start)
+
+
+def _shm_snapshot() -> set[str]:
+    try:
+        return set(os.listdir("/dev/shm"))
+    except OSError:
+        return set()
+
+
+class _Stop(Exception):
+    """SIGTERM or SIGHUP to the guardian: act as if the coordinator were gone."""
+
+
+def _raise_stop(signum: int, frame: object) -> None:
+    raise _Stop
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="faultplane-guardian")
+    parser.add_argument("--mark", required=True, help="NAME=VALUE every child carries")
+    parser.add_argument("--graces", required=True, help="SIGINT,SIGTERM,SIGKILL seconds")
+    args = parser.parse_args(argv)
+    mark = args.mark.encode()
+    graces = [float(g) for g in args.graces.split(",")]
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(signal.SIGHUP, _raise_stop)
+    at_start = _shm_snapshot()
+    groups: dict[int, int] = {}
+    try:
+        for line in sys.stdin:
+            words = line.split()
+            if words[:1] == [RELEASE]:
+                return 0
+            if words[:1] == [GROUP] and len(words) == 3:
+                groups[int(words[1])] = int(words[2])
+    except _Stop:
+        pass
+    count = end_processes(mark, groups, graces)
+    print(f"faultplane guardian: the coordinator is gone; ended {count} process(es)",
+          file=sys.stderr, flush=True)
+    _remove_zombie_shm(at_start)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
