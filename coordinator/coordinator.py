@@ -30,7 +30,8 @@ from faultplane_agent import protocol
 from . import shm
 from .control import AgentInfo, ControlPlane
 from .graph import GraphView
-from .launcher import SIGINT_GRACE_S, SIGKILL_GRACE_S, SIGTERM_GRACE_S, ChildProcess, Launcher
+from .interrupts import run_to_completion
+from .launcher import ChildProcess, Launcher
 
 log = logging.getLogger("faultplane.coordinator")
 
@@ -44,9 +45,6 @@ DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
 
 # ROS_DOMAIN_ID values a coordinator may pick (each reserved with a lock file).
 DOMAIN_RANGE = range(1, 101)
-# The longest a teardown takes: the launcher's SIGINT, SIGTERM and SIGKILL graces, the
-# leftover kill, and closing the sessions.
-TEARDOWN_BOUND_S = SIGINT_GRACE_S + SIGTERM_GRACE_S + 2 * SIGKILL_GRACE_S + 5.0
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
 
 
@@ -317,46 +315,14 @@ class Coordinator:
             return
         self.started = False
         errors: list[BaseException] = []
-        if threading.current_thread() is not threading.main_thread():
-            self._teardown(errors)  # KeyboardInterrupt is raised in the main thread only
-        else:
-            self._teardown_uninterrupted(errors, raise_interrupt)
-        if errors:
-            raise errors[0]
-
-    def _teardown_uninterrupted(self, errors: list[BaseException],
-                                raise_interrupt: bool) -> None:
         # A KeyboardInterrupt in the middle of the teardown would leave children running
-        # and Zenoh threads alive at interpreter exit (which aborts it). So the teardown
-        # runs in a thread of its own, non-daemon (the interpreter's exit waits for it
-        # too), and an interrupt here only waits for it to finish.
-        # Its end is an Event of our own: a Thread.join() that an interrupt cut short marks
-        # the thread as ended although it still runs (CPython 3.11).
-        done = threading.Event()
-
-        def teardown() -> None:
-            try:
-                self._teardown(errors)
-            finally:
-                done.set()
-
-        worker = threading.Thread(target=teardown, name=f"faultplane-teardown-{self.session_id}")
-        try:
-            worker.start()
-        except RuntimeError:  # no thread to be had: tear down here
-            teardown()
-            return
-        interrupt: KeyboardInterrupt | None = None
-        while not done.is_set():
-            try:
-                done.wait()
-            except KeyboardInterrupt as exc:
-                interrupt = exc
-                log.warning("faultplane: interrupted while run %s tears down: finishing the "
-                            "teardown first (at most ~%.0f s)", self.session_id,
-                            TEARDOWN_BOUND_S)
+        # and Zenoh threads alive at interpreter exit (which aborts it): it only waits.
+        _, interrupt = run_to_completion(lambda: self._teardown(errors),
+                                         f"teardown of run {self.session_id}")
         if interrupt is not None and raise_interrupt:
             raise interrupt
+        if errors:
+            raise errors[0]
 
     def _teardown(self, errors: list[BaseException]) -> None:
         """Every step of the teardown, each one even if an earlier one failed."""

@@ -1,9 +1,11 @@
 """The shared fault block: install barrier, acks, removal, and the handle bound by ``as``.
 
 Entry returns only after every connected agent acknowledged the install; exit returns
-only after every agent still connected acknowledged the removal. Any refusal or missing
-ack at entry rolls the fault back everywhere before the error is raised, so a failed
-entry leaves nothing installed.
+only after every agent still connected acknowledged the removal. Entry is a transaction:
+any way out of it but its return (a refusal, a missing ack, KeyboardInterrupt, SystemExit,
+a test timeout) rolls the fault back everywhere before the error propagates, so a failed
+entry leaves nothing installed. The removals (exit, rollback) run to their end even if a
+Ctrl-C arrives meanwhile (it is raised after them).
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ from faultplane_agent.chain import (
     FaultLimitError,
 )
 
+from ..control import CommandResult
 from ..coordinator import Coordinator, resolve_coordinator
 from ..errors import BarrierTimeout, FaultInstallError, RemoteMutatorError
+from ..interrupts import run_to_completion
 from .placement import placement_for
 
 log = logging.getLogger("faultplane.faults")
@@ -135,6 +139,16 @@ class FaultBlock:
         self._check_known_topic(coord)
         self._check_limits(coord)
         self.spec.placement = placement_for(coord, self.spec.topic)
+        # From here on the fault exists somewhere. Entry is a transaction: every way out
+        # but the return (a refusal, a missing ack, KeyboardInterrupt, SystemExit, a test
+        # timeout raised in this thread) takes it back everywhere before it propagates.
+        try:
+            return self._install(coord)
+        except BaseException:
+            self._roll_back(coord)
+            raise
+
+    def _install(self, coord: Coordinator) -> FaultHandle:
         coord.add_event_listener(self._on_event)
         coord._register_fault(self.spec, self.mutator_blob)
         coord._ensure_placement_watch()
@@ -143,13 +157,12 @@ class FaultBlock:
         result = coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
                                        coord.ack_timeout)
         refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
-        if refused or result.missing:
-            self._rollback(coord)
-            if refused:
-                agent, ack = next(iter(refused.items()))
-                raise FaultInstallError(
-                    f"{self.kind} on {self.spec.topic}: agent {agent} (pid {ack.get('pid')}) "
-                    f"refused: {ack.get('error')}")
+        if refused:
+            agent, ack = next(iter(refused.items()))
+            raise FaultInstallError(
+                f"{self.kind} on {self.spec.topic}: agent {agent} (pid {ack.get('pid')}) "
+                f"refused: {ack.get('error')}")
+        if result.missing:
             raise BarrierTimeout(
                 f"{self.kind} on {self.spec.topic}: no ack within {coord.ack_timeout} s from "
                 f"{self._describe_agents(coord, result.missing)}", sorted(result.missing))
@@ -220,12 +233,28 @@ class FaultBlock:
             coord._unregister_fault(self.spec.fault_id)
             return self.spec.generation
 
-    def _rollback(self, coord: Coordinator) -> None:
-        generation = self._unregister(coord)
-        coord.remove_event_listener(self._on_event)
-        coord.control.command(protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                                    "generation": generation},
-                              coord.control.agent_ids(), coord.ack_timeout)
+    def _roll_back(self, coord: Coordinator) -> None:
+        """Take a failed entry's fault back everywhere; never raises over the entry's error.
+
+        A second interrupt meanwhile waits for the removal and is raised after it.
+        """
+        def remove() -> None:
+            generation = self._unregister(coord)
+            coord.remove_event_listener(self._on_event)
+            if coord.started:  # else the coordinator's stop removed everything
+                coord.control.command(protocol.CMD_REMOVE, {
+                    "fault_id": self.spec.fault_id, "generation": generation},
+                    coord.control.agent_ids(), coord.ack_timeout)
+
+        try:
+            _, interrupt = run_to_completion(remove, f"rollback of {self.kind} on "
+                                                     f"{self.spec.topic}")
+        except Exception:
+            log.exception("faultplane: rolling back %s on %s failed", self.kind,
+                          self.spec.topic)
+            return
+        if interrupt is not None:
+            raise interrupt
 
     # ------------------------------------------------------------------ events
     def _on_event(self, event: dict[str, Any]) -> None:
@@ -253,14 +282,28 @@ class FaultBlock:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         coord = self.coordinator
-        generation = self._unregister(coord)
+
+        def remove() -> CommandResult:
+            generation = self._unregister(coord)
+            try:
+                return coord.control.command(
+                    protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
+                                          "generation": generation},
+                    coord.control.agent_ids(), coord.ack_timeout)
+            finally:
+                coord.remove_event_listener(self._on_event)
+
         try:
-            result = coord.control.command(
-                protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                      "generation": generation},
-                coord.control.agent_ids(), coord.ack_timeout)
-        finally:
-            coord.remove_event_listener(self._on_event)
+            result, interrupt = run_to_completion(
+                remove, f"removal of {self.kind} on {self.spec.topic}")
+        except Exception:
+            if not coord.started:  # stopped inside the block: its stop removed everything
+                self._closed_by_stop()
+                return
+            if exc_type is None:
+                raise
+            log.exception("faultplane: removing %s on %s failed", self.kind, self.spec.topic)
+            return  # never mask the body's own exception
         acked_install = {a["agent"] for a in self.handle.agents}
         self._note_lost(coord, result.lost | (acked_install - coord.control.agent_ids()))
         self.handle.removed_at = time.time()
@@ -274,6 +317,8 @@ class FaultBlock:
                         self.spec.topic, ", ".join(
                             f"pid {e.get('pid')} {e.get('nodes')}" for e in
                             self.handle.lost_agents))
+        if interrupt is not None:
+            raise interrupt  # a Ctrl-C during the removal, raised once it is complete
         if exc_type is not None:
             return  # never mask the body's own exception
         if result.missing:
@@ -292,3 +337,10 @@ class FaultBlock:
                 f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
                 f"{first.get('error')} ({len(self._errors)} error(s) in all)",
                 str(first.get("traceback", "")), int(first.get("pid", 0)))
+
+    def _closed_by_stop(self) -> None:
+        self.handle.removed_at = time.time()
+        self.handle._final = FaultCounters()
+        log.warning("faultplane: %s on %s: the coordinator was stopped inside the block, "
+                    "which removed the fault; its final counters are unknown", self.kind,
+                    self.spec.topic)

@@ -173,7 +173,12 @@ class KillNodeBlock:
                                        on_visible=self._on_visible)
             self._watch.start()
         except BaseException:
+            # Any way out but the return (KeyboardInterrupt included) leaves nothing
+            # running: no listener, no watch. The kill itself cannot be taken back.
+            if self._watch is not None:
+                self._watch.stop()
             coord.remove_event_listener(self._on_coord_event)
+            handle.closed_at = time.time()
             raise
         return handle
 
@@ -287,6 +292,7 @@ class KillNodeBlock:
                 except Exception:
                     log.exception("faultplane: last respawn check of %s failed", self.name)
         finally:
+            watch.stop()  # also when interrupted while waiting for the respawn
             coord.remove_event_listener(self._on_coord_event)
             handle.closed_at = time.time()
         if exc_type is not None:

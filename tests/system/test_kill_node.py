@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -329,3 +330,19 @@ def test_a_child_the_test_started_itself_keeps_its_exit_status(faultplane: Coord
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_an_exit_interrupted_while_waiting_for_the_respawn_leaves_no_watch(
+        faultplane: Coordinator) -> None:
+    from tests.system.test_reliability import interrupt_when
+
+    faultplane.spawn(talker("never_back"))
+    faultplane.wait_for(["/never_back"], timeout=30)
+    leaving = threading.Event()
+    with interrupt_when(leaving.is_set, signal.SIGINT, "the end of the block"), \
+            pytest.raises(KeyboardInterrupt):
+        with kill_node("/never_back", expect_respawn=True, respawn_timeout=30) as handle:
+            leaving.set()  # the exit now waits up to 30 s for a respawn that never comes
+    watches = [t.name for t in threading.enumerate() if t.name.startswith("faultplane-respawn")]
+    assert not watches, f"respawn watches still running: {watches}"
+    assert not handle.active

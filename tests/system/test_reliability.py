@@ -1038,6 +1038,95 @@ def test_an_agent_lost_at_exit_is_reported_even_if_its_event_comes_late(
     assert_nothing_installed(faultplane)
 
 
+# ---------------------------------------------------------------------- interrupts
+
+
+def slow_loading_mutator(seconds: float, except_pid: int) -> Callable[[Any], Any]:
+    """A mutator that takes ``seconds`` to load in every process but ``except_pid``.
+
+    An agent loads a mutator when it installs the fault, before its ack: the install
+    barrier waits that long for every agent but the test process's own.
+    """
+    class SlowToLoad:
+        def __init__(self) -> None:
+            self.seconds, self.except_pid = seconds, except_pid
+
+        def __setstate__(self, state: dict[str, Any]) -> None:
+            import os
+            import time
+
+            if os.getpid() != state["except_pid"]:
+                time.sleep(state["seconds"])
+            self.__dict__.update(state)
+
+        def __call__(self, msg: Any) -> Any:
+            return msg
+
+    return SlowToLoad()
+
+
+class _TestTimeout(Exception):
+    """What a test timeout raises in the test's thread (as pytest-timeout's signal method)."""
+
+
+def _raise_test_timeout(signum: int, frame: object) -> None:
+    raise _TestTimeout("the test timed out")
+
+
+@contextlib.contextmanager
+def interrupt_when(condition: Callable[[], bool], sig: int, what: str) -> Iterator[None]:
+    """Deliver ``sig`` to the main thread as soon as ``condition()`` holds (within 30 s)."""
+    main = threading.main_thread().ident
+    assert main is not None
+    gave_up, fired = threading.Event(), threading.Event()
+
+    def watch() -> None:
+        deadline = time.monotonic() + 30
+        while not gave_up.is_set() and time.monotonic() < deadline:
+            if condition():
+                fired.set()
+                signal.pthread_kill(main, sig)
+                return
+            time.sleep(0.005)
+
+    watcher = threading.Thread(target=watch, name="interrupter")
+    watcher.start()
+    try:
+        yield
+    finally:
+        gave_up.set()
+        watcher.join(40)
+    assert fired.is_set(), f"never interrupted: {what} did not happen"
+
+
+@pytest.mark.parametrize("sig, raised", [
+    (signal.SIGINT, KeyboardInterrupt), (signal.SIGALRM, _TestTimeout)],
+    ids=["ctrl-c", "test-timeout"])
+def test_an_entry_interrupted_at_the_barrier_leaves_nothing_installed(
+        faultplane: Coordinator, tmp_path: Path, sig: int, raised: type[BaseException]
+        ) -> None:
+    s = Stream(faultplane, tmp_path, f"intr_{raised.__name__.lower()}")
+    start_streams(faultplane, s)
+    agent = faultplane_agent.current()
+    assert agent is not None
+    block = corrupt_topic(s.topic, slow_loading_mutator(3.0, os.getpid()))
+    fault_id = block.spec.fault_id
+    previous = signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT
+                             else _raise_test_timeout)
+    try:
+        # The test process's agent has the fault: the barrier waits for the others.
+        with interrupt_when(lambda: fault_id in agent.faults.active_ids(), sig,
+                            "the install in the test process"), pytest.raises(raised):
+            with block:
+                pytest.fail("the block body must not run")
+    finally:
+        signal.signal(sig, previous)
+    assert not faultplane.active_faults(), "the interrupted fault is still registered"
+    assert not block.handle.active
+    assert_nothing_installed(faultplane)
+    s.assert_intact_after(time.time_ns())
+
+
 # ---------------------------------------------------------------------- bad input
 
 
