@@ -1127,6 +1127,21 @@ def test_an_entry_interrupted_at_the_barrier_leaves_nothing_installed(
     s.assert_intact_after(time.time_ns())
 
 
+def test_blocks_whose_coordinator_stopped_inside_them_exit_without_masking_the_body(
+        tmp_path: Path) -> None:
+    with Coordinator() as coord:
+        s = Stream(coord, tmp_path, "stopped_inside")
+        start_streams(coord, s)
+        with drop_messages(s.topic, 0.5) as quiet:  # its body raises nothing
+            with pytest.raises(ValueError, match="the body's own error"):
+                with delay_messages(s.topic, 10) as failing:
+                    coord.stop()  # ends the children, removes every fault
+                    raise ValueError("the body's own error")
+        assert not quiet.active and not failing.active
+        assert failing.counters.total == dict.fromkeys(failing.counters.total, 0)
+    assert not s.talker.is_running()
+
+
 # ---------------------------------------------------------------------- bad input
 
 
