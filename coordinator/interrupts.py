@@ -29,11 +29,14 @@ def run_to_completion(work: Callable[[], T], what: str) -> tuple[T, KeyboardInte
     if threading.current_thread() is not threading.main_thread():
         return work(), None
     # Its end is an Event of our own: a Thread.join() that an interrupt cut short marks
-    # the thread as ended although it still runs (CPython 3.11).
-    done = threading.Event()
+    # the thread as ended although it still runs (CPython 3.11). Whoever takes ``claim``
+    # runs the work: the worker, or this thread if the worker could not be started.
+    done, claim = threading.Event(), threading.Lock()
     outcome: list[tuple[bool, object]] = []
 
-    def target() -> None:
+    def run() -> None:
+        if not claim.acquire(blocking=False):
+            return
         try:
             outcome.append((True, work()))
         except BaseException as exc:  # handed to the caller
@@ -41,12 +44,15 @@ def run_to_completion(work: Callable[[], T], what: str) -> tuple[T, KeyboardInte
         finally:
             done.set()
 
-    worker = threading.Thread(target=target, name=f"faultplane-{what.replace(' ', '-')}")
+    interrupt: KeyboardInterrupt | None = None
+    worker = threading.Thread(target=run, name=f"faultplane-{what.replace(' ', '-')}")
     try:
         worker.start()
-    except RuntimeError:  # no thread to be had: run it here
-        return work(), None
-    interrupt: KeyboardInterrupt | None = None
+    except KeyboardInterrupt as exc:  # the worker may or may not have started
+        interrupt = exc
+        run()
+    except RuntimeError:  # no thread to be had
+        run()
     while not done.is_set():
         try:
             done.wait()

@@ -245,6 +245,8 @@ class FaultBlock:
                 coord.control.command(protocol.CMD_REMOVE, {
                     "fault_id": self.spec.fault_id, "generation": generation},
                     coord.control.agent_ids(), coord.ack_timeout)
+            if self.handle.installed_at is not None:  # interrupted just before returning
+                self.handle.removed_at = time.time()
 
         try:
             _, interrupt = run_to_completion(remove, f"rollback of {self.kind} on "
@@ -282,20 +284,9 @@ class FaultBlock:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         coord = self.coordinator
-
-        def remove() -> CommandResult:
-            generation = self._unregister(coord)
-            try:
-                return coord.control.command(
-                    protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                          "generation": generation},
-                    coord.control.agent_ids(), coord.ack_timeout)
-            finally:
-                coord.remove_event_listener(self._on_event)
-
         try:
             result, interrupt = run_to_completion(
-                remove, f"removal of {self.kind} on {self.spec.topic}")
+                lambda: self._remove(coord), f"removal of {self.kind} on {self.spec.topic}")
         except Exception:
             if not coord.started:  # stopped inside the block: its stop removed everything
                 self._closed_by_stop()
@@ -304,6 +295,38 @@ class FaultBlock:
                 raise
             log.exception("faultplane: removing %s on %s failed", self.kind, self.spec.topic)
             return  # never mask the body's own exception
+        if interrupt is not None:
+            raise interrupt  # a Ctrl-C during the removal, raised once it is complete
+        if exc_type is not None:
+            return  # never mask the body's own exception
+        if result.missing:
+            raise BarrierTimeout(
+                f"{self.kind} on {self.spec.topic}: removal not acknowledged within "
+                f"{coord.ack_timeout} s by {self._describe_agents(coord, result.missing)}",
+                sorted(result.missing))
+        final = self.handle.counters  # the removal's final counters
+        if final.total.get("errors", 0) and not self._errors:
+            # The error event and the removal ack travel separately: give it a moment.
+            deadline = time.monotonic() + 2.0
+            while not self._errors and time.monotonic() < deadline:
+                time.sleep(0.01)
+        if self._errors:
+            first = self._errors[0]
+            raise RemoteMutatorError(
+                f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
+                f"{first.get('error')} ({len(self._errors)} error(s) in all)",
+                str(first.get("traceback", "")), int(first.get("pid", 0)))
+
+    def _remove(self, coord: Coordinator) -> CommandResult:
+        """The removal barrier and its bookkeeping (lost agents, final counters, event)."""
+        generation = self._unregister(coord)
+        try:
+            result = coord.control.command(
+                protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
+                                      "generation": generation},
+                coord.control.agent_ids(), coord.ack_timeout)
+        finally:
+            coord.remove_event_listener(self._on_event)
         acked_install = {a["agent"] for a in self.handle.agents}
         self._note_lost(coord, result.lost | (acked_install - coord.control.agent_ids()))
         self.handle.removed_at = time.time()
@@ -317,26 +340,7 @@ class FaultBlock:
                         self.spec.topic, ", ".join(
                             f"pid {e.get('pid')} {e.get('nodes')}" for e in
                             self.handle.lost_agents))
-        if interrupt is not None:
-            raise interrupt  # a Ctrl-C during the removal, raised once it is complete
-        if exc_type is not None:
-            return  # never mask the body's own exception
-        if result.missing:
-            raise BarrierTimeout(
-                f"{self.kind} on {self.spec.topic}: removal not acknowledged within "
-                f"{coord.ack_timeout} s by {self._describe_agents(coord, result.missing)}",
-                sorted(result.missing))
-        if self.handle._final.total.get("errors", 0) and not self._errors:
-            # The error event and the removal ack travel separately: give it a moment.
-            deadline = time.monotonic() + 2.0
-            while not self._errors and time.monotonic() < deadline:
-                time.sleep(0.01)
-        if self._errors:
-            first = self._errors[0]
-            raise RemoteMutatorError(
-                f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
-                f"{first.get('error')} ({len(self._errors)} error(s) in all)",
-                str(first.get("traceback", "")), int(first.get("pid", 0)))
+        return result
 
     def _closed_by_stop(self) -> None:
         self.handle.removed_at = time.time()
