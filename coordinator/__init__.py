@@ -14,6 +14,7 @@ from .control import AgentInfo
 from .coordinator import Coordinator, current_coordinator
 from .errors import (
     BarrierTimeout,
+    ChildExitedError,
     FaultInstallError,
     FaultLimitError,
     MutatorError,
@@ -32,6 +33,7 @@ __all__ = [
     "AgentInfo",
     "BarrierTimeout",
     "Capture",
+    "ChildExitedError",
     "ChildProcess",
     "Coordinator",
     "FaultCounters",

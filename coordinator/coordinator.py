@@ -29,6 +29,7 @@ from faultplane_agent import protocol
 
 from . import shm
 from .control import AgentInfo, ControlPlane
+from .errors import ChildExitedError
 from .graph import GraphView
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
@@ -432,18 +433,28 @@ class Coordinator:
     # ------------------------------------------------------------------ processes
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
               respawn_delay: float = 1.0, agent: bool = True,
-              env: Mapping[str, str] | None = None,
+              env: Mapping[str, str] | None = None, inherit_env: bool = True,
               cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
         """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
 
-        Output goes to ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is
-        restarted ``respawn_delay`` seconds after each exit, like launch_ros
-        ``Node(respawn=True)``; every run gets an agent and the active faults.
+        ``env`` adds to (or overrides) this process's environment; with
+        ``inherit_env=False`` it is the child's whole environment instead (a child
+        without ``HOME`` cannot start rclpy: it has no logging directory). Either way the
+        run's own variables (:meth:`env`) are added. Output goes to
+        ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is restarted
+        ``respawn_delay`` seconds after each exit, like launch_ros ``Node(respawn=True)``;
+        every run gets an agent and the active faults.
         """
         self._require_started()
         assert self._launcher is not None
-        return self._launcher.spawn(argv, self.env(env, agent=agent), name=name,
-                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd)
+        if env is not None and not isinstance(env, Mapping):
+            raise TypeError(f"env must be a mapping of str to str, got {type(env).__name__}")
+        if not isinstance(inherit_env, bool):
+            raise TypeError(f"inherit_env must be a bool, got {type(inherit_env).__name__}")
+        base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
+        return self._launcher.spawn(argv, self.env(base, agent=agent), name=name,
+                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd,
+                                    agent=agent)
 
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""
@@ -478,48 +489,94 @@ class Coordinator:
 
         ``nodes`` are fully-qualified names; ``agents`` waits for at least that many
         agents as well. Raises TimeoutError listing what is missing and the tail of each
-        child's log. For nodes that have no agent, use :meth:`wait_for_graph`.
+        child's log, or at once ChildExitedError when a child exits with an error (see
+        :meth:`failed_children`). For nodes that have no agent, use :meth:`wait_for_graph`.
         """
         from .names import validate_node_name
 
         wanted = [validate_node_name(n) for n in nodes]
         control = self.control
+        started = time.time()
         deadline = time.monotonic() + timeout
 
         def missing_on_zenoh() -> list[str]:
             hosted = {n for a in control.agents() for n in a.nodes}
             return [n for n in wanted if n not in hosted]
 
-        control.wait(lambda: not missing_on_zenoh() and len(control.agents()) >= agents,
-                     timeout)
+        control.wait(lambda: (not missing_on_zenoh() and len(control.agents()) >= agents)
+                     or bool(self.failed_children(since=started)), timeout)
+        self._raise_if_failed(started, missing_on_zenoh(), [], timeout)
         zenoh_missing = missing_on_zenoh()
-        graph_missing = self._wait_graph(wanted, deadline)
+        graph_missing = self._wait_graph(wanted, deadline, started)
         if zenoh_missing or graph_missing or len(control.agents()) < agents:
             raise TimeoutError(self._missing_report(zenoh_missing, graph_missing, agents,
                                                     timeout))
         return control.agents()
 
     def wait_for_graph(self, nodes: Iterable[str], timeout: float = 30.0) -> None:
-        """Wait until every named node is visible on the ROS graph (agent or not)."""
+        """Wait until every named node is visible on the ROS graph (agent or not).
+
+        Fails at once, as :meth:`wait_for` does, when a child exits with an error.
+        """
         from .names import validate_node_name
 
         wanted = [validate_node_name(n) for n in nodes]
-        missing = self._wait_graph(wanted, time.monotonic() + timeout)
+        started = time.time()
+        missing = self._wait_graph(wanted, time.monotonic() + timeout, started)
         if missing:
             raise TimeoutError(self._missing_report([], missing, 0, timeout))
 
-    def _wait_graph(self, wanted: list[str], deadline: float) -> list[str]:
+    def failed_children(self, since: float = 0.0) -> list[ChildProcess]:
+        """Children whose latest run ended with an error and that will not be back.
+
+        Those that do not respawn, whose latest run ended with a non-zero code (or a
+        signal), and either ended at or after ``since`` (``time.time()``) or had an agent
+        that never reported a node (they never came up). A node that was up and was
+        killed on purpose before ``since`` does not count.
+        """
+        control = self.control
+        came_up = {a.pid for a in [*control.agents(), *control.lost_agents().values()]
+                   if a.nodes}
+        failed = []
+        for child in self.children():
+            if child.respawn or child.is_running() or not child.runs:
+                continue
+            run = child.runs[-1]
+            if run.returncode in (None, 0) or run.ended_at is None:
+                continue
+            if run.ended_at >= since or (child.agent and run.pid not in came_up):
+                failed.append(child)
+        return failed
+
+    def _raise_if_failed(self, since: float, zenoh_missing: list[str],
+                         graph_missing: list[str], timeout: float) -> None:
+        failed = self.failed_children(since)
+        if not failed:
+            return
+        child = failed[0]
+        code = child.returncode
+        assert code is not None
+        missing = sorted(set(zenoh_missing) | set(graph_missing))
+        waited = f" while waiting for {', '.join(missing)}" if missing else ""
+        raise ChildExitedError(
+            f"faultplane: {child.name} (pid {child.pid}) exited with {code}{waited}\n"
+            + self._missing_report(zenoh_missing, graph_missing, 0, timeout, header=False),
+            child, code)
+
+    def _wait_graph(self, wanted: list[str], deadline: float, since: float) -> list[str]:
         graph = self.graph
         while True:
             visible = graph.node_names()
             missing = [n for n in wanted if n not in visible]
+            if missing:
+                self._raise_if_failed(since, [], missing, 0.0)
             if not missing or time.monotonic() >= deadline:
                 return missing
             time.sleep(0.05)  # the graph cache has no change notification here
 
     def _missing_report(self, zenoh_missing: list[str], graph_missing: list[str],
-                        agents: int, timeout: float) -> str:
-        lines = [f"faultplane: not ready after {timeout:.1f} s"]
+                        agents: int, timeout: float, *, header: bool = True) -> str:
+        lines = [f"faultplane: not ready after {timeout:.1f} s"] if header else []
         if zenoh_missing:
             lines.append(f"  nodes no agent reports: {', '.join(zenoh_missing)}")
         if graph_missing:

@@ -5,8 +5,8 @@ from __future__ import annotations
 from faultplane_agent.chain import FaultLimitError
 from faultplane_agent.interceptors.corrupt import MutatorError
 
-__all__ = ["BarrierTimeout", "FaultInstallError", "FaultLimitError", "MutatorError",
-           "RemoteMutatorError"]
+__all__ = ["BarrierTimeout", "ChildExitedError", "FaultInstallError", "FaultLimitError",
+           "MutatorError", "RemoteMutatorError"]
 
 
 class BarrierTimeout(TimeoutError):
@@ -15,6 +15,19 @@ class BarrierTimeout(TimeoutError):
     def __init__(self, message: str, missing: list[str]) -> None:
         super().__init__(message)
         self.missing = missing
+
+
+class ChildExitedError(RuntimeError):
+    """A child exited with an error before the nodes a wait was for came up.
+
+    ``child`` is the :class:`ChildProcess`, ``returncode`` its exit code (negative: the
+    signal that ended it); the message has its log tail.
+    """
+
+    def __init__(self, message: str, child: object, returncode: int) -> None:
+        super().__init__(message)
+        self.child = child
+        self.returncode = returncode
 
 
 class FaultInstallError(RuntimeError):

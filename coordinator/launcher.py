@@ -62,6 +62,7 @@ class ChildProcess:
     log_path: Path
     respawn: bool = False
     respawn_delay: float = 1.0
+    agent: bool = True
     runs: list[ProcessRun] = field(default_factory=list)
     _popen: subprocess.Popen[bytes] | None = None
     _changed: threading.Condition = field(default_factory=threading.Condition)
@@ -215,7 +216,11 @@ class Launcher:
 
     def spawn(self, argv: Sequence[str], env: dict[str, str], *, name: str | None = None,
               respawn: bool = False, respawn_delay: float = 1.0,
-              cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
+              cwd: str | os.PathLike[str] | None = None, agent: bool = True) -> ChildProcess:
+        """Start ``argv`` with exactly ``env`` (plus the launcher's mark).
+
+        ``agent``: whether ``env`` gives it an agent (what its exit means to a wait).
+        """
         if isinstance(argv, str) or not argv or not all(isinstance(a, str) for a in argv):
             raise TypeError("argv must be a non-empty sequence of strings")
         if respawn_delay < 0:
@@ -236,7 +241,7 @@ class Launcher:
                 unique = f"{base}-{n}"
             child = ChildProcess(name=unique, argv=list(argv),
                                  log_path=self.log_dir / f"{unique}.log",
-                                 respawn=respawn, respawn_delay=respawn_delay)
+                                 respawn=respawn, respawn_delay=respawn_delay, agent=agent)
             self._start_run(child, env, cwd)
             self._children.append(child)
         threading.Thread(target=self._supervise, args=(child, env, cwd),

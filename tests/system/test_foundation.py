@@ -483,3 +483,60 @@ def test_children_die_with_a_sigkilled_test_process_and_hold_the_domain_until_th
         assert all(_gone(pid) for pid in pids), "orphans of the SIGKILLed test process"
     finally:
         _kill_leftovers(proc, out)
+
+
+ENV_PROBE = textwrap.dedent("""
+    import json, os, sys
+    import rclpy
+    rclpy.init()  # needs HOME (or ROS_HOME) for its logging directory
+    node = rclpy.create_node("env_probe_child")
+    json.dump({k: os.environ.get(k) for k in ("HOME", "PATH", "EXTRA", "ROS_DOMAIN_ID")},
+              open(sys.argv[1], "w"))
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+
+def test_spawn_env_adds_to_the_environment_unless_told_to_replace_it(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    script, out = tmp_path / "env_probe.py", tmp_path / "env.json"
+    script.write_text(ENV_PROBE)
+    child = faultplane.spawn([PYTHON, str(script), str(out)], env={"EXTRA": "added"})
+    assert child.wait(60) == 0, child.log_tail()
+    seen = json.loads(out.read_text())
+    assert seen == {"HOME": os.environ["HOME"], "PATH": os.environ["PATH"], "EXTRA": "added",
+                    "ROS_DOMAIN_ID": str(faultplane.domain_id)}
+    # inherit_env=False: env= is the whole base (the run's variables are still added).
+    bare = faultplane.spawn([PYTHON, "-c", "import json, os, sys; json.dump(dict(os.environ), "
+                             "open(sys.argv[1], 'w'))", str(tmp_path / "bare.json")],
+                            env={"ONLY": "this"}, inherit_env=False, agent=False)
+    assert bare.wait(60) == 0, bare.log_tail()
+    env = json.loads((tmp_path / "bare.json").read_text())
+    assert env["ONLY"] == "this" and "HOME" not in env
+    assert env["ROS_DOMAIN_ID"] == str(faultplane.domain_id)
+
+
+def test_wait_for_fails_at_once_when_a_child_exits_with_an_error(
+        faultplane: Coordinator) -> None:
+    from faultplane import ChildExitedError
+
+    # A node that was up and then killed on purpose does not count.
+    victim = faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "wf_victim"])
+    faultplane.wait_for(["/wf_victim"], timeout=30)
+    os.kill(victim.pid, signal.SIGKILL)
+    assert victim.wait(10) == -signal.SIGKILL
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "wf_fine"])
+    broken = faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "fast"],
+                              name="wf_broken")
+    started = time.monotonic()
+    with pytest.raises(ChildExitedError) as info:
+        faultplane.wait_for(["/wf_fine", "/wf_broken"], timeout=60)
+    assert time.monotonic() - started < 30, "wait_for waited (about) its whole timeout"
+    assert info.value.child is broken and info.value.returncode == 2
+    message = str(info.value)
+    assert "wf_broken" in message and "exited with 2" in message
+    assert "invalid float value: 'fast'" in message  # the child's log tail
+    assert "wf_victim" not in message.splitlines()[0]
+    # One that failed before the wait began is reported at once too.
+    with pytest.raises(ChildExitedError):
+        faultplane.wait_for_graph(["/wf_broken"], timeout=60)
