@@ -17,7 +17,10 @@ This is the process side of :func:`faultplane.kill_node`:
   a new agent, a new run of a spawned child, or a psutil hit. The ROS graph is never
   evidence of life (a SIGKILLed node stays listed for about 20 s, the DDS participant
   lease); it only confirms that the node is visible again when the new process has no
-  agent, by listing one more instance of the name than the fewest seen since the exit.
+  agent: the node's Fast DDS GIDs name the new process (:func:`graph_pids`), or, when
+  they cannot tell, the graph lists one more instance of the name than the fewest seen
+  since the exit. A new process whose agent (or GIDs) says it hosts other nodes is not
+  the node back.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from .graph import fully_qualified
 from .names import validate_node_name
 
 if TYPE_CHECKING:
+    from .control import AgentInfo
     from .coordinator import Coordinator
     from .launcher import ChildProcess
 
@@ -531,6 +535,40 @@ def describe_state(proc: psutil.Process) -> str:
         return f"unknown ({exc})"
 
 
+# ---------------------------------------------------------------------- graph pids
+EPROSIMA_VENDOR = b"\x01\x0f"
+# Topics every rclpy node publishes on unless told not to.
+_NODE_TOPICS = ("/rosout", "/parameter_events")
+
+
+def graph_pids(coord: Coordinator) -> dict[str, set[int]]:
+    """Node name -> low 16 bits of the pids of the participants the ROS graph lists it in.
+
+    Fast DDS writes the low 16 bits of its process id into bytes 4-5 of every GUID prefix,
+    so the GIDs of a node's ``/rosout`` and ``/parameter_events`` publishers tell which
+    process it lives in, stale entries of a killed process included. A node missing here
+    cannot be told that way: it has no such publisher, or its GIDs are not Fast DDS's.
+    """
+    try:
+        node = coord.graph.node
+        infos = [info for topic in _NODE_TOPICS
+                 for info in node.get_publishers_info_by_topic(topic)]
+    except Exception:
+        log.debug("faultplane: graph query failed", exc_info=True)
+        return {}
+    hosts: dict[str, set[int]] = {}
+    for info in infos:
+        gid = bytes(info.endpoint_gid)
+        if len(gid) >= 6 and gid[:2] == EPROSIMA_VENDOR:
+            name = fully_qualified(info.node_name, info.node_namespace)
+            hosts.setdefault(name, set()).add(int.from_bytes(gid[4:6], "little"))
+    return hosts
+
+
+def _agent_of(coord: Coordinator, pid: int) -> AgentInfo | None:
+    return next((a for a in coord.agents() if a.pid == pid), None)
+
+
 # ---------------------------------------------------------------------- respawns
 @dataclass
 class Respawn:
@@ -658,11 +696,33 @@ class RespawnWatch:
                 and self.on_graph > self.fewest_on_graph)
 
     def _visibility(self, pid: int | None) -> str | None:
+        # "Visible again" means the named node in the new process, not the name anywhere.
         if pid is not None:
-            for agent in self._coord.agents():
-                if agent.pid == pid and self.name in agent.nodes:
-                    return "agent"
+            agent = _agent_of(self._coord, pid)
+            if agent is not None:  # its agent's report is the truth
+                return "agent" if self.name in agent.nodes else None
+            pids = graph_pids(self._coord).get(self.name)
+            if pids is not None:
+                return "graph" if pid & 0xFFFF in pids else None
         return "graph" if self._new_on_graph() else None
+
+    def respawn_hosts_other_nodes(self) -> list[str] | None:
+        """What the new process is known to host, if that is known and lacks the node.
+
+        Known from its agent's report, or from the graph (Fast DDS GIDs carry the pid).
+        None when the new process hosts the node, or when that cannot be told.
+        """
+        respawn = self.respawn
+        if respawn is None or respawn.pid is None or respawn.visible_at is not None:
+            return None
+        agent = _agent_of(self._coord, respawn.pid)
+        if agent is not None:
+            return None if self.name in agent.nodes else sorted(agent.nodes)
+        pid = respawn.pid & 0xFFFF
+        hosted = sorted(n for n, pids in graph_pids(self._coord).items() if pid in pids)
+        if not hosted or self.name in hosted:
+            return None
+        return hosted
 
     def _find(self, scan: bool) -> Respawn | None:
         killed = self._killed
@@ -697,10 +757,16 @@ class RespawnWatch:
         return None
 
     def alive_and_listed(self) -> bool:
-        """The tracked new process is alive and the graph lists the node (unconfirmed)."""
+        """The new process is alive, the graph lists the node, and nothing can tell more.
+
+        Nothing can: the process has no agent, and the graph cannot say which process
+        hosts the node (see :func:`graph_pids`).
+        """
         respawn = self.respawn
         return (respawn is not None and respawn.pid is not None
-                and _live_process(respawn.pid) is not None and bool(self.on_graph))
+                and _live_process(respawn.pid) is not None and bool(self.on_graph)
+                and _agent_of(self._coord, respawn.pid) is None
+                and self.name not in graph_pids(self._coord))
 
 
 def _create_time(proc: psutil.Process, default: float) -> float:

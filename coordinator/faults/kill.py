@@ -147,6 +147,7 @@ class KillNodeBlock:
         self._entered = False
         self._watch: RespawnWatch | None = None
         self._coord: Coordinator | None = None
+        self._instead = ""  # what came back instead of the node, for the error
 
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> NodeKilledHandle:
@@ -295,6 +296,15 @@ class KillNodeBlock:
             watch.stop()  # also when interrupted while waiting for the respawn
             coord.remove_event_listener(self._on_coord_event)
             handle.closed_at = time.time()
+        hosts = watch.respawn_hosts_other_nodes() if coord.started else None
+        if hosts is not None:
+            # A new process, but not the node: respawned means the named node is back.
+            log.info("faultplane: pid %s started after %s exited, but hosts %s, not %s",
+                     handle.respawned_pid, self.name, ", ".join(hosts) or "no node", self.name)
+            self._instead = (f"; pid {handle.respawned_pid} (via {handle.respawn_evidence}) "
+                             f"started instead, hosting {', '.join(hosts) or 'no node'}")
+            handle.respawned, handle.respawned_pid = False, None
+            handle.respawn_evidence = handle.respawn_started_at = None
         if exc_type is not None:
             return  # never mask the body's own exception
         if self.expect_respawn:
@@ -320,7 +330,8 @@ class KillNodeBlock:
                 f"within {self.respawn_timeout:.1f} s after the block")
         raise AssertionError(
             f"node {self.name} (pid {handle.pid}, {handle.signal_name}) did not come back "
-            f"within {self.respawn_timeout:.1f} s after the block (expect_respawn=True)")
+            f"within {self.respawn_timeout:.1f} s after the block (expect_respawn=True)"
+            f"{self._instead}")
 
     def _fail_came_back(self) -> None:
         handle = self.handle

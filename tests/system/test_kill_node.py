@@ -346,3 +346,50 @@ def test_an_exit_interrupted_while_waiting_for_the_respawn_leaves_no_watch(
     watches = [t.name for t in threading.enumerate() if t.name.startswith("faultplane-respawn")]
     assert not watches, f"respawn watches still running: {watches}"
     assert not handle.active
+
+
+# Hosts /<base> on its first run, /<base>_v2 on every later one (runs counted in a file).
+SHIFTY = textwrap.dedent("""
+    import pathlib, sys
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    runs, base = pathlib.Path(sys.argv[1]), sys.argv[2]
+    n = int(runs.read_text()) + 1 if runs.exists() else 1
+    runs.write_text(str(n))
+    rclpy.init()
+    node = rclpy.create_node(base if n == 1 else f"{base}_v2")
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+""")
+
+
+@pytest.mark.parametrize("agent", [True, False], ids=["agent", "no-agent"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_a_respawn_that_hosts_another_node_is_not_the_node_back(
+        faultplane: Coordinator, tmp_path: Path, agent: bool, sig: signal.Signals) -> None:
+    script = tmp_path / "shifty.py"
+    script.write_text(SHIFTY)
+    children = {}
+    for base in ("driver", "pilot"):
+        # Without an agent only a command line names a node: a remap that applies to the
+        # first run's node alone (node-specific), so every run's command line names it.
+        children[base] = faultplane.spawn(
+            [PYTHON, str(script), str(tmp_path / f"{base}.runs"), base, "--ros-args", "-r",
+             f"{base}:__node:={base}"], respawn=True, respawn_delay=0.2, agent=agent)
+    if agent:
+        faultplane.wait_for(["/driver", "/pilot"], timeout=30)
+    else:
+        faultplane.wait_for_graph(["/driver", "/pilot"], timeout=30)
+    first = children["driver"].pid
+    with pytest.raises(AssertionError, match="did not come back") as info, kill_node(
+            "/driver", sig, expect_respawn=True, respawn_timeout=5) as handle:
+        # The supervisor restarts it at once; the new run hosts /driver_v2.
+        faultplane.wait_for_graph(["/driver_v2"], timeout=30)
+    assert children["driver"].pid != first and not handle.respawned
+    assert "/driver_v2" in str(info.value), info.value
+    # Without expect_respawn: the node stayed down, so no error.
+    with kill_node("/pilot", sig) as stays:
+        faultplane.wait_for_graph(["/pilot_v2"], timeout=30)
+    assert not stays.respawned and children["pilot"].restarts == 1
