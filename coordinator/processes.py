@@ -377,8 +377,9 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
     are preferred to executable-name matches, which are used only if there are none.
     Processes with an agent are judged by the agent's report alone.
 
-    Raises RuntimeError if the node lives in this very process (the test process) or only
-    on another host (it cannot be signalled from here).
+    Raises RuntimeError if the node lives in this very process (the test process; without
+    an in-process agent the graph's GIDs tell, see :func:`graph_pids`) or only on another
+    host (it cannot be signalled from here).
     """
     validate_node_name(name)
     me = os.getpid()
@@ -443,6 +444,9 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
     if elsewhere:
         raise RuntimeError(f"node {name} is hosted on another host ({', '.join(elsewhere)}): "
                            "only processes of this host can be signalled")
+    if me & 0xFFFF in graph_pids(coord).get(name, set()):  # a node here, and no agent
+        raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
+                           "faultplane will not signal itself")
     return None
 
 

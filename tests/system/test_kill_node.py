@@ -393,3 +393,22 @@ def test_a_respawn_that_hosts_another_node_is_not_the_node_back(
     with kill_node("/pilot", sig) as stays:
         faultplane.wait_for_graph(["/pilot_v2"], timeout=30)
     assert not stays.respawned and children["pilot"].restarts == 1
+
+
+def test_a_node_of_the_test_process_without_its_agent_is_refused_too() -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    with Coordinator(in_process_agent=False) as coord:
+        context = Context()
+        rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("in_test_bare", context=context)
+        try:
+            coord.wait_for_graph(["/in_test_bare"], timeout=30)
+            with pytest.raises(RuntimeError, match=r"this \(test\) process"), kill_node(
+                    "/in_test_bare", coordinator=coord, discovery_timeout=10):
+                pytest.fail("the block must not run")
+        finally:
+            node.destroy_node()
+            context.try_shutdown()
