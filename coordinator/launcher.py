@@ -130,11 +130,14 @@ class Guardian:
     def __init__(self, log_dir: Path, mark: str, hold_fds: Sequence[int]) -> None:
         script = Path(guardian.__file__)
         graces = ",".join(str(g) for g in (SIGINT_GRACE_S, SIGTERM_GRACE_S, SIGKILL_GRACE_S))
+        # Without a mark of its own: if this process is an outer run's child, the outer
+        # guardian ends this process but leaves this guardian to end our children.
+        env = {k: v for k, v in os.environ.items() if k != ENV_LAUNCH}
         with open(log_dir / "faultplane-guardian.log", "ab") as sink:
             # -S -E: no site (no agent, no ROS wheel re-exec), no PYTHON* variables.
             self._proc = subprocess.Popen(
                 [sys.executable, "-S", "-E", str(script), "--mark", mark, "--graces", graces],
-                stdin=subprocess.PIPE, stdout=sink, stderr=subprocess.STDOUT,
+                stdin=subprocess.PIPE, stdout=sink, stderr=subprocess.STDOUT, env=env,
                 pass_fds=tuple(hold_fds), start_new_session=True)
         self._lock = threading.Lock()
         self.pid = self._proc.pid
@@ -191,6 +194,7 @@ class Launcher:
         self._hold_fds = tuple(hold_fds)
         self.mark = f"{ENV_LAUNCH}={secrets.token_hex(8)}"
         self._guardian: Guardian | None = None
+        self._guardian_failed = False
 
     def add_listener(self, listener: ProcessListener) -> None:
         """``listener(event)`` on every child exit and (re)start."""
@@ -230,9 +234,14 @@ class Launcher:
         key, value = self.mark.split("=", 1)
         env = {**env, key: value}
         with self._lock:
-            if self._guardian is None:
+            if self._guardian is None and not self._guardian_failed:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
-                self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds)
+                try:
+                    self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds)
+                except OSError:
+                    self._guardian_failed = True
+                    log.warning("faultplane: no guardian (children would outlive a crash "
+                                "of this process)", exc_info=True)
             base = name or Path(argv[0]).name
             taken = {c.name for c in self._children}
             unique, n = base, 1
