@@ -40,6 +40,7 @@ class AgentInfo:
     joined_at: float = 0.0
     has_state: bool = False
     lost_at: float = 0.0  # time.monotonic() when its token went (0: not lost)
+    came_up: bool = False  # it reported a node at some point (its process came up)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -51,6 +52,7 @@ class AgentInfo:
         self.argv = list(body.get("argv", []))
         self.in_process = bool(body.get("in_process", False))
         self.has_state = True
+        self.came_up = self.came_up or bool(self.nodes)
 
     def topics(self) -> set[str]:
         return {e["topic"] for e in self.publishers} | {e["topic"] for e in self.subscriptions}

@@ -536,7 +536,7 @@ class Coordinator:
         """
         control = self.control
         came_up = {a.pid for a in [*control.agents(), *control.lost_agents().values()]
-                   if a.nodes}
+                   if a.came_up}
         failed = []
         for child in self.children():
             if child.respawn or child.is_running() or not child.runs:

@@ -516,15 +516,39 @@ def test_spawn_env_adds_to_the_environment_unless_told_to_replace_it(
     assert env["ROS_DOMAIN_ID"] == str(faultplane.domain_id)
 
 
+# Comes up; told to (a file appears), destroys its node; told again, exits with 3.
+QUITTER = textwrap.dedent("""
+    import os, sys, time
+    import rclpy
+    rclpy.init()
+    node = rclpy.create_node(sys.argv[2])
+    while not os.path.exists(sys.argv[1] + ".destroy"):
+        rclpy.spin_once(node, timeout_sec=0.05)
+    node.destroy_node()  # its agent now reports no node
+    while not os.path.exists(sys.argv[1] + ".exit"):
+        time.sleep(0.05)
+    rclpy.shutdown()
+    sys.exit(3)
+""")
+
+
 def test_wait_for_fails_at_once_when_a_child_exits_with_an_error(
-        faultplane: Coordinator) -> None:
+        faultplane: Coordinator, tmp_path: Path) -> None:
     from faultplane import ChildExitedError
 
-    # A node that was up and then killed on purpose does not count.
+    # Nodes that were up and then ended (killed, or failing at their end) do not count.
     victim = faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "wf_victim"])
-    faultplane.wait_for(["/wf_victim"], timeout=30)
+    script, told = tmp_path / "quitter.py", tmp_path / "quit"
+    script.write_text(QUITTER)
+    quitter = faultplane.spawn([PYTHON, str(script), str(told), "wf_quitter"])
+    faultplane.wait_for(["/wf_victim", "/wf_quitter"], timeout=30)
     os.kill(victim.pid, signal.SIGKILL)
     assert victim.wait(10) == -signal.SIGKILL
+    Path(f"{told}.destroy").touch()
+    wait_until(lambda: any(a.pid == quitter.pid and not a.nodes for a in faultplane.agents()),
+               30, "the quitter's agent to report that it hosts no node")
+    Path(f"{told}.exit").touch()
+    assert quitter.wait(30) == 3, quitter.log_tail()
     faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "wf_fine"])
     broken = faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "fast"],
                               name="wf_broken")
@@ -537,6 +561,7 @@ def test_wait_for_fails_at_once_when_a_child_exits_with_an_error(
     assert "wf_broken" in message and "exited with 2" in message
     assert "invalid float value: 'fast'" in message  # the child's log tail
     assert "wf_victim" not in message.splitlines()[0]
+    assert "wf_quitter" not in message.splitlines()[0]
     # One that failed before the wait began is reported at once too.
     with pytest.raises(ChildExitedError):
         faultplane.wait_for_graph(["/wf_broken"], timeout=60)
