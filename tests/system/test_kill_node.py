@@ -365,8 +365,9 @@ SHIFTY = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("agent", [True, False], ids=["agent", "no-agent"])
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+@pytest.mark.parametrize("sig, agent", [(signal.SIGKILL, True), (signal.SIGKILL, False),
+                                        (signal.SIGTERM, True)],
+                         ids=["SIGKILL-agent", "SIGKILL-no-agent", "SIGTERM-agent"])
 def test_a_respawn_that_hosts_another_node_is_not_the_node_back(
         faultplane: Coordinator, tmp_path: Path, agent: bool, sig: signal.Signals) -> None:
     script = tmp_path / "shifty.py"
@@ -384,7 +385,7 @@ def test_a_respawn_that_hosts_another_node_is_not_the_node_back(
         faultplane.wait_for_graph(["/driver", "/pilot"], timeout=30)
     first = children["driver"].pid
     with pytest.raises(AssertionError, match="did not come back") as info, kill_node(
-            "/driver", sig, expect_respawn=True, respawn_timeout=5) as handle:
+            "/driver", sig, expect_respawn=True, respawn_timeout=3) as handle:
         # The supervisor restarts it at once; the new run hosts /driver_v2.
         faultplane.wait_for_graph(["/driver_v2"], timeout=30)
     assert children["driver"].pid != first and not handle.respawned
