@@ -31,13 +31,18 @@ from faultplane_agent.zenoh_link import auth_dictionary
 
 from . import shm
 from .control import AgentInfo, ControlPlane
+from .errors import ChildExitedError
 from .graph import GraphView
+from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
 
 log = logging.getLogger("faultplane.coordinator")
 
 _current: list[Coordinator] = []
 _current_lock = threading.Lock()
+# What the variables a coordinator exports held before the first coordinator of the
+# process set them (cleared when the last one stops).
+_environment_before: dict[str, str | None] = {}
 
 DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
 
@@ -50,7 +55,7 @@ INHERITED_GRAPH_VARIABLES = (
 
 # ROS_DOMAIN_ID values a coordinator may pick (each reserved with a lock file).
 DOMAIN_RANGE = range(1, 101)
-_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
+DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / "faultplane-domains"
 
 
 def current_coordinator() -> Coordinator:
@@ -64,6 +69,28 @@ def current_coordinator() -> Coordinator:
             raise RuntimeError("no faultplane Coordinator is running: use `with "
                                "Coordinator():` or the `faultplane` pytest fixture")
         return _current[-1]
+
+
+def _export_current_environment() -> None:
+    """Give ``os.environ`` the innermost running coordinator's ROS environment.
+
+    With none running, every variable gets back what it held before the first one
+    started. Called with ``_current_lock`` held, whenever ``_current`` changes, so that
+    coordinators stopped in any order leave the environment right.
+    """
+    wanted = _current[-1]._run_environment if _current else {}
+    for key, old in _environment_before.items():
+        if key in wanted:
+            continue
+        if old is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = old
+    for key, value in wanted.items():
+        _environment_before.setdefault(key, os.environ.get(key))
+        os.environ[key] = value
+    if not _current:
+        _environment_before.clear()
 
 
 def resolve_coordinator(coordinator: Coordinator | None) -> Coordinator:
@@ -116,7 +143,7 @@ class _DomainReservation:
     """An exclusive ROS_DOMAIN_ID on this machine, held by a flock'ed file."""
 
     def __init__(self, requested: int | None) -> None:
-        _DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+        DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
         self._file: IO[str] | None = None
         if requested is not None:
             if not 0 <= requested <= 232:
@@ -133,7 +160,7 @@ class _DomainReservation:
         raise RuntimeError("no free ROS_DOMAIN_ID in 1..100 on this machine")
 
     def _try(self, domain: int) -> bool:
-        fh = open(_DOMAIN_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 (held open)
+        fh = open(DOMAIN_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 (held open)
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -141,6 +168,13 @@ class _DomainReservation:
             return False
         self._file = fh
         return True
+
+    def descriptors(self) -> list[int]:
+        """The lock's file descriptor (none if an explicit domain was taken already).
+
+        Every process that inherits it holds the reservation until it exits.
+        """
+        return [self._file.fileno()] if self._file is not None else []
 
     def release(self) -> None:
         if self._file is not None:
@@ -211,7 +245,7 @@ class Coordinator:
         self._graph: GraphView | None = None
         self._launcher: Launcher | None = None
         self._domain: _DomainReservation | None = None
-        self._saved_environ: dict[str, str | None] = {}
+        self._run_environment: dict[str, str] = {}
         self._active_faults: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
         self._faults_lock = threading.RLock()
         self._event_listeners: list[Any] = []
@@ -227,7 +261,8 @@ class Coordinator:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.stop()
+        # A Ctrl-C during the teardown of a block that a Ctrl-C ended: one is enough.
+        self._stop(raise_interrupt=not isinstance(exc, KeyboardInterrupt))
 
     def start(self) -> Coordinator:
         """Open the control plane, reserve a domain, start the in-process agent."""
@@ -236,7 +271,8 @@ class Coordinator:
         try:
             self._start()
         except BaseException:
-            self.stop()
+            with contextlib.suppress(Exception):  # the start's own error is the one to see
+                self._stop(raise_interrupt=False)
             raise
         return self
 
@@ -260,13 +296,17 @@ class Coordinator:
             _write_private(self.tls_file, json.dumps(self.agent_tls))
         self._shm_at_start = shm.snapshot()
         _private_directory(self.run_dir / "logs")
-        self._launcher = Launcher(self.run_dir / "logs")
+        # The children hold the domain lock too: what outlives us keeps the domain taken.
+        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors())
         self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
         self._open_control_plane()
         _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
-        self._export_to_test_process()
+        # The test process is a node process of this graph too: its rclpy contexts must
+        # join the run's domain (set before the test calls rclpy.init()).
+        self._run_environment = self._ros_environment()
         with _current_lock:
             _current.append(self)
+            _export_current_environment()
         if self._in_process_agent:
             faultplane_agent.start(self.endpoint, self.session_id, self._secret,
                                    in_process=True, tls=self.agent_tls)
@@ -297,52 +337,86 @@ class Coordinator:
             return
         raise RuntimeError(f"could not listen for agents: {last_error}")
 
-    def _export_to_test_process(self) -> None:
-        # The test process is a node process of this graph too: its rclpy contexts must
-        # join the run's domain (set before the test calls rclpy.init()).
-        for key, value in self._ros_environment().items():
-            self._saved_environ[key] = os.environ.get(key)
-            os.environ[key] = value
-
     def stop(self) -> None:
-        """End every child, remove every fault, close the control plane. Idempotent."""
+        """End every child, remove every fault, close the control plane. Idempotent.
+
+        The teardown always runs to its end: a KeyboardInterrupt (a second Ctrl-C) that
+        arrives meanwhile is raised once it is done, and a step that fails does not skip
+        the others (the first error is raised at the end).
+        """
+        self._stop(raise_interrupt=True)
+
+    def _stop(self, *, raise_interrupt: bool) -> None:
         if not self.started:
             return
         self.started = False
+        errors: list[BaseException] = []
+        # A KeyboardInterrupt in the middle of the teardown would leave children running
+        # and Zenoh threads alive at interpreter exit (which aborts it): it only waits.
+        _, interrupt = run_to_completion(lambda: self._teardown(errors),
+                                         f"teardown of run {self.session_id}")
+        if interrupt is not None and raise_interrupt:
+            raise interrupt
+        if errors:
+            raise errors[0]
+
+    def _teardown(self, errors: list[BaseException]) -> None:
+        """Every step of the teardown, each one even if an earlier one failed."""
+        for step in (self._end_children, self._forget_faults, self._stop_in_process_agent,
+                     self._close_graph, self._close_control_plane, self._remove_zombie_shm,
+                     self._leave_current, self._release_domain, self._remove_run_dir):
+            try:
+                step()
+            except BaseException as exc:
+                log.debug("faultplane teardown step %s failed", step.__name__, exc_info=True)
+                errors.append(exc)
+
+    def _end_children(self) -> None:
         if self._launcher is not None:
             self._launcher.stop_all()
+
+    def _forget_faults(self) -> None:
         with self._faults_lock:
             self._active_faults.clear()
             if self._placement_watch is not None:
                 self._placement_watch.stop()
                 self._placement_watch = None
+
+    def _stop_in_process_agent(self) -> None:
         if self._in_process_agent:
             agent = faultplane_agent.current()
             if agent is not None and agent.session_id == self.session_id:
                 faultplane_agent.stop()
-        if self._graph is not None:
+
+    def _close_graph(self) -> None:
+        graph, self._graph = self._graph, None
+        if graph is not None:
             try:
-                self._graph.close()
+                graph.close()
             except Exception:
                 log.debug("graph close failed", exc_info=True)
-            self._graph = None
-        if self._control is not None:
-            self._control.close()
-            self._control = None
+
+    def _close_control_plane(self) -> None:
+        control, self._control = self._control, None
+        if control is not None:
+            control.close()
+
+    def _remove_zombie_shm(self) -> None:
         # What the graph's SIGKILLed processes left in /dev/shm (dead owners only).
         shm.remove_zombie_segments(shm.snapshot() - self._shm_at_start)
+
+    def _leave_current(self) -> None:
         with _current_lock:
             if self in _current:
                 _current.remove(self)
-        for key, old in self._saved_environ.items():
-            if old is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = old
-        self._saved_environ.clear()
-        if self._domain is not None:
-            self._domain.release()
-            self._domain = None
+                _export_current_environment()
+
+    def _release_domain(self) -> None:
+        domain, self._domain = self._domain, None
+        if domain is not None:
+            domain.release()
+
+    def _remove_run_dir(self) -> None:
         if not self._keep_run_dir and self.run_dir != Path():
             shutil.rmtree(self.run_dir, ignore_errors=True)
 
@@ -410,18 +484,28 @@ class Coordinator:
     # ------------------------------------------------------------------ processes
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
               respawn_delay: float = 1.0, agent: bool = True,
-              env: Mapping[str, str] | None = None,
+              env: Mapping[str, str] | None = None, inherit_env: bool = True,
               cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
         """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
 
-        Output goes to ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is
-        restarted ``respawn_delay`` seconds after each exit, like launch_ros
-        ``Node(respawn=True)``; every run gets an agent and the active faults.
+        ``env`` adds to (or overrides) this process's environment; with
+        ``inherit_env=False`` it is the child's whole environment instead (a child
+        without ``HOME`` cannot start rclpy: it has no logging directory). Either way the
+        run's own variables (:meth:`env`) are added. Output goes to
+        ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is restarted
+        ``respawn_delay`` seconds after each exit, like launch_ros ``Node(respawn=True)``;
+        every run gets an agent and the active faults.
         """
         self._require_started()
         assert self._launcher is not None
-        return self._launcher.spawn(argv, self.env(env, agent=agent), name=name,
-                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd)
+        if env is not None and not isinstance(env, Mapping):
+            raise TypeError(f"env must be a mapping of str to str, got {type(env).__name__}")
+        if not isinstance(inherit_env, bool):
+            raise TypeError(f"inherit_env must be a bool, got {type(inherit_env).__name__}")
+        base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
+        return self._launcher.spawn(argv, self.env(base, agent=agent), name=name,
+                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd,
+                                    agent=agent)
 
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""
@@ -456,48 +540,94 @@ class Coordinator:
 
         ``nodes`` are fully-qualified names; ``agents`` waits for at least that many
         agents as well. Raises TimeoutError listing what is missing and the tail of each
-        child's log. For nodes that have no agent, use :meth:`wait_for_graph`.
+        child's log, or at once ChildExitedError when a child exits with an error (see
+        :meth:`failed_children`). For nodes that have no agent, use :meth:`wait_for_graph`.
         """
         from .names import validate_node_name
 
         wanted = [validate_node_name(n) for n in nodes]
         control = self.control
+        started = time.time()
         deadline = time.monotonic() + timeout
 
         def missing_on_zenoh() -> list[str]:
             hosted = {n for a in control.agents() for n in a.nodes}
             return [n for n in wanted if n not in hosted]
 
-        control.wait(lambda: not missing_on_zenoh() and len(control.agents()) >= agents,
-                     timeout)
+        control.wait(lambda: (not missing_on_zenoh() and len(control.agents()) >= agents)
+                     or bool(self.failed_children(since=started)), timeout)
+        self._raise_if_failed(started, missing_on_zenoh(), [], timeout)
         zenoh_missing = missing_on_zenoh()
-        graph_missing = self._wait_graph(wanted, deadline)
+        graph_missing = self._wait_graph(wanted, deadline, started)
         if zenoh_missing or graph_missing or len(control.agents()) < agents:
             raise TimeoutError(self._missing_report(zenoh_missing, graph_missing, agents,
                                                     timeout))
         return control.agents()
 
     def wait_for_graph(self, nodes: Iterable[str], timeout: float = 30.0) -> None:
-        """Wait until every named node is visible on the ROS graph (agent or not)."""
+        """Wait until every named node is visible on the ROS graph (agent or not).
+
+        Fails at once, as :meth:`wait_for` does, when a child exits with an error.
+        """
         from .names import validate_node_name
 
         wanted = [validate_node_name(n) for n in nodes]
-        missing = self._wait_graph(wanted, time.monotonic() + timeout)
+        started = time.time()
+        missing = self._wait_graph(wanted, time.monotonic() + timeout, started)
         if missing:
             raise TimeoutError(self._missing_report([], missing, 0, timeout))
 
-    def _wait_graph(self, wanted: list[str], deadline: float) -> list[str]:
+    def failed_children(self, since: float = 0.0) -> list[ChildProcess]:
+        """Children whose latest run ended with an error and that will not be back.
+
+        Those that do not respawn, whose latest run ended with a non-zero code (or a
+        signal), and either ended at or after ``since`` (``time.time()``) or had an agent
+        that never reported a node (they never came up). A node that was up and was
+        killed on purpose before ``since`` does not count.
+        """
+        control = self.control
+        came_up = {a.pid for a in [*control.agents(), *control.lost_agents().values()]
+                   if a.came_up}
+        failed = []
+        for child in self.children():
+            if child.respawn or child.is_running() or not child.runs:
+                continue
+            run = child.runs[-1]
+            if run.returncode in (None, 0) or run.ended_at is None:
+                continue
+            if run.ended_at >= since or (child.agent and run.pid not in came_up):
+                failed.append(child)
+        return failed
+
+    def _raise_if_failed(self, since: float, zenoh_missing: list[str],
+                         graph_missing: list[str], timeout: float) -> None:
+        failed = self.failed_children(since)
+        if not failed:
+            return
+        child = failed[0]
+        code = child.returncode
+        assert code is not None
+        missing = sorted(set(zenoh_missing) | set(graph_missing))
+        waited = f" while waiting for {', '.join(missing)}" if missing else ""
+        raise ChildExitedError(
+            f"faultplane: {child.name} (pid {child.pid}) exited with {code}{waited}\n"
+            + self._missing_report(zenoh_missing, graph_missing, 0, timeout, header=False),
+            child, code)
+
+    def _wait_graph(self, wanted: list[str], deadline: float, since: float) -> list[str]:
         graph = self.graph
         while True:
             visible = graph.node_names()
             missing = [n for n in wanted if n not in visible]
+            if missing:
+                self._raise_if_failed(since, [], missing, 0.0)
             if not missing or time.monotonic() >= deadline:
                 return missing
             time.sleep(0.05)  # the graph cache has no change notification here
 
     def _missing_report(self, zenoh_missing: list[str], graph_missing: list[str],
-                        agents: int, timeout: float) -> str:
-        lines = [f"faultplane: not ready after {timeout:.1f} s"]
+                        agents: int, timeout: float, *, header: bool = True) -> str:
+        lines = [f"faultplane: not ready after {timeout:.1f} s"] if header else []
         if zenoh_missing:
             lines.append(f"  nodes no agent reports: {', '.join(zenoh_missing)}")
         if graph_missing:

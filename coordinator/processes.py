@@ -9,14 +9,18 @@ This is the process side of :func:`faultplane.kill_node`:
   this host that hosts it: the agent registry first, then the coordinator's children,
   then a psutil scan of this host's processes (same ROS domain) whose command line names
   the node. More than one live process is an :class:`AmbiguousNodeError`, never a guess.
-- :func:`wait_for_exit` waits for that process to exit (our children are reaped by the
-  launcher's supervisor; foreign processes are waited for with psutil, a zombie counts as
-  exited).
+- :func:`wait_for_exit` waits for that process to exit (the coordinator's children are
+  reaped by the launcher's supervisor; the test's own children are never reaped, so their
+  owner keeps their exit status; foreign processes are polled with psutil, a zombie counts
+  as exited).
 - :class:`RespawnWatch` watches, after a kill, for a new process hosting the same node:
   a new agent, a new run of a spawned child, or a psutil hit. The ROS graph is never
   evidence of life (a SIGKILLed node stays listed for about 20 s, the DDS participant
   lease); it only confirms that the node is visible again when the new process has no
-  agent, by listing one more instance of the name than the fewest seen since the exit.
+  agent: the node's Fast DDS GIDs name the new process (:func:`graph_pids`), or, when
+  they cannot tell, the graph lists one more instance of the name than the fewest seen
+  since the exit. A new process whose agent (or GIDs) says it hosts other nodes is not
+  the node back.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from .graph import fully_qualified
 from .names import validate_node_name
 
 if TYPE_CHECKING:
+    from .control import AgentInfo
     from .coordinator import Coordinator
     from .launcher import ChildProcess
 
@@ -372,8 +377,9 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
     are preferred to executable-name matches, which are used only if there are none.
     Processes with an agent are judged by the agent's report alone.
 
-    Raises RuntimeError if the node lives in this very process (the test process) or only
-    on another host (it cannot be signalled from here).
+    Raises RuntimeError if the node lives in this very process (the test process; without
+    an in-process agent the graph's GIDs tell, see :func:`graph_pids`) or only on another
+    host (it cannot be signalled from here).
     """
     validate_node_name(name)
     me = os.getpid()
@@ -438,6 +444,9 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
     if elsewhere:
         raise RuntimeError(f"node {name} is hosted on another host ({', '.join(elsewhere)}): "
                            "only processes of this host can be signalled")
+    if me & 0xFFFF in graph_pids(coord).get(name, set()):  # a node here, and no agent
+        raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
+                           "faultplane will not signal itself")
     return None
 
 
@@ -464,9 +473,10 @@ class ExitInfo:
 def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
     """Wait up to ``timeout`` s for ``host`` to exit; None if it is still alive then.
 
-    A coordinator child is waited for through its run (its supervisor reaps it); any
-    other process with psutil (which reaps it if it is a child of this process), and a
-    zombie counts as exited.
+    A coordinator child is waited for through its run (its supervisor reaps it). A child
+    of this process that the coordinator did not start (the test's own
+    ``subprocess.Popen``) is waited for without reaping it, so its owner still gets its
+    exit status. Any other process is polled with psutil; a zombie counts as exited.
     """
     deadline = time.monotonic() + timeout
     child = host.child
@@ -480,31 +490,42 @@ def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
                         return None
                     child._changed.wait(remaining)
             return ExitInfo(exited_at=run.ended_at, returncode=run.returncode)
+    if _parent_of(host.pid) == os.getpid():
+        return _wait_without_reaping(host.pid, deadline)
     proc = host.process
     while True:
         remaining = deadline - time.monotonic()
         try:
-            code = proc.wait(timeout=max(0.0, min(0.1, remaining)))
-            return ExitInfo(exited_at=time.time(), returncode=None if code is None
-                            else int(code))
+            proc.wait(timeout=max(0.0, min(0.1, remaining)))
+            return ExitInfo(exited_at=time.time(), returncode=None)
         except psutil.NoSuchProcess:
             return ExitInfo(exited_at=time.time(), returncode=None)
         except psutil.TimeoutExpired:
             pass
         try:
             if proc.status() == psutil.STATUS_ZOMBIE:
-                # Exited meanwhile: reap it if it is our child, else its parent will.
-                exited_at, reaped = time.time(), None
-                with contextlib.suppress(psutil.Error):
-                    reaped = proc.wait(timeout=0)
-                return ExitInfo(exited_at=exited_at, returncode=None if reaped is None
-                                else int(reaped))
+                return ExitInfo(exited_at=time.time(), returncode=None)  # its parent reaps it
         except psutil.NoSuchProcess:
             return ExitInfo(exited_at=time.time(), returncode=None)
         except psutil.Error:
             pass
         if remaining <= 0:
             return None
+
+
+def _wait_without_reaping(pid: int, deadline: float) -> ExitInfo | None:
+    """Wait for our own child ``pid`` to exit, leaving it for its owner to reap (WNOWAIT)."""
+    while True:
+        try:
+            info = os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT | os.WNOHANG)
+        except ChildProcessError:  # reaped meanwhile by its owner: its status is gone
+            return ExitInfo(exited_at=time.time(), returncode=None)
+        if info is not None:
+            code = info.si_status if info.si_code == os.CLD_EXITED else -info.si_status
+            return ExitInfo(exited_at=time.time(), returncode=code)
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.01)  # waitid has no timeout; a child's exit has no other notification
 
 
 def describe_state(proc: psutil.Process) -> str:
@@ -516,6 +537,40 @@ def describe_state(proc: psutil.Process) -> str:
         return "exited"
     except psutil.Error as exc:
         return f"unknown ({exc})"
+
+
+# ---------------------------------------------------------------------- graph pids
+EPROSIMA_VENDOR = b"\x01\x0f"
+# Topics every rclpy node publishes on unless told not to.
+_NODE_TOPICS = ("/rosout", "/parameter_events")
+
+
+def graph_pids(coord: Coordinator) -> dict[str, set[int]]:
+    """Node name -> low 16 bits of the pids of the participants the ROS graph lists it in.
+
+    Fast DDS writes the low 16 bits of its process id into bytes 4-5 of every GUID prefix,
+    so the GIDs of a node's ``/rosout`` and ``/parameter_events`` publishers tell which
+    process it lives in, stale entries of a killed process included. A node missing here
+    cannot be told that way: it has no such publisher, or its GIDs are not Fast DDS's.
+    """
+    try:
+        node = coord.graph.node
+        infos = [info for topic in _NODE_TOPICS
+                 for info in node.get_publishers_info_by_topic(topic)]
+    except Exception:
+        log.debug("faultplane: graph query failed", exc_info=True)
+        return {}
+    hosts: dict[str, set[int]] = {}
+    for info in infos:
+        gid = bytes(info.endpoint_gid)
+        if len(gid) >= 6 and gid[:2] == EPROSIMA_VENDOR:
+            name = fully_qualified(info.node_name, info.node_namespace)
+            hosts.setdefault(name, set()).add(int.from_bytes(gid[4:6], "little"))
+    return hosts
+
+
+def _agent_of(coord: Coordinator, pid: int) -> AgentInfo | None:
+    return next((a for a in coord.agents() if a.pid == pid), None)
 
 
 # ---------------------------------------------------------------------- respawns
@@ -645,11 +700,33 @@ class RespawnWatch:
                 and self.on_graph > self.fewest_on_graph)
 
     def _visibility(self, pid: int | None) -> str | None:
+        # "Visible again" means the named node in the new process, not the name anywhere.
         if pid is not None:
-            for agent in self._coord.agents():
-                if agent.pid == pid and self.name in agent.nodes:
-                    return "agent"
+            agent = _agent_of(self._coord, pid)
+            if agent is not None:  # its agent's report is the truth
+                return "agent" if self.name in agent.nodes else None
+            pids = graph_pids(self._coord).get(self.name)
+            if pids is not None:
+                return "graph" if pid & 0xFFFF in pids else None
         return "graph" if self._new_on_graph() else None
+
+    def respawn_hosts_other_nodes(self) -> list[str] | None:
+        """What the new process is known to host, if that is known and lacks the node.
+
+        Known from its agent's report, or from the graph (Fast DDS GIDs carry the pid).
+        None when the new process hosts the node, or when that cannot be told.
+        """
+        respawn = self.respawn
+        if respawn is None or respawn.pid is None or respawn.visible_at is not None:
+            return None
+        agent = _agent_of(self._coord, respawn.pid)
+        if agent is not None:
+            return None if self.name in agent.nodes else sorted(agent.nodes)
+        pid = respawn.pid & 0xFFFF
+        hosted = sorted(n for n, pids in graph_pids(self._coord).items() if pid in pids)
+        if not hosted or self.name in hosted:
+            return None
+        return hosted
 
     def _find(self, scan: bool) -> Respawn | None:
         killed = self._killed
@@ -684,10 +761,16 @@ class RespawnWatch:
         return None
 
     def alive_and_listed(self) -> bool:
-        """The tracked new process is alive and the graph lists the node (unconfirmed)."""
+        """The new process is alive, the graph lists the node, and nothing can tell more.
+
+        Nothing can: the process has no agent, and the graph cannot say which process
+        hosts the node (see :func:`graph_pids`).
+        """
         respawn = self.respawn
         return (respawn is not None and respawn.pid is not None
-                and _live_process(respawn.pid) is not None and bool(self.on_graph))
+                and _live_process(respawn.pid) is not None and bool(self.on_graph)
+                and _agent_of(self._coord, respawn.pid) is None
+                and self.name not in graph_pids(self._coord))
 
 
 def _create_time(proc: psutil.Process, default: float) -> float:

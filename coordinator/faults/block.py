@@ -1,9 +1,11 @@
 """The shared fault block: install barrier, acks, removal, and the handle bound by ``as``.
 
 Entry returns only after every connected agent acknowledged the install; exit returns
-only after every agent still connected acknowledged the removal. Any refusal or missing
-ack at entry rolls the fault back everywhere before the error is raised, so a failed
-entry leaves nothing installed.
+only after every agent still connected acknowledged the removal. Entry is a transaction:
+any way out of it but its return (a refusal, a missing ack, KeyboardInterrupt, SystemExit,
+a test timeout) rolls the fault back everywhere before the error propagates, so a failed
+entry leaves nothing installed. The removals (exit, rollback) run to their end even if a
+Ctrl-C arrives meanwhile (it is raised after them).
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ from faultplane_agent.chain import (
     FaultLimitError,
 )
 
+from ..control import CommandResult
 from ..coordinator import Coordinator, resolve_coordinator
 from ..errors import BarrierTimeout, FaultInstallError, RemoteMutatorError
+from ..interrupts import run_to_completion
 from .placement import placement_for
 
 log = logging.getLogger("faultplane.faults")
@@ -150,6 +154,7 @@ class FaultBlock:
         self._entered = False
         self._errors: list[dict[str, Any]] = []
         self._error_raised = False
+        self._install_answered: set[str] | None = None  # agents that answered the install
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ entry
@@ -161,6 +166,16 @@ class FaultBlock:
         self._check_known_topic(coord)
         self._check_limits(coord)
         self.spec.placement = placement_for(coord, self.spec.topic)
+        # From here on the fault exists somewhere. Entry is a transaction: every way out
+        # but the return (a refusal, a missing ack, KeyboardInterrupt, SystemExit, a test
+        # timeout raised in this thread) takes it back everywhere before it propagates.
+        try:
+            return self._install(coord)
+        except BaseException:
+            self._roll_back(coord)
+            raise
+
+    def _install(self, coord: Coordinator) -> FaultHandle:
         coord.add_event_listener(self._on_event)
         coord._register_fault(self.spec, self.mutator_blob)
         coord._ensure_placement_watch()
@@ -169,13 +184,14 @@ class FaultBlock:
         result = coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
                                        coord.ack_timeout)
         refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
-        if refused or result.missing:
-            self._rollback(coord, set(result.acks))
-            if refused:
-                agent, ack = next(iter(refused.items()))
-                raise FaultInstallError(
-                    f"{self.kind} on {self.spec.topic}: agent {agent} (pid {ack.get('pid')}) "
-                    f"refused: {ack.get('error')}")
+        # The rollback waits only for these: the entry already waited for the silent ones.
+        self._install_answered = set(result.acks)
+        if refused:
+            agent, ack = next(iter(refused.items()))
+            raise FaultInstallError(
+                f"{self.kind} on {self.spec.topic}: agent {agent} (pid {ack.get('pid')}) "
+                f"refused: {ack.get('error')}")
+        if result.missing:
             raise BarrierTimeout(
                 f"{self.kind} on {self.spec.topic}: no ack within {coord.ack_timeout} s from "
                 f"{self._describe_agents(coord, result.missing)}", sorted(result.missing))
@@ -243,18 +259,36 @@ class FaultBlock:
             coord._unregister_fault(self.spec.fault_id)
             return self.spec.generation
 
-    def _rollback(self, coord: Coordinator, answered: set[str]) -> None:
-        """Remove the fault everywhere; wait only for the agents that answered the install.
+    def _roll_back(self, coord: Coordinator) -> None:
+        """Take a failed entry's fault back everywhere; never raises over the entry's error.
 
-        The silent ones are sent the removal too (after the install, in order), but not
-        waited for again: the entry already waited ``ack_timeout`` for them.
+        Every known agent is sent the removal, but only those that answered the install
+        (all, if it was interrupted before its answers) are waited for: the entry already
+        waited ``ack_timeout`` for the silent ones. A second interrupt meanwhile waits for
+        the removal and is raised after it.
         """
-        generation = self._unregister(coord)
-        coord.remove_event_listener(self._on_event)
-        known = coord.control.agent_ids()
-        coord.control.command(protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                                    "generation": generation},
-                              answered & known, coord.ack_timeout, also_to=known - answered)
+        def remove() -> None:
+            generation = self._unregister(coord)
+            coord.remove_event_listener(self._on_event)
+            if coord.started:  # else the coordinator's stop removed everything
+                known = coord.control.agent_ids()
+                answered = known if self._install_answered is None else (
+                    self._install_answered & known)
+                coord.control.command(protocol.CMD_REMOVE, {
+                    "fault_id": self.spec.fault_id, "generation": generation},
+                    answered, coord.ack_timeout, also_to=known - answered)
+            if self.handle.installed_at is not None:  # interrupted just before returning
+                self.handle.removed_at = time.time()
+
+        try:
+            _, interrupt = run_to_completion(remove, f"rollback of {self.kind} on "
+                                                     f"{self.spec.topic}")
+        except Exception:
+            log.exception("faultplane: rolling back %s on %s failed", self.kind,
+                          self.spec.topic)
+            return
+        if interrupt is not None:
+            raise interrupt
 
     # ------------------------------------------------------------------ events
     def _on_event(self, event: dict[str, Any]) -> None:
@@ -283,6 +317,36 @@ class FaultBlock:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         coord = self.coordinator
+        try:
+            result, interrupt = run_to_completion(
+                lambda: self._remove(coord), f"removal of {self.kind} on {self.spec.topic}")
+        except Exception:
+            if not coord.started:  # stopped inside the block: its stop removed everything
+                self._closed_by_stop()
+                return
+            if exc_type is None:
+                raise
+            log.exception("faultplane: removing %s on %s failed", self.kind, self.spec.topic)
+            return  # never mask the body's own exception
+        if interrupt is not None:
+            raise interrupt  # a Ctrl-C during the removal, raised once it is complete
+        if exc_type is not None:
+            return  # never mask the body's own exception
+        if result.missing:
+            raise BarrierTimeout(
+                f"{self.kind} on {self.spec.topic}: removal not acknowledged within "
+                f"{coord.ack_timeout} s by {self._describe_agents(coord, result.missing)}",
+                sorted(result.missing))
+        final = self.handle._final or FaultCounters()  # the removal's final counters
+        if final.total.get("errors", 0) and not self._errors:
+            # The error event and the removal ack travel separately: give it a moment.
+            deadline = time.monotonic() + 2.0
+            while not self._errors and time.monotonic() < deadline:
+                time.sleep(0.01)
+        self.handle.check()
+
+    def _remove(self, coord: Coordinator) -> CommandResult:
+        """The removal barrier and its bookkeeping (lost agents, final counters, event)."""
         generation = self._unregister(coord)
         try:
             result = coord.control.command(
@@ -304,19 +368,14 @@ class FaultBlock:
             log.warning("faultplane: %s on %s: agents with endpoints on the topic lost during "
                         "the block: %s", self.kind, self.spec.topic, ", ".join(
                             f"pid {e.get('pid')} {e.get('nodes')}" for e in on_topic))
-        if exc_type is not None:
-            return  # never mask the body's own exception
-        if result.missing:
-            raise BarrierTimeout(
-                f"{self.kind} on {self.spec.topic}: removal not acknowledged within "
-                f"{coord.ack_timeout} s by {self._describe_agents(coord, result.missing)}",
-                sorted(result.missing))
-        if self.handle._final.total.get("errors", 0) and not self._errors:
-            # The error event and the removal ack travel separately: give it a moment.
-            deadline = time.monotonic() + 2.0
-            while not self._errors and time.monotonic() < deadline:
-                time.sleep(0.01)
-        self.handle.check()
+        return result
+
+    def _closed_by_stop(self) -> None:
+        self.handle.removed_at = time.time()
+        self.handle._final = FaultCounters()
+        log.warning("faultplane: %s on %s: the coordinator was stopped inside the block, "
+                    "which removed the fault; its final counters are unknown", self.kind,
+                    self.spec.topic)
 
     def take_mutator_error(self, final_errors: int = 0) -> RemoteMutatorError | None:
         """The ``RemoteMutatorError`` to raise, the first time one is due (else None).

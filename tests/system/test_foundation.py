@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -10,6 +11,7 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import psutil
 import pytest
@@ -252,15 +254,314 @@ if sys.platform != "linux":  # pragma: no cover
     pytest.skip("faultplane's system tests need Linux", allow_module_level=True)
 
 
-def test_sigkilled_children_leave_no_fast_dds_segments() -> None:
-    def segments() -> set[str]:
-        return {n for n in os.listdir("/dev/shm")
-                if n.startswith("fastrtps_") and not n.startswith("fastrtps_port")}
+# ---------------------------------------------------------------------- /dev/shm
+# Other runs on this machine create and remove Fast DDS files all the time, so a test
+# judges only the files its own processes used: those that stay, with nobody using them.
 
-    before = segments()
+
+def _shm_names_used_by(pids: list[int]) -> set[str]:
+    """Fast DDS files in /dev/shm that ``pids`` hold open or mapped, with their companions."""
+    names: set[str] = set()
+    for pid in pids:
+        paths = []
+        with contextlib.suppress(OSError):
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                with contextlib.suppress(OSError):
+                    paths.append(os.readlink(f"/proc/{pid}/fd/{fd}"))
+        with contextlib.suppress(OSError), open(f"/proc/{pid}/maps") as maps:
+            paths.extend(line.split(None, 5)[-1].strip() for line in maps if "/dev/shm/" in line)
+        names.update(p.removeprefix("/dev/shm/").split(" ")[0] for p in paths
+                     if p.startswith("/dev/shm/fastrtps_"))
+    for name in list(names):
+        if name.startswith("fastrtps_port"):  # the port's mutex and lock file go with it
+            port = name.removesuffix("_el").removesuffix("_sl")
+            names.update({port, f"sem.{port}_mutex"})
+    return names
+
+
+def shm_leftovers(used: set[str], before: set[str]) -> set[str]:
+    """Files of ``used`` that were not there ``before``, still exist and nobody uses."""
+    alive = _shm_names_used_by([p.pid for p in psutil.process_iter()])
+    return {n for n in used - before if os.path.exists(f"/dev/shm/{n}") and n not in alive
+            and not (n.startswith("sem.") and n[4:].removesuffix("_mutex") in alive)}
+
+
+def test_sigkilled_children_leave_no_fast_dds_segments() -> None:
+    before = set(os.listdir("/dev/shm"))
     with Coordinator() as coord:
         child = coord.spawn([PYTHON, node_script("talker.py"), "--name", "shm_victim"])
         coord.wait_for(["/shm_victim"], timeout=30)
+        used = _shm_names_used_by([os.getpid(), child.pid])
+        assert any(n.startswith("fastrtps_") and "port" not in n for n in used), used
         os.kill(child.pid, signal.SIGKILL)
         assert child.wait(10) == -signal.SIGKILL
-    assert segments() - before == set(), "the graph left Fast DDS segments in /dev/shm"
+    left = shm_leftovers(used, before)
+    assert not left, f"the graph left Fast DDS segments in /dev/shm: {sorted(left)}"
+
+
+def test_sigkilled_node_leaves_no_fast_dds_port_behind() -> None:
+    """Ports (``fastrtps_port<n>``, its lock, ``sem.fastrtps_port<n>_mutex``) too."""
+    from faultplane import kill_node
+
+    before = set(os.listdir("/dev/shm"))
+    with Coordinator() as coord:
+        child = coord.spawn([PYTHON, node_script("talker.py"), "--name", "port_victim"])
+        coord.wait_for(["/port_victim"], timeout=30)
+        used = _shm_names_used_by([os.getpid(), child.pid])
+        assert any(n.startswith("fastrtps_port") for n in used), used
+        with kill_node("/port_victim", signal.SIGKILL) as killed:
+            pass
+        assert killed.returncode == -signal.SIGKILL
+    left = shm_leftovers(used, before)
+    assert not left, f"the SIGKILLed node's Fast DDS files stayed in /dev/shm: {sorted(left)}"
+
+
+RUN_ENVIRONMENT = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                   "FASTDDS_BUILTIN_TRANSPORTS", "AMENT_PREFIX_PATH")
+
+
+def _node_in_this_process(name: str) -> tuple[Any, Any]:
+    """An rclpy node of the test process, in a context of its own (joins $ROS_DOMAIN_ID)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    return context, rclpy.create_node(name, context=context)
+
+
+def test_nested_coordinators_stopped_out_of_order_leave_the_environment_right() -> None:
+    before = {k: os.environ.get(k) for k in RUN_ENVIRONMENT}
+    outer = Coordinator(in_process_agent=False).start()
+    inner = Coordinator(in_process_agent=False, transport="default").start()
+    try:
+        assert os.environ["ROS_DOMAIN_ID"] == str(inner.domain_id)
+        # transport="default": the outer run's UDPv4 choice is not the inner run's
+        assert (os.environ.get("FASTDDS_BUILTIN_TRANSPORTS")
+                == before["FASTDDS_BUILTIN_TRANSPORTS"])
+        outer.stop()  # out of order: the inner run is still the current one
+        assert os.environ["ROS_DOMAIN_ID"] == str(inner.domain_id)
+        context, node = _node_in_this_process("env_probe")
+        try:
+            inner.wait_for_graph(["/env_probe"], timeout=30)
+        finally:
+            node.destroy_node()
+            context.try_shutdown()
+    finally:
+        outer.stop()
+        inner.stop()
+    assert {k: os.environ.get(k) for k in RUN_ENVIRONMENT} == before
+
+
+# A coordinator in its own process, interrupted (Ctrl-C) by the test.
+INTERRUPTED_COORDINATOR = textwrap.dedent("""
+    import json, os, pathlib, sys, threading
+    from faultplane import Coordinator
+    out, talker = pathlib.Path(sys.argv[1]), sys.argv[2]
+    with Coordinator() as coord:
+        polite = coord.spawn([sys.executable, talker, "--name", "polite"])
+        stubborn = coord.spawn([sys.executable, talker, "--name", "stubborn", "--ignore-sigint"])
+        coord.wait_for(["/polite", "/stubborn"], timeout=60)
+        out.write_text(json.dumps({"run_dir": str(coord.run_dir), "domain": coord.domain_id,
+                                   "pids": [os.getpid(), polite.pid, stubborn.pid]}))
+        threading.Event().wait()
+""")
+
+
+def domain_is_reserved(domain: int) -> bool:
+    """Whether a coordinator (or what it left running) still holds ``domain``'s lock file."""
+    import fcntl
+
+    from faultplane.coordinator import DOMAIN_LOCK_DIR
+
+    with open(DOMAIN_LOCK_DIR / f"{domain}.lock", "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        return False
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def _kill_leftovers(proc: subprocess.Popen[bytes], run_file: Path) -> None:
+    """End a coordinator process and the children it reported (if a test failed)."""
+    pids = json.loads(run_file.read_text())["pids"] if run_file.exists() else []
+    for pid in [proc.pid, *pids]:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    proc.wait(10)
+
+
+def test_a_second_ctrl_c_during_teardown_still_ends_cleanly(tmp_path: Path) -> None:
+    """The first Ctrl-C ends the test body; a second one lands in ``Coordinator.stop``."""
+    script, out, log = tmp_path / "interrupted.py", tmp_path / "run.json", tmp_path / "log"
+    script.write_text(INTERRUPTED_COORDINATOR)
+    before = set(os.listdir("/dev/shm"))
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen([PYTHON, str(script), str(out), node_script("talker.py")],
+                                stdout=sink, stderr=subprocess.STDOUT)
+    try:
+        run = json.loads(wait_until(lambda: out.exists() and out.read_text(), 60,
+                                    "the coordinator process to start its graph"))
+        _, polite, stubborn = run["pids"]
+        used = _shm_names_used_by(run["pids"])
+        proc.send_signal(signal.SIGINT)
+        # The teardown has begun: it ended the polite node, it waits for the stubborn one.
+        wait_until(lambda: _gone(polite), 10, "the teardown to end the polite node")
+        assert not _gone(stubborn)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(60)
+    finally:
+        _kill_leftovers(proc, out)
+    output = log.read_text(errors="replace")
+    assert code == -signal.SIGINT, f"exit status {code}:\n{output[-3000:]}"
+    assert "FATAL" not in output and output.count("KeyboardInterrupt") >= 1, output[-3000:]
+    assert _gone(stubborn), "the stubborn node survived the interrupted teardown"
+    assert not Path(run["run_dir"]).exists(), "the run directory (with its secret) stayed"
+    assert not domain_is_reserved(run["domain"])
+    left = shm_leftovers(used, before)
+    assert not left, f"Fast DDS files stayed in /dev/shm: {sorted(left)}"
+
+
+# A coordinator in its own process with three children, SIGKILLed by the test.
+KILLED_COORDINATOR = textwrap.dedent("""
+    import json, os, pathlib, sys, threading
+    from faultplane import Coordinator
+    out, talker = pathlib.Path(sys.argv[1]), sys.argv[2]
+    coord = Coordinator().start()
+    polite = coord.spawn([sys.executable, talker, "--name", "k_polite"])
+    stubborn = coord.spawn([sys.executable, talker, "--name", "k_stubborn",
+                            "--ignore-sigint", "--ignore-sigterm"])
+    phoenix = coord.spawn([sys.executable, talker, "--name", "k_phoenix"], respawn=True,
+                          respawn_delay=0.1)
+    coord.wait_for(["/k_polite", "/k_stubborn", "/k_phoenix"], timeout=60)
+    os.kill(phoenix.pid, 9)  # its second run: respawned children are guarded too
+    assert phoenix.wait_for_run(2, 30)
+    coord.wait_for(["/k_phoenix"], timeout=60)
+    out.write_text(json.dumps({"domain": coord.domain_id,
+                               "pids": [polite.pid, stubborn.pid, phoenix.pid]}))
+    threading.Event().wait()
+""")
+
+
+def test_children_die_with_a_sigkilled_test_process_and_hold_the_domain_until_then(
+        tmp_path: Path) -> None:
+    script, out, log = tmp_path / "killed.py", tmp_path / "run.json", tmp_path / "log"
+    script.write_text(KILLED_COORDINATOR)
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen([PYTHON, str(script), str(out), node_script("talker.py")],
+                                stdout=sink, stderr=subprocess.STDOUT)
+    try:
+        run = json.loads(wait_until(lambda: out.exists() and out.read_text(), 90,
+                                    "the coordinator process to start its graph"))
+        domain, pids = run["domain"], run["pids"]
+        proc.kill()
+        proc.wait(10)
+        # The stubborn node ignores SIGINT and SIGTERM: it lives until the SIGKILL.
+        assert not _gone(pids[1]) and domain_is_reserved(domain), (
+            "the domain was released while the coordinator's children still ran")
+        freed_early: list[list[int]] = []
+
+        def released() -> bool:
+            if domain_is_reserved(domain):
+                return False
+            alive = [pid for pid in pids if not _gone(pid)]
+            if alive:
+                freed_early.append(alive)
+            return True
+
+        wait_until(released, 30, f"domain {domain} to be released")
+        assert not freed_early, f"domain {domain} free while {freed_early[0]} still ran"
+        assert all(_gone(pid) for pid in pids), "orphans of the SIGKILLed test process"
+    finally:
+        _kill_leftovers(proc, out)
+
+
+ENV_PROBE = textwrap.dedent("""
+    import json, os, sys
+    import rclpy
+    rclpy.init()  # needs HOME (or ROS_HOME) for its logging directory
+    node = rclpy.create_node("env_probe_child")
+    json.dump({k: os.environ.get(k) for k in ("HOME", "PATH", "EXTRA", "ROS_DOMAIN_ID")},
+              open(sys.argv[1], "w"))
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+
+def test_spawn_env_adds_to_the_environment_unless_told_to_replace_it(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    script, out = tmp_path / "env_probe.py", tmp_path / "env.json"
+    script.write_text(ENV_PROBE)
+    child = faultplane.spawn([PYTHON, str(script), str(out)], env={"EXTRA": "added"})
+    assert child.wait(60) == 0, child.log_tail()
+    seen = json.loads(out.read_text())
+    assert seen == {"HOME": os.environ["HOME"], "PATH": os.environ["PATH"], "EXTRA": "added",
+                    "ROS_DOMAIN_ID": str(faultplane.domain_id)}
+    # inherit_env=False: env= is the whole base (the run's variables are still added).
+    bare = faultplane.spawn([PYTHON, "-c", "import json, os, sys; json.dump(dict(os.environ), "
+                             "open(sys.argv[1], 'w'))", str(tmp_path / "bare.json")],
+                            env={"ONLY": "this"}, inherit_env=False, agent=False)
+    assert bare.wait(60) == 0, bare.log_tail()
+    env = json.loads((tmp_path / "bare.json").read_text())
+    assert env["ONLY"] == "this" and "HOME" not in env
+    assert env["ROS_DOMAIN_ID"] == str(faultplane.domain_id)
+
+
+# Comes up; told to (a file appears), destroys its node; told again, exits with 3.
+QUITTER = textwrap.dedent("""
+    import os, sys, time
+    import rclpy
+    rclpy.init()
+    node = rclpy.create_node(sys.argv[2])
+    while not os.path.exists(sys.argv[1] + ".destroy"):
+        rclpy.spin_once(node, timeout_sec=0.05)
+    node.destroy_node()  # its agent now reports no node
+    while not os.path.exists(sys.argv[1] + ".exit"):
+        time.sleep(0.05)
+    rclpy.shutdown()
+    sys.exit(3)
+""")
+
+
+def test_wait_for_fails_at_once_when_a_child_exits_with_an_error(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    from faultplane import ChildExitedError
+
+    # Nodes that were up and then ended (killed, or failing at their end) do not count.
+    victim = faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "wf_victim"])
+    script, told = tmp_path / "quitter.py", tmp_path / "quit"
+    script.write_text(QUITTER)
+    quitter = faultplane.spawn([PYTHON, str(script), str(told), "wf_quitter"])
+    faultplane.wait_for(["/wf_victim", "/wf_quitter"], timeout=30)
+    os.kill(victim.pid, signal.SIGKILL)
+    assert victim.wait(10) == -signal.SIGKILL
+    Path(f"{told}.destroy").touch()
+    wait_until(lambda: any(a.pid == quitter.pid and not a.nodes for a in faultplane.agents()),
+               30, "the quitter's agent to report that it hosts no node")
+    Path(f"{told}.exit").touch()
+    assert quitter.wait(30) == 3, quitter.log_tail()
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "wf_fine"])
+    broken = faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "fast"],
+                              name="wf_broken")
+    started = time.monotonic()
+    with pytest.raises(ChildExitedError) as info:
+        faultplane.wait_for(["/wf_fine", "/wf_broken"], timeout=60)
+    assert time.monotonic() - started < 30, "wait_for waited (about) its whole timeout"
+    assert info.value.child is broken and info.value.returncode == 2
+    message = str(info.value)
+    assert "wf_broken" in message and "exited with 2" in message
+    assert "invalid float value: 'fast'" in message  # the child's log tail
+    assert "wf_victim" not in message.splitlines()[0]
+    assert "wf_quitter" not in message.splitlines()[0]
+    # One that failed before the wait began is reported at once too.
+    with pytest.raises(ChildExitedError):
+        faultplane.wait_for_graph(["/wf_broken"], timeout=60)

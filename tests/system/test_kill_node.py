@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -162,8 +163,10 @@ def test_node_without_an_agent_is_found_and_killed(faultplane: Coordinator) -> N
         with kill_node("/bare_popen", signal.SIGINT) as handle:
             assert handle.source == "cmdline" and handle.pid == proc.pid
             assert handle.hosted_nodes == ["/bare_popen"]
-            assert handle.returncode is not None  # our child: psutil reaped it
-            assert not psutil.pid_exists(proc.pid)
+            assert handle.returncode is not None  # our child: read, not reaped
+            assert psutil.Process(proc.pid).status() == psutil.STATUS_ZOMBIE
+        assert proc.wait(10) == handle.returncode  # the test reaps its own child
+        assert not psutil.pid_exists(proc.pid)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -304,3 +307,109 @@ def test_a_node_of_the_test_process_itself_is_refused(faultplane: Coordinator) -
     finally:
         node.destroy_node()
         context.try_shutdown()
+
+
+@pytest.mark.parametrize("agent", [True, False], ids=["agent", "no-agent"])
+def test_a_child_the_test_started_itself_keeps_its_exit_status(faultplane: Coordinator,
+                                                              agent: bool) -> None:
+    """kill_node must not reap a ``subprocess.Popen`` child: its status is the test's."""
+    name = f"own_popen_{'agent' if agent else 'bare'}"
+    proc = subprocess.Popen(talker(name), env=faultplane.env(agent=agent),
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        if agent:
+            faultplane.wait_for([f"/{name}"], timeout=30)
+        else:
+            faultplane.wait_for_graph([f"/{name}"], timeout=30)
+        with kill_node(f"/{name}", signal.SIGKILL) as handle:
+            assert handle.pid == proc.pid
+        assert handle.returncode == -signal.SIGKILL
+        assert proc.wait(10) == -signal.SIGKILL, "kill_node reaped the test's own child"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+def test_an_exit_interrupted_while_waiting_for_the_respawn_leaves_no_watch(
+        faultplane: Coordinator) -> None:
+    from tests.system.test_reliability import interrupt_when
+
+    faultplane.spawn(talker("never_back"))
+    faultplane.wait_for(["/never_back"], timeout=30)
+    leaving = threading.Event()
+    with interrupt_when(leaving.is_set, signal.SIGINT, "the end of the block"), \
+            pytest.raises(KeyboardInterrupt):
+        with kill_node("/never_back", expect_respawn=True, respawn_timeout=30) as handle:
+            leaving.set()  # the exit now waits up to 30 s for a respawn that never comes
+    watches = [t.name for t in threading.enumerate() if t.name.startswith("faultplane-respawn")]
+    assert not watches, f"respawn watches still running: {watches}"
+    assert not handle.active
+
+
+# Hosts /<base> on its first run, /<base>_v2 on every later one (runs counted in a file).
+SHIFTY = textwrap.dedent("""
+    import pathlib, sys
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    runs, base = pathlib.Path(sys.argv[1]), sys.argv[2]
+    n = int(runs.read_text()) + 1 if runs.exists() else 1
+    runs.write_text(str(n))
+    rclpy.init()
+    node = rclpy.create_node(base if n == 1 else f"{base}_v2")
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+""")
+
+
+@pytest.mark.parametrize("sig, agent", [(signal.SIGKILL, True), (signal.SIGKILL, False),
+                                        (signal.SIGTERM, True)],
+                         ids=["SIGKILL-agent", "SIGKILL-no-agent", "SIGTERM-agent"])
+def test_a_respawn_that_hosts_another_node_is_not_the_node_back(
+        faultplane: Coordinator, tmp_path: Path, agent: bool, sig: signal.Signals) -> None:
+    script = tmp_path / "shifty.py"
+    script.write_text(SHIFTY)
+    children = {}
+    for base in ("driver", "pilot"):
+        # Without an agent only a command line names a node: a remap that applies to the
+        # first run's node alone (node-specific), so every run's command line names it.
+        children[base] = faultplane.spawn(
+            [PYTHON, str(script), str(tmp_path / f"{base}.runs"), base, "--ros-args", "-r",
+             f"{base}:__node:={base}"], respawn=True, respawn_delay=0.2, agent=agent)
+    if agent:
+        faultplane.wait_for(["/driver", "/pilot"], timeout=30)
+    else:
+        faultplane.wait_for_graph(["/driver", "/pilot"], timeout=30)
+    first = children["driver"].pid
+    with pytest.raises(AssertionError, match="did not come back") as info, kill_node(
+            "/driver", sig, expect_respawn=True, respawn_timeout=3) as handle:
+        # The supervisor restarts it at once; the new run hosts /driver_v2.
+        faultplane.wait_for_graph(["/driver_v2"], timeout=30)
+    assert children["driver"].pid != first and not handle.respawned
+    assert "/driver_v2" in str(info.value), info.value
+    # Without expect_respawn: the node stayed down, so no error.
+    with kill_node("/pilot", sig) as stays:
+        faultplane.wait_for_graph(["/pilot_v2"], timeout=30)
+    assert not stays.respawned and children["pilot"].restarts == 1
+
+
+def test_a_node_of_the_test_process_without_its_agent_is_refused_too() -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    with Coordinator(in_process_agent=False) as coord:
+        context = Context()
+        rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("in_test_bare", context=context)
+        try:
+            coord.wait_for_graph(["/in_test_bare"], timeout=30)
+            with pytest.raises(RuntimeError, match=r"this \(test\) process"), kill_node(
+                    "/in_test_bare", coordinator=coord, discovery_timeout=10):
+                pytest.fail("the block must not run")
+        finally:
+            node.destroy_node()
+            context.try_shutdown()
