@@ -40,7 +40,8 @@ def snapshot() -> set[str]:
         return set()
 
 
-def _owner_alive(lock_file: Path) -> bool:
+def lock_is_held(lock_file: Path) -> bool:
+    """Whether some live process holds a flock on ``lock_file`` (True if it cannot tell)."""
     try:
         with open(lock_file, "ab") as fh:
             try:
@@ -90,7 +91,7 @@ def remove_zombie_segments(candidates: set[str]) -> int:
     for name in sorted(candidates):
         if _SEGMENT_LOCK.match(name) or _PORT_LOCK.match(name):
             lock = SHM_DIR / name
-            if not lock.exists() or _owner_alive(lock):
+            if not lock.exists() or lock_is_held(lock):
                 continue
             base = name[:-3]
             _unlink(base, name)

@@ -371,17 +371,10 @@ INTERRUPTED_COORDINATOR = textwrap.dedent("""
 
 def domain_is_reserved(domain: int) -> bool:
     """Whether a coordinator (or what it left running) still holds ``domain``'s lock file."""
-    import fcntl
-
     from faultplane.coordinator import DOMAIN_LOCK_DIR
+    from faultplane.shm import lock_is_held
 
-    with open(DOMAIN_LOCK_DIR / f"{domain}.lock", "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return True
-        fcntl.flock(fh, fcntl.LOCK_UN)
-        return False
+    return lock_is_held(DOMAIN_LOCK_DIR / f"{domain}.lock")
 
 
 def _gone(pid: int) -> bool:
