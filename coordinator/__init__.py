@@ -20,8 +20,9 @@ from .errors import (
     MutatorError,
     RemoteMutatorError,
 )
-from .faults.block import FaultCounters, FaultHandle
+from .faults.block import FaultHandle
 from .faults.corrupt import corrupt_topic
+from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
 from .faults.drop import drop_messages
 from .faults.kill import NodeKilledHandle, kill_node

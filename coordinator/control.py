@@ -341,6 +341,3 @@ class ControlPlane:
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:
             return {a for a in expected if a not in self._agents}
-
-    def query_status(self) -> dict[str, Any]:
-        return self._status()

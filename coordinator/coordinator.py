@@ -32,7 +32,8 @@ from faultplane_agent.zenoh_link import auth_dictionary
 from . import shm
 from .control import AgentInfo, ControlPlane
 from .errors import ChildExitedError
-from .graph import GraphView
+from .fault_set import FaultSet
+from .graph import GraphView, poll_graph
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
 
@@ -78,7 +79,7 @@ def _export_current_environment() -> None:
     started. Called with ``_current_lock`` held, whenever ``_current`` changes, so that
     coordinators stopped in any order leave the environment right.
     """
-    wanted = _current[-1]._run_environment if _current else {}
+    wanted = _current[-1].run_environment if _current else {}
     for key, old in _environment_before.items():
         if key in wanted:
             continue
@@ -246,10 +247,8 @@ class Coordinator:
         self._launcher: Launcher | None = None
         self._domain: _DomainReservation | None = None
         self._run_environment: dict[str, str] = {}
-        self._active_faults: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
-        self._faults_lock = threading.RLock()
+        self._fault_set: FaultSet | None = None
         self._event_listeners: list[Any] = []
-        self._placement_watch: Any = None
         self.endpoint = ""
         self.run_dir = Path()
         self._shm_at_start: set[str] = set()
@@ -298,7 +297,7 @@ class Coordinator:
         _private_directory(self.run_dir / "logs")
         # The children hold the domain lock too: what outlives us keeps the domain taken.
         self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors())
-        self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
+        self._launcher.add_listener(self.emit_event)  # process starts/exits on the timeline
         self._open_control_plane()
         _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
         # The test process is a node process of this graph too: its rclpy contexts must
@@ -312,6 +311,10 @@ class Coordinator:
                                    in_process=True, tls=self.agent_tls)
         # Not the session id: any local process can list the ROS graph's node names.
         self._graph = GraphView(self.domain_id, protocol.new_message_id())
+        # Until now no block could open: the default provider's empty set was the truth.
+        self._fault_set = FaultSet(self.control, self._graph, self.emit_event,
+                                   self.ack_timeout)
+        self.control.set_fault_set_provider(self._fault_set.snapshot)
         log.info("faultplane coordinator %s listening on %s (domain %d)", self.session_id,
                  self.endpoint, self.domain_id)
 
@@ -331,9 +334,8 @@ class Coordinator:
                     break
                 continue
             self._control, self.endpoint = control, listen
-            control.set_fault_set_provider(self._fault_set)
             control.set_status_provider(self.status)
-            control.add_listener(self._on_event)
+            control.add_listener(self.emit_event)
             return
         raise RuntimeError(f"could not listen for agents: {last_error}")
 
@@ -376,11 +378,8 @@ class Coordinator:
             self._launcher.stop_all()
 
     def _forget_faults(self) -> None:
-        with self._faults_lock:
-            self._active_faults.clear()
-            if self._placement_watch is not None:
-                self._placement_watch.stop()
-                self._placement_watch = None
+        if self._fault_set is not None:
+            self._fault_set.close()
 
     def _stop_in_process_agent(self) -> None:
         if self._in_process_agent:
@@ -421,6 +420,11 @@ class Coordinator:
             shutil.rmtree(self.run_dir, ignore_errors=True)
 
     # ------------------------------------------------------------------ environment
+    @property
+    def run_environment(self) -> dict[str, str]:
+        """The ROS variables this run exports to ``os.environ`` while it is the innermost."""
+        return dict(self._run_environment)
+
     def _ros_environment(self) -> dict[str, str]:
         env = {
             "ROS_DOMAIN_ID": str(self.domain_id),
@@ -616,14 +620,15 @@ class Coordinator:
 
     def _wait_graph(self, wanted: list[str], deadline: float, since: float) -> list[str]:
         graph = self.graph
-        while True:
+
+        def missing_now() -> list[str]:
             visible = graph.node_names()
             missing = [n for n in wanted if n not in visible]
             if missing:
                 self._raise_if_failed(since, [], missing, 0.0)
-            if not missing or time.monotonic() >= deadline:
-                return missing
-            time.sleep(0.05)  # the graph cache has no change notification here
+            return missing
+
+        return poll_graph(missing_now, lambda missing: not missing, deadline)
 
     def _missing_report(self, zenoh_missing: list[str], graph_missing: list[str],
                         agents: int, timeout: float, *, header: bool = True) -> str:
@@ -644,47 +649,25 @@ class Coordinator:
         return "\n".join(lines)
 
     # ------------------------------------------------------------------ fault set
-    def _fault_set(self) -> tuple[list[dict[str, Any]], dict[str, str]]:
-        with self._faults_lock:
-            faults = [spec.to_wire() for spec, _ in self._active_faults.values()]
-            mutators = {fid: blob for fid, (_, blob) in self._active_faults.items() if blob}
-        return faults, mutators
-
-    def _register_fault(self, spec: protocol.FaultSpec, mutator_blob: str | None) -> None:
-        with self._faults_lock:
-            self._active_faults[spec.fault_id] = (spec, mutator_blob)
-
-    def _unregister_fault(self, fault_id: str) -> None:
-        with self._faults_lock:
-            self._active_faults.pop(fault_id, None)
-
-    def _active_fault_entries(self) -> list[tuple[protocol.FaultSpec, str | None]]:
-        with self._faults_lock:
-            return list(self._active_faults.values())
-
-    def _ensure_placement_watch(self) -> None:
-        from .faults.placement import PlacementWatch
-
-        with self._faults_lock:
-            if self._placement_watch is None:
-                self._placement_watch = PlacementWatch(self)
+    @property
+    def fault_set(self) -> FaultSet:
+        """The run's active faults (kept after the stop, closed, for blocks still open)."""
+        if self._fault_set is None:
+            self._require_started()
+            raise RuntimeError("the Coordinator is still starting")
+        return self._fault_set
 
     def installed_faults(self, timeout: float | None = None) -> dict[str, list[str]]:
         """Ask every agent which fault ids it has installed now: ``{agent_id: [ids]}``.
 
         After a block's exit, or a failed entry, every list is empty.
         """
-        control = self.control
-        result = control.command(protocol.CMD_COUNTERS, {}, control.agent_ids(),
-                                 timeout or self.ack_timeout)
-        if result.missing:
-            raise TimeoutError(f"agents did not answer: {sorted(result.missing)}")
-        return {agent: sorted(ack.get("counters", {})) for agent, ack in result.acks.items()}
+        self._require_started()
+        return self.fault_set.installed(timeout or None)
 
     def active_faults(self) -> list[protocol.FaultSpec]:
         """The faults whose blocks are open now."""
-        with self._faults_lock:
-            return [spec for spec, _ in self._active_faults.values()]
+        return self._fault_set.active() if self._fault_set is not None else []
 
     # ------------------------------------------------------------------ events
     def add_event_listener(self, listener: Any) -> None:
@@ -695,7 +678,8 @@ class Coordinator:
         with contextlib.suppress(ValueError):
             self._event_listeners.remove(listener)
 
-    def _on_event(self, event: dict[str, Any]) -> None:
+    def emit_event(self, event: dict[str, Any]) -> None:
+        """Hand ``event`` to every listener (a failing listener is logged, not raised)."""
         for listener in list(self._event_listeners):
             try:
                 listener(event)

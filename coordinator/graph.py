@@ -13,9 +13,28 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import Any
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 log = logging.getLogger("faultplane.graph")
+
+T = TypeVar("T")
+
+# The graph cache has no change notification: a wait on it polls this often.
+GRAPH_POLL_S = 0.05
+
+
+def poll_graph(read: Callable[[], T], done: Callable[[T], bool], deadline: float) -> T:
+    """``read()`` again every ``GRAPH_POLL_S`` until ``done(value)`` or the deadline.
+
+    ``deadline`` is a ``time.monotonic()``; the last value read is returned either way.
+    """
+    while True:
+        value = read()
+        if done(value) or time.monotonic() >= deadline:
+            return value
+        time.sleep(GRAPH_POLL_S)
 
 
 def import_rclpy() -> Any:

@@ -12,6 +12,7 @@ from typing import Any
 from faultplane_agent import protocol
 
 from .control import AgentInfo, ControlPlane
+from .faults.counters import FaultCounters
 
 # Bound of the counter read: a status must answer within the CLI's default 5 s.
 COUNTERS_TIMEOUT_S = 2.0
@@ -29,8 +30,6 @@ def read_counters(control: ControlPlane, agents: list[AgentInfo],
 
 def active_fault(spec: protocol.FaultSpec, acks: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """An active fault: its spec with public parameters and counters summed over agents."""
-    from .faults.block import FaultCounters
-
     return dict(spec.to_wire(), params=spec.public_params(),
                 counters=FaultCounters.from_acks(spec.fault_id, acks).total)
 

@@ -14,7 +14,6 @@ import logging
 import secrets
 import threading
 import time
-from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
@@ -25,63 +24,32 @@ from faultplane_agent.chain import (
     FaultLimitError,
 )
 
+from ..block_lifecycle import RunBlock
 from ..control import CommandResult
-from ..coordinator import Coordinator, resolve_coordinator
-from ..errors import BarrierTimeout, FaultInstallError, RemoteMutatorError
+from ..coordinator import Coordinator
+from ..errors import BarrierTimeout, RemoteMutatorError
+from ..fault_set import Installed
+from ..graph import poll_graph
 from ..interrupts import run_to_completion
-from .placement import placement_for
+from .counters import FaultCounters
 
 log = logging.getLogger("faultplane.faults")
 
-COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
 # How long a block's entry waits for a topic nobody uses yet to appear (then ValueError).
 UNKNOWN_TOPIC_GRACE_S = 1.0
-
-
-@dataclass
-class FaultCounters:
-    """Counters of one fault: ``total`` over all agents, and per process (by pid).
-
-    ``drained`` counts the messages a delay still held at exit (released paced);
-    ``drain_s`` is the longest such drain of one process (0 while the block is open).
-    """
-
-    total: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
-    per_process: dict[int, dict[str, int]] = field(default_factory=dict)
-    drain_s: float = 0.0
-
-    def __getattr__(self, name: str) -> int:
-        if name in COUNTER_NAMES:
-            return self.total.get(name, 0)
-        raise AttributeError(name)
-
-    @classmethod
-    def from_acks(cls, fault_id: str, acks: dict[str, dict[str, Any]]) -> FaultCounters:
-        out = cls()
-        for ack in acks.values():
-            out.drain_s = max(out.drain_s, float(ack.get("drain_s", 0.0)))
-            counters = ack.get("counters", {})
-            if fault_id in counters and isinstance(counters[fault_id], dict):
-                counters = counters[fault_id]
-            if not isinstance(counters, dict) or not counters:
-                continue
-            pid = int(ack.get("pid", 0))
-            row = out.per_process.setdefault(pid, dict.fromkeys(COUNTER_NAMES, 0))
-            for name in COUNTER_NAMES:
-                value = int(counters.get(name, 0))
-                row[name] += value
-                out.total[name] += value
-        return out
 
 
 class FaultHandle:
     """What ``with drop_messages(...) as handle:`` binds.
 
-    ``counters`` is live while the block is open (it asks every agent) and final after
+    ``read_counters()`` asks every agent for the fault's counters while the block is
+    open (a network round trip, bounded by the coordinator's ``ack_timeout``);
+    ``counters`` is the last values received, without asking: the final ones after
     exit. ``agents`` are the agents that acknowledged the install, ``lost_agents`` those
     that disappeared while the block was open. Once a mutator error has reached the
-    coordinator, the next ``counters``, ``placement``, ``active`` or ``check()`` raises
-    ``RemoteMutatorError`` (once per block; else the exit raises it).
+    coordinator, the next ``counters``, ``read_counters()``, ``placement``, ``active``
+    or ``check()`` raises ``RemoteMutatorError`` (once per block; else the exit raises
+    it).
     """
 
     def __init__(self, block: FaultBlock) -> None:
@@ -95,6 +63,7 @@ class FaultHandle:
         self.events: list[dict[str, Any]] = []
         self.installed_at: float | None = None
         self.removed_at: float | None = None
+        self._last = FaultCounters()
         self._final: FaultCounters | None = None
 
     @property
@@ -125,87 +94,78 @@ class FaultHandle:
 
     @property
     def counters(self) -> FaultCounters:
+        """The counters last received (by ``read_counters()``, or the exit's final ones)."""
+        self.check()
+        return self._final or self._last
+
+    def read_counters(self, timeout: float | None = None) -> FaultCounters:
+        """Ask every agent for the counters now (``timeout``: default ``ack_timeout``).
+
+        After exit (or before the install) nothing is asked: the final counters (zeros).
+        """
         self.check()
         if self._final is not None or not self._open():
-            return self._final or FaultCounters()
-        coord = self._block.coordinator
-        result = coord.control.command(protocol.CMD_COUNTERS, {}, coord.control.agent_ids(),
-                                       coord.ack_timeout)
-        return FaultCounters.from_acks(self.fault_id, result.acks)
+            return self._final or self._last
+        self._last = self._block.coordinator.fault_set.read_counters(self.fault_id, timeout)
+        return self._last
+
+    def installed(self, installed: Installed) -> None:
+        """Record the install barrier's outcome (the block's entry calls it)."""
+        self.agents = [{"agent": a, "pid": ack.get("pid"),
+                        "publishers": ack.get("publishers", 0),
+                        "subscriptions": ack.get("subscriptions", 0)}
+                       for a, ack in sorted(installed.result.acks.items())]
+        self.installed_at = installed.at
+
+    def closed(self, counters: FaultCounters, at: float) -> None:
+        """Record the end of the fault: its final counters (the block's exit calls it)."""
+        self.removed_at = at
+        self._final = counters
+
+    @property
+    def final_counters(self) -> FaultCounters | None:
+        """The counters the removal returned; None while the block is open."""
+        return self._final
 
     def __repr__(self) -> str:
         return (f"<FaultHandle {self.kind} {self.topic} {self.params} "
                 f"placement={self._block.spec.placement} active={self._open()}>")
 
 
-class FaultBlock:
+class FaultBlock(RunBlock):
     """A topic fault as a ``with`` block (what drop/delay/corrupt return)."""
+
+    what = "fault"
 
     def __init__(self, kind: str, topic: str, params: dict[str, Any], *,
                  coordinator: Coordinator | None, nodes: list[str] | None,
                  pids: list[int] | None, mutator_blob: str | None = None) -> None:
+        super().__init__(coordinator)
         self.kind = kind
-        self._requested_coordinator = coordinator
         self.spec = protocol.FaultSpec(
             fault_id=secrets.token_hex(8), kind=kind, topic=topic, params=params,
             target_nodes=list(nodes or []), target_pids=list(pids or []))
         self.mutator_blob = mutator_blob
         self.handle = FaultHandle(self)
-        self._entered = False
         self._errors: list[dict[str, Any]] = []
         self._error_raised = False
-        self._install_answered: set[str] | None = None  # agents that answered the install
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> FaultHandle:
-        if self._entered:
-            raise RuntimeError("a fault block can be entered only once")
-        self._entered = True
-        coord = self.coordinator = resolve_coordinator(self._requested_coordinator)
+        coord = self.enter_once()
         self._check_known_topic(coord)
         self._check_limits(coord)
-        self.spec.placement = placement_for(coord, self.spec.topic)
         # From here on the fault exists somewhere. Entry is a transaction: every way out
         # but the return (a refusal, a missing ack, KeyboardInterrupt, SystemExit, a test
         # timeout raised in this thread) takes it back everywhere before it propagates.
         try:
-            return self._install(coord)
+            self.listen()
+            self.handle.installed(coord.fault_set.install(self.spec, self.mutator_blob))
+            return self.handle
         except BaseException:
             self._roll_back(coord)
             raise
-
-    def _install(self, coord: Coordinator) -> FaultHandle:
-        coord.add_event_listener(self._on_event)
-        coord._register_fault(self.spec, self.mutator_blob)
-        coord._ensure_placement_watch()
-        body = {"fault": self.spec.to_wire(), "mutator": self.mutator_blob}
-        started = time.time()
-        result = coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
-                                       coord.ack_timeout)
-        refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
-        # The rollback waits only for these: the entry already waited for the silent ones.
-        self._install_answered = set(result.acks)
-        if refused:
-            agent, ack = next(iter(refused.items()))
-            raise FaultInstallError(
-                f"{self.kind} on {self.spec.topic}: agent {agent} (pid {ack.get('pid')}) "
-                f"refused: {ack.get('error')}")
-        if result.missing:
-            raise BarrierTimeout(
-                f"{self.kind} on {self.spec.topic}: no ack within {coord.ack_timeout} s from "
-                f"{self._describe_agents(coord, result.missing)}", sorted(result.missing))
-        self.handle.agents = [{"agent": a, "pid": ack.get("pid"),
-                               "publishers": ack.get("publishers", 0),
-                               "subscriptions": ack.get("subscriptions", 0)}
-                              for a, ack in sorted(result.acks.items())]
-        self.handle.installed_at = time.time()
-        coord._on_event({"event": "fault_installed", "fault_id": self.spec.fault_id,
-                         "kind": self.kind, "topic": self.spec.topic,
-                         "params": self.spec.public_params(), "placement": self.spec.placement,
-                         "agents": [a["agent"] for a in self.handle.agents],
-                         "requested_at": started, "time": self.handle.installed_at})
-        return self.handle
 
     def _check_known_topic(self, coord: Coordinator) -> None:
         """ValueError if no node (on the ROS graph or in an agent) uses the topic.
@@ -214,20 +174,19 @@ class FaultBlock:
         just before the block get ``UNKNOWN_TOPIC_GRACE_S`` to be discovered.
         """
         topic = self.spec.topic
-        deadline = time.monotonic() + UNKNOWN_TOPIC_GRACE_S
-        while True:
-            known = set(coord.graph.topics()) | {t for a in coord.agents() for t in a.topics()}
-            if topic in known:
-                return
-            if time.monotonic() >= deadline:
-                break
-            time.sleep(0.05)  # graph discovery has no change notification here
+
+        def known_topics() -> set[str]:
+            return set(coord.graph.topics()) | {t for a in coord.agents() for t in a.topics()}
+
+        known = poll_graph(known_topics, lambda names: topic in names,
+                           time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
+        if topic in known:
+            return
         listed = sorted(known)
         more = f", ... ({len(listed) - 20} more)" if len(listed) > 20 else ""
         raise ValueError(f"topic {topic!r} is unknown: no node on the ROS graph or in an agent "
                          f"publishes or subscribes to it (known: "
                          f"{', '.join(listed[:20]) or 'none'}{more})")
-
     def _check_limits(self, coord: Coordinator) -> None:
         same_topic = [s for s in coord.active_faults() if s.topic == self.spec.topic]
         count = sum(1 for s in same_topic if s.kind == self.kind) + 1
@@ -240,45 +199,16 @@ class FaultBlock:
     def check_against(self, same_topic: list[protocol.FaultSpec]) -> None:
         """Kind-specific checks against the faults already open on the topic."""
 
-    def _describe_agents(self, coord: Coordinator, agent_ids: set[str]) -> str:
-        known = {a.agent_id: a for a in coord.agents()}
-        parts = []
-        for agent_id in sorted(agent_ids):
-            info = known.get(agent_id)
-            parts.append(f"{agent_id} (pid {info.pid}, nodes {info.nodes})" if info
-                         else agent_id)
-        return ", ".join(parts)
-
-    def _unregister(self, coord: Coordinator) -> int:
-        """Unregister the fault; the generation its removal must carry.
-
-        Under the coordinator's fault lock, as a placement move is: no install with a
-        newer generation than the removal's can be sent after this.
-        """
-        with coord._faults_lock:
-            coord._unregister_fault(self.spec.fault_id)
-            return self.spec.generation
-
     def _roll_back(self, coord: Coordinator) -> None:
         """Take a failed entry's fault back everywhere; never raises over the entry's error.
 
-        Every known agent is sent the removal, but only those that answered the install
-        (all, if it was interrupted before its answers) are waited for: the entry already
-        waited ``ack_timeout`` for the silent ones. A second interrupt meanwhile waits for
-        the removal and is raised after it.
+        A second interrupt meanwhile waits for the removal and is raised after it.
         """
         def remove() -> None:
-            generation = self._unregister(coord)
-            coord.remove_event_listener(self._on_event)
-            if coord.started:  # else the coordinator's stop removed everything
-                known = coord.control.agent_ids()
-                answered = known if self._install_answered is None else (
-                    self._install_answered & known)
-                coord.control.command(protocol.CMD_REMOVE, {
-                    "fault_id": self.spec.fault_id, "generation": generation},
-                    answered, coord.ack_timeout, also_to=known - answered)
+            self.stop_listening()
+            coord.fault_set.roll_back(self.spec)
             if self.handle.installed_at is not None:  # interrupted just before returning
-                self.handle.removed_at = time.time()
+                self.handle.closed(FaultCounters(), time.time())
 
         try:
             _, interrupt = run_to_completion(remove, f"rollback of {self.kind} on "
@@ -291,7 +221,7 @@ class FaultBlock:
             raise interrupt
 
     # ------------------------------------------------------------------ events
-    def _on_event(self, event: dict[str, Any]) -> None:
+    def on_event(self, event: dict[str, Any]) -> None:
         if event.get("fault_id") == self.spec.fault_id:
             with self._lock:
                 self.handle.events.append(event)
@@ -335,9 +265,9 @@ class FaultBlock:
         if result.missing:
             raise BarrierTimeout(
                 f"{self.kind} on {self.spec.topic}: removal not acknowledged within "
-                f"{coord.ack_timeout} s by {self._describe_agents(coord, result.missing)}",
+                f"{coord.ack_timeout} s by {coord.fault_set.describe_agents(result.missing)}",
                 sorted(result.missing))
-        final = self.handle._final or FaultCounters()  # the removal's final counters
+        final = self.handle.final_counters or FaultCounters()
         if final.total.get("errors", 0) and not self._errors:
             # The error event and the removal ack travel separately: give it a moment.
             deadline = time.monotonic() + 2.0
@@ -346,23 +276,15 @@ class FaultBlock:
         self.handle.check()
 
     def _remove(self, coord: Coordinator) -> CommandResult:
-        """The removal barrier and its bookkeeping (lost agents, final counters, event)."""
-        generation = self._unregister(coord)
+        """The removal barrier and its bookkeeping (lost agents, final counters)."""
         try:
-            result = coord.control.command(
-                protocol.CMD_REMOVE, {"fault_id": self.spec.fault_id,
-                                      "generation": generation},
-                coord.control.agent_ids(), coord.ack_timeout)
+            removed = coord.fault_set.remove(self.spec)
         finally:
-            coord.remove_event_listener(self._on_event)
+            self.stop_listening()
+        result = removed.result
         acked_install = {a["agent"] for a in self.handle.agents}
         self._note_lost(coord, result.lost | (acked_install - coord.control.agent_ids()))
-        self.handle.removed_at = time.time()
-        self.handle._final = FaultCounters.from_acks(self.spec.fault_id, result.acks)
-        coord._on_event({"event": "fault_removed", "fault_id": self.spec.fault_id,
-                         "kind": self.kind, "topic": self.spec.topic,
-                         "agents": sorted(result.acks), "counters": self.handle._final.total,
-                         "time": self.handle.removed_at})
+        self.handle.closed(removed.counters, removed.at)
         on_topic = [e for e in self.handle.lost_agents if self.spec.topic in e.get("topics", ())]
         if on_topic:  # the others' loss did not change what this fault did
             log.warning("faultplane: %s on %s: agents with endpoints on the topic lost during "
@@ -371,8 +293,7 @@ class FaultBlock:
         return result
 
     def _closed_by_stop(self) -> None:
-        self.handle.removed_at = time.time()
-        self.handle._final = FaultCounters()
+        self.handle.closed(FaultCounters(), time.time())
         log.warning("faultplane: %s on %s: the coordinator was stopped inside the block, "
                     "which removed the fault; its final counters are unknown", self.kind,
                     self.spec.topic)

@@ -61,8 +61,9 @@ def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
     not delivered) and the node goes on; ``"raise_in_node"``: the exception propagates in
     the node's ``publish()`` (or subscription callback), which ends a node that does not
     catch it. Either way the test gets ``RemoteMutatorError``, with the remote traceback,
-    at its first ``handle.counters`` / ``.placement`` / ``.active`` / ``.check()`` after
-    the error reached the coordinator, and at the latest at block exit (once per block).
+    at its first ``handle.counters`` / ``.read_counters()`` / ``.placement`` / ``.active``
+    / ``.check()`` after the error reached the coordinator, and at the latest at block
+    exit (once per block).
 
     Raises TypeError (not callable, not picklable), ValueError (bad topic, unknown
     ``on_error``), FaultLimitError (more than 4 corrupt blocks) at entry, nothing

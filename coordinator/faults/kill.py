@@ -15,7 +15,9 @@ from typing import Any
 
 import psutil
 
-from ..coordinator import Coordinator, resolve_coordinator
+from ..block_lifecycle import RunBlock
+from ..coordinator import Coordinator
+from ..graph import poll_graph
 from ..names import validate_node_name
 from ..processes import (
     HostProcess,
@@ -35,7 +37,6 @@ DEFAULT_DISCOVERY_TIMEOUT_S = 5.0
 # With escalate=True: how long SIGKILL gets, at least (a SIGKILLed process still needs
 # to be reaped, which is slow on a loaded machine).
 ESCALATE_WAIT_S = 5.0
-_GRAPH_POLL_S = 0.05
 
 
 def signal_name(number: int) -> str:
@@ -129,8 +130,10 @@ class NodeKilledHandle:
                 f"returncode={self.returncode}{back}>")
 
 
-class KillNodeBlock:
+class KillNodeBlock(RunBlock):
     """``kill_node``'s ``with`` block (see :func:`kill_node`)."""
+
+    what = "kill_node"
 
     def __init__(self, name: str, sig: int, wait_for_exit: float, *,
                  coordinator: Coordinator | None, expect_respawn: bool, escalate: bool,
@@ -142,19 +145,14 @@ class KillNodeBlock:
         self.escalate = escalate
         self.respawn_timeout = respawn_timeout
         self.discovery_timeout = discovery_timeout
-        self._requested_coordinator = coordinator
+        super().__init__(coordinator)
         self.handle = NodeKilledHandle(name, sig)
-        self._entered = False
         self._watch: RespawnWatch | None = None
-        self._coord: Coordinator | None = None
         self._instead = ""  # what came back instead of the node, for the error
 
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> NodeKilledHandle:
-        if self._entered:
-            raise RuntimeError("a kill_node block can be entered only once")
-        self._entered = True
-        coord = self._coord = resolve_coordinator(self._requested_coordinator)
+        coord = self.enter_once()
         deadline = time.monotonic() + self.discovery_timeout
         self._require_on_graph(coord, deadline)
         host = self._lookup(coord, deadline)
@@ -165,7 +163,7 @@ class KillNodeBlock:
         if handle.whole_process:
             log.warning("faultplane: pid %d hosts %s: %s goes to the whole process",
                         host.pid, ", ".join(handle.hosted_nodes), handle.signal_name)
-        coord.add_event_listener(self._on_coord_event)
+        self.listen()
         try:
             self._kill(coord, host)
             assert handle.exited_at is not None
@@ -178,22 +176,18 @@ class KillNodeBlock:
             # running: no listener, no watch. The kill itself cannot be taken back.
             if self._watch is not None:
                 self._watch.stop()
-            coord.remove_event_listener(self._on_coord_event)
+            self.stop_listening()
             handle.closed_at = time.time()
             raise
         return handle
 
     def _require_on_graph(self, coord: Coordinator, deadline: float) -> None:
-        graph = coord.graph
-        while True:
-            visible = graph.node_names()
-            if self.name in visible:
-                return
-            if time.monotonic() >= deadline:
-                listed = ", ".join(sorted(visible)) or "none"
-                raise LookupError(f"node {self.name} is not on the ROS graph (waited "
-                                  f"{self.discovery_timeout:.1f} s); visible nodes: {listed}")
-            time.sleep(_GRAPH_POLL_S)  # the graph cache has no change notification
+        visible = poll_graph(coord.graph.node_names, lambda names: self.name in names,
+                             deadline)
+        if self.name not in visible:
+            listed = ", ".join(sorted(visible)) or "none"
+            raise LookupError(f"node {self.name} is not on the ROS graph (waited "
+                              f"{self.discovery_timeout:.1f} s); visible nodes: {listed}")
 
     def _lookup(self, coord: Coordinator, deadline: float) -> HostProcess:
         while True:
@@ -243,7 +237,7 @@ class KillNodeBlock:
                            "escalated": handle.escalated, "time": info.exited_at})
 
     # ------------------------------------------------------------------ live updates
-    def _on_coord_event(self, event: dict[str, Any]) -> None:
+    def on_event(self, event: dict[str, Any]) -> None:
         if event.get("event") in ("agent_joined", "agent_lost") and self._watch is not None:
             self._watch.wake()
 
@@ -261,24 +255,24 @@ class KillNodeBlock:
         handle.respawn_visibility = respawn.visibility
         handle.respawned_at = respawn.visible_at
         handle.respawn_latency = max(0.0, respawn.visible_at - handle.exited_at)
-        if self._coord is not None:
+        if self._coordinator is not None:
             event: dict[str, Any] = {
                 "event": "node_respawn", "name": self.name, "old_pid": handle.pid,
                 "latency": handle.respawn_latency, "evidence": respawn.evidence,
                 "visibility": respawn.visibility, "time": respawn.visible_at}
             if respawn.pid is not None:  # unknown when only the graph showed it
                 event["pid"] = respawn.pid
-            self._emit(self._coord, event)
+            self._emit(self.coordinator, event)
 
     def _emit(self, coord: Coordinator, event: dict[str, Any]) -> None:
         self.handle.events.append(event)
-        coord._on_event(event)
+        coord.emit_event(event)
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        coord, watch, handle = self._coord, self._watch, self.handle
-        assert coord is not None and watch is not None
+        coord, watch, handle = self.coordinator, self._watch, self.handle
+        assert watch is not None
         try:
             if self.expect_respawn and exc_type is None:
                 deadline = time.monotonic() + self.respawn_timeout
@@ -294,7 +288,7 @@ class KillNodeBlock:
                     log.exception("faultplane: last respawn check of %s failed", self.name)
         finally:
             watch.stop()  # also when interrupted while waiting for the respawn
-            coord.remove_event_listener(self._on_coord_event)
+            self.stop_listening()
             handle.closed_at = time.time()
         hosts = watch.respawn_hosts_other_nodes() if coord.started else None
         if hosts is not None:

@@ -6,10 +6,11 @@ every subscriber sees the same degraded stream, agent or not. Otherwise they sit
 agent-equipped subscription and covered publishers pass through, so each message is still
 faulted exactly once (drop decisions are keyed on what every subscriber sees alike).
 
-``PlacementWatch`` re-decides while faults are open (every ``PERIOD_S``): a publisher
-without an agent that appears mid-block moves the topic's faults to the subscriptions.
-The window: messages of such a publisher published before its discovery by the
-coordinator's graph node plus one period pass unfaulted.
+``PlacementWatch`` re-decides while faults are open (every ``PERIOD_S``, through the
+fault set's ``check_placement``): a publisher without an agent that appears mid-block
+moves the topic's faults to the subscriptions. The window: messages of such a publisher
+published before its discovery by the coordinator's graph node plus one period pass
+unfaulted.
 """
 
 from __future__ import annotations
@@ -18,12 +19,10 @@ import logging
 import threading
 import time
 from collections import Counter
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
-from faultplane_agent import protocol
-
-if TYPE_CHECKING:
-    from ..coordinator import Coordinator
+from ..control import AgentInfo
 
 log = logging.getLogger("faultplane.placement")
 
@@ -34,14 +33,16 @@ PERIOD_S = 0.1
 LOST_AGENT_GRACE_S = 3.0
 
 
-def placement_for(coord: Coordinator, topic: str) -> str:
-    """``publisher`` when every graph publisher of ``topic`` has an agent, else ``subscriber``."""
-    graph = Counter(p["node"] for p in coord.graph.publishers(topic))
+def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
+                  agents: Iterable[AgentInfo]) -> str:
+    """``publisher`` when every graph publisher of ``topic`` has an agent, else ``subscriber``.
+
+    ``graph_publishers``: the ROS graph's publishers of the topic (``node`` each);
+    ``agents``: those whose publishers count as covered (see :func:`covering_agents`).
+    """
+    graph = Counter(p["node"] for p in graph_publishers)
     announced: Counter[str] = Counter()
-    now = time.monotonic()
-    recently_lost = [a for a in coord.control.lost_agents().values()
-                     if now - a.lost_at < LOST_AGENT_GRACE_S]
-    for agent in [*coord.agents(), *recently_lost]:
+    for agent in agents:
         for pub in agent.publishers:
             if pub.get("topic") == topic:
                 announced[pub["node"]] += 1
@@ -49,11 +50,18 @@ def placement_for(coord: Coordinator, topic: str) -> str:
     return "subscriber" if uncovered else "publisher"
 
 
-class PlacementWatch:
-    """Re-decides the placement of every topic with open faults, while there are any."""
+def covering_agents(connected: Iterable[AgentInfo], lost: Iterable[AgentInfo],
+                    now: float | None = None) -> list[AgentInfo]:
+    """The connected agents and those lost less than ``LOST_AGENT_GRACE_S`` ago."""
+    now = time.monotonic() if now is None else now
+    return [*connected, *(a for a in lost if now - a.lost_at < LOST_AGENT_GRACE_S)]
 
-    def __init__(self, coord: Coordinator) -> None:
-        self._coord = coord
+
+class PlacementWatch:
+    """Calls ``check()`` every ``PERIOD_S`` until stopped (errors logged, not raised)."""
+
+    def __init__(self, check: Callable[[], None]) -> None:
+        self._check = check
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="faultplane-placement",
                                         daemon=True)
@@ -65,37 +73,7 @@ class PlacementWatch:
     def _run(self) -> None:
         while not self._stop.wait(PERIOD_S):
             try:
-                self.check_once()
+                self._check()
             except Exception:
-                if not self._stop.is_set() and self._coord.started:
+                if not self._stop.is_set():
                     log.exception("faultplane placement check failed")
-
-    def check_once(self) -> None:
-        coord = self._coord
-        if not coord.started:
-            return
-        by_topic: dict[str, list[tuple[protocol.FaultSpec, str | None]]] = {}
-        for spec, blob in coord._active_fault_entries():
-            by_topic.setdefault(spec.topic, []).append((spec, blob))
-        for topic, entries in by_topic.items():
-            wanted = placement_for(coord, topic)
-            moved = [(s, b) for s, b in entries if s.placement != wanted]
-            if not moved:
-                continue
-            log.info("faultplane: moving %d fault(s) on %s to the %ss", len(moved), topic,
-                     wanted)
-            for spec, blob in moved:
-                # Atomic with a block's exit (same lock): a fault whose block ended is
-                # never moved (re-registered or re-installed with a newer generation).
-                with coord._faults_lock:
-                    if spec.fault_id not in {s.fault_id for s in coord.active_faults()}:
-                        continue
-                    spec.placement = wanted
-                    spec.generation += 1
-                    coord._register_fault(spec, blob)
-                    body = {"fault": spec.to_wire(), "mutator": blob}
-                coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
-                                      coord.ack_timeout)
-                coord._on_event({"event": "fault_moved", "fault_id": spec.fault_id,
-                                 "topic": topic, "placement": wanted,
-                                 "generation": spec.generation})

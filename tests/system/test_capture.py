@@ -270,7 +270,7 @@ def test_subscriber_placement_faults_the_recorder_like_any_subscriber(
             assert drop.placement == "subscriber"
             chatter.publish_until(DURING)
             # Decided where they are received: wait until both subscribers saw them all.
-            wait_until(lambda: [r["seen"] for r in drop.counters.per_process.values()] ==
+            wait_until(lambda: [r["seen"] for r in drop.read_counters().per_process.values()] ==
                        [DURING - BEFORE] * 2, 30, "both subscribers to see the fault phase")
         per_process = drop.counters.per_process
         dropped = {row["dropped"] for row in per_process.values()}

@@ -62,9 +62,9 @@ def test_info_and_cat_show_what_a_real_run_recorded(faultplane: Coordinator,
         go.touch()
         assert cap.wait_for("/scan", 5, 30)
         with corrupt_topic("/scan", nan_ranges) as corrupt:
-            wait_until(lambda: corrupt.counters.mutated >= 5, 30, "5 NaN scans")
+            wait_until(lambda: corrupt.read_counters().mutated >= 5, 30, "5 NaN scans")
         with drop_messages("/scan", 0.5, seed=7) as drop:
-            wait_until(lambda: drop.counters.seen >= 10, 30, "10 scans through the drop")
+            wait_until(lambda: drop.read_counters().seen >= 10, 30, "10 scans through the drop")
         with kill_node("/i_talker", expect_respawn=True) as killed:
             pass
     data = read_mcap(path)

@@ -38,7 +38,7 @@ def test_run_joins_the_runs_graph_from_a_fresh_shell(faultplane: Coordinator,
                    "the coordinator's listener to hear the talker started by faultplane run")
         with drop_messages("/chatter", 1.0) as dropped:
             counts = wait_until(
-                lambda: (c := dropped.counters.per_process.get(proc.pid)) and
+                lambda: (c := dropped.read_counters().per_process.get(proc.pid)) and
                 c["dropped"] >= 20 and c, 30, "the run talker's agent to drop 20 messages")
             assert counts["dropped"] == counts["seen"], counts
         before = len(received(heard))
@@ -56,14 +56,14 @@ def test_status_shows_public_parameters_and_live_counters(faultplane: Coordinato
     faultplane.wait_for(["/status_talker"], timeout=30)
     session_file = str(faultplane.run_dir / "session.json")
     with drop_messages("/chatter", 0.5, seed=3) as dropped:
-        wait_until(lambda: dropped.counters.seen >= 50, 30, "the talker's agent to see 50")
-        seen_before = dropped.counters.seen
+        wait_until(lambda: dropped.read_counters().seen >= 50, 30, "the talker's agent to see 50")
+        seen_before = dropped.read_counters().seen
         as_json = subprocess.run([FAULTPLANE, "status", "--json", "--session-file",
                                   session_file], capture_output=True, text=True, timeout=60,
                                  env=shell_env())
         table = subprocess.run([FAULTPLANE, "status", "--session-file", session_file],
                                capture_output=True, text=True, timeout=60, env=shell_env(),)
-        seen_after = dropped.counters.seen
+        seen_after = dropped.read_counters().seen
     assert as_json.returncode == 0, as_json.stderr
     assert "salt" not in as_json.stdout and "seed_given" not in as_json.stdout
     status = json.loads(as_json.stdout)

@@ -195,11 +195,11 @@ def test_held_messages_reach_stock_depth_queues_at_exit(faultplane: Coordinator,
     with delay_messages(topic, 300 if nesting == "nested" else 1500) as outer:
         if nesting == "nested":
             with delay_messages(topic, 1200) as inner:
-                wait_until(lambda: inner.counters.delayed >= 40, 30, "40 messages held")
-            wait_until(lambda: outer.counters.delayed >= inner.counters.delayed + 12, 30,
+                wait_until(lambda: inner.read_counters().delayed >= 40, 30, "40 messages held")
+            wait_until(lambda: outer.read_counters().delayed >= inner.counters.delayed + 12, 30,
                        "12 messages held by the outer delay after the inner's exit")
         else:
-            wait_until(lambda: outer.counters.delayed >= 40, 30, "40 messages held")
+            wait_until(lambda: outer.read_counters().delayed >= 40, 30, "40 messages held")
         exited_at = time.time_ns()
     wait_until(lambda: [d for d in received(out) if int(d.split(":")[1]) > exited_at + 5e8],
                30, "messages published 0.5 s after the exit")
@@ -274,7 +274,7 @@ def test_a_raising_mutator_leaves_the_node_running(faultplane: Coordinator, tmp_
         assert info.value.pid == victim.pid
         assert "in _explode_on_odd" in info.value.remote_traceback
         (got,) = graph.settle(expected=100)
-        assert handle.counters.errors == 100  # raised once: now it reads
+        assert handle.read_counters().errors == 100  # raised once: now it reads
     assert victim.is_running(), "the node died of its mutator's exception"
     assert graph.talker.is_running()
     assert got == [str(n) for n in range(2, 201, 2)]
@@ -310,7 +310,7 @@ def test_a_late_subscriber_gets_the_latched_sample_at_either_placement(
 
         wait_until(late_has_the_drop, 60, "the late listener's agent to have the drop")
         go.touch()  # it subscribes now, behind the drop
-        wait_until(lambda: received(out) or handle.counters.dropped, 30,
+        wait_until(lambda: received(out) or handle.read_counters().dropped, 30,
                    "the latched sample to be delivered or dropped")
     assert received(out) == ["1"], (
         f"placement {handle.placement}: the late joiner got {received(out)} "
@@ -353,11 +353,11 @@ def test_an_in_place_mutator_leaves_the_publishers_object_alone(
     with mcap_capture(tmp_path / "reused.mcap", topics=[topic], include_published=True) as cap:
         assert cap.wait_for(topic, 5, 30)
         with corrupt_topic(topic, mutator) as corrupt:
-            wait_until(lambda: corrupt.counters.mutated >= 20, 30, "20 mutated messages")
+            wait_until(lambda: corrupt.read_counters().mutated >= 20, 30, "20 mutated messages")
         after_corrupt = cap.count(topic)
         assert cap.wait_for(topic, after_corrupt + 10, 30)
         with delay_messages(topic, 100) as delay:
-            wait_until(lambda: delay.counters.delayed >= 20, 30, "20 delayed messages")
+            wait_until(lambda: delay.read_counters().delayed >= 20, 30, "20 delayed messages")
         assert cap.wait_for(topic, cap.count(topic) + 10, 30)
     state = json.loads(state_file.read_text())
     assert state["ranges0" if kind == "scan" else "field0"] == clean, (

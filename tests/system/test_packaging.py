@@ -98,7 +98,7 @@ RUN_A_GRAPH = textwrap.dedent("""
         coord.wait_for(["/sourced_talker"], timeout=60)
         with drop_messages("/chatter", 1.0) as dropped:
             deadline = time.monotonic() + 30
-            while dropped.counters.dropped < 20 and time.monotonic() < deadline:
+            while dropped.read_counters().dropped < 20 and time.monotonic() < deadline:
                 time.sleep(0.05)
         print(json.dumps({"faultplane": faultplane.__file__, "rclpy": rclpy.__file__,
                           "dropped": dropped.counters.dropped}))

@@ -957,26 +957,25 @@ def test_duplicated_reordered_and_late_commands_are_idempotent(
 def test_placement_move_racing_a_block_exit_leaves_nothing_behind(
         faultplane: Coordinator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The placement watch decides to move a fault just as its block exits."""
-    from faultplane.faults import placement
+    from faultplane import fault_set
 
     s = Stream(faultplane, tmp_path, "race")
     start_streams(faultplane, s)
     block = drop_messages(s.topic, 0.0)
     block.__enter__()
-    watch = faultplane._placement_watch
-    assert watch is not None
+    assert faultplane.fault_set.watching
     decided, go = threading.Event(), threading.Event()
-    real = placement.placement_for
+    real = fault_set.placement_for
 
-    def slow_decision(coord: Coordinator, topic: str) -> str:
+    def slow_decision(topic: str, publishers: Any, agents: Any) -> str:
         if threading.current_thread().name != "racing-watch":
-            return real(coord, topic)
+            return real(topic, publishers, agents)
         decided.set()  # the watch has read the active faults, and decided to move them
         go.wait(10)
         return "subscriber"
 
-    monkeypatch.setattr(placement, "placement_for", slow_decision)
-    racer = threading.Thread(target=watch.check_once, name="racing-watch")
+    monkeypatch.setattr(fault_set, "placement_for", slow_decision)
+    racer = threading.Thread(target=faultplane.fault_set.check_placement, name="racing-watch")
     racer.start()
     try:
         assert decided.wait(10), "the watch did not run"

@@ -156,7 +156,7 @@ def _answering_fault_set_queries_first(coord: Coordinator, payloads: list[bytes]
 
     sid = coord.session_id
     answered = threading.Event()
-    real_provider = coord._fault_set
+    real_provider = coord.fault_set.snapshot
 
     def after_the_stranger() -> tuple[list[dict[str, Any]], dict[str, str]]:
         deadline = time.monotonic() + 1.5
@@ -525,7 +525,7 @@ def test_a_whole_run_over_mutual_tls(tmp_path: Path) -> None:
         agents = coord.wait_for(["/tls_talker", "/tls_listener"], timeout=60)
         assert any(a.pid == talker.pid for a in agents)
         with drop_messages("/chatter", 1.0) as dropped:
-            wait_until(lambda: dropped.counters.dropped >= 20, 30, "20 drops over TLS")
+            wait_until(lambda: dropped.read_counters().dropped >= 20, 30, "20 drops over TLS")
         status = subprocess.run([PYTHON, "-m", "faultplane.cli", "status", "--json",
                                  "--session-file", str(coord.run_dir / "session.json")],
                                 capture_output=True, text=True, timeout=60)

@@ -96,7 +96,7 @@ def test_seeded_drop_is_graph_wide_identical_and_reproducible(faultplane: Coordi
     with drop_messages("/chatter", 0.5, seed=42) as handle:
         assert handle.placement == "publisher"
         graph.run()
-        counters = handle.counters
+        counters = handle.read_counters()
         assert counters.seen == COUNT
     first, second = graph.settle()
     assert first == second, "two subscribers in two processes saw different streams"
@@ -390,7 +390,7 @@ def test_placement_moves_when_a_publisher_without_agent_appears(
                    "the fault to move to the subscribers once a bare publisher appeared")
         moved = len(received(graph.outs[0]))
         # From now on the intruder's messages are dropped at the (agent-equipped) listener.
-        wait_until(lambda: handle.counters.dropped >= 50, 30, "50 drops at the subscribers")
+        wait_until(lambda: handle.read_counters().dropped >= 50, 30, "50 drops at the subscribers")
         assert [d for d in received(graph.outs[0])[moved:] if d.startswith("x:")] == []
     assert any(e.get("event") == "fault_moved" and e.get("placement") == "subscriber"
                for e in handle.events)

@@ -1,0 +1,267 @@
+"""The run's active faults: their specs and mutators, generations, barriers and placement.
+
+One ``FaultSet`` per started coordinator owns everything about the faults that are open:
+what is registered (and what a reconnecting agent is served), the install and removal
+barriers (an install that is refused or not acknowledged is taken back by
+:meth:`FaultSet.roll_back`), counter reads, and the placement watch that moves a topic's
+faults between publishers and subscribers. It is given its collaborators: the control
+plane (commands and agents), the ROS graph (publishers) and an event sink.
+
+A fault's generation grows with every move; a removal carries the generation current at
+its unregistration, under the same lock as a move, so no install newer than a removal is
+sent after it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from faultplane_agent import protocol
+
+from .control import AgentInfo, CommandResult
+from .errors import BarrierTimeout, FaultInstallError
+from .faults.counters import FaultCounters
+from .faults.placement import PlacementWatch, covering_agents, placement_for
+
+log = logging.getLogger("faultplane.fault_set")
+
+EventSink = Callable[[dict[str, Any]], None]
+
+
+class FaultControl(Protocol):
+    """What the fault set needs of the control plane (``ControlPlane`` has it)."""
+
+    def command(self, kind: str, body: dict[str, Any], expected: set[str], timeout: float, *,
+                also_to: set[str] | None = None) -> CommandResult: ...
+
+    def agent_ids(self) -> set[str]: ...
+
+    def agents(self) -> list[AgentInfo]: ...
+
+    def lost_agents(self) -> dict[str, AgentInfo]: ...
+
+
+class Watch(Protocol):
+    """A running placement watch (``PlacementWatch``): stopped at close."""
+
+    def stop(self) -> None: ...
+
+
+class GraphPublishers(Protocol):
+    """What the fault set needs of the ROS graph (``GraphView`` has it)."""
+
+    def publishers(self, topic: str) -> list[dict[str, Any]]: ...
+
+
+@dataclass
+class Installed:
+    """An install barrier every agent acknowledged: the acks, when it was sent and done."""
+
+    result: CommandResult
+    requested_at: float
+    at: float
+
+
+@dataclass
+class Removed:
+    """A removal barrier's outcome: the acks, the final counters, when it was done."""
+
+    result: CommandResult
+    counters: FaultCounters
+    at: float
+
+
+class FaultSet:
+    """The active faults of one run (see the module docstring)."""
+
+    def __init__(self, control: FaultControl, graph: GraphPublishers, emit: EventSink,
+                 ack_timeout: float, *,
+                 start_watch: Callable[[Callable[[], None]], Watch] = PlacementWatch) -> None:
+        """``start_watch(check)`` starts what calls ``check`` periodically (the first
+        install starts it; tests pass one that does not run a thread)."""
+        self._control = control
+        self._graph = graph
+        self._emit = emit
+        self.ack_timeout = ack_timeout
+        self._lock = threading.RLock()
+        self._active: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
+        # Per fault: the agents that answered its install (a rollback waits only for them).
+        self._answered: dict[str, set[str]] = {}
+        self._start_watch = start_watch
+        self._watch: Watch | None = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ reads
+    def active(self) -> list[protocol.FaultSpec]:
+        """The registered faults (those whose blocks are open)."""
+        with self._lock:
+            return [spec for spec, _ in self._active.values()]
+
+    def snapshot(self) -> tuple[list[dict[str, Any]], dict[str, str]]:
+        """What a (re)connecting agent is served: the specs on the wire, the mutators."""
+        with self._lock:
+            faults = [spec.to_wire() for spec, _ in self._active.values()]
+            mutators = {fid: blob for fid, (_, blob) in self._active.items() if blob}
+        return faults, mutators
+
+    @property
+    def watching(self) -> bool:
+        """True once the placement watch runs (from the first install until close)."""
+        return self._watch is not None
+
+    def placement(self, topic: str) -> str:
+        """Where ``topic``'s faults belong now (:func:`placement_for` on the live graph)."""
+        agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
+        return placement_for(topic, self._graph.publishers(topic), agents)
+
+    def broadcast(self, kind: str, body: dict[str, Any],
+                  timeout: float | None = None) -> CommandResult:
+        """Send ``kind`` to every agent known now and wait for their acks."""
+        return self._control.command(kind, body, self._control.agent_ids(),
+                                     self.ack_timeout if timeout is None else timeout)
+
+    def read_counters(self, fault_id: str, timeout: float | None = None) -> FaultCounters:
+        """``fault_id``'s counters, read from every agent now."""
+        return FaultCounters.from_acks(fault_id,
+                                       self.broadcast(protocol.CMD_COUNTERS, {}, timeout).acks)
+
+    def installed(self, timeout: float | None = None) -> dict[str, list[str]]:
+        """Which fault ids every agent has installed now: ``{agent_id: [ids]}``."""
+        result = self.broadcast(protocol.CMD_COUNTERS, {}, timeout)
+        if result.missing:
+            raise TimeoutError(f"agents did not answer: {sorted(result.missing)}")
+        return {agent: sorted(ack.get("counters", {})) for agent, ack in result.acks.items()}
+
+    def describe_agents(self, agent_ids: set[str]) -> str:
+        """``id (pid, nodes)`` of each agent, for error messages."""
+        known = {a.agent_id: a for a in self._control.agents()}
+        parts = []
+        for agent_id in sorted(agent_ids):
+            info = known.get(agent_id)
+            parts.append(f"{agent_id} (pid {info.pid}, nodes {info.nodes})" if info
+                         else agent_id)
+        return ", ".join(parts)
+
+    # ------------------------------------------------------------------ install
+    def install(self, spec: protocol.FaultSpec, mutator_blob: str | None = None) -> Installed:
+        """Place, register and install ``spec`` on every agent: the install barrier.
+
+        Raises FaultInstallError if an agent refused, BarrierTimeout if some did not
+        answer within ``ack_timeout``. Whatever the way out but the return, the caller
+        takes the fault back with :meth:`roll_back` (also after an interrupt).
+        """
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the coordinator is stopped")
+            spec.placement = self.placement(spec.topic)
+            self._active[spec.fault_id] = (spec, mutator_blob)
+            if self._watch is None:
+                self._watch = self._start_watch(self.check_placement)
+        body = {"fault": spec.to_wire(), "mutator": mutator_blob}
+        requested_at = time.time()
+        result = self.broadcast(protocol.CMD_INSTALL, body)
+        with self._lock:
+            self._answered[spec.fault_id] = set(result.acks)
+        refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
+        if refused:
+            agent, ack = next(iter(refused.items()))
+            raise FaultInstallError(
+                f"{spec.kind} on {spec.topic}: agent {agent} (pid {ack.get('pid')}) "
+                f"refused: {ack.get('error')}")
+        if result.missing:
+            raise BarrierTimeout(
+                f"{spec.kind} on {spec.topic}: no ack within {self.ack_timeout} s from "
+                f"{self.describe_agents(result.missing)}", sorted(result.missing))
+        at = time.time()
+        self._emit({"event": "fault_installed", "fault_id": spec.fault_id, "kind": spec.kind,
+                    "topic": spec.topic, "params": spec.public_params(),
+                    "placement": spec.placement, "agents": sorted(result.acks),
+                    "requested_at": requested_at, "time": at})
+        return Installed(result, requested_at, at)
+
+    # ------------------------------------------------------------------ removal
+    def _unregister(self, spec: protocol.FaultSpec) -> tuple[int, set[str] | None]:
+        """Unregister ``spec``: the generation its removal carries, who answered its install.
+
+        Under the lock a placement move holds: no install with a newer generation than
+        the removal's can be sent after this.
+        """
+        with self._lock:
+            self._active.pop(spec.fault_id, None)
+            return spec.generation, self._answered.pop(spec.fault_id, None)
+
+    def remove(self, spec: protocol.FaultSpec) -> Removed:
+        """Unregister ``spec`` and remove it from every agent: the removal barrier."""
+        generation, _ = self._unregister(spec)
+        result = self.broadcast(protocol.CMD_REMOVE, {"fault_id": spec.fault_id,
+                                                      "generation": generation})
+        counters = FaultCounters.from_acks(spec.fault_id, result.acks)
+        at = time.time()
+        self._emit({"event": "fault_removed", "fault_id": spec.fault_id, "kind": spec.kind,
+                    "topic": spec.topic, "agents": sorted(result.acks),
+                    "counters": counters.total, "time": at})
+        return Removed(result, counters, at)
+
+    def roll_back(self, spec: protocol.FaultSpec) -> None:
+        """Take back a failed install of ``spec``.
+
+        Every known agent is sent the removal, but only those that answered the install
+        (all, if it was interrupted before its answers) are waited for: the install
+        already waited ``ack_timeout`` for the silent ones. Nothing is sent once the
+        set is closed (the coordinator's stop removed everything).
+        """
+        generation, answered_install = self._unregister(spec)
+        if self._closed:
+            return
+        known = self._control.agent_ids()
+        answered = known if answered_install is None else answered_install & known
+        self._control.command(protocol.CMD_REMOVE, {"fault_id": spec.fault_id,
+                                                    "generation": generation},
+                              answered, self.ack_timeout, also_to=known - answered)
+
+    # ------------------------------------------------------------------ placement
+    def check_placement(self) -> None:
+        """Move every open fault whose topic's placement changed (a newer generation)."""
+        if self._closed:
+            return
+        by_topic: dict[str, list[tuple[protocol.FaultSpec, str | None]]] = {}
+        with self._lock:
+            for spec, blob in self._active.values():
+                by_topic.setdefault(spec.topic, []).append((spec, blob))
+        for topic, entries in by_topic.items():
+            wanted = self.placement(topic)
+            moved = [(s, b) for s, b in entries if s.placement != wanted]
+            if moved:
+                log.info("faultplane: moving %d fault(s) on %s to the %ss", len(moved),
+                         topic, wanted)
+            for spec, blob in moved:
+                self._move(spec, blob, wanted)
+
+    def _move(self, spec: protocol.FaultSpec, blob: str | None, placement: str) -> None:
+        # Atomic with a removal's unregistration (same lock): a fault whose block ended
+        # is never moved (re-registered or re-installed with a newer generation).
+        with self._lock:
+            if spec.fault_id not in self._active:
+                return
+            spec.placement = placement
+            spec.generation += 1
+            body = {"fault": spec.to_wire(), "mutator": blob}
+        self.broadcast(protocol.CMD_INSTALL, body)
+        self._emit({"event": "fault_moved", "fault_id": spec.fault_id, "topic": spec.topic,
+                    "placement": placement, "generation": spec.generation})
+
+    # ------------------------------------------------------------------ end
+    def close(self) -> None:
+        """Forget every fault and stop the watch (the coordinator's stop removes them)."""
+        with self._lock:
+            self._closed = True
+            self._active.clear()
+            self._answered.clear()
+            watch, self._watch = self._watch, None
+        if watch is not None:
+            watch.stop()

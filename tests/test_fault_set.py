@@ -1,0 +1,301 @@
+"""The fault set's logic without processes: barriers, rollback, generations, placement.
+
+A fake control plane answers the commands as the test scripts it; the placement watch
+is not a thread here: the test calls ``check_placement`` itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+
+from faultplane.control import AgentInfo, CommandResult
+from faultplane.errors import BarrierTimeout, FaultInstallError
+from faultplane.fault_set import FaultSet
+from faultplane.faults.placement import LOST_AGENT_GRACE_S, covering_agents, placement_for
+from faultplane_agent import protocol
+
+TOPIC = "/chatter"
+
+
+def publisher(node: str, topic: str = TOPIC) -> dict[str, Any]:
+    return {"node": node, "topic": topic}
+
+
+def agent(agent_id: str, *nodes: str, topic: str = TOPIC) -> AgentInfo:
+    return AgentInfo(agent_id, pid=int(agent_id.split("-")[0]), nodes=list(nodes),
+                     publishers=[publisher(n, topic) for n in nodes], has_state=True)
+
+
+@dataclass
+class Sent:
+    kind: str
+    body: dict[str, Any]
+    expected: set[str]
+    also_to: set[str]
+
+
+@dataclass
+class FakeControl:
+    """Agents, and how each answers: ``answers[agent_id](kind, body)`` (None: silent)."""
+
+    connected: list[AgentInfo] = field(default_factory=list)
+    lost: dict[str, AgentInfo] = field(default_factory=dict)
+    answers: dict[str, Callable[[str, dict[str, Any]], dict[str, Any] | None]] = field(
+        default_factory=dict)
+    sent: list[Sent] = field(default_factory=list)
+
+    def command(self, kind: str, body: dict[str, Any], expected: set[str], timeout: float, *,
+                also_to: set[str] | None = None) -> CommandResult:
+        self.sent.append(Sent(kind, body, set(expected), set(also_to or ())))
+        acks = {}
+        for agent_id in expected:
+            answer = self.answers.get(agent_id, ok)(kind, body)
+            if answer is not None:
+                acks[agent_id] = dict(answer, agent=agent_id)
+        return CommandResult(acks=acks, missing=expected - set(acks), lost=set())
+
+    def agent_ids(self) -> set[str]:
+        return {a.agent_id for a in self.connected}
+
+    def agents(self) -> list[AgentInfo]:
+        return list(self.connected)
+
+    def lost_agents(self) -> dict[str, AgentInfo]:
+        return dict(self.lost)
+
+    def of_kind(self, kind: str) -> list[Sent]:
+        return [s for s in self.sent if s.kind == kind]
+
+
+def ok(kind: str, body: dict[str, Any]) -> dict[str, Any]:
+    if kind == protocol.CMD_COUNTERS:
+        return {"pid": 1, "counters": {"f1": {"seen": 3, "dropped": 2}}}
+    return {"ok": True, "pid": 1, "counters": {"seen": 5, "dropped": 1}}
+
+
+def refuse(kind: str, body: dict[str, Any]) -> dict[str, Any]:
+    if kind == protocol.CMD_INSTALL:
+        return {"ok": False, "pid": 2, "error": "no such interceptor"}
+    return ok(kind, body)
+
+
+def silent_install(kind: str, body: dict[str, Any]) -> dict[str, Any] | None:
+    return None if kind == protocol.CMD_INSTALL else ok(kind, body)
+
+
+@dataclass
+class FakeGraph:
+    by_topic: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+    def publishers(self, topic: str) -> list[dict[str, Any]]:
+        return list(self.by_topic.get(topic, []))
+
+
+class FakeWatch:
+    def __init__(self, check: Callable[[], None]) -> None:
+        self.check = check
+        self.stopped = False
+
+    def stop(self) -> None:
+        self.stopped = True
+
+
+@dataclass
+class Rig:
+    control: FakeControl
+    graph: FakeGraph
+    events: list[dict[str, Any]]
+    faults: FaultSet
+    watches: list[FakeWatch]
+
+
+@pytest.fixture
+def rig() -> Rig:
+    control = FakeControl(connected=[agent("1-a", "/talker"), agent("2-b", "/listener")])
+    graph = FakeGraph({TOPIC: [publisher("/talker")]})
+    events: list[dict[str, Any]] = []
+    watches: list[FakeWatch] = []
+
+    def start_watch(check: Callable[[], None]) -> FakeWatch:
+        watches.append(FakeWatch(check))
+        return watches[-1]
+
+    faults = FaultSet(control, graph, events.append, 2.0, start_watch=start_watch)
+    return Rig(control, graph, events, faults, watches)
+
+
+def spec(fault_id: str = "f1") -> protocol.FaultSpec:
+    return protocol.FaultSpec(fault_id=fault_id, kind="drop", topic=TOPIC,
+                              params={"rate": 1.0, "seed": 1, "salt": 0})
+
+
+# ------------------------------------------------------------------ placement_for
+def test_placement_is_publisher_when_every_graph_publisher_has_an_agent() -> None:
+    assert placement_for(TOPIC, [publisher("/talker")], [agent("1-a", "/talker")]) == \
+        "publisher"
+
+
+def test_placement_is_subscriber_when_a_publisher_has_no_agent() -> None:
+    assert placement_for(TOPIC, [publisher("/talker"), publisher("/bare")],
+                         [agent("1-a", "/talker")]) == "subscriber"
+
+
+def test_placement_counts_publishers_per_node() -> None:
+    # Two publishers of one node on the topic, an agent announcing one: not covered.
+    two = [publisher("/talker"), publisher("/talker")]
+    assert placement_for(TOPIC, two, [agent("1-a", "/talker")]) == "subscriber"
+    assert placement_for(TOPIC, two, [agent("1-a", "/talker", "/talker")]) == "publisher"
+
+
+def test_placement_ignores_an_agents_publishers_on_other_topics() -> None:
+    assert placement_for(TOPIC, [publisher("/talker")],
+                         [agent("1-a", "/talker", topic="/other")]) == "subscriber"
+
+
+def test_placement_without_graph_publishers_is_publisher() -> None:
+    assert placement_for(TOPIC, [], []) == "publisher"
+
+
+def test_recently_lost_agents_still_cover_their_publishers() -> None:
+    lost = agent("1-a", "/talker")
+    lost.lost_at = 100.0
+    assert covering_agents([], [lost], now=100.0 + LOST_AGENT_GRACE_S - 0.1) == [lost]
+    assert covering_agents([], [lost], now=100.0 + LOST_AGENT_GRACE_S + 0.1) == []
+
+
+# ------------------------------------------------------------------ install barrier
+def test_install_registers_places_and_acknowledges(rig: Rig) -> None:
+    fault = spec()
+    installed = rig.faults.install(fault)
+    assert set(installed.result.acks) == {"1-a", "2-b"}
+    assert fault.placement == "publisher"
+    assert rig.faults.active() == [fault]
+    assert rig.faults.snapshot() == ([fault.to_wire()], {})
+    (sent,) = rig.control.of_kind(protocol.CMD_INSTALL)
+    assert sent.expected == {"1-a", "2-b"} and sent.body["fault"] == fault.to_wire()
+    assert [e["event"] for e in rig.events] == ["fault_installed"]
+    assert rig.events[0]["agents"] == ["1-a", "2-b"]
+    assert len(rig.watches) == 1, "the first install starts the placement watch"
+
+
+def test_install_serves_mutators_in_the_snapshot(rig: Rig) -> None:
+    rig.faults.install(spec(), "BLOB")
+    assert rig.faults.snapshot()[1] == {"f1": "BLOB"}
+
+
+def test_refused_install_raises_and_the_rollback_waits_for_who_answered(rig: Rig) -> None:
+    rig.control.answers["2-b"] = refuse
+    fault = spec()
+    with pytest.raises(FaultInstallError, match=r"agent 2-b \(pid 2\) refused: no such"):
+        rig.faults.install(fault)
+    rig.faults.roll_back(fault)
+    assert rig.faults.active() == [] and rig.faults.snapshot() == ([], {})
+    (removal,) = rig.control.of_kind(protocol.CMD_REMOVE)
+    assert removal.expected == {"1-a", "2-b"} and removal.also_to == set()
+    assert removal.body == {"fault_id": "f1", "generation": 0}
+    assert not [e for e in rig.events if e["event"] == "fault_installed"]
+
+
+def test_install_timeout_rolls_back_without_waiting_for_the_silent(rig: Rig) -> None:
+    rig.control.answers["2-b"] = silent_install
+    fault = spec()
+    with pytest.raises(BarrierTimeout) as info:
+        rig.faults.install(fault)
+    assert info.value.missing == ["2-b"]
+    assert "/listener" in str(info.value), "the silent agent's nodes are named"
+    rig.faults.roll_back(fault)
+    (removal,) = rig.control.of_kind(protocol.CMD_REMOVE)
+    # The install already waited ack_timeout for 2-b: it is sent the removal, not awaited.
+    assert removal.expected == {"1-a"} and removal.also_to == {"2-b"}
+    assert rig.faults.active() == []
+
+
+def test_rollback_of_an_interrupted_install_waits_for_every_agent(rig: Rig) -> None:
+    fault = spec()
+
+    def interrupted(kind: str, body: dict[str, Any]) -> dict[str, Any] | None:
+        raise KeyboardInterrupt
+
+    rig.control.answers["1-a"] = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        rig.faults.install(fault)
+    rig.control.answers.clear()
+    rig.faults.roll_back(fault)
+    (removal,) = rig.control.of_kind(protocol.CMD_REMOVE)
+    assert removal.expected == {"1-a", "2-b"} and removal.also_to == set()
+
+
+def test_nothing_is_sent_once_closed(rig: Rig) -> None:
+    fault = spec()
+    rig.faults.install(fault)
+    rig.faults.close()
+    assert rig.watches[0].stopped
+    assert rig.faults.active() == []
+    sent = len(rig.control.sent)
+    rig.faults.roll_back(fault)
+    rig.faults.check_placement()
+    assert len(rig.control.sent) == sent
+    with pytest.raises(RuntimeError, match="stopped"):
+        rig.faults.install(spec("f2"))
+
+
+# ------------------------------------------------------------------ removal, counters
+def test_remove_unregisters_and_returns_the_final_counters(rig: Rig) -> None:
+    fault = spec()
+    rig.faults.install(fault)
+    removed = rig.faults.remove(fault)
+    assert rig.faults.active() == []
+    assert removed.counters.seen == 10 and removed.counters.dropped == 2
+    (removal,) = rig.control.of_kind(protocol.CMD_REMOVE)
+    assert removal.expected == {"1-a", "2-b"}
+    assert rig.events[-1]["event"] == "fault_removed"
+    assert rig.events[-1]["counters"]["seen"] == 10
+
+
+def test_read_counters_asks_every_agent(rig: Rig) -> None:
+    rig.faults.install(spec())
+    counters = rig.faults.read_counters("f1")
+    assert counters.seen == 6 and counters.dropped == 4
+    assert rig.control.of_kind(protocol.CMD_COUNTERS)[-1].expected == {"1-a", "2-b"}
+
+
+# ------------------------------------------------------------------ placement moves
+def test_a_bare_publisher_moves_the_fault_with_a_newer_generation(rig: Rig) -> None:
+    fault = spec()
+    rig.faults.install(fault)
+    rig.faults.check_placement()
+    assert len(rig.control.of_kind(protocol.CMD_INSTALL)) == 1, "nothing to move yet"
+    rig.graph.by_topic[TOPIC].append(publisher("/bare"))
+    rig.faults.check_placement()
+    move = rig.control.of_kind(protocol.CMD_INSTALL)[-1]
+    assert move.body["fault"]["placement"] == "subscriber"
+    assert move.body["fault"]["generation"] == 1
+    assert rig.events[-1] == {"event": "fault_moved", "fault_id": "f1", "topic": TOPIC,
+                              "placement": "subscriber", "generation": 1}
+    assert rig.faults.snapshot()[0][0]["generation"] == 1
+    # Its removal carries the generation of the move.
+    rig.faults.remove(fault)
+    assert rig.control.of_kind(protocol.CMD_REMOVE)[-1].body["generation"] == 1
+
+
+def test_a_fault_removed_while_the_watch_decides_is_never_moved(rig: Rig) -> None:
+    fault = spec()
+    rig.faults.install(fault)
+    real = rig.graph.publishers
+
+    def removed_meanwhile(topic: str) -> list[dict[str, Any]]:
+        # The watch has read the active faults; the block's removal runs now.
+        rig.graph.publishers = real  # type: ignore[method-assign]
+        rig.faults.remove(fault)
+        return [*real(topic), publisher("/bare")]
+
+    rig.graph.publishers = removed_meanwhile  # type: ignore[method-assign]
+    installs = len(rig.control.of_kind(protocol.CMD_INSTALL))
+    rig.faults.check_placement()
+    assert len(rig.control.of_kind(protocol.CMD_INSTALL)) == installs, "moved after removal"
+    assert fault.generation == 0 and rig.faults.active() == []
+    assert not [e for e in rig.events if e["event"] == "fault_moved"]
