@@ -176,14 +176,21 @@ def _salvage(fh: IO[bytes], state: _Salvaged) -> Iterator[Any]:
             inner = [record]
         state.readable_bytes = fh.tell()
         for item in inner:
-            if isinstance(item, Header):
-                state.header = item
-            elif isinstance(item, Schema):
-                state.schemas.setdefault(item.id, item)
-            elif isinstance(item, Channel):
-                state.channels.setdefault(item.id, item)
+            _note_definition(state, item)
             if isinstance(item, Header | Schema | Channel | Message | Metadata | Attachment):
                 yield item
+
+
+def _note_definition(state: _Salvaged, item: Any) -> None:
+    """Keep the header, and the first of each schema and channel id, in ``state``."""
+    from mcap.records import Channel, Header, Schema
+
+    if isinstance(item, Header):
+        state.header = item
+    elif isinstance(item, Schema):
+        state.schemas.setdefault(item.id, item)
+    elif isinstance(item, Channel):
+        state.channels.setdefault(item.id, item)
 
 
 def _cut_record(fh: IO[bytes], size: int) -> str | None:

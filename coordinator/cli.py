@@ -170,6 +170,11 @@ def _connection(args: argparse.Namespace) -> Connection:
         raise UsageError(f"{endpoint_from}: {exc}") from None
     if not session or not isinstance(session, str):
         raise UsageError(f"no session id: pass --session or set {protocol.ENV_SESSION}")
+    return Connection(endpoint, session, _agent_env(secret_file, tls_config), graph_env)
+
+
+def _agent_env(secret_file: str | None, tls_config: str | None) -> dict[str, str]:
+    """The secret and TLS variables an agent of the command's children needs."""
     agent_env: dict[str, str] = {}
     if secret_file:
         if not Path(secret_file).is_file():
@@ -185,7 +190,7 @@ def _connection(args: argparse.Namespace) -> Connection:
         if not Path(tls_config).is_file():
             raise UsageError(f"TLS settings file {tls_config} does not exist")
         agent_env[protocol.ENV_TLS_CONFIG] = str(tls_config)
-    return Connection(endpoint, session, agent_env, graph_env)
+    return agent_env
 
 
 # ---------------------------------------------------------------------- run
@@ -313,7 +318,7 @@ def fetch_status(endpoint: str, session: str, secret: bytes, timeout: float,
 
 
 def _counters_text(counters: dict[str, int] | None) -> str:
-    from .faults.block import COUNTER_NAMES
+    from .faults.counters import COUNTER_NAMES
 
     if counters is None:
         return "(no answer)"
