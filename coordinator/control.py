@@ -338,6 +338,10 @@ class ControlPlane:
         missing = expected - set(acks) - lost
         return CommandResult(acks=acks, missing=missing, lost=lost)
 
+    def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult:
+        """:meth:`command` to every agent known now, waiting for each."""
+        return self.command(kind, body, self.agent_ids(), timeout)
+
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:
             return {a for a in expected if a not in self._agents}

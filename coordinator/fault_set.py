@@ -39,6 +39,8 @@ class FaultControl(Protocol):
     def command(self, kind: str, body: dict[str, Any], expected: set[str], timeout: float, *,
                 also_to: set[str] | None = None) -> CommandResult: ...
 
+    def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult: ...
+
     def agent_ids(self) -> set[str]: ...
 
     def agents(self) -> list[AgentInfo]: ...
@@ -122,8 +124,8 @@ class FaultSet:
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:
         """Send ``kind`` to every agent known now and wait for their acks."""
-        return self._control.command(kind, body, self._control.agent_ids(),
-                                     self.ack_timeout if timeout is None else timeout)
+        return self._control.broadcast(kind, body,
+                                       self.ack_timeout if timeout is None else timeout)
 
     def read_counters(self, fault_id: str, timeout: float | None = None) -> FaultCounters:
         """``fault_id``'s counters, read from every agent now."""

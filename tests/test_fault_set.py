@@ -58,6 +58,9 @@ class FakeControl:
                 acks[agent_id] = dict(answer, agent=agent_id)
         return CommandResult(acks=acks, missing=expected - set(acks), lost=set())
 
+    def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult:
+        return self.command(kind, body, self.agent_ids(), timeout)
+
     def agent_ids(self) -> set[str]:
         return {a.agent_id for a in self.connected}
 
