@@ -37,6 +37,9 @@ log = logging.getLogger("faultplane.faults")
 
 # How long a block's entry waits for a topic nobody uses yet to appear (then ValueError).
 UNKNOWN_TOPIC_GRACE_S = 1.0
+# How long an exit whose final counters report mutator errors waits for their event (it
+# travels apart from the removal's ack), to raise it.
+ERROR_EVENT_GRACE_S = 2.0
 
 
 class FaultHandle:
@@ -148,6 +151,7 @@ class FaultBlock(RunBlock):
         self.mutator_blob = mutator_blob
         self.handle = FaultHandle(self)
         self._errors: list[dict[str, Any]] = []
+        self._error_arrived = threading.Event()
         self._error_raised = False
         self._lock = threading.Lock()
 
@@ -227,6 +231,7 @@ class FaultBlock(RunBlock):
                 self.handle.events.append(event)
                 if event.get("event") == "mutator_error":
                     self._errors.append(event)
+                    self._error_arrived.set()
         elif event.get("event") == "agent_lost":
             with self._lock:
                 self.handle.lost_agents.append(event)
@@ -246,6 +251,13 @@ class FaultBlock(RunBlock):
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        try:
+            self._exit(exc_type)
+        finally:
+            # Only now: the exit may be waiting for an error event (see _exit).
+            self.stop_listening()
+
+    def _exit(self, exc_type: type[BaseException] | None) -> None:
         coord = self.coordinator
         try:
             result, interrupt = run_to_completion(
@@ -268,19 +280,14 @@ class FaultBlock(RunBlock):
                 f"{coord.ack_timeout} s by {coord.fault_set.describe_agents(result.missing)}",
                 sorted(result.missing))
         final = self.handle.final_counters or FaultCounters()
-        if final.total.get("errors", 0) and not self._errors:
+        if final.total.get("errors", 0):
             # The error event and the removal ack travel separately: give it a moment.
-            deadline = time.monotonic() + 2.0
-            while not self._errors and time.monotonic() < deadline:
-                time.sleep(0.01)
+            self._error_arrived.wait(ERROR_EVENT_GRACE_S)
         self.handle.check()
 
     def _remove(self, coord: Coordinator) -> CommandResult:
         """The removal barrier and its bookkeeping (lost agents, final counters)."""
-        try:
-            removed = coord.fault_set.remove(self.spec)
-        finally:
-            self.stop_listening()
+        removed = coord.fault_set.remove(self.spec)
         result = removed.result
         acked_install = {a["agent"] for a in self.handle.agents}
         self._note_lost(coord, result.lost | (acked_install - coord.control.agent_ids()))

@@ -8,6 +8,7 @@ stock queue depths, latched topics and failing mutators.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -255,6 +256,40 @@ def _explode_on_odd(msg: Any) -> Any:
     if int(msg.data.split(":")[0]) % 2:
         raise ZeroDivisionError("odd message " + msg.data)
     return msg
+
+
+def test_a_mutator_error_that_arrives_after_the_removal_ack_is_raised_at_exit(
+        faultplane: Coordinator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The error event and the removal ack travel separately: the event may come second.
+
+    The exit waits for it (the final counters say there were errors) and raises it. Here
+    the coordinator's control plane holds every mutator_error event until the removal
+    is done, then hands them on.
+    """
+    graph = Graph(faultplane, tmp_path, listeners=1, count=200, rate=200)
+    control = faultplane.control
+    real_emit = control._emit
+    held: list[dict[str, Any]] = []
+
+    def hold_errors(event: dict[str, Any]) -> None:
+        if event.get("event") == "mutator_error":
+            held.append(event)
+        else:
+            real_emit(event)
+
+    def release_after_removal(event: dict[str, Any]) -> None:
+        if event.get("event") == "fault_removed":
+            threading.Timer(0.2, lambda: [real_emit(e) for e in list(held)]).start()
+
+    monkeypatch.setattr(control, "_emit", hold_errors)
+    faultplane.add_event_listener(release_after_removal)
+    with pytest.raises(RemoteMutatorError, match="ZeroDivisionError: odd message 1"):
+        with corrupt_topic("/chatter", _explode_on_odd) as handle:
+            graph.start_file.touch()
+            wait_until(lambda: handle.read_counters().errors >= 1, 30, "a mutator error")
+            assert not [e for e in handle.events if e.get("event") == "mutator_error"]
+    assert held, "no mutator_error event was held"
+    faultplane.remove_event_listener(release_after_removal)
 
 
 @pytest.mark.parametrize("talker_agent", [True, False], ids=["publisher", "subscriber"])
