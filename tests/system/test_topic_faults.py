@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -114,6 +115,35 @@ def test_seeded_drop_is_graph_wide_identical_and_reproducible(faultplane: Coordi
             graph2.run()
         (again,) = graph2.settle()
     assert set(range(1, COUNT + 1)) - {int(d) for d in again} == dropped_first_run
+
+
+def test_handle_counters_never_ask_the_agents_read_counters_does(
+        faultplane: Coordinator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``handle.counters`` is the last values received; the network read is explicit."""
+    control = faultplane.control
+    real_command = control.command
+    reads: list[set[str]] = []
+
+    def counting(kind: str, body: dict[str, Any], expected: set[str], timeout: float,
+                 **kwargs: Any) -> Any:
+        if kind == protocol.CMD_COUNTERS:
+            reads.append(set(expected))
+        return real_command(kind, body, expected, timeout, **kwargs)
+
+    monkeypatch.setattr(control, "command", counting)
+    graph = Graph(faultplane, tmp_path)
+    with drop_messages("/chatter", 1.0, seed=1) as handle:
+        graph.run()
+        for _ in range(3):
+            assert handle.counters.seen == 0  # nothing read yet: zeros, and no request
+        assert reads == [], "the counters property asked the agents"
+        live = handle.read_counters()
+        assert live.seen == COUNT and len(reads) == 1
+        assert reads[0] == control.agent_ids()
+        assert handle.counters is live, "the property is not the last values received"
+        assert len(reads) == 1
+    assert handle.counters.dropped == COUNT  # the exit's final counters, not asked for
+    assert handle.read_counters() is handle.counters and len(reads) == 1
 
 
 def test_nested_drops_compose_multiplicatively(faultplane: Coordinator, tmp_path: Path) -> None:
