@@ -8,6 +8,7 @@ stock queue depths, latched topics and failing mutators.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -195,11 +196,11 @@ def test_held_messages_reach_stock_depth_queues_at_exit(faultplane: Coordinator,
     with delay_messages(topic, 300 if nesting == "nested" else 1500) as outer:
         if nesting == "nested":
             with delay_messages(topic, 1200) as inner:
-                wait_until(lambda: inner.counters.delayed >= 40, 30, "40 messages held")
-            wait_until(lambda: outer.counters.delayed >= inner.counters.delayed + 12, 30,
+                wait_until(lambda: inner.read_counters().delayed >= 40, 30, "40 messages held")
+            wait_until(lambda: outer.read_counters().delayed >= inner.counters.delayed + 12, 30,
                        "12 messages held by the outer delay after the inner's exit")
         else:
-            wait_until(lambda: outer.counters.delayed >= 40, 30, "40 messages held")
+            wait_until(lambda: outer.read_counters().delayed >= 40, 30, "40 messages held")
         exited_at = time.time_ns()
     wait_until(lambda: [d for d in received(out) if int(d.split(":")[1]) > exited_at + 5e8],
                30, "messages published 0.5 s after the exit")
@@ -257,6 +258,40 @@ def _explode_on_odd(msg: Any) -> Any:
     return msg
 
 
+def test_a_mutator_error_that_arrives_after_the_removal_ack_is_raised_at_exit(
+        faultplane: Coordinator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The error event and the removal ack travel separately: the event may come second.
+
+    The exit waits for it (the final counters say there were errors) and raises it. Here
+    the coordinator's control plane holds every mutator_error event until the removal
+    is done, then hands them on.
+    """
+    graph = Graph(faultplane, tmp_path, listeners=1, count=200, rate=200)
+    control = faultplane.control
+    real_emit = control._emit
+    held: list[dict[str, Any]] = []
+
+    def hold_errors(event: dict[str, Any]) -> None:
+        if event.get("event") == "mutator_error":
+            held.append(event)
+        else:
+            real_emit(event)
+
+    def release_after_removal(event: dict[str, Any]) -> None:
+        if event.get("event") == "fault_removed":
+            threading.Timer(0.2, lambda: [real_emit(e) for e in list(held)]).start()
+
+    monkeypatch.setattr(control, "_emit", hold_errors)
+    faultplane.add_event_listener(release_after_removal)
+    with pytest.raises(RemoteMutatorError, match="ZeroDivisionError: odd message 1"):
+        with corrupt_topic("/chatter", _explode_on_odd) as handle:
+            graph.start_file.touch()
+            wait_until(lambda: handle.read_counters().errors >= 1, 30, "a mutator error")
+            assert not [e for e in handle.events if e.get("event") == "mutator_error"]
+    assert held, "no mutator_error event was held"
+    faultplane.remove_event_listener(release_after_removal)
+
+
 @pytest.mark.parametrize("talker_agent", [True, False], ids=["publisher", "subscriber"])
 def test_a_raising_mutator_leaves_the_node_running(faultplane: Coordinator, tmp_path: Path,
                                                    talker_agent: bool) -> None:
@@ -274,7 +309,7 @@ def test_a_raising_mutator_leaves_the_node_running(faultplane: Coordinator, tmp_
         assert info.value.pid == victim.pid
         assert "in _explode_on_odd" in info.value.remote_traceback
         (got,) = graph.settle(expected=100)
-        assert handle.counters.errors == 100  # raised once: now it reads
+        assert handle.read_counters().errors == 100  # raised once: now it reads
     assert victim.is_running(), "the node died of its mutator's exception"
     assert graph.talker.is_running()
     assert got == [str(n) for n in range(2, 201, 2)]
@@ -310,7 +345,7 @@ def test_a_late_subscriber_gets_the_latched_sample_at_either_placement(
 
         wait_until(late_has_the_drop, 60, "the late listener's agent to have the drop")
         go.touch()  # it subscribes now, behind the drop
-        wait_until(lambda: received(out) or handle.counters.dropped, 30,
+        wait_until(lambda: received(out) or handle.read_counters().dropped, 30,
                    "the latched sample to be delivered or dropped")
     assert received(out) == ["1"], (
         f"placement {handle.placement}: the late joiner got {received(out)} "
@@ -353,11 +388,11 @@ def test_an_in_place_mutator_leaves_the_publishers_object_alone(
     with mcap_capture(tmp_path / "reused.mcap", topics=[topic], include_published=True) as cap:
         assert cap.wait_for(topic, 5, 30)
         with corrupt_topic(topic, mutator) as corrupt:
-            wait_until(lambda: corrupt.counters.mutated >= 20, 30, "20 mutated messages")
+            wait_until(lambda: corrupt.read_counters().mutated >= 20, 30, "20 mutated messages")
         after_corrupt = cap.count(topic)
         assert cap.wait_for(topic, after_corrupt + 10, 30)
         with delay_messages(topic, 100) as delay:
-            wait_until(lambda: delay.counters.delayed >= 20, 30, "20 delayed messages")
+            wait_until(lambda: delay.read_counters().delayed >= 20, 30, "20 delayed messages")
         assert cap.wait_for(topic, cap.count(topic) + 10, 30)
     state = json.loads(state_file.read_text())
     assert state["ranges0" if kind == "scan" else "field0"] == clean, (
