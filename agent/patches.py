@@ -134,8 +134,10 @@ def install(observer: Observer) -> None:
     wrapt.register_post_import_hook(_on_rclpy_node_import, "rclpy.node")
 
 
-def is_patched() -> bool:
-    return bool(_installed)
+def forget_observer_in_forked_child() -> None:
+    """Stop notifying the observer, without the lock (a forked child's one thread)."""
+    global _observer
+    _observer = None
 
 
 def uninstall() -> None:

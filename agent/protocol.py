@@ -330,7 +330,6 @@ def verify_frame(secret: bytes, session_id: str, payload: bytes) -> tuple[dict[s
 # coordinator -> agent (queries on agent_command_key)
 CMD_INSTALL = "install"
 CMD_REMOVE = "remove"
-CMD_SYNC = "sync"          # the full active fault set; the agent converges to it
 CMD_COUNTERS = "counters"  # read counters of installed faults
 CMD_TAP = "tap"            # forward what is published, before the faults (mcap_capture)
 # agent -> coordinator

@@ -156,6 +156,14 @@ class Registry:
         with self._lock:
             return self._publishers.get(id(publisher))
 
+    def publishers_in_forked_child(self) -> list[PublisherEntry]:
+        """Every publisher entry, read without the lock: only for a forked child.
+
+        In a forked child the lock may be held forever (by a thread that did not survive
+        the fork); its one thread reads the table as it was at the fork.
+        """
+        return list(self._publishers.values())
+
     def publishers(self, topic: str | None = None) -> list[PublisherEntry]:
         with self._lock:
             return [e for e in self._publishers.values()
@@ -185,10 +193,6 @@ class Registry:
         with self._lock:
             return [e for e in self._subscriptions.values()
                     if e.ref() is not None and (topic is None or e.topic == topic)]
-
-    def subscription_entry(self, subscription: Any) -> SubscriptionEntry | None:
-        with self._lock:
-            return self._subscriptions.get(id(subscription))
 
     def topics(self) -> Iterator[str]:
         seen = {e.topic for e in self.publishers()} | {e.topic for e in self.subscriptions()}

@@ -12,10 +12,12 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from . import patches, protocol
-from .chain import FaultTable, StartupGate, attach_publisher, detach_publisher
+from .fault_table import FaultTable
+from .publish_hook import PublishHooks, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry
 from .session import AgentSession
 from .tap import Tap
@@ -54,9 +56,15 @@ class Agent:
                                     on_command=self.handle_command, state=self.state,
                                     on_coordinator=self.coordinator_changed, tls=tls)
         self.faults = FaultTable(self.registry, events=self.session.publish_event)
-        self.tap = Tap(self.session, secret)
+        self.hooks = PublishHooks()
+        self.tap = Tap(self.session, secret, self.hooks)
         self.registry.add_listener(self.session.mark_state_dirty)
-        self.coordinator_seen = threading.Event()
+        self._commands: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+            protocol.CMD_INSTALL: self._install,
+            protocol.CMD_REMOVE: self._remove,
+            protocol.CMD_COUNTERS: lambda body: {"counters": self.faults.counters()},
+            protocol.CMD_TAP: self.tap.command,
+        }
         self.synced = threading.Event()
         self.gate = StartupGate(self.synced, time.monotonic() + STARTUP_GATE_S)
 
@@ -74,7 +82,7 @@ class Agent:
     def _after_fork_in_child(self) -> None:
         # A forked child cannot talk to the coordinator, so it must not stay faulted.
         # No locks here: threads that held them did not survive the fork.
-        patches._observer = None
+        patches.forget_observer_in_forked_child()
         self.faults.forget_in_forked_child()
 
     # ------------------------------------------------------------------ rclpy observer
@@ -90,7 +98,7 @@ class Agent:
     def publisher_created(self, node: Any, publisher: Any) -> None:
         entry = self.registry.add_publisher(node, publisher)
         if entry is not None:
-            attach_publisher(publisher, entry)
+            attach_publisher(publisher, entry, self.hooks)
             if not self.synced.is_set():
                 entry.interceptor = self.gate
             self.faults.endpoint_added()
@@ -111,20 +119,17 @@ class Agent:
 
     # ------------------------------------------------------------------ control plane
     def handle_command(self, env: protocol.Envelope) -> dict[str, Any]:
-        body = env.body
-        if env.kind == protocol.CMD_INSTALL:
-            spec = protocol.FaultSpec.from_wire(body["fault"])
-            return self.faults.install(spec, mutator_blob=body.get("mutator"))
-        if env.kind == protocol.CMD_REMOVE:
-            return self.faults.remove(str(body["fault_id"]), int(body.get("generation", 0)))
-        if env.kind == protocol.CMD_SYNC:
-            specs = [protocol.FaultSpec.from_wire(f) for f in body.get("faults", [])]
-            return self.faults.sync(specs, body.get("mutators", {}))
-        if env.kind == protocol.CMD_COUNTERS:
-            return {"counters": self.faults.counters()}
-        if env.kind == protocol.CMD_TAP:
-            return self.tap.command(body)
-        raise ValueError(f"unknown command kind {env.kind!r}")
+        handler = self._commands.get(env.kind)
+        if handler is None:
+            raise ValueError(f"unknown command kind {env.kind!r}")
+        return handler(env.body)
+
+    def _install(self, body: dict[str, Any]) -> dict[str, Any]:
+        spec = protocol.FaultSpec.from_wire(body["fault"])
+        return self.faults.install(spec, mutator_blob=body.get("mutator"))
+
+    def _remove(self, body: dict[str, Any]) -> dict[str, Any]:
+        return self.faults.remove(str(body["fault_id"]), int(body.get("generation", 0)))
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:
@@ -134,7 +139,6 @@ class Agent:
                 log.warning("faultplane coordinator lost: removed %d fault(s) (fail-safe)",
                             removed)
             return
-        self.coordinator_seen.set()
         try:
             # A fault installed by a command while the set is on its way is newer than it.
             before = set(self.faults.active_ids())

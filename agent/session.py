@@ -126,6 +126,11 @@ class AgentSession:
     def dormant(self) -> bool:
         return self._dormant
 
+    @property
+    def zenoh_session(self) -> Any:
+        """The open Zenoh session, or None (not open yet, or closed)."""
+        return self._session
+
     # ------------------------------------------------------------------ receivers
     def _serve_command(self, query: Any) -> None:
         import zenoh

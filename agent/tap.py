@@ -5,8 +5,8 @@ on, each ``publish`` of a matching topic is serialised in the publishing thread 
 message object may be reused and mutated right after) and queued; a daemon thread
 sends it to the coordinator as a signed binary frame on ``agent_tap_key``, with
 blocking congestion control (lossless; a slow coordinator slows this thread, never the
-publisher). The hook (``chain.publish_tap``) is None whenever no tap is on: then the
-publish path pays one global lookup.
+publisher). The hook (``PublishHooks.tap``, read by every publish hook) is None
+whenever no tap is on: then the publish path pays one attribute lookup.
 
 Taps are cleared when the coordinator is lost and when the agent stops.
 """
@@ -21,7 +21,8 @@ import threading
 import time
 from typing import Any
 
-from . import chain, protocol
+from . import protocol
+from .publish_hook import PublishHooks
 from .registry import PublisherEntry
 
 log = logging.getLogger("faultplane.agent.tap")
@@ -32,8 +33,9 @@ _STOP = object()
 class Tap:
     """The taps of one agent (several captures may tap at once, by tap id)."""
 
-    def __init__(self, session: Any, secret: bytes) -> None:
+    def __init__(self, session: Any, secret: bytes, hooks: PublishHooks) -> None:
         self._session = session  # the AgentSession
+        self._hooks = hooks
         self._secret = secret
         self._lock = threading.Lock()
         self._taps: dict[str, frozenset[str] | None] = {}  # tap id -> topics (None: all)
@@ -51,7 +53,7 @@ class Tap:
         self._wanted = frozenset()
         self._thread = None
         self._queue = queue.SimpleQueue()
-        chain.publish_tap = None
+        self._hooks.tap = None
 
     # ------------------------------------------------------------------ commands
     def command(self, body: dict[str, Any]) -> dict[str, Any]:
@@ -92,11 +94,11 @@ class Tap:
         values = list(self._taps.values())
         if not values:
             self._wanted = frozenset()
-            chain.publish_tap = None
+            self._hooks.tap = None
             return
         self._wanted = None if any(v is None for v in values) else frozenset().union(
             *[v for v in values if v is not None])
-        chain.publish_tap = self.on_publish
+        self._hooks.tap = self.on_publish
 
     # ------------------------------------------------------------------ publish path
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any) -> None:
@@ -128,7 +130,7 @@ class Tap:
             item = self._queue.get()
             if item is _STOP:
                 return
-            session = self._session._session  # the AgentSession's zenoh session
+            session = self._session.zenoh_session
             if session is None or self._session.dormant:
                 continue
             topic, type_name, publisher, seq, stamp, data = item

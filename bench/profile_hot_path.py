@@ -106,19 +106,19 @@ def main() -> None:
                                  best_us(whole, number, pause)])
                     rows.append([f"  {label}: hooked publish, real", best_us(
                         lambda: pub.publish(msg), number, pause)])
-                    rows.append(["  _count (lock + counter)",
-                                 best_us(lambda f=fault, c=chain: c._count(f, "seen"), number)])
+                    rows.append(["  count (lock + counter)",
+                                 best_us(lambda f=fault, c=chain: c.count(f, "seen"), number)])
                     rows.append(["  applies_to(node)", best_us(
                         lambda f=fault: f.applies_to(entry.node), number)])
-                    if fault.drop is not None:
+                    if fault.spec.kind == "drop":
                         rows.append(["  entry.identity (f-string per call)",
                                      best_us(lambda: entry.identity, number)])
                         ident = entry.identity
                         rows.append(["  DropDecider.drops_published", best_us(
-                            lambda f=fault, i=ident: f.drop.drops_published(i, 12345), number)])
-                    if fault.corrupt is not None:
+                            lambda f=fault, i=ident: f.state.drops_published(i, 12345), number)])
+                    if fault.spec.kind == "corrupt":
                         rows.append(["  Corruptor.apply (type check)", best_us(
-                            lambda f=fault: f.corrupt.apply(msg), number)])
+                            lambda f=fault: f.state.apply(msg), number)])
                     if "delay" in label:
                         rows.append(["  serialize_message(String)", best_us(
                             lambda: serialize_message(msg), number)])

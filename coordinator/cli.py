@@ -313,7 +313,7 @@ def fetch_status(endpoint: str, session: str, secret: bytes, timeout: float,
 
 
 def _counters_text(counters: dict[str, int] | None) -> str:
-    from .faults.block import COUNTER_NAMES
+    from faultplane_agent.rules import COUNTER_NAMES
 
     if counters is None:
         return "(no answer)"

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from faultplane_agent.chain import FaultLimitError
-from faultplane_agent.interceptors.corrupt import MutatorError
+from faultplane_agent.rules import FaultLimitError, MutatorError
 
 __all__ = ["BarrierTimeout", "ChildExitedError", "FaultInstallError", "FaultLimitError",
            "MutatorError", "RemoteMutatorError"]

@@ -10,8 +10,24 @@ from __future__ import annotations
 import array
 import base64
 import copy
-from collections.abc import Callable
-from typing import Any
+import logging
+import traceback
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from ..rules import ON_ERROR_RAISE_IN_NODE, MutatorError
+from . import CONSUMED, BaseStage, Defer, Deliver, register
+
+if TYPE_CHECKING:
+    from ..protocol import FaultSpec
+    from ..registry import PublisherEntry
+    from ..topic_chain import InstalledFault, TopicChain
+
+log = logging.getLogger("faultplane.agent.corrupt")
+
+# Mutator errors sent as events per fault and process (with their traceback); every
+# error is counted, but a mutator failing at 1 kHz must not flood the control plane.
+MAX_ERROR_EVENTS = 10
 
 _ATOMIC = frozenset({str, int, float, bool, bytes, type(None)})
 _slots: dict[type, tuple[str, ...] | None] = {}
@@ -57,10 +73,6 @@ def copy_message(msg: Any) -> Any:
     return new
 
 
-class MutatorError(TypeError):
-    """The mutator returned something that is not a message of the topic's type."""
-
-
 def load_mutator(blob: str) -> Callable[[Any], Any]:
     """Unpickle a mutator shipped by value. Call only on a verified (signed) command."""
     import cloudpickle
@@ -84,3 +96,75 @@ class Corruptor:
                 f"mutator {getattr(self.mutator, '__name__', self.mutator)!r} returned "
                 f"{type(out).__name__}, expected {type(msg).__name__}")
         return out
+
+
+class CorruptStage(BaseStage):
+    """Runs each applicable mutator in turn on the message (a copy at a publisher)."""
+
+    kind: ClassVar[str] = "corrupt"
+    order: ClassVar[int] = 20
+
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> Corruptor:
+        if not mutator_blob:
+            raise MutatorError("corrupt command carries no mutator")
+        return Corruptor(load_mutator(mutator_blob))
+
+    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> Any:
+        if isinstance(msg, bytes):
+            publisher = entry.ref()
+            if publisher is not None:
+                from rclpy.serialization import deserialize_message
+                msg = deserialize_message(msg, publisher.msg_type)
+        else:  # the node may reuse this object: the mutator must not edit it
+            msg = copy_message(msg)
+        for f in faults:
+            chain.count(f, "seen")
+            msg = self._corrupt(chain, f, msg)
+            if msg is CONSUMED:
+                return CONSUMED
+        return msg
+
+    def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
+                   msg_type: Any) -> Any:
+        raw = isinstance(msg, bytes)
+        if raw:
+            from rclpy.serialization import deserialize_message
+            msg = deserialize_message(msg, msg_type)
+        for f in faults:  # msg is this callback's own object: no copy needed
+            chain.count(f, "seen")
+            msg = self._corrupt(chain, f, msg)
+            if msg is CONSUMED:
+                return CONSUMED
+        if raw:
+            from rclpy.serialization import serialize_message
+            msg = serialize_message(msg)
+        return msg
+
+    def _corrupt(self, chain: TopicChain, fault: InstalledFault, msg: Any) -> Any:
+        """The mutated message; ``CONSUMED`` if the mutator failed (unless it must raise)."""
+        if not chain.count(fault, "mutated"):  # removed since this message came in
+            return msg
+        try:
+            return fault.state.apply(msg)
+        except Exception as exc:
+            errors = chain.move_count(fault, "mutated", "errors")
+            raise_in_node = fault.spec.params.get("on_error") == ON_ERROR_RAISE_IN_NODE
+            if errors == 1:
+                log.warning("faultplane: the corrupt_topic mutator on %s raised %s: %s; %s",
+                            chain.topic, type(exc).__name__, exc,
+                            "raising it here (on_error=raise_in_node)" if raise_in_node
+                            else "its messages are not delivered while it fails")
+            if errors <= MAX_ERROR_EVENTS:
+                chain.emit({"event": "mutator_error", "topic": chain.topic,
+                            "fault_id": fault.spec.fault_id, "count": errors,
+                            "error": f"{type(exc).__name__}: {exc}",
+                            "traceback": traceback.format_exc()})
+            if raise_in_node:
+                raise
+            return CONSUMED
+
+
+register(CorruptStage())

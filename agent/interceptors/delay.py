@@ -16,16 +16,21 @@ import random
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from ..rules import held_ms, max_drain_s
+from . import CONSUMED, BaseStage, Defer, Deliver, register
+from .corrupt import copy_message
+
+if TYPE_CHECKING:
+    from ..protocol import FaultSpec
+    from ..registry import PublisherEntry
+    from ..topic_chain import InstalledFault, TopicChain
 
 log = logging.getLogger("faultplane.agent.delay")
 
 MAX_IN_FLIGHT = 1024
-MAX_TOTAL_DELAY_MS = 60_000
-# A delay's exit releases what is still held paced, over at most this long (the default
-# of ``delay_messages(max_drain_ms=)``); the upper limit keeps it under the exit barrier.
-DEFAULT_MAX_DRAIN_MS = 2_000
-MAX_DRAIN_LIMIT_MS = 5_000
 # Released at least this many times faster than published: the backlog shrinks as fast
 # as the stream comes, so a drain lasts at most as long as the backlog it sheds.
 MIN_DRAIN_SPEEDUP = 2.0
@@ -247,3 +252,82 @@ def _speed(backlog_s: float, max_drain_s: float) -> float:
     1x, a backlog shrinks by ``speed - 1`` seconds per second.
     """
     return max(MIN_DRAIN_SPEEDUP, 1.0 + backlog_s / max_drain_s)
+
+
+def release_safely(publish: Callable[[Any], Any], data: Any,
+                   topic: str) -> Callable[[], None]:
+    """``publish(data)`` as a release that logs, never raises (in the scheduler thread)."""
+    def release() -> None:
+        try:
+            publish(data)
+        except Exception:  # e.g. the publisher was destroyed while the message was held
+            log.warning("faultplane: could not release a held message on %s", topic,
+                        exc_info=True)
+    return release
+
+
+def _total(faults: Sequence[InstalledFault]) -> tuple[float, float]:
+    """Total ms and jitter of ``faults`` (nested delays add)."""
+    ms = jitter = 0.0
+    for f in faults:
+        ms += float(f.spec.params.get("ms", 0))
+        jitter += float(f.spec.params.get("jitter_ms", 0))
+    return ms, jitter
+
+
+class DelayStage(BaseStage):
+    """Holds the message on the chain's line for the sum of the applicable delays."""
+
+    kind: ClassVar[str] = "delay"
+    order: ClassVar[int] = 30
+    holds: ClassVar[bool] = True
+
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> None:
+        return None
+
+    def installed(self, chain: TopicChain, fault: InstalledFault) -> None:
+        chain.line.reopen()
+
+    def removed(self, chain: TopicChain, fault: InstalledFault,
+                remaining: Sequence[InstalledFault]) -> int:
+        # With another delay left, the line eases into the smaller delay; else it
+        # closes: the backlog drains paced (a burst overruns KEEP_LAST queues), and
+        # a publish under way queues behind it rather than hold past the removal.
+        params = fault.spec.params
+        released = 0
+        if remaining:
+            chain.line.ease(held_ms(params), max_drain_s(params))
+        else:
+            released = chain.line.close(max_drain_s(params))
+        fault.counters["drained"] = released
+        return released
+
+    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> Any:
+        ms, jitter = _total(faults)
+        chain.count_each(faults, "seen")
+        # A snapshot now: publishers often reuse and mutate one message object. (A copy
+        # costs the publishing thread less than serializing; the release serializes, in
+        # the scheduler thread.)
+        data = msg if isinstance(msg, bytes) else copy_message(msg)
+        if chain.line.hold(ms, jitter, release_safely(publish, data, chain.topic)):
+            chain.count_each(faults, "delayed")
+        return CONSUMED
+
+    def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
+                   msg_type: Any) -> Any:
+        ms, jitter = _total(faults)
+        chain.count_each(faults, "seen")
+        held = msg
+
+        def release(_unused: Any) -> None:
+            defer(lambda: deliver(held))
+
+        if chain.line.hold(ms, jitter, release_safely(release, None, chain.topic)):
+            chain.count_each(faults, "delayed")
+        return CONSUMED
+
+
+register(DelayStage())

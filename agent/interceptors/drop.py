@@ -10,6 +10,15 @@ source timestamp and publication sequence number), so all subscribers agree.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from . import CONSUMED, BaseStage, Defer, Deliver, register
+
+if TYPE_CHECKING:
+    from ..protocol import FaultSpec
+    from ..registry import PublisherEntry
+    from ..topic_chain import InstalledFault, TopicChain
 
 _MASK = (1 << 64) - 1
 
@@ -54,3 +63,40 @@ class DropDecider:
             return True
         key = _mix64(self._identity_base("rx") ^ (source_timestamp_ns & _MASK))
         return _mix64(key ^ publication_seq) < self._threshold
+
+
+class DropStage(BaseStage):
+    """Drops a message if any applicable drop fault decides so (counted once, by it)."""
+
+    kind: ClassVar[str] = "drop"
+    order: ClassVar[int] = 10
+
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> DropDecider:
+        params = spec.params
+        return DropDecider(float(params["rate"]), int(params["seed"]), spec.topic,
+                           int(params.get("salt", 0)))
+
+    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> Any:
+        for f in faults:
+            if f.state.drops_published(entry.identity, seq):
+                if chain.count(f, "seen", "dropped"):
+                    return CONSUMED
+            else:
+                chain.count(f, "seen")
+        return msg
+
+    def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
+                   msg_type: Any) -> Any:
+        for f in faults:
+            if f.state.drops_received(*key):
+                if chain.count(f, "seen", "dropped"):
+                    return CONSUMED
+            else:
+                chain.count(f, "seen")
+        return msg
+
+
+register(DropStage())

@@ -18,12 +18,8 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
-from faultplane_agent import protocol
-from faultplane_agent.chain import (
-    MAX_CORRUPT_PER_TOPIC,
-    MAX_DROP_DELAY_PER_TOPIC,
-    FaultLimitError,
-)
+from faultplane_agent import protocol, rules
+from faultplane_agent.rules import COUNTER_NAMES
 
 from ..control import CommandResult
 from ..coordinator import Coordinator, resolve_coordinator
@@ -33,7 +29,6 @@ from .placement import placement_for
 
 log = logging.getLogger("faultplane.faults")
 
-COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
 # How long a block's entry waits for a topic nobody uses yet to appear (then ValueError).
 UNKNOWN_TOPIC_GRACE_S = 1.0
 
@@ -230,15 +225,11 @@ class FaultBlock:
 
     def _check_limits(self, coord: Coordinator) -> None:
         same_topic = [s for s in coord.active_faults() if s.topic == self.spec.topic]
-        count = sum(1 for s in same_topic if s.kind == self.kind) + 1
-        limit = MAX_CORRUPT_PER_TOPIC if self.kind == "corrupt" else MAX_DROP_DELAY_PER_TOPIC
-        if count > limit:
-            raise FaultLimitError(f"{count} concurrent {self.kind} blocks on "
-                                  f"{self.spec.topic}: at most {limit} are allowed")
+        rules.check_against(self.spec, same_topic)  # the agents check the same on install
         self.check_against(same_topic)
 
     def check_against(self, same_topic: list[protocol.FaultSpec]) -> None:
-        """Kind-specific checks against the faults already open on the topic."""
+        """Coordinator-only checks against the faults already open on the topic."""
 
     def _describe_agents(self, coord: Coordinator, agent_ids: set[str]) -> str:
         known = {a.agent_id: a for a in coord.agents()}

@@ -9,7 +9,8 @@ import sysconfig
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from faultplane_agent.chain import ON_ERROR_CHOICES, ON_ERROR_DROP
+from faultplane_agent import rules
+from faultplane_agent.rules import ON_ERROR_DROP
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
@@ -71,12 +72,11 @@ def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
     validate_topic_name(topic)
     if not callable(mutator):
         raise TypeError(f"mutator must be callable, got {type(mutator).__name__}")
-    if on_error not in ON_ERROR_CHOICES:
-        raise ValueError(f"on_error must be one of {', '.join(map(repr, ON_ERROR_CHOICES))}, "
-                         f"got {on_error!r}")
+    name = getattr(mutator, "__qualname__", repr(mutator))
+    params = {"mutator": name, "on_error": on_error}
+    rules.check_params("corrupt", params)
     blob = _ship(mutator)
     node_list, pid_list = targets(nodes, pids)
-    name = getattr(mutator, "__qualname__", repr(mutator))
-    return FaultBlock("corrupt", topic, {"mutator": name, "on_error": on_error},
+    return FaultBlock("corrupt", topic, params,
                       coordinator=coordinator, nodes=node_list, pids=pid_list,
                       mutator_blob=blob)

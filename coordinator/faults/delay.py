@@ -4,12 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from faultplane_agent.interceptors.delay import (
-    DEFAULT_MAX_DRAIN_MS,
-    MAX_DRAIN_LIMIT_MS,
-    MAX_TOTAL_DELAY_MS,
-)
+from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
+from faultplane_agent.rules import DEFAULT_MAX_DRAIN_MS
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
@@ -25,12 +22,6 @@ class DelayBlock(FaultBlock):
             raise ValueError(f"max_drain_ms={self.spec.params['max_drain_ms']:.0f} does not fit "
                              f"the exit barrier: the drain (plus 1 s) must end within the "
                              f"coordinator's ack_timeout of {ack_timeout} s")
-        total = sum(float(s.params["ms"]) + float(s.params.get("jitter_ms", 0)) / 2
-                    for s in same_topic if s.kind == "delay")
-        mine = float(self.spec.params["ms"]) + float(self.spec.params["jitter_ms"]) / 2
-        if total + mine > MAX_TOTAL_DELAY_MS:
-            raise ValueError(f"total delay on {self.spec.topic} would be {total + mine:.0f} ms "
-                             f"(nested delays add): at most {MAX_TOTAL_DELAY_MS} ms")
 
 
 def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
@@ -58,20 +49,8 @@ def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
     ms_value = finite_number("ms", ms)
     jitter = finite_number("jitter_ms", jitter_ms)
     drain = finite_number("max_drain_ms", max_drain_ms)
-    if ms_value < 0:
-        raise ValueError(f"ms must be >= 0, got {ms!r}")
-    if jitter < 0:
-        raise ValueError(f"jitter_ms must be >= 0, got {jitter_ms!r}")
-    if jitter > 2 * ms_value:
-        raise ValueError(f"jitter_ms must be at most 2 * ms ({2 * ms_value:g}), got "
-                         f"{jitter_ms!r}: the hold ms ± jitter_ms/2 would go below 0")
-    if ms_value + jitter / 2 > MAX_TOTAL_DELAY_MS:
-        raise ValueError(f"delay of {ms_value + jitter / 2:.0f} ms exceeds the maximum of "
-                         f"{MAX_TOTAL_DELAY_MS} ms")
-    if not 0 <= drain <= MAX_DRAIN_LIMIT_MS:
-        raise ValueError(f"max_drain_ms must be within [0, {MAX_DRAIN_LIMIT_MS}], got "
-                         f"{max_drain_ms!r}")
+    params = {"ms": ms_value, "jitter_ms": jitter, "max_drain_ms": drain}
+    rules.check_params("delay", params)
     node_list, pid_list = targets(nodes, pids)
-    return DelayBlock("delay", topic, {"ms": ms_value, "jitter_ms": jitter,
-                                       "max_drain_ms": drain},
-                      coordinator=coordinator, nodes=node_list, pids=pid_list)
+    return DelayBlock("delay", topic, params, coordinator=coordinator, nodes=node_list,
+                      pids=pid_list)

@@ -7,6 +7,7 @@ import secrets
 import threading
 from collections.abc import Iterable
 
+from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
 
 from ..coordinator import Coordinator
@@ -60,12 +61,11 @@ def drop_messages(topic: str, rate: float, seed: int | None = None, *,
     """
     validate_topic_name(topic)
     value = finite_number("rate", rate)  # NaN and inf are ValueErrors too
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"rate must be within [0.0, 1.0], got {rate!r}")
     chosen = optional_int("seed", seed)
     if chosen is None:
         chosen = secrets.randbits(63)
+    params = {"rate": value, "seed": chosen, "seed_given": seed is not None}
+    rules.check_params("drop", params)
     node_list, pid_list = targets(nodes, pids)
-    return DropBlock("drop", topic, {"rate": value, "seed": chosen,
-                                     "seed_given": seed is not None},
+    return DropBlock("drop", topic, params,
                      coordinator=coordinator, nodes=node_list, pids=pid_list)

@@ -946,8 +946,11 @@ def test_duplicated_reordered_and_late_commands_are_idempotent(
         with drop_messages(s.topic, 1.0) as handle:
             ended = handle._block.spec.to_wire()
         assert statuses(install(ended)) == {"already_removed"}
-        sync = protocol.sign(secret, sid, protocol.CMD_SYNC, {"faults": [ended]}, to=agents)
-        assert all(a["installed"] == [] for a in client.command(sid, sync))
+        # Agents have no command that installs a whole fault set (a reconnecting agent
+        # asks the coordinator for it): such a command installs nothing.
+        sync = protocol.sign(secret, sid, "sync", {"faults": [ended]}, to=agents)
+        assert all(not a.get("ok") and "unknown command kind" in a.get("error", "")
+                   for a in client.command(sid, sync))
     assert_nothing_installed(faultplane)
     got = s.tails[0].after(blocked_ns)
     assert got, "no message got through after the duplicate drops were removed"

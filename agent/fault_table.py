@@ -1,0 +1,251 @@
+"""The agent's fault table: every fault installed in this process, and its commands.
+
+Installs are checked by the rulebook (``faultplane_agent.rules``) and built by their
+kind's stage (``faultplane_agent.interceptors``); this module names no kind.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections import OrderedDict
+from typing import Any
+
+from . import interceptors, rules
+from .interceptors.delay import DelayLine
+from .protocol import FaultSpec
+from .publish_hook import StartupGate
+from .registry import Registry, SubscriptionEntry
+from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscription
+
+log = logging.getLogger("faultplane.agent.chain")
+
+# How much longer than its max_drain_ms a delay's removal waits for the drain to end.
+DRAIN_SLACK_S = 1.0
+
+
+class FaultTable:
+    """Every fault installed in this process, keyed by fault id; idempotent operations.
+
+    Removed fault ids are remembered (with their generation), so an install that arrives
+    after its removal (reordered or replayed) is refused: no fault outlives its block.
+    """
+
+    def __init__(self, registry: Registry, events: EventSink) -> None:
+        self._registry = registry
+        self._events = events
+        self._lock = threading.RLock()
+        self._faults: dict[str, InstalledFault] = {}
+        self._removed: OrderedDict[str, int] = OrderedDict()
+        self._chains: dict[tuple[str, str], TopicChain] = {}
+
+    # ------------------------------------------------------------------ commands
+    def install(self, spec: FaultSpec, mutator_blob: str | None = None) -> dict[str, Any]:
+        with self._lock:
+            if spec.fault_id in self._removed and self._removed[spec.fault_id] >= spec.generation:
+                return {"fault_id": spec.fault_id, "status": "already_removed"}
+            current = self._faults.get(spec.fault_id)
+            if current is not None:
+                if current.spec.generation >= spec.generation:
+                    return dict(self._matches(current), status="already_installed")
+                self._uninstall(current)  # newer generation: e.g. a new placement
+            key = (spec.topic, spec.placement)
+            chain = self._chains.get(key)
+            rules.validate(spec, [f.spec for f in chain.faults] if chain else [])
+            fault = self._build(spec, mutator_blob)
+            if chain is None:
+                chain = self._chains[key] = TopicChain(
+                    spec.topic, spec.placement, self._events, on_drained=self._drained)
+            if fault.here:
+                interceptors.stage_for(spec.kind).installed(chain, fault)
+            chain.faults.append(fault)
+            chain.rebuild()
+            self._faults[spec.fault_id] = fault
+            self._apply(chain)
+            return dict(self._matches(fault), status="installed")
+
+    def remove(self, fault_id: str, generation: int = 0) -> dict[str, Any]:
+        """Remove a fault; a delay's removal returns once its backlog has drained.
+
+        The wait (at most the delay's ``max_drain_ms`` plus ``DRAIN_SLACK_S``) is outside
+        the table's lock: publishes, new endpoints and other commands go on meanwhile.
+        """
+        result, drain = self._remove(fault_id, generation)
+        if drain is not None:
+            line, max_drain_s = drain
+            started = time.monotonic()
+            if not line.wait_drained(max_drain_s + DRAIN_SLACK_S):
+                log.warning("faultplane: %s still held messages %.1f s after its delay "
+                            "was removed", line.topic, max_drain_s + DRAIN_SLACK_S)
+            result["drain_s"] = round(time.monotonic() - started, 4)
+        return result
+
+    def _remove(self, fault_id: str,
+                generation: int) -> tuple[dict[str, Any], tuple[DelayLine, float] | None]:
+        with self._lock:
+            previous = self._removed.get(fault_id, -1)
+            self._removed[fault_id] = max(previous, generation)
+            self._removed.move_to_end(fault_id)
+            while len(self._removed) > 10_000:
+                self._removed.popitem(last=False)
+            fault = self._faults.get(fault_id)
+            if fault is None:
+                return {"fault_id": fault_id, "status": "absent"}, None
+            released, line = self._uninstall(fault)
+            counters = dict(fault.counters)  # final: nothing counts once it is uninstalled
+            result = {"fault_id": fault_id, "status": "removed", "counters": counters,
+                      "released": released, "drain_s": 0.0}
+            drain = ((line, rules.max_drain_s(fault.spec.params))
+                     if released and line is not None else None)
+            return result, drain
+
+    def sync(self, specs: list[FaultSpec], mutators: dict[str, str],
+             removable: set[str] | None = None) -> dict[str, Any]:
+        """Converge to exactly ``specs`` (a coordinator's active set after a (re)connect).
+
+        With ``removable``, only those fault ids may be removed: the ones installed when
+        ``specs`` was asked for (a fault installed since is newer than ``specs``).
+        """
+        wanted = {s.fault_id: s for s in specs}
+        removed, installed, failed = [], [], {}
+        with self._lock:
+            for fault_id in [f for f in self._faults if f not in wanted
+                             and (removable is None or f in removable)]:
+                self._remove(fault_id, self._faults[fault_id].spec.generation)  # drains unwaited
+                removed.append(fault_id)
+            for spec in specs:
+                try:
+                    result = self.install(spec, mutators.get(spec.fault_id))
+                except Exception as exc:
+                    failed[spec.fault_id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                if result.get("status") == "installed":
+                    installed.append(spec.fault_id)
+        return {"removed": removed, "installed": installed, "failed": failed}
+
+    def clear(self) -> int:
+        """Remove every fault (the fail-safe when the coordinator is lost)."""
+        with self._lock:
+            ids = list(self._faults)
+            for fault_id in ids:
+                fault = self._faults.get(fault_id)
+                if fault is not None:
+                    self._uninstall(fault)
+            return len(ids)
+
+    # ------------------------------------------------------------------ queries
+    def describe(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [dict(f.spec.to_wire(), counters=dict(f.counters), **self._matches(f))
+                    for f in self._faults.values()]
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {fid: dict(f.counters) for fid, f in self._faults.items()}
+
+    def active_ids(self) -> list[str]:
+        with self._lock:
+            return list(self._faults)
+
+    # ------------------------------------------------------------------ endpoints
+    def endpoint_added(self) -> None:
+        """A publisher or subscription appeared: give it the active faults of its topic."""
+        with self._lock:
+            for chain in list(self._chains.values()):
+                self._apply(chain)
+
+    def subscription_removed(self, subscription: Any) -> None:
+        with self._lock:
+            for chain in self._chains.values():
+                chain.wrapped_subscriptions.pop(id(subscription), None)
+
+    def forget_in_forked_child(self) -> None:
+        """Drop every fault in a forked child (it cannot talk to the coordinator)."""
+        # One thread left, no locks: threads that held them did not survive the fork.
+        for entry in self._registry.publishers_in_forked_child():
+            entry.interceptor = None
+        for chain in list(self._chains.values()):
+            for wrapped in chain.wrapped_subscriptions.values():
+                wrapped.restore()
+        self._faults.clear()
+        self._chains.clear()
+
+    def release_gate(self, gate: StartupGate) -> None:
+        """The fault set is synced: publishers still behind ``gate`` go straight through."""
+        for entry in self._registry.publishers():
+            if entry.interceptor is gate:
+                entry.interceptor = None
+
+    # ------------------------------------------------------------------ internals
+    def _build(self, spec: FaultSpec, mutator_blob: str | None) -> InstalledFault:
+        state = interceptors.stage_for(spec.kind).build(spec, mutator_blob)
+        return InstalledFault(spec, state=state, here=self._pid_targeted(spec),
+                              since_ns=time.time_ns())
+
+    def _pid_targeted(self, spec: FaultSpec) -> bool:
+        return not spec.target_pids or os.getpid() in spec.target_pids
+
+    def _drained(self, chain: TopicChain) -> None:
+        """A removed delay's backlog is out: a chain left without faults detaches now."""
+        with self._lock:
+            if chain.faults or chain.line.draining:
+                return
+            self._apply(chain)
+            key = (chain.topic, chain.placement)
+            if self._chains.get(key) is chain:
+                del self._chains[key]
+
+    def _apply(self, chain: TopicChain) -> None:
+        active = any(f.here for f in chain.faults) or chain.line.draining
+        if chain.placement == "publisher":
+            for entry in self._registry.publishers(chain.topic):
+                if active:
+                    entry.interceptor = chain
+                elif entry.interceptor is chain:
+                    entry.interceptor = None
+            return
+        for sub_entry in self._registry.subscriptions(chain.topic):
+            sub = sub_entry.ref()
+            if sub is None:
+                continue
+            key = id(sub)
+            if active and key not in chain.wrapped_subscriptions:
+                node = self._node_of(sub_entry)
+                chain.wrapped_subscriptions[key] = wrap_subscription(sub, sub_entry, chain, node)
+            elif not active and key in chain.wrapped_subscriptions:
+                chain.wrapped_subscriptions.pop(key).restore()
+
+    def _node_of(self, entry: SubscriptionEntry) -> Any:
+        return self._registry.node_object(entry.node)
+
+    def _uninstall(self, fault: InstalledFault) -> tuple[int, DelayLine | None]:
+        """Detach ``fault``; how many held messages its removal drains, and their line."""
+        spec = fault.spec
+        self._faults.pop(spec.fault_id, None)
+        chain = self._chains.get((spec.topic, spec.placement))
+        if chain is None:
+            fault.removed = True
+            return 0, None
+        chain.mark_removed(fault)
+        released = 0
+        if fault.here:
+            released = interceptors.stage_for(spec.kind).removed(
+                chain, fault, chain.others_of_kind(fault))
+        chain.faults = [f for f in chain.faults if f is not fault]
+        chain.rebuild()
+        self._apply(chain)
+        if not chain.faults and not chain.line.draining:
+            del self._chains[(spec.topic, spec.placement)]
+        return released, chain.line
+
+    def _matches(self, fault: InstalledFault) -> dict[str, Any]:
+        spec = fault.spec
+        if not fault.here:
+            return {"publishers": 0, "subscriptions": 0}
+        pubs = [e for e in self._registry.publishers(spec.topic) if fault.applies_to(e.node)]
+        subs = [e for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node)]
+        if spec.placement == "publisher":
+            return {"publishers": len(pubs), "subscriptions": 0}
+        return {"publishers": 0, "subscriptions": len(subs)}

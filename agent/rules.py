@@ -1,0 +1,166 @@
+"""The rulebook both sides apply to a fault: limits, counter names, errors, validation.
+
+Imported by the coordinator (at the call, so bad input fails before anything is sent)
+and by every agent (on install, so a command that got past a coordinator, or was
+forged, is refused the same way). Like ``protocol``, it imports nothing of the agent:
+the coordinator imports only these two modules from ``faultplane_agent``.
+
+Each fault kind has one ``KindRules`` entry in ``KINDS``: how many may be open on one
+topic, and the check of its parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from .protocol import FaultSpec
+
+# What every agent counts per fault (the ack of a removal carries them).
+COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
+
+# delay_messages: the most a topic may be held (nested delays add), and its exit's drain.
+MAX_TOTAL_DELAY_MS = 60_000
+# A delay's exit releases what is still held paced, over at most this long (the default
+# of ``delay_messages(max_drain_ms=)``); the upper limit keeps it under the exit barrier.
+DEFAULT_MAX_DRAIN_MS = 2_000
+MAX_DRAIN_LIMIT_MS = 5_000
+
+# corrupt_topic(on_error=): a failing mutator's message is not published (the node goes
+# on), or the exception propagates in the node's publish()/callback.
+ON_ERROR_DROP = "drop"
+ON_ERROR_RAISE_IN_NODE = "raise_in_node"
+ON_ERROR_CHOICES = (ON_ERROR_DROP, ON_ERROR_RAISE_IN_NODE)
+
+
+class FaultLimitError(ValueError):
+    """More concurrent faults on one topic than the documented limits allow."""
+
+
+class MutatorError(TypeError):
+    """The mutator returned something that is not a message of the topic's type."""
+
+
+def _number(params: Mapping[str, Any], name: str, default: float | None = None) -> float:
+    """A finite number parameter (ValueError naming it otherwise)."""
+    value = params.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return number
+
+
+def _check_drop(params: Mapping[str, Any]) -> None:
+    rate = _number(params, "rate")
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"rate must be within [0.0, 1.0], got {params['rate']!r}")
+    seed = params.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+
+
+def _check_corrupt(params: Mapping[str, Any]) -> None:
+    on_error = params.get("on_error", ON_ERROR_DROP)
+    if on_error not in ON_ERROR_CHOICES:
+        raise ValueError(f"on_error must be one of {', '.join(map(repr, ON_ERROR_CHOICES))}, "
+                         f"got {on_error!r}")
+
+
+def _check_delay(params: Mapping[str, Any]) -> None:
+    ms = _number(params, "ms")
+    jitter = _number(params, "jitter_ms", 0)
+    drain = _number(params, "max_drain_ms", DEFAULT_MAX_DRAIN_MS)
+    if ms < 0:
+        raise ValueError(f"ms must be >= 0, got {params['ms']!r}")
+    if jitter < 0:
+        raise ValueError(f"jitter_ms must be >= 0, got {params.get('jitter_ms')!r}")
+    if jitter > 2 * ms:
+        raise ValueError(f"jitter_ms must be at most 2 * ms ({2 * ms:g}), got "
+                         f"{params.get('jitter_ms')!r}: the hold ms ± jitter_ms/2 would go "
+                         f"below 0")
+    if held_ms(params) > MAX_TOTAL_DELAY_MS:
+        raise ValueError(f"delay of {held_ms(params):.0f} ms exceeds the maximum of "
+                         f"{MAX_TOTAL_DELAY_MS} ms")
+    if not 0 <= drain <= MAX_DRAIN_LIMIT_MS:
+        raise ValueError(f"max_drain_ms must be within [0, {MAX_DRAIN_LIMIT_MS}], got "
+                         f"{params.get('max_drain_ms')!r}")
+
+
+def _check_delays_on_topic(spec: FaultSpec, delays: list[FaultSpec]) -> None:
+    total = sum(held_ms(s.params) for s in delays) + held_ms(spec.params)
+    if total > MAX_TOTAL_DELAY_MS:
+        raise ValueError(f"total delay on {spec.topic} would be {total:.0f} ms "
+                         f"(nested delays add): at most {MAX_TOTAL_DELAY_MS} ms")
+
+
+@dataclass(frozen=True)
+class KindRules:
+    """What the rulebook knows of one fault kind.
+
+    ``check_params`` raises ValueError naming a parameter out of bounds; ``check_topic``
+    (optional) checks a new fault against the open ones of its kind on its topic.
+    """
+
+    kind: str
+    max_per_topic: int
+    check_params: Callable[[Mapping[str, Any]], None]
+    check_topic: Callable[[FaultSpec, list[FaultSpec]], None] | None = None
+
+
+KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
+    KindRules("drop", max_per_topic=8, check_params=_check_drop),
+    KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt),
+    KindRules("delay", max_per_topic=8, check_params=_check_delay,
+              check_topic=_check_delays_on_topic),
+)}
+
+
+def rules_for(kind: str) -> KindRules:
+    """The rules of ``kind`` (ValueError for a kind nobody knows)."""
+    found = KINDS.get(kind)
+    if found is None:
+        raise ValueError(f"unknown fault kind {kind!r}")
+    return found
+
+
+def held_ms(params: Mapping[str, Any]) -> float:
+    """How long a delay holds a message at most, on average: ``ms + jitter_ms/2``."""
+    return float(params.get("ms", 0)) + float(params.get("jitter_ms", 0)) / 2
+
+
+def max_drain_s(params: Mapping[str, Any]) -> float:
+    """A delay's ``max_drain_ms`` in seconds (the default if not given)."""
+    return float(params.get("max_drain_ms", DEFAULT_MAX_DRAIN_MS)) / 1000.0
+
+
+def check_params(kind: str, params: Mapping[str, Any]) -> None:
+    """ValueError naming the first parameter of ``kind`` out of its bounds."""
+    rules_for(kind).check_params(params)
+
+
+def check_against(spec: FaultSpec, open_faults: Iterable[FaultSpec]) -> None:
+    """The per-topic rules: ``spec`` beside the faults already open (on its topic: others
+    are left out).
+
+    FaultLimitError past the kind's limit; ValueError if the delays would add up to more
+    than ``MAX_TOTAL_DELAY_MS``.
+    """
+    others = [s for s in open_faults if s.topic == spec.topic]
+    limit = rules_for(spec.kind).max_per_topic
+    count = sum(1 for s in others if s.kind == spec.kind) + 1
+    if count > limit:
+        raise FaultLimitError(f"{count} concurrent {spec.kind} blocks on {spec.topic}: at "
+                              f"most {limit} are allowed")
+    kind_rules = rules_for(spec.kind)
+    if kind_rules.check_topic is not None:
+        kind_rules.check_topic(spec, [s for s in others if s.kind == spec.kind])
+
+
+def validate(spec: FaultSpec, open_faults: Iterable[FaultSpec] = ()) -> None:
+    """The one validation of a fault spec: its parameters, then the per-topic rules."""
+    check_params(spec.kind, spec.params)
+    check_against(spec, open_faults)

@@ -1,0 +1,263 @@
+"""A topic's chain of active faults in this process, and the subscription wrapping.
+
+A topic's chain runs the stages of its active faults in their fixed order (drop, then
+corrupt, then delay: see ``faultplane_agent.interceptors``). A chain sits either at this
+process's publishers of the topic (placement ``publisher``) or at its subscriptions
+(placement ``subscriber``, used when some publisher of the topic has no agent); the
+coordinator decides, so each message is faulted once.
+
+A fault narrowed with ``pids=`` to other processes is installed here (for its ack and
+its tombstone) but never applied: only faults targeting this process are in the chain's
+stages. At a publisher, a mutator gets a copy of the message (the node may reuse its
+object) and a held message is a serialized snapshot. At a subscription, a message
+published before the fault was installed here passes unfaulted, as it did at a
+publisher (a latched sample a late joiner receives, messages in flight at entry).
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import threading
+import weakref
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from . import interceptors
+from .interceptors import CONSUMED, Stage
+from .interceptors.corrupt import copy_message
+from .interceptors.delay import DelayLine, release_safely
+from .protocol import FaultSpec
+from .registry import PublisherEntry, SubscriptionEntry
+from .rules import COUNTER_NAMES
+
+log = logging.getLogger("faultplane.agent.chain")
+
+EventSink = Callable[[dict[str, Any]], None]
+
+
+@dataclass(eq=False)
+class InstalledFault:
+    spec: FaultSpec
+    # What the kind's stage built for this fault (a drop's decider, a corrupt's mutator).
+    state: Any = None
+    counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
+    # False when ``pids=`` names other processes only: installed, never applied here.
+    here: bool = True
+    # time.time_ns() at installation: at a subscription, messages published (source
+    # timestamp) before it pass unfaulted, as they did at a publisher.
+    since_ns: int = 0
+    overflow_warned: bool = False
+    # Set (under the chain's lock) when the fault is uninstalled: a publish that read
+    # the chain's stages before then no longer applies it, so the counters taken at
+    # removal are final and no message is faulted after the removal's ack.
+    removed: bool = False
+
+    def applies_to(self, node: str) -> bool:
+        nodes = self.spec.target_nodes
+        return not nodes or node in nodes
+
+    def applies(self, node: str, source_ts: int) -> bool:
+        """At a subscription: also not to a message published before the installation.
+
+        A source timestamp of 0 (unknown) counts as after it.
+        """
+        return self.applies_to(node) and not 0 < source_ts < self.since_ns
+
+
+def _message_info_key(info: Any) -> tuple[int, int]:
+    if isinstance(info, dict):
+        return int(info.get("source_timestamp", 0)), int(info.get("publication_sequence_number", 0))
+    return (int(getattr(info, "source_timestamp", 0)),
+            int(getattr(info, "publication_sequence_number", 0)))
+
+
+@dataclass(eq=False)
+class WrappedSubscription:
+    """A subscription whose callback this chain replaced, and how to put it back."""
+
+    ref: weakref.ReferenceType[Any]
+    original: Any
+    deferred: Any
+
+    def restore(self) -> None:
+        """The original callback again, through rclpy's setter (it sets the callback type)."""
+        subscription = self.ref()
+        if subscription is not None:
+            subscription.callback = self.original
+
+
+class TopicChain:
+    """The active faults of one topic at one placement, in this process."""
+
+    def __init__(self, topic: str, placement: str, events: EventSink,
+                 on_drained: Callable[[TopicChain], None] | None = None) -> None:
+        self.topic = topic
+        self.placement = placement
+        self.emit = events
+        self._lock = threading.Lock()
+        self.faults: list[InstalledFault] = []
+        # (stage, the faults of its kind applied here), in chain order; only non-empty.
+        self.stages: tuple[tuple[Stage, tuple[InstalledFault, ...]], ...] = ()
+        # The topic's ordered release line, for the stages that hold messages. While a
+        # removed delay's backlog drains, the chain stays attached (with or without
+        # faults) so that new messages queue behind it.
+        self.line = DelayLine(topic, on_overflow=self._overflowed,
+                              on_drained=(lambda: on_drained(self)) if on_drained else None)
+        self.wrapped_subscriptions: dict[int, WrappedSubscription] = {}
+
+    def rebuild(self) -> None:
+        grouped = ((stage, tuple(f for f in self.faults if f.spec.kind == stage.kind and f.here))
+                   for stage in interceptors.stages())
+        self.stages = tuple((stage, faults) for stage, faults in grouped if faults)
+
+    def others_of_kind(self, fault: InstalledFault) -> list[InstalledFault]:
+        """The faults of ``fault``'s kind applied here, ``fault`` left out."""
+        return [f for f in self.faults
+                if f.spec.kind == fault.spec.kind and f.here and f is not fault]
+
+    # -- counting (the stages' only way to change a fault's counters)
+    def count(self, fault: InstalledFault, *names: str) -> bool:
+        """Count one event per name of ``fault``, under one lock; False once it is removed."""
+        with self._lock:
+            if fault.removed:
+                return False
+            for name in names:
+                fault.counters[name] += 1
+            return True
+
+    def count_each(self, faults: Iterable[InstalledFault], name: str) -> None:
+        for f in faults:
+            self.count(f, name)
+
+    def move_count(self, fault: InstalledFault, source: str, target: str) -> int:
+        """Move one count of ``fault`` from ``source`` to ``target``; the new ``target``."""
+        with self._lock:
+            fault.counters[source] -= 1
+            fault.counters[target] += 1
+            return fault.counters[target]
+
+    def mark_removed(self, fault: InstalledFault) -> None:
+        """From now on nothing counts for ``fault`` (see ``InstalledFault.removed``)."""
+        with self._lock:
+            fault.removed = True
+
+    def _overflowed(self) -> None:
+        holding = next((faults for stage, faults in self.stages if stage.holds), ())
+        if not holding:
+            return
+        first = holding[0]
+        self.count(first, "overflowed")
+        if not first.overflow_warned:
+            first.overflow_warned = True
+            log.warning("faultplane: more than %d messages held on %s; dropping the excess",
+                        self.line.in_flight(), self.topic)
+            self.emit({"event": "delay_overflow", "topic": self.topic,
+                       "fault_id": first.spec.fault_id})
+
+    # -- at a publisher
+    def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> None:
+        node = entry.node
+        for stage, faults in self.stages:
+            applicable = [f for f in faults if f.applies_to(node)]
+            if applicable:
+                msg = stage.on_publish(self, applicable, entry, seq, msg, publish)
+                if msg is CONSUMED:
+                    return
+        if self.line.draining:  # behind the backlog a removed delay is draining
+            data = msg if isinstance(msg, bytes) else copy_message(msg)
+            self.line.hold(0.0, 0.0, release_safely(publish, data, self.topic))
+            return
+        publish(msg)
+
+    # -- at a subscription
+    def on_receive(self, entry: SubscriptionEntry, msg: Any, info: Any,
+                   deliver: Callable[[Any], Any], defer: Callable[[Callable[[], None]], None],
+                   msg_type: Any) -> Any:
+        node = entry.node
+        key = _message_info_key(info)
+        source_ts = key[0]
+        for stage, faults in self.stages:
+            applicable = [f for f in faults if f.applies(node, source_ts)]
+            if applicable:
+                msg = stage.on_receive(self, applicable, key, msg, deliver, defer, msg_type)
+                if msg is CONSUMED:
+                    return None
+        if self.line.draining:  # behind the backlog a removed delay is draining
+            behind = msg
+            self.line.hold(0.0, 0.0, release_safely(
+                lambda _m: defer(lambda: deliver(behind)), None, self.topic))
+            return None
+        return deliver(msg)
+
+
+# ---------------------------------------------------------------------- subscriptions
+
+
+class _Deferred:
+    """Runs released callbacks of one subscription in its node's executor thread."""
+
+    def __init__(self, node: Any) -> None:
+        self._ready: deque[Callable[[], None]] = deque()
+        self._guard = node.create_guard_condition(self._drain)
+
+    def __call__(self, fn: Callable[[], None]) -> None:
+        self._ready.append(fn)
+        self._guard.trigger()
+
+    def _drain(self) -> None:
+        while self._ready:
+            fn = self._ready.popleft()
+            try:
+                fn()
+            except Exception:
+                log.exception("faultplane: a delayed subscription callback failed")
+
+
+def takes_message_info(callback: Any) -> bool:
+    """Whether rclpy calls ``callback`` with ``(msg, info)``: as its callback setter decides."""
+    try:
+        inspect.signature(callback).bind(object())
+        return False
+    except TypeError:
+        pass
+    try:
+        inspect.signature(callback).bind(object(), object())
+        return True
+    except TypeError:
+        return False
+
+
+def wrap_subscription(subscription: Any, entry: SubscriptionEntry, chain: TopicChain,
+                      node: Any) -> WrappedSubscription:
+    """Route ``subscription``'s messages through ``chain``; how to undo it."""
+    original = subscription.callback
+    takes_info = takes_message_info(original)
+    deferred = _Deferred(node) if node is not None else None
+
+    def deliver(msg: Any, info: Any) -> Any:
+        return original(msg, info) if takes_info else original(msg)
+
+    def defer(fn: Callable[[], None]) -> None:
+        if deferred is not None:
+            deferred(fn)
+        else:
+            fn()
+
+    if inspect.iscoroutinefunction(original):
+        async def faulted_async(msg: Any, info: Any) -> Any:
+            result = chain.on_receive(entry, msg, info, lambda m: deliver(m, info), defer,
+                                      subscription.msg_type)
+            if inspect.isawaitable(result):
+                return await result
+            return result
+        subscription.callback = faulted_async
+    else:
+        def faulted(msg: Any, info: Any) -> Any:
+            return chain.on_receive(entry, msg, info, lambda m: deliver(m, info), defer,
+                                    subscription.msg_type)
+        subscription.callback = faulted
+    return WrappedSubscription(weakref.ref(subscription), original, deferred)

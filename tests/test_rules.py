@@ -1,0 +1,98 @@
+"""The rulebook both sides apply: parameter bounds, per-topic limits, the kind table."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from faultplane_agent import interceptors, rules
+from faultplane_agent.protocol import FaultSpec
+
+
+def _spec(kind: str, params: dict[str, Any], topic: str = "/t", n: int = 0) -> FaultSpec:
+    return FaultSpec(fault_id=f"{kind}{n}", kind=kind, topic=topic, params=params)
+
+
+def _drop(rate: float = 0.5, n: int = 0, topic: str = "/t") -> FaultSpec:
+    return _spec("drop", {"rate": rate, "seed": 1}, topic, n)
+
+
+def _delay(ms: float, jitter: float = 0, n: int = 0, **extra: Any) -> FaultSpec:
+    return _spec("delay", {"ms": ms, "jitter_ms": jitter, **extra}, n=n)
+
+
+def _corrupt(on_error: str = "drop", n: int = 0) -> FaultSpec:
+    return _spec("corrupt", {"mutator": "m", "on_error": on_error}, n=n)
+
+
+@pytest.mark.parametrize("spec, problem", [
+    (_drop(-0.1), "rate must be within"),
+    (_drop(1.01), "rate must be within"),
+    (_drop(float("nan")), "rate must be finite"),
+    (_spec("drop", {"rate": "0.5", "seed": 1}), "rate must be a number"),
+    (_spec("drop", {"rate": 0.5}), "seed must be an int"),
+    (_spec("drop", {"rate": 0.5, "seed": True}), "seed must be an int"),
+    (_delay(-1), "ms must be >= 0"),
+    (_delay(10, -1), "jitter_ms must be >= 0"),
+    (_delay(10, 21), "would go below 0"),
+    (_delay(60_001), "exceeds the maximum of 60000 ms"),
+    (_delay(59_000, 4_000), "exceeds the maximum"),
+    (_delay(10, max_drain_ms=-1), "max_drain_ms must be within"),
+    (_delay(10, max_drain_ms=5_001), "max_drain_ms must be within"),
+    (_spec("delay", {"jitter_ms": 0}), "ms must be a number"),
+    (_corrupt("ignore"), "on_error must be one of 'drop', 'raise_in_node'"),
+    (_spec("pause", {}), "unknown fault kind 'pause'"),
+])
+def test_out_of_bounds_parameters_are_named(spec: FaultSpec, problem: str) -> None:
+    with pytest.raises(ValueError, match=problem):
+        rules.validate(spec)
+
+
+@pytest.mark.parametrize("spec", [
+    _drop(0.0), _drop(1.0), _delay(0), _delay(10, 20), _delay(60_000),
+    _delay(10, max_drain_ms=0), _delay(10, max_drain_ms=5_000), _corrupt("drop"),
+    _corrupt("raise_in_node"), _spec("corrupt", {"mutator": "m"}),
+])
+def test_parameters_within_bounds_pass(spec: FaultSpec) -> None:
+    rules.validate(spec)
+
+
+@pytest.mark.parametrize("make, limit", [
+    (lambda n: _drop(n=n), 8), (lambda n: _delay(1, n=n), 8), (lambda n: _corrupt(n=n), 4),
+])
+def test_per_topic_limits(make: Any, limit: int) -> None:
+    open_ones = [make(n) for n in range(limit - 1)]
+    rules.validate(make(limit), open_ones)  # the last one allowed
+    with pytest.raises(rules.FaultLimitError, match=f"at most {limit} are allowed"):
+        rules.validate(make(limit + 1), [*open_ones, make(limit)])
+
+
+def test_limits_count_the_same_kind_on_the_same_topic_only() -> None:
+    others = [_drop(n=n, topic="/other") for n in range(8)] + [_corrupt(n=n) for n in range(4)]
+    rules.validate(_drop(), others)
+    assert issubclass(rules.FaultLimitError, ValueError)
+
+
+def test_nested_delays_add_up_to_the_total_cap() -> None:
+    rules.validate(_delay(30_000, n=2), [_delay(30_000, n=1)])
+    # ms + jitter/2 of each counts: 29_000 + 1_000 + 30_001 > 60_000.
+    with pytest.raises(ValueError, match="nested delays add"):
+        rules.validate(_delay(30_001, n=2), [_delay(29_000, 2_000, n=1)])
+    # Other kinds on the topic do not count towards it.
+    rules.validate(_delay(60_000), [_drop(), _corrupt()])
+
+
+def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
+    assert {s.kind for s in interceptors.stages()} == set(rules.KINDS)
+    assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "delay"]
+    with pytest.raises(ValueError, match="unknown fault kind"):
+        interceptors.stage_for("pause")
+
+
+def test_public_errors_are_the_rulebook_ones() -> None:
+    import faultplane
+
+    assert faultplane.FaultLimitError is rules.FaultLimitError
+    assert faultplane.MutatorError is rules.MutatorError
+    assert issubclass(rules.MutatorError, TypeError)
