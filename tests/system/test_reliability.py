@@ -1445,3 +1445,68 @@ def test_cli_run_mistake_is_one_line(argv: list[str], message: str,
     assert result.returncode == 2, result.stderr
     assert message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+FORKING_LISTENER = """
+import json, os, sys, time
+import rclpy
+from std_msgs.msg import String
+
+out, ready, fork_now = sys.argv[1:4]
+rclpy.init()
+node = rclpy.create_node("fork_listener")
+got = []
+
+
+def on_message(msg):  # one argument: rclpy must call it with the message only
+    got.append(msg.data)
+
+
+node.create_subscription(String, "/fork_chatter", on_message, 100)
+while not os.path.exists(fork_now):
+    rclpy.spin_once(node, timeout_sec=0.05)
+    if got and not os.path.exists(ready):
+        open(ready, "w").close()  # the fault's wrapped callback has delivered
+# Not spinning now: what arrives meanwhile waits in the reader's history, for the child.
+time.sleep(0.5)
+pid = os.fork()
+if pid == 0:
+    # The forked child drops its inherited faults, and takes the messages waiting.
+    before, error = len(got), None
+    deadline = time.monotonic() + 10
+    try:
+        while len(got) == before and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except Exception as exc:
+        error = f"{type(exc).__name__}: {exc}"
+    with open(out, "w") as f:
+        json.dump({"received": len(got) - before, "error": error}, f)
+    os._exit(0)
+os.waitpid(pid, 0)
+"""
+
+
+def test_forked_child_calls_a_one_argument_callback_with_the_message_only(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """A forked child restores the callbacks its faults wrapped, as rclpy would set them.
+
+    The subscriber placement (the publisher has no agent) wraps the listener's one-argument
+    callback in a two-argument one; the child must call the original with one argument.
+    """
+    script = tmp_path / "forking_listener.py"
+    script.write_text(FORKING_LISTENER)
+    out, ready, fork_now = tmp_path / "child.json", tmp_path / "ready", tmp_path / "fork"
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "/fork_chatter",
+                      "--rate", "50", "--name", "bare_fork_talker"], agent=False)
+    listener = faultplane.spawn([PYTHON, str(script), str(out), str(ready), str(fork_now)])
+    faultplane.wait_for(["/fork_listener"], timeout=30)
+    wait_until(lambda: faultplane.graph.publishers("/fork_chatter"), 30,
+               "the agent-less talker on the graph")
+    with drop_messages("/fork_chatter", 0.0) as handle:
+        assert handle.placement == "subscriber"
+        wait_until(ready.exists, 30, "the listener to receive through the wrapped callback")
+        fork_now.touch()
+        assert listener.wait(60) == 0, listener.log_tail()
+    child = json.loads(out.read_text())
+    assert child["error"] is None, f"the forked child's callback failed: {child['error']}"
+    assert child["received"] > 0, "the forked child received nothing"
