@@ -143,21 +143,19 @@ def check_params(kind: str, params: Mapping[str, Any]) -> None:
 
 
 def check_against(spec: FaultSpec, open_faults: Iterable[FaultSpec]) -> None:
-    """The per-topic rules: ``spec`` beside the faults already open (on its topic: others
-    are left out).
+    """The per-topic rules: ``spec`` beside the open faults of its kind on its topic.
 
-    FaultLimitError past the kind's limit; ValueError if the delays would add up to more
-    than ``MAX_TOTAL_DELAY_MS``.
+    FaultLimitError past the kind's limit; then the kind's ``check_topic`` (delay: a
+    ValueError if the delays would add up to more than ``MAX_TOTAL_DELAY_MS``).
     """
-    others = [s for s in open_faults if s.topic == spec.topic]
-    limit = rules_for(spec.kind).max_per_topic
-    count = sum(1 for s in others if s.kind == spec.kind) + 1
-    if count > limit:
-        raise FaultLimitError(f"{count} concurrent {spec.kind} blocks on {spec.topic}: at "
-                              f"most {limit} are allowed")
     kind_rules = rules_for(spec.kind)
+    same = [s for s in open_faults if s.topic == spec.topic and s.kind == spec.kind]
+    count = len(same) + 1
+    if count > kind_rules.max_per_topic:
+        raise FaultLimitError(f"{count} concurrent {spec.kind} blocks on {spec.topic}: at "
+                              f"most {kind_rules.max_per_topic} are allowed")
     if kind_rules.check_topic is not None:
-        kind_rules.check_topic(spec, [s for s in others if s.kind == spec.kind])
+        kind_rules.check_topic(spec, same)
 
 
 def validate(spec: FaultSpec, open_faults: Iterable[FaultSpec] = ()) -> None:

@@ -99,8 +99,9 @@ class TopicChain:
         self.emit = events
         self._lock = threading.Lock()
         self.faults: list[InstalledFault] = []
-        # (stage, the faults of its kind applied here), in chain order; only non-empty.
-        self.stages: tuple[tuple[Stage, tuple[InstalledFault, ...]], ...] = ()
+        # (stage, the faults of its kind applied here, whether some of them name nodes),
+        # in chain order; only non-empty.
+        self.stages: tuple[tuple[Stage, tuple[InstalledFault, ...], bool], ...] = ()
         # The topic's ordered release line, for the stages that hold messages. While a
         # removed delay's backlog drains, the chain stays attached (with or without
         # faults) so that new messages queue behind it.
@@ -111,7 +112,8 @@ class TopicChain:
     def rebuild(self) -> None:
         grouped = ((stage, tuple(f for f in self.faults if f.spec.kind == stage.kind and f.here))
                    for stage in interceptors.stages())
-        self.stages = tuple((stage, faults) for stage, faults in grouped if faults)
+        self.stages = tuple((stage, faults, any(f.spec.target_nodes for f in faults))
+                            for stage, faults in grouped if faults)
 
     def others_of_kind(self, fault: InstalledFault) -> list[InstalledFault]:
         """The faults of ``fault``'s kind applied here, ``fault`` left out."""
@@ -145,7 +147,7 @@ class TopicChain:
             fault.removed = True
 
     def _overflowed(self) -> None:
-        holding = next((faults for stage, faults in self.stages if stage.holds), ())
+        holding = next((faults for stage, faults, _ in self.stages if stage.holds), ())
         if not holding:
             return
         first = holding[0]
@@ -160,9 +162,8 @@ class TopicChain:
     # -- at a publisher
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> None:
-        node = entry.node
-        for stage, faults in self.stages:
-            applicable = [f for f in faults if f.applies_to(node)]
+        for stage, faults, narrowed in self.stages:
+            applicable = [f for f in faults if f.applies_to(entry.node)] if narrowed else faults
             if applicable:
                 msg = stage.on_publish(self, applicable, entry, seq, msg, publish)
                 if msg is CONSUMED:
@@ -180,7 +181,7 @@ class TopicChain:
         node = entry.node
         key = _message_info_key(info)
         source_ts = key[0]
-        for stage, faults in self.stages:
+        for stage, faults, _ in self.stages:
             applicable = [f for f in faults if f.applies(node, source_ts)]
             if applicable:
                 msg = stage.on_receive(self, applicable, key, msg, deliver, defer, msg_type)
