@@ -133,7 +133,11 @@ class Guardian:
         # Without a mark of its own: if this process is an outer run's child, the outer
         # guardian ends this process but leaves this guardian to end our children.
         env = {k: v for k, v in os.environ.items() if k != ENV_LAUNCH}
-        with open(log_dir / "faultplane-guardian.log", "ab") as sink:
+        # 0600, as every child's log (the run directory is private: see security.md).
+        fd = os.open(log_dir / "faultplane-guardian.log",
+                     os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+        os.fchmod(fd, 0o600)
+        with os.fdopen(fd, "ab") as sink:
             # -S -E: no site (no agent, no ROS wheel re-exec), no PYTHON* variables.
             self._proc = subprocess.Popen(
                 [sys.executable, "-S", "-E", str(script), "--mark", mark, "--graces", graces],
