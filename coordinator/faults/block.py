@@ -17,12 +17,7 @@ import time
 from types import TracebackType
 from typing import Any
 
-from faultplane_agent import protocol
-from faultplane_agent.chain import (
-    MAX_CORRUPT_PER_TOPIC,
-    MAX_DROP_DELAY_PER_TOPIC,
-    FaultLimitError,
-)
+from faultplane_agent import protocol, rules
 
 from ..block_lifecycle import RunBlock
 from ..control import CommandResult
@@ -193,15 +188,11 @@ class FaultBlock(RunBlock):
                          f"{', '.join(listed[:20]) or 'none'}{more})")
     def _check_limits(self, coord: Coordinator) -> None:
         same_topic = [s for s in coord.active_faults() if s.topic == self.spec.topic]
-        count = sum(1 for s in same_topic if s.kind == self.kind) + 1
-        limit = MAX_CORRUPT_PER_TOPIC if self.kind == "corrupt" else MAX_DROP_DELAY_PER_TOPIC
-        if count > limit:
-            raise FaultLimitError(f"{count} concurrent {self.kind} blocks on "
-                                  f"{self.spec.topic}: at most {limit} are allowed")
+        rules.check_against(self.spec, same_topic)  # the agents check the same on install
         self.check_against(same_topic)
 
     def check_against(self, same_topic: list[protocol.FaultSpec]) -> None:
-        """Kind-specific checks against the faults already open on the topic."""
+        """Coordinator-only checks against the faults already open on the topic."""
 
     def _roll_back(self, coord: Coordinator) -> None:
         """Take a failed entry's fault back everywhere; never raises over the entry's error.
