@@ -54,6 +54,19 @@ from typing import IO, Any
 from faultplane_agent import __version__, protocol
 
 from .coordinator import Coordinator, resolve_coordinator
+from .events import (
+    EVENT_NAMES,
+    AgentJoined,
+    AgentPresent,
+    CaptureQosMismatch,
+    CaptureStarted,
+    CaptureStopped,
+    CaptureTap,
+    CaptureTopic,
+    CaptureWarning,
+    Event,
+    FaultActive,
+)
 from .msgdefs import DefinitionNotFound, message_definition, schema_name, split_type
 from .names import validate_topic_name
 
@@ -84,11 +97,7 @@ EVENT_JSON_SCHEMA: dict[str, Any] = {
     "type": "object",
     "required": ["event", "time", "seq"],
     "properties": {
-        "event": {"type": "string", "description": "fault_installed, fault_removed, "
-                  "fault_active, fault_moved, node_kill, node_exit, node_respawn, "
-                  "agent_joined, agent_lost, process_started, process_exited, "
-                  "delay_overflow, mutator_error, capture_started, capture_stopped, "
-                  "capture_topic, capture_warning, ..."},
+        "event": {"type": "string", "description": ", ".join(EVENT_NAMES) + ", ..."},
         "time": {"type": "number", "description": "unix time of the event, seconds"},
         "seq": {"type": "integer", "description": "order of the event in this capture"},
         "fault_id": {"type": "string"},
@@ -439,7 +448,7 @@ class CaptureBlock:
         try:
             self._open_writer(path)
             cap.started_at = time.time()
-            coord.add_event_listener(self._on_event)
+            coord.events.subscribe(self._on_event)
             self._write_start_events(coord)
             self._writer_thread = threading.Thread(target=self._write_loop,
                                                    name="faultplane-capture-writer",
@@ -480,16 +489,16 @@ class CaptureBlock:
         assert self.capture is not None
         now = time.time()
         active = coord.active_faults()
-        self._record({"event": "capture_started", "time": now, "path": str(self.capture.path),
-                      "session": coord.session_id, "test_id": self.capture.test_id,
-                      "topics": self._topics, "active_faults": len(active)})
+        self._record(CaptureStarted(time=now, path=str(self.capture.path),
+                                    session=coord.session_id, test_id=self.capture.test_id,
+                                    topics=self._topics, active_faults=len(active)))
         for spec in active:  # faults opened before the capture: their seeds matter too
-            self._record({"event": "fault_active", "time": now, "fault_id": spec.fault_id,
-                          "kind": spec.kind, "topic": spec.topic, "params": dict(spec.params),
-                          "placement": spec.placement})
+            self._record(FaultActive(time=now, fault_id=spec.fault_id, kind=spec.kind,
+                                     topic=spec.topic, params=dict(spec.params),
+                                     placement=spec.placement))
         for agent in coord.agents():
-            self._record({"event": "agent_present", "time": now, "agent": agent.agent_id,
-                          "pid": agent.pid, "nodes": list(agent.nodes)})
+            self._record(AgentPresent(time=now, agent=agent.agent_id, pid=agent.pid,
+                                      nodes=list(agent.nodes)))
 
     # ------------------------------------------------------------------ recorder node
     def _start_recorder(self, coord: Coordinator) -> None:
@@ -591,10 +600,10 @@ class CaptureBlock:
         self._open_subscription(topic, recording, qos)
         with self.capture._lock:
             self.capture._topics[topic] = schema_name(type_name)
-        self._record({"event": "capture_topic", "time": time.time(), "topic": topic,
-                      "type": schema_name(type_name), "publishers": len(publishers),
-                      "reliability": qos.reliability.name.lower(),
-                      "durability": qos.durability.name.lower()})
+        self._record(CaptureTopic(topic=topic, type=schema_name(type_name),
+                                  publishers=len(publishers),
+                                  reliability=qos.reliability.name.lower(),
+                                  durability=qos.durability.name.lower()))
 
     def _open_subscription(self, topic: str, recording: _TopicRecording, qos: Any) -> None:
         """Add a subscription with ``qos`` to ``recording`` (the others stay)."""
@@ -652,12 +661,11 @@ class CaptureBlock:
             log.info("faultplane capture: %s: a publisher with an incompatible QoS (%s) "
                      "joined; also recording it %s/%s", topic, ", ".join(policies),
                      reliability.name.lower(), durability.name.lower())
-            self._record({"event": "capture_qos_mismatch", "time": time.time(),
-                          "topic": topic, "policies": policies,
-                          "publishers": len(publishers),
-                          "reliability": reliability.name.lower(),
-                          "durability": durability.name.lower(),
-                          "subscriptions": len(recording.subscriptions)})
+            self._record(CaptureQosMismatch(topic=topic, policies=policies,
+                                            publishers=len(publishers),
+                                            reliability=reliability.name.lower(),
+                                            durability=durability.name.lower(),
+                                            subscriptions=len(recording.subscriptions)))
 
     def _publishers(self, topic: str) -> list[Any]:
         """The graph's publishers of ``topic``, faultplane's and the recorder's excepted."""
@@ -727,8 +735,7 @@ class CaptureBlock:
 
     def _warn(self, topic: str, message: str) -> None:
         log.warning("faultplane capture: %s", message)
-        self._record({"event": "capture_warning", "time": time.time(), "topic": topic,
-                      "error": message})
+        self._record(CaptureWarning(topic=topic, error=message))
 
     # ------------------------------------------------------------------ published stream
     def _tap_body(self, enable: bool) -> dict[str, Any]:
@@ -752,9 +759,9 @@ class CaptureBlock:
         result = coord.control.command(protocol.CMD_TAP, self._tap_body(enable), agents,
                                        coord.ack_timeout)
         refused = sorted(a for a, ack in result.acks.items() if not ack.get("ok", False))
-        self._record({"event": "capture_tap", "time": time.time(), "enable": enable,
-                      "agents": sorted(a for a in result.acks if a not in refused),
-                      "missing": sorted(result.missing), "refused": refused})
+        self._record(CaptureTap(enable=enable,
+                                agents=sorted(a for a in result.acks if a not in refused),
+                                missing=sorted(result.missing), refused=refused))
         if enable and (refused or result.missing):
             log.warning("faultplane capture: no published stream from agents %s",
                         ", ".join(refused + sorted(result.missing)))
@@ -831,33 +838,33 @@ class CaptureBlock:
                 self._tap_thread.join(2.0)
 
     # ------------------------------------------------------------------ timeline
-    def _on_event(self, event: dict[str, Any]) -> None:
-        self._record(dict(event))
-        if self._include_published and event.get("event") == "agent_joined" and \
+    def _on_event(self, event: Event) -> None:
+        self._record(event)
+        if self._include_published and isinstance(event, AgentJoined) and \
                 not self._stop.is_set():
             # A process that joins during the capture gets the tap too (off the
             # control plane's thread, which must not wait for its own answers).
             joiner = threading.Thread(target=self._tap_joiner,
-                                      args=(str(event.get("agent")),),
+                                      args=(event.agent,),
                                       name="faultplane-capture-tap-join", daemon=True)
             self._tap_joiners.append(joiner)
             joiner.start()
 
-    def _record(self, event: dict[str, Any]) -> None:
+    def _record(self, event: Event) -> None:
         assert self.capture is not None
         with self._seq_lock:  # queued in seq order; nothing after capture_stopped
             if self._timeline_closed:
                 log.debug("faultplane capture: %s after capture_stopped, not recorded",
-                          event.get("event"))
+                          event.event_name)
                 return
-            self._timeline_closed = event.get("event") == "capture_stopped"
+            self._timeline_closed = isinstance(event, CaptureStopped)
             seq = next(self._event_seq)
-            record = self._enrich(event, seq)
+            record = self._enrich(event.to_dict(), seq)
             self.capture._add_event(record)
             self._queue.put(("event", record))
 
     def _enrich(self, event: dict[str, Any], seq: int) -> dict[str, Any]:
-        record = dict(event)
+        record = event
         if not isinstance(record.get("time"), int | float):
             record["time"] = time.time()
         record["seq"] = seq
@@ -920,7 +927,7 @@ class CaptureBlock:
             cap._add_count(topic)
         elif kind == "event":
             record = item[1]
-            last = bool(record.get("event") == "capture_stopped")
+            last = bool(record.get("event") == CaptureStopped.NAME)
             if last:  # the file's final counts: everything queued before it is written
                 cap._set_final_counts(record, EVENTS_TOPIC)
             stamp = int(float(record["time"]) * 1e9)
@@ -965,23 +972,21 @@ class CaptureBlock:
                 errors.append(f"{type(e).__name__}: {e}")
         coord = getattr(self, "_coord", None)
         if coord is not None:
-            coord.remove_event_listener(self._on_event)
+            coord.events.unsubscribe(self._on_event)
         opened = self._writer is not None
-        stopped: dict[str, Any] = {}
+        stopped_counts: dict[str, int] = {}  # filled in when it is written
         if cap is not None and opened:
             cap.stopped_at = time.time()
-            stopped = {"event": "capture_stopped", "time": cap.stopped_at,
-                       "counts": {}}  # filled in when it is written
-            if exc is not None:
-                stopped["exception"] = f"{type(exc).__name__}: {exc}"[:2000]
-            self._record(stopped)
+            self._record(CaptureStopped(
+                time=cap.stopped_at, counts=stopped_counts,
+                exception=None if exc is None else f"{type(exc).__name__}: {exc}"[:2000]))
         self._queue.put(_STOP)
         if self._writer_thread is not None:
             self._writer_thread.join()
         if cap is not None and cap.error:
             errors.append(cap.error)
             with cap._lock:  # not written: the handle still says what the file holds
-                stopped.setdefault("counts", {}).update(cap._counts)
+                stopped_counts.update(cap._counts)
         finish_error = self._finish(exc, write=cap is None or cap.error is None)
         if finish_error is not None:
             errors.append(finish_error)

@@ -20,10 +20,11 @@ from typing import Any
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import ChannelWorkers, listen_auth, peer_config
 
+from .events import AgentJoined, AgentLost, EventBus, agent_event
+
 log = logging.getLogger("faultplane.control")
 
 FaultSetProvider = Callable[[], tuple[list[dict[str, Any]], dict[str, str]]]
-EventListener = Callable[[dict[str, Any]], None]
 
 # How long a fault-set request waits for its agent's liveliness token to reach us: the
 # fault set is read only once the agent is known, so the installs sent after it name it.
@@ -77,9 +78,11 @@ class ControlPlane:
     """The coordinator's Zenoh session and everything that runs on it."""
 
     def __init__(self, session_id: str, secret: bytes, listen: str, *, auth_file: str,
-                 tls: dict[str, Any] | None = None) -> None:
-        """``auth_file``: the Zenoh user/password dictionary (``zenoh_link.auth_dictionary``)."""
+                 tls: dict[str, Any] | None = None, events: EventBus | None = None) -> None:
+        """``auth_file``: the Zenoh user/password dictionary (``zenoh_link.auth_dictionary``);
+        ``events``: where agent joins, losses and agent events go."""
         self.session_id = session_id
+        self.events = events if events is not None else EventBus()
         self.listen = listen
         self._tls = tls
         self._auth_file = auth_file
@@ -91,7 +94,6 @@ class ControlPlane:
         self._cond = threading.Condition()
         self._workers = ChannelWorkers("faultplane-coord")
         self._closed = self._workers.closed
-        self._listeners: list[EventListener] = []
         self._fault_set: FaultSetProvider = lambda: ([], {})
         self._status: Callable[[], dict[str, Any]] = lambda: {}
         self._replay = protocol.ReplayGuard()
@@ -133,17 +135,6 @@ class ControlPlane:
     def set_status_provider(self, provider: Callable[[], dict[str, Any]]) -> None:
         self._status = provider
 
-    def add_listener(self, listener: EventListener) -> None:
-        """``listener(event)`` for agent events, joins (``agent_joined``) and losses."""
-        self._listeners.append(listener)
-
-    def _emit(self, event: dict[str, Any]) -> None:
-        event.setdefault("time", time.time())
-        for listener in list(self._listeners):
-            try:
-                listener(event)
-            except Exception:
-                log.exception("faultplane event listener failed")
 
     # ------------------------------------------------------------------ agents
     def agents(self) -> list[AgentInfo]:
@@ -188,8 +179,8 @@ class ControlPlane:
                 self._lost[agent_id] = info
             self._cond.notify_all()
         if info is not None:
-            self._emit({"event": "agent_lost", "agent": agent_id, "pid": info.pid,
-                        "nodes": info.nodes, "topics": sorted(info.topics())})
+            self.events.emit(AgentLost(agent=agent_id, pid=info.pid, nodes=info.nodes,
+                                       topics=sorted(info.topics())))
 
     def _fetch_state(self, agent_id: str) -> None:
         import zenoh
@@ -219,8 +210,7 @@ class ControlPlane:
             info.update(env.body)
             self._cond.notify_all()
         if first:
-            self._emit({"event": "agent_joined", "agent": agent_id, "pid": info.pid,
-                        "nodes": info.nodes})
+            self.events.emit(AgentJoined(agent=agent_id, pid=info.pid, nodes=info.nodes))
 
     def _state_sample(self, sample: Any) -> None:
         try:
@@ -236,7 +226,7 @@ class ControlPlane:
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator rejected an event: %s", exc)
             return
-        self._emit(dict(env.body))
+        self.events.emit(agent_event(env.body))
 
     def _verified_query(self, query: Any, what: str) -> protocol.Envelope | None:
         payload = query.payload.to_bytes() if query.payload is not None else b""

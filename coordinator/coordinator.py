@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -32,6 +32,7 @@ from faultplane_agent.zenoh_link import auth_dictionary
 from . import shm
 from .control import AgentInfo, ControlPlane
 from .errors import ChildExitedError
+from .events import Event, EventBus, Listener
 from .graph import GraphView
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
@@ -248,7 +249,8 @@ class Coordinator:
         self._run_environment: dict[str, str] = {}
         self._active_faults: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
         self._faults_lock = threading.RLock()
-        self._event_listeners: list[Any] = []
+        self.events = EventBus()  # the run's timeline: agents, processes, faults
+        self._dict_listeners: dict[Any, Listener] = {}
         self._placement_watch: Any = None
         self.endpoint = ""
         self.run_dir = Path()
@@ -297,8 +299,8 @@ class Coordinator:
         self._shm_at_start = shm.snapshot()
         _private_directory(self.run_dir / "logs")
         # The children hold the domain lock too: what outlives us keeps the domain taken.
-        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors())
-        self._launcher.add_listener(self._on_event)  # process starts/exits on the timeline
+        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors(),
+                                  events=self.events)
         self._open_control_plane()
         _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
         # The test process is a node process of this graph too: its rclpy contexts must
@@ -321,7 +323,8 @@ class Coordinator:
             scheme = "tls" if self.tls else "tcp"
             listen = self._requested_listen or f"{scheme}/127.0.0.1:{_free_loopback_port()}"
             control = ControlPlane(self.session_id, self._secret, listen,
-                                   auth_file=str(self.auth_file), tls=self.tls)
+                                   auth_file=str(self.auth_file), tls=self.tls,
+                                   events=self.events)
             try:
                 control.start()
             except Exception as exc:
@@ -333,7 +336,6 @@ class Coordinator:
             self._control, self.endpoint = control, listen
             control.set_fault_set_provider(self._fault_set)
             control.set_status_provider(self.status)
-            control.add_listener(self._on_event)
             return
         raise RuntimeError(f"could not listen for agents: {last_error}")
 
@@ -687,20 +689,19 @@ class Coordinator:
             return [spec for spec, _ in self._active_faults.values()]
 
     # ------------------------------------------------------------------ events
-    def add_event_listener(self, listener: Any) -> None:
-        """``listener(event_dict)`` for agent, process and fault events of this run."""
-        self._event_listeners.append(listener)
+    def add_event_listener(self, listener: Callable[[dict[str, Any]], None]) -> None:
+        """``listener(event_dict)`` for agent, process and fault events of this run: the
+        timeline's JSON of each event (:mod:`faultplane.events`; typed: ``events``)."""
+        def as_dict(event: Event) -> None:
+            listener(event.to_dict())
 
-    def remove_event_listener(self, listener: Any) -> None:
-        with contextlib.suppress(ValueError):
-            self._event_listeners.remove(listener)
+        self._dict_listeners[listener] = as_dict
+        self.events.subscribe(as_dict)
 
-    def _on_event(self, event: dict[str, Any]) -> None:
-        for listener in list(self._event_listeners):
-            try:
-                listener(event)
-            except Exception:
-                log.exception("faultplane event listener failed")
+    def remove_event_listener(self, listener: Callable[[dict[str, Any]], None]) -> None:
+        as_dict = self._dict_listeners.pop(listener, None)
+        if as_dict is not None:
+            self.events.unsubscribe(as_dict)
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:

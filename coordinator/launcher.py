@@ -19,14 +19,15 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import psutil
 
 from . import guardian
+from .events import EventBus, ProcessExited, ProcessStarted
 
 log = logging.getLogger("faultplane.launcher")
 
@@ -35,7 +36,6 @@ SIGINT_GRACE_S = 3.0
 SIGTERM_GRACE_S = 2.0
 SIGKILL_GRACE_S = 2.0
 
-ProcessListener = Callable[[dict[str, Any]], None]
 
 # Every child's environment carries ``FAULTPLANE_LAUNCH=<launcher id>`` (and so do the
 # processes it starts): how the guardian tells the coordinator's processes.
@@ -185,28 +185,17 @@ class Launcher:
     domain lock, so that the domain stays reserved while any of them lives.
     """
 
-    def __init__(self, log_dir: Path, *, hold_fds: Sequence[int] = ()) -> None:
+    def __init__(self, log_dir: Path, *, hold_fds: Sequence[int] = (),
+                 events: EventBus | None = None) -> None:
         self.log_dir = log_dir
+        self.events = events if events is not None else EventBus()  # every (re)start, exit
         self._children: list[ChildProcess] = []
         self._lock = threading.Lock()
         self._stopping = threading.Event()
-        self._listeners: list[ProcessListener] = []
         self._hold_fds = tuple(hold_fds)
         self.mark = f"{ENV_LAUNCH}={secrets.token_hex(8)}"
         self._guardian: Guardian | None = None
         self._guardian_failed = False
-
-    def add_listener(self, listener: ProcessListener) -> None:
-        """``listener(event)`` on every child exit and (re)start."""
-        self._listeners.append(listener)
-
-    def _emit(self, event: dict[str, Any]) -> None:
-        event.setdefault("time", time.time())
-        for listener in list(self._listeners):
-            try:
-                listener(event)
-            except Exception:
-                log.exception("faultplane process listener failed")
 
     def children(self) -> list[ChildProcess]:
         with self._lock:
@@ -279,8 +268,7 @@ class Launcher:
             child._popen = popen
             child.runs.append(ProcessRun(pid=popen.pid, started_at=time.time()))
             child._changed.notify_all()
-        self._emit({"event": "process_started", "name": child.name, "pid": popen.pid,
-                    "run": len(child.runs)})
+        self.events.emit(ProcessStarted(name=child.name, pid=popen.pid, run=len(child.runs)))
 
     def _supervise(self, child: ChildProcess, env: dict[str, str],
                    cwd: str | os.PathLike[str] | None) -> None:
@@ -292,8 +280,7 @@ class Launcher:
                 run = child.runs[-1]
                 run.ended_at, run.returncode = time.time(), code
                 child._changed.notify_all()
-            self._emit({"event": "process_exited", "name": child.name, "pid": run.pid,
-                        "returncode": code})
+            self.events.emit(ProcessExited(name=child.name, pid=run.pid, returncode=code))
             if not child.respawn or self._stopping.wait(child.respawn_delay):
                 return
             with self._lock:

@@ -28,6 +28,7 @@ from faultplane_agent.chain import (
 from ..control import CommandResult
 from ..coordinator import Coordinator, resolve_coordinator
 from ..errors import BarrierTimeout, FaultInstallError, RemoteMutatorError
+from ..events import AgentLost, Event, FaultInstalled, FaultRemoved, MutatorError
 from ..interrupts import run_to_completion
 from .placement import placement_for
 
@@ -176,7 +177,7 @@ class FaultBlock:
             raise
 
     def _install(self, coord: Coordinator) -> FaultHandle:
-        coord.add_event_listener(self._on_event)
+        coord.events.subscribe(self._on_event)
         coord._register_fault(self.spec, self.mutator_blob)
         coord._ensure_placement_watch()
         body = {"fault": self.spec.to_wire(), "mutator": self.mutator_blob}
@@ -200,11 +201,11 @@ class FaultBlock:
                                "subscriptions": ack.get("subscriptions", 0)}
                               for a, ack in sorted(result.acks.items())]
         self.handle.installed_at = time.time()
-        coord._on_event({"event": "fault_installed", "fault_id": self.spec.fault_id,
-                         "kind": self.kind, "topic": self.spec.topic,
-                         "params": self.spec.public_params(), "placement": self.spec.placement,
-                         "agents": [a["agent"] for a in self.handle.agents],
-                         "requested_at": started, "time": self.handle.installed_at})
+        coord.events.emit(FaultInstalled(
+            fault_id=self.spec.fault_id, kind=self.kind, topic=self.spec.topic,
+            params=self.spec.public_params(), placement=self.spec.placement,
+            agents=[a["agent"] for a in self.handle.agents], requested_at=started,
+            time=self.handle.installed_at))
         return self.handle
 
     def _check_known_topic(self, coord: Coordinator) -> None:
@@ -269,7 +270,7 @@ class FaultBlock:
         """
         def remove() -> None:
             generation = self._unregister(coord)
-            coord.remove_event_listener(self._on_event)
+            coord.events.unsubscribe(self._on_event)
             if coord.started:  # else the coordinator's stop removed everything
                 known = coord.control.agent_ids()
                 answered = known if self._install_answered is None else (
@@ -291,15 +292,16 @@ class FaultBlock:
             raise interrupt
 
     # ------------------------------------------------------------------ events
-    def _on_event(self, event: dict[str, Any]) -> None:
-        if event.get("fault_id") == self.spec.fault_id:
+    def _on_event(self, event: Event) -> None:
+        if getattr(event, "fault_id", None) == self.spec.fault_id:
+            record = event.to_dict()
             with self._lock:
-                self.handle.events.append(event)
-                if event.get("event") == "mutator_error":
-                    self._errors.append(event)
-        elif event.get("event") == "agent_lost":
+                self.handle.events.append(record)
+                if isinstance(event, MutatorError):
+                    self._errors.append(record)
+        elif isinstance(event, AgentLost):
             with self._lock:
-                self.handle.lost_agents.append(event)
+                self.handle.lost_agents.append(event.to_dict())
 
     def _note_lost(self, coord: Coordinator, agent_ids: set[str]) -> None:
         """Report ``agent_ids`` as lost, also if their agent_lost event is still on its way."""
@@ -308,10 +310,10 @@ class FaultBlock:
             known = {e.get("agent") for e in self.handle.lost_agents}
             for agent_id in sorted(agent_ids - known):
                 info = infos.get(agent_id)
-                self.handle.lost_agents.append({
-                    "event": "agent_lost", "agent": agent_id, "time": time.time(),
-                    "pid": info.pid if info else 0, "nodes": info.nodes if info else [],
-                    "topics": sorted(info.topics()) if info else []})
+                self.handle.lost_agents.append(AgentLost(
+                    agent=agent_id, pid=info.pid if info else 0,
+                    nodes=info.nodes if info else [],
+                    topics=sorted(info.topics()) if info else []).to_dict())
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -354,15 +356,15 @@ class FaultBlock:
                                       "generation": generation},
                 coord.control.agent_ids(), coord.ack_timeout)
         finally:
-            coord.remove_event_listener(self._on_event)
+            coord.events.unsubscribe(self._on_event)
         acked_install = {a["agent"] for a in self.handle.agents}
         self._note_lost(coord, result.lost | (acked_install - coord.control.agent_ids()))
         self.handle.removed_at = time.time()
         self.handle._final = FaultCounters.from_acks(self.spec.fault_id, result.acks)
-        coord._on_event({"event": "fault_removed", "fault_id": self.spec.fault_id,
-                         "kind": self.kind, "topic": self.spec.topic,
-                         "agents": sorted(result.acks), "counters": self.handle._final.total,
-                         "time": self.handle.removed_at})
+        coord.events.emit(FaultRemoved(
+            fault_id=self.spec.fault_id, kind=self.kind, topic=self.spec.topic,
+            agents=sorted(result.acks), counters=self.handle._final.total,
+            time=self.handle.removed_at))
         on_topic = [e for e in self.handle.lost_agents if self.spec.topic in e.get("topics", ())]
         if on_topic:  # the others' loss did not change what this fault did
             log.warning("faultplane: %s on %s: agents with endpoints on the topic lost during "

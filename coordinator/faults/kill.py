@@ -16,6 +16,7 @@ from typing import Any
 import psutil
 
 from ..coordinator import Coordinator, resolve_coordinator
+from ..events import AgentJoined, AgentLost, Event, NodeExit, NodeKill, NodeRespawn
 from ..names import validate_node_name
 from ..processes import (
     HostProcess,
@@ -165,7 +166,7 @@ class KillNodeBlock:
         if handle.whole_process:
             log.warning("faultplane: pid %d hosts %s: %s goes to the whole process",
                         host.pid, ", ".join(handle.hosted_nodes), handle.signal_name)
-        coord.add_event_listener(self._on_coord_event)
+        coord.events.subscribe(self._on_coord_event)
         try:
             self._kill(coord, host)
             assert handle.exited_at is not None
@@ -178,7 +179,7 @@ class KillNodeBlock:
             # running: no listener, no watch. The kill itself cannot be taken back.
             if self._watch is not None:
                 self._watch.stop()
-            coord.remove_event_listener(self._on_coord_event)
+            coord.events.unsubscribe(self._on_coord_event)
             handle.closed_at = time.time()
             raise
         return handle
@@ -211,9 +212,9 @@ class KillNodeBlock:
     def _kill(self, coord: Coordinator, host: HostProcess) -> None:
         handle = self.handle
         handle.started_at = time.time()
-        self._emit(coord, {"event": "node_kill", "name": self.name, "pid": host.pid,
-                           "signal": self.signal, "signal_name": handle.signal_name,
-                           "source": host.source, "time": handle.started_at})
+        self._emit(coord, NodeKill(name=self.name, pid=host.pid, signal=self.signal,
+                                   signal_name=handle.signal_name, source=host.source,
+                                   time=handle.started_at))
         log.info("faultplane: sending %s to pid %d (%s)", handle.signal_name, host.pid,
                  self.name)
         try:
@@ -238,13 +239,13 @@ class KillNodeBlock:
                 f"{state}{hint}")
         handle.exited_at, handle.returncode = info.exited_at, info.returncode
         handle.exit_signal = info.exit_signal
-        self._emit(coord, {"event": "node_exit", "name": self.name, "pid": host.pid,
-                           "returncode": info.returncode, "signal": info.exit_signal,
-                           "escalated": handle.escalated, "time": info.exited_at})
+        self._emit(coord, NodeExit(name=self.name, pid=host.pid, returncode=info.returncode,
+                                   signal=info.exit_signal, escalated=handle.escalated,
+                                   time=info.exited_at))
 
     # ------------------------------------------------------------------ live updates
-    def _on_coord_event(self, event: dict[str, Any]) -> None:
-        if event.get("event") in ("agent_joined", "agent_lost") and self._watch is not None:
+    def _on_coord_event(self, event: Event) -> None:
+        if isinstance(event, AgentJoined | AgentLost) and self._watch is not None:
             self._watch.wake()
 
     def _on_respawn(self, respawn: Respawn) -> None:
@@ -262,17 +263,14 @@ class KillNodeBlock:
         handle.respawned_at = respawn.visible_at
         handle.respawn_latency = max(0.0, respawn.visible_at - handle.exited_at)
         if self._coord is not None:
-            event: dict[str, Any] = {
-                "event": "node_respawn", "name": self.name, "old_pid": handle.pid,
-                "latency": handle.respawn_latency, "evidence": respawn.evidence,
-                "visibility": respawn.visibility, "time": respawn.visible_at}
-            if respawn.pid is not None:  # unknown when only the graph showed it
-                event["pid"] = respawn.pid
-            self._emit(self._coord, event)
+            self._emit(self._coord, NodeRespawn(
+                name=self.name, old_pid=handle.pid, latency=handle.respawn_latency,
+                evidence=respawn.evidence, visibility=respawn.visibility,
+                pid=respawn.pid, time=respawn.visible_at))
 
-    def _emit(self, coord: Coordinator, event: dict[str, Any]) -> None:
-        self.handle.events.append(event)
-        coord._on_event(event)
+    def _emit(self, coord: Coordinator, event: Event) -> None:
+        self.handle.events.append(event.to_dict())
+        coord.events.emit(event)
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -294,7 +292,7 @@ class KillNodeBlock:
                     log.exception("faultplane: last respawn check of %s failed", self.name)
         finally:
             watch.stop()  # also when interrupted while waiting for the respawn
-            coord.remove_event_listener(self._on_coord_event)
+            coord.events.unsubscribe(self._on_coord_event)
             handle.closed_at = time.time()
         hosts = watch.respawn_hosts_other_nodes() if coord.started else None
         if hosts is not None:

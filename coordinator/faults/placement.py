@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING
 
 from faultplane_agent import protocol
 
+from ..events import FaultMoved
+
 if TYPE_CHECKING:
     from ..coordinator import Coordinator
 
@@ -96,6 +98,5 @@ class PlacementWatch:
                     body = {"fault": spec.to_wire(), "mutator": blob}
                 coord.control.command(protocol.CMD_INSTALL, body, coord.control.agent_ids(),
                                       coord.ack_timeout)
-                coord._on_event({"event": "fault_moved", "fault_id": spec.fault_id,
-                                 "topic": topic, "placement": wanted,
-                                 "generation": spec.generation})
+                coord.events.emit(FaultMoved(fault_id=spec.fault_id, topic=topic,
+                                             placement=wanted, generation=spec.generation))
