@@ -263,6 +263,19 @@ class ControlPlane:
                                   self._status(), re=request.id))
 
     # ------------------------------------------------------------------ commands
+    def declare_subscriber(self, key: str, handler: Any) -> Any:
+        """A Zenoh subscriber on this plane's session, for a stream beside the commands
+        (the capture's tap); RuntimeError once the plane is closed."""
+        session = self._session
+        if session is None:
+            raise RuntimeError("the coordinator's control plane is closed")
+        return session.declare_subscriber(key, handler)
+
+    def verify_frame(self, payload: bytes) -> tuple[dict[str, Any], bytes]:
+        """A binary frame's header and data, checked against this run's secret
+        (:func:`protocol.verify_frame`; ProtocolError if it is not the run's)."""
+        return protocol.verify_frame(self._secret, self.session_id, payload)
+
     def command(self, kind: str, body: dict[str, Any], expected: set[str],
                 timeout: float, *, also_to: set[str] | None = None) -> CommandResult:
         """Send ``kind`` to the agents ``expected`` and wait for an ack from each.

@@ -688,6 +688,12 @@ class Coordinator:
         with self._faults_lock:
             return [spec for spec, _ in self._active_faults.values()]
 
+    @property
+    def keeps_run_dir(self) -> bool:
+        """Whether the run directory outlives the coordinator (``keep_run_dir`` or a
+        given ``run_dir``)."""
+        return self._keep_run_dir
+
     # ------------------------------------------------------------------ events
     def add_event_listener(self, listener: Callable[[dict[str, Any]], None]) -> None:
         """``listener(event_dict)`` for agent, process and fault events of this run: the

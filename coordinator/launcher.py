@@ -100,6 +100,17 @@ class ChildProcess:
                 self._changed.wait(remaining)
             return True
 
+    def wait_run_end(self, run: ProcessRun, timeout: float) -> bool:
+        """Wait until ``run`` (one of ``runs``) ended; False on timeout."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while run.ended_at is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._changed.wait(remaining)
+            return True
+
     def wait(self, timeout: float) -> int | None:
         """Wait for the current run to end; its return code, or None on timeout."""
         deadline = time.monotonic() + timeout

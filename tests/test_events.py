@@ -121,7 +121,7 @@ def test_an_unlisted_agent_event_is_recorded_as_it_came() -> None:
 
 
 def test_the_bus_calls_every_subscriber_even_after_one_raised() -> None:
-    bus, seen = EventBus(), []
+    bus, seen = EventBus(), list[Event]()
 
     def broken(event: Event) -> None:
         raise RuntimeError("a broken observer")
@@ -135,3 +135,26 @@ def test_the_bus_calls_every_subscriber_even_after_one_raised() -> None:
     bus.unsubscribe(seen.append)  # not subscribed any more: ignored
     bus.emit(event)
     assert seen == [event]
+
+
+def test_the_capture_timeline_numbers_fills_in_and_ends_at_capture_stopped() -> None:
+    from faultplane.capture.handle import Capture
+    from faultplane.capture.timeline import Timeline
+
+    cap = Capture(Path("unused.mcap"), "session", None)
+    queued: list[tuple[Any, ...]] = []
+    timeline = Timeline(cap, queued.append)
+    timeline.record(events.FaultInstalled(
+        fault_id="f", kind="drop", topic="/t", params={"rate": 0.5, "seed": 7},
+        placement="publisher", agents=["1-a"], requested_at=1.0, time=2.0))
+    timeline.record(events.FaultRemoved(fault_id="f", kind="drop", topic="/t",
+                                        agents=["1-a"], counters={"seen": 3}, time=3.0))
+    timeline.record(CaptureStopped(counts={}, time=4.0))
+    timeline.record(AgentLost(agent="1-a", pid=1, nodes=[], topics=[]))  # too late
+    assert [record for _, record in queued] == cap.events
+    assert [(e["event"], e["seq"]) for e in cap.events] == [
+        ("fault_installed", 1), ("fault_removed", 2), ("capture_stopped", 3)]
+    removed = cap.events[1]
+    assert removed["params"] == {"rate": 0.5, "seed": 7} and removed["seed"] == 7
+    assert removed["placement"] == "publisher"
+    assert cap.seeds == [7]

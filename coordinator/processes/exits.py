@@ -54,12 +54,9 @@ def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
     if child is not None:
         run = next((r for r in list(child.runs) if r.pid == host.pid), None)
         if run is not None:
-            with child._changed:
-                while run.ended_at is None:
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0:
-                        return None
-                    child._changed.wait(remaining)
+            if not child.wait_run_end(run, deadline - time.monotonic()):
+                return None
+            assert run.ended_at is not None  # set before the wait returns True
             return ExitInfo(exited_at=run.ended_at, returncode=run.returncode)
     if parent_of(host.pid) == os.getpid():
         return _wait_without_reaping(host.pid, deadline)
