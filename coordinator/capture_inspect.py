@@ -503,7 +503,7 @@ def recover_capture(source: str | os.PathLike[str],
 def describe_event(event: dict[str, Any]) -> str:
     """One line saying what a timeline event (``/faultplane/events``) records."""
     kind = str(event.get("event", "?"))
-    describe = _DESCRIPTIONS.get(kind)
+    describe = EVENT_DESCRIPTIONS.get(kind)
     if describe is not None:
         try:
             return describe(event)
@@ -559,7 +559,8 @@ def _exit(event: dict[str, Any]) -> str:
         " (escalated to SIGKILL)" if event.get("escalated") else "")
 
 
-_DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
+# One line per event kind for `capture info` (a kind not here: its fields as they are).
+EVENT_DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "capture_started": lambda e: (
         f"capture started: "
         f"{'all topics' if e.get('topics') is None else ' '.join(e['topics']) or 'no topic'}"

@@ -158,3 +158,9 @@ def test_the_capture_timeline_numbers_fills_in_and_ends_at_capture_stopped() -> 
     assert removed["params"] == {"rate": 0.5, "seed": 7} and removed["seed"] == 7
     assert removed["placement"] == "publisher"
     assert cap.seeds == [7]
+
+
+def test_capture_info_describes_only_listed_events() -> None:
+    from faultplane.capture_inspect import EVENT_DESCRIPTIONS
+
+    assert set(EVENT_DESCRIPTIONS) <= set(EVENT_NAMES)
