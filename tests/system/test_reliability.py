@@ -37,6 +37,7 @@ from faultplane import (
     delay_messages,
     drop_messages,
 )
+from faultplane.events import AgentLost, Event
 from faultplane.faults.block import FaultBlock, FaultHandle
 from faultplane_agent import protocol
 from tests.helpers import PYTHON, node_script, wait_until
@@ -1023,15 +1024,15 @@ def test_an_agent_lost_at_exit_is_reported_even_if_its_event_comes_late(
     start_streams(faultplane, s)
     victim = s.talker.pid
     control = faultplane.control
-    real_emit = control._emit
+    real_emit = faultplane.events.emit  # the run's bus: the control plane emits on it
     release = threading.Event()
 
-    def late_emit(event: dict[str, Any]) -> None:
-        if event.get("event") == "agent_lost":
+    def late_emit(event: Event) -> None:
+        if isinstance(event, AgentLost):
             release.wait(10)
         real_emit(event)
 
-    monkeypatch.setattr(control, "_emit", late_emit)
+    monkeypatch.setattr(faultplane.events, "emit", late_emit)
     try:
         with drop_messages(s.topic, 0.0) as handle:
             os.kill(victim, signal.SIGKILL)
