@@ -130,6 +130,14 @@ class ChildProcess:
         return "\n".join(text.splitlines()[-lines:])
 
 
+def _open_private_log(path: Path) -> IO[bytes]:
+    """``path`` opened for appending, private to the user (0600) like everything in the
+    run directory, whatever the umask."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+    os.fchmod(fd, 0o600)
+    return os.fdopen(fd, "ab")
+
+
 class Guardian:
     """The launcher's side of the guardian process: its pipe, which the guardian reads.
 
@@ -144,7 +152,7 @@ class Guardian:
         # Without a mark of its own: if this process is an outer run's child, the outer
         # guardian ends this process but leaves this guardian to end our children.
         env = {k: v for k, v in os.environ.items() if k != ENV_LAUNCH}
-        with open(log_dir / "faultplane-guardian.log", "ab") as sink:
+        with _open_private_log(log_dir / "faultplane-guardian.log") as sink:
             # -S -E: no site (no agent, no ROS wheel re-exec), no PYTHON* variables.
             self._proc = subprocess.Popen(
                 [sys.executable, "-S", "-E", str(script), "--mark", mark, "--graces", graces],
@@ -260,10 +268,7 @@ class Launcher:
     def _start_run(self, child: ChildProcess, env: dict[str, str],
                    cwd: str | os.PathLike[str] | None) -> None:
         self.log_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-        # Private to the user (0600), like everything in the run directory.
-        fd = os.open(child.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
-        os.fchmod(fd, 0o600)
-        logfile: IO[bytes] = os.fdopen(fd, "ab")  # handed to the child
+        logfile = _open_private_log(child.log_path)  # handed to the child
         try:
             header = f"--- faultplane: run {len(child.runs) + 1} of {child.argv!r}\n"
             logfile.write(header.encode())
