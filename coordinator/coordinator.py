@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -32,6 +32,7 @@ from faultplane_agent.zenoh_link import auth_dictionary
 from . import shm
 from .control import AgentInfo, ControlPlane
 from .errors import ChildExitedError
+from .events import Event, EventBus, Listener
 from .fault_set import FaultSet
 from .graph import GraphView, poll_graph
 from .interrupts import run_to_completion
@@ -248,7 +249,8 @@ class Coordinator:
         self._domain: _DomainReservation | None = None
         self._run_environment: dict[str, str] = {}
         self._fault_set: FaultSet | None = None
-        self._event_listeners: list[Any] = []
+        self.events = EventBus()  # the run's timeline: agents, processes, faults
+        self._dict_listeners: dict[Any, Listener] = {}
         self.endpoint = ""
         self.run_dir = Path()
         self._shm_at_start: set[str] = set()
@@ -296,8 +298,8 @@ class Coordinator:
         self._shm_at_start = shm.snapshot()
         _private_directory(self.run_dir / "logs")
         # The children hold the domain lock too: what outlives us keeps the domain taken.
-        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors())
-        self._launcher.add_listener(self.emit_event)  # process starts/exits on the timeline
+        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors(),
+                                  events=self.events)
         self._open_control_plane()
         _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
         # The test process is a node process of this graph too: its rclpy contexts must
@@ -312,7 +314,7 @@ class Coordinator:
         # Not the session id: any local process can list the ROS graph's node names.
         self._graph = GraphView(self.domain_id, protocol.new_message_id())
         # Until now no block could open: the default provider's empty set was the truth.
-        self._fault_set = FaultSet(self.control, self._graph, self.emit_event,
+        self._fault_set = FaultSet(self.control, self._graph, self.events.emit,
                                    self.ack_timeout)
         self.control.set_fault_set_provider(self._fault_set.snapshot)
         log.info("faultplane coordinator %s listening on %s (domain %d)", self.session_id,
@@ -324,7 +326,8 @@ class Coordinator:
             scheme = "tls" if self.tls else "tcp"
             listen = self._requested_listen or f"{scheme}/127.0.0.1:{_free_loopback_port()}"
             control = ControlPlane(self.session_id, self._secret, listen,
-                                   auth_file=str(self.auth_file), tls=self.tls)
+                                   auth_file=str(self.auth_file), tls=self.tls,
+                                   events=self.events)
             try:
                 control.start()
             except Exception as exc:
@@ -335,7 +338,6 @@ class Coordinator:
                 continue
             self._control, self.endpoint = control, listen
             control.set_status_provider(self.status)
-            control.add_listener(self.emit_event)
             return
         raise RuntimeError(f"could not listen for agents: {last_error}")
 
@@ -669,22 +671,26 @@ class Coordinator:
         """The faults whose blocks are open now."""
         return self._fault_set.active() if self._fault_set is not None else []
 
+    @property
+    def keeps_run_dir(self) -> bool:
+        """Whether the run directory outlives the coordinator (``keep_run_dir`` or a
+        given ``run_dir``)."""
+        return self._keep_run_dir
+
     # ------------------------------------------------------------------ events
-    def add_event_listener(self, listener: Any) -> None:
-        """``listener(event_dict)`` for agent, process and fault events of this run."""
-        self._event_listeners.append(listener)
+    def add_event_listener(self, listener: Callable[[dict[str, Any]], None]) -> None:
+        """``listener(event_dict)`` for agent, process and fault events of this run: the
+        timeline's JSON of each event (:mod:`faultplane.events`; typed: ``events``)."""
+        def as_dict(event: Event) -> None:
+            listener(event.to_dict())
 
-    def remove_event_listener(self, listener: Any) -> None:
-        with contextlib.suppress(ValueError):
-            self._event_listeners.remove(listener)
+        self._dict_listeners[listener] = as_dict
+        self.events.subscribe(as_dict)
 
-    def emit_event(self, event: dict[str, Any]) -> None:
-        """Hand ``event`` to every listener (a failing listener is logged, not raised)."""
-        for listener in list(self._event_listeners):
-            try:
-                listener(event)
-            except Exception:
-                log.exception("faultplane event listener failed")
+    def remove_event_listener(self, listener: Callable[[dict[str, Any]], None]) -> None:
+        as_dict = self._dict_listeners.pop(listener, None)
+        if as_dict is not None:
+            self.events.unsubscribe(as_dict)
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:

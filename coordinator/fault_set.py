@@ -25,12 +25,13 @@ from faultplane_agent import protocol
 
 from .control import AgentInfo, CommandResult
 from .errors import BarrierTimeout, FaultInstallError
+from .events import Event, FaultInstalled, FaultMoved, FaultRemoved
 from .faults.counters import FaultCounters
 from .faults.placement import PlacementWatch, covering_agents, placement_for
 
 log = logging.getLogger("faultplane.fault_set")
 
-EventSink = Callable[[dict[str, Any]], None]
+EventSink = Callable[[Event], None]
 
 
 class FaultControl(Protocol):
@@ -180,10 +181,10 @@ class FaultSet:
                 f"{spec.kind} on {spec.topic}: no ack within {self.ack_timeout} s from "
                 f"{self.describe_agents(result.missing)}", sorted(result.missing))
         at = time.time()
-        self._emit({"event": "fault_installed", "fault_id": spec.fault_id, "kind": spec.kind,
-                    "topic": spec.topic, "params": spec.public_params(),
-                    "placement": spec.placement, "agents": sorted(result.acks),
-                    "requested_at": requested_at, "time": at})
+        self._emit(FaultInstalled(
+            fault_id=spec.fault_id, kind=spec.kind, topic=spec.topic,
+            params=spec.public_params(), placement=spec.placement,
+            agents=sorted(result.acks), requested_at=requested_at, time=at))
         return Installed(result, requested_at, at)
 
     # ------------------------------------------------------------------ removal
@@ -204,9 +205,9 @@ class FaultSet:
                                                       "generation": generation})
         counters = FaultCounters.from_acks(spec.fault_id, result.acks)
         at = time.time()
-        self._emit({"event": "fault_removed", "fault_id": spec.fault_id, "kind": spec.kind,
-                    "topic": spec.topic, "agents": sorted(result.acks),
-                    "counters": counters.total, "time": at})
+        self._emit(FaultRemoved(
+            fault_id=spec.fault_id, kind=spec.kind, topic=spec.topic,
+            agents=sorted(result.acks), counters=counters.total, time=at))
         return Removed(result, counters, at)
 
     def roll_back(self, spec: protocol.FaultSpec) -> None:
@@ -254,8 +255,8 @@ class FaultSet:
             spec.generation += 1
             body = {"fault": spec.to_wire(), "mutator": blob}
         self.broadcast(protocol.CMD_INSTALL, body)
-        self._emit({"event": "fault_moved", "fault_id": spec.fault_id, "topic": spec.topic,
-                    "placement": placement, "generation": spec.generation})
+        self._emit(FaultMoved(fault_id=spec.fault_id, topic=spec.topic,
+                              placement=placement, generation=spec.generation))
 
     # ------------------------------------------------------------------ end
     def close(self) -> None:

@@ -14,6 +14,7 @@ import pytest
 
 from faultplane.control import AgentInfo, CommandResult
 from faultplane.errors import BarrierTimeout, FaultInstallError
+from faultplane.events import Event
 from faultplane.fault_set import FaultSet
 from faultplane.faults.placement import LOST_AGENT_GRACE_S, covering_agents, placement_for
 from faultplane_agent import protocol
@@ -127,7 +128,10 @@ def rig() -> Rig:
         watches.append(FakeWatch(check))
         return watches[-1]
 
-    faults = FaultSet(control, graph, events.append, 2.0, start_watch=start_watch)
+    def record(event: Event) -> None:  # the timeline's JSON, less its wall-clock time
+        events.append({k: v for k, v in event.to_dict().items() if k != "time"})
+
+    faults = FaultSet(control, graph, record, 2.0, start_watch=start_watch)
     return Rig(control, graph, events, faults, watches)
 
 

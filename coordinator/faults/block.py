@@ -23,6 +23,7 @@ from ..block_lifecycle import RunBlock
 from ..control import CommandResult
 from ..coordinator import Coordinator
 from ..errors import BarrierTimeout, RemoteMutatorError
+from ..events import AgentLost
 from ..fault_set import Installed
 from ..graph import poll_graph
 from ..interrupts import run_to_completion
@@ -234,10 +235,10 @@ class FaultBlock(RunBlock):
             known = {e.get("agent") for e in self.handle.lost_agents}
             for agent_id in sorted(agent_ids - known):
                 info = infos.get(agent_id)
-                self.handle.lost_agents.append({
-                    "event": "agent_lost", "agent": agent_id, "time": time.time(),
-                    "pid": info.pid if info else 0, "nodes": info.nodes if info else [],
-                    "topics": sorted(info.topics()) if info else []})
+                self.handle.lost_agents.append(AgentLost(
+                    agent=agent_id, pid=info.pid if info else 0,
+                    nodes=info.nodes if info else [],
+                    topics=sorted(info.topics()) if info else []).to_dict())
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,

@@ -17,6 +17,7 @@ import psutil
 
 from ..block_lifecycle import RunBlock
 from ..coordinator import Coordinator
+from ..events import Event, NodeExit, NodeKill, NodeRespawn
 from ..graph import poll_graph
 from ..names import validate_node_name
 from ..processes import (
@@ -205,9 +206,9 @@ class KillNodeBlock(RunBlock):
     def _kill(self, coord: Coordinator, host: HostProcess) -> None:
         handle = self.handle
         handle.started_at = time.time()
-        self._emit(coord, {"event": "node_kill", "name": self.name, "pid": host.pid,
-                           "signal": self.signal, "signal_name": handle.signal_name,
-                           "source": host.source, "time": handle.started_at})
+        self._emit(coord, NodeKill(name=self.name, pid=host.pid, signal=self.signal,
+                                   signal_name=handle.signal_name, source=host.source,
+                                   time=handle.started_at))
         log.info("faultplane: sending %s to pid %d (%s)", handle.signal_name, host.pid,
                  self.name)
         try:
@@ -232,9 +233,9 @@ class KillNodeBlock(RunBlock):
                 f"{state}{hint}")
         handle.exited_at, handle.returncode = info.exited_at, info.returncode
         handle.exit_signal = info.exit_signal
-        self._emit(coord, {"event": "node_exit", "name": self.name, "pid": host.pid,
-                           "returncode": info.returncode, "signal": info.exit_signal,
-                           "escalated": handle.escalated, "time": info.exited_at})
+        self._emit(coord, NodeExit(name=self.name, pid=host.pid, returncode=info.returncode,
+                                   signal=info.exit_signal, escalated=handle.escalated,
+                                   time=info.exited_at))
 
     # ------------------------------------------------------------------ live updates
     def on_event(self, event: dict[str, Any]) -> None:
@@ -256,17 +257,14 @@ class KillNodeBlock(RunBlock):
         handle.respawned_at = respawn.visible_at
         handle.respawn_latency = max(0.0, respawn.visible_at - handle.exited_at)
         if self._coordinator is not None:
-            event: dict[str, Any] = {
-                "event": "node_respawn", "name": self.name, "old_pid": handle.pid,
-                "latency": handle.respawn_latency, "evidence": respawn.evidence,
-                "visibility": respawn.visibility, "time": respawn.visible_at}
-            if respawn.pid is not None:  # unknown when only the graph showed it
-                event["pid"] = respawn.pid
-            self._emit(self.coordinator, event)
+            self._emit(self.coordinator, NodeRespawn(
+                name=self.name, old_pid=handle.pid, latency=handle.respawn_latency,
+                evidence=respawn.evidence, visibility=respawn.visibility,
+                pid=respawn.pid, time=respawn.visible_at))
 
-    def _emit(self, coord: Coordinator, event: dict[str, Any]) -> None:
-        self.handle.events.append(event)
-        coord.emit_event(event)
+    def _emit(self, coord: Coordinator, event: Event) -> None:
+        self.handle.events.append(event.to_dict())
+        coord.events.emit(event)
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
