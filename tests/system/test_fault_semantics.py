@@ -24,6 +24,7 @@ from faultplane import (
     drop_messages,
     mcap_capture,
 )
+from faultplane.events import Event, MutatorError
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.system.test_topic_faults import COUNT, Graph, binomial_ok
 
@@ -267,12 +268,11 @@ def test_a_mutator_error_that_arrives_after_the_removal_ack_is_raised_at_exit(
     is done, then hands them on.
     """
     graph = Graph(faultplane, tmp_path, listeners=1, count=200, rate=200)
-    control = faultplane.control
-    real_emit = control._emit
-    held: list[dict[str, Any]] = []
+    real_emit = faultplane.events.emit  # the run's bus: the control plane emits on it
+    held: list[Event] = []
 
-    def hold_errors(event: dict[str, Any]) -> None:
-        if event.get("event") == "mutator_error":
+    def hold_errors(event: Event) -> None:
+        if isinstance(event, MutatorError):
             held.append(event)
         else:
             real_emit(event)
@@ -281,7 +281,7 @@ def test_a_mutator_error_that_arrives_after_the_removal_ack_is_raised_at_exit(
         if event.get("event") == "fault_removed":
             threading.Timer(0.2, lambda: [real_emit(e) for e in list(held)]).start()
 
-    monkeypatch.setattr(control, "_emit", hold_errors)
+    monkeypatch.setattr(faultplane.events, "emit", hold_errors)
     faultplane.add_event_listener(release_after_removal)
     with pytest.raises(RemoteMutatorError, match="ZeroDivisionError: odd message 1"):
         with corrupt_topic("/chatter", _explode_on_odd) as handle:
