@@ -173,9 +173,13 @@ class RespawnWatch:
             agent = _agent_of(self._coord, pid)
             if agent is not None:  # its agent's report is the truth
                 return "agent" if self.name in agent.nodes else None
-            pids = graph_pids(self._coord).get(self.name)
-            if pids is not None:
-                return "graph" if pid & 0xFFFF in pids else None
+            hosts = graph_pids(self._coord)
+            if pid & 0xFFFF in hosts.get(self.name, set()):
+                return "graph"
+            if any(pid & 0xFFFF in pids for pids in hosts.values()):
+                return None  # the new process is listed, hosting other nodes only
+            # The new process is not listed by its GIDs (yet, or not Fast DDS's): a new
+            # instance of the name on the graph is the evidence left.
         return "graph" if self._new_on_graph() else None
 
     def respawn_hosts_other_nodes(self) -> list[str] | None:
