@@ -416,8 +416,10 @@ def test_placement_moves_when_a_publisher_without_agent_appears(
         assert handle.placement == "publisher"
         faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
                           "intruder", "--prefix", "x"], agent=False)
-        wait_until(lambda: handle.placement == "subscriber", 30,
+        # fault_moved comes after the subscribers acknowledged the move (placement, before).
+        wait_until(lambda: any(e.get("event") == "fault_moved" for e in handle.events), 30,
                    "the fault to move to the subscribers once a bare publisher appeared")
+        assert handle.placement == "subscriber"
         moved = len(received(graph.outs[0]))
         # From now on the intruder's messages are dropped at the (agent-equipped) listener.
         wait_until(lambda: handle.read_counters().dropped >= 50, 30, "50 drops at the subscribers")
