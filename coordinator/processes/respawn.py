@@ -173,13 +173,9 @@ class RespawnWatch:
             agent = _agent_of(self._coord, pid)
             if agent is not None:  # its agent's report is the truth
                 return "agent" if self.name in agent.nodes else None
-            hosts = graph_pids(self._coord)
-            if pid & 0xFFFF in hosts.get(self.name, set()):
-                return "graph"
-            if any(pid & 0xFFFF in pids for pids in hosts.values()):
-                return None  # the new process is listed, hosting other nodes only
-            # The new process is not listed by its GIDs (yet, or not Fast DDS's): a new
-            # instance of the name on the graph is the evidence left.
+            pids = graph_pids(self._coord).get(self.name)
+            if pids is not None:
+                return "graph" if pid & 0xFFFF in pids else None
         return "graph" if self._new_on_graph() else None
 
     def respawn_hosts_other_nodes(self) -> list[str] | None:
@@ -223,8 +219,11 @@ class RespawnWatch:
                 return Respawn(run.pid, run.started_at, now, "child")
         if not scan:
             return None
+        # Newer than the killed process too: a supervisor started just before it (a
+        # watchdog whose command line names the node) is within the slack of the kill.
         hits = scan_processes(self.name, self._coord.domain_id, exclude={killed.pid},
-                              created_after=self._killed_at - CREATE_TIME_SLACK_S,
+                              created_after=max(self._killed_at - CREATE_TIME_SLACK_S,
+                                                killed.create_time),
                               same_cmdline=killed.cmdline or None)
         for hit in sorted(hits, key=lambda h: h.create_time):
             if (self.name in hit.names.explicit or hit.cmdline == killed.cmdline
