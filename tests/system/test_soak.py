@@ -91,7 +91,9 @@ def test_soak_sixteen_agents_at_one_kilohertz(
         if kind == "drop":
             block = drop_messages(stream.topic, rng.uniform(0.0, 0.5), seed=rng.randrange(99))
         elif kind == "delay":
-            block = delay_messages(stream.topic, rng.randint(1, 50), rng.randint(0, 20))
+            # jitter_ms over 2 * ms is refused (a negative hold): keep the draw valid.
+            ms = rng.randint(1, 50)
+            block = delay_messages(stream.topic, ms, min(rng.randint(0, 20), 2 * ms))
         else:
             block = corrupt_topic(stream.topic, marker(f"s{len(enter_s)}"))
         started = time.monotonic()
