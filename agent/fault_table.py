@@ -38,6 +38,9 @@ class FaultTable:
         self._events = events
         self._lock = threading.RLock()
         self._faults: dict[str, InstalledFault] = {}
+        # Bumped on every install and removal: a description carries it, so the
+        # coordinator keeps the newest of an ack and a state publication in flight.
+        self._revision = 0
         self._removed: OrderedDict[str, int] = OrderedDict()
         self._chains: dict[tuple[str, str], TopicChain] = {}
 
@@ -63,6 +66,7 @@ class FaultTable:
             chain.faults.append(fault)
             chain.rebuild()
             self._faults[spec.fault_id] = fault
+            self._revision += 1
             self._apply(chain)
             return dict(self._matches(fault), status="installed")
 
@@ -136,10 +140,13 @@ class FaultTable:
             return len(ids)
 
     # ------------------------------------------------------------------ queries
-    def describe(self) -> list[dict[str, Any]]:
+    def describe(self) -> dict[str, Any]:
+        """``{"faults": [...], "faults_revision": n}``: every installed fault (its spec,
+        counters and matched endpoints), and the table's revision at that moment."""
         with self._lock:
-            return [dict(f.spec.to_wire(), counters=dict(f.counters), **self._matches(f))
-                    for f in self._faults.values()]
+            return {"faults": [dict(f.spec.to_wire(), counters=dict(f.counters),
+                                    **self._matches(f)) for f in self._faults.values()],
+                    "faults_revision": self._revision}
 
     def counters(self) -> dict[str, dict[str, int]]:
         with self._lock:
@@ -224,6 +231,7 @@ class FaultTable:
         """Detach ``fault``; how many held messages its removal drains, and their line."""
         spec = fault.spec
         self._faults.pop(spec.fault_id, None)
+        self._revision += 1
         chain = self._chains.get((spec.topic, spec.placement))
         if chain is None:
             fault.removed = True

@@ -33,7 +33,7 @@ DENIED_MODULES = frozenset({"pip", "ros2cli.daemon", "mypy", "ruff", "venv", "en
 
 # What the agent cannot run without (imported lazily, so the bootstrap checks first).
 # cloudpickle is needed by corrupt_topic only: without it that install is refused.
-AGENT_DEPENDENCIES = ("zenoh", "wrapt")
+AGENT_DEPENDENCIES = ("zenoh", "wrapt", "orjson")
 
 # How long a new process's first publishes may wait for the agent to learn the active
 # faults (see StartupGate).
@@ -126,10 +126,13 @@ class Agent:
 
     def _install(self, body: dict[str, Any]) -> dict[str, Any]:
         spec = protocol.FaultSpec.from_wire(body["fault"])
-        return self.faults.install(spec, mutator_blob=body.get("mutator"))
+        result = self.faults.install(spec, mutator_blob=body.get("mutator"))
+        # The ack carries what a state publication would: no republish per command.
+        return dict(result, **self.faults.describe())
 
     def _remove(self, body: dict[str, Any]) -> dict[str, Any]:
-        return self.faults.remove(str(body["fault_id"]), int(body.get("generation", 0)))
+        result = self.faults.remove(str(body["fault_id"]), int(body.get("generation", 0)))
+        return dict(result, **self.faults.describe())
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:
@@ -148,6 +151,7 @@ class Agent:
             else:
                 self.faults.sync(fault_set[0], fault_set[1], removable=before)
         finally:
+            self.session.mark_state_dirty()  # the coordinator learns what the sync did
             self.synced.set()
             self.faults.release_gate(self.gate)
 
@@ -159,8 +163,8 @@ class Agent:
             "host": socket.gethostname(),
             "argv": list(sys.argv),
             "in_process": self.in_process,
-            "faults": self.faults.describe(),
         })
+        snap.update(self.faults.describe())
         return snap
 
 

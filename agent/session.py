@@ -156,8 +156,6 @@ class AgentSession:
         query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
                     protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body,
                                   re=env.id))
-        if env.kind != protocol.CMD_COUNTERS:  # reading counters changes no state
-            self.mark_state_dirty()
 
     def _serve_state(self, query: Any) -> None:
         query.reply(protocol.agent_state_key(self.session_id, self.agent_id),

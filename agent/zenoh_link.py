@@ -21,12 +21,51 @@ import json
 import logging
 import re
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from . import protocol
 
 log = logging.getLogger("faultplane.zenoh")
+
+# Zenoh's runtime in faultplane's processes: its pools (rx, tx, net, acc) handed over to
+# one worker thread. A barrier is a burst of small messages to every agent; with the
+# default pools each costs about 11 thread wake-ups in each process and with one worker 4,
+# which halves Zenoh's CPU per command (docs/performance.md, section 4). Zenoh reads it
+# once, when its runtime starts (the first session of the process).
+ENV_ZENOH_RUNTIME = "ZENOH_RUNTIME"
+ONE_WORKER_RUNTIME = ("(rx: (handover: app), tx: (handover: app), net: (handover: app), "
+                      "acc: (handover: app), app: (worker_threads: 1))")
+# A node whose ROS middleware is Zenoh keeps Zenoh's default runtime.
+_ZENOH_MIDDLEWARES = frozenset({"rmw_zenoh_cpp"})
+
+
+def runtime_environment(env: dict[str, str]) -> dict[str, str]:
+    """The Zenoh runtime setting to add to ``env``, a process that runs an agent.
+
+    Nothing when ``env`` already chooses a runtime, or when its ROS middleware is Zenoh
+    (the node's own sessions share the process's runtime).
+    """
+    if ENV_ZENOH_RUNTIME in env or env.get("RMW_IMPLEMENTATION") in _ZENOH_MIDDLEWARES:
+        return {}
+    return {ENV_ZENOH_RUNTIME: ONE_WORKER_RUNTIME}
+
+
+@contextlib.contextmanager
+def one_worker_runtime() -> Iterator[None]:
+    """Open this process's first Zenoh session inside this block to give it
+    :data:`ONE_WORKER_RUNTIME` (unless the environment chooses otherwise); the
+    environment is restored at exit."""
+    import os
+
+    added = runtime_environment(dict(os.environ))
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for key in added:
+            os.environ.pop(key, None)
+
 
 # A 1 s lease: a hung or SIGSTOPped peer is noticed in about a second (a SIGKILLed one in
 # milliseconds, when its socket closes).

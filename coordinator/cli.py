@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from faultplane_agent import bootstrap_dir, protocol
+from faultplane_agent.zenoh_link import runtime_environment
 
 AddParser = Callable[..., argparse.ArgumentParser]
 
@@ -256,6 +257,7 @@ def run_environment(connection: Connection, base: dict[str, str]) -> dict[str, s
     env.update(connection.agent_env)
     env[protocol.ENV_ENDPOINT] = connection.endpoint
     env[protocol.ENV_SESSION] = connection.session
+    env.update(runtime_environment(env))
     boot = bootstrap_dir()
     path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != boot]
     env["PYTHONPATH"] = os.pathsep.join([boot, *path])

@@ -18,7 +18,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from faultplane_agent import protocol
-from faultplane_agent.zenoh_link import ChannelWorkers, listen_auth, peer_config
+from faultplane_agent.zenoh_link import (
+    ChannelWorkers,
+    listen_auth,
+    one_worker_runtime,
+    peer_config,
+)
 
 from .events import AgentJoined, AgentLost, EventBus, agent_event
 
@@ -42,6 +47,7 @@ class AgentInfo:
     publishers: list[dict[str, Any]] = field(default_factory=list)
     subscriptions: list[dict[str, Any]] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)
+    faults_revision: int = -1  # of the agent's fault table, as ``faults`` describes it
     argv: list[str] = field(default_factory=list)
     in_process: bool = False
     joined_at: float = 0.0
@@ -55,11 +61,19 @@ class AgentInfo:
         self.nodes = list(body.get("nodes", []))
         self.publishers = list(body.get("publishers", []))
         self.subscriptions = list(body.get("subscriptions", []))
-        self.faults = list(body.get("faults", []))
+        self.update_faults(body)
         self.argv = list(body.get("argv", []))
         self.in_process = bool(body.get("in_process", False))
         self.has_state = True
         self.came_up = self.came_up or bool(self.nodes)
+
+    def update_faults(self, body: dict[str, Any]) -> None:
+        """Take the faults ``body`` (a state or a command's ack) describes, unless this
+        already holds a newer description (an ack overtaking a state in flight)."""
+        revision = int(body.get("faults_revision", -1))
+        if "faults" in body and revision >= self.faults_revision:
+            self.faults = list(body["faults"])
+            self.faults_revision = revision
 
     def topics(self) -> set[str]:
         return {e["topic"] for e in self.publishers} | {e["topic"] for e in self.subscriptions}
@@ -103,8 +117,9 @@ class ControlPlane:
         import zenoh
 
         sid = self.session_id
-        self._session = session = zenoh.open(peer_config(
-            listen=[self.listen], tls=self._tls, auth=listen_auth(self._auth_file)))
+        with one_worker_runtime():
+            self._session = session = zenoh.open(peer_config(
+                listen=[self.listen], tls=self._tls, auth=listen_auth(self._auth_file)))
         fifo = zenoh.handlers.FifoChannel
         tokens = session.liveliness().declare_subscriber(
             protocol.agent_tokens_selector(sid), fifo(1024), history=True)
@@ -333,6 +348,7 @@ class ControlPlane:
                     # that does not name it (it gets the fault set when it joins).
                     if agent in expected:
                         acks[agent] = env.body
+                        self._note_ack(agent, env.body)
             pending = expected - set(acks) - self._lost_now(expected)
             if pending:
                 # Do not spin: an agent that is still connecting gets a moment.
@@ -344,6 +360,15 @@ class ControlPlane:
     def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult:
         """:meth:`command` to every agent known now, waiting for each."""
         return self.command(kind, body, self.agent_ids(), timeout)
+
+    def _note_ack(self, agent_id: str, body: dict[str, Any]) -> None:
+        # An ack of a change carries the agent's faults: agents publish no state after
+        # a command (that publication cost every agent and the coordinator as much again).
+        if "faults" in body:
+            with self._cond:
+                info = self._agents.get(agent_id)
+                if info is not None:
+                    info.update_faults(body)
 
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:

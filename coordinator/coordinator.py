@@ -27,7 +27,7 @@ from typing import IO, Any
 
 import faultplane_agent
 from faultplane_agent import protocol
-from faultplane_agent.zenoh_link import auth_dictionary
+from faultplane_agent.zenoh_link import auth_dictionary, runtime_environment
 
 from . import shm
 from .control import AgentInfo, ControlPlane
@@ -478,6 +478,7 @@ class Coordinator:
             env[protocol.ENV_ENDPOINT] = self.endpoint
             env[protocol.ENV_SESSION] = self.session_id
             env[protocol.ENV_SECRET_FILE] = str(self.secret_file)
+            env.update(runtime_environment(env))
             if self.tls_file is not None:
                 env[protocol.ENV_TLS_CONFIG] = str(self.tls_file)
         elif path:

@@ -105,7 +105,7 @@ class DelayLine:
         self._queue: deque[tuple[float, float, Callable[[], None]]] = deque()
         self._lock = threading.Lock()
         self._last_due = 0.0
-        self._rng = random.Random()
+        self._rng: random.Random | None = None  # made on first jitter: seeding reads urandom
         self._on_overflow = on_overflow
         # Set by close() when the topic's last delay fault goes: a publish that was
         # already under way then sends its message at once (or, while the backlog
@@ -131,7 +131,11 @@ class DelayLine:
         On a closed line with nothing left to drain ``release`` runs now, in the
         caller's thread (False too).
         """
-        offset = ms + (self._rng.uniform(-jitter_ms / 2, jitter_ms / 2) if jitter_ms else 0.0)
+        offset = ms
+        if jitter_ms:
+            if self._rng is None:
+                self._rng = random.Random()
+            offset += self._rng.uniform(-jitter_ms / 2, jitter_ms / 2)
         with self._lock:
             now = time.monotonic()
             if self._closed and not self._queue:

@@ -558,3 +558,43 @@ def test_wait_for_fails_at_once_when_a_child_exits_with_an_error(
     # One that failed before the wait began is reported at once too.
     with pytest.raises(ChildExitedError):
         faultplane.wait_for_graph(["/wf_broken"], timeout=60)
+
+
+def _zenoh_threads(pid: int) -> set[str]:
+    names = set()
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError), open(f"/proc/{pid}/task/{task}/comm") as fh:
+            names.add(fh.read().strip())
+    return {n for n in names if n.split("-")[0] in {"app", "acc", "net", "rx", "tx"}}
+
+
+def test_agent_runs_zenoh_on_one_worker_and_keeps_a_runtime_the_user_chose(
+        faultplane: Coordinator) -> None:
+    lean = faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "chatter",
+                             "--ros-args", "-r", "__node:=lean_talker"])
+    chosen = faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "chatter",
+                               "--ros-args", "-r", "__node:=chosen_talker"],
+                              env={"ZENOH_RUNTIME": "(app: (worker_threads: 2))"})
+    faultplane.wait_for(["/lean_talker", "/chosen_talker"], timeout=30)
+    # Only the app pool (its worker, and a blocking thread Zenoh may add to it).
+    assert {n.split("-")[0] for n in _zenoh_threads(lean.pid)} == {"app"}, (
+        f"the agent's process runs Zenoh threads {_zenoh_threads(lean.pid)}, not one pool")
+    # The user's runtime: Zenoh's rx/tx pools stay (only app was resized).
+    assert {"rx-0", "tx-0"} <= _zenoh_threads(chosen.pid), _zenoh_threads(chosen.pid)
+
+
+def test_agent_directory_knows_a_fault_as_soon_as_the_barrier_returns(
+        faultplane: Coordinator) -> None:
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "chatter",
+                      "--ros-args", "-r", "__node:=ack_talker"])
+    faultplane.wait_for(["/ack_talker"], timeout=30)
+    from faultplane import drop_messages
+
+    def talker_faults() -> list[str]:
+        agent = next(a for a in faultplane.agents() if a.nodes == ["/ack_talker"])
+        return [f["fault_id"] for f in agent.faults]
+
+    # The ack carries the faults (no state publication follows a command): no wait here.
+    with drop_messages("/chatter", 0.5, seed=1, coordinator=faultplane) as fault:
+        assert talker_faults() == [fault.fault_id]
+    assert talker_faults() == []
