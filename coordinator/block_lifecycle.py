@@ -1,16 +1,16 @@
 """What every ``with`` block of a run shares: entered once, on one coordinator, listening.
 
-``FaultBlock`` and ``KillNodeBlock`` derive from :class:`RunBlock`: the entry calls
-:meth:`RunBlock.enter_once` (the given coordinator, else the current one), the block
-hears the run's events through :meth:`RunBlock.on_event` between :meth:`listen` and
-:meth:`stop_listening`.
+``FaultBlock``, ``KillNodeBlock`` and ``CaptureBlock`` derive from :class:`RunBlock`: the
+entry calls :meth:`RunBlock.enter_once` (the given coordinator, else the current one), the
+block
+hears the run's typed events (:mod:`faultplane.events`) through :meth:`RunBlock.on_event`
+between :meth:`listen` and :meth:`stop_listening`.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 from .coordinator import Coordinator, resolve_coordinator
+from .events import Event
 
 
 class RunBlock:
@@ -32,6 +32,11 @@ class RunBlock:
         return self._coordinator
 
     @property
+    def entered(self) -> bool:
+        """True once the entry resolved a coordinator."""
+        return self._coordinator is not None
+
+    @property
     def coordinator(self) -> Coordinator:
         """The coordinator the entry resolved (RuntimeError before the entry)."""
         if self._coordinator is None:
@@ -39,10 +44,10 @@ class RunBlock:
         return self._coordinator
 
     def listen(self) -> None:
-        self.coordinator.add_event_listener(self.on_event)
+        self.coordinator.events.subscribe(self.on_event)
 
     def stop_listening(self) -> None:
-        self.coordinator.remove_event_listener(self.on_event)
+        self.coordinator.events.unsubscribe(self.on_event)
 
-    def on_event(self, event: dict[str, Any]) -> None:
+    def on_event(self, event: Event) -> None:
         """One event of the run while the block listens (nothing by default)."""

@@ -18,7 +18,8 @@ from types import TracebackType
 
 from faultplane_agent import __version__
 
-from ..coordinator import Coordinator, resolve_coordinator
+from ..block_lifecycle import RunBlock
+from ..coordinator import Coordinator
 from ..events import (
     AgentJoined,
     AgentPresent,
@@ -39,8 +40,10 @@ log = logging.getLogger("faultplane.capture")
 _counter = itertools.count(1)
 
 
-class CaptureBlock:
+class CaptureBlock(RunBlock):
     """The ``with`` block :func:`mcap_capture` returns (entered once)."""
+
+    what = "capture"
 
     def __init__(self, path: str | os.PathLike[str] | None, topics: Iterable[str] | None, *,
                  coordinator: Coordinator | None, include_published: bool, qos_depth: int,
@@ -56,16 +59,14 @@ class CaptureBlock:
             raise ValueError(f"match_timeout must be >= 0, got {match_timeout!r}")
         if not isinstance(include_published, bool):
             raise TypeError("include_published must be a bool")
+        super().__init__(coordinator)
         self._include_published = include_published
         self._requested_path = Path(path) if path is not None else None
-        self._requested_coordinator = coordinator
         self._qos_depth = qos_depth
         self._compression = compression
         self._event_schema = event_schema
         self._match_timeout = match_timeout
-        self._entered = False
         self._stop = threading.Event()
-        self._coord: Coordinator | None = None
         self._writer: CaptureWriter | None = None
         self._timeline: Timeline | None = None
         self._recorder: Recorder | None = None
@@ -74,10 +75,7 @@ class CaptureBlock:
 
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> Capture:
-        if self._entered:
-            raise RuntimeError("a capture block can be entered only once")
-        self._entered = True
-        coord = self._coord = resolve_coordinator(self._requested_coordinator)
+        coord = self.enter_once()
         test_id = current_test_id()
         path = self._requested_path or _default_path(coord, test_id)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -96,7 +94,7 @@ class CaptureBlock:
         try:
             writer.open()
             cap.started_at = time.time()
-            coord.events.subscribe(self._on_event)
+            self.listen()
             self._write_start_events(coord)
             writer.start()
             recorder.start(coord.graph.node.context,
@@ -127,7 +125,7 @@ class CaptureBlock:
             record(AgentPresent(time=now, agent=agent.agent_id, pid=agent.pid,
                                 nodes=list(agent.nodes)))
 
-    def _on_event(self, event: Event) -> None:
+    def on_event(self, event: Event) -> None:
         assert self._timeline is not None
         self._timeline.record(event)
         if self._tap is not None and isinstance(event, AgentJoined) and \
@@ -158,8 +156,8 @@ class CaptureBlock:
             except Exception as e:
                 log.debug("faultplane capture: cleanup failed", exc_info=True)
                 errors.append(f"{type(e).__name__}: {e}")
-        if self._coord is not None:
-            self._coord.events.unsubscribe(self._on_event)
+        if self.entered:
+            self.stop_listening()
         if writer is None or cap is None:
             return errors[0] if errors else None
         opened = writer.opened
@@ -192,7 +190,7 @@ class CaptureBlock:
             "stopped_at": _iso(cap.stopped_at),
             "topics": json.dumps(cap.topics, sort_keys=True),
             "skipped_topics": json.dumps(cap.skipped, sort_keys=True),
-            "domain_id": str(getattr(self._coord, "domain_id", "")),
+            "domain_id": str(self.coordinator.domain_id),
             "recorder_node": cap.recorder_node,
             "include_published": json.dumps(self._include_published),
             "host": socket.gethostname(),

@@ -23,7 +23,8 @@ from ..block_lifecycle import RunBlock
 from ..control import CommandResult
 from ..coordinator import Coordinator
 from ..errors import BarrierTimeout, RemoteMutatorError
-from ..events import AgentLost
+from ..events import AgentLost, Event
+from ..events import MutatorError as MutatorErrorEvent
 from ..fault_set import Installed
 from ..graph import poll_graph
 from ..interrupts import run_to_completion
@@ -217,16 +218,17 @@ class FaultBlock(RunBlock):
             raise interrupt
 
     # ------------------------------------------------------------------ events
-    def on_event(self, event: dict[str, Any]) -> None:
-        if event.get("fault_id") == self.spec.fault_id:
+    def on_event(self, event: Event) -> None:
+        if getattr(event, "fault_id", None) == self.spec.fault_id:
+            record = event.to_dict()
             with self._lock:
-                self.handle.events.append(event)
-                if event.get("event") == "mutator_error":
-                    self._errors.append(event)
+                self.handle.events.append(record)
+                if isinstance(event, MutatorErrorEvent):
+                    self._errors.append(record)
                     self._error_arrived.set()
-        elif event.get("event") == "agent_lost":
+        elif isinstance(event, AgentLost):
             with self._lock:
-                self.handle.lost_agents.append(event)
+                self.handle.lost_agents.append(event.to_dict())
 
     def _note_lost(self, coord: Coordinator, agent_ids: set[str]) -> None:
         """Report ``agent_ids`` as lost, also if their agent_lost event is still on its way."""

@@ -17,7 +17,7 @@ import psutil
 
 from ..block_lifecycle import RunBlock
 from ..coordinator import Coordinator
-from ..events import Event, NodeExit, NodeKill, NodeRespawn
+from ..events import AgentJoined, AgentLost, Event, NodeExit, NodeKill, NodeRespawn
 from ..graph import poll_graph
 from ..names import validate_node_name
 from ..processes import (
@@ -238,8 +238,8 @@ class KillNodeBlock(RunBlock):
                                    time=info.exited_at))
 
     # ------------------------------------------------------------------ live updates
-    def on_event(self, event: dict[str, Any]) -> None:
-        if event.get("event") in ("agent_joined", "agent_lost") and self._watch is not None:
+    def on_event(self, event: Event) -> None:
+        if isinstance(event, AgentJoined | AgentLost) and self._watch is not None:
             self._watch.wake()
 
     def _on_respawn(self, respawn: Respawn) -> None:
