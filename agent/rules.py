@@ -43,15 +43,23 @@ class MutatorError(TypeError):
     """The mutator returned something that is not a message of the topic's type."""
 
 
-def _number(params: Mapping[str, Any], name: str, default: float | None = None) -> float:
-    """A finite number parameter (ValueError naming it otherwise)."""
-    value = params.get(name, default)
+def finite_number(name: str, value: object) -> float:
+    """``value`` as a float if it is a finite int or float (not a bool): TypeError for
+    another type, ValueError for NaN or an infinity, both naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     number = float(value)
     if not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return number
+
+
+def _number(params: Mapping[str, Any], name: str, default: float | None = None) -> float:
+    """A finite number parameter (a ValueError naming it otherwise: an agent refuses)."""
+    try:
+        return finite_number(name, params.get(name, default))
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def _check_drop(params: Mapping[str, Any]) -> None:

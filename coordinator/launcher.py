@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -91,36 +91,47 @@ class ChildProcess:
 
     def wait_for_run(self, count: int, timeout: float) -> bool:
         """Wait until the child has started ``count`` runs (a respawn adds one)."""
-        deadline = time.monotonic() + timeout
-        with self._changed:
-            while len(self.runs) < count:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._changed.wait(remaining)
-            return True
+        return self._wait_until(lambda: len(self.runs) >= count, timeout)
 
     def wait_run_end(self, run: ProcessRun, timeout: float) -> bool:
         """Wait until ``run`` (one of ``runs``) ended; False on timeout."""
+        return self._wait_until(lambda: run.ended_at is not None, timeout)
+
+    def wait(self, timeout: float) -> int | None:
+        """Wait for the current run to end; its return code, or None on timeout."""
+        if not self._wait_until(lambda: not self.is_running(), timeout):
+            return None
+        return self.returncode
+
+    def _wait_until(self, condition: Callable[[], bool], timeout: float) -> bool:
         deadline = time.monotonic() + timeout
         with self._changed:
-            while run.ended_at is None:
+            while not condition():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
                 self._changed.wait(remaining)
             return True
 
-    def wait(self, timeout: float) -> int | None:
-        """Wait for the current run to end; its return code, or None on timeout."""
-        deadline = time.monotonic() + timeout
+    @property
+    def popen(self) -> subprocess.Popen[bytes] | None:
+        """The ``Popen`` of the current run (None before the first)."""
+        return self._popen
+
+    def begin_run(self, popen: subprocess.Popen[bytes]) -> None:
+        """Record a run just started (the launcher calls this at each start)."""
         with self._changed:
-            while self.is_running():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._changed.wait(remaining)
-            return self.returncode
+            self._popen = popen
+            self.runs.append(ProcessRun(pid=popen.pid, started_at=time.time()))
+            self._changed.notify_all()
+
+    def end_run(self, returncode: int) -> ProcessRun:
+        """Record that the current run exited with ``returncode``; that run."""
+        with self._changed:
+            run = self.runs[-1]
+            run.ended_at, run.returncode = time.time(), returncode
+            self._changed.notify_all()
+        return run
 
     def log_tail(self, lines: int = 20) -> str:
         try:
@@ -280,22 +291,16 @@ class Launcher:
             logfile.close()
         if self._guardian is not None:
             self._guardian.watch_group(popen.pid)
-        with child._changed:
-            child._popen = popen
-            child.runs.append(ProcessRun(pid=popen.pid, started_at=time.time()))
-            child._changed.notify_all()
+        child.begin_run(popen)
         self.events.emit(ProcessStarted(name=child.name, pid=popen.pid, run=len(child.runs)))
 
     def _supervise(self, child: ChildProcess, env: dict[str, str],
                    cwd: str | os.PathLike[str] | None) -> None:
         while True:
-            popen = child._popen
+            popen = child.popen
             assert popen is not None
             code = popen.wait()
-            with child._changed:
-                run = child.runs[-1]
-                run.ended_at, run.returncode = time.time(), code
-                child._changed.notify_all()
+            run = child.end_run(code)
             self.events.emit(ProcessExited(name=child.name, pid=run.pid, returncode=code))
             if not child.respawn or self._stopping.wait(child.respawn_delay):
                 return

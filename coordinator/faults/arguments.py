@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 
+# The rulebook's (one check of a number for both sides), for the fault modules.
+from faultplane_agent.rules import finite_number
 
-def finite_number(name: str, value: object) -> float:
-    """``value`` as a float if it is a finite int or float (not a bool), else an error."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return number
+__all__ = ["finite_number", "optional_int", "targets"]
 
 
 def optional_int(name: str, value: object) -> int | None:

@@ -187,12 +187,42 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
     """
     validate_node_name(name)
     me = os.getpid()
-    host = socket.gethostname()
     explicit: dict[int, HostProcess] = {}
     implicit: dict[int, HostProcess] = {}
+    agent_pids, elsewhere = _from_agents(coord, name, explicit)
+    _from_children(coord, name, explicit, implicit, skip=agent_pids | {me})
+    for hit in scan_processes(name, coord.domain_id, exclude=agent_pids):
+        table = explicit if name in hit.names.explicit else implicit
+        table.setdefault(hit.process.pid, HostProcess(
+            pid=hit.process.pid, create_time=hit.create_time,
+            source="cmdline" if table is explicit else "executable", cmdline=hit.cmdline,
+            nodes=sorted(hit.names.explicit or hit.names.implicit), process=hit.process,
+            child=coord.launcher.child_by_pid(hit.process.pid)))
+    for table in (explicit, implicit):
+        if table:
+            return _only_candidate(name, table, me)
+    if elsewhere:
+        raise RuntimeError(f"node {name} is hosted on another host ({', '.join(elsewhere)}): "
+                           "only processes of this host can be signalled")
+    if me & 0xFFFF in graph_pids(coord).get(name, set()):  # a node here, and no agent
+        raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
+                           "faultplane will not signal itself")
+    return None
+
+
+# ---------------------------------------------------------------------- graph pids
+EPROSIMA_VENDOR = b"\x01\x0f"
+# Topics every rclpy node publishes on unless told not to.
+_NODE_TOPICS = ("/rosout", "/parameter_events")
+
+
+def _from_agents(coord: Coordinator, name: str,
+                 explicit: dict[int, HostProcess]) -> tuple[set[int], list[str]]:
+    """Add the agents that report ``name`` on this host; (every agent pid on this host,
+    where else the name is hosted)."""
+    host = socket.gethostname()
     agent_pids: set[int] = set()
     elsewhere: list[str] = []
-    launcher = coord.launcher
     for agent in coord.agents():
         on_this_host = not agent.host or agent.host == host
         if on_this_host:
@@ -208,9 +238,16 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
         explicit.setdefault(agent.pid, HostProcess(
             pid=agent.pid, create_time=create_time_of(proc, 0.0), source="agent",
             cmdline=_cmdline(proc) or list(agent.argv), nodes=list(agent.nodes),
-            process=proc, child=launcher.child_by_pid(agent.pid), agent_id=agent.agent_id))
+            process=proc, child=coord.launcher.child_by_pid(agent.pid),
+            agent_id=agent.agent_id))
+    return agent_pids, elsewhere
+
+
+def _from_children(coord: Coordinator, name: str, explicit: dict[int, HostProcess],
+                   implicit: dict[int, HostProcess], skip: set[int]) -> None:
+    """Add the running children whose command line names ``name`` (not in ``skip``)."""
     for child in coord.children():
-        if not child.is_running() or child.pid in agent_pids or child.pid == me:
+        if not child.is_running() or child.pid in skip:
             continue
         names = node_names_from_cmdline(child.argv)
         if name not in names:
@@ -223,41 +260,23 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
             pid=child.pid, create_time=create_time_of(proc, 0.0),
             source="child" if table is explicit else "executable", cmdline=list(child.argv),
             nodes=sorted(names.explicit or names.implicit), process=proc, child=child))
-    for hit in scan_processes(name, coord.domain_id, exclude=agent_pids):
-        table = explicit if name in hit.names.explicit else implicit
-        table.setdefault(hit.process.pid, HostProcess(
-            pid=hit.process.pid, create_time=hit.create_time,
-            source="cmdline" if table is explicit else "executable", cmdline=hit.cmdline,
-            nodes=sorted(hit.names.explicit or hit.names.implicit), process=hit.process,
-            child=launcher.child_by_pid(hit.process.pid)))
-    for table in (explicit, implicit):
-        if not table:
-            continue
-        # Wrappers repeat a command line; an agent's report is never a wrapper's.
-        kept = set(drop_ancestors(table, parent_of))
-        candidates = [c for pid, c in table.items() if pid in kept or c.source == "agent"]
-        if len(candidates) > 1:
-            raise AmbiguousNodeError(
-                f"node {name} maps to {len(candidates)} live processes, refusing to guess: "
-                + "; ".join(c.describe() + (" = this test process" if c.pid == me else "")
-                            for c in candidates), candidates)
-        if candidates[0].pid == me:
-            raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
-                               "faultplane will not signal itself")
-        return candidates[0]
-    if elsewhere:
-        raise RuntimeError(f"node {name} is hosted on another host ({', '.join(elsewhere)}): "
-                           "only processes of this host can be signalled")
-    if me & 0xFFFF in graph_pids(coord).get(name, set()):  # a node here, and no agent
+
+
+def _only_candidate(name: str, table: dict[int, HostProcess], me: int) -> HostProcess:
+    """The one process of ``table`` hosting ``name``: AmbiguousNodeError for several,
+    RuntimeError if it is this process."""
+    # Wrappers repeat a command line; an agent's report is never a wrapper's.
+    kept = set(drop_ancestors(table, parent_of))
+    candidates = [c for pid, c in table.items() if pid in kept or c.source == "agent"]
+    if len(candidates) > 1:
+        raise AmbiguousNodeError(
+            f"node {name} maps to {len(candidates)} live processes, refusing to guess: "
+            + "; ".join(c.describe() + (" = this test process" if c.pid == me else "")
+                        for c in candidates), candidates)
+    if candidates[0].pid == me:
         raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
                            "faultplane will not signal itself")
-    return None
-
-
-# ---------------------------------------------------------------------- graph pids
-EPROSIMA_VENDOR = b"\x01\x0f"
-# Topics every rclpy node publishes on unless told not to.
-_NODE_TOPICS = ("/rosout", "/parameter_events")
+    return candidates[0]
 
 
 def graph_pids(coord: Coordinator) -> dict[str, set[int]]:
