@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import pytest
 
@@ -51,3 +53,29 @@ def shell_env() -> dict[str, str]:
             if not k.startswith(("FAULTPLANE_", "ROS_", "FASTDDS_"))
             and k not in ("AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
                           "LD_LIBRARY_PATH")}
+
+
+@contextlib.contextmanager
+def serving(queryable: Any, answer: Callable[[Any], None]) -> Iterator[None]:
+    """Answer every query of a Zenoh ``queryable`` with ``answer(query)`` (then drop it,
+    which sends the final reply) in a thread of the block; the thread is joined at exit."""
+    stop = threading.Event()
+
+    def serve() -> None:
+        while not stop.is_set():
+            query = queryable.try_recv()
+            if query is None:
+                stop.wait(0.005)
+                continue
+            try:
+                answer(query)
+            finally:
+                query.drop()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(5)

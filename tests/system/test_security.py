@@ -27,7 +27,7 @@ import pytest
 from faultplane import ChildProcess, Coordinator, corrupt_topic, drop_messages
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import peer_config
-from tests.helpers import PYTHON, node_script, wait_until
+from tests.helpers import PYTHON, node_script, serving, wait_until
 from tests.system.test_reliability import (
     Stranger,
     Stream,
@@ -169,30 +169,20 @@ def _answering_fault_set_queries_first(coord: Coordinator, payloads: list[bytes]
         with stranger(coord.endpoint, coord._secret) as client:
             queryable = client.session.declare_queryable(protocol.fault_set_key(sid),
                                                          zenoh.handlers.FifoChannel(16))
-            stop = threading.Event()
 
-            def serve() -> None:
-                while not stop.is_set():
-                    query = queryable.try_recv()
-                    if query is None:
-                        stop.wait(0.005)
-                        continue
-                    for payload in payloads:
-                        query.reply(protocol.fault_set_key(sid), payload)
-                    query.drop()
-                    answered.set()
+            def answer(query: Any) -> None:
+                for payload in payloads:
+                    query.reply(protocol.fault_set_key(sid), payload)
+                answered.set()
 
-            server = threading.Thread(target=serve, daemon=True)
-            server.start()
             try:
-                yield
-                assert answered.is_set(), "the stranger's queryable never got the query"
-                wait_until(lambda: _fault_set_rejections(joining) >= len(payloads), 20,
-                           f"the joining agent's {len(payloads)} rejections of the "
-                           f"stranger's fault sets")
+                with serving(queryable, answer):
+                    yield
+                    assert answered.is_set(), "the stranger's queryable never got the query"
+                    wait_until(lambda: _fault_set_rejections(joining) >= len(payloads), 20,
+                               f"the joining agent's {len(payloads)} rejections of the "
+                               f"stranger's fault sets")
             finally:
-                stop.set()
-                server.join(5)
                 queryable.undeclare()
     finally:
         coord.control.set_fault_set_provider(real_provider)
@@ -449,21 +439,10 @@ def test_mutual_tls_between_peers_with_faultplanes_config(tmp_path: Path) -> Non
     secret, sid = os.urandom(32), "tls-session"
     queryable = server.declare_queryable("faultplane/tls/ping", zenoh.handlers.FifoChannel(8))
 
-    stop = threading.Event()
-
-    def serve() -> None:
-        while not stop.is_set():
-            query = queryable.try_recv()
-            if query is None:
-                stop.wait(0.005)
-                continue
-            env = protocol.verify(secret, sid, query.payload.to_bytes())
-            query.reply("faultplane/tls/ping",
-                        protocol.sign(secret, sid, protocol.MSG_ACK, {"echo": env.id}))
-            query.drop()
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
+    def echo(query: Any) -> None:
+        env = protocol.verify(secret, sid, query.payload.to_bytes())
+        query.reply("faultplane/tls/ping",
+                    protocol.sign(secret, sid, protocol.MSG_ACK, {"echo": env.id}))
 
     def ping(tls: dict[str, Any], attempts_s: float) -> str | None:
         client = zenoh.open(_tls_config(endpoint, tls, listen=False))
@@ -486,22 +465,20 @@ def test_mutual_tls_between_peers_with_faultplanes_config(tmp_path: Path) -> Non
                 "connect_private_key": str(key), "enable_mtls": True}
 
     try:
-        assert ping(trusted(certs["client"], certs["client_key"]), 15), \
-            "a client with a certificate of the run's CA could not talk over TLS"
-        # Refused: no client certificate, a certificate of another CA, a server of
-        # another CA (the client trusts only the rogue CA).
-        assert ping({"root_ca_certificate": str(certs["ca"])}, 1.5) is None
-        assert ping(trusted(certs["rogue"], certs["rogue_key"]), 1.5) is None
-        assert ping({"root_ca_certificate": str(certs["rogue_ca"]),
-                     "connect_certificate": str(certs["rogue"]),
-                     "connect_private_key": str(certs["rogue_key"]), "enable_mtls": True},
-                    1.5) is None
+        with serving(queryable, echo):
+            assert ping(trusted(certs["client"], certs["client_key"]), 15), \
+                "a client with a certificate of the run's CA could not talk over TLS"
+            # Refused: no client certificate, a certificate of another CA, a server of
+            # another CA (the client trusts only the rogue CA).
+            assert ping({"root_ca_certificate": str(certs["ca"])}, 1.5) is None
+            assert ping(trusted(certs["rogue"], certs["rogue_key"]), 1.5) is None
+            assert ping({"root_ca_certificate": str(certs["rogue_ca"]),
+                         "connect_certificate": str(certs["rogue"]),
+                         "connect_private_key": str(certs["rogue_key"]),
+                         "enable_mtls": True}, 1.5) is None
     finally:
-        stop.set()
-        thread.join(5)
         queryable.undeclare()
         server.close()  # type: ignore[no-untyped-call]
-
 
 
 def test_a_whole_run_over_mutual_tls(tmp_path: Path) -> None:
@@ -616,8 +593,12 @@ def test_a_process_without_the_runs_secret_cannot_open_a_session(
     insider = _Eavesdropper(client(connect_auth(faultplane._secret)), sid)
     try:
         wait_until(lambda: insider.seen["tokens"], 10, "the insider's view of the tokens")
-        with drop_messages(s.topic, 1.0):
+        with drop_messages(s.topic, 1.0):  # commands
             pass
+        # A state publication: an agent that joins publishes its state (a command's ack
+        # carries what changed, so the drop block above published none).
+        faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "auth_late",
+                          "--ros-args", "-r", "__node:=auth_late"])
         # By then the outsiders have had 3 s of connect retries (0.1-0.5 s apart).
         wait_until(lambda: all(insider.seen.values()) and time.monotonic() - opened > 3.0,
                    20, "the insider's tokens, publications and commands")
