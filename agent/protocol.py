@@ -33,7 +33,10 @@ from collections.abc import Container, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-import orjson
+try:
+    import orjson
+except ImportError:  # an interpreter without it gets no agent (the bootstrap says why)
+    orjson = None  # type: ignore[assignment]
 
 # 2: commands name their recipients (``to``), replies the message they answer (``re``).
 PROTOCOL_VERSION = 2

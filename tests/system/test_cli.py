@@ -97,7 +97,8 @@ def test_a_python_without_the_agents_dependencies_warns_in_one_line(tmp_path: Pa
     (wrapt_only / "wrapt").symlink_to(Path(wrapt.__file__).parent)
     with Coordinator(in_process_agent=False) as coord:
         session_file = coord.run_dir / "session.json"
-        for extra_path, missing in ((None, "zenoh, wrapt"), (wrapt_only, "zenoh")):
+        for extra_path, missing in ((None, "zenoh, wrapt, orjson"),
+                                    (wrapt_only, "zenoh, orjson")):
             env = shell_env()
             if extra_path is not None:
                 env["PYTHONPATH"] = str(extra_path)
