@@ -1,7 +1,9 @@
 """The agent's fault table: every fault installed in this process, and its commands.
 
 Installs are checked by the rulebook (``faultplane_agent.rules``) and built by their
-kind's stage (``faultplane_agent.interceptors``); this module names no kind.
+kind's stage (``faultplane_agent.interceptors``); this module names no kind. A fault's
+chain is the one of its kind's endpoint (``rules.endpoint_of``: a topic's or a
+service's), attached to the endpoints its placement names (``_attach``).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 from . import interceptors, rules
@@ -18,7 +21,12 @@ from .interceptors.delay import DelayLine
 from .protocol import FaultSpec
 from .publish_hook import StartupGate
 from .registry import Registry, SubscriptionEntry
+from .service_chain import ServiceChain
+from .service_chain import attach as attach_service
 from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscription
+
+# The chain of each kind of endpoint (``KindRules.endpoint``).
+CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain}
 
 log = logging.getLogger("faultplane.agent.chain")
 
@@ -40,6 +48,14 @@ class FaultTable:
         self._faults: dict[str, InstalledFault] = {}
         self._removed: OrderedDict[str, int] = OrderedDict()
         self._chains: dict[tuple[str, str], TopicChain] = {}
+        # Per placement: attach a chain to (or detach it from) its endpoints here, and
+        # count the endpoints a fault matches.
+        self._attach: dict[str, Callable[[TopicChain, bool], None]] = {
+            "publisher": self._attach_publishers,
+            "subscriber": self._attach_subscriptions,
+            "server": lambda chain, active: attach_service(registry, chain, "server", active),
+            "client": lambda chain, active: attach_service(registry, chain, "client", active),
+        }
 
     # ------------------------------------------------------------------ commands
     def install(self, spec: FaultSpec, mutator_blob: str | None = None) -> dict[str, Any]:
@@ -56,7 +72,8 @@ class FaultTable:
             rules.validate(spec, [f.spec for f in chain.faults] if chain else [])
             fault = self._build(spec, mutator_blob)
             if chain is None:
-                chain = self._chains[key] = TopicChain(
+                chain_type = CHAIN_TYPES[rules.endpoint_of(spec.kind)]
+                chain = self._chains[key] = chain_type(
                     spec.topic, spec.placement, self._events, on_drained=self._drained)
             if fault.here:
                 interceptors.stage_for(spec.kind).installed(chain, fault)
@@ -166,6 +183,8 @@ class FaultTable:
         # One thread left, no locks: threads that held them did not survive the fork.
         for entry in self._registry.publishers_in_forked_child():
             entry.interceptor = None
+        for service_entry in self._registry.services_in_forked_child():
+            service_entry.interceptor = None
         for chain in list(self._chains.values()):
             for wrapped in chain.wrapped_subscriptions.values():
                 wrapped.restore()
@@ -199,13 +218,19 @@ class FaultTable:
 
     def _apply(self, chain: TopicChain) -> None:
         active = any(f.here for f in chain.faults) or chain.line.draining
-        if chain.placement == "publisher":
-            for entry in self._registry.publishers(chain.topic):
-                if active:
-                    entry.interceptor = chain
-                elif entry.interceptor is chain:
-                    entry.interceptor = None
-            return
+        attach = self._attach.get(chain.placement)
+        if attach is None:
+            raise ValueError(f"unknown placement {chain.placement!r}")
+        attach(chain, active)
+
+    def _attach_publishers(self, chain: TopicChain, active: bool) -> None:
+        for entry in self._registry.publishers(chain.topic):
+            if active:
+                entry.interceptor = chain
+            elif entry.interceptor is chain:
+                entry.interceptor = None
+
+    def _attach_subscriptions(self, chain: TopicChain, active: bool) -> None:
         for sub_entry in self._registry.subscriptions(chain.topic):
             sub = sub_entry.ref()
             if sub is None:
@@ -244,6 +269,10 @@ class FaultTable:
         spec = fault.spec
         if not fault.here:
             return {"publishers": 0, "subscriptions": 0}
+        if spec.placement in rules.PLACEMENTS["service"]:
+            return {f"{spec.placement}s": sum(
+                1 for e in self._registry.services(spec.topic, spec.placement)
+                if fault.applies_to(e.node))}
         pubs = [e for e in self._registry.publishers(spec.topic) if fault.applies_to(e.node)]
         subs = [e for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node)]
         if spec.placement == "publisher":

@@ -1,7 +1,14 @@
-"""rclpy patches: tell the agent when nodes, publishers and subscriptions come and go.
+"""rclpy patches: tell the agent when nodes and endpoints come and go; route service calls.
 
-Installed from a post-import hook on ``rclpy.node`` (importing the agent never imports
-rclpy), idempotently, and undoable with :func:`uninstall`. The wrappers are
+Nodes, publishers, subscriptions, service servers and clients are observed from
+``Node``'s methods. Service traffic is routed through the observer where rclpy handles
+it: ``Executor._take_service`` (a request, before the server's callback, and its
+response), ``Executor._take_client`` (a response, before the client's future) and
+``Client.call_async`` (a request, before it is sent); the observer returns None for an
+endpoint without faults and rclpy's own code runs.
+
+Installed from post-import hooks on ``rclpy.node`` and ``rclpy.executors`` (importing
+the agent never imports rclpy), idempotently, and undoable with :func:`uninstall`. The wrappers are
 ``wrapt.FunctionWrapper`` objects, so ``inspect.signature`` and friends still see the
 originals. Pitfalls kept in mind:
 
@@ -35,6 +42,12 @@ class Observer(Protocol):
     def publisher_destroyed(self, node: Any, publisher: Any) -> None: ...
     def subscription_created(self, node: Any, subscription: Any, raw: bool) -> None: ...
     def subscription_destroyed(self, node: Any, subscription: Any) -> None: ...
+    def service_created(self, node: Any, endpoint: Any, role: str) -> None: ...
+    def service_destroyed(self, node: Any, endpoint: Any) -> None: ...
+    # None: no fault on this endpoint, rclpy's own method runs.
+    def take_request(self, executor: Any, server: Any) -> Any: ...
+    def take_response(self, executor: Any, client: Any) -> Any: ...
+    def call_async(self, client: Any, request: Any, send: Any) -> Any: ...
 
 
 def _notify(method: str, *args: Any) -> None:
@@ -79,6 +92,53 @@ def _destroy_subscription(wrapped: Any, instance: Any, args: Any, kwargs: Any) -
     return result
 
 
+def _create_service(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    server = wrapped(*args, **kwargs)
+    _notify("service_created", instance, server, "server")
+    return server
+
+
+def _create_client(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    client = wrapped(*args, **kwargs)
+    _notify("service_created", instance, client, "client")
+    return client
+
+
+def _destroy_service(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    endpoint = args[0] if args else kwargs.get("service", kwargs.get("client"))
+    result = wrapped(*args, **kwargs)
+    _notify("service_destroyed", instance, endpoint)
+    return result
+
+
+def _routed(method: str, *args: Any) -> Any:
+    """The observer's handling of a service event, or None to let rclpy's code run."""
+    observer = _observer
+    if observer is None:
+        return None
+    try:
+        return getattr(observer, method)(*args)
+    except Exception:  # never let the agent break the host's service traffic
+        log.exception("faultplane observer %s failed", method)
+        return None
+
+
+def _take_service(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    routed = _routed("take_request", instance, args[0])
+    return wrapped(*args, **kwargs) if routed is None else routed
+
+
+def _take_client(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    routed = _routed("take_response", instance, args[0])
+    return wrapped(*args, **kwargs) if routed is None else routed
+
+
+def _call_async(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    routed = _routed("call_async", instance, args[0] if args else kwargs["request"],
+                     lambda request: wrapped(request))
+    return wrapped(*args, **kwargs) if routed is None else routed
+
+
 def _destroy_node(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
     # Tell the observer first: after destroy_node the node's handle is gone.
     _notify("node_destroyed", instance)
@@ -92,21 +152,45 @@ _NODE_WRAPPERS = {
     "destroy_publisher": _destroy_publisher,
     "destroy_subscription": _destroy_subscription,
     "destroy_node": _destroy_node,
+    "create_service": _create_service,
+    "create_client": _create_client,
+    "destroy_service": _destroy_service,
+    "destroy_client": _destroy_service,
 }
+_EXECUTOR_WRAPPERS = {"_take_service": _take_service, "_take_client": _take_client}
+_CLIENT_WRAPPERS = {"call_async": _call_async}
+
+
+def _patch_class(cls: Any, wrappers: dict[str, Any]) -> None:
+    """Wrap ``cls``'s methods (the caller holds the lock)."""
+    import wrapt
+
+    for name, wrapper in wrappers.items():
+        original = cls.__dict__[name]
+        setattr(cls, name, wrapt.FunctionWrapper(original, wrapper))
+        _installed.append((cls, name, original))
+
+
+def _patched(cls: Any) -> bool:
+    return any(owner is cls for owner, _, _ in _installed)
 
 
 def _patch_node_module(module: Any) -> None:
-    import wrapt
-
     with _lock:
-        if _installed:
+        if _patched(module.Node):
             return
-        node_cls = module.Node
-        for name, wrapper in _NODE_WRAPPERS.items():
-            original = node_cls.__dict__[name]
-            setattr(node_cls, name, wrapt.FunctionWrapper(original, wrapper))
-            _installed.append((node_cls, name, original))
-    log.debug("rclpy.node.Node patched")
+        _patch_class(module.Node, _NODE_WRAPPERS)
+        client_cls = sys.modules["rclpy.client"].Client  # imported by rclpy.node
+        _patch_class(client_cls, _CLIENT_WRAPPERS)
+    log.debug("rclpy.node.Node and rclpy.client.Client patched")
+
+
+def _patch_executors_module(module: Any) -> None:
+    with _lock:
+        if _patched(module.Executor):
+            return
+        _patch_class(module.Executor, _EXECUTOR_WRAPPERS)
+    log.debug("rclpy.executors.Executor patched")
 
 
 def _on_rclpy_node_import(module: Any) -> None:
@@ -114,6 +198,16 @@ def _on_rclpy_node_import(module: Any) -> None:
         _patch_node_module(module)
     except Exception:  # an exception here would fail the host's `import rclpy`
         log.exception("faultplane could not patch rclpy; the agent stays inert")
+
+
+def _on_rclpy_executors_import(module: Any) -> None:
+    try:
+        _patch_executors_module(module)
+    except Exception:  # as above
+        log.exception("faultplane could not patch rclpy's executors; services are not faulted")
+
+
+_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import}
 
 
 def install(observer: Observer) -> None:
@@ -126,12 +220,14 @@ def install(observer: Observer) -> None:
         registered = _hook_registered
         _hook_registered = True
     if registered:
-        module = sys.modules.get("rclpy.node")
-        if module is not None:  # re-install after uninstall()
-            _on_rclpy_node_import(module)
+        for name, hook in _HOOKS.items():
+            module = sys.modules.get(name)
+            if module is not None:  # re-install after uninstall()
+                hook(module)
         return
-    # Fires at once if rclpy.node is already imported, otherwise on its import.
-    wrapt.register_post_import_hook(_on_rclpy_node_import, "rclpy.node")
+    # Each fires at once if its module is already imported, otherwise on its import.
+    for name, hook in _HOOKS.items():
+        wrapt.register_post_import_hook(hook, name)
 
 
 def forget_observer_in_forked_child() -> None:

@@ -1,4 +1,5 @@
-"""This process's ROS nodes, publishers and subscriptions, as the rclpy patches see them.
+"""This process's ROS nodes and endpoints (publishers, subscriptions, service servers and
+clients), as the rclpy patches see them.
 
 The registry holds weak references only: it never keeps a destroyed node alive. Every
 change calls the listeners (the agent uses one to republish its state), outside the lock.
@@ -65,6 +66,37 @@ class SubscriptionEntry:
                 "raw": self.raw}
 
 
+@dataclass(eq=False)
+class ServiceEntry:
+    """One service server or client (``role``), with its stable identity ``node#index``.
+
+    ``interceptor`` is the service's fault chain while one is active here; a client's
+    ``next_seq()`` numbers its calls from 1 (the key of its drop decisions).
+    """
+
+    node: str
+    service: str
+    type: str
+    index: int
+    role: str  # "server" or "client"
+    ref: weakref.ReferenceType[Any]
+    next_seq: Callable[[], int] = field(default_factory=lambda: itertools.count(1).__next__)
+    interceptor: Any = None
+    identity: str = ""
+
+    def __post_init__(self) -> None:
+        self.identity = f"{self.node}#{self.index}"
+
+    def describe(self) -> dict[str, Any]:
+        return {"node": self.node, "service": self.service, "type": self.type,
+                "index": self.index, "role": self.role}
+
+
+def service_type_name(srv_type: Any) -> str:
+    """``std_srvs/srv/Trigger`` for the class ``std_srvs.srv.Trigger``."""
+    return type_name(srv_type).replace("/msg/", "/srv/", 1)
+
+
 class Registry:
     """Thread-safe record of the process's nodes and their endpoints."""
 
@@ -73,6 +105,7 @@ class Registry:
         self._nodes: dict[int, tuple[str, weakref.ReferenceType[Any]]] = {}
         self._publishers: dict[int, PublisherEntry] = {}
         self._subscriptions: dict[int, SubscriptionEntry] = {}
+        self._services: dict[int, ServiceEntry] = {}  # servers and clients
         self._listeners: list[Callable[[], None]] = []
 
     # -- listeners
@@ -102,7 +135,8 @@ class Registry:
             found = self._nodes.pop(id(node), None)
             name = found[0] if found is not None else None
             removed: list[PublisherEntry] = []
-            tables: tuple[dict[int, Any], ...] = (self._publishers, self._subscriptions)
+            tables: tuple[dict[int, Any], ...] = (self._publishers, self._subscriptions,
+                                                  self._services)
             for table in tables:
                 for key, entry in list(table.items()):
                     if entry.ref() is None or entry.node == name:
@@ -194,6 +228,44 @@ class Registry:
             return [e for e in self._subscriptions.values()
                     if e.ref() is not None and (topic is None or e.topic == topic)]
 
+    # -- service servers and clients
+    def add_service(self, node: Any, endpoint: Any, role: str) -> ServiceEntry | None:
+        """Record a server (``role="server"``) or client of ``node``; its entry."""
+        node_name = self.node_name(node)
+        if node_name is None:
+            return None
+        service = str(endpoint.service_name)  # expanded and remapped, as the graph lists it
+        with self._lock:
+            index = sum(1 for e in self._services.values()
+                        if e.node == node_name and e.service == service and e.role == role)
+            entry = ServiceEntry(node=node_name, service=service,
+                                 type=service_type_name(endpoint.srv_type), index=index,
+                                 role=role, ref=weakref.ref(endpoint))
+            self._services[id(endpoint)] = entry
+        self._changed()
+        return entry
+
+    def remove_service(self, endpoint: Any) -> None:
+        with self._lock:
+            found = self._services.pop(id(endpoint), None) is not None
+        if found:
+            self._changed()
+
+    def service_entry(self, endpoint: Any) -> ServiceEntry | None:
+        """The entry of a live server or client object (None if not registered)."""
+        with self._lock:
+            return self._services.get(id(endpoint))
+
+    def services(self, service: str | None = None, role: str | None = None) -> list[ServiceEntry]:
+        with self._lock:
+            return [e for e in self._services.values()
+                    if e.ref() is not None and (service is None or e.service == service)
+                    and (role is None or e.role == role)]
+
+    def services_in_forked_child(self) -> list[ServiceEntry]:
+        """Every server and client entry, without the lock (see publishers_in_forked_child)."""
+        return list(self._services.values())
+
     def topics(self) -> Iterator[str]:
         seen = {e.topic for e in self.publishers()} | {e.topic for e in self.subscriptions()}
         return iter(sorted(seen))
@@ -203,4 +275,5 @@ class Registry:
             "nodes": self.nodes(),
             "publishers": [e.describe() for e in self.publishers()],
             "subscriptions": [e.describe() for e in self.subscriptions()],
+            "services": [e.describe() for e in self.services()],
         }

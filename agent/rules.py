@@ -103,12 +103,16 @@ class KindRules:
 
     ``check_params`` raises ValueError naming a parameter out of bounds; ``check_topic``
     (optional) checks a new fault against the open ones of its kind on its topic.
+    ``endpoint`` is what the kind's faults name and sit on: ``"topic"`` (publishers or
+    subscriptions) or ``"service"`` (servers or clients; the spec's ``topic`` is then the
+    service's name). Both sides route on it, never on the kind's name.
     """
 
     kind: str
     max_per_topic: int
     check_params: Callable[[Mapping[str, Any]], None]
     check_topic: Callable[[FaultSpec, list[FaultSpec]], None] | None = None
+    endpoint: str = "topic"
 
 
 KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
@@ -116,7 +120,21 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
     KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt),
     KindRules("delay", max_per_topic=8, check_params=_check_delay,
               check_topic=_check_delays_on_topic),
+    # On services: a response is held, dropped or mutated as a message is (same bounds).
+    KindRules("drop_requests", max_per_topic=8, check_params=_check_drop, endpoint="service"),
+    KindRules("delay_responses", max_per_topic=8, check_params=_check_delay,
+              check_topic=_check_delays_on_topic, endpoint="service"),
+    KindRules("corrupt_responses", max_per_topic=4, check_params=_check_corrupt,
+              endpoint="service"),
 )}
+
+# Where a fault on each kind of endpoint can sit (``FaultSpec.placement``).
+PLACEMENTS = {"topic": ("publisher", "subscriber"), "service": ("server", "client")}
+
+
+def endpoint_of(kind: str) -> str:
+    """``"topic"`` or ``"service"``: what faults of ``kind`` name (see ``KindRules``)."""
+    return rules_for(kind).endpoint
 
 
 def rules_for(kind: str) -> KindRules:

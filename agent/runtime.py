@@ -18,7 +18,8 @@ from typing import Any
 from . import patches, protocol
 from .fault_table import FaultTable
 from .publish_hook import PublishHooks, StartupGate, attach_publisher, detach_publisher
-from .registry import Registry
+from .registry import Registry, ServiceEntry
+from .service_chain import ServiceChain
 from .session import AgentSession
 from .tap import Tap
 from .zenoh_link import check_endpoint
@@ -116,6 +117,38 @@ class Agent:
         if subscription is not None:
             self.faults.subscription_removed(subscription)
             self.registry.remove_subscription(subscription)
+
+    def service_created(self, node: Any, endpoint: Any, role: str) -> None:
+        if self.registry.add_service(node, endpoint, role) is not None:
+            self.faults.endpoint_added()
+
+    def service_destroyed(self, node: Any, endpoint: Any) -> None:
+        if endpoint is not None:
+            self.registry.remove_service(endpoint)
+
+    def _service_chain(self, endpoint: Any) -> tuple[ServiceEntry, ServiceChain] | None:
+        entry = self.registry.service_entry(endpoint)
+        chain = entry.interceptor if entry is not None else None
+        return (entry, chain) if entry is not None and isinstance(chain, ServiceChain) else None
+
+    def take_request(self, executor: Any, server: Any) -> Any:
+        found = self._service_chain(server)
+        return found[1].take_request(found[0], server) if found else None
+
+    def take_response(self, executor: Any, client: Any) -> Any:
+        found = self._service_chain(client)
+        if not found:
+            return None
+        entry, chain = found
+        return chain.take_response(entry, client, self.registry.node_object(entry.node))
+
+    def call_async(self, client: Any, request: Any, send: Callable[[Any], Any]) -> Any:
+        entry = self.registry.service_entry(client)
+        if entry is None:
+            return None
+        seq = entry.next_seq()  # every call, faulted or not: rcl numbers them the same way
+        chain = entry.interceptor
+        return chain.call(entry, seq, request, send) if isinstance(chain, ServiceChain) else None
 
     # ------------------------------------------------------------------ control plane
     def handle_command(self, env: protocol.Envelope) -> dict[str, Any]:

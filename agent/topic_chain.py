@@ -198,7 +198,7 @@ class TopicChain:
 # ---------------------------------------------------------------------- subscriptions
 
 
-class _Deferred:
+class Deferred:
     """Runs released callbacks of one subscription in its node's executor thread."""
 
     def __init__(self, node: Any) -> None:
@@ -237,7 +237,7 @@ def wrap_subscription(subscription: Any, entry: SubscriptionEntry, chain: TopicC
     """Route ``subscription``'s messages through ``chain``; how to undo it."""
     original = subscription.callback
     takes_info = takes_message_info(original)
-    deferred = _Deferred(node) if node is not None else None
+    deferred = Deferred(node) if node is not None else None
 
     def deliver(msg: Any, info: Any) -> Any:
         return original(msg, info) if takes_info else original(msg)

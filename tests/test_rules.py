@@ -84,8 +84,13 @@ def test_nested_delays_add_up_to_the_total_cap() -> None:
 
 
 def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
-    assert {s.kind for s in interceptors.stages()} == set(rules.KINDS)
+    every = [*interceptors.stages(), *interceptors.service_stages()]
+    assert {s.kind for s in every} == set(rules.KINDS)
     assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "delay"]
+    assert [s.kind for s in interceptors.service_stages()] == [
+        "drop_requests", "corrupt_responses", "delay_responses"]
+    # A stage sits on the endpoint its rulebook entry names.
+    assert all(s.endpoint == rules.endpoint_of(s.kind) for s in every)
     with pytest.raises(ValueError, match="unknown fault kind"):
         interceptors.stage_for("pause")
 

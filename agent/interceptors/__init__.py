@@ -10,16 +10,21 @@ took it over (a held message is released by the stage itself).
 The chain and the fault table look kinds up here; they never name one. A new kind is a
 module in this package that calls :func:`register` at import, plus its import at the
 bottom of this file (and its entry in ``faultplane_agent.rules.KINDS``).
+
+A kind on services is a ``ServiceStage`` (``endpoint = "service"``, usually on
+``BaseServiceStage``): it sees a service chain's requests and responses
+(``faultplane_agent.service_chain``) instead of a topic's messages.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, cast
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
-    from ..registry import PublisherEntry
+    from ..registry import PublisherEntry, ServiceEntry
+    from ..service_chain import ServiceChain
     from ..topic_chain import InstalledFault, TopicChain
 
 # What a stage returns for a message that goes no further.
@@ -29,6 +34,45 @@ Deliver = Callable[[Any], Any]
 Defer = Callable[[Callable[[], None]], None]
 
 
+# A service request or response's key: the client's identity and its request number.
+RequestKey = tuple[str, int]
+Send = Callable[[Any], None]
+
+
+class StageLifecycle(Protocol):
+    """What every kind's stage has, on topics or services (the fault table's view)."""
+
+    kind: ClassVar[str]
+    order: ClassVar[int]
+    # True for a kind that holds messages on the chain's line (overflow is counted on it).
+    holds: ClassVar[bool]
+    # "topic" (a ``Stage``) or "service" (a ``ServiceStage``).
+    endpoint: ClassVar[str]
+
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> Any:
+        """The per-fault state (``InstalledFault.state``); raises to refuse the install."""
+
+    def installed(self, chain: TopicChain, fault: InstalledFault) -> None:
+        """``fault`` (which applies in this process) joined ``chain``."""
+
+    def removed(self, chain: TopicChain, fault: InstalledFault,
+                remaining: Sequence[InstalledFault]) -> int:
+        """``fault`` left ``chain`` (``remaining``: its kind's others); messages released."""
+
+
+class ServiceStage(StageLifecycle, Protocol):
+    """One fault kind's work in a service chain: on requests, then on their responses."""
+
+    def on_request(self, chain: ServiceChain, faults: Sequence[InstalledFault],
+                   entry: ServiceEntry, key: RequestKey, request: Any) -> Any:
+        """Before the server's callback (or the client's send): the request, or ``CONSUMED``."""
+
+    def on_response(self, chain: ServiceChain, faults: Sequence[InstalledFault],
+                    entry: ServiceEntry, key: RequestKey, response: Any, send: Send) -> Any:
+        """Before it is sent (or reaches the client's future): the response, or ``CONSUMED``
+        (dropped, or taken over: the stage calls ``send`` itself later)."""
+
+
 class Stage(Protocol):
     """One fault kind's work in a topic chain (one instance serves every chain)."""
 
@@ -36,6 +80,7 @@ class Stage(Protocol):
     order: ClassVar[int]
     # True for a kind that holds messages on the chain's line (overflow is counted on it).
     holds: ClassVar[bool]
+    endpoint: ClassVar[str]
 
     def build(self, spec: FaultSpec, mutator_blob: str | None) -> Any:
         """The per-fault state (``InstalledFault.state``); raises to refuse the install."""
@@ -62,6 +107,7 @@ class BaseStage:
     """Defaults for a stage that keeps no state of its own in the chain."""
 
     holds: ClassVar[bool] = False
+    endpoint: ClassVar[str] = "topic"
 
     def installed(self, chain: TopicChain, fault: InstalledFault) -> None:
         return None
@@ -71,10 +117,24 @@ class BaseStage:
         return 0
 
 
-_stages: dict[str, Stage] = {}
+class BaseServiceStage(BaseStage):
+    """Defaults for a service stage: requests and responses pass through."""
+
+    endpoint: ClassVar[str] = "service"
+
+    def on_request(self, chain: ServiceChain, faults: Sequence[InstalledFault],
+                   entry: ServiceEntry, key: RequestKey, request: Any) -> Any:
+        return request
+
+    def on_response(self, chain: ServiceChain, faults: Sequence[InstalledFault],
+                    entry: ServiceEntry, key: RequestKey, response: Any, send: Send) -> Any:
+        return response
 
 
-def register(stage: Stage) -> Stage:
+_stages: dict[str, StageLifecycle] = {}
+
+
+def register(stage: StageLifecycle) -> StageLifecycle:
     """Make ``stage`` the one of its kind (a module calls this once, at import)."""
     if stage.kind in _stages:
         raise ValueError(f"fault kind {stage.kind!r} is registered twice")
@@ -82,7 +142,7 @@ def register(stage: Stage) -> Stage:
     return stage
 
 
-def stage_for(kind: str) -> Stage:
+def stage_for(kind: str) -> StageLifecycle:
     """The stage of ``kind`` (ValueError for a kind this agent does not have)."""
     found = _stages.get(kind)
     if found is None:
@@ -90,13 +150,30 @@ def stage_for(kind: str) -> Stage:
     return found
 
 
+def _of_endpoint(endpoint: str) -> list[StageLifecycle]:
+    return sorted((s for s in _stages.values() if s.endpoint == endpoint), key=lambda s: s.order)
+
+
 def stages() -> tuple[Stage, ...]:
-    """Every registered stage, in chain order."""
-    return tuple(sorted(_stages.values(), key=lambda s: s.order))
+    """Every registered topic stage, in chain order."""
+    return tuple(cast("Stage", s) for s in _of_endpoint("topic"))
+
+
+def service_stages() -> tuple[ServiceStage, ...]:
+    """Every registered service stage, in chain order."""
+    return tuple(cast("ServiceStage", s) for s in _of_endpoint("service"))
 
 
 # The built-in kinds (each registers itself).
-from . import corrupt, delay, drop  # noqa: E402
+from . import (  # noqa: E402
+    corrupt,
+    corrupt_responses,
+    delay,
+    delay_responses,
+    drop,
+    drop_requests,
+)
 
-__all__ = ["CONSUMED", "BaseStage", "Stage", "corrupt", "delay", "drop", "register",
-           "stage_for", "stages"]
+__all__ = ["CONSUMED", "BaseServiceStage", "BaseStage", "ServiceStage", "Stage",
+           "StageLifecycle", "corrupt", "corrupt_responses", "delay", "delay_responses",
+           "drop", "drop_requests", "register", "service_stages", "stage_for", "stages"]

@@ -105,9 +105,7 @@ class CorruptStage(BaseStage):
     order: ClassVar[int] = 20
 
     def build(self, spec: FaultSpec, mutator_blob: str | None) -> Corruptor:
-        if not mutator_blob:
-            raise MutatorError("corrupt command carries no mutator")
-        return Corruptor(load_mutator(mutator_blob))
+        return build_corruptor(mutator_blob)
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
@@ -119,12 +117,7 @@ class CorruptStage(BaseStage):
                 msg = deserialize_message(msg, publisher.msg_type)
         else:  # the node may reuse this object: the mutator must not edit it
             msg = copy_message(msg)
-        for f in faults:
-            chain.count(f, "seen")
-            msg = self._corrupt(chain, f, msg)
-            if msg is CONSUMED:
-                return CONSUMED
-        return msg
+        return corrupt_all(chain, faults, msg)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
@@ -133,38 +126,54 @@ class CorruptStage(BaseStage):
         if raw:
             from rclpy.serialization import deserialize_message
             msg = deserialize_message(msg, msg_type)
-        for f in faults:  # msg is this callback's own object: no copy needed
-            chain.count(f, "seen")
-            msg = self._corrupt(chain, f, msg)
-            if msg is CONSUMED:
-                return CONSUMED
+        msg = corrupt_all(chain, faults, msg)  # this callback's own object: no copy needed
+        if msg is CONSUMED:
+            return CONSUMED
         if raw:
             from rclpy.serialization import serialize_message
             msg = serialize_message(msg)
         return msg
 
-    def _corrupt(self, chain: TopicChain, fault: InstalledFault, msg: Any) -> Any:
-        """The mutated message; ``CONSUMED`` if the mutator failed (unless it must raise)."""
-        if not chain.count(fault, "mutated"):  # removed since this message came in
-            return msg
-        try:
-            return fault.state.apply(msg)
-        except Exception as exc:
-            errors = chain.move_count(fault, "mutated", "errors")
-            raise_in_node = fault.spec.params.get("on_error") == ON_ERROR_RAISE_IN_NODE
-            if errors == 1:
-                log.warning("faultplane: the corrupt_topic mutator on %s raised %s: %s; %s",
-                            chain.topic, type(exc).__name__, exc,
-                            "raising it here (on_error=raise_in_node)" if raise_in_node
-                            else "its messages are not delivered while it fails")
-            if errors <= MAX_ERROR_EVENTS:
-                chain.emit({"event": "mutator_error", "topic": chain.topic,
-                            "fault_id": fault.spec.fault_id, "count": errors,
-                            "error": f"{type(exc).__name__}: {exc}",
-                            "traceback": traceback.format_exc()})
-            if raise_in_node:
-                raise
+
+def build_corruptor(mutator_blob: str | None) -> Corruptor:
+    """The corruptor of a shipped mutator (MutatorError if the command carries none)."""
+    if not mutator_blob:
+        raise MutatorError("corrupt command carries no mutator")
+    return Corruptor(load_mutator(mutator_blob))
+
+
+def corrupt_all(chain: TopicChain, faults: Sequence[InstalledFault], msg: Any) -> Any:
+    """``msg`` through each fault's mutator in turn (counted); ``CONSUMED`` if one failed."""
+    for f in faults:
+        chain.count(f, "seen")
+        msg = corrupt_one(chain, f, msg)
+        if msg is CONSUMED:
             return CONSUMED
+    return msg
+
+
+def corrupt_one(chain: TopicChain, fault: InstalledFault, msg: Any) -> Any:
+    """The mutated message; ``CONSUMED`` if the mutator failed (unless it must raise)."""
+    if not chain.count(fault, "mutated"):  # removed since this message came in
+        return msg
+    try:
+        return fault.state.apply(msg)
+    except Exception as exc:
+        errors = chain.move_count(fault, "mutated", "errors")
+        raise_in_node = fault.spec.params.get("on_error") == ON_ERROR_RAISE_IN_NODE
+        if errors == 1:
+            log.warning("faultplane: the %s mutator on %s raised %s: %s; %s",
+                        fault.spec.kind, chain.topic, type(exc).__name__, exc,
+                        "raising it here (on_error=raise_in_node)" if raise_in_node
+                        else "its messages are not delivered while it fails")
+        if errors <= MAX_ERROR_EVENTS:
+            chain.emit({"event": "mutator_error", "topic": chain.topic,
+                        "fault_id": fault.spec.fault_id, "count": errors,
+                        "error": f"{type(exc).__name__}: {exc}",
+                        "traceback": traceback.format_exc()})
+        if raise_in_node:
+            raise
+        return CONSUMED
 
 
 register(CorruptStage())

@@ -275,6 +275,16 @@ def _total(faults: Sequence[InstalledFault]) -> tuple[float, float]:
     return ms, jitter
 
 
+def hold_on_line(chain: TopicChain, faults: Sequence[InstalledFault], data: Any,
+                 send: Callable[[Any], Any]) -> Any:
+    """Hold ``data`` on the chain's line for the faults' total delay, then ``send`` it."""
+    ms, jitter = _total(faults)
+    chain.count_each(faults, "seen")
+    if chain.line.hold(ms, jitter, release_safely(send, data, chain.topic)):
+        chain.count_each(faults, "delayed")
+    return CONSUMED
+
+
 class DelayStage(BaseStage):
     """Holds the message on the chain's line for the sum of the applicable delays."""
 
@@ -305,15 +315,11 @@ class DelayStage(BaseStage):
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
-        ms, jitter = _total(faults)
-        chain.count_each(faults, "seen")
         # A snapshot now: publishers often reuse and mutate one message object. (A copy
         # costs the publishing thread less than serializing; the release serializes, in
         # the scheduler thread.)
         data = msg if isinstance(msg, bytes) else copy_message(msg)
-        if chain.line.hold(ms, jitter, release_safely(publish, data, chain.topic)):
-            chain.count_each(faults, "delayed")
-        return CONSUMED
+        return hold_on_line(chain, faults, data, publish)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

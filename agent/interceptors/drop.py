@@ -72,31 +72,37 @@ class DropStage(BaseStage):
     order: ClassVar[int] = 10
 
     def build(self, spec: FaultSpec, mutator_blob: str | None) -> DropDecider:
-        params = spec.params
-        return DropDecider(float(params["rate"]), int(params["seed"]), spec.topic,
-                           int(params.get("salt", 0)))
+        return build_decider(spec)
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
-        for f in faults:
-            if f.state.drops_published(entry.identity, seq):
-                if chain.count(f, "seen", "dropped"):
-                    return CONSUMED
-            else:
-                chain.count(f, "seen")
-        return msg
+        return drop_if_any(chain, faults, msg,
+                           lambda decider: decider.drops_published(entry.identity, seq))
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
                    msg_type: Any) -> Any:
-        for f in faults:
-            if f.state.drops_received(*key):
-                if chain.count(f, "seen", "dropped"):
-                    return CONSUMED
-            else:
-                chain.count(f, "seen")
-        return msg
+        return drop_if_any(chain, faults, msg, lambda decider: decider.drops_received(*key))
+
+
+def build_decider(spec: FaultSpec) -> DropDecider:
+    """A drop fault's decider, from its rate, seed and salt."""
+    params = spec.params
+    return DropDecider(float(params["rate"]), int(params["seed"]), spec.topic,
+                       int(params.get("salt", 0)))
+
+
+def drop_if_any(chain: TopicChain, faults: Sequence[InstalledFault], msg: Any,
+                drops: Callable[[DropDecider], bool]) -> Any:
+    """``CONSUMED`` if a fault's decider ``drops`` the message (counted once, by it)."""
+    for f in faults:
+        if drops(f.state):
+            if chain.count(f, "seen", "dropped"):
+                return CONSUMED
+        else:
+            chain.count(f, "seen")
+    return msg
 
 
 register(DropStage())
