@@ -11,8 +11,8 @@ by stage and the release line (for held responses) are the topic chain's; only t
 points it runs its stages at are its own. The stages are the registered service stages
 (``faultplane_agent.interceptors.service_stages``).
 
-The key of a call (what a drop decides on) is the digest of the request's serialized
-bytes and its sequence number: rclpy's request header (Jazzy) carries the sequence
+The key of a call (what a drop decides on) is the digest of the request's fields and
+its sequence number: rclpy's request header (Jazzy) carries the sequence
 number but not the client's writer GUID, so the request's content stands for the
 client. A server sees rcl's sequence number, a client counts its calls; both are the same
 numbers as long as the client's calls were all sent.
@@ -37,10 +37,12 @@ Execute = Callable[[], Coroutine[Any, Any, None]]
 
 
 def request_key(request: Any, seq: int) -> RequestKey:
-    """A call's key: the digest of its serialized request, and its sequence number."""
-    from rclpy.serialization import serialize_message
+    """A call's key: the digest of its request's fields, and its sequence number.
 
-    digest = hashlib.blake2b(serialize_message(request), digest_size=8).hexdigest()
+    The fields' ``repr`` (every rosidl message lists its fields), not the serialized
+    bytes: CDR's alignment padding is uninitialised memory, different on every call.
+    """
+    digest = hashlib.blake2b(repr(request).encode(), digest_size=8).hexdigest()
     return f"request:{digest}", seq
 
 

@@ -22,13 +22,17 @@ from .errors import (
 )
 from .faults.block import FaultHandle
 from .faults.corrupt import corrupt_topic
+from .faults.corrupt_responses import corrupt_responses
 from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
+from .faults.delay_responses import delay_responses
 from .faults.drop import drop_messages
+from .faults.drop_requests import drop_requests
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.service_block import ServiceFaultHandle, UnknownServiceError
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
-from .names import validate_node_name, validate_topic_name
+from .names import validate_node_name, validate_service_name, validate_topic_name
 
 __all__ = [
     "AgentInfo",
@@ -46,14 +50,20 @@ __all__ = [
     "NodeProcess",
     "ProcessRun",
     "RemoteMutatorError",
+    "ServiceFaultHandle",
+    "UnknownServiceError",
     "__version__",
+    "corrupt_responses",
     "corrupt_topic",
     "current_coordinator",
     "delay_messages",
+    "delay_responses",
     "drop_messages",
+    "drop_requests",
     "kill_node",
     "launch",
     "mcap_capture",
     "validate_node_name",
+    "validate_service_name",
     "validate_topic_name",
 ]

@@ -537,7 +537,8 @@ def _fault(event: dict[str, Any]) -> str:
 
 def _placement(event: dict[str, Any]) -> str:
     placement = event.get("placement")
-    return {"publisher": " at the publishers", "subscriber": " at the subscribers"}.get(
+    return {"publisher": " at the publishers", "subscriber": " at the subscribers",
+            "server": " at the servers", "client": " at the clients"}.get(
         str(placement), "")
 
 

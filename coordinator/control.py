@@ -41,6 +41,8 @@ class AgentInfo:
     nodes: list[str] = field(default_factory=list)
     publishers: list[dict[str, Any]] = field(default_factory=list)
     subscriptions: list[dict[str, Any]] = field(default_factory=list)
+    # Service servers and clients (``role``: "server" or "client").
+    services: list[dict[str, Any]] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)
     argv: list[str] = field(default_factory=list)
     in_process: bool = False
@@ -55,6 +57,7 @@ class AgentInfo:
         self.nodes = list(body.get("nodes", []))
         self.publishers = list(body.get("publishers", []))
         self.subscriptions = list(body.get("subscriptions", []))
+        self.services = list(body.get("services", []))
         self.faults = list(body.get("faults", []))
         self.argv = list(body.get("argv", []))
         self.in_process = bool(body.get("in_process", False))

@@ -21,13 +21,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from faultplane_agent import protocol
+from faultplane_agent import protocol, rules
 
 from .control import AgentInfo, CommandResult
 from .errors import BarrierTimeout, FaultInstallError
 from .events import Event, FaultInstalled, FaultMoved, FaultRemoved
 from .faults.counters import FaultCounters
-from .faults.placement import PlacementWatch, covering_agents, placement_for
+from .faults.placement import PlacementWatch, covering_agents, placement_by_endpoint
 
 log = logging.getLogger("faultplane.fault_set")
 
@@ -56,9 +56,12 @@ class Watch(Protocol):
 
 
 class GraphPublishers(Protocol):
-    """What the fault set needs of the ROS graph (``GraphView`` has it)."""
+    """What the fault set needs of the ROS graph (``GraphView`` has it; ``service_servers``
+    is asked only for faults on services)."""
 
     def publishers(self, topic: str) -> list[dict[str, Any]]: ...
+
+    def service_servers(self, service: str) -> list[dict[str, Any]]: ...
 
 
 @dataclass
@@ -117,10 +120,11 @@ class FaultSet:
         """True once the placement watch runs (from the first install until close)."""
         return self._watch is not None
 
-    def placement(self, topic: str) -> str:
-        """Where ``topic``'s faults belong now (:func:`placement_for` on the live graph)."""
+    def placement(self, topic: str, endpoint: str = "topic") -> str:
+        """Where the faults on ``topic`` (a service's name for ``endpoint="service"``)
+        belong now (:func:`placement_by_endpoint` on the live graph)."""
         agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
-        return placement_for(topic, self._graph.publishers(topic), agents)
+        return placement_by_endpoint(endpoint, topic, self._graph, agents)
 
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:
@@ -161,7 +165,7 @@ class FaultSet:
         with self._lock:
             if self._closed:
                 raise RuntimeError("the coordinator is stopped")
-            spec.placement = self.placement(spec.topic)
+            spec.placement = self.placement(spec.topic, rules.endpoint_of(spec.kind))
             self._active[spec.fault_id] = (spec, mutator_blob)
             if self._watch is None:
                 self._watch = self._start_watch(self.check_placement)
@@ -232,12 +236,13 @@ class FaultSet:
         """Move every open fault whose topic's placement changed (a newer generation)."""
         if self._closed:
             return
-        by_topic: dict[str, list[tuple[protocol.FaultSpec, str | None]]] = {}
+        by_topic: dict[tuple[str, str], list[tuple[protocol.FaultSpec, str | None]]] = {}
         with self._lock:
             for spec, blob in self._active.values():
-                by_topic.setdefault(spec.topic, []).append((spec, blob))
-        for topic, entries in by_topic.items():
-            wanted = self.placement(topic)
+                endpoint = rules.endpoint_of(spec.kind)
+                by_topic.setdefault((spec.topic, endpoint), []).append((spec, blob))
+        for (topic, endpoint), entries in by_topic.items():
+            wanted = self.placement(topic, endpoint)
             moved = [(s, b) for s, b in entries if s.placement != wanted]
             if moved:
                 log.info("faultplane: moving %d fault(s) on %s to the %ss", len(moved),

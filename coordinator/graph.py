@@ -101,6 +101,28 @@ class GraphView:
                  "type": i.topic_type, "gid": bytes(i.endpoint_gid).hex()}
                 for i in infos if not i.node_name.startswith("_faultplane")]
 
+    def services(self) -> dict[str, list[str]]:
+        """Every service name on the graph (servers' and clients'), with its types."""
+        return {name: list(types) for name, types in self._node.get_service_names_and_types()}
+
+    def service_servers(self, service: str) -> list[dict[str, Any]]:
+        """The nodes serving ``service`` (``node`` each; one entry per node).
+
+        Jazzy's graph API has no servers-by-service query: each visible node is asked for
+        the services it serves (a graph cache read per node, no network round trip).
+        """
+        servers = []
+        for name, namespace in self._node.get_node_names_and_namespaces():
+            if name.startswith("_faultplane"):
+                continue
+            try:
+                served = self._node.get_service_names_and_types_by_node(name, namespace)
+            except Exception:  # the node left between the two reads
+                continue
+            if any(s == service for s, _ in served):
+                servers.append({"node": fully_qualified(name, namespace)})
+        return servers
+
     def topics(self) -> dict[str, list[str]]:
         return {name: list(types) for name, types in self._node.get_topic_names_and_types()}
 

@@ -42,3 +42,8 @@ def validate_topic_name(topic: object) -> str:
 def validate_node_name(node: object) -> str:
     """``node`` if it is a valid fully-qualified node name, else ValueError/TypeError."""
     return _validate("node", node)
+
+
+def validate_service_name(service: object) -> str:
+    """``service`` if it is a valid fully-qualified service name, else ValueError/TypeError."""
+    return _validate("service", service)

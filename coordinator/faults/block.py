@@ -135,6 +135,8 @@ class FaultBlock(RunBlock):
     """A topic fault as a ``with`` block (what drop/delay/corrupt return)."""
 
     what = "fault"
+    # The public function whose mutator a RemoteMutatorError names.
+    mutator_function = "corrupt_topic"
 
     def __init__(self, kind: str, topic: str, params: dict[str, Any], *,
                  coordinator: Coordinator | None, nodes: list[str] | None,
@@ -154,7 +156,7 @@ class FaultBlock(RunBlock):
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> FaultHandle:
         coord = self.enter_once()
-        self._check_known_topic(coord)
+        self.check_target(coord)
         self._check_limits(coord)
         # From here on the fault exists somewhere. Entry is a transaction: every way out
         # but the return (a refusal, a missing ack, KeyboardInterrupt, SystemExit, a test
@@ -166,6 +168,10 @@ class FaultBlock(RunBlock):
         except BaseException:
             self._roll_back(coord)
             raise
+
+    def check_target(self, coord: Coordinator) -> None:
+        """At entry: the fault's target exists (a topic here; a kind on services overrides)."""
+        self._check_known_topic(coord)
 
     def _check_known_topic(self, coord: Coordinator) -> None:
         """ValueError if no node (on the ROS graph or in an agent) uses the topic.
@@ -310,6 +316,7 @@ class FaultBlock(RunBlock):
             count = max(len(self._errors), final_errors,
                         max(int(e.get("count", 0)) for e in self._errors))
         return RemoteMutatorError(
-            f"corrupt_topic mutator on {self.spec.topic} raised in pid {first.get('pid')}: "
+            f"{self.mutator_function} mutator on {self.spec.topic} raised in pid "
+            f"{first.get('pid')}: "
             f"{first.get('error')} ({count} error(s) so far)",
             str(first.get("traceback", "")), int(first.get("pid", 0)))

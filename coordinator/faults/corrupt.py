@@ -45,6 +45,17 @@ def _ship(mutator: Callable[[Any], Any]) -> str:
     return base64.b64encode(blob).decode("ascii")
 
 
+def corrupt_params(kind: str, mutator: Callable[[Any], Any],
+                   on_error: str) -> tuple[dict[str, Any], str]:
+    """A corrupt's checked parameters (for ``kind``'s rulebook) and its shipped mutator."""
+    if not callable(mutator):
+        raise TypeError(f"mutator must be callable, got {type(mutator).__name__}")
+    name = getattr(mutator, "__qualname__", repr(mutator))
+    params = {"mutator": name, "on_error": on_error}
+    rules.check_params(kind, params)
+    return params, _ship(mutator)
+
+
 def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
                   on_error: str = ON_ERROR_DROP,
                   nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
@@ -71,12 +82,7 @@ def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
     installed.
     """
     validate_topic_name(topic)
-    if not callable(mutator):
-        raise TypeError(f"mutator must be callable, got {type(mutator).__name__}")
-    name = getattr(mutator, "__qualname__", repr(mutator))
-    params = {"mutator": name, "on_error": on_error}
-    rules.check_params("corrupt", params)
-    blob = _ship(mutator)
+    params, blob = corrupt_params("corrupt", mutator, on_error)
     node_list, pid_list = targets(nodes, pids)
     return FaultBlock("corrupt", topic, params,
                       coordinator=coordinator, nodes=node_list, pids=pid_list,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
@@ -12,6 +13,15 @@ from ..coordinator import Coordinator
 from ..names import validate_topic_name
 from .arguments import finite_number, targets
 from .block import FaultBlock
+
+
+def delay_params(kind: str, ms: object, jitter_ms: object,
+                 max_drain_ms: object) -> dict[str, Any]:
+    """A delay's checked parameters, for ``kind``'s rulebook."""
+    params = {"ms": finite_number("ms", ms), "jitter_ms": finite_number("jitter_ms", jitter_ms),
+              "max_drain_ms": finite_number("max_drain_ms", max_drain_ms)}
+    rules.check_params(kind, params)
+    return params
 
 
 class DelayBlock(FaultBlock):
@@ -46,11 +56,7 @@ def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
     (more than 8 delay blocks) at entry, nothing installed.
     """
     validate_topic_name(topic)
-    ms_value = finite_number("ms", ms)
-    jitter = finite_number("jitter_ms", jitter_ms)
-    drain = finite_number("max_drain_ms", max_drain_ms)
-    params = {"ms": ms_value, "jitter_ms": jitter, "max_drain_ms": drain}
-    rules.check_params("delay", params)
+    params = delay_params("delay", ms, jitter_ms, max_drain_ms)
     node_list, pid_list = targets(nodes, pids)
     return DelayBlock("delay", topic, params, coordinator=coordinator, nodes=node_list,
                       pids=pid_list)

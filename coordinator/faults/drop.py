@@ -6,6 +6,7 @@ import itertools
 import secrets
 import threading
 from collections.abc import Iterable
+from typing import Any
 
 from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
@@ -35,7 +36,7 @@ class DropBlock(FaultBlock):
         # Nested drops compose multiplicatively: each open drop has a salt no other open
         # drop on the topic has (the lowest free one), so two blocks with one seed never
         # drop the very same messages, and the same entries and exits give the same salts.
-        used = {int(s.params.get("salt", 0)) for s in same_topic if s.kind == "drop"}
+        used = {int(s.params.get("salt", 0)) for s in same_topic if s.kind == self.kind}
         self.spec.params["salt"] = next(n for n in itertools.count() if n not in used)
 
 
@@ -60,12 +61,18 @@ def drop_messages(topic: str, rate: float, seed: int | None = None, *,
     drop blocks on the topic) at entry, with nothing installed.
     """
     validate_topic_name(topic)
+    params = drop_params("drop", rate, seed)
+    node_list, pid_list = targets(nodes, pids)
+    return DropBlock("drop", topic, params,
+                     coordinator=coordinator, nodes=node_list, pids=pid_list)
+
+
+def drop_params(kind: str, rate: object, seed: object) -> dict[str, Any]:
+    """A drop's checked parameters (a random seed if None), for ``kind``'s rulebook."""
     value = finite_number("rate", rate)  # NaN and inf are ValueErrors too
     chosen = optional_int("seed", seed)
     if chosen is None:
         chosen = secrets.randbits(63)
     params = {"rate": value, "seed": chosen, "seed_given": seed is not None}
-    rules.check_params("drop", params)
-    node_list, pid_list = targets(nodes, pids)
-    return DropBlock("drop", topic, params,
-                     coordinator=coordinator, nodes=node_list, pids=pid_list)
+    rules.check_params(kind, params)
+    return params

@@ -20,7 +20,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
+from typing import Any, Protocol
 
 from ..control import AgentInfo
 
@@ -48,6 +48,35 @@ def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
                 announced[pub["node"]] += 1
     uncovered = [node for node, count in graph.items() if announced[node] < count]
     return "subscriber" if uncovered else "publisher"
+
+
+def service_placement_for(service: str, graph_servers: Iterable[Mapping[str, Any]],
+                          agents: Iterable[AgentInfo]) -> str:
+    """``server`` when every node serving ``service`` has an agent, else ``client``.
+
+    The service analogue of :func:`placement_for`: at the servers, each request is
+    faulted once whoever sends it; if a server has no agent, at every client that has.
+    """
+    serving = {p["node"] for p in graph_servers}
+    announced = {s["node"] for agent in agents for s in agent.services
+                 if s.get("service") == service and s.get("role") == "server"}
+    return "server" if serving and serving <= announced else "client"
+
+
+class GraphEndpoints(Protocol):
+    """What placement needs of the ROS graph (``GraphView`` has it)."""
+
+    def publishers(self, topic: str) -> list[dict[str, Any]]: ...
+
+    def service_servers(self, service: str) -> list[dict[str, Any]]: ...
+
+
+def placement_by_endpoint(endpoint: str, name: str, graph: GraphEndpoints,
+                          agents: list[AgentInfo]) -> str:
+    """The placement of faults on ``name``, a ``"topic"`` or a ``"service"``."""
+    if endpoint == "service":
+        return service_placement_for(name, graph.service_servers(name), agents)
+    return placement_for(name, graph.publishers(name), agents)
 
 
 def covering_agents(connected: Iterable[AgentInfo], lost: Iterable[AgentInfo],

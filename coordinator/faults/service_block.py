@@ -1,0 +1,68 @@
+"""What the faults on services share: the check that the service is on the graph.
+
+A service fault is a ``FaultBlock`` whose ``topic`` is the service's name; its kind's
+rulebook entry says ``endpoint="service"``, so the fault set places it at the servers or
+the clients (``placement.service_placement_for``) and the agents build a service chain.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from ..coordinator import Coordinator
+from ..graph import poll_graph
+from .block import UNKNOWN_TOPIC_GRACE_S, FaultBlock, FaultHandle
+
+# Services every rclpy node offers: left out of the list an unknown service's error shows.
+_NODE_SERVICE_SUFFIXES = ("/describe_parameters", "/get_parameter_types", "/get_parameters",
+                          "/list_parameters", "/set_parameters", "/set_parameters_atomically",
+                          "/get_type_description")
+
+
+def _listed(names: set[str]) -> str:
+    shown = sorted(n for n in names if not n.endswith(_NODE_SERVICE_SUFFIXES))
+    more = f", ... ({len(shown) - 20} more)" if len(shown) > 20 else ""
+    return f"{', '.join(shown[:20]) or 'none'}{more}"
+
+
+class ServiceFaultBlock(FaultBlock):
+    """A fault on a service: drop_requests, delay_responses, corrupt_responses."""
+
+    def __init__(self, kind: str, service: str, params: dict[str, Any], **kwargs: Any) -> None:
+        super().__init__(kind, service, params, **kwargs)
+        self.handle = ServiceFaultHandle(self)
+
+    def check_target(self, coord: Coordinator) -> None:
+        """LookupError (a ValueError too) if no node serves or calls the service; a clear
+        ValueError if the name is a topic's."""
+        service = self.spec.topic
+
+        def known_services() -> set[str]:
+            return set(coord.graph.services()) | {
+                s["service"] for a in coord.agents() for s in a.services}
+
+        known = poll_graph(known_services, lambda names: service in names,
+                           time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
+        if service in known:
+            return
+        if service in coord.graph.topics() or any(service in a.topics() for a in coord.agents()):
+            raise ValueError(f"{service!r} is a topic, not a service: {self.kind} faults "
+                             f"services (for a topic use drop_messages, delay_messages or "
+                             f"corrupt_topic)")
+        raise UnknownServiceError(f"service {service!r} is unknown: no node on the ROS graph or "
+                                  f"in an agent serves or calls it (services: "
+                                  f"{_listed(known)})")
+
+
+class UnknownServiceError(LookupError, ValueError):
+    """A service fault names a service nobody serves or calls."""
+
+
+class ServiceFaultHandle(FaultHandle):
+    """The handle of a service fault: ``service`` is its name, ``placement`` is
+    ``server`` or ``client``."""
+
+    @property
+    def service(self) -> str:
+        return self.topic

@@ -1,0 +1,272 @@
+"""drop_requests, delay_responses, corrupt_responses across real server and client processes.
+
+Servers (examples/nodes/service_server.py) and clients (service_client.py) are plain
+rclpy nodes in their own processes, on test_msgs/srv/BasicTypes and std_srvs/srv/SetBool.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from faultplane import (
+    Coordinator,
+    RemoteMutatorError,
+    UnknownServiceError,
+    corrupt_responses,
+    delay_responses,
+    drop_messages,
+    drop_requests,
+)
+from faultplane_agent.interceptors.drop import DropDecider
+from faultplane_agent.service_chain import request_key
+from tests.helpers import PYTHON, node_script, wait_until
+from tests.system.test_reliability import session_env
+
+pytestmark = pytest.mark.system
+
+
+class Outcome:
+    """One request of a batch client: its service, number, and response (None: lost)."""
+
+    def __init__(self, line: str) -> None:
+        parts = line.split(" ")
+        self.service, self.n, self.ok = parts[0], int(parts[1]), parts[2] == "ok"
+        self.latency_ms = float(parts[3]) if self.ok else None
+        self.field = parts[4] if self.ok else None
+
+
+class ServiceGraph:
+    """A server (with or without an agent) and batch clients of its services."""
+
+    def __init__(self, coord: Coordinator, tmp: Path, services: list[str], *,
+                 server_agent: bool = True, kind: str = "basic", name: str = "server") -> None:
+        self.coord, self.tmp, self.kind = coord, tmp, kind
+        self.calls = tmp / f"{name}_calls.txt"
+        argv = [PYTHON, node_script("service_server.py"), "--type", kind, "--name", name,
+                "--out", str(self.calls)]
+        for service in services:
+            argv += ["--service", service]
+        coord.spawn(argv, agent=server_agent)
+        coord.wait_for_graph([f"/{name}"], 60)
+        if server_agent:
+            coord.wait_for([f"/{name}"], 60)
+        self.clients = 0
+
+    def client(self, services: list[str], count: int, deadline_s: float) -> tuple[Path, Path]:
+        """Start a batch client; its start file and its outcome file."""
+        self.clients += 1
+        name = f"client{self.clients}"
+        out, start = self.tmp / f"{name}.txt", self.tmp / f"{name}.go"
+        argv = [PYTHON, node_script("service_client.py"), "--type", self.kind, "--name", name,
+                "--out", str(out), "--count", str(count), "--deadline-s", str(deadline_s),
+                "--start-file", str(start)]
+        for service in services:
+            argv += ["--service", service]
+        self.coord.spawn(argv)
+        self.coord.wait_for([f"/{name}"], 60)
+        wait_until(Path(f"{out}.ready").exists, 30, f"{name} to see its servers")
+        return start, out
+
+    def run(self, start: Path, out: Path, timeout: float = 60.0) -> list[Outcome]:
+        start.touch()
+        wait_until(Path(f"{out}.done").exists, timeout, f"{out.name}: every response or "
+                   "its deadline")
+        return [Outcome(line) for line in out.read_text().splitlines()]
+
+    def served(self) -> list[tuple[str, int]]:
+        """(service, n) of every request that reached the server's callback."""
+        if not self.calls.exists():
+            return []
+        return [(p[0], int(p[1])) for p in
+                (line.split(" ") for line in self.calls.read_text().splitlines())]
+
+
+def expected_drops(service: str, rate: float, seed: int, count: int) -> set[int]:
+    """The requests 1..count a drop_requests block decides to drop (salt 0)."""
+    from test_msgs.srv import BasicTypes
+
+    decider = DropDecider(rate, seed, service)
+    drops = set()
+    for n in range(1, count + 1):
+        request = BasicTypes.Request(int32_value=n)
+        if decider.drops_published(*request_key(request, n)):
+            drops.add(n)
+    return drops
+
+
+@pytest.mark.parametrize("server_agent", [True, False], ids=["at_server", "at_clients"])
+def test_drop_requests_drops_the_seeded_requests_exactly(
+        faultplane: Coordinator, tmp_path: Path, server_agent: bool) -> None:
+    """Exact per request (the decisions from the seed, the request and its sequence
+    number), and statistically: 400 requests at rate 0.3 (seed 11) lose 0.3 ± 0.08."""
+    count, rate, seed = 400, 0.3, 11
+    graph = ServiceGraph(faultplane, tmp_path, ["/drop_svc"], server_agent=server_agent)
+    start, out = graph.client(["/drop_svc"], count, deadline_s=4.0)
+    with drop_requests("/drop_svc", rate, seed=seed) as fault:
+        assert fault.placement == ("server" if server_agent else "client")
+        outcomes = graph.run(start, out)
+    lost = {o.n for o in outcomes if not o.ok}
+    assert lost == expected_drops("/drop_svc", rate, seed, count)
+    assert abs(len(lost) / count - rate) <= 0.08, f"{len(lost)} of {count} lost"
+    # A dropped request never reached the server's callback; the others all did, once.
+    served = sorted(n for _, n in graph.served())
+    assert served == sorted(set(range(1, count + 1)) - lost)
+    counters = fault.counters.total
+    assert (counters["seen"], counters["dropped"]) == (count, len(lost)), counters
+    # Answered requests got their own response.
+    assert all(o.field == f"{o.n}|/drop_svc:{o.n}" for o in outcomes if o.ok)
+
+
+def test_delayed_responses_do_not_hold_the_server_or_its_other_clients(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """Ten requests at once to a delayed service are all answered ~600 ms later (not one
+    after the other), and the same server answers another service's client meanwhile."""
+    graph = ServiceGraph(faultplane, tmp_path, ["/slow_svc", "/fast_svc"])
+    slow_start, slow_out = graph.client(["/slow_svc"], 10, deadline_s=10.0)
+    fast_start, fast_out = graph.client(["/fast_svc"], 10, deadline_s=10.0)
+    with delay_responses("/slow_svc", 600) as fault:
+        slow_start.touch()
+        fast = graph.run(fast_start, fast_out)
+        slow = graph.run(slow_start, slow_out)
+        assert fault.placement == "server"
+    assert all(o.ok for o in slow + fast), [o.n for o in slow + fast if not o.ok]
+    slow_ms = [o.latency_ms or 0.0 for o in slow]
+    fast_ms = [o.latency_ms or 0.0 for o in fast]
+    print("slow latencies (ms):", slow_ms, "fast:", fast_ms)
+    assert min(slow_ms) >= 590, slow_ms
+    # Held one after the other they would take 10 x 600 ms; held side by side, ~600 ms.
+    assert max(slow_ms) < 2000, slow_ms
+    assert max(fast_ms) < 590, f"the other client waited for the held responses: {fast_ms}"
+    assert fault.counters.total["delayed"] == 10
+
+
+def test_corrupt_responses_edits_what_the_client_sees_and_reports_errors(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    graph = ServiceGraph(faultplane, tmp_path, ["/corrupt_svc"])
+    start, out = graph.client(["/corrupt_svc"], 5, deadline_s=5.0)
+
+    def stale(response):  # type: ignore[no-untyped-def]
+        response.int32_value = -response.int32_value
+        response.string_value = "stale"
+        return response
+
+    with corrupt_responses("/corrupt_svc", stale) as fault:
+        outcomes = graph.run(start, out)
+    assert [o.field for o in outcomes] == [f"{-n}|stale" for n in range(1, 6)]
+    assert fault.counters.total["mutated"] == 5
+
+    start, out = graph.client(["/corrupt_svc"], 3, deadline_s=2.0)
+
+    def broken(response):  # type: ignore[no-untyped-def]
+        raise RuntimeError("mutator bug")
+
+    with pytest.raises(RemoteMutatorError, match="corrupt_responses mutator on /corrupt_svc"):
+        with corrupt_responses("/corrupt_svc", broken):
+            outcomes = graph.run(start, out)
+    # on_error="drop": no response was sent, the client's deadline fired.
+    assert not any(o.ok for o in outcomes)
+
+
+def test_service_faults_refuse_bad_input_with_nothing_installed(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    ServiceGraph(faultplane, tmp_path, ["/known_svc"])
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "/a_topic", "--name",
+                      "bad_input_talker"])
+    faultplane.wait_for(["/bad_input_talker"], 60)
+    with pytest.raises(UnknownServiceError, match=r"'/no_such_svc' is unknown.*/known_svc"):
+        with drop_requests("/no_such_svc", 0.5):
+            pass
+    with pytest.raises(LookupError):
+        with delay_responses("/no_such_svc", 10):
+            pass
+    with pytest.raises(ValueError, match="is a topic, not a service"):
+        with drop_requests("/a_topic", 0.5):
+            pass
+    with pytest.raises(ValueError, match="rate must be within"):
+        drop_requests("/known_svc", 1.5)
+    with pytest.raises(ValueError, match="jitter_ms must be at most"):
+        delay_responses("/known_svc", 10, jitter_ms=50)
+    with pytest.raises(TypeError, match="mutator must be callable"):
+        corrupt_responses("/known_svc", "not a function")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="service name"):
+        drop_requests("relative_svc", 0.5)
+    # A topic fault given a service's name: the topic is unknown.
+    with pytest.raises(ValueError, match="topic '/known_svc' is unknown"):
+        with drop_messages("/known_svc", 0.5):
+            pass
+    assert faultplane.active_faults() == []
+    assert all(not a.faults for a in faultplane.agents())
+
+
+# A coordinator in its own process, SIGKILLed by the test while a drop of every request
+# to /fs_svc is open.
+COORDINATOR_PROCESS = textwrap.dedent("""
+    import json, pathlib, sys, threading, time
+    from faultplane import Coordinator, drop_requests
+    run = pathlib.Path(sys.argv[1])
+    coord = Coordinator(run_dir=run, in_process_agent=False).start()
+    (run / "ready").write_text("1")
+    coord.wait_for(json.loads(sys.argv[2]), timeout=60)
+    drop_requests("/fs_svc", 1.0).__enter__()
+    (run / "installed").write_text(str(time.time_ns()))
+    threading.Event().wait()
+""")
+
+
+def test_coordinator_sigkilled_mid_block_restores_normal_service(tmp_path: Path) -> None:
+    run_dir, script, logs = tmp_path / "run", tmp_path / "coordinator_process.py", tmp_path
+    script.write_text(COORDINATOR_PROCESS)
+    calls = tmp_path / "fs_client.txt"
+
+    def popen(argv: list[str], name: str, env: dict[str, str] | None = None
+              ) -> subprocess.Popen[bytes]:
+        with open(logs / f"{name}.log", "wb") as log:
+            return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+
+    coordinator = popen([PYTHON, str(script), str(run_dir),
+                         json.dumps(["/fs_server", "/fs_client"])], "coordinator")
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def lines() -> list[list[str]]:
+        return [line.split(" ") for line in calls.read_text().splitlines()] \
+            if calls.exists() else []
+
+    try:
+        wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
+        env = session_env(run_dir)
+        procs.append(popen([PYTHON, node_script("service_server.py"), "--service", "/fs_svc",
+                            "--type", "setbool", "--name", "fs_server"], "fs_server", env))
+        procs.append(popen([PYTHON, node_script("service_client.py"), "--service", "/fs_svc",
+                            "--type", "setbool", "--name", "fs_client", "--out", str(calls),
+                            "--continuous", "--timeout-s", "0.3"], "fs_client", env))
+        installed_file = run_dir / "installed"
+        wait_until(installed_file.exists, 90, "the coordinator process to open its block")
+        installed_ns = int(installed_file.read_text())
+        wait_until(lambda: sum(1 for p in lines() if int(p[0]) > installed_ns
+                               and p[2] == "lost") >= 3, 30, "requests lost in the block")
+        during = [p for p in lines() if int(p[0]) > installed_ns + 400_000_000]
+        assert during and all(p[2] == "lost" for p in during), during[:3]
+        killed_ns = time.time_ns()
+        coordinator.send_signal(signal.SIGKILL)
+        coordinator.wait(10)
+        answered = wait_until(lambda: [p for p in lines() if int(p[0]) > killed_ns
+                                       and p[2] == "ok"], 10,
+                              "an answered request after the coordinator's SIGKILL")
+        restored_ms = (int(answered[0][0]) - killed_ns) / 1e6
+        print(f"service restored {restored_ms:.0f} ms after the coordinator's SIGKILL")
+        assert restored_ms < 2500
+        assert all(p.poll() is None for p in procs), "a node died"
+    finally:
+        for proc in [coordinator, *procs]:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
