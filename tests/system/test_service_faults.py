@@ -6,18 +6,23 @@ rclpy nodes in their own processes, on test_msgs/srv/BasicTypes and std_srvs/srv
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import textwrap
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from faultplane import (
     Coordinator,
+    FaultLimitError,
     RemoteMutatorError,
     UnknownServiceError,
     corrupt_responses,
@@ -28,7 +33,7 @@ from faultplane import (
 from faultplane_agent.interceptors.drop import DropDecider
 from faultplane_agent.service_chain import request_key
 from tests.helpers import PYTHON, node_script, wait_until
-from tests.system.test_reliability import session_env
+from tests.system.test_reliability import assert_nothing_installed, session_env
 
 pytestmark = pytest.mark.system
 
@@ -175,35 +180,65 @@ def test_corrupt_responses_edits_what_the_client_sees_and_reports_errors(
     assert not any(o.ok for o in outcomes)
 
 
+def _holds_a_lock(response):  # type: ignore[no-untyped-def]
+    return response
+
+
+_holds_a_lock.lock = threading.Lock()  # type: ignore[attr-defined]
+
+
 def test_service_faults_refuse_bad_input_with_nothing_installed(
         faultplane: Coordinator, tmp_path: Path) -> None:
+    """Every bad-input row of docs/reliability.md's service table."""
     ServiceGraph(faultplane, tmp_path, ["/known_svc"])
     faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "/a_topic", "--name",
                       "bad_input_talker"])
     faultplane.wait_for(["/bad_input_talker"], 60)
-    with pytest.raises(UnknownServiceError, match=r"'/no_such_svc' is unknown.*/known_svc"):
-        with drop_requests("/no_such_svc", 0.5):
-            pass
-    with pytest.raises(LookupError):
-        with delay_responses("/no_such_svc", 10):
-            pass
-    with pytest.raises(ValueError, match="is a topic, not a service"):
-        with drop_requests("/a_topic", 0.5):
-            pass
-    with pytest.raises(ValueError, match="rate must be within"):
-        drop_requests("/known_svc", 1.5)
-    with pytest.raises(ValueError, match="jitter_ms must be at most"):
-        delay_responses("/known_svc", 10, jitter_ms=50)
-    with pytest.raises(TypeError, match="mutator must be callable"):
-        corrupt_responses("/known_svc", "not a function")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="service name"):
-        drop_requests("relative_svc", 0.5)
-    # A topic fault given a service's name: the topic is unknown.
-    with pytest.raises(ValueError, match="topic '/known_svc' is unknown"):
-        with drop_messages("/known_svc", 0.5):
-            pass
-    assert faultplane.active_faults() == []
-    assert all(not a.faults for a in faultplane.agents())
+    at_call: list[tuple[Callable[[], object], type[BaseException], str]] = [
+        (lambda: drop_requests("relative_svc", 0.5), ValueError, "service name 'relative_svc'"),
+        (lambda: drop_requests(42, 0.5), TypeError, "service name must be a str"),  # type: ignore[arg-type]
+        (lambda: drop_requests("/known_svc", 1.5), ValueError, "rate must be within"),
+        (lambda: drop_requests("/known_svc", "0.5"), TypeError, "rate must be a number"),  # type: ignore[arg-type]
+        (lambda: drop_requests("/known_svc", 0.5, seed=1.5), TypeError, "seed must be an int"),  # type: ignore[arg-type]
+        (lambda: delay_responses("/known_svc", -1), ValueError, "ms must be >= 0"),
+        (lambda: delay_responses("/known_svc", 10, jitter_ms=50), ValueError,
+         "jitter_ms must be at most"),
+        (lambda: delay_responses("/known_svc", 61_000), ValueError, "exceeds the maximum"),
+        (lambda: delay_responses("/known_svc", 10, max_drain_ms=9000), ValueError,
+         "max_drain_ms must be within"),
+        (lambda: corrupt_responses("/known_svc", "f"), TypeError, "mutator must be callable"),  # type: ignore[arg-type]
+        (lambda: corrupt_responses("/known_svc", _holds_a_lock), TypeError,
+         "cannot be shipped"),
+        (lambda: corrupt_responses("/known_svc", _holds_a_lock, on_error="ignore"), ValueError,
+         "on_error must be one of"),
+        (lambda: drop_requests("/known_svc", 0.5, nodes="/server"), TypeError,
+         "not a str"),
+        (lambda: delay_responses("/known_svc", 10, pids=[]), ValueError, "pids is empty"),
+    ]
+    for make, error, message in at_call:
+        with pytest.raises(error, match=message):
+            make()
+    at_entry: list[tuple[Callable[[], Any], type[BaseException], str]] = [
+        (lambda: drop_requests("/no_such_svc", 0.5), UnknownServiceError,
+         r"service '/no_such_svc' is unknown.*services: .*/known_svc"),
+        (lambda: delay_responses("/no_such_svc", 10), LookupError, "is unknown"),
+        (lambda: corrupt_responses("/no_such_svc", _holds_a_lock.__call__), ValueError,
+         "is unknown"),
+        (lambda: drop_requests("/a_topic", 0.5), ValueError, "is a topic, not a service"),
+        # A topic fault given a service's name: no topic of that name.
+        (lambda: drop_messages("/known_svc", 0.5), ValueError, "topic '/known_svc' is unknown"),
+    ]
+    for make, error, message in at_entry:
+        with pytest.raises(error, match=message):
+            with make():
+                pytest.fail("the block body must not run")
+    with contextlib.ExitStack() as stack:
+        for _ in range(8):
+            stack.enter_context(drop_requests("/known_svc", 0.0))
+        with pytest.raises(FaultLimitError, match="9 concurrent drop_requests blocks"):
+            with drop_requests("/known_svc", 0.0):
+                pass
+    assert_nothing_installed(faultplane)
 
 
 # A coordinator in its own process, SIGKILLed by the test while a drop of every request
