@@ -10,7 +10,8 @@ each service (interleaved, all at once, without waiting), spins until every resp
 came or --deadline-s passed, and writes one line per request
 ``<service> <n> ok <latency ms> <response field>`` or ``<service> <n> lost``, then
 ``FILE.done``. Continuous mode: calls the first service in a loop, one call at a time,
-each given --timeout-s, appending ``<time ns> <n> ok|lost <field>``.
+each given --timeout-s, appending ``<time ns> <n> ok <latency ms> <field>`` or
+``<time ns> <n> lost``.
 """
 
 import argparse
@@ -19,6 +20,7 @@ import sys
 import time
 
 import rclpy
+import rclpy.executors
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from service_types import SERVICE_TYPES, make_request  # next to this script
@@ -92,13 +94,18 @@ def run_batch(node, args, clients) -> None:  # type: ignore[no-untyped-def]
 
 def run_continuous(node, args, client) -> None:  # type: ignore[no-untyped-def]
     n = 0
+    executor = rclpy.executors.SingleThreadedExecutor()  # one for every call: cheaper
+    executor.add_node(node)
     with open(args.out, "a", buffering=1) as out:
         while rclpy.ok():
             n += 1
+            sent = time.monotonic()
             future = client.call_async(make_request(args.type, n))
-            rclpy.spin_until_future_complete(node, future, timeout_sec=args.timeout_s)
+            executor.spin_until_future_complete(future, timeout_sec=args.timeout_s)
             if future.done():
-                out.write(f"{time.time_ns()} {n} ok {field(args.type, future.result())}\n")
+                latency = (time.monotonic() - sent) * 1000
+                out.write(f"{time.time_ns()} {n} ok {latency:.3f} "
+                          f"{field(args.type, future.result())}\n")
             else:
                 client.remove_pending_request(future)
                 out.write(f"{time.time_ns()} {n} lost\n")

@@ -63,6 +63,9 @@ class ServiceGraph:
         coord.wait_for_graph([f"/{name}"], 60)
         if server_agent:
             coord.wait_for([f"/{name}"], 60)
+        for service in services:  # what the placement is decided from
+            wait_until(lambda service=service: server_known(coord, service, server_agent), 30,
+                       f"{service}'s server on the graph{' and in its agent' * server_agent}")
         self.clients = 0
 
     def client(self, services: list[str], count: int, deadline_s: float) -> tuple[Path, Path]:
@@ -92,6 +95,14 @@ class ServiceGraph:
             return []
         return [(p[0], int(p[1])) for p in
                 (line.split(" ") for line in self.calls.read_text().splitlines())]
+
+
+def server_known(coord: Coordinator, service: str, agent: bool) -> bool:
+    """The graph lists ``service``'s server (and, with ``agent``, an agent announced it)."""
+    on_graph = bool(coord.graph.service_servers(service))
+    announced = any(s["service"] == service and s["role"] == "server"
+                    for a in coord.agents() for s in a.services)
+    return on_graph and (announced or not agent)
 
 
 def expected_drops(service: str, rate: float, seed: int, count: int) -> set[int]:
