@@ -57,9 +57,11 @@ def service_placement_for(service: str, graph_servers: Iterable[Mapping[str, Any
     The service analogue of :func:`placement_for`: at the servers, each request is
     faulted once whoever sends it; if a server has no agent, at every client that has.
     """
-    serving = {p["node"] for p in graph_servers}
     announced = {s["node"] for agent in agents for s in agent.services
                  if s.get("service") == service and s.get("role") == "server"}
+    # The graph's per-node reads can miss a node for a moment: an announced server
+    # counts as serving, so such a miss never moves the faults to the clients.
+    serving = {p["node"] for p in graph_servers} | announced
     return "server" if serving and serving <= announced else "client"
 
 

@@ -9,8 +9,9 @@ Creates one client per ``--service`` and waits for their servers, then writes
 each service (interleaved, all at once, without waiting), spins until every response
 came or --deadline-s passed, and writes one line per request
 ``<service> <n> ok <latency ms> <response field>`` or ``<service> <n> lost``, then
-``FILE.done``. Continuous mode: calls the first service in a loop, one call at a time,
-each given --timeout-s, appending ``<time ns> <n> ok <latency ms> <field>`` or
+``FILE.done``, and spins on until ended. Continuous mode: calls the first service in a
+loop, one call at a time, each given --timeout-s, appending
+``<time ns> <n> ok <latency ms> <field>`` or
 ``<time ns> <n> lost``.
 """
 
@@ -90,6 +91,7 @@ def run_batch(node, args, clients) -> None:  # type: ignore[no-untyped-def]
             else:
                 out.write(f"{service} {n} lost\n")
     open(args.out + ".done", "w").close()
+    rclpy.spin(node)  # until ended: its agent still answers the block's exit
 
 
 def run_continuous(node, args, client) -> None:  # type: ignore[no-untyped-def]

@@ -136,7 +136,8 @@ def test_drop_requests_drops_the_seeded_requests_exactly(
     served = sorted(n for _, n in graph.served())
     assert served == sorted(set(range(1, count + 1)) - lost)
     counters = fault.counters.total
-    assert (counters["seen"], counters["dropped"]) == (count, len(lost)), counters
+    assert (counters["seen"], counters["dropped"]) == (count, len(lost)), (
+        counters, fault.events)
     # Answered requests got their own response.
     assert all(o.field == f"{o.n}|/drop_svc:{o.n}" for o in outcomes if o.ok)
 

@@ -1,0 +1,52 @@
+"""Where a service's faults sit (a pure function), and the fault set routing by endpoint."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from faultplane.control import AgentInfo
+from faultplane.faults.placement import placement_by_endpoint, service_placement_for
+
+SERVICE = "/map_server/load"
+
+
+def server_agent(agent_id: str, *nodes: str, role: str = "server") -> AgentInfo:
+    return AgentInfo(agent_id, pid=int(agent_id.split("-")[0]), nodes=list(nodes),
+                     services=[{"node": n, "service": SERVICE, "role": role} for n in nodes],
+                     has_state=True)
+
+
+def test_at_the_servers_when_every_server_has_an_agent() -> None:
+    graph = [{"node": "/map_server"}]
+    assert service_placement_for(SERVICE, graph, [server_agent("1-a", "/map_server")]) == \
+        "server"
+
+
+def test_at_the_clients_when_a_server_has_no_agent() -> None:
+    graph = [{"node": "/map_server"}, {"node": "/cpp_server"}]
+    assert service_placement_for(SERVICE, graph, [server_agent("1-a", "/map_server")]) == \
+        "client"
+    # A client's announcement is not a server's.
+    assert service_placement_for(SERVICE, [{"node": "/map_server"}],
+                                 [server_agent("1-a", "/map_server", role="client")]) == "client"
+    assert service_placement_for(SERVICE, [], []) == "client"
+
+
+def test_a_server_the_graph_misses_for_a_moment_keeps_the_faults_at_the_servers() -> None:
+    # The graph's per-node reads can skip a node: an announced server still counts
+    # (before: the faults moved to the clients and back, and the counters restarted).
+    assert service_placement_for(SERVICE, [], [server_agent("1-a", "/map_server")]) == "server"
+
+
+class Graph:
+    def publishers(self, topic: str) -> list[dict[str, Any]]:
+        return [{"node": "/talker"}]
+
+    def service_servers(self, service: str) -> list[dict[str, Any]]:
+        return [{"node": "/map_server"}]
+
+
+def test_placement_is_routed_by_the_endpoint_of_the_kind() -> None:
+    agents = [server_agent("1-a", "/map_server")]
+    assert placement_by_endpoint("service", SERVICE, Graph(), agents) == "server"
+    assert placement_by_endpoint("topic", "/chatter", Graph(), agents) == "subscriber"
