@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
@@ -51,3 +54,33 @@ def shell_env() -> dict[str, str]:
             if not k.startswith(("FAULTPLANE_", "ROS_", "FASTDDS_"))
             and k not in ("AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
                           "LD_LIBRARY_PATH")}
+
+
+class Detached:
+    """Processes started in sessions of their own (outside any coordinator), output in
+    ``logs/<name>.log``; the context manager SIGKILLs what is still running at its end."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.started: list[subprocess.Popen[bytes]] = []
+
+    def popen(self, argv: list[str], name: str,
+              env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+        with open(self.logs / f"{name}.log", "wb") as log:
+            proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+        self.started.append(proc)
+        return proc
+
+
+@contextlib.contextmanager
+def detached_processes(logs: Path) -> Iterator[Detached]:
+    """Start processes with :meth:`Detached.popen`; every one is ended and reaped after."""
+    detached = Detached(logs)
+    try:
+        yield detached
+    finally:
+        for proc in detached.started:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)

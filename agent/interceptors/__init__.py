@@ -73,24 +73,8 @@ class ServiceStage(StageLifecycle, Protocol):
         (dropped, or taken over: the stage calls ``send`` itself later)."""
 
 
-class Stage(Protocol):
+class Stage(StageLifecycle, Protocol):
     """One fault kind's work in a topic chain (one instance serves every chain)."""
-
-    kind: ClassVar[str]
-    order: ClassVar[int]
-    # True for a kind that holds messages on the chain's line (overflow is counted on it).
-    holds: ClassVar[bool]
-    endpoint: ClassVar[str]
-
-    def build(self, spec: FaultSpec, mutator_blob: str | None) -> Any:
-        """The per-fault state (``InstalledFault.state``); raises to refuse the install."""
-
-    def installed(self, chain: TopicChain, fault: InstalledFault) -> None:
-        """``fault`` (which applies in this process) joined ``chain``."""
-
-    def removed(self, chain: TopicChain, fault: InstalledFault,
-                remaining: Sequence[InstalledFault]) -> int:
-        """``fault`` left ``chain`` (``remaining``: its kind's others); messages released."""
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,

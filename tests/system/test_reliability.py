@@ -40,7 +40,7 @@ from faultplane import (
 from faultplane.events import AgentLost, Event
 from faultplane.faults.block import FaultBlock, FaultHandle
 from faultplane_agent import protocol
-from tests.helpers import PYTHON, node_script, wait_until
+from tests.helpers import PYTHON, detached_processes, node_script, wait_until
 
 pytestmark = pytest.mark.system
 
@@ -510,16 +510,12 @@ def test_coordinator_sigkilled_mid_block_every_agent_restores_its_topics(
     logs = tmp_path / "logs"
     logs.mkdir()
 
-    def popen(argv: list[str], name: str, env: dict[str, str] | None = None
-              ) -> subprocess.Popen[bytes]:
-        with open(logs / f"{name}.log", "wb") as log:
-            return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
-
-    coordinator = popen([PYTHON, str(script), str(run_dir), json.dumps(nodes)], "coordinator")
-    procs: list[subprocess.Popen[bytes]] = []
     tails = {n: StampedTail(tmp_path / f"{n}.txt") for n in names}
-    try:
+    with detached_processes(logs) as detached:
+        popen = detached.popen
+        coordinator = popen([PYTHON, str(script), str(run_dir), json.dumps(nodes)],
+                            "coordinator")
+        procs: list[subprocess.Popen[bytes]] = []
         wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
         env = session_env(run_dir)
         for n in names:
@@ -561,11 +557,6 @@ def test_coordinator_sigkilled_mid_block_every_agent_restores_its_topics(
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), (
             f"held messages lost or reordered by the fail-safe: {_gaps(seqs)}")
         assert all(p.poll() is None for p in procs), "a node died"
-    finally:
-        for proc in [coordinator, *procs]:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
 
 
 # ---------------------------------------------------------------------- link drop

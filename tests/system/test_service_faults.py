@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
-import subprocess
 import textwrap
 import threading
 import time
@@ -32,7 +30,7 @@ from faultplane import (
 )
 from faultplane_agent.interceptors.drop import DropDecider
 from faultplane_agent.service_chain import request_key
-from tests.helpers import PYTHON, node_script, wait_until
+from tests.helpers import PYTHON, detached_processes, node_script, wait_until
 from tests.system.test_reliability import assert_nothing_installed, session_env
 
 pytestmark = pytest.mark.system
@@ -273,35 +271,29 @@ def test_coordinator_sigkilled_mid_block_restores_normal_service(tmp_path: Path)
     script.write_text(COORDINATOR_PROCESS)
     calls = tmp_path / "fs_client.txt"
 
-    def popen(argv: list[str], name: str, env: dict[str, str] | None = None
-              ) -> subprocess.Popen[bytes]:
-        with open(logs / f"{name}.log", "wb") as log:
-            return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
-
-    coordinator = popen([PYTHON, str(script), str(run_dir),
-                         json.dumps(["/fs_server", "/fs_client"])], "coordinator")
-    procs: list[subprocess.Popen[bytes]] = []
-
     def lines() -> list[list[str]]:
         return [line.split(" ") for line in calls.read_text().splitlines()] \
             if calls.exists() else []
 
-    try:
+    with detached_processes(logs) as detached:
+        popen = detached.popen
+        coordinator = popen([PYTHON, str(script), str(run_dir),
+                             json.dumps(["/fs_server", "/fs_client"])], "coordinator")
         wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
         env = session_env(run_dir)
-        procs.append(popen([PYTHON, node_script("service_server.py"), "--service", "/fs_svc",
-                            "--type", "setbool", "--name", "fs_server"], "fs_server", env))
-        procs.append(popen([PYTHON, node_script("service_client.py"), "--service", "/fs_svc",
-                            "--type", "setbool", "--name", "fs_client", "--out", str(calls),
-                            "--continuous", "--timeout-s", "0.3"], "fs_client", env))
+        procs = [popen([PYTHON, node_script("service_server.py"), "--service", "/fs_svc",
+                       "--type", "setbool", "--name", "fs_server"], "fs_server", env),
+                 popen([PYTHON, node_script("service_client.py"), "--service", "/fs_svc",
+                        "--type", "setbool", "--name", "fs_client", "--out", str(calls),
+                        "--continuous", "--timeout-s", "0.3"], "fs_client", env)]
         installed_file = run_dir / "installed"
         wait_until(installed_file.exists, 90, "the coordinator process to open its block")
         installed_ns = int(installed_file.read_text())
-        wait_until(lambda: sum(1 for p in lines() if int(p[0]) > installed_ns
-                               and p[2] == "lost") >= 3, 30, "requests lost in the block")
-        during = [p for p in lines() if int(p[0]) > installed_ns + 400_000_000]
-        assert during and all(p[2] == "lost" for p in during), during[:3]
+        # (A call under way at the install may still be answered: skip 0.4 s.)
+        during = wait_until(lambda: len(in_block := [
+            p for p in lines() if int(p[0]) > installed_ns + 400_000_000]) >= 3 and in_block,
+            30, "three calls in the block")
+        assert all(p[2] == "lost" for p in during), during[:3]
         killed_ns = time.time_ns()
         coordinator.send_signal(signal.SIGKILL)
         coordinator.wait(10)
@@ -312,8 +304,3 @@ def test_coordinator_sigkilled_mid_block_restores_normal_service(tmp_path: Path)
         print(f"service restored {restored_ms:.0f} ms after the coordinator's SIGKILL")
         assert restored_ms < 2500
         assert all(p.poll() is None for p in procs), "a node died"
-    finally:
-        for proc in [coordinator, *procs]:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
