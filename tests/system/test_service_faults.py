@@ -190,6 +190,34 @@ def test_corrupt_responses_edits_what_the_client_sees_and_reports_errors(
     assert not any(o.ok for o in outcomes)
 
 
+def test_at_the_clients_responses_are_delayed_and_corrupted_in_the_client(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """A server without an agent: the faults sit at its client, which completes its
+    futures later (in its executor, from the delay thread) or with the edited response."""
+    graph = ServiceGraph(faultplane, tmp_path, ["/bare_svc"], server_agent=False)
+    start, out = graph.client(["/bare_svc"], 5, deadline_s=10.0)
+    with delay_responses("/bare_svc", 400) as delayed:
+        assert delayed.placement == "client"
+        outcomes = graph.run(start, out)
+    latencies = [o.latency_ms or 0.0 for o in outcomes]
+    assert all(o.ok for o in outcomes) and min(latencies) >= 395, latencies
+    assert max(latencies) < 1500, latencies  # held side by side, not one after the other
+    assert delayed.counters.total["delayed"] == 5
+
+    start, out = graph.client(["/bare_svc"], 3, deadline_s=5.0)
+
+    def doubled(response):  # type: ignore[no-untyped-def]
+        response.int32_value *= 2
+        return response
+
+    with corrupt_responses("/bare_svc", doubled) as corrupted:
+        assert corrupted.placement == "client"
+        outcomes = graph.run(start, out)
+    assert [o.field for o in outcomes] == [f"{2 * n}|/bare_svc:{n}" for n in (1, 2, 3)]
+    # The server itself was never faulted: every request reached its callback.
+    assert sorted(n for _, n in graph.served()) == [1, 1, 2, 2, 3, 3, 4, 5]
+
+
 def _holds_a_lock(response):  # type: ignore[no-untyped-def]
     return response
 
