@@ -710,6 +710,7 @@ class Coordinator:
             "domain_id": getattr(self, "domain_id", None),
             "agents": [{"agent": a.agent_id, "pid": a.pid, "host": a.host, "nodes": a.nodes,
                         "publishers": a.publishers, "subscriptions": a.subscriptions,
+                        "services": a.services,
                         "faults": [status.installed_fault(f, acks.get(a.agent_id))
                                    for f in a.faults],
                         "in_process": a.in_process} for a in agents],
