@@ -27,7 +27,12 @@ from .control import AgentInfo, CommandResult
 from .errors import BarrierTimeout, FaultInstallError
 from .events import Event, FaultInstalled, FaultMoved, FaultRemoved
 from .faults.counters import FaultCounters
-from .faults.placement import PlacementWatch, covering_agents, placement_by_endpoint
+from .faults.placement import (
+    PlacementWatch,
+    covering_agents,
+    placement_for,
+    service_placement_for,
+)
 
 log = logging.getLogger("faultplane.fault_set")
 
@@ -122,9 +127,12 @@ class FaultSet:
 
     def placement(self, topic: str, endpoint: str = "topic") -> str:
         """Where the faults on ``topic`` (a service's name for ``endpoint="service"``)
-        belong now (:func:`placement_by_endpoint` on the live graph)."""
+        belong now (:func:`placement_for`, :func:`service_placement_for` on the live
+        graph)."""
         agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
-        return placement_by_endpoint(endpoint, topic, self._graph, agents)
+        if endpoint == "service":
+            return service_placement_for(topic, self._graph.service_servers(topic), agents)
+        return placement_for(topic, self._graph.publishers(topic), agents)
 
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:

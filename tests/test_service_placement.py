@@ -1,11 +1,9 @@
-"""Where a service's faults sit (a pure function), and the fault set routing by endpoint."""
+"""Where a service's faults sit: a pure function of the graph's servers and the agents."""
 
 from __future__ import annotations
 
-from typing import Any
-
 from faultplane.control import AgentInfo
-from faultplane.faults.placement import placement_by_endpoint, service_placement_for
+from faultplane.faults.placement import service_placement_for
 
 SERVICE = "/map_server/load"
 
@@ -36,17 +34,3 @@ def test_a_server_the_graph_misses_for_a_moment_keeps_the_faults_at_the_servers(
     # The graph's per-node reads can skip a node: an announced server still counts
     # (before: the faults moved to the clients and back, and the counters restarted).
     assert service_placement_for(SERVICE, [], [server_agent("1-a", "/map_server")]) == "server"
-
-
-class Graph:
-    def publishers(self, topic: str) -> list[dict[str, Any]]:
-        return [{"node": "/talker"}]
-
-    def service_servers(self, service: str) -> list[dict[str, Any]]:
-        return [{"node": "/map_server"}]
-
-
-def test_placement_is_routed_by_the_endpoint_of_the_kind() -> None:
-    agents = [server_agent("1-a", "/map_server")]
-    assert placement_by_endpoint("service", SERVICE, Graph(), agents) == "server"
-    assert placement_by_endpoint("topic", "/chatter", Graph(), agents) == "subscriber"

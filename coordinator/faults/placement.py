@@ -20,7 +20,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any, Protocol
+from typing import Any
 
 from ..control import AgentInfo
 
@@ -63,22 +63,6 @@ def service_placement_for(service: str, graph_servers: Iterable[Mapping[str, Any
     # counts as serving, so such a miss never moves the faults to the clients.
     serving = {p["node"] for p in graph_servers} | announced
     return "server" if serving and serving <= announced else "client"
-
-
-class GraphEndpoints(Protocol):
-    """What placement needs of the ROS graph (``GraphView`` has it)."""
-
-    def publishers(self, topic: str) -> list[dict[str, Any]]: ...
-
-    def service_servers(self, service: str) -> list[dict[str, Any]]: ...
-
-
-def placement_by_endpoint(endpoint: str, name: str, graph: GraphEndpoints,
-                          agents: list[AgentInfo]) -> str:
-    """The placement of faults on ``name``, a ``"topic"`` or a ``"service"``."""
-    if endpoint == "service":
-        return service_placement_for(name, graph.service_servers(name), agents)
-    return placement_for(name, graph.publishers(name), agents)
 
 
 def covering_agents(connected: Iterable[AgentInfo], lost: Iterable[AgentInfo],
