@@ -1,4 +1,4 @@
-"""12. Service faults: the added cost per request, and the accuracy of delayed responses.
+"""11. Service faults: the added cost per request, and the accuracy of delayed responses.
 
 A server process and a client process, both with agents (``examples/nodes/
 service_server.py`` and ``service_client.py --continuous``, std_srvs SetBool), the
@@ -109,7 +109,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     cycles, phase_s = (1, 1.0) if args.quick else (4, 3.0)
-    report = Report("services", "12. Service faults: cost per request, delay accuracy",
+    report = Report("services", "11. Service faults: cost per request, delay accuracy",
                     quick=args.quick)
     latencies: dict[str, list[float]] = {phase: [] for phase in PHASES}
     cpu: dict[str, float] = dict.fromkeys(PHASES, 0.0)  # server CPU s in the phase
