@@ -41,8 +41,6 @@ class AgentInfo:
     nodes: list[str] = field(default_factory=list)
     publishers: list[dict[str, Any]] = field(default_factory=list)
     subscriptions: list[dict[str, Any]] = field(default_factory=list)
-    # Service servers and clients (``role``: "server" or "client").
-    services: list[dict[str, Any]] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)
     argv: list[str] = field(default_factory=list)
     in_process: bool = False
@@ -50,6 +48,8 @@ class AgentInfo:
     has_state: bool = False
     lost_at: float = 0.0  # time.monotonic() when its token went (0: not lost)
     came_up: bool = False  # it reported a node at some point (its process came up)
+    # Service servers and clients (``role``: "server" or "client").
+    services: list[dict[str, Any]] = field(default_factory=list)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -57,12 +57,12 @@ class AgentInfo:
         self.nodes = list(body.get("nodes", []))
         self.publishers = list(body.get("publishers", []))
         self.subscriptions = list(body.get("subscriptions", []))
-        self.services = list(body.get("services", []))
         self.faults = list(body.get("faults", []))
         self.argv = list(body.get("argv", []))
         self.in_process = bool(body.get("in_process", False))
         self.has_state = True
         self.came_up = self.came_up or bool(self.nodes)
+        self.services = list(body.get("services", []))
 
     def topics(self) -> set[str]:
         return {e["topic"] for e in self.publishers} | {e["topic"] for e in self.subscriptions}
