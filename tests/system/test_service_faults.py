@@ -218,6 +218,25 @@ def test_at_the_clients_responses_are_delayed_and_corrupted_in_the_client(
     assert sorted(n for _, n in graph.served()) == [1, 1, 2, 2, 3, 3, 4, 5]
 
 
+def test_nodes_and_pids_narrow_a_service_fault_to_some_clients(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """At client placement, ``nodes=`` / ``pids=`` pick the calling clients."""
+    graph = ServiceGraph(faultplane, tmp_path, ["/narrow_svc"], server_agent=False)
+    first_start, first_out = graph.client(["/narrow_svc"], 5, deadline_s=1.5)
+    second_start, second_out = graph.client(["/narrow_svc"], 5, deadline_s=1.5)
+    with drop_requests("/narrow_svc", 1.0, nodes=["/client1"]) as fault:
+        second_start.touch()
+        first, second = graph.run(first_start, first_out), graph.run(second_start, second_out)
+    assert not any(o.ok for o in first), "a request of /client1 got through"
+    assert all(o.ok for o in second), "a request of /client2 was dropped"
+    assert fault.counters.total["dropped"] == 5
+
+    third_start, third_out = graph.client(["/narrow_svc"], 5, deadline_s=1.5)
+    third = next(c for c in faultplane.agents() if "/client3" in c.nodes)
+    with drop_requests("/narrow_svc", 1.0, pids=[third.pid]):
+        assert not any(o.ok for o in graph.run(third_start, third_out))
+
+
 def _holds_a_lock(response):  # type: ignore[no-untyped-def]
     return response
 
