@@ -339,19 +339,17 @@ def render_status(status: dict[str, Any]) -> None:
     console.print(f"[bold]faultplane[/bold] session {status.get('session')}  "
                   f"endpoint {status.get('endpoint')}  domain {status.get('domain_id')}")
     agents = Table(title="agents")
-    for column in ("pid", "host", "nodes", "publishes", "subscribes", "services", "faults"):
+    for column in ("pid", "host", "nodes", "publishes", "subscribes", "faults"):
         agents.add_column(column)
     for agent in sorted(status.get("agents", []), key=lambda a: a.get("pid", 0)):
         pubs = sorted({p["topic"] for p in agent.get("publishers", [])})
         subs = sorted({s["topic"] for s in agent.get("subscriptions", [])})
-        services = sorted({f"{s['role']} {s['service']}" for s in agent.get("services", [])})
         installed = [f"{f['kind']} {f['topic']}: {_counters_text(f.get('counters'))}"
                      for f in agent.get("faults", [])]
         label = " (test process)" if agent.get("in_process") else ""
         agents.add_row(f"{agent.get('pid')}{label}", str(agent.get("host", "")),
                        "\n".join(agent.get("nodes", [])) or "-", "\n".join(pubs) or "-",
-                       "\n".join(subs) or "-", "\n".join(services) or "-",
-                       "\n".join(installed) or "-")
+                       "\n".join(subs) or "-", "\n".join(installed) or "-")
     console.print(agents)
     faults = Table(title="active faults")
     for column in ("kind", "topic", "parameters", "placement", "counters (all agents)"):
