@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
-import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
@@ -55,32 +52,3 @@ def shell_env() -> dict[str, str]:
             and k not in ("AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
                           "LD_LIBRARY_PATH")}
 
-
-class Detached:
-    """Processes started in sessions of their own (outside any coordinator), output in
-    ``logs/<name>.log``; the context manager SIGKILLs what is still running at its end."""
-
-    def __init__(self, logs: Path) -> None:
-        self.logs = logs
-        self.started: list[subprocess.Popen[bytes]] = []
-
-    def popen(self, argv: list[str], name: str,
-              env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-        with open(self.logs / f"{name}.log", "wb") as log:
-            proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
-        self.started.append(proc)
-        return proc
-
-
-@contextlib.contextmanager
-def detached_processes(logs: Path) -> Iterator[Detached]:
-    """Start processes with :meth:`Detached.popen`; every one is ended and reaped after."""
-    detached = Detached(logs)
-    try:
-        yield detached
-    finally:
-        for proc in detached.started:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)

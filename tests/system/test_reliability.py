@@ -40,7 +40,8 @@ from faultplane import (
 from faultplane.events import AgentLost, Event
 from faultplane.faults.block import FaultBlock, FaultHandle
 from faultplane_agent import protocol
-from tests.helpers import PYTHON, detached_processes, node_script, wait_until
+from tests.detached import detached_processes
+from tests.helpers import PYTHON, node_script, wait_until
 
 pytestmark = pytest.mark.system
 

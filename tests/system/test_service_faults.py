@@ -30,7 +30,8 @@ from faultplane import (
 )
 from faultplane_agent.interceptors.drop import DropDecider
 from faultplane_agent.service_chain import request_key
-from tests.helpers import PYTHON, detached_processes, node_script, wait_until
+from tests.detached import detached_processes
+from tests.helpers import PYTHON, node_script, wait_until
 from tests.system.test_reliability import assert_nothing_installed, session_env
 
 pytestmark = pytest.mark.system
