@@ -51,4 +51,3 @@ def shell_env() -> dict[str, str]:
             if not k.startswith(("FAULTPLANE_", "ROS_", "FASTDDS_"))
             and k not in ("AMENT_PREFIX_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE",
                           "LD_LIBRARY_PATH")}
-
