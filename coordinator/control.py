@@ -54,6 +54,8 @@ class AgentInfo:
     has_state: bool = False
     lost_at: float = 0.0  # time.monotonic() when its token went (0: not lost)
     came_up: bool = False  # it reported a node at some point (its process came up)
+    # Service servers and clients (``role``: "server" or "client").
+    services: list[dict[str, Any]] = field(default_factory=list)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -66,6 +68,7 @@ class AgentInfo:
         self.in_process = bool(body.get("in_process", False))
         self.has_state = True
         self.came_up = self.came_up or bool(self.nodes)
+        self.services = list(body.get("services", []))
 
     def update_faults(self, body: dict[str, Any]) -> None:
         """Take the faults ``body`` (a state or a command's ack) describes, unless this
