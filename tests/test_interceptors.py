@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 import time
@@ -185,3 +186,29 @@ def test_copy_message_is_deep_and_equal() -> None:
     assert scan.ranges[0] == 5.0 and scan.header.frame_id == "laser"
     assert cloud.fields[0].name == "x" and cloud.data[0] == 0
     assert pose.covariance[0] == 0.0 and pose.pose.position.x == 0.0
+
+
+# Digests (sha256, first 16 hex digits) of the drop decisions for seqs 1..5000 at a
+# publisher and at a subscriber, as the first release computed them: the decisions of
+# drop_messages without ``burst`` (or with burst=1.0) must never change, or a seed
+# recorded in an old failure would not replay it.
+DROP_GOLDEN = {
+    (0.5, 42, 0, "/talker#0"): ("111cca2398cd8768", "6280d2ed539fb508"),
+    (0.1, 7, 1, "/lidar#0"): ("27132fe3c2afb83b", "50f960e36c89cb38"),
+    (0.93, 123456789, 0, "/mt_talker#0"): ("fe6a7527d307a0b4", "aae0113d807bca7e"),
+    (0.0, 1, 0, "/a#0"): ("61d43f4b120a6fc6", "61d43f4b120a6fc6"),
+    (1.0, 1, 0, "/a#0"): ("7329360cc0f6f4b0", "7329360cc0f6f4b0"),
+    (0.3, 2**62, 3, "/ns/x#2"): ("f862500e6290dd96", "57a552844eb27cc8"),
+}
+
+
+def _digest(bits: list[bool]) -> str:
+    return hashlib.sha256("".join("1" if b else "0" for b in bits).encode()).hexdigest()[:16]
+
+
+def test_drop_decisions_are_those_of_the_first_release() -> None:
+    for (rate, seed, salt, identity), (published, received) in DROP_GOLDEN.items():
+        d = DropDecider(rate, seed, "/chatter", salt)
+        assert _digest([d.drops_published(identity, s) for s in range(1, 5001)]) == published
+        assert _digest([d.drops_received(1_700_000_000_000_000_000 + s * 1_000_003, s)
+                        for s in range(1, 5001)]) == received
