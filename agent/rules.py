@@ -19,7 +19,8 @@ from typing import Any
 from .protocol import FaultSpec
 
 # What every agent counts per fault (the ack of a removal carries them).
-COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
+COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained",
+                 "duplicated", "reordered")
 
 # delay_messages: the most a topic may be held (nested delays add), and its exit's drain.
 MAX_TOTAL_DELAY_MS = 60_000
@@ -54,13 +55,38 @@ def _number(params: Mapping[str, Any], name: str, default: float | None = None) 
     return number
 
 
-def _check_drop(params: Mapping[str, Any]) -> None:
+# drop_messages(burst=): the burst ratio's bounds (a longer one would look back further
+# than a few blocks of draws to find a message's state).
+MAX_BURST = 1000.0
+# reorder_messages(hold=): how many messages a held one waits behind, at most.
+MAX_HOLD = 1000
+
+
+def _check_seeded(params: Mapping[str, Any]) -> None:
+    """A seeded choice's ``rate`` in [0, 1] and its ``seed`` (drop, duplicate, reorder)."""
     rate = _number(params, "rate")
     if not 0.0 <= rate <= 1.0:
         raise ValueError(f"rate must be within [0.0, 1.0], got {params['rate']!r}")
     seed = params.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")
+
+
+def _check_drop(params: Mapping[str, Any]) -> None:
+    _check_seeded(params)
+    burst = _number(params, "burst", 1.0)
+    if not 1.0 <= burst <= MAX_BURST:
+        raise ValueError(f"burst must be within [1.0, {MAX_BURST:g}] (1.0: independent "
+                         f"loss), got {params.get('burst')!r}")
+
+
+def _check_reorder(params: Mapping[str, Any]) -> None:
+    _check_seeded(params)
+    hold = params.get("hold")
+    if isinstance(hold, bool) or not isinstance(hold, int):
+        raise ValueError(f"hold must be an int, got {hold!r}")
+    if not 1 <= hold <= MAX_HOLD:
+        raise ValueError(f"hold must be within [1, {MAX_HOLD}], got {hold!r}")
 
 
 def _check_corrupt(params: Mapping[str, Any]) -> None:
@@ -116,6 +142,8 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
     KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt),
     KindRules("delay", max_per_topic=8, check_params=_check_delay,
               check_topic=_check_delays_on_topic),
+    KindRules("duplicate", max_per_topic=4, check_params=_check_seeded),
+    KindRules("reorder", max_per_topic=4, check_params=_check_reorder),
 )}
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from . import interceptors
-from .interceptors import CONSUMED, Stage
+from .interceptors import CONSUMED, Defer, Deliver, Several, Stage
 from .interceptors.corrupt import copy_message
 from .interceptors.delay import DelayLine, release_safely
 from .protocol import FaultSpec
@@ -67,6 +67,10 @@ class InstalledFault:
         return self.applies_to(node) and not 0 < source_ts < self.since_ns
 
 
+# (stage, the faults of its kind applied here, whether some of them name nodes).
+StageList = tuple[tuple[Stage, tuple[InstalledFault, ...], bool], ...]
+
+
 def _message_info_key(info: Any) -> tuple[int, int]:
     if isinstance(info, dict):
         return int(info.get("source_timestamp", 0)), int(info.get("publication_sequence_number", 0))
@@ -99,9 +103,8 @@ class TopicChain:
         self.emit = events
         self._lock = threading.Lock()
         self.faults: list[InstalledFault] = []
-        # (stage, the faults of its kind applied here, whether some of them name nodes),
-        # in chain order; only non-empty.
-        self.stages: tuple[tuple[Stage, tuple[InstalledFault, ...], bool], ...] = ()
+        # In chain order; only stages with faults.
+        self.stages: StageList = ()
         # The topic's ordered release line, for the stages that hold messages. While a
         # removed delay's backlog drains, the chain stays attached (with or without
         # faults) so that new messages queue behind it.
@@ -159,14 +162,24 @@ class TopicChain:
             self.emit({"event": "delay_overflow", "topic": self.topic,
                        "fault_id": first.spec.fault_id})
 
+    def stages_after(self, stage: Stage, stages: StageList | None = None) -> StageList:
+        """The stages that come after ``stage`` (of ``stages``, default the chain's)."""
+        return tuple(s for s in (self.stages if stages is None else stages)
+                     if s[0].order > stage.order)
+
     # -- at a publisher
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
-                   publish: Callable[[Any], None]) -> None:
-        for stage, faults, narrowed in self.stages:
+                   publish: Callable[[Any], None], stages: StageList | None = None) -> None:
+        for stage, faults, narrowed in self.stages if stages is None else stages:
             applicable = [f for f in faults if f.applies_to(entry.node)] if narrowed else faults
             if applicable:
                 msg = stage.on_publish(self, applicable, entry, seq, msg, publish)
                 if msg is CONSUMED:
+                    return
+                if type(msg) is Several:
+                    rest = self.stages_after(stage, stages)
+                    for item, _ in msg.items:
+                        self.on_publish(entry, seq, item, publish, rest)
                     return
         if self.line.draining:  # behind the backlog a removed delay is draining
             data = msg if isinstance(msg, bytes) else copy_message(msg)
@@ -174,25 +187,57 @@ class TopicChain:
             return
         publish(msg)
 
+    def pass_on(self, stage: Stage, entry: PublisherEntry, seq: int, msg: Any,
+                publish: Callable[[Any], None]) -> None:
+        """``msg`` through the stages after ``stage``, then published (a held message)."""
+        self.on_publish(entry, seq, msg, publish, self.stages_after(stage))
+
     # -- at a subscription
     def on_receive(self, entry: SubscriptionEntry, msg: Any, info: Any,
-                   deliver: Callable[[Any], Any], defer: Callable[[Callable[[], None]], None],
-                   msg_type: Any) -> Any:
-        node = entry.node
-        key = _message_info_key(info)
+                   deliver: Callable[[Any], Any], defer: Defer, msg_type: Any) -> Any:
+        return self.receive(self.stages, entry.node, _message_info_key(info), msg, deliver,
+                            defer, msg_type)
+
+    def pass_on_received(self, stage: Stage, key: tuple[int, int], msg: Any, deliver: Deliver,
+                         defer: Defer, msg_type: Any) -> Any:
+        """``msg`` through the stages after ``stage``, then delivered (a held message)."""
+        return self.receive(self.stages_after(stage), defer.entry.node, key, msg, deliver,
+                            defer, msg_type)
+
+    def receive(self, stages: StageList, node: str, key: tuple[int, int], msg: Any,
+                deliver: Deliver, defer: Defer, msg_type: Any) -> Any:
+        """Run ``stages`` on a received message, then deliver what is left of it."""
         source_ts = key[0]
-        for stage, faults, _ in self.stages:
+        for stage, faults, _ in stages:
             applicable = [f for f in faults if f.applies(node, source_ts)]
             if applicable:
                 msg = stage.on_receive(self, applicable, key, msg, deliver, defer, msg_type)
                 if msg is CONSUMED:
                     return None
+                if type(msg) is Several:
+                    rest = self.stages_after(stage, stages)
+                    return in_order([self.receive(rest, node, key, item, own or deliver, defer,
+                                                  msg_type) for item, own in msg.items])
         if self.line.draining:  # behind the backlog a removed delay is draining
             behind = msg
             self.line.hold(0.0, 0.0, release_safely(
                 lambda _m: defer(lambda: deliver(behind)), None, self.topic))
             return None
         return deliver(msg)
+
+
+def in_order(results: list[Any]) -> Any:
+    """What a callback delivered several times returns: an awaitable of all, if async."""
+    awaitables = [r for r in results if inspect.isawaitable(r)]
+    if not awaitables:
+        return results[-1] if results else None
+
+    async def each() -> Any:
+        last = None
+        for awaitable in awaitables:
+            last = await awaitable
+        return last
+    return each()
 
 
 # ---------------------------------------------------------------------- subscriptions
@@ -216,6 +261,20 @@ class _Deferred:
                 fn()
             except Exception:
                 log.exception("faultplane: a delayed subscription callback failed")
+
+
+class _DeferTo:
+    """A subscription's ``Defer``: into its node's executor (or now, without a node)."""
+
+    def __init__(self, entry: SubscriptionEntry, deferred: _Deferred | None) -> None:
+        self.entry = entry
+        self._deferred = deferred
+
+    def __call__(self, fn: Callable[[], None]) -> None:
+        if self._deferred is not None:
+            self._deferred(fn)
+        else:
+            fn()
 
 
 def takes_message_info(callback: Any) -> bool:
@@ -242,11 +301,7 @@ def wrap_subscription(subscription: Any, entry: SubscriptionEntry, chain: TopicC
     def deliver(msg: Any, info: Any) -> Any:
         return original(msg, info) if takes_info else original(msg)
 
-    def defer(fn: Callable[[], None]) -> None:
-        if deferred is not None:
-            deferred(fn)
-        else:
-            fn()
+    defer = _DeferTo(entry, deferred)
 
     if inspect.iscoroutinefunction(original):
         async def faulted_async(msg: Any, info: Any) -> Any:

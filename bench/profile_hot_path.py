@@ -114,8 +114,8 @@ def main() -> None:
                         rows.append(["  entry.identity (f-string per call)",
                                      best_us(lambda: entry.identity, number)])
                         ident = entry.identity
-                        rows.append(["  DropDecider.drops_published", best_us(
-                            lambda f=fault, i=ident: f.state.drops_published(i, 12345), number)])
+                        rows.append(["  SeededChoice.chooses_published", best_us(
+                            lambda f=fault, i=ident: f.state.chooses_published(i, 12345), number)])
                     if fault.spec.kind == "corrupt":
                         rows.append(["  Corruptor.apply (type check)", best_us(
                             lambda f=fault: f.state.apply(msg), number)])

@@ -25,7 +25,9 @@ from .faults.corrupt import corrupt_topic
 from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
 from .faults.drop import drop_messages
+from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.reorder import reorder_messages
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_topic_name
@@ -51,9 +53,11 @@ __all__ = [
     "current_coordinator",
     "delay_messages",
     "drop_messages",
+    "duplicate_messages",
     "kill_node",
     "launch",
     "mcap_capture",
+    "reorder_messages",
     "validate_node_name",
     "validate_topic_name",
 ]

@@ -8,16 +8,16 @@ import threading
 import time
 
 from faultplane_agent.interceptors.delay import MAX_IN_FLIGHT, DelayLine
-from faultplane_agent.interceptors.drop import DropDecider
+from faultplane_agent.seeded import SeededChoice
 
 
 def test_drop_decisions_are_a_pure_function_of_seed_identity_and_sequence() -> None:
-    a = DropDecider(0.5, seed=7, topic="/scan")
-    b = DropDecider(0.5, seed=7, topic="/scan")
-    pattern = [a.drops_published("/lidar#0", s) for s in range(1, 2001)]
+    a = SeededChoice(0.5, seed=7, topic="/scan")
+    b = SeededChoice(0.5, seed=7, topic="/scan")
+    pattern = [a.chooses_published("/lidar#0", s) for s in range(1, 2001)]
     # Evaluated in another order, by another instance: the same pattern.
-    assert [b.drops_published("/lidar#0", s) for s in reversed(range(1, 2001))][::-1] == pattern
-    other = [DropDecider(0.5, seed=8, topic="/scan").drops_published("/lidar#0", s)
+    assert [b.chooses_published("/lidar#0", s) for s in reversed(range(1, 2001))][::-1] == pattern
+    other = [SeededChoice(0.5, seed=8, topic="/scan").chooses_published("/lidar#0", s)
              for s in range(1, 2001)]
     assert other != pattern
 
@@ -25,24 +25,24 @@ def test_drop_decisions_are_a_pure_function_of_seed_identity_and_sequence() -> N
 def test_drop_rate_is_within_a_binomial_bound() -> None:
     n = 20_000
     for rate in (0.0, 0.1, 0.5, 0.9, 1.0):
-        d = DropDecider(rate, seed=1, topic="/t")
-        dropped = sum(d.drops_published("/n#0", s) for s in range(1, n + 1))
+        d = SeededChoice(rate, seed=1, topic="/t")
+        dropped = sum(d.chooses_published("/n#0", s) for s in range(1, n + 1))
         bound = 5 * math.sqrt(n * rate * (1 - rate)) + 1
         assert abs(dropped - rate * n) <= bound, (rate, dropped)
 
 
 def test_nested_salts_are_independent() -> None:
     n = 20_000
-    a, b = DropDecider(0.5, 3, "/t", salt=0), DropDecider(0.5, 3, "/t", salt=1)
-    survive = sum(not a.drops_published("/n#0", s) and not b.drops_published("/n#0", s)
+    a, b = SeededChoice(0.5, 3, "/t", salt=0), SeededChoice(0.5, 3, "/t", salt=1)
+    survive = sum(not a.chooses_published("/n#0", s) and not b.chooses_published("/n#0", s)
                   for s in range(1, n + 1))
     assert abs(survive - 0.25 * n) <= 5 * math.sqrt(n * 0.25 * 0.75)
 
 
 def test_subscriber_side_decisions_agree_between_instances() -> None:
-    a, b = DropDecider(0.3, 5, "/t"), DropDecider(0.3, 5, "/t")
+    a, b = SeededChoice(0.3, 5, "/t"), SeededChoice(0.3, 5, "/t")
     keys = [(1_700_000_000_000_000_000 + i * 1000, i) for i in range(1, 1000)]
-    assert [a.drops_received(*k) for k in keys] == [b.drops_received(*k) for k in keys]
+    assert [a.chooses_received(*k) for k in keys] == [b.chooses_received(*k) for k in keys]
 
 
 def test_delay_line_keeps_fifo_order_with_jitter_and_releases_on_flush() -> None:
@@ -208,7 +208,7 @@ def _digest(bits: list[bool]) -> str:
 
 def test_drop_decisions_are_those_of_the_first_release() -> None:
     for (rate, seed, salt, identity), (published, received) in DROP_GOLDEN.items():
-        d = DropDecider(rate, seed, "/chatter", salt)
-        assert _digest([d.drops_published(identity, s) for s in range(1, 5001)]) == published
-        assert _digest([d.drops_received(1_700_000_000_000_000_000 + s * 1_000_003, s)
+        d = SeededChoice(rate, seed, "/chatter", salt)
+        assert _digest([d.chooses_published(identity, s) for s in range(1, 5001)]) == published
+        assert _digest([d.chooses_received(1_700_000_000_000_000_000 + s * 1_000_003, s)
                         for s in range(1, 5001)]) == received

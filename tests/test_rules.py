@@ -85,7 +85,8 @@ def test_nested_delays_add_up_to_the_total_cap() -> None:
 
 def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
     assert {s.kind for s in interceptors.stages()} == set(rules.KINDS)
-    assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "delay"]
+    assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "duplicate", "reorder",
+                                                      "delay"]
     with pytest.raises(ValueError, match="unknown fault kind"):
         interceptors.stage_for("pause")
 

@@ -2,10 +2,13 @@
 
 A stage is what one fault kind does to the messages of a topic chain
 (``faultplane_agent.topic_chain``): the chain runs its stages in ``order`` (drop 10,
-corrupt 20, delay 30: a dropped message is never mutated or held, a held message is
-already corrupted), giving each the faults of its kind that apply to the message. A
-stage returns the message to pass on, or ``CONSUMED`` when it dropped it, refused it or
-took it over (a held message is released by the stage itself).
+corrupt 20, duplicate 23, reorder 26, delay 30: a dropped message is never mutated,
+duplicated or held; both copies of a duplicate carry the same corruption and are
+reordered and delayed as two messages), giving each the faults of its kind that apply
+to the message. A stage returns the message to pass on, ``Several`` messages to pass on
+in order (a duplicate, a held message released after the current one), or ``CONSUMED``
+when it dropped it, refused it or took it over (a held message is released by the stage
+itself, through ``TopicChain.pass_on`` / ``pass_on_received``).
 
 The chain and the fault table look kinds up here; they never name one. A new kind is a
 module in this package that calls :func:`register` at import, plus its import at the
@@ -19,14 +22,37 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
-    from ..registry import PublisherEntry
+    from ..registry import PublisherEntry, SubscriptionEntry
     from ..topic_chain import InstalledFault, TopicChain
 
 # What a stage returns for a message that goes no further.
 CONSUMED: Any = object()
 
 Deliver = Callable[[Any], Any]
-Defer = Callable[[Callable[[], None]], None]
+
+
+class Defer(Protocol):
+    """Runs a callable in a subscription's executor thread (one per wrapped subscription).
+
+    ``entry`` is that subscription: a stage keeps per-subscription state under it.
+    """
+
+    entry: SubscriptionEntry
+
+    def __call__(self, fn: Callable[[], None]) -> None: ...
+
+
+class Several:
+    """What a stage returns to pass on more than one message, in this order.
+
+    Each item is a message and, at a subscription, the delivery of its own
+    ``MessageInfo`` (None: the current message's), for a held message released later.
+    """
+
+    __slots__ = ("items",)
+
+    def __init__(self, items: list[tuple[Any, Deliver | None]]) -> None:
+        self.items = items
 
 
 class Stage(Protocol):
@@ -96,7 +122,7 @@ def stages() -> tuple[Stage, ...]:
 
 
 # The built-in kinds (each registers itself).
-from . import corrupt, delay, drop  # noqa: E402
+from . import corrupt, delay, drop, duplicate, reorder  # noqa: E402
 
-__all__ = ["CONSUMED", "BaseStage", "Stage", "corrupt", "delay", "drop", "register",
-           "stage_for", "stages"]
+__all__ = ["CONSUMED", "BaseStage", "Defer", "Several", "Stage", "corrupt", "delay", "drop",
+           "duplicate", "register", "reorder", "stage_for", "stages"]

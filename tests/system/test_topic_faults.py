@@ -37,34 +37,43 @@ def binomial_ok(observed: int, n: int, p: float, sigmas: float = 5.0) -> bool:
 
 
 class Graph:
-    """A talker that publishes COUNT numbered messages once told to, and listeners."""
+    """A talker that publishes COUNT numbered messages once told to, and listeners.
+
+    ``bare_listeners``: as many more listeners in processes without an agent
+    (``bare_outs``); the talker waits for all of them too.
+    """
 
     def __init__(self, coord: Coordinator, tmp: Path, *, listeners: int = 2,
                  talker_agent: bool = True, rate: float = 500.0, count: int = COUNT,
                  topic: str = "/chatter", stamp: bool = False, prefix: str = "",
-                 name: str = "talker") -> None:
+                 name: str = "talker", bare_listeners: int = 0) -> None:
         self.coord, self.tmp = coord, tmp
         self.start_file = tmp / f"{name}.go"
         self.done_file = tmp / f"{name}.done"
         self.outs = [tmp / f"{name}_listener{i}.txt" for i in range(listeners)]
         self.listener_names = [f"/{name}_listener{i}" for i in range(listeners)]
+        self.bare_outs = [tmp / f"{name}_bare_listener{i}.txt" for i in range(bare_listeners)]
+        bare_names = [f"/{name}_bare_listener{i}" for i in range(bare_listeners)]
         for out, node in zip(self.outs, self.listener_names, strict=True):
             coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic",
                          topic, "--name", node[1:]])
+        for out, node in zip(self.bare_outs, bare_names, strict=True):
+            coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic",
+                         topic, "--name", node[1:]], agent=False)
+        subscribers = listeners + bare_listeners
         argv = [PYTHON, node_script("talker.py"), "--rate", str(rate), "--count", str(count),
                 "--topic", topic, "--name", name, "--start-file", str(self.start_file),
-                "--done-file", str(self.done_file), "--wait-subscribers", str(listeners)]
+                "--done-file", str(self.done_file), "--wait-subscribers", str(subscribers)]
         if stamp:
             argv.append("--stamp")
         if prefix:
             argv += ["--prefix", prefix]
         self.talker = coord.spawn(argv, agent=talker_agent)
         coord.wait_for(self.listener_names + ([f"/{name}"] if talker_agent else []), 60)
-        if not talker_agent:
-            coord.wait_for_graph([f"/{name}"], 60)
+        coord.wait_for_graph(([] if talker_agent else [f"/{name}"]) + bare_names, 60)
         self.count = count
         # Every listener must be matched with the talker before the run starts.
-        wait_until(lambda: len(coord.graph.subscriptions(topic)) >= listeners
+        wait_until(lambda: len(coord.graph.subscriptions(topic)) >= subscribers
                    and coord.graph.publishers(topic), 30, "discovery of the chatter graph")
 
     def run(self, timeout: float = 60.0) -> None:
