@@ -37,9 +37,10 @@ _MIX2 = 0x94D049BB133111EB
 BLOCK_BITS = 10
 BLOCK = 1 << BLOCK_BITS
 _IN_BLOCK = BLOCK - 1
-# Blocks cached per publisher: the newest two (a multi-threaded publisher's messages
-# reach the choice slightly out of order around a block's boundary).
-KEPT_BLOCKS = 2
+# Blocks cached per publisher, the latest computed: a multi-threaded publisher's messages
+# reach the choice slightly out of order around a block's boundary, and at a subscriber
+# the publication numbers of several publishers interleave.
+KEPT_BLOCKS = 4
 # The identity a subscriber-side burst chain runs under (publisher identities start
 # with "/", so none can be this).
 RECEIVED = "rx"
@@ -134,7 +135,7 @@ class SeededChoice:
                 kept = dict(blocks)
                 kept[number] = bits
                 while len(kept) > KEPT_BLOCKS:
-                    del kept[min(kept)]
+                    del kept[next(iter(kept))]  # the one computed first
                 self._blocks[identity] = kept
             return bits
 

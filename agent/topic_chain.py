@@ -105,6 +105,8 @@ class TopicChain:
         self.faults: list[InstalledFault] = []
         # In chain order; only stages with faults.
         self.stages: StageList = ()
+        # Stage order -> the stages after it (for a stage that passes on several messages).
+        self._following: dict[int, StageList] = {}
         # The topic's ordered release line, for the stages that hold messages. While a
         # removed delay's backlog drains, the chain stays attached (with or without
         # faults) so that new messages queue behind it.
@@ -115,8 +117,10 @@ class TopicChain:
     def rebuild(self) -> None:
         grouped = ((stage, tuple(f for f in self.faults if f.spec.kind == stage.kind and f.here))
                    for stage in interceptors.stages())
-        self.stages = tuple((stage, faults, any(f.spec.target_nodes for f in faults))
-                            for stage, faults in grouped if faults)
+        stages = tuple((stage, faults, any(f.spec.target_nodes for f in faults))
+                       for stage, faults in grouped if faults)
+        self._following = {s[0].order: stages[i + 1:] for i, s in enumerate(stages)}
+        self.stages = stages
 
     def others_of_kind(self, fault: InstalledFault) -> list[InstalledFault]:
         """The faults of ``fault``'s kind applied here, ``fault`` left out."""
@@ -164,8 +168,12 @@ class TopicChain:
 
     def stages_after(self, stage: Stage, stages: StageList | None = None) -> StageList:
         """The stages that come after ``stage`` (of ``stages``, default the chain's)."""
-        return tuple(s for s in (self.stages if stages is None else stages)
-                     if s[0].order > stage.order)
+        if stages is None:
+            following = self._following.get(stage.order)
+            if following is not None:
+                return following
+            stages = self.stages
+        return tuple(s for s in stages if s[0].order > stage.order)
 
     # -- at a publisher
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,

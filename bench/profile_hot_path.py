@@ -23,7 +23,14 @@ from typing import Any
 from report import RESULTS_DIR, Report
 
 import faultplane_agent
-from faultplane import Coordinator, corrupt_topic, delay_messages, drop_messages
+from faultplane import (
+    Coordinator,
+    corrupt_topic,
+    delay_messages,
+    drop_messages,
+    duplicate_messages,
+    reorder_messages,
+)
 
 TOPIC = "/hot"
 
@@ -89,6 +96,9 @@ def main() -> None:
             rows.append(["  of which entry.next_seq()", best_us(entry.next_seq, number)])
             blocks = {
                 "drop 0.5": lambda: drop_messages(TOPIC, 0.5, seed=1),
+                "drop 0.5 burst 4": lambda: drop_messages(TOPIC, 0.5, seed=1, burst=4.0),
+                "duplicate 0.1": lambda: duplicate_messages(TOPIC, 0.1, seed=1),
+                "reorder 0.1": lambda: reorder_messages(TOPIC, 0.1, seed=1),
                 "corrupt (identity mutator)": lambda: corrupt_topic(TOPIC, _identity),
                 "delay 0 ms": lambda: delay_messages(TOPIC, 0),
             }
@@ -110,7 +120,7 @@ def main() -> None:
                                  best_us(lambda f=fault, c=chain: c.count(f, "seen"), number)])
                     rows.append(["  applies_to(node)", best_us(
                         lambda f=fault: f.applies_to(entry.node), number)])
-                    if fault.spec.kind == "drop":
+                    if fault.spec.kind in ("drop", "duplicate"):
                         rows.append(["  entry.identity (f-string per call)",
                                      best_us(lambda: entry.identity, number)])
                         ident = entry.identity
@@ -136,7 +146,7 @@ def main() -> None:
                             time.sleep(0.002)  # let the scheduler release them
                     profiler.stop()
                     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-                    name = label.split(" ")[0]
+                    name = "_".join(label.split(" ")[:1] + label.split(" ")[2:3])
                     path = RESULTS_DIR / f"hot_path_{name}.txt"
                     path.write_text(profiler.output_text(unicode=True, color=False))
                     report.plots.append(str(path))

@@ -46,7 +46,11 @@ class DuplicateStage(BaseStage):
         identity = entry.identity
         copies = 1
         for f in faults:
-            copies = _copies(chain, f, bool(f.state.chooses_published(identity, seq)), copies)
+            chosen = f.state.chooses_published(identity, seq) == 1
+            if chosen or copies > 1:
+                copies = _copies(chain, f, chosen, copies)
+            else:  # the usual case, without a call
+                chain.count(f, "seen")
         return msg if copies == 1 else Several([(msg, None)] * copies)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],

@@ -34,7 +34,6 @@ MAX_HELD = 1024
 class Held:
     """A held message and what passes it on (a publisher's or a subscription's)."""
 
-    due: int  # passed on once this many messages of its owner have passed
     msg: Any
     seq: int = 0
     key: tuple[int, int] = (0, 0)
@@ -43,6 +42,18 @@ class Held:
     deliver: Deliver | None = None
     defer: Defer | None = None
     msg_type: Any = None
+    due: int = 0  # passed on once its line's ``passed`` reaches it
+
+
+class HeldLine:
+    """One owner's held messages, in order, and how many messages passed since."""
+
+    __slots__ = ("held", "passed")
+
+    def __init__(self) -> None:
+        self.held: deque[Held] = deque()
+        # Counted only while something is held: only differences matter.
+        self.passed = 0
 
 
 # What passes one fault: (message, its seq or key, its own delivery or None).
@@ -56,40 +67,62 @@ class Reorderer:
         self.choice = choice
         self.hold = hold
         self._lock = threading.Lock()
-        self._held: dict[object, deque[Held]] = {}
-        self._passed: dict[object, int] = {}
+        self._lines: dict[object, HeldLine] = {}
         self._closed = False
 
-    def admit(self, chain: TopicChain, fault: InstalledFault, owner: object, chosen: bool,
-              make_held: Callable[[int], Held]) -> tuple[bool, list[Held]]:
-        """Whether this message is held now; the held ones due right after it (counted)."""
+    def line(self, owner: object) -> HeldLine:
+        found = self._lines.get(owner)
+        if found is None:
+            with self._lock:
+                found = self._lines.setdefault(owner, HeldLine())
+        return found
+
+    def hold_back(self, chain: TopicChain, fault: InstalledFault, line: HeldLine,
+                  held: Held) -> bool:
+        """Hold ``held`` (counted), unless the fault is going or the line is full."""
         with self._lock:
-            if self._closed:
-                return False, []
-            queue = self._held.get(owner)
-            if queue is None:
-                queue = self._held[owner] = deque()
-            passed = self._passed.get(owner, 0)
-            if chosen and len(queue) < MAX_HELD:
-                if not chain.count(fault, "seen", "reordered"):
-                    return False, []
-                queue.append(make_held(passed + self.hold))
-                return True, []
-            if not chain.count(fault, *(("seen", "overflowed") if chosen else ("seen",))):
-                return False, []
-            passed = self._passed[owner] = passed + 1
+            if self._closed or len(line.held) >= MAX_HELD:
+                return False
+            if not chain.count(fault, "seen", "reordered"):
+                return False
+            held.due = line.passed + self.hold
+            line.held.append(held)
+            return True
+
+    def passing(self, line: HeldLine) -> list[Held]:
+        """A message passed ``line``'s owner: the held ones due right after it."""
+        if not line.held:  # nothing held (read without the lock: the usual case)
+            return []
+        with self._lock:
+            line.passed += 1
             due = []
-            while queue and queue[0].due <= passed:
-                due.append(queue.popleft())
-            return False, due
+            while line.held and line.held[0].due <= line.passed:
+                due.append(line.held.popleft())
+            return due
 
     def release_all(self) -> list[Held]:
         """Hold nothing more; everything held, in order per owner."""
         with self._lock:
             self._closed = True
-            held = [h for queue in self._held.values() for h in queue]
-            self._held.clear()
+            held = [h for line in self._lines.values() for h in line.held]
+            self._lines.clear()
             return held
+
+
+def _pass(chain: TopicChain, fault: InstalledFault, line: HeldLine, item: Item,
+          held: Held | None) -> list[Item]:
+    """What leaves ``fault`` of ``item`` (``held``: its snapshot if chosen), in order."""
+    state: Reorderer = fault.state
+    if held is not None:
+        if state.hold_back(chain, fault, line, held):
+            return []
+        counted = chain.count(fault, "seen", "overflowed")
+    else:
+        counted = chain.count(fault, "seen")
+    if not counted:  # removed since: nothing more happens here
+        return [item]
+    due = state.passing(line)
+    return [item, *((h.msg, h.key if h.deliver else h.seq, h.deliver) for h in due)]
 
 
 def _outcome(items: list[Item]) -> Any:
@@ -97,7 +130,7 @@ def _outcome(items: list[Item]) -> Any:
         return CONSUMED
     if len(items) == 1 and items[0][2] is None:
         return items[0][0]
-    return Several([(msg, own) for msg, _, own in items])
+    return Several([(m, own) for m, _, own in items])
 
 
 class ReorderStage(BaseStage):
@@ -125,20 +158,23 @@ class ReorderStage(BaseStage):
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
         identity = entry.identity
+        if len(faults) == 1:  # the usual case: a message that is not chosen, nothing held
+            state: Reorderer = faults[0].state
+            if not state.line(entry).held and not state.choice.chooses_published(identity, seq):
+                chain.count(faults[0], "seen")
+                return msg
         items: list[Item] = [(msg, seq, None)]
         for f in faults:
-            state: Reorderer = f.state
+            state = f.state
+            line = state.line(entry)
             out: list[Item] = []
-            for item, item_seq, _ in items:
-                def make(due: int, item: Any = item, item_seq: int = item_seq) -> Held:
+            for item in items:
+                held = None
+                if state.choice.chooses_published(identity, item[1]):
                     # A snapshot: publishers often reuse and change one message object.
-                    data = item if isinstance(item, bytes) else copy_message(item)
-                    return Held(due, data, seq=item_seq, publish=publish, entry=entry)
-                chosen = bool(state.choice.chooses_published(identity, item_seq))
-                held, due = state.admit(chain, f, entry, chosen, make)
-                if not held:
-                    out.append((item, item_seq, None))
-                    out.extend((h.msg, h.seq, None) for h in due)
+                    data = item[0] if isinstance(item[0], bytes) else copy_message(item[0])
+                    held = Held(data, seq=item[1], publish=publish, entry=entry)
+                out.extend(_pass(chain, f, line, item, held))
             items = out
         return _outcome(items)
 
@@ -148,17 +184,14 @@ class ReorderStage(BaseStage):
         items: list[Item] = [(msg, key, None)]
         for f in faults:
             state: Reorderer = f.state
+            line = state.line(defer.entry)
             out: list[Item] = []
-            for item, item_key, own in items:
-                def make(due: int, item: Any = item, item_key: tuple[int, int] = item_key,
-                         own: Deliver | None = own) -> Held:
-                    return Held(due, item, key=item_key, deliver=own or deliver, defer=defer,
+            for item in items:
+                held = None
+                if state.choice.chooses_received(*item[1]):
+                    held = Held(item[0], key=item[1], deliver=item[2] or deliver, defer=defer,
                                 msg_type=msg_type)
-                chosen = state.choice.chooses_received(*item_key)
-                held, due = state.admit(chain, f, defer.entry, chosen, make)
-                if not held:
-                    out.append((item, item_key, own))
-                    out.extend((h.msg, h.key, h.deliver) for h in due)
+                out.extend(_pass(chain, f, line, item, held))
             items = out
         return _outcome(items)
 

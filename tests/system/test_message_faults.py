@@ -192,7 +192,8 @@ def test_reorder_at_subscriber_placement_agrees_between_subscribers(
     with reorder_messages("/chatter", 0.2, seed=3, hold=3) as handle:
         assert handle.placement == "subscriber"
         graph.run()
-        first, second = graph.settle(expected=count)
+        graph.settle()  # all delivered but what is still held: that waits for the exit
+    first, second = graph.settle(expected=count)
     assert first == second, "the subscribers disagree on the order"
     got = numbers(graph.outs[0])
     assert sorted(got) == list(range(1, count + 1)), "a message was lost or repeated"
