@@ -1,7 +1,8 @@
 """A topic's chain of active faults in this process, and the subscription wrapping.
 
-A topic's chain runs the stages of its active faults in their fixed order (drop, then
-corrupt, then delay: see ``faultplane_agent.interceptors``). A chain sits either at this
+A topic's chain runs the stages of its active faults in their fixed order (drop,
+corrupt, duplicate, reorder, delay: see ``faultplane_agent.interceptors``); a stage that
+emits several messages for one has each passed through the stages after it. A chain sits either at this
 process's publishers of the topic (placement ``publisher``) or at its subscriptions
 (placement ``subscriber``, used when some publisher of the topic has no agent); the
 coordinator decides, so each message is faulted once.
