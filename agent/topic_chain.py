@@ -2,10 +2,10 @@
 
 A topic's chain runs the stages of its active faults in their fixed order (drop,
 corrupt, duplicate, reorder, delay: see ``faultplane_agent.interceptors``); a stage that
-emits several messages for one has each passed through the stages after it. A chain sits either at this
-process's publishers of the topic (placement ``publisher``) or at its subscriptions
-(placement ``subscriber``, used when some publisher of the topic has no agent); the
-coordinator decides, so each message is faulted once.
+emits several messages for one has each passed through the stages after it. A chain
+sits either at this process's publishers of the topic (placement ``publisher``) or at
+its subscriptions (placement ``subscriber``, used when some publisher of the topic has
+no agent); the coordinator decides, so each message is faulted once.
 
 A fault narrowed with ``pids=`` to other processes is installed here (for its ack and
 its tombstone) but never applied: only faults targeting this process are in the chain's

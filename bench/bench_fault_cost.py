@@ -8,11 +8,13 @@ agent had before and after it, so the phases are told apart in the node process 
 
 Reported per fault: wall µs per ``publish`` call (on the publishing thread) and process
 CPU µs per message (every thread of the node process: a delay's release runs on the
-scheduler thread), each as added over the bare publish. For drop, the cost of the
-decision is the hooked time minus the bare publishes that still happen:
-``hooked - (1 - rate) * bare``.
+scheduler thread), each as added over the bare publish. A stage's own cost is the hooked
+time minus the bare publishes that still happen per message (``publishes``: ``1 - rate``
+for a drop, ``1 + rate`` for a duplicate, 1 otherwise), and its ratio to the bare
+publish of the same rounds.
 
-Target: drop decision ≤ 2 µs per message.
+Targets: drop decision ≤ 2 µs per message; each stage of issue 16 (burst loss,
+duplicate, reorder) and the drop decision <= 0.3 x the bare publish.
 """
 
 from __future__ import annotations
@@ -29,7 +31,14 @@ from typing import Any
 from graphs import PYTHON, bench_node, wait_for_agents
 from report import Report
 
-from faultplane import Coordinator, corrupt_topic, delay_messages, drop_messages
+from faultplane import (
+    Coordinator,
+    corrupt_topic,
+    delay_messages,
+    drop_messages,
+    duplicate_messages,
+    reorder_messages,
+)
 
 TOPIC = "/cost"
 
@@ -43,10 +52,17 @@ PHASES: dict[str, Callable[[], Any] | None] = {
     "drop 0.0": lambda: drop_messages(TOPIC, 0.0, seed=1),
     "drop 0.5": lambda: drop_messages(TOPIC, 0.5, seed=1),
     "drop 1.0": lambda: drop_messages(TOPIC, 1.0, seed=1),
+    "drop 0.5 burst 4": lambda: drop_messages(TOPIC, 0.5, seed=1, burst=4.0),
+    "duplicate 0.1": lambda: duplicate_messages(TOPIC, 0.1, seed=1),
+    "reorder 0.1": lambda: reorder_messages(TOPIC, 0.1, seed=1),
     "corrupt": lambda: corrupt_topic(TOPIC, _identity),
     "delay 0": lambda: delay_messages(TOPIC, 0),
 }
-DROP_RATES = {"drop 0.0": 0.0, "drop 0.5": 0.5, "drop 1.0": 1.0}
+# The real publishes per message a fault leaves (the rest of the hooked time is its own).
+PUBLISHES = {"drop 0.0": 1.0, "drop 0.5": 0.5, "drop 1.0": 0.0, "drop 0.5 burst 4": 0.5,
+             "duplicate 0.1": 1.1}
+# The stages whose own cost is held to 0.3 x the bare publish (issue 16).
+RATIO_TARGETS = ("drop 0.5", "drop 0.5 burst 4", "duplicate 0.1", "reorder 0.1")
 
 
 def main() -> None:
@@ -95,20 +111,23 @@ def main() -> None:
         hooked = statistics.median(r["hooked_us"] for r in rs)
         added = statistics.median(r["hooked_us"] - r["bare_us"] for r in rs)
         cpu_added = statistics.median(r["hooked_cpu_us"] - r["bare_cpu_us"] for r in rs)
-        rate = DROP_RATES.get(phase)
-        decision = (statistics.median(r["hooked_us"] - (1 - rate) * r["bare_us"] for r in rs)
-                    if rate is not None else float("nan"))
+        publishes = PUBLISHES.get(phase, 1.0)
+        stage = statistics.median(r["hooked_us"] - publishes * r["bare_us"] for r in rs)
+        ratio = statistics.median((r["hooked_us"] - publishes * r["bare_us"]) / r["bare_us"]
+                                  for r in rs)
         summary[phase] = {"rounds": len(rs), "bare_us": bare, "hooked_us": hooked,
                           "added_us": added, "cpu_added_us": cpu_added,
-                          "decision_us": decision}
+                          "decision_us": stage, "stage_us": stage, "stage_ratio": ratio}
         c = counters.get(phase, {})
-        rows.append([phase, len(rs), bare, hooked, added, cpu_added, decision,
-                     f"{c.get('seen', 0)}/{c.get('dropped', 0)}/{c.get('mutated', 0)}/"
-                     f"{c.get('delayed', 0)}/{c.get('overflowed', 0)}" if c else "-"])
+        rows.append([phase, len(rs), bare, hooked, added, cpu_added, stage, ratio,
+                     "/".join(str(c.get(name, 0)) for name in (
+                         "seen", "dropped", "mutated", "delayed", "overflowed", "duplicated",
+                         "reordered")) if c else "-"])
     report.table("µs per message, String, no subscriber (medians over rounds; added = "
-                 "hooked - bare in the same round)",
+                 "hooked - bare in the same round; stage = hooked - publishes * bare)",
                  ["fault", "rounds", "bare", "hooked", "added (wall)", "added (CPU)",
-                  "drop decision", "seen/dropped/mutated/delayed/overflowed"], rows)
+                  "stage", "stage / bare",
+                  "seen/dropped/mutated/delayed/overflowed/duplicated/reordered"], rows)
     report.data.update(summary=summary, counters=counters, cycles=cycles, phase_s=phase_s,
                        rounds=rounds)
     if "drop 0.5" in summary:
@@ -117,6 +136,10 @@ def main() -> None:
     if "drop 0.0" in summary:
         report.target("drop 0.0 (decision, every message kept): added per message",
                       summary["drop 0.0"]["added_us"], 2.0, "µs")
+    for phase in RATIO_TARGETS:
+        if phase in summary:
+            report.target(f"{phase}: the stage's cost / a bare publish",
+                          summary[phase]["stage_ratio"], 0.3, "x")
     report.save()
 
 

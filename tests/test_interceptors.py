@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import math
+import random
 import threading
 import time
+import weakref
 
 from faultplane_agent.interceptors.delay import MAX_IN_FLIGHT, DelayLine
-from faultplane_agent.seeded import SeededChoice
+from faultplane_agent.protocol import FaultSpec
+from faultplane_agent.seeded import BurstChoice, SeededChoice, choice_for
 
 
 def test_drop_decisions_are_a_pure_function_of_seed_identity_and_sequence() -> None:
@@ -212,3 +215,78 @@ def test_drop_decisions_are_those_of_the_first_release() -> None:
         assert _digest([d.chooses_published(identity, s) for s in range(1, 5001)]) == published
         assert _digest([d.chooses_received(1_700_000_000_000_000_000 + s * 1_000_003, s)
                         for s in range(1, 5001)]) == received
+
+
+def test_burst_of_one_is_independent_loss_and_bursts_keep_the_rate() -> None:
+    for rate in (0.0, 0.1, 0.5, 0.93, 1.0):
+        plain, burst1 = SeededChoice(rate, 4, "/t"), BurstChoice(rate, 1.0, 4, "/t")
+        assert ([plain.chooses_published("/n#0", s) for s in range(1, 5001)]
+                == [burst1.chooses_published("/n#0", s) for s in range(1, 5001)])
+    spec = FaultSpec("f", "drop", "/chatter", {"rate": 0.5, "seed": 42, "burst": 1.0})
+    assert type(choice_for(spec)) is SeededChoice
+    n = 100_000
+    for rate, burst in ((0.2, 4.0), (0.5, 2.0), (0.05, 10.0)):
+        choice = BurstChoice(rate, burst, 3, "/t")
+        bits = [choice.chooses_published("/n#0", s) for s in range(1, n + 1)]
+        runs = [len(r) for r in "".join(map(str, bits)).split("0") if r]
+        sd = math.sqrt(rate * (1 - rate) / n * (2 * burst - 1))
+        assert abs(sum(bits) / n - rate) <= 5 * sd, (rate, burst)
+        mean_run = burst / (1 - rate)
+        assert abs(sum(runs) / len(runs) - mean_run) <= 0.1 * mean_run, (rate, burst)
+
+
+def test_burst_decisions_are_a_pure_function_of_the_sequence_number() -> None:
+    reference = BurstChoice(0.3, 8.0, 9, "/t")
+    pattern = [reference.chooses_published("/n#0", s) for s in range(1, 6001)]
+    # Started late (a block installed mid-stream), from the end, or by 4 threads at once.
+    late = BurstChoice(0.3, 8.0, 9, "/t")
+    assert [late.chooses_published("/n#0", s) for s in range(3000, 6001)] == pattern[2999:]
+    backwards = BurstChoice(0.3, 8.0, 9, "/t")
+    assert [backwards.chooses_published("/n#0", s)
+            for s in reversed(range(1, 6001))][::-1] == pattern
+    shared = BurstChoice(0.3, 8.0, 9, "/t")
+    seqs = list(range(1, 6001))
+    random.Random(1).shuffle(seqs)
+    got: dict[int, int] = {}
+
+    def work(part: list[int]) -> None:
+        for s in part:
+            got[s] = shared.chooses_published("/n#0", s)
+
+    threads = [threading.Thread(target=work, args=(seqs[k::4],)) for k in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert [got[s] for s in range(1, 6001)] == pattern
+    # At a subscriber the chain runs over the publication numbers, whatever the timestamp.
+    assert ([reference.chooses_received(s * 7, s) for s in range(1, 2001)]
+            == [reference.chooses_received(0, s) for s in range(1, 2001)])
+
+
+def test_reorder_and_duplicate_pass_on_through_the_rest_of_the_chain() -> None:
+    from faultplane_agent import interceptors
+    from faultplane_agent.registry import PublisherEntry
+    from faultplane_agent.topic_chain import InstalledFault, TopicChain
+
+    chain = TopicChain("/t", "publisher", lambda event: None)
+    specs = [FaultSpec("d", "duplicate", "/t", {"rate": 0.2, "seed": 1}),
+             FaultSpec("r", "reorder", "/t", {"rate": 0.2, "seed": 2, "hold": 2})]
+    for spec in specs:
+        stage = interceptors.stage_for(spec.kind)
+        chain.faults.append(InstalledFault(spec, state=stage.build(spec, None)))
+    chain.rebuild()
+    duplicate, reorder = chain.faults
+    entry = PublisherEntry("/n", "/t", "x", 0, weakref.ref(chain))
+    out: list[int] = []
+    for seq in range(1, 1001):
+        chain.on_publish(entry, seq, seq.to_bytes(4, "little"), lambda b: out.append(
+            int.from_bytes(b, "little")))
+    doubled = {s for s in range(1, 1001) if duplicate.state.chooses_published("/n#0", s)}
+    assert duplicate.counters["duplicated"] == len(doubled) > 0
+    held_at_exit = interceptors.stage_for("reorder").removed(chain, reorder, [])
+    assert sorted(out) == sorted([*range(1, 1001), *doubled]), "lost or extra messages"
+    assert reorder.counters["drained"] == held_at_exit
+    late = sum(1 for i, s in enumerate(out) if s < max(out[:i], default=0))
+    assert 0 < reorder.counters["reordered"] - held_at_exit <= late <= reorder.counters[
+        "reordered"]

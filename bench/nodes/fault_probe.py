@@ -33,7 +33,10 @@ def label(agent: object) -> str:
     for f in sorted(faults, key=lambda f: f["kind"]):
         p = f["params"]
         if f["kind"] == "drop":
-            parts.append(f"drop {float(p['rate']):.1f}")
+            burst = f" burst {float(p['burst']):g}" if "burst" in p else ""
+            parts.append(f"drop {float(p['rate']):.1f}{burst}")
+        elif f["kind"] in ("duplicate", "reorder"):
+            parts.append(f"{f['kind']} {float(p['rate']):.1f}")
         elif f["kind"] == "delay":
             parts.append(f"delay {float(p['ms']):g}")
         else:
