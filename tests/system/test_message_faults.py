@@ -31,6 +31,18 @@ def numbers(path: Path) -> list[int]:
     return [int(d.split(":")[0]) for d in received(path)]
 
 
+def publisher_placement_graph(coord: Coordinator, tmp: Path,
+                              count: int) -> tuple[Graph, Path]:
+    """A talker with an agent, a listener with one and a listener without (its file)."""
+    graph = Graph(coord, tmp, listeners=1, rate=RATE_HZ, count=count, bare_listeners=1)
+    return graph, graph.bare_outs[0]
+
+
+def subscriber_placement_graph(coord: Coordinator, tmp: Path, count: int) -> Graph:
+    """A talker without an agent (the faults sit at the subscribers) and two listeners."""
+    return Graph(coord, tmp, listeners=2, rate=RATE_HZ, count=count, talker_agent=False)
+
+
 def runs(chosen: set[int], count: int) -> list[int]:
     """The lengths of the runs of consecutive numbers of ``chosen`` within 1..count."""
     lengths, current = [], 0
@@ -68,9 +80,7 @@ def published_choices(choice: SeededChoice, identity: str, count: int) -> set[in
 
 def test_burst_loss_has_the_rate_and_mean_run_at_every_subscriber(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    graph = Graph(faultplane, tmp_path, listeners=1, rate=RATE_HZ, count=COUNT,
-                  bare_listeners=1)
-    (bare,) = graph.bare_outs
+    graph, bare = publisher_placement_graph(faultplane, tmp_path, COUNT)
     rate, burst, seed = 0.2, 4.0, 2026
     with drop_messages("/chatter", rate, seed=seed, burst=burst) as handle:
         assert handle.placement == "publisher" and handle.params["burst"] == burst
@@ -90,8 +100,7 @@ def test_burst_loss_has_the_rate_and_mean_run_at_every_subscriber(
 
 def test_burst_loss_at_subscriber_placement_runs_over_the_publication_numbers(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    graph = Graph(faultplane, tmp_path, listeners=2, rate=RATE_HZ, count=COUNT,
-                  talker_agent=False)
+    graph = subscriber_placement_graph(faultplane, tmp_path, COUNT)
     rate, burst, seed = 0.3, 3.0, 7
     with drop_messages("/chatter", rate, seed=seed, burst=burst) as handle:
         assert handle.placement == "subscriber"
@@ -108,9 +117,7 @@ def test_burst_loss_at_subscriber_placement_runs_over_the_publication_numbers(
 def test_duplicates_are_the_seeds_choice_twice_at_every_subscriber(
         faultplane: Coordinator, tmp_path: Path) -> None:
     count = 2000
-    graph = Graph(faultplane, tmp_path, listeners=1, rate=RATE_HZ, count=count,
-                  bare_listeners=1)
-    (bare,) = graph.bare_outs
+    graph, bare = publisher_placement_graph(faultplane, tmp_path, count)
     rate, seed = 0.1, 31
     with duplicate_messages("/chatter", rate, seed=seed) as handle:
         assert handle.placement == "publisher"
@@ -132,8 +139,7 @@ def test_duplicates_are_the_seeds_choice_twice_at_every_subscriber(
 def test_duplicates_at_subscriber_placement_reach_each_callback_twice(
         faultplane: Coordinator, tmp_path: Path) -> None:
     count = 1000
-    graph = Graph(faultplane, tmp_path, listeners=2, rate=RATE_HZ, count=count,
-                  talker_agent=False)
+    graph = subscriber_placement_graph(faultplane, tmp_path, count)
     with duplicate_messages("/chatter", 0.2, seed=5) as handle:
         assert handle.placement == "subscriber"
         graph.run()
@@ -164,9 +170,7 @@ def expected_order(count: int, held: set[int], hold: int) -> tuple[list[int], in
 def test_reorder_holds_the_seeds_choice_behind_the_next_messages(
         faultplane: Coordinator, tmp_path: Path) -> None:
     count = 2000
-    graph = Graph(faultplane, tmp_path, listeners=1, rate=RATE_HZ, count=count,
-                  bare_listeners=1)
-    (bare,) = graph.bare_outs
+    graph, bare = publisher_placement_graph(faultplane, tmp_path, count)
     rate, seed, hold = 0.1, 97, 2  # its stream ends with a held message (1999)
     with reorder_messages("/chatter", rate, seed=seed, hold=hold) as handle:
         assert handle.placement == "publisher"
@@ -187,8 +191,7 @@ def test_reorder_holds_the_seeds_choice_behind_the_next_messages(
 def test_reorder_at_subscriber_placement_agrees_between_subscribers(
         faultplane: Coordinator, tmp_path: Path) -> None:
     count = 1000
-    graph = Graph(faultplane, tmp_path, listeners=2, rate=RATE_HZ, count=count,
-                  talker_agent=False)
+    graph = subscriber_placement_graph(faultplane, tmp_path, count)
     with reorder_messages("/chatter", 0.2, seed=3, hold=3) as handle:
         assert handle.placement == "subscriber"
         graph.run()
