@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 MAX_HELD = 1024
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class Held:
     """A held message and what passes it on (a publisher's or a subscription's)."""
 
