@@ -28,7 +28,9 @@ from .faults.delay import delay_messages
 from .faults.delay_responses import delay_responses
 from .faults.drop import drop_messages
 from .faults.drop_requests import drop_requests
+from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
@@ -60,9 +62,11 @@ __all__ = [
     "delay_responses",
     "drop_messages",
     "drop_requests",
+    "duplicate_messages",
     "kill_node",
     "launch",
     "mcap_capture",
+    "reorder_messages",
     "validate_node_name",
     "validate_service_name",
     "validate_topic_name",

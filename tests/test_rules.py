@@ -86,7 +86,8 @@ def test_nested_delays_add_up_to_the_total_cap() -> None:
 def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
     every = [*interceptors.stages(), *interceptors.service_stages()]
     assert {s.kind for s in every} == set(rules.KINDS)
-    assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "delay"]
+    assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "duplicate", "reorder",
+                                                      "delay"]
     assert [s.kind for s in interceptors.service_stages()] == [
         "drop_requests", "corrupt_responses", "delay_responses"]
     # A stage sits on the endpoint its rulebook entry names.

@@ -2,10 +2,13 @@
 
 A stage is what one fault kind does to the messages of a topic chain
 (``faultplane_agent.topic_chain``): the chain runs its stages in ``order`` (drop 10,
-corrupt 20, delay 30: a dropped message is never mutated or held, a held message is
-already corrupted), giving each the faults of its kind that apply to the message. A
-stage returns the message to pass on, or ``CONSUMED`` when it dropped it, refused it or
-took it over (a held message is released by the stage itself).
+corrupt 20, duplicate 23, reorder 26, delay 30: a dropped message is never mutated,
+duplicated or held; both copies of a duplicate carry the same corruption and are
+reordered and delayed as two messages), giving each the faults of its kind that apply
+to the message. A stage returns the message to pass on, ``Several`` messages to pass on
+in order (a duplicate, a held message released after the current one), or ``CONSUMED``
+when it dropped it, refused it or took it over (a held message is released by the stage
+itself, through ``TopicChain.pass_on`` / ``pass_on_received``).
 
 The chain and the fault table look kinds up here; they never name one. A new kind is a
 module in this package that calls :func:`register` at import, plus its import at the
@@ -23,7 +26,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, cast
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
-    from ..registry import PublisherEntry, ServiceEntry
+    from ..registry import PublisherEntry, ServiceEntry, SubscriptionEntry
     from ..service_chain import ServiceChain
     from ..topic_chain import InstalledFault, TopicChain
 
@@ -31,7 +34,30 @@ if TYPE_CHECKING:
 CONSUMED: Any = object()
 
 Deliver = Callable[[Any], Any]
-Defer = Callable[[Callable[[], None]], None]
+
+
+class Defer(Protocol):
+    """Runs a callable in a subscription's executor thread (one per wrapped subscription).
+
+    ``entry`` is that subscription: a stage keeps per-subscription state under it.
+    """
+
+    entry: SubscriptionEntry
+
+    def __call__(self, fn: Callable[[], None]) -> None: ...
+
+
+class Several:
+    """What a stage returns to pass on more than one message, in this order.
+
+    Each item is a message and, at a subscription, the delivery of its own
+    ``MessageInfo`` (None: the current message's), for a held message released later.
+    """
+
+    __slots__ = ("items",)
+
+    def __init__(self, items: list[tuple[Any, Deliver | None]]) -> None:
+        self.items = items
 
 
 # A service request or response's key: the client's identity and its request number.
@@ -156,8 +182,11 @@ from . import (  # noqa: E402
     delay_responses,
     drop,
     drop_requests,
+    duplicate,
+    reorder,
 )
 
-__all__ = ["CONSUMED", "BaseServiceStage", "BaseStage", "ServiceStage", "Stage",
-           "StageLifecycle", "corrupt", "corrupt_responses", "delay", "delay_responses",
-           "drop", "drop_requests", "register", "service_stages", "stage_for", "stages"]
+__all__ = ["CONSUMED", "BaseServiceStage", "BaseStage", "Defer", "ServiceStage", "Several",
+           "Stage", "StageLifecycle", "corrupt", "corrupt_responses", "delay",
+           "delay_responses", "drop", "drop_requests", "duplicate", "register", "reorder",
+           "service_stages", "stage_for", "stages"]

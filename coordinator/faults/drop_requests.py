@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+from faultplane_agent import rules
+
 from ..coordinator import Coordinator
 from ..names import validate_service_name
 from .arguments import targets
-from .drop import DropBlock, drop_params
+from .seeded import SeededBlock, rate_and_seed
 from .service_block import ServiceFaultBlock
 
 
-class DropRequestsBlock(ServiceFaultBlock, DropBlock):
+class DropRequestsBlock(ServiceFaultBlock, SeededBlock):
     """Entered one at a time per service, with a salt of its own (as nested drops)."""
 
 
@@ -41,7 +43,8 @@ def drop_requests(service: str, rate: float, seed: int | None = None, *,
     FaultLimitError (more than 8 blocks on the service) at entry, with nothing installed.
     """
     validate_service_name(service)
-    params = drop_params("drop_requests", rate, seed)
+    params = rate_and_seed(rate, seed)
+    rules.check_params("drop_requests", params)
     node_list, pid_list = targets(nodes, pids)
     return DropRequestsBlock("drop_requests", service, params, coordinator=coordinator,
                              nodes=node_list, pids=pid_list)

@@ -28,7 +28,7 @@ from faultplane import (
     drop_messages,
     drop_requests,
 )
-from faultplane_agent.interceptors.drop import DropDecider
+from faultplane_agent.seeded import SeededChoice
 from faultplane_agent.service_chain import request_key
 from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, wait_until
@@ -108,11 +108,11 @@ def expected_drops(service: str, rate: float, seed: int, count: int) -> set[int]
     """The requests 1..count a drop_requests block decides to drop (salt 0)."""
     from test_msgs.srv import BasicTypes
 
-    decider = DropDecider(rate, seed, service)
+    choice = SeededChoice(rate, seed, service)
     drops = set()
     for n in range(1, count + 1):
         request = BasicTypes.Request(int32_value=n)
-        if decider.drops_published(*request_key(request, n)):
+        if choice.chooses_key(*request_key(request, n)):
             drops.add(n)
     return drops
 
