@@ -275,7 +275,7 @@ class Deferred:
 class _DeferTo:
     """A subscription's ``Defer``: into its node's executor (or now, without a node)."""
 
-    def __init__(self, entry: SubscriptionEntry, deferred: _Deferred | None) -> None:
+    def __init__(self, entry: SubscriptionEntry, deferred: Deferred | None) -> None:
         self.entry = entry
         self._deferred = deferred
 
