@@ -26,6 +26,7 @@ from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
 from .faults.drop import drop_messages
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.pause import NodePausedHandle, pause_node
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_topic_name
@@ -43,6 +44,7 @@ __all__ = [
     "FaultLimitError",
     "MutatorError",
     "NodeKilledHandle",
+    "NodePausedHandle",
     "NodeProcess",
     "ProcessRun",
     "RemoteMutatorError",
@@ -54,6 +56,7 @@ __all__ = [
     "kill_node",
     "launch",
     "mcap_capture",
+    "pause_node",
     "validate_node_name",
     "validate_topic_name",
 ]

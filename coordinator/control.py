@@ -97,6 +97,7 @@ class ControlPlane:
         self._fault_set: FaultSetProvider = lambda: ([], {})
         self._status: Callable[[], dict[str, Any]] = lambda: {}
         self._replay = protocol.ReplayGuard()
+        self._paused: set[str] = set()  # agents whose process pause_node stopped
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -144,6 +145,16 @@ class ControlPlane:
     def agent_ids(self) -> set[str]:
         with self._cond:
             return set(self._agents)
+
+    def set_paused(self, agent_id: str, paused: bool) -> None:
+        """A paused agent's process is stopped (``pause_node``): commands neither name
+        nor wait for it (it could not answer), and reach the others by their own keys (a
+        query to every agent would wait for the stopped one's final reply)."""
+        with self._cond:
+            if paused:
+                self._paused.add(agent_id)
+            else:
+                self._paused.discard(agent_id)
 
     def lost_agents(self) -> dict[str, AgentInfo]:
         with self._cond:
@@ -293,6 +304,9 @@ class ControlPlane:
         acks: dict[str, dict[str, Any]] = {}
         sent: set[str] = set()  # ids of this call's commands: the acks must answer one
         selector = protocol.agent_command_key(self.session_id, "*")
+        with self._cond:
+            paused = set(self._paused)
+        expected, also_to = set(expected) - paused, (also_to or set()) - paused
         pending = set(expected)
         first = bool(expected or also_to)
         while first or (pending and deadline > time.monotonic()):
@@ -300,8 +314,11 @@ class ControlPlane:
             if session is None:
                 raise RuntimeError("the coordinator is closed")
             remaining = deadline - time.monotonic()
-            if first:
-                targets = [(selector, pending | (also_to or set()))]
+            if paused:  # never the wildcard: it would wait for the stopped agent
+                targets = [(protocol.agent_command_key(self.session_id, a), {a})
+                           for a in sorted(pending | also_to if first else pending)]
+            elif first:
+                targets = [(selector, pending | also_to)]
             elif not acks:
                 targets = [(selector, pending)]
             else:

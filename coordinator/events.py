@@ -131,6 +131,29 @@ class NodeRespawn(Event):
     pid: int | None = field(default=None, metadata=_OMIT_NONE)  # unknown: only the graph
 
 
+# ---------------------------------------------------------------------- pause_node
+
+
+@dataclass(frozen=True, kw_only=True)
+class NodePause(Event):
+    NAME = "node_pause"
+    EMITTER = "faults/pause.py (every thread of the process is stopped)"
+    name: str
+    pid: int
+    hosted_nodes: list[str]
+    source: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class NodeResume(Event):
+    NAME = "node_resume"
+    EMITTER = "faults/pause.py (SIGCONT sent; its agent is back in sync)"
+    name: str
+    pid: int
+    paused_s: float
+    resynced: bool
+
+
 # ---------------------------------------------------------------------- agents
 
 
@@ -300,9 +323,9 @@ class CaptureStopped(Event):
 
 EVENT_TYPES: tuple[type[Event], ...] = (
     CaptureStarted, FaultActive, AgentPresent, CaptureTopic, FaultInstalled, FaultMoved,
-    FaultRemoved, NodeKill, NodeExit, NodeRespawn, AgentJoined, AgentLost, ProcessStarted,
-    ProcessExited, DelayOverflow, MutatorError, CaptureTap, CaptureQosMismatch,
-    CaptureWarning, CaptureStopped,
+    FaultRemoved, NodeKill, NodeExit, NodeRespawn, NodePause, NodeResume, AgentJoined,
+    AgentLost, ProcessStarted, ProcessExited, DelayOverflow, MutatorError, CaptureTap,
+    CaptureQosMismatch, CaptureWarning, CaptureStopped,
 )
 """Every listed event, in the order of docs/capture.md's table."""
 

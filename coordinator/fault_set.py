@@ -48,6 +48,8 @@ class FaultControl(Protocol):
 
     def lost_agents(self) -> dict[str, AgentInfo]: ...
 
+    def set_paused(self, agent_id: str, paused: bool) -> None: ...
+
 
 class Watch(Protocol):
     """A running placement watch (``PlacementWatch``): stopped at close."""
@@ -257,6 +259,39 @@ class FaultSet:
         self.broadcast(protocol.CMD_INSTALL, body)
         self._emit(FaultMoved(fault_id=spec.fault_id, topic=spec.topic,
                               placement=placement, generation=spec.generation))
+
+    # ------------------------------------------------------------------ paused agents
+    def hold_agent(self, agent_id: str) -> list[protocol.FaultSpec]:
+        """Leave ``agent_id`` out of every command from now (its process is about to be
+        stopped): the faults open now, for :meth:`resume_agent`."""
+        with self._lock:
+            self._control.set_paused(agent_id, True)
+            return [spec for spec, _ in self._active.values()]
+
+    def release_agent(self, agent_id: str) -> None:
+        """Address ``agent_id`` again (after :meth:`hold_agent`), nothing else."""
+        self._control.set_paused(agent_id, False)
+
+    def resume_agent(self, agent_id: str, held: list[protocol.FaultSpec],
+                     timeout: float | None = None) -> bool:
+        """Address ``agent_id`` again (its process was continued) and bring it to the
+        faults open now: the faults of ``held`` that ended meanwhile are removed, the open
+        ones installed (what it has already is acknowledged as such). False if it did
+        not answer every command."""
+        self.release_agent(agent_id)  # first: no later command skips it
+        wait = self.ack_timeout if timeout is None else timeout
+        with self._lock:
+            open_now = dict(self._active)
+        commands = [(protocol.CMD_REMOVE, {"fault_id": spec.fault_id,
+                                           "generation": spec.generation})
+                    for spec in held if spec.fault_id not in open_now]
+        commands += [(protocol.CMD_INSTALL, {"fault": spec.to_wire(), "mutator": blob})
+                     for spec, blob in open_now.values()]
+        answered = True
+        for kind, body in commands:
+            result = self._control.command(kind, body, {agent_id}, wait)
+            answered = answered and agent_id in result.acks
+        return answered
 
     # ------------------------------------------------------------------ end
     def close(self) -> None:

@@ -8,6 +8,14 @@ end of file without it means the coordinator is gone: the guardian then ends the
 coordinator's processes as the launcher's teardown would (SIGINT, SIGTERM, SIGKILL with
 the same graces), removes the Fast DDS files their deaths left, and exits.
 
+It also resumes what ``pause_node`` stopped: each pause is announced before its SIGSTOP
+(``pause <pid> <start>``) and withdrawn after its SIGCONT (``resume <pid>``). When the
+pipe closes, or at ``release``, the guardian first sends SIGCONT to every process still
+announced (if its start time still matches: a pid can be reused), within milliseconds of
+the test process's death; that also holds for processes the coordinator did not start
+(they are resumed, not ended). Only then does it end the coordinator's children (a
+stopped process would not act on SIGINT or SIGTERM before).
+
 The coordinator's processes are those that carry the launcher's mark in their
 environment (every child gets it, and their own children inherit it), and those of the
 children's process groups that started after their group's leader. The guardian holds
@@ -32,6 +40,8 @@ from pathlib import Path
 # Messages on the launcher's pipe, one per line.
 GROUP = "group"  # group <pgid> <start time in clock ticks since boot>
 RELEASE = "release"  # a clean stop: the launcher ended its children itself
+PAUSE = "pause"  # pause <pid> <start time in clock ticks since boot>: SIGSTOP follows
+RESUME = "resume"  # resume <pid>: it was continued
 
 _POLL_S = 0.05
 
@@ -89,6 +99,20 @@ def end_processes(mark: bytes, groups: dict[int, int], graces: list[float]) -> i
     return len(first)
 
 
+def resume_paused(paused: dict[int, int]) -> int:
+    """SIGCONT every process of ``paused`` (pid -> start ticks) still the same process;
+    how many were sent one."""
+    count = 0
+    for pid, started in paused.items():
+        stat = process_stat(pid)
+        if stat is None or stat[2] != started:
+            continue  # gone, or the pid now names another process
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGCONT)
+            count += 1
+    return count
+
+
 def _remove_zombie_shm(at_start: set[str]) -> None:
     # shm.py is stdlib-only too, but importing it through its package would import the
     # whole coordinator: load the file itself.
@@ -128,15 +152,25 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGHUP, _raise_stop)
     at_start = _shm_snapshot()
     groups: dict[int, int] = {}
+    paused: dict[int, int] = {}
     try:
         for line in sys.stdin:
             words = line.split()
             if words[:1] == [RELEASE]:
+                resume_paused(paused)  # a pause block still open at the stop
                 return 0
             if words[:1] == [GROUP] and len(words) == 3:
                 groups[int(words[1])] = int(words[2])
+            elif words[:1] == [PAUSE] and len(words) == 3:
+                paused[int(words[1])] = int(words[2])
+            elif words[:1] == [RESUME] and len(words) == 2:
+                paused.pop(int(words[1]), None)
     except _Stop:
         pass
+    resumed = resume_paused(paused)
+    if resumed:
+        print(f"faultplane guardian: the coordinator is gone; resumed {resumed} paused "
+              "process(es)", file=sys.stderr, flush=True)
     count = end_processes(mark, groups, graces)
     print(f"faultplane guardian: the coordinator is gone; ended {count} process(es)",
           file=sys.stderr, flush=True)

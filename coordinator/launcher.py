@@ -175,6 +175,16 @@ class Guardian:
                             "outlive a crash of this process", self.pid)
                 return False
 
+    def watch_pause(self, pid: int) -> bool:
+        """Announce that ``pid`` is about to be stopped (the guardian resumes it if this
+        process dies); False if the guardian could not be told."""
+        stat = guardian.process_stat(pid)
+        return stat is not None and self._send(f"{guardian.PAUSE} {pid} {stat[2]}")
+
+    def unwatch_pause(self, pid: int) -> None:
+        """``pid`` was continued: nothing to resume any more."""
+        self._send(f"{guardian.RESUME} {pid}")
+
     def watch_group(self, pid: int) -> None:
         """Tell the guardian about the process group a new run leads."""
         stat = guardian.process_stat(pid)
@@ -242,14 +252,7 @@ class Launcher:
         key, value = self.mark.split("=", 1)
         env = {**env, key: value}
         with self._lock:
-            if self._guardian is None and not self._guardian_failed:
-                self.log_dir.mkdir(parents=True, exist_ok=True)
-                try:
-                    self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds)
-                except OSError:
-                    self._guardian_failed = True
-                    log.warning("faultplane: no guardian (children would outlive a crash "
-                                "of this process)", exc_info=True)
+            self._start_guardian()
             base = name or Path(argv[0]).name
             taken = {c.name for c in self._children}
             unique, n = base, 1
@@ -264,6 +267,34 @@ class Launcher:
         threading.Thread(target=self._supervise, args=(child, env, cwd),
                          name=f"faultplane-supervise-{unique}", daemon=True).start()
         return child
+
+    def _start_guardian(self) -> Guardian | None:
+        """The guardian, started now if it is not running yet (under ``_lock``)."""
+        if self._guardian is None and not self._guardian_failed:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            try:
+                self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds)
+            except OSError:
+                self._guardian_failed = True
+                log.warning("faultplane: no guardian (children, and paused processes, "
+                            "would outlive a crash of this process)", exc_info=True)
+        return self._guardian
+
+    def guard_pause(self, pid: int) -> bool:
+        """Have the guardian resume ``pid`` if this process dies before :meth:`end_pause`
+        (the guardian starts now if no child started it); False if it cannot."""
+        if self._stopping.is_set():
+            return False
+        with self._lock:
+            keeper = self._start_guardian()
+        return keeper is not None and keeper.watch_pause(pid)
+
+    def end_pause(self, pid: int) -> None:
+        """``pid`` was continued (see :meth:`guard_pause`)."""
+        with self._lock:
+            keeper = self._guardian
+        if keeper is not None:
+            keeper.unwatch_pause(pid)
 
     def _start_run(self, child: ChildProcess, env: dict[str, str],
                    cwd: str | os.PathLike[str] | None) -> None:

@@ -48,10 +48,12 @@ class FakeControl:
     answers: dict[str, Callable[[str, dict[str, Any]], dict[str, Any] | None]] = field(
         default_factory=dict)
     sent: list[Sent] = field(default_factory=list)
+    paused: set[str] = field(default_factory=set)
 
     def command(self, kind: str, body: dict[str, Any], expected: set[str], timeout: float, *,
                 also_to: set[str] | None = None) -> CommandResult:
-        self.sent.append(Sent(kind, body, set(expected), set(also_to or ())))
+        expected = set(expected) - self.paused  # as ControlPlane.command
+        self.sent.append(Sent(kind, body, expected, set(also_to or ()) - self.paused))
         acks = {}
         for agent_id in expected:
             answer = self.answers.get(agent_id, ok)(kind, body)
@@ -70,6 +72,9 @@ class FakeControl:
 
     def lost_agents(self) -> dict[str, AgentInfo]:
         return dict(self.lost)
+
+    def set_paused(self, agent_id: str, paused: bool) -> None:
+        self.paused = (self.paused | {agent_id}) if paused else (self.paused - {agent_id})
 
     def of_kind(self, kind: str) -> list[Sent]:
         return [s for s in self.sent if s.kind == kind]

@@ -15,26 +15,30 @@ from typing import Any
 
 import psutil
 
-from ..block_lifecycle import RunBlock
 from ..coordinator import Coordinator
-from ..events import Event, NodeExit, NodeKill, NodeRespawn
-from ..graph import poll_graph
+from ..events import NodeExit, NodeKill, NodeRespawn
 from ..names import validate_node_name
 from ..processes import (
     HostProcess,
     Respawn,
     RespawnWatch,
+    continue_if_stopped,
     describe_state,
-    find_node_process,
     wait_for_exit,
 )
 from .arguments import finite_number
+from .node_block import (
+    DEFAULT_DISCOVERY_TIMEOUT_S,
+    NodeProcessBlock,
+    NodeProcessHandle,
+    check_coordinator,
+    check_discovery_timeout,
+)
 
 log = logging.getLogger("faultplane.kill")
 
 DEFAULT_WAIT_FOR_EXIT_S = 5.0
 DEFAULT_RESPAWN_TIMEOUT_S = 15.0
-DEFAULT_DISCOVERY_TIMEOUT_S = 5.0
 # With escalate=True: how long SIGKILL gets, at least (a SIGKILLed process still needs
 # to be reaped, which is slow on a loaded machine).
 ESCALATE_WAIT_S = 5.0
@@ -64,21 +68,21 @@ def _check_bool(name: str, value: object) -> bool:
     return value
 
 
-def _positive(name: str, value: object, *, zero_ok: bool = False) -> float:
+def _positive(name: str, value: object) -> float:
     number = finite_number(name, value)
-    if number < 0 or (number == 0 and not zero_ok):
-        raise ValueError(f"{name} must be {'>= 0' if zero_ok else '> 0'}, got {value!r}")
+    if number <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
     return number
 
 
-class NodeKilledHandle:
+class NodeKilledHandle(NodeProcessHandle):
     """What ``with kill_node(...) as handle:`` binds; updated live during the block.
 
     The kill: ``name``, ``pid`` (the process signalled), ``signal``, ``started_at`` (the
     kill's ``time.time()``), ``source`` (how the pid was found: ``agent``, ``child``,
     ``cmdline``, ``executable``), ``hosted_nodes`` (every node that process was known to
     host) and ``whole_process`` (True if it hosted other nodes as well, as a component
-    container does: the whole process was signalled).
+    container does: the whole process was signalled); see :class:`NodeProcessHandle`.
 
     The exit: ``exited_at``, ``returncode`` (negative for a signal; None when the process
     was not a child of this test process or of its coordinator, so its status could not
@@ -93,14 +97,9 @@ class NodeKilledHandle:
     """
 
     def __init__(self, name: str, sig: int) -> None:
-        self.name = name
+        super().__init__(name)
         self.signal = sig
-        self.pid: int = -1
         self.started_at: float | None = None
-        self.source = ""
-        self.cmdline: list[str] = []
-        self.hosted_nodes: list[str] = []
-        self.whole_process = False
         self.exited_at: float | None = None
         self.returncode: int | None = None
         self.exit_signal: int | None = None
@@ -113,7 +112,6 @@ class NodeKilledHandle:
         self.respawn_latency: float | None = None
         self.respawn_visibility: str | None = None
         self.closed_at: float | None = None
-        self.events: list[dict[str, Any]] = []
 
     @property
     def signal_name(self) -> str:
@@ -131,7 +129,7 @@ class NodeKilledHandle:
                 f"returncode={self.returncode}{back}>")
 
 
-class KillNodeBlock(RunBlock):
+class KillNodeBlock(NodeProcessBlock):
     """``kill_node``'s ``with`` block (see :func:`kill_node`)."""
 
     what = "kill_node"
@@ -139,31 +137,22 @@ class KillNodeBlock(RunBlock):
     def __init__(self, name: str, sig: int, wait_for_exit: float, *,
                  coordinator: Coordinator | None, expect_respawn: bool, escalate: bool,
                  respawn_timeout: float, discovery_timeout: float) -> None:
-        self.name = name
         self.signal = sig
         self.wait_for_exit = wait_for_exit
         self.expect_respawn = expect_respawn
         self.escalate = escalate
         self.respawn_timeout = respawn_timeout
-        self.discovery_timeout = discovery_timeout
-        super().__init__(coordinator)
         self.handle = NodeKilledHandle(name, sig)
+        super().__init__(name, self.handle, coordinator=coordinator,
+                         discovery_timeout=discovery_timeout)
         self._watch: RespawnWatch | None = None
         self._instead = ""  # what came back instead of the node, for the error
 
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> NodeKilledHandle:
         coord = self.enter_once()
-        deadline = time.monotonic() + self.discovery_timeout
-        self._require_on_graph(coord, deadline)
-        host = self._lookup(coord, deadline)
         handle = self.handle
-        handle.pid, handle.source, handle.cmdline = host.pid, host.source, host.cmdline
-        handle.hosted_nodes = list(host.nodes) or [self.name]
-        handle.whole_process = any(n != self.name for n in handle.hosted_nodes)
-        if handle.whole_process:
-            log.warning("faultplane: pid %d hosts %s: %s goes to the whole process",
-                        host.pid, ", ".join(handle.hosted_nodes), handle.signal_name)
+        host = self.locate(coord, handle.signal_name)
         self.listen()
         try:
             self._kill(coord, host)
@@ -182,31 +171,10 @@ class KillNodeBlock(RunBlock):
             raise
         return handle
 
-    def _require_on_graph(self, coord: Coordinator, deadline: float) -> None:
-        visible = poll_graph(coord.graph.node_names, lambda names: self.name in names,
-                             deadline)
-        if self.name not in visible:
-            listed = ", ".join(sorted(visible)) or "none"
-            raise LookupError(f"node {self.name} is not on the ROS graph (waited "
-                              f"{self.discovery_timeout:.1f} s); visible nodes: {listed}")
-
-    def _lookup(self, coord: Coordinator, deadline: float) -> HostProcess:
-        while True:
-            host = find_node_process(coord, self.name)
-            if host is not None:
-                return host
-            if time.monotonic() >= deadline:
-                agents = "; ".join(f"pid {a.pid} {a.nodes}" for a in coord.agents()) or "none"
-                raise LookupError(
-                    f"node {self.name} is on the ROS graph but no live process of this host "
-                    "hosts it (no agent reports it, no child or command line names it; a "
-                    "killed node stays listed for about 20 s). Agents: " + agents)
-            time.sleep(0.1)
-
     def _kill(self, coord: Coordinator, host: HostProcess) -> None:
         handle = self.handle
         handle.started_at = time.time()
-        self._emit(coord, NodeKill(name=self.name, pid=host.pid, signal=self.signal,
+        self.emit(coord, NodeKill(name=self.name, pid=host.pid, signal=self.signal,
                                    signal_name=handle.signal_name, source=host.source,
                                    time=handle.started_at))
         log.info("faultplane: sending %s to pid %d (%s)", handle.signal_name, host.pid,
@@ -216,6 +184,9 @@ class KillNodeBlock(RunBlock):
         except psutil.NoSuchProcess as exc:
             raise LookupError(f"node {self.name}: pid {host.pid} exited before it could be "
                               "signalled") from exc
+        # A stopped process (pause_node) gets the signal only once continued, as a
+        # shell's kill does for a stopped job.
+        continue_if_stopped(host.process)
         info = wait_for_exit(host, self.wait_for_exit)
         if info is None and self.escalate and self.signal != _signal.SIGKILL:
             log.warning("faultplane: pid %d (%s) still alive %.1f s after %s: sending SIGKILL",
@@ -233,7 +204,7 @@ class KillNodeBlock(RunBlock):
                 f"{state}{hint}")
         handle.exited_at, handle.returncode = info.exited_at, info.returncode
         handle.exit_signal = info.exit_signal
-        self._emit(coord, NodeExit(name=self.name, pid=host.pid, returncode=info.returncode,
+        self.emit(coord, NodeExit(name=self.name, pid=host.pid, returncode=info.returncode,
                                    signal=info.exit_signal, escalated=handle.escalated,
                                    time=info.exited_at))
 
@@ -257,14 +228,10 @@ class KillNodeBlock(RunBlock):
         handle.respawned_at = respawn.visible_at
         handle.respawn_latency = max(0.0, respawn.visible_at - handle.exited_at)
         if self._coordinator is not None:
-            self._emit(self.coordinator, NodeRespawn(
+            self.emit(self.coordinator, NodeRespawn(
                 name=self.name, old_pid=handle.pid, latency=handle.respawn_latency,
                 evidence=respawn.evidence, visibility=respawn.visibility,
                 pid=respawn.pid, time=respawn.visible_at))
-
-    def _emit(self, coord: Coordinator, event: Event) -> None:
-        self.handle.events.append(event.to_dict())
-        coord.events.emit(event)
 
     # ------------------------------------------------------------------ exit
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -376,11 +343,10 @@ def kill_node(name: str, signal: int = signal.SIGTERM,
     sig = _check_signal(signal)
     wait = _positive("wait_for_exit", wait_for_exit)
     respawn_wait = _positive("respawn_timeout", respawn_timeout)
-    discovery = _positive("discovery_timeout", discovery_timeout, zero_ok=True)
+    discovery = check_discovery_timeout(discovery_timeout)
     expect = _check_bool("expect_respawn", expect_respawn)
     escalate_ = _check_bool("escalate", escalate)
-    if coordinator is not None and not isinstance(coordinator, Coordinator):
-        raise TypeError(f"coordinator must be a Coordinator, got {type(coordinator).__name__}")
+    check_coordinator(coordinator)
     return KillNodeBlock(name, sig, wait, coordinator=coordinator, expect_respawn=expect,
                          escalate=escalate_, respawn_timeout=respawn_wait,
                          discovery_timeout=discovery)

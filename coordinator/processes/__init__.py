@@ -1,6 +1,6 @@
 """Processes that host ROS nodes: node -> pid lookup, command-line remaps, exits, respawns.
 
-This is the process side of :func:`faultplane.kill_node`:
+This is the process side of :func:`faultplane.kill_node` and :func:`faultplane.pause_node`:
 
 - :func:`node_names_from_cmdline` reads the node names a command line gives its process
   (``--ros-args -r __node:=NAME``, ``--remap``, node-specific ``old:__node:=NAME``,
@@ -22,8 +22,12 @@ This is the process side of :func:`faultplane.kill_node`:
   since the exit. A new process whose agent (or GIDs) says it hosts other nodes is not
   the node back.
 
+- :func:`stop_process` / :func:`continue_process` (``pause_node``): SIGSTOP and wait
+  until every thread is stopped, SIGCONT.
+
 The package's modules: ``cmdline`` (command-line parsing), ``lookup`` (node -> process,
-psutil scans, graph pids), ``exits`` (exit waiting), ``respawn`` (the respawn watch).
+psutil scans, graph pids), ``exits`` (exit waiting), ``respawn`` (the respawn watch),
+``stops`` (stop and continue).
 """
 
 from __future__ import annotations
@@ -41,10 +45,12 @@ from .lookup import (
     scan_processes,
 )
 from .respawn import Respawn, RespawnWatch
+from .stops import continue_if_stopped, continue_process, stop_process, threads_stopped
 
 __all__ = [
     "AmbiguousNodeError", "CmdlineMatch", "CmdlineNames", "ExitInfo", "HostProcess", "Remap",
-    "Respawn", "RespawnWatch", "describe_state", "drop_ancestors", "executable_name",
+    "Respawn", "RespawnWatch", "continue_if_stopped", "continue_process", "describe_state",
+    "drop_ancestors", "executable_name",
     "find_node_process", "graph_pids", "node_names_from_cmdline", "process_domain",
-    "ros_remaps", "scan_processes", "wait_for_exit",
+    "ros_remaps", "scan_processes", "stop_process", "threads_stopped", "wait_for_exit",
 ]
