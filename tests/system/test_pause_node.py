@@ -253,11 +253,14 @@ def test_test_process_sigkilled_during_a_pause_the_guardian_resumes_the_node(
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         # Not started by faultplane and without an agent: found by its command line.
         talker = subprocess.Popen([PYTHON, node_script("talker.py"), "--topic", "/pg",
-                                   "--rate", "20", "--name", "pg_talker"], env=env,
+                                   "--rate", "20", "--ros-args", "-r", "__node:=pg_talker"],
+                                  env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         proc = psutil.Process(talker.pid)
         paused = run_dir / "paused"
-        wait_until(paused.exists, 60, "the coordinator process to pause /pg_talker")
+        wait_until(lambda: paused.exists() or coordinator.poll() is not None, 60,
+                   "the coordinator process to pause /pg_talker")
+        assert coordinator.poll() is None, (tmp_path / "coordinator.log").read_text()[-2000:]
         assert int(paused.read_text()) == talker.pid
         assert proc.status() == psutil.STATUS_STOPPED
         coordinator.send_signal(signal.SIGKILL)
