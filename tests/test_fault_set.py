@@ -311,3 +311,20 @@ def test_a_fault_removed_while_the_watch_decides_is_never_moved(rig: Rig) -> Non
     assert len(rig.control.of_kind(protocol.CMD_INSTALL)) == installs, "moved after removal"
     assert fault.generation == 0 and rig.faults.active() == []
     assert not [e for e in rig.events if e["event"] == "fault_moved"]
+
+
+def test_a_held_agent_is_left_out_and_resumed_to_the_faults_open_then(rig: Rig) -> None:
+    ended, opened = spec("f1"), spec("f2")
+    rig.faults.install(ended)
+    held = rig.faults.hold_agent("1-a")
+    rig.faults.remove(ended)
+    rig.faults.install(opened)
+    assert all("1-a" not in s.expected | s.also_to for s in rig.control.sent[1:])
+    rig.control.sent.clear()
+    assert rig.faults.resume_agent("1-a", held)
+    sent = [(s.kind, s.expected) for s in rig.control.sent]
+    assert sent == [(protocol.CMD_REMOVE, {"1-a"}), (protocol.CMD_INSTALL, {"1-a"})]
+    assert rig.control.sent[0].body["fault_id"] == ended.fault_id
+    assert rig.control.sent[1].body["fault"]["fault_id"] == opened.fault_id
+    rig.faults.remove(opened)
+    assert "1-a" in rig.control.sent[-1].expected  # addressed again
