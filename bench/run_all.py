@@ -32,6 +32,7 @@ BENCHMARKS = [
     ("activation", "bench_activation.py"),
     ("time_to_effect", "bench_time_to_effect.py"),
     ("kill", "bench_kill.py"),
+    ("pause", "bench_pause.py"),
     ("failsafe", "bench_failsafe.py"),
     ("footprint", "bench_footprint.py"),
     ("capture", "bench_capture.py"),
