@@ -103,12 +103,8 @@ def main() -> None:
         "respawned_at_ms": "handle.respawned_at (visible) - new node up",
         "restart_to_up_ms": "(the process's own: node up - start)",
     }
-    rows = []
-    for key, label in labels.items():
-        s = summarize(samples[key])
-        rows.append([label, s["n"], s["min"], s["p50"], s["p99"], s["max"]])
-    report.table(f"ms, {reps} SIGTERM kills with respawn (delay {RESPAWN_DELAY_S:g} s)",
-                 ["interval", "n", "min", "p50", "p99", "max"], rows)
+    report.distribution_table(
+        f"ms, {reps} SIGTERM kills with respawn (delay {RESPAWN_DELAY_S:g} s)", labels, samples)
     report.data.update(samples=samples, reps=reps, evidence=evidence)
     report.target("exit reported beyond the process's own exit, p99",
                   summarize(samples["exit_reported_ms"])["p99"], 50.0, "ms")

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from graphs import PYTHON, example_node, wait_until
-from report import Report, summarize
+from report import Report
 
 from faultplane import Coordinator, pause_node
 
@@ -89,12 +89,8 @@ def main() -> None:
         "first_after_resume_ms": "resume (exit called) -> first message received",
         "exit_ms": "pause_node exit (SIGCONT, resync)",
     }
-    rows = []
-    for key, label in labels.items():
-        s = summarize(samples[key])
-        rows.append([label, s["n"], s["min"], s["p50"], s["p99"], s["max"]])
-    report.table(f"ms, {reps} pauses of {HOLD_S:g} s, talker at {RATE_HZ} Hz",
-                 ["interval", "n", "min", "p50", "p99", "max"], rows)
+    report.distribution_table(f"ms, {reps} pauses of {HOLD_S:g} s, talker at {RATE_HZ} Hz",
+                              labels, samples)
     report.note("negative 'entry returned -> last message' values: the last message "
                 "arrived before the entry returned (nothing was in flight)")
     report.data.update(samples=samples, reps=reps)

@@ -176,6 +176,15 @@ class Report:
         plain = [[Text.from_markup(c).plain for c in row] for row in text_rows]  # no [red]
         self.tables.append({"title": title, "columns": list(columns), "rows": plain})
 
+    def distribution_table(self, title: str, labels: Mapping[str, str],
+                           samples: Mapping[str, Sequence[float]]) -> None:
+        """One row per ``labels`` key: its label and n, min, p50, p99, max of its samples."""
+        rows = []
+        for key, label in labels.items():
+            s = summarize(samples[key])
+            rows.append([label, s["n"], s["min"], s["p50"], s["p99"], s["max"]])
+        self.table(title, ["interval", "n", "min", "p50", "p99", "max"], rows)
+
     def target(self, name: str, value: float, limit: float, unit: str, *, op: str = "<=",
                note: str = "") -> Target:
         target = Target(name, float(value), float(limit), unit, op, note)
