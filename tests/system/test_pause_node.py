@@ -23,6 +23,7 @@ from faultplane import (
     corrupt_topic,
     drop_messages,
     kill_node,
+    mcap_capture,
     pause_node,
 )
 from faultplane.launcher import ChildProcess
@@ -108,12 +109,13 @@ def flowing_after(graph: Graph, t: float, what: str, count: int = 5) -> dict[str
 
 
 def test_pause_stops_the_process_and_silences_its_topic_everywhere(
-        faultplane_module: Coordinator, graph: Graph) -> None:
+        faultplane_module: Coordinator, graph: Graph, tmp_path: Path) -> None:
     coord = faultplane_module
     events: list[dict[str, Any]] = []
     coord.add_event_listener(events.append)
     proc = psutil.Process(graph.talker.pid)
-    with pause_node(TALKER) as handle:
+    with mcap_capture(tmp_path / "pz.mcap", topics=[TOPIC]) as cap, \
+            pause_node(TALKER) as handle:
         assert isinstance(handle, NodePausedHandle)
         assert handle.pid == graph.talker.pid and handle.hosted_nodes == [TALKER]
         assert handle.paused and handle.paused_at is not None and handle.resumed_at is None
@@ -131,6 +133,7 @@ def test_pause_stops_the_process_and_silences_its_topic_everywhere(
     names = [e["event"] for e in events if e["event"].startswith("node_")]
     assert names == ["node_pause", "node_resume"]
     assert events[-1]["pid"] == handle.pid and events[-1]["resynced"] is True
+    assert [e["event"] for e in cap.events if e["event"].startswith("node_")] == names
 
 
 def add_mark(mark: str) -> Any:
@@ -182,16 +185,19 @@ def test_faults_across_a_pause_converge_at_resume(
     assert all(not ids for ids in coord.installed_faults().values())
 
 
-def test_killing_a_paused_node(faultplane_module: Coordinator) -> None:
+def test_killing_a_paused_node(faultplane_module: Coordinator, tmp_path: Path) -> None:
     coord = faultplane_module
     child = coord.spawn([PYTHON, node_script("talker.py"), "--topic", "/pk", "--rate", "5",
                          "--name", "pk_talker"])
     coord.wait_for(["/pk_talker"], timeout=60)
-    with pause_node("/pk_talker") as paused:
-        with kill_node("/pk_talker", wait_for_exit=3.0) as killed:
-            assert killed.exited_at is not None and killed.returncode is not None
-        assert not child.is_running()
+    with mcap_capture(tmp_path / "pk.mcap", topics=["/pk"]) as cap:
+        with pause_node("/pk_talker") as paused:
+            with kill_node("/pk_talker", wait_for_exit=3.0) as killed:
+                assert killed.exited_at is not None and killed.returncode is not None
+            assert not child.is_running()
     assert paused.resumed_at is None and not paused.resynced
+    timeline = [e["event"] for e in cap.events if str(e["event"]).startswith("node_")]
+    assert timeline == ["node_pause", "node_kill", "node_exit"]  # no resume: it is gone
 
 
 def test_bad_input_leaves_nothing(faultplane_module: Coordinator, graph: Graph) -> None:
