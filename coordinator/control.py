@@ -314,16 +314,14 @@ class ControlPlane:
             if session is None:
                 raise RuntimeError("the coordinator is closed")
             remaining = deadline - time.monotonic()
-            if paused:  # never the wildcard: it would wait for the stopped agent
+            recipients = pending | also_to if first else pending
+            # Each by its own key: after some answered, for a single one (the others would
+            # refuse it), and while one is paused (a wildcard would wait for its reply).
+            if paused or len(recipients) == 1 or (acks and not first):
                 targets = [(protocol.agent_command_key(self.session_id, a), {a})
-                           for a in sorted(pending | also_to if first else pending)]
-            elif first:
-                targets = [(selector, pending | also_to)]
-            elif not acks:
-                targets = [(selector, pending)]
+                           for a in sorted(recipients)]
             else:
-                targets = [(protocol.agent_command_key(self.session_id, a), {a})
-                           for a in sorted(pending)]
+                targets = [(selector, recipients)]
             first = False
             for key, recipients in targets:
                 msg_id = protocol.new_message_id()
