@@ -1,6 +1,7 @@
 """What every ``with`` block of a run shares: entered once, on one coordinator, listening.
 
-``FaultBlock`` and ``KillNodeBlock`` derive from :class:`RunBlock`: the entry calls
+``FaultBlock`` and ``NodeProcessBlock`` (``kill_node``'s and ``pause_node``'s base) derive
+from :class:`RunBlock`: the entry calls
 :meth:`RunBlock.enter_once` (the given coordinator, else the current one), the block
 hears the run's events through :meth:`RunBlock.on_event` between :meth:`listen` and
 :meth:`stop_listening`.
