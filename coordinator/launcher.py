@@ -225,6 +225,7 @@ class Launcher:
         self.mark = f"{ENV_LAUNCH}={secrets.token_hex(8)}"
         self._guardian: Guardian | None = None
         self._guardian_failed = False
+        self._paused: set[int] = set()  # pids pause_node stopped and has not continued
 
     def children(self) -> list[ChildProcess]:
         with self._lock:
@@ -287,12 +288,16 @@ class Launcher:
             return False
         with self._lock:
             keeper = self._start_guardian()
-        return keeper is not None and keeper.watch_pause(pid)
+            guarded = keeper is not None and keeper.watch_pause(pid)
+            if guarded:
+                self._paused.add(pid)
+        return guarded
 
     def end_pause(self, pid: int) -> None:
         """``pid`` was continued (see :meth:`guard_pause`)."""
         with self._lock:
             keeper = self._guardian
+            self._paused.discard(pid)
         if keeper is not None:
             keeper.unwatch_pause(pid)
 
@@ -344,6 +349,10 @@ class Launcher:
         self._stopping.set()
         with self._lock:
             children = list(self._children)
+            paused, self._paused = self._paused, set()
+        for pid in paused:  # a stopped process acts on no signal but SIGKILL
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGCONT)
         for child in children:
             if child.is_running():
                 _signal_group(child.pid, signal.SIGINT)

@@ -136,7 +136,8 @@ class PauseNodeBlock(NodeProcessBlock):
             if continue_process(host.process):
                 handle.resumed_at = time.time()
                 log.info("faultplane: resumed pid %d (%s)", host.pid, self.name)
-            coord.launcher.end_pause(host.pid)
+            if coord.started:  # else its stop released the guardian (which resumed it)
+                coord.launcher.end_pause(host.pid)
             if handle.agent_id is not None:
                 self._resync(coord, handle.agent_id)
         finally:

@@ -282,3 +282,16 @@ def test_test_process_sigkilled_during_a_pause_the_guardian_resumes_the_node(
             if proc_ is not None and proc_.poll() is None:
                 os.killpg(proc_.pid, signal.SIGKILL) if proc_ is coordinator else proc_.kill()
                 proc_.wait(10)
+
+
+def test_a_coordinator_stopped_inside_a_pause_continues_and_ends_the_node() -> None:
+    with Coordinator() as coord:
+        child = coord.spawn([PYTHON, node_script("talker.py"), "--topic", "/ps", "--rate", "5",
+                             "--name", "ps_talker"])
+        coord.wait_for(["/ps_talker"], timeout=60)
+        with pause_node("/ps_talker") as paused:
+            coord.stop()
+        assert not child.is_running()
+        # Continued before the teardown's SIGINT, it ends on that (not on the SIGKILL 5 s on).
+        assert child.returncode is not None and child.returncode >= 0, child.returncode
+        assert paused.resumed_at is None
