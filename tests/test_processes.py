@@ -229,3 +229,25 @@ def test_the_graph_counts_instances_not_presence(before: list[list[tuple[str, st
     assert respawn is not None and respawn.pid is None and respawn.evidence == "graph"
     assert respawn.visibility == "graph" and respawn.visible_at is not None
     assert seen == [respawn, respawn] and watch.visible.is_set()
+
+
+def test_the_guardian_resumes_a_paused_process_only_if_it_is_still_the_same() -> None:
+    from faultplane import guardian
+    from faultplane.processes import stop_process, threads_stopped
+
+    sleeper = subprocess.Popen(["sleep", "30"])
+    try:
+        proc = psutil.Process(sleeper.pid)
+        assert stop_process(proc, 2.0) and threads_stopped(sleeper.pid)
+        stat = guardian.process_stat(sleeper.pid)
+        assert stat is not None
+        assert guardian.resume_paused({sleeper.pid: stat[2] + 1}) == 0  # another start: reused
+        assert threads_stopped(sleeper.pid)
+        assert guardian.resume_paused({sleeper.pid: stat[2]}) == 1
+        deadline = time.monotonic() + 5
+        while threads_stopped(sleeper.pid) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert proc.status() != psutil.STATUS_STOPPED
+    finally:
+        sleeper.kill()
+        sleeper.wait()

@@ -11,6 +11,7 @@ import textwrap
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,7 @@ def graph(faultplane_module: Coordinator, tmp_path_factory: pytest.TempPathFacto
                           "--stamp", "--name", "pz_talker", "--wait-subscribers", "2"])
     coord.wait_for([TALKER, "/pz_listener0"], timeout=60)
     for kind, listener in listeners.items():
-        wait_until(lambda listener=listener: len(listener.msgs()) > 5, 30,
+        wait_until(partial(lambda tail: len(tail.msgs()) > 5, listener), 30,
                    f"messages at the listener with {kind}")
     yield Graph(talker, listeners)
 
@@ -103,7 +104,7 @@ def quiet_for(graph: Graph, since: float, window: float) -> bool:
 
 def flowing_after(graph: Graph, t: float, what: str, count: int = 5) -> dict[str, list[Msg]]:
     for kind, listener in graph.listeners.items():
-        wait_until(lambda listener=listener: len(listener.after(t)) >= count, 15,
+        wait_until(partial(lambda tail: len(tail.after(t)) >= count, listener), 15,
                    f"{count} messages published after {what} at the listener with {kind}")
     return {kind: listener.after(t) for kind, listener in graph.listeners.items()}
 
