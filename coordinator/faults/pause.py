@@ -13,6 +13,8 @@ from typing import Any
 
 import psutil
 
+from faultplane_agent.protocol import FaultSpec
+
 from ..coordinator import Coordinator
 from ..events import NodePause, NodeResume
 from ..interrupts import run_to_completion
@@ -74,7 +76,7 @@ class PauseNodeBlock(NodeProcessBlock):
         super().__init__(name, self.handle, coordinator=coordinator,
                          discovery_timeout=DEFAULT_DISCOVERY_TIMEOUT_S)
         self._host: HostProcess | None = None
-        self._held: list[Any] = []  # the faults open when its agent was left out
+        self._held: list[FaultSpec] = []  # the faults open when its agent was left out
 
     # ------------------------------------------------------------------ entry
     def __enter__(self) -> NodePausedHandle:
@@ -133,13 +135,14 @@ class PauseNodeBlock(NodeProcessBlock):
         handle, host = self.handle, self._host
         assert host is not None
         try:
-            if continue_process(host.process):
+            continued = continue_process(host.process)
+            if continued and handle.paused_at is not None:  # not after a failed entry
                 handle.resumed_at = time.time()
                 log.info("faultplane: resumed pid %d (%s)", host.pid, self.name)
             if coord.started:  # else its stop released the guardian (which resumed it)
                 coord.launcher.end_pause(host.pid)
             if handle.agent_id is not None:
-                self._resync(coord, handle.agent_id)
+                self._resync(coord, handle.agent_id, continued)
         finally:
             self.stop_listening()
         if handle.resumed_at is not None and handle.paused_at is not None:
@@ -147,9 +150,9 @@ class PauseNodeBlock(NodeProcessBlock):
                 name=self.name, pid=host.pid, paused_s=handle.resumed_at - handle.paused_at,
                 resynced=handle.resynced, time=handle.resumed_at))
 
-    def _resync(self, coord: Coordinator, agent_id: str) -> None:
+    def _resync(self, coord: Coordinator, agent_id: str, continued: bool) -> None:
         fault_set = coord.fault_set
-        if self.handle.resumed_at is None or not coord.started:
+        if not continued or not coord.started:
             fault_set.release_agent(agent_id)  # the process is gone (or the run is)
             return
 
