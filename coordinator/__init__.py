@@ -30,6 +30,7 @@ from .faults.drop import drop_messages
 from .faults.drop_requests import drop_requests
 from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.pause import NodePausedHandle, pause_node
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
 from .launch import NodeProcess, launch
@@ -49,6 +50,7 @@ __all__ = [
     "FaultLimitError",
     "MutatorError",
     "NodeKilledHandle",
+    "NodePausedHandle",
     "NodeProcess",
     "ProcessRun",
     "RemoteMutatorError",
@@ -66,6 +68,7 @@ __all__ = [
     "kill_node",
     "launch",
     "mcap_capture",
+    "pause_node",
     "reorder_messages",
     "validate_node_name",
     "validate_service_name",

@@ -1,8 +1,8 @@
 """What every ``with`` block of a run shares: entered once, on one coordinator, listening.
 
-``FaultBlock``, ``KillNodeBlock`` and ``CaptureBlock`` derive from :class:`RunBlock`: the
-entry calls :meth:`RunBlock.enter_once` (the given coordinator, else the current one), the
-block
+``FaultBlock``, ``CaptureBlock`` and ``NodeProcessBlock`` (``kill_node``'s and
+``pause_node``'s base) derive from :class:`RunBlock`: the entry calls
+:meth:`RunBlock.enter_once` (the given coordinator, else the current one), the block
 hears the run's typed events (:mod:`faultplane.events`) through :meth:`RunBlock.on_event`
 between :meth:`listen` and :meth:`stop_listening`.
 """

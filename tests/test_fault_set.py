@@ -48,10 +48,12 @@ class FakeControl:
     answers: dict[str, Callable[[str, dict[str, Any]], dict[str, Any] | None]] = field(
         default_factory=dict)
     sent: list[Sent] = field(default_factory=list)
+    paused: set[str] = field(default_factory=set)
 
     def command(self, kind: str, body: dict[str, Any], expected: set[str], timeout: float, *,
                 also_to: set[str] | None = None) -> CommandResult:
-        self.sent.append(Sent(kind, body, set(expected), set(also_to or ())))
+        expected = set(expected) - self.paused  # as ControlPlane.command
+        self.sent.append(Sent(kind, body, expected, set(also_to or ()) - self.paused))
         acks = {}
         for agent_id in expected:
             answer = self.answers.get(agent_id, ok)(kind, body)
@@ -70,6 +72,9 @@ class FakeControl:
 
     def lost_agents(self) -> dict[str, AgentInfo]:
         return dict(self.lost)
+
+    def set_paused(self, agent_id: str, paused: bool) -> None:
+        self.paused = (self.paused | {agent_id}) if paused else (self.paused - {agent_id})
 
     def of_kind(self, kind: str) -> list[Sent]:
         return [s for s in self.sent if s.kind == kind]
@@ -306,3 +311,20 @@ def test_a_fault_removed_while_the_watch_decides_is_never_moved(rig: Rig) -> Non
     assert len(rig.control.of_kind(protocol.CMD_INSTALL)) == installs, "moved after removal"
     assert fault.generation == 0 and rig.faults.active() == []
     assert not [e for e in rig.events if e["event"] == "fault_moved"]
+
+
+def test_a_held_agent_is_left_out_and_resumed_to_the_faults_open_then(rig: Rig) -> None:
+    ended, opened = spec("f1"), spec("f2")
+    rig.faults.install(ended)
+    held = rig.faults.hold_agent("1-a")
+    rig.faults.remove(ended)
+    rig.faults.install(opened)
+    assert all("1-a" not in s.expected | s.also_to for s in rig.control.sent[1:])
+    rig.control.sent.clear()
+    assert rig.faults.resume_agent("1-a", held)
+    sent = [(s.kind, s.expected) for s in rig.control.sent]
+    assert sent == [(protocol.CMD_REMOVE, {"1-a"}), (protocol.CMD_INSTALL, {"1-a"})]
+    assert rig.control.sent[0].body["fault_id"] == ended.fault_id
+    assert rig.control.sent[1].body["fault"]["fault_id"] == opened.fault_id
+    rig.faults.remove(opened)
+    assert "1-a" in rig.control.sent[-1].expected  # addressed again
