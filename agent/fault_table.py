@@ -7,6 +7,7 @@ kind's stage (``faultplane_agent.interceptors``); this module names no kind.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -18,6 +19,7 @@ from .interceptors.delay import DelayLine
 from .protocol import FaultSpec
 from .publish_hook import StartupGate
 from .registry import Registry, SubscriptionEntry
+from .schedules import SCHEDULE_ORIGIN
 from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscription
 
 log = logging.getLogger("faultplane.agent.chain")
@@ -100,6 +102,21 @@ class FaultTable:
             drain = ((line, rules.max_drain_s(fault.spec.params))
                      if released and line is not None else None)
             return result, drain
+
+    def start_schedule(self, fault_id: str, origin: object) -> dict[str, Any]:
+        """The fault's schedules count from wall time ``origin`` (its entry's return).
+
+        Kept in its parameters, where its stages' ``ScheduledValue`` reads it.
+        """
+        if isinstance(origin, bool) or not isinstance(origin, int | float) \
+                or not math.isfinite(origin):
+            raise ValueError(f"schedule origin must be a finite number, got {origin!r}")
+        with self._lock:
+            fault = self._faults.get(fault_id)
+            if fault is None:
+                return {"fault_id": fault_id, "status": "absent"}
+            fault.spec.params[SCHEDULE_ORIGIN] = float(origin)
+            return {"fault_id": fault_id, "status": "started"}
 
     def sync(self, specs: list[FaultSpec], mutators: dict[str, str],
              removable: set[str] | None = None) -> dict[str, Any]:

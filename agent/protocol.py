@@ -332,6 +332,7 @@ CMD_INSTALL = "install"
 CMD_REMOVE = "remove"
 CMD_COUNTERS = "counters"  # read counters of installed faults
 CMD_TAP = "tap"            # forward what is published, before the faults (mcap_capture)
+CMD_START_SCHEDULE = "start_schedule"  # a fault's schedules count from this wall time
 # agent -> coordinator
 MSG_ACK = "ack"
 MSG_STATE = "state"
@@ -344,7 +345,8 @@ MSG_STATUS = "status"
 
 # Parameters the coordinator adds for the agents (drop's per-block salt, whether the seed
 # was chosen by the user): not part of what the user asked for, so not shown to them.
-INTERNAL_PARAMS = frozenset({"salt", "seed_given"})
+# ``schedule_origin``: the wall time a fault's schedules count from (schedules.py).
+INTERNAL_PARAMS = frozenset({"salt", "seed_given", "schedule_origin"})
 
 
 @dataclass

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .protocol import FaultSpec
+from .schedules import values_of
 
 # What every agent counts per fault (the ack of a removal carries them).
 COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
@@ -33,6 +34,13 @@ MAX_DRAIN_LIMIT_MS = 5_000
 ON_ERROR_DROP = "drop"
 ON_ERROR_RAISE_IN_NODE = "raise_in_node"
 ON_ERROR_CHOICES = (ON_ERROR_DROP, ON_ERROR_RAISE_IN_NODE)
+
+# limit_rate(hz=) and limit_bandwidth(bytes_per_s=, queue=): the bounds of each value
+# (a schedule's too). The queue is held on a delay line, whose capacity bounds it.
+MAX_RATE_HZ = 100_000.0
+MAX_BYTES_PER_S = 10e9
+DEFAULT_BANDWIDTH_QUEUE = 64
+MAX_BANDWIDTH_QUEUE = 1024
 
 
 class FaultLimitError(ValueError):
@@ -54,10 +62,28 @@ def _number(params: Mapping[str, Any], name: str, default: float | None = None) 
     return number
 
 
+def _scheduled(params: Mapping[str, Any], name: str,
+               default: float | None = None) -> tuple[float, ...]:
+    """Every value a number-or-schedule parameter takes (ValueError naming it otherwise)."""
+    try:
+        return values_of(name, params.get(name, default))
+    except TypeError as exc:  # the agent's refusals are ValueErrors
+        raise ValueError(str(exc)) from None
+
+
+def _check_within(params: Mapping[str, Any], name: str, low: float, high: float, *,
+                  low_open: bool = False) -> tuple[float, ...]:
+    """The values of ``name`` (number or schedule), each within its bounds."""
+    values = _scheduled(params, name)
+    for value in values:
+        if value > high or value < low or (low_open and value == low):
+            bound = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
+            raise ValueError(f"{name} must be within {bound}, got {value!r}")
+    return values
+
+
 def _check_drop(params: Mapping[str, Any]) -> None:
-    rate = _number(params, "rate")
-    if not 0.0 <= rate <= 1.0:
-        raise ValueError(f"rate must be within [0.0, 1.0], got {params['rate']!r}")
+    _check_within(params, "rate", 0.0, 1.0)
     seed = params.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")
@@ -71,11 +97,12 @@ def _check_corrupt(params: Mapping[str, Any]) -> None:
 
 
 def _check_delay(params: Mapping[str, Any]) -> None:
-    ms = _number(params, "ms")
+    ms_values = _scheduled(params, "ms")
     jitter = _number(params, "jitter_ms", 0)
     drain = _number(params, "max_drain_ms", DEFAULT_MAX_DRAIN_MS)
-    if ms < 0:
-        raise ValueError(f"ms must be >= 0, got {params['ms']!r}")
+    if min(ms_values) < 0:
+        raise ValueError(f"ms must be >= 0, got {min(ms_values)!r}")
+    ms = min(ms_values)
     if jitter < 0:
         raise ValueError(f"jitter_ms must be >= 0, got {params.get('jitter_ms')!r}")
     if jitter > 2 * ms:
@@ -88,6 +115,19 @@ def _check_delay(params: Mapping[str, Any]) -> None:
     if not 0 <= drain <= MAX_DRAIN_LIMIT_MS:
         raise ValueError(f"max_drain_ms must be within [0, {MAX_DRAIN_LIMIT_MS}], got "
                          f"{params.get('max_drain_ms')!r}")
+
+
+def _check_limit_rate(params: Mapping[str, Any]) -> None:
+    _check_within(params, "hz", 0.0, MAX_RATE_HZ, low_open=True)
+
+
+def _check_limit_bandwidth(params: Mapping[str, Any]) -> None:
+    _check_within(params, "bytes_per_s", 0.0, MAX_BYTES_PER_S, low_open=True)
+    queue = params.get("queue", DEFAULT_BANDWIDTH_QUEUE)
+    if isinstance(queue, bool) or not isinstance(queue, int):
+        raise ValueError(f"queue must be an int, got {queue!r}")
+    if not 0 <= queue <= MAX_BANDWIDTH_QUEUE:
+        raise ValueError(f"queue must be within [0, {MAX_BANDWIDTH_QUEUE}], got {queue!r}")
 
 
 def _check_delays_on_topic(spec: FaultSpec, delays: list[FaultSpec]) -> None:
@@ -116,6 +156,8 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
     KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt),
     KindRules("delay", max_per_topic=8, check_params=_check_delay,
               check_topic=_check_delays_on_topic),
+    KindRules("limit_rate", max_per_topic=4, check_params=_check_limit_rate),
+    KindRules("limit_bandwidth", max_per_topic=1, check_params=_check_limit_bandwidth),
 )}
 
 
@@ -128,8 +170,11 @@ def rules_for(kind: str) -> KindRules:
 
 
 def held_ms(params: Mapping[str, Any]) -> float:
-    """How long a delay holds a message at most, on average: ``ms + jitter_ms/2``."""
-    return float(params.get("ms", 0)) + float(params.get("jitter_ms", 0)) / 2
+    """How long a delay holds a message at most, on average: ``ms + jitter_ms/2``.
+
+    A scheduled ``ms`` counts with its largest value.
+    """
+    return max(values_of("ms", params.get("ms", 0))) + float(params.get("jitter_ms", 0)) / 2
 
 
 def max_drain_s(params: Mapping[str, Any]) -> float:

@@ -64,6 +64,7 @@ class Agent:
             protocol.CMD_REMOVE: self._remove,
             protocol.CMD_COUNTERS: lambda body: {"counters": self.faults.counters()},
             protocol.CMD_TAP: self.tap.command,
+            protocol.CMD_START_SCHEDULE: self._start_schedule,
         }
         self.synced = threading.Event()
         self.gate = StartupGate(self.synced, time.monotonic() + STARTUP_GATE_S)
@@ -130,6 +131,9 @@ class Agent:
 
     def _remove(self, body: dict[str, Any]) -> dict[str, Any]:
         return self.faults.remove(str(body["fault_id"]), int(body.get("generation", 0)))
+
+    def _start_schedule(self, body: dict[str, Any]) -> dict[str, Any]:
+        return self.faults.start_schedule(str(body["fault_id"]), body["origin"])
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:

@@ -16,6 +16,7 @@ publisher (a latched sample a late joiner receives, messages in flight at entry)
 
 from __future__ import annotations
 
+import functools
 import inspect
 import logging
 import threading
@@ -161,11 +162,21 @@ class TopicChain:
 
     # -- at a publisher
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
-                   publish: Callable[[Any], None]) -> None:
+                   publish: Callable[[Any], None], after: int | None = None) -> None:
+        """Run ``msg`` through the stages (those ordered after ``after`` only), then publish.
+
+        A stage is given, as its ``publish``, what sends a message it held through the
+        stages after it (then out), so a holding stage composes with the later ones.
+        """
         for stage, faults, narrowed in self.stages:
+            if after is not None and stage.order <= after:
+                continue
             applicable = [f for f in faults if f.applies_to(entry.node)] if narrowed else faults
             if applicable:
-                msg = stage.on_publish(self, applicable, entry, seq, msg, publish)
+                onward = (functools.partial(self.on_publish, entry, seq, publish=publish,
+                                            after=stage.order)
+                          if stage.holds and stage is not self.stages[-1][0] else publish)
+                msg = stage.on_publish(self, applicable, entry, seq, msg, onward)
                 if msg is CONSUMED:
                     return
         if self.line.draining:  # behind the backlog a removed delay is draining
@@ -177,14 +188,20 @@ class TopicChain:
     # -- at a subscription
     def on_receive(self, entry: SubscriptionEntry, msg: Any, info: Any,
                    deliver: Callable[[Any], Any], defer: Callable[[Callable[[], None]], None],
-                   msg_type: Any) -> Any:
+                   msg_type: Any, after: int | None = None) -> Any:
+        """Run ``msg`` through the stages (after ``after`` only), then deliver it."""
         node = entry.node
         key = _message_info_key(info)
         source_ts = key[0]
         for stage, faults, _ in self.stages:
+            if after is not None and stage.order <= after:
+                continue
             applicable = [f for f in faults if f.applies(node, source_ts)]
             if applicable:
-                msg = stage.on_receive(self, applicable, key, msg, deliver, defer, msg_type)
+                onward = (functools.partial(self._receive_onward, entry, info, deliver, defer,
+                                            msg_type, stage.order)
+                          if stage.holds and stage is not self.stages[-1][0] else deliver)
+                msg = stage.on_receive(self, applicable, key, msg, onward, defer, msg_type)
                 if msg is CONSUMED:
                     return None
         if self.line.draining:  # behind the backlog a removed delay is draining
@@ -193,6 +210,11 @@ class TopicChain:
                 lambda _m: defer(lambda: deliver(behind)), None, self.topic))
             return None
         return deliver(msg)
+
+    def _receive_onward(self, entry: SubscriptionEntry, info: Any, deliver: Callable[[Any], Any],
+                        defer: Callable[[Callable[[], None]], None], msg_type: Any, after: int,
+                        msg: Any) -> Any:
+        return self.on_receive(entry, msg, info, deliver, defer, msg_type, after=after)
 
 
 # ---------------------------------------------------------------------- subscriptions

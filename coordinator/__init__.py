@@ -8,6 +8,7 @@ has acknowledged them.
 from __future__ import annotations
 
 from faultplane_agent import __version__
+from faultplane_agent.schedules import Ramp, Steps, ramp, steps
 
 from .capture import Capture, mcap_capture
 from .control import AgentInfo
@@ -26,6 +27,8 @@ from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
 from .faults.drop import drop_messages
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.limit_bandwidth import limit_bandwidth
+from .faults.limit_rate import limit_rate
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_topic_name
@@ -45,7 +48,9 @@ __all__ = [
     "NodeKilledHandle",
     "NodeProcess",
     "ProcessRun",
+    "Ramp",
     "RemoteMutatorError",
+    "Steps",
     "__version__",
     "corrupt_topic",
     "current_coordinator",
@@ -53,7 +58,11 @@ __all__ = [
     "drop_messages",
     "kill_node",
     "launch",
+    "limit_bandwidth",
+    "limit_rate",
     "mcap_capture",
+    "ramp",
+    "steps",
     "validate_node_name",
     "validate_topic_name",
 ]

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from faultplane_agent import protocol
+from faultplane_agent import protocol, schedules
 
 from .control import AgentInfo, CommandResult
 from .errors import BarrierTimeout, FaultInstallError
@@ -186,6 +186,27 @@ class FaultSet:
             params=spec.public_params(), placement=spec.placement,
             agents=sorted(result.acks), requested_at=requested_at, time=at))
         return Installed(result, requested_at, at)
+
+    def start_schedules(self, spec: protocol.FaultSpec, origin: float) -> None:
+        """Tell every agent the wall time ``spec``'s schedules count from (its entry).
+
+        Kept in the registered spec too, so an agent that (re)connects is served it.
+        Raises like :meth:`install` (the caller rolls the fault back).
+        """
+        with self._lock:
+            spec.params[schedules.SCHEDULE_ORIGIN] = origin
+        result = self.broadcast(protocol.CMD_START_SCHEDULE,
+                                {"fault_id": spec.fault_id, "origin": origin})
+        refused = {a: ack for a, ack in result.acks.items() if not ack.get("ok", False)}
+        if refused:
+            agent, ack = next(iter(refused.items()))
+            raise FaultInstallError(f"{spec.kind} on {spec.topic}: agent {agent} refused the "
+                                    f"schedule's start: {ack.get('error')}")
+        if result.missing:
+            raise BarrierTimeout(
+                f"{spec.kind} on {spec.topic}: schedule start not acknowledged within "
+                f"{self.ack_timeout} s by {self.describe_agents(result.missing)}",
+                sorted(result.missing))
 
     # ------------------------------------------------------------------ removal
     def _unregister(self, spec: protocol.FaultSpec) -> tuple[int, set[str] | None]:

@@ -2,10 +2,12 @@
 
 A stage is what one fault kind does to the messages of a topic chain
 (``faultplane_agent.topic_chain``): the chain runs its stages in ``order`` (drop 10,
-corrupt 20, delay 30: a dropped message is never mutated or held, a held message is
-already corrupted), giving each the faults of its kind that apply to the message. A
-stage returns the message to pass on, or ``CONSUMED`` when it dropped it, refused it or
-took it over (a held message is released by the stage itself).
+limit_rate 15, corrupt 20, limit_bandwidth 25, delay 30: a dropped message is never
+mutated or held, a held message is already corrupted), giving each the faults of its
+kind that apply to the message. A stage returns the message to pass on, or ``CONSUMED``
+when it dropped it, refused it or took it over (a held message is released by the stage
+itself, through the ``publish`` / ``deliver`` it was given: for a stage that ``holds``,
+that sends the message on through the stages after it).
 
 The chain and the fault table look kinds up here; they never name one. A new kind is a
 module in this package that calls :func:`register` at import, plus its import at the
@@ -96,7 +98,7 @@ def stages() -> tuple[Stage, ...]:
 
 
 # The built-in kinds (each registers itself).
-from . import corrupt, delay, drop  # noqa: E402
+from . import corrupt, delay, drop, limit_bandwidth, limit_rate  # noqa: E402
 
-__all__ = ["CONSUMED", "BaseStage", "Stage", "corrupt", "delay", "drop", "register",
-           "stage_for", "stages"]
+__all__ = ["CONSUMED", "BaseStage", "Stage", "corrupt", "delay", "drop", "limit_bandwidth",
+           "limit_rate", "register", "stage_for", "stages"]

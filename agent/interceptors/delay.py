@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..rules import held_ms, max_drain_s
+from ..schedules import ScheduledValue
 from . import CONSUMED, BaseStage, Defer, Deliver, register
 from .corrupt import copy_message
 
@@ -270,7 +271,7 @@ def _total(faults: Sequence[InstalledFault]) -> tuple[float, float]:
     """Total ms and jitter of ``faults`` (nested delays add)."""
     ms = jitter = 0.0
     for f in faults:
-        ms += float(f.spec.params.get("ms", 0))
+        ms += f.state.now()  # ms in force (it may be a schedule)
         jitter += float(f.spec.params.get("jitter_ms", 0))
     return ms, jitter
 
@@ -282,8 +283,8 @@ class DelayStage(BaseStage):
     order: ClassVar[int] = 30
     holds: ClassVar[bool] = True
 
-    def build(self, spec: FaultSpec, mutator_blob: str | None) -> None:
-        return None
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> ScheduledValue:
+        return ScheduledValue(spec.params, "ms")
 
     def installed(self, chain: TopicChain, fault: InstalledFault) -> None:
         chain.line.reopen()

@@ -13,6 +13,7 @@ import hashlib
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from ..schedules import ScheduledValue
 from . import CONSUMED, BaseStage, Defer, Deliver, register
 
 if TYPE_CHECKING:
@@ -39,11 +40,21 @@ def _base(*parts: object) -> int:
 class DropDecider:
     """Keeps or drops messages at ``rate`` (0.0 keeps all, 1.0 drops all)."""
 
-    def __init__(self, rate: float, seed: int, topic: str, salt: int = 0) -> None:
-        self.rate = rate
-        self._threshold = int(rate * (1 << 64))
+    def __init__(self, rate: float | ScheduledValue, seed: int, topic: str,
+                 salt: int = 0) -> None:
+        # A scheduled rate is read on every decision; the decision stays a pure function
+        # of the key and the rate in force.
+        self._schedule = rate if isinstance(rate, ScheduledValue) and rate.scheduled else None
+        self.rate = rate.now() if isinstance(rate, ScheduledValue) else rate
+        self._fixed_threshold = int(self.rate * (1 << 64))
         self._seed, self._topic, self._salt = seed, topic, salt
         self._bases: dict[str, int] = {}
+
+    @property
+    def _threshold(self) -> int:
+        if self._schedule is None:
+            return self._fixed_threshold
+        return int(self._schedule.now() * (1 << 64))
 
     def _identity_base(self, identity: str) -> int:
         base = self._bases.get(identity)
@@ -53,16 +64,18 @@ class DropDecider:
 
     def drops_published(self, identity: str, seq: int) -> bool:
         """Decision at a publisher: ``identity`` is ``/node#index``, ``seq`` counts from 1."""
-        if self._threshold >= 1 << 64:
+        threshold = self._threshold
+        if threshold >= 1 << 64:
             return True
-        return _mix64(self._identity_base(identity) ^ seq) < self._threshold
+        return _mix64(self._identity_base(identity) ^ seq) < threshold
 
     def drops_received(self, source_timestamp_ns: int, publication_seq: int) -> bool:
         """Decision at a subscriber, from what every subscriber sees of the message."""
-        if self._threshold >= 1 << 64:
+        threshold = self._threshold
+        if threshold >= 1 << 64:
             return True
         key = _mix64(self._identity_base("rx") ^ (source_timestamp_ns & _MASK))
-        return _mix64(key ^ publication_seq) < self._threshold
+        return _mix64(key ^ publication_seq) < threshold
 
 
 class DropStage(BaseStage):
@@ -73,7 +86,7 @@ class DropStage(BaseStage):
 
     def build(self, spec: FaultSpec, mutator_blob: str | None) -> DropDecider:
         params = spec.params
-        return DropDecider(float(params["rate"]), int(params["seed"]), spec.topic,
+        return DropDecider(ScheduledValue(params, "rate"), int(params["seed"]), spec.topic,
                            int(params.get("salt", 0)))
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],

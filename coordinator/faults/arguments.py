@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import Any
+
+from faultplane_agent.schedules import Ramp, Steps
 
 
 def finite_number(name: str, value: object) -> float:
@@ -14,6 +17,19 @@ def finite_number(name: str, value: object) -> float:
     if not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return number
+
+
+def number_or_schedule(name: str, value: object) -> float | dict[str, Any]:
+    """A finite number as :func:`finite_number`, or a ``ramp``/``steps`` schedule (as sent).
+
+    The kind's rulebook checks each value a schedule takes against its bounds.
+    """
+    if isinstance(value, Ramp | Steps):
+        return value.to_wire()
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{name} must be a number or a faultplane.ramp()/steps() schedule, "
+                        f"got {type(value).__name__}")
+    return finite_number(name, value)
 
 
 def optional_int(name: str, value: object) -> int | None:

@@ -17,7 +17,7 @@ import time
 from types import TracebackType
 from typing import Any
 
-from faultplane_agent import protocol, rules
+from faultplane_agent import protocol, rules, schedules
 
 from ..block_lifecycle import RunBlock
 from ..control import CommandResult
@@ -69,6 +69,19 @@ class FaultHandle:
     def params(self) -> dict[str, Any]:
         """The fault's parameters as sent (a copy; a drop's ``salt`` is set at entry)."""
         return dict(self._block.spec.params)
+
+    @property
+    def in_force(self) -> dict[str, Any]:
+        """The parameters in force now: each schedule's value at this instant.
+
+        A schedule counts from the entry's return (its first value before; after exit,
+        its value at the exit); other parameters are as sent.
+        """
+        spec = self._block.spec
+        origin = self.installed_at
+        now = time.time() if self.removed_at is None else self.removed_at
+        return {name: schedules.value_at(value, origin, now) if schedules.is_schedule(value)
+                else value for name, value in spec.public_params().items()}
 
     @property
     def placement(self) -> str:
@@ -161,7 +174,11 @@ class FaultBlock(RunBlock):
         # timeout raised in this thread) takes it back everywhere before it propagates.
         try:
             self.listen()
-            self.handle.installed(coord.fault_set.install(self.spec, self.mutator_blob))
+            installed = coord.fault_set.install(self.spec, self.mutator_blob)
+            if any(schedules.is_schedule(v) for v in self.spec.params.values()):
+                # Schedules count from the barrier's return, the same instant everywhere.
+                coord.fault_set.start_schedules(self.spec, installed.at)
+            self.handle.installed(installed)
             return self.handle
         except BaseException:
             self._roll_back(coord)

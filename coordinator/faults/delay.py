@@ -7,10 +7,11 @@ from collections.abc import Iterable
 from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
 from faultplane_agent.rules import DEFAULT_MAX_DRAIN_MS
+from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import finite_number, targets
+from .arguments import finite_number, number_or_schedule, targets
 from .block import FaultBlock
 
 
@@ -24,7 +25,7 @@ class DelayBlock(FaultBlock):
                              f"coordinator's ack_timeout of {ack_timeout} s")
 
 
-def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
+def delay_messages(topic: str, ms: float | Schedule, jitter_ms: int = 0, *,
                    max_drain_ms: int = DEFAULT_MAX_DRAIN_MS,
                    nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                    coordinator: Coordinator | None = None) -> FaultBlock:
@@ -33,7 +34,8 @@ def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
     Per-topic FIFO order is kept even with jitter (a message is never released before
     its predecessor). At most 1024 messages are held per topic and process; the excess
     is dropped, counted (``overflowed``) and warned about once per block. Nested delays
-    add.
+    add. ``ms`` may be a ``faultplane.ramp`` / ``faultplane.steps`` schedule (``jitter_ms``
+    then is within twice its smallest value, its largest counts towards the 60 s).
 
     At exit, messages still held drain paced, in order, at least twice as fast as they
     were published and fast enough to be done within ``max_drain_ms`` (0: all at once,
@@ -46,7 +48,7 @@ def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
     (more than 8 delay blocks) at entry, nothing installed.
     """
     validate_topic_name(topic)
-    ms_value = finite_number("ms", ms)
+    ms_value = number_or_schedule("ms", ms)
     jitter = finite_number("jitter_ms", jitter_ms)
     drain = finite_number("max_drain_ms", max_drain_ms)
     params = {"ms": ms_value, "jitter_ms": jitter, "max_drain_ms": drain}

@@ -9,10 +9,11 @@ from collections.abc import Iterable
 
 from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
+from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import finite_number, optional_int, targets
+from .arguments import number_or_schedule, optional_int, targets
 from .block import FaultBlock, FaultHandle
 
 # Drop blocks of one topic enter one at a time: a salt is chosen from the open drops
@@ -39,14 +40,15 @@ class DropBlock(FaultBlock):
         self.spec.params["salt"] = next(n for n in itertools.count() if n not in used)
 
 
-def drop_messages(topic: str, rate: float, seed: int | None = None, *,
+def drop_messages(topic: str, rate: float | Schedule, seed: int | None = None, *,
                   nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                   coordinator: Coordinator | None = None) -> FaultBlock:
     """Drop messages on ``topic`` with probability ``rate``, per message, graph-wide.
 
     Args:
         topic: fully-qualified topic name (after remaps), e.g. ``/scan``.
-        rate: 0.0 (drop nothing) to 1.0 (drop everything).
+        rate: 0.0 (drop nothing) to 1.0 (drop everything), or a ``faultplane.ramp`` /
+            ``faultplane.steps`` schedule of such rates (see docs/topic_faults.md).
         seed: makes the pattern reproducible: the same seed and the same published
             sequence drop the same messages on a rerun, whatever the thread timing (with
             nested drops: the same blocks entered and exited in the same order). If
@@ -60,7 +62,7 @@ def drop_messages(topic: str, rate: float, seed: int | None = None, *,
     drop blocks on the topic) at entry, with nothing installed.
     """
     validate_topic_name(topic)
-    value = finite_number("rate", rate)  # NaN and inf are ValueErrors too
+    value = number_or_schedule("rate", rate)  # NaN and inf are ValueErrors too
     chosen = optional_int("seed", seed)
     if chosen is None:
         chosen = secrets.randbits(63)

@@ -1,0 +1,150 @@
+"""limit_bandwidth: messages pass at most at ``bytes_per_s`` of serialized (CDR) size.
+
+Each publisher (at a subscription: each subscription) is a link that is busy for
+``size / bytes_per_s`` after a message starts through it. A message that finds the
+link free passes at once; one that finds it busy waits, in order, in the stream's FIFO
+of at most ``queue`` messages, beyond which it is dropped (``overflowed``). The FIFO is
+a ``DelayLine`` on the process's one delay scheduler, as a delay's: a held message is
+released at the instant its link frees, through the stages after this one (a delay
+then holds it: a link's serialization comes before its propagation delay). At the
+block's exit what is still queued goes out at once (``drained``). ``bytes_per_s`` may
+be a schedule, read when a message takes the link.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from ..rules import DEFAULT_BANDWIDTH_QUEUE
+from ..schedules import ScheduledValue
+from . import CONSUMED, BaseStage, Defer, Deliver, register
+from .delay import DelayLine, release_safely
+
+if TYPE_CHECKING:
+    from ..protocol import FaultSpec
+    from ..registry import PublisherEntry
+    from ..topic_chain import InstalledFault, TopicChain
+
+
+@dataclass(eq=False)
+class Link:
+    """One stream's link: when it frees (monotonic s) and the messages waiting for it."""
+
+    line: DelayLine
+    free_at: float = 0.0
+
+
+@dataclass(eq=False)
+class BandwidthLimit:
+    """The links of one limit_bandwidth fault, by stream."""
+
+    topic: str
+    bytes_per_s: ScheduledValue
+    queue: int
+    links: dict[Hashable, Link] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def reserve(self, stream: Hashable, size: int, now: float) -> tuple[Link, float] | None:
+        """Take ``stream``'s link for ``size`` bytes: the link and the wait (s) before the
+        message starts; None if it would wait and the FIFO is full (nothing taken)."""
+        with self.lock:
+            link = self.links.get(stream)
+            if link is None:
+                link = self.links[stream] = Link(DelayLine(self.topic))
+            wait = link.free_at - now
+            if wait > 0 and link.line.in_flight() >= self.queue:
+                return None
+            start = max(now, link.free_at)
+            link.free_at = start + size / self.bytes_per_s.now()
+            return link, max(wait, 0.0)
+
+    def flush(self) -> int:
+        """Release every queued message now (the block's exit); how many."""
+        with self.lock:
+            lines = [link.line for link in self.links.values()]
+        return sum(line.flush() for line in lines)
+
+
+def serialized_size(msg: Any) -> tuple[int, bytes]:
+    """The CDR size of ``msg`` and its serialization (``msg`` itself if already bytes)."""
+    if isinstance(msg, bytes):
+        return len(msg), msg
+    from rclpy.serialization import serialize_message
+
+    data = serialize_message(msg)
+    return len(data), data
+
+
+class LimitBandwidthStage(BaseStage):
+    """Passes, queues (on the stream's line) or drops a message by the link's load."""
+
+    kind: ClassVar[str] = "limit_bandwidth"
+    order: ClassVar[int] = 25
+    holds: ClassVar[bool] = True
+
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> BandwidthLimit:
+        params = spec.params
+        return BandwidthLimit(spec.topic, ScheduledValue(params, "bytes_per_s"),
+                              int(params.get("queue", DEFAULT_BANDWIDTH_QUEUE)))
+
+    def removed(self, chain: TopicChain, fault: InstalledFault,
+                remaining: Sequence[InstalledFault]) -> int:
+        limit: BandwidthLimit = fault.state
+        released = limit.flush()
+        fault.counters["drained"] = released
+        return released
+
+    @staticmethod
+    def _take_link(chain: TopicChain, fault: InstalledFault, stream: Hashable,
+                   size: int) -> tuple[Link, float] | None:
+        """The link and wait of one message, counted; None when it overflowed."""
+        limit: BandwidthLimit = fault.state
+        reserved = limit.reserve(stream, size, time.monotonic())
+        chain.count(fault, "seen")
+        if reserved is None:
+            chain.count(fault, "overflowed")
+        return reserved
+
+    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> Any:
+        fault = faults[0]  # one per topic (rules.KINDS)
+        size, data = serialized_size(msg)
+        reserved = self._take_link(chain, fault, entry.identity, size)
+        if reserved is None:
+            return CONSUMED
+        link, wait = reserved
+        if wait <= 0 and not link.line.in_flight():
+            return msg
+        # The serialization is the snapshot (the node may reuse its message object).
+        if link.line.hold(wait * 1000.0, 0.0, release_safely(publish, data, chain.topic)):
+            chain.count(fault, "delayed")
+        return CONSUMED
+
+    def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
+                   msg_type: Any) -> Any:
+        fault = faults[0]
+        size, _ = serialized_size(msg)
+        # ``defer`` is the subscription's own (one per wrapped subscription): its stream.
+        reserved = self._take_link(chain, fault, defer, size)
+        if reserved is None:
+            return CONSUMED
+        link, wait = reserved
+        if wait <= 0 and not link.line.in_flight():
+            return msg
+        held = msg
+
+        def release(_unused: Any) -> None:
+            defer(lambda: deliver(held))
+
+        if link.line.hold(wait * 1000.0, 0.0, release_safely(release, None, chain.topic)):
+            chain.count(fault, "delayed")
+        return CONSUMED
+
+
+register(LimitBandwidthStage())

@@ -1,0 +1,85 @@
+"""limit_rate: at most ``hz`` messages per second pass, evenly; the rest are dropped.
+
+One bucket per publisher (at a subscription: per subscription), a token bucket that
+holds one token: a message passes if it finds one and takes it. So that the long-run
+rate is ``hz`` whatever the publisher's own period (a bucket strictly capped at one
+token loses the fraction earned between two publishes: 100 Hz limited to 30 Hz would
+give 25 Hz), a pass keeps up to half a token of lateness: passed messages are at least
+``1 / (2 hz)`` apart, and at ``hz`` exactly on average while the publisher is at least
+twice as fast. ``hz`` may be a schedule (read on every message).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Hashable, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from ..schedules import ScheduledValue
+from . import CONSUMED, BaseStage, Defer, Deliver, register
+
+if TYPE_CHECKING:
+    from ..protocol import FaultSpec
+    from ..registry import PublisherEntry
+    from ..topic_chain import InstalledFault, TopicChain
+
+# The lateness a pass forgives, in periods (see the module docstring).
+FORGIVEN_PERIODS = 0.5
+
+
+class RateBucket:
+    """When each stream may pass its next message (monotonic seconds)."""
+
+    def __init__(self, hz: ScheduledValue) -> None:
+        self.hz = hz
+        self._due: dict[Hashable, float] = {}
+        self._lock = threading.Lock()
+
+    def admits(self, stream: Hashable, now: float) -> bool:
+        """Whether ``stream``'s message at ``now`` passes (it then takes the token)."""
+        period = 1.0 / self.hz.now()
+        with self._lock:
+            due = self._due.get(stream)
+            if due is None:
+                self._due[stream] = now + period
+                return True
+            if now < due:
+                return False
+            self._due[stream] = max(due, now - FORGIVEN_PERIODS * period) + period
+            return True
+
+
+class LimitRateStage(BaseStage):
+    """Drops what an applicable limit does not admit (counted by that limit)."""
+
+    kind: ClassVar[str] = "limit_rate"
+    order: ClassVar[int] = 15
+
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> RateBucket:
+        return RateBucket(ScheduledValue(spec.params, "hz"))
+
+    @staticmethod
+    def _limit(chain: TopicChain, faults: Sequence[InstalledFault], stream: Hashable,
+               msg: Any) -> Any:
+        now = time.monotonic()
+        for f in faults:
+            if f.state.admits(stream, now):
+                chain.count(f, "seen")
+            elif chain.count(f, "seen", "dropped"):
+                return CONSUMED
+        return msg
+
+    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> Any:
+        return self._limit(chain, faults, entry.identity, msg)
+
+    def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
+                   msg_type: Any) -> Any:
+        # ``defer`` is the subscription's own (one per wrapped subscription): its stream.
+        return self._limit(chain, faults, defer, msg)
+
+
+register(LimitRateStage())
