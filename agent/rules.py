@@ -72,18 +72,18 @@ def _scheduled(params: Mapping[str, Any], name: str,
 
 
 def _check_within(params: Mapping[str, Any], name: str, low: float, high: float, *,
-                  low_open: bool = False) -> tuple[float, ...]:
-    """The values of ``name`` (number or schedule), each within its bounds."""
+                  low_open: bool = False, shown: str = "") -> tuple[float, ...]:
+    """The values of ``name`` (number or schedule), each within its bounds (``shown``)."""
     values = _scheduled(params, name)
     for value in values:
         if value > high or value < low or (low_open and value == low):
-            bound = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
+            bound = shown or (f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]")
             raise ValueError(f"{name} must be within {bound}, got {value!r}")
     return values
 
 
 def _check_drop(params: Mapping[str, Any]) -> None:
-    _check_within(params, "rate", 0.0, 1.0)
+    _check_within(params, "rate", 0.0, 1.0, shown="[0.0, 1.0]")
     seed = params.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")

@@ -1282,7 +1282,7 @@ BAD_INPUT: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("ramp-over-zero-s", lambda: limit_rate(T, ramp(1, 10, 0)), ValueError, "over_s must be"),
     ("ramp-str", lambda: limit_rate(T, ramp("1", 10, 2)), TypeError, "ramp start"),
     ("ramp-out-of-range", lambda: drop_messages(T, ramp(0.0, 1.5, 2)), ValueError,
-     r"rate must be within \[0, 1\]"),
+     r"rate must be within \[0.0, 1.0\]"),
     ("ramp-negative-ms", lambda: delay_messages(T, ramp(10, -1, 2)), ValueError, "ms must be"),
     ("ramp-jitter-over-smallest-ms", lambda: delay_messages(T, ramp(100, 10, 2), 50),
      ValueError, "jitter_ms must be at most"),

@@ -1,0 +1,128 @@
+"""limit_rate, limit_bandwidth and schedules (ramp, steps) across real multi-process graphs.
+
+Rates are measured on the talker's own publish stamps (``--stamp``) of the messages the
+listeners received, bandwidth on the listeners' receive times; every count is exact
+(counters against what an unmodified listener recorded).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from pathlib import Path
+
+import pytest
+from rclpy.serialization import serialize_message
+from std_msgs.msg import String
+
+from faultplane import Coordinator, limit_bandwidth, limit_rate, steps
+from tests.helpers import wait_until
+from tests.system.test_topic_faults import Graph
+
+pytestmark = pytest.mark.system
+
+
+def stamps_s(lines: list[str]) -> list[float]:
+    """The publish stamps (s) of listener data fields ``[P:]n:publish_ns``."""
+    return [int(d.rsplit(":", 1)[1]) / 1e9 for d in lines]
+
+
+def receive_times_s(out: Path) -> list[float]:
+    return [int(line.rsplit(" ", 1)[1]) / 1e9 for line in out.read_text().splitlines()
+            if line.strip()]
+
+
+def test_limit_rate_passes_hz_evenly_and_counts_every_drop(faultplane: Coordinator,
+                                                           tmp_path: Path) -> None:
+    count, hz = 1200, 40.0
+    graph = Graph(faultplane, tmp_path, rate=400, count=count, stamp=True)
+    with limit_rate("/chatter", hz) as handle:
+        assert handle.in_force == {"hz": hz}
+        graph.run()
+        counters = handle.read_counters()
+        assert counters.seen == count
+        delivered = count - counters.dropped
+        first, second = graph.settle(expected=delivered)
+    assert first == second, "two subscribers in two processes saw different streams"
+    assert len(first) == delivered == count - handle.counters.dropped
+    stamps = stamps_s(first)
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    # At most hz (the stamps are taken just before publish: 2 % for that slack); at least
+    # 85 % of it on a loaded machine (a talker stalled longer than half a period loses).
+    assert 0.85 * hz <= rate <= 1.02 * hz, f"delivered {rate:.2f} Hz under a {hz} Hz limit"
+    # Evenly: never two messages within half a period (less the stamp-to-publish slack).
+    assert min(gaps) >= 0.5 / hz - 0.005, f"two messages {min(gaps) * 1000:.1f} ms apart"
+
+
+def test_limit_rate_at_a_subscriber_placement_limits_each_subscription(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    count, hz = 600, 25.0
+    graph = Graph(faultplane, tmp_path, rate=300, count=count, stamp=True,
+                  talker_agent=False)
+    with limit_rate("/chatter", hz) as handle:
+        assert handle.placement == "subscriber"
+        graph.run()
+        counters = handle.read_counters()
+        assert counters.seen == 2 * count, "each subscription sees every message"
+        graph.settle(expected=1)
+    outs = graph.settle()
+    assert sum(len(o) for o in outs) == 2 * count - handle.counters.dropped
+    for got in outs:
+        stamps = stamps_s(got)
+        rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        assert 0.85 * hz <= rate <= 1.05 * hz, f"a subscription got {rate:.2f} Hz"
+
+
+def test_limit_bandwidth_paces_bytes_queues_in_order_and_counts_overflow_exactly(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    count, queue = 500, 32
+    prefix = "x" * 200  # ~220-byte messages
+    size = len(serialize_message(String(data=f"{prefix}:100:{time.time_ns()}")))
+    bytes_per_s = 100.0 * size  # ~100 messages/s of a 400 Hz talker
+    graph = Graph(faultplane, tmp_path, listeners=1, rate=400, count=count, stamp=True,
+                  prefix=prefix)
+    with limit_bandwidth("/chatter", bytes_per_s, queue=queue) as handle:
+        graph.run()
+        counters = handle.read_counters()
+        assert counters.seen == count
+        assert counters.overflowed > 0, "a 4x overload never filled the queue"
+        # Let the queue empty while the limit is on: the pace is then measured whole.
+        (got,) = graph.settle(expected=count - counters.overflowed)
+        final_before_exit = handle.read_counters()
+    assert handle.counters.drained == 0
+    assert handle.counters.overflowed == final_before_exit.overflowed == count - len(got)
+    numbers = [int(d.split(":")[1]) for d in got]
+    assert numbers == sorted(numbers), "the bandwidth queue reordered messages"
+    assert handle.counters.delayed >= queue
+    times = receive_times_s(graph.outs[0])
+    sizes = [len(serialize_message(String(data=d))) for d in got]
+    measured = sum(sizes[:-1]) / (times[-1] - times[0])
+    assert abs(measured - bytes_per_s) <= 0.05 * bytes_per_s, \
+        f"{measured:.0f} B/s delivered under a {bytes_per_s:.0f} B/s limit"
+
+
+def test_a_steps_schedule_changes_the_delivered_rate_and_the_reported_value(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    count, switch_s = 1500, 2.0
+    graph = Graph(faultplane, tmp_path, listeners=1, rate=400, count=count, stamp=True)
+    with limit_rate("/chatter", steps([(0, 20), (switch_s, 100)])) as handle:
+        assert handle.installed_at is not None
+        origin = handle.installed_at
+        assert handle.in_force["hz"] == 20
+        graph.run()
+        wait_until(lambda: time.time() >= origin + switch_s + 0.1, 10, "the switch")
+        assert handle.in_force["hz"] == 100
+        counters = handle.read_counters()
+        (got,) = graph.settle(expected=count - counters.dropped)
+    t = [s - origin for s in stamps_s(got)]
+
+    def rate_within(low: float, high: float) -> float:
+        return len([x for x in t if low <= x < high]) / (high - low)
+
+    published_until = t[-1]
+    assert published_until > switch_s + 1.0, "the talker stopped before the second step"
+    before = rate_within(0.5, switch_s - 0.1)
+    after = rate_within(switch_s + 0.1, min(published_until, switch_s + 1.5))
+    assert 0.8 * 20 <= before <= 1.1 * 20, f"{before:.1f} Hz before the step to 100"
+    assert 0.8 * 100 <= after <= 1.1 * 100, f"{after:.1f} Hz after the step to 100"
