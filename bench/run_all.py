@@ -29,6 +29,7 @@ BENCHMARKS = [
     ("publish", "bench_publish.py"),
     ("fault_cost", "bench_fault_cost.py"),
     ("delay", "bench_delay.py"),
+    ("limits", "bench_limits.py"),
     ("activation", "bench_activation.py"),
     ("time_to_effect", "bench_time_to_effect.py"),
     ("kill", "bench_kill.py"),

@@ -1,5 +1,8 @@
 """limit_bandwidth: messages pass at most at ``bytes_per_s`` of serialized (CDR) size.
 
+The size is computed from the message's fields (``faultplane_agent.cdr_size``), not by
+serializing it, which would cost about as much as the publish.
+
 Each publisher (at a subscription: each subscription) is a link that is busy for
 ``size / bytes_per_s`` after a message starts through it. A message that finds the
 link free passes at once; one that finds it busy waits, in order, in the stream's FIFO
@@ -19,9 +22,11 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from ..cdr_size import cdr_size
 from ..rules import DEFAULT_BANDWIDTH_QUEUE
 from ..schedules import ScheduledValue
 from . import CONSUMED, BaseStage, Defer, Deliver, register
+from .corrupt import copy_message
 from .delay import DelayLine, release_safely
 
 if TYPE_CHECKING:
@@ -69,14 +74,9 @@ class BandwidthLimit:
         return sum(line.flush() for line in lines)
 
 
-def serialized_size(msg: Any) -> tuple[int, bytes]:
-    """The CDR size of ``msg`` and its serialization (``msg`` itself if already bytes)."""
-    if isinstance(msg, bytes):
-        return len(msg), msg
-    from rclpy.serialization import serialize_message
-
-    data = serialize_message(msg)
-    return len(data), data
+def serialized_size(msg: Any) -> int:
+    """The CDR size of ``msg`` (a raw message's length)."""
+    return len(msg) if isinstance(msg, bytes) else cdr_size(msg)
 
 
 class LimitBandwidthStage(BaseStage):
@@ -101,49 +101,61 @@ class LimitBandwidthStage(BaseStage):
     @staticmethod
     def _take_link(chain: TopicChain, fault: InstalledFault, stream: Hashable,
                    size: int) -> tuple[Link, float] | None:
-        """The link and wait of one message, counted; None when it overflowed."""
+        """The link and wait of one message; None (counted) when it overflowed.
+
+        A wait of 0 is a message that goes now: the link is free and nobody waits.
+        """
         limit: BandwidthLimit = fault.state
         reserved = limit.reserve(stream, size, time.monotonic())
-        chain.count(fault, "seen")
         if reserved is None:
-            chain.count(fault, "overflowed")
-        return reserved
+            chain.count(fault, "seen", "overflowed")
+            return None
+        link, wait = reserved
+        if wait <= 0 and not link.line.in_flight():
+            chain.count(fault, "seen")
+            return link, 0.0
+        return link, max(wait, 0.0) or 1e-9  # behind a due message: queue after it
+
+    @staticmethod
+    def _hold(chain: TopicChain, fault: InstalledFault, link: Link, wait: float,
+              release: Callable[[], None]) -> None:
+        if link.line.hold(wait * 1000.0, 0.0, release):
+            chain.count(fault, "seen", "delayed")
+        else:
+            chain.count(fault, "seen")
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
         fault = faults[0]  # one per topic (rules.KINDS)
-        size, data = serialized_size(msg)
-        reserved = self._take_link(chain, fault, entry.identity, size)
+        reserved = self._take_link(chain, fault, entry.identity, serialized_size(msg))
         if reserved is None:
             return CONSUMED
         link, wait = reserved
-        if wait <= 0 and not link.line.in_flight():
+        if not wait:
             return msg
-        # The serialization is the snapshot (the node may reuse its message object).
-        if link.line.hold(wait * 1000.0, 0.0, release_safely(publish, data, chain.topic)):
-            chain.count(fault, "delayed")
+        # A snapshot now, as a delay's: publishers often reuse one message object.
+        data = msg if isinstance(msg, bytes) else copy_message(msg)
+        self._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
         return CONSUMED
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
                    msg_type: Any) -> Any:
         fault = faults[0]
-        size, _ = serialized_size(msg)
         # ``defer`` is the subscription's own (one per wrapped subscription): its stream.
-        reserved = self._take_link(chain, fault, defer, size)
+        reserved = self._take_link(chain, fault, defer, serialized_size(msg))
         if reserved is None:
             return CONSUMED
         link, wait = reserved
-        if wait <= 0 and not link.line.in_flight():
+        if not wait:
             return msg
         held = msg
 
         def release(_unused: Any) -> None:
             defer(lambda: deliver(held))
 
-        if link.line.hold(wait * 1000.0, 0.0, release_safely(release, None, chain.topic)):
-            chain.count(fault, "delayed")
+        self._hold(chain, fault, link, wait, release_safely(release, None, chain.topic))
         return CONSUMED
 
 

@@ -33,12 +33,14 @@ class RateBucket:
 
     def __init__(self, hz: ScheduledValue) -> None:
         self.hz = hz
+        # A constant rate's period, computed once (None: read the schedule each time).
+        self._period = None if hz.scheduled else 1.0 / hz.now()
         self._due: dict[Hashable, float] = {}
         self._lock = threading.Lock()
 
     def admits(self, stream: Hashable, now: float) -> bool:
         """Whether ``stream``'s message at ``now`` passes (it then takes the token)."""
-        period = 1.0 / self.hz.now()
+        period = self._period or 1.0 / self.hz.now()
         with self._lock:
             due = self._due.get(stream)
             if due is None:
@@ -59,27 +61,28 @@ class LimitRateStage(BaseStage):
     def build(self, spec: FaultSpec, mutator_blob: str | None) -> RateBucket:
         return RateBucket(ScheduledValue(spec.params, "hz"))
 
-    @staticmethod
-    def _limit(chain: TopicChain, faults: Sequence[InstalledFault], stream: Hashable,
-               msg: Any) -> Any:
+    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> Any:
         now = time.monotonic()
         for f in faults:
-            if f.state.admits(stream, now):
+            if f.state.admits(entry.identity, now):
                 chain.count(f, "seen")
             elif chain.count(f, "seen", "dropped"):
                 return CONSUMED
         return msg
 
-    def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
-                   entry: PublisherEntry, seq: int, msg: Any,
-                   publish: Callable[[Any], None]) -> Any:
-        return self._limit(chain, faults, entry.identity, msg)
-
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
                    msg_type: Any) -> Any:
         # ``defer`` is the subscription's own (one per wrapped subscription): its stream.
-        return self._limit(chain, faults, defer, msg)
+        now = time.monotonic()
+        for f in faults:
+            if f.state.admits(defer, now):
+                chain.count(f, "seen")
+            elif chain.count(f, "seen", "dropped"):
+                return CONSUMED
+        return msg
 
 
 register(LimitRateStage())

@@ -1,0 +1,156 @@
+"""The serialized (CDR) size of a ROS message, computed from its fields, not by serializing.
+
+``limit_bandwidth`` needs every message's size on the publish path; serializing a small
+String costs about as much as publishing it. This walks the message's fields as
+``rosidl`` describes them (``SLOT_TYPES``) with the XCDR1 rules rmw uses: a 4-byte
+encapsulation header, each primitive aligned to its size (at most 8) from the end of the
+header, a string as a uint32 length + its UTF-8 bytes + NUL, a sequence as a uint32
+count + its elements. Checked against ``rclpy.serialization.serialize_message`` by the
+tests; a type it does not describe (wide strings, long double) falls back to
+serializing.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+ENCAPSULATION = 4
+
+_PRIMITIVE_SIZES = {
+    "boolean": 1, "octet": 1, "char": 1, "uint8": 1, "int8": 1,
+    "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "float": 4,
+    "int64": 8, "uint64": 8, "double": 8,
+}
+
+# offset -> offset after the field (the message object is the first argument).
+Walk = Callable[[Any, int], int]
+
+
+class Unsupported(Exception):
+    """A field type this module does not size (the caller serializes instead)."""
+
+
+def _align(offset: int, size: int) -> int:
+    return offset + (-offset % size)
+
+
+def _string_size(value: str) -> int:
+    return len(value) if value.isascii() else len(value.encode("utf-8"))
+
+
+def _element(slot: Any) -> Callable[[Any, int], int]:
+    """offset after one value of ``slot``'s type (not a sequence/array)."""
+    kind = type(slot).__name__
+    if kind == "BasicType":
+        size = _PRIMITIVE_SIZES.get(slot.typename)
+        if size is None:
+            raise Unsupported(slot.typename)
+        align = min(size, 8)
+        return lambda value, offset: _align(offset, align) + size
+    if kind in ("UnboundedString", "BoundedString"):
+        return lambda value, offset: _align(offset, 4) + 4 + _string_size(value) + 1
+    if kind == "NamespacedType":
+        walk = _walker_for_class(_message_class(slot))
+        return lambda value, offset: walk(value, offset)
+    raise Unsupported(kind)
+
+
+def _message_class(slot: Any) -> type:
+    module = importlib.import_module(".".join(slot.namespaces))
+    cls: type = getattr(module, slot.name)
+    return cls
+
+
+def _fixed_size(cls: type) -> bool:
+    """Whether every message of ``cls`` has one size (no string or sequence inside)."""
+    def fixed(slot: Any) -> bool:
+        kind = type(slot).__name__
+        if kind == "Array":
+            return fixed(slot.value_type)
+        if kind == "NamespacedType":
+            return _fixed_size(_message_class(slot))
+        return kind == "BasicType"
+    return all(fixed(slot) for slot in cls.SLOT_TYPES)  # type: ignore[attr-defined]
+
+
+def _field(name: str, slot: Any) -> Walk:
+    kind = type(slot).__name__
+    if kind in ("UnboundedSequence", "BoundedSequence", "Array"):
+        inner = slot.value_type
+        counted = kind != "Array"
+        if type(inner).__name__ == "BasicType" and inner.typename in _PRIMITIVE_SIZES:
+            size = _PRIMITIVE_SIZES[inner.typename]
+            align = min(size, 8)
+
+            def primitives(msg: Any, offset: int) -> int:
+                values = getattr(msg, name)
+                if counted:
+                    offset = _align(offset, 4) + 4
+                return _align(offset, align) + size * len(values)
+            return primitives
+        element = _element(inner)
+
+        def elements(msg: Any, offset: int) -> int:
+            values = getattr(msg, name)
+            if counted:
+                offset = _align(offset, 4) + 4
+            for value in values:
+                offset = element(value, offset)
+            return offset
+        return elements
+    element = _element(slot)
+    return lambda msg, offset: element(getattr(msg, name), offset)
+
+
+_walkers: dict[type, Walk] = {}
+
+
+def _walker_for_class(cls: type) -> Walk:
+    """offset after a message of ``cls`` (nested or, at offset 0, the whole payload)."""
+    walk = _walkers.get(cls)
+    if walk is None:
+        names = [n.lstrip("_") for n in cls.__slots__ if n != "_check_fields"]  # type: ignore[attr-defined]
+        fields = [_field(n, s) for n, s in zip(names, cls.SLOT_TYPES, strict=True)]  # type: ignore[attr-defined]
+        if not fields:  # an empty structure is serialized as one uint8
+            fields = [lambda msg, offset: offset + 1]
+
+        def walk(msg: Any, offset: int) -> int:
+            for field in fields:
+                offset = field(msg, offset)
+            return offset
+        _walkers[cls] = walk
+    return walk
+
+
+def _payload_walker(cls: type) -> Walk:
+    """The whole payload's size: a fixed-size type's is padded to 4 bytes (as rmw does)."""
+    walk = _payloads.get(cls)
+    if walk is None:
+        body = _walker_for_class(cls)
+        if _fixed_size(cls):
+            def walk(msg: Any, offset: int) -> int:
+                return _align(body(msg, offset) + ENCAPSULATION, 4)
+        else:
+            def walk(msg: Any, offset: int) -> int:
+                return body(msg, offset) + ENCAPSULATION
+        _payloads[cls] = walk
+    return walk
+
+
+_payloads: dict[type, Walk] = {}
+_unsupported: set[type] = set()
+
+
+def cdr_size(msg: Any) -> int:
+    """The length of ``serialize_message(msg)`` (serializing only for unsupported types)."""
+    cls = type(msg)
+    if cls not in _unsupported:
+        try:
+            return _payload_walker(cls)(msg, 0)
+        except (Unsupported, AttributeError, ImportError, TypeError, ValueError):
+            _unsupported.add(cls)  # e.g. a wide string: serialize, from now on at once
+    from rclpy.serialization import serialize_message
+
+    return len(serialize_message(msg))
