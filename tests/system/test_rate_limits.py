@@ -15,7 +15,7 @@ import pytest
 from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
-from faultplane import Coordinator, limit_bandwidth, limit_rate, steps
+from faultplane import Coordinator, delay_messages, limit_bandwidth, limit_rate, ramp, steps
 from tests.helpers import wait_until
 from tests.system.test_topic_faults import Graph
 
@@ -126,3 +126,49 @@ def test_a_steps_schedule_changes_the_delivered_rate_and_the_reported_value(
     after = rate_within(switch_s + 0.1, min(published_until, switch_s + 1.5))
     assert 0.8 * 20 <= before <= 1.1 * 20, f"{before:.1f} Hz before the step to 100"
     assert 0.8 * 100 <= after <= 1.1 * 100, f"{after:.1f} Hz after the step to 100"
+
+
+def test_a_bandwidth_limit_then_a_delay_compose_in_chain_order(faultplane: Coordinator,
+                                                               tmp_path: Path) -> None:
+    """limit_bandwidth (25) releases what it queued through the delay (30) after it."""
+    count = 200
+    size = len(serialize_message(String(data=f"{count}:{time.time_ns()}")))
+    bytes_per_s = 100.0 * size
+    graph = Graph(faultplane, tmp_path, listeners=1, rate=200, count=count, stamp=True)
+    with limit_bandwidth("/chatter", bytes_per_s, queue=1024) as limit, \
+            delay_messages("/chatter", 150) as delay:
+        graph.run()
+        graph.settle(expected=count)
+    assert limit.counters.overflowed == 0 and limit.counters.seen == count
+    assert delay.counters.delayed == count, "a message queued by the limit skipped the delay"
+    lines = graph.outs[0].read_text().splitlines()
+    numbers = [int(line.split(":")[0]) for line in lines]
+    assert numbers == list(range(1, count + 1)), "lost or reordered"
+    published = stamps_s([line.split(" ")[0] for line in lines])
+    arrived = receive_times_s(graph.outs[0])
+    latencies = [a - p for a, p in zip(arrived, published, strict=True)]
+    assert min(latencies) >= 0.14, f"a message came after {min(latencies) * 1000:.0f} ms"
+    # Queued at 200 Hz, sent at ~100 Hz: the last waited ~1 s in the queue, then 150 ms.
+    assert latencies[-1] >= 0.8 + 0.14, f"the last came after {latencies[-1]:.2f} s"
+
+
+def test_a_ramped_delay_grows_as_scheduled(faultplane: Coordinator, tmp_path: Path) -> None:
+    count = 300
+    graph = Graph(faultplane, tmp_path, listeners=1, rate=100, count=count, stamp=True)
+    with delay_messages("/chatter", ramp(0, 300, 2.0)) as handle:
+        assert handle.installed_at is not None
+        origin = handle.installed_at
+        graph.run()
+        graph.settle(expected=count)
+        assert handle.in_force["ms"] == 300
+    lines = graph.outs[0].read_text().splitlines()
+    published = stamps_s([line.split(" ")[0] for line in lines])
+    arrived = receive_times_s(graph.outs[0])
+    by_time = [(p - origin, (a - p) * 1000) for a, p in zip(arrived, published, strict=True)]
+    early = [ms for t, ms in by_time if 0.1 <= t <= 0.4]
+    late = [ms for t, ms in by_time if t >= 2.2]
+    assert early and late, "the talker did not publish across the ramp"
+    # 150 ms per second of ramp: under 60 ms early on (+ delivery), ~300 ms after it.
+    assert max(early) < 60 + 40, f"early messages held {max(early):.0f} ms"
+    assert min(late) >= 290 and max(late) <= 300 + 60, \
+        f"after the ramp: {min(late):.0f}..{max(late):.0f} ms"
