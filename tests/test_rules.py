@@ -26,6 +26,14 @@ def _corrupt(on_error: str = "drop", n: int = 0) -> FaultSpec:
     return _spec("corrupt", {"mutator": "m", "on_error": on_error}, n=n)
 
 
+def _rate(hz: Any, n: int = 0) -> FaultSpec:
+    return _spec("limit_rate", {"hz": hz}, n=n)
+
+
+def _bandwidth(bytes_per_s: Any, queue: Any = 64, n: int = 0) -> FaultSpec:
+    return _spec("limit_bandwidth", {"bytes_per_s": bytes_per_s, "queue": queue}, n=n)
+
+
 @pytest.mark.parametrize("spec, problem", [
     (_drop(-0.1), "rate must be within"),
     (_drop(1.01), "rate must be within"),
@@ -43,6 +51,16 @@ def _corrupt(on_error: str = "drop", n: int = 0) -> FaultSpec:
     (_spec("delay", {"jitter_ms": 0}), "ms must be a number"),
     (_corrupt("ignore"), "on_error must be one of 'drop', 'raise_in_node'"),
     (_spec("pause", {}), "unknown fault kind 'pause'"),
+    (_rate(0), r"hz must be within \(0, 100000\]"),
+    (_rate(-1), "hz must be within"),
+    (_rate(100_001), "hz must be within"),
+    (_rate(float("inf")), "hz must be finite"),
+    (_rate("5"), "hz must be a number"),
+    (_bandwidth(0), "bytes_per_s must be within"),
+    (_bandwidth(float("nan")), "bytes_per_s must be finite"),
+    (_bandwidth(100, -1), r"queue must be within \[0, 1024\]"),
+    (_bandwidth(100, 1025), "queue must be within"),
+    (_bandwidth(100, 2.0), "queue must be an int"),
 ])
 def test_out_of_bounds_parameters_are_named(spec: FaultSpec, problem: str) -> None:
     with pytest.raises(ValueError, match=problem):
@@ -53,6 +71,7 @@ def test_out_of_bounds_parameters_are_named(spec: FaultSpec, problem: str) -> No
     _drop(0.0), _drop(1.0), _delay(0), _delay(10, 20), _delay(60_000),
     _delay(10, max_drain_ms=0), _delay(10, max_drain_ms=5_000), _corrupt("drop"),
     _corrupt("raise_in_node"), _spec("corrupt", {"mutator": "m"}),
+    _rate(0.001), _rate(100_000), _bandwidth(1), _bandwidth(1e10, 0), _bandwidth(5, 1024),
 ])
 def test_parameters_within_bounds_pass(spec: FaultSpec) -> None:
     rules.validate(spec)
@@ -60,6 +79,7 @@ def test_parameters_within_bounds_pass(spec: FaultSpec) -> None:
 
 @pytest.mark.parametrize("make, limit", [
     (lambda n: _drop(n=n), 8), (lambda n: _delay(1, n=n), 8), (lambda n: _corrupt(n=n), 4),
+    (lambda n: _rate(10, n=n), 4), (lambda n: _bandwidth(10, n=n), 1),
 ])
 def test_per_topic_limits(make: Any, limit: int) -> None:
     open_ones = [make(n) for n in range(limit - 1)]
@@ -85,7 +105,8 @@ def test_nested_delays_add_up_to_the_total_cap() -> None:
 
 def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
     assert {s.kind for s in interceptors.stages()} == set(rules.KINDS)
-    assert [s.kind for s in interceptors.stages()] == ["drop", "corrupt", "delay"]
+    assert [s.kind for s in interceptors.stages()] == [
+        "drop", "limit_rate", "corrupt", "limit_bandwidth", "delay"]
     with pytest.raises(ValueError, match="unknown fault kind"):
         interceptors.stage_for("pause")
 
