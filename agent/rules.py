@@ -11,13 +11,12 @@ topic, and the check of its parameters.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from .protocol import FaultSpec
-from .schedules import values_of
+from .schedules import finite_number, values_of
 
 # What every agent counts per fault (the ack of a removal carries them).
 COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained")
@@ -52,14 +51,12 @@ class MutatorError(TypeError):
 
 
 def _number(params: Mapping[str, Any], name: str, default: float | None = None) -> float:
-    """A finite number parameter (ValueError naming it otherwise)."""
-    value = params.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return number
+    """A finite number parameter (ValueError naming it otherwise: the agent's refusals
+    are ValueErrors)."""
+    try:
+        return finite_number(name, params.get(name, default))
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def _scheduled(params: Mapping[str, Any], name: str,

@@ -29,7 +29,11 @@ SCHEDULE_ORIGIN = "schedule_origin"
 MAX_STEPS = 1000
 
 
-def _finite(name: str, value: object) -> float:
+def finite_number(name: str, value: object) -> float:
+    """``value`` as a float if it is a finite int or float (not a bool), else an error.
+
+    TypeError for another type, ValueError for NaN or an infinity (both naming it).
+    """
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     number = float(value)
@@ -48,7 +52,7 @@ class Ramp:
 
     def __post_init__(self) -> None:
         for name in ("start", "end", "over_s"):
-            object.__setattr__(self, name, _finite(f"ramp {name}", getattr(self, name)))
+            object.__setattr__(self, name, finite_number(f"ramp {name}", getattr(self, name)))
         if self.over_s <= 0:
             raise ValueError(f"ramp over_s must be > 0, got {self.over_s!r}")
 
@@ -86,7 +90,7 @@ class Steps:
             pair = tuple(point)
             if len(pair) != 2:
                 raise TypeError(f"each step must be a (t_s, value) pair, got {point!r}")
-            t_s, value = _finite("step t_s", pair[0]), _finite("step value", pair[1])
+            t_s, value = finite_number("step t_s", pair[0]), finite_number("step value", pair[1])
             if t_s < 0:
                 raise ValueError(f"step times must be >= 0, got {pair[0]!r}")
             if checked and t_s <= checked[-1][0]:
@@ -149,7 +153,7 @@ def values_of(name: str, value: object) -> tuple[float, ...]:
             return from_wire(value).values()
         except (TypeError, ValueError) as exc:
             raise type(exc)(f"{name}: {exc}") from None
-    return (_finite(name, value),)
+    return (finite_number(name, value),)
 
 
 def value_at(value: object, origin: float | None, now: float) -> float:

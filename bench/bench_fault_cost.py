@@ -18,18 +18,14 @@ Target: drop decision ≤ 2 µs per message.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import tempfile
-import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
-from graphs import PYTHON, bench_node, wait_for_agents
+from graphs import probe_fault_rounds
 from report import Report
 
-from faultplane import Coordinator, corrupt_topic, delay_messages, drop_messages
+from faultplane import corrupt_topic, delay_messages, drop_messages
 
 TOPIC = "/cost"
 
@@ -55,31 +51,7 @@ def main() -> None:
     args = parser.parse_args()
     cycles, phase_s = (2, 0.5) if args.quick else (6, 1.0)
     report = Report("fault_cost", "2. Publish-path cost with a fault active", quick=args.quick)
-    counters: dict[str, dict[str, int]] = {}
-    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
-        out, stop = Path(tmp) / "rounds.json", Path(tmp) / "stop"
-        child = coord.spawn([PYTHON, bench_node("fault_probe.py"), "--out", str(out),
-                             "--stop-file", str(stop), "--topic", TOPIC], name="fault-probe")
-        wait_for_agents(coord, ["/fault_probe"], TOPIC, 60)
-        names = list(PHASES)
-        for cycle in range(cycles):
-            order = names if cycle % 2 == 0 else names[::-1]
-            for phase in order:
-                make = PHASES[phase]
-                if make is None:
-                    time.sleep(phase_s)
-                    continue
-                with make() as handle:
-                    if handle.placement != "publisher":
-                        raise RuntimeError(f"{phase} sits at the {handle.placement}s")
-                    time.sleep(phase_s)
-                total = counters.setdefault(phase, {})
-                for key, value in handle.counters.total.items():
-                    total[key] = total.get(key, 0) + value
-        stop.touch()
-        if child.wait(60) != 0:
-            raise RuntimeError(f"fault_probe failed:\n{child.log_tail(30)}")
-        rounds = json.loads(out.read_text())["rounds"]
+    rounds, counters = probe_fault_rounds(PHASES, TOPIC, cycles, phase_s)
 
     by_label: dict[str, list[dict[str, float]]] = {}
     for r in rounds:

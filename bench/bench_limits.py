@@ -26,7 +26,6 @@ limit_bandwidth within 5 % of bytes_per_s.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
 import time
@@ -34,7 +33,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from graphs import PYTHON, bench_node, example_node, wait_for_agents, wait_until
+from graphs import (
+    PYTHON,
+    bench_node,
+    example_node,
+    probe_fault_rounds,
+    wait_for_agents,
+    wait_until,
+)
 from report import Report
 
 from faultplane import Coordinator, limit_bandwidth, limit_rate
@@ -50,29 +56,7 @@ PHASES: dict[str, Callable[[], Any] | None] = {
 
 def measure_cost(report: Report, quick: bool) -> None:
     cycles, phase_s = (2, 0.5) if quick else (6, 1.0)
-    seen: dict[str, int] = {}
-    dropped: dict[str, int] = {}
-    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
-        out, stop = Path(tmp) / "rounds.json", Path(tmp) / "stop"
-        child = coord.spawn([PYTHON, bench_node("fault_probe.py"), "--out", str(out),
-                             "--stop-file", str(stop), "--topic", TOPIC], name="fault-probe")
-        wait_for_agents(coord, ["/fault_probe"], TOPIC, 60)
-        for cycle in range(cycles):
-            order = list(PHASES) if cycle % 2 == 0 else list(PHASES)[::-1]
-            for phase in order:
-                make = PHASES[phase]
-                if make is None:
-                    time.sleep(phase_s)
-                    continue
-                with make() as handle:
-                    time.sleep(phase_s)
-                lost = handle.counters.dropped + handle.counters.overflowed
-                dropped[phase] = dropped.get(phase, 0) + lost
-                seen[phase] = seen.get(phase, 0) + handle.counters.seen
-        stop.touch()
-        if child.wait(60) != 0:
-            raise RuntimeError(f"fault_probe failed:\n{child.log_tail(30)}")
-        rounds = json.loads(out.read_text())["rounds"]
+    rounds, counters = probe_fault_rounds(PHASES, TOPIC, cycles, phase_s)
     rows = []
     for phase in PHASES:
         rs = [r for r in rounds if r["label"] == phase]
@@ -81,7 +65,9 @@ def measure_cost(report: Report, quick: bool) -> None:
             continue
         # A limited message costs the decision but no publish: the stage's own cost is
         # the hooked time less the bare publishes that still happen (as for drop).
-        passed = 1.0 - dropped.get(phase, 0) / seen[phase] if seen.get(phase) else 1.0
+        c = counters.get(phase, {})
+        lost = c.get("dropped", 0) + c.get("overflowed", 0)
+        passed = 1.0 - lost / c["seen"] if c.get("seen") else 1.0
         bare = statistics.median(r["bare_us"] for r in rs)
         added = statistics.median(r["hooked_us"] - passed * r["bare_us"] for r in rs)
         ratio = statistics.median((r["hooked_us"] - passed * r["bare_us"]) / r["bare_us"]

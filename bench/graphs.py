@@ -6,11 +6,13 @@ Node scripts live in ``bench/nodes/`` (benchmark-only nodes) and ``examples/node
 
 from __future__ import annotations
 
+import json
 import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import psutil
 
@@ -93,3 +95,41 @@ def cpu_seconds(pids: list[int]) -> float:
             continue
         total += times.user + times.system
     return total
+
+
+def probe_fault_rounds(phases: Mapping[str, Callable[[], Any] | None], topic: str,
+                       cycles: int, phase_s: float
+                       ) -> tuple[list[dict[str, Any]], dict[str, dict[str, int]]]:
+    """``nodes/fault_probe.py``'s timed rounds while this process cycles ``phases``.
+
+    Each phase's block (None: no fault) is open ``phase_s``, the order reversed every
+    other cycle; it must sit at the probe (publisher placement). Returns the rounds and
+    each phase's counters summed over its blocks.
+    """
+    from faultplane import Coordinator
+
+    counters: dict[str, dict[str, int]] = {}
+    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
+        out, stop = Path(tmp) / "rounds.json", Path(tmp) / "stop"
+        child = coord.spawn([PYTHON, bench_node("fault_probe.py"), "--out", str(out),
+                             "--stop-file", str(stop), "--topic", topic], name="fault-probe")
+        wait_for_agents(coord, ["/fault_probe"], topic, 60)
+        names = list(phases)
+        for cycle in range(cycles):
+            for phase in names if cycle % 2 == 0 else names[::-1]:
+                make = phases[phase]
+                if make is None:
+                    time.sleep(phase_s)
+                    continue
+                with make() as handle:
+                    if handle.placement != "publisher":
+                        raise RuntimeError(f"{phase} sits at the {handle.placement}s")
+                    time.sleep(phase_s)
+                total = counters.setdefault(phase, {})
+                for key, value in handle.counters.total.items():
+                    total[key] = total.get(key, 0) + value
+        stop.touch()
+        if child.wait(60) != 0:
+            raise RuntimeError(f"fault_probe failed:\n{child.log_tail(30)}")
+        rounds: list[dict[str, Any]] = json.loads(out.read_text())["rounds"]
+    return rounds, counters

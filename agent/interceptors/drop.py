@@ -46,15 +46,13 @@ class DropDecider:
         # of the key and the rate in force.
         self._schedule = rate if isinstance(rate, ScheduledValue) and rate.scheduled else None
         self.rate = rate.now() if isinstance(rate, ScheduledValue) else rate
-        self._fixed_threshold = int(self.rate * (1 << 64))
+        self._threshold = int(self.rate * (1 << 64))
         self._seed, self._topic, self._salt = seed, topic, salt
         self._bases: dict[str, int] = {}
 
-    @property
-    def _threshold(self) -> int:
-        if self._schedule is None:
-            return self._fixed_threshold
-        return int(self._schedule.now() * (1 << 64))
+    def _threshold_now(self) -> int:
+        schedule = self._schedule
+        return self._threshold if schedule is None else int(schedule.now() * (1 << 64))
 
     def _identity_base(self, identity: str) -> int:
         base = self._bases.get(identity)
@@ -64,14 +62,14 @@ class DropDecider:
 
     def drops_published(self, identity: str, seq: int) -> bool:
         """Decision at a publisher: ``identity`` is ``/node#index``, ``seq`` counts from 1."""
-        threshold = self._threshold
+        threshold = self._threshold if self._schedule is None else self._threshold_now()
         if threshold >= 1 << 64:
             return True
         return _mix64(self._identity_base(identity) ^ seq) < threshold
 
     def drops_received(self, source_timestamp_ns: int, publication_seq: int) -> bool:
         """Decision at a subscriber, from what every subscriber sees of the message."""
-        threshold = self._threshold
+        threshold = self._threshold if self._schedule is None else self._threshold_now()
         if threshold >= 1 << 64:
             return True
         key = _mix64(self._identity_base("rx") ^ (source_timestamp_ns & _MASK))

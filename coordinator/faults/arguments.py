@@ -2,21 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 from typing import Any
 
-from faultplane_agent.schedules import Ramp, Steps
+from faultplane_agent.schedules import Ramp, Steps, finite_number
 
-
-def finite_number(name: str, value: object) -> float:
-    """``value`` as a float if it is a finite int or float (not a bool), else an error."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return number
+__all__ = ["finite_number", "number_or_schedule", "optional_int", "targets"]
 
 
 def number_or_schedule(name: str, value: object) -> float | dict[str, Any]:
