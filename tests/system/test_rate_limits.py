@@ -8,6 +8,7 @@ listeners received, bandwidth on the listeners' receive times; every count is ex
 from __future__ import annotations
 
 import itertools
+import json
 import time
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
 from faultplane import Coordinator, delay_messages, limit_bandwidth, limit_rate, ramp, steps
-from tests.helpers import wait_until
+from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.system.test_topic_faults import Graph
 
 pytestmark = pytest.mark.system
@@ -172,3 +173,71 @@ def test_a_ramped_delay_grows_as_scheduled(faultplane: Coordinator, tmp_path: Pa
     assert max(early) < 60 + 40, f"early messages held {max(early):.0f} ms"
     assert min(late) >= 290 and max(late) <= 300 + 60, \
         f"after the ramp: {min(late):.0f}..{max(late):.0f} ms"
+
+
+def test_a_process_that_joins_during_a_schedule_counts_from_the_same_instant(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """Its agent learns the origin with the fault set: not the schedule's first value."""
+    out, start, done = tmp_path / "late.txt", tmp_path / "late.go", tmp_path / "late.done"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic",
+                      "/late", "--name", "late_listener"])
+    faultplane.wait_for(["/late_listener"], 60)
+    wait_until(lambda: faultplane.graph.subscriptions("/late"), 30, "the /late subscription")
+    switch_s = 1.0
+    with limit_rate("/late", steps([(0, 1000), (switch_s, 5)])) as handle:
+        assert handle.installed_at is not None
+        origin = handle.installed_at
+        faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "/late", "--name",
+                          "late_talker", "--rate", "100", "--count", "300", "--stamp",
+                          "--start-file", str(start), "--done-file", str(done),
+                          "--wait-subscribers", "1"])
+        faultplane.wait_for(["/late_talker"], 60)
+        wait_until(lambda: time.time() >= origin + switch_s + 0.2, 30, "the switch to 5 Hz")
+        assert handle.in_force["hz"] == 5
+        start.touch()
+        wait_until(done.exists, 60, "the late talker's 300 messages")
+        counters = handle.read_counters()
+        assert counters.seen == 300
+        wait_until(lambda: len(received(out)) >= 300 - counters.dropped, 30,
+                   "what the limit passed")
+    stamps = stamps_s(received(out))
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    assert 0.8 * 5 <= rate <= 1.05 * 5, f"the late publisher got {rate:.1f} Hz (1000 Hz: " \
+        f"it did not learn the schedule's origin)"
+
+
+def test_limits_on_a_multithreaded_publisher_count_exactly_and_keep_each_source_in_order(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", "/mt",
+                      "--name", "mt_listener"])
+    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", "/mt", "--threads", "3",
+                      "--timers", "2", "--rate", "100", "--start-file", str(go),
+                      "--stop-file", str(stop), "--done-file", str(done),
+                      "--wait-subscribers", "1"])
+    faultplane.wait_for(["/mt_listener", "/mt_talker"], 60)
+    wait_until(lambda: faultplane.graph.subscriptions("/mt") and faultplane.graph.publishers(
+        "/mt"), 30, "discovery of /mt")
+    size = len(serialize_message(String(data="t0:100")))
+    with limit_rate("/mt", 200) as rate, \
+            limit_bandwidth("/mt", 100.0 * size, queue=16) as bandwidth:
+        go.touch()
+        wait_until(lambda: len(received(out)) >= 150, 30, "150 messages through both limits")
+        stop.touch()
+        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
+                                       "the multi-threaded talker's report"))
+        published = sum(report["published"].values())
+        bandwidth_now = bandwidth.read_counters()
+        expected = bandwidth_now.seen - bandwidth_now.overflowed
+        wait_until(lambda: len(received(out)) >= expected, 30, "the queue to empty")
+    assert report["errors"] == []
+    assert rate.counters.seen == published
+    assert bandwidth.counters.seen == rate.counters.seen - rate.counters.dropped
+    assert bandwidth.counters.overflowed > 0 and rate.counters.dropped > 0
+    got = received(out)
+    assert len(got) == bandwidth.counters.seen - bandwidth.counters.overflowed
+    by_source: dict[str, list[int]] = {}
+    for data in got:
+        source, n = data.split(":")
+        by_source.setdefault(source, []).append(int(n))
+    assert all(ns == sorted(ns) for ns in by_source.values()), "a source was reordered"
