@@ -306,3 +306,31 @@ def test_a_fault_removed_while_the_watch_decides_is_never_moved(rig: Rig) -> Non
     assert len(rig.control.of_kind(protocol.CMD_INSTALL)) == installs, "moved after removal"
     assert fault.generation == 0 and rig.faults.active() == []
     assert not [e for e in rig.events if e["event"] == "fault_moved"]
+
+
+def test_a_schedules_origin_is_broadcast_and_kept_for_reconnecting_agents(rig: Rig) -> None:
+    scheduled = spec()
+    scheduled.params["rate"] = {"schedule": "ramp", "start": 0.0, "end": 1.0, "over_s": 2.0}
+    installed = rig.faults.install(scheduled)
+    rig.faults.start_schedules(scheduled, installed.at)
+    (sent,) = rig.control.of_kind(protocol.CMD_START_SCHEDULE)
+    assert sent.body == {"fault_id": "f1", "origin": installed.at}
+    assert sent.expected == {"1-a", "2-b"}
+    faults, _ = rig.faults.snapshot()
+    assert faults[0]["params"]["schedule_origin"] == installed.at
+    assert "schedule_origin" not in scheduled.public_params()
+
+
+def test_a_refused_or_unanswered_schedule_start_fails_the_entry(rig: Rig) -> None:
+    def refuse_start(kind: str, body: dict[str, Any]) -> dict[str, Any] | None:
+        if kind == protocol.CMD_START_SCHEDULE:
+            return {"ok": False, "pid": 2, "error": "no"}
+        return ok(kind, body)
+
+    rig.control.answers["2-b"] = refuse_start
+    installed = rig.faults.install(spec())
+    with pytest.raises(FaultInstallError, match="refused the schedule's start"):
+        rig.faults.start_schedules(spec(), installed.at)
+    rig.control.answers["2-b"] = lambda kind, body: None
+    with pytest.raises(BarrierTimeout, match="schedule start not acknowledged"):
+        rig.faults.start_schedules(spec(), installed.at)
