@@ -241,3 +241,30 @@ def test_limits_on_a_multithreaded_publisher_count_exactly_and_keep_each_source_
         source, n = data.split(":")
         by_source.setdefault(source, []).append(int(n))
     assert all(ns == sorted(ns) for ns in by_source.values()), "a source was reordered"
+
+
+def test_limit_bandwidth_at_a_subscriber_placement_is_a_link_per_subscription(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    count, queue = 300, 8
+    size = len(serialize_message(String(data=f"{count}:{time.time_ns()}")))
+    graph = Graph(faultplane, tmp_path, rate=300, count=count, stamp=True,
+                  talker_agent=False)
+    with limit_bandwidth("/chatter", 60.0 * size, queue=queue) as handle:
+        assert handle.placement == "subscriber"
+        graph.run()
+        counters = handle.read_counters()
+        assert counters.seen == 2 * count, "each subscription sees every message"
+        wait_until(lambda: sum(len(received(o)) for o in graph.outs)
+                   >= 2 * count - handle.read_counters().overflowed, 30,
+                   "the subscriptions' queues to empty")
+    outs = graph.settle()
+    assert sum(len(o) for o in outs) == 2 * count - handle.counters.overflowed
+    for out, got in zip(graph.outs, outs, strict=True):
+        numbers = [int(d.split(":")[0]) for d in got]
+        assert numbers == sorted(numbers), "a subscription's queue reordered messages"
+        times = receive_times_s(out)
+        sizes = [len(serialize_message(String(data=d))) for d in got]
+        measured = sum(sizes[:-1]) / (times[-1] - times[0])
+        # Released in the node's executor (a guard condition): its latency is the slack.
+        assert 0.85 * 60 * size <= measured <= 1.1 * 60 * size, \
+            f"{measured:.0f} B/s through a {60 * size} B/s link"
