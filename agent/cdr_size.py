@@ -12,6 +12,7 @@ serializing.
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Callable
 from typing import Any
@@ -140,17 +141,28 @@ def _payload_walker(cls: type) -> Walk:
 
 
 _payloads: dict[type, Walk] = {}
-_unsupported: set[type] = set()
+_sizers: dict[type, Callable[[Any], int]] = {}
+
+
+def _serialized_length(msg: Any) -> int:
+    from rclpy.serialization import serialize_message
+
+    return len(serialize_message(msg))
+
+
+def _from_start(walk: Walk, msg: Any) -> int:
+    return walk(msg, 0)
 
 
 def cdr_size(msg: Any) -> int:
     """The length of ``serialize_message(msg)`` (serializing only for unsupported types)."""
-    cls = type(msg)
-    if cls not in _unsupported:
+    sizer = _sizers.get(type(msg))
+    if sizer is None:
         try:
-            return _payload_walker(cls)(msg, 0)
+            walk = _payload_walker(type(msg))
+            walk(msg, 0)  # a nested type it cannot size shows on the first message
+            sizer = functools.partial(_from_start, walk)
         except (Unsupported, AttributeError, ImportError, TypeError, ValueError):
-            _unsupported.add(cls)  # e.g. a wide string: serialize, from now on at once
-    from rclpy.serialization import serialize_message
-
-    return len(serialize_message(msg))
+            sizer = _serialized_length  # e.g. a wide string: serialize, from now on at once
+        _sizers[type(msg)] = sizer
+    return sizer(msg)

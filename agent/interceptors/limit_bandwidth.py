@@ -19,7 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Hashable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..cdr_size import cdr_size
@@ -43,29 +43,37 @@ class Link:
     free_at: float = 0.0
 
 
-@dataclass(eq=False)
 class BandwidthLimit:
     """The links of one limit_bandwidth fault, by stream."""
 
-    topic: str
-    bytes_per_s: ScheduledValue
-    queue: int
-    links: dict[Hashable, Link] = field(default_factory=dict)
-    lock: threading.Lock = field(default_factory=threading.Lock)
+    def __init__(self, topic: str, bytes_per_s: ScheduledValue, queue: int) -> None:
+        self.topic = topic
+        self.bytes_per_s = bytes_per_s
+        self.queue = queue
+        # A constant rate, read once (None: the schedule is read per message).
+        self._rate = None if bytes_per_s.scheduled else bytes_per_s.now()
+        self.links: dict[Hashable, Link] = {}
+        self.lock = threading.Lock()
 
     def reserve(self, stream: Hashable, size: int, now: float) -> tuple[Link, float] | None:
-        """Take ``stream``'s link for ``size`` bytes: the link and the wait (s) before the
-        message starts; None if it would wait and the FIFO is full (nothing taken)."""
+        """Take ``stream``'s link for ``size`` bytes: the link and how long the message
+        waits (0: it goes now); None if it would wait and the FIFO is full."""
         with self.lock:
             link = self.links.get(stream)
             if link is None:
                 link = self.links[stream] = Link(DelayLine(self.topic))
-            wait = link.free_at - now
-            if wait > 0 and link.line.in_flight() >= self.queue:
+            busy_s = size / (self._rate or self.bytes_per_s.now())
+            free_at = link.free_at
+            waiting = link.line.in_flight()
+            if free_at <= now and not waiting:
+                link.free_at = now + busy_s
+                return link, 0.0
+            if waiting >= self.queue:
                 return None
-            start = max(now, link.free_at)
-            link.free_at = start + size / self.bytes_per_s.now()
-            return link, max(wait, 0.0)
+            start = free_at if free_at > now else now
+            link.free_at = start + busy_s
+            # Behind a message due but not released yet: the line keeps the order.
+            return link, (start - now) or 1e-9
 
     def flush(self) -> int:
         """Release every queued message now (the block's exit); how many."""
@@ -101,20 +109,15 @@ class LimitBandwidthStage(BaseStage):
     @staticmethod
     def _take_link(chain: TopicChain, fault: InstalledFault, stream: Hashable,
                    size: int) -> tuple[Link, float] | None:
-        """The link and wait of one message; None (counted) when it overflowed.
-
-        A wait of 0 is a message that goes now: the link is free and nobody waits.
-        """
+        """The link and wait of one message (0: it goes now, counted as seen); None
+        (counted) when it overflowed."""
         limit: BandwidthLimit = fault.state
         reserved = limit.reserve(stream, size, time.monotonic())
         if reserved is None:
             chain.count(fault, "seen", "overflowed")
-            return None
-        link, wait = reserved
-        if wait <= 0 and not link.line.in_flight():
+        elif not reserved[1]:
             chain.count(fault, "seen")
-            return link, 0.0
-        return link, max(wait, 0.0) or 1e-9  # behind a due message: queue after it
+        return reserved
 
     @staticmethod
     def _hold(chain: TopicChain, fault: InstalledFault, link: Link, wait: float,
