@@ -192,6 +192,15 @@ def test_a_process_that_joins_during_a_schedule_counts_from_the_same_instant(
                           "--start-file", str(start), "--done-file", str(done),
                           "--wait-subscribers", "1"])
         faultplane.wait_for(["/late_talker"], 60)
+
+        def placed_at_the_new_publisher() -> bool:
+            # Seen on the graph before its agent announced it, the publisher may have had
+            # the fault moved to the subscribers and back: wait for the last move's end.
+            announced = any(p["topic"] == "/late" for a in faultplane.agents()
+                            for p in a.publishers)
+            moves = [e for e in handle.events if e.get("event") == "fault_moved"]
+            return announced and (not moves or moves[-1].get("placement") == "publisher")
+        wait_until(placed_at_the_new_publisher, 30, "the fault at the late publisher")
         wait_until(lambda: time.time() >= origin + switch_s + 0.2, 30, "the switch to 5 Hz")
         assert handle.in_force["hz"] == 5
         start.touch()
