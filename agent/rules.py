@@ -11,12 +11,12 @@ topic, and the check of its parameters.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from .protocol import FaultSpec
+from .schedules import finite_number, values_of
 
 # What every agent counts per fault (the ack of a removal carries them).
 COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained",
@@ -35,6 +35,13 @@ ON_ERROR_DROP = "drop"
 ON_ERROR_RAISE_IN_NODE = "raise_in_node"
 ON_ERROR_CHOICES = (ON_ERROR_DROP, ON_ERROR_RAISE_IN_NODE)
 
+# limit_rate(hz=) and limit_bandwidth(bytes_per_s=, queue=): the bounds of each value
+# (a schedule's too). The queue is held on a delay line, whose capacity bounds it.
+MAX_RATE_HZ = 100_000.0
+MAX_BYTES_PER_S = 10e9
+DEFAULT_BANDWIDTH_QUEUE = 64
+MAX_BANDWIDTH_QUEUE = 1024
+
 
 class FaultLimitError(ValueError):
     """More concurrent faults on one topic than the documented limits allow."""
@@ -42,17 +49,6 @@ class FaultLimitError(ValueError):
 
 class MutatorError(TypeError):
     """The mutator returned something that is not a message of the topic's type."""
-
-
-def finite_number(name: str, value: object) -> float:
-    """``value`` as a float if it is a finite int or float (not a bool): TypeError for
-    another type, ValueError for NaN or an infinity, both naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return number
 
 
 def _number(params: Mapping[str, Any], name: str, default: float | None = None) -> float:
@@ -63,6 +59,26 @@ def _number(params: Mapping[str, Any], name: str, default: float | None = None) 
         raise ValueError(str(exc)) from None
 
 
+def _scheduled(params: Mapping[str, Any], name: str,
+               default: float | None = None) -> tuple[float, ...]:
+    """Every value a number-or-schedule parameter takes (ValueError naming it otherwise)."""
+    try:
+        return values_of(name, params.get(name, default))
+    except TypeError as exc:  # the agent's refusals are ValueErrors
+        raise ValueError(str(exc)) from None
+
+
+def _check_within(params: Mapping[str, Any], name: str, low: float, high: float, *,
+                  low_open: bool = False, shown: str = "") -> tuple[float, ...]:
+    """The values of ``name`` (number or schedule), each within its bounds (``shown``)."""
+    values = _scheduled(params, name)
+    for value in values:
+        if value > high or value < low or (low_open and value == low):
+            bound = shown or (f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]")
+            raise ValueError(f"{name} must be within {bound}, got {value!r}")
+    return values
+
+
 # drop_messages(burst=): the burst ratio's bounds (a longer one would look back further
 # than a few blocks of draws to find a message's state).
 MAX_BURST = 1000.0
@@ -71,10 +87,9 @@ MAX_HOLD = 1000
 
 
 def _check_seeded(params: Mapping[str, Any]) -> None:
-    """A seeded choice's ``rate`` in [0, 1] and its ``seed`` (drop, duplicate, reorder)."""
-    rate = _number(params, "rate")
-    if not 0.0 <= rate <= 1.0:
-        raise ValueError(f"rate must be within [0.0, 1.0], got {params['rate']!r}")
+    """A seeded choice's ``rate`` (a number or a schedule) in [0, 1] and its ``seed``
+    (drop, duplicate, reorder, drop_requests)."""
+    _check_within(params, "rate", 0.0, 1.0, shown="[0.0, 1.0]")
     seed = params.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")
@@ -86,6 +101,10 @@ def _check_drop(params: Mapping[str, Any]) -> None:
     if not 1.0 <= burst <= MAX_BURST:
         raise ValueError(f"burst must be within [1.0, {MAX_BURST:g}] (1.0: independent "
                          f"loss), got {params.get('burst')!r}")
+    if burst != 1.0 and isinstance(params.get("rate"), Mapping):
+        # The Gilbert chain's transition odds follow from one long-run rate.
+        raise ValueError("burst needs a constant rate: a scheduled rate is independent "
+                         "loss only (burst=1.0)")
 
 
 def _check_reorder(params: Mapping[str, Any]) -> None:
@@ -105,11 +124,12 @@ def _check_corrupt(params: Mapping[str, Any]) -> None:
 
 
 def _check_delay(params: Mapping[str, Any]) -> None:
-    ms = _number(params, "ms")
+    ms_values = _scheduled(params, "ms")
     jitter = _number(params, "jitter_ms", 0)
     drain = _number(params, "max_drain_ms", DEFAULT_MAX_DRAIN_MS)
-    if ms < 0:
-        raise ValueError(f"ms must be >= 0, got {params['ms']!r}")
+    if min(ms_values) < 0:
+        raise ValueError(f"ms must be >= 0, got {min(ms_values)!r}")
+    ms = min(ms_values)
     if jitter < 0:
         raise ValueError(f"jitter_ms must be >= 0, got {params.get('jitter_ms')!r}")
     if jitter > 2 * ms:
@@ -122,6 +142,19 @@ def _check_delay(params: Mapping[str, Any]) -> None:
     if not 0 <= drain <= MAX_DRAIN_LIMIT_MS:
         raise ValueError(f"max_drain_ms must be within [0, {MAX_DRAIN_LIMIT_MS}], got "
                          f"{params.get('max_drain_ms')!r}")
+
+
+def _check_limit_rate(params: Mapping[str, Any]) -> None:
+    _check_within(params, "hz", 0.0, MAX_RATE_HZ, low_open=True)
+
+
+def _check_limit_bandwidth(params: Mapping[str, Any]) -> None:
+    _check_within(params, "bytes_per_s", 0.0, MAX_BYTES_PER_S, low_open=True)
+    queue = params.get("queue", DEFAULT_BANDWIDTH_QUEUE)
+    if isinstance(queue, bool) or not isinstance(queue, int):
+        raise ValueError(f"queue must be an int, got {queue!r}")
+    if not 0 <= queue <= MAX_BANDWIDTH_QUEUE:
+        raise ValueError(f"queue must be within [0, {MAX_BANDWIDTH_QUEUE}], got {queue!r}")
 
 
 def _check_delays_on_topic(spec: FaultSpec, delays: list[FaultSpec]) -> None:
@@ -156,6 +189,8 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
               check_topic=_check_delays_on_topic),
     KindRules("duplicate", max_per_topic=4, check_params=_check_seeded),
     KindRules("reorder", max_per_topic=4, check_params=_check_reorder),
+    KindRules("limit_rate", max_per_topic=4, check_params=_check_limit_rate),
+    KindRules("limit_bandwidth", max_per_topic=1, check_params=_check_limit_bandwidth),
     # On services: a response is held, dropped or mutated as a message is (same bounds).
     KindRules("drop_requests", max_per_topic=8, check_params=_check_seeded,
               endpoint="service"),
@@ -183,8 +218,11 @@ def rules_for(kind: str) -> KindRules:
 
 
 def held_ms(params: Mapping[str, Any]) -> float:
-    """How long a delay holds a message at most, on average: ``ms + jitter_ms/2``."""
-    return float(params.get("ms", 0)) + float(params.get("jitter_ms", 0)) / 2
+    """How long a delay holds a message at most, on average: ``ms + jitter_ms/2``.
+
+    A scheduled ``ms`` counts with its largest value.
+    """
+    return max(values_of("ms", params.get("ms", 0))) + float(params.get("jitter_ms", 0)) / 2
 
 
 def max_drain_s(params: Mapping[str, Any]) -> float:

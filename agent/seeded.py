@@ -22,6 +22,8 @@ import hashlib
 import threading
 from typing import TYPE_CHECKING, Any
 
+from .schedules import ScheduledValue
+
 if TYPE_CHECKING:
     import numpy as np
     import numpy.typing as npt
@@ -236,10 +238,36 @@ class BurstChoice(SeededChoice):
         return 0
 
 
+class ScheduledChoice(SeededChoice):
+    """Chooses independently at the rate a schedule has in force, read per message: the
+    draws of ``SeededChoice`` (the same message keys), against the threshold of the
+    moment, so nothing is cached."""
+
+    def __init__(self, rate: ScheduledValue, seed: int, topic: str, salt: int = 0,
+                 stream: str = "") -> None:
+        super().__init__(rate.now(), seed, topic, salt, stream)
+        self._rate = rate
+
+    def chooses_published(self, identity: str, seq: int) -> int:
+        return int(mix64(self.identity_base(identity) ^ seq) < threshold(self._rate.now()))
+
+    def chooses_received(self, source_timestamp_ns: int, publication_seq: int) -> bool:
+        bound = threshold(self._rate.now())
+        if bound >= _ALL:
+            return True
+        key = mix64(self.identity_base(RECEIVED) ^ (source_timestamp_ns & _MASK))
+        return mix64(key ^ publication_seq) < bound
+
+
 def choice_for(spec: FaultSpec, stream: str = "") -> SeededChoice:
-    """The choice a fault spec asks for (``rate``, ``seed``, ``salt``, ``burst``)."""
+    """The choice a fault spec asks for (``rate``, a number or a schedule; ``seed``,
+    ``salt``, ``burst``)."""
     params: dict[str, Any] = spec.params
-    rate, seed, salt = float(params["rate"]), int(params["seed"]), int(params.get("salt", 0))
+    seed, salt = int(params["seed"]), int(params.get("salt", 0))
+    scheduled = ScheduledValue(params, "rate")
+    if scheduled.scheduled:  # the rulebook allows no burst with it
+        return ScheduledChoice(scheduled, seed, spec.topic, salt, stream)
+    rate = float(params["rate"])
     burst = float(params.get("burst", 1.0))
     if burst == 1.0:
         return SeededChoice(rate, seed, spec.topic, salt, stream)

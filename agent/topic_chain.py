@@ -179,10 +179,18 @@ class TopicChain:
     # -- at a publisher
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None], stages: StageList | None = None) -> None:
-        for stage, faults, narrowed in self.stages if stages is None else stages:
+        """Run ``msg`` through ``stages`` (default: the chain's), then publish it.
+
+        A stage that ``holds`` is given, as its ``publish``, what sends a message it held
+        through the stages after it (those of the moment it is released), then out.
+        """
+        stages = self.stages if stages is None else stages
+        for stage, faults, narrowed in stages:
             applicable = [f for f in faults if f.applies_to(entry.node)] if narrowed else faults
             if applicable:
-                msg = stage.on_publish(self, applicable, entry, seq, msg, publish)
+                onward = (self._publish_onward(stage, entry, seq, publish)
+                          if stage.holds and stage is not stages[-1][0] else publish)
+                msg = stage.on_publish(self, applicable, entry, seq, msg, onward)
                 if msg is CONSUMED:
                     return
                 if type(msg) is Several:
@@ -195,6 +203,10 @@ class TopicChain:
             self.line.hold(0.0, 0.0, release_safely(publish, data, self.topic))
             return
         publish(msg)
+
+    def _publish_onward(self, stage: Stage, entry: PublisherEntry, seq: int,
+                        publish: Callable[[Any], None]) -> Callable[[Any], None]:
+        return lambda held: self.pass_on(stage, entry, seq, held, publish)
 
     def pass_on(self, stage: Stage, entry: PublisherEntry, seq: int, msg: Any,
                 publish: Callable[[Any], None]) -> None:
@@ -215,12 +227,15 @@ class TopicChain:
 
     def receive(self, stages: StageList, node: str, key: tuple[int, int], msg: Any,
                 deliver: Deliver, defer: Defer, msg_type: Any) -> Any:
-        """Run ``stages`` on a received message, then deliver what is left of it."""
+        """Run ``stages`` on a received message, then deliver what is left of it (a holding
+        stage's ``deliver`` sends what it held through the stages after it)."""
         source_ts = key[0]
         for stage, faults, _ in stages:
             applicable = [f for f in faults if f.applies(node, source_ts)]
             if applicable:
-                msg = stage.on_receive(self, applicable, key, msg, deliver, defer, msg_type)
+                onward = (self._receive_onward(stage, key, deliver, defer, msg_type)
+                          if stage.holds and stage is not stages[-1][0] else deliver)
+                msg = stage.on_receive(self, applicable, key, msg, onward, defer, msg_type)
                 if msg is CONSUMED:
                     return None
                 if type(msg) is Several:
@@ -233,6 +248,10 @@ class TopicChain:
                 lambda _m: defer(lambda: deliver(behind)), None, self.topic))
             return None
         return deliver(msg)
+
+    def _receive_onward(self, stage: Stage, key: tuple[int, int], deliver: Deliver,
+                        defer: Defer, msg_type: Any) -> Deliver:
+        return lambda held: self.pass_on_received(stage, key, held, deliver, defer, msg_type)
 
 
 def in_order(results: list[Any]) -> Any:

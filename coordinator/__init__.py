@@ -8,6 +8,7 @@ has acknowledged them.
 from __future__ import annotations
 
 from faultplane_agent import __version__
+from faultplane_agent.schedules import Ramp, Steps, ramp, steps
 
 from .capture import Capture, mcap_capture
 from .control import AgentInfo
@@ -30,6 +31,8 @@ from .faults.drop import drop_messages
 from .faults.drop_requests import drop_requests
 from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
+from .faults.limit_bandwidth import limit_bandwidth
+from .faults.limit_rate import limit_rate
 from .faults.pause import NodePausedHandle, pause_node
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
@@ -53,8 +56,10 @@ __all__ = [
     "NodePausedHandle",
     "NodeProcess",
     "ProcessRun",
+    "Ramp",
     "RemoteMutatorError",
     "ServiceFaultHandle",
+    "Steps",
     "UnknownServiceError",
     "__version__",
     "corrupt_responses",
@@ -67,9 +72,13 @@ __all__ = [
     "duplicate_messages",
     "kill_node",
     "launch",
+    "limit_bandwidth",
+    "limit_rate",
     "mcap_capture",
     "pause_node",
+    "ramp",
     "reorder_messages",
+    "steps",
     "validate_node_name",
     "validate_service_name",
     "validate_topic_name",

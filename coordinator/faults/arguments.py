@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
-# The rulebook's (one check of a number for both sides), for the fault modules.
-from faultplane_agent.rules import finite_number
+from faultplane_agent.schedules import Ramp, Steps, finite_number
 
-__all__ = ["finite_number", "optional_int", "targets"]
+__all__ = ["finite_number", "number_or_schedule", "optional_int", "targets"]
+
+def number_or_schedule(name: str, value: object) -> float | dict[str, Any]:
+    """A finite number as :func:`finite_number`, or a ``ramp``/``steps`` schedule (as sent).
+
+    The kind's rulebook checks each value a schedule takes against its bounds.
+    """
+    if isinstance(value, Ramp | Steps):
+        return value.to_wire()
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{name} must be a number or a faultplane.ramp()/steps() schedule, "
+                        f"got {type(value).__name__}")
+    return finite_number(name, value)
 
 
 def optional_int(name: str, value: object) -> int | None:

@@ -8,17 +8,20 @@ from typing import Any
 from faultplane_agent import rules
 from faultplane_agent.protocol import FaultSpec
 from faultplane_agent.rules import DEFAULT_MAX_DRAIN_MS
+from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import finite_number, targets
+from .arguments import finite_number, number_or_schedule, targets
 from .block import FaultBlock
 
 
 def delay_params(kind: str, ms: object, jitter_ms: object,
                  max_drain_ms: object) -> dict[str, Any]:
-    """A delay's checked parameters, for ``kind``'s rulebook."""
-    params = {"ms": finite_number("ms", ms), "jitter_ms": finite_number("jitter_ms", jitter_ms),
+    """A delay's checked parameters (``ms`` a number or a schedule), for ``kind``'s
+    rulebook."""
+    params = {"ms": number_or_schedule("ms", ms),
+              "jitter_ms": finite_number("jitter_ms", jitter_ms),
               "max_drain_ms": finite_number("max_drain_ms", max_drain_ms)}
     rules.check_params(kind, params)
     return params
@@ -34,7 +37,7 @@ class DelayBlock(FaultBlock):
                              f"coordinator's ack_timeout of {ack_timeout} s")
 
 
-def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
+def delay_messages(topic: str, ms: float | Schedule, jitter_ms: int = 0, *,
                    max_drain_ms: int = DEFAULT_MAX_DRAIN_MS,
                    nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                    coordinator: Coordinator | None = None) -> FaultBlock:
@@ -43,7 +46,8 @@ def delay_messages(topic: str, ms: int, jitter_ms: int = 0, *,
     Per-topic FIFO order is kept even with jitter (a message is never released before
     its predecessor). At most 1024 messages are held per topic and process; the excess
     is dropped, counted (``overflowed``) and warned about once per block. Nested delays
-    add.
+    add. ``ms`` may be a ``faultplane.ramp`` / ``faultplane.steps`` schedule (``jitter_ms``
+    then is within twice its smallest value, its largest counts towards the 60 s).
 
     At exit, messages still held drain paced, in order, at least twice as fast as they
     were published and fast enough to be done within ``max_drain_ms`` (0: all at once,

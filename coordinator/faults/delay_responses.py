@@ -8,7 +8,7 @@ from faultplane_agent.rules import DEFAULT_MAX_DRAIN_MS
 
 from ..coordinator import Coordinator
 from ..names import validate_service_name
-from .arguments import targets
+from .arguments import finite_number, targets
 from .delay import DelayBlock, delay_params
 from .service_block import ServiceFaultBlock
 
@@ -35,6 +35,7 @@ def delay_responses(service: str, ms: int, jitter_ms: int = 0, *,
     a topic's name), FaultLimitError (more than 8 blocks) at entry, nothing installed.
     """
     validate_service_name(service)
+    finite_number("ms", ms)  # a response's delay takes no schedule
     params = delay_params("delay_responses", ms, jitter_ms, max_drain_ms)
     node_list, pid_list = targets(nodes, pids)
     return DelayResponsesBlock("delay_responses", service, params, coordinator=coordinator,

@@ -5,20 +5,24 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from faultplane_agent import rules
+from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from .arguments import finite_number, targets
 from .seeded import SeededBlock, seeded_params
 
 
-def drop_messages(topic: str, rate: float, seed: int | None = None, *, burst: float = 1.0,
+def drop_messages(topic: str, rate: float | Schedule, seed: int | None = None, *,
+                  burst: float = 1.0,
                   nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                   coordinator: Coordinator | None = None) -> SeededBlock:
     """Drop messages on ``topic`` with probability ``rate``, per message, graph-wide.
 
     Args:
         topic: fully-qualified topic name (after remaps), e.g. ``/scan``.
-        rate: 0.0 (drop nothing) to 1.0 (drop everything): the long-run fraction dropped.
+        rate: 0.0 (drop nothing) to 1.0 (drop everything): the long-run fraction dropped;
+            or a ``faultplane.ramp`` / ``faultplane.steps`` schedule of such rates (see
+            docs/topic_faults.md; independent loss only, ``burst`` stays 1.0).
         seed: makes the pattern reproducible: the same seed and the same published
             sequence drop the same messages on a rerun, whatever the thread timing (with
             nested drops: the same blocks entered and exited in the same order). If

@@ -14,7 +14,7 @@ from typing import Any
 from faultplane_agent.protocol import FaultSpec
 
 from ..names import validate_topic_name
-from .arguments import finite_number, optional_int
+from .arguments import finite_number, number_or_schedule, optional_int
 from .block import FaultBlock, FaultHandle
 
 # Seeded blocks of one kind on one topic enter one at a time: a salt is chosen from the
@@ -48,12 +48,14 @@ def seeded_params(topic: str, rate: object, seed: object) -> dict[str, Any]:
     """The checked ``rate`` and ``seed`` of a seeded fault on ``topic`` (a random seed
     if None)."""
     validate_topic_name(topic)
-    return rate_and_seed(rate, seed)
+    return rate_and_seed(rate, seed, schedulable=True)
 
 
-def rate_and_seed(rate: object, seed: object) -> dict[str, Any]:
-    """The checked ``rate`` and ``seed`` of a seeded fault (a random seed if None)."""
-    value = finite_number("rate", rate)  # NaN and inf are ValueErrors too
+def rate_and_seed(rate: object, seed: object, *, schedulable: bool = False) -> dict[str, Any]:
+    """The checked ``rate`` (with ``schedulable``, a number or a schedule) and ``seed`` of
+    a seeded fault (a random seed if None)."""
+    # NaN and inf are ValueErrors too
+    value = number_or_schedule("rate", rate) if schedulable else finite_number("rate", rate)
     chosen = optional_int("seed", seed)
     if chosen is None:
         chosen = secrets.randbits(63)
