@@ -127,14 +127,22 @@ class FaultSet:
         """True once the placement watch runs (from the first install until close)."""
         return self._watch is not None
 
-    def placement(self, topic: str, endpoint: str = "topic") -> str:
+    def placement(self, topic: str, endpoint: str = "topic", current: str | None = None) -> str:
         """Where the faults on ``topic`` (a service's name for ``endpoint="service"``)
         belong now (:func:`placement_for`, :func:`service_placement_for` on the live
-        graph)."""
+        graph). With ``current`` (a move's question), a graph that lists no publisher
+        (server) of it keeps ``current``: a discovery glitch, or every publisher gone, is
+        no reason to move (a move uninstalls the faults where they act)."""
         agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
         if endpoint == "service":
-            return service_placement_for(topic, self._graph.service_servers(topic), agents)
-        return placement_for(topic, self._graph.publishers(topic), agents)
+            servers = self._graph.service_servers(topic)
+            if current is not None and not servers:
+                return current
+            return service_placement_for(topic, servers, agents)
+        publishers = self._graph.publishers(topic)
+        if current is not None and not publishers:
+            return current
+        return placement_for(topic, publishers, agents)
 
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:
@@ -273,7 +281,7 @@ class FaultSet:
                 endpoint = rules.endpoint_of(spec.kind)
                 by_topic.setdefault((spec.topic, endpoint), []).append((spec, blob))
         for (topic, endpoint), entries in by_topic.items():
-            wanted = self.placement(topic, endpoint)
+            wanted = self.placement(topic, endpoint, current=entries[0][0].placement)
             moved = [(s, b) for s, b in entries if s.placement != wanted]
             if moved:
                 log.info("faultplane: moving %d fault(s) on %s to the %ss", len(moved),

@@ -294,6 +294,24 @@ def test_a_bare_publisher_moves_the_fault_with_a_newer_generation(rig: Rig) -> N
     assert rig.control.of_kind(protocol.CMD_REMOVE)[-1].body["generation"] == 1
 
 
+def test_a_graph_listing_no_publisher_moves_nothing(rig: Rig) -> None:
+    # At subscriber placement (a bare publisher), the graph briefly lists no publisher of
+    # the topic (a discovery glitch): moving to the publishers would leave the bare
+    # publisher's messages unfaulted until the move back.
+    rig.graph.by_topic[TOPIC].append(publisher("/bare"))
+    fault = spec()
+    rig.faults.install(fault)
+    assert fault.placement == "subscriber"
+    listed = rig.graph.by_topic.pop(TOPIC)
+    rig.faults.check_placement()
+    assert fault.placement == "subscriber" and fault.generation == 0
+    assert not [e for e in rig.events if e["event"] == "fault_moved"]
+    # Listed again, and covered now (the bare publisher got an agent): it moves.
+    rig.graph.by_topic[TOPIC] = [p for p in listed if p["node"] != "/bare"]
+    rig.faults.check_placement()
+    assert fault.placement == "publisher" and fault.generation == 1
+
+
 def test_a_fault_removed_while_the_watch_decides_is_never_moved(rig: Rig) -> None:
     fault = spec()
     rig.faults.install(fault)
