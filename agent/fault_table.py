@@ -211,7 +211,7 @@ class FaultTable:
             service_entry.interceptor = None
         for chain in list(self._chains.values()):
             for wrapped in chain.wrapped_subscriptions.values():
-                wrapped.restore()
+                wrapped.restore(now=True)
         self._faults.clear()
         self._chains.clear()
 

@@ -87,11 +87,35 @@ class WrappedSubscription:
     original: Any
     deferred: Any
 
-    def restore(self) -> None:
-        """The original callback again, through rclpy's setter (it sets the callback type)."""
+    def restore(self, *, now: bool = False) -> None:
+        """The original callback again, through rclpy's setter (it sets the callback type).
+
+        rclpy reads the callback type when it takes a message and the callback when it
+        runs it: a message taken under the wrapper (with its info) may run after the
+        swap. A one-argument original is therefore first given a bridge that takes
+        either form, and restored itself from the node's executor (where no take of the
+        subscription is half done); ``now`` (a forked child) restores at once.
+        """
         subscription = self.ref()
-        if subscription is not None:
-            subscription.callback = self.original
+        if subscription is None:
+            return
+        original = self.original
+        if now or self.deferred is None or takes_message_info(original):
+            subscription.callback = original
+            return
+
+        def bridge(msg: Any, info: Any = None) -> Any:
+            return original(msg)
+
+        bridge.__signature__ = _WITH_INFO  # type: ignore[attr-defined]
+        bridge.faultplane_original = original  # type: ignore[attr-defined]
+        subscription.callback = bridge
+
+        def finish() -> None:
+            if subscription.callback is bridge:
+                subscription.callback = original
+
+        self.deferred(finish)
 
 
 class TopicChain:
@@ -319,12 +343,31 @@ def takes_message_info(callback: Any) -> bool:
         return False
 
 
+# What rclpy's callback setter must see of a wrapper: two arguments (it then takes each
+# message with its info), though the wrapper also takes a message alone (below).
+_WITH_INFO = inspect.Signature([
+    inspect.Parameter("msg", inspect.Parameter.POSITIONAL_OR_KEYWORD),
+    inspect.Parameter("info", inspect.Parameter.POSITIONAL_OR_KEYWORD)])
+
+# One Deferred (one guard condition on the node) per subscription, however often it is
+# wrapped: a guard condition per wrap would grow the node's wait set with every block.
+_deferreds: weakref.WeakKeyDictionary[Any, Deferred] = weakref.WeakKeyDictionary()
+
+
 def wrap_subscription(subscription: Any, entry: SubscriptionEntry, chain: TopicChain,
                       node: Any) -> WrappedSubscription:
-    """Route ``subscription``'s messages through ``chain``; how to undo it."""
-    original = subscription.callback
+    """Route ``subscription``'s messages through ``chain``; how to undo it.
+
+    A message rclpy took just before the swap (without its info, for a one-argument
+    callback) runs the wrapper with the message alone: it was taken before the fault,
+    and goes to the original as it is.
+    """
+    # A bridge still waiting to be replaced by its original (see restore) stands for it.
+    original = getattr(subscription.callback, "faultplane_original", subscription.callback)
     takes_info = takes_message_info(original)
-    deferred = Deferred(node) if node is not None else None
+    deferred = _deferreds.get(subscription)
+    if deferred is None and node is not None:
+        deferred = _deferreds[subscription] = Deferred(node)
 
     def deliver(msg: Any, info: Any) -> Any:
         return original(msg, info) if takes_info else original(msg)
@@ -332,16 +375,22 @@ def wrap_subscription(subscription: Any, entry: SubscriptionEntry, chain: TopicC
     defer = _DeferTo(entry, deferred)
 
     if inspect.iscoroutinefunction(original):
-        async def faulted_async(msg: Any, info: Any) -> Any:
+        async def faulted_async(msg: Any, info: Any = None) -> Any:
+            if info is None:
+                return await original(msg)
             result = chain.on_receive(entry, msg, info, lambda m: deliver(m, info), defer,
                                       subscription.msg_type)
             if inspect.isawaitable(result):
                 return await result
             return result
+        faulted_async.__signature__ = _WITH_INFO  # type: ignore[attr-defined]
         subscription.callback = faulted_async
     else:
-        def faulted(msg: Any, info: Any) -> Any:
+        def faulted(msg: Any, info: Any = None) -> Any:
+            if info is None:
+                return original(msg)
             return chain.on_receive(entry, msg, info, lambda m: deliver(m, info), defer,
                                     subscription.msg_type)
+        faulted.__signature__ = _WITH_INFO  # type: ignore[attr-defined]
         subscription.callback = faulted
     return WrappedSubscription(weakref.ref(subscription), original, deferred)

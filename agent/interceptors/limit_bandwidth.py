@@ -146,8 +146,8 @@ class LimitBandwidthStage(BaseStage):
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
                    msg_type: Any) -> Any:
         fault = faults[0]
-        # ``defer`` is the subscription's own (one per wrapped subscription): its stream.
-        reserved = self._take_link(chain, fault, defer, serialized_size(msg))
+        # One link per subscription (``defer.entry``): its stream.
+        reserved = self._take_link(chain, fault, id(defer.entry), serialized_size(msg))
         if reserved is None:
             return CONSUMED
         link, wait = reserved
