@@ -130,7 +130,9 @@ def test_pause_stops_the_process_and_silences_its_topic_everywhere(
     assert not handle.paused and handle.resumed_at is not None
     assert proc.status() != psutil.STATUS_STOPPED
     flowing_after(graph, handle.resumed_at, "the resume")
-    assert proc.cpu_times().user + proc.cpu_times().system > cpu_after.user + cpu_after.system
+    # CPU time counts in clock ticks (10 ms): a light talker may need a moment for one.
+    wait_until(lambda: sum(proc.cpu_times()[:2]) > cpu_after.user + cpu_after.system, 15,
+               "the talker's CPU time to advance after the resume")
     names = [e["event"] for e in events if e["event"].startswith("node_")]
     assert names == ["node_pause", "node_resume"]
     assert events[-1]["pid"] == handle.pid and events[-1]["resynced"] is True
