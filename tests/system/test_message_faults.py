@@ -17,7 +17,7 @@ import pytest
 
 from faultplane import Coordinator, drop_messages, duplicate_messages, reorder_messages
 from faultplane_agent.seeded import BurstChoice, SeededChoice
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import multithreaded_talker_graph, received, wait_until
 from tests.system.test_topic_faults import Graph
 
 pytestmark = pytest.mark.system
@@ -211,16 +211,7 @@ def test_reorder_at_subscriber_placement_agrees_between_subscribers(
 def test_multithreaded_publisher_gets_the_choices_of_its_sequence_numbers(
         faultplane: Coordinator, tmp_path: Path) -> None:
     """Burst loss, duplicates and reorders at once, on a publisher shared by 5 threads."""
-    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
-    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", "/mt",
-                      "--name", "mt_listener"])
-    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", "/mt", "--threads", "3",
-                      "--timers", "2", "--rate", "200", "--start-file", str(go),
-                      "--stop-file", str(stop), "--done-file", str(done),
-                      "--wait-subscribers", "1"])
-    faultplane.wait_for(["/mt_listener", "/mt_talker"], 60)
-    wait_until(lambda: faultplane.graph.subscriptions("/mt") and faultplane.graph.publishers(
-        "/mt"), 30, "discovery of /mt")
+    out, go, stop, done = multithreaded_talker_graph(faultplane, tmp_path, rate=200)
     with drop_messages("/mt", 0.3, seed=11, burst=3.0) as drop, \
             duplicate_messages("/mt", 0.1, seed=12) as duplicate, \
             reorder_messages("/mt", 0.1, seed=13, hold=2) as reorder:

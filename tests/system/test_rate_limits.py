@@ -17,7 +17,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
 from faultplane import Coordinator, delay_messages, limit_bandwidth, limit_rate, ramp, steps
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import PYTHON, multithreaded_talker_graph, node_script, received, wait_until
 from tests.system.test_topic_faults import Graph
 
 pytestmark = pytest.mark.system
@@ -217,16 +217,7 @@ def test_a_process_that_joins_during_a_schedule_counts_from_the_same_instant(
 
 def test_limits_on_a_multithreaded_publisher_count_exactly_and_keep_each_source_in_order(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
-    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", "/mt",
-                      "--name", "mt_listener"])
-    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", "/mt", "--threads", "3",
-                      "--timers", "2", "--rate", "100", "--start-file", str(go),
-                      "--stop-file", str(stop), "--done-file", str(done),
-                      "--wait-subscribers", "1"])
-    faultplane.wait_for(["/mt_listener", "/mt_talker"], 60)
-    wait_until(lambda: faultplane.graph.subscriptions("/mt") and faultplane.graph.publishers(
-        "/mt"), 30, "discovery of /mt")
+    out, go, stop, done = multithreaded_talker_graph(faultplane, tmp_path, rate=100)
     size = len(serialize_message(String(data="t0:100")))
     with limit_rate("/mt", 200) as rate, \
             limit_bandwidth("/mt", 100.0 * size, queue=16) as bandwidth:
