@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import statistics
 import time
 from pathlib import Path
 
@@ -98,7 +99,10 @@ def test_limit_bandwidth_paces_bytes_queues_in_order_and_counts_overflow_exactly
     assert handle.counters.delayed >= queue
     times = receive_times_s(graph.outs[0])
     sizes = [len(serialize_message(String(data=d))) for d in got]
-    measured = sum(sizes[:-1]) / (times[-1] - times[0])
+    # The slope of the bytes delivered against their receive times (least squares): a
+    # stall of the listener at either end (this machine has them) no longer moves it.
+    sent = list(itertools.accumulate(sizes))
+    measured = statistics.linear_regression(times, sent).slope
     assert abs(measured - bytes_per_s) <= 0.05 * bytes_per_s, \
         f"{measured:.0f} B/s delivered under a {bytes_per_s:.0f} B/s limit"
 
