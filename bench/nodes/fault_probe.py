@@ -26,7 +26,7 @@ PAUSE_S = 0.005
 
 
 def label(agent: object) -> str:
-    faults = agent.faults.describe()  # type: ignore[attr-defined]
+    faults = agent.faults.describe()["faults"]  # type: ignore[attr-defined]
     if not faults:
         return "none"
     parts = []
