@@ -1,5 +1,6 @@
 """Processes a test starts outside any coordinator (a coordinator process of its own, nodes
-given a session by hand), ended and reaped however the test ends."""
+given a session by hand), ended and reaped however the test ends, and the Fast DDS
+shared-memory files they leave removed (no coordinator's teardown does it for them)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import signal
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
+
+from faultplane import shm
 
 
 class Detached:
@@ -30,8 +33,10 @@ class Detached:
 
 @contextlib.contextmanager
 def detached_processes(logs: Path) -> Iterator[Detached]:
-    """Start processes with :meth:`Detached.popen`; every one is ended and reaped after."""
+    """Start processes with :meth:`Detached.popen`; every one is ended and reaped after,
+    and the shared-memory segments of those that died without closing them removed."""
     detached = Detached(logs)
+    before = shm.snapshot()
     try:
         yield detached
     finally:
@@ -39,3 +44,4 @@ def detached_processes(logs: Path) -> Iterator[Detached]:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
+        shm.remove_zombie_segments(shm.snapshot() - before)
