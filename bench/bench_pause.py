@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     reps = 5 if args.quick else 30
-    report = Report("pause", "11. pause_node latency", quick=args.quick)
+    report = Report("pause", "12. pause_node latency", quick=args.quick)
     samples: dict[str, list[float]] = {k: [] for k in (
         "silence_after_call_ms", "silence_after_entry_ms", "entry_ms",
         "first_after_resume_ms", "exit_ms")}
