@@ -1,4 +1,4 @@
-"""11. pause_node: from the pause to silence at a subscriber, from the resume to its first message.
+"""12. pause_node: from the pause to silence at a subscriber, from the resume to its first message.
 
 A talker with an agent (``examples/nodes/talker.py``, 200 Hz, each message stamped with
 its publish time) and a listener without one (it records each message's receive time).
