@@ -198,6 +198,8 @@ class FaultBlock(RunBlock):
         just before the block get ``UNKNOWN_TOPIC_GRACE_S`` to be discovered.
         """
         topic = self.spec.topic
+        if any(topic in a.topics() for a in coord.agents()):
+            return  # an agent's own report: no graph cache read on the barrier's path
 
         def known_topics() -> set[str]:
             return set(coord.graph.topics()) | {t for a in coord.agents() for t in a.topics()}
