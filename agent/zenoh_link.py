@@ -169,7 +169,9 @@ def peer_config(listen: list[str] | None = None, connect: list[str] | None = Non
             "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
         },
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0},
-        "transport": {"link": {"tx": {"lease": LEASE_MS}}},
+        # No shared memory: faultplane never sends SHM buffers, and a session's /dev/shm
+        # segment outlives a SIGKILLed process (every kill_node would leak one file).
+        "transport": {"link": {"tx": {"lease": LEASE_MS}}, "shared_memory": {"enabled": False}},
     }
     config = zenoh.Config.from_json5(json.dumps(conf))
     if tls:

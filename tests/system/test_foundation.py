@@ -583,6 +583,22 @@ def test_agent_runs_zenoh_on_one_worker_and_keeps_a_runtime_the_user_chose(
     assert {"rx-0", "tx-0"} <= _zenoh_threads(chosen.pid), _zenoh_threads(chosen.pid)
 
 
+def _zenoh_shm_mappings(pid: int) -> list[str]:
+    with open(f"/proc/{pid}/maps") as maps:
+        return sorted({line.split()[-1] for line in maps if line.rstrip().endswith(".zenoh")})
+
+
+def test_agent_sessions_leave_no_zenoh_shared_memory_file(faultplane: Coordinator) -> None:
+    """A Zenoh session with shared memory maps a /dev/shm segment that a SIGKILLed process
+    (kill_node, the guardian) never removes: neither the agent nor the coordinator maps one."""
+    talker = faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "chatter",
+                               "--ros-args", "-r", "__node:=shm_talker"])
+    faultplane.wait_for(["/shm_talker"], timeout=30)
+    assert _zenoh_shm_mappings(talker.pid) == [], "the agent's Zenoh session maps shared memory"
+    assert _zenoh_shm_mappings(os.getpid()) == [], (
+        "the coordinator's Zenoh session maps shared memory")
+
+
 def test_agent_directory_knows_a_fault_as_soon_as_the_barrier_returns(
         faultplane: Coordinator) -> None:
     faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "chatter",
