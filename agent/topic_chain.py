@@ -127,6 +127,8 @@ class TopicChain:
         self.placement = placement
         self.emit = events
         self._lock = threading.Lock()
+        self._acquire = self._lock.acquire
+        self._release = self._lock.release
         self.faults: list[InstalledFault] = []
         # In chain order; only stages with faults.
         self.stages: StageList = ()
@@ -155,12 +157,33 @@ class TopicChain:
     # -- counting (the stages' only way to change a fault's counters)
     def count(self, fault: InstalledFault, *names: str) -> bool:
         """Count one event per name of ``fault``, under one lock; False once it is removed."""
-        with self._lock:
+        # acquire/release, not ``with``: a third of the cost on this per-message path.
+        self._acquire()
+        try:
             if fault.removed:
                 return False
+            counters = fault.counters
             for name in names:
-                fault.counters[name] += 1
+                counters[name] += 1
             return True
+        finally:
+            self._release()
+
+    def count_choice(self, fault: InstalledFault, chosen: object, name: str) -> bool:
+        """One ``seen`` of ``fault``, and one ``name`` if ``chosen``: whether the chosen
+        action is to be taken (False when not chosen, or once ``fault`` is removed)."""
+        self._acquire()
+        try:
+            if fault.removed:
+                return False
+            counters = fault.counters
+            counters["seen"] += 1
+            if chosen:
+                counters[name] += 1
+                return True
+            return False
+        finally:
+            self._release()
 
     def count_each(self, faults: Iterable[InstalledFault], name: str) -> None:
         for f in faults:

@@ -37,8 +37,10 @@ class DropStage(BaseStage):
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
         identity = entry.identity
-        return drop_if_any(chain, faults, msg,
-                           lambda choice: choice.chooses_published(identity, seq))
+        for f in faults:  # drop_if_any's loop, without a closure per message
+            if chain.count_choice(f, f.state.chooses_published(identity, seq), "dropped"):
+                return CONSUMED
+        return msg
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
@@ -50,11 +52,8 @@ def drop_if_any(chain: TopicChain | ServiceChain, faults: Sequence[InstalledFaul
                 chooses: Callable[[SeededChoice], int | bool]) -> Any:
     """``CONSUMED`` if a fault's choice ``chooses`` the message (counted once, by it)."""
     for f in faults:
-        if chooses(f.state):
-            if chain.count(f, "seen", "dropped"):
-                return CONSUMED
-        else:
-            chain.count(f, "seen")
+        if chain.count_choice(f, chooses(f.state), "dropped"):
+            return CONSUMED
     return msg
 
 
