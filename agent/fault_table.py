@@ -224,8 +224,11 @@ class FaultTable:
     # ------------------------------------------------------------------ internals
     def _build(self, spec: FaultSpec, mutator_blob: str | None) -> InstalledFault:
         state = interceptors.stage_for(spec.kind).build(spec, mutator_blob)
-        return InstalledFault(spec, state=state, here=self._pid_targeted(spec),
-                              since_ns=time.time_ns())
+        now = time.time_ns()
+        # Since the entry (messages a late joiner queued before its sync), never later
+        # than now (a coordinator on a clock ahead); a moved fault: since now.
+        since = min(spec.entered_ns, now) if spec.entered_ns else now
+        return InstalledFault(spec, state=state, here=self._pid_targeted(spec), since_ns=since)
 
     def _pid_targeted(self, spec: FaultSpec) -> bool:
         return not spec.target_pids or os.getpid() in spec.target_pids

@@ -44,6 +44,9 @@ class Observer(Protocol):
     def subscription_destroyed(self, node: Any, subscription: Any) -> None: ...
     def service_created(self, node: Any, endpoint: Any, role: str) -> None: ...
     def service_destroyed(self, node: Any, endpoint: Any) -> None: ...
+    # Whether a new process's takes no longer wait for its fault set (StartupGate).
+    def startup_gate_open(self) -> bool: ...
+    def before_take(self) -> None: ...
     # None: no fault on this endpoint, rclpy's own method runs.
     def take_request(self, executor: Any, server: Any) -> Any: ...
     def take_response(self, executor: Any, client: Any) -> Any: ...
@@ -157,18 +160,35 @@ _NODE_WRAPPERS = {
     "destroy_service": _destroy_service,
     "destroy_client": _destroy_service,
 }
+def _take_subscription(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    _notify("before_take")  # until the startup gate opens: then this wrapper goes
+    return wrapped(*args, **kwargs)
+
+
 _EXECUTOR_WRAPPERS = {"_take_service": _take_service, "_take_client": _take_client}
+# Only while the agent's startup gate is closed (a subscription's message taken before
+# the sync would miss a subscriber-side fault); removed by open_startup_gate, so a
+# running process pays nothing per message.
+_STARTUP_WRAPPERS = {"_take_subscription": _take_subscription}
+_startup_installed: list[tuple[Any, str, Any]] = []
 _CLIENT_WRAPPERS = {"call_async": _call_async}
 
 
-def _patch_class(cls: Any, wrappers: dict[str, Any]) -> None:
-    """Wrap ``cls``'s methods (the caller holds the lock)."""
+def _patch_class(cls: Any, wrappers: dict[str, Any],
+                 installed: list[tuple[Any, str, Any]] | None = None) -> None:
+    """Wrap ``cls``'s methods (the caller holds the lock), recorded in ``installed``."""
     import wrapt
 
     for name, wrapper in wrappers.items():
         original = cls.__dict__[name]
         setattr(cls, name, wrapt.FunctionWrapper(original, wrapper))
-        _installed.append((cls, name, original))
+        (_installed if installed is None else installed).append((cls, name, original))
+
+
+def _restore(installed: list[tuple[Any, str, Any]]) -> None:
+    while installed:
+        owner, name, original = installed.pop()
+        setattr(owner, name, original)
 
 
 def _patched(cls: Any) -> bool:
@@ -190,7 +210,18 @@ def _patch_executors_module(module: Any) -> None:
         if _patched(module.Executor):
             return
         _patch_class(module.Executor, _EXECUTOR_WRAPPERS)
+        observer = _observer
+        if observer is not None and not observer.startup_gate_open():
+            _patch_class(module.Executor, _STARTUP_WRAPPERS, _startup_installed)
     log.debug("rclpy.executors.Executor patched")
+
+
+def open_startup_gate() -> None:
+    """Subscriptions' takes stop waiting for the fault set, for good (idempotent)."""
+    if not _startup_installed:  # the usual case, without the lock
+        return
+    with _lock:
+        _restore(_startup_installed)
 
 
 def _on_rclpy_node_import(module: Any) -> None:
@@ -241,6 +272,5 @@ def uninstall() -> None:
     global _observer
     with _lock:
         _observer = None
-        while _installed:
-            owner, name, original = _installed.pop()
-            setattr(owner, name, original)
+        _restore(_startup_installed)
+        _restore(_installed)

@@ -53,6 +53,8 @@ ENV_LOG_LEVEL = "FAULTPLANE_LOG_LEVEL"
 ENV_TLS_CONFIG = "FAULTPLANE_TLS_CONFIG"
 # Comma-separated extra executable names the agent stays out of.
 ENV_DENY = "FAULTPLANE_DENY"
+# Seconds a new process's first publishes and takes may wait for the active faults.
+ENV_STARTUP_GATE = "FAULTPLANE_STARTUP_GATE_S"
 
 # Commands older (or further in the future) than this are rejected as stale.
 MAX_COMMAND_AGE_S = 30.0
@@ -381,6 +383,9 @@ class FaultSpec:
     target_nodes: list[str] = field(default_factory=list)
     target_pids: list[int] = field(default_factory=list)
     generation: int = 0
+    # Wall time (ns) the fault's entry barrier began; 0 once the fault moved. A late
+    # joiner's subscriptions fault what was published since (queued during its startup).
+    entered_ns: int = 0
 
     def to_wire(self) -> dict[str, Any]:
         # By hand: dataclasses.asdict deep-copies, the costliest step of an agent's ack.
@@ -388,7 +393,8 @@ class FaultSpec:
         return {"fault_id": self.fault_id, "kind": self.kind, "topic": self.topic,
                 "params": dict(self.params), "placement": self.placement,
                 "target_nodes": list(self.target_nodes),
-                "target_pids": list(self.target_pids), "generation": self.generation}
+                "target_pids": list(self.target_pids), "generation": self.generation,
+                "entered_ns": self.entered_ns}
 
     def public_params(self) -> dict[str, Any]:
         """The parameters as the user sees them (the seed included), internal ones left out."""
@@ -405,4 +411,5 @@ class FaultSpec:
             target_nodes=[str(n) for n in data.get("target_nodes", [])],
             target_pids=[int(p) for p in data.get("target_pids", [])],
             generation=int(data.get("generation", 0)),
+            entered_ns=int(data.get("entered_ns", 0)),
         )

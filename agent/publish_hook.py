@@ -64,18 +64,31 @@ class StartupGate:
     A process that starts while a fault block is open should not get messages through
     unfaulted before its agent learnt of the block. Each new publisher starts behind
     this gate; it waits at most until ``deadline`` (so a process whose coordinator is
-    unreachable is delayed once, boundedly), then gets out of the way for good.
+    unreachable is delayed once, boundedly), then gets out of the way for good. The
+    executor's takes (subscriptions, service requests and responses) and a client's
+    calls wait on the same gate (``Agent.before_take``).
     """
 
     def __init__(self, synced: threading.Event, deadline: float) -> None:
         self.synced = synced
         self.deadline = deadline
 
+    @property
+    def is_open(self) -> bool:
+        """Synced, or past the deadline: nothing waits here any more."""
+        return self.synced.is_set() or time.monotonic() >= self.deadline
+
+    def wait(self) -> None:
+        """Until the agent has synced, at most until the deadline."""
+        if self.synced.is_set():
+            return
+        remaining = self.deadline - time.monotonic()
+        if remaining > 0:
+            self.synced.wait(remaining)
+
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> None:
-        remaining = self.deadline - time.monotonic()
-        if remaining > 0 and not self.synced.is_set():
-            self.synced.wait(remaining)
+        self.wait()
         current = entry.interceptor
         if current is self:
             entry.interceptor = None

@@ -36,9 +36,10 @@ DENIED_MODULES = frozenset({"pip", "ros2cli.daemon", "mypy", "ruff", "venv", "en
 # cloudpickle is needed by corrupt_topic only: without it that install is refused.
 AGENT_DEPENDENCIES = ("zenoh", "wrapt", "orjson")
 
-# How long a new process's first publishes may wait for the agent to learn the active
-# faults (see StartupGate).
+# How long a new process's first publishes and takes may wait for the agent to learn
+# the active faults (see StartupGate); FAULTPLANE_STARTUP_GATE_S overrides it.
 STARTUP_GATE_S = 2.0
+MAX_STARTUP_GATE_S = 60.0
 
 _agent: Agent | None = None
 _agent_lock = threading.Lock()
@@ -68,7 +69,7 @@ class Agent:
             protocol.CMD_START_SCHEDULE: self._start_schedule,
         }
         self.synced = threading.Event()
-        self.gate = StartupGate(self.synced, time.monotonic() + STARTUP_GATE_S)
+        self.gate = StartupGate(self.synced, time.monotonic() + startup_gate_s())
 
     def start(self) -> None:
         patches.install(self)
@@ -132,11 +133,22 @@ class Agent:
         chain = entry.interceptor if entry is not None else None
         return (entry, chain) if entry is not None and isinstance(chain, ServiceChain) else None
 
+    def startup_gate_open(self) -> bool:
+        return self.gate.is_open
+
+    def before_take(self) -> None:
+        """An executor is about to take a message or call: the fault set first (bounded)."""
+        self.gate.wait()
+        if self.gate.is_open:
+            patches.open_startup_gate()
+
     def take_request(self, executor: Any, server: Any) -> Any:
+        self.before_take()
         found = self._service_chain(server)
         return found[1].take_request(found[0], server) if found else None
 
     def take_response(self, executor: Any, client: Any) -> Any:
+        self.before_take()
         found = self._service_chain(client)
         if not found:
             return None
@@ -147,6 +159,7 @@ class Agent:
         entry = self.registry.service_entry(client)
         if entry is None:
             return None
+        self.before_take()  # a call sent before the sync would miss a client-side fault
         seq = entry.next_seq()  # every call, faulted or not: rcl numbers them the same way
         chain = entry.interceptor
         return chain.call(entry, seq, request, send) if isinstance(chain, ServiceChain) else None
@@ -191,6 +204,7 @@ class Agent:
             self.session.mark_state_dirty()  # the coordinator learns what the sync did
             self.synced.set()
             self.faults.release_gate(self.gate)
+            patches.open_startup_gate()
 
     def state(self) -> dict[str, Any]:
         snap = self.registry.snapshot()
@@ -263,6 +277,25 @@ def missing_dependencies() -> list[str]:
         if not found:
             missing.append(name)
     return missing
+
+
+def startup_gate_s() -> float:
+    """The startup gate's bound: ``FAULTPLANE_STARTUP_GATE_S`` (0 to 60 s), else 2 s.
+
+    A value that is not a number in range is ignored with a warning.
+    """
+    raw = os.environ.get(protocol.ENV_STARTUP_GATE)
+    if raw is None:
+        return STARTUP_GATE_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= MAX_STARTUP_GATE_S:  # also NaN
+        log.warning("faultplane: %s=%r is not a number of seconds within 0..%g; using %g",
+                    protocol.ENV_STARTUP_GATE, raw, MAX_STARTUP_GATE_S, STARTUP_GATE_S)
+        return STARTUP_GATE_S
+    return value
 
 
 def _configure_logging() -> None:

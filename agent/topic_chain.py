@@ -47,8 +47,9 @@ class InstalledFault:
     counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
     # False when ``pids=`` names other processes only: installed, never applied here.
     here: bool = True
-    # time.time_ns() at installation: at a subscription, messages published (source
-    # timestamp) before it pass unfaulted, as they did at a publisher.
+    # The fault's entry (its spec's ``entered_ns``), else time.time_ns() at installation:
+    # at a subscription, messages published (source timestamp) before it pass unfaulted,
+    # as they did at a publisher.
     since_ns: int = 0
     overflow_warned: bool = False
     # Set (under the chain's lock) when the fault is uninstalled: a publish that read

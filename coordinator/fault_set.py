@@ -184,6 +184,7 @@ class FaultSet:
             if self._closed:
                 raise RuntimeError("the coordinator is stopped")
             spec.placement = self.placement(spec.topic, rules.endpoint_of(spec.kind))
+            spec.entered_ns = time.time_ns()
             self._active[spec.fault_id] = (spec, mutator_blob)
             if self._watch is None:
                 self._watch = self._start_watch(self.check_placement)
@@ -297,6 +298,8 @@ class FaultSet:
                 return
             spec.placement = placement
             spec.generation += 1
+            # A message published since the entry may have been faulted at the old place.
+            spec.entered_ns = 0
             body = {"fault": spec.to_wire(), "mutator": blob}
         self.broadcast(protocol.CMD_INSTALL, body)
         self._emit(FaultMoved(fault_id=spec.fault_id, topic=spec.topic,

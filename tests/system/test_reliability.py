@@ -36,6 +36,7 @@ from faultplane import (
     corrupt_topic,
     delay_messages,
     drop_messages,
+    drop_requests,
     duplicate_messages,
     limit_bandwidth,
     limit_rate,
@@ -45,9 +46,10 @@ from faultplane import (
 )
 from faultplane.events import AgentLost, Event
 from faultplane.faults.block import FaultBlock, FaultHandle
+from faultplane.graph import poll_graph
 from faultplane_agent import protocol
 from tests.detached import detached_processes
-from tests.helpers import PYTHON, node_script, wait_until
+from tests.helpers import PYTHON, node_script, received, wait_until
 
 pytestmark = pytest.mark.system
 
@@ -696,6 +698,97 @@ def test_link_drop_resyncs_the_active_fault_set_on_reconnect(
     proxy = LinkProxy(_port(faultplane.endpoint))
     try:
         _link_drop(faultplane, tmp_path, proxy, record_property)
+    finally:
+        proxy.close()
+
+
+def _late_joiner_behind_a_cut_link(coord: Coordinator, proxy: LinkProxy, argv: list[str],
+                                   name: str) -> Any:
+    """``argv`` started with an agent that dials ``proxy`` (cut: it cannot sync yet) and
+    a startup gate long enough for the test to watch it before the link comes back."""
+    env = coord.env(dict(os.environ, **DIAGNOSTIC_ENV))
+    env[protocol.ENV_ENDPOINT] = proxy.endpoint
+    env[protocol.ENV_STARTUP_GATE] = "30"
+    return coord.launcher.spawn(argv, env, name=name)
+
+
+def _synced(coord: Coordinator, pid: int, fault_id: str) -> bool:
+    return any(a.pid == pid and fault_id in [f["fault_id"] for f in a.faults]
+               for a in coord.agents())
+
+
+def test_a_late_subscriber_takes_nothing_before_its_agent_has_the_fault_set(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """Subscriber placement (the talker has no agent): a listener that starts during a
+    drop 1.0 block, whose agent cannot reach the coordinator yet, is subscribed and
+    matched but takes no message until its agent synced (fixed: every message before
+    the sync reached its callback unfaulted)."""
+    out = tmp_path / "late_sub.txt"
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "200", "--topic",
+                      "/gate_chatter", "--name", "gate_talker"], agent=False)
+    faultplane.wait_for_graph(["/gate_talker"], 60)
+    proxy = LinkProxy(_port(faultplane.endpoint))
+    try:
+        proxy.cut("close")
+        with drop_messages("/gate_chatter", 1.0, coordinator=faultplane) as fault:
+            assert fault.placement == "subscriber"
+            listener = _late_joiner_behind_a_cut_link(
+                faultplane, proxy, [PYTHON, node_script("listener.py"), "--out", str(out),
+                                    "--topic", "/gate_chatter", "--name", "gate_lis"],
+                "gate_lis")
+            wait_until(lambda: any(s["node"] == "/gate_lis" for s in
+                                   faultplane.graph.subscriptions("/gate_chatter")),
+                       60, "the late listener's subscription on the graph")
+            # 200 Hz and matched: ungated, the callback gets messages within milliseconds.
+            before_sync = poll_graph(lambda: received(out), bool, time.monotonic() + 1.5)
+            proxy.restore()
+            wait_until(lambda: _synced(faultplane, listener.pid, fault.fault_id), 30,
+                       "the late listener's agent to sync the drop")
+            assert before_sync == [], f"{len(before_sync)} messages taken before the sync"
+            wait_until(lambda: fault.read_counters().per_process.get(listener.pid, {}).get(
+                "dropped", 0) >= 20, 30, "20 drops at the late listener")
+            assert received(out) == [], "messages reached the callback during drop 1.0"
+        wait_until(lambda: received(out), 30, "messages after the block")
+    finally:
+        proxy.close()
+
+
+def test_a_late_client_sends_nothing_before_its_agent_has_the_fault_set(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """Client placement (the server has no agent): a client that starts during a
+    drop_requests 1.0 block, its agent unable to reach the coordinator yet, gets no
+    answer until its agent synced (fixed: calls before the sync were answered)."""
+    out = tmp_path / "late_client.txt"
+
+    def calls() -> list[str]:  # "<time ns> <n> ok <ms> <field>" or "<time ns> <n> lost"
+        return out.read_text().splitlines() if out.exists() else []
+    faultplane.spawn([PYTHON, node_script("service_server.py"), "--service", "/gate_svc",
+                      "--type", "setbool", "--name", "gate_server"], agent=False)
+    faultplane.wait_for_graph(["/gate_server"], 60)
+    wait_until(lambda: faultplane.graph.service_servers("/gate_svc"), 30,
+               "the server on the graph")
+    proxy = LinkProxy(_port(faultplane.endpoint))
+    try:
+        proxy.cut("close")
+        with drop_requests("/gate_svc", 1.0, coordinator=faultplane) as fault:
+            assert fault.placement == "client"
+            client = _late_joiner_behind_a_cut_link(
+                faultplane, proxy, [PYTHON, node_script("service_client.py"), "--service",
+                                    "/gate_svc", "--type", "setbool", "--name", "gate_client",
+                                    "--continuous", "--timeout-s", "0.2", "--out", str(out)],
+                "gate_client")
+            wait_until(lambda: Path(f"{out}.ready").exists(), 60,
+                       "the late client to find its server")
+            before_sync = poll_graph(calls, bool, time.monotonic() + 1.5)
+            proxy.restore()
+            wait_until(lambda: _synced(faultplane, client.pid, fault.fault_id), 30,
+                       "the late client's agent to sync the drop")
+            assert before_sync == [], f"calls before the sync: {before_sync[:3]}"
+            wait_until(lambda: len(calls()) >= 3, 10, "three (lost) calls after the sync")
+            assert not [line for line in calls() if " ok " in line], (
+                f"calls answered during drop_requests 1.0: {calls()[:3]}")
+        wait_until(lambda: any(" ok " in line for line in calls()), 30,
+                   "answers after the block")
     finally:
         proxy.close()
 
