@@ -55,8 +55,12 @@ class Lines:
 
 def _spawn_stamped_talker(coord: Coordinator, name: str, topic: str, prefix: str,
                           rate: float = 100.0, agent: bool = True) -> Any:
-    return coord.spawn([PYTHON, node_script("talker.py"), "--name", name, "--topic", topic,
-                        "--prefix", prefix, "--stamp", "--rate", str(rate)], agent=agent)
+    child = coord.spawn([PYTHON, node_script("talker.py"), "--name", name, "--topic", topic,
+                         "--prefix", prefix, "--stamp", "--rate", str(rate)], agent=agent)
+    if not agent:  # placement is decided from the coordinator's graph: it must list it
+        wait_until(lambda: any(p["node"] == f"/{name}" for p in coord.graph.publishers(topic)),
+                   60, f"/{name} on the coordinator's graph as a publisher of {topic}")
+    return child
 
 
 def _spawn_listener(coord: Coordinator, out: Path, name: str, topic: str,
