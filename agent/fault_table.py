@@ -18,6 +18,8 @@ from collections.abc import Callable
 from typing import Any
 
 from . import interceptors, rules
+from .action_chain import ActionChain
+from .action_chain import attach as attach_action
 from .interceptors.delay import DelayLine
 from .protocol import FaultSpec
 from .publish_hook import StartupGate
@@ -28,7 +30,8 @@ from .service_chain import attach as attach_service
 from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscription
 
 # The chain of each kind of endpoint (``KindRules.endpoint``).
-CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain}
+CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain,
+                                            "action": ActionChain}
 
 log = logging.getLogger("faultplane.agent.chain")
 
@@ -60,6 +63,10 @@ class FaultTable:
             "subscriber": self._attach_subscriptions,
             "server": lambda chain, active: attach_service(registry, chain, "server", active),
             "client": lambda chain, active: attach_service(registry, chain, "client", active),
+            "action_server": lambda chain, active: attach_action(registry, chain, "server",
+                                                                 active),
+            "action_client": lambda chain, active: attach_action(registry, chain, "client",
+                                                                 active),
         }
 
     # ------------------------------------------------------------------ commands
@@ -207,7 +214,8 @@ class FaultTable:
         # One thread left, no locks: threads that held them did not survive the fork.
         for entry in self._registry.publishers_in_forked_child():
             entry.interceptor = None
-        for service_entry in self._registry.services_in_forked_child():
+        for service_entry in [*self._registry.services_in_forked_child(),
+                              *self._registry.actions_in_forked_child()]:
             service_entry.interceptor = None
         for chain in list(self._chains.values()):
             for wrapped in chain.wrapped_subscriptions.values():
@@ -298,6 +306,10 @@ class FaultTable:
             return {f"{spec.placement}s": sum(
                 1 for e in self._registry.services(spec.topic, spec.placement)
                 if fault.applies_to(e.node))}
+        if spec.placement in rules.PLACEMENTS["action"]:
+            role = spec.placement.removeprefix("action_")
+            return {f"{spec.placement}s": sum(
+                1 for e in self._registry.actions(spec.topic, role) if fault.applies_to(e.node))}
         pubs = [e for e in self._registry.publishers(spec.topic) if fault.applies_to(e.node)]
         subs = [e for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node)]
         if spec.placement == "publisher":

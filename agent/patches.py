@@ -5,7 +5,13 @@ Nodes, publishers, subscriptions, service servers and clients are observed from
 it: ``Executor._take_service`` (a request, before the server's callback, and its
 response), ``Executor._take_client`` (a response, before the client's future) and
 ``Client.call_async`` (a request, before it is sent); the observer returns None for an
-endpoint without faults and rclpy's own code runs.
+endpoint without faults and rclpy's own code runs. Actions likewise, on ``rclpy.action``'s
+classes (they sit on rcl's action functions, not on ``Service``/``Client``):
+``ActionServer._execute_goal_request`` (a goal, before the goal callback),
+``ActionServer._send_result_response`` (a result, before it is sent),
+``ServerGoalHandle.publish_feedback``, ``ActionClient.send_goal_async`` (a goal, before
+it is sent) and ``ActionClient.execute`` (what the client's waitable took: goal
+responses, feedback, status and results, before rclpy hands them on).
 
 Installed from post-import hooks on ``rclpy.node`` and ``rclpy.executors`` (importing
 the agent never imports rclpy), idempotently, and undoable with :func:`uninstall`. The wrappers are
@@ -48,6 +54,17 @@ class Observer(Protocol):
     def take_request(self, executor: Any, server: Any) -> Any: ...
     def take_response(self, executor: Any, client: Any) -> Any: ...
     def call_async(self, client: Any, request: Any, send: Any) -> Any: ...
+    # Actions (rclpy.action): the endpoints, then their traffic (None: rclpy's code runs).
+    def action_created(self, node: Any, endpoint: Any, name: str, action_type: Any,
+                       role: str) -> None: ...
+    def action_destroyed(self, endpoint: Any) -> None: ...
+    def action_goal_request(self, server: Any, taken: Any, original: Any) -> Any: ...
+    def action_result_response(self, server: Any, header: Any, future: Any,
+                               original: Any) -> Any: ...
+    def action_feedback(self, goal_handle: Any, feedback: Any) -> Any: ...
+    def action_send_goal(self, client: Any, goal: Any, kwargs: dict[str, Any],
+                         original: Any) -> Any: ...
+    def action_client_execute(self, client: Any, taken: Any, original: Any) -> Any: ...
 
 
 def _notify(method: str, *args: Any) -> None:
@@ -139,6 +156,52 @@ def _call_async(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
     return wrapped(*args, **kwargs) if routed is None else routed
 
 
+def _action_endpoint_init(role: str) -> Any:
+    def wrapper(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+        result = wrapped(*args, **kwargs)
+        # ActionServer(node, action_type, action_name, ...), ActionClient the same.
+        names = ("node", "action_type", "action_name")
+        node, action_type, name = (args[i] if len(args) > i else kwargs[n]
+                                   for i, n in enumerate(names))
+        _notify("action_created", node, instance, name, action_type, role)
+        return result
+    return wrapper
+
+
+def _action_destroy(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    _notify("action_destroyed", instance)
+    return wrapped(*args, **kwargs)
+
+
+def _execute_goal_request(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    routed = _routed("action_goal_request", instance, args[0], wrapped)
+    return wrapped(*args, **kwargs) if routed is None else routed
+
+
+def _send_result_response(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    routed = _routed("action_result_response", instance, args[0], args[1], wrapped)
+    return wrapped(*args, **kwargs) if routed is None else None
+
+
+def _publish_feedback(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    feedback = args[0] if args else kwargs["feedback"]
+    routed = _routed("action_feedback", instance, feedback)
+    return wrapped(*args, **kwargs) if routed is None else None
+
+
+def _send_goal_async(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    goal = args[0] if args else kwargs["goal"]
+    rest = dict(zip(("feedback_callback", "goal_uuid"), args[1:], strict=False), **kwargs)
+    rest.pop("goal", None)
+    routed = _routed("action_send_goal", instance, goal, rest, wrapped)
+    return wrapped(*args, **kwargs) if routed is None else routed
+
+
+def _action_client_execute(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    routed = _routed("action_client_execute", instance, args[0], wrapped)
+    return wrapped(*args, **kwargs) if routed is None else routed
+
+
 def _destroy_node(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
     # Tell the observer first: after destroy_node the node's handle is gone.
     _notify("node_destroyed", instance)
@@ -159,6 +222,18 @@ _NODE_WRAPPERS = {
 }
 _EXECUTOR_WRAPPERS = {"_take_service": _take_service, "_take_client": _take_client}
 _CLIENT_WRAPPERS = {"call_async": _call_async}
+# rclpy.action: the goal request (before the goal callback; the goal handle after it),
+# the result response, the feedback a goal publishes; at a client the goal's send and
+# what its waitable took (goal responses, feedback, status, results).
+_ACTION_SERVER_WRAPPERS = {"__init__": _action_endpoint_init("server"),
+                           "destroy": _action_destroy,
+                           "_execute_goal_request": _execute_goal_request,
+                           "_send_result_response": _send_result_response}
+_GOAL_HANDLE_WRAPPERS = {"publish_feedback": _publish_feedback}
+_ACTION_CLIENT_WRAPPERS = {"__init__": _action_endpoint_init("client"),
+                           "destroy": _action_destroy,
+                           "send_goal_async": _send_goal_async,
+                           "execute": _action_client_execute}
 
 
 def _patch_class(cls: Any, wrappers: dict[str, Any]) -> None:
@@ -193,6 +268,33 @@ def _patch_executors_module(module: Any) -> None:
     log.debug("rclpy.executors.Executor patched")
 
 
+def _patch_action_server_module(module: Any) -> None:
+    with _lock:
+        if _patched(module.ActionServer):
+            return
+        _patch_class(module.ActionServer, _ACTION_SERVER_WRAPPERS)
+        _patch_class(module.ServerGoalHandle, _GOAL_HANDLE_WRAPPERS)
+    log.debug("rclpy.action.server patched")
+
+
+def _patch_action_client_module(module: Any) -> None:
+    with _lock:
+        if _patched(module.ActionClient):
+            return
+        _patch_class(module.ActionClient, _ACTION_CLIENT_WRAPPERS)
+    log.debug("rclpy.action.client patched")
+
+
+def _on_rclpy_action_import(patch: Any) -> Any:
+    def hook(module: Any) -> None:
+        try:
+            patch(module)
+        except Exception:  # as above
+            log.exception("faultplane could not patch %s; actions are not faulted",
+                          module.__name__)
+    return hook
+
+
 def _on_rclpy_node_import(module: Any) -> None:
     try:
         _patch_node_module(module)
@@ -207,7 +309,9 @@ def _on_rclpy_executors_import(module: Any) -> None:
         log.exception("faultplane could not patch rclpy's executors; services are not faulted")
 
 
-_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import}
+_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import,
+          "rclpy.action.server": _on_rclpy_action_import(_patch_action_server_module),
+          "rclpy.action.client": _on_rclpy_action_import(_patch_action_client_module)}
 
 
 def install(observer: Observer) -> None:

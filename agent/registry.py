@@ -1,5 +1,5 @@
 """This process's ROS nodes and endpoints (publishers, subscriptions, service servers and
-clients), as the rclpy patches see them.
+clients, action servers and clients), as the rclpy patches see them.
 
 The registry holds weak references only: it never keeps a destroyed node alive. Every
 change calls the listeners (the agent uses one to republish its state), outside the lock.
@@ -92,6 +92,23 @@ class ServiceEntry:
                 "index": self.index, "role": self.role}
 
 
+@dataclass(eq=False)
+class ActionEntry(ServiceEntry):
+    """One action server or client (``role``): ``service`` holds the action's name.
+
+    A client's ``next_seq()`` numbers the goals it sends, from 1 (the key of its goal
+    decisions, as the server's goal request numbers are).
+    """
+
+    @property
+    def action(self) -> str:
+        return self.service
+
+    def describe(self) -> dict[str, Any]:
+        return {"node": self.node, "action": self.service, "type": self.type,
+                "index": self.index, "role": self.role}
+
+
 def service_type_name(srv_type: Any) -> str:
     """``std_srvs/srv/Trigger`` for the class ``std_srvs.srv.Trigger``."""
     return type_name(srv_type).replace("/msg/", "/srv/", 1)
@@ -106,6 +123,7 @@ class Registry:
         self._publishers: dict[int, PublisherEntry] = {}
         self._subscriptions: dict[int, SubscriptionEntry] = {}
         self._services: dict[int, ServiceEntry] = {}  # servers and clients
+        self._actions: dict[int, ActionEntry] = {}  # action servers and clients
         self._listeners: list[Callable[[], None]] = []
 
     # -- listeners
@@ -136,7 +154,7 @@ class Registry:
             name = found[0] if found is not None else None
             removed: list[PublisherEntry] = []
             tables: tuple[dict[int, Any], ...] = (self._publishers, self._subscriptions,
-                                                  self._services)
+                                                  self._services, self._actions)
             for table in tables:
                 for key, entry in list(table.items()):
                     if entry.ref() is None or entry.node == name:
@@ -266,6 +284,45 @@ class Registry:
         """Every server and client entry, without the lock (see publishers_in_forked_child)."""
         return list(self._services.values())
 
+    # -- action servers and clients
+    def add_action(self, node: Any, endpoint: Any, name: str, action_type: Any,
+                   role: str) -> ActionEntry | None:
+        """Record an action server (``role="server"``) or client of ``node`` named ``name``
+        (fully qualified, as the graph lists it); its entry."""
+        node_name = self.node_name(node)
+        if node_name is None:
+            return None
+        with self._lock:
+            index = sum(1 for e in self._actions.values()
+                        if e.node == node_name and e.service == name and e.role == role)
+            entry = ActionEntry(node=node_name, service=name,
+                                type=type_name(action_type).replace("/msg/", "/action/", 1),
+                                index=index, role=role, ref=weakref.ref(endpoint))
+            self._actions[id(endpoint)] = entry
+        self._changed()
+        return entry
+
+    def remove_action(self, endpoint: Any) -> None:
+        with self._lock:
+            found = self._actions.pop(id(endpoint), None) is not None
+        if found:
+            self._changed()
+
+    def action_entry(self, endpoint: Any) -> ActionEntry | None:
+        """The entry of a live action server or client (None if not registered)."""
+        with self._lock:
+            return self._actions.get(id(endpoint))
+
+    def actions(self, action: str | None = None, role: str | None = None) -> list[ActionEntry]:
+        with self._lock:
+            return [e for e in self._actions.values()
+                    if e.ref() is not None and (action is None or e.service == action)
+                    and (role is None or e.role == role)]
+
+    def actions_in_forked_child(self) -> list[ActionEntry]:
+        """Every action entry, without the lock (see publishers_in_forked_child)."""
+        return list(self._actions.values())
+
     def topics(self) -> Iterator[str]:
         seen = {e.topic for e in self.publishers()} | {e.topic for e in self.subscriptions()}
         return iter(sorted(seen))
@@ -276,4 +333,5 @@ class Registry:
             "publishers": [e.describe() for e in self.publishers()],
             "subscriptions": [e.describe() for e in self.subscriptions()],
             "services": [e.describe() for e in self.services()],
+            "actions": [e.describe() for e in self.actions()],
         }

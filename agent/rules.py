@@ -20,7 +20,7 @@ from .schedules import finite_number, values_of
 
 # What every agent counts per fault (the ack of a removal carries them).
 COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained",
-                 "duplicated", "reordered")
+                 "duplicated", "reordered", "rejected", "aborted")
 
 # delay_messages: the most a topic may be held (nested delays add), and its exit's drain.
 MAX_TOTAL_DELAY_MS = 60_000
@@ -157,6 +157,13 @@ def _check_limit_bandwidth(params: Mapping[str, Any]) -> None:
         raise ValueError(f"queue must be within [0, {MAX_BANDWIDTH_QUEUE}], got {queue!r}")
 
 
+def _check_abort(params: Mapping[str, Any]) -> None:
+    after = _number(params, "after_ms")
+    if not 0 <= after <= MAX_TOTAL_DELAY_MS:
+        raise ValueError(f"after_ms must be within [0, {MAX_TOTAL_DELAY_MS}], got "
+                         f"{params.get('after_ms')!r}")
+
+
 def _check_delays_on_topic(spec: FaultSpec, delays: list[FaultSpec]) -> None:
     total = sum(held_ms(s.params) for s in delays) + held_ms(spec.params)
     if total > MAX_TOTAL_DELAY_MS:
@@ -171,8 +178,9 @@ class KindRules:
     ``check_params`` raises ValueError naming a parameter out of bounds; ``check_topic``
     (optional) checks a new fault against the open ones of its kind on its topic.
     ``endpoint`` is what the kind's faults name and sit on: ``"topic"`` (publishers or
-    subscriptions) or ``"service"`` (servers or clients; the spec's ``topic`` is then the
-    service's name). Both sides route on it, never on the kind's name.
+    subscriptions), ``"service"`` (servers or clients; the spec's ``topic`` is then the
+    service's name) or ``"action"`` (action servers or clients; ``topic`` is the
+    action's name). Both sides route on it, never on the kind's name.
     """
 
     kind: str
@@ -198,14 +206,22 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
               check_topic=_check_delays_on_topic, endpoint="service"),
     KindRules("corrupt_responses", max_per_topic=4, check_params=_check_corrupt,
               endpoint="service"),
+    # On actions: goals rejected or aborted, feedback dropped, results held.
+    KindRules("reject_goals", max_per_topic=8, check_params=_check_seeded, endpoint="action"),
+    KindRules("abort_goals", max_per_topic=4, check_params=_check_abort, endpoint="action"),
+    KindRules("drop_feedback", max_per_topic=8, check_params=_check_seeded, endpoint="action"),
+    KindRules("delay_results", max_per_topic=8, check_params=_check_delay,
+              check_topic=_check_delays_on_topic, endpoint="action"),
 )}
 
 # Where a fault on each kind of endpoint can sit (``FaultSpec.placement``).
-PLACEMENTS = {"topic": ("publisher", "subscriber"), "service": ("server", "client")}
+PLACEMENTS = {"topic": ("publisher", "subscriber"), "service": ("server", "client"),
+              "action": ("action_server", "action_client")}
 
 
 def endpoint_of(kind: str) -> str:
-    """``"topic"`` or ``"service"``: what faults of ``kind`` name (see ``KindRules``)."""
+    """``"topic"``, ``"service"`` or ``"action"``: what faults of ``kind`` name
+    (see ``KindRules``)."""
     return rules_for(kind).endpoint
 
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import patches, protocol
+from .action_routing import ActionRouting
 from .fault_table import FaultTable
 from .publish_hook import PublishHooks, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry, ServiceEntry
@@ -44,7 +45,7 @@ _agent: Agent | None = None
 _agent_lock = threading.Lock()
 
 
-class Agent:
+class Agent(ActionRouting):
     """Everything the agent does inside one host process."""
 
     def __init__(self, endpoint: str, session_id: str, secret: bytes, *,

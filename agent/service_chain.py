@@ -23,11 +23,11 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
-from collections.abc import Callable, Coroutine
-from typing import Any
+from collections.abc import Callable, Coroutine, Iterable
+from typing import Any, TypeVar
 
 from . import interceptors
-from .interceptors import CONSUMED, RequestKey, ServiceStage
+from .interceptors import CONSUMED, RequestKey, ServiceStage, StageLifecycle
 from .registry import Registry, ServiceEntry
 from .topic_chain import Deferred, EventSink, InstalledFault, TopicChain
 
@@ -46,6 +46,18 @@ def request_key(request: Any, seq: int) -> RequestKey:
     return f"request:{digest}", seq
 
 
+StageT = TypeVar("StageT", bound=StageLifecycle)
+
+
+def group_by_stage(faults: Iterable[InstalledFault], stages: Iterable[StageT]
+                   ) -> tuple[tuple[StageT, tuple[InstalledFault, ...]], ...]:
+    """Each of ``stages`` with its kind's faults that apply in this process (in order;
+    stages without any left out)."""
+    here = [f for f in faults if f.here]
+    grouped = ((stage, tuple(f for f in here if f.spec.kind == stage.kind)) for stage in stages)
+    return tuple((stage, found) for stage, found in grouped if found)
+
+
 async def _nothing() -> None:
     return None
 
@@ -61,9 +73,7 @@ class ServiceChain(TopicChain):
         self.deferrals: dict[int, Deferred] = {}
 
     def rebuild(self) -> None:
-        grouped = ((stage, tuple(f for f in self.faults if f.spec.kind == stage.kind and f.here))
-                   for stage in interceptors.service_stages())
-        self.service_stages = tuple((stage, faults) for stage, faults in grouped if faults)
+        self.service_stages = group_by_stage(self.faults, interceptors.service_stages())
         self.stages = ()  # no topic stage runs here; the line's overflow looks at these
         self.holding = tuple(f for stage, faults in self.service_stages if stage.holds
                              for f in faults)
@@ -177,7 +187,12 @@ class ServiceChain(TopicChain):
 
 def attach(registry: Registry, chain: TopicChain, role: str, active: bool) -> None:
     """Put ``chain`` on (or take it off) this process's ``role`` endpoints of its service."""
-    for entry in registry.services(chain.topic, role):
+    attach_entries(registry.services(chain.topic, role), chain, active)
+
+
+def attach_entries(entries: Iterable[ServiceEntry], chain: TopicChain, active: bool) -> None:
+    """Put ``chain`` on (or take it off) ``entries``."""
+    for entry in entries:
         if active:
             entry.interceptor = chain
         elif entry.interceptor is chain:

@@ -21,19 +21,24 @@ from .errors import (
     MutatorError,
     RemoteMutatorError,
 )
+from .faults.abort_goals import abort_goals
+from .faults.action_block import ActionFaultHandle, UnknownActionError
 from .faults.block import FaultHandle
 from .faults.corrupt import corrupt_topic
 from .faults.corrupt_responses import corrupt_responses
 from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
 from .faults.delay_responses import delay_responses
+from .faults.delay_results import delay_results
 from .faults.drop import drop_messages
+from .faults.drop_feedback import drop_feedback
 from .faults.drop_requests import drop_requests
 from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
 from .faults.limit_bandwidth import limit_bandwidth
 from .faults.limit_rate import limit_rate
 from .faults.pause import NodePausedHandle, pause_node
+from .faults.reject_goals import reject_goals
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
 from .launch import NodeProcess, launch
@@ -41,6 +46,7 @@ from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_service_name, validate_topic_name
 
 __all__ = [
+    "ActionFaultHandle",
     "AgentInfo",
     "BarrierTimeout",
     "Capture",
@@ -60,13 +66,17 @@ __all__ = [
     "RemoteMutatorError",
     "ServiceFaultHandle",
     "Steps",
+    "UnknownActionError",
     "UnknownServiceError",
     "__version__",
+    "abort_goals",
     "corrupt_responses",
     "corrupt_topic",
     "current_coordinator",
     "delay_messages",
     "delay_responses",
+    "delay_results",
+    "drop_feedback",
     "drop_messages",
     "drop_requests",
     "duplicate_messages",
@@ -77,6 +87,7 @@ __all__ = [
     "mcap_capture",
     "pause_node",
     "ramp",
+    "reject_goals",
     "reorder_messages",
     "steps",
     "validate_node_name",

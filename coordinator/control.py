@@ -56,6 +56,8 @@ class AgentInfo:
     came_up: bool = False  # it reported a node at some point (its process came up)
     # Service servers and clients (``role``: "server" or "client").
     services: list[dict[str, Any]] = field(default_factory=list)
+    # Action servers and clients (``role``: "server" or "client"; ``action``: the name).
+    actions: list[dict[str, Any]] = field(default_factory=list)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -69,6 +71,7 @@ class AgentInfo:
         self.has_state = True
         self.came_up = self.came_up or bool(self.nodes)
         self.services = list(body.get("services", []))
+        self.actions = list(body.get("actions", []))
 
     def update_faults(self, body: dict[str, Any]) -> None:
         """Take the faults ``body`` (a state or a command's ack) describes, unless this

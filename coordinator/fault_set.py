@@ -29,6 +29,7 @@ from .events import Event, FaultInstalled, FaultMoved, FaultRemoved
 from .faults.counters import FaultCounters
 from .faults.placement import (
     PlacementWatch,
+    action_placement_for,
     covering_agents,
     placement_for,
     service_placement_for,
@@ -69,6 +70,18 @@ class GraphPublishers(Protocol):
     def publishers(self, topic: str) -> list[dict[str, Any]]: ...
 
     def service_servers(self, service: str) -> list[dict[str, Any]]: ...
+
+    def action_servers(self, action: str) -> list[dict[str, Any]]: ...
+
+
+# The endpoints whose faults sit at their servers or clients: how to ask the graph who
+# serves one, and the placement from that (``KindRules.endpoint``).
+_SERVED_PLACEMENTS: dict[str, tuple[
+        Callable[[GraphPublishers, str], list[dict[str, Any]]],
+        Callable[[str, list[dict[str, Any]], list[AgentInfo]], str]]] = {
+    "service": (lambda graph, name: graph.service_servers(name), service_placement_for),
+    "action": (lambda graph, name: graph.action_servers(name), action_placement_for),
+}
 
 
 @dataclass
@@ -134,11 +147,12 @@ class FaultSet:
         (server) of it keeps ``current``: a discovery glitch, or every publisher gone, is
         no reason to move (a move uninstalls the faults where they act)."""
         agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
-        if endpoint == "service":
-            servers = self._graph.service_servers(topic)
+        if endpoint in _SERVED_PLACEMENTS:
+            servers_of, placement_for_servers = _SERVED_PLACEMENTS[endpoint]
+            servers = servers_of(self._graph, topic)
             if current is not None and not servers:
                 return current
-            return service_placement_for(topic, servers, agents)
+            return placement_for_servers(topic, servers, agents)
         publishers = self._graph.publishers(topic)
         if current is not None and not publishers:
             return current

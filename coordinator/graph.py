@@ -123,6 +123,29 @@ class GraphView:
                 servers.append({"node": fully_qualified(name, namespace)})
         return servers
 
+    def actions(self) -> dict[str, list[str]]:
+        """Every action name on the graph (servers' and clients'), with its types."""
+        from rclpy.action.graph import get_action_names_and_types
+
+        return {name: list(types) for name, types in get_action_names_and_types(self._node)}
+
+    def action_servers(self, action: str) -> list[dict[str, Any]]:
+        """The nodes serving ``action`` (``node`` each), asked node by node as
+        :meth:`service_servers` does."""
+        from rclpy.action.graph import get_action_server_names_and_types_by_node
+
+        servers = []
+        for name, namespace in self._node.get_node_names_and_namespaces():
+            if name.startswith("_faultplane"):
+                continue
+            try:
+                served = get_action_server_names_and_types_by_node(self._node, name, namespace)
+            except Exception:  # the node left between the two reads
+                continue
+            if any(a == action for a, _ in served):
+                servers.append({"node": fully_qualified(name, namespace)})
+        return servers
+
     def topics(self) -> dict[str, list[str]]:
         return {name: list(types) for name, types in self._node.get_topic_names_and_types()}
 

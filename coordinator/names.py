@@ -47,3 +47,8 @@ def validate_node_name(node: object) -> str:
 def validate_service_name(service: object) -> str:
     """``service`` if it is a valid fully-qualified service name, else ValueError/TypeError."""
     return _validate("service", service)
+
+
+def validate_action_name(action: object) -> str:
+    """``action`` if it is a valid fully-qualified action name, else ValueError/TypeError."""
+    return _validate("action", action)

@@ -18,7 +18,10 @@ bottom of this file (and its entry in ``faultplane_agent.rules.KINDS``).
 
 A kind on services is a ``ServiceStage`` (``endpoint = "service"``, usually on
 ``BaseServiceStage``): it sees a service chain's requests and responses
-(``faultplane_agent.service_chain``) instead of a topic's messages.
+(``faultplane_agent.service_chain``) instead of a topic's messages. A kind on actions is
+an ``ActionStage`` (``endpoint = "action"``, usually on ``BaseActionStage``): it sees an
+action chain's goals, their acceptance, feedback and results
+(``faultplane_agent.action_chain``).
 """
 
 from __future__ import annotations
@@ -27,8 +30,9 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, cast
 
 if TYPE_CHECKING:
+    from ..action_chain import ActionChain
     from ..protocol import FaultSpec
-    from ..registry import PublisherEntry, ServiceEntry, SubscriptionEntry
+    from ..registry import ActionEntry, PublisherEntry, ServiceEntry, SubscriptionEntry
     from ..service_chain import ServiceChain
     from ..topic_chain import InstalledFault, TopicChain
 
@@ -65,6 +69,9 @@ class Several:
 # A service request or response's key: the client's identity and its request number.
 RequestKey = tuple[str, int]
 Send = Callable[[Any], None]
+# An accepted goal's abort: ``abort(go)`` ends it ABORTED in its executor's thread if it
+# is still active and ``go()`` (called there, just before) says so.
+Abort = Callable[[Callable[[], bool]], None]
 
 
 class StageLifecycle(Protocol):
@@ -99,6 +106,29 @@ class ServiceStage(StageLifecycle, Protocol):
                     entry: ServiceEntry, key: RequestKey, response: Any, send: Send) -> Any:
         """Before it is sent (or reaches the client's future): the response, or ``CONSUMED``
         (dropped, or taken over: the stage calls ``send`` itself later)."""
+
+
+class ActionStage(StageLifecycle, Protocol):
+    """One fault kind's work in an action chain: goals, acceptance, feedback, results."""
+
+    def on_goal(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                entry: ActionEntry, key: RequestKey, goal: Any) -> Any:
+        """Before the goal callback (or the client's send): the goal, or ``CONSUMED`` (the
+        client sees it rejected)."""
+
+    def on_accepted(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                    entry: ActionEntry, key: RequestKey, abort: Abort) -> None:
+        """The goal was accepted (its response sent, or received): ``abort`` can end it."""
+
+    def on_feedback(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                    entry: ActionEntry, key: RequestKey, feedback: Any) -> Any:
+        """Before it is published (or reaches the feedback callback): the feedback, or
+        ``CONSUMED``. ``key``: the goal's key's text and the feedback's number in it."""
+
+    def on_result(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                  entry: ActionEntry, result: Any, send: Send) -> Any:
+        """Before it is sent (or completes the client's result future): the result, or
+        ``CONSUMED`` (taken over: the stage calls ``send`` itself later)."""
 
 
 class Stage(StageLifecycle, Protocol):
@@ -143,6 +173,28 @@ class BaseServiceStage(BaseStage):
         return response
 
 
+class BaseActionStage(BaseStage):
+    """Defaults for an action stage: everything passes through."""
+
+    endpoint: ClassVar[str] = "action"
+
+    def on_goal(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                entry: ActionEntry, key: RequestKey, goal: Any) -> Any:
+        return goal
+
+    def on_accepted(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                    entry: ActionEntry, key: RequestKey, abort: Abort) -> None:
+        return None
+
+    def on_feedback(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                    entry: ActionEntry, key: RequestKey, feedback: Any) -> Any:
+        return feedback
+
+    def on_result(self, chain: ActionChain, faults: Sequence[InstalledFault],
+                  entry: ActionEntry, result: Any, send: Send) -> Any:
+        return result
+
+
 _stages: dict[str, StageLifecycle] = {}
 
 
@@ -176,21 +228,58 @@ def service_stages() -> tuple[ServiceStage, ...]:
     return tuple(cast("ServiceStage", s) for s in _of_endpoint("service"))
 
 
+def action_stages() -> tuple[ActionStage, ...]:
+    """Every registered action stage, in chain order."""
+    return tuple(cast("ActionStage", s) for s in _of_endpoint("action"))
+
+
 # The built-in kinds (each registers itself).
 from . import (  # noqa: E402
+    abort_goals,
     corrupt,
     corrupt_responses,
     delay,
     delay_responses,
+    delay_results,
     drop,
+    drop_feedback,
     drop_requests,
     duplicate,
     limit_bandwidth,
     limit_rate,
+    reject_goals,
     reorder,
 )
 
-__all__ = ["CONSUMED", "BaseServiceStage", "BaseStage", "Defer", "ServiceStage", "Several",
-           "Stage", "StageLifecycle", "corrupt", "corrupt_responses", "delay",
-           "delay_responses", "drop", "drop_requests", "duplicate", "limit_bandwidth",
-           "limit_rate", "register", "reorder", "service_stages", "stage_for", "stages"]
+__all__ = [
+    "CONSUMED",
+    "Abort",
+    "ActionStage",
+    "BaseActionStage",
+    "BaseServiceStage",
+    "BaseStage",
+    "Defer",
+    "ServiceStage",
+    "Several",
+    "Stage",
+    "StageLifecycle",
+    "abort_goals",
+    "action_stages",
+    "corrupt",
+    "corrupt_responses",
+    "delay",
+    "delay_responses",
+    "delay_results",
+    "drop",
+    "drop_feedback",
+    "drop_requests",
+    "duplicate",
+    "limit_bandwidth",
+    "limit_rate",
+    "register",
+    "reject_goals",
+    "reorder",
+    "service_stages",
+    "stage_for",
+    "stages",
+]

@@ -47,11 +47,12 @@ class DropStage(BaseStage):
 
 
 def drop_if_any(chain: TopicChain | ServiceChain, faults: Sequence[InstalledFault], msg: Any,
-                chooses: Callable[[SeededChoice], int | bool]) -> Any:
-    """``CONSUMED`` if a fault's choice ``chooses`` the message (counted once, by it)."""
+                chooses: Callable[[SeededChoice], int | bool], counter: str = "dropped") -> Any:
+    """``CONSUMED`` if a fault's choice ``chooses`` the message (counted once, by it, as
+    ``counter``)."""
     for f in faults:
         if chooses(f.state):
-            if chain.count(f, "seen", "dropped"):
+            if chain.count(f, "seen", counter):
                 return CONSUMED
         else:
             chain.count(f, "seen")

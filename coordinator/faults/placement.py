@@ -59,10 +59,25 @@ def service_placement_for(service: str, graph_servers: Iterable[Mapping[str, Any
     """
     announced = {s["node"] for agent in agents for s in agent.services
                  if s.get("service") == service and s.get("role") == "server"}
+    return "server" if _all_served_by_agents(graph_servers, announced) else "client"
+
+
+def action_placement_for(action: str, graph_servers: Iterable[Mapping[str, Any]],
+                         agents: Iterable[AgentInfo]) -> str:
+    """``action_server`` when every node serving ``action`` has an agent, else
+    ``action_client`` (as :func:`service_placement_for`)."""
+    announced = {a["node"] for agent in agents for a in agent.actions
+                 if a.get("action") == action and a.get("role") == "server"}
+    return ("action_server" if _all_served_by_agents(graph_servers, announced)
+            else "action_client")
+
+
+def _all_served_by_agents(graph_servers: Iterable[Mapping[str, Any]],
+                          announced: set[str]) -> bool:
     # The graph's per-node reads can miss a node for a moment: an announced server
     # counts as serving, so such a miss never moves the faults to the clients.
     serving = {p["node"] for p in graph_servers} | announced
-    return "server" if serving and serving <= announced else "client"
+    return bool(serving) and serving <= announced
 
 
 def covering_agents(connected: Iterable[AgentInfo], lost: Iterable[AgentInfo],

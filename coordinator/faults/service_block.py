@@ -20,7 +20,8 @@ _NODE_SERVICE_SUFFIXES = ("/describe_parameters", "/get_parameter_types", "/get_
                           "/get_type_description")
 
 
-def _listed(names: set[str]) -> str:
+def listed_names(names: set[str]) -> str:
+    """The names for an error message: sorted, rclpy's per-node services left out, 20."""
     shown = sorted(n for n in names if not n.endswith(_NODE_SERVICE_SUFFIXES))
     more = f", ... ({len(shown) - 20} more)" if len(shown) > 20 else ""
     return f"{', '.join(shown[:20]) or 'none'}{more}"
@@ -46,13 +47,17 @@ class ServiceFaultBlock(FaultBlock):
                            time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
         if service in known:
             return
+        if service in coord.graph.actions() or "/_action/" in service:
+            raise ValueError(f"{service!r} is an action or part of one, not a service: "
+                             f"{self.kind} faults services (for an action use reject_goals, "
+                             f"abort_goals, drop_feedback or delay_results on its name)")
         if service in coord.graph.topics() or any(service in a.topics() for a in coord.agents()):
             raise ValueError(f"{service!r} is a topic, not a service: {self.kind} faults "
                              f"services (for a topic use drop_messages, delay_messages or "
                              f"corrupt_topic)")
         raise UnknownServiceError(f"service {service!r} is unknown: no node on the ROS graph or "
                                   f"in an agent serves or calls it (services: "
-                                  f"{_listed(known)})")
+                                  f"{listed_names(known)})")
 
 
 class UnknownServiceError(LookupError, ValueError):
