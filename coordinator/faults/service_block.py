@@ -36,8 +36,10 @@ class ServiceFaultBlock(FaultBlock):
 
     def check_target(self, coord: Coordinator) -> None:
         """LookupError (a ValueError too) if no node serves or calls the service; a clear
-        ValueError if the name is a topic's."""
+        ValueError if the name is a topic's, an action's or one of an action's services."""
         service = self.spec.topic
+        if "/_action/" in service:  # an action's services are rcl's, not rclpy Services
+            raise self._an_action(service)
 
         def known_services() -> set[str]:
             return set(coord.graph.services()) | {
@@ -47,10 +49,8 @@ class ServiceFaultBlock(FaultBlock):
                            time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
         if service in known:
             return
-        if service in coord.graph.actions() or "/_action/" in service:
-            raise ValueError(f"{service!r} is an action or part of one, not a service: "
-                             f"{self.kind} faults services (for an action use reject_goals, "
-                             f"abort_goals, drop_feedback or delay_results on its name)")
+        if service in coord.graph.actions():
+            raise self._an_action(service)
         if service in coord.graph.topics() or any(service in a.topics() for a in coord.agents()):
             raise ValueError(f"{service!r} is a topic, not a service: {self.kind} faults "
                              f"services (for a topic use drop_messages, delay_messages or "
@@ -58,6 +58,12 @@ class ServiceFaultBlock(FaultBlock):
         raise UnknownServiceError(f"service {service!r} is unknown: no node on the ROS graph or "
                                   f"in an agent serves or calls it (services: "
                                   f"{listed_names(known)})")
+
+
+    def _an_action(self, service: str) -> ValueError:
+        return ValueError(f"{service!r} is an action or part of one, not a service: "
+                          f"{self.kind} faults services (for an action use reject_goals, "
+                          f"abort_goals, drop_feedback or delay_results on its name)")
 
 
 class UnknownServiceError(LookupError, ValueError):
