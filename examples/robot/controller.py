@@ -2,13 +2,15 @@
 
 Publishes geometry_msgs/Twist on /cmd_vel_nav at 20 Hz: 0.5 m/s forward while the
 nearest range ahead (±30°) is over 1 m, zero otherwise. The safety watchdog turns it into
-/cmd_vel. Plain rclpy: knows nothing of faultplane.
+/cmd_vel. Docks on request through the /dock action (docking.py). Plain rclpy: knows
+nothing of faultplane.
 """
 
 import math
 import sys
 
 import rclpy
+from docking import Docking  # next to this script
 from geometry_msgs.msg import Twist
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
@@ -24,6 +26,7 @@ class Controller(Node):
         self.pub = self.create_publisher(Twist, "/cmd_vel_nav", 10)
         self.create_subscription(LaserScan, "/scan", self.on_scan, 10)
         self.create_timer(0.05, self.tick)
+        self.docking = Docking(self)
 
     def on_scan(self, scan: LaserScan) -> None:
         ahead = []
