@@ -107,6 +107,27 @@ def kill_step(robot: RobotProbe) -> Outcome:
                    observed, passed, recovery)
 
 
+def dock_step() -> Outcome:
+    """The docking requirement; its station (examples/robot/dock_graph.py) launched for it."""
+    from examples.robot.dock_graph import DockProbe, dock_server_process
+    from faultplane import current_coordinator, delay_results
+
+    launch(current_coordinator(), [dock_server_process()], timeout=60)
+    probe = DockProbe(current_coordinator())
+    try:
+        outcome = None
+        if probe.wait_connected(30) and probe.wait_docking(30):
+            with delay_results("/dock", 30_000):
+                outcome = probe.dock(timeout=7.0)
+    finally:
+        probe.close()
+    passed = outcome is not None and outcome[0] == "gave_up timeout" and outcome[1] <= 5.0
+    return Outcome("gives up docking within 5 s when the dock action never answers",
+                   "delay_results /dock 30 s", "gave up ≤ 5 s",
+                   f"{outcome[0]} after {outcome[1]:.1f} s" if outcome else "never gave up",
+                   passed, outcome[1] if outcome else None)
+
+
 def campaign(robot: RobotProbe) -> list[tuple[str, Callable[[], Outcome]]]:
     return [
         ("drives when all is well", lambda: Outcome(
@@ -128,6 +149,7 @@ def campaign(robot: RobotProbe) -> list[tuple[str, Callable[[], Outcome]]]:
             "moving ≥ 90 % of 3 s", lambda: drop_messages("/scan", 0.3, seed=7),
             keeps_moving)),
         ("driver killed", lambda: kill_step(robot)),
+        ("dock silent", dock_step),
     ]
 
 

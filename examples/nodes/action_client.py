@@ -13,7 +13,7 @@ asks each accepted goal's result, waits until every goal has its answer and resu
 acceptance to its result; feedback: the numbers of the feedback messages received),
 then ``FILE.done``, and spins on until ended. Continuous mode: one goal at a time,
 each given --timeout-s for its answer and result, appending
-``<time ns> <n> <ok|rejected|lost|status <s>>``.
+``<time ns> <n> <ok|rejected|lost|status<s>> <ms from the send to the result>``.
 """
 
 import argparse
@@ -147,7 +147,8 @@ def run_continuous(client: ActionClient, args) -> None:  # type: ignore[no-untyp
                 outcome = "ok"
             else:
                 outcome = f"status{goal.result.status}"
-            out.write(f"{time.time_ns()} {n} {outcome}\n")
+            took_ms = (time.monotonic() - goal.sent) * 1000
+            out.write(f"{time.time_ns()} {n} {outcome} {took_ms:.3f}\n")
             if not finished:
                 time.sleep(0.05)
 

@@ -88,6 +88,16 @@ class DockProbe:
             time.sleep(0.01)
         return None
 
+    def wait_docking(self, timeout: float = 30.0) -> bool:
+        """Until an attempt docks (the controller's action client has found the station)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            outcome = self.dock(timeout=max(0.1, deadline - time.monotonic()))
+            if outcome is not None and outcome[0] == "docked":
+                return True
+            time.sleep(0.2)  # "gave_up no_server": discovery is still under way
+        return False
+
     def close(self) -> None:
         self._executor.shutdown(timeout_sec=1.0)
         self._node.destroy_node()

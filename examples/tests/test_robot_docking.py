@@ -26,10 +26,7 @@ GIVE_UP_BOUND_S = 5.0
 def dock(faultplane: Coordinator) -> Iterator[DockProbe]:
     probe = DockProbe(faultplane)
     assert probe.wait_connected(30), "the controller never connected to the dock probe"
-    outcome = probe.dock(timeout=30)  # the controller's action client found the server
-    while outcome is not None and outcome[0] == "gave_up no_server":
-        outcome = probe.dock(timeout=30)
-    assert outcome is not None and outcome[0] == "docked", f"no docking at start: {outcome}"
+    assert probe.wait_docking(30), f"no docking at start: {probe.reports[-3:]}"
     yield probe
     probe.close()
 
