@@ -34,7 +34,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from graphs import PYTHON, cpu_seconds, example_node, wait_until
+from graphs import (
+    PYTHON,
+    added_over_baseline,
+    example_node,
+    served_phase_samples,
+    wait_until,
+)
 from report import Report, summarize
 
 from faultplane import Coordinator, abort_goals, delay_results, drop_feedback, reject_goals
@@ -104,8 +110,6 @@ def main() -> None:
     cycles, phase_s = (1, 1.0) if args.quick else (4, 3.0)
     report = Report("actions", "Action faults: cost per goal, result delay accuracy",
                     quick=args.quick)
-    times: dict[str, list[float]] = {phase: [] for phase in PHASES}
-    cpu: dict[str, float] = dict.fromkeys(PHASES, 0.0)  # server CPU s in the phase
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         log = Path(tmp) / "goals.txt"
         server = coord.spawn([PYTHON, example_node("action_server.py"), "--action", ACTION,
@@ -120,36 +124,11 @@ def main() -> None:
             for agent in coord.agents() for a in agent.actions), 30,
             "the server on the graph and in its agent (the placement is decided from both)")
         wait_until(lambda: len(goals(log, 0, time.time_ns())) >= 20, 30, "goals succeeded")
-        names = list(PHASES)
-        for cycle in range(cycles):
-            for phase in names if cycle % 2 == 0 else names[::-1]:
-                make = PHASES[phase]
-                if make is None:
-                    t0, cpu0 = time.time_ns(), cpu_seconds([server.pid])
-                    time.sleep(phase_s)
-                    times[phase] += goals(log, t0, time.time_ns())
-                    cpu[phase] += cpu_seconds([server.pid]) - cpu0
-                    continue
-                with make() as handle:
-                    if handle.placement != "action_server":
-                        raise RuntimeError(f"{phase} sits at the {handle.placement}s")
-                    # The goal under way at entry was not faulted whole: skip 0.2 s.
-                    time.sleep(0.2)
-                    t0, cpu0 = time.time_ns(), cpu_seconds([server.pid])
-                    time.sleep(phase_s)
-                    times[phase] += goals(log, t0, time.time_ns())
-                    cpu[phase] += cpu_seconds([server.pid]) - cpu0
+        times, cpu = served_phase_samples(PHASES, "action_server", server.pid,
+                                           lambda t0, t1: goals(log, t0, t1), cycles, phase_s)
 
     base = summarize(times["none"])
-    base_cpu_us = cpu["none"] / max(len(times["none"]), 1) * 1e6
-    rows, summary = [], {}
-    for phase, values in times.items():
-        stats = summarize(values)
-        cpu_us = cpu[phase] / max(len(values), 1) * 1e6
-        summary[phase] = dict(stats, server_cpu_us=cpu_us, added_cpu_us=cpu_us - base_cpu_us,
-                              added_latency_us=(stats["p50"] - base["p50"]) * 1000)
-        rows.append([phase, stats["n"], stats["p50"], stats["p99"], cpu_us,
-                     cpu_us - base_cpu_us, summary[phase]["added_latency_us"]])
+    rows, summary = added_over_baseline(times, cpu)
     report.table("per goal: client's send to result (ms), server CPU (µs), added over the "
                  "unfaulted baseline (µs)",
                  ["phase", "goals", "p50 ms", "p99 ms", "server CPU µs", "added CPU µs",

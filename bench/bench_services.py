@@ -33,7 +33,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from graphs import PYTHON, cpu_seconds, example_node, wait_until
+from graphs import (
+    PYTHON,
+    added_over_baseline,
+    example_node,
+    served_phase_samples,
+    wait_until,
+)
 from report import Report, summarize
 
 from faultplane import Coordinator, corrupt_responses, delay_responses, drop_requests
@@ -111,8 +117,6 @@ def main() -> None:
     cycles, phase_s = (1, 1.0) if args.quick else (4, 3.0)
     report = Report("services", "11. Service faults: cost per request, delay accuracy",
                     quick=args.quick)
-    latencies: dict[str, list[float]] = {phase: [] for phase in PHASES}
-    cpu: dict[str, float] = dict.fromkeys(PHASES, 0.0)  # server CPU s in the phase
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         log = Path(tmp) / "calls.txt"
         server = coord.spawn([PYTHON, example_node("service_server.py"), "--service", SERVICE,
@@ -127,36 +131,11 @@ def main() -> None:
             for a in coord.agents() for s in a.services), 30,
             "the server on the graph and in its agent (the placement is decided from both)")
         wait_until(lambda: len(calls(log, 0, time.time_ns())) >= 20, 30, "calls answered")
-        names = list(PHASES)
-        for cycle in range(cycles):
-            for phase in names if cycle % 2 == 0 else names[::-1]:
-                make = PHASES[phase]
-                if make is None:
-                    t0, cpu0 = time.time_ns(), cpu_seconds([server.pid])
-                    time.sleep(phase_s)
-                    latencies[phase] += calls(log, t0, time.time_ns())
-                    cpu[phase] += cpu_seconds([server.pid]) - cpu0
-                    continue
-                with make() as handle:
-                    if handle.placement != "server":
-                        raise RuntimeError(f"{phase} sits at the {handle.placement}s")
-                    # The call under way at entry was not faulted whole: skip 0.2 s.
-                    time.sleep(0.2)
-                    t0, cpu0 = time.time_ns(), cpu_seconds([server.pid])
-                    time.sleep(phase_s)
-                    latencies[phase] += calls(log, t0, time.time_ns())
-                    cpu[phase] += cpu_seconds([server.pid]) - cpu0
+        latencies, cpu = served_phase_samples(PHASES, "server", server.pid,
+                                           lambda t0, t1: calls(log, t0, t1), cycles, phase_s)
 
     base = summarize(latencies["none"])
-    base_cpu_us = cpu["none"] / max(len(latencies["none"]), 1) * 1e6
-    rows, summary = [], {}
-    for phase, values in latencies.items():
-        stats = summarize(values)
-        cpu_us = cpu[phase] / max(len(values), 1) * 1e6
-        summary[phase] = dict(stats, server_cpu_us=cpu_us, added_cpu_us=cpu_us - base_cpu_us,
-                              added_latency_us=(stats["p50"] - base["p50"]) * 1000)
-        rows.append([phase, stats["n"], stats["p50"], stats["p99"], cpu_us,
-                     cpu_us - base_cpu_us, summary[phase]["added_latency_us"]])
+    rows, summary = added_over_baseline(latencies, cpu)
     report.table("per request: client round trip (ms), server CPU (µs), added over the "
                  "unfaulted baseline (µs)",
                  ["phase", "calls", "p50 ms", "p99 ms", "server CPU µs", "added CPU µs",

@@ -6,6 +6,7 @@ Node scripts live in ``bench/nodes/`` (benchmark-only nodes) and ``examples/node
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import tempfile
@@ -133,3 +134,52 @@ def probe_fault_rounds(phases: Mapping[str, Callable[[], Any] | None], topic: st
             raise RuntimeError(f"fault_probe failed:\n{child.log_tail(30)}")
         rounds: list[dict[str, Any]] = json.loads(out.read_text())["rounds"]
     return rounds, counters
+
+
+def served_phase_samples(phases: Mapping[str, Callable[[], Any] | None], placement: str,
+                         server_pid: int, read: Callable[[int, int], list[float]],
+                         cycles: int, phase_s: float
+                         ) -> tuple[dict[str, list[float]], dict[str, float]]:
+    """A client's samples and the server's CPU seconds per phase, while this process
+    cycles ``phases`` (a service's or an action's; None: no fault).
+
+    Each phase's block is open ``phase_s`` after a 0.2 s settling (the call or goal under
+    way at entry was not faulted whole), the order reversed every other cycle; it must
+    sit at ``placement``. ``read(t0_ns, t1_ns)``: the samples (ms) completed in between.
+    """
+    samples: dict[str, list[float]] = {phase: [] for phase in phases}
+    cpu: dict[str, float] = dict.fromkeys(phases, 0.0)
+    names = list(phases)
+    for cycle in range(cycles):
+        for phase in names if cycle % 2 == 0 else names[::-1]:
+            make = phases[phase]
+            block = contextlib.nullcontext() if make is None else make()
+            with block as handle:
+                if handle is not None:
+                    if handle.placement != placement:
+                        raise RuntimeError(f"{phase} sits at the {handle.placement}s")
+                    time.sleep(0.2)
+                t0, cpu0 = time.time_ns(), cpu_seconds([server_pid])
+                time.sleep(phase_s)
+                samples[phase] += read(t0, time.time_ns())
+                cpu[phase] += cpu_seconds([server_pid]) - cpu0
+    return samples, cpu
+
+
+def added_over_baseline(samples: dict[str, list[float]], cpu: dict[str, float]
+                        ) -> tuple[list[list[Any]], dict[str, dict[str, float]]]:
+    """Per phase: its samples' n, p50, p99, the server's CPU µs per sample, and the CPU µs
+    and p50 µs added over the ``"none"`` phase; as table rows and as a summary."""
+    from report import summarize
+
+    base = summarize(samples["none"])
+    base_cpu_us = cpu["none"] / max(len(samples["none"]), 1) * 1e6
+    rows, summary = [], {}
+    for phase, values in samples.items():
+        stats = summarize(values)
+        cpu_us = cpu[phase] / max(len(values), 1) * 1e6
+        summary[phase] = dict(stats, server_cpu_us=cpu_us, added_cpu_us=cpu_us - base_cpu_us,
+                              added_latency_us=(stats["p50"] - base["p50"]) * 1000)
+        rows.append([phase, stats["n"], stats["p50"], stats["p99"], cpu_us,
+                     cpu_us - base_cpu_us, summary[phase]["added_latency_us"]])
+    return rows, summary
