@@ -206,6 +206,20 @@ def test_delay_results_holds_each_result_ms_not_the_goal_response(
     assert fault.counters.total["delayed"] == 20
 
 
+def test_nodes_narrow_an_action_fault_to_some_clients(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """At client placement (a server without an agent), ``nodes=`` picks the client
+    whose goals are rejected; the other's all succeed, and are counted nowhere."""
+    graph = ActionGraph(faultplane, tmp_path, "/narrow_act", server_agent=False)
+    first, second = graph.client(10, deadline_s=30.0), graph.client(10, deadline_s=30.0)
+    with reject_goals("/narrow_act", 1.0, nodes=["/act_client1"]) as fault:
+        assert fault.placement == "action_client"
+        narrowed, other = graph.run(*first), graph.run(*second)
+    assert [o.answer for o in narrowed] == ["rejected"] * 10
+    assert [(o.answer, o.status) for o in other] == [("accepted", SUCCEEDED)] * 10
+    assert fault.counters.total["rejected"] == fault.counters.total["seen"] == 10
+
+
 def test_action_faults_refuse_bad_input_with_nothing_installed(
         faultplane: Coordinator, tmp_path: Path) -> None:
     """Every bad-input row of docs/reliability.md's action table."""
