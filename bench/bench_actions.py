@@ -37,9 +37,11 @@ from typing import Any
 from graphs import (
     PYTHON,
     added_over_baseline,
+    answered_in,
     example_node,
     served_phase_samples,
     wait_until,
+    with_one_fault,
 )
 from report import Report, summarize
 
@@ -58,34 +60,16 @@ PHASES: dict[str, Callable[[], Any] | None] = {
 }
 
 
-def goals(path: Path, t0_ns: int, t1_ns: int) -> list[float]:
-    """Times (ms, send to result) of the goals that succeeded within [t0_ns, t1_ns]."""
-    out = []
-    for line in path.read_text().splitlines() if path.exists() else []:
-        parts = line.split(" ")
-        if len(parts) >= 4 and parts[2] == "ok" and t0_ns <= int(parts[0]) <= t1_ns:
-            out.append(float(parts[3]))
-    return out
-
-
 def chain_cost_us(kind: str | None, params: dict[str, Any], n: int) -> float:
     """µs per goal of the agent's chain work for one fault of ``kind`` (None: none)."""
     from test_msgs.action import Fibonacci
 
-    from faultplane_agent import interceptors
     from faultplane_agent.action_chain import ActionChain
-    from faultplane_agent.protocol import FaultSpec
     from faultplane_agent.registry import ActionEntry
     from faultplane_agent.service_chain import request_key
-    from faultplane_agent.topic_chain import InstalledFault
 
-    chain = ActionChain(ACTION, "action_server", lambda event: None)
-    if kind is not None:
-        spec = FaultSpec("bench", kind, ACTION, params, placement="action_server")
-        fault = InstalledFault(spec, state=interceptors.stage_for(kind).build(spec, None))
-        interceptors.stage_for(kind).installed(chain, fault)
-        chain.faults.append(fault)
-        chain.rebuild()
+    chain = with_one_fault(ActionChain(ACTION, "action_server", lambda event: None), kind,
+                           params)
     entry = ActionEntry("/bench_server", ACTION, "test_msgs/action/Fibonacci", 0, "server",
                         weakref.ref(chain))
     goal, feedback = Fibonacci.Goal(order=5), Fibonacci.Feedback(sequence=[1])
@@ -123,9 +107,9 @@ def main() -> None:
             a["action"] == ACTION and a["role"] == "server"
             for agent in coord.agents() for a in agent.actions), 30,
             "the server on the graph and in its agent (the placement is decided from both)")
-        wait_until(lambda: len(goals(log, 0, time.time_ns())) >= 20, 30, "goals succeeded")
+        wait_until(lambda: len(answered_in(log, 0, time.time_ns())) >= 20, 30, "goals succeeded")
         times, cpu = served_phase_samples(PHASES, "action_server", server.pid,
-                                           lambda t0, t1: goals(log, t0, t1), cycles, phase_s)
+                                           lambda t0, t1: answered_in(log, t0, t1), cycles, phase_s)
 
     base = summarize(times["none"])
     rows, summary = added_over_baseline(times, cpu)

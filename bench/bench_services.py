@@ -36,9 +36,11 @@ from typing import Any
 from graphs import (
     PYTHON,
     added_over_baseline,
+    answered_in,
     example_node,
     served_phase_samples,
     wait_until,
+    with_one_fault,
 )
 from report import Report, summarize
 
@@ -61,16 +63,6 @@ PHASES: dict[str, Callable[[], Any] | None] = {
 }
 
 
-def calls(path: Path, t0_ns: int, t1_ns: int) -> list[float]:
-    """Latencies (ms) of the calls answered within [t0_ns, t1_ns]."""
-    out = []
-    for line in path.read_text().splitlines() if path.exists() else []:
-        parts = line.split(" ")
-        if len(parts) >= 4 and parts[2] == "ok" and t0_ns <= int(parts[0]) <= t1_ns:
-            out.append(float(parts[3]))
-    return out
-
-
 def chain_cost_us(kind: str | None, params: dict[str, Any], n: int) -> float:
     """µs per request of the agent's chain work for one fault of ``kind`` (None: none)."""
     import base64
@@ -80,19 +72,12 @@ def chain_cost_us(kind: str | None, params: dict[str, Any], n: int) -> float:
     from std_srvs.srv import SetBool
 
     from faultplane_agent import interceptors
-    from faultplane_agent.protocol import FaultSpec
     from faultplane_agent.registry import ServiceEntry
     from faultplane_agent.service_chain import ServiceChain, request_key
-    from faultplane_agent.topic_chain import InstalledFault
 
-    chain = ServiceChain(SERVICE, "server", lambda event: None)
-    if kind is not None:
-        spec = FaultSpec("bench", kind, SERVICE, params, placement="server")
-        blob = base64.b64encode(cloudpickle.dumps(_identity)).decode()
-        fault = InstalledFault(spec, state=interceptors.stage_for(kind).build(spec, blob))
-        interceptors.stage_for(kind).installed(chain, fault)
-        chain.faults.append(fault)
-        chain.rebuild()
+    blob = base64.b64encode(cloudpickle.dumps(_identity)).decode()
+    chain = with_one_fault(ServiceChain(SERVICE, "server", lambda event: None), kind, params,
+                           blob)
     entry = ServiceEntry("/bench_server", SERVICE, "std_srvs/srv/SetBool", 0, "server",
                          weakref.ref(chain))
     request, response = SetBool.Request(data=True), SetBool.Response(success=True)
@@ -130,9 +115,9 @@ def main() -> None:
             s["service"] == SERVICE and s["role"] == "server"
             for a in coord.agents() for s in a.services), 30,
             "the server on the graph and in its agent (the placement is decided from both)")
-        wait_until(lambda: len(calls(log, 0, time.time_ns())) >= 20, 30, "calls answered")
+        wait_until(lambda: len(answered_in(log, 0, time.time_ns())) >= 20, 30, "calls answered")
         latencies, cpu = served_phase_samples(PHASES, "server", server.pid,
-                                           lambda t0, t1: calls(log, t0, t1), cycles, phase_s)
+                                           lambda t0, t1: answered_in(log, t0, t1), cycles, phase_s)
 
     base = summarize(latencies["none"])
     rows, summary = added_over_baseline(latencies, cpu)

@@ -183,3 +183,32 @@ def added_over_baseline(samples: dict[str, list[float]], cpu: dict[str, float]
         rows.append([phase, stats["n"], stats["p50"], stats["p99"], cpu_us,
                      cpu_us - base_cpu_us, summary[phase]["added_latency_us"]])
     return rows, summary
+
+
+def answered_in(path: Path, t0_ns: int, t1_ns: int) -> list[float]:
+    """The ms of a continuous example client's answered calls or succeeded goals within
+    [t0_ns, t1_ns] (its lines: ``<time ns> <n> ok <ms> ...``)."""
+    out = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        parts = line.split(" ")
+        if len(parts) >= 4 and parts[2] == "ok" and t0_ns <= int(parts[0]) <= t1_ns:
+            out.append(float(parts[3]))
+    return out
+
+
+def with_one_fault(chain: Any, kind: str | None, params: dict[str, Any],
+                   mutator_blob: str | None = None) -> Any:
+    """``chain`` (a service's or an action's, for an in-process benchmark) with one
+    fault of ``kind`` installed as an agent would (None: none)."""
+    from faultplane_agent import interceptors
+    from faultplane_agent.protocol import FaultSpec
+    from faultplane_agent.topic_chain import InstalledFault
+
+    if kind is not None:
+        spec = FaultSpec("bench", kind, chain.topic, params, placement=chain.placement)
+        stage = interceptors.stage_for(kind)
+        fault = InstalledFault(spec, state=stage.build(spec, mutator_blob))
+        stage.installed(chain, fault)
+        chain.faults.append(fault)
+        chain.rebuild()
+    return chain

@@ -8,13 +8,11 @@ chain (``faultplane_agent.action_chain``).
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from ..coordinator import Coordinator
-from ..graph import poll_graph
-from .block import UNKNOWN_TOPIC_GRACE_S, FaultBlock, FaultHandle
-from .service_block import listed_names
+from .block import FaultBlock, FaultHandle
+from .service_block import is_a_topic, known_names, listed_names
 
 # The services and topics an action is made of: ``<action>/_action/<part>``.
 ACTION_PARTS = "/_action/"
@@ -36,8 +34,7 @@ class ActionFaultBlock(FaultBlock):
             return set(coord.graph.actions()) | {
                 a["action"] for agent in coord.agents() for a in agent.actions}
 
-        known = poll_graph(known_actions, lambda names: action in names,
-                           time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
+        known = known_names(known_actions, action)
         if action in known:
             return
         if ACTION_PARTS in action:
@@ -49,7 +46,7 @@ class ActionFaultBlock(FaultBlock):
             raise ValueError(f"{action!r} is a service, not an action: {self.kind} faults "
                              f"actions (for a service use drop_requests, delay_responses or "
                              f"corrupt_responses)")
-        if action in coord.graph.topics() or any(action in a.topics() for a in coord.agents()):
+        if is_a_topic(coord, action):
             raise ValueError(f"{action!r} is a topic, not an action: {self.kind} faults "
                              f"actions (for a topic use drop_messages, delay_messages or "
                              f"corrupt_topic)")

@@ -8,6 +8,7 @@ the clients (``placement.service_placement_for``) and the agents build a service
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 from ..coordinator import Coordinator
@@ -18,6 +19,18 @@ from .block import UNKNOWN_TOPIC_GRACE_S, FaultBlock, FaultHandle
 _NODE_SERVICE_SUFFIXES = ("/describe_parameters", "/get_parameter_types", "/get_parameters",
                           "/list_parameters", "/set_parameters", "/set_parameters_atomically",
                           "/get_type_description")
+
+
+def known_names(read: Callable[[], set[str]], name: str) -> set[str]:
+    """The names ``read()`` gives, read again until ``name`` is among them (discovery may
+    lag) or for ``UNKNOWN_TOPIC_GRACE_S``."""
+    return poll_graph(read, lambda names: name in names,
+                      time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
+
+
+def is_a_topic(coord: Coordinator, name: str) -> bool:
+    """Whether ``name`` is a topic on the graph or in an agent."""
+    return name in coord.graph.topics() or any(name in a.topics() for a in coord.agents())
 
 
 def listed_names(names: set[str]) -> str:
@@ -45,13 +58,12 @@ class ServiceFaultBlock(FaultBlock):
             return set(coord.graph.services()) | {
                 s["service"] for a in coord.agents() for s in a.services}
 
-        known = poll_graph(known_services, lambda names: service in names,
-                           time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
+        known = known_names(known_services, service)
         if service in known:
             return
         if service in coord.graph.actions():
             raise self._an_action(service)
-        if service in coord.graph.topics() or any(service in a.topics() for a in coord.agents()):
+        if is_a_topic(coord, service):
             raise ValueError(f"{service!r} is a topic, not a service: {self.kind} faults "
                              f"services (for a topic use drop_messages, delay_messages or "
                              f"corrupt_topic)")

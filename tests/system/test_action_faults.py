@@ -7,11 +7,7 @@ server (it has an agent) and at the clients (a server without an agent).
 
 from __future__ import annotations
 
-import json
-import signal
 import statistics
-import textwrap
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,9 +26,9 @@ from faultplane import (
 )
 from faultplane_agent.seeded import SeededChoice
 from faultplane_agent.service_chain import request_key
-from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, wait_until
-from tests.system.test_reliability import assert_nothing_installed, session_env
+from tests.system.coordinator_sigkill import restored_after_sigkill
+from tests.system.test_reliability import assert_nothing_installed
 
 pytestmark = pytest.mark.system
 
@@ -273,56 +269,18 @@ def test_action_faults_refuse_bad_input_with_nothing_installed(
     assert_nothing_installed(faultplane)
 
 
-# A coordinator in its own process, SIGKILLed by the test while every goal of /fs_act is
-# rejected.
-COORDINATOR_PROCESS = textwrap.dedent("""
-    import json, pathlib, sys, threading, time
-    from faultplane import Coordinator, reject_goals
-    run = pathlib.Path(sys.argv[1])
-    coord = Coordinator(run_dir=run, in_process_agent=False).start()
-    (run / "ready").write_text("1")
-    coord.wait_for(json.loads(sys.argv[2]), timeout=60)
-    reject_goals("/fs_act", 1.0).__enter__()
-    (run / "installed").write_text(str(time.time_ns()))
-    threading.Event().wait()
-""")
-
-
 def test_coordinator_sigkilled_mid_block_restores_normal_actions(tmp_path: Path) -> None:
-    run_dir, script, logs = tmp_path / "run", tmp_path / "coordinator_process.py", tmp_path
-    script.write_text(COORDINATOR_PROCESS)
-    goals = tmp_path / "fs_act_client.txt"
-
-    def lines() -> list[list[str]]:
-        return [line.split(" ") for line in goals.read_text().splitlines()] \
-            if goals.exists() else []
-
-    with detached_processes(logs) as detached:
-        popen = detached.popen
-        coordinator = popen([PYTHON, str(script), str(run_dir),
-                             json.dumps(["/fs_act_server", "/fs_act_client"])], "coordinator")
-        wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
-        env = session_env(run_dir)
-        procs = [popen([PYTHON, node_script("action_server.py"), "--action", "/fs_act",
-                        "--name", "fs_act_server"], "fs_act_server", env),
-                 popen([PYTHON, node_script("action_client.py"), "--action", "/fs_act",
-                        "--name", "fs_act_client", "--out", str(goals), "--continuous",
-                        "--timeout-s", "0.5"], "fs_act_client", env)]
-        installed_file = run_dir / "installed"
-        wait_until(installed_file.exists, 90, "the coordinator process to open its block")
-        installed_ns = int(installed_file.read_text())
-        # (A goal under way at the install may still be accepted: skip 0.6 s.)
-        during = wait_until(lambda: len(in_block := [
-            p for p in lines() if int(p[0]) > installed_ns + 600_000_000]) >= 3 and in_block,
-            30, "three goals in the block")
-        assert all(p[2] == "rejected" for p in during), during[:3]
-        killed_ns = time.time_ns()
-        coordinator.send_signal(signal.SIGKILL)
-        coordinator.wait(10)
-        succeeded = wait_until(lambda: [p for p in lines() if int(p[0]) > killed_ns
-                                        and p[2] == "ok"], 10,
-                               "a goal that succeeds after the coordinator's SIGKILL")
-        restored_ms = (int(succeeded[0][0]) - killed_ns) / 1e6
-        print(f"actions restored {restored_ms:.0f} ms after the coordinator's SIGKILL")
-        assert restored_ms < 3000
-        assert all(p.poll() is None for p in procs), "a node died"
+    """A coordinator process rejecting every goal of /fs_act is SIGKILLed: the next goal
+    succeeds (within 3 s)."""
+    restored_ms = restored_after_sigkill(
+        tmp_path, 'reject_goals("/fs_act", 1.0)', {
+            "fs_act_server": [PYTHON, node_script("action_server.py"), "--action", "/fs_act",
+                              "--name", "fs_act_server"],
+            "fs_act_client": [PYTHON, node_script("action_client.py"), "--action", "/fs_act",
+                              "--name", "fs_act_client", "--out",
+                              str(tmp_path / "goals.txt"), "--continuous",
+                              "--timeout-s", "0.5"]},
+        tmp_path / "goals.txt", faulted="rejected",
+        settle_s=0.6)  # a goal under way at the install may still be accepted
+    print(f"actions restored {restored_ms:.0f} ms after the coordinator's SIGKILL")
+    assert restored_ms < 3000

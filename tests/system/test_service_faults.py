@@ -7,11 +7,7 @@ rclpy nodes in their own processes, on test_msgs/srv/BasicTypes and std_srvs/srv
 from __future__ import annotations
 
 import contextlib
-import json
-import signal
-import textwrap
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,9 +26,9 @@ from faultplane import (
 )
 from faultplane_agent.seeded import SeededChoice
 from faultplane_agent.service_chain import request_key
-from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, wait_until
-from tests.system.test_reliability import assert_nothing_installed, session_env
+from tests.system.coordinator_sigkill import restored_after_sigkill
+from tests.system.test_reliability import assert_nothing_installed
 
 pytestmark = pytest.mark.system
 
@@ -299,56 +295,17 @@ def test_service_faults_refuse_bad_input_with_nothing_installed(
     assert_nothing_installed(faultplane)
 
 
-# A coordinator in its own process, SIGKILLed by the test while a drop of every request
-# to /fs_svc is open.
-COORDINATOR_PROCESS = textwrap.dedent("""
-    import json, pathlib, sys, threading, time
-    from faultplane import Coordinator, drop_requests
-    run = pathlib.Path(sys.argv[1])
-    coord = Coordinator(run_dir=run, in_process_agent=False).start()
-    (run / "ready").write_text("1")
-    coord.wait_for(json.loads(sys.argv[2]), timeout=60)
-    drop_requests("/fs_svc", 1.0).__enter__()
-    (run / "installed").write_text(str(time.time_ns()))
-    threading.Event().wait()
-""")
-
-
 def test_coordinator_sigkilled_mid_block_restores_normal_service(tmp_path: Path) -> None:
-    run_dir, script, logs = tmp_path / "run", tmp_path / "coordinator_process.py", tmp_path
-    script.write_text(COORDINATOR_PROCESS)
+    """A coordinator process dropping every request to /fs_svc is SIGKILLed: the next call
+    is answered (within 2.5 s)."""
     calls = tmp_path / "fs_client.txt"
-
-    def lines() -> list[list[str]]:
-        return [line.split(" ") for line in calls.read_text().splitlines()] \
-            if calls.exists() else []
-
-    with detached_processes(logs) as detached:
-        popen = detached.popen
-        coordinator = popen([PYTHON, str(script), str(run_dir),
-                             json.dumps(["/fs_server", "/fs_client"])], "coordinator")
-        wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
-        env = session_env(run_dir)
-        procs = [popen([PYTHON, node_script("service_server.py"), "--service", "/fs_svc",
-                       "--type", "setbool", "--name", "fs_server"], "fs_server", env),
-                 popen([PYTHON, node_script("service_client.py"), "--service", "/fs_svc",
-                        "--type", "setbool", "--name", "fs_client", "--out", str(calls),
-                        "--continuous", "--timeout-s", "0.3"], "fs_client", env)]
-        installed_file = run_dir / "installed"
-        wait_until(installed_file.exists, 90, "the coordinator process to open its block")
-        installed_ns = int(installed_file.read_text())
-        # (A call under way at the install may still be answered: skip 0.4 s.)
-        during = wait_until(lambda: len(in_block := [
-            p for p in lines() if int(p[0]) > installed_ns + 400_000_000]) >= 3 and in_block,
-            30, "three calls in the block")
-        assert all(p[2] == "lost" for p in during), during[:3]
-        killed_ns = time.time_ns()
-        coordinator.send_signal(signal.SIGKILL)
-        coordinator.wait(10)
-        answered = wait_until(lambda: [p for p in lines() if int(p[0]) > killed_ns
-                                       and p[2] == "ok"], 10,
-                              "an answered request after the coordinator's SIGKILL")
-        restored_ms = (int(answered[0][0]) - killed_ns) / 1e6
-        print(f"service restored {restored_ms:.0f} ms after the coordinator's SIGKILL")
-        assert restored_ms < 2500
-        assert all(p.poll() is None for p in procs), "a node died"
+    restored_ms = restored_after_sigkill(
+        tmp_path, 'drop_requests("/fs_svc", 1.0)', {
+            "fs_server": [PYTHON, node_script("service_server.py"), "--service", "/fs_svc",
+                          "--type", "setbool", "--name", "fs_server"],
+            "fs_client": [PYTHON, node_script("service_client.py"), "--service", "/fs_svc",
+                          "--type", "setbool", "--name", "fs_client", "--out", str(calls),
+                          "--continuous", "--timeout-s", "0.3"]},
+        calls, faulted="lost", settle_s=0.4)  # a call under way at the install may be answered
+    print(f"service restored {restored_ms:.0f} ms after the coordinator's SIGKILL")
+    assert restored_ms < 2500
