@@ -1,11 +1,12 @@
 """A plain rclpy action server (test_msgs/action/Fibonacci) that knows nothing of faultplane.
 
 Usage: action_server.py --action /fib [--name server] [--feedback K] [--step-ms S]
-                        [--out FILE] [--ros-args ...]
+                        [--settle-ms W] [--out FILE] [--ros-args ...]
 
 Accepts every goal. Its execute callback publishes K feedback messages (the i-th carries
 ``sequence=[i]``), S ms apart, stopping early once ``goal_handle.is_active`` is False,
-then succeeds with ``sequence=[order, K]``. With --out it appends ``goal <order> <time ns>``
+then, W ms later, succeeds with ``sequence=[order, K]`` (feedback and result travel
+apart, and rclpy's client drops a goal's feedback that arrives after its result). With --out it appends ``goal <order> <time ns>``
 at the goal callback and ``ended <order> <active|inactive> <time ns>`` when the execute
 callback ends (``inactive``: it found its goal ended by someone else). Goals run in
 parallel (a multithreaded executor). Exits on SIGINT/SIGTERM.
@@ -31,6 +32,7 @@ def main() -> None:
     parser.add_argument("--name", default="server")
     parser.add_argument("--feedback", type=int, default=0)
     parser.add_argument("--step-ms", type=float, default=0.0)
+    parser.add_argument("--settle-ms", type=float, default=0.0)
     parser.add_argument("--out")
     args = parser.parse_args(argv[1:])
     rclpy.init(args=sys.argv)
@@ -50,6 +52,8 @@ def main() -> None:
             goal_handle.publish_feedback(Fibonacci.Feedback(sequence=[i]))
             if args.step_ms:
                 time.sleep(args.step_ms / 1000)
+        if args.settle_ms:
+            time.sleep(args.settle_ms / 1000)
         active = goal_handle.is_active
         if out is not None:
             out.write(f"ended {order} {'active' if active else 'inactive'} {time.time_ns()}\n")

@@ -53,12 +53,14 @@ class ActionGraph:
     """An action server (with or without an agent) and batch clients of its action."""
 
     def __init__(self, coord: Coordinator, tmp: Path, action: str, *, server_agent: bool,
-                 feedback: int = 0, step_ms: float = 0.0, name: str = "act_server") -> None:
+                 feedback: int = 0, step_ms: float = 0.0, settle_ms: float = 0.0,
+                 name: str = "act_server") -> None:
         self.coord, self.tmp, self.action = coord, tmp, action
         self.log = tmp / f"{name}.txt"
         coord.spawn([PYTHON, node_script("action_server.py"), "--action", action, "--name",
                      name, "--feedback", str(feedback), "--step-ms", str(step_ms),
-                     "--out", str(self.log)], agent=server_agent)
+                     "--settle-ms", str(settle_ms), "--out", str(self.log)],
+                    agent=server_agent)
         coord.wait_for_graph([f"/{name}"], 60)
         if server_agent:
             coord.wait_for([f"/{name}"], 60)
@@ -163,8 +165,10 @@ def test_drop_feedback_drops_the_seeded_feedback_exactly(
     """30 goals of 20 feedback each at rate 0.25 (seed 5): exactly the seeded ones
     (keyed on the goal's key and the feedback's number) are lost, 0.25 ± 0.06 of 600."""
     count, per_goal, rate, seed = 30, 20, 0.25, 5
+    # The result 300 ms after the last feedback: rclpy drops feedback that arrives after
+    # its goal's result, and the two travel apart.
     graph = ActionGraph(faultplane, tmp_path, "/fb_act", server_agent=server_agent,
-                        feedback=per_goal, step_ms=3)
+                        feedback=per_goal, step_ms=3, settle_ms=300)
     start, out = graph.client(count, deadline_s=60.0)
     with drop_feedback("/fb_act", rate, seed=seed) as fault:
         outcomes = graph.run(start, out)
@@ -174,10 +178,7 @@ def test_drop_feedback_drops_the_seeded_feedback_exactly(
         key_text = "{}#{}".format(*goal_key(o.n))
         kept = [i for i in range(1, per_goal + 1) if not choice.chooses_key(key_text, i)]
         assert o.status == SUCCEEDED
-        if server_agent:
-            assert o.feedback == kept, o.n
-        else:  # at a client: the n-th received, as the server sent them all
-            assert o.feedback == kept, o.n
+        assert o.feedback == kept, o.n  # at a client: the n-th received (none lost)
         dropped += per_goal - len(kept)
     assert abs(dropped / (count * per_goal) - rate) <= 0.06
     assert fault.counters.total["dropped"] == dropped
