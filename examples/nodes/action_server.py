@@ -6,10 +6,11 @@ Usage: action_server.py --action /fib [--name server] [--feedback K] [--step-ms 
 Accepts every goal. Its execute callback publishes K feedback messages (the i-th carries
 ``sequence=[i]``), S ms apart, stopping early once ``goal_handle.is_active`` is False,
 then, W ms later, succeeds with ``sequence=[order, K]`` (feedback and result travel
-apart, and rclpy's client drops a goal's feedback that arrives after its result). With --out it appends ``goal <order> <time ns>``
-at the goal callback and ``ended <order> <active|inactive> <time ns>`` when the execute
-callback ends (``inactive``: it found its goal ended by someone else). Goals run in
-parallel (a multithreaded executor). Exits on SIGINT/SIGTERM.
+apart, and rclpy's client drops a goal's feedback that arrives after its result). With
+--out it appends ``goal <order> <time ns>`` at the goal callback and
+``ended <order> <active|inactive> <time ns>`` when the execute callback ends
+(``inactive``: it found its goal ended by someone else). Goals run in parallel (a
+multithreaded executor). Exits on SIGINT/SIGTERM.
 """
 
 import argparse
