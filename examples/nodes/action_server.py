@@ -1,7 +1,7 @@
 """A plain rclpy action server (test_msgs/action/Fibonacci) that knows nothing of faultplane.
 
 Usage: action_server.py --action /fib [--name server] [--feedback K] [--step-ms S]
-                        [--settle-ms W] [--out FILE] [--ros-args ...]
+                        [--settle-ms W] [--never-execute] [--out FILE] [--ros-args ...]
 
 Accepts every goal. Its execute callback publishes K feedback messages (the i-th carries
 ``sequence=[i]``), S ms apart, stopping early once ``goal_handle.is_active`` is False,
@@ -10,7 +10,8 @@ apart, and rclpy's client drops a goal's feedback that arrives after its result)
 --out it appends ``goal <order> <time ns>`` at the goal callback and
 ``ended <order> <active|inactive> <time ns>`` when the execute callback ends
 (``inactive``: it found its goal ended by someone else). Goals run in parallel (a
-multithreaded executor). Exits on SIGINT/SIGTERM.
+multithreaded executor). With --never-execute accepted goals are never executed (its
+handle-accepted callback keeps them ACCEPTED). Exits on SIGINT/SIGTERM.
 """
 
 import argparse
@@ -34,6 +35,7 @@ def main() -> None:
     parser.add_argument("--feedback", type=int, default=0)
     parser.add_argument("--step-ms", type=float, default=0.0)
     parser.add_argument("--settle-ms", type=float, default=0.0)
+    parser.add_argument("--never-execute", action="store_true")
     parser.add_argument("--out")
     args = parser.parse_args(argv[1:])
     rclpy.init(args=sys.argv)
@@ -64,7 +66,9 @@ def main() -> None:
 
     # Deep queues: a test client sends hundreds of goals at once.
     deep = QoSProfile(depth=1000)
-    ActionServer(node, Fibonacci, args.action, execute, goal_callback=goal_callback,
+    accepted = {"handle_accepted_callback": lambda _goal_handle: None} \
+        if args.never_execute else {}
+    ActionServer(node, Fibonacci, args.action, execute, goal_callback=goal_callback, **accepted,
                  callback_group=ReentrantCallbackGroup(), goal_service_qos_profile=deep,
                  result_service_qos_profile=deep, feedback_pub_qos_profile=deep)
     executor = rclpy.executors.MultiThreadedExecutor(num_threads=8)

@@ -54,13 +54,13 @@ class ActionGraph:
 
     def __init__(self, coord: Coordinator, tmp: Path, action: str, *, server_agent: bool,
                  feedback: int = 0, step_ms: float = 0.0, settle_ms: float = 0.0,
-                 name: str = "act_server") -> None:
+                 never_execute: bool = False, name: str = "act_server") -> None:
         self.coord, self.tmp, self.action = coord, tmp, action
         self.log = tmp / f"{name}.txt"
         coord.spawn([PYTHON, node_script("action_server.py"), "--action", action, "--name",
                      name, "--feedback", str(feedback), "--step-ms", str(step_ms),
-                     "--settle-ms", str(settle_ms), "--out", str(self.log)],
-                    agent=server_agent)
+                     "--settle-ms", str(settle_ms), "--out", str(self.log),
+                     *(["--never-execute"] if never_execute else [])], agent=server_agent)
         coord.wait_for_graph([f"/{name}"], 60)
         if server_agent:
             coord.wait_for([f"/{name}"], 60)
@@ -157,6 +157,19 @@ def test_abort_goals_ends_every_accepted_goal_aborted_after_ms(
     assert ended == ({"inactive"} if server_agent else {"active"})
     assert fault.counters.total["aborted"] == 6
     assert fault.counters.total["seen"] == 6
+
+
+def test_abort_goals_ends_a_goal_the_server_never_executed(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """A goal left ACCEPTED (the server's handle-accepted callback never executes it) is
+    aborted too: rcl allows ABORT only from EXECUTING, so the fault moves it there first."""
+    graph = ActionGraph(faultplane, tmp_path, "/idle_act", server_agent=True,
+                        never_execute=True)
+    start, out = graph.client(3, deadline_s=20.0)
+    with abort_goals("/idle_act", after_ms=200) as fault:
+        outcomes = graph.run(start, out)
+    assert [o.status for o in outcomes] == [ABORTED] * 3, [o.__dict__ for o in outcomes]
+    assert fault.counters.total["aborted"] == 3
 
 
 @PLACEMENTS
