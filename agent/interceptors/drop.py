@@ -49,10 +49,11 @@ class DropStage(BaseStage):
 
 
 def drop_if_any(chain: TopicChain | ServiceChain, faults: Sequence[InstalledFault], msg: Any,
-                chooses: Callable[[SeededChoice], int | bool]) -> Any:
-    """``CONSUMED`` if a fault's choice ``chooses`` the message (counted once, by it)."""
+                chooses: Callable[[SeededChoice], int | bool], counter: str = "dropped") -> Any:
+    """``CONSUMED`` if a fault's choice ``chooses`` the message (counted once, by it, as
+    ``counter``)."""
     for f in faults:
-        if chain.count_choice(f, chooses(f.state), "dropped"):
+        if chain.count_choice(f, chooses(f.state), counter):
             return CONSUMED
     return msg
 
