@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from faultplane_agent import bootstrap_dir, protocol
+from faultplane_agent import native as native_layer
 from faultplane_agent.zenoh_link import runtime_environment
 
 AddParser = Callable[..., argparse.ArgumentParser]
@@ -247,8 +248,12 @@ def _check_interpreter(name: str, executable: str, search_path: str | None) -> N
                              f"(#! line)")
 
 
-def run_environment(connection: Connection, base: dict[str, str]) -> dict[str, str]:
-    """``base`` with the run's agent bootstrap, its variables and the graph's environment."""
+def run_environment(connection: Connection, base: dict[str, str], *,
+                    native: bool = False) -> dict[str, str]:
+    """``base`` with the run's agent bootstrap, its variables and the graph's environment.
+
+    ``native``: on rmw_faultplane instead of the Python agent (``--native``).
+    """
     env = dict(base)
     for key, value in connection.graph_env.items():
         if key in CALLER_WINS and env.get(key):
@@ -258,6 +263,12 @@ def run_environment(connection: Connection, base: dict[str, str]) -> dict[str, s
     env[protocol.ENV_ENDPOINT] = connection.endpoint
     env[protocol.ENV_SESSION] = connection.session
     env.update(runtime_environment(env))
+    if native:
+        try:
+            env.update(native_layer.runtime_environment(env))
+        except native_layer.NativeLayerError as exc:
+            raise UsageError(str(exc)) from None
+        return env
     boot = bootstrap_dir()
     path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != boot]
     env["PYTHONPATH"] = os.pathsep.join([boot, *path])
@@ -271,7 +282,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not command:
         raise UsageError("run needs a command: faultplane run -- CMD [ARGS...]")
     connection = _connection(args)
-    env = run_environment(connection, dict(os.environ))
+    env = run_environment(connection, dict(os.environ), native=args.native)
     executable = resolve_command(command[0], env.get("PATH"))
     try:
         os.execve(executable, command, env)
@@ -283,6 +294,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def add_run_command(add_parser: AddParser) -> None:
     run = add_parser("run", help="run a command with the faultplane agent injected")
     _connection_args(run)
+    run.add_argument("--native", action="store_true",
+                     help="run CMD (any executable on rcl: C, C++ or Python) on rmw_faultplane "
+                          "instead of the Python agent")
     run.add_argument("command", nargs=argparse.REMAINDER, help="-- CMD [ARGS...]")
     run.set_defaults(func=cmd_run)
 

@@ -26,6 +26,7 @@ from types import TracebackType
 from typing import IO, Any
 
 import faultplane_agent
+from faultplane_agent import native as native_layer
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import auth_dictionary, runtime_environment
 
@@ -453,13 +454,19 @@ class Coordinator:
                 "tls_config": str(self.tls_file) if self.tls_file else None,
                 "environment": environment}
 
-    def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True) -> dict[str, str]:
+    def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True,
+            native: bool = False) -> dict[str, str]:
         """The environment a child needs to join this run.
 
         ``base`` defaults to this process's environment. With ``agent=False`` the child
-        joins the ROS domain but gets no agent (a publisher "outside faultplane").
+        joins the ROS domain but gets no agent (a publisher "outside faultplane"). With
+        ``native=True`` it runs on rmw_faultplane (any executable on rcl: C, C++ or
+        Python; see docs/architecture.md, "The native layer") instead of the Python
+        agent: the ROS libraries on ``LD_LIBRARY_PATH``, libpython and the shim preloaded.
         """
         self._require_started()
+        if not isinstance(native, bool):
+            raise TypeError(f"native must be a bool, got {type(native).__name__}")
         env = dict(os.environ if base is None else base)
         for key in (protocol.ENV_ENDPOINT, protocol.ENV_SESSION, protocol.ENV_SECRET,
                     protocol.ENV_SECRET_FILE, protocol.ENV_TLS_CONFIG):
@@ -473,7 +480,9 @@ class Coordinator:
             env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE")
         bootstrap = faultplane_agent.bootstrap_dir()
         path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != bootstrap]
-        if agent:
+        if native:
+            env.update(native_layer.runtime_environment(env))
+        if agent and not native:
             env["PYTHONPATH"] = os.pathsep.join([bootstrap, *path])
             env[protocol.ENV_ENDPOINT] = self.endpoint
             env[protocol.ENV_SESSION] = self.session_id
@@ -490,7 +499,7 @@ class Coordinator:
 
     # ------------------------------------------------------------------ processes
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
-              respawn_delay: float = 1.0, agent: bool = True,
+              respawn_delay: float = 1.0, agent: bool = True, native: bool = False,
               env: Mapping[str, str] | None = None, inherit_env: bool = True,
               cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
         """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
@@ -501,7 +510,8 @@ class Coordinator:
         run's own variables (:meth:`env`) are added. Output goes to
         ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is restarted
         ``respawn_delay`` seconds after each exit, like launch_ros ``Node(respawn=True)``;
-        every run gets an agent and the active faults.
+        every run gets an agent and the active faults. With ``native=True`` the child runs
+        on rmw_faultplane (:meth:`env`): any executable on rcl, a C or C++ node too.
         """
         self._require_started()
         assert self._launcher is not None
@@ -510,9 +520,9 @@ class Coordinator:
         if not isinstance(inherit_env, bool):
             raise TypeError(f"inherit_env must be a bool, got {type(inherit_env).__name__}")
         base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
-        return self._launcher.spawn(argv, self.env(base, agent=agent), name=name,
-                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd,
-                                    agent=agent)
+        return self._launcher.spawn(argv, self.env(base, agent=agent, native=native),
+                                    name=name, respawn=respawn, respawn_delay=respawn_delay,
+                                    cwd=cwd, agent=agent and not native)
 
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""

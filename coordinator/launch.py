@@ -17,7 +17,9 @@ class NodeProcess:
 
     ``nodes`` are the fully-qualified names it hosts: launching waits for them on Zenoh
     (through the process's agent) and on the ROS graph; with ``agent=False`` on the ROS
-    graph only.
+    graph only. ``native=True`` runs it on rmw_faultplane (any executable on rcl, see
+    ``Coordinator.env``); its nodes are waited for on the ROS graph (the native layer has
+    no control path yet).
     """
 
     argv: Sequence[str]
@@ -26,6 +28,7 @@ class NodeProcess:
     respawn: bool = False
     respawn_delay: float = 1.0
     agent: bool = True
+    native: bool = False
 
 
 def launch(coordinator: Coordinator, processes: Sequence[NodeProcess],
@@ -35,10 +38,11 @@ def launch(coordinator: Coordinator, processes: Sequence[NodeProcess],
         if not isinstance(spec, NodeProcess):
             raise TypeError(f"expected NodeProcess, got {type(spec).__name__}")
     children = [coordinator.spawn(list(p.argv), name=p.name, respawn=p.respawn,
-                                  respawn_delay=p.respawn_delay, agent=p.agent)
+                                  respawn_delay=p.respawn_delay, agent=p.agent,
+                                  native=p.native)
                 for p in processes]
-    with_agent = [n for p in processes if p.agent for n in p.nodes]
-    without_agent = [n for p in processes if not p.agent for n in p.nodes]
+    with_agent = [n for p in processes if p.agent and not p.native for n in p.nodes]
+    without_agent = [n for p in processes if not p.agent or p.native for n in p.nodes]
     coordinator.wait_for(with_agent, timeout=timeout)
     if without_agent:
         coordinator.wait_for_graph(without_agent, timeout=timeout)

@@ -14,16 +14,30 @@ if ! "$PYTHON" -c 'import sys; assert sys.version_info >= (3, 11)' >/dev/null 2>
     exit 1
 fi
 
+SUDO=""
+if [ "$(id -u)" != 0 ]; then SUDO=sudo; fi
+APT_UPDATED=""
+apt_install() {
+    if [ -z "$APT_UPDATED" ]; then $SUDO apt-get update -qq; APT_UPDATED=1; fi
+    $SUDO apt-get install -y -qq "$@"
+}
+
 if [ ! -x .venv/bin/python ]; then
     if ! "$PYTHON" -m venv .venv 2>/dev/null; then
         # Debian and Ubuntu ship venv separately (python3.11-venv, python3.12-venv, ...).
         rm -rf .venv
-        SUDO=""
-        if [ "$(id -u)" != 0 ]; then SUDO=sudo; fi
-        $SUDO apt-get update -qq
-        $SUDO apt-get install -y -qq "$(basename "$PYTHON")-venv"
+        apt_install "$(basename "$PYTHON")-venv"
         "$PYTHON" -m venv .venv
     fi
 fi
+# rmw_faultplane (native/) and the native tests' C nodes need a C compiler.
+if ! command -v cc >/dev/null 2>&1 || ! command -v nm >/dev/null 2>&1; then
+    apt_install gcc libc6-dev binutils
+fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[wheels,test]"
+# The first install builds faultplane before the ROS wheels are in, so without the rmw
+# headers the shim is skipped (setup.py); build it now that they are there.
+if [ ! -f agent/native/librmw_faultplane.so ]; then
+    .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+fi

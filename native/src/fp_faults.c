@@ -1,0 +1,131 @@
+/* See fp_faults.h. One mutex over the table: taken only when some fault is installed
+ * (fp_active_faults is read first, without it). */
+#include "fp_faults.h"
+
+#include <pthread.h>
+#include <stdatomic.h>
+#include <string.h>
+
+#include "fp_seeded.h"
+
+static struct fp_fault table[FP_MAX_FAULTS];
+static pthread_mutex_t table_lock = PTHREAD_MUTEX_INITIALIZER;
+static atomic_int active;
+static uint64_t next_serial = 1;
+
+static void copy_name(char * to, const char * from, size_t size)
+{
+  strncpy(to, from, size - 1);
+  to[size - 1] = '\0';
+}
+
+static struct fp_fault * find(const char * id)
+{
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind != FP_KIND_NONE && strcmp(table[i].id, id) == 0) {
+      return &table[i];
+    }
+  }
+  return NULL;
+}
+
+int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
+  long long salt)
+{
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = find(id);
+  for (int i = 0; slot == NULL && i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind == FP_KIND_NONE) {
+      slot = &table[i];
+      atomic_fetch_add(&active, 1);
+    }
+  }
+  if (slot == NULL) {
+    pthread_mutex_unlock(&table_lock);
+    return -1;
+  }
+  memset(slot, 0, sizeof *slot);
+  copy_name(slot->id, id, sizeof slot->id);
+  copy_name(slot->topic, topic, sizeof slot->topic);
+  slot->seed = seed;
+  slot->salt = salt;
+  slot->threshold = fp_threshold(rate, &slot->all);
+  slot->serial = next_serial++;
+  slot->kind = FP_KIND_DROP;
+  pthread_mutex_unlock(&table_lock);
+  return 0;
+}
+
+int fp_remove_fault(const char * id, uint64_t * seen, uint64_t * dropped)
+{
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = find(id);
+  if (slot != NULL) {
+    *seen = slot->seen;
+    *dropped = slot->dropped;
+    slot->kind = FP_KIND_NONE;
+    atomic_fetch_sub(&active, 1);
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL;
+}
+
+int fp_clear_faults(void)
+{
+  int removed = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind != FP_KIND_NONE) {
+      table[i].kind = FP_KIND_NONE;
+      ++removed;
+    }
+  }
+  atomic_store(&active, 0);
+  pthread_mutex_unlock(&table_lock);
+  return removed;
+}
+
+int fp_fault_counters(const char * id, uint64_t * seen, uint64_t * dropped)
+{
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = find(id);
+  if (slot != NULL) {
+    *seen = slot->seen;
+    *dropped = slot->dropped;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL;
+}
+
+int fp_active_faults(void)
+{
+  return atomic_load_explicit(&active, memory_order_relaxed);
+}
+
+int fp_drop_decision(const char * topic, const char * identity, uint64_t seq,
+  uint64_t * bases, uint64_t * serials)
+{
+  int dropped = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != FP_KIND_DROP || strcmp(f->topic, topic) != 0) {
+      continue;
+    }
+    if (serials[i] != f->serial) {
+      int ok = 0;
+      bases[i] = fp_identity_base(f->seed, f->topic, f->salt, "", identity, &ok);
+      serials[i] = ok ? f->serial : 0;
+    }
+    f->seen += 1;
+    /* As drop_if_any: the first fault that chooses a message drops (and counts) it; the
+     * faults after it do not see it. */
+    if (fp_chooses(bases[i], seq, f->threshold, f->all)) {
+      f->dropped += 1;
+      dropped = 1;
+      break;
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return dropped;
+}

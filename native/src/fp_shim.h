@@ -1,0 +1,25 @@
+/* What the shim's parts share: the publisher registry and the publish interception. */
+#ifndef FP_SHIM_H_
+#define FP_SHIM_H_
+
+#include <rmw/rmw.h>
+
+#define FP_PASS 0
+#define FP_CONSUMED 1
+
+void fp_say_delegate_error(void);
+
+/* The publisher registry (publishers.c): every publisher with its stable identity
+ * "<node>#<index>" (index: among the node's live publishers on the topic, as the Python
+ * agent's registry numbers them) and its publish sequence number. */
+void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * node,
+  const rosidl_message_type_support_t * type_support);
+void fp_publisher_destroyed(const rmw_publisher_t * publisher);
+
+/* Numbers the publish and runs the publisher's topic faults: FP_CONSUMED when a fault
+ * took the message (dropped, or held for later), FP_PASS to publish it now. Exactly one
+ * of ros_message and serialized is given. */
+int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
+  const rmw_serialized_message_t * serialized);
+
+#endif  /* FP_SHIM_H_ */

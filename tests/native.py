@@ -1,0 +1,28 @@
+"""The C test nodes (native/nodes/*.c), compiled once per test session with the system compiler."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from faultplane_agent import native
+from tests.helpers import ROOT
+
+C_NODES = ROOT / "native" / "nodes"
+
+
+def c_node(name: str, build_dir: Path) -> str:
+    """The path of C node ``name`` (``talker``, ``listener``), compiled into ``build_dir``."""
+    output = build_dir / name
+    if not output.exists():
+        native.compile_c_node(C_NODES / f"{name}.c", output)
+    return str(output)
+
+
+def require_native_layer() -> None:
+    """Skip (saying why) where rmw_faultplane is not built."""
+    try:
+        native.library_path()
+    except native.NativeLayerError as exc:
+        pytest.skip(str(exc))

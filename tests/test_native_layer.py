@@ -1,0 +1,72 @@
+"""rmw_faultplane without processes: its exports, and its seeded choice against Python's."""
+
+from __future__ import annotations
+
+import ctypes
+import subprocess
+from collections.abc import Iterator
+
+import pytest
+
+from faultplane_agent import native
+from faultplane_agent.seeded import SeededChoice
+from tests.native import require_native_layer
+
+
+def exported_rmw_functions(library: str) -> set[str]:
+    out = subprocess.run(["nm", "-D", "--defined-only", library], check=True,
+                         capture_output=True, text=True).stdout
+    return {fields[2] for fields in map(str.split, out.splitlines())
+            if len(fields) == 3 and fields[1] == "T" and fields[2].startswith("rmw_")}
+
+
+@pytest.fixture(scope="module")
+def shim() -> Iterator[ctypes.CDLL]:
+    require_native_layer()
+    library = ctypes.CDLL(str(native.library_path()))  # RTLD_LOCAL: nothing interposed here
+    library.fp_identity_base.restype = ctypes.c_uint64
+    library.fp_identity_base.argtypes = [ctypes.c_longlong, ctypes.c_char_p, ctypes.c_longlong,
+                                         ctypes.c_char_p, ctypes.c_char_p,
+                                         ctypes.POINTER(ctypes.c_int)]
+    library.fp_threshold.restype = ctypes.c_uint64
+    library.fp_threshold.argtypes = [ctypes.c_double, ctypes.POINTER(ctypes.c_int)]
+    library.fp_chooses.restype = ctypes.c_int
+    library.fp_chooses.argtypes = [ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint64,
+                                   ctypes.c_int]
+    yield library
+
+
+def test_the_shim_exports_exactly_the_delegates_rmw_functions() -> None:
+    require_native_layer()
+    delegate = native.ros_prefix() / "lib" / f"lib{native.DEFAULT_DELEGATE}.so"
+    ours = exported_rmw_functions(str(native.library_path()))
+    theirs = exported_rmw_functions(str(delegate))
+    assert ours == theirs, (f"missing: {sorted(theirs - ours)}, extra: {sorted(ours - theirs)}")
+
+
+def c_choices(shim: ctypes.CDLL, rate: float, seed: int, topic: str, salt: int,
+              identity: str, count: int) -> list[int]:
+    ok = ctypes.c_int(0)
+    base = shim.fp_identity_base(seed, topic.encode(), salt, b"", identity.encode(),
+                                 ctypes.byref(ok))
+    assert ok.value == 1
+    all_ = ctypes.c_int(0)
+    bound = shim.fp_threshold(rate, ctypes.byref(all_))
+    return [shim.fp_chooses(base, seq, bound, all_.value) for seq in range(1, count + 1)]
+
+
+@pytest.mark.parametrize(("rate", "seed", "topic", "salt", "identity"), [
+    (0.5, 7, "/chatter", 0, "/talker#0"),
+    (0.1, 0, "/scan", 3, "/ns/lidar#1"),
+    (0.9, -12345678901, "/a/b/c", 12, "/n#0"),
+    (1.0, 42, "/chatter", 0, "/talker#0"),
+    (0.0, 42, "/chatter", 0, "/talker#0"),
+    (0.3333333333333333, 2**62, "/x" * 100, 2**40, "/node_with_a_long_name#7"),
+])
+def test_the_native_drop_chooses_the_same_messages_as_the_python_one(
+        shim: ctypes.CDLL, rate: float, seed: int, topic: str, salt: int,
+        identity: str) -> None:
+    count = 3000  # three of Python's 1024-message blocks, and part of a fourth
+    python = SeededChoice(rate, seed, topic, salt)
+    expected = [python.chooses_published(identity, seq) for seq in range(1, count + 1)]
+    assert c_choices(shim, rate, seed, topic, salt, identity, count) == expected
