@@ -81,7 +81,7 @@ setup(
     ext_modules=[Extension(
         f"faultplane_agent.native.{LIBRARY}",
         sources=native_sources(),
-        libraries=["rmw", "rcutils", "dl", "pthread"],
+        libraries=["rmw", "rcutils", "dl", "pthread", "m"],
         extra_compile_args=[*WARNINGS, "-std=gnu11", "-fvisibility=hidden", "-O2"],
     )],
     cmdclass={"build_ext": BuildNative},

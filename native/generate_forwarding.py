@@ -26,6 +26,7 @@ INTERCEPTED = frozenset({
     "rmw_borrow_loaned_message", "rmw_return_loaned_message_from_publisher",
     "rmw_publish_loaned_message", "rmw_take_loaned_message",
     "rmw_take_loaned_message_with_info", "rmw_return_loaned_message_from_subscription",
+    "rmw_init", "rmw_create_node", "rmw_destroy_node", "rmw_destroy_subscription",
 })
 
 _COMMENTS = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)

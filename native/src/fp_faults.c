@@ -4,6 +4,7 @@
 
 #include <pthread.h>
 #include <stdatomic.h>
+#include <stdio.h>
 #include <string.h>
 
 #include "fp_seeded.h"
@@ -29,9 +30,25 @@ static struct fp_fault * find(const char * id)
   return NULL;
 }
 
-int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
-  long long salt)
+static int applies_to(const struct fp_fault * f, const char * node)
 {
+  if (f->nodes[0] == '\0') {
+    return 1;
+  }
+  char needle[FP_NAME_SIZE + 2];
+  snprintf(needle, sizeof needle, ",%s,", node);
+  return strstr(f->nodes, needle) != NULL;
+}
+
+int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
+  long long salt, const char * nodes)
+{
+  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
+  if (strlen(id) >= FP_ID_SIZE || strlen(topic) >= FP_NAME_SIZE ||
+    (!all_nodes && strlen(nodes) + 3 > FP_NODES_SIZE))
+  {
+    return -1;
+  }
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = find(id);
   for (int i = 0; slot == NULL && i < FP_MAX_FAULTS; ++i) {
@@ -47,6 +64,9 @@ int fp_install_drop(const char * id, const char * topic, double rate, long long 
   memset(slot, 0, sizeof *slot);
   copy_name(slot->id, id, sizeof slot->id);
   copy_name(slot->topic, topic, sizeof slot->topic);
+  if (!all_nodes) {
+    snprintf(slot->nodes, sizeof slot->nodes, ",%s,", nodes);
+  }
   slot->seed = seed;
   slot->salt = salt;
   slot->threshold = fp_threshold(rate, &slot->all);
@@ -102,14 +122,35 @@ int fp_active_faults(void)
   return atomic_load_explicit(&active, memory_order_relaxed);
 }
 
-int fp_drop_decision(const char * topic, const char * identity, uint64_t seq,
+size_t fp_describe_counters(char * out, size_t size)
+{
+  size_t used = 0;
+  out[0] = '\0';
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind == FP_KIND_NONE) {
+      continue;
+    }
+    int n = snprintf(out + used, size - used, "%s%s:%llu:%llu", used ? " " : "", table[i].id,
+        (unsigned long long)table[i].seen, (unsigned long long)table[i].dropped);
+    if (n < 0 || (size_t)n >= size - used) {
+      out[used] = '\0';
+      break;
+    }
+    used += (size_t)n;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return used;
+}
+
+int fp_drop_decision(const char * topic, const char * node, const char * identity, uint64_t seq,
   uint64_t * bases, uint64_t * serials)
 {
   int dropped = 0;
   pthread_mutex_lock(&table_lock);
   for (int i = 0; i < FP_MAX_FAULTS; ++i) {
     struct fp_fault * f = &table[i];
-    if (f->kind != FP_KIND_DROP || strcmp(f->topic, topic) != 0) {
+    if (f->kind != FP_KIND_DROP || strcmp(f->topic, topic) != 0 || !applies_to(f, node)) {
       continue;
     }
     if (serials[i] != f->serial) {

@@ -15,6 +15,11 @@ void fp_say_delegate_error(void);
 void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * node,
   const rosidl_message_type_support_t * type_support);
 void fp_publisher_destroyed(const rmw_publisher_t * publisher);
+void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_node_t * node,
+  const rosidl_message_type_support_t * type_support);
+void fp_subscription_destroyed(const rmw_subscription_t * subscription);
+/* "/ns/name" of a node. */
+void fp_node_name(const rmw_node_t * node, char * out, size_t size);
 
 /* Numbers the publish and runs the publisher's topic faults: FP_CONSUMED when a fault
  * took the message (dropped, or held for later), FP_PASS to publish it now. Exactly one

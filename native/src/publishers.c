@@ -1,70 +1,118 @@
-/* The publisher registry and the publish interception (see fp_shim.h). */
+/* The endpoint registry and the publish interception (see fp_shim.h). */
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
+#include <rosidl_runtime_c/type_description/type_description__struct.h>
+
+#include "fp_control.h"
 #include "fp_faults.h"
 #include "fp_shim.h"
 
-struct fp_publisher {
-  const rmw_publisher_t * handle;
+/* One publisher or subscription. */
+struct fp_endpoint {
+  const void * handle;
   char node[FP_NAME_SIZE];
   char topic[FP_NAME_SIZE];
+  char type[FP_NAME_SIZE];
   char identity[FP_NAME_SIZE + 16];
+  int index;
   atomic_uint_fast64_t seq;
-  uint64_t bases[FP_MAX_FAULTS];  /* the draw keys of this publisher, per fault slot */
+  uint64_t bases[FP_MAX_FAULTS];  /* a publisher's draw keys, per fault slot */
   uint64_t serials[FP_MAX_FAULTS];
-  struct fp_publisher * next;
+  struct fp_endpoint * next;
 };
 
-static struct fp_publisher * publishers;
-static pthread_rwlock_t publishers_lock = PTHREAD_RWLOCK_INITIALIZER;
+static struct fp_endpoint * publishers;
+static struct fp_endpoint * subscriptions;
+static pthread_rwlock_t endpoints_lock = PTHREAD_RWLOCK_INITIALIZER;
 
-static void node_name(const rmw_node_t * node, char * out, size_t size)
+void fp_node_name(const rmw_node_t * node, char * out, size_t size)
 {
   const char * ns = node->namespace_ != NULL ? node->namespace_ : "/";
   size_t len = strlen(ns);
   snprintf(out, size, "%s%s%s", ns, (len > 0 && ns[len - 1] == '/') ? "" : "/", node->name);
 }
 
+/* "std_msgs/msg/String", from the type's description (rosidl, Jazzy); "" if it has none. */
+static void type_name(const rosidl_message_type_support_t * type_support, char * out,
+  size_t size)
+{
+  out[0] = '\0';
+  if (type_support != NULL && type_support->get_type_description_func != NULL) {
+    const rosidl_runtime_c__type_description__TypeDescription * description =
+      type_support->get_type_description_func(type_support);
+    if (description != NULL && description->type_description.type_name.data != NULL) {
+      snprintf(out, size, "%s", description->type_description.type_name.data);
+    }
+  }
+}
+
+static void add(struct fp_endpoint ** list, const char * what, const void * handle,
+  const rmw_node_t * node, const char * topic,
+  const rosidl_message_type_support_t * type_support)
+{
+  struct fp_endpoint * entry = calloc(1, sizeof *entry);
+  if (entry == NULL) {
+    return;  /* the endpoint works, unfaulted */
+  }
+  entry->handle = handle;
+  fp_node_name(node, entry->node, sizeof entry->node);
+  snprintf(entry->topic, sizeof entry->topic, "%s", topic);
+  type_name(type_support, entry->type, sizeof entry->type);
+  pthread_rwlock_wrlock(&endpoints_lock);
+  for (struct fp_endpoint * p = *list; p != NULL; p = p->next) {
+    if (strcmp(p->node, entry->node) == 0 && strcmp(p->topic, entry->topic) == 0) {
+      ++entry->index;
+    }
+  }
+  snprintf(entry->identity, sizeof entry->identity, "%s#%d", entry->node, entry->index);
+  entry->next = *list;
+  *list = entry;
+  pthread_rwlock_unlock(&endpoints_lock);
+  fp_control_endpoint(what, '+', entry->node, entry->topic, entry->type, entry->index);
+}
+
+static void remove_entry(struct fp_endpoint ** list, const char * what, const void * handle)
+{
+  struct fp_endpoint * gone = NULL;
+  pthread_rwlock_wrlock(&endpoints_lock);
+  for (struct fp_endpoint ** p = list; *p != NULL; p = &(*p)->next) {
+    if ((*p)->handle == handle) {
+      gone = *p;
+      *p = gone->next;
+      break;
+    }
+  }
+  pthread_rwlock_unlock(&endpoints_lock);
+  if (gone != NULL) {
+    fp_control_endpoint(what, '-', gone->node, gone->topic, gone->type, gone->index);
+    free(gone);
+  }
+}
+
 void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * node,
   const rosidl_message_type_support_t * type_support)
 {
-  (void)type_support;  /* kept for the delay's serialisation (not yet here) */
-  struct fp_publisher * entry = calloc(1, sizeof *entry);
-  if (entry == NULL) {
-    return;  /* the publisher works, unfaulted */
-  }
-  entry->handle = publisher;
-  node_name(node, entry->node, sizeof entry->node);
-  snprintf(entry->topic, sizeof entry->topic, "%s", publisher->topic_name);
-  pthread_rwlock_wrlock(&publishers_lock);
-  int index = 0;
-  for (struct fp_publisher * p = publishers; p != NULL; p = p->next) {
-    if (strcmp(p->node, entry->node) == 0 && strcmp(p->topic, entry->topic) == 0) {
-      ++index;
-    }
-  }
-  snprintf(entry->identity, sizeof entry->identity, "%s#%d", entry->node, index);
-  entry->next = publishers;
-  publishers = entry;
-  pthread_rwlock_unlock(&publishers_lock);
+  add(&publishers, "pub", publisher, node, publisher->topic_name, type_support);
 }
 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 {
-  pthread_rwlock_wrlock(&publishers_lock);
-  for (struct fp_publisher ** p = &publishers; *p != NULL; p = &(*p)->next) {
-    if ((*p)->handle == publisher) {
-      struct fp_publisher * gone = *p;
-      *p = gone->next;
-      free(gone);
-      break;
-    }
-  }
-  pthread_rwlock_unlock(&publishers_lock);
+  remove_entry(&publishers, "pub", publisher);
+}
+
+void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_node_t * node,
+  const rosidl_message_type_support_t * type_support)
+{
+  add(&subscriptions, "sub", subscription, node, subscription->topic_name, type_support);
+}
+
+void fp_subscription_destroyed(const rmw_subscription_t * subscription)
+{
+  remove_entry(&subscriptions, "sub", subscription);
 }
 
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
@@ -72,8 +120,8 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
 {
   (void)ros_message; (void)serialized;
   int verdict = FP_PASS;
-  pthread_rwlock_rdlock(&publishers_lock);
-  struct fp_publisher * entry = publishers;
+  pthread_rwlock_rdlock(&endpoints_lock);
+  struct fp_endpoint * entry = publishers;
   while (entry != NULL && entry->handle != publisher) {
     entry = entry->next;
   }
@@ -81,11 +129,11 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
     /* Every publish is numbered, faulted or not: the seeded choices key on it. */
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
     if (fp_active_faults() > 0 &&
-      fp_drop_decision(entry->topic, entry->identity, seq, entry->bases, entry->serials))
+      fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases, entry->serials))
     {
       verdict = FP_CONSUMED;
     }
   }
-  pthread_rwlock_unlock(&publishers_lock);
+  pthread_rwlock_unlock(&endpoints_lock);
   return verdict;
 }

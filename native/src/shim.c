@@ -18,6 +18,7 @@
 
 #include <rmw/error_handling.h>
 
+#include "fp_control.h"
 #include "fp_forward.h"
 #include "fp_shim.h"
 
@@ -106,6 +107,48 @@ void fp_say_delegate_error(void)
   fprintf(stderr, "rmw_faultplane: %s\n", delegate_error);
 }
 
+/* ------------------------------------------------------------------ init and nodes */
+
+FP_EXPORT rmw_ret_t rmw_init(const rmw_init_options_t * options, rmw_context_t * context)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_ret_t ret = fp_real.rmw_init(options, context);
+  if (ret == RMW_RET_OK) {
+    fp_control_start();
+  }
+  return ret;
+}
+
+FP_EXPORT rmw_node_t * rmw_create_node(rmw_context_t * context, const char * name,
+  const char * namespace_)
+{
+  if (fp_ensure_delegate() != 0) {
+    return NULL;
+  }
+  rmw_node_t * node = fp_real.rmw_create_node(context, name, namespace_);
+  if (node != NULL) {
+    char full[512];
+    fp_node_name(node, full, sizeof full);
+    fp_control_node('+', full);
+  }
+  return node;
+}
+
+FP_EXPORT rmw_ret_t rmw_destroy_node(rmw_node_t * node)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  if (node != NULL) {
+    char full[512];
+    fp_node_name(node, full, sizeof full);
+    fp_control_node('-', full);
+  }
+  return fp_real.rmw_destroy_node(node);
+}
+
 /* ------------------------------------------------------------------ publishers */
 
 FP_EXPORT rmw_publisher_t * rmw_create_publisher(
@@ -174,8 +217,19 @@ FP_EXPORT rmw_subscription_t * rmw_create_subscription(
     node, type_support, topic_name, qos_policies, subscription_options);
   if (subscription != NULL) {
     subscription->can_loan_messages = false;  /* loans would bypass rmw_take */
+    fp_subscription_created(subscription, node, type_support);
   }
   return subscription;
+}
+
+FP_EXPORT rmw_ret_t rmw_destroy_subscription(rmw_node_t * node,
+  rmw_subscription_t * subscription)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  fp_subscription_destroyed(subscription);
+  return fp_real.rmw_destroy_subscription(node, subscription);
 }
 
 /* ------------------------------------------------------------------ loans: refused */

@@ -1,0 +1,389 @@
+/* The shim's control path: a Unix socket to the relay (faultplane_agent.relay).
+ *
+ * There is no Python and no Zenoh in a native process: the relay, a Python process of
+ * the run, is this process's agent on Zenoh. It verifies the coordinator's signed
+ * commands and hands them on here in a small line form it has already checked; this side
+ * checks them again (the grammar, every length and number) and refuses anything else,
+ * installing nothing. Only the run's user can reach the socket (a 0700 directory; the
+ * relay checks the peer's uid), so what arrives comes from the relay.
+ *
+ *   relay -> shim                                shim -> relay
+ *   ping | synced                                hello <pid>
+ *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
+ *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
+ *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped> ...]
+ *   counters <req> | clear <req>                 ack <req> err <reason>
+ *                                                cleared <reason>
+ *
+ * Fail-safe: when the relay goes (end of file) or is silent for longer than the lease
+ * (its pings stop: it hangs), every fault is removed at once. */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <math.h>
+#include <poll.h>
+#include <pthread.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "fp_control.h"
+#include "fp_faults.h"
+
+#define LINE_MAX_BYTES 2048
+#define LEASE_MS 1000
+#define SYNC_WAIT_MS 2000
+
+static int relay_fd = -1;
+static pthread_mutex_t write_lock = PTHREAD_MUTEX_INITIALIZER;
+static pthread_mutex_t sync_lock = PTHREAD_MUTEX_INITIALIZER;
+static pthread_cond_t sync_cond = PTHREAD_COND_INITIALIZER;
+static int synced;
+
+static void say(const char * fmt, ...) __attribute__((format(printf, 1, 2)));
+static void say(const char * fmt, ...)
+{
+  va_list args;
+  va_start(args, fmt);
+  fputs("rmw_faultplane: ", stderr);
+  vfprintf(stderr, fmt, args);
+  fputc('\n', stderr);
+  va_end(args);
+}
+
+static void send_line(const char * fmt, ...) __attribute__((format(printf, 1, 2)));
+static void send_line(const char * fmt, ...)
+{
+  char line[LINE_MAX_BYTES];
+  va_list args;
+  va_start(args, fmt);
+  int n = vsnprintf(line, sizeof line - 1, fmt, args);
+  va_end(args);
+  if (n < 0) {
+    return;
+  }
+  size_t len = (size_t)n < sizeof line - 2 ? (size_t)n : sizeof line - 2;
+  line[len++] = '\n';
+  pthread_mutex_lock(&write_lock);
+  for (size_t done = 0; relay_fd >= 0 && done < len; ) {
+    ssize_t w = send(relay_fd, line + done, len - done, MSG_NOSIGNAL);
+    if (w < 0 && errno == EINTR) {
+      continue;
+    }
+    if (w <= 0) {
+      break;  /* the reader sees the end and runs the fail-safe */
+    }
+    done += (size_t)w;
+  }
+  pthread_mutex_unlock(&write_lock);
+}
+
+void fp_control_node(char sign, const char * name)
+{
+  send_line("node %c %s", sign, name);
+}
+
+void fp_control_endpoint(const char * what, char sign, const char * node, const char * topic,
+  const char * type, int index)
+{
+  send_line("%s %c %s %s %s %d", what, sign, node, topic, type[0] ? type : "?", index);
+}
+
+/* ------------------------------------------------------------------ parsing */
+
+static int is_token(const char * s, size_t max)
+{
+  size_t n = strlen(s);
+  if (n == 0 || n > max) {
+    return 0;
+  }
+  for (const char * c = s; *c; ++c) {
+    if (!((*c >= 'a' && *c <= 'z') || (*c >= 'A' && *c <= 'Z') || (*c >= '0' && *c <= '9') ||
+      *c == '_' || *c == '-'))
+    {
+      return 0;
+    }
+  }
+  return 1;
+}
+
+static int is_ros_name(const char * s)
+{
+  size_t n = strlen(s);
+  if (n < 1 || n >= FP_NAME_SIZE || s[0] != '/') {
+    return 0;
+  }
+  for (const char * c = s; *c; ++c) {
+    if (!((*c >= 'a' && *c <= 'z') || (*c >= 'A' && *c <= 'Z') || (*c >= '0' && *c <= '9') ||
+      *c == '_' || *c == '/' || *c == '~'))
+    {
+      return 0;
+    }
+  }
+  return 1;
+}
+
+static int is_node_list(const char * s)
+{
+  if (strcmp(s, "*") == 0) {
+    return 1;
+  }
+  if (strlen(s) + 3 > FP_NODES_SIZE) {
+    return 0;
+  }
+  char copy[FP_NODES_SIZE];
+  snprintf(copy, sizeof copy, "%s", s);
+  char * save = NULL;
+  int count = 0;
+  for (char * name = strtok_r(copy, ",", &save); name; name = strtok_r(NULL, ",", &save)) {
+    if (!is_ros_name(name)) {
+      return 0;
+    }
+    ++count;
+  }
+  return count > 0 && s[strlen(s) - 1] != ',' && strstr(s, ",,") == NULL;
+}
+
+static int parse_ll(const char * s, long long * out)
+{
+  char * end = NULL;
+  errno = 0;
+  long long v = strtoll(s, &end, 10);
+  if (errno != 0 || end == s || *end != '\0') {
+    return 0;
+  }
+  *out = v;
+  return 1;
+}
+
+static int parse_rate(const char * s, double * out)
+{
+  char * end = NULL;
+  errno = 0;
+  double v = strtod(s, &end);
+  if (errno != 0 || end == s || *end != '\0' || !isfinite(v) || v < 0.0 || v > 1.0) {
+    return 0;
+  }
+  *out = v;
+  return 1;
+}
+
+#define MAX_WORDS 12
+
+/* Splits line at single spaces into at most MAX_WORDS words; -1 if there are more. */
+static int split(char * line, char ** words)
+{
+  int n = 0;
+  char * save = NULL;
+  for (char * w = strtok_r(line, " ", &save); w; w = strtok_r(NULL, " ", &save)) {
+    if (n == MAX_WORDS) {
+      return -1;
+    }
+    words[n++] = w;
+  }
+  return n;
+}
+
+static void install(char ** w, int n)
+{
+  /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes> */
+  double rate = 0.0;
+  long long seed = 0, salt = 0;
+  if (n != 9) {
+    send_line("ack %s err install takes 8 arguments, got %d", w[1], n - 1);
+  } else if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    send_line("ack %s err bad fault id", w[1]);
+  } else if (strcmp(w[3], "drop") != 0) {
+    send_line("ack %s err rmw_faultplane has no fault kind %.40s", w[1], w[3]);
+  } else if (!is_ros_name(w[4])) {
+    send_line("ack %s err bad topic name", w[1]);
+  } else if (!parse_rate(w[5], &rate)) {
+    send_line("ack %s err rate must be a number in [0, 1]", w[1]);
+  } else if (!parse_ll(w[6], &seed) || !parse_ll(w[7], &salt)) {
+    send_line("ack %s err seed and salt must be integers", w[1]);
+  } else if (!is_node_list(w[8])) {
+    send_line("ack %s err bad node list", w[1]);
+  } else if (fp_install_drop(w[2], w[4], rate, seed, salt, w[8]) != 0) {
+    send_line("ack %s err fault table full (%d faults)", w[1], FP_MAX_FAULTS);
+  } else {
+    send_line("ack %s ok", w[1]);
+  }
+}
+
+static void handle_line(char * line)
+{
+  char * w[MAX_WORDS];
+  int n = split(line, w);
+  if (n <= 0) {
+    return;  /* an empty line, or more words than any command has: no request id to name */
+  }
+  if (strcmp(w[0], "ping") == 0 && n == 1) {
+    return;
+  }
+  if (strcmp(w[0], "synced") == 0 && n == 1) {
+    pthread_mutex_lock(&sync_lock);
+    synced = 1;
+    pthread_cond_broadcast(&sync_cond);
+    pthread_mutex_unlock(&sync_lock);
+    return;
+  }
+  if (n < 2 || !is_token(w[1], 32)) {
+    say("refused a control line without a request id");
+    return;
+  }
+  if (strcmp(w[0], "install") == 0) {
+    install(w, n);
+  } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
+    uint64_t seen = 0, dropped = 0;
+    if (fp_remove_fault(w[2], &seen, &dropped)) {
+      send_line("ack %s ok %s:%llu:%llu", w[1], w[2], (unsigned long long)seen,
+        (unsigned long long)dropped);
+    } else {
+      send_line("ack %s ok", w[1]);
+    }
+  } else if (strcmp(w[0], "counters") == 0 && n == 2) {
+    char counters[LINE_MAX_BYTES - 64];
+    fp_describe_counters(counters, sizeof counters);
+    send_line("ack %s ok %s", w[1], counters);
+  } else if (strcmp(w[0], "clear") == 0 && n == 2) {
+    fp_clear_faults();
+    send_line("ack %s ok", w[1]);
+  } else {
+    send_line("ack %s err unknown command %.40s (%d words)", w[1], w[0], n);
+  }
+}
+
+/* ------------------------------------------------------------------ the reader */
+
+static void fail_safe(const char * why)
+{
+  int removed = fp_clear_faults();
+  if (removed > 0) {
+    say("%s: removed %d fault(s) (fail-safe)", why, removed);
+  }
+}
+
+static void * reader(void * arg)
+{
+  (void)arg;
+  char buffer[LINE_MAX_BYTES];
+  size_t used = 0;
+  int discarding = 0;  /* inside a line that was too long: skip to its end */
+  int lease_expired = 0;
+  for (;;) {
+    struct pollfd pfd = {relay_fd, POLLIN, 0};
+    int ready = poll(&pfd, 1, LEASE_MS);
+    if (ready < 0 && errno == EINTR) {
+      continue;
+    }
+    if (ready == 0) {
+      if (!lease_expired) {
+        lease_expired = 1;
+        fail_safe("the relay is silent past its lease");
+        send_line("cleared lease");
+      }
+      continue;
+    }
+    ssize_t got = ready > 0 ? recv(relay_fd, buffer + used, sizeof buffer - used, 0) : -1;
+    if (got < 0 && errno == EINTR) {
+      continue;
+    }
+    if (got <= 0) {
+      fail_safe("the relay is gone");
+      break;
+    }
+    lease_expired = 0;
+    used += (size_t)got;
+    char * start = buffer;
+    char * newline;
+    while ((newline = memchr(start, '\n', used - (size_t)(start - buffer))) != NULL) {
+      *newline = '\0';
+      if (discarding) {
+        discarding = 0;
+      } else {
+        handle_line(start);
+      }
+      start = newline + 1;
+    }
+    used -= (size_t)(start - buffer);
+    memmove(buffer, start, used);
+    if (used == sizeof buffer) {
+      if (!discarding) {
+        say("refused a control line longer than %d bytes", LINE_MAX_BYTES);
+      }
+      discarding = 1;
+      used = 0;
+    }
+  }
+  pthread_mutex_lock(&write_lock);
+  close(relay_fd);
+  relay_fd = -1;
+  pthread_mutex_unlock(&write_lock);
+  pthread_mutex_lock(&sync_lock);
+  synced = 1;  /* nobody is going to sync us: run unfaulted */
+  pthread_cond_broadcast(&sync_cond);
+  pthread_mutex_unlock(&sync_lock);
+  return NULL;
+}
+
+static void start(void)
+{
+  const char * path = getenv(FP_ENV_SOCKET);
+  if (path == NULL || path[0] == '\0') {
+    return;  /* not handed a run: forward only */
+  }
+  struct sockaddr_un address;
+  memset(&address, 0, sizeof address);
+  address.sun_family = AF_UNIX;
+  if (strlen(path) >= sizeof address.sun_path) {
+    say("%s is too long for a Unix socket path: running unfaulted", FP_ENV_SOCKET);
+    return;
+  }
+  memcpy(address.sun_path, path, strlen(path) + 1);
+  int fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (fd < 0 || connect(fd, (struct sockaddr *)&address, sizeof address) != 0) {
+    say("no relay at %s (%s): running unfaulted", path, strerror(errno));
+    if (fd >= 0) {
+      close(fd);
+    }
+    return;
+  }
+  relay_fd = fd;
+  send_line("hello %d", (int)getpid());
+  pthread_t thread;
+  if (pthread_create(&thread, NULL, reader, NULL) != 0) {
+    say("cannot start the control thread: running unfaulted");
+    close(fd);
+    relay_fd = -1;
+    return;
+  }
+  pthread_detach(thread);
+  /* As the Python agent's startup gate: the process's first messages wait (a bounded
+   * time) until the active faults are installed. */
+  struct timespec deadline;
+  clock_gettime(CLOCK_REALTIME, &deadline);
+  deadline.tv_sec += SYNC_WAIT_MS / 1000;
+  deadline.tv_nsec += (SYNC_WAIT_MS % 1000) * 1000000L;
+  if (deadline.tv_nsec >= 1000000000L) {
+    deadline.tv_sec += 1;
+    deadline.tv_nsec -= 1000000000L;
+  }
+  pthread_mutex_lock(&sync_lock);
+  while (!synced) {
+    if (pthread_cond_timedwait(&sync_cond, &sync_lock, &deadline) == ETIMEDOUT) {
+      say("the relay did not sync within %d ms: starting anyway", SYNC_WAIT_MS);
+      break;
+    }
+  }
+  pthread_mutex_unlock(&sync_lock);
+}
+
+void fp_control_start(void)
+{
+  static pthread_once_t once = PTHREAD_ONCE_INIT;
+  pthread_once(&once, start);
+}

@@ -1,0 +1,17 @@
+/* The control path to the relay (control.c). */
+#ifndef FP_CONTROL_H_
+#define FP_CONTROL_H_
+
+/* The relay's socket (faultplane_agent.native.ENV_SOCKET). */
+#define FP_ENV_SOCKET "FAULTPLANE_NATIVE_SOCKET"
+
+/* Connects to the relay named by FP_ENV_SOCKET, once per process (at the first rmw_init),
+ * and waits (boundedly) until it has the run's active faults. */
+void fp_control_start(void);
+
+/* What this process hosts, told to the relay (its agent state). sign: '+' or '-'. */
+void fp_control_node(char sign, const char * name);
+void fp_control_endpoint(const char * what, char sign, const char * node, const char * topic,
+  const char * type, int index);
+
+#endif  /* FP_CONTROL_H_ */
