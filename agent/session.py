@@ -36,13 +36,15 @@ class AgentSession:
 
     ``on_command`` runs verified commands and returns the ack body; ``state`` returns the
     agent's state body; ``on_coordinator`` is called with True when the coordinator's
-    token appears and False when it goes (the fail-safe trigger).
+    token appears and False when it goes (the fail-safe trigger). ``pid``: the process
+    the agent speaks for, when it is not this one (the relay's sessions speak for native
+    processes).
     """
 
     def __init__(self, endpoint: str, session_id: str, secret: bytes, agent_id: str, *,
                  on_command: CommandHandler, state: Callable[[], dict[str, Any]],
                  on_coordinator: Callable[[bool], None],
-                 tls: dict[str, Any] | None = None) -> None:
+                 tls: dict[str, Any] | None = None, pid: int | None = None) -> None:
         self.endpoint = endpoint
         self.session_id = session_id
         self.agent_id = agent_id
@@ -59,6 +61,7 @@ class AgentSession:
         self._declared: list[Any] = []
         self.connected = threading.Event()
         self.tls = tls  # transport.link.tls settings (else FAULTPLANE_TLS_CONFIG's)
+        self._pid = pid
 
     @property
     def _closed(self) -> threading.Event:
@@ -123,6 +126,11 @@ class AgentSession:
             _inherited_sessions.extend(self._declared)
 
     @property
+    def pid(self) -> int:
+        """The pid of the process this agent speaks for."""
+        return self._pid if self._pid is not None else os.getpid()
+
+    @property
     def dormant(self) -> bool:
         return self._dormant
 
@@ -152,7 +160,7 @@ class AgentSession:
         except Exception as exc:  # a bad command must not kill the receiver
             log.warning("faultplane agent could not execute %s: %s", env.kind, exc)
             body = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        body.update(agent=self.agent_id, pid=os.getpid())
+        body.update(agent=self.agent_id, pid=self.pid)
         query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
                     protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body,
                                   re=env.id))
@@ -193,7 +201,7 @@ class AgentSession:
         session = self._session
         if session is None or self._closed.is_set() or self._dormant:
             return
-        body = dict(body, agent=self.agent_id, pid=os.getpid())
+        body = dict(body, agent=self.agent_id, pid=self.pid)
         session.put(protocol.agent_event_key(self.session_id, self.agent_id),
                     protocol.sign(self._secret, self.session_id, protocol.MSG_EVENT, body))
 

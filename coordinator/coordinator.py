@@ -38,6 +38,7 @@ from .fault_set import FaultSet
 from .graph import GraphView, poll_graph
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
+from .native_relay import NativeRelay, relay_environment
 
 log = logging.getLogger("faultplane.coordinator")
 
@@ -247,6 +248,8 @@ class Coordinator:
         self._control: ControlPlane | None = None
         self._graph: GraphView | None = None
         self._launcher: Launcher | None = None
+        self._relay: NativeRelay | None = None  # started with the first native child
+        self._relay_lock = threading.Lock()
         self._domain: _DomainReservation | None = None
         self._run_environment: dict[str, str] = {}
         self._fault_set: FaultSet | None = None
@@ -482,6 +485,9 @@ class Coordinator:
         path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != bootstrap]
         if native:
             env.update(native_layer.runtime_environment(env))
+            env.pop(native_layer.ENV_SOCKET, None)
+            if agent:
+                env[native_layer.ENV_SOCKET] = str(self._native_relay().socket())
         if agent and not native:
             env["PYTHONPATH"] = os.pathsep.join([bootstrap, *path])
             env[protocol.ENV_ENDPOINT] = self.endpoint
@@ -496,6 +502,16 @@ class Coordinator:
             env.pop("PYTHONPATH", None)
         env.setdefault("PYTHONUNBUFFERED", "1")
         return env
+
+    def _native_relay(self) -> NativeRelay:
+        with self._relay_lock:
+            if self._relay is None:
+                directory = self.run_dir / "native"
+                _private_directory(directory)
+                self._relay = NativeRelay(directory, self.launcher, lambda: relay_environment(
+                    self.env(agent=False), self.endpoint, self.session_id,
+                    str(self.secret_file), self.tls_file))
+            return self._relay
 
     # ------------------------------------------------------------------ processes
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
@@ -522,7 +538,7 @@ class Coordinator:
         base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
         return self._launcher.spawn(argv, self.env(base, agent=agent, native=native),
                                     name=name, respawn=respawn, respawn_delay=respawn_delay,
-                                    cwd=cwd, agent=agent and not native)
+                                    cwd=cwd, agent=agent)
 
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""

@@ -18,8 +18,7 @@ class NodeProcess:
     ``nodes`` are the fully-qualified names it hosts: launching waits for them on Zenoh
     (through the process's agent) and on the ROS graph; with ``agent=False`` on the ROS
     graph only. ``native=True`` runs it on rmw_faultplane (any executable on rcl, see
-    ``Coordinator.env``); its nodes are waited for on the ROS graph (the native layer has
-    no control path yet).
+    ``Coordinator.env``): its agent is the relay's.
     """
 
     argv: Sequence[str]
@@ -41,8 +40,8 @@ def launch(coordinator: Coordinator, processes: Sequence[NodeProcess],
                                   respawn_delay=p.respawn_delay, agent=p.agent,
                                   native=p.native)
                 for p in processes]
-    with_agent = [n for p in processes if p.agent and not p.native for n in p.nodes]
-    without_agent = [n for p in processes if not p.agent or p.native for n in p.nodes]
+    with_agent = [n for p in processes if p.agent for n in p.nodes]
+    without_agent = [n for p in processes if not p.agent for n in p.nodes]
     coordinator.wait_for(with_agent, timeout=timeout)
     if without_agent:
         coordinator.wait_for_graph(without_agent, timeout=timeout)

@@ -20,6 +20,9 @@ LIBRARY_NAME = "librmw_faultplane.so"
 # The rmw implementation the shim forwards to (librmw_<name>.so); rmw_fastrtps_cpp if unset.
 ENV_DELEGATE = "FAULTPLANE_RMW_DELEGATE"
 DEFAULT_DELEGATE = "rmw_fastrtps_cpp"
+# The relay's Unix socket (faultplane_agent.relay): set, the shim connects to it at rcl
+# init and is its process's agent; unset, the shim only forwards.
+ENV_SOCKET = "FAULTPLANE_NATIVE_SOCKET"
 # The ROS packages whose headers a C node on rcl includes (<prefix>/include/<package>).
 C_NODE_HEADER_PACKAGES = (
     "rcl", "rcutils", "rmw", "rcl_yaml_param_parser", "rosidl_runtime_c",

@@ -45,6 +45,7 @@ int main(int argc, char ** argv)
   }
   rcl_publisher_t publisher = rcl_get_zero_initialized_publisher();
   rcl_publisher_options_t publisher_options = rcl_publisher_get_default_options();
+  publisher_options.qos.depth = 1000;  /* as examples/nodes/talker.py */
   if (rcl_publisher_init(&publisher, &node, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
     argv[2], &publisher_options) != RCL_RET_OK)
   {
@@ -55,6 +56,12 @@ int main(int argc, char ** argv)
     if (rcl_publisher_get_subscription_count(&publisher, &matched) != RCL_RET_OK) {
       return fail("rcl_publisher_get_subscription_count");
     }
+  }
+  if (subscribers > 0) {
+    /* This side matched the reader; give the reader the time to match this writer, or it
+     * may discard the first messages (volatile durability). */
+    struct timespec settle = {0, 300000000L};
+    nanosleep(&settle, NULL);
   }
   std_msgs__msg__String msg;
   std_msgs__msg__String__init(&msg);

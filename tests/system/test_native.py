@@ -7,8 +7,9 @@ from pathlib import Path
 import psutil
 import pytest
 
-from faultplane import Coordinator, NodeProcess, launch
+from faultplane import Coordinator, NodeProcess, drop_messages, launch
 from faultplane_agent import native
+from faultplane_agent.seeded import SeededChoice
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node, require_native_layer
 
@@ -86,3 +87,38 @@ def test_a_delegate_that_cannot_be_used_is_one_clear_error_at_init(
         assert code is not None and code > 0, f"exit {code}: {log}"  # an error, not a signal
         assert log.count("rmw_faultplane: ") == 1, log
         assert says in log, log
+
+
+def heard_past(path: Path, last: int, timeout: float = 30.0) -> list[int]:
+    """The sequence numbers a listener recorded up to ``last``, once it heard one past it."""
+    wait_until(lambda: any(int(h) > last for h in received(path)), timeout,
+               f"a message past {last} in {path.name} (have {len(received(path))})")
+    return [int(h) for h in received(path) if int(h) <= last]
+
+
+@pytest.mark.parametrize("publisher", ["c", "rclpy"])
+def test_a_native_drop_takes_the_sequence_numbers_the_python_one_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
+    count, seed = 200, 7
+    expected = [seq for seq in range(1, count + 1)
+                if not SeededChoice(0.5, seed, "/chatter").chooses_published("/talker#0", seq)]
+    out = tmp_path / "heard.txt"
+    talker = ([c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1"]
+              if publisher == "c" else
+              [PYTHON, node_script("talker.py"), "--rate", "200", "--wait-subscribers", "1"])
+    # The talker publishes once the listener, started inside the block, is matched.
+    child = faultplane.spawn(talker, native=True)
+    faultplane.wait_for(["/talker"])
+    with drop_messages("/chatter", 0.5, seed=seed) as fault:
+        assert fault.placement == "publisher"
+        faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+        heard = heard_past(out, count)
+        counters = fault.read_counters()
+        (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+        installed = {f["fault_id"] for f in agent.faults}
+    assert heard == expected
+    assert counters.seen > count and counters.dropped >= count - len(expected)
+    assert agent.pid == child.pid and fault.fault_id in installed
+    assert agent.faults == []  # removed at exit
+    faulted = {pid for pid, c in fault.counters.per_process.items() if c["seen"]}
+    assert faulted == {child.pid}, fault.counters.per_process

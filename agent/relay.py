@@ -1,0 +1,461 @@
+"""The relay: the agent of the native processes of one host, on Zenoh.
+
+A process on rmw_faultplane (C, C++, or Python without the Python agent) has no Zenoh
+and no Python agent: it connects to this relay over a Unix socket instead (the shim's
+control.c). For each such process the relay opens an ``AgentSession`` under the
+process's own agent id, so to the coordinator a native process is an agent like any
+other: its nodes, endpoints, faults and counters are in ``agents()``, barriers count it,
+commands name it. The relay verifies every command (the session does, as for a Python
+agent), applies the rulebook, and hands the shim a simplified line form (see control.c);
+it keeps the shim's fault table's description (specs, generations, removals) so acks
+and states say what a Python agent's would.
+
+Only the run's user can reach the socket: it lives in the run directory (0700), is
+itself 0600, and a peer whose uid is not ours is refused (``SO_PEERCRED``), as is one
+whose ``hello`` names another pid than the kernel's. The shims revert their faults when
+the relay goes (end of file) or stops pinging (a lease), and the relay tells them to when
+the coordinator goes (its token), so every path of the Python agents' fail-safe holds.
+
+Run by the coordinator: ``python -m faultplane_agent.relay --socket PATH`` with the
+run's ``FAULTPLANE_ENDPOINT``, ``FAULTPLANE_SESSION`` and ``FAULTPLANE_SECRET_FILE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import socket
+import struct
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from . import protocol, rules
+from .protocol import FaultSpec
+from .schedules import ScheduledValue
+from .session import AgentSession
+
+log = logging.getLogger("faultplane.agent.relay")
+
+# How often the relay pings each shim; a shim that hears nothing for its lease (1 s,
+# control.c LEASE_MS) removes its faults.
+PING_INTERVAL_S = 0.2
+# How long a command waits for the shim's answer.
+SHIM_TIMEOUT_S = 2.0
+MAX_LINE = 2048
+
+
+class ShimError(RuntimeError):
+    """The shim refused a command, or did not answer it."""
+
+
+def peer_credentials(conn: socket.socket) -> tuple[int, int]:
+    """(pid, uid) of the process at the other end of a Unix socket."""
+    creds = conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    pid, uid, _gid = struct.unpack("3i", creds)
+    return pid, uid
+
+
+def _argv_of(pid: int) -> list[str]:
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return []
+    return [part.decode(errors="replace") for part in raw.split(b"\0") if part]
+
+
+def native_kind(spec: FaultSpec) -> str | None:
+    """Why the shim cannot apply ``spec`` here, or None when it can (a drop at the
+    publisher, at a fixed rate, without bursts)."""
+    if spec.kind != "drop" or spec.placement != "publisher":
+        return f"{spec.kind} at the {spec.placement}"
+    if ScheduledValue(spec.params, "rate").scheduled:
+        return "drop with a schedule"
+    if float(spec.params.get("burst", 1.0)) != 1.0:
+        return "drop with bursts"
+    return None
+
+
+class NativeProcess:
+    """One shim's connection, and the agent it is on Zenoh."""
+
+    def __init__(self, conn: socket.socket, pid: int, endpoint: str, session_id: str,
+                 secret: bytes, on_gone: Callable[[NativeProcess], None]) -> None:
+        self.pid = pid
+        self.conn = conn
+        self.agent_id = protocol.new_agent_id(pid)
+        self.argv = _argv_of(pid)
+        self._on_gone = on_gone
+        self._lock = threading.Lock()
+        self._write_lock = threading.Lock()
+        self.nodes: list[str] = []
+        self.endpoints: dict[str, dict[tuple[str, str, int], dict[str, Any]]] = {
+            "pub": {}, "sub": {}}
+        self.faults: dict[str, FaultSpec] = {}
+        self.in_shim: set[str] = set()  # the faults the shim holds (the others act nowhere here)
+        self.removed: dict[str, int] = {}
+        self.revision = 0
+        self._pending: dict[str, tuple[threading.Event, list[str]]] = {}
+        self._next_request = 0
+        self.session = AgentSession(endpoint, session_id, secret, self.agent_id,
+                                    on_command=self.handle_command, state=self.state,
+                                    on_coordinator=self.coordinator_changed, pid=pid)
+        self._commands: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+            protocol.CMD_INSTALL: self._install,
+            protocol.CMD_REMOVE: self._remove,
+            protocol.CMD_COUNTERS: lambda body: {"counters": self.counters()},
+            protocol.CMD_TAP: lambda body: {"tapped": False},
+            protocol.CMD_START_SCHEDULE: lambda body: {"fault_id": str(body["fault_id"]),
+                                                       "status": "started"},
+        }
+
+    def start(self, first: bytes) -> None:
+        threading.Thread(target=self._read, args=(first,), daemon=True,
+                         name=f"faultplane-relay-{self.pid}").start()
+        self.session.start()
+
+    # ------------------------------------------------------------------ the shim's side
+    def send(self, line: str) -> bool:
+        data = (line + "\n").encode()
+        with self._write_lock:
+            try:
+                self.conn.sendall(data)
+                return True
+            except OSError:
+                return False
+
+    def request(self, words: str) -> list[str]:
+        """Send a command to the shim and wait for its ``ok`` (its further words)."""
+        with self._lock:
+            self._next_request += 1
+            req = f"r{self._next_request}"
+            done: tuple[threading.Event, list[str]] = (threading.Event(), [])
+            self._pending[req] = done
+        try:
+            command, _, rest = words.partition(" ")
+            if not self.send(f"{command} {req}{' ' + rest if rest else ''}") or \
+                    not done[0].wait(SHIM_TIMEOUT_S):
+                raise ShimError(f"the native process {self.pid} did not answer {command}")
+        finally:
+            with self._lock:
+                self._pending.pop(req, None)
+        answer = done[1]
+        if not answer or answer[0] != "ok":
+            raise ShimError(" ".join(answer[1:]) or "refused")
+        return answer[1:]
+
+    def _read(self, first: bytes) -> None:
+        buffer = first
+        try:
+            while True:
+                while b"\n" in buffer:
+                    line, buffer = buffer.split(b"\n", 1)
+                    self._shim_line(line.decode(errors="replace").split(" "))
+                if len(buffer) > MAX_LINE:
+                    log.warning("native process %d sent a line past %d bytes", self.pid,
+                                MAX_LINE)
+                    break
+                chunk = self.conn.recv(4096)
+                if not chunk:
+                    break
+                buffer += chunk
+        except OSError:
+            pass
+        self.close()
+        self._on_gone(self)
+
+    def _shim_line(self, words: list[str]) -> None:
+        kind = words[0]
+        if kind == "ack" and len(words) >= 3:
+            with self._lock:
+                pending = self._pending.get(words[1])
+            if pending is not None:
+                pending[1].extend(words[2:])
+                pending[0].set()
+        elif kind == "node" and len(words) == 3:
+            with self._lock:
+                if words[1] == "+":
+                    self.nodes.append(words[2])
+                elif words[2] in self.nodes:
+                    self.nodes.remove(words[2])
+            self.session.mark_state_dirty()
+        elif kind in self.endpoints and len(words) == 6 and words[5].isdigit():
+            _, sign, node, topic, type_name, index = words
+            key = (node, topic, int(index))
+            with self._lock:
+                if sign == "+":
+                    self.endpoints[kind][key] = {"node": node, "topic": topic,
+                                                 "type": type_name, "index": int(index)}
+                else:
+                    self.endpoints[kind].pop(key, None)
+            self.session.mark_state_dirty()
+        elif kind == "cleared":
+            log.warning("native process %d removed its faults (%s)", self.pid,
+                        " ".join(words[1:]))
+            with self._lock:
+                self.in_shim.clear()
+        else:
+            log.warning("native process %d sent an unknown line %r", self.pid,
+                        " ".join(words)[:80])
+
+    def close(self) -> None:
+        self.session.close()
+        with contextlib.suppress(OSError):
+            self.conn.close()
+
+    # ------------------------------------------------------------------ the agent's side
+    def handle_command(self, env: protocol.Envelope) -> dict[str, Any]:
+        handler = self._commands.get(env.kind)
+        if handler is None:
+            raise ValueError(f"unknown command kind {env.kind!r}")
+        return handler(env.body)
+
+    def _acts_here(self, spec: FaultSpec) -> bool:
+        return not spec.target_pids or self.pid in spec.target_pids
+
+    def _endpoint_count(self, spec: FaultSpec) -> int:
+        kind = {"publisher": "pub", "subscriber": "sub"}.get(spec.placement)
+        if kind is None:
+            return 0
+        with self._lock:
+            return sum(1 for e in self.endpoints[kind].values() if e["topic"] == spec.topic
+                       and (not spec.target_nodes or e["node"] in spec.target_nodes))
+
+    def _install(self, body: dict[str, Any]) -> dict[str, Any]:
+        spec = FaultSpec.from_wire(body["fault"])
+        with self._lock:
+            if self.removed.get(spec.fault_id, -1) >= spec.generation:
+                return {"fault_id": spec.fault_id, "status": "already_removed"}
+            current = self.faults.get(spec.fault_id)
+            same_topic = [f for f in self.faults.values() if f.topic == spec.topic
+                          and f.placement == spec.placement and f.fault_id != spec.fault_id]
+        if current is not None and current.generation >= spec.generation:
+            return dict(self._matches(current), status="already_installed")
+        rules.validate(spec, same_topic)
+        if self._acts_here(spec):
+            unsupported = native_kind(spec)
+            if unsupported is None:
+                nodes = ",".join(spec.target_nodes) or "*"
+                self.request(f"install {spec.fault_id} drop {spec.topic} "
+                             f"{float(spec.params['rate'])!r} {int(spec.params['seed'])} "
+                             f"{int(spec.params.get('salt', 0))} {nodes}")
+                with self._lock:
+                    self.in_shim.add(spec.fault_id)
+            elif self._endpoint_count(spec):
+                raise ShimError(f"rmw_faultplane cannot apply {unsupported} yet "
+                                f"(native process {self.pid})")
+        with self._lock:
+            self.faults[spec.fault_id] = spec
+            self.revision += 1
+        return dict(self._matches(spec), status="installed", **self.describe())
+
+    def _remove(self, body: dict[str, Any]) -> dict[str, Any]:
+        fault_id, generation = str(body["fault_id"]), int(body.get("generation", 0))
+        with self._lock:
+            self.removed[fault_id] = max(self.removed.get(fault_id, -1), generation)
+            spec = self.faults.pop(fault_id, None)
+            in_shim = fault_id in self.in_shim
+            self.in_shim.discard(fault_id)
+            if spec is not None:
+                self.revision += 1
+        if spec is None:
+            return {"fault_id": fault_id, "status": "absent", **self.describe()}
+        counters = self._zero_counters()
+        if in_shim:
+            counters.update(self._parse_counters(self.request(f"remove {fault_id}")).get(
+                fault_id, {}))
+        return {"fault_id": fault_id, "status": "removed", "counters": counters,
+                "released": 0, "drain_s": 0.0, **self.describe()}
+
+    @staticmethod
+    def _zero_counters() -> dict[str, int]:
+        return dict.fromkeys(rules.COUNTER_NAMES, 0)
+
+    def _parse_counters(self, words: list[str]) -> dict[str, dict[str, int]]:
+        counters: dict[str, dict[str, int]] = {}
+        for word in words:
+            fault_id, seen, dropped = word.split(":")
+            counters[fault_id] = dict(self._zero_counters(), seen=int(seen),
+                                      dropped=int(dropped))
+        return counters
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            ids, in_shim = list(self.faults), bool(self.in_shim)
+        from_shim = self._parse_counters(self.request("counters")) if in_shim else {}
+        return {fid: from_shim.get(fid, self._zero_counters()) for fid in ids}
+
+    def _matches(self, spec: FaultSpec) -> dict[str, Any]:
+        count = self._endpoint_count(spec) if self._acts_here(spec) else 0
+        if spec.placement == "publisher":
+            return {"publishers": count, "subscriptions": 0}
+        return {"publishers": 0, "subscriptions": count}
+
+    def describe(self) -> dict[str, Any]:
+        with self._lock:
+            specs, revision = list(self.faults.values()), self.revision
+        return {"faults": [dict(s.to_wire(), counters=self._zero_counters(),
+                                **self._matches(s)) for s in specs],
+                "faults_revision": revision}
+
+    def state(self) -> dict[str, Any]:
+        with self._lock:
+            body: dict[str, Any] = {
+                "nodes": sorted(self.nodes),
+                "publishers": sorted(self.endpoints["pub"].values(), key=repr),
+                "subscriptions": sorted(self.endpoints["sub"].values(), key=repr),
+                "services": [],
+            }
+        body.update({"agent": self.agent_id, "pid": self.pid, "host": socket.gethostname(),
+                     "argv": self.argv, "in_process": False, "native": True})
+        body.update(self.describe())
+        return body
+
+    def coordinator_changed(self, alive: bool) -> None:
+        if not alive:
+            with self._lock:
+                self.faults.clear()
+                self.in_shim.clear()
+                self.revision += 1
+            try:
+                self.request("clear")
+            except ShimError as exc:
+                log.warning("native process %d: %s", self.pid, exc)
+            return
+        try:
+            self._sync()
+        finally:
+            self.session.mark_state_dirty()
+            self.send("synced")
+
+    def _sync(self) -> None:
+        fetched = self.session.fetch_fault_set()
+        if fetched is None:
+            log.warning("faultplane coordinator did not send its fault set")
+            return
+        wanted = {s.fault_id: s for s in fetched[0]}
+        with self._lock:
+            stale = [fid for fid in self.faults if fid not in wanted]
+        for fault_id in stale:
+            self._remove({"fault_id": fault_id, "generation": self.faults[fault_id].generation})
+        for spec in wanted.values():
+            try:
+                self._install({"fault": spec.to_wire()})
+            except (ShimError, ValueError) as exc:
+                log.warning("native process %d: %s not installed: %s", self.pid,
+                            spec.fault_id, exc)
+
+
+class Relay:
+    """Accepts the shims' connections on ``socket_path`` and runs one agent for each."""
+
+    def __init__(self, socket_path: str, endpoint: str, session_id: str,
+                 secret: bytes) -> None:
+        self.socket_path = socket_path
+        self._endpoint, self._session_id, self._secret = endpoint, session_id, secret
+        self._processes: list[NativeProcess] = []
+        self._lock = threading.Lock()
+        self._stopped = threading.Event()
+        self._listener: socket.socket | None = None
+
+    def serve(self) -> None:
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        previous = os.umask(0o177)
+        try:
+            listener.bind(self.socket_path)
+        finally:
+            os.umask(previous)
+        os.chmod(self.socket_path, 0o600)
+        listener.listen(64)
+        self._listener = listener
+        threading.Thread(target=self._ping, daemon=True, name="faultplane-relay-ping").start()
+        while not self._stopped.is_set():
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                break
+            threading.Thread(target=self._admit, args=(conn,), daemon=True,
+                             name="faultplane-relay-admit").start()
+
+    def _admit(self, conn: socket.socket) -> None:
+        pid, uid = peer_credentials(conn)
+        if uid != os.geteuid():
+            log.warning("relay refused a connection from uid %d (pid %d)", uid, pid)
+            conn.close()
+            return
+        conn.settimeout(SHIM_TIMEOUT_S)
+        try:
+            first = b""
+            while b"\n" not in first and len(first) < MAX_LINE:
+                chunk = conn.recv(256)
+                if not chunk:
+                    break
+                first += chunk
+        except OSError:
+            first = b""
+        conn.settimeout(None)
+        hello, _, rest = first.partition(b"\n")
+        if hello.split() != [b"hello", str(pid).encode()]:
+            log.warning("relay refused pid %d: it did not say hello as itself", pid)
+            conn.close()
+            return
+        process = NativeProcess(conn, pid, self._endpoint, self._session_id, self._secret,
+                                self._gone)
+        with self._lock:
+            self._processes.append(process)
+        process.start(rest)
+
+    def _gone(self, process: NativeProcess) -> None:
+        with self._lock:
+            if process in self._processes:
+                self._processes.remove(process)
+
+    def _ping(self) -> None:
+        while not self._stopped.wait(PING_INTERVAL_S):
+            with self._lock:
+                processes = list(self._processes)
+            for process in processes:
+                process.send("ping")
+
+    def stop(self) -> None:
+        self._stopped.set()
+        if self._listener is not None:
+            self._listener.close()
+        with self._lock:
+            processes, self._processes = list(self._processes), []
+        for process in processes:
+            process.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m faultplane_agent.relay")
+    parser.add_argument("--socket", required=True, help="the Unix socket to listen on")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=os.environ.get(protocol.ENV_LOG_LEVEL, "WARNING").upper(),
+                        format="[faultplane relay %(levelname)s] %(message)s")
+    endpoint = os.environ.get(protocol.ENV_ENDPOINT)
+    session_id = os.environ.get(protocol.ENV_SESSION)
+    secret = protocol.read_secret()
+    if not endpoint or not session_id or secret is None:
+        print("faultplane relay: needs FAULTPLANE_ENDPOINT, FAULTPLANE_SESSION and the "
+              "secret (FAULTPLANE_SECRET_FILE)", file=sys.stderr)
+        return 2
+    relay = Relay(args.socket, endpoint, session_id, secret)
+
+    def stop(signum: int, frame: object) -> None:
+        relay.stop()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    relay.serve()
+    relay.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
