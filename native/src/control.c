@@ -12,7 +12,7 @@
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped> ...]
- *   counters <req> | clear <req>                 ack <req> err <reason>
+ *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
  *
  * Fail-safe: when the relay goes (end of file) or is silent for longer than the lease
@@ -188,6 +188,14 @@ static int split(char * line, char ** words)
   return n;
 }
 
+static void fail_safe(const char * why)
+{
+  int removed = fp_clear_faults();
+  if (removed > 0) {
+    say("%s: removed %d fault(s) (fail-safe)", why, removed);
+  }
+}
+
 static void install(char ** w, int n)
 {
   /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes> */
@@ -250,7 +258,7 @@ static void handle_line(char * line)
     fp_describe_counters(counters, sizeof counters);
     send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "clear") == 0 && n == 2) {
-    fp_clear_faults();
+    fail_safe("the coordinator is gone");  /* the relay's fail-safe: its token went */
     send_line("ack %s ok", w[1]);
   } else {
     send_line("ack %s err unknown command %.40s (%d words)", w[1], w[0], n);
@@ -258,14 +266,6 @@ static void handle_line(char * line)
 }
 
 /* ------------------------------------------------------------------ the reader */
-
-static void fail_safe(const char * why)
-{
-  int removed = fp_clear_faults();
-  if (removed > 0) {
-    say("%s: removed %d fault(s) (fail-safe)", why, removed);
-  }
-}
 
 static void * reader(void * arg)
 {

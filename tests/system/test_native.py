@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import random
+import signal
+import subprocess
+import textwrap
+import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import psutil
 import pytest
@@ -10,6 +18,8 @@ import pytest
 from faultplane import Coordinator, NodeProcess, drop_messages, launch
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
+from tests.detached import detached_processes
+from tests.fake_relay import FakeRelay
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node, require_native_layer
 
@@ -122,3 +132,152 @@ def test_a_native_drop_takes_the_sequence_numbers_the_python_one_does(
     assert agent.faults == []  # removed at exit
     faulted = {pid for pid, c in fault.counters.per_process.items() if c["seen"]}
     assert faulted == {child.pid}, fault.counters.per_process
+
+
+@pytest.fixture
+def shim_on_fake_relay(faultplane: Coordinator, build_dir: Path,
+                       tmp_path: Path) -> Iterator[tuple[FakeRelay, Path, Any]]:
+    """A C talker (and a C listener, off the control path) whose relay is the test."""
+    relay = FakeRelay(tmp_path / "relay.sock")
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                     native=True, agent=False)
+    env = faultplane.env(native=True, agent=False)
+    env[native.ENV_SOCKET] = str(relay.path)
+    talker = subprocess.Popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], env=env, stderr=subprocess.PIPE)
+    try:
+        assert relay.accept() == f"hello {talker.pid}"
+        relay.send(b"synced\n")
+        yield relay, out, talker
+    finally:
+        talker.kill()
+        talker.wait(10)
+        relay.close()
+
+
+MALFORMED = [
+    ("install r1 f1 drop /chatter 2.0 1 0 *", "err rate must be a number in [0, 1]"),
+    ("install r2 f1 drop /chatter nan 1 0 *", "err rate must be a number in [0, 1]"),
+    ("install r3 f1 drop /chatter 0.5x 1 0 *", "err rate must be a number in [0, 1]"),
+    ("install r4 f1 drop chatter 0.5 1 0 *", "err bad topic name"),
+    ("install r5 f1 drop /chat;ter 0.5 1 0 *", "err bad topic name"),
+    ("install r6 f1 delay /chatter 0.5 1 0 *", "err rmw_faultplane has no fault kind delay"),
+    ("install r7 f1 drop /chatter 0.5 1x 0 *", "err seed and salt must be integers"),
+    ("install r8 f1 drop /chatter 0.5 1 99999999999999999999 *",
+     "err seed and salt must be integers"),
+    ("install r9 f$ drop /chatter 0.5 1 0 *", "err bad fault id"),
+    ("install r10 f1 drop /chatter 0.5 1 0 /a,,/b", "err bad node list"),
+    ("install r11 f1 drop /chatter 0.5 1 0 /a,", "err bad node list"),
+    ("install r12 f1 drop /chatter 0.5 1 0", "err install takes 8 arguments, got 7"),
+    ("install r13 f1 drop /chatter 0.5 1 0 * extra", "err install takes 8 arguments, got 9"),
+    ("install r14 " + "f" * 64 + " drop /chatter 0.5 1 0 *", "err bad fault id"),
+    ("install r15 f1 drop /" + "t" * 300 + " 0.5 1 0 *", "err bad topic name"),
+    ("remove r16", "err unknown command remove (2 words)"),
+    ("bogus r17", "err unknown command bogus (2 words)"),
+]
+
+
+def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    for line, answer in MALFORMED:
+        assert relay.ask(line) == answer, line
+    # Unanswerable (no request id, oversized, binary, too many words): refused, said once.
+    relay.send(b"install\n" + b"x" * 5000 + b"\n\xff\x00\xfe garbage\n" + b"a " * 40 + b"\n")
+    rng = random.Random(18)
+    for _ in range(300):  # random lines: nothing of them may install a fault
+        relay.send(bytes(rng.randrange(1, 256) for _ in range(rng.randrange(0, 200)))
+                   .replace(b"\n", b" ") + b"\n")
+    assert relay.ask("counters r18") == "ok "
+    wait_until(lambda: len(received(out)) >= 20, 30, "the talker to publish unfaulted")
+    # A well-formed one is installed, counted, and removed with its final counters.
+    assert relay.ask("install r19 f1 drop /chatter 1.0 3 0 *") == "ok"
+    wait_until(lambda: relay.ask("counters r20").split(":")[1] > "0", 10, "counted publishes")
+    seen, dropped = map(int, relay.ask("remove r21 f1").split(" ", 1)[1].split(":")[1:])
+    assert seen == dropped > 0
+    assert relay.ask("counters r22") == "ok "
+    assert talker.poll() is None
+
+
+def test_the_shim_reverts_its_faults_when_the_relay_goes(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    assert relay.ask("install r1 f1 drop /chatter 1.0 3 0 *") == "ok"
+    wait_until(lambda: relay.ask("counters r2").split(":")[1] > "0", 10, "counted publishes")
+    dropped_from = len(received(out))
+    relay.close()  # the relay's end: the shim's fail-safe
+    wait_until(lambda: len(received(out)) > dropped_from + 10, 10,
+               "messages through after the relay's end")
+    talker.kill()
+    _, err = talker.communicate(timeout=10)
+    assert err.decode().count("the relay is gone: removed 1 fault(s) (fail-safe)") == 1, err
+
+
+def test_the_shim_reverts_its_faults_when_the_relay_hangs_past_its_lease(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    assert relay.ask("install r1 f1 drop /chatter 1.0 3 0 *") == "ok"
+    wait_until(lambda: relay.ask("counters r2").split(":")[1] > "0", 10, "counted publishes")
+    dropped_from = len(received(out))
+    relay.pinging.clear()  # silent from now on, the connection open: a hung relay
+    assert relay.next_line(timeout=10) == "cleared lease"
+    wait_until(lambda: len(received(out)) > dropped_from + 10, 10,
+               "messages through after the lease ran out")
+    talker.kill()
+    _, err = talker.communicate(timeout=10)
+    assert err.decode().count("the relay is silent past its lease: removed 1 fault(s)") == 1
+
+
+# A coordinator in its own process (so the test can SIGKILL it), with a drop open on
+# the native talker's topic; it hands the native processes' environment to the test and
+# says when the drop has held 50 messages back.
+COORDINATOR_PROCESS = textwrap.dedent("""
+    import json, pathlib, sys, threading, time
+    from faultplane import Coordinator, drop_messages
+    run = pathlib.Path(sys.argv[1])
+    coord = Coordinator(run_dir=run, in_process_agent=False).start()
+    (run / "native_env.json").write_text(json.dumps(coord.env(native=True)))
+    coord.wait_for(["/talker"], timeout=60)
+    fault = drop_messages("/chatter", 1.0).__enter__()
+    while fault.read_counters().dropped < 50:
+        time.sleep(0.02)
+    (run / "dropping").write_text("1")
+    threading.Event().wait()
+""")
+
+
+def test_a_coordinator_sigkill_reverts_the_native_processes_faults(
+        build_dir: Path, tmp_path: Path) -> None:
+    run_dir, logs, out = tmp_path / "run", tmp_path / "logs", tmp_path / "heard.txt"
+    logs.mkdir()
+    script = tmp_path / "coordinator_process.py"
+    script.write_text(COORDINATOR_PROCESS)
+    with detached_processes(logs) as detached:
+        coordinator = detached.popen([PYTHON, str(script), str(run_dir)], "coordinator")
+        env_file = run_dir / "native_env.json"
+        wait_until(env_file.exists, 60, "the coordinator process to start its relay")
+        env = json.loads(env_file.read_text())
+        listener_env = {k: v for k, v in env.items() if k != native.ENV_SOCKET}
+        detached.popen([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                       "listener", listener_env)  # on the shim, outside the run's control
+        talker = detached.popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                                 "1"], "talker", env)
+        wait_until((run_dir / "dropping").exists, 60, "the drop to hold 50 messages back")
+        before = [int(h) for h in received(out)]
+        killed_ns = time.time_ns()
+        coordinator.send_signal(signal.SIGKILL)
+        coordinator.wait(10)
+
+        def after_kill() -> list[tuple[int, int]]:
+            lines = [line.split() for line in out.read_text().splitlines()]
+            return [(int(seq), int(ns)) for seq, ns in lines if int(ns) > killed_ns]
+
+        first_seq, first_ns = wait_until(after_kill, 10,
+                                         "messages through after the coordinator's SIGKILL")[0]
+        print(f"native talker restored {(first_ns - killed_ns) / 1e6:.0f} ms after the "
+              f"coordinator's SIGKILL")
+        assert first_seq - max(before, default=0) > 50, "the drop did not hold before the kill"
+        assert talker.poll() is None
+    log = (logs / "talker.log").read_text()
+    assert log.count("removed 1 fault(s) (fail-safe)") == 1, log
