@@ -121,6 +121,7 @@ class Connection:
     session: str
     agent_env: dict[str, str]  # the secret's variable; FAULTPLANE_TLS_CONFIG for TLS
     graph_env: dict[str, str] = field(default_factory=dict)  # session.json's environment
+    native_socket: str | None = None  # the relay of native processes (session.json)
 
 
 def _read_session_file(path: str) -> dict[str, Any]:
@@ -151,6 +152,7 @@ def _connection(args: argparse.Namespace) -> Connection:
     endpoint_from = "--connect"
     tls_config = None
     graph_env: dict[str, str] = {}
+    native_socket = os.environ.get(native_layer.ENV_SOCKET) or None
     if args.session_file:
         data = _read_session_file(args.session_file)
         if endpoint is None and data.get("endpoint") is not None:
@@ -159,6 +161,8 @@ def _connection(args: argparse.Namespace) -> Connection:
         secret_file = secret_file or data.get("secret_file")
         tls_config = data.get("tls_config")
         graph_env = _graph_env(data, args.session_file)
+        if isinstance(data.get("native_socket"), str):
+            native_socket = data["native_socket"]
     tls_config = tls_config or os.environ.get(protocol.ENV_TLS_CONFIG)
     if endpoint is None and os.environ.get(protocol.ENV_ENDPOINT):
         endpoint, endpoint_from = os.environ[protocol.ENV_ENDPOINT], protocol.ENV_ENDPOINT
@@ -172,7 +176,8 @@ def _connection(args: argparse.Namespace) -> Connection:
         raise UsageError(f"{endpoint_from}: {exc}") from None
     if not session or not isinstance(session, str):
         raise UsageError(f"no session id: pass --session or set {protocol.ENV_SESSION}")
-    return Connection(endpoint, session, _agent_env(secret_file, tls_config), graph_env)
+    return Connection(endpoint, session, _agent_env(secret_file, tls_config), graph_env,
+                      native_socket)
 
 
 def _agent_env(secret_file: str | None, tls_config: str | None) -> dict[str, str]:
@@ -264,10 +269,14 @@ def run_environment(connection: Connection, base: dict[str, str], *,
     env[protocol.ENV_SESSION] = connection.session
     env.update(runtime_environment(env))
     if native:
+        if connection.native_socket is None:
+            raise UsageError("the run has no relay for native processes yet (it starts with "
+                             "the coordinator's first native child, or coord.env(native=True))")
         try:
             env.update(native_layer.runtime_environment(env))
         except native_layer.NativeLayerError as exc:
             raise UsageError(str(exc)) from None
+        env[native_layer.ENV_SOCKET] = connection.native_socket
         return env
     boot = bootstrap_dir()
     path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != boot]

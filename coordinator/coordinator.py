@@ -305,7 +305,7 @@ class Coordinator:
         self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors(),
                                   events=self.events)
         self._open_control_plane()
-        _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
+        self._write_session_file()
         # The test process is a node process of this graph too: its rclpy contexts must
         # join the run's domain (set before the test calls rclpy.init()).
         self._run_environment = self._ros_environment()
@@ -441,13 +441,17 @@ class Coordinator:
             env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
         return env
 
+    def _write_session_file(self) -> None:
+        _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
+
     def session_description(self) -> dict[str, Any]:
         """What ``<run_dir>/session.json`` holds: how a process started elsewhere joins.
 
         ``environment`` is the graph's part of what :meth:`env` gives a child (domain,
         discovery range, transports, and this process's middleware settings if set);
         ``faultplane run`` exports it, so a node started from another shell joins the
-        graph and not domain 0.
+        graph and not domain 0. ``native_socket`` is the relay's socket once native
+        processes have one (``faultplane run --native``), else None.
         """
         self._require_started()
         environment = {k: os.environ[k] for k in INHERITED_GRAPH_VARIABLES if k in os.environ}
@@ -455,6 +459,8 @@ class Coordinator:
         return {"endpoint": self.endpoint, "session": self.session_id,
                 "secret_file": str(self.secret_file), "domain_id": self.domain_id,
                 "tls_config": str(self.tls_file) if self.tls_file else None,
+                "native_socket": (str(self._relay.socket_path) if self._relay is not None
+                                  else None),
                 "environment": environment}
 
     def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True,
@@ -488,6 +494,7 @@ class Coordinator:
             env.pop(native_layer.ENV_SOCKET, None)
             if agent:
                 env[native_layer.ENV_SOCKET] = str(self._native_relay().socket())
+                self._write_session_file()  # now with the relay's socket
         if agent and not native:
             env["PYTHONPATH"] = os.pathsep.join([bootstrap, *path])
             env[protocol.ENV_ENDPOINT] = self.endpoint

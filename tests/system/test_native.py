@@ -15,12 +15,19 @@ from typing import Any
 import psutil
 import pytest
 
-from faultplane import Coordinator, NodeProcess, drop_messages, launch
+from faultplane import (
+    Coordinator,
+    FaultInstallError,
+    NodeProcess,
+    delay_messages,
+    drop_messages,
+    launch,
+)
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
 from tests.detached import detached_processes
 from tests.fake_relay import FakeRelay
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
 from tests.native import c_node, require_native_layer
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
@@ -281,3 +288,43 @@ def test_a_coordinator_sigkill_reverts_the_native_processes_faults(
         assert talker.poll() is None
     log = (logs / "talker.log").read_text()
     assert log.count("removed 1 fault(s) (fail-safe)") == 1, log
+
+
+def test_faultplane_run_native_puts_any_executable_under_the_run(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    session_file = str(faultplane.run_dir / "session.json")
+    refused = subprocess.run([FAULTPLANE, "run", "--native", "--session-file", session_file,
+                              "--", c_node("talker", build_dir), "run_talker", "/chatter",
+                              "0", "5"], env=shell_env(), capture_output=True, text=True,
+                             timeout=60)
+    assert refused.returncode == 2 and "no relay for native processes" in refused.stderr
+    faultplane.env(native=True)  # starts the relay
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    with (tmp_path / "run.log").open("w") as log:
+        proc = subprocess.Popen([FAULTPLANE, "run", "--native", "--session-file", session_file,
+                                 "--", c_node("talker", build_dir), "run_talker", "/chatter",
+                                 "0", "5"], env=shell_env(), stdout=log, stderr=log)
+    try:
+        faultplane.wait_for(["/run_talker", "/listener"])
+        wait_until(lambda: received(out), 30, "the listener to hear the run talker")
+        with drop_messages("/chatter", 1.0) as dropped:
+            counts = wait_until(
+                lambda: (c := dropped.read_counters().per_process.get(proc.pid)) and
+                c["dropped"] >= 20 and c, 30, "the native run talker to drop 20 messages")
+            assert counts["dropped"] == counts["seen"], counts
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
+        faultplane: Coordinator, build_dir: Path) -> None:
+    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
+                     native=True)
+    faultplane.wait_for(["/talker"])
+    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply delay"):
+        with delay_messages("/chatter", 100):
+            pass
+    (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+    assert agent.faults == [] and faultplane.active_faults() == []
