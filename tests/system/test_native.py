@@ -328,3 +328,12 @@ def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
             pass
     (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []
+
+
+def test_native_must_be_a_bool(faultplane: Coordinator) -> None:
+    for value in (1, "yes", None):
+        with pytest.raises(TypeError, match="native must be a bool"):
+            faultplane.env(native=value)  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match="native must be a bool"):
+            faultplane.spawn([PYTHON, "-c", "pass"], native=value)  # type: ignore[arg-type]
+    assert faultplane.children() == []
