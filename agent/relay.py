@@ -70,15 +70,27 @@ def _argv_of(pid: int) -> list[str]:
 
 
 def native_kind(spec: FaultSpec) -> str | None:
-    """Why the shim cannot apply ``spec`` here, or None when it can (a drop at the
-    publisher, at a fixed rate, without bursts)."""
-    if spec.kind != "drop" or spec.placement != "publisher":
+    """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
+    no bursts) or a delay (fixed ms and jitter), at the publisher."""
+    if spec.kind not in ("drop", "delay") or spec.placement != "publisher":
         return f"{spec.kind} at the {spec.placement}"
-    if ScheduledValue(spec.params, "rate").scheduled:
-        return "drop with a schedule"
+    scheduled = "rate" if spec.kind == "drop" else "ms"
+    if ScheduledValue(spec.params, scheduled).scheduled:
+        return f"{spec.kind} with a schedule"
     if float(spec.params.get("burst", 1.0)) != 1.0:
         return "drop with bursts"
     return None
+
+
+def shim_install(spec: FaultSpec) -> str:
+    """The shim's line for a fault it can apply (see control.c)."""
+    nodes = ",".join(spec.target_nodes) or "*"
+    params = spec.params
+    if spec.kind == "drop":
+        return (f"install {spec.fault_id} drop {spec.topic} {float(params['rate'])!r} "
+                f"{int(params['seed'])} {int(params.get('salt', 0))} {nodes}")
+    return (f"install {spec.fault_id} delay {spec.topic} {float(params['ms'])!r} "
+            f"{float(params.get('jitter_ms', 0.0))!r} {nodes}")
 
 
 class NativeProcess:
@@ -240,10 +252,7 @@ class NativeProcess:
         if self._acts_here(spec):
             unsupported = native_kind(spec)
             if unsupported is None:
-                nodes = ",".join(spec.target_nodes) or "*"
-                self.request(f"install {spec.fault_id} drop {spec.topic} "
-                             f"{float(spec.params['rate'])!r} {int(spec.params['seed'])} "
-                             f"{int(spec.params.get('salt', 0))} {nodes}")
+                self.request(shim_install(spec))
                 with self._lock:
                     self.in_shim.add(spec.fault_id)
             elif self._endpoint_count(spec):
@@ -279,9 +288,10 @@ class NativeProcess:
     def _parse_counters(self, words: list[str]) -> dict[str, dict[str, int]]:
         counters: dict[str, dict[str, int]] = {}
         for word in words:
-            fault_id, seen, dropped = word.split(":")
-            counters[fault_id] = dict(self._zero_counters(), seen=int(seen),
-                                      dropped=int(dropped))
+            fault_id, *numbers = word.split(":")
+            counted = dict(zip(("seen", "dropped", "delayed", "overflowed"),
+                               map(int, numbers), strict=True))
+            counters[fault_id] = dict(self._zero_counters(), **counted)
         return counters
 
     def counters(self) -> dict[str, dict[str, int]]:

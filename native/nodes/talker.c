@@ -1,12 +1,14 @@
 /* A C publisher on rcl (std_msgs/String), for faultplane's native tests.
  *
- *   talker NODE TOPIC COUNT PERIOD_MS [SUBSCRIBERS]
+ *   talker NODE TOPIC COUNT PERIOD_MS [SUBSCRIBERS [stamp]]
  *
  * Publishes "1" .. "COUNT" (COUNT 0: forever; the data is the publisher's sequence number,
  * as examples/nodes/talker.py's) every PERIOD_MS, once SUBSCRIBERS subscriptions (0 by
- * default) are matched. Exits 1 with rcl's error on stderr if rcl cannot start. */
+ * default) are matched; with "stamp", "<n>:<publish time ns>" (examples/nodes/talker.py's
+ * --stamp). Exits 1 with rcl's error on stderr if rcl cannot start. */
 #include <stdio.h>
 #include <stdlib.h>
+#include <string.h>
 #include <time.h>
 
 #include <rcl/rcl.h>
@@ -22,13 +24,14 @@ static int fail(const char * what)
 
 int main(int argc, char ** argv)
 {
-  if (argc != 5 && argc != 6) {
-    fprintf(stderr, "usage: talker NODE TOPIC COUNT PERIOD_MS [SUBSCRIBERS]\n");
+  if (argc < 5 || argc > 7) {
+    fprintf(stderr, "usage: talker NODE TOPIC COUNT PERIOD_MS [SUBSCRIBERS [stamp]]\n");
     return 2;
   }
   long count = strtol(argv[3], NULL, 10);
   long period_ms = strtol(argv[4], NULL, 10);
-  size_t subscribers = argc == 6 ? (size_t)strtoul(argv[5], NULL, 10) : 0;
+  size_t subscribers = argc >= 6 ? (size_t)strtoul(argv[5], NULL, 10) : 0;
+  int stamp = argc == 7 && strcmp(argv[6], "stamp") == 0;
   rcl_allocator_t allocator = rcl_get_default_allocator();
   rcl_init_options_t options = rcl_get_zero_initialized_init_options();
   if (rcl_init_options_init(&options, allocator) != RCL_RET_OK) {
@@ -68,7 +71,14 @@ int main(int argc, char ** argv)
   char text[64];
   struct timespec period = {period_ms / 1000, (period_ms % 1000) * 1000000L};
   for (long i = 1; count == 0 || i <= count; ++i) {
-    snprintf(text, sizeof text, "%ld", i);
+    if (stamp) {
+      struct timespec now;
+      clock_gettime(CLOCK_REALTIME, &now);
+      snprintf(text, sizeof text, "%ld:%lld", i,
+        (long long)now.tv_sec * 1000000000LL + now.tv_nsec);
+    } else {
+      snprintf(text, sizeof text, "%ld", i);
+    }
     rosidl_runtime_c__String__assign(&msg.data, text);
     if (rcl_publish(&publisher, &msg, NULL) != RCL_RET_OK) {
       return fail("rcl_publish");

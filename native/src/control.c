@@ -11,7 +11,10 @@
  *   ping | synced                                hello <pid>
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
- *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped> ...]
+ *   install <req> <id> delay <topic> <ms>
+ *           <jitter_ms> <nodes|*>
+ *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
+ *                                                  <overflowed> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
  *
@@ -32,6 +35,7 @@
 #include <unistd.h>
 
 #include "fp_control.h"
+#include "fp_delay.h"
 #include "fp_faults.h"
 
 #define LINE_MAX_BYTES 2048
@@ -191,35 +195,60 @@ static int split(char * line, char ** words)
 static void fail_safe(const char * why)
 {
   int removed = fp_clear_faults();
+  fp_delay_release_all();
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
   }
 }
 
-static void install(char ** w, int n)
+static int parse_ms(const char * s, double * out)
 {
-  /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes> */
-  double rate = 0.0;
-  long long seed = 0, salt = 0;
-  if (n != 9) {
-    send_line("ack %s err install takes 8 arguments, got %d", w[1], n - 1);
-  } else if (!is_token(w[2], FP_ID_SIZE - 1)) {
-    send_line("ack %s err bad fault id", w[1]);
-  } else if (strcmp(w[3], "drop") != 0) {
-    send_line("ack %s err rmw_faultplane has no fault kind %.40s", w[1], w[3]);
-  } else if (!is_ros_name(w[4])) {
-    send_line("ack %s err bad topic name", w[1]);
-  } else if (!parse_rate(w[5], &rate)) {
-    send_line("ack %s err rate must be a number in [0, 1]", w[1]);
-  } else if (!parse_ll(w[6], &seed) || !parse_ll(w[7], &salt)) {
-    send_line("ack %s err seed and salt must be integers", w[1]);
-  } else if (!is_node_list(w[8])) {
-    send_line("ack %s err bad node list", w[1]);
-  } else if (fp_install_drop(w[2], w[4], rate, seed, salt, w[8]) != 0) {
-    send_line("ack %s err fault table full (%d faults)", w[1], FP_MAX_FAULTS);
-  } else {
-    send_line("ack %s ok", w[1]);
+  char * end = NULL;
+  errno = 0;
+  double v = strtod(s, &end);
+  if (errno != 0 || end == s || *end != '\0' || !isfinite(v) || v < 0.0 || v > 60000.0) {
+    return 0;
   }
+  *out = v;
+  return 1;
+}
+
+/* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes>
+ * install <req> <id> delay <topic> <ms> <jitter_ms> <nodes> */
+static const char * install(char ** w, int n)
+{
+  double rate = 0.0, ms = 0.0, jitter = 0.0;
+  long long seed = 0, salt = 0;
+  int drop = n > 3 && strcmp(w[3], "drop") == 0;
+  int delay = n > 3 && strcmp(w[3], "delay") == 0;
+  if (n > 3 && !drop && !delay) {
+    return "rmw_faultplane has no fault kind";
+  }
+  if (n != (drop ? 9 : 8)) {
+    return drop ? "install drop takes 8 arguments" : "install delay takes 7 arguments";
+  }
+  if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    return "bad fault id";
+  }
+  if (!is_ros_name(w[4])) {
+    return "bad topic name";
+  }
+  if (!is_node_list(w[n - 1])) {
+    return "bad node list";
+  }
+  if (drop) {
+    if (!parse_rate(w[5], &rate)) {
+      return "rate must be a number in [0, 1]";
+    }
+    if (!parse_ll(w[6], &seed) || !parse_ll(w[7], &salt)) {
+      return "seed and salt must be integers";
+    }
+    return fp_install_drop(w[2], w[4], rate, seed, salt, w[8]) == 0 ? NULL : "fault table full";
+  }
+  if (!parse_ms(w[5], &ms) || !parse_ms(w[6], &jitter) || jitter > 2 * ms) {
+    return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
+  }
+  return fp_install_delay(w[2], w[4], ms, jitter, w[7]) == 0 ? NULL : "fault table full";
 }
 
 static void handle_line(char * line)
@@ -244,15 +273,16 @@ static void handle_line(char * line)
     return;
   }
   if (strcmp(w[0], "install") == 0) {
-    install(w, n);
-  } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
-    uint64_t seen = 0, dropped = 0;
-    if (fp_remove_fault(w[2], &seen, &dropped)) {
-      send_line("ack %s ok %s:%llu:%llu", w[1], w[2], (unsigned long long)seen,
-        (unsigned long long)dropped);
-    } else {
+    const char * refused = install(w, n);
+    if (refused == NULL) {
       send_line("ack %s ok", w[1]);
+    } else {
+      send_line("ack %s err %s", w[1], refused);
     }
+  } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
+    char counters[256];
+    fp_remove_fault(w[2], counters, sizeof counters);
+    send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "counters") == 0 && n == 2) {
     char counters[LINE_MAX_BYTES - 64];
     fp_describe_counters(counters, sizeof counters);

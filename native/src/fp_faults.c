@@ -40,16 +40,9 @@ static int applies_to(const struct fp_fault * f, const char * node)
   return strstr(f->nodes, needle) != NULL;
 }
 
-int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
-  long long salt, const char * nodes)
+/* The slot for id, taken or new (under the lock); NULL if the table is full. */
+static struct fp_fault * claim(const char * id)
 {
-  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
-  if (strlen(id) >= FP_ID_SIZE || strlen(topic) >= FP_NAME_SIZE ||
-    (!all_nodes && strlen(nodes) + 3 > FP_NODES_SIZE))
-  {
-    return -1;
-  }
-  pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = find(id);
   for (int i = 0; slot == NULL && i < FP_MAX_FAULTS; ++i) {
     if (table[i].kind == FP_KIND_NONE) {
@@ -57,32 +50,111 @@ int fp_install_drop(const char * id, const char * topic, double rate, long long 
       atomic_fetch_add(&active, 1);
     }
   }
-  if (slot == NULL) {
-    pthread_mutex_unlock(&table_lock);
-    return -1;
-  }
+  return slot;
+}
+
+static int fits(const char * id, const char * topic, const char * nodes, int all_nodes)
+{
+  return strlen(id) < FP_ID_SIZE && strlen(topic) < FP_NAME_SIZE &&
+         (all_nodes || strlen(nodes) + 3 <= FP_NODES_SIZE);
+}
+
+static void name_slot(struct fp_fault * slot, const char * id, const char * topic,
+  const char * nodes, int all_nodes)
+{
   memset(slot, 0, sizeof *slot);
   copy_name(slot->id, id, sizeof slot->id);
   copy_name(slot->topic, topic, sizeof slot->topic);
   if (!all_nodes) {
     snprintf(slot->nodes, sizeof slot->nodes, ",%s,", nodes);
   }
-  slot->seed = seed;
-  slot->salt = salt;
-  slot->threshold = fp_threshold(rate, &slot->all);
   slot->serial = next_serial++;
-  slot->kind = FP_KIND_DROP;
-  pthread_mutex_unlock(&table_lock);
-  return 0;
 }
 
-int fp_remove_fault(const char * id, uint64_t * seen, uint64_t * dropped)
+int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
+  const char * nodes)
+{
+  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
+  if (!fits(id, topic, nodes, all_nodes)) {
+    return -1;
+  }
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = claim(id);
+  if (slot != NULL) {
+    name_slot(slot, id, topic, nodes, all_nodes);
+    slot->ms = ms;
+    slot->jitter_ms = jitter_ms;
+    slot->kind = FP_KIND_DELAY;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL ? 0 : -1;
+}
+
+double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double))
+{
+  double total = -1.0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind == FP_KIND_DELAY && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      total = (total < 0.0 ? 0.0 : total) + f->ms + (f->jitter_ms > 0.0 ? draw(f->jitter_ms) : 0.0);
+      f->seen += 1;
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return total;
+}
+
+void fp_delay_counted(const char * topic, const char * node, int held)
+{
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind == FP_KIND_DELAY && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      if (held) {
+        f->delayed += 1;
+      } else {
+        f->overflowed += 1;
+      }
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+}
+
+int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
+  long long salt, const char * nodes)
+{
+  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
+  if (!fits(id, topic, nodes, all_nodes)) {
+    return -1;
+  }
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = claim(id);
+  if (slot != NULL) {
+    name_slot(slot, id, topic, nodes, all_nodes);
+    slot->seed = seed;
+    slot->salt = salt;
+    slot->threshold = fp_threshold(rate, &slot->all);
+    slot->kind = FP_KIND_DROP;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL ? 0 : -1;
+}
+
+static int describe(const struct fp_fault * f, char * out, size_t size)
+{
+  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu", f->id, (unsigned long long)f->seen,
+           (unsigned long long)f->dropped, (unsigned long long)f->delayed,
+           (unsigned long long)f->overflowed);
+}
+
+int fp_remove_fault(const char * id, char * counters, size_t size)
 {
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = find(id);
+  counters[0] = '\0';
   if (slot != NULL) {
-    *seen = slot->seen;
-    *dropped = slot->dropped;
+    describe(slot, counters, size);
     slot->kind = FP_KIND_NONE;
     atomic_fetch_sub(&active, 1);
   }
@@ -105,18 +177,6 @@ int fp_clear_faults(void)
   return removed;
 }
 
-int fp_fault_counters(const char * id, uint64_t * seen, uint64_t * dropped)
-{
-  pthread_mutex_lock(&table_lock);
-  struct fp_fault * slot = find(id);
-  if (slot != NULL) {
-    *seen = slot->seen;
-    *dropped = slot->dropped;
-  }
-  pthread_mutex_unlock(&table_lock);
-  return slot != NULL;
-}
-
 int fp_active_faults(void)
 {
   return atomic_load_explicit(&active, memory_order_relaxed);
@@ -131,8 +191,10 @@ size_t fp_describe_counters(char * out, size_t size)
     if (table[i].kind == FP_KIND_NONE) {
       continue;
     }
-    int n = snprintf(out + used, size - used, "%s%s:%llu:%llu", used ? " " : "", table[i].id,
-        (unsigned long long)table[i].seen, (unsigned long long)table[i].dropped);
+    if (used > 0 && used + 1 < size) {
+      out[used++] = ' ';
+    }
+    int n = describe(&table[i], out + used, size - used);
     if (n < 0 || (size_t)n >= size - used) {
       out[used] = '\0';
       break;

@@ -10,7 +10,7 @@
 #define FP_NAME_SIZE 256
 #define FP_NODES_SIZE 1024
 
-enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1 };
+enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2 };
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -24,8 +24,12 @@ struct fp_fault {
   long long salt;
   uint64_t threshold;
   int all;
+  double ms;         /* delay: the hold, and its jitter (ms ± jitter_ms / 2) */
+  double jitter_ms;
   uint64_t seen;
   uint64_t dropped;
+  uint64_t delayed;
+  uint64_t overflowed;
 };
 
 /* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
@@ -33,14 +37,24 @@ struct fp_fault {
  * names the fault applies to, NULL or "*" for every node. */
 int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
   long long salt, const char * nodes);
-/* Removes a fault; 1 if it was installed. Its last counters go to seen/dropped. */
-int fp_remove_fault(const char * id, uint64_t * seen, uint64_t * dropped);
+/* Installs (or replaces) a delay of topic's messages by ms ± jitter_ms / 2 (nested
+ * delays add); as fp_install_drop otherwise. */
+int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
+  const char * nodes);
+
+/* The total hold (ms) of the delays on topic that apply to node, counted as seen by each,
+ * and "delayed" (held) or "overflowed" (the line was full) by each after the hold was
+ * tried; -1 when no delay applies. Call fp_delay_counted after the hold. */
+double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double));
+void fp_delay_counted(const char * topic, const char * node, int held);
+
+/* Removes a fault; 1 if it was installed. Its last counters go to counters (as
+ * fp_describe_counters writes them). */
+int fp_remove_fault(const char * id, char * counters, size_t size);
 /* Removes every fault (the fail-safe); the number removed. */
 int fp_clear_faults(void);
-/* The counters of an installed fault; 0 if it is not installed. */
-int fp_fault_counters(const char * id, uint64_t * seen, uint64_t * dropped);
 
-/* Writes "id:seen:dropped" of every installed fault, space-separated, into out (size
+/* Writes "id:seen:dropped:delayed:overflowed" of every installed fault, space-separated, into out (size
  * bytes); the number of bytes written (what fits). */
 size_t fp_describe_counters(char * out, size_t size);
 

@@ -8,6 +8,7 @@
 #include <rosidl_runtime_c/type_description/type_description__struct.h>
 
 #include "fp_control.h"
+#include "fp_delay.h"
 #include "fp_faults.h"
 #include "fp_shim.h"
 
@@ -18,6 +19,7 @@ struct fp_endpoint {
   char topic[FP_NAME_SIZE];
   char type[FP_NAME_SIZE];
   char identity[FP_NAME_SIZE + 16];
+  const rosidl_message_type_support_t * type_support;
   int index;
   atomic_uint_fast64_t seq;
   uint64_t bases[FP_MAX_FAULTS];  /* a publisher's draw keys, per fault slot */
@@ -62,6 +64,7 @@ static void add(struct fp_endpoint ** list, const char * what, const void * hand
   fp_node_name(node, entry->node, sizeof entry->node);
   snprintf(entry->topic, sizeof entry->topic, "%s", topic);
   type_name(type_support, entry->type, sizeof entry->type);
+  entry->type_support = type_support;
   pthread_rwlock_wrlock(&endpoints_lock);
   for (struct fp_endpoint * p = *list; p != NULL; p = p->next) {
     if (strcmp(p->node, entry->node) == 0 && strcmp(p->topic, entry->topic) == 0) {
@@ -102,6 +105,7 @@ void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 {
   remove_entry(&publishers, "pub", publisher);
+  fp_delay_forget(publisher);
 }
 
 void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_node_t * node,
@@ -118,7 +122,6 @@ void fp_subscription_destroyed(const rmw_subscription_t * subscription)
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
-  (void)ros_message; (void)serialized;
   int verdict = FP_PASS;
   pthread_rwlock_rdlock(&endpoints_lock);
   struct fp_endpoint * entry = publishers;
@@ -128,8 +131,15 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   if (entry != NULL) {
     /* Every publish is numbered, faulted or not: the seeded choices key on it. */
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
+    /* drop, then delay: the Python agent's chain order. A line still holding messages
+     * (its delay just removed) is asked too, so nothing overtakes them. */
     if (fp_active_faults() > 0 &&
-      fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases, entry->serials))
+      fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
+      entry->serials))
+    {
+      verdict = FP_CONSUMED;
+    } else if (fp_delay_publish(publisher, entry->topic, entry->node, entry->type_support,
+      ros_message, serialized))
     {
       verdict = FP_CONSUMED;
     }

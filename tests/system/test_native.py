@@ -21,6 +21,7 @@ from faultplane import (
     NodeProcess,
     delay_messages,
     drop_messages,
+    duplicate_messages,
     launch,
 )
 from faultplane_agent import native
@@ -169,15 +170,22 @@ MALFORMED = [
     ("install r3 f1 drop /chatter 0.5x 1 0 *", "err rate must be a number in [0, 1]"),
     ("install r4 f1 drop chatter 0.5 1 0 *", "err bad topic name"),
     ("install r5 f1 drop /chat;ter 0.5 1 0 *", "err bad topic name"),
-    ("install r6 f1 delay /chatter 0.5 1 0 *", "err rmw_faultplane has no fault kind delay"),
+    ("install r6 f1 corrupt /chatter 0.5 1 0 *", "err rmw_faultplane has no fault kind"),
     ("install r7 f1 drop /chatter 0.5 1x 0 *", "err seed and salt must be integers"),
     ("install r8 f1 drop /chatter 0.5 1 99999999999999999999 *",
      "err seed and salt must be integers"),
     ("install r9 f$ drop /chatter 0.5 1 0 *", "err bad fault id"),
     ("install r10 f1 drop /chatter 0.5 1 0 /a,,/b", "err bad node list"),
     ("install r11 f1 drop /chatter 0.5 1 0 /a,", "err bad node list"),
-    ("install r12 f1 drop /chatter 0.5 1 0", "err install takes 8 arguments, got 7"),
-    ("install r13 f1 drop /chatter 0.5 1 0 * extra", "err install takes 8 arguments, got 9"),
+    ("install r12 f1 drop /chatter 0.5 1 0", "err install drop takes 8 arguments"),
+    ("install r13 f1 drop /chatter 0.5 1 0 * extra", "err install drop takes 8 arguments"),
+    ("install r23 f2 delay /chatter 10 30 *", "err ms and jitter_ms must be numbers in "
+     "[0, 60000], jitter_ms at most 2 * ms"),
+    ("install r24 f2 delay /chatter -1 0 *", "err ms and jitter_ms must be numbers in "
+     "[0, 60000], jitter_ms at most 2 * ms"),
+    ("install r25 f2 delay /chatter 60001 0 *", "err ms and jitter_ms must be numbers in "
+     "[0, 60000], jitter_ms at most 2 * ms"),
+    ("install r26 f2 delay /chatter 10 0", "err install delay takes 7 arguments"),
     ("install r14 " + "f" * 64 + " drop /chatter 0.5 1 0 *", "err bad fault id"),
     ("install r15 f1 drop /" + "t" * 300 + " 0.5 1 0 *", "err bad topic name"),
     ("remove r16", "err unknown command remove (2 words)"),
@@ -201,7 +209,7 @@ def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
     # A well-formed one is installed, counted, and removed with its final counters.
     assert relay.ask("install r19 f1 drop /chatter 1.0 3 0 *") == "ok"
     wait_until(lambda: relay.ask("counters r20").split(":")[1] > "0", 10, "counted publishes")
-    seen, dropped = map(int, relay.ask("remove r21 f1").split(" ", 1)[1].split(":")[1:])
+    seen, dropped = map(int, relay.ask("remove r21 f1").split(" ", 1)[1].split(":")[1:3])
     assert seen == dropped > 0
     assert relay.ask("counters r22") == "ok "
     assert talker.poll() is None
@@ -323,8 +331,8 @@ def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
     faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
                      native=True)
     faultplane.wait_for(["/talker"])
-    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply delay"):
-        with delay_messages("/chatter", 100):
+    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply duplicate"):
+        with duplicate_messages("/chatter", 0.5):
             pass
     (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []
@@ -337,3 +345,25 @@ def test_native_must_be_a_bool(faultplane: Coordinator) -> None:
         with pytest.raises(TypeError, match="native must be a bool"):
             faultplane.spawn([PYTHON, "-c", "pass"], native=value)  # type: ignore[arg-type]
     assert faultplane.children() == []
+
+
+@pytest.mark.parametrize("publisher", ["c", "rclpy"])
+def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
+    out = tmp_path / "heard.txt"
+    talker = ([c_node("talker", build_dir), "talker", "/chatter", "0", "10", "1", "stamp"]
+              if publisher == "c" else
+              [PYTHON, node_script("talker.py"), "--rate", "100", "--stamp",
+               "--wait-subscribers", "1"])
+    faultplane.spawn(talker, native=True)
+    faultplane.wait_for(["/talker"])
+    with delay_messages("/chatter", 200, jitter_ms=100) as fault:
+        faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+        wait_until(lambda: len(received(out)) >= 60, 30, "60 delayed messages")
+        counters = fault.read_counters()
+    lines = [line.split() for line in out.read_text().splitlines()][:60]
+    seqs = [int(data.split(":")[0]) for data, _ in lines]
+    latencies_ms = [(int(ns) - int(data.split(":")[1])) / 1e6 for data, ns in lines]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "lost or reordered"
+    assert min(latencies_ms) >= 150 - 5, latencies_ms  # 200 - 100/2, a clock's slack
+    assert counters.delayed >= 60 and counters.seen >= counters.delayed

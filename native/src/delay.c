@@ -1,0 +1,218 @@
+/* delay in a native process: messages serialized at publish, held per topic in FIFO
+ * order (a message is due no earlier than the one before it on its topic, so jitter never
+ * reorders), and republished serialized by one scheduler thread per process, as the
+ * Python agent's DelayScheduler. A topic holds at most FP_MAX_IN_FLIGHT messages (the
+ * Python agent's MAX_IN_FLIGHT); past that a message is dropped and counted overflowed.
+ * While a topic has messages held, new ones queue behind them even once its delays are
+ * gone, so removing a delay never reorders; the fail-safe releases the backlog at once. */
+#define _GNU_SOURCE
+#include <pthread.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include <rcutils/allocator.h>
+#include <rcutils/error_handling.h>
+#include <rmw/serialized_message.h>
+
+#include "fp_delay.h"
+#include "fp_faults.h"
+#include "fp_forward.h"
+
+#define FP_MAX_IN_FLIGHT 1024
+
+struct held {
+  const rmw_publisher_t * publisher;
+  char topic[FP_NAME_SIZE];
+  double due;  /* CLOCK_MONOTONIC seconds */
+  rmw_serialized_message_t message;
+  struct held * next;
+};
+
+/* Every held message of the process, by due time (FIFO among equal ones). */
+static struct held * queue_head;
+static pthread_mutex_t queue_lock = PTHREAD_MUTEX_INITIALIZER;
+static pthread_cond_t queue_cond;
+static pthread_once_t scheduler_once = PTHREAD_ONCE_INIT;
+static uint64_t rng_state;
+
+static void discard(rmw_serialized_message_t * message)
+{
+  if (rmw_serialized_message_fini(message) != RMW_RET_OK) {
+    rcutils_reset_error();  /* a buffer we allocated: nothing else to do */
+  }
+}
+
+static double monotonic_now(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_MONOTONIC, &now);
+  return (double)now.tv_sec + (double)now.tv_nsec / 1e9;
+}
+
+static void absolute(double due, struct timespec * out)
+{
+  out->tv_sec = (time_t)due;
+  out->tv_nsec = (long)((due - (double)out->tv_sec) * 1e9);
+}
+
+/* uniform in [-jitter/2, jitter/2] (xorshift64*; under queue_lock) */
+static double jitter_draw(double jitter_ms)
+{
+  rng_state ^= rng_state >> 12;
+  rng_state ^= rng_state << 25;
+  rng_state ^= rng_state >> 27;
+  double unit = (double)((rng_state * 0x2545F4914F6CDD1DULL) >> 11) / 9007199254740992.0;
+  return (unit - 0.5) * jitter_ms;
+}
+
+static void * run_scheduler(void * arg)
+{
+  (void)arg;
+  pthread_mutex_lock(&queue_lock);
+  for (;;) {
+    if (queue_head == NULL) {
+      pthread_cond_wait(&queue_cond, &queue_lock);
+      continue;
+    }
+    double now = monotonic_now();
+    if (queue_head->due > now) {
+      struct timespec until;
+      absolute(queue_head->due, &until);
+      pthread_cond_timedwait(&queue_cond, &queue_lock, &until);
+      continue;
+    }
+    struct held * due = queue_head;
+    queue_head = due->next;
+    /* Published under the lock: a publisher's destruction (fp_delay_forget) waits for
+     * it, so a held message never outlives its publisher. */
+    (void)fp_real.rmw_publish_serialized_message(due->publisher, &due->message, NULL);
+    discard(&due->message);
+    free(due);
+  }
+  return NULL;
+}
+
+static void start_scheduler(void)
+{
+  pthread_condattr_t attr;
+  pthread_condattr_init(&attr);
+  pthread_condattr_setclock(&attr, CLOCK_MONOTONIC);
+  pthread_cond_init(&queue_cond, &attr);
+  rng_state = (uint64_t)time(NULL) * 0x9E3779B97F4A7C15ULL | 1;
+  pthread_t thread;
+  if (pthread_create(&thread, NULL, run_scheduler, NULL) == 0) {
+    pthread_detach(thread);
+  }
+}
+
+/* The last held message of topic, and how many it holds (under queue_lock). */
+static struct held * last_of(const char * topic, int * count)
+{
+  struct held * last = NULL;
+  *count = 0;
+  for (struct held * h = queue_head; h != NULL; h = h->next) {
+    if (strcmp(h->topic, topic) == 0) {
+      last = h;
+      ++*count;
+    }
+  }
+  return last;
+}
+
+static double draw_locked(double jitter_ms)
+{
+  return jitter_draw(jitter_ms);
+}
+
+int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, const char * node,
+  const rosidl_message_type_support_t * type_support, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
+{
+  pthread_once(&scheduler_once, start_scheduler);
+  pthread_mutex_lock(&queue_lock);
+  double hold_ms = fp_delay_hold_ms(topic, node, draw_locked);
+  int count = 0;
+  struct held * last = last_of(topic, &count);
+  if (hold_ms < 0.0 && last == NULL) {
+    pthread_mutex_unlock(&queue_lock);
+    return 0;  /* not delayed, nothing held before it: publish now */
+  }
+  if (count >= FP_MAX_IN_FLIGHT) {
+    pthread_mutex_unlock(&queue_lock);
+    fp_delay_counted(topic, node, 0);
+    return 1;  /* dropped: the line is full */
+  }
+  struct held * h = calloc(1, sizeof *h);
+  rcutils_allocator_t allocator = rcutils_get_default_allocator();
+  if (h == NULL || rmw_serialized_message_init(&h->message, 0, &allocator) != RMW_RET_OK) {
+    pthread_mutex_unlock(&queue_lock);
+    free(h);
+    return 0;  /* no memory: unfaulted rather than lost */
+  }
+  rmw_ret_t ret;
+  if (serialized != NULL) {
+    ret = rmw_serialized_message_resize(&h->message, serialized->buffer_length);
+    if (ret == RMW_RET_OK) {
+      memcpy(h->message.buffer, serialized->buffer, serialized->buffer_length);
+      h->message.buffer_length = serialized->buffer_length;
+    }
+  } else {
+    ret = fp_real.rmw_serialize(ros_message, type_support, &h->message);
+  }
+  if (ret != RMW_RET_OK) {
+    pthread_mutex_unlock(&queue_lock);
+    discard(&h->message);
+    free(h);
+    return 0;
+  }
+  h->publisher = publisher;
+  snprintf(h->topic, sizeof h->topic, "%s", topic);
+  double now = monotonic_now();
+  h->due = now + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
+  if (last != NULL && last->due > h->due) {
+    h->due = last->due;  /* FIFO on the topic: never before the one held before it */
+  }
+  /* Insert by due time, after every message due at the same time or earlier. */
+  struct held ** at = &queue_head;
+  while (*at != NULL && (*at)->due <= h->due) {
+    at = &(*at)->next;
+  }
+  h->next = *at;
+  *at = h;
+  pthread_cond_signal(&queue_cond);
+  pthread_mutex_unlock(&queue_lock);
+  if (hold_ms >= 0.0) {
+    fp_delay_counted(topic, node, 1);
+  }
+  return 1;
+}
+
+void fp_delay_forget(const rmw_publisher_t * publisher)
+{
+  pthread_mutex_lock(&queue_lock);
+  for (struct held ** at = &queue_head; *at != NULL; ) {
+    if ((*at)->publisher == publisher) {
+      struct held * gone = *at;
+      *at = gone->next;
+      discard(&gone->message);
+      free(gone);
+    } else {
+      at = &(*at)->next;
+    }
+  }
+  pthread_mutex_unlock(&queue_lock);
+}
+
+void fp_delay_release_all(void)
+{
+  pthread_mutex_lock(&queue_lock);
+  double now = monotonic_now();
+  for (struct held * h = queue_head; h != NULL; h = h->next) {
+    h->due = now;  /* in order, at once */
+  }
+  if (queue_head != NULL) {
+    pthread_cond_signal(&queue_cond);
+  }
+  pthread_mutex_unlock(&queue_lock);
+}
