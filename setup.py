@@ -26,6 +26,11 @@ LIBRARY = "librmw_faultplane"
 HEADER_PACKAGES = ("rmw", "rcutils", "rosidl_runtime_c", "rosidl_typesupport_interface",
                    "rosidl_dynamic_typesupport")
 WARNINGS = ["-Wall", "-Wextra", "-Werror"]
+# FAULTPLANE_NATIVE_SANITIZE=1 builds the shim under AddressSanitizer and
+# UndefinedBehaviorSanitizer (.ci/run's native step; faultplane_agent.native preloads
+# the sanitizer runtime for it).
+SANITIZE = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+            "-fno-sanitize-recover=undefined"]
 
 
 def ros_prefixes() -> list[Path]:
@@ -66,6 +71,9 @@ class BuildNative(build_ext):
                             *(str(prefix / "include" / p) for p in HEADER_PACKAGES)]
         ext.library_dirs = [str(prefix / "lib")]
         ext.runtime_library_dirs = [str(prefix / "lib")]
+        if os.environ.get("FAULTPLANE_NATIVE_SANITIZE") == "1":
+            ext.extra_compile_args = [*ext.extra_compile_args, *SANITIZE]
+            ext.extra_link_args = [*ext.extra_link_args, *SANITIZE]
         super().build_extension(ext)
 
     def get_export_symbols(self, ext: Extension) -> list[str]:

@@ -23,6 +23,14 @@ DEFAULT_DELEGATE = "rmw_fastrtps_cpp"
 # The relay's Unix socket (faultplane_agent.relay): set, the shim connects to it at rcl
 # init and is its process's agent; unset, the shim only forwards.
 ENV_SOCKET = "FAULTPLANE_NATIVE_SOCKET"
+# "1": the shim (and the C nodes compile_c_node builds) run under AddressSanitizer and
+# UndefinedBehaviorSanitizer; set it when building (setup.py) and when running.
+ENV_SANITIZE = "FAULTPLANE_NATIVE_SANITIZE"
+SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+                  "-fno-sanitize-recover=undefined")
+# Leaks are Python's and the middleware's at exit, not the shim's: not reported.
+SANITIZER_OPTIONS = {"ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1",
+                     "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1"}
 # The ROS packages whose headers a C node on rcl includes (<prefix>/include/<package>).
 C_NODE_HEADER_PACKAGES = (
     "rcl", "rcutils", "rmw", "rcl_yaml_param_parser", "rosidl_runtime_c",
@@ -75,6 +83,22 @@ def python_library() -> str | None:
     return str(path) if path.is_file() else None
 
 
+def sanitizing(base: Mapping[str, str] | None = None) -> bool:
+    """Whether the native layer runs under the sanitizers (``FAULTPLANE_NATIVE_SANITIZE``)."""
+    return (os.environ if base is None else base).get(ENV_SANITIZE) == "1"
+
+
+def sanitizer_runtime() -> str:
+    """The AddressSanitizer runtime the compiler links (preloaded first when sanitizing)."""
+    compiler = shutil.which(os.environ.get("CC", "cc")) or "cc"
+    done = subprocess.run([compiler, "-print-file-name=libasan.so"], capture_output=True,
+                          text=True, check=False)
+    path = done.stdout.strip()
+    if done.returncode != 0 or not os.path.isabs(path):
+        raise NativeLayerError(f"{ENV_SANITIZE}=1 but the compiler has no libasan.so")
+    return path
+
+
 def _joined(first: list[str], existing: str | None, sep: str) -> str:
     parts = [*first, *(p for p in (existing or "").split(sep) if p and p not in first)]
     return sep.join(parts)
@@ -90,10 +114,12 @@ def runtime_environment(base: Mapping[str, str]) -> dict[str, str]:
     library = str(library_path())
     libdirs = [str(ros_prefix() / "lib"), *vendored_library_dirs()]
     preload = [p for p in (python_library(), library) if p]
-    return {
-        "LD_LIBRARY_PATH": _joined(libdirs, base.get("LD_LIBRARY_PATH"), os.pathsep),
-        "LD_PRELOAD": _joined(preload, base.get("LD_PRELOAD"), " "),
-    }
+    env = {"LD_LIBRARY_PATH": _joined(libdirs, base.get("LD_LIBRARY_PATH"), os.pathsep)}
+    if sanitizing(base):  # the sanitizer's runtime must come first of all
+        preload.insert(0, sanitizer_runtime())
+        env.update({k: base.get(k) or v for k, v in SANITIZER_OPTIONS.items()})
+    env["LD_PRELOAD"] = _joined(preload, base.get("LD_PRELOAD"), " ")
+    return env
 
 
 def compile_c_node(source: str | os.PathLike[str], output: str | os.PathLike[str],
@@ -111,7 +137,9 @@ def compile_c_node(source: str | os.PathLike[str], output: str | os.PathLike[str
     prefix = ros_prefix()
     include = prefix / "include"
     packages = [*C_NODE_HEADER_PACKAGES, *libraries]
-    argv = [compiler, "-Wall", "-Wextra", "-Werror", "-O1", "-o", str(output), str(source),
+    sanitize = list(SANITIZE_FLAGS) if sanitizing() else []
+    argv = [compiler, "-Wall", "-Wextra", "-Werror", "-O1", *sanitize, "-o", str(output),
+            str(source),
             *(f"-I{include / p}" for p in dict.fromkeys(packages)),
             f"-L{prefix / 'lib'}", "-lrcl", "-lrcutils", "-lrmw", "-lrosidl_runtime_c",
             *(f"-l{p}__rosidl_{part}" for p in libraries

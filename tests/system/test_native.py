@@ -107,6 +107,14 @@ def test_a_delegate_that_cannot_be_used_is_one_clear_error_at_init(
         assert says in log, log
 
 
+def wait_for_publisher(coord: Coordinator, node: str, topic: str) -> None:
+    """Until the agent hosting ``node`` reports its publisher on ``topic`` (a node is up
+    before its publishers: a fault's placement is decided on the publishers reported)."""
+    coord.wait_for([node])
+    wait_until(lambda: any(p["topic"] == topic for a in coord.agents() if node in a.nodes
+                           for p in a.publishers), 30, f"{node}'s publisher on {topic}")
+
+
 def heard_past(path: Path, last: int, timeout: float = 30.0) -> list[int]:
     """The sequence numbers a listener recorded up to ``last``, once it heard one past it."""
     wait_until(lambda: any(int(h) > last for h in received(path)), timeout,
@@ -126,7 +134,7 @@ def test_a_native_drop_takes_the_sequence_numbers_the_python_one_does(
               [PYTHON, node_script("talker.py"), "--rate", "200", "--wait-subscribers", "1"])
     # The talker publishes once the listener, started inside the block, is matched.
     child = faultplane.spawn(talker, native=True)
-    faultplane.wait_for(["/talker"])
+    wait_for_publisher(faultplane, "/talker", "/chatter")
     with drop_messages("/chatter", 0.5, seed=seed) as fault:
         assert fault.placement == "publisher"
         faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
@@ -301,9 +309,12 @@ def test_a_coordinator_sigkill_reverts_the_native_processes_faults(
 def test_faultplane_run_native_puts_any_executable_under_the_run(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
     session_file = str(faultplane.run_dir / "session.json")
+    shell = shell_env()
+    if native.sanitizing():  # a sanitized shim needs its runtime preloaded (CI's step)
+        shell[native.ENV_SANITIZE] = "1"
     refused = subprocess.run([FAULTPLANE, "run", "--native", "--session-file", session_file,
                               "--", c_node("talker", build_dir), "run_talker", "/chatter",
-                              "0", "5"], env=shell_env(), capture_output=True, text=True,
+                              "0", "5"], env=shell, capture_output=True, text=True,
                              timeout=60)
     assert refused.returncode == 2 and "no relay for native processes" in refused.stderr
     faultplane.env(native=True)  # starts the relay
@@ -312,7 +323,7 @@ def test_faultplane_run_native_puts_any_executable_under_the_run(
     with (tmp_path / "run.log").open("w") as log:
         proc = subprocess.Popen([FAULTPLANE, "run", "--native", "--session-file", session_file,
                                  "--", c_node("talker", build_dir), "run_talker", "/chatter",
-                                 "0", "5"], env=shell_env(), stdout=log, stderr=log)
+                                 "0", "5"], env=shell, stdout=log, stderr=log)
     try:
         faultplane.wait_for(["/run_talker", "/listener"])
         wait_until(lambda: received(out), 30, "the listener to hear the run talker")
@@ -330,7 +341,7 @@ def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
         faultplane: Coordinator, build_dir: Path) -> None:
     faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
                      native=True)
-    faultplane.wait_for(["/talker"])
+    wait_for_publisher(faultplane, "/talker", "/chatter")
     with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply duplicate"):
         with duplicate_messages("/chatter", 0.5):
             pass
@@ -356,7 +367,7 @@ def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
               [PYTHON, node_script("talker.py"), "--rate", "100", "--stamp",
                "--wait-subscribers", "1"])
     faultplane.spawn(talker, native=True)
-    faultplane.wait_for(["/talker"])
+    wait_for_publisher(faultplane, "/talker", "/chatter")
     with delay_messages("/chatter", 200, jitter_ms=100) as fault:
         faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
         wait_until(lambda: len(received(out)) >= 60, 30, "60 delayed messages")
