@@ -1,8 +1,41 @@
-"""pytest configuration of faultplane's own tests (the soak switch)."""
+"""pytest configuration of faultplane's own tests (the soak switch, the shim switch).
+
+``FAULTPLANE_TEST_ON_SHIM=1`` puts every child a coordinator starts on rmw_faultplane as
+well, forwarding only (the Python agents keep their work): .ci/run's transparency step
+runs the system tests so, and they must pass as they do without it.
+"""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator, Mapping
+from typing import Any
+
 import pytest
+
+ENV_TEST_ON_SHIM = "FAULTPLANE_TEST_ON_SHIM"
+
+
+@pytest.fixture(autouse=True)
+def children_on_the_shim(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    if os.environ.get(ENV_TEST_ON_SHIM) != "1":
+        yield
+        return
+    from faultplane import Coordinator
+    from faultplane_agent import native
+
+    plain_env = Coordinator.env
+
+    def env_on_the_shim(self: Coordinator, base: Mapping[str, str] | None = None, *,
+                        agent: bool = True, **kwargs: Any) -> dict[str, str]:
+        if kwargs.get("native"):
+            return plain_env(self, base, agent=agent, native=True)
+        env = plain_env(self, base, agent=agent)
+        env.update(native.runtime_environment(env))  # no relay socket: forwarding only
+        return env
+
+    monkeypatch.setattr(Coordinator, "env", env_on_the_shim)
+    yield
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
