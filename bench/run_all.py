@@ -29,6 +29,7 @@ BENCHMARKS = [
     ("publish", "bench_publish.py"),
     ("fault_cost", "bench_fault_cost.py"),
     ("delay", "bench_delay.py"),
+    ("native", "bench_native.py"),
     ("services", "bench_services.py"),
     ("limits", "bench_limits.py"),
     ("activation", "bench_activation.py"),
