@@ -71,8 +71,10 @@ def _argv_of(pid: int) -> list[str]:
 
 def native_kind(spec: FaultSpec) -> str | None:
     """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
-    no bursts) or a delay (fixed ms and jitter), at the publisher."""
-    if spec.kind not in ("drop", "delay") or spec.placement != "publisher":
+    no bursts; at the publisher or the subscriber) or a delay (fixed ms and jitter, at the
+    publisher)."""
+    placements = ("publisher", "subscriber") if spec.kind == "drop" else ("publisher",)
+    if spec.kind not in ("drop", "delay") or spec.placement not in placements:
         return f"{spec.kind} at the {spec.placement}"
     scheduled = "rate" if spec.kind == "drop" else "ms"
     if ScheduledValue(spec.params, scheduled).scheduled:
@@ -87,7 +89,8 @@ def shim_install(spec: FaultSpec) -> str:
     nodes = ",".join(spec.target_nodes) or "*"
     params = spec.params
     if spec.kind == "drop":
-        return (f"install {spec.fault_id} drop {spec.topic} {float(params['rate'])!r} "
+        kind = "drop" if spec.placement == "publisher" else "droprx"
+        return (f"install {spec.fault_id} {kind} {spec.topic} {float(params['rate'])!r} "
                 f"{int(params['seed'])} {int(params.get('salt', 0))} {nodes}")
     return (f"install {spec.fault_id} delay {spec.topic} {float(params['ms'])!r} "
             f"{float(params.get('jitter_ms', 0.0))!r} {nodes}")

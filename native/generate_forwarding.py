@@ -27,6 +27,9 @@ INTERCEPTED = frozenset({
     "rmw_publish_loaned_message", "rmw_take_loaned_message",
     "rmw_take_loaned_message_with_info", "rmw_return_loaned_message_from_subscription",
     "rmw_init", "rmw_create_node", "rmw_destroy_node", "rmw_destroy_subscription",
+    "rmw_take", "rmw_take_with_info", "rmw_take_serialized_message",
+    "rmw_take_serialized_message_with_info", "rmw_take_dynamic_message",
+    "rmw_take_dynamic_message_with_info", "rmw_take_sequence",
 })
 
 _COMMENTS = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)

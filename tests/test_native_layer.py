@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import random
 import subprocess
 from collections.abc import Iterator
 
@@ -33,6 +34,9 @@ def shim() -> Iterator[ctypes.CDLL]:
     library.fp_chooses.restype = ctypes.c_int
     library.fp_chooses.argtypes = [ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint64,
                                    ctypes.c_int]
+    library.fp_chooses_received.restype = ctypes.c_int
+    library.fp_chooses_received.argtypes = [ctypes.c_uint64, ctypes.c_int64, ctypes.c_uint64,
+                                            ctypes.c_uint64, ctypes.c_int]
     yield library
 
 
@@ -70,3 +74,18 @@ def test_the_native_drop_chooses_the_same_messages_as_the_python_one(
     python = SeededChoice(rate, seed, topic, salt)
     expected = [python.chooses_published(identity, seq) for seq in range(1, count + 1)]
     assert c_choices(shim, rate, seed, topic, salt, identity, count) == expected
+
+
+@pytest.mark.parametrize(("rate", "seed", "topic", "salt"), [
+    (0.5, 7, "/chatter", 0), (0.2, -3, "/scan", 2), (1.0, 1, "/x", 0), (0.0, 1, "/x", 0)])
+def test_the_native_drop_at_a_subscriber_chooses_as_the_python_one(
+        shim: ctypes.CDLL, rate: float, seed: int, topic: str, salt: int) -> None:
+    python = SeededChoice(rate, seed, topic, salt)
+    ok, all_ = ctypes.c_int(0), ctypes.c_int(0)
+    base = shim.fp_identity_base(seed, topic.encode(), salt, b"", b"rx", ctypes.byref(ok))
+    bound = shim.fp_threshold(rate, ctypes.byref(all_))
+    rng = random.Random(seed)
+    for _ in range(3000):
+        stamp, seq = rng.randrange(0, 2**62), rng.randrange(0, 2**40)
+        assert shim.fp_chooses_received(base, stamp, seq, bound, all_.value) == \
+            python.chooses_received(stamp, seq), (stamp, seq)

@@ -47,6 +47,7 @@ int main(int argc, char ** argv)
   }
   rcl_subscription_t subscription = rcl_get_zero_initialized_subscription();
   rcl_subscription_options_t subscription_options = rcl_subscription_get_default_options();
+  subscription_options.qos.depth = 1000;  /* as examples/nodes/listener.py */
   if (rcl_subscription_init(&subscription, &node,
     ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String), argv[2],
     &subscription_options) != RCL_RET_OK)

@@ -11,6 +11,7 @@
  *   ping | synced                                hello <pid>
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
+ *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
@@ -219,7 +220,8 @@ static const char * install(char ** w, int n)
 {
   double rate = 0.0, ms = 0.0, jitter = 0.0;
   long long seed = 0, salt = 0;
-  int drop = n > 3 && strcmp(w[3], "drop") == 0;
+  int received = n > 3 && strcmp(w[3], "droprx") == 0;
+  int drop = n > 3 && (strcmp(w[3], "drop") == 0 || received);
   int delay = n > 3 && strcmp(w[3], "delay") == 0;
   if (n > 3 && !drop && !delay) {
     return "rmw_faultplane has no fault kind";
@@ -243,7 +245,9 @@ static const char * install(char ** w, int n)
     if (!parse_ll(w[6], &seed) || !parse_ll(w[7], &salt)) {
       return "seed and salt must be integers";
     }
-    return fp_install_drop(w[2], w[4], rate, seed, salt, w[8]) == 0 ? NULL : "fault table full";
+    int ret = received ? fp_install_drop_received(w[2], w[4], rate, seed, salt, w[8]) :
+      fp_install_drop(w[2], w[4], rate, seed, salt, w[8]);
+    return ret == 0 ? NULL : "fault table full";
   }
   if (!parse_ms(w[5], &ms) || !parse_ms(w[6], &jitter) || jitter > 2 * ms) {
     return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";

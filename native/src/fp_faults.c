@@ -6,6 +6,7 @@
 #include <stdatomic.h>
 #include <stdio.h>
 #include <string.h>
+#include <time.h>
 
 #include "fp_seeded.h"
 
@@ -119,6 +120,62 @@ void fp_delay_counted(const char * topic, const char * node, int held)
     }
   }
   pthread_mutex_unlock(&table_lock);
+}
+
+static int64_t wall_ns(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_REALTIME, &now);
+  return (int64_t)now.tv_sec * 1000000000LL + now.tv_nsec;
+}
+
+int fp_install_drop_received(const char * id, const char * topic, double rate,
+  long long seed, long long salt, const char * nodes)
+{
+  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
+  int ok = 0;
+  uint64_t base = fp_identity_base(seed, topic, salt, "", "rx", &ok);
+  if (!ok || !fits(id, topic, nodes, all_nodes)) {
+    return -1;
+  }
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = claim(id);
+  if (slot != NULL) {
+    name_slot(slot, id, topic, nodes, all_nodes);
+    slot->seed = seed;
+    slot->salt = salt;
+    slot->threshold = fp_threshold(rate, &slot->all);
+    slot->base_received = base;
+    slot->since_ns = wall_ns();
+    slot->kind = FP_KIND_DROP_RECEIVED;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL ? 0 : -1;
+}
+
+int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
+  uint64_t publication_seq)
+{
+  int dropped = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != FP_KIND_DROP_RECEIVED || strcmp(f->topic, topic) != 0 ||
+      !applies_to(f, node) || (source_timestamp > 0 && source_timestamp < f->since_ns))
+    {
+      continue;
+    }
+    f->seen += 1;
+    if (fp_chooses_received(f->base_received, source_timestamp, publication_seq, f->threshold,
+      f->all))
+    {
+      f->dropped += 1;
+      dropped = 1;
+      break;
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return dropped;
 }
 
 int fp_install_drop(const char * id, const char * topic, double rate, long long seed,

@@ -10,7 +10,7 @@
 #define FP_NAME_SIZE 256
 #define FP_NODES_SIZE 1024
 
-enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2 };
+enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3 };
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -24,6 +24,8 @@ struct fp_fault {
   long long salt;
   uint64_t threshold;
   int all;
+  uint64_t base_received;  /* drop at a subscriber: the draws' key ("rx" identity) */
+  int64_t since_ns;        /* drop at a subscriber: installed at (wall time) */
   double ms;         /* delay: the hold, and its jitter (ms ± jitter_ms / 2) */
   double jitter_ms;
   uint64_t seen;
@@ -37,6 +39,16 @@ struct fp_fault {
  * names the fault applies to, NULL or "*" for every node. */
 int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
   long long salt, const char * nodes);
+/* Installs (or replaces) a drop at this process's subscriptions (the subscriber
+ * placement): as fp_install_drop, decided on what every subscriber sees of a message. */
+int fp_install_drop_received(const char * id, const char * topic, double rate,
+  long long seed, long long salt, const char * nodes);
+
+/* 1 if a message taken by node on topic (its source timestamp and publication sequence
+ * number) is dropped; a message published before a fault's installation passes it. */
+int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
+  uint64_t publication_seq);
+
 /* Installs (or replaces) a delay of topic's messages by ms ± jitter_ms / 2 (nested
  * delays add); as fp_install_drop otherwise. */
 int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,

@@ -137,3 +137,13 @@ int fp_chooses(uint64_t base, uint64_t seq, uint64_t threshold, int all)
 {
   return all || fp_mix64(base ^ seq) < threshold;
 }
+
+int fp_chooses_received(uint64_t base_rx, int64_t source_timestamp, uint64_t publication_seq,
+  uint64_t threshold, int all)
+{
+  if (all) {
+    return 1;
+  }
+  uint64_t key = fp_mix64(base_rx ^ (uint64_t)source_timestamp);
+  return fp_mix64(key ^ publication_seq) < threshold;
+}

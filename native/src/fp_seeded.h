@@ -30,6 +30,11 @@ __attribute__((visibility("default"))) uint64_t fp_identity_base(long long seed,
 /* 1 if message seq of a publisher whose base is base is chosen at rate's threshold. */
 __attribute__((visibility("default"))) int fp_chooses(uint64_t base, uint64_t seq, uint64_t threshold, int all);
 
+/* At a subscriber (seeded.SeededChoice.chooses_received): base_rx is the identity base of
+ * "rx"; the message is keyed by its source timestamp and publication sequence number. */
+__attribute__((visibility("default"))) int fp_chooses_received(uint64_t base_rx,
+  int64_t source_timestamp, uint64_t publication_seq, uint64_t threshold, int all);
+
 #ifdef __cplusplus
 }
 #endif

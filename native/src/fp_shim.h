@@ -27,4 +27,7 @@ void fp_node_name(const rmw_node_t * node, char * out, size_t size);
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized);
 
+/* 1 if the message subscription just took (info) is dropped by an installed fault. */
+int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info);
+
 #endif  /* FP_SHIM_H_ */

@@ -147,3 +147,22 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   pthread_rwlock_unlock(&endpoints_lock);
   return verdict;
 }
+
+int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)
+{
+  if (fp_active_faults() == 0) {
+    return 0;
+  }
+  int dropped = 0;
+  pthread_rwlock_rdlock(&endpoints_lock);
+  struct fp_endpoint * entry = subscriptions;
+  while (entry != NULL && entry->handle != subscription) {
+    entry = entry->next;
+  }
+  if (entry != NULL) {
+    dropped = fp_drop_received(entry->topic, entry->node, info->source_timestamp,
+        info->publication_sequence_number);
+  }
+  pthread_rwlock_unlock(&endpoints_lock);
+  return dropped;
+}

@@ -378,3 +378,31 @@ def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "lost or reordered"
     assert min(latencies_ms) >= 150 - 5, latencies_ms  # 200 - 100/2, a clock's slack
     assert counters.delayed >= 60 and counters.seen >= counters.delayed
+
+
+def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    c_out, py_out = tmp_path / "c.txt", tmp_path / "py.txt"
+    faultplane.spawn([c_node("listener", build_dir), "c_listener", "/chatter", str(c_out)],
+                     native=True)
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(py_out)])
+    faultplane.wait_for(["/c_listener", "/listener"])
+    # A publisher outside faultplane: the drop is placed at every subscriber with an agent.
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
+                      "--wait-subscribers", "2"], agent=False)
+    faultplane.wait_for_graph(["/talker"])
+    with drop_messages("/chatter", 0.5, seed=3) as fault:
+        assert fault.placement == "subscriber"
+        # Messages published before the installation pass: look well after it.
+        first = max((int(h) for out in (py_out, c_out) for h in received(out)), default=0) + 20
+        last = first + 100
+        for out in (py_out, c_out):
+            heard_past(out, last)
+        counters = fault.read_counters()
+    in_c = [h for h in map(int, received(c_out)) if first <= h <= last]
+    in_py = [h for h in map(int, received(py_out)) if first <= h <= last]
+    assert in_c == in_py, "the C and the Python subscriber saw different streams"
+    assert 20 < len(in_c) < 81, f"{len(in_c)} of 101 survived a drop of 0.5"
+    native_counts = [c for pid, c in counters.per_process.items()
+                     if pid != faultplane.children()[-1].pid and c["seen"]]
+    assert len(native_counts) == 2, counters.per_process  # both subscriber processes

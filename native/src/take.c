@@ -1,0 +1,134 @@
+/* The take path: a message a fault drops at this process's subscriptions (the subscriber
+ * placement: some publisher of the topic has no agent) is taken from the middleware and
+ * discarded, and the next one is taken in its place; with none left, "nothing taken"
+ * (what rcl reports as a failed take, which executors skip). A sequence is compacted in
+ * place, the dropped messages' storage moved behind the kept ones. */
+#include <string.h>
+
+#include "fp_forward.h"
+#include "fp_shim.h"
+
+#define FP_EXPORT __attribute__((visibility("default")))
+
+/* Takes with info until a message survives the faults, or none is left. */
+#define TAKE_UNTIL_KEPT(call) \
+  do { \
+    for (;;) { \
+      rmw_ret_t ret = (call); \
+      if (ret != RMW_RET_OK || !*taken || !fp_intercept_take(subscription, info)) { \
+        return ret; \
+      } \
+      *taken = false; \
+    } \
+  } while (0)
+
+FP_EXPORT rmw_ret_t rmw_take_with_info(
+  const rmw_subscription_t * subscription, void * ros_message, bool * taken,
+  rmw_message_info_t * message_info, rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_message_info_t * info = message_info;
+  TAKE_UNTIL_KEPT(fp_real.rmw_take_with_info(subscription, ros_message, taken, info,
+    allocation));
+}
+
+FP_EXPORT rmw_ret_t rmw_take(
+  const rmw_subscription_t * subscription, void * ros_message, bool * taken,
+  rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_message_info_t local = rmw_get_zero_initialized_message_info();
+  rmw_message_info_t * info = &local;
+  TAKE_UNTIL_KEPT(fp_real.rmw_take_with_info(subscription, ros_message, taken, info,
+    allocation));
+}
+
+FP_EXPORT rmw_ret_t rmw_take_serialized_message_with_info(
+  const rmw_subscription_t * subscription, rmw_serialized_message_t * serialized_message,
+  bool * taken, rmw_message_info_t * message_info, rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_message_info_t * info = message_info;
+  TAKE_UNTIL_KEPT(fp_real.rmw_take_serialized_message_with_info(subscription,
+    serialized_message, taken, info, allocation));
+}
+
+FP_EXPORT rmw_ret_t rmw_take_serialized_message(
+  const rmw_subscription_t * subscription, rmw_serialized_message_t * serialized_message,
+  bool * taken, rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_message_info_t local = rmw_get_zero_initialized_message_info();
+  rmw_message_info_t * info = &local;
+  TAKE_UNTIL_KEPT(fp_real.rmw_take_serialized_message_with_info(subscription,
+    serialized_message, taken, info, allocation));
+}
+
+FP_EXPORT rmw_ret_t rmw_take_dynamic_message_with_info(
+  const rmw_subscription_t * subscription,
+  rosidl_dynamic_typesupport_dynamic_data_t * dynamic_message, bool * taken,
+  rmw_message_info_t * message_info, rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_message_info_t * info = message_info;
+  TAKE_UNTIL_KEPT(fp_real.rmw_take_dynamic_message_with_info(subscription, dynamic_message,
+    taken, info, allocation));
+}
+
+FP_EXPORT rmw_ret_t rmw_take_dynamic_message(
+  const rmw_subscription_t * subscription,
+  rosidl_dynamic_typesupport_dynamic_data_t * dynamic_message, bool * taken,
+  rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_message_info_t local = rmw_get_zero_initialized_message_info();
+  rmw_message_info_t * info = &local;
+  TAKE_UNTIL_KEPT(fp_real.rmw_take_dynamic_message_with_info(subscription, dynamic_message,
+    taken, info, allocation));
+}
+
+FP_EXPORT rmw_ret_t rmw_take_sequence(
+  const rmw_subscription_t * subscription, size_t count, rmw_message_sequence_t * message_sequence,
+  rmw_message_info_sequence_t * message_info_sequence, size_t * taken,
+  rmw_subscription_allocation_t * allocation)
+{
+  if (fp_ensure_delegate() != 0) {
+    return RMW_RET_ERROR;
+  }
+  rmw_ret_t ret = fp_real.rmw_take_sequence(subscription, count, message_sequence,
+      message_info_sequence, taken, allocation);
+  if (ret != RMW_RET_OK) {
+    return ret;
+  }
+  size_t kept = 0;
+  for (size_t i = 0; i < *taken; ++i) {
+    if (fp_intercept_take(subscription, &message_info_sequence->data[i])) {
+      continue;
+    }
+    if (kept != i) {  /* swap: the dropped message's storage stays in the sequence */
+      void * message = message_sequence->data[kept];
+      message_sequence->data[kept] = message_sequence->data[i];
+      message_sequence->data[i] = message;
+      rmw_message_info_t info = message_info_sequence->data[kept];
+      message_info_sequence->data[kept] = message_info_sequence->data[i];
+      message_info_sequence->data[i] = info;
+    }
+    ++kept;
+  }
+  *taken = kept;
+  message_sequence->size = kept;
+  message_info_sequence->size = kept;
+  return RMW_RET_OK;
+}
