@@ -22,7 +22,9 @@ from faultplane import (
     delay_messages,
     drop_messages,
     duplicate_messages,
+    kill_node,
     launch,
+    pause_node,
 )
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
@@ -406,3 +408,24 @@ def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
     native_counts = [c for pid, c in counters.per_process.items()
                      if pid != faultplane.children()[-1].pid and c["seen"]]
     assert len(native_counts) == 2, counters.per_process  # both subscriber processes
+
+
+def test_kill_node_and_pause_node_find_a_native_process_through_its_agent(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    talker = faultplane.spawn([c_node("talker", build_dir), "c_talker", "/chatter", "0", "5",
+                               "1"], native=True, respawn=True, respawn_delay=0.2)
+    wait_for_publisher(faultplane, "/c_talker", "/chatter")
+    wait_until(lambda: received(out), 30, "the C talker's messages")
+    with pause_node("/c_talker") as paused:
+        assert paused.pid == talker.pid and paused.source == "agent"
+        with drop_messages("/chatter", 1.0):  # opened while it is paused: installed after
+            pass
+    first_pid = talker.pid
+    with kill_node("/c_talker", expect_respawn=True) as killed:
+        assert killed.pid == first_pid and killed.source == "agent"
+    assert killed.returncode == -signal.SIGTERM and killed.respawned
+    wait_for_publisher(faultplane, "/c_talker", "/chatter")
+    (agent,) = [a for a in faultplane.agents() if "/c_talker" in a.nodes]
+    assert agent.pid == killed.respawned_pid != first_pid
