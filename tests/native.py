@@ -12,11 +12,17 @@ from tests.helpers import ROOT
 C_NODES = ROOT / "native" / "nodes"
 
 
+# The message packages each C node uses (their C type support is linked).
+LIBRARIES = {"scan_talker": ("sensor_msgs", "std_msgs", "builtin_interfaces")}
+
+
 def c_node(name: str, build_dir: Path) -> str:
-    """The path of C node ``name`` (``talker``, ``listener``), compiled into ``build_dir``."""
+    """The path of C node ``name`` (``talker``, ``listener``, ``scan_talker``), compiled
+    into ``build_dir``."""
     output = build_dir / name
     if not output.exists():
-        native.compile_c_node(C_NODES / f"{name}.c", output)
+        native.compile_c_node(C_NODES / f"{name}.c", output,
+                              LIBRARIES.get(name, ("std_msgs",)))
     return str(output)
 
 

@@ -429,3 +429,37 @@ def test_kill_node_and_pause_node_find_a_native_process_through_its_agent(
     wait_for_publisher(faultplane, "/c_talker", "/chatter")
     (agent,) = [a for a in faultplane.agents() if "/c_talker" in a.nodes]
     assert agent.pid == killed.respawned_pid != first_pid
+
+
+# Records each LaserScan as "<header.frame_id> <receive ns> <ranges> <first range>".
+SCAN_LISTENER = textwrap.dedent("""
+    import sys, time
+    import rclpy
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import LaserScan
+    rclpy.init()
+    node = rclpy.create_node("scan_listener")
+    out = open(sys.argv[1], "a", buffering=1)
+    node.create_subscription(LaserScan, "/scan", lambda m: out.write(
+        f"{m.header.frame_id} {time.time_ns()} {len(m.ranges)} {m.ranges[0]:.4f}\\n"),
+        QoSProfile(depth=1000))
+    rclpy.spin(node)
+""")
+
+
+def test_a_native_laser_scan_delayed_arrives_whole_and_in_order(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out, script = tmp_path / "scans.txt", tmp_path / "scan_listener.py"
+    script.write_text(SCAN_LISTENER)
+    faultplane.spawn([c_node("scan_talker", build_dir), "lidar", "/scan", "10", "1"],
+                     native=True)
+    wait_for_publisher(faultplane, "/lidar", "/scan")
+    with delay_messages("/scan", 100, jitter_ms=40) as fault:
+        faultplane.spawn([PYTHON, str(script), str(out)])
+        wait_until(lambda: len(received(out)) >= 30, 30, "30 delayed scans")
+        assert fault.read_counters().delayed >= 30
+    rows = [line.split() for line in out.read_text().splitlines()][:30]
+    seqs = [int(r[0]) for r in rows]
+    assert seqs == list(range(seqs[0], seqs[0] + 30)), "lost or reordered"
+    assert all(r[2] == "360" and float(r[3]) == pytest.approx(0.5 + int(r[0]) / 1000, abs=1e-3)
+               for r in rows), rows[:3]
