@@ -60,35 +60,35 @@ static int fits(const char * id, const char * topic, const char * nodes, int all
          (all_nodes || strlen(nodes) + 3 <= FP_NODES_SIZE);
 }
 
-static void name_slot(struct fp_fault * slot, const char * id, const char * topic,
-  const char * nodes, int all_nodes)
-{
-  memset(slot, 0, sizeof *slot);
-  copy_name(slot->id, id, sizeof slot->id);
-  copy_name(slot->topic, topic, sizeof slot->topic);
-  if (!all_nodes) {
-    snprintf(slot->nodes, sizeof slot->nodes, ",%s,", nodes);
-  }
-  slot->serial = next_serial++;
-}
-
-int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
+/* Installs proto (its kind's fields set) as fault id on topic, in id's slot or a new one;
+ * 0, or -1 when the table is full or a name does not fit. */
+static int install_slot(struct fp_fault * proto, const char * id, const char * topic,
   const char * nodes)
 {
   int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
   if (!fits(id, topic, nodes, all_nodes)) {
     return -1;
   }
+  copy_name(proto->id, id, sizeof proto->id);
+  copy_name(proto->topic, topic, sizeof proto->topic);
+  if (!all_nodes) {
+    snprintf(proto->nodes, sizeof proto->nodes, ",%s,", nodes);
+  }
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = claim(id);
   if (slot != NULL) {
-    name_slot(slot, id, topic, nodes, all_nodes);
-    slot->ms = ms;
-    slot->jitter_ms = jitter_ms;
-    slot->kind = FP_KIND_DELAY;
+    proto->serial = next_serial++;
+    *slot = *proto;
   }
   pthread_mutex_unlock(&table_lock);
   return slot != NULL ? 0 : -1;
+}
+
+int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
+  const char * nodes)
+{
+  struct fp_fault f = {.kind = FP_KIND_DELAY, .ms = ms, .jitter_ms = jitter_ms};
+  return install_slot(&f, id, topic, nodes);
 }
 
 double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double))
@@ -132,25 +132,12 @@ static int64_t wall_ns(void)
 int fp_install_drop_received(const char * id, const char * topic, double rate,
   long long seed, long long salt, const char * nodes)
 {
-  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
   int ok = 0;
-  uint64_t base = fp_identity_base(seed, topic, salt, "", "rx", &ok);
-  if (!ok || !fits(id, topic, nodes, all_nodes)) {
-    return -1;
-  }
-  pthread_mutex_lock(&table_lock);
-  struct fp_fault * slot = claim(id);
-  if (slot != NULL) {
-    name_slot(slot, id, topic, nodes, all_nodes);
-    slot->seed = seed;
-    slot->salt = salt;
-    slot->threshold = fp_threshold(rate, &slot->all);
-    slot->base_received = base;
-    slot->since_ns = wall_ns();
-    slot->kind = FP_KIND_DROP_RECEIVED;
-  }
-  pthread_mutex_unlock(&table_lock);
-  return slot != NULL ? 0 : -1;
+  struct fp_fault f = {.kind = FP_KIND_DROP_RECEIVED, .seed = seed, .salt = salt,
+    .since_ns = wall_ns()};
+  f.base_received = fp_identity_base(seed, topic, salt, "", "rx", &ok);
+  f.threshold = fp_threshold(rate, &f.all);
+  return ok ? install_slot(&f, id, topic, nodes) : -1;
 }
 
 int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
@@ -181,21 +168,9 @@ int fp_drop_received(const char * topic, const char * node, int64_t source_times
 int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
   long long salt, const char * nodes)
 {
-  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
-  if (!fits(id, topic, nodes, all_nodes)) {
-    return -1;
-  }
-  pthread_mutex_lock(&table_lock);
-  struct fp_fault * slot = claim(id);
-  if (slot != NULL) {
-    name_slot(slot, id, topic, nodes, all_nodes);
-    slot->seed = seed;
-    slot->salt = salt;
-    slot->threshold = fp_threshold(rate, &slot->all);
-    slot->kind = FP_KIND_DROP;
-  }
-  pthread_mutex_unlock(&table_lock);
-  return slot != NULL ? 0 : -1;
+  struct fp_fault f = {.kind = FP_KIND_DROP, .seed = seed, .salt = salt};
+  f.threshold = fp_threshold(rate, &f.all);
+  return install_slot(&f, id, topic, nodes);
 }
 
 static int describe(const struct fp_fault * f, char * out, size_t size)
