@@ -210,10 +210,17 @@ class NativeProcess:
                     self.endpoints[kind].pop(key, None)
             self.session.mark_state_dirty()
         elif kind == "cleared":
+            # The shim's fail-safe ran (this relay was silent past its lease): what it held
+            # is gone; fetch the active set again, as a Python agent does on reconnecting.
             log.warning("native process %d removed its faults (%s)", self.pid,
                         " ".join(words[1:]))
             with self._lock:
+                for fault_id in self.in_shim:
+                    self.faults.pop(fault_id, None)
                 self.in_shim.clear()
+                self.revision += 1
+            threading.Thread(target=self._resync, daemon=True,
+                             name=f"faultplane-relay-resync-{self.pid}").start()
         else:
             log.warning("native process %d sent an unknown line %r", self.pid,
                         " ".join(words)[:80])
@@ -345,6 +352,14 @@ class NativeProcess:
         finally:
             self.session.mark_state_dirty()
             self.send("synced")
+
+    def _resync(self) -> None:
+        try:
+            self._sync()
+        except Exception:  # the next coordinator token event syncs again
+            log.warning("native process %d: resync failed", self.pid, exc_info=True)
+        finally:
+            self.session.mark_state_dirty()
 
     def _sync(self) -> None:
         fetched = self.session.fetch_fault_set()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
 import subprocess
@@ -463,3 +464,31 @@ def test_a_native_laser_scan_delayed_arrives_whole_and_in_order(
     assert seqs == list(range(seqs[0], seqs[0] + 30)), "lost or reordered"
     assert all(r[2] == "360" and float(r[3]) == pytest.approx(0.5 + int(r[0]) / 1000, abs=1e-3)
                for r in rows), rows[:3]
+
+
+def test_a_relay_that_hung_past_the_lease_gives_the_shim_its_faults_back(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    talker = faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    (relay,) = [c for c in faultplane.children() if c.name == "faultplane-relay"]
+
+    def dropped_by_talker() -> int:
+        counters = fault.read_counters().per_process.get(talker.pid)
+        return counters["dropped"] if counters else 0
+
+    with drop_messages("/chatter", 1.0) as fault:
+        wait_until(lambda: dropped_by_talker() >= 20, 30, "the native talker to drop")
+        before = len(received(out))
+        os.kill(relay.pid, signal.SIGSTOP)
+        try:
+            wait_until(lambda: len(received(out)) > before + 10, 10,
+                       "messages through once the shim's lease ran out")
+        finally:
+            os.kill(relay.pid, signal.SIGCONT)
+        # Counted afresh by the fault the relay installed again after the shim's clear.
+        wait_until(lambda: dropped_by_talker() >= 20, 30,
+                   "the native talker to drop again after the relay resumed")
+    assert "the relay is silent past its lease" in talker.log_tail(50)
