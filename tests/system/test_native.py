@@ -492,3 +492,20 @@ def test_a_relay_that_hung_past_the_lease_gives_the_shim_its_faults_back(
         wait_until(lambda: dropped_by_talker() >= 20, 30,
                    "the native talker to drop again after the relay resumed")
     assert "the relay is silent past its lease" in talker.log_tail(50)
+
+
+def test_without_a_reachable_relay_a_native_process_runs_unfaulted_and_says_so_once(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    env = faultplane.env(native=True, agent=False)
+    env[native.ENV_SOCKET] = str(tmp_path / "nobody.sock")
+    talker = subprocess.Popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], env=env, stderr=subprocess.PIPE)
+    try:
+        wait_until(lambda: len(received(out)) >= 20, 30, "the unfaulted talker's messages")
+    finally:
+        talker.kill()
+        _, err = talker.communicate(timeout=10)
+    assert err.decode().count("rmw_faultplane: no relay at") == 1, err
+    assert "running unfaulted" in err.decode()
