@@ -509,3 +509,19 @@ def test_without_a_reachable_relay_a_native_process_runs_unfaulted_and_says_so_o
         _, err = talker.communicate(timeout=10)
     assert err.decode().count("rmw_faultplane: no relay at") == 1, err
     assert "running unfaulted" in err.decode()
+
+
+def test_a_delegate_missing_an_rmw_function_is_one_clear_error_at_init(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    fake = tmp_path / "fake.c"
+    fake.write_text('const char * rmw_get_implementation_identifier(void) { return "f"; }\n')
+    subprocess.run(["cc", "-shared", "-fPIC", "-o", str(tmp_path / "librmw_fake.so"),
+                    str(fake)], check=True)
+    env = faultplane.env(native=True, agent=False)
+    env.update({native.ENV_DELEGATE: "rmw_fake",
+                "LD_LIBRARY_PATH": f"{tmp_path}:{env['LD_LIBRARY_PATH']}"})
+    done = subprocess.run([c_node("talker", build_dir), "talker", "/chatter", "1", "5"],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done
+    assert done.stderr.count("rmw_faultplane: the rmw delegate librmw_fake.so has no ") == 1
+    assert "not an rmw implementation of this ROS version" in done.stderr
