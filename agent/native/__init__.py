@@ -28,6 +28,7 @@ ENV_SOCKET = "FAULTPLANE_NATIVE_SOCKET"
 ENV_SANITIZE = "FAULTPLANE_NATIVE_SANITIZE"
 SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer",
                   "-fno-sanitize-recover=undefined")
+SANITIZED_CXX_RUNTIME = "libstdc++.so.6"
 # Leaks are Python's and the middleware's at exit, not the shim's: not reported.
 SANITIZER_OPTIONS = {"ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1",
                      "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1"}
@@ -115,8 +116,10 @@ def runtime_environment(base: Mapping[str, str]) -> dict[str, str]:
     libdirs = [str(ros_prefix() / "lib"), *vendored_library_dirs()]
     preload = [p for p in (python_library(), library) if p]
     env = {"LD_LIBRARY_PATH": _joined(libdirs, base.get("LD_LIBRARY_PATH"), os.pathsep)}
-    if sanitizing(base):  # the sanitizer's runtime must come first of all
-        preload.insert(0, sanitizer_runtime())
+    if sanitizing(base):
+        # The sanitizer's runtime first of all, then libstdc++: ASan resolves the
+        # __cxa_throw it intercepts at its start (Fast DDS throws, Python has no C++).
+        preload[:0] = [sanitizer_runtime(), SANITIZED_CXX_RUNTIME]
         env.update({k: base.get(k) or v for k, v in SANITIZER_OPTIONS.items()})
     env["LD_PRELOAD"] = _joined(preload, base.get("LD_PRELOAD"), " ")
     return env

@@ -394,6 +394,8 @@ def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
     faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
                       "--wait-subscribers", "2"], agent=False)
     faultplane.wait_for_graph(["/talker"])
+    wait_until(lambda: faultplane.graph.publishers("/chatter"), 30,
+               "the outside talker's publisher on the graph")
     with drop_messages("/chatter", 0.5, seed=3) as fault:
         assert fault.placement == "subscriber"
         # Messages published before the installation pass: look well after it.
