@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from faultplane_agent import bootstrap_dir, protocol
+from faultplane_agent import native as native_layer
 from faultplane_agent.zenoh_link import runtime_environment
 
 AddParser = Callable[..., argparse.ArgumentParser]
@@ -120,6 +121,7 @@ class Connection:
     session: str
     agent_env: dict[str, str]  # the secret's variable; FAULTPLANE_TLS_CONFIG for TLS
     graph_env: dict[str, str] = field(default_factory=dict)  # session.json's environment
+    native_socket: str | None = None  # the relay of native processes (session.json)
 
 
 def _read_session_file(path: str) -> dict[str, Any]:
@@ -150,6 +152,7 @@ def _connection(args: argparse.Namespace) -> Connection:
     endpoint_from = "--connect"
     tls_config = None
     graph_env: dict[str, str] = {}
+    native_socket = os.environ.get(native_layer.ENV_SOCKET) or None
     if args.session_file:
         data = _read_session_file(args.session_file)
         if endpoint is None and data.get("endpoint") is not None:
@@ -158,6 +161,8 @@ def _connection(args: argparse.Namespace) -> Connection:
         secret_file = secret_file or data.get("secret_file")
         tls_config = data.get("tls_config")
         graph_env = _graph_env(data, args.session_file)
+        if isinstance(data.get("native_socket"), str):
+            native_socket = data["native_socket"]
     tls_config = tls_config or os.environ.get(protocol.ENV_TLS_CONFIG)
     if endpoint is None and os.environ.get(protocol.ENV_ENDPOINT):
         endpoint, endpoint_from = os.environ[protocol.ENV_ENDPOINT], protocol.ENV_ENDPOINT
@@ -171,7 +176,8 @@ def _connection(args: argparse.Namespace) -> Connection:
         raise UsageError(f"{endpoint_from}: {exc}") from None
     if not session or not isinstance(session, str):
         raise UsageError(f"no session id: pass --session or set {protocol.ENV_SESSION}")
-    return Connection(endpoint, session, _agent_env(secret_file, tls_config), graph_env)
+    return Connection(endpoint, session, _agent_env(secret_file, tls_config), graph_env,
+                      native_socket)
 
 
 def _agent_env(secret_file: str | None, tls_config: str | None) -> dict[str, str]:
@@ -247,8 +253,12 @@ def _check_interpreter(name: str, executable: str, search_path: str | None) -> N
                              f"(#! line)")
 
 
-def run_environment(connection: Connection, base: dict[str, str]) -> dict[str, str]:
-    """``base`` with the run's agent bootstrap, its variables and the graph's environment."""
+def run_environment(connection: Connection, base: dict[str, str], *,
+                    native: bool = False) -> dict[str, str]:
+    """``base`` with the run's agent bootstrap, its variables and the graph's environment.
+
+    ``native``: on rmw_faultplane instead of the Python agent (``--native``).
+    """
     env = dict(base)
     for key, value in connection.graph_env.items():
         if key in CALLER_WINS and env.get(key):
@@ -258,6 +268,16 @@ def run_environment(connection: Connection, base: dict[str, str]) -> dict[str, s
     env[protocol.ENV_ENDPOINT] = connection.endpoint
     env[protocol.ENV_SESSION] = connection.session
     env.update(runtime_environment(env))
+    if native:
+        if connection.native_socket is None:
+            raise UsageError("the run has no relay for native processes yet (it starts with "
+                             "the coordinator's first native child, or coord.env(native=True))")
+        try:
+            env.update(native_layer.runtime_environment(env))
+        except native_layer.NativeLayerError as exc:
+            raise UsageError(str(exc)) from None
+        env[native_layer.ENV_SOCKET] = connection.native_socket
+        return env
     boot = bootstrap_dir()
     path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != boot]
     env["PYTHONPATH"] = os.pathsep.join([boot, *path])
@@ -271,7 +291,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not command:
         raise UsageError("run needs a command: faultplane run -- CMD [ARGS...]")
     connection = _connection(args)
-    env = run_environment(connection, dict(os.environ))
+    env = run_environment(connection, dict(os.environ), native=args.native)
     executable = resolve_command(command[0], env.get("PATH"))
     try:
         os.execve(executable, command, env)
@@ -283,6 +303,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def add_run_command(add_parser: AddParser) -> None:
     run = add_parser("run", help="run a command with the faultplane agent injected")
     _connection_args(run)
+    run.add_argument("--native", action="store_true",
+                     help="run CMD (any executable on rcl: C, C++ or Python) on rmw_faultplane "
+                          "instead of the Python agent")
     run.add_argument("command", nargs=argparse.REMAINDER, help="-- CMD [ARGS...]")
     run.set_defaults(func=cmd_run)
 

@@ -26,6 +26,7 @@ from types import TracebackType
 from typing import IO, Any
 
 import faultplane_agent
+from faultplane_agent import native as native_layer
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import auth_dictionary, runtime_environment
 
@@ -37,6 +38,7 @@ from .fault_set import FaultSet
 from .graph import GraphView, poll_graph
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
+from .native_relay import NativeRelay, relay_environment
 
 log = logging.getLogger("faultplane.coordinator")
 
@@ -246,6 +248,8 @@ class Coordinator:
         self._control: ControlPlane | None = None
         self._graph: GraphView | None = None
         self._launcher: Launcher | None = None
+        self._relay: NativeRelay | None = None  # started with the first native child
+        self._relay_lock = threading.Lock()
         self._domain: _DomainReservation | None = None
         self._run_environment: dict[str, str] = {}
         self._fault_set: FaultSet | None = None
@@ -301,7 +305,7 @@ class Coordinator:
         self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors(),
                                   events=self.events)
         self._open_control_plane()
-        _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
+        self._write_session_file()
         # The test process is a node process of this graph too: its rclpy contexts must
         # join the run's domain (set before the test calls rclpy.init()).
         self._run_environment = self._ros_environment()
@@ -437,13 +441,17 @@ class Coordinator:
             env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
         return env
 
+    def _write_session_file(self) -> None:
+        _write_private(self.run_dir / "session.json", json.dumps(self.session_description()))
+
     def session_description(self) -> dict[str, Any]:
         """What ``<run_dir>/session.json`` holds: how a process started elsewhere joins.
 
         ``environment`` is the graph's part of what :meth:`env` gives a child (domain,
         discovery range, transports, and this process's middleware settings if set);
         ``faultplane run`` exports it, so a node started from another shell joins the
-        graph and not domain 0.
+        graph and not domain 0. ``native_socket`` is the relay's socket once native
+        processes have one (``faultplane run --native``), else None.
         """
         self._require_started()
         environment = {k: os.environ[k] for k in INHERITED_GRAPH_VARIABLES if k in os.environ}
@@ -451,15 +459,23 @@ class Coordinator:
         return {"endpoint": self.endpoint, "session": self.session_id,
                 "secret_file": str(self.secret_file), "domain_id": self.domain_id,
                 "tls_config": str(self.tls_file) if self.tls_file else None,
+                "native_socket": (str(self._relay.socket_path) if self._relay is not None
+                                  else None),
                 "environment": environment}
 
-    def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True) -> dict[str, str]:
+    def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True,
+            native: bool = False) -> dict[str, str]:
         """The environment a child needs to join this run.
 
         ``base`` defaults to this process's environment. With ``agent=False`` the child
-        joins the ROS domain but gets no agent (a publisher "outside faultplane").
+        joins the ROS domain but gets no agent (a publisher "outside faultplane"). With
+        ``native=True`` it runs on rmw_faultplane (any executable on rcl: C, C++ or
+        Python; see docs/architecture.md, "The native layer") instead of the Python
+        agent: the ROS libraries on ``LD_LIBRARY_PATH``, libpython and the shim preloaded.
         """
         self._require_started()
+        if not isinstance(native, bool):
+            raise TypeError(f"native must be a bool, got {type(native).__name__}")
         env = dict(os.environ if base is None else base)
         for key in (protocol.ENV_ENDPOINT, protocol.ENV_SESSION, protocol.ENV_SECRET,
                     protocol.ENV_SECRET_FILE, protocol.ENV_TLS_CONFIG):
@@ -473,7 +489,13 @@ class Coordinator:
             env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE")
         bootstrap = faultplane_agent.bootstrap_dir()
         path = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != bootstrap]
-        if agent:
+        if native:
+            env.update(native_layer.runtime_environment(env))
+            env.pop(native_layer.ENV_SOCKET, None)
+            if agent:
+                env[native_layer.ENV_SOCKET] = str(self._native_relay().socket())
+                self._write_session_file()  # now with the relay's socket
+        if agent and not native:
             env["PYTHONPATH"] = os.pathsep.join([bootstrap, *path])
             env[protocol.ENV_ENDPOINT] = self.endpoint
             env[protocol.ENV_SESSION] = self.session_id
@@ -488,9 +510,19 @@ class Coordinator:
         env.setdefault("PYTHONUNBUFFERED", "1")
         return env
 
+    def _native_relay(self) -> NativeRelay:
+        with self._relay_lock:
+            if self._relay is None:
+                directory = self.run_dir / "native"
+                _private_directory(directory)
+                self._relay = NativeRelay(directory, self.launcher, lambda: relay_environment(
+                    self.env(agent=False), self.endpoint, self.session_id,
+                    str(self.secret_file), self.tls_file))
+            return self._relay
+
     # ------------------------------------------------------------------ processes
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
-              respawn_delay: float = 1.0, agent: bool = True,
+              respawn_delay: float = 1.0, agent: bool = True, native: bool = False,
               env: Mapping[str, str] | None = None, inherit_env: bool = True,
               cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
         """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
@@ -501,7 +533,8 @@ class Coordinator:
         run's own variables (:meth:`env`) are added. Output goes to
         ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is restarted
         ``respawn_delay`` seconds after each exit, like launch_ros ``Node(respawn=True)``;
-        every run gets an agent and the active faults.
+        every run gets an agent and the active faults. With ``native=True`` the child runs
+        on rmw_faultplane (:meth:`env`): any executable on rcl, a C or C++ node too.
         """
         self._require_started()
         assert self._launcher is not None
@@ -510,9 +543,9 @@ class Coordinator:
         if not isinstance(inherit_env, bool):
             raise TypeError(f"inherit_env must be a bool, got {type(inherit_env).__name__}")
         base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
-        return self._launcher.spawn(argv, self.env(base, agent=agent), name=name,
-                                    respawn=respawn, respawn_delay=respawn_delay, cwd=cwd,
-                                    agent=agent)
+        return self._launcher.spawn(argv, self.env(base, agent=agent, native=native),
+                                    name=name, respawn=respawn, respawn_delay=respawn_delay,
+                                    cwd=cwd, agent=agent)
 
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""

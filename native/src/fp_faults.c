@@ -1,0 +1,266 @@
+/* See fp_faults.h. One mutex over the table: taken only when some fault is installed
+ * (fp_active_faults is read first, without it). */
+#include "fp_faults.h"
+
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdio.h>
+#include <string.h>
+#include <time.h>
+
+#include "fp_seeded.h"
+
+static struct fp_fault table[FP_MAX_FAULTS];
+static pthread_mutex_t table_lock = PTHREAD_MUTEX_INITIALIZER;
+static atomic_int active;
+static uint64_t next_serial = 1;
+
+static void copy_name(char * to, const char * from, size_t size)
+{
+  strncpy(to, from, size - 1);
+  to[size - 1] = '\0';
+}
+
+static struct fp_fault * find(const char * id)
+{
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind != FP_KIND_NONE && strcmp(table[i].id, id) == 0) {
+      return &table[i];
+    }
+  }
+  return NULL;
+}
+
+static int applies_to(const struct fp_fault * f, const char * node)
+{
+  if (f->nodes[0] == '\0') {
+    return 1;
+  }
+  char needle[FP_NAME_SIZE + 2];
+  snprintf(needle, sizeof needle, ",%s,", node);
+  return strstr(f->nodes, needle) != NULL;
+}
+
+/* The slot for id, taken or new (under the lock); NULL if the table is full. */
+static struct fp_fault * claim(const char * id)
+{
+  struct fp_fault * slot = find(id);
+  for (int i = 0; slot == NULL && i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind == FP_KIND_NONE) {
+      slot = &table[i];
+      atomic_fetch_add(&active, 1);
+    }
+  }
+  return slot;
+}
+
+static int fits(const char * id, const char * topic, const char * nodes, int all_nodes)
+{
+  return strlen(id) < FP_ID_SIZE && strlen(topic) < FP_NAME_SIZE &&
+         (all_nodes || strlen(nodes) + 3 <= FP_NODES_SIZE);
+}
+
+/* Installs proto (its kind's fields set) as fault id on topic, in id's slot or a new one;
+ * 0, or -1 when the table is full or a name does not fit. */
+static int install_slot(struct fp_fault * proto, const char * id, const char * topic,
+  const char * nodes)
+{
+  int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
+  if (!fits(id, topic, nodes, all_nodes)) {
+    return -1;
+  }
+  copy_name(proto->id, id, sizeof proto->id);
+  copy_name(proto->topic, topic, sizeof proto->topic);
+  if (!all_nodes) {
+    snprintf(proto->nodes, sizeof proto->nodes, ",%s,", nodes);
+  }
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = claim(id);
+  if (slot != NULL) {
+    proto->serial = next_serial++;
+    *slot = *proto;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL ? 0 : -1;
+}
+
+int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
+  const char * nodes)
+{
+  struct fp_fault f = {.kind = FP_KIND_DELAY, .ms = ms, .jitter_ms = jitter_ms};
+  return install_slot(&f, id, topic, nodes);
+}
+
+double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double))
+{
+  double total = -1.0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind == FP_KIND_DELAY && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      total = (total < 0.0 ? 0.0 : total) + f->ms + (f->jitter_ms > 0.0 ? draw(f->jitter_ms) : 0.0);
+      f->seen += 1;
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return total;
+}
+
+void fp_delay_counted(const char * topic, const char * node, int held)
+{
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind == FP_KIND_DELAY && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      if (held) {
+        f->delayed += 1;
+      } else {
+        f->overflowed += 1;
+      }
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+}
+
+static int64_t wall_ns(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_REALTIME, &now);
+  return (int64_t)now.tv_sec * 1000000000LL + now.tv_nsec;
+}
+
+int fp_install_drop_received(const char * id, const char * topic, double rate,
+  long long seed, long long salt, const char * nodes)
+{
+  int ok = 0;
+  struct fp_fault f = {.kind = FP_KIND_DROP_RECEIVED, .seed = seed, .salt = salt,
+    .since_ns = wall_ns()};
+  f.base_received = fp_identity_base(seed, topic, salt, "", "rx", &ok);
+  f.threshold = fp_threshold(rate, &f.all);
+  return ok ? install_slot(&f, id, topic, nodes) : -1;
+}
+
+int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
+  uint64_t publication_seq)
+{
+  int dropped = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != FP_KIND_DROP_RECEIVED || strcmp(f->topic, topic) != 0 ||
+      !applies_to(f, node) || (source_timestamp > 0 && source_timestamp < f->since_ns))
+    {
+      continue;
+    }
+    f->seen += 1;
+    if (fp_chooses_received(f->base_received, source_timestamp, publication_seq, f->threshold,
+      f->all))
+    {
+      f->dropped += 1;
+      dropped = 1;
+      break;
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return dropped;
+}
+
+int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
+  long long salt, const char * nodes)
+{
+  struct fp_fault f = {.kind = FP_KIND_DROP, .seed = seed, .salt = salt};
+  f.threshold = fp_threshold(rate, &f.all);
+  return install_slot(&f, id, topic, nodes);
+}
+
+static int describe(const struct fp_fault * f, char * out, size_t size)
+{
+  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu", f->id, (unsigned long long)f->seen,
+           (unsigned long long)f->dropped, (unsigned long long)f->delayed,
+           (unsigned long long)f->overflowed);
+}
+
+int fp_remove_fault(const char * id, char * counters, size_t size)
+{
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * slot = find(id);
+  counters[0] = '\0';
+  if (slot != NULL) {
+    describe(slot, counters, size);
+    slot->kind = FP_KIND_NONE;
+    atomic_fetch_sub(&active, 1);
+  }
+  pthread_mutex_unlock(&table_lock);
+  return slot != NULL;
+}
+
+int fp_clear_faults(void)
+{
+  int removed = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind != FP_KIND_NONE) {
+      table[i].kind = FP_KIND_NONE;
+      ++removed;
+    }
+  }
+  atomic_store(&active, 0);
+  pthread_mutex_unlock(&table_lock);
+  return removed;
+}
+
+int fp_active_faults(void)
+{
+  return atomic_load_explicit(&active, memory_order_relaxed);
+}
+
+size_t fp_describe_counters(char * out, size_t size)
+{
+  size_t used = 0;
+  out[0] = '\0';
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    if (table[i].kind == FP_KIND_NONE) {
+      continue;
+    }
+    if (used > 0 && used + 1 < size) {
+      out[used++] = ' ';
+    }
+    int n = describe(&table[i], out + used, size - used);
+    if (n < 0 || (size_t)n >= size - used) {
+      out[used] = '\0';
+      break;
+    }
+    used += (size_t)n;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return used;
+}
+
+int fp_drop_decision(const char * topic, const char * node, const char * identity, uint64_t seq,
+  uint64_t * bases, uint64_t * serials)
+{
+  int dropped = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != FP_KIND_DROP || strcmp(f->topic, topic) != 0 || !applies_to(f, node)) {
+      continue;
+    }
+    if (serials[i] != f->serial) {
+      int ok = 0;
+      bases[i] = fp_identity_base(f->seed, f->topic, f->salt, "", identity, &ok);
+      serials[i] = ok ? f->serial : 0;
+    }
+    f->seen += 1;
+    /* As drop_if_any: the first fault that chooses a message drops (and counts) it; the
+     * faults after it do not see it. */
+    if (fp_chooses(bases[i], seq, f->threshold, f->all)) {
+      f->dropped += 1;
+      dropped = 1;
+      break;
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return dropped;
+}

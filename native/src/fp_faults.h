@@ -1,0 +1,82 @@
+/* The shim's fault table: the faults installed in this process, by topic. */
+#ifndef FP_FAULTS_H_
+#define FP_FAULTS_H_
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define FP_MAX_FAULTS 64
+#define FP_ID_SIZE 64
+#define FP_NAME_SIZE 256
+#define FP_NODES_SIZE 1024
+
+enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3 };
+
+/* One installed fault. serial: unique per install, so a publisher's cached base (the
+ * seeded draw's key) is never that of an earlier fault in the same slot. */
+struct fp_fault {
+  enum fp_kind kind;
+  uint64_t serial;
+  char id[FP_ID_SIZE];
+  char topic[FP_NAME_SIZE];
+  char nodes[FP_NODES_SIZE];  /* ",node,node," the nodes it applies to; "" all */
+  long long seed;
+  long long salt;
+  uint64_t threshold;
+  int all;
+  uint64_t base_received;  /* drop at a subscriber: the draws' key ("rx" identity) */
+  int64_t since_ns;        /* drop at a subscriber: installed at (wall time) */
+  double ms;         /* delay: the hold, and its jitter (ms ± jitter_ms / 2) */
+  double jitter_ms;
+  uint64_t seen;
+  uint64_t dropped;
+  uint64_t delayed;
+  uint64_t overflowed;
+};
+
+/* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
+ * table is full or an argument does not fit. nodes: comma-separated fully-qualified node
+ * names the fault applies to, NULL or "*" for every node. */
+int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
+  long long salt, const char * nodes);
+/* Installs (or replaces) a drop at this process's subscriptions (the subscriber
+ * placement): as fp_install_drop, decided on what every subscriber sees of a message. */
+int fp_install_drop_received(const char * id, const char * topic, double rate,
+  long long seed, long long salt, const char * nodes);
+
+/* 1 if a message taken by node on topic (its source timestamp and publication sequence
+ * number) is dropped; a message published before a fault's installation passes it. */
+int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
+  uint64_t publication_seq);
+
+/* Installs (or replaces) a delay of topic's messages by ms ± jitter_ms / 2 (nested
+ * delays add); as fp_install_drop otherwise. */
+int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
+  const char * nodes);
+
+/* The total hold (ms) of the delays on topic that apply to node, counted as seen by each,
+ * and "delayed" (held) or "overflowed" (the line was full) by each after the hold was
+ * tried; -1 when no delay applies. Call fp_delay_counted after the hold. */
+double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double));
+void fp_delay_counted(const char * topic, const char * node, int held);
+
+/* Removes a fault; 1 if it was installed. Its last counters go to counters (as
+ * fp_describe_counters writes them). */
+int fp_remove_fault(const char * id, char * counters, size_t size);
+/* Removes every fault (the fail-safe); the number removed. */
+int fp_clear_faults(void);
+
+/* Writes "id:seen:dropped:delayed:overflowed" of every installed fault, space-separated, into out (size
+ * bytes); the number of bytes written (what fits). */
+size_t fp_describe_counters(char * out, size_t size);
+
+/* 1 if message seq of publisher identity (of node) on topic is dropped by an installed fault
+ * (counted once, by the first fault that chooses it). bases/serials: the publisher's
+ * cache of its draw keys, FP_MAX_FAULTS each. */
+int fp_drop_decision(const char * topic, const char * node, const char * identity, uint64_t seq,
+  uint64_t * bases, uint64_t * serials);
+
+/* The number of installed faults (the publish path's fast test). */
+int fp_active_faults(void);
+
+#endif  /* FP_FAULTS_H_ */

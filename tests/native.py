@@ -1,0 +1,34 @@
+"""The C test nodes (native/nodes/*.c), compiled once per test session with the system compiler."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from faultplane_agent import native
+from tests.helpers import ROOT
+
+C_NODES = ROOT / "native" / "nodes"
+
+
+# The message packages each C node uses (their C type support is linked).
+LIBRARIES = {"scan_talker": ("sensor_msgs", "std_msgs", "builtin_interfaces")}
+
+
+def c_node(name: str, build_dir: Path) -> str:
+    """The path of C node ``name`` (``talker``, ``listener``, ``scan_talker``), compiled
+    into ``build_dir``."""
+    output = build_dir / name
+    if not output.exists():
+        native.compile_c_node(C_NODES / f"{name}.c", output,
+                              LIBRARIES.get(name, ("std_msgs",)))
+    return str(output)
+
+
+def require_native_layer() -> None:
+    """Skip (saying why) where rmw_faultplane is not built."""
+    try:
+        native.library_path()
+    except native.NativeLayerError as exc:
+        pytest.skip(str(exc))

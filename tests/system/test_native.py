@@ -1,0 +1,529 @@
+"""rmw_faultplane with real processes: C nodes on rcl and rclpy nodes, on the shim and off it."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+
+from faultplane import (
+    Coordinator,
+    FaultInstallError,
+    NodeProcess,
+    delay_messages,
+    drop_messages,
+    duplicate_messages,
+    kill_node,
+    launch,
+    pause_node,
+)
+from faultplane_agent import native
+from faultplane_agent.seeded import SeededChoice
+from tests.detached import detached_processes
+from tests.fake_relay import FakeRelay
+from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
+from tests.native import c_node, require_native_layer
+
+pytestmark = [pytest.mark.system, pytest.mark.native]
+
+
+@pytest.fixture(scope="module")
+def build_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    require_native_layer()
+    return tmp_path_factory.mktemp("c_nodes")
+
+
+def consecutive(values: list[str], at_least: int) -> bool:
+    """At least ``at_least`` values, each one more than the one before (nothing lost)."""
+    numbers = [int(v) for v in values]
+    return len(numbers) >= at_least and numbers == list(range(numbers[0], numbers[-1] + 1))
+
+
+def maps_the_shim(pid: int) -> bool:
+    library = str(native.library_path())
+    return any(m.path == library for m in psutil.Process(pid).memory_maps())
+
+
+def test_a_c_talker_on_the_shim_reaches_an_rclpy_listener(faultplane: Coordinator,
+                                                          build_dir: Path,
+                                                          tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    talker = faultplane.spawn([c_node("talker", build_dir), "c_talker", "/chatter", "0", "20",
+                               "1"], native=True)
+    wait_until(lambda: len(received(out)) >= 20, 30, "20 messages of the C talker")
+    assert consecutive(received(out), 20), received(out)
+    assert maps_the_shim(talker.pid)
+
+
+def test_an_rclpy_talker_on_the_shim_reaches_a_c_listener(faultplane: Coordinator,
+                                                         build_dir: Path,
+                                                         tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    listener = faultplane.spawn([c_node("listener", build_dir), "c_listener", "/chatter",
+                                 str(out)], native=True)
+    talker = faultplane.spawn([PYTHON, node_script("talker.py"), "--wait-subscribers", "1"],
+                              native=True)
+    wait_until(lambda: len(received(out)) >= 20, 30, "20 messages of the rclpy talker")
+    assert consecutive(received(out), 20), received(out)
+    assert maps_the_shim(listener.pid) and maps_the_shim(talker.pid)
+
+
+def test_c_to_c_through_the_shim_with_a_declared_graph(faultplane: Coordinator,
+                                                      build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    launch(faultplane, [
+        NodeProcess([c_node("listener", build_dir), "c_listener", "/chatter", str(out)],
+                    nodes=["/c_listener"], native=True),
+        NodeProcess([c_node("talker", build_dir), "c_talker", "/chatter", "0", "20", "1"],
+                    nodes=["/c_talker"], native=True),
+    ])
+    wait_until(lambda: len(received(out)) >= 20, 30, "20 messages from C to C")
+    assert consecutive(received(out), 20), received(out)
+
+
+@pytest.mark.parametrize(("delegate", "says"), [
+    ("rmw_nowhere", "cannot load the rmw delegate librmw_nowhere.so"),
+    ("../evil", "is not an rmw implementation's name"),
+    ("rmw_faultplane", "names rmw_faultplane itself"),
+])
+def test_a_delegate_that_cannot_be_used_is_one_clear_error_at_init(
+        faultplane: Coordinator, build_dir: Path, delegate: str, says: str) -> None:
+    for argv in ([c_node("talker", build_dir), "c_talker", "/chatter", "1", "10"],
+                 [PYTHON, "-c", "import rclpy; rclpy.init()"]):
+        child = faultplane.spawn(argv, native=True,
+                                 env={native.ENV_DELEGATE: delegate})
+        code = child.wait(30)
+        log = child.log_tail(50)
+        assert code is not None and code > 0, f"exit {code}: {log}"  # an error, not a signal
+        assert log.count("rmw_faultplane: ") == 1, log
+        assert says in log, log
+
+
+def wait_for_publisher(coord: Coordinator, node: str, topic: str) -> None:
+    """Until the agent hosting ``node`` reports its publisher on ``topic`` (a node is up
+    before its publishers: a fault's placement is decided on the publishers reported)."""
+    coord.wait_for([node])
+    wait_until(lambda: any(p["topic"] == topic for a in coord.agents() if node in a.nodes
+                           for p in a.publishers), 30, f"{node}'s publisher on {topic}")
+
+
+def heard_past(path: Path, last: int, timeout: float = 30.0) -> list[int]:
+    """The sequence numbers a listener recorded up to ``last``, once it heard one past it."""
+    wait_until(lambda: any(int(h) > last for h in received(path)), timeout,
+               f"a message past {last} in {path.name} (have {len(received(path))})")
+    return [int(h) for h in received(path) if int(h) <= last]
+
+
+@pytest.mark.parametrize("publisher", ["c", "rclpy"])
+def test_a_native_drop_takes_the_sequence_numbers_the_python_one_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
+    count, seed = 200, 7
+    expected = [seq for seq in range(1, count + 1)
+                if not SeededChoice(0.5, seed, "/chatter").chooses_published("/talker#0", seq)]
+    out = tmp_path / "heard.txt"
+    talker = ([c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1"]
+              if publisher == "c" else
+              [PYTHON, node_script("talker.py"), "--rate", "200", "--wait-subscribers", "1"])
+    # The talker publishes once the listener, started inside the block, is matched.
+    child = faultplane.spawn(talker, native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    with drop_messages("/chatter", 0.5, seed=seed) as fault:
+        assert fault.placement == "publisher"
+        faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+        heard = heard_past(out, count)
+        counters = fault.read_counters()
+        (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+        installed = {f["fault_id"] for f in agent.faults}
+    assert heard == expected
+    assert counters.seen > count and counters.dropped >= count - len(expected)
+    assert agent.pid == child.pid and fault.fault_id in installed
+    assert agent.faults == []  # removed at exit
+    faulted = {pid for pid, c in fault.counters.per_process.items() if c["seen"]}
+    assert faulted == {child.pid}, fault.counters.per_process
+
+
+@pytest.fixture
+def shim_on_fake_relay(faultplane: Coordinator, build_dir: Path,
+                       tmp_path: Path) -> Iterator[tuple[FakeRelay, Path, Any]]:
+    """A C talker (and a C listener, off the control path) whose relay is the test."""
+    relay = FakeRelay(tmp_path / "relay.sock")
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                     native=True, agent=False)
+    env = faultplane.env(native=True, agent=False)
+    env[native.ENV_SOCKET] = str(relay.path)
+    talker = subprocess.Popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], env=env, stderr=subprocess.PIPE)
+    try:
+        assert relay.accept() == f"hello {talker.pid}"
+        relay.send(b"synced\n")
+        yield relay, out, talker
+    finally:
+        talker.kill()
+        talker.wait(10)
+        relay.close()
+
+
+MALFORMED = [
+    ("install r1 f1 drop /chatter 2.0 1 0 *", "err rate must be a number in [0, 1]"),
+    ("install r2 f1 drop /chatter nan 1 0 *", "err rate must be a number in [0, 1]"),
+    ("install r3 f1 drop /chatter 0.5x 1 0 *", "err rate must be a number in [0, 1]"),
+    ("install r4 f1 drop chatter 0.5 1 0 *", "err bad topic name"),
+    ("install r5 f1 drop /chat;ter 0.5 1 0 *", "err bad topic name"),
+    ("install r6 f1 corrupt /chatter 0.5 1 0 *", "err rmw_faultplane has no fault kind"),
+    ("install r7 f1 drop /chatter 0.5 1x 0 *", "err seed and salt must be integers"),
+    ("install r8 f1 drop /chatter 0.5 1 99999999999999999999 *",
+     "err seed and salt must be integers"),
+    ("install r9 f$ drop /chatter 0.5 1 0 *", "err bad fault id"),
+    ("install r10 f1 drop /chatter 0.5 1 0 /a,,/b", "err bad node list"),
+    ("install r11 f1 drop /chatter 0.5 1 0 /a,", "err bad node list"),
+    ("install r12 f1 drop /chatter 0.5 1 0", "err install drop takes 8 arguments"),
+    ("install r13 f1 drop /chatter 0.5 1 0 * extra", "err install drop takes 8 arguments"),
+    ("install r23 f2 delay /chatter 10 30 *", "err ms and jitter_ms must be numbers in "
+     "[0, 60000], jitter_ms at most 2 * ms"),
+    ("install r24 f2 delay /chatter -1 0 *", "err ms and jitter_ms must be numbers in "
+     "[0, 60000], jitter_ms at most 2 * ms"),
+    ("install r25 f2 delay /chatter 60001 0 *", "err ms and jitter_ms must be numbers in "
+     "[0, 60000], jitter_ms at most 2 * ms"),
+    ("install r26 f2 delay /chatter 10 0", "err install delay takes 7 arguments"),
+    ("install r14 " + "f" * 64 + " drop /chatter 0.5 1 0 *", "err bad fault id"),
+    ("install r15 f1 drop /" + "t" * 300 + " 0.5 1 0 *", "err bad topic name"),
+    ("remove r16", "err unknown command remove (2 words)"),
+    ("bogus r17", "err unknown command bogus (2 words)"),
+]
+
+
+def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    for line, answer in MALFORMED:
+        assert relay.ask(line) == answer, line
+    # Unanswerable (no request id, oversized, binary, too many words): refused, said once.
+    relay.send(b"install\n" + b"x" * 5000 + b"\n\xff\x00\xfe garbage\n" + b"a " * 40 + b"\n")
+    rng = random.Random(18)
+    for _ in range(300):  # random lines: nothing of them may install a fault
+        relay.send(bytes(rng.randrange(1, 256) for _ in range(rng.randrange(0, 200)))
+                   .replace(b"\n", b" ") + b"\n")
+    assert relay.ask("counters r18") == "ok "
+    wait_until(lambda: len(received(out)) >= 20, 30, "the talker to publish unfaulted")
+    # A well-formed one is installed, counted, and removed with its final counters.
+    assert relay.ask("install r19 f1 drop /chatter 1.0 3 0 *") == "ok"
+    wait_until(lambda: relay.ask("counters r20").split(":")[1] > "0", 10, "counted publishes")
+    seen, dropped = map(int, relay.ask("remove r21 f1").split(" ", 1)[1].split(":")[1:3])
+    assert seen == dropped > 0
+    assert relay.ask("counters r22") == "ok "
+    assert talker.poll() is None
+
+
+def test_the_shim_reverts_its_faults_when_the_relay_goes(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    assert relay.ask("install r1 f1 drop /chatter 1.0 3 0 *") == "ok"
+    wait_until(lambda: relay.ask("counters r2").split(":")[1] > "0", 10, "counted publishes")
+    dropped_from = len(received(out))
+    relay.close()  # the relay's end: the shim's fail-safe
+    wait_until(lambda: len(received(out)) > dropped_from + 10, 10,
+               "messages through after the relay's end")
+    talker.kill()
+    _, err = talker.communicate(timeout=10)
+    assert err.decode().count("the relay is gone: removed 1 fault(s) (fail-safe)") == 1, err
+
+
+def test_the_shim_reverts_its_faults_when_the_relay_hangs_past_its_lease(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    assert relay.ask("install r1 f1 drop /chatter 1.0 3 0 *") == "ok"
+    wait_until(lambda: relay.ask("counters r2").split(":")[1] > "0", 10, "counted publishes")
+    dropped_from = len(received(out))
+    relay.pinging.clear()  # silent from now on, the connection open: a hung relay
+    assert relay.next_line(timeout=10) == "cleared lease"
+    wait_until(lambda: len(received(out)) > dropped_from + 10, 10,
+               "messages through after the lease ran out")
+    talker.kill()
+    _, err = talker.communicate(timeout=10)
+    assert err.decode().count("the relay is silent past its lease: removed 1 fault(s)") == 1
+
+
+# A coordinator in its own process (so the test can SIGKILL it), with a drop open on
+# the native talker's topic; it hands the native processes' environment to the test and
+# says when the drop has held 50 messages back.
+COORDINATOR_PROCESS = textwrap.dedent("""
+    import json, pathlib, sys, threading, time
+    from faultplane import Coordinator, drop_messages
+    run = pathlib.Path(sys.argv[1])
+    coord = Coordinator(run_dir=run, in_process_agent=False).start()
+    (run / "native_env.json").write_text(json.dumps(coord.env(native=True)))
+    coord.wait_for(["/talker"], timeout=60)
+    fault = drop_messages("/chatter", 1.0).__enter__()
+    while fault.read_counters().dropped < 50:
+        time.sleep(0.02)
+    (run / "dropping").write_text("1")
+    threading.Event().wait()
+""")
+
+
+def test_a_coordinator_sigkill_reverts_the_native_processes_faults(
+        build_dir: Path, tmp_path: Path) -> None:
+    run_dir, logs, out = tmp_path / "run", tmp_path / "logs", tmp_path / "heard.txt"
+    logs.mkdir()
+    script = tmp_path / "coordinator_process.py"
+    script.write_text(COORDINATOR_PROCESS)
+    with detached_processes(logs) as detached:
+        coordinator = detached.popen([PYTHON, str(script), str(run_dir)], "coordinator")
+        env_file = run_dir / "native_env.json"
+        wait_until(env_file.exists, 60, "the coordinator process to start its relay")
+        env = json.loads(env_file.read_text())
+        listener_env = {k: v for k, v in env.items() if k != native.ENV_SOCKET}
+        detached.popen([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                       "listener", listener_env)  # on the shim, outside the run's control
+        talker = detached.popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                                 "1"], "talker", env)
+        wait_until((run_dir / "dropping").exists, 60, "the drop to hold 50 messages back")
+        before = [int(h) for h in received(out)]
+        killed_ns = time.time_ns()
+        coordinator.send_signal(signal.SIGKILL)
+        coordinator.wait(10)
+
+        def after_kill() -> list[tuple[int, int]]:
+            lines = [line.split() for line in out.read_text().splitlines()]
+            return [(int(seq), int(ns)) for seq, ns in lines if int(ns) > killed_ns]
+
+        first_seq, first_ns = wait_until(after_kill, 10,
+                                         "messages through after the coordinator's SIGKILL")[0]
+        print(f"native talker restored {(first_ns - killed_ns) / 1e6:.0f} ms after the "
+              f"coordinator's SIGKILL")
+        assert first_seq - max(before, default=0) > 50, "the drop did not hold before the kill"
+        assert talker.poll() is None
+    log = (logs / "talker.log").read_text()
+    assert log.count("removed 1 fault(s) (fail-safe)") == 1, log
+
+
+def test_faultplane_run_native_puts_any_executable_under_the_run(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    session_file = str(faultplane.run_dir / "session.json")
+    shell = shell_env()
+    if native.sanitizing():  # a sanitized shim needs its runtime preloaded (CI's step)
+        shell[native.ENV_SANITIZE] = "1"
+    refused = subprocess.run([FAULTPLANE, "run", "--native", "--session-file", session_file,
+                              "--", c_node("talker", build_dir), "run_talker", "/chatter",
+                              "0", "5"], env=shell, capture_output=True, text=True,
+                             timeout=60)
+    assert refused.returncode == 2 and "no relay for native processes" in refused.stderr
+    faultplane.env(native=True)  # starts the relay
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    with (tmp_path / "run.log").open("w") as log:
+        proc = subprocess.Popen([FAULTPLANE, "run", "--native", "--session-file", session_file,
+                                 "--", c_node("talker", build_dir), "run_talker", "/chatter",
+                                 "0", "5"], env=shell, stdout=log, stderr=log)
+    try:
+        faultplane.wait_for(["/run_talker", "/listener"])
+        wait_until(lambda: received(out), 30, "the listener to hear the run talker")
+        with drop_messages("/chatter", 1.0) as dropped:
+            counts = wait_until(
+                lambda: (c := dropped.read_counters().per_process.get(proc.pid)) and
+                c["dropped"] >= 20 and c, 30, "the native run talker to drop 20 messages")
+            assert counts["dropped"] == counts["seen"], counts
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
+        faultplane: Coordinator, build_dir: Path) -> None:
+    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
+                     native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply duplicate"):
+        with duplicate_messages("/chatter", 0.5):
+            pass
+    (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+    assert agent.faults == [] and faultplane.active_faults() == []
+
+
+def test_native_must_be_a_bool(faultplane: Coordinator) -> None:
+    for value in (1, "yes", None):
+        with pytest.raises(TypeError, match="native must be a bool"):
+            faultplane.env(native=value)  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match="native must be a bool"):
+            faultplane.spawn([PYTHON, "-c", "pass"], native=value)  # type: ignore[arg-type]
+    assert faultplane.children() == []
+
+
+@pytest.mark.parametrize("publisher", ["c", "rclpy"])
+def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
+    out = tmp_path / "heard.txt"
+    talker = ([c_node("talker", build_dir), "talker", "/chatter", "0", "10", "1", "stamp"]
+              if publisher == "c" else
+              [PYTHON, node_script("talker.py"), "--rate", "100", "--stamp",
+               "--wait-subscribers", "1"])
+    faultplane.spawn(talker, native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    with delay_messages("/chatter", 200, jitter_ms=100) as fault:
+        faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+        wait_until(lambda: len(received(out)) >= 60, 30, "60 delayed messages")
+        counters = fault.read_counters()
+    lines = [line.split() for line in out.read_text().splitlines()][:60]
+    seqs = [int(data.split(":")[0]) for data, _ in lines]
+    latencies_ms = [(int(ns) - int(data.split(":")[1])) / 1e6 for data, ns in lines]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "lost or reordered"
+    assert min(latencies_ms) >= 150 - 5, latencies_ms  # 200 - 100/2, a clock's slack
+    assert counters.delayed >= 60 and counters.seen >= counters.delayed
+
+
+def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    c_out, py_out = tmp_path / "c.txt", tmp_path / "py.txt"
+    faultplane.spawn([c_node("listener", build_dir), "c_listener", "/chatter", str(c_out)],
+                     native=True)
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(py_out)])
+    faultplane.wait_for(["/c_listener", "/listener"])
+    # A publisher outside faultplane: the drop is placed at every subscriber with an agent.
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
+                      "--wait-subscribers", "2"], agent=False)
+    faultplane.wait_for_graph(["/talker"])
+    wait_until(lambda: faultplane.graph.publishers("/chatter"), 30,
+               "the outside talker's publisher on the graph")
+    with drop_messages("/chatter", 0.5, seed=3) as fault:
+        assert fault.placement == "subscriber"
+        # Messages published before the installation pass: look well after it.
+        first = max((int(h) for out in (py_out, c_out) for h in received(out)), default=0) + 20
+        last = first + 100
+        for out in (py_out, c_out):
+            heard_past(out, last)
+        counters = fault.read_counters()
+    in_c = [h for h in map(int, received(c_out)) if first <= h <= last]
+    in_py = [h for h in map(int, received(py_out)) if first <= h <= last]
+    assert in_c == in_py, "the C and the Python subscriber saw different streams"
+    assert 20 < len(in_c) < 81, f"{len(in_c)} of 101 survived a drop of 0.5"
+    native_counts = [c for pid, c in counters.per_process.items()
+                     if pid != faultplane.children()[-1].pid and c["seen"]]
+    assert len(native_counts) == 2, counters.per_process  # both subscriber processes
+
+
+def test_kill_node_and_pause_node_find_a_native_process_through_its_agent(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    talker = faultplane.spawn([c_node("talker", build_dir), "c_talker", "/chatter", "0", "5",
+                               "1"], native=True, respawn=True, respawn_delay=0.2)
+    wait_for_publisher(faultplane, "/c_talker", "/chatter")
+    wait_until(lambda: received(out), 30, "the C talker's messages")
+    with pause_node("/c_talker") as paused:
+        assert paused.pid == talker.pid and paused.source == "agent"
+        with drop_messages("/chatter", 1.0):  # opened while it is paused: installed after
+            pass
+    first_pid = talker.pid
+    with kill_node("/c_talker", expect_respawn=True) as killed:
+        assert killed.pid == first_pid and killed.source == "agent"
+    assert killed.returncode == -signal.SIGTERM and killed.respawned
+    wait_for_publisher(faultplane, "/c_talker", "/chatter")
+    (agent,) = [a for a in faultplane.agents() if "/c_talker" in a.nodes]
+    assert agent.pid == killed.respawned_pid != first_pid
+
+
+# Records each LaserScan as "<header.frame_id> <receive ns> <ranges> <first range>".
+SCAN_LISTENER = textwrap.dedent("""
+    import sys, time
+    import rclpy
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import LaserScan
+    rclpy.init()
+    node = rclpy.create_node("scan_listener")
+    out = open(sys.argv[1], "a", buffering=1)
+    node.create_subscription(LaserScan, "/scan", lambda m: out.write(
+        f"{m.header.frame_id} {time.time_ns()} {len(m.ranges)} {m.ranges[0]:.4f}\\n"),
+        QoSProfile(depth=1000))
+    rclpy.spin(node)
+""")
+
+
+def test_a_native_laser_scan_delayed_arrives_whole_and_in_order(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out, script = tmp_path / "scans.txt", tmp_path / "scan_listener.py"
+    script.write_text(SCAN_LISTENER)
+    faultplane.spawn([c_node("scan_talker", build_dir), "lidar", "/scan", "10", "1"],
+                     native=True)
+    wait_for_publisher(faultplane, "/lidar", "/scan")
+    with delay_messages("/scan", 100, jitter_ms=40) as fault:
+        faultplane.spawn([PYTHON, str(script), str(out)])
+        wait_until(lambda: len(received(out)) >= 30, 30, "30 delayed scans")
+        assert fault.read_counters().delayed >= 30
+    rows = [line.split() for line in out.read_text().splitlines()][:30]
+    seqs = [int(r[0]) for r in rows]
+    assert seqs == list(range(seqs[0], seqs[0] + 30)), "lost or reordered"
+    assert all(r[2] == "360" and float(r[3]) == pytest.approx(0.5 + int(r[0]) / 1000, abs=1e-3)
+               for r in rows), rows[:3]
+
+
+def test_a_relay_that_hung_past_the_lease_gives_the_shim_its_faults_back(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    talker = faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    (relay,) = [c for c in faultplane.children() if c.name == "faultplane-relay"]
+
+    def dropped_by_talker() -> int:
+        counters = fault.read_counters().per_process.get(talker.pid)
+        return counters["dropped"] if counters else 0
+
+    with drop_messages("/chatter", 1.0) as fault:
+        wait_until(lambda: dropped_by_talker() >= 20, 30, "the native talker to drop")
+        before = len(received(out))
+        os.kill(relay.pid, signal.SIGSTOP)
+        try:
+            wait_until(lambda: len(received(out)) > before + 10, 10,
+                       "messages through once the shim's lease ran out")
+        finally:
+            os.kill(relay.pid, signal.SIGCONT)
+        # Counted afresh by the fault the relay installed again after the shim's clear.
+        wait_until(lambda: dropped_by_talker() >= 20, 30,
+                   "the native talker to drop again after the relay resumed")
+    assert "the relay is silent past its lease" in talker.log_tail(50)
+
+
+def test_without_a_reachable_relay_a_native_process_runs_unfaulted_and_says_so_once(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+    env = faultplane.env(native=True, agent=False)
+    env[native.ENV_SOCKET] = str(tmp_path / "nobody.sock")
+    talker = subprocess.Popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], env=env, stderr=subprocess.PIPE)
+    try:
+        wait_until(lambda: len(received(out)) >= 20, 30, "the unfaulted talker's messages")
+    finally:
+        talker.kill()
+        _, err = talker.communicate(timeout=10)
+    assert err.decode().count("rmw_faultplane: no relay at") == 1, err
+    assert "running unfaulted" in err.decode()
+
+
+def test_a_delegate_missing_an_rmw_function_is_one_clear_error_at_init(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    fake = tmp_path / "fake.c"
+    fake.write_text('const char * rmw_get_implementation_identifier(void) { return "f"; }\n')
+    subprocess.run(["cc", "-shared", "-fPIC", "-o", str(tmp_path / "librmw_fake.so"),
+                    str(fake)], check=True)
+    env = faultplane.env(native=True, agent=False)
+    env.update({native.ENV_DELEGATE: "rmw_fake",
+                "LD_LIBRARY_PATH": f"{tmp_path}:{env['LD_LIBRARY_PATH']}"})
+    done = subprocess.run([c_node("talker", build_dir), "talker", "/chatter", "1", "5"],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done
+    assert done.stderr.count("rmw_faultplane: the rmw delegate librmw_fake.so has no ") == 1
+    assert "not an rmw implementation of this ROS version" in done.stderr
