@@ -21,7 +21,7 @@ from .errors import (
     MutatorError,
     RemoteMutatorError,
 )
-from .faults.block import FaultHandle
+from .faults.block import FaultHandle, UnknownTopicError
 from .faults.corrupt import corrupt_topic
 from .faults.corrupt_responses import corrupt_responses
 from .faults.counters import FaultCounters
@@ -36,9 +36,11 @@ from .faults.limit_rate import limit_rate
 from .faults.pause import NodePausedHandle, pause_node
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
+from .judging import reaction, recovery
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_service_name, validate_topic_name
+from .watch import Sample, TopicWatch, watch
 
 __all__ = [
     "AgentInfo",
@@ -58,9 +60,12 @@ __all__ = [
     "ProcessRun",
     "Ramp",
     "RemoteMutatorError",
+    "Sample",
     "ServiceFaultHandle",
     "Steps",
+    "TopicWatch",
     "UnknownServiceError",
+    "UnknownTopicError",
     "__version__",
     "corrupt_responses",
     "corrupt_topic",
@@ -77,9 +82,12 @@ __all__ = [
     "mcap_capture",
     "pause_node",
     "ramp",
+    "reaction",
+    "recovery",
     "reorder_messages",
     "steps",
     "validate_node_name",
     "validate_service_name",
     "validate_topic_name",
+    "watch",
 ]

@@ -254,6 +254,7 @@ class Coordinator:
         self.endpoint = ""
         self.run_dir = Path()
         self._shm_at_start: set[str] = set()
+        self._closed_at_stop: list[Callable[[], None]] = []  # watches: see close_at_stop
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Coordinator:
@@ -366,14 +367,33 @@ class Coordinator:
 
     def _teardown(self, errors: list[BaseException]) -> None:
         """Every step of the teardown, each one even if an earlier one failed."""
-        for step in (self._end_children, self._forget_faults, self._stop_in_process_agent,
-                     self._close_graph, self._close_control_plane, self._remove_zombie_shm,
+        for step in (self._close_observers, self._end_children, self._forget_faults,
+                     self._stop_in_process_agent, self._close_graph, self._close_control_plane,
+                     self._remove_zombie_shm,
                      self._leave_current, self._release_domain, self._remove_run_dir):
             try:
                 step()
             except BaseException as exc:
                 log.debug("faultplane teardown step %s failed", step.__name__, exc_info=True)
                 errors.append(exc)
+
+    def close_at_stop(self, close: Callable[[], None]) -> None:
+        """Call ``close()`` at the start of :meth:`stop` (what lives in the coordinator's
+        rclpy context, e.g. a ``TopicWatch``, ends before the context does)."""
+        self._closed_at_stop.append(close)
+
+    def forget_at_stop(self, close: Callable[[], None]) -> None:
+        """Undo :meth:`close_at_stop` (``close`` ran already); unknown ones are ignored."""
+        if close in self._closed_at_stop:
+            self._closed_at_stop.remove(close)
+
+    def _close_observers(self) -> None:
+        closers, self._closed_at_stop = self._closed_at_stop, []
+        for close in reversed(closers):
+            try:
+                close()
+            except Exception:
+                log.exception("faultplane: closing %r at stop failed", close)
 
     def _end_children(self) -> None:
         if self._launcher is not None:

@@ -35,6 +35,9 @@ class Event:
 
     NAME: ClassVar[str] = ""
     EMITTER: ClassVar[str] = ""
+    # Its ``kind``/``topic``/``params`` are its fault's own (the capture's timeline fills
+    # them into that fault's later events); a verdict's ``topic`` is the watched one.
+    DESCRIBES_FAULT: ClassVar[bool] = True
     time: float = field(default_factory=_time.time)
 
     @property
@@ -238,6 +241,41 @@ class ProcessExited(Event):
     returncode: int | None
 
 
+# ---------------------------------------------------------------------- verdicts
+
+
+@dataclass(frozen=True, kw_only=True)
+class Measured(Event):
+    """A verdict of ``faultplane.reaction`` / ``faultplane.recovery``: the seconds from a
+    fault block's entry (exit) to the first message on ``topic`` (the watched one)
+    satisfying ``predicate``; ``seconds`` None (and ``ok`` False) when none came
+    ``within``. ``fault_id`` and ``kind`` are the fault's; ``requirement`` the ID the
+    test confirms, if given; ``detail`` what was seen."""
+
+    DESCRIBES_FAULT = False
+    fault_id: str
+    kind: str
+    topic: str
+    predicate: str
+    seconds: float | None
+    within: float
+    ok: bool
+    requirement: str | None
+    detail: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReactionMeasured(Measured):
+    NAME = "reaction"
+    EMITTER = "judging.py (faultplane.reaction measured, or gave up)"
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecoveryMeasured(Measured):
+    NAME = "recovery"
+    EMITTER = "judging.py (faultplane.recovery measured, or gave up)"
+
+
 # ---------------------------------------------------------------------- the capture's own
 
 
@@ -324,7 +362,8 @@ class CaptureStopped(Event):
 EVENT_TYPES: tuple[type[Event], ...] = (
     CaptureStarted, FaultActive, AgentPresent, CaptureTopic, FaultInstalled, FaultMoved,
     FaultRemoved, NodeKill, NodeExit, NodeRespawn, NodePause, NodeResume, AgentJoined,
-    AgentLost, ProcessStarted, ProcessExited, DelayOverflow, MutatorError, CaptureTap,
+    AgentLost, ProcessStarted, ProcessExited, ReactionMeasured, RecoveryMeasured,
+    DelayOverflow, MutatorError, CaptureTap,
     CaptureQosMismatch, CaptureWarning, CaptureStopped,
 )
 """Every listed event, in the order of docs/capture.md's table."""

@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib
 import os
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 SEPARATOR = "=" * 80
 
@@ -58,6 +60,13 @@ def split_type(type_name: str) -> tuple[str, str]:
         return parts[0], parts[1]
     raise ValueError(f"not a ROS 2 message type name: {type_name!r} "
                      "(expected pkg/msg/Name or pkg/Name)")
+
+
+def message_class(type_name: str) -> Any:
+    """The rclpy message class of ``pkg/msg/Name`` (ValueError, ImportError or
+    AttributeError when it is not a message type of an installed package)."""
+    package, name = split_type(type_name)
+    return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
 def _search_prefixes() -> list[Path]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..events import CaptureQosMismatch, CaptureTopic, CaptureWarning, Event
-from ..msgdefs import DefinitionNotFound, message_definition, schema_name, split_type
+from ..msgdefs import DefinitionNotFound, message_class, message_definition, schema_name
 from .handle import Capture
 
 log = logging.getLogger("faultplane.capture")
@@ -88,6 +88,22 @@ class TopicRecording:
             self.recent_keys.discard(self.recent.popleft())
         return True
 
+
+
+def qos_matching(publishers: list[Any], depth: int) -> Any:
+    """A KEEP_LAST ``depth`` subscription QoS compatible with every one of ``publishers``
+    (their graph infos): as rosbag2 does, reliable/transient-local only if every
+    publisher offers it."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    profiles = [i.qos_profile for i in publishers]
+    reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
+    latched = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+        else DurabilityPolicy.VOLATILE)  # type: ignore[no-untyped-call]
 
 
 class Recorder:
@@ -189,15 +205,12 @@ class Recorder:
             self._subscribe(topic, list(types), publishers)
 
     def _subscribe(self, topic: str, types: list[str], publishers: list[Any]) -> None:
-        import importlib
-
         type_name = types[0]
         if len(types) > 1:
             self.warn(topic, f"{topic} has several types {types}: recording {type_name}")
         try:
-            package, name = split_type(type_name)
             definition = message_definition(type_name)
-            msg_type = getattr(importlib.import_module(f"{package}.msg"), name)
+            msg_type = message_class(type_name)
         except (DefinitionNotFound, ValueError, ImportError, AttributeError) as exc:
             self.skip(topic, f"{type_name}: {exc}")
             return
@@ -285,24 +298,7 @@ class Recorder:
                 if not self._own_publisher(i)]
 
     def _qos_for(self, publishers: list[Any]) -> Any:
-        from rclpy.qos import (
-            DurabilityPolicy,
-            HistoryPolicy,
-            QoSProfile,
-            ReliabilityPolicy,
-        )
-
-        # As rosbag2 does: reliable/transient-local only if every publisher offers it,
-        # so the subscription is compatible with all of them.
-        profiles = [i.qos_profile for i in publishers]
-        reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
-        latched = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles)
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=self._qos_depth,
-            reliability=ReliabilityPolicy.RELIABLE if reliable
-            else ReliabilityPolicy.BEST_EFFORT,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
-            else DurabilityPolicy.VOLATILE)  # type: ignore[no-untyped-call]
+        return qos_matching(publishers, self._qos_depth)
 
     def _make_callback(self, topic: str, recording: TopicRecording, primary: bool) -> Any:
         put = self._put

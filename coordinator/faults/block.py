@@ -39,6 +39,31 @@ UNKNOWN_TOPIC_GRACE_S = 1.0
 ERROR_EVENT_GRACE_S = 2.0
 
 
+class UnknownTopicError(LookupError, ValueError):
+    """A fault or a watch names a topic no node publishes or subscribes to."""
+
+
+def require_known_topic(coord: Coordinator, topic: str) -> None:
+    """UnknownTopicError (a ValueError) if no node (on the ROS graph or in an agent) uses
+    ``topic``, listing the topics that are there.
+
+    A typo in a topic name would otherwise fault (or watch) nothing, silently. Endpoints
+    created just before get ``UNKNOWN_TOPIC_GRACE_S`` to be discovered.
+    """
+    def known_topics() -> set[str]:
+        return set(coord.graph.topics()) | {t for a in coord.agents() for t in a.topics()}
+
+    known = poll_graph(known_topics, lambda names: topic in names,
+                       time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
+    if topic in known:
+        return
+    listed = sorted(known)
+    more = f", ... ({len(listed) - 20} more)" if len(listed) > 20 else ""
+    raise UnknownTopicError(f"topic {topic!r} is unknown: no node on the ROS graph or in an "
+                            f"agent publishes or subscribes to it (known: "
+                            f"{', '.join(listed[:20]) or 'none'}{more})")
+
+
 class FaultHandle:
     """What ``with drop_messages(...) as handle:`` binds.
 
@@ -65,6 +90,19 @@ class FaultHandle:
         self.removed_at: float | None = None
         self._last = FaultCounters()
         self._final: FaultCounters | None = None
+
+    @property
+    def entered_at(self) -> float | None:
+        """When the entry's install barrier returned (``time.time()``): every agent
+        acknowledged, the fault is in force. None before. ``faultplane.reaction``
+        counts from here."""
+        return self.installed_at
+
+    @property
+    def left_at(self) -> float | None:
+        """When the exit's removal barrier returned (``time.time()``); None while the
+        block is open. ``faultplane.recovery`` counts from here."""
+        return self.removed_at
 
     @property
     def params(self) -> dict[str, Any]:
@@ -192,25 +230,8 @@ class FaultBlock(RunBlock):
         self._check_known_topic(coord)
 
     def _check_known_topic(self, coord: Coordinator) -> None:
-        """ValueError if no node (on the ROS graph or in an agent) uses the topic.
+        require_known_topic(coord, self.spec.topic)
 
-        A typo in a topic name would otherwise fault nothing, silently. Endpoints created
-        just before the block get ``UNKNOWN_TOPIC_GRACE_S`` to be discovered.
-        """
-        topic = self.spec.topic
-
-        def known_topics() -> set[str]:
-            return set(coord.graph.topics()) | {t for a in coord.agents() for t in a.topics()}
-
-        known = poll_graph(known_topics, lambda names: topic in names,
-                           time.monotonic() + UNKNOWN_TOPIC_GRACE_S)
-        if topic in known:
-            return
-        listed = sorted(known)
-        more = f", ... ({len(listed) - 20} more)" if len(listed) > 20 else ""
-        raise ValueError(f"topic {topic!r} is unknown: no node on the ROS graph or in an agent "
-                         f"publishes or subscribes to it (known: "
-                         f"{', '.join(listed[:20]) or 'none'}{more})")
     def _check_limits(self, coord: Coordinator) -> None:
         same_topic = [s for s in coord.active_faults() if s.topic == self.spec.topic]
         rules.check_against(self.spec, same_topic)  # the agents check the same on install

@@ -112,9 +112,21 @@ class NodeKilledHandle(NodeProcessHandle):
         self.respawn_visibility: str | None = None
         self.closed_at: float | None = None
 
+    kind = "kill_node"
+
     @property
     def signal_name(self) -> str:
         return signal_name(self.signal)
+
+    @property
+    def entered_at(self) -> float | None:
+        """The entry's barrier: the signalled process is gone (``exited_at``)."""
+        return self.exited_at
+
+    @property
+    def left_at(self) -> float | None:
+        """The exit's return (after the wait for the respawn, with ``expect_respawn``)."""
+        return self.closed_at
 
     @property
     def active(self) -> bool:

@@ -34,6 +34,8 @@ class NodeProcessHandle:
     (True if it hosted other nodes as well: the whole process is acted on) and
     ``events`` (the block's own timeline events, as dicts)."""
 
+    kind = ""  # the public function: kill_node, pause_node
+
     def __init__(self, name: str) -> None:
         self.name = name
         self.pid: int = -1
@@ -42,6 +44,23 @@ class NodeProcessHandle:
         self.hosted_nodes: list[str] = []
         self.whole_process = False
         self.events: list[dict[str, Any]] = []
+
+    @property
+    def fault_id(self) -> str:
+        """What names this fault on the timeline: the node (its events' ``name``)."""
+        return self.name
+
+    @property
+    def entered_at(self) -> float | None:
+        """When the block's entry had done its work (``time.time()``); None before.
+        Each block says what that is; ``faultplane.reaction`` counts from here."""
+        return None
+
+    @property
+    def left_at(self) -> float | None:
+        """When the block's exit had done its work; None while it is open.
+        ``faultplane.recovery`` counts from here."""
+        return None
 
 
 def check_coordinator(coordinator: object) -> Coordinator | None:

@@ -55,6 +55,18 @@ class NodePausedHandle(NodeProcessHandle):
         self.lease_expired = False
         self.resynced = False
 
+    kind = "pause_node"
+
+    @property
+    def entered_at(self) -> float | None:
+        """The entry's barrier: every thread of the process is stopped (``paused_at``)."""
+        return self.paused_at
+
+    @property
+    def left_at(self) -> float | None:
+        """The exit's SIGCONT (``resumed_at``)."""
+        return self.resumed_at
+
     @property
     def paused(self) -> bool:
         """True while the process is stopped by the block."""

@@ -1,0 +1,227 @@
+"""faultplane.watch, reaction and recovery against real node processes.
+
+The publishers are plain rclpy nodes (examples/nodes/talker.py, deadman.py) in their own
+processes; the watches live in the test process, in the coordinator's private context.
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+from typing import Any
+
+import pytest
+
+from faultplane import (
+    Coordinator,
+    TopicWatch,
+    UnknownTopicError,
+    drop_messages,
+    mcap_capture,
+    reaction,
+    recovery,
+    watch,
+)
+from tests.helpers import PYTHON, node_script, wait_until
+
+pytestmark = pytest.mark.system
+
+
+def talker(coord: Coordinator, topic: str, *, rate: float = 50.0, agent: bool = True,
+           name: str = "talker") -> None:
+    coord.spawn([PYTHON, node_script("talker.py"), "--topic", topic, "--rate", str(rate),
+                 "--name", name], agent=agent)
+    if agent:
+        coord.wait_for([f"/{name}"], timeout=30)
+    else:
+        coord.wait_for_graph([f"/{name}"], timeout=30)
+
+
+def number(msg: Any) -> int:
+    return int(str(msg.data).split(":")[0])
+
+
+def test_a_watch_records_any_type_with_arrival_and_source_times(
+        faultplane: Coordinator) -> None:
+    talker(faultplane, "/chatter")
+    with watch("/chatter") as chatter:
+        assert chatter.type == "std_msgs/msg/String"
+        first = chatter.first(timeout=10)
+        wait_until(lambda: chatter.count >= 50, 10, "50 messages on /chatter")
+        latest = chatter.latest()
+        assert latest is not None
+        # Arrival on the timeline's clock; the source time (String has no header) is the
+        # publisher's source timestamp, a little before the arrival.
+        assert abs(latest.time - time.time()) < 5
+        assert 0 <= latest.time - latest.source_time < 1.0
+        start, end = first.time, latest.time
+        assert 20 < chatter.rate(start, end) < 80  # 50 Hz on a loaded machine
+        assert chatter.gap_max(start, end) < 1.0
+        even = chatter.all(lambda m: number(m) % 2 == 0, start, end)
+        assert even and all(number(s.message) % 2 == 0 for s in even)
+        later = chatter.first(lambda m: number(m) > number(latest.message), timeout=5)
+        assert later.time >= latest.time
+    assert chatter.closed
+    count = chatter.count
+    assert chatter.samples()  # readable after close
+    time.sleep(0.2)  # nothing arrives after the close (a short window is enough to see it)
+    assert chatter.count == count
+
+
+def test_a_watch_on_a_topic_not_on_the_graph_lists_what_is_there(
+        faultplane: Coordinator) -> None:
+    talker(faultplane, "/chatter")
+    with pytest.raises(UnknownTopicError, match=r"'/chatterr' is unknown.*/chatter"):
+        watch("/chatterr")
+    with pytest.raises(ValueError):
+        watch("no slash")
+
+
+def test_a_predicate_that_raises_is_reported_once_and_the_watch_keeps_working(
+        faultplane: Coordinator, caplog: pytest.LogCaptureFixture) -> None:
+    talker(faultplane, "/chatter")
+
+    def odd_ones_raise(msg: Any) -> bool:
+        if number(msg) % 2:
+            raise KeyError("odd")
+        return False
+
+    with watch("/chatter") as chatter, caplog.at_level(logging.ERROR, "faultplane.watch"):
+        chatter.first(timeout=10)
+        with pytest.raises(TimeoutError) as failed:
+            chatter.first(odd_ones_raise, timeout=0.5)
+        assert "KeyError: 'odd'" in str(failed.value)
+        assert "Traceback" in str(failed.value) and "odd_ones_raise" in str(failed.value)
+        error = chatter.predicate_error(odd_ones_raise)
+        assert error is not None and error.count > 1
+        assert len([r for r in caplog.records if "odd_ones_raise" in r.getMessage()]) == 1
+        # The watch goes on: later messages arrive and other predicates work.
+        seen = chatter.count
+        chatter.first(lambda m: True, after=time.time(), timeout=5)
+        assert chatter.count > seen
+
+
+def test_only_a_faulted_watch_sees_a_fault_placed_at_the_subscriptions(
+        faultplane: Coordinator) -> None:
+    # A talker without an agent: the drop sits at the subscriptions (the in-process
+    # agent's), which the faulted watch is one of and the plain watch is not.
+    talker(faultplane, "/bare", agent=False, name="bare_talker")
+    with watch("/bare") as plain, watch("/bare", faulted=True) as faulted:
+        plain.first(timeout=10)
+        faulted.first(timeout=10)
+        with drop_messages("/bare", 1.0) as lost:
+            assert lost.placement == "subscriber"
+            plain.first(after=time.time(), timeout=5)  # still arriving
+            wait_until(lambda: time.time() - lost.entered_at > 0.5, 5, "half a second")
+        assert lost.entered_at is not None and lost.left_at is not None
+        assert faulted.all(None, lost.entered_at + 0.1, lost.left_at) == []
+        assert plain.rate(lost.entered_at, lost.left_at) > 10
+        faulted.first(after=lost.left_at, timeout=5)  # back after the exit
+
+
+def test_watches_are_closed_with_their_coordinator(tmp_path: Any) -> None:
+    with Coordinator(run_dir=tmp_path / "run") as coord:
+        talker(coord, "/chatter")
+        chatter = watch("/chatter", coordinator=coord)
+        chatter.first(timeout=10)
+    assert chatter.closed
+    assert chatter.latest() is not None
+
+
+def stopped(msg: Any) -> bool:
+    return bool(msg.point.x == 0.0)
+
+
+def running(msg: Any) -> bool:
+    return bool(msg.point.x == 1.0)
+
+
+def test_reaction_to_an_input_drop_is_within_10_ms_of_the_truth(
+        faultplane: Coordinator) -> None:
+    """deadman.py zeroes its output exactly 200 ms after the last input it received and
+    stamps each output with that input's arrival: truth = stamp + 0.2 - entered_at.
+
+    What the measurement adds to the truth is the output's delivery to the watch (DDS on
+    loopback, ~1 ms) and the watch thread's wake-up; 10 ms leaves room for a loaded
+    2-core machine's scheduling, on the median of 20, so one starved sample cannot
+    fail it and a systematic error (a wrong clock, a barrier time taken late or early)
+    of more than 10 ms does.
+    """
+    faultplane.spawn([PYTHON, node_script("deadman.py"), "--hold", "0.2"])
+    talker(faultplane, "/deadman/input", rate=200)
+    faultplane.wait_for(["/deadman"], timeout=30)
+    errors, reactions = [], []
+    with watch("/deadman/output") as output:
+        output.first(running, timeout=10)
+        for _ in range(20):
+            with drop_messages("/deadman/input", 1.0) as lost:
+                measured = reaction(output, stopped, to=lost, within=2.0)
+            assert lost.entered_at is not None
+            zero = output.first(stopped, after=lost.entered_at, timeout=0)
+            stamp = zero.message.header.stamp
+            truth = stamp.sec + stamp.nanosec * 1e-9 + 0.2 - lost.entered_at
+            errors.append(measured - truth)
+            reactions.append(measured)
+            recovery(output, running, after=lost, within=5.0)
+    median = statistics.median(errors)
+    print(f"reaction errors (ms): {[round(e * 1000, 2) for e in errors]}; reactions (ms): "
+          f"{[round(r * 1000, 1) for r in reactions]}")
+    assert abs(median) <= 0.010, (f"median error {median * 1000:.1f} ms; errors (ms): "
+                                  f"{[round(e * 1000, 1) for e in errors]}")
+    # Each measurement is after the truth (a message cannot arrive before it is sent).
+    assert min(errors) >= -0.002, [round(e * 1000, 1) for e in errors]
+    assert all(0.1 < r < 0.3 for r in reactions), reactions
+
+
+def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failure(
+        faultplane: Coordinator) -> None:
+    faultplane.spawn([PYTHON, node_script("deadman.py"), "--hold", "0.2"])
+    talker(faultplane, "/deadman/input", rate=200)
+    faultplane.wait_for(["/deadman"], timeout=30)
+    with watch("/deadman/output") as output:
+        output.first(running, timeout=10)
+        with mcap_capture(topics=[]) as cap:
+            with drop_messages("/deadman/input", 1.0) as lost:
+                reaction(output, stopped, to=lost, within=1.0, requirement="SAF-1")
+                with pytest.raises(AssertionError) as failed:
+                    reaction(output, lambda m: m.point.x > 5, to=lost, within=0.3,
+                             describe="x above 5")
+            recovery(output, running, after=lost, within=5.0)
+    text = str(failed.value)
+    assert "x above 5" in text and "message(s) arrived" in text and "longest gap" in text
+    assert "point=geometry_msgs.msg.Point(x=0.0" in text  # what was seen instead
+    verdicts = [e for e in cap.events if e["event"] in ("reaction", "recovery")]
+    assert [(e["event"], e["ok"]) for e in verdicts] == [
+        ("reaction", True), ("reaction", False), ("recovery", True)]
+    first, missed, back = verdicts
+    assert first["fault_id"] == lost.fault_id and first["kind"] == "drop"
+    assert first["topic"] == "/deadman/output" and first["predicate"] == "stopped"
+    assert first["requirement"] == "SAF-1" and 0.1 < first["seconds"] < 0.5
+    assert missed["seconds"] is None and missed["within"] == 0.3
+    assert missed["predicate"] == "x above 5" and missed["requirement"] is None
+    assert back["predicate"] == "running" and back["seconds"] < 5.0
+    # The fault's own events keep the fault's topic (a verdict names the watched one).
+    removed = next(e for e in cap.events if e["event"] == "fault_removed")
+    assert removed["topic"] == "/deadman/input"
+
+
+def test_reaction_and_recovery_refuse_bad_input(faultplane: Coordinator) -> None:
+    talker(faultplane, "/chatter")
+    with watch("/chatter") as chatter:
+        block = drop_messages("/chatter", 0.1)
+        with pytest.raises(ValueError, match="not entered"):
+            reaction(chatter, bool, to=block.handle, within=1)
+        with block as dropped:
+            with pytest.raises(ValueError, match="not exited"):
+                recovery(chatter, bool, after=dropped, within=1)
+            with pytest.raises(ValueError, match="within"):
+                reaction(chatter, bool, to=dropped, within=-1)
+            with pytest.raises(TypeError, match="TopicWatch"):
+                reaction("/chatter", bool, to=dropped, within=1)  # type: ignore[arg-type]
+            with pytest.raises(TypeError, match="callable"):
+                reaction(chatter, "x", to=dropped, within=1)  # type: ignore[arg-type]
+            with pytest.raises(TypeError, match="handle"):
+                reaction(chatter, bool, to=object(), within=1)  # type: ignore[arg-type]
+    assert isinstance(chatter, TopicWatch)
+    assert faultplane.active_faults() == []  # the failed calls left nothing open
