@@ -10,6 +10,13 @@ from __future__ import annotations
 from faultplane_agent import __version__
 from faultplane_agent.schedules import Ramp, Steps, ramp, steps
 
+from .assertions import (
+    AssertionTimeout,
+    assert_action_result,
+    assert_param_equals,
+    assert_service_response,
+    assert_topic_published,
+)
 from .capture import Capture, mcap_capture
 from .control import AgentInfo
 from .coordinator import Coordinator, current_coordinator
@@ -44,6 +51,7 @@ from .watch import Sample, TopicWatch, watch
 
 __all__ = [
     "AgentInfo",
+    "AssertionTimeout",
     "BarrierTimeout",
     "Capture",
     "ChildExitedError",
@@ -67,6 +75,10 @@ __all__ = [
     "UnknownServiceError",
     "UnknownTopicError",
     "__version__",
+    "assert_action_result",
+    "assert_param_equals",
+    "assert_service_response",
+    "assert_topic_published",
     "corrupt_responses",
     "corrupt_topic",
     "current_coordinator",

@@ -69,6 +69,16 @@ def message_class(type_name: str) -> Any:
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
+def interface_class(type_name: str, kind: str) -> Any:
+    """The rclpy class of ``pkg/<kind>/Name`` (``kind``: ``srv``, ``action``); errors as
+    :func:`message_class`."""
+    parts = type_name.strip().split("/")
+    if len(parts) != 3 or parts[1] != kind or not all(parts):
+        raise ValueError(f"not a ROS 2 {kind} type name: {type_name!r} (expected "
+                         f"pkg/{kind}/Name)")
+    return getattr(importlib.import_module(f"{parts[0]}.{kind}"), parts[2])
+
+
 def _search_prefixes() -> list[Path]:
     value = os.environ.get("AMENT_PREFIX_PATH")
     if value:

@@ -82,6 +82,19 @@ class PredicateError:
     count: int = 1
 
 
+def private_node(coord: Coordinator, purpose: str, *, faulted: bool) -> Any:
+    """A node of the test's own in the coordinator's private rclpy context (the graph
+    view's): named ``_faultplane_<purpose>_...`` (the in-process agent leaves it alone),
+    or ``faultplane_<purpose>_...`` with ``faulted`` (it registers it like a user node, so
+    faults placed at subscriptions or clients reach it). Destroy it when done."""
+    import rclpy
+
+    prefix = "faultplane" if faulted else "_faultplane"
+    name = f"{prefix}_{purpose}_{coord.session_id[:8]}_{next(_names)}"
+    return rclpy.create_node(name, context=coord.graph.node.context, enable_rosout=False,
+                             start_parameter_services=False)
+
+
 def describe_predicate(predicate: object) -> str:
     """A predicate's name for messages and the timeline (its ``__name__``, else repr)."""
     name = getattr(predicate, "__name__", None)
@@ -136,8 +149,7 @@ class TopicWatch:
         self._errors: dict[int, PredicateError] = {}
         self._stop = threading.Event()
         self.closed = False
-        prefix = "faultplane_watch" if faulted else "_faultplane_watch"
-        self.node = f"/{prefix}_{self.coordinator.session_id[:8]}_{next(_names)}"
+        self.node = ""
         self.started_at = time.time()
         self._open()
         self.coordinator.close_at_stop(self.close)
@@ -157,17 +169,15 @@ class TopicWatch:
         return str(types[0])
 
     def _open(self) -> None:
-        import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
         context = self.coordinator.graph.node.context
         msg_type = message_class(self.type)
-        node = rclpy.create_node(self.node.lstrip("/"), context=context, enable_rosout=False,
-                                 start_parameter_services=False)
+        node = private_node(self.coordinator, "watch", faulted=self.faulted)
+        self.node = str(node.get_fully_qualified_name())
         try:
             publishers = [p for p in node.get_publishers_info_by_topic(self.topic)
-                          if not str(p.node_name).startswith(("_faultplane",
-                                                              "faultplane_watch"))]
+                          if not str(p.node_name).startswith("_faultplane")]
             self._subscription = node.create_subscription(
                 msg_type, self.topic, self._on_message,  # type: ignore[arg-type]
                 qos_matching(publishers, QOS_DEPTH))
@@ -321,8 +331,8 @@ class TopicWatch:
         """What was seen instead of a message satisfying ``predicate`` since ``since``."""
         now = time.time()
         seen = self.samples(since, now)
-        what = "any message" if predicate is None else \
-            f"a message satisfying {describe_predicate(predicate)}"
+        what = "message" if predicate is None else \
+            f"message satisfying {describe_predicate(predicate)}"
         lines = [f"{self.topic}: no {what} within {waited:.3f} s: {len(seen)} message(s) "
                  f"arrived, longest gap {self.gap_max(since, max(since, now)):.3f} s"]
         for sample in seen[-3:]:
