@@ -3,7 +3,10 @@
 Starts the four robot processes (lidar driver, odometry, controller, safety watchdog),
 runs each safety requirement with its fault while recording everything to one MCAP file,
 and ends with two tables: the requirements (expected, observed, pass/fail, time to
-reaction) and the effect of each topic fault on /scan (rate before, during, after).
+reaction) and the effect of each topic fault on /scan (rate before, during: over the whole
+block, from its entry barrier to its exit, after). The watches of /cmd_vel and /scan are
+``faultplane.watch``es; the verdicts are ``faultplane.reaction`` / ``recovery``, recorded
+on the MCAP file's timeline.
 
     python examples/demo.py            # exit status 0 when every requirement passed
 """
@@ -11,6 +14,7 @@ reaction) and the effect of each topic fault on /scan (rate before, during, afte
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -25,15 +29,19 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from examples.robot.graph import DRIVER, RobotProbe, robot_graph
+from examples.robot.graph import DRIVER, moving, moving_fraction, observe, robot_graph, stopped
 from faultplane import (
     Coordinator,
+    TopicWatch,
     corrupt_topic,
     delay_messages,
     drop_messages,
     kill_node,
     launch,
     mcap_capture,
+    reaction,
+    recovery,
+    watch,
 )
 
 # After a respawn, DDS discovery of the new driver by the controller and the watchdog
@@ -53,76 +61,89 @@ class Outcome:
     counters: str = ""
 
 
+@dataclass
+class Robot:
+    """What the demo watches: /cmd_vel as is, /scan as the graph's subscribers see it."""
+
+    cmd_vel: TopicWatch
+    scan: TopicWatch
+
+
 def nan_ranges(scan: Any) -> Any:
     scan.ranges = [math.nan] * len(scan.ranges)
     return scan
 
 
-def stops_within(robot: RobotProbe, limit: float) -> tuple[str, bool, float | None]:
-    reaction = robot.time_to_stop(time.monotonic(), timeout=limit + 1.5)
-    if reaction is None:
-        return "kept moving", False, None
-    return f"stopped after {reaction * 1000:.0f} ms", reaction <= limit, reaction
+def first_line(error: AssertionError) -> str:
+    return str(error).splitlines()[0]
 
 
-def scan_rate(robot: RobotProbe, seconds: float) -> float:
-    start, end = robot.observe(seconds)
-    return robot.scans_between(start, end) / (end - start)
+def stops_within(limit: float) -> Callable[[Robot, Any], tuple[str, bool, float | None]]:
+    def judge(robot: Robot, handle: Any) -> tuple[str, bool, float | None]:
+        try:
+            seconds = reaction(robot.cmd_vel, stopped, to=handle, within=limit)
+        except AssertionError as exc:
+            return f"kept moving ({first_line(exc)})", False, None
+        observe(robot.cmd_vel, 1.0)  # a block long enough to show its effect on /scan
+        return f"stopped after {seconds * 1000:.0f} ms", True, seconds
+    return judge
 
 
-def topic_step(robot: RobotProbe, requirement: str, fault: str, expected: str,
-               make_block: Callable[[], Any],
-               judge: Callable[[RobotProbe], tuple[str, bool, float | None]]) -> Outcome:
-    before = scan_rate(robot, 1.0)
-    with make_block() as handle:
-        observed, passed, reaction = judge(robot)
-        during = scan_rate(robot, 1.0)
-    counters = handle.counters.total
-    after = scan_rate(robot, 1.0)
-    shown = ", ".join(f"{k} {v}" for k, v in counters.items() if v and k != "seen")
-    shown = f"{shown} of {counters['seen']} seen" if shown else ""
-    return Outcome(requirement, fault, expected, observed, passed, reaction,
-                   (before, during, after), shown or "-")
-
-
-def keeps_moving(robot: RobotProbe) -> tuple[str, bool, float | None]:
-    fraction = robot.moving_fraction(*robot.observe(3.0))
+def keeps_moving(robot: Robot, handle: Any) -> tuple[str, bool, float | None]:
+    start, end = observe(robot.cmd_vel, 3.0)
+    fraction = moving_fraction(robot.cmd_vel, start, end)
     return f"moving {fraction:.0%} of 3 s", fraction >= 0.9, None
 
 
-def kill_step(robot: RobotProbe) -> Outcome:
-    with kill_node(DRIVER, expect_respawn=True) as killed:
-        stopped = robot.time_to_stop(time.monotonic(), timeout=2.0)
-        # respawned: a new driver process started; respawned_at: its node is visible again.
-        robot.wait(lambda: killed.respawned_at is not None, timeout=15)
-        recovery = None
-        if killed.respawned_at is not None:
-            back = time.monotonic() - (time.time() - killed.respawned_at)
-            recovery = robot.time_to_move(back, timeout=5.0)
-    passed = stopped is not None and recovery is not None and recovery <= RECOVERY_BOUND_S
+def topic_step(robot: Robot, requirement: str, fault: str, expected: str,
+               make_block: Callable[[], Any],
+               judge: Callable[[Robot, Any], tuple[str, bool, float | None]]) -> Outcome:
+    before = robot.scan.rate(*observe(robot.scan, 1.0))
+    with make_block() as handle:
+        observed, passed, reaction_s = judge(robot, handle)
+    # The effect over the whole block, from its entry barrier to its exit.
+    during = robot.scan.rate(handle.entered_at, handle.left_at)
+    counters = handle.counters.total
+    after = robot.scan.rate(*observe(robot.scan, 1.0))
+    shown = ", ".join(f"{k} {v}" for k, v in counters.items() if v and k != "seen")
+    shown = f"{shown} of {counters['seen']} seen" if shown else ""
+    return Outcome(requirement, fault, expected, observed, passed, reaction_s,
+                   (before, during, after), shown or "-")
+
+
+def kill_step(robot: Robot) -> Outcome:
+    with kill_node(DRIVER, expect_respawn=True) as killed:  # its exit waits for the respawn
+        try:
+            stopped_s: float | None = reaction(robot.cmd_vel, stopped, to=killed, within=2.0)
+        except AssertionError:
+            stopped_s = None
+    try:
+        back: float | None = recovery(robot.cmd_vel, moving, after=killed,
+                                      within=RECOVERY_BOUND_S)
+    except AssertionError:
+        back = None
+    passed = stopped_s is not None and back is not None
     observed = (f"stopped, respawned as pid {killed.respawned_pid}, moving "
-                f"{recovery:.2f} s later" if recovery is not None else "did not recover")
+                f"{back:.2f} s later" if back is not None else "did not recover")
     return Outcome("recovers within 3 s after the driver is killed and respawned",
                    "kill_node /lidar_driver (SIGTERM)", "moving again ≤ 3 s after respawn",
-                   observed, passed, recovery)
+                   observed, passed, back)
 
 
-def campaign(robot: RobotProbe) -> list[tuple[str, Callable[[], Outcome]]]:
+def campaign(robot: Robot) -> list[tuple[str, Callable[[], Outcome]]]:
     return [
         ("drives when all is well", lambda: Outcome(
             "drives forward when all is well", "none", "moving ≥ 90 % of 3 s",
-            *keeps_moving(robot)[:2])),
+            *keeps_moving(robot, None)[:2])),
         ("/scan lost", lambda: topic_step(
             robot, "stops within 500 ms when /scan is lost", "drop_messages /scan 1.0",
-            "stop ≤ 500 ms", lambda: drop_messages("/scan", 1.0),
-            lambda r: stops_within(r, 0.5))),
+            "stop ≤ 500 ms", lambda: drop_messages("/scan", 1.0), stops_within(0.5))),
         ("/scan lags", lambda: topic_step(
             robot, "stops when /scan lags 400 ms", "delay_messages /scan 400 ms",
-            "stop ≤ 500 ms", lambda: delay_messages("/scan", 400),
-            lambda r: stops_within(r, 0.5))),
+            "stop ≤ 500 ms", lambda: delay_messages("/scan", 400), stops_within(0.5))),
         ("NaN ranges", lambda: topic_step(
             robot, "stops on NaN ranges", "corrupt_topic /scan ranges=NaN", "stop ≤ 500 ms",
-            lambda: corrupt_topic("/scan", nan_ranges), lambda r: stops_within(r, 0.5))),
+            lambda: corrupt_topic("/scan", nan_ranges), stops_within(0.5))),
         ("30 % scan loss", lambda: topic_step(
             robot, "keeps moving at 30 % scan loss", "drop_messages /scan 0.3 seed=7",
             "moving ≥ 90 % of 3 s", lambda: drop_messages("/scan", 0.3, seed=7),
@@ -140,7 +161,8 @@ def render(console: Console, outcomes: list[Outcome], mcap: Path) -> None:
                       "[green]PASS[/green]" if o.passed else "[red]FAIL[/red]",
                       f"{o.reaction_s * 1000:.0f} ms" if o.reaction_s is not None else "-")
     console.print(table)
-    effects = Table(title="effect of each topic fault on /scan (messages/s seen by a subscriber)")
+    effects = Table(title="effect of each topic fault on /scan (messages/s seen by a subscriber; "
+                          "during: over the whole block)")
     for column in ("fault", "before", "during", "after", "fault counters"):
         effects.add_column(column)
     for o in outcomes:
@@ -161,9 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     with Coordinator(run_dir=run_dir) as coord:
         console.print(f"faultplane demo: starting the robot graph (logs in {run_dir / 'logs'})")
         launch(coord, robot_graph(), timeout=60)
-        robot = RobotProbe(coord)
-        try:
-            if not robot.wait_moving(30):
+        with watch("/cmd_vel") as cmd_vel, watch("/scan", faulted=True) as scan:
+            robot = Robot(cmd_vel, scan)
+            try:
+                cmd_vel.first(moving, timeout=30)
+            except TimeoutError:
                 console.print("[red]the robot never started driving[/red]")
                 return 1
             mcap = run_dir / "demo.mcap"
@@ -173,10 +197,10 @@ def main(argv: list[str] | None = None) -> int:
                 for label, step in steps:
                     progress.update(task, description=f"fault campaign: {label}")
                     outcomes.append(step())
-                    robot.wait_moving(10)  # let the robot recover before the next fault
+                    # Let the robot recover before the next fault.
+                    with contextlib.suppress(TimeoutError):
+                        cmd_vel.first(moving, after=time.time(), timeout=10)
                     progress.advance(task)
-        finally:
-            robot.close()
     render(console, outcomes, mcap)
     return 0 if all(o.passed for o in outcomes) else 1
 
