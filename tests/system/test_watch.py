@@ -74,8 +74,21 @@ def test_a_watch_on_a_topic_not_on_the_graph_lists_what_is_there(
     talker(faultplane, "/chatter")
     with pytest.raises(UnknownTopicError, match=r"'/chatterr' is unknown.*/chatter"):
         watch("/chatterr")
-    with pytest.raises(ValueError):
-        watch("no slash")
+    with pytest.raises(ValueError, match="relative"):
+        watch("chatter")
+    with pytest.raises(TypeError, match="faulted must be a bool"):
+        watch("/chatter", faulted="yes")  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="coordinator must be a Coordinator"):
+        watch("/chatter", coordinator=42)  # type: ignore[arg-type]
+    with watch("/chatter") as chatter:
+        with pytest.raises(ValueError, match="timeout must be"):
+            chatter.first(timeout=-1)
+        with pytest.raises(TypeError, match="predicate must be callable"):
+            chatter.all("x")  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match="start must be a unix time"):
+            chatter.rate("now")  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="is before start"):
+            chatter.gap_max(time.time(), time.time() - 10)
 
 
 def test_a_predicate_that_raises_is_reported_once_and_the_watch_keeps_working(
