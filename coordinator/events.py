@@ -35,9 +35,6 @@ class Event:
 
     NAME: ClassVar[str] = ""
     EMITTER: ClassVar[str] = ""
-    # Its ``kind``/``topic``/``params`` are its fault's own (the capture's timeline fills
-    # them into that fault's later events); a verdict's ``topic`` is the watched one.
-    DESCRIBES_FAULT: ClassVar[bool] = True
     time: float = field(default_factory=_time.time)
 
     @property
@@ -252,7 +249,6 @@ class Measured(Event):
     ``within``. ``fault_id`` and ``kind`` are the fault's; ``requirement`` the ID the
     test confirms, if given; ``detail`` what was seen."""
 
-    DESCRIBES_FAULT = False
     fault_id: str
     kind: str
     topic: str

@@ -73,11 +73,11 @@ class Timeline:
                 return
             self._closed = isinstance(event, CaptureStopped)
             self._seq += 1
-            record = self._enrich(event.to_dict(), self._seq, event.DESCRIBES_FAULT)
+            record = self._enrich(event.to_dict(), self._seq)
             self._capture.add_event(record)
             self._put(("event", record))
 
-    def _enrich(self, record: dict[str, Any], seq: int, describes_fault: bool) -> dict[str, Any]:
+    def _enrich(self, record: dict[str, Any], seq: int) -> dict[str, Any]:
         if not isinstance(record.get("time"), int | float):
             record["time"] = time.time()
         record["seq"] = seq
@@ -85,12 +85,11 @@ class Timeline:
         params = record.get("params")
         if isinstance(fault_id, str):
             known = self._fault_info.setdefault(fault_id, {})
-            if describes_fault:  # a verdict's topic is the watched one, not the fault's
-                if isinstance(params, dict):
-                    known["params"] = params
-                for key in ("kind", "topic", "placement"):
-                    if key in record:
-                        known[key] = record[key]
+            if isinstance(params, dict):
+                known["params"] = params
+            for key in ("kind", "topic", "placement"):
+                if key in record:
+                    known[key] = record[key]
             for key, value in known.items():  # e.g. fault_removed lacks params and seed
                 record.setdefault(key, value)
         params = record.get("params")
