@@ -97,6 +97,21 @@ def _measure(event: type[Measured], watch: TopicWatch, predicate: Predicate,
     return seconds
 
 
+def _judge(event: type[Measured], watch: TopicWatch, predicate: Predicate, handle: object,
+           within: object, describe: object, requirement: object) -> float:
+    """Check the arguments, find the block's instant ``event`` counts from, measure."""
+    bound = _check(watch, predicate, handle, within, describe, requirement)
+    times: FaultTimes = handle  # type: ignore[assignment]  # _check: it has the fields
+    entry = event is ReactionMeasured
+    origin = times.entered_at if entry else times.left_at
+    if origin is None:
+        raise ValueError(f"{times.kind} {times.fault_id}: " + (
+            "the block was not entered (no entry barrier to count from)" if entry else
+            "the block has not exited yet (call recovery after the with block)"))
+    return _measure(event, watch, predicate, times, origin, bound,
+                    describe, requirement, "entry" if entry else "exit")  # type: ignore[arg-type]
+
+
 def reaction(watch: TopicWatch, predicate: Predicate, *, to: FaultTimes, within: float,
              describe: str | None = None, requirement: str | None = None) -> float:
     """Seconds from the entry barrier of the fault block ``to`` (its ``entered_at``) to
@@ -108,13 +123,7 @@ def reaction(watch: TopicWatch, predicate: Predicate, *, to: FaultTimes, within:
     confirms). Raises AssertionError, saying what was seen instead (the last messages,
     their count, the longest gap, a predicate's exception), if none came in time.
     """
-    bound = _check(watch, predicate, to, within, describe, requirement)
-    origin = to.entered_at
-    if origin is None:
-        raise ValueError(f"{to.kind} {to.fault_id}: the block was not entered (no entry "
-                         "barrier to count from)")
-    return _measure(ReactionMeasured, watch, predicate, to, origin, bound, describe,
-                    requirement, "entry")
+    return _judge(ReactionMeasured, watch, predicate, to, within, describe, requirement)
 
 
 def recovery(watch: TopicWatch, predicate: Predicate, *, after: FaultTimes, within: float,
@@ -122,10 +131,4 @@ def recovery(watch: TopicWatch, predicate: Predicate, *, after: FaultTimes, with
     """Seconds from the exit of the fault block ``after`` (its ``left_at``) to the
     arrival at ``watch`` of the first message that satisfies ``predicate``; call it after
     the block. The rest as :func:`reaction` (a ``recovery`` event)."""
-    bound = _check(watch, predicate, after, within, describe, requirement)
-    origin = after.left_at
-    if origin is None:
-        raise ValueError(f"{after.kind} {after.fault_id}: the block has not exited yet "
-                         "(call recovery after the with block)")
-    return _measure(RecoveryMeasured, watch, predicate, after, origin, bound, describe,
-                    requirement, "exit")
+    return _judge(RecoveryMeasured, watch, predicate, after, within, describe, requirement)
