@@ -47,7 +47,7 @@ from .judging import reaction, recovery
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_service_name, validate_topic_name
-from .watch import Sample, TopicWatch, watch
+from .topic_watch import Sample, TopicWatch, watch
 
 __all__ = [
     "AgentInfo",

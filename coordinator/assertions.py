@@ -27,7 +27,7 @@ from .faults.node_block import check_coordinator
 from .graph import poll_graph
 from .msgdefs import interface_class
 from .names import validate_node_name, validate_service_name
-from .watch import Predicate, describe_predicate, private_node, watch
+from .topic_watch import Predicate, describe_predicate, private_node, watch
 
 DEFAULT_WITHIN_S = 5.0
 

@@ -6,7 +6,7 @@
         reaction(cmd, stopped, to=lost, within=0.5)     # seconds from the entry barrier
     recovery(cmd, moving, after=lost, within=2.0)       # seconds from the exit
 
-Both wait on a :class:`~faultplane.watch.TopicWatch` for the first message that
+Both wait on a :class:`~faultplane.topic_watch.TopicWatch` for the first message that
 satisfies the predicate and arrived at or after the block's ``entered_at`` (resp.
 ``left_at``), at most ``within`` seconds after it; both put a typed event
 (``reaction`` / ``recovery``, :mod:`faultplane.events`) on the run's bus, so an open
@@ -21,7 +21,7 @@ import time
 from typing import Protocol
 
 from .events import Measured, ReactionMeasured, RecoveryMeasured
-from .watch import Predicate, Sample, TopicWatch, describe_predicate
+from .topic_watch import Predicate, Sample, TopicWatch, describe_predicate
 
 
 class FaultTimes(Protocol):

@@ -18,9 +18,12 @@ from faultplane import (
     TopicWatch,
     UnknownTopicError,
     drop_messages,
+    kill_node,
     mcap_capture,
+    pause_node,
     reaction,
     recovery,
+    topic_watch,
     watch,
 )
 from tests.helpers import PYTHON, node_script, wait_until
@@ -219,6 +222,35 @@ def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failur
     assert removed["topic"] == "/deadman/input"
 
 
+def test_reaction_and_recovery_count_from_kill_node_and_pause_node_too(
+        faultplane: Coordinator) -> None:
+    # The input talker stops when paused or killed; deadman.py zeroes 200 ms later.
+    faultplane.spawn([PYTHON, node_script("deadman.py"), "--hold", "0.2"])
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--topic", "/deadman/input",
+                      "--rate", "200", "--name", "input"], respawn=True, respawn_delay=0.2)
+    faultplane.wait_for(["/deadman", "/input"], timeout=30)
+    with watch("/deadman/output") as output, mcap_capture(topics=[]) as cap:
+        output.first(running, timeout=10)
+        with pause_node("/input") as paused:
+            paused_s = reaction(output, stopped, to=paused, within=2.0)
+        assert paused.entered_at == paused.paused_at and paused.left_at == paused.resumed_at
+        resumed_s = recovery(output, running, after=paused, within=5.0)
+        with kill_node("/input", expect_respawn=True) as killed:
+            killed_s = reaction(output, stopped, to=killed, within=2.0)
+        assert killed.entered_at == killed.exited_at and killed.left_at == killed.closed_at
+        respawned_s = recovery(output, running, after=killed, within=10.0)
+    # The pause's barrier is every thread stopped: the input stops just before it.
+    assert 0.1 < paused_s < 0.3 and resumed_s < 1.0, (paused_s, resumed_s)
+    # The kill's barrier is the process's exit; the input stopped with its signal.
+    assert killed_s < 0.3 and respawned_s < 10.0, (killed_s, respawned_s)
+    verdicts = [(e["event"], e["kind"], e["fault_id"]) for e in cap.events
+                if e["event"] in ("reaction", "recovery")]
+    assert verdicts == [("reaction", "pause_node", "/input"),
+                        ("recovery", "pause_node", "/input"),
+                        ("reaction", "kill_node", "/input"),
+                        ("recovery", "kill_node", "/input")]
+
+
 def test_reaction_and_recovery_refuse_bad_input(faultplane: Coordinator) -> None:
     talker(faultplane, "/chatter")
     with watch("/chatter") as chatter:
@@ -238,3 +270,18 @@ def test_reaction_and_recovery_refuse_bad_input(faultplane: Coordinator) -> None
                 reaction(chatter, bool, to=object(), within=1)  # type: ignore[arg-type]
     assert isinstance(chatter, TopicWatch)
     assert faultplane.active_faults() == []  # the failed calls left nothing open
+
+
+def test_a_watch_keeps_the_last_history_samples_and_counts_all(
+        faultplane: Coordinator, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(topic_watch, "HISTORY", 20)
+    talker(faultplane, "/chatter", rate=100)
+    with watch("/chatter") as chatter:
+        start = chatter.first(timeout=10).time
+        wait_until(lambda: chatter.count >= 60, 10, "60 messages")
+        kept = chatter.samples()
+        assert 20 <= len(kept) <= 22 and chatter.count >= 60
+        assert [number(s.message) for s in kept] == sorted(number(s.message) for s in kept)
+        assert kept[0].time > start  # the oldest went first
+        # A wait from before the history still finds what is kept (and what comes).
+        assert chatter.first(after=start, timeout=5).time >= kept[0].time

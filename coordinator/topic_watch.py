@@ -23,13 +23,13 @@ see.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import itertools
 import logging
 import threading
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
@@ -61,7 +61,8 @@ Predicate = Callable[[Any], object]
 class Sample:
     """One message as the watch received it.
 
-    ``time``: its arrival (``time.time()``, the timeline's clock). ``source_time``: the
+    ``time``: its arrival (``time.time()``, the timeline's clock; the samples are kept in
+arrival order, which a step of the system clock would disturb). ``source_time``: the
     message's ``header.stamp`` when it has one (non-zero), else the publisher's source
     timestamp from the middleware, else ``time``; in seconds (a node on simulated time
     stamps its headers with that clock). ``message``: the deserialised message.
@@ -117,6 +118,10 @@ def _check_predicate(predicate: object) -> None:
                         f"{type(predicate).__name__}")
 
 
+def _arrival(sample: Sample) -> float:
+    return sample.time
+
+
 def _stamp_of(message: Any) -> float | None:
     header = getattr(message, "header", None)
     stamp = getattr(header, "stamp", None)
@@ -144,7 +149,10 @@ class TopicWatch:
         self.coordinator = resolve_coordinator(check_coordinator(coordinator))
         self.type = self._find_type()
         self._lock = threading.Condition()
-        self._samples: deque[Sample] = deque(maxlen=HISTORY)
+        # In arrival order (so bisected by time); the oldest are cut in batches, and
+        # _cut counts them, so that count - len(_samples) == _cut.
+        self._samples: list[Sample] = []
+        self._cut = 0
         self._count = 0
         self._errors: dict[int, PredicateError] = {}
         self._stop = threading.Event()
@@ -216,6 +224,10 @@ class TopicWatch:
         with self._lock:
             self._samples.append(Sample(now, stamp, message))
             self._count += 1
+            if len(self._samples) > HISTORY + HISTORY // 10:
+                excess = len(self._samples) - HISTORY
+                del self._samples[:excess]
+                self._cut += excess
             self._lock.notify_all()
 
     # ------------------------------------------------------------------ reading
@@ -229,8 +241,10 @@ class TopicWatch:
         """The samples that arrived in ``[start, end]`` (default: all kept), oldest first."""
         low, high = _check_time("start", start), _check_time("end", end)
         with self._lock:
-            return [s for s in self._samples
-                    if (low is None or s.time >= low) and (high is None or s.time <= high)]
+            first = 0 if low is None else bisect.bisect_left(self._samples, low, key=_arrival)
+            last = len(self._samples) if high is None else \
+                bisect.bisect_right(self._samples, high, key=_arrival)
+            return self._samples[first:last]
 
     def latest(self) -> Sample | None:
         """The last sample received, or None."""
@@ -289,19 +303,20 @@ class TopicWatch:
                 not timeout >= 0:
             raise ValueError(f"timeout must be a number of seconds >= 0, got {timeout!r}")
         deadline = time.monotonic() + timeout
-        checked = 0  # samples since ``since`` already evaluated
+        with self._lock:  # the number (since the start) of the next sample to evaluate
+            position = self._cut + bisect.bisect_left(self._samples, since, key=_arrival)
         while True:
             with self._lock:
-                fresh = [s for s in self._samples if s.time >= since][checked:]
-            for sample in fresh:
+                fresh = self._samples[max(0, position - self._cut):]
+                position = self._count
+            for sample in fresh:  # evaluated outside the lock: a predicate may be slow
                 if predicate is None or self._holds(predicate, sample):
                     return sample
-            checked += len(fresh)
             remaining = deadline - time.monotonic()
             if remaining <= 0 or self.closed:
                 raise TimeoutError(self.describe_miss(predicate, since, timeout))
             with self._lock:
-                if sum(1 for s in self._samples if s.time >= since) == checked:
+                if self._count == position:
                     self._lock.wait(min(remaining, SPIN_PERIOD_S))
 
     def _holds(self, predicate: Predicate, sample: Sample) -> bool:
