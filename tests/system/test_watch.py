@@ -156,13 +156,18 @@ def running(msg: Any) -> bool:
 def test_reaction_to_an_input_drop_is_within_10_ms_of_the_truth(
         faultplane: Coordinator) -> None:
     """deadman.py zeroes its output exactly 200 ms after the last input it received and
-    stamps each output with that input's arrival: truth = stamp + 0.2 - entered_at.
+    stamps each output with that input's arrival. Two truths, each on the median of 20:
 
-    What the measurement adds to the truth is the output's delivery to the watch (DDS on
-    loopback, ~1 ms) and the watch thread's wake-up; 10 ms leaves room for a loaded
-    2-core machine's scheduling, on the median of 20, so one starved sample cannot
-    fail it and a systematic error (a wrong clock, a barrier time taken late or early)
-    of more than 10 ms does.
+    - the node's own: stamp + 0.2 - entered_at. What the measurement adds to it is the
+      output's delivery to the watch (DDS on loopback, ~1 ms) and the watch thread's
+      wake-up: a wrong clock, a watch that timestamps late or a slow path would show;
+    - the nominal 200 ms from the fault's entry barrier: the input stops at most one of
+      its periods (5 ms at 200 Hz) plus the install's acknowledgement before the barrier
+      returns, so the reaction is a few ms under 200 (an entered_at taken at the wrong
+      instant, e.g. the request's, or after some extra step, would show).
+
+    10 ms leaves room for a loaded 2-core machine's scheduling (runs at load 7.5 had
+    medians of 0.5 ms and 197 ms); the median, so one starved sample cannot fail it.
     """
     faultplane.spawn([PYTHON, node_script("deadman.py"), "--hold", "0.2"])
     talker(faultplane, "/deadman/input", rate=200)
@@ -181,13 +186,13 @@ def test_reaction_to_an_input_drop_is_within_10_ms_of_the_truth(
             reactions.append(measured)
             recovery(output, running, after=lost, within=5.0)
     median = statistics.median(errors)
-    print(f"reaction errors (ms): {[round(e * 1000, 2) for e in errors]}; reactions (ms): "
-          f"{[round(r * 1000, 1) for r in reactions]}")
     assert abs(median) <= 0.010, (f"median error {median * 1000:.1f} ms; errors (ms): "
                                   f"{[round(e * 1000, 1) for e in errors]}")
+    nominal = statistics.median(reactions)
+    assert abs(nominal - 0.2) <= 0.010, (f"median reaction {nominal * 1000:.1f} ms, not "
+                                         f"200 ± 10: {[round(r * 1000, 1) for r in reactions]}")
     # Each measurement is after the truth (a message cannot arrive before it is sent).
     assert min(errors) >= -0.002, [round(e * 1000, 1) for e in errors]
-    assert all(0.1 < r < 0.3 for r in reactions), reactions
 
 
 def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failure(
