@@ -1,4 +1,4 @@
-"""15. faultplane.watch: what a watch costs the test process per message, and its queries.
+"""faultplane.watch: what a watch costs the test process per message, and its queries.
 
 A talker (``examples/nodes/talker.py``, std_msgs/String at ``RATE_HZ``) in its own process;
 the test process holds a coordinator (with its in-process agent) and, in turn, no watch,
@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     window = 3.0 if args.quick else 20.0
-    report = Report("watch", "15. watch cost per message", quick=args.quick)
+    report = Report("watch", "watch cost per message", quick=args.quick)
     rows = []
     data: dict[str, dict[str, float]] = {}
     with Coordinator() as coord:
