@@ -180,7 +180,11 @@ class TopicWatch:
         from rclpy.executors import SingleThreadedExecutor
 
         context = self.coordinator.graph.node.context
-        msg_type = message_class(self.type)
+        try:
+            msg_type = message_class(self.type)
+        except (ValueError, ImportError, AttributeError) as exc:
+            raise TypeError(f"topic {self.topic!r}: its type {self.type} cannot be imported "
+                            f"in this process ({type(exc).__name__}: {exc})") from None
         node = private_node(self.coordinator, "watch", faulted=self.faulted)
         self.node = str(node.get_fully_qualified_name())
         try:

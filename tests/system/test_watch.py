@@ -73,7 +73,7 @@ def test_a_watch_records_any_type_with_arrival_and_source_times(
 
 
 def test_a_watch_on_a_topic_not_on_the_graph_lists_what_is_there(
-        faultplane: Coordinator) -> None:
+        faultplane: Coordinator, monkeypatch: pytest.MonkeyPatch) -> None:
     talker(faultplane, "/chatter")
     with pytest.raises(UnknownTopicError, match=r"'/chatterr' is unknown.*/chatter"):
         watch("/chatterr")
@@ -92,6 +92,15 @@ def test_a_watch_on_a_topic_not_on_the_graph_lists_what_is_there(
             chatter.rate("now")  # type: ignore[arg-type]
         with pytest.raises(ValueError, match="is before start"):
             chatter.gap_max(time.time(), time.time() - 10)
+
+    def not_installed(type_name: str) -> Any:
+        raise ImportError(f"No module named {type_name.split('/')[0]!r}")
+
+    # A type the graph lists that this process cannot import (a package only a node has).
+    monkeypatch.setattr(topic_watch, "message_class", not_installed)
+    with pytest.raises(TypeError, match="std_msgs/msg/String cannot be imported in this "
+                                        "process .ImportError: No module named 'std_msgs'"):
+        watch("/chatter")
 
 
 def test_a_predicate_that_raises_is_reported_once_and_the_watch_keeps_working(
