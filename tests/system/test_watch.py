@@ -98,8 +98,8 @@ def test_a_watch_on_a_topic_not_on_the_graph_lists_what_is_there(
 
     # A type the graph lists that this process cannot import (a package only a node has).
     monkeypatch.setattr(topic_watch, "message_class", not_installed)
-    with pytest.raises(TypeError, match="std_msgs/msg/String cannot be imported in this "
-                                        "process .ImportError: No module named 'std_msgs'"):
+    with pytest.raises(TypeError, match=r"std_msgs/msg/String cannot be imported in this "
+                                        r"process \(ImportError: No module named 'std_msgs'"):
         watch("/chatter")
 
 
