@@ -314,6 +314,8 @@ class TopicWatch:
                 fresh = self._samples[max(0, position - self._cut):]
                 position = self._count
             for sample in fresh:  # evaluated outside the lock: a predicate may be slow
+                if sample.time < since:  # ``after`` is still to come: arrivals before it
+                    continue
                 if predicate is None or self._holds(predicate, sample):
                     return sample
             remaining = deadline - time.monotonic()

@@ -65,6 +65,10 @@ def test_a_watch_records_any_type_with_arrival_and_source_times(
         assert even and all(number(s.message) % 2 == 0 for s in even)
         later = chatter.first(lambda m: number(m) > number(latest.message), timeout=5)
         assert later.time >= latest.time
+        # A wait for a time still to come: what arrives before it does not count.
+        due = time.time() + 0.5
+        assert chatter.first(after=due, timeout=5).time >= due
+        assert chatter.first(lambda m: True, after=time.time() + 0.3, timeout=5).time > due
     assert chatter.closed
     count = chatter.count
     assert chatter.samples()  # readable after close
