@@ -10,6 +10,13 @@ from __future__ import annotations
 from faultplane_agent import __version__
 from faultplane_agent.schedules import Ramp, Steps, ramp, steps
 
+from .assertions import (
+    AssertionTimeout,
+    assert_action_result,
+    assert_param_equals,
+    assert_service_response,
+    assert_topic_published,
+)
 from .capture import Capture, mcap_capture
 from .control import AgentInfo
 from .coordinator import Coordinator, current_coordinator
@@ -23,7 +30,7 @@ from .errors import (
 )
 from .faults.abort_goals import abort_goals
 from .faults.action_block import ActionFaultHandle, UnknownActionError
-from .faults.block import FaultHandle
+from .faults.block import FaultHandle, UnknownTopicError
 from .faults.corrupt import corrupt_topic
 from .faults.corrupt_responses import corrupt_responses
 from .faults.counters import FaultCounters
@@ -41,13 +48,16 @@ from .faults.pause import NodePausedHandle, pause_node
 from .faults.reject_goals import reject_goals
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
+from .judging import reaction, recovery
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_service_name, validate_topic_name
+from .topic_watch import Sample, TopicWatch, watch
 
 __all__ = [
     "ActionFaultHandle",
     "AgentInfo",
+    "AssertionTimeout",
     "BarrierTimeout",
     "Capture",
     "ChildExitedError",
@@ -64,12 +74,19 @@ __all__ = [
     "ProcessRun",
     "Ramp",
     "RemoteMutatorError",
+    "Sample",
     "ServiceFaultHandle",
     "Steps",
+    "TopicWatch",
     "UnknownActionError",
     "UnknownServiceError",
+    "UnknownTopicError",
     "__version__",
     "abort_goals",
+    "assert_action_result",
+    "assert_param_equals",
+    "assert_service_response",
+    "assert_topic_published",
     "corrupt_responses",
     "corrupt_topic",
     "current_coordinator",
@@ -87,10 +104,13 @@ __all__ = [
     "mcap_capture",
     "pause_node",
     "ramp",
+    "reaction",
+    "recovery",
     "reject_goals",
     "reorder_messages",
     "steps",
     "validate_node_name",
     "validate_service_name",
     "validate_topic_name",
+    "watch",
 ]
