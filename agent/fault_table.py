@@ -19,6 +19,8 @@ from typing import Any
 
 from . import interceptors, rules
 from .interceptors.delay import DelayLine
+from .node_chain import NodeChain
+from .node_chain import attach as attach_nodes
 from .protocol import FaultSpec
 from .publish_hook import StartupGate
 from .registry import Registry, SubscriptionEntry
@@ -28,7 +30,8 @@ from .service_chain import attach as attach_service
 from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscription
 
 # The chain of each kind of endpoint (``KindRules.endpoint``).
-CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain}
+CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain,
+                                             "node": NodeChain}
 
 log = logging.getLogger("faultplane.agent.chain")
 
@@ -60,6 +63,7 @@ class FaultTable:
             "subscriber": self._attach_subscriptions,
             "server": lambda chain, active: attach_service(registry, chain, "server", active),
             "client": lambda chain, active: attach_service(registry, chain, "client", active),
+            "node": lambda chain, active: attach_nodes(registry, chain, active),
         }
 
     # ------------------------------------------------------------------ commands
@@ -192,7 +196,8 @@ class FaultTable:
 
     # ------------------------------------------------------------------ endpoints
     def endpoint_added(self) -> None:
-        """A publisher or subscription appeared: give it the active faults of its topic."""
+        """A node, publisher, subscription, server or client appeared: give it the active
+        faults of its topic (service, node)."""
         with self._lock:
             for chain in list(self._chains.values()):
                 self._apply(chain)
@@ -294,6 +299,8 @@ class FaultTable:
         spec = fault.spec
         if not fault.here:
             return {"publishers": 0, "subscriptions": 0}
+        if spec.placement in rules.PLACEMENTS["node"]:
+            return {"nodes": sum(1 for name in self._registry.nodes() if fault.applies_to(name))}
         if spec.placement in rules.PLACEMENTS["service"]:
             return {f"{spec.placement}s": sum(
                 1 for e in self._registry.services(spec.topic, spec.placement)

@@ -5,12 +5,13 @@ Nodes, publishers, subscriptions, service servers and clients are observed from
 it: ``Executor._take_service`` (a request, before the server's callback, and its
 response), ``Executor._take_client`` (a response, before the client's future) and
 ``Client.call_async`` (a request, before it is sent); the observer returns None for an
-endpoint without faults and rclpy's own code runs.
+endpoint without faults and rclpy's own code runs. ``Clock.create_jump_callback`` and
+``JumpHandle.unregister`` are recorded in ``clock_jumps`` (a skewed clock fires them).
 
-Installed from post-import hooks on ``rclpy.node`` and ``rclpy.executors`` (importing
-the agent never imports rclpy), idempotently, and undoable with :func:`uninstall`. The wrappers are
-``wrapt.FunctionWrapper`` objects, so ``inspect.signature`` and friends still see the
-originals. Pitfalls kept in mind:
+Installed from post-import hooks on ``rclpy.node``, ``rclpy.executors`` and
+``rclpy.clock`` (importing the agent never imports rclpy), idempotently, and undoable
+with :func:`uninstall`. The wrappers are ``wrapt.FunctionWrapper`` objects, so
+``inspect.signature`` and friends still see the originals. Pitfalls kept in mind:
 
 - an exception escaping a post-import hook would make the host's ``import rclpy`` fail,
   so the hook and every observer call catch everything;
@@ -26,6 +27,8 @@ import logging
 import sys
 import threading
 from typing import Any, Protocol
+
+from . import clock_jumps
 
 log = logging.getLogger("faultplane.agent.patches")
 
@@ -158,6 +161,27 @@ _NODE_WRAPPERS = {
     "destroy_client": _destroy_service,
 }
 _EXECUTOR_WRAPPERS = {"_take_service": _take_service, "_take_client": _take_client}
+
+
+def _create_jump_callback(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    handle = wrapped(*args, **kwargs)
+    try:
+        threshold = args[0] if args else kwargs["threshold"]
+        clock_jumps.record(instance, threshold, kwargs.get("pre_callback"),
+                           kwargs.get("post_callback"), handle)
+    except Exception:  # never let the agent break the host's rclpy call
+        log.exception("faultplane could not record a clock jump callback")
+    return handle
+
+
+def _unregister_jump_callback(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    result = wrapped(*args, **kwargs)
+    clock_jumps.forget(instance)
+    return result
+
+
+_CLOCK_WRAPPERS = {"create_jump_callback": _create_jump_callback}
+_JUMP_HANDLE_WRAPPERS = {"unregister": _unregister_jump_callback}
 _CLIENT_WRAPPERS = {"call_async": _call_async}
 
 
@@ -193,6 +217,22 @@ def _patch_executors_module(module: Any) -> None:
     log.debug("rclpy.executors.Executor patched")
 
 
+def _patch_clock_module(module: Any) -> None:
+    with _lock:
+        if _patched(module.Clock):
+            return
+        _patch_class(module.Clock, _CLOCK_WRAPPERS)
+        _patch_class(module.JumpHandle, _JUMP_HANDLE_WRAPPERS)
+    log.debug("rclpy.clock.Clock patched")
+
+
+def _on_rclpy_clock_import(module: Any) -> None:
+    try:
+        _patch_clock_module(module)
+    except Exception:  # as above
+        log.exception("faultplane could not patch rclpy's clocks; jump callbacks do not fire")
+
+
 def _on_rclpy_node_import(module: Any) -> None:
     try:
         _patch_node_module(module)
@@ -207,7 +247,8 @@ def _on_rclpy_executors_import(module: Any) -> None:
         log.exception("faultplane could not patch rclpy's executors; services are not faulted")
 
 
-_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import}
+_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import,
+          "rclpy.clock": _on_rclpy_clock_import}
 
 
 def install(observer: Observer) -> None:

@@ -160,6 +160,12 @@ class Registry:
                     return ref()
         return None
 
+    def node_objects(self) -> list[tuple[str, Any]]:
+        """Every live node of this process: (fully-qualified name, node object)."""
+        with self._lock:
+            found = [(name, ref()) for name, ref in self._nodes.values()]
+        return [(name, node) for name, node in found if node is not None]
+
     def nodes(self) -> list[str]:
         with self._lock:
             return sorted(name for name, ref in self._nodes.values() if ref() is not None)

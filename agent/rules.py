@@ -20,7 +20,10 @@ from .schedules import finite_number, values_of
 
 # What every agent counts per fault (the ack of a removal carries them).
 COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors", "drained",
-                 "duplicated", "reordered")
+                 "duplicated", "reordered",
+                 # reject_parameters: parameters refused / let through; skew_clock: clock
+                 # readings transformed, jump callbacks fired.
+                 "rejected", "passed", "skewed", "jumps")
 
 # delay_messages: the most a topic may be held (nested delays add), and its exit's drain.
 MAX_TOTAL_DELAY_MS = 60_000
@@ -164,6 +167,45 @@ def _check_delays_on_topic(spec: FaultSpec, delays: list[FaultSpec]) -> None:
                          f"(nested delays add): at most {MAX_TOTAL_DELAY_MS} ms")
 
 
+# reject_parameters(reason=): the longest reason (it travels in every refused result).
+MAX_REASON_CHARS = 1000
+# skew_clock: the largest offset (a year either way) and the rate's bounds.
+MAX_CLOCK_OFFSET_S = 365 * 86400.0
+MAX_CLOCK_RATE = 1000.0
+
+
+def _check_reject_parameters(params: Mapping[str, Any]) -> None:
+    names = params.get("names")
+    if names is not None and (not isinstance(names, list) or not names
+                              or not all(isinstance(n, str) and n for n in names)):
+        raise ValueError(f"names must be None or a non-empty list of parameter names, "
+                         f"got {names!r}")
+    reason = params.get("reason")
+    if not isinstance(reason, str) or len(reason) > MAX_REASON_CHARS:
+        raise ValueError(f"reason must be a str of at most {MAX_REASON_CHARS} characters, "
+                         f"got {reason!r:.80}")
+
+
+def _check_skew_clock(params: Mapping[str, Any]) -> None:
+    offset = _number(params, "offset_s", 0.0)
+    rate = _number(params, "rate", 1.0)
+    if abs(offset) > MAX_CLOCK_OFFSET_S:
+        raise ValueError(f"offset_s must be within [-{MAX_CLOCK_OFFSET_S:g}, "
+                         f"{MAX_CLOCK_OFFSET_S:g}], got {params.get('offset_s')!r}")
+    if not 0.0 < rate <= MAX_CLOCK_RATE:
+        raise ValueError(f"rate must be within (0, {MAX_CLOCK_RATE:g}], got "
+                         f"{params.get('rate')!r}")
+
+
+def _check_clocks_apart(spec: FaultSpec, open_skews: list[FaultSpec]) -> None:
+    """A node's clock has one skew at a time (two would not say which runs on top)."""
+    for other in open_skews:
+        shared = sorted(set(spec.target_nodes) & set(other.target_nodes))
+        if shared:
+            raise FaultLimitError(f"the clock of {', '.join(shared)} is already skewed by an "
+                                  f"open skew_clock/jump_clock block: one at a time per node")
+
+
 @dataclass(frozen=True)
 class KindRules:
     """What the rulebook knows of one fault kind.
@@ -171,8 +213,10 @@ class KindRules:
     ``check_params`` raises ValueError naming a parameter out of bounds; ``check_topic``
     (optional) checks a new fault against the open ones of its kind on its topic.
     ``endpoint`` is what the kind's faults name and sit on: ``"topic"`` (publishers or
-    subscriptions) or ``"service"`` (servers or clients; the spec's ``topic`` is then the
-    service's name). Both sides route on it, never on the kind's name.
+    subscriptions), ``"service"`` (servers or clients; the spec's ``topic`` is then the
+    service's name) or ``"node"`` (the node objects of ``target_nodes``; the spec's
+    ``topic`` is a label: the node's name, ``clock``). Both sides route on it, never on
+    the kind's name.
     """
 
     kind: str
@@ -198,14 +242,21 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
               check_topic=_check_delays_on_topic, endpoint="service"),
     KindRules("corrupt_responses", max_per_topic=4, check_params=_check_corrupt,
               endpoint="service"),
+    # On nodes: the node's parameter-set calls; the ROS clock its nodes read.
+    KindRules("reject_parameters", max_per_topic=8, check_params=_check_reject_parameters,
+              endpoint="node"),
+    KindRules("skew_clock", max_per_topic=8, check_params=_check_skew_clock,
+              check_topic=_check_clocks_apart, endpoint="node"),
 )}
 
 # Where a fault on each kind of endpoint can sit (``FaultSpec.placement``).
-PLACEMENTS = {"topic": ("publisher", "subscriber"), "service": ("server", "client")}
+PLACEMENTS = {"topic": ("publisher", "subscriber"), "service": ("server", "client"),
+              "node": ("node",)}
 
 
 def endpoint_of(kind: str) -> str:
-    """``"topic"`` or ``"service"``: what faults of ``kind`` name (see ``KindRules``)."""
+    """``"topic"``, ``"service"`` or ``"node"``: what faults of ``kind`` name (see
+    ``KindRules``)."""
     return rules_for(kind).endpoint
 
 

@@ -90,6 +90,7 @@ class Agent:
     # ------------------------------------------------------------------ rclpy observer
     def node_created(self, node: Any) -> None:
         self.registry.add_node(node)
+        self.faults.endpoint_added()  # a fault on nodes may target it
 
     def node_destroyed(self, node: Any) -> None:
         for entry in self.registry.remove_node(node):

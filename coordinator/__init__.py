@@ -33,9 +33,12 @@ from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
 from .faults.limit_bandwidth import limit_bandwidth
 from .faults.limit_rate import limit_rate
+from .faults.node_fault_block import NodeFaultHandle
 from .faults.pause import NodePausedHandle, pause_node
+from .faults.reject_parameters import reject_parameters
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
+from .faults.skew_clock import jump_clock, skew_clock
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
 from .names import validate_node_name, validate_service_name, validate_topic_name
@@ -52,6 +55,7 @@ __all__ = [
     "FaultInstallError",
     "FaultLimitError",
     "MutatorError",
+    "NodeFaultHandle",
     "NodeKilledHandle",
     "NodePausedHandle",
     "NodeProcess",
@@ -70,6 +74,7 @@ __all__ = [
     "drop_messages",
     "drop_requests",
     "duplicate_messages",
+    "jump_clock",
     "kill_node",
     "launch",
     "limit_bandwidth",
@@ -77,7 +82,9 @@ __all__ = [
     "mcap_capture",
     "pause_node",
     "ramp",
+    "reject_parameters",
     "reorder_messages",
+    "skew_clock",
     "steps",
     "validate_node_name",
     "validate_service_name",

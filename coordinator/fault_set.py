@@ -133,6 +133,9 @@ class FaultSet:
         graph). With ``current`` (a move's question), a graph that lists no publisher
         (server) of it keeps ``current``: a discovery glitch, or every publisher gone, is
         no reason to move (a move uninstalls the faults where they act)."""
+        only = rules.PLACEMENTS[endpoint]
+        if len(only) == 1:  # a fault on nodes sits where its nodes are: nothing to decide
+            return only[0]
         agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
         if endpoint == "service":
             servers = self._graph.service_servers(topic)

@@ -104,12 +104,14 @@ def test_nested_delays_add_up_to_the_total_cap() -> None:
 
 
 def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
-    every = [*interceptors.stages(), *interceptors.service_stages()]
+    every = [*interceptors.stages(), *interceptors.service_stages(),
+             *interceptors.node_stages()]
     assert {s.kind for s in every} == set(rules.KINDS)
     assert [s.kind for s in interceptors.stages()] == [
         "drop", "limit_rate", "corrupt", "duplicate", "limit_bandwidth", "reorder", "delay"]
     assert [s.kind for s in interceptors.service_stages()] == [
         "drop_requests", "corrupt_responses", "delay_responses"]
+    assert [s.kind for s in interceptors.node_stages()] == ["reject_parameters", "skew_clock"]
     # A stage sits on the endpoint its rulebook entry names.
     assert all(s.endpoint == rules.endpoint_of(s.kind) for s in every)
     with pytest.raises(ValueError, match="unknown fault kind"):

@@ -19,6 +19,10 @@ bottom of this file (and its entry in ``faultplane_agent.rules.KINDS``).
 A kind on services is a ``ServiceStage`` (``endpoint = "service"``, usually on
 ``BaseServiceStage``): it sees a service chain's requests and responses
 (``faultplane_agent.service_chain``) instead of a topic's messages.
+
+A kind on nodes is a ``NodeStage`` (``endpoint = "node"``, on ``BaseNodeStage``): a node
+chain (``faultplane_agent.node_chain``) tells it, per node object, which of its faults
+apply to that node now (none: undo what it did to the node).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, cast
 
 if TYPE_CHECKING:
+    from ..node_chain import NodeChain
     from ..protocol import FaultSpec
     from ..registry import PublisherEntry, ServiceEntry, SubscriptionEntry
     from ..service_chain import ServiceChain
@@ -101,6 +106,15 @@ class ServiceStage(StageLifecycle, Protocol):
         (dropped, or taken over: the stage calls ``send`` itself later)."""
 
 
+class NodeStage(StageLifecycle, Protocol):
+    """One fault kind's work on node objects (parameters, clocks)."""
+
+    def on_node(self, chain: NodeChain, faults: Sequence[InstalledFault], name: str,
+                node: Any) -> None:
+        """``faults`` (of the kind, applied here) now apply to node ``name`` (``node``: its
+        object, None once destroyed); empty: restore the node as it was."""
+
+
 class Stage(StageLifecycle, Protocol):
     """One fault kind's work in a topic chain (one instance serves every chain)."""
 
@@ -143,6 +157,12 @@ class BaseServiceStage(BaseStage):
         return response
 
 
+class BaseNodeStage(BaseStage):
+    """Defaults for a node stage."""
+
+    endpoint: ClassVar[str] = "node"
+
+
 _stages: dict[str, StageLifecycle] = {}
 
 
@@ -176,6 +196,11 @@ def service_stages() -> tuple[ServiceStage, ...]:
     return tuple(cast("ServiceStage", s) for s in _of_endpoint("service"))
 
 
+def node_stages() -> tuple[NodeStage, ...]:
+    """Every registered node stage, in order."""
+    return tuple(cast("NodeStage", s) for s in _of_endpoint("node"))
+
+
 # The built-in kinds (each registers itself).
 from . import (  # noqa: E402
     corrupt,
@@ -187,10 +212,13 @@ from . import (  # noqa: E402
     duplicate,
     limit_bandwidth,
     limit_rate,
+    reject_parameters,
     reorder,
+    skew_clock,
 )
 
-__all__ = ["CONSUMED", "BaseServiceStage", "BaseStage", "Defer", "ServiceStage", "Several",
-           "Stage", "StageLifecycle", "corrupt", "corrupt_responses", "delay",
-           "delay_responses", "drop", "drop_requests", "duplicate", "limit_bandwidth",
-           "limit_rate", "register", "reorder", "service_stages", "stage_for", "stages"]
+__all__ = ["CONSUMED", "BaseNodeStage", "BaseServiceStage", "BaseStage", "Defer", "NodeStage",
+           "ServiceStage", "Several", "Stage", "StageLifecycle", "corrupt", "corrupt_responses",
+           "delay", "delay_responses", "drop", "drop_requests", "duplicate", "limit_bandwidth",
+           "limit_rate", "node_stages", "register", "reject_parameters", "reorder",
+           "service_stages", "skew_clock", "stage_for", "stages"]

@@ -58,6 +58,19 @@ def check_discovery_timeout(value: object) -> float:
     return number
 
 
+def require_on_graph(coord: Coordinator, names: list[str], deadline: float,
+                     waited: float) -> set[str]:
+    """The nodes visible once every one of ``names`` is (waiting until ``deadline``);
+    LookupError naming the missing ones and listing the visible nodes otherwise."""
+    visible = poll_graph(coord.graph.node_names, lambda found: set(names) <= found, deadline)
+    missing = [n for n in names if n not in visible]
+    if missing:
+        listed = ", ".join(sorted(visible)) or "none"
+        raise LookupError(f"node {', '.join(missing)} is not on the ROS graph (waited "
+                          f"{waited:.1f} s); visible nodes: {listed}")
+    return visible
+
+
 class NodeProcessBlock(RunBlock):
     """Base of the blocks that act on the process hosting node ``name``."""
 
@@ -88,12 +101,7 @@ class NodeProcessBlock(RunBlock):
         return host
 
     def _require_on_graph(self, coord: Coordinator, deadline: float) -> None:
-        visible = poll_graph(coord.graph.node_names, lambda names: self.name in names,
-                             deadline)
-        if self.name not in visible:
-            listed = ", ".join(sorted(visible)) or "none"
-            raise LookupError(f"node {self.name} is not on the ROS graph (waited "
-                              f"{self.discovery_timeout:.1f} s); visible nodes: {listed}")
+        require_on_graph(coord, [self.name], deadline, self.discovery_timeout)
 
     def _lookup(self, coord: Coordinator, deadline: float) -> HostProcess:
         while True:
