@@ -47,7 +47,7 @@ def forget(handle: Any) -> None:
     """``handle`` was unregistered: its callbacks no longer fire."""
     with _lock:
         for entries in _records.values():
-            entries[:] = [e for e in entries if e.handle() not in (None, handle)]
+            entries[:] = [e for e in entries if e.handle() is not handle]
 
 
 def _passes(threshold: Any, delta_ns: int) -> bool:
@@ -72,8 +72,8 @@ def step(clock: Any, delta_ns: int, change: Callable[[], None]) -> int:
     from rclpy.duration import Duration
 
     with _lock:
-        firing = [e for e in _records.get(clock, ()) if e.handle() is not None
-                  and _passes(e.threshold, delta_ns)]
+        # A handle dropped without unregister() stays registered in rcl: it fires too.
+        firing = [e for e in _records.get(clock, ()) if _passes(e.threshold, delta_ns)]
     ran = 0
     for entry in firing:
         if entry.pre_callback is not None:
