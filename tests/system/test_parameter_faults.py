@@ -132,12 +132,22 @@ def test_bad_input_is_refused_and_nothing_installed(faultplane: Coordinator,
         reject_parameters("/param_node", "max_speed")
     with pytest.raises(ValueError, match="names is empty"):
         reject_parameters("/param_node", [])
+    with pytest.raises(ValueError, match="names must be non-empty strs, got ''"):
+        reject_parameters("/param_node", [""])
     with pytest.raises(TypeError, match="reason must be a str"):
         reject_parameters("/param_node", reason=3)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="reason must be a str of at most 1000"):
         reject_parameters("/param_node", reason="x" * 1001)
     with pytest.raises(ValueError, match="node name"):
         reject_parameters("param_node")
+    # A node on the graph whose process has no agent: nothing could act on it.
+    faultplane.spawn([PYTHON, node_script("param_node.py"), "--name", "bare_node"],
+                     agent=False)
+    faultplane.wait_for_graph(["/bare_node"], 60)
+    with pytest.raises(LookupError, match=r"node /bare_node is on the ROS graph but no agent "
+                                          r"hosts it .* Nodes with an agent: .*/param_node"):
+        with reject_parameters("/bare_node"):
+            pytest.fail("the block body must not run")
     blocks = [reject_parameters("/param_node", [f"p{i}"]) for i in range(9)]
     for block in blocks[:8]:
         block.__enter__()
