@@ -30,6 +30,7 @@ BENCHMARKS = [
     ("fault_cost", "bench_fault_cost.py"),
     ("delay", "bench_delay.py"),
     ("services", "bench_services.py"),
+    ("params_clock", "bench_params_clock.py"),
     ("limits", "bench_limits.py"),
     ("activation", "bench_activation.py"),
     ("time_to_effect", "bench_time_to_effect.py"),
