@@ -50,7 +50,7 @@ def forget(handle: Any) -> None:
             entries[:] = [e for e in entries if e.handle() is not handle]
 
 
-def _passes(threshold: Any, delta_ns: int) -> bool:
+def passes(threshold: Any, delta_ns: int) -> bool:
     """rcl's test: a forward step of at least ``min_forward``, a backward one of at least
     ``min_backward`` (a negative duration); a zero step never fires."""
     if delta_ns > 0 and threshold.min_forward is not None:
@@ -73,7 +73,7 @@ def step(clock: Any, delta_ns: int, change: Callable[[], None]) -> int:
 
     with _lock:
         # A handle dropped without unregister() stays registered in rcl: it fires too.
-        firing = [e for e in _records.get(clock, ()) if _passes(e.threshold, delta_ns)]
+        firing = [e for e in _records.get(clock, ()) if passes(e.threshold, delta_ns)]
     ran = 0
     for entry in firing:
         if entry.pre_callback is not None:

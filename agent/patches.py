@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from . import clock_jumps
@@ -226,29 +227,23 @@ def _patch_clock_module(module: Any) -> None:
     log.debug("rclpy.clock.Clock patched")
 
 
-def _on_rclpy_clock_import(module: Any) -> None:
-    try:
-        _patch_clock_module(module)
-    except Exception:  # as above
-        log.exception("faultplane could not patch rclpy's clocks; jump callbacks do not fire")
+def _guarded(patch: Callable[[Any], None], failure: str) -> Callable[[Any], None]:
+    """The post-import hook running ``patch``: an exception escaping it would fail the
+    host's ``import rclpy``, so it is logged (``failure``: what then does not work)."""
+    def hook(module: Any) -> None:
+        try:
+            patch(module)
+        except Exception:
+            log.exception("faultplane could not patch %s", failure)
+    return hook
 
 
-def _on_rclpy_node_import(module: Any) -> None:
-    try:
-        _patch_node_module(module)
-    except Exception:  # an exception here would fail the host's `import rclpy`
-        log.exception("faultplane could not patch rclpy; the agent stays inert")
-
-
-def _on_rclpy_executors_import(module: Any) -> None:
-    try:
-        _patch_executors_module(module)
-    except Exception:  # as above
-        log.exception("faultplane could not patch rclpy's executors; services are not faulted")
-
-
-_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import,
-          "rclpy.clock": _on_rclpy_clock_import}
+_HOOKS = {
+    "rclpy.node": _guarded(_patch_node_module, "rclpy; the agent stays inert"),
+    "rclpy.executors": _guarded(_patch_executors_module,
+                                "rclpy's executors; services are not faulted"),
+    "rclpy.clock": _guarded(_patch_clock_module, "rclpy's clocks; jump callbacks do not fire"),
+}
 
 
 def install(observer: Observer) -> None:
