@@ -83,9 +83,9 @@ def test_keeps_a_monotonic_pose_under_a_2_s_clock_jump(faultplane: Coordinator,
     xs = [x for _, _, x in poses]
     assert all(b >= a for a, b in itertools.pairwise(xs)), "the pose went backwards"
     steps = [b[1] - a[1] for a, b in itertools.pairwise(poses)]
-    # The fault acted: the stamps stepped back about 2 s once, and forward again at exit.
-    assert min(steps) == pytest.approx(-2.0, abs=0.1)
-    assert max(steps) == pytest.approx(2.0, abs=0.1)
+    # The fault acted: the stamps stepped back 2 s once (less the 20 ms between two
+    # messages, or more under load), and forward again once, at exit.
+    assert sum(1 for s in steps if s < -1.5) == 1 and sum(1 for s in steps if s > 1.5) == 1
     assert robot.moving_fraction(*window) >= 0.9, "the robot did not keep driving"
 
 

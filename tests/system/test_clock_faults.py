@@ -6,6 +6,7 @@ simulator's /clock (sim_clock.py), and the fail-safe after a coordinator's SIGKI
 from __future__ import annotations
 
 import signal
+import statistics
 import textwrap
 import time
 from pathlib import Path
@@ -18,6 +19,18 @@ from tests.helpers import PYTHON, node_script, wait_until
 from tests.system.test_reliability import assert_nothing_installed, session_env
 
 pytestmark = pytest.mark.system
+
+# A node writes time.time_ns() and then reads its clock: a preemption between the two (tens
+# of ms on a loaded machine) shows as a deviation. Checks on every reading allow this
+# much; checks to the millisecond take the median of the readings.
+PREEMPTED_S = 0.5
+
+
+def near(deviations: list[float], expected: float, within: float = 0.02) -> bool:
+    """The readings' deviations sit at ``expected``: their median within ``within``, each
+    within PREEMPTED_S."""
+    return (abs(statistics.median(deviations) - expected) <= within
+            and all(abs(d - expected) < PREEMPTED_S for d in deviations))
 
 
 class ClockLog:
@@ -74,7 +87,7 @@ def test_skew_offsets_and_scales_the_targeted_clock_only(faultplane: Coordinator
         entered = time.time_ns()
         # The entry's step of +5 s ran the jump callbacks before the barrier returned.
         assert [(k, d) for k, _, d in log.jumps(before)] == [("pre", 0), ("post", 5_000_000_000)]
-        readings = log.wait_readings("/clock_a", entered, 20)  # ~1 s at 20 Hz
+        readings = log.wait_readings("/clock_a", entered, 40)  # ~2 s at 20 Hz
         other = log.deviations_s("/clock_b", entered)
         counters = fault.read_counters().total
         assert fault.placement == "node" and fault.nodes == ["/clock_a"]
@@ -82,12 +95,12 @@ def test_skew_offsets_and_scales_the_targeted_clock_only(faultplane: Coordinator
     left = time.time_ns()
     (wall0, ros0), (wall1, ros1) = readings[0], readings[-1]
     rate = (ros1 - ros0) / (wall1 - wall0)
-    assert rate == pytest.approx(2.0, abs=0.05), readings  # timer jitter over ~1 s
+    assert rate == pytest.approx(2.0, abs=0.05), readings  # preemptions over ~2 s
     # origin + 5 s + 2 * elapsed: the deviation at a reading is 5 s plus the time since
-    # the fault reached the node (between `before` and `entered`).
-    deviation = (ros0 - wall0) / 1e9
-    assert 5.0 + (wall0 - entered) / 1e9 - 0.01 <= deviation <= 5.0 + (wall0 - before) / 1e9 + 0.01
-    assert other and all(abs(d) < 0.05 for d in other), other  # the second node: real time
+    # the fault reached the node (between `before` and `entered`), less the rate's part.
+    since_origin = [(ros - wall) / 1e9 - 5.0 - (wall - entered) / 1e9 for wall, ros in readings]
+    assert 0.0 <= statistics.median(since_origin) <= (entered - before) / 1e9 + 0.02
+    assert other and near(other, 0.0), other  # the second node: real time
     assert counters["skewed"] >= 20 and counters["jumps"] == 2
     # The exit steps back to real time: minus the deviation then (5 s + the drift).
     exit_jumps = log.jumps(leaving)
@@ -97,7 +110,7 @@ def test_skew_offsets_and_scales_the_targeted_clock_only(faultplane: Coordinator
     assert -(5.0 + drift_max + 0.01) <= back_s <= -(5.0 + (leaving - entered) / 1e9 - 0.01)
     assert set(log.post_kinds()) == {"ROS_TIME_NO_CHANGE"}
     after = log.wait_readings("/clock_a", left, 5)
-    assert all(abs(ros - wall) < 50_000_000 for wall, ros in after), after
+    assert near([(ros - wall) / 1e9 for wall, ros in after], 0.0), after
     assert_nothing_installed(faultplane)
 
 
@@ -111,7 +124,7 @@ def test_jump_back_and_forth_fires_callbacks_past_their_threshold(
             ("pre", 0), ("post", -2_000_000_000)]
         during = [(ros - wall) / 1e9
                   for wall, ros in log.wait_readings("/clock_a", entered, 3)]
-        assert all(-2.05 < d < -1.95 for d in during), during
+        assert near(during, -2.0), during
         assert fault.params == {"offset_s": -2.0, "rate": 1.0}
         leaving = time.time_ns()
     assert [(k, d) for k, _, d in log.jumps(leaving)] == [("pre", 0), ("post", 2_000_000_000)]
@@ -119,7 +132,7 @@ def test_jump_back_and_forth_fires_callbacks_past_their_threshold(
     small = time.time_ns()
     with jump_clock("/clock_a", 0.2):
         shifted = log.wait_readings("/clock_a", time.time_ns(), 3)
-    assert all(0.15 < (ros - wall) / 1e9 < 0.25 for wall, ros in shifted), shifted
+    assert near([(ros - wall) / 1e9 for wall, ros in shifted], 0.2), shifted
     assert log.jumps(small) == []
     assert_nothing_installed(faultplane)
 
@@ -138,9 +151,11 @@ def test_use_sim_time_node_reads_skewed_sim_time(faultplane: Coordinator,
         during = [(ros - wall) / 1e9 for wall, ros in
                   log.wait_readings("/sim_node", time.time_ns(), 5)]
     # The readings' lag behind wall time (sim time follows /clock at 100 Hz) varies by ms.
-    assert min(during) - max(base) == pytest.approx(10.0, abs=0.1), (base, during)
+    shift = statistics.median(during) - statistics.median(base)
+    assert shift == pytest.approx(10.0, abs=0.1), (base, during)
     after = log.wait_readings("/sim_node", time.time_ns(), 5)
-    assert max((ros - wall) / 1e9 for wall, ros in after) < max(base) + 0.1
+    back = statistics.median((ros - wall) / 1e9 for wall, ros in after)
+    assert back == pytest.approx(statistics.median(base), abs=0.1), (base, after)
 
 
 def test_clock_faults_refuse_bad_input_with_nothing_installed(faultplane: Coordinator,
@@ -199,7 +214,7 @@ def test_coordinator_sigkilled_mid_block_restores_the_clock(tmp_path: Path) -> N
         installed = run_dir / "installed"
         wait_until(installed.exists, 90, "the coordinator process to open its block")
         during = log.wait_readings("/fs_clock", int(installed.read_text()), 3)
-        assert all(29.95 < (ros - wall) / 1e9 < 30.05 for wall, ros in during), during
+        assert near([(ros - wall) / 1e9 for wall, ros in during], 30.0), during
         killed_ns = time.time_ns()
         coordinator.send_signal(signal.SIGKILL)
         coordinator.wait(10)
