@@ -94,6 +94,8 @@ def test_a_node_created_later_is_faulted_and_clear_restores_every_node(context: 
     registry.add_node(late)
     table.endpoint_added()  # what the agent's node_created does
     assert _set(late, mode="x") == [(False, "no")]
+    # Declarations are no sets: a targeted node still declares (and its overrides apply).
+    assert late.declare_parameter("extra", 1.0).value == 1.0
     assert table.clear() == 1  # the fail-safe
     assert _set(late, mode="x") == [(True, "")]
 

@@ -106,14 +106,14 @@ def test_rejects_the_named_parameters_whoever_sets_them(faultplane: Coordinator,
     assert_nothing_installed(faultplane)
 
 
-def test_names_none_rejects_every_parameter_and_a_node_starting_in_the_block_declares(
+def test_names_none_rejects_every_parameter_of_that_node_only(
         faultplane: Coordinator, tmp_path: Path) -> None:
     start_param_node(faultplane, tmp_path)
     with reject_parameters("/param_node") as fault:
         assert set_once(faultplane, tmp_path, "set", "mode=manual", "max_speed=1.0") == [
             {"successful": False, "reason": fault.params["reason"]}] * 2
-        # A node whose parameters another block names, started now: its declarations are
-        # no set calls (it starts), and the block does not reach it.
+        # A node started during the block (it declares its parameters as usual) that the
+        # block does not name is not reached.
         late_out = start_param_node(faultplane, tmp_path, "late_node")
         assert set_once(faultplane, tmp_path, "set", "mode=x", node="/late_node") == [
             {"successful": True, "reason": ""}]
