@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import interceptors, rules
+from .instance_override import restore_all_in_forked_child
 from .interceptors.delay import DelayLine
 from .node_chain import NodeChain
 from .node_chain import attach as attach_nodes
@@ -217,6 +218,7 @@ class FaultTable:
         for chain in list(self._chains.values()):
             for wrapped in chain.wrapped_subscriptions.values():
                 wrapped.restore(now=True)
+        restore_all_in_forked_child()  # the faults on nodes: no jump callbacks here
         self._faults.clear()
         self._chains.clear()
 

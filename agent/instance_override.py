@@ -7,10 +7,14 @@ to any other. The override is marked, so undoing it never removes someone else's
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 from typing import Any
 
 _MARK = "__faultplane_override__"
+# Every override in place: (id of the object, attribute) -> the object. A forked child
+# drops them all at once (restore_all_in_forked_child).
+_active: dict[tuple[int, str], weakref.ref[Any]] = {}
 
 
 def original(obj: Any, name: str) -> Callable[..., Any]:
@@ -22,6 +26,7 @@ def override(obj: Any, name: str, replacement: Callable[..., Any]) -> None:
     """Make ``obj.name`` be ``replacement`` (replacing an override of ours)."""
     setattr(replacement, _MARK, True)
     setattr(obj, name, replacement)
+    _active[(id(obj), name)] = weakref.ref(obj)
 
 
 def overridden(obj: Any, name: str) -> bool:
@@ -30,5 +35,15 @@ def overridden(obj: Any, name: str) -> bool:
 
 def restore(obj: Any, name: str) -> None:
     """The class's method again on ``obj``, if the override there is ours."""
+    _active.pop((id(obj), name), None)
     if overridden(obj, name):
         delattr(obj, name)
+
+
+def restore_all_in_forked_child() -> None:
+    """Every override undone, quietly (a forked child drops the faults it inherited)."""
+    for (_, name), ref in list(_active.items()):
+        obj = ref()
+        if obj is not None and overridden(obj, name):
+            delattr(obj, name)
+    _active.clear()

@@ -162,3 +162,17 @@ def test_clock_jump_thresholds_are_rcls() -> None:
     assert not clock_jumps.passes(forward, -5_000_000_000)
     back = JumpThreshold(min_forward=None, min_backward=Duration(seconds=-1))
     assert clock_jumps.passes(back, -1_000_000_000) and not clock_jumps.passes(back, 0)
+
+
+def test_a_forked_child_drops_the_node_faults_it_inherited(context: Any) -> None:
+    registry = Registry()
+    table = FaultTable(registry, events=lambda event: None)
+    node = _node(context, "forked")
+    registry.add_node(node)
+    table.install(_reject("r1", "/forked", None))
+    table.install(_skew("s1", ["/forked"], 50.0))
+    clock = node.get_clock()
+    assert "now" in vars(clock) and "set_parameters" in vars(node)
+    table.forget_in_forked_child()  # what the fork hook runs in the child
+    assert "now" not in vars(clock) and "set_parameters" not in vars(node)
+    assert _set(node, mode="x") == [(True, "")]
