@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from faultplane import Coordinator, FaultLimitError, jump_clock, skew_clock
+from faultplane import Coordinator, FaultLimitError, corrupt_topic, jump_clock, skew_clock
 from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, wait_until
 from tests.system.test_reliability import assert_nothing_installed, session_env
@@ -156,6 +156,21 @@ def test_use_sim_time_node_reads_skewed_sim_time(faultplane: Coordinator,
     after = log.wait_readings("/sim_node", time.time_ns(), 5)
     back = statistics.median((ros - wall) / 1e9 for wall, ros in after)
     assert back == pytest.approx(statistics.median(base), abs=0.1), (base, after)
+    # The documented way to shift sim time for every node, timers included: /clock itself.
+    before = time.time_ns()
+    with corrupt_topic("/clock", ten_seconds_ahead):
+        shifted = [(ros - wall) / 1e9 for wall, ros in
+                   log.wait_readings("/sim_node", time.time_ns() + 200_000_000, 5)]
+        # rcl ran the node's jump callback itself (TimeSource set the new time).
+        posts = wait_until(lambda: [d for k, _, d in log.jumps(before) if k == "post"], 10,
+                           "rcl's jump callback")
+    assert statistics.median(shifted) - back == pytest.approx(10.0, abs=0.1), shifted
+    assert posts[0] == pytest.approx(10e9, abs=0.1e9)
+
+
+def ten_seconds_ahead(msg):  # type: ignore[no-untyped-def]
+    msg.clock.sec += 10
+    return msg
 
 
 def test_clock_faults_refuse_bad_input_with_nothing_installed(faultplane: Coordinator,
