@@ -77,14 +77,21 @@ class SkewClockStage(BaseNodeStage):
         real_ns = int(real_now().nanoseconds)
         before = (current.fault.state.reading(current.origin_ns, real_ns)
                   if current is not None else real_ns)
+        replacement: Callable[[], Any] | None = None  # None: the real clock again
+        after = real_ns
         if fault is None:
             chain.state.pop(key, None)
-            change: Callable[[], None] = lambda: restore(clock, "now")  # noqa: E731
-            after = real_ns
         else:
             skewed = chain.state[key] = _Skewed(clock, fault, real_ns)
-            change = lambda: override(clock, "now", _skewed_now(chain, skewed, real_now))  # noqa: E731
+            replacement = _skewed_now(chain, skewed, real_now)
             after = fault.state.reading(real_ns, real_ns)
+
+        def change() -> None:  # between the jump callbacks
+            if replacement is None:
+                restore(clock, "now")
+            else:
+                override(clock, "now", replacement)
+
         ran = clock_jumps.step(clock, after - before, change)
         if fault is not None and ran:
             for _ in range(ran):
