@@ -20,7 +20,10 @@ from typing import Any
 from . import interceptors, rules
 from .action_chain import ActionChain
 from .action_chain import attach as attach_action
+from .instance_override import restore_all_in_forked_child
 from .interceptors.delay import DelayLine
+from .node_chain import NodeChain
+from .node_chain import attach as attach_nodes
 from .protocol import FaultSpec
 from .publish_hook import StartupGate
 from .registry import Registry, SubscriptionEntry
@@ -31,7 +34,7 @@ from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscriptio
 
 # The chain of each kind of endpoint (``KindRules.endpoint``).
 CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain,
-                                            "action": ActionChain}
+                                            "action": ActionChain, "node": NodeChain}
 
 log = logging.getLogger("faultplane.agent.chain")
 
@@ -67,6 +70,7 @@ class FaultTable:
                                                                  active),
             "action_client": lambda chain, active: attach_action(registry, chain, "client",
                                                                  active),
+            "node": lambda chain, active: attach_nodes(registry, chain, active),
         }
 
     # ------------------------------------------------------------------ commands
@@ -199,7 +203,8 @@ class FaultTable:
 
     # ------------------------------------------------------------------ endpoints
     def endpoint_added(self) -> None:
-        """A publisher or subscription appeared: give it the active faults of its topic."""
+        """A node, publisher, subscription, server or client appeared: give it the active
+        faults of its topic (service, node)."""
         with self._lock:
             for chain in list(self._chains.values()):
                 self._apply(chain)
@@ -220,6 +225,7 @@ class FaultTable:
         for chain in list(self._chains.values()):
             for wrapped in chain.wrapped_subscriptions.values():
                 wrapped.restore(now=True)
+        restore_all_in_forked_child()  # the faults on nodes: no jump callbacks here
         self._faults.clear()
         self._chains.clear()
 
@@ -305,6 +311,8 @@ class FaultTable:
         spec = fault.spec
         if not fault.here:
             return {"publishers": 0, "subscriptions": 0}
+        if spec.placement in rules.PLACEMENTS["node"]:
+            return {"nodes": sum(1 for name in self._registry.nodes() if fault.applies_to(name))}
         if spec.placement in rules.PLACEMENTS["service"]:
             return {f"{spec.placement}s": sum(
                 1 for e in self._registry.services(spec.topic, spec.placement)

@@ -12,11 +12,15 @@ classes (they sit on rcl's action functions, not on ``Service``/``Client``):
 ``ServerGoalHandle.publish_feedback``, ``ActionClient.send_goal_async`` (a goal, before
 it is sent) and ``ActionClient.execute`` (what the client's waitable took: goal
 responses, feedback, status and results, before rclpy hands them on).
+``Clock.create_jump_callback`` and ``JumpHandle.unregister`` are recorded in
+``clock_jumps`` (a skewed clock fires them). Until the agent has its fault set,
+``Executor._take_subscription`` waits behind the startup gate (then that wrapper goes).
 
-Installed from post-import hooks on ``rclpy.node`` and ``rclpy.executors`` (importing
-the agent never imports rclpy), idempotently, and undoable with :func:`uninstall`. The wrappers are
-``wrapt.FunctionWrapper`` objects, so ``inspect.signature`` and friends still see the
-originals. Pitfalls kept in mind:
+Installed from post-import hooks on ``rclpy.node``, ``rclpy.executors``,
+``rclpy.clock`` and ``rclpy.action`` (importing the agent never imports rclpy),
+idempotently, and undoable
+with :func:`uninstall`. The wrappers are ``wrapt.FunctionWrapper`` objects, so
+``inspect.signature`` and friends still see the originals. Pitfalls kept in mind:
 
 - an exception escaping a post-import hook would make the host's ``import rclpy`` fail,
   so the hook and every observer call catch everything;
@@ -31,7 +35,10 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+from collections.abc import Callable
 from typing import Any, Protocol
+
+from . import clock_jumps
 
 log = logging.getLogger("faultplane.agent.patches")
 
@@ -236,6 +243,27 @@ _EXECUTOR_WRAPPERS = {"_take_service": _take_service, "_take_client": _take_clie
 # running process pays nothing per message.
 _STARTUP_WRAPPERS = {"_take_subscription": _take_subscription}
 _startup_installed: list[tuple[Any, str, Any]] = []
+
+
+def _create_jump_callback(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    handle = wrapped(*args, **kwargs)
+    try:
+        threshold = args[0] if args else kwargs["threshold"]
+        clock_jumps.record(instance, threshold, kwargs.get("pre_callback"),
+                           kwargs.get("post_callback"), handle)
+    except Exception:  # never let the agent break the host's rclpy call
+        log.exception("faultplane could not record a clock jump callback")
+    return handle
+
+
+def _unregister_jump_callback(wrapped: Any, instance: Any, args: Any, kwargs: Any) -> Any:
+    result = wrapped(*args, **kwargs)
+    clock_jumps.forget(instance)
+    return result
+
+
+_CLOCK_WRAPPERS = {"create_jump_callback": _create_jump_callback}
+_JUMP_HANDLE_WRAPPERS = {"unregister": _unregister_jump_callback}
 _CLIENT_WRAPPERS = {"call_async": _call_async}
 # rclpy.action: the goal request (before the goal callback; the goal handle after it),
 # the result response, the feedback a goal publishes; at a client the goal's send and
@@ -318,33 +346,36 @@ def _patch_action_client_module(module: Any) -> None:
     log.debug("rclpy.action.client patched")
 
 
-def _on_rclpy_action_import(patch: Any) -> Any:
+def _patch_clock_module(module: Any) -> None:
+    with _lock:
+        if _patched(module.Clock):
+            return
+        _patch_class(module.Clock, _CLOCK_WRAPPERS)
+        _patch_class(module.JumpHandle, _JUMP_HANDLE_WRAPPERS)
+    log.debug("rclpy.clock.Clock patched")
+
+
+def _guarded(patch: Callable[[Any], None], failure: str) -> Callable[[Any], None]:
+    """The post-import hook running ``patch``: an exception escaping it would fail the
+    host's ``import rclpy``, so it is logged (``failure``: what then does not work)."""
     def hook(module: Any) -> None:
         try:
             patch(module)
-        except Exception:  # as above
-            log.exception("faultplane could not patch %s; actions are not faulted",
-                          module.__name__)
+        except Exception:
+            log.exception("faultplane could not patch %s", failure)
     return hook
 
 
-def _on_rclpy_node_import(module: Any) -> None:
-    try:
-        _patch_node_module(module)
-    except Exception:  # an exception here would fail the host's `import rclpy`
-        log.exception("faultplane could not patch rclpy; the agent stays inert")
-
-
-def _on_rclpy_executors_import(module: Any) -> None:
-    try:
-        _patch_executors_module(module)
-    except Exception:  # as above
-        log.exception("faultplane could not patch rclpy's executors; services are not faulted")
-
-
-_HOOKS = {"rclpy.node": _on_rclpy_node_import, "rclpy.executors": _on_rclpy_executors_import,
-          "rclpy.action.server": _on_rclpy_action_import(_patch_action_server_module),
-          "rclpy.action.client": _on_rclpy_action_import(_patch_action_client_module)}
+_HOOKS = {
+    "rclpy.node": _guarded(_patch_node_module, "rclpy; the agent stays inert"),
+    "rclpy.executors": _guarded(_patch_executors_module,
+                                "rclpy's executors; services are not faulted"),
+    "rclpy.clock": _guarded(_patch_clock_module, "rclpy's clocks; jump callbacks do not fire"),
+    "rclpy.action.server": _guarded(_patch_action_server_module,
+                                    "rclpy.action.server; actions are not faulted"),
+    "rclpy.action.client": _guarded(_patch_action_client_module,
+                                    "rclpy.action.client; actions are not faulted"),
+}
 
 
 def install(observer: Observer) -> None:

@@ -32,6 +32,7 @@ BENCHMARKS = [
     ("native", "bench_native.py"),
     ("services", "bench_services.py"),
     ("actions", "bench_actions.py"),
+    ("params_clock", "bench_params_clock.py"),
     ("limits", "bench_limits.py"),
     ("activation", "bench_activation.py"),
     ("time_to_effect", "bench_time_to_effect.py"),

@@ -44,10 +44,13 @@ from .faults.duplicate import duplicate_messages
 from .faults.kill import NodeKilledHandle, kill_node
 from .faults.limit_bandwidth import limit_bandwidth
 from .faults.limit_rate import limit_rate
+from .faults.node_fault_block import NodeFaultHandle
 from .faults.pause import NodePausedHandle, pause_node
 from .faults.reject_goals import reject_goals
+from .faults.reject_parameters import reject_parameters
 from .faults.reorder import reorder_messages
 from .faults.service_block import ServiceFaultHandle, UnknownServiceError
+from .faults.skew_clock import jump_clock, skew_clock
 from .judging import reaction, recovery
 from .launch import NodeProcess, launch
 from .launcher import ChildProcess, ProcessRun
@@ -68,6 +71,7 @@ __all__ = [
     "FaultInstallError",
     "FaultLimitError",
     "MutatorError",
+    "NodeFaultHandle",
     "NodeKilledHandle",
     "NodePausedHandle",
     "NodeProcess",
@@ -97,6 +101,7 @@ __all__ = [
     "drop_messages",
     "drop_requests",
     "duplicate_messages",
+    "jump_clock",
     "kill_node",
     "launch",
     "limit_bandwidth",
@@ -107,7 +112,9 @@ __all__ = [
     "reaction",
     "recovery",
     "reject_goals",
+    "reject_parameters",
     "reorder_messages",
+    "skew_clock",
     "steps",
     "validate_node_name",
     "validate_service_name",

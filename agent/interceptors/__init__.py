@@ -22,6 +22,10 @@ A kind on services is a ``ServiceStage`` (``endpoint = "service"``, usually on
 an ``ActionStage`` (``endpoint = "action"``, usually on ``BaseActionStage``): it sees an
 action chain's goals, their acceptance, feedback and results
 (``faultplane_agent.action_chain``).
+
+A kind on nodes is a ``NodeStage`` (``endpoint = "node"``, on ``BaseNodeStage``): a node
+chain (``faultplane_agent.node_chain``) tells it, per node object, which of its faults
+apply to that node now (none: undo what it did to the node).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, cast
 
 if TYPE_CHECKING:
     from ..action_chain import ActionChain
+    from ..node_chain import NodeChain
     from ..protocol import FaultSpec
     from ..registry import ActionEntry, PublisherEntry, ServiceEntry, SubscriptionEntry
     from ..service_chain import ServiceChain
@@ -129,6 +134,13 @@ class ActionStage(StageLifecycle, Protocol):
                   entry: ActionEntry, result: Any, send: Send) -> Any:
         """Before it is sent (or completes the client's result future): the result, or
         ``CONSUMED`` (taken over: the stage calls ``send`` itself later)."""
+class NodeStage(StageLifecycle, Protocol):
+    """One fault kind's work on node objects (parameters, clocks)."""
+
+    def on_node(self, chain: NodeChain, faults: Sequence[InstalledFault], name: str,
+                node: Any) -> None:
+        """``faults`` (of the kind, applied here) now apply to node ``name`` (``node``: its
+        object, None once destroyed); empty: restore the node as it was."""
 
 
 class Stage(StageLifecycle, Protocol):
@@ -195,6 +207,12 @@ class BaseActionStage(BaseStage):
         return result
 
 
+class BaseNodeStage(BaseStage):
+    """Defaults for a node stage."""
+
+    endpoint: ClassVar[str] = "node"
+
+
 _stages: dict[str, StageLifecycle] = {}
 
 
@@ -233,6 +251,11 @@ def action_stages() -> tuple[ActionStage, ...]:
     return tuple(cast("ActionStage", s) for s in _of_endpoint("action"))
 
 
+def node_stages() -> tuple[NodeStage, ...]:
+    """Every registered node stage, in order."""
+    return tuple(cast("NodeStage", s) for s in _of_endpoint("node"))
+
+
 # The built-in kinds (each registers itself).
 from . import (  # noqa: E402
     abort_goals,
@@ -248,7 +271,9 @@ from . import (  # noqa: E402
     limit_bandwidth,
     limit_rate,
     reject_goals,
+    reject_parameters,
     reorder,
+    skew_clock,
 )
 
 __all__ = [
@@ -256,9 +281,11 @@ __all__ = [
     "Abort",
     "ActionStage",
     "BaseActionStage",
+    "BaseNodeStage",
     "BaseServiceStage",
     "BaseStage",
     "Defer",
+    "NodeStage",
     "ServiceStage",
     "Several",
     "Stage",
@@ -276,10 +303,13 @@ __all__ = [
     "duplicate",
     "limit_bandwidth",
     "limit_rate",
+    "node_stages",
     "register",
     "reject_goals",
+    "reject_parameters",
     "reorder",
     "service_stages",
+    "skew_clock",
     "stage_for",
     "stages",
 ]
