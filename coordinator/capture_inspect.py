@@ -6,8 +6,9 @@ the ``mcap`` and ``mcap-ros2-support`` packages faultplane depends on anyway:
 
 - :func:`inspect_capture`: channels, message counts, schemas, time range, metadata and
   the fault timeline (``/faultplane/events``), also of a file whose writer died;
-- :func:`iter_capture_messages` and :func:`message_record`: the messages, decoded
-  (``mcap-ros2-support`` for ``cdr`` channels, JSON for the timeline), as JSON values;
+- :func:`iter_capture_messages` and :class:`MessageDecoder`: the messages, decoded
+  (``mcap-ros2-support`` for ``cdr`` channels; the timeline's events as their JSON
+  objects, :func:`faultplane.capture.event_from_message`), as JSON values;
 - :func:`recover_capture`: a finished copy of a file whose writer was killed, with
   every record up to the first damaged one (the capture flushes a chunk every second).
 
@@ -33,7 +34,7 @@ from typing import IO, Any
 
 from faultplane_agent import protocol
 
-from .capture import EVENTS_TOPIC, METADATA_NAME
+from .capture import EVENTS_TOPIC, METADATA_NAME, event_from_message
 from .cli import UsageError
 
 RECOVERY_METADATA_NAME = "faultplane_recovery"
@@ -244,7 +245,8 @@ def inspect_capture(path: str | os.PathLike[str]) -> CaptureInfo:
         metadata: dict[str, dict[str, str]] = {}
         for record in reader.iter_metadata():
             _add_metadata(metadata, record.name, record.metadata)
-        events = [_event(m.data) for _, _, m in reader.iter_messages(topics=[EVENTS_TOPIC])]
+        events = [event_from_message(c.message_encoding, m.data)
+                  for _, c, m in reader.iter_messages(topics=[EVENTS_TOPIC])]
         return CaptureInfo(
             path=Path(path), size=size, finished=True, profile=header.profile,
             library=header.library, channels=channels, messages=stats.message_count,
@@ -273,7 +275,8 @@ def _inspect_unfinished(path: Path, fh: IO[bytes], size: int, *, finished: bool)
             start = record.log_time if start is None else min(start, record.log_time)
             end = record.log_time if end is None else max(end, record.log_time)
             if channel.topic == EVENTS_TOPIC:
-                events.append((record.log_time, _event(record.data)))
+                events.append((record.log_time,
+                               event_from_message(channel.message_encoding, record.data)))
         elif isinstance(record, Metadata):
             _add_metadata(metadata, record.name, record.metadata)
         elif isinstance(record, Attachment):
@@ -303,14 +306,6 @@ def _add_metadata(into: dict[str, dict[str, str]], name: str, values: dict[str, 
         n += 1
         key = f"{name}#{n}"
     into[key] = dict(values)
-
-
-def _event(data: bytes) -> dict[str, Any]:
-    try:
-        value = json.loads(data)
-    except ValueError as exc:
-        return {"event": "unreadable", "error": f"not JSON: {exc}"}
-    return value if isinstance(value, dict) else {"event": "unreadable", "value": value}
 
 
 @dataclass
@@ -373,8 +368,9 @@ class MessageDecoder:
             "type": schema.name if schema is not None else None,
         }
         try:
-            if channel.message_encoding == "json":
-                out["message"] = json_value(json.loads(message.data))
+            if captured.topic == EVENTS_TOPIC:  # the timeline: its events as recorded
+                out["message"] = json_value(event_from_message(channel.message_encoding,
+                                                               message.data))
                 return out
             decode = self._decoder(channel.message_encoding, schema)
             if decode is None:

@@ -8,7 +8,8 @@
 
 The file holds one ``cdr`` channel per recorded topic (``ros2msg`` schemas with the full
 concatenated definition, see :mod:`faultplane.msgdefs`), the timeline channel
-``/faultplane/events`` (JSON, one message per event) and a ``faultplane`` metadata
+``/faultplane/events`` (one ``faultplane_msgs/msg/FaultEvent`` per event, its definition
+embedded like the others: see :mod:`.event_msg`) and a ``faultplane`` metadata
 record. It is finished (summary, indexes, footer) whenever the block exits, also by an
 exception, so a failed test leaves a file Foxglove, the ``mcap`` CLI,
 ``mcap-ros2-support`` and ``rosbags`` open as is. See docs/capture.md.
@@ -29,12 +30,14 @@ subscriber and records the degraded stream.
 
 The package: ``block`` (the ``with`` block, ``mcap_capture``), ``writer`` (the file and
 its writer thread), ``timeline`` (``/faultplane/events`` and its schema), ``recorder``
-(the recording node), ``tap`` (the published stream), ``handle`` (``Capture``).
+(the recording node), ``tap`` (the published stream), ``handle`` (``Capture``),
+``event_msg`` (the timeline's message type and its one reader).
 """
 
 from __future__ import annotations
 
 from .block import CaptureBlock, mcap_capture
+from .event_msg import EVENT_MSG_DEFINITION, EVENT_MSG_TYPE, event_from_message
 from .handle import (
     Capture,
     CaptureError,
@@ -45,14 +48,16 @@ from .handle import (
 )
 from .recorder import MATCH_TIMEOUT_S, QOS_DEPTH, RECORDER_NODE_PREFIX
 from .tap import PUBLISHED_PREFIX
-from .timeline import EVENT_JSON_SCHEMA, EVENTS_SCHEMA_NAME, EVENTS_TOPIC
+from .timeline import EVENT_JSON_SCHEMA, EVENTS_TOPIC
 from .writer import COMPRESSIONS, METADATA_NAME
 
 JUNIT_PROPERTY = "faultplane_capture"
 
 __all__ = [
-    "COMPRESSIONS", "EVENTS_SCHEMA_NAME", "EVENTS_TOPIC", "EVENT_JSON_SCHEMA",
+    "COMPRESSIONS", "EVENTS_TOPIC", "EVENT_JSON_SCHEMA", "EVENT_MSG_DEFINITION",
+    "EVENT_MSG_TYPE",
     "JUNIT_PROPERTY", "MATCH_TIMEOUT_S", "METADATA_NAME", "PUBLISHED_PREFIX", "QOS_DEPTH",
     "RECORDER_NODE_PREFIX", "Capture", "CaptureBlock", "CaptureError", "current_test_id",
-    "has_captures", "mcap_capture", "take_all_captures", "take_captures",
+    "event_from_message", "has_captures", "mcap_capture", "take_all_captures",
+    "take_captures",
 ]

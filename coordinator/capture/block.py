@@ -47,7 +47,7 @@ class CaptureBlock(RunBlock):
 
     def __init__(self, path: str | os.PathLike[str] | None, topics: Iterable[str] | None, *,
                  coordinator: Coordinator | None, include_published: bool, qos_depth: int,
-                 compression: str, event_schema: bool, match_timeout: float) -> None:
+                 compression: str, match_timeout: float) -> None:
         if isinstance(topics, str):
             raise TypeError("topics must be a list of topic names, not a str")
         self._topics = None if topics is None else [validate_topic_name(t) for t in topics]
@@ -64,7 +64,6 @@ class CaptureBlock(RunBlock):
         self._requested_path = Path(path) if path is not None else None
         self._qos_depth = qos_depth
         self._compression = compression
-        self._event_schema = event_schema
         self._match_timeout = match_timeout
         self._stop = threading.Event()
         self._writer: CaptureWriter | None = None
@@ -80,8 +79,7 @@ class CaptureBlock(RunBlock):
         path = self._requested_path or _default_path(coord, test_id)
         path.parent.mkdir(parents=True, exist_ok=True)
         cap = self.capture = Capture(path, coord.session_id, test_id)
-        writer = self._writer = CaptureWriter(cap, compression=self._compression,
-                                              event_schema=self._event_schema)
+        writer = self._writer = CaptureWriter(cap, compression=self._compression)
         timeline = self._timeline = Timeline(cap, writer.put)
         recorder = self._recorder = Recorder(
             cap, topics=self._topics, qos_depth=self._qos_depth,
@@ -203,8 +201,7 @@ def mcap_capture(path: str | os.PathLike[str] | None = None,
                  topics: Iterable[str] | None = None, *,
                  coordinator: Coordinator | None = None, include_published: bool = False,
                  qos_depth: int = QOS_DEPTH,
-                 compression: str = "zstd", event_schema: bool = False,
-                 match_timeout: float = MATCH_TIMEOUT_S) -> CaptureBlock:
+                 compression: str = "zstd", match_timeout: float = MATCH_TIMEOUT_S) -> CaptureBlock:
     """Record what the graph's subscribers see, and the fault timeline, to an MCAP file.
 
     Args:
@@ -223,10 +220,6 @@ def mcap_capture(path: str | os.PathLike[str] | None = None,
             forwarded; a process joining during the capture is tapped once it joins.
         qos_depth: history depth of the recording subscriptions (KEEP_LAST).
         compression: MCAP chunk compression, ``zstd`` (default), ``lz4`` or ``none``.
-        event_schema: also embed the events' JSON schema as a ``jsonschema`` schema
-            record. Off by default: rosbags (0.11) refuses to open a file with a schema
-            encoding other than ros2msg/ros2idl, so the channel is schemaless JSON and
-            the schema travels in the channel's metadata (``jsonschema`` key).
         match_timeout: at entry, wait at most this long for the recording subscriptions
             to match the publishers the graph lists, so recording starts at entry.
 
@@ -241,8 +234,7 @@ def mcap_capture(path: str | os.PathLike[str] | None = None,
     """
     return CaptureBlock(path, topics, coordinator=coordinator,
                         include_published=include_published, qos_depth=qos_depth,
-                        compression=compression, event_schema=event_schema,
-                        match_timeout=match_timeout)
+                        compression=compression, match_timeout=match_timeout)
 
 
 def _iso(stamp: float | None) -> str:

@@ -1,5 +1,6 @@
-"""The capture's timeline: the ``/faultplane/events`` channel, its JSON schema, and the
-:class:`Timeline` that numbers the events and queues them for the writer."""
+"""The capture's timeline: the ``/faultplane/events`` channel, the JSON schema of each
+event's JSON text (the ``json`` field of its ``FaultEvent``, see :mod:`.event_msg`), and
+the :class:`Timeline` that numbers the events and queues them for the writer."""
 
 from __future__ import annotations
 
@@ -15,9 +16,8 @@ from .handle import Capture
 log = logging.getLogger("faultplane.capture")
 
 EVENTS_TOPIC = "/faultplane/events"
-EVENTS_SCHEMA_NAME = "faultplane/Event"
 
-# The timeline's JSON schema (draft 2020-12). Every event has ``event``, ``time`` and
+# The JSON schema of an event's JSON text (draft 2020-12). Every event has ``event``, ``time`` and
 # ``seq``; the other properties depend on the event (see docs/capture.md).
 EVENT_JSON_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",

@@ -17,8 +17,9 @@ from typing import IO, Any
 
 from faultplane_agent import __version__
 
+from .event_msg import EVENT_MSG_DEFINITION, EVENT_MSG_TYPE, encode_event, event_stamp_ns
 from .handle import Capture, CaptureError
-from .timeline import EVENT_JSON_SCHEMA, EVENTS_SCHEMA_NAME, EVENTS_TOPIC
+from .timeline import EVENT_JSON_SCHEMA, EVENTS_TOPIC
 
 log = logging.getLogger("faultplane.capture")
 
@@ -85,10 +86,9 @@ class CaptureWriter:
     publish_time, seq)``, ``("event", record)``, ``("channel", topic, schema name,
     definition, qos or None)``; the ``capture_stopped`` event is the last one written."""
 
-    def __init__(self, capture: Capture, *, compression: str, event_schema: bool) -> None:
+    def __init__(self, capture: Capture, *, compression: str) -> None:
         self._capture = capture
         self._compression = compression
-        self._event_schema = event_schema
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.put = self._queue.put
         self._thread: threading.Thread | None = None
@@ -111,13 +111,12 @@ class CaptureWriter:
         self._file = claim_file(self._capture.path)
         self._writer = Writer(self._file, compression=compression)
         self._writer.start(profile="ros2", library=f"faultplane/{__version__}")
-        schema_id = 0
-        metadata = {"faultplane_schema": EVENTS_SCHEMA_NAME,
-                    "jsonschema": json.dumps(EVENT_JSON_SCHEMA, separators=(",", ":"))}
-        if self._event_schema:
-            schema_id = self._writer.register_schema(
-                EVENTS_SCHEMA_NAME, "jsonschema", json.dumps(EVENT_JSON_SCHEMA).encode())
-        self._events_channel = self._writer.register_channel(EVENTS_TOPIC, "json", schema_id,
+        # The timeline is a ROS 2 message type of its own, defined in the file, so every
+        # reader decodes every channel; its ``json`` field's schema rides in the metadata.
+        schema_id = self._writer.register_schema(EVENT_MSG_TYPE, "ros2msg",
+                                                 EVENT_MSG_DEFINITION.encode())
+        metadata = {"jsonschema": json.dumps(EVENT_JSON_SCHEMA, separators=(",", ":"))}
+        self._events_channel = self._writer.register_channel(EVENTS_TOPIC, "cdr", schema_id,
                                                              metadata)
 
     def start(self) -> None:
@@ -175,9 +174,8 @@ class CaptureWriter:
             last = bool(record.get("event") == "capture_stopped")
             if last:  # the file's final counts: everything queued before it is written
                 cap.set_final_counts(record, EVENTS_TOPIC)
-            stamp = int(float(record["time"]) * 1e9)
-            data = json.dumps(record, default=str, sort_keys=True).encode()
-            writer.add_message(self._events_channel, log_time=stamp, data=data,
+            stamp = event_stamp_ns(record)
+            writer.add_message(self._events_channel, log_time=stamp, data=encode_event(record),
                                publish_time=stamp, sequence=int(record["seq"]) & 0xFFFFFFFF)
             cap.add_count(EVENTS_TOPIC)
             return last

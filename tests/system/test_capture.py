@@ -23,6 +23,7 @@ from faultplane import (
     kill_node,
 )
 from faultplane.capture import (
+    EVENT_MSG_TYPE,
     EVENTS_TOPIC,
     PUBLISHED_PREFIX,
     Capture,
@@ -74,14 +75,16 @@ def read_mcap(path: Path) -> McapFile:
         out.channels = {c.topic: c for c in summary.channels.values()}
         out.schemas = {out.channels[t].topic: summary.schemas.get(c.schema_id)
                        for t, c in out.channels.items()}
-        ros_topics = [t for t, c in out.channels.items() if c.message_encoding == "cdr"]
-        for _, channel, message, decoded in reader.iter_decoded_messages(topics=ros_topics):
+        # Every channel, the timeline included, with the stock decoder alone.
+        for _, channel, message, decoded in reader.iter_decoded_messages():
+            if channel.topic == EVENTS_TOPIC:
+                event = json.loads(decoded.json)
+                assert message.log_time == int(event["time"] * 1e9)
+                assert (decoded.event, decoded.seq) == (event["event"], event["seq"])
+                out.events.append(event)
+                continue
             out.messages.setdefault(channel.topic, []).append(
                 Recorded(decoded, message.log_time, message.publish_time))
-        for _, _, message in reader.iter_messages(topics=[EVENTS_TOPIC]):
-            event = json.loads(message.data)
-            assert message.log_time == int(event["time"] * 1e9)
-            out.events.append(event)
         out.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     return out
 
@@ -327,7 +330,13 @@ def test_the_file_is_plain_ros2_mcap_for_mcap_and_rosbags(
     assert schema.name == "sensor_msgs/msg/LaserScan" and schema.encoding == "ros2msg"
     text = schema.data.decode()
     assert "MSG: std_msgs/Header" in text and "MSG: builtin_interfaces/Time" in text
-    assert data.channels[EVENTS_TOPIC].message_encoding == "json"
+    assert data.channels[EVENTS_TOPIC].message_encoding == "cdr"
+    events_schema = data.schemas[EVENTS_TOPIC]
+    assert (events_schema.name, events_schema.encoding) == (EVENT_MSG_TYPE, "ros2msg")
+    assert "MSG: faultplane_msgs/KeyValue" in events_schema.data.decode()
+    # plain mcap: every channel is cdr with a ros2msg schema, nothing schemaless
+    assert {(c.message_encoding, data.schemas[t].encoding if data.schemas[t] else None)
+            for t, c in data.channels.items()} == {("cdr", "ros2msg")}
 
     def check(decoded: list[Any]) -> None:
         assert len(decoded) == count
@@ -341,6 +350,10 @@ def test_the_file_is_plain_ros2_mcap_for_mcap_and_rosbags(
     scans = data.messages["/scan"]
     check([r.data for r in scans])
     check(read_rosbags(cap.path, "/scan"))
+    # rosbags decodes the timeline from the definition in the file, like any channel
+    timeline = read_rosbags(cap.path, EVENTS_TOPIC)
+    assert [json.loads(m.json) for m in timeline] == data.events
+    assert [(m.event, m.seq) for m in timeline] == [(e["event"], e["seq"]) for e in data.events]
     for r in scans:  # publish time: the publisher's stamp; log time: our reception
         assert 0 < r.publish_time <= r.log_time
     meta = data.metadata["faultplane"]

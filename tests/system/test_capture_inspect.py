@@ -82,7 +82,8 @@ def test_info_and_cat_show_what_a_real_run_recorded(faultplane: Coordinator,
     assert channels["/scan"]["schema"] == "sensor_msgs/msg/LaserScan"
     assert channels["/scan"]["schema_encoding"] == "ros2msg"
     assert channels[EVENTS_TOPIC]["messages"] == len(data.events)
-    assert channels[EVENTS_TOPIC]["message_encoding"] == "json"
+    assert channels[EVENTS_TOPIC]["message_encoding"] == "cdr"
+    assert channels[EVENTS_TOPIC]["schema"] == "faultplane_msgs/msg/FaultEvent"
     assert info["messages"] == len(scans) + len(data.events)
     stamps = [r.log_time for r in scans] + [int(e["time"] * 1e9) for e in data.events]
     assert (info["start_ns"], info["end_ns"]) == (min(stamps), max(stamps))
