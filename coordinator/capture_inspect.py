@@ -520,7 +520,8 @@ def _short(value: Any) -> str:
     return value if isinstance(value, str) else json.dumps(value, sort_keys=True)
 
 
-def _fault(event: dict[str, Any]) -> str:
+def fault_text(event: dict[str, Any]) -> str:
+    """``drop /scan rate=0.3 seed=7``: a fault's kind, topic and public parameters."""
     params = {k: v for k, v in (event.get("params") or {}).items()
               if k not in protocol.INTERNAL_PARAMS}
     if event.get("seed") is not None and "seed" not in params:
@@ -569,15 +570,15 @@ EVENT_DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
         f"capture started: "
         f"{'all topics' if e.get('topics') is None else ' '.join(e['topics']) or 'no topic'}"
         f", {e.get('active_faults', 0)} fault(s) already active"),
-    "fault_active": lambda e: f"{_fault(e)} already active{_placement(e)}",
+    "fault_active": lambda e: f"{fault_text(e)} already active{_placement(e)}",
     "agent_present": lambda e: f"agent {e['agent']} (pid {e['pid']}){_nodes(e)}",
     "capture_topic": lambda e: (
         f"recording {e['topic']} ({e.get('type')}, {e.get('reliability')}, "
         f"{e.get('durability')}, {e.get('publishers')} publisher(s))"),
-    "fault_installed": lambda e: f"{_fault(e)} installed{_placement(e)}{_agents(e)}",
-    "fault_moved": lambda e: (f"{_fault(e)} moved{_placement(e)} "
+    "fault_installed": lambda e: f"{fault_text(e)} installed{_placement(e)}{_agents(e)}",
+    "fault_moved": lambda e: (f"{fault_text(e)} moved{_placement(e)} "
                               f"(generation {e.get('generation')})"),
-    "fault_removed": lambda e: f"{_fault(e)} removed{_counters(e)}",
+    "fault_removed": lambda e: f"{fault_text(e)} removed{_counters(e)}",
     "node_kill": lambda e: (f"kill {e['name']}: {e.get('signal_name') or e.get('signal')} "
                             f"to pid {e['pid']} (found by {e.get('source')})"),
     "node_exit": _exit,

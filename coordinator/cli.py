@@ -1,4 +1,4 @@
-"""The ``faultplane`` command line: run, status, capture.
+"""The ``faultplane`` command line: run, status, capture, report.
 
 A user mistake is one line on stderr and exit status 2, never a traceback, and nothing is
 started. Each subcommand is a function in :data:`SUBCOMMANDS` that adds its parser
@@ -410,10 +410,16 @@ def add_capture_command(add_parser: AddParser) -> None:
     add_capture_parser(add_parser)
 
 
+def add_report_command(add_parser: AddParser) -> None:
+    from .report.command import add_report_parser  # report RUN.mcap -o report.html
+
+    add_report_parser(add_parser)
+
+
 # ---------------------------------------------------------------------- main
 
 SUBCOMMANDS: list[Callable[[AddParser], None]] = [add_run_command, add_status_command,
-                                                  add_capture_command]
+                                                  add_capture_command, add_report_command]
 
 
 def build_parser() -> _Parser:

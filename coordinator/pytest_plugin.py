@@ -16,6 +16,13 @@
   ``--faultplane-delete-passed-captures`` deletes the captures of passed tests. A test
   interrupted (Ctrl-C) while it has captures is reported as failed with them, and the
   session stops after its teardown.
+- ``@pytest.mark.faultplane_requirement("SAF-12", ...)``: the requirement IDs a test
+  checks, as ``faultplane_requirement`` properties of its JUnit XML testcase and in its
+  reports.
+- ``--faultplane-report DIR``: after each test that used ``mcap_capture``, one HTML
+  report per capture (``faultplane.report``) with the test's outcome and requirements,
+  as ``faultplane_report`` properties of its JUnit testcase and, for failed tests, in
+  the terminal summary.
 """
 
 from __future__ import annotations
@@ -34,9 +41,15 @@ MARKER = "faultplane_graph"
 MARKER_KWARGS = ("timeout",)
 FIXTURES = ("faultplane", "faultplane_module")
 DELETE_PASSED_OPTION = "--faultplane-delete-passed-captures"
+REQUIREMENT_MARKER = "faultplane_requirement"
+REQUIREMENT_PROPERTY = "faultplane_requirement"
+REPORT_OPTION = "--faultplane-report"
+REPORT_PROPERTY = "faultplane_report"
 
 _CAPTURES = pytest.StashKey[list[Path]]()
 _FAILED = pytest.StashKey[bool]()
+_OUTCOME = pytest.StashKey[tuple[str, str]]()  # the test's outcome so far, and why
+_REPORT_DIR = pytest.StashKey[Path]()
 
 
 class InterruptedWithCaptures(Exception):
@@ -48,12 +61,27 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("faultplane")
     group.addoption(DELETE_PASSED_OPTION, action="store_true", default=False,
                     help="delete the mcap_capture files of tests that passed")
+    group.addoption(REPORT_OPTION, metavar="DIR", default=None,
+                    help="write an HTML report of each mcap_capture of a test into DIR "
+                         "(needs matplotlib: the `report` extra)")
 
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", f"{MARKER}(*processes, timeout=30): NodeProcess specs the faultplane "
         "fixtures launch before the test")
+    config.addinivalue_line(
+        "markers", f"{REQUIREMENT_MARKER}(*ids): the requirement IDs the test checks "
+        "(JUnit XML properties, faultplane reports)")
+    directory = config.getoption(REPORT_OPTION, None)
+    if directory is not None:
+        if not str(directory).strip():
+            raise pytest.UsageError(f"{REPORT_OPTION} needs a directory, got ''")
+        path = config.invocation_params.dir / directory
+        if path.exists() and not path.is_dir():
+            raise pytest.UsageError(f"{REPORT_OPTION} {directory}: {path} exists and is not "
+                                    "a directory")
+        config.stash[_REPORT_DIR] = path
     config.pluginmanager.register(CaptureReports(), "faultplane-capture-reports")
 
 
@@ -71,9 +99,14 @@ def pytest_runtest_makereport(item: pytest.Item,
         paths.append(capture.path)
         # Before the report exists: reports copy the item's properties when created.
         item.user_properties.append((JUNIT_PROPERTY, str(capture.path)))
+    if call.when == "setup":
+        item.user_properties.extend((REQUIREMENT_PROPERTY, r) for r in requirements(item))
+    if call.when == "teardown" and paths and _REPORT_DIR in item.config.stash:
+        _write_reports(item, paths, item.config.stash[_REPORT_DIR])
     report = yield
     if report.failed:
         item.stash[_FAILED] = True
+    _note_outcome(item, report)
     if call.when == "teardown" and paths and not item.stash.get(_FAILED, False) and \
             item.config.getoption(DELETE_PASSED_OPTION):
         for path in paths:
@@ -85,6 +118,39 @@ def pytest_runtest_makereport(item: pytest.Item,
     return report
 
 
+def requirements(item: pytest.Item) -> list[str]:
+    """The requirement IDs of ``item``'s ``faultplane_requirement`` markers, in order."""
+    ids: list[str] = []
+    for mark in item.iter_markers(REQUIREMENT_MARKER):
+        ids.extend(str(a) for a in mark.args if str(a) not in ids)
+    return ids
+
+
+def _note_outcome(item: pytest.Item, report: pytest.TestReport) -> None:
+    outcome, _ = item.stash.get(_OUTCOME, ("passed", ""))
+    if report.failed and outcome != "failed":
+        crash = getattr(report.longrepr, "reprcrash", None)
+        message = getattr(crash, "message", None) or str(report.longrepr or "")
+        item.stash[_OUTCOME] = ("failed", message.strip().splitlines()[0][:500]
+                                if message.strip() else f"failed in {report.when}")
+    elif report.skipped and outcome == "passed":
+        item.stash[_OUTCOME] = ("skipped", "")
+
+
+def _write_reports(item: pytest.Item, paths: list[Path], directory: Path) -> None:
+    """The test's reports, before its teardown report is made (which copies the item's
+    properties); a problem is a warning, never the test's failure."""
+    from .report import TestOutcome
+    from .report.for_pytest import write_test_reports
+
+    outcome, message = item.stash.get(_OUTCOME, ("passed", ""))
+    test = TestOutcome(item.nodeid, outcome, requirements(item), message)
+    written, problems = write_test_reports([p for p in paths if p.exists()], directory, test)
+    item.user_properties.extend((REPORT_PROPERTY, str(p)) for p in written)
+    for problem in problems:
+        item.warn(pytest.PytestWarning(f"faultplane: {problem}"))
+
+
 class CaptureReports:
     """Collects the captures of failed tests from their reports (a plugin object): it
     runs where the summary is printed, also in pytest-xdist's controller, to which the
@@ -93,6 +159,7 @@ class CaptureReports:
     def __init__(self) -> None:
         self._failed: set[str] = set()
         self.failed_captures: list[tuple[str, list[str]]] = []
+        self.failed_reports: list[tuple[str, list[str]]] = []
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         from .capture import JUNIT_PROPERTY
@@ -106,6 +173,10 @@ class CaptureReports:
                      if name == JUNIT_PROPERTY]
             if paths:
                 self.failed_captures.append((report.nodeid, paths))
+            pages = [str(value) for name, value in report.user_properties
+                     if name == REPORT_PROPERTY]
+            if pages:
+                self.failed_reports.append((report.nodeid, pages))
 
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
         from .capture import take_all_captures
@@ -113,12 +184,15 @@ class CaptureReports:
         # Captures no report carried (the session was interrupted outside a test call).
         unreported = [(f"{c.test_id} (not reported)", [str(c.path)])
                       for c in take_all_captures()]
-        if not self.failed_captures and not unreported:
-            return
-        terminalreporter.write_sep("-", "faultplane captures of failed tests")
-        for nodeid, paths in self.failed_captures + unreported:
-            for path in paths:
-                terminalreporter.write_line(f"{nodeid}: {path}")
+        for title, entries in (("faultplane captures of failed tests",
+                                self.failed_captures + unreported),
+                               ("faultplane reports of failed tests", self.failed_reports)):
+            if not entries:
+                continue
+            terminalreporter.write_sep("-", title)
+            for nodeid, paths in entries:
+                for path in paths:
+                    terminalreporter.write_line(f"{nodeid}: {path}")
 
 
 @pytest.hookimpl(wrapper=True)
@@ -180,9 +254,25 @@ def _marker_problem(item: pytest.Item) -> str | None:
     return None
 
 
+def _requirement_problem(item: pytest.Item) -> str | None:
+    """Why a faultplane_requirement marker of ``item`` is wrong, or None."""
+    for node, mark in item.iter_markers_with_node(REQUIREMENT_MARKER):
+        where = f"@pytest.mark.{REQUIREMENT_MARKER} on {node.name}"
+        if mark.kwargs:
+            return f"{where}: it takes requirement IDs only, got keywords " \
+                   f"{', '.join(sorted(mark.kwargs))}"
+        if not mark.args:
+            return f'{where}: name at least one requirement ID, e.g. ("SAF-12")'
+        for value in mark.args:
+            if not isinstance(value, str) or not value.strip() or value != value.strip():
+                return (f"{where}: a requirement ID is a non-empty string without "
+                        f"surrounding spaces, got {value!r}")
+    return None
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item: pytest.Item) -> None:
-    problem = _marker_problem(item)
+    problem = _marker_problem(item) or _requirement_problem(item)
     if problem is not None:
         pytest.fail(problem, pytrace=False)
 

@@ -26,4 +26,4 @@ if [ ! -x .venv/bin/python ]; then
     fi
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[wheels,test]"
+.venv/bin/python -m pip install -q -e ".[wheels,test,report]"

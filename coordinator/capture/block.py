@@ -30,6 +30,7 @@ from ..events import (
 )
 from ..names import validate_topic_name
 from .handle import Capture, CaptureError, current_test_id, hold_for_test
+from .identity import run_identity
 from .recorder import MATCH_TIMEOUT_S, QOS_DEPTH, RECORDER_NODE_PREFIX, Recorder
 from .tap import TapReceiver
 from .timeline import Timeline
@@ -194,6 +195,7 @@ class CaptureBlock(RunBlock):
             "host": socket.gethostname(),
             "pid": str(os.getpid()),
             "outcome": "ok" if exc is None else f"{type(exc).__name__}: {exc}"[:2000],
+            **run_identity(),
         }
 
 
