@@ -126,7 +126,8 @@ def _plots_section(run: RunData) -> str:
         svg = topic_svg(plot_id, series, run.duration, run.bands, run.markers,
                         run.measurements)
         parts.append(f'<div class="plot" id="{plot_id}" data-topic="{_e(series.topic)}">'
-                     f"<h3>{_e(series.topic)}</h3>{svg}</div>")
+                     f"<h3>{_e(series.topic)} <small>{_e(series.type)}, "
+                     f"{series.messages} messages</small></h3>{svg}</div>")
     return "".join(parts)
 
 

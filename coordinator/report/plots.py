@@ -29,6 +29,10 @@ MARKER_COLOURS = {"node_kill": "#000000", "node_exit": "#555555", "node_respawn"
 BAND_ALPHA = 0.18
 MIN_WINDOW_S = 0.5
 POINTS = 150  # rate windows across the run
+LABEL_CHAR_PT = 3.9  # width of a character of a 7 pt label, about
+AXES_WIDTH_PT = 640.0  # of a 10 inch figure
+LEVEL_STEP = 0.09
+MAX_LEVELS = 8
 
 
 def kind_colour(kind: str, kinds: Sequence[str]) -> str:
@@ -67,6 +71,32 @@ def rate_and_gap(times: np.ndarray[Any, np.dtype[np.float64]], duration: float
     return grid, rate, gap
 
 
+def _label_seconds(label: str, duration: float) -> float:
+    """About how many seconds of the x axis a band label covers (7 pt text)."""
+    return (len(label) + 2) * LABEL_CHAR_PT / AXES_WIDTH_PT * duration
+
+
+def label_places(spans: list[tuple[float, float, str]], duration: float
+                 ) -> list[tuple[int, bool]]:
+    """Where each band's label goes: its line (0: the top), and whether it ends at the
+    band's end (near the right edge) instead of starting at its start; a label takes the
+    first line where it overlaps no other."""
+    taken: list[list[tuple[float, float]]] = []
+    places = []
+    for start, end, label in spans:
+        width = _label_seconds(label, duration)
+        right = start + width > duration
+        left_edge = end - width if right else start
+        span = (left_edge, left_edge + width)
+        level = next((n for n, spans_on in enumerate(taken)
+                      if all(span[1] < a or span[0] > b for a, b in spans_on)), len(taken))
+        if level == len(taken):
+            taken.append([])
+        taken[level].append(span)
+        places.append((level % MAX_LEVELS, right))
+    return places
+
+
 def topic_svg(plot_id: str, series: TopicSeries, duration: float, bands: list[FaultBand],
               markers: list[Marker], measurements: list[Measurement]) -> str:
     """The ``<svg>`` element of one channel's plot."""
@@ -88,23 +118,23 @@ def topic_svg(plot_id: str, series: TopicSeries, duration: float, bands: list[Fa
         rate_ax.set_ylabel(f"msgs/s ({rate_window(duration):g} s window)")
         gap_ax.set_ylabel("gap (s)")
         gap_ax.set_xlabel("seconds since the capture started")
-        rate_ax.set_title(f"{series.topic}  ({series.type}, {series.messages} messages)",
-                          loc="left", fontsize=9)
         rate_ax.set_ylim(0, max(float(rate.max(initial=0.0)) * 1.3, 1.0))
         gap_ax.set_ylim(0, max(float(gap.max(initial=0.0)) * 1.15, 0.1))
         for ax in (rate_ax, gap_ax):
             ax.set_xlim(0, duration)
             ax.grid(True, linewidth=0.3, alpha=0.6)
-        for n, band in enumerate(bands):
+        places = label_places([(b.start, b.end, b.label) for b in bands], duration)
+        for band, (level, right) in zip(bands, places, strict=True):
             colour = kind_colour(band.kind, kinds)
             rate_ax.axvspan(band.start, band.end, color=colour, alpha=BAND_ALPHA, lw=0,
                             gid=f"{plot_id}-{band.id}")
             gap_ax.axvspan(band.start, band.end, color=colour, alpha=BAND_ALPHA, lw=0,
                            gid=f"{plot_id}-{band.id}-gap")
-            rate_ax.text(band.start, 0.97 - 0.1 * (n % 6), " " + band.label,
-                         transform=rate_ax.get_xaxis_transform(), va="top", ha="left",
-                         color=colour, fontsize=7, clip_on=True,
-                         gid=f"{plot_id}-{band.id}-label")
+            rate_ax.text(band.end if right else band.start, 0.97 - LEVEL_STEP * level,
+                         band.label, transform=rate_ax.get_xaxis_transform(), va="top",
+                         ha="right" if right else "left", color=colour, fontsize=7,
+                         clip_on=True, gid=f"{plot_id}-{band.id}-label",
+                         bbox={"facecolor": "white", "alpha": 0.7, "lw": 0, "pad": 0.5})
         for marker in markers:
             colour = MARKER_COLOURS.get(marker.event, "#000000")
             for ax, suffix in ((rate_ax, ""), (gap_ax, "-gap")):

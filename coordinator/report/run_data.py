@@ -8,7 +8,7 @@ import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -102,6 +102,8 @@ class Measurement:
 @dataclass
 class TestOutcome:
     """What the pytest plugin knows of the test that made the capture."""
+
+    __test__: ClassVar[bool] = False  # not a pytest test class
 
     nodeid: str
     outcome: str  # "passed", "failed" or "skipped"
