@@ -87,3 +87,32 @@ def assert_self_contained(html: str) -> None:
     assert not re.search(r"""\b(?:src|href|xlink:href)=["'](?!#|data:)""", html), \
         re.findall(r"""\b(?:src|href|xlink:href)=["'][^"']*""", html)[:5]
     assert not re.search(r"url\((?!#|data:)", html)
+
+
+# Runs in the browser: where each plot's axes, band, label and marker are on the page
+# (CSS pixels, page coordinates), and the verdict table as the browser shows it.
+MEASURE_JS = """
+(() => {
+  const data = JSON.parse(document.getElementById('DATA_ID').textContent);
+  const box = (id) => {
+    const el = document.getElementById(id);
+    if (!el) return null;
+    const r = el.getBoundingClientRect();
+    return {left: r.left + window.scrollX, top: r.top + window.scrollY,
+            width: r.width, height: r.height, text: el.textContent.trim()};
+  };
+  const plots = data.topics.map((t, n) => ({
+    topic: t.topic, plot: box('p' + n), svg: !!document.querySelector('#p' + n + ' svg'),
+    rate: box('p' + n + '-rate-bg'), gap: box('p' + n + '-gap-bg'),
+    bands: data.bands.map(b => ({id: b.id, band: box('p' + n + '-' + b.id),
+                                 label: box('p' + n + '-' + b.id + '-label')})),
+    markers: data.markers.map(m => ({id: m.id, line: box('p' + n + '-' + m.id),
+                                     label: box('p' + n + '-' + m.id + '-label')})),
+  }));
+  const verdicts = [...document.querySelectorAll('#verdicts tr[data-requirement]')].map(
+    r => ({requirement: r.dataset.requirement, shown: r.cells[1].innerText.trim()}));
+  const outcome = document.getElementById('test-outcome');
+  return {data, plots, verdicts, outcome: outcome ? outcome.innerText : null,
+          width: document.documentElement.scrollWidth};
+})()
+""".replace("DATA_ID", DATA_ELEMENT_ID)

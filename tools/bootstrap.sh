@@ -27,3 +27,17 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[wheels,test,report]"
+
+# The reports' browser test (tests/system/test_report_run.py) renders pages in a real headless Chromium: Debian's `chromium` package, installed here
+# when apt-get can (as root, or with sudo that needs no password); without it those
+# test skips, saying so. FAULTPLANE_NO_CHROMIUM=1 leaves it out.
+if [ -z "${FAULTPLANE_NO_CHROMIUM:-}" ] && ! command -v chromium >/dev/null 2>&1; then
+    SUDO=""
+    if [ "$(id -u)" != 0 ]; then SUDO="sudo -n"; fi
+    if command -v apt-get >/dev/null 2>&1 && { [ -z "$SUDO" ] || sudo -n true 2>/dev/null; }; then
+        $SUDO apt-get update -qq && $SUDO apt-get install -y -qq chromium >/dev/null \
+            || echo "bootstrap: could not install chromium: the browser test will skip" >&2
+    else
+        echo "bootstrap: no chromium (and no apt-get as root): the browser test will skip" >&2
+    fi
+fi
