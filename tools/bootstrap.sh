@@ -28,8 +28,8 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[wheels,test,report]"
 
-# The reports' browser test (tests/system/test_report_run.py) renders pages in a real headless Chromium: Debian's `chromium` package, installed here
-# when apt-get can (as root, or with sudo that needs no password); without it those
+# The reports' browser test (tests/system/test_report_run.py) renders pages in a real
+# headless Chromium: Debian's `chromium` package, installed here when apt-get can (as root, or with sudo that needs no password); without it those
 # test skips, saying so. FAULTPLANE_NO_CHROMIUM=1 leaves it out.
 if [ -z "${FAULTPLANE_NO_CHROMIUM:-}" ] && ! command -v chromium >/dev/null 2>&1; then
     SUDO=""
