@@ -29,8 +29,9 @@ fi
 .venv/bin/python -m pip install -q -e ".[wheels,test,report]"
 
 # The reports' browser test (tests/system/test_report_run.py) renders pages in a real
-# headless Chromium: Debian's `chromium` package, installed here when apt-get can (as root, or with sudo that needs no password); without it those
-# test skips, saying so. FAULTPLANE_NO_CHROMIUM=1 leaves it out.
+# headless Chromium: Debian's `chromium` package, installed here when apt-get can (as
+# root, or with sudo that needs no password); without it that test skips, saying so.
+# FAULTPLANE_NO_CHROMIUM=1 leaves it out.
 if [ -z "${FAULTPLANE_NO_CHROMIUM:-}" ] && ! command -v chromium >/dev/null 2>&1; then
     SUDO=""
     if [ "$(id -u)" != 0 ]; then SUDO="sudo -n"; fi
