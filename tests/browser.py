@@ -74,7 +74,8 @@ class Browser:
              "--disable-extensions", "--disable-background-networking", "--hide-scrollbars",
              f"--user-data-dir={self._profile.name}", "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            preexec_fn=pipes, pass_fds=(3, 4))  # kept open: the close runs after pipes()
+            preexec_fn=pipes,
+            close_fds=False)  # keeps 3 and 4 (Python's own fds are not inheritable anyway)
         os.close(to_chrome_r)
         os.close(from_chrome_w)
         target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]

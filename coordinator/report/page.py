@@ -22,6 +22,7 @@ table { border-collapse: collapse; margin: 0.5em 0; }
 th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: left;
          vertical-align: top; }
 th { background: #f3f3f3; }
+#faults td:first-child { white-space: nowrap; }
 .passed { color: #1a7f37; font-weight: bold; } .failed { color: #cf222e; font-weight: bold; }
 .skipped, .not-measured { color: #9a6700; font-weight: bold; }
 .outcome { font-size: 1.1em; padding: 0.4em 0.8em; display: inline-block;

@@ -232,8 +232,12 @@ def load_run(path: str | os.PathLike[str]) -> RunData:
     duration = max(end - origin, 1e-3)
     metadata = dict(info.metadata.get(METADATA_NAME, {}))
     bands = _bands(events, origin, duration)
-    return RunData(path=target, origin=origin, duration=duration,
-                   topics=_series(target, info, origin), bands=bands,
+    # The faulted topics first (in the order of their first fault), then the others.
+    faulted = list(dict.fromkeys(b.topic for b in bands))
+    topics = sorted(_series(target, info, origin),
+                    key=lambda t: faulted.index(t.topic) if t.topic in faulted else
+                    len(faulted))
+    return RunData(path=target, origin=origin, duration=duration, topics=topics, bands=bands,
                    markers=_markers(events, origin),
                    measurements=_measurements(events, bands, origin),
                    events=events, metadata=metadata, info=info)
