@@ -4,8 +4,10 @@ input. The real-run and browser tests are tests/system/test_report_browser.py.""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
@@ -204,3 +206,66 @@ def test_bad_input_is_a_one_line_error_naming_the_file(capture: Path,
     assert "faultplane capture recover" in run_cli("report", str(truncated)).stderr
     result = run_cli("report", str(capture), "-o", str(capture))
     assert result.returncode == 2 and "other than the capture" in result.stderr
+
+
+# ---------------------------------------------------------------------- pytest plugin
+
+MARKER_TESTS = '''
+import pytest
+
+
+@pytest.mark.faultplane_requirement("SAF-1", "SAF-2")
+def test_good():
+    pass
+
+
+@pytest.mark.faultplane_requirement()
+def test_no_ids():
+    pass
+
+
+@pytest.mark.faultplane_requirement("SAF-3", level="high")
+def test_keywords():
+    pass
+
+
+@pytest.mark.faultplane_requirement(" SAF-4")
+def test_spaces():
+    pass
+'''
+
+
+def run_pytest(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    (tmp_path / "test_marked.py").write_text(MARKER_TESTS)
+    return subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--rootdir", str(tmp_path),
+         str(tmp_path / "test_marked.py"), *args],
+        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+        env={k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")})
+
+
+def test_requirement_markers_in_junit_and_bad_markers_fail_at_setup(tmp_path: Path) -> None:
+    junit = tmp_path / "junit.xml"
+    result = run_pytest(tmp_path, f"--junitxml={junit}", "--faultplane-report", "reports")
+    out = result.stdout + result.stderr
+    assert result.returncode == 1, out
+    cases = {c.get("name"): c for c in ET.parse(junit).getroot().iter("testcase")}
+    props = [(p.get("name"), p.get("value")) for p in cases["test_good"].iter("property")]
+    assert props == [("faultplane_requirement", "SAF-1"), ("faultplane_requirement", "SAF-2")]
+    where = "@pytest.mark.faultplane_requirement on "
+    for name, message in (
+            ("test_no_ids", 'name at least one requirement ID, e.g. ("SAF-12")'),
+            ("test_keywords", "it takes requirement IDs only, got keywords level"),
+            ("test_spaces", "a requirement ID is a non-empty string without surrounding "
+                            "spaces, got ' SAF-4'")):
+        (error,) = cases[name].iter("error")
+        assert f"{where}{name}: {message}" in (error.get("message") or ""), out
+    assert not (tmp_path / "reports").exists()  # no test recorded a capture: no report
+
+
+def test_a_report_dir_that_is_a_file_is_a_usage_error(tmp_path: Path) -> None:
+    (tmp_path / "reports").write_text("a file")
+    result = run_pytest(tmp_path, "--faultplane-report", "reports")
+    assert result.returncode == 4, result.stdout + result.stderr
+    assert f"--faultplane-report reports: {tmp_path / 'reports'} exists and is not a " \
+        "directory" in result.stderr
