@@ -269,3 +269,25 @@ def test_a_report_dir_that_is_a_file_is_a_usage_error(tmp_path: Path) -> None:
     assert result.returncode == 4, result.stdout + result.stderr
     assert f"--faultplane-report reports: {tmp_path / 'reports'} exists and is not a " \
         "directory" in result.stderr
+
+
+def test_without_matplotlib_the_report_says_what_to_install(
+        capture: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib fails
+    with pytest.raises(ReportError, match=r"pip install 'faultplane\[report\]'"):
+        render_report(capture, tmp_path / "r.html")
+    assert not (tmp_path / "r.html").exists()
+
+
+def test_a_capture_the_plugin_cannot_report_on_is_a_problem_not_an_error(
+        capture: Path, tmp_path: Path) -> None:
+    from faultplane.report.for_pytest import report_path, write_test_reports
+
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(capture.read_bytes()[:4000])
+    test = TestOutcome("tests/x.py::test_y[a/b]", "passed", ["SAF-1"])
+    written, problems = write_test_reports([capture, damaged], tmp_path / "out", test)
+    assert written == [tmp_path / "out" / "tests_x.py__test_y_a_b.html"]
+    assert report_path(tmp_path, test.nodeid, 2).name == "tests_x.py__test_y_a_b-2.html"
+    (problem,) = problems
+    assert problem.startswith(f"no report of {damaged}: {damaged} is not finished")
