@@ -99,7 +99,7 @@ def pytest_runtest_makereport(item: pytest.Item,
         paths.append(capture.path)
         # Before the report exists: reports copy the item's properties when created.
         item.user_properties.append((JUNIT_PROPERTY, str(capture.path)))
-    if call.when == "setup":
+    if call.when == "setup" and _requirement_problem(item) is None:  # else: setup failed
         item.user_properties.extend((REQUIREMENT_PROPERTY, r) for r in requirements(item))
     if call.when == "teardown" and paths and _REPORT_DIR in item.config.stash:
         _write_reports(item, paths, item.config.stash[_REPORT_DIR])

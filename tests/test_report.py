@@ -260,6 +260,7 @@ def test_requirement_markers_in_junit_and_bad_markers_fail_at_setup(tmp_path: Pa
                             "spaces, got ' SAF-4'")):
         (error,) = cases[name].iter("error")
         assert f"{where}{name}: {message}" in (error.get("message") or ""), out
+        assert not list(cases[name].iter("property")), name
     assert not (tmp_path / "reports").exists()  # no test recorded a capture: no report
 
 
