@@ -128,6 +128,11 @@ def test_rate_and_gap_show_a_hole_in_a_stream() -> None:
     assert gap[steady].max() == pytest.approx(0.05, abs=0.01)
 
 
+def test_a_channel_without_messages_is_silent_from_the_start() -> None:
+    grid, rate, gap = rate_and_gap(np.array([], dtype=np.float64), 4.0)
+    assert rate.max() == 0.0 and gap[-1] == pytest.approx(grid[-1])
+
+
 def test_band_labels_never_overlap() -> None:
     spans = [(0.0, 1.0, "drop /scan rate=1.0"), (0.5, 2.0, "delay /scan ms=400"),
              (50.0, 51.0, "corrupt /scan"), (99.0, 100.0, "drop /odom rate=0.5")]

@@ -64,7 +64,8 @@ def rate_and_gap(times: np.ndarray[Any, np.dtype[np.float64]], duration: float
     previous = np.concatenate(([0.0], times[:-1]))
     gaps = times - previous  # each arrival's gap since the one before (or the start)
     starts = np.searchsorted(times, grid - step, side="right")
-    last = np.where(upto > 0, times[np.maximum(upto - 1, 0)], 0.0)
+    last = np.where(upto > 0, times[np.maximum(upto - 1, 0)], 0.0) if times.size else \
+        np.zeros_like(grid)
     gap = grid - last
     for i in np.nonzero(upto > starts)[0]:
         gap[i] = max(gap[i], float(gaps[starts[i]:upto[i]].max()))
