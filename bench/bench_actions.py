@@ -92,7 +92,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     cycles, phase_s = (1, 1.0) if args.quick else (4, 3.0)
-    report = Report("actions", "Action faults: cost per goal, result delay accuracy",
+    report = Report("actions", "13. Action faults: cost per goal, result delay accuracy",
                     quick=args.quick)
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         log = Path(tmp) / "goals.txt"

@@ -158,7 +158,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     cycles, phase_s = (1, 1.0) if args.quick else (4, 3.0)
-    report = Report("params_clock", "13. Faults on nodes: parameter calls, now() under skew",
+    report = Report("params_clock", "16. Faults on nodes: parameter calls, now() under skew",
                     quick=args.quick)
     with Coordinator(in_process_agent=False) as coord:
         coord.spawn([PYTHON, example_node("param_node.py"), "--name", NODE[1:]],

@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     window = 3.0 if args.quick else 20.0
-    report = Report("watch", "watch cost per message", quick=args.quick)
+    report = Report("watch", "17. watch: cost per message", quick=args.quick)
     rows = []
     data: dict[str, dict[str, float]] = {}
     with Coordinator() as coord:

@@ -42,6 +42,7 @@ BENCHMARKS = [
     ("footprint", "bench_footprint.py"),
     ("capture", "bench_capture.py"),
     ("watch", "bench_watch.py"),
+    ("report", "bench_report.py"),
     ("scale", "bench_scale.py"),
 ]
 TIMEOUT_S = {"quick": 300, "full": 900}

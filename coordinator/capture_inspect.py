@@ -6,8 +6,9 @@ the ``mcap`` and ``mcap-ros2-support`` packages faultplane depends on anyway:
 
 - :func:`inspect_capture`: channels, message counts, schemas, time range, metadata and
   the fault timeline (``/faultplane/events``), also of a file whose writer died;
-- :func:`iter_capture_messages` and :func:`message_record`: the messages, decoded
-  (``mcap-ros2-support`` for ``cdr`` channels, JSON for the timeline), as JSON values;
+- :func:`iter_capture_messages` and :class:`MessageDecoder`: the messages, decoded
+  (``mcap-ros2-support`` for ``cdr`` channels; the timeline's events as their JSON
+  objects, :func:`faultplane.capture.event_from_message`), as JSON values;
 - :func:`recover_capture`: a finished copy of a file whose writer was killed, with
   every record up to the first damaged one (the capture flushes a chunk every second).
 
@@ -33,7 +34,7 @@ from typing import IO, Any
 
 from faultplane_agent import protocol
 
-from .capture import EVENTS_TOPIC, METADATA_NAME
+from .capture import EVENTS_TOPIC, METADATA_NAME, event_from_message
 from .cli import UsageError
 
 RECOVERY_METADATA_NAME = "faultplane_recovery"
@@ -244,7 +245,8 @@ def inspect_capture(path: str | os.PathLike[str]) -> CaptureInfo:
         metadata: dict[str, dict[str, str]] = {}
         for record in reader.iter_metadata():
             _add_metadata(metadata, record.name, record.metadata)
-        events = [_event(m.data) for _, _, m in reader.iter_messages(topics=[EVENTS_TOPIC])]
+        events = [event_from_message(c.message_encoding, m.data)
+                  for _, c, m in reader.iter_messages(topics=[EVENTS_TOPIC])]
         return CaptureInfo(
             path=Path(path), size=size, finished=True, profile=header.profile,
             library=header.library, channels=channels, messages=stats.message_count,
@@ -273,7 +275,8 @@ def _inspect_unfinished(path: Path, fh: IO[bytes], size: int, *, finished: bool)
             start = record.log_time if start is None else min(start, record.log_time)
             end = record.log_time if end is None else max(end, record.log_time)
             if channel.topic == EVENTS_TOPIC:
-                events.append((record.log_time, _event(record.data)))
+                events.append((record.log_time,
+                               event_from_message(channel.message_encoding, record.data)))
         elif isinstance(record, Metadata):
             _add_metadata(metadata, record.name, record.metadata)
         elif isinstance(record, Attachment):
@@ -303,14 +306,6 @@ def _add_metadata(into: dict[str, dict[str, str]], name: str, values: dict[str, 
         n += 1
         key = f"{name}#{n}"
     into[key] = dict(values)
-
-
-def _event(data: bytes) -> dict[str, Any]:
-    try:
-        value = json.loads(data)
-    except ValueError as exc:
-        return {"event": "unreadable", "error": f"not JSON: {exc}"}
-    return value if isinstance(value, dict) else {"event": "unreadable", "value": value}
 
 
 @dataclass
@@ -373,8 +368,9 @@ class MessageDecoder:
             "type": schema.name if schema is not None else None,
         }
         try:
-            if channel.message_encoding == "json":
-                out["message"] = json_value(json.loads(message.data))
+            if captured.topic == EVENTS_TOPIC:  # the timeline: its events as recorded
+                out["message"] = json_value(event_from_message(channel.message_encoding,
+                                                               message.data))
                 return out
             decode = self._decoder(channel.message_encoding, schema)
             if decode is None:
@@ -524,7 +520,8 @@ def _short(value: Any) -> str:
     return value if isinstance(value, str) else json.dumps(value, sort_keys=True)
 
 
-def _fault(event: dict[str, Any]) -> str:
+def fault_text(event: dict[str, Any]) -> str:
+    """``drop /scan rate=0.3 seed=7``: a fault's kind, topic and public parameters."""
     params = {k: v for k, v in (event.get("params") or {}).items()
               if k not in protocol.INTERNAL_PARAMS}
     if event.get("seed") is not None and "seed" not in params:
@@ -573,15 +570,15 @@ EVENT_DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
         f"capture started: "
         f"{'all topics' if e.get('topics') is None else ' '.join(e['topics']) or 'no topic'}"
         f", {e.get('active_faults', 0)} fault(s) already active"),
-    "fault_active": lambda e: f"{_fault(e)} already active{_placement(e)}",
+    "fault_active": lambda e: f"{fault_text(e)} already active{_placement(e)}",
     "agent_present": lambda e: f"agent {e['agent']} (pid {e['pid']}){_nodes(e)}",
     "capture_topic": lambda e: (
         f"recording {e['topic']} ({e.get('type')}, {e.get('reliability')}, "
         f"{e.get('durability')}, {e.get('publishers')} publisher(s))"),
-    "fault_installed": lambda e: f"{_fault(e)} installed{_placement(e)}{_agents(e)}",
-    "fault_moved": lambda e: (f"{_fault(e)} moved{_placement(e)} "
+    "fault_installed": lambda e: f"{fault_text(e)} installed{_placement(e)}{_agents(e)}",
+    "fault_moved": lambda e: (f"{fault_text(e)} moved{_placement(e)} "
                               f"(generation {e.get('generation')})"),
-    "fault_removed": lambda e: f"{_fault(e)} removed{_counters(e)}",
+    "fault_removed": lambda e: f"{fault_text(e)} removed{_counters(e)}",
     "node_kill": lambda e: (f"kill {e['name']}: {e.get('signal_name') or e.get('signal')} "
                             f"to pid {e['pid']} (found by {e.get('source')})"),
     "node_exit": _exit,

@@ -35,9 +35,24 @@ if ! command -v cc >/dev/null 2>&1 || ! command -v nm >/dev/null 2>&1; then
     apt_install gcc libc6-dev binutils
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[wheels,test]"
+.venv/bin/python -m pip install -q -e ".[wheels,test,report]"
 # The first install builds faultplane before the ROS wheels are in, so without the rmw
 # headers the shim is skipped (setup.py); build it now that they are there.
 if [ ! -f agent/native/librmw_faultplane.so ]; then
     .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+fi
+
+# The reports' browser test (tests/system/test_report_run.py) renders pages in a real
+# headless Chromium: Debian's `chromium` package, installed here when apt-get can (as
+# root, or with sudo that needs no password); without it that test skips, saying so.
+# FAULTPLANE_NO_CHROMIUM=1 leaves it out.
+if [ -z "${FAULTPLANE_NO_CHROMIUM:-}" ] && ! command -v chromium >/dev/null 2>&1; then
+    SUDO=""
+    if [ "$(id -u)" != 0 ]; then SUDO="sudo -n"; fi
+    if command -v apt-get >/dev/null 2>&1 && { [ -z "$SUDO" ] || sudo -n true 2>/dev/null; }; then
+        $SUDO apt-get update -qq && $SUDO apt-get install -y -qq chromium >/dev/null \
+            || echo "bootstrap: could not install chromium: the browser test will skip" >&2
+    else
+        echo "bootstrap: no chromium (and no apt-get as root): the browser test will skip" >&2
+    fi
 fi
