@@ -1,4 +1,4 @@
-"""Action faults: the added cost per goal, and the accuracy of delayed results.
+"""13. Action faults: the added cost per goal, and the accuracy of delayed results.
 
 An action server and a client process, both with agents (``examples/nodes/
 action_server.py --feedback 2`` and ``action_client.py --continuous``,

@@ -1,4 +1,4 @@
-"""13. Faults on nodes: the added cost per parameter call, and of ``now()`` under skew.
+"""16. Faults on nodes: the added cost per parameter call, and of ``now()`` under skew.
 
 Parameters, end to end: a parameter node in its own process with an agent
 (``examples/nodes/param_node.py``) and a SetParameters client in this process (what

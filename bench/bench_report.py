@@ -1,4 +1,4 @@
-"""13. faultplane report: the time to write the report of a 10-minute capture of the
+"""14. faultplane report: the time to write the report of a 10-minute capture of the
 example robot.
 
 The capture is synthesized, not recorded live: the capture's own writer

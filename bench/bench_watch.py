@@ -1,4 +1,4 @@
-"""faultplane.watch: what a watch costs the test process per message, and its queries.
+"""17. faultplane.watch: what a watch costs the test process per message, and its queries.
 
 A talker (``examples/nodes/talker.py``, std_msgs/String at ``RATE_HZ``) in its own process;
 the test process holds a coordinator (with its in-process agent) and, in turn, no watch,
