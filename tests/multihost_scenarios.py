@@ -1,0 +1,104 @@
+"""Coordinator-side scenarios of the multi-host tests, run *inside* a rig host.
+
+The rig's hosts have private addresses inside their own network namespaces only: the test
+process (in the machine's namespace) cannot reach them, so the coordinator runs on the
+rig's host "base" as this script, started by the test with ``Host.popen``:
+
+    python -m tests.multihost_scenarios SCENARIO --dir DIR --listen ENDPOINT [...]
+
+It starts a ``Coordinator`` (``run_dir=DIR/run``, ``discovery_range="SUBNET"``, no
+in-process agent), runs the scenario, and writes ``DIR/result.json``; a failed check is an
+AssertionError with its traceback in the output and a non-zero exit, which the test
+reports. The test starts the other hosts' processes once ``DIR/run/session.json`` exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import faultplane
+from tests.helpers import received
+
+Scenario = Callable[[faultplane.Coordinator, argparse.Namespace], dict[str, Any]]
+
+
+def wait(condition: Callable[[], Any], timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def lines(path: Path) -> list[str]:
+    return path.read_text().splitlines() if path.exists() else []
+
+
+def topic_faults(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """drop, delay and corrupt of /chatter, from a talker on one host to a listener on
+    another, each checked at the listener (its record, on the shared file system)."""
+    out = Path(args.listener_file)
+    agents = coord.wait_for(["/talker", "/listener"], timeout=60)
+    wait(lambda: len(received(out)) >= 20, 30, "20 messages at the listener before any fault")
+    result: dict[str, Any] = {"hosts": {a.nodes[0]: a.host for a in agents if a.nodes}}
+
+    with faultplane.drop_messages("/chatter", 1.0) as dropped:
+        wait(lambda: dropped.read_counters().dropped >= 5, 10, "5 drops")
+        before = len(received(out))  # what was in flight at the entry has arrived now
+        wait(lambda: dropped.read_counters().dropped >= 25, 10, "25 more drops")
+        result["drop_arrived"] = len(received(out)) - before
+    after_drop = len(received(out))
+    wait(lambda: len(received(out)) >= after_drop + 10, 10, "messages again after the drop")
+
+    with faultplane.delay_messages("/chatter", 300) as delayed:
+        entered_ns = time.time_ns()
+        def late() -> list[float]:
+            # data is "<n>:<publish ns>", the line "<data> <receive ns>"
+            latencies = []
+            for line in lines(out):
+                data, _, arrival = line.partition(" ")
+                published = int(data.split(":")[1])
+                if published > entered_ns:
+                    latencies.append((int(arrival) - published) / 1e9)
+            return latencies if len(latencies) >= 10 else []
+        latencies = wait(late, 15, "10 delayed messages published inside the delay block")
+        result["delay_min_s"] = min(latencies)
+        result["delayed"] = delayed.read_counters().delayed
+
+    with faultplane.corrupt_topic("/chatter", lambda msg: setattr(msg, "data", "X:0") or msg):
+        start = len(lines(out))
+        wait(lambda: sum(line.startswith("X:0 ") for line in lines(out)[start:]) >= 10, 15,
+             "10 corrupted messages at the listener")
+    result["ok"] = True
+    return result
+
+
+SCENARIOS: dict[str, Scenario] = {"topic_faults": topic_faults}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("scenario", choices=sorted(SCENARIOS))
+    parser.add_argument("--dir", required=True)
+    parser.add_argument("--listen", required=True)
+    parser.add_argument("--listener-file", default="")
+    args = parser.parse_args(argv)
+    directory = Path(args.dir)
+    with faultplane.Coordinator(listen=args.listen, discovery_range="SUBNET",
+                                in_process_agent=False, run_dir=directory / "run") as coord:
+        result = SCENARIOS[args.scenario](coord, args)
+    (directory / "result.json").write_text(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

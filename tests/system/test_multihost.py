@@ -1,0 +1,109 @@
+"""A graph across hosts: the rig's network namespaces (tests/rig.py), a coordinator on
+one host, nodes on the others.
+
+Run with ``pytest -m multihost --run-multihost tests/system/test_multihost.py`` (root).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import FAULTPLANE, PYTHON, node_script, shell_env, wait_until
+from tests.rig import Rig, RigUnavailable
+
+pytestmark = [pytest.mark.system, pytest.mark.multihost]
+
+COORDINATOR_PORT = 7447
+START_S = 90.0  # a scenario: nodes on three hosts come up on a loaded 2-core machine
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[Rig]:
+    """Three hosts, "base" (the coordinator's), "robot1" and "robot2"; torn down at the end."""
+    try:
+        with Rig(["base", "robot1", "robot2"], tmp_path) as built:
+            yield built
+    except RigUnavailable as exc:
+        pytest.skip(str(exc))
+
+
+def start_scenario(rig: Rig, tmp_path: Path, scenario: str,
+                   *extra: str) -> tuple[subprocess.Popen[bytes], Path]:
+    """The coordinator's scenario on "base"; returns it and its session file."""
+    log = tmp_path / "scenario.log"
+    proc = rig["base"].popen([PYTHON, "-m", "tests.multihost_scenarios", scenario,
+                              "--dir", str(tmp_path),
+                              "--listen", rig["base"].endpoint(COORDINATOR_PORT), *extra],
+                             env=shell_env(), log=log)
+    session_file = tmp_path / "run" / "session.json"
+    wait_until(lambda: session_file.exists() or proc.poll() is not None, 60,
+               "the coordinator's session.json on base")
+    assert proc.poll() is None, log.read_text()
+    return proc, session_file
+
+
+def joined(rig: Rig, host: str, session_file: Path, argv: list[str],
+           log: Path) -> subprocess.Popen[bytes]:
+    """``argv`` on ``host``, joining the run as the documented flow does."""
+    return rig[host].popen([FAULTPLANE, "run", "--session-file", str(session_file), "--",
+                            *argv], env=shell_env(), log=log)
+
+
+def finish(proc: subprocess.Popen[bytes], tmp_path: Path) -> dict[str, object]:
+    log = tmp_path / "scenario.log"
+    try:
+        code = proc.wait(START_S + 60)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the scenario did not end:\n{log.read_text()[-4000:]}")
+    assert code == 0, f"the scenario failed ({code}):\n{log.read_text()[-6000:]}"
+    result: dict[str, object] = json.loads((tmp_path / "result.json").read_text())
+    return result
+
+
+def test_rig_isolates_hosts_and_is_torn_down(tmp_path: Path) -> None:
+    try:
+        rig = Rig(["one", "two"], tmp_path)
+    except RigUnavailable as exc:
+        pytest.skip(str(exc))
+    with pytest.raises(ZeroDivisionError), rig:
+        names = {h: rig[h].run(["hostname"]).stdout.strip() for h in ("one", "two")}
+        assert names == {"one": "one", "two": "two"}
+        # PID 1 of each host is its own init; no process of the machine is visible there.
+        ps = rig["one"].run(["ps", "-e", "-o", "pid=,comm="]).stdout.split("\n")
+        pids = {int(line.split()[0]) for line in ps if line.strip()}
+        assert 1 in pids and len(pids) < 10, ps
+        # The hosts reach each other over the bridge; the machine's namespace has no
+        # address of the rig's subnet.
+        ping = rig["one"].run([PYTHON, "-c", (
+            "import socket; s = socket.create_connection(('{}', 9), 2)"
+        ).format(rig["two"].address)])
+        assert "refused" in ping.stderr, ping.stderr  # reached: nothing listens on port 9
+        own = subprocess.run(["ip", "-o", "addr"], capture_output=True, text=True).stdout
+        assert "10.77.0." not in own
+        created = rig.namespaces()
+        1 / 0  # noqa: B018  # a failing test: the teardown runs all the same
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert not [ns for ns in created if ns in listed], listed
+    assert all(p.poll() is not None for h in rig.hosts.values() for p in [h.init])
+
+
+def test_topic_faults_between_hosts(rig: Rig, tmp_path: Path) -> None:
+    """A talker on robot1, a listener on robot2, drop/delay/corrupt from base."""
+    out = tmp_path / "listener.txt"
+    scenario, session_file = start_scenario(rig, tmp_path, "topic_faults",
+                                            "--listener-file", str(out))
+    joined(rig, "robot1", session_file, [PYTHON, node_script("talker.py"), "--stamp"],
+           tmp_path / "talker.log")
+    joined(rig, "robot2", session_file, [PYTHON, node_script("listener.py"), "--out",
+                                         str(out)], tmp_path / "listener.log")
+    result = finish(scenario, tmp_path)
+    assert result["hosts"] == {"/talker": "robot1", "/listener": "robot2"}
+    assert result["drop_arrived"] == 0
+    assert float(result["delay_min_s"]) >= 0.3 - 0.005  # type: ignore[arg-type]
+    assert result["ok"] is True
+
