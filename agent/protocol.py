@@ -53,6 +53,9 @@ ENV_LOG_LEVEL = "FAULTPLANE_LOG_LEVEL"
 ENV_TLS_CONFIG = "FAULTPLANE_TLS_CONFIG"
 # Comma-separated extra executable names the agent stays out of.
 ENV_DENY = "FAULTPLANE_DENY"
+# The host name an agent reports (default socket.gethostname()): what ``faultplane host
+# --name`` gives the processes it starts, so that they and it name the same host.
+ENV_HOST_NAME = "FAULTPLANE_HOST_NAME"
 
 # Commands older (or further in the future) than this are rejected as stale.
 MAX_COMMAND_AGE_S = 30.0
@@ -122,6 +125,29 @@ def fault_set_key(session_id: str) -> str:
 def status_key(session_id: str) -> str:
     """Coordinator queryable: a status snapshot, for ``faultplane status``."""
     return f"{key_prefix(session_id)}/coordinator/status"
+
+
+def host_token_key(session_id: str, host: str = "*") -> str:
+    """Liveliness token of a host agent (``faultplane host``), named by its host."""
+    return f"{key_prefix(session_id)}/alive/host/{host}"
+
+
+def host_command_key(session_id: str, host: str = "*") -> str:
+    """Queryable of a host agent: process control on its host (spawn, signal, ...)."""
+    return f"{key_prefix(session_id)}/host/{host}/cmd"
+
+
+# A host name as a key chunk: what socket.gethostname() gives on common systems.
+HOST_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789.-_")
+
+
+def check_host_name(name: object) -> str:
+    """``name`` if it can name a host agent (letters, digits, ``.``, ``-``, ``_``)."""
+    if not isinstance(name, str) or not name or not set(name) <= HOST_NAME_CHARS \
+            or len(name) > 253:
+        raise ValueError(f"invalid host name {name!r}: letters, digits, '.', '-' and '_' "
+                         f"only (1..253 characters)")
+    return name
 
 
 def agent_id_from_key(key: str) -> str:
@@ -347,6 +373,12 @@ CMD_REMOVE = "remove"
 CMD_COUNTERS = "counters"  # read counters of installed faults
 CMD_TAP = "tap"            # forward what is published, before the faults (mcap_capture)
 CMD_START_SCHEDULE = "start_schedule"  # a fault's schedules count from this wall time
+# coordinator -> host agent (queries on host_command_key; the reply is an ack)
+CMD_SPAWN = "spawn"              # start a process on the host (the run's environment)
+CMD_SIGNAL = "signal"            # a signal to a process of the host
+CMD_PROCESS = "process"          # a process's state (alive, status, create time, exit)
+CMD_STOP_CHILDREN = "stop_children"  # end what this run started on the host
+CMD_CLOCK = "clock"              # the host's time.time(), for the clock offset
 # agent -> coordinator
 MSG_ACK = "ack"
 MSG_STATE = "state"

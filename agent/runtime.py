@@ -197,7 +197,7 @@ class Agent:
         snap.update({
             "agent": self.agent_id,
             "pid": os.getpid(),
-            "host": socket.gethostname(),
+            "host": os.environ.get(protocol.ENV_HOST_NAME) or socket.gethostname(),
             "argv": list(sys.argv),
             "in_process": self.in_process,
         })

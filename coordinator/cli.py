@@ -410,10 +410,47 @@ def add_capture_command(add_parser: AddParser) -> None:
     add_capture_parser(add_parser)
 
 
+# ---------------------------------------------------------------------- shared
+
+
+def connection_arguments(parser: argparse.ArgumentParser) -> None:
+    """--connect, --session, --secret-file, --session-file (as run and status take)."""
+    _connection_args(parser)
+
+
+def resolve_connection(args: argparse.Namespace) -> Connection:
+    """The run the arguments of :func:`connection_arguments` name (UsageError if none)."""
+    return _connection(args)
+
+
+def read_tls_settings(agent_env: dict[str, str]) -> dict[str, Any] | None:
+    """The TLS settings file ``agent_env`` names, read (None without one)."""
+    path = agent_env.get(protocol.ENV_TLS_CONFIG)
+    if path is None:
+        return None
+    try:
+        with open(path, encoding="utf-8") as fh:
+            settings = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"cannot read TLS settings file {path}: {exc}") from None
+    if not isinstance(settings, dict):
+        raise UsageError(f"TLS settings file {path}: not a JSON object")
+    return settings
+
+
 # ---------------------------------------------------------------------- main
 
 SUBCOMMANDS: list[Callable[[AddParser], None]] = [add_run_command, add_status_command,
                                                   add_capture_command]
+
+
+def add_host_command(add_parser: AddParser) -> None:
+    from .host_agent import add_host_parser  # faultplane host: process control elsewhere
+
+    add_host_parser(add_parser)
+
+
+SUBCOMMANDS.append(add_host_command)
 
 
 def build_parser() -> _Parser:

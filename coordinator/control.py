@@ -391,3 +391,44 @@ class ControlPlane:
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:
             return {a for a in expected if a not in self._agents}
+
+    # ------------------------------------------------------------------ requests
+    def request(self, key: str, kind: str, body: dict[str, Any], *, to: list[str],
+                timeout: float) -> list[protocol.Envelope]:
+        """One signed query of ``kind`` to ``key`` naming ``to``; the verified replies
+        that answer it (none if nobody serves ``key`` now: a get then returns at once).
+        Used for the host agents (coordinator/hosts.py)."""
+        import zenoh
+
+        session = self._session
+        if session is None:
+            raise RuntimeError("the coordinator's control plane is closed")
+        msg_id = protocol.new_message_id()
+        payload = protocol.sign(self._secret, self.session_id, kind, body, msg_id=msg_id, to=to)
+        replies = session.get(key, zenoh.handlers.FifoChannel(64), payload=payload,
+                              target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE,
+                              timeout=max(0.05, timeout))
+        answers = []
+        for reply in replies:
+            sample = reply.ok if reply.ok is not None else reply.err
+            if sample is None:
+                continue
+            try:
+                answers.append(protocol.verify(self._secret, self.session_id,
+                                               sample.payload.to_bytes(), max_age_s=None,
+                                               reply_to={msg_id}))
+            except protocol.ProtocolError as exc:
+                log.warning("faultplane coordinator rejected a reply to %s: %s", kind, exc)
+        return answers
+
+    def live_tokens(self, selector: str, timeout: float = 2.0) -> list[str]:
+        """The keys of the liveliness tokens matching ``selector`` now."""
+        session = self._session
+        if session is None:
+            return []
+        import zenoh
+
+        replies = session.liveliness().get(selector, zenoh.handlers.FifoChannel(64),
+                                           timeout=timeout)
+        return [str(r.ok.key_expr) for r in replies if r.ok is not None]

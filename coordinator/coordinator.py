@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, overload
 
 import faultplane_agent
 from faultplane_agent import protocol
@@ -35,6 +35,7 @@ from .errors import ChildExitedError
 from .events import Event, EventBus, Listener
 from .fault_set import FaultSet
 from .graph import GraphView, poll_graph
+from .hosts import Hosts, RemoteChild
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
 
@@ -246,6 +247,7 @@ class Coordinator:
         self._control: ControlPlane | None = None
         self._graph: GraphView | None = None
         self._launcher: Launcher | None = None
+        self._hosts: Hosts | None = None
         self._domain: _DomainReservation | None = None
         self._run_environment: dict[str, str] = {}
         self._fault_set: FaultSet | None = None
@@ -376,6 +378,8 @@ class Coordinator:
                 errors.append(exc)
 
     def _end_children(self) -> None:
+        if self._hosts is not None:
+            self._hosts.stop_children()
         if self._launcher is not None:
             self._launcher.stop_all()
 
@@ -489,10 +493,23 @@ class Coordinator:
         return env
 
     # ------------------------------------------------------------------ processes
+    @overload
+    def spawn(self, argv: Sequence[str], *, name: str | None = ..., respawn: bool = ...,
+              respawn_delay: float = ..., agent: bool = ...,
+              env: Mapping[str, str] | None = ..., inherit_env: bool = ...,
+              cwd: str | os.PathLike[str] | None = ..., host: None = ...) -> ChildProcess: ...
+
+    @overload
+    def spawn(self, argv: Sequence[str], *, name: str | None = ..., respawn: bool = ...,
+              respawn_delay: float = ..., agent: bool = ...,
+              env: Mapping[str, str] | None = ..., inherit_env: bool = ...,
+              cwd: str | os.PathLike[str] | None = ..., host: str) -> RemoteChild: ...
+
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
               respawn_delay: float = 1.0, agent: bool = True,
               env: Mapping[str, str] | None = None, inherit_env: bool = True,
-              cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
+              cwd: str | os.PathLike[str] | None = None,
+              host: str | None = None) -> ChildProcess | RemoteChild:
         """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
 
         ``env`` adds to (or overrides) this process's environment; with
@@ -502,6 +519,12 @@ class Coordinator:
         ``<run_dir>/logs/<name>.log``. With ``respawn=True`` the child is restarted
         ``respawn_delay`` seconds after each exit, like launch_ros ``Node(respawn=True)``;
         every run gets an agent and the active faults.
+
+        ``host``: start it on that host instead, through its host agent (``faultplane
+        host``, see docs/integration.md): with the run's environment there (``env`` adds
+        to the host agent's; ``inherit_env`` does not apply), ended at the stop; returns a
+        :class:`~faultplane.hosts.RemoteChild`. :class:`~faultplane.hosts.HostUnavailable`
+        if no host agent of that name answers within 10 s.
         """
         self._require_started()
         assert self._launcher is not None
@@ -509,6 +532,11 @@ class Coordinator:
             raise TypeError(f"env must be a mapping of str to str, got {type(env).__name__}")
         if not isinstance(inherit_env, bool):
             raise TypeError(f"inherit_env must be a bool, got {type(inherit_env).__name__}")
+        if host is not None:
+            protocol.check_host_name(host)
+            return self.hosts.spawn(host, argv, name=name, respawn=respawn,
+                                    respawn_delay=respawn_delay, agent=agent, env=env,
+                                    cwd=None if cwd is None else os.fspath(cwd))
         base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
         return self._launcher.spawn(argv, self.env(base, agent=agent), name=name,
                                     respawn=respawn, respawn_delay=respawn_delay, cwd=cwd,
@@ -517,6 +545,14 @@ class Coordinator:
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""
         return self._launcher.children() if self._launcher is not None else []
+
+    @property
+    def hosts(self) -> Hosts:
+        """The run's host agents (``faultplane host`` on other machines)."""
+        self._require_started()
+        if self._hosts is None:
+            self._hosts = Hosts(self.control)
+        return self._hosts
 
     @property
     def launcher(self) -> Launcher:

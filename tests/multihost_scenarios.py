@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import faultplane
-from tests.helpers import received
+from tests.helpers import NODES, received
 
 Scenario = Callable[[faultplane.Coordinator, argparse.Namespace], dict[str, Any]]
 
@@ -82,7 +83,30 @@ def topic_faults(coord: faultplane.Coordinator, args: argparse.Namespace) -> dic
     return result
 
 
-SCENARIOS: dict[str, Scenario] = {"topic_faults": topic_faults}
+def remote_processes(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """spawn on robot1 through its host agent, kill_node there, respawn seen through the
+    new process's agent on that host."""
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    child = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1",
+                        respawn=True, respawn_delay=0.5)
+    agents = coord.wait_for(["/talker"], timeout=60)
+    talker = next(a for a in agents if "/talker" in a.nodes)
+    status_hosts = {a["host"] for a in coord.status()["agents"]}
+    with faultplane.kill_node("/talker", signal.SIGKILL, expect_respawn=True,
+                              respawn_timeout=30) as killed:
+        pass
+    clock = coord.hosts.clock("robot1")
+    return {"child_pid": child.pid, "agent_pid": talker.pid, "agent_host": talker.host,
+            "status_hosts": sorted(status_hosts), "killed_pid": killed.pid,
+            "returncode": killed.returncode, "respawned": killed.respawned,
+            "respawned_pid": killed.respawned_pid, "evidence": killed.respawn_evidence,
+            "latency": killed.respawn_latency, "exited_at": killed.exited_at,
+            "started_at": killed.started_at, "clock_offset": clock.offset,
+            "clock_uncertainty": clock.uncertainty, "ok": True}
+
+
+SCENARIOS: dict[str, Scenario] = {"topic_faults": topic_faults,
+                                  "remote_processes": remote_processes}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -47,8 +47,15 @@ def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
     A coordinator child is waited for through its run (its supervisor reaps it). A child
     of this process that the coordinator did not start (the test's own
     ``subprocess.Popen``) is waited for without reaping it, so its owner still gets its
-    exit status. Any other process is polled with psutil; a zombie counts as exited.
+    exit status. Any other process is polled with psutil; a zombie counts as exited. A
+    process of another host: its host agent tells.
     """
+    if host.host is not None:
+        return _wait_remote(host, timeout)
+    return _wait_local(host, timeout)
+
+
+def _wait_local(host: HostProcess, timeout: float) -> ExitInfo | None:
     deadline = time.monotonic() + timeout
     child = host.child
     if child is not None:
@@ -79,6 +86,12 @@ def wait_for_exit(host: HostProcess, timeout: float) -> ExitInfo | None:
             pass
         if remaining <= 0:
             return None
+
+
+def _wait_remote(host: HostProcess, timeout: float) -> ExitInfo | None:
+    """Another host's process: its host agent tells (a RemoteProcess's wait_for_exit)."""
+    ended = host.process.wait_for_exit(timeout)  # type: ignore[attr-defined]
+    return None if ended is None else ExitInfo(exited_at=ended[0], returncode=ended[1])
 
 
 def _wait_without_reaping(pid: int, deadline: float) -> ExitInfo | None:

@@ -24,6 +24,7 @@ from ..names import validate_node_name
 from .cmdline import CmdlineNames, node_names_from_cmdline
 
 if TYPE_CHECKING:
+    from ..control import AgentInfo
     from ..coordinator import Coordinator
     from ..launcher import ChildProcess
 
@@ -83,12 +84,16 @@ class HostProcess:
     process: psutil.Process = field(repr=False)
     child: ChildProcess | None = None
     agent_id: str | None = None
+    # Another host's process (its pid is that host's): reached through its host agent,
+    # ``process`` is then a RemoteProcess. None: this host.
+    host: str | None = None
 
     def describe(self) -> str:
         cmd = " ".join(self.cmdline)
         if len(cmd) > 160:
             cmd = cmd[:157] + "..."
-        return f"pid {self.pid} (found via {self.source}: {cmd!r})"
+        where = f" on {self.host}" if self.host is not None else ""
+        return f"pid {self.pid}{where} (found via {self.source}: {cmd!r})"
 
 
 def live_process(pid: int) -> psutil.Process | None:
@@ -202,8 +207,9 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
         if table:
             return _only_candidate(name, table, me)
     if elsewhere:
-        raise RuntimeError(f"node {name} is hosted on another host ({', '.join(elsewhere)}): "
-                           "only processes of this host can be signalled")
+        raise RuntimeError(f"node {name} is hosted on another host ({', '.join(elsewhere)}) "
+                           "that has no host agent: start `faultplane host` there to "
+                           "signal its processes")
     if me & 0xFFFF in graph_pids(coord).get(name, set()):  # a node here, and no agent
         raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
                            "faultplane will not signal itself")
@@ -230,7 +236,10 @@ def _from_agents(coord: Coordinator, name: str,
         if name not in agent.nodes:
             continue
         if not on_this_host:
-            elsewhere.append(f"pid {agent.pid} on {agent.host}")
+            if agent.host in coord.hosts.names():  # its host agent signals it there
+                explicit.setdefault(-len(explicit) - 1, remote_host_process(coord, agent))
+            else:
+                elsewhere.append(f"pid {agent.pid} on {agent.host}")
             continue
         proc = live_process(agent.pid)
         if proc is None:
@@ -241,6 +250,14 @@ def _from_agents(coord: Coordinator, name: str,
             process=proc, child=coord.launcher.child_by_pid(agent.pid),
             agent_id=agent.agent_id))
     return agent_pids, elsewhere
+
+
+def remote_host_process(coord: Coordinator, agent: AgentInfo) -> HostProcess:
+    """The process of ``agent``, on another host whose host agent is connected."""
+    remote = coord.hosts.process(agent.host, agent.pid)
+    return HostProcess(pid=agent.pid, create_time=agent.joined_at, source="agent",
+                       cmdline=list(agent.argv), nodes=list(agent.nodes), process=remote,
+                       agent_id=agent.agent_id, host=agent.host)
 
 
 def _from_children(coord: Coordinator, name: str, explicit: dict[int, HostProcess],
@@ -266,14 +283,15 @@ def _only_candidate(name: str, table: dict[int, HostProcess], me: int) -> HostPr
     """The one process of ``table`` hosting ``name``: AmbiguousNodeError for several,
     RuntimeError if it is this process."""
     # Wrappers repeat a command line; an agent's report is never a wrapper's.
-    kept = set(drop_ancestors(table, parent_of))
+    # (Keys below 0 are other hosts' processes: not this host's pids.)
+    kept = set(drop_ancestors([pid for pid in table if pid > 0], parent_of))
     candidates = [c for pid, c in table.items() if pid in kept or c.source == "agent"]
     if len(candidates) > 1:
         raise AmbiguousNodeError(
             f"node {name} maps to {len(candidates)} live processes, refusing to guess: "
             + "; ".join(c.describe() + (" = this test process" if c.pid == me else "")
                         for c in candidates), candidates)
-    if candidates[0].pid == me:
+    if candidates[0].pid == me and candidates[0].host is None:
         raise RuntimeError(f"node {name} is hosted by this (test) process, pid {me}: "
                            "faultplane will not signal itself")
     return candidates[0]

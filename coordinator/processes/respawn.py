@@ -38,8 +38,16 @@ SCAN_PERIOD_S = 0.25
 CREATE_TIME_SLACK_S = 0.5
 
 
-def _agent_of(coord: Coordinator, pid: int) -> AgentInfo | None:
-    return next((a for a in coord.agents() if a.pid == pid), None)
+def _on_host(agent: AgentInfo, host: str | None) -> bool:
+    """Whether ``agent`` runs on ``host`` (None: this host)."""
+    if host is None:
+        return not agent.host or agent.host == socket.gethostname()
+    return agent.host == host
+
+
+def _agent_of(coord: Coordinator, pid: int, host: str | None = None) -> AgentInfo | None:
+    # Pids are per host (another host's PID namespace numbers its own): match both.
+    return next((a for a in coord.agents() if a.pid == pid and _on_host(a, host)), None)
 
 
 @dataclass
@@ -78,6 +86,7 @@ class RespawnWatch:
         self._coord = coord
         self.name = name
         self._killed = killed
+        self._host = killed.host  # None: this host; else through that host's agents only
         self._killed_at = killed_at
         self._on_respawn = on_respawn
         self._on_visible = on_visible
@@ -129,7 +138,7 @@ class RespawnWatch:
             self._count_on_graph()
             respawn = self.respawn
             if (respawn is not None and respawn.pid is not None and respawn.visible_at is None
-                    and live_process(respawn.pid) is None):
+                    and not self._alive(respawn.pid)):
                 log.info("faultplane: %s: respawned pid %d exited before the node was seen",
                          self.name, respawn.pid)
                 respawn = None
@@ -170,9 +179,11 @@ class RespawnWatch:
     def _visibility(self, pid: int | None) -> str | None:
         # "Visible again" means the named node in the new process, not the name anywhere.
         if pid is not None:
-            agent = _agent_of(self._coord, pid)
+            agent = _agent_of(self._coord, pid, self._host)
             if agent is not None:  # its agent's report is the truth
                 return "agent" if self.name in agent.nodes else None
+            if self._host is not None:
+                return None  # the GIDs carry pids of this host's numbering
             pids = graph_pids(self._coord).get(self.name)
             if pids is not None:
                 return "graph" if pid & 0xFFFF in pids else None
@@ -187,9 +198,11 @@ class RespawnWatch:
         respawn = self.respawn
         if respawn is None or respawn.pid is None or respawn.visible_at is not None:
             return None
-        agent = _agent_of(self._coord, respawn.pid)
+        agent = _agent_of(self._coord, respawn.pid, self._host)
         if agent is not None:
             return None if self.name in agent.nodes else sorted(agent.nodes)
+        if self._host is not None:
+            return None
         pid = respawn.pid & 0xFFFF
         hosted = sorted(n for n, pids in graph_pids(self._coord).items() if pid in pids)
         if not hosted or self.name in hosted:
@@ -198,14 +211,10 @@ class RespawnWatch:
 
     def _find(self, scan: bool) -> Respawn | None:
         killed = self._killed
-        me = os.getpid()
         now = time.time()
-        for agent in self._coord.agents():
-            if (self.name in agent.nodes and agent.pid not in (killed.pid, me)
-                    and (not agent.host or agent.host == socket.gethostname())):
-                proc = live_process(agent.pid)
-                if proc is not None:
-                    return Respawn(agent.pid, create_time_of(proc, now), now, "agent")
+        by_agent = self._find_agent(now)
+        if by_agent is not None or self._host is not None:
+            return by_agent  # this host's children and processes are not that host's
         for child in self._coord.children():
             related = child is killed.child or self.name in node_names_from_cmdline(
                 child.argv).explicit
@@ -231,6 +240,24 @@ class RespawnWatch:
                 return Respawn(hit.process.pid, hit.create_time, now, "psutil")
         return None
 
+    def _find_agent(self, now: float) -> Respawn | None:
+        """A new agent on the killed process's host reporting the node."""
+        killed, me = self._killed, os.getpid()
+        for agent in self._coord.agents():
+            if (self.name in agent.nodes and _on_host(agent, self._host)
+                    and agent.pid != killed.pid and (self._host is not None or agent.pid != me)):
+                if self._host is not None:  # its agent is there: so is its process
+                    return Respawn(agent.pid, agent.joined_at, now, "agent")
+                proc = live_process(agent.pid)
+                if proc is not None:
+                    return Respawn(agent.pid, create_time_of(proc, now), now, "agent")
+        return None
+
+    def _alive(self, pid: int) -> bool:
+        if self._host is not None:
+            return _agent_of(self._coord, pid, self._host) is not None
+        return live_process(pid) is not None
+
     def alive_and_listed(self) -> bool:
         """The new process is alive, the graph lists the node, and nothing can tell more.
 
@@ -239,6 +266,6 @@ class RespawnWatch:
         """
         respawn = self.respawn
         return (respawn is not None and respawn.pid is not None
-                and live_process(respawn.pid) is not None and bool(self.on_graph)
-                and _agent_of(self._coord, respawn.pid) is None
+                and self._alive(respawn.pid) and bool(self.on_graph)
+                and _agent_of(self._coord, respawn.pid, self._host) is None
                 and self.name not in graph_pids(self._coord))

@@ -107,3 +107,30 @@ def test_topic_faults_between_hosts(rig: Rig, tmp_path: Path) -> None:
     assert float(result["delay_min_s"]) >= 0.3 - 0.005  # type: ignore[arg-type]
     assert result["ok"] is True
 
+
+
+def host_agent(rig: Rig, host: str, session_file: Path, tmp_path: Path,
+               *extra: str) -> subprocess.Popen[bytes]:
+    """``faultplane host`` on ``host`` (named by its host name unless ``--name``)."""
+    return rig[host].popen([FAULTPLANE, "host", "--session-file", str(session_file), *extra],
+                           env=shell_env(), log=tmp_path / f"host-{host}.log")
+
+
+def test_kill_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: Path) -> None:
+    """spawn(host="robot1") and kill_node of that node, with its respawn, from base."""
+    scenario, session_file = start_scenario(rig, tmp_path, "remote_processes")
+    agent = host_agent(rig, "robot1", session_file, tmp_path)
+    result = finish(scenario, tmp_path)
+    assert result["agent_host"] == "robot1"
+    assert "robot1" in result["status_hosts"]  # type: ignore[operator]
+    assert result["agent_pid"] == result["child_pid"] == result["killed_pid"]
+    assert result["returncode"] == -9  # SIGKILL, as the host agent's launcher reaped it
+    assert result["respawned"] is True and result["evidence"] == "agent"
+    assert result["respawned_pid"] != result["killed_pid"]
+    assert float(result["exited_at"]) >= float(result["started_at"])  # type: ignore[arg-type]
+    assert abs(float(result["clock_offset"])) <= float(  # type: ignore[arg-type]
+        result["clock_uncertainty"]) + 0.005  # type: ignore[arg-type]  # one clock here
+    # The coordinator's stop ended what it started there; the host agent stays.
+    wait_until(lambda: "talker.py" not in rig["robot1"].run(["ps", "-eo", "args"]).stdout,
+               20, "no talker left on robot1 after the coordinator's stop")
+    assert agent.poll() is None

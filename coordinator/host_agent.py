@@ -1,0 +1,227 @@
+"""``faultplane host``: the host agent, a run's process control on another machine.
+
+It joins the run over Zenoh like any agent (the transport password derived from the run's
+secret, TLS when the session file names settings; every command signed and addressed to
+this host) and does on its host what the coordinator does on its own: starts processes
+with the run's environment (``Coordinator.spawn(argv, host=...)``), respawns them, signals
+them and reports their state with psutil (``kill_node``, ``pause_node`` on a node of this
+host), ends them when the coordinator stops or when this agent exits, and answers clock
+probes (the host's offset from the coordinator's clock).
+
+A lost coordinator link does not end the processes (a cut link comes back; the node
+agents revert their faults on their own); the coordinator's ``stop_children`` does, as
+does SIGTERM / SIGINT of this process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import psutil
+
+from faultplane_agent import protocol
+from faultplane_agent.zenoh_link import ChannelWorkers, connect_auth, peer_config
+
+from .launcher import ChildProcess, Launcher
+
+log = logging.getLogger("faultplane.host_agent")
+
+
+class HostAgent:
+    """One host's agent: a Zenoh session, a queryable for commands, a launcher."""
+
+    def __init__(self, *, endpoint: str, session_id: str, secret: bytes, name: str,
+                 child_env: dict[str, str], graph_env: dict[str, str],
+                 tls: dict[str, Any] | None = None, log_dir: Path | None = None) -> None:
+        """``child_env``: the whole environment of a child with an agent (the run's
+        variables over this process's); ``graph_env``: the graph's variables, over this
+        process's environment for a child without an agent."""
+        self.name = protocol.check_host_name(name)
+        self.endpoint = endpoint
+        self.session_id = session_id
+        self._secret = secret
+        self._tls = tls
+        self._child_env = dict(child_env, **{protocol.ENV_HOST_NAME: self.name})
+        plain = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE_")}
+        self._graph_env = dict(plain, **graph_env, **{protocol.ENV_HOST_NAME: self.name})
+        self.log_dir = log_dir or Path(tempfile.mkdtemp(prefix=f"faultplane-host-{name}-"))
+        self._launcher = Launcher(self.log_dir)
+        self._launcher_lock = threading.Lock()
+        self._replay = protocol.ReplayGuard()
+        self._workers = ChannelWorkers("faultplane-host")
+        self._session: Any = None
+        self._declared: list[Any] = []
+        self.coordinator_present = threading.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        import zenoh
+
+        self._session = session = zenoh.open(peer_config(
+            connect=[self.endpoint], tls=self._tls, auth=connect_auth(self._secret)))
+        fifo = zenoh.handlers.FifoChannel
+        sid = self.session_id
+        commands = session.declare_queryable(protocol.host_command_key(sid, self.name), fifo(64))
+        coordinator = session.liveliness().declare_subscriber(
+            protocol.coordinator_token_key(sid), fifo(16), history=True)
+        token = session.liveliness().declare_token(protocol.host_token_key(sid, self.name))
+        self._declared = [commands, coordinator, token]
+        self._workers.drain(commands, self._serve, "cmd")
+        self._workers.drain(coordinator, self._coordinator_sample, "coord")
+        log.info("faultplane host agent %s joined session %s at %s", self.name, sid,
+                 self.endpoint)
+
+    def close(self) -> None:
+        """End the processes this agent started, then leave the run. Idempotent."""
+        with self._launcher_lock:
+            self._launcher.stop_all()
+        declared, self._declared = self._declared, []
+        session, self._session = self._session, None
+        self._workers.close(declared, session)
+
+    def _coordinator_sample(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.coordinator_present.set()
+            log.info("faultplane host agent %s: coordinator present", self.name)
+        else:
+            self.coordinator_present.clear()
+            log.warning("faultplane host agent %s: coordinator gone (its processes stay; "
+                        "their agents revert their faults)", self.name)
+
+    # ------------------------------------------------------------------ commands
+    def _serve(self, query: Any) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            env = protocol.verify(self._secret, self.session_id, payload,
+                                  replay_guard=self._replay, recipient=self.name)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane host agent %s rejected a command: %s", self.name, exc)
+            return
+        try:
+            body = self.execute(env.kind, env.body)
+            body.setdefault("ok", True)
+        except Exception as exc:  # a bad command must not end the agent
+            log.warning("faultplane host agent %s could not execute %s: %s", self.name,
+                        env.kind, exc)
+            body = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        body.update(host=self.name, time=time.time())
+        query.reply(protocol.host_command_key(self.session_id, self.name),
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body,
+                                  re=env.id))
+
+    def execute(self, kind: str, body: dict[str, Any]) -> dict[str, Any]:
+        """Run one verified command; the ack's body."""
+        if kind == protocol.CMD_SPAWN:
+            return self._spawn(body)
+        if kind == protocol.CMD_SIGNAL:
+            return self._signal(int(body["pid"]), int(body["signal"]))
+        if kind == protocol.CMD_PROCESS:
+            return self.process_state(int(body["pid"]))
+        if kind == protocol.CMD_STOP_CHILDREN:
+            with self._launcher_lock:
+                old, self._launcher = self._launcher, Launcher(self.log_dir)
+            old.stop_all()
+            return {}
+        if kind == protocol.CMD_CLOCK:
+            return {}  # the reply's ``time`` is the answer
+        raise ValueError(f"unknown host command {kind!r}")
+
+    def _spawn(self, body: dict[str, Any]) -> dict[str, Any]:
+        argv = body.get("argv")
+        if not (isinstance(argv, list) and argv and all(isinstance(a, str) for a in argv)):
+            raise TypeError("argv must be a non-empty list of strings")
+        extra = body.get("env") or {}
+        if not (isinstance(extra, dict) and all(isinstance(k, str) and isinstance(v, str)
+                                                for k, v in extra.items())):
+            raise TypeError("env must be an object of strings")
+        agent = bool(body.get("agent", True))
+        env = {**(self._child_env if agent else self._graph_env), **extra}
+        with self._launcher_lock:
+            child = self._launcher.spawn(argv, env, name=body.get("name"),
+                                         respawn=bool(body.get("respawn", False)),
+                                         respawn_delay=float(body.get("respawn_delay", 1.0)),
+                                         cwd=body.get("cwd"), agent=agent)
+        return {"pid": child.pid, "name": child.name, "log": str(child.log_path)}
+
+    def _child(self, pid: int) -> ChildProcess | None:
+        with self._launcher_lock:
+            return self._launcher.child_by_pid(pid)
+
+    def _signal(self, pid: int, sig: int) -> dict[str, Any]:
+        try:
+            psutil.Process(pid).send_signal(sig)
+        except psutil.NoSuchProcess:
+            return {"ok": False, "gone": True, "error": f"no process {pid} on {self.name}"}
+        return {}
+
+    def process_state(self, pid: int) -> dict[str, Any]:
+        """Whether ``pid`` lives on this host, its status, and how it ended if it did."""
+        child = self._child(pid)
+        run = next((r for r in child.runs if r.pid == pid), None) if child else None
+        if run is not None and run.ended_at is not None:
+            return {"alive": False, "exited_at": run.ended_at, "returncode": run.returncode}
+        try:
+            proc = psutil.Process(pid)
+            with proc.oneshot():
+                status, created, cmdline = proc.status(), proc.create_time(), proc.cmdline()
+        except psutil.NoSuchProcess:
+            return {"alive": False, "exited_at": time.time(), "returncode": None}
+        if status == psutil.STATUS_ZOMBIE and run is None:
+            return {"alive": False, "exited_at": time.time(), "returncode": None}
+        return {"alive": True, "status": status, "create_time": created, "cmdline": cmdline}
+
+
+# ---------------------------------------------------------------------- command line
+
+
+def add_host_parser(add_parser: Any) -> None:
+    from . import cli
+
+    host = add_parser("host", help="the host agent: process control for a run on this host")
+    cli.connection_arguments(host)
+    host.add_argument("--name", help="the host's name in the run (default: the host name, "
+                                     f"{socket.gethostname()!r} here)")
+    host.set_defaults(func=cmd_host)
+
+
+def cmd_host(args: argparse.Namespace) -> int:
+    from . import cli
+
+    connection = cli.resolve_connection(args)
+    name = args.name or socket.gethostname()
+    try:
+        protocol.check_host_name(name)
+    except ValueError as exc:
+        raise cli.UsageError(f"--name: {exc}") from None
+    try:
+        secret = protocol.read_secret(connection.agent_env)
+    except (OSError, ValueError) as exc:
+        raise cli.UsageError(f"cannot read the secret: {exc}") from None
+    assert secret is not None
+    tls = cli.read_tls_settings(connection.agent_env)
+    child_env = cli.run_environment(connection, dict(os.environ))
+    agent = HostAgent(endpoint=connection.endpoint, session_id=connection.session,
+                      secret=secret, name=name, child_env=child_env,
+                      graph_env=dict(connection.graph_env), tls=tls)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    agent.start()
+    print(f"faultplane host {name}: joined session {connection.session} at "
+          f"{connection.endpoint}", flush=True)
+    try:
+        stop.wait()
+    finally:
+        agent.close()
+    return 0
