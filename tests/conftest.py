@@ -15,7 +15,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if not config.getoption("--run-multihost"):
         multihost = pytest.mark.skip(reason="multihost rig test: run with --run-multihost")
         for item in items:
-            if "multihost" in item.keywords:
+            if item.get_closest_marker("multihost") is not None:
                 item.add_marker(multihost)
     if config.getoption("--run-soak"):
         return
