@@ -105,7 +105,40 @@ def remote_processes(coord: faultplane.Coordinator, args: argparse.Namespace) ->
             "clock_uncertainty": clock.uncertainty, "ok": True}
 
 
-SCENARIOS: dict[str, Scenario] = {"topic_faults": topic_faults,
+def link_cut(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """A drop open while robot1's link is cut: its agents revert it on their own (the test
+    measures that at the listener), and take it again when the link comes back."""
+    directory, out = Path(args.dir), Path(args.listener_file)
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    coord.spawn([sys.executable, str(NODES / "talker.py"), "--rate", "100"], host="robot1")
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)],
+                host="robot1")
+    coord.wait_for(["/talker", "/listener"], timeout=60)
+    wait(lambda: len(received(out)) >= 10, 30, "10 messages at the listener")
+    result: dict[str, Any] = {}
+    with faultplane.drop_messages("/chatter", 1.0) as dropped:
+        wait(lambda: dropped.read_counters().dropped >= 5, 10, "5 drops")
+        (directory / "cut-now").write_text("")
+        restored = directory / "link-restored"
+        wait(restored.exists, 60, "the test to restore the link")
+        restored_at = restored.stat().st_mtime
+
+        def reinstalled() -> bool:
+            installed = coord.installed_faults(timeout=2.0)
+            return len(installed) >= 2 and all(dropped.fault_id in ids
+                                               for ids in installed.values())
+        wait(reinstalled, 30, "both agents of robot1 to take the drop again")
+        result["rejoin_s"] = time.time() - restored_at
+        before = len(received(out))
+        counted = dropped.read_counters().dropped
+        wait(lambda: dropped.read_counters().dropped >= counted + 20, 10,
+             "20 drops after the rejoin")
+        result["arrived_after_rejoin"] = len(received(out)) - before
+    result["ok"] = True
+    return result
+
+
+SCENARIOS: dict[str, Scenario] = {"link_cut": link_cut, "topic_faults": topic_faults,
                                   "remote_processes": remote_processes}
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -134,3 +135,36 @@ def test_kill_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: Pa
     wait_until(lambda: "talker.py" not in rig["robot1"].run(["ps", "-eo", "args"]).stdout,
                20, "no talker left on robot1 after the coordinator's stop")
     assert agent.poll() is None
+
+
+# A silent partition (carrier loss: nothing closes the TCP link) is noticed by the 1 s
+# lease only; docs/reliability.md's bound for that case.
+PARTITION_FAIL_SAFE_S = 3.0
+
+
+def test_link_cut_reverts_the_remote_agents_and_rejoin_takes_the_set_back(
+        rig: Rig, tmp_path: Path) -> None:
+    out = tmp_path / "listener.txt"
+    scenario, session_file = start_scenario(rig, tmp_path, "link_cut",
+                                            "--listener-file", str(out))
+    host_agent(rig, "robot1", session_file, tmp_path)
+    wait_until(lambda: (tmp_path / "cut-now").exists() or scenario.poll() is not None, START_S,
+               "the scenario's drop block to be open")
+    assert scenario.poll() is None, (tmp_path / "scenario.log").read_text()
+    cut_ns = time.time_ns()
+    rig["robot1"].cut_link()
+
+    def first_after_cut() -> int:
+        arrivals = [int(line.split()[1]) for line in out.read_text().splitlines()
+                    if line.strip()]
+        return next((t for t in arrivals if t > cut_ns), 0)
+
+    back_ns = wait_until(first_after_cut, 10, "the listener on robot1 to hear the talker "
+                         "again after the cut (its agents' fail-safe)")
+    rig["robot1"].restore_link()
+    (tmp_path / "link-restored").write_text("")
+    result = finish(scenario, tmp_path)
+    fail_safe_s = (back_ns - cut_ns) / 1e9
+    assert fail_safe_s < PARTITION_FAIL_SAFE_S, fail_safe_s
+    assert result["arrived_after_rejoin"] == 0
+    assert result["ok"] is True
