@@ -56,6 +56,24 @@ class AgentInfo:
     came_up: bool = False  # it reported a node at some point (its process came up)
     # Service servers and clients (``role``: "server" or "client").
     services: list[dict[str, Any]] = field(default_factory=list)
+    # The agent's clock minus the coordinator's (seconds), within ``clock_uncertainty``:
+    # from the timestamps of its replies (see :meth:`note_clock`); None until measured.
+    clock_offset: float | None = None
+    clock_uncertainty: float = float("inf")
+
+    def note_clock(self, sent: float, received: float, replied: float) -> None:
+        """One round trip: a request sent at ``sent`` and answered at ``received`` (our
+        clock) by a reply the agent signed at ``replied`` (its clock). The reply was
+        signed within the round trip: its midpoint is within half of it. The tightest
+        round trip so far is kept."""
+        half = max(0.0, received - sent) / 2
+        if half < self.clock_uncertainty:
+            self.clock_offset = replied - (sent + half)
+            self.clock_uncertainty = half
+
+    def to_coordinator_time(self, agent_time: float) -> float:
+        """A ``time.time()`` of the agent's process, on the coordinator's clock."""
+        return agent_time - (self.clock_offset or 0.0)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -217,13 +235,17 @@ class ControlPlane:
         session = self._session
         if session is None:
             return
+        sent = time.time()
         replies = session.get(protocol.agent_state_key(self.session_id, agent_id),
                               zenoh.handlers.FifoChannel(4), timeout=5.0)
         for reply in replies:
             if reply.ok is not None:
-                self._accept_state(agent_id, reply.ok.payload.to_bytes(), joined=True)
+                self._accept_state(agent_id, reply.ok.payload.to_bytes(), joined=True,
+                                   sent=sent)
 
-    def _accept_state(self, agent_id: str, payload: bytes, joined: bool = False) -> None:
+    def _accept_state(self, agent_id: str, payload: bytes, joined: bool = False,
+                      sent: float | None = None) -> None:
+        received = time.time()
         try:
             env = protocol.verify(self._secret, self.session_id, payload, max_age_s=None)
         except protocol.ProtocolError as exc:
@@ -237,6 +259,8 @@ class ControlPlane:
                 return
             first = not info.has_state
             info.update(env.body)
+            if sent is not None:  # the answer to our query: a clock sample
+                info.note_clock(sent, received, env.ts)
             self._cond.notify_all()
         if first:
             self.events.emit(AgentJoined(agent=agent_id, pid=info.pid, nodes=info.nodes))
@@ -255,7 +279,19 @@ class ControlPlane:
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator rejected an event: %s", exc)
             return
-        self.events.emit(agent_event(env.body))
+        body = env.body
+        when = body.get("time")
+        if isinstance(when, int | float) and not isinstance(when, bool):
+            body = dict(body, time=self.to_coordinator_time(str(body.get("agent", "")),
+                                                            float(when)))
+        self.events.emit(agent_event(body))
+
+    def to_coordinator_time(self, agent_id: str, agent_time: float) -> float:
+        """A time an agent stamped (its clock), on the coordinator's clock (as it is when
+        its offset is unknown)."""
+        with self._cond:
+            info = self._agents.get(agent_id) or self._lost.get(agent_id)
+        return agent_time if info is None else info.to_coordinator_time(agent_time)
 
     def _verified_query(self, query: Any, what: str) -> protocol.Envelope | None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -320,7 +356,7 @@ class ControlPlane:
 
         deadline = time.monotonic() + timeout
         acks: dict[str, dict[str, Any]] = {}
-        sent: set[str] = set()  # ids of this call's commands: the acks must answer one
+        sent: dict[str, float] = {}  # this call's command ids (acks answer one): send time
         selector = protocol.agent_command_key(self.session_id, "*")
         with self._cond:
             paused = set(self._paused)
@@ -343,7 +379,7 @@ class ControlPlane:
             first = False
             for key, recipients in targets:
                 msg_id = protocol.new_message_id()
-                sent.add(msg_id)
+                sent[msg_id] = time.time()
                 payload = protocol.sign(self._secret, self.session_id, kind, body,
                                         msg_id=msg_id, to=recipients)
                 replies = session.get(key, zenoh.handlers.FifoChannel(1024), payload=payload,
@@ -366,7 +402,7 @@ class ControlPlane:
                     # that does not name it (it gets the fault set when it joins).
                     if agent in expected:
                         acks[agent] = env.body
-                        self._note_ack(agent, env.body)
+                        self._note_ack(agent, env.body, sent.get(env.re or ""), env.ts)
             pending = expected - set(acks) - self._lost_now(expected)
             if pending:
                 # Do not spin: an agent that is still connecting gets a moment.
@@ -379,14 +415,19 @@ class ControlPlane:
         """:meth:`command` to every agent known now, waiting for each."""
         return self.command(kind, body, self.agent_ids(), timeout)
 
-    def _note_ack(self, agent_id: str, body: dict[str, Any]) -> None:
+    def _note_ack(self, agent_id: str, body: dict[str, Any], sent: float | None = None,
+                  replied: float = 0.0) -> None:
         # An ack of a change carries the agent's faults: agents publish no state after
         # a command (that publication cost every agent and the coordinator as much again).
-        if "faults" in body:
-            with self._cond:
-                info = self._agents.get(agent_id)
-                if info is not None:
-                    info.update_faults(body)
+        received = time.time()
+        with self._cond:
+            info = self._agents.get(agent_id)
+            if info is None:
+                return
+            if "faults" in body:
+                info.update_faults(body)
+            if sent is not None:
+                info.note_clock(sent, received, replied)
 
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:

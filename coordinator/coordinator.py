@@ -750,7 +750,9 @@ class Coordinator:
                         "services": a.services,
                         "faults": [status.installed_fault(f, acks.get(a.agent_id))
                                    for f in a.faults],
-                        "in_process": a.in_process} for a in agents],
+                        "in_process": a.in_process, "clock_offset": a.clock_offset,
+                        "clock_uncertainty": (a.clock_uncertainty if a.clock_offset is not None
+                                              else None)} for a in agents],
             "children": [{"name": c.name, "pid": c.pid, "running": c.is_running(),
                           "restarts": c.restarts, "log": str(c.log_path)}
                          for c in self.children()],

@@ -91,7 +91,10 @@ def remote_processes(coord: faultplane.Coordinator, args: argparse.Namespace) ->
                         respawn=True, respawn_delay=0.5)
     agents = coord.wait_for(["/talker"], timeout=60)
     talker = next(a for a in agents if "/talker" in a.nodes)
-    status_hosts = {a["host"] for a in coord.status()["agents"]}
+    status = coord.status()["agents"]
+    status_hosts = {a["host"] for a in status}
+    remote_clock = next((a["clock_offset"], a["clock_uncertainty"]) for a in status
+                        if a["host"] == "robot1")
     with faultplane.kill_node("/talker", signal.SIGKILL, expect_respawn=True,
                               respawn_timeout=30) as killed:
         pass
@@ -102,7 +105,8 @@ def remote_processes(coord: faultplane.Coordinator, args: argparse.Namespace) ->
             "respawned_pid": killed.respawned_pid, "evidence": killed.respawn_evidence,
             "latency": killed.respawn_latency, "exited_at": killed.exited_at,
             "started_at": killed.started_at, "clock_offset": clock.offset,
-            "clock_uncertainty": clock.uncertainty, "ok": True}
+            "clock_uncertainty": clock.uncertainty, "agent_clock": remote_clock,
+            "ok": True}
 
 
 def link_cut(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:

@@ -79,3 +79,26 @@ def test_the_transport_password_derives_from_the_secret() -> None:
     assert protocol.transport_password(SECRET) == protocol.transport_password(SECRET)
     assert protocol.transport_password(SECRET) != protocol.transport_password(b"j" * 32)
     assert SECRET.hex() not in protocol.transport_password(SECRET)
+
+
+def test_a_clock_sample_keeps_the_tightest_round_trip() -> None:
+    from faultplane.control import AgentInfo
+
+    info = AgentInfo("1-ab")
+    assert info.clock_offset is None and info.to_coordinator_time(5.0) == 5.0
+    info.note_clock(100.0, 100.2, 110.15)   # the agent's clock is ~10 s ahead
+    assert info.clock_offset == pytest.approx(10.05)
+    assert info.clock_uncertainty == pytest.approx(0.1)
+    info.note_clock(200.0, 201.0, 205.0)    # a slower round trip says less: ignored
+    assert info.clock_offset == pytest.approx(10.05)
+    info.note_clock(300.0, 300.002, 310.0)  # a tighter one wins
+    assert info.clock_offset == pytest.approx(9.999)
+    assert info.clock_uncertainty == pytest.approx(0.001)
+    assert info.to_coordinator_time(410.0) == pytest.approx(400.001)
+
+
+def test_host_names_are_key_chunks() -> None:
+    assert protocol.check_host_name("robot-1.local") == "robot-1.local"
+    for bad in ("", "a/b", "robot*", "two words", 3):
+        with pytest.raises(ValueError, match="invalid host name"):
+            protocol.check_host_name(bad)

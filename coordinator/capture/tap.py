@@ -131,7 +131,9 @@ class TapReceiver:
             self._put(("channel", channel, schema_name(type_name), definition, None))
         if self._capture.is_skipped(channel):
             return
-        stamp = int(header["time_ns"])
+        # The agent's clock: on the coordinator's, as every timestamp of the capture.
+        shift = self._coord.control.to_coordinator_time(str(header["agent"]), 0.0)
+        stamp = int(header["time_ns"]) + round(shift * 1e9)
         self._put(("msg", channel, data, stamp, stamp, int(header["seq"]) & 0xFFFFFFFF))
 
     def stop(self) -> None:

@@ -131,6 +131,8 @@ def test_kill_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: Pa
     assert float(result["exited_at"]) >= float(result["started_at"])  # type: ignore[arg-type]
     assert abs(float(result["clock_offset"])) <= float(  # type: ignore[arg-type]
         result["clock_uncertainty"]) + 0.005  # type: ignore[arg-type]  # one clock here
+    offset, uncertainty = result["agent_clock"]  # type: ignore[misc]
+    assert abs(offset) <= uncertainty + 0.005, result["agent_clock"]  # the node's agent's
     # The coordinator's stop ended what it started there; the host agent stays.
     wait_until(lambda: "talker.py" not in rig["robot1"].run(["ps", "-eo", "args"]).stdout,
                20, "no talker left on robot1 after the coordinator's stop")
