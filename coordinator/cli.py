@@ -450,7 +450,13 @@ def add_host_command(add_parser: AddParser) -> None:
     add_host_parser(add_parser)
 
 
-SUBCOMMANDS.append(add_host_command)
+def add_router_command(add_parser: AddParser) -> None:
+    from .router import add_router_parser  # faultplane router: where a run's parties meet
+
+    add_router_parser(add_parser)
+
+
+SUBCOMMANDS.extend([add_host_command, add_router_command])
 
 
 def build_parser() -> _Parser:

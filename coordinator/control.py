@@ -20,6 +20,7 @@ from typing import Any
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import (
     ChannelWorkers,
+    connect_auth,
     listen_auth,
     one_worker_runtime,
     peer_config,
@@ -34,6 +35,8 @@ FaultSetProvider = Callable[[], tuple[list[dict[str, Any]], dict[str, str]]]
 # How long a fault-set request waits for its agent's liveliness token to reach us: the
 # fault set is read only once the agent is known, so the installs sent after it name it.
 FAULT_SET_JOIN_WAIT_S = 1.0
+# How long a coordinator with a router waits for it at its start.
+ROUTER_WAIT_MS = 30000
 
 
 @dataclass
@@ -113,9 +116,12 @@ class ControlPlane:
     """The coordinator's Zenoh session and everything that runs on it."""
 
     def __init__(self, session_id: str, secret: bytes, listen: str, *, auth_file: str,
-                 tls: dict[str, Any] | None = None, events: EventBus | None = None) -> None:
+                 tls: dict[str, Any] | None = None, events: EventBus | None = None,
+                 router: str | None = None) -> None:
         """``auth_file``: the Zenoh user/password dictionary (``zenoh_link.auth_dictionary``);
-        ``events``: where agent joins, losses and agent events go."""
+        ``events``: where agent joins, losses and agent events go; ``router``: dial that
+        Zenoh router (``faultplane router``) instead of listening on ``listen``."""
+        self.router = router
         self.session_id = session_id
         self.events = events if events is not None else EventBus()
         self.listen = listen
@@ -139,9 +145,26 @@ class ControlPlane:
         import zenoh
 
         sid = self.session_id
+        if self.router is not None:  # agents meet us there: the router authenticates
+            config = peer_config(connect=[self.router], tls=self._tls,
+                                 auth=connect_auth(self._secret))
+            # A router forwards between a client and its peers, not between two peers
+            # that are not linked: the coordinator is its client (and waits for it).
+            config.insert_json5("mode", '"client"')
+            config.insert_json5("connect/timeout_ms", str(ROUTER_WAIT_MS))
+            config.insert_json5("connect/exit_on_failure", "true")
+        else:
+            config = peer_config(listen=[self.listen], tls=self._tls,
+                                 auth=listen_auth(self._auth_file))
         with one_worker_runtime():
-            self._session = session = zenoh.open(peer_config(
-                listen=[self.listen], tls=self._tls, auth=listen_auth(self._auth_file)))
+            try:
+                self._session = session = zenoh.open(config)
+            except Exception as exc:
+                if self.router is None:
+                    raise
+                raise RuntimeError(f"no router answered at {self.router} within "
+                                   f"{ROUTER_WAIT_MS / 1000:.0f} s (start `faultplane router` "
+                                   f"with the run's zenoh-auth): {exc}") from exc
         fifo = zenoh.handlers.FifoChannel
         tokens = session.liveliness().declare_subscriber(
             protocol.agent_tokens_selector(sid), fifo(1024), history=True)

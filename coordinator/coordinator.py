@@ -212,6 +212,10 @@ class Coordinator:
             written to ``<run_dir>/tls.json`` and handed to children as
             ``FAULTPLANE_TLS_CONFIG``.
         ack_timeout: bound in seconds of each install/removal barrier.
+        router: a Zenoh router's endpoint (``faultplane router``): the coordinator dials
+            it instead of listening, and it is the endpoint agents are given (the router
+            must accept the run's password: start it with the run's session file). Not
+            with ``listen``.
     """
 
     def __init__(self, *, listen: str | None = None, domain_id: int | None = None,
@@ -219,7 +223,7 @@ class Coordinator:
                  in_process_agent: bool = True, transport: str = "udp",
                  ack_timeout: float = 10.0, discovery_range: str = "LOCALHOST",
                  tls: dict[str, Any] | None = None,
-                 agent_tls: dict[str, Any] | None = None) -> None:
+                 agent_tls: dict[str, Any] | None = None, router: str | None = None) -> None:
         for name, value in (("tls", tls), ("agent_tls", agent_tls)):
             if value is not None and not isinstance(value, dict):
                 raise TypeError(f"{name} must be a dict of transport.link.tls settings")
@@ -234,6 +238,14 @@ class Coordinator:
         self.discovery_range = discovery_range
         if not ack_timeout > 0:
             raise ValueError(f"ack_timeout must be > 0, got {ack_timeout!r}")
+        if router is not None:
+            from faultplane_agent.zenoh_link import check_endpoint
+
+            check_endpoint(router, what="router endpoint")
+            if listen is not None:
+                raise ValueError("router and listen exclude each other: with a router the "
+                                 "coordinator dials it and listens nowhere")
+        self.router = router
         self._requested_listen = listen
         self._requested_domain = domain_id
         self._requested_run_dir = Path(run_dir) if run_dir is not None else None
@@ -326,16 +338,17 @@ class Coordinator:
         last_error: Exception | None = None
         for _ in range(5):  # a free port can be taken between probing and listening
             scheme = "tls" if self.tls else "tcp"
-            listen = self._requested_listen or f"{scheme}/127.0.0.1:{_free_loopback_port()}"
+            listen = (self.router or self._requested_listen
+                      or f"{scheme}/127.0.0.1:{_free_loopback_port()}")
             control = ControlPlane(self.session_id, self._secret, listen,
                                    auth_file=str(self.auth_file), tls=self.tls,
-                                   events=self.events)
+                                   events=self.events, router=self.router)
             try:
                 control.start()
             except Exception as exc:
                 last_error = exc
                 control.close()
-                if self._requested_listen:
+                if self._requested_listen or self.router:
                     break
                 continue
             self._control, self.endpoint = control, listen

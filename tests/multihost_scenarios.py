@@ -142,19 +142,42 @@ def link_cut(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[st
     return result
 
 
-SCENARIOS: dict[str, Scenario] = {"link_cut": link_cut, "topic_faults": topic_faults,
-                                  "remote_processes": remote_processes}
+def through_router(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """Coordinator and agents meet at a router on another host: spawn, a drop, status."""
+    out = Path(args.listener_file)
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1 (via the "
+         "router)")
+    coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1")
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)],
+                host="robot1")
+    agents = coord.wait_for(["/talker", "/listener"], timeout=60)
+    wait(lambda: len(received(out)) >= 10, 30, "10 messages at the listener")
+    with faultplane.drop_messages("/chatter", 1.0) as dropped:
+        wait(lambda: dropped.read_counters().dropped >= 5, 10, "5 drops")
+        before = len(received(out))
+        wait(lambda: dropped.read_counters().dropped >= 25, 10, "25 drops")
+        arrived = len(received(out)) - before
+    return {"endpoint": coord.endpoint, "hosts": sorted({a.host for a in agents}),
+            "drop_arrived": arrived, "ok": True}
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
+    "through_router": through_router,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("scenario", choices=sorted(SCENARIOS))
     parser.add_argument("--dir", required=True)
-    parser.add_argument("--listen", required=True)
+    parser.add_argument("--listen", default=None)
+    parser.add_argument("--router", default=None)
     parser.add_argument("--listener-file", default="")
     args = parser.parse_args(argv)
     directory = Path(args.dir)
-    with faultplane.Coordinator(listen=args.listen, discovery_range="SUBNET",
+    with faultplane.Coordinator(listen=args.listen, router=args.router,
+                                discovery_range="SUBNET",
                                 in_process_agent=False, run_dir=directory / "run") as coord:
         result = SCENARIOS[args.scenario](coord, args)
     (directory / "result.json").write_text(json.dumps(result))

@@ -33,14 +33,23 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
         pytest.skip(str(exc))
 
 
-def start_scenario(rig: Rig, tmp_path: Path, scenario: str,
-                   *extra: str) -> tuple[subprocess.Popen[bytes], Path]:
-    """The coordinator's scenario on "base"; returns it and its session file."""
+def start_scenario(rig: Rig, tmp_path: Path, scenario: str, *extra: str,
+                   router: tuple[str, str] | None = None
+                   ) -> tuple[subprocess.Popen[bytes], Path]:
+    """The coordinator's scenario on "base" (listening there, or dialing ``router``: a
+    (host, endpoint), the router started there); returns it and its session file."""
     log = tmp_path / "scenario.log"
+    where = (["--router", router[1]] if router is not None
+             else ["--listen", rig["base"].endpoint(COORDINATOR_PORT)])
     proc = rig["base"].popen([PYTHON, "-m", "tests.multihost_scenarios", scenario,
-                              "--dir", str(tmp_path),
-                              "--listen", rig["base"].endpoint(COORDINATOR_PORT), *extra],
+                              "--dir", str(tmp_path), *where, *extra],
                              env=shell_env(), log=log)
+    if router is not None:  # the coordinator waits for its router: start it now
+        auth = tmp_path / "run" / "zenoh-auth"
+        wait_until(lambda: auth.exists() or proc.poll() is not None, 60,
+                   "the run's zenoh-auth (the router's dictionary)")
+        rig[router[0]].popen([FAULTPLANE, "router", "--listen", router[1], "--auth-file",
+                              str(auth)], env=shell_env(), log=tmp_path / "router.log")
     session_file = tmp_path / "run" / "session.json"
     wait_until(lambda: session_file.exists() or proc.poll() is not None, 60,
                "the coordinator's session.json on base")
@@ -170,3 +179,22 @@ def test_link_cut_reverts_the_remote_agents_and_rejoin_takes_the_set_back(
     assert fail_safe_s < PARTITION_FAIL_SAFE_S, fail_safe_s
     assert result["arrived_after_rejoin"] == 0
     assert result["ok"] is True
+
+
+def test_coordinator_and_agents_meet_at_a_router_on_another_host(
+        rig: Rig, tmp_path: Path) -> None:
+    """`faultplane router` on robot2; the coordinator (base) and robot1's agents dial it."""
+    router_endpoint = rig["robot2"].endpoint(COORDINATOR_PORT)
+    out = tmp_path / "listener.txt"
+    scenario, session_file = start_scenario(rig, tmp_path, "through_router",
+                                            "--listener-file", str(out),
+                                            router=("robot2", router_endpoint))
+    host_agent(rig, "robot1", session_file, tmp_path)
+    result = finish(scenario, tmp_path)
+    assert result["endpoint"] == router_endpoint  # what agents are given: the router
+    assert result["hosts"] == ["robot1"]
+    assert result["drop_arrived"] == 0
+    # base does not listen: robot1 cannot dial the coordinator itself.
+    probe = rig["robot1"].run([PYTHON, "-c", "import socket; socket.create_connection("
+                               f"('{rig['base'].address}', {COORDINATOR_PORT}), 2)"])
+    assert "refused" in probe.stderr, probe.stderr
