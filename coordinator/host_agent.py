@@ -218,8 +218,8 @@ def cmd_host(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     agent.start()
-    print(f"faultplane host {name}: joined session {connection.session} at "
-          f"{connection.endpoint}", flush=True)
+    print(f"faultplane host {name}: dialing {connection.endpoint} for session "
+          f"{connection.session}", flush=True)
     try:
         stop.wait()
     finally:

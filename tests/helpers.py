@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
+import subprocess
 import sys
 import threading
 import time
@@ -96,3 +98,36 @@ def multithreaded_talker_graph(coord: Any, tmp_path: Path,
     wait_until(lambda: coord.graph.subscriptions("/mt") and coord.graph.publishers("/mt"), 30,
                "discovery of /mt")
     return out, go, stop, done
+
+
+def make_test_certs(directory: Path, addresses: tuple[str, ...] = ("127.0.0.1",)
+                    ) -> dict[str, Path]:
+    """A throw-away CA, and a server and a client certificate it signed (openssl CLI), for
+    ``localhost`` and ``addresses``; a rogue CA and a certificate of its own. Skips the
+    test without the openssl command."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        pytest.skip("the openssl command is not installed: no certificates for the TLS test")
+    paths = {n: directory / f"{n}.pem" for n in ("ca", "server", "client", "rogue_ca",
+                                                 "rogue")}
+    keys = {n: directory / f"{n}.key" for n in paths}
+
+    def run(*args: str) -> None:
+        subprocess.run([openssl, *args], check=True, capture_output=True, timeout=60)
+
+    ext = directory / "leaf.ext"
+    names = ",".join(["DNS:localhost", *(f"IP:{a}" for a in addresses)])
+    ext.write_text(f"subjectAltName={names}\nbasicConstraints=CA:FALSE\n"
+                   "keyUsage=digitalSignature,keyEncipherment\n"
+                   "extendedKeyUsage=serverAuth,clientAuth\n")
+    for ca in ("ca", "rogue_ca"):
+        run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+            "-keyout", str(keys[ca]), "-out", str(paths[ca]), "-days", "1",
+            "-subj", f"/CN=faultplane test {ca}")
+    for leaf, ca in (("server", "ca"), ("client", "ca"), ("rogue", "rogue_ca")):
+        csr = directory / f"{leaf}.csr"
+        run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+            "-keyout", str(keys[leaf]), "-out", str(csr), "-subj", "/CN=localhost")
+        run("x509", "-req", "-in", str(csr), "-CA", str(paths[ca]), "-CAkey", str(keys[ca]),
+            "-CAcreateserial", "-out", str(paths[leaf]), "-days", "1", "-extfile", str(ext))
+    return {**paths, **{f"{n}_key": k for n, k in keys.items()}}

@@ -161,7 +161,36 @@ def through_router(coord: faultplane.Coordinator, args: argparse.Namespace) -> d
             "drop_arrived": arrived, "ok": True}
 
 
-SCENARIOS: dict[str, Scenario] = {
+def mutual_tls(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """Over mTLS: robot1's host agent and nodes (the run's client certificate) join and are
+    faulted; robot2's host agent, with another CA's certificate, never joins."""
+    out = Path(args.listener_file)
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1 over mTLS")
+    coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1")
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)],
+                host="robot1")
+    coord.wait_for(["/talker", "/listener"], timeout=60)
+    wait(lambda: len(received(out)) >= 10, 30, "10 messages at the listener")
+    with faultplane.drop_messages("/chatter", 1.0) as dropped:
+        wait(lambda: dropped.read_counters().dropped >= 20, 10, "20 drops over mTLS")
+    rogue_log = Path(args.dir) / "host-robot2.log"
+    wait(lambda: "dialing" in (rogue_log.read_text() if rogue_log.exists() else ""), 30,
+         "robot2's host agent to have tried")
+    return {"endpoint": coord.endpoint, "hosts": coord.hosts.names(timeout=2.0), "ok": True}
+
+
+def tls_settings(directory: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The coordinator's listener and its agents' settings, from make_test_certs' files."""
+    listen = {"root_ca_certificate": str(directory / "ca.pem"),
+              "listen_certificate": str(directory / "server.pem"),
+              "listen_private_key": str(directory / "server.key"), "enable_mtls": True}
+    agents = {"root_ca_certificate": str(directory / "ca.pem"),
+              "connect_certificate": str(directory / "client.pem"),
+              "connect_private_key": str(directory / "client.key"), "enable_mtls": True}
+    return listen, agents
+
+
+SCENARIOS: dict[str, Scenario] = {"mutual_tls": mutual_tls,
     "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
     "through_router": through_router,
 }
@@ -174,10 +203,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", default=None)
     parser.add_argument("--router", default=None)
     parser.add_argument("--listener-file", default="")
+    parser.add_argument("--tls-dir", default=None)
     args = parser.parse_args(argv)
     directory = Path(args.dir)
+    tls, agent_tls = tls_settings(Path(args.tls_dir)) if args.tls_dir else (None, None)
     with faultplane.Coordinator(listen=args.listen, router=args.router,
-                                discovery_range="SUBNET",
+                                discovery_range="SUBNET", tls=tls, agent_tls=agent_tls,
                                 in_process_agent=False, run_dir=directory / "run") as coord:
         result = SCENARIOS[args.scenario](coord, args)
     (directory / "result.json").write_text(json.dumps(result))

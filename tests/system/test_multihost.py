@@ -14,7 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import FAULTPLANE, PYTHON, node_script, shell_env, wait_until
+from tests.helpers import (
+    FAULTPLANE,
+    PYTHON,
+    make_test_certs,
+    node_script,
+    shell_env,
+    wait_until,
+)
 from tests.rig import Rig, RigUnavailable
 
 pytestmark = [pytest.mark.system, pytest.mark.multihost]
@@ -198,3 +205,35 @@ def test_coordinator_and_agents_meet_at_a_router_on_another_host(
     probe = rig["robot1"].run([PYTHON, "-c", "import socket; socket.create_connection("
                                f"('{rig['base'].address}', {COORDINATOR_PORT}), 2)"])
     assert "refused" in probe.stderr, probe.stderr
+
+
+def test_mutual_tls_across_the_hosts(rig: Rig, tmp_path: Path) -> None:
+    """The coordinator listens with TLS on base; robot1 joins with the run's client
+    certificate (session.json's tls.json); robot2, with another CA's, cannot."""
+    certs_dir = tmp_path / "certs"
+    certs_dir.mkdir()
+    certs = make_test_certs(certs_dir, addresses=(rig["base"].address,))
+    out = tmp_path / "listener.txt"
+    endpoint = rig["base"].endpoint(COORDINATOR_PORT, "tls")
+    log = tmp_path / "scenario.log"
+    scenario = rig["base"].popen([PYTHON, "-m", "tests.multihost_scenarios", "mutual_tls",
+                                  "--dir", str(tmp_path), "--listen", endpoint,
+                                  "--tls-dir", str(certs_dir), "--listener-file", str(out)],
+                                 env=shell_env(), log=log)
+    session_file = tmp_path / "run" / "session.json"
+    wait_until(lambda: session_file.exists() or scenario.poll() is not None, 60,
+               "the coordinator's session.json on base")
+    host_agent(rig, "robot1", session_file, tmp_path)
+    rogue = tmp_path / "rogue-tls.json"
+    rogue.write_text(json.dumps({"root_ca_certificate": str(certs["ca"]),
+                                 "connect_certificate": str(certs["rogue"]),
+                                 "connect_private_key": str(certs["rogue_key"]),
+                                 "enable_mtls": True}))
+    session = json.loads(session_file.read_text())
+    rig["robot2"].popen([FAULTPLANE, "host", "--connect", endpoint, "--session",
+                         session["session"], "--secret-file", session["secret_file"]],
+                        env={**shell_env(), "FAULTPLANE_TLS_CONFIG": str(rogue)},
+                        log=tmp_path / "host-robot2.log")
+    result = finish(scenario, tmp_path)
+    assert result["endpoint"] == endpoint
+    assert result["hosts"] == ["robot1"]  # the secret alone does not get robot2 in

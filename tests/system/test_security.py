@@ -10,7 +10,6 @@ import json
 import logging
 import os
 import pickle
-import shutil
 import signal
 import socket
 import stat
@@ -27,7 +26,7 @@ import pytest
 from faultplane import ChildProcess, Coordinator, corrupt_topic, drop_messages
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import peer_config
-from tests.helpers import PYTHON, node_script, serving, wait_until
+from tests.helpers import PYTHON, make_test_certs, node_script, serving, wait_until
 from tests.system.test_reliability import (
     Stranger,
     Stream,
@@ -387,32 +386,7 @@ def test_the_coordinator_listens_on_loopback_only_by_default() -> None:
 
 
 def _make_certs(directory: Path) -> dict[str, Path]:
-    """A throw-away CA, and a server and a client certificate it signed (openssl CLI)."""
-    openssl = shutil.which("openssl")
-    if openssl is None:
-        pytest.skip("the openssl command is not installed: no certificates for the TLS test")
-    paths = {n: directory / f"{n}.pem" for n in ("ca", "server", "client", "rogue_ca",
-                                                 "rogue")}
-    keys = {n: directory / f"{n}.key" for n in paths}
-
-    def run(*args: str) -> None:
-        subprocess.run([openssl, *args], check=True, capture_output=True, timeout=60)
-
-    ext = directory / "leaf.ext"
-    ext.write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-                   "keyUsage=digitalSignature,keyEncipherment\n"
-                   "extendedKeyUsage=serverAuth,clientAuth\n")
-    for ca in ("ca", "rogue_ca"):
-        run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-            "-keyout", str(keys[ca]), "-out", str(paths[ca]), "-days", "1",
-            "-subj", f"/CN=faultplane test {ca}")
-    for leaf, ca in (("server", "ca"), ("client", "ca"), ("rogue", "rogue_ca")):
-        csr = directory / f"{leaf}.csr"
-        run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-            "-keyout", str(keys[leaf]), "-out", str(csr), "-subj", "/CN=localhost")
-        run("x509", "-req", "-in", str(csr), "-CA", str(paths[ca]), "-CAkey", str(keys[ca]),
-            "-CAcreateserial", "-out", str(paths[leaf]), "-days", "1", "-extfile", str(ext))
-    return {**paths, **{f"{n}_key": k for n, k in keys.items()}}
+    return make_test_certs(directory)
 
 
 def _tls_config(endpoint: str, tls: dict[str, Any], *, listen: bool) -> Any:
