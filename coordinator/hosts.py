@@ -97,6 +97,13 @@ class Hosts:
                     f"(connected now: {', '.join(self.names(0.5)) or 'none'})")
             time.sleep(0.05)  # not connected yet: a get then returns no reply at once
 
+    def nodes(self, host: str) -> list[str]:
+        """The nodes the agents on ``host`` report now: narrow a topic fault to one host's
+        nodes with ``nodes=coord.hosts.nodes("robot1")`` (their publishers, or their
+        subscriptions at subscriber placement)."""
+        protocol.check_host_name(host)
+        return sorted({n for a in self._control.agents() if a.host == host for n in a.nodes})
+
     # ------------------------------------------------------------------ clocks
     def clock(self, host: str, *, refresh: bool = False) -> HostClock:
         """``host``'s clock offset (measured once, on first use, unless ``refresh``)."""

@@ -237,3 +237,16 @@ def test_mutual_tls_across_the_hosts(rig: Rig, tmp_path: Path) -> None:
     result = finish(scenario, tmp_path)
     assert result["endpoint"] == endpoint
     assert result["hosts"] == ["robot1"]  # the secret alone does not get robot2 in
+
+
+def test_a_drop_narrowed_to_one_hosts_nodes_cuts_that_host_only(
+        rig: Rig, tmp_path: Path) -> None:
+    out = tmp_path / "listener.txt"
+    scenario, session_file = start_scenario(rig, tmp_path, "between_hosts",
+                                            "--listener-file", str(out))
+    host_agent(rig, "robot1", session_file, tmp_path)
+    host_agent(rig, "robot2", session_file, tmp_path)
+    result = finish(scenario, tmp_path)
+    assert result["robot1_nodes"] == ["/talker_robot1"]
+    assert result["robot1_during"] == 0
+    assert int(result["robot2_during"]) >= 10  # type: ignore[call-overload]
