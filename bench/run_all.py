@@ -38,6 +38,7 @@ BENCHMARKS = [
     ("failsafe", "bench_failsafe.py"),
     ("footprint", "bench_footprint.py"),
     ("capture", "bench_capture.py"),
+    ("multihost", "bench_multihost.py"),
     ("scale", "bench_scale.py"),
 ]
 TIMEOUT_S = {"quick": 300, "full": 900}
