@@ -16,6 +16,7 @@ does SIGTERM / SIGINT of this process.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -32,6 +33,7 @@ from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import ChannelWorkers, connect_auth, peer_config
 
 from .launcher import ChildProcess, Launcher
+from .processes.stops import threads_stopped
 
 log = logging.getLogger("faultplane.host_agent")
 
@@ -61,6 +63,10 @@ class HostAgent:
         self._session: Any = None
         self._declared: list[Any] = []
         self.coordinator_present = threading.Event()
+        # Pids this agent SIGSTOPped for pause_node: continued if the coordinator goes
+        # (what the guardian does for the coordinator's own host).
+        self._paused: set[int] = set()
+        self._paused_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -82,6 +88,7 @@ class HostAgent:
 
     def close(self) -> None:
         """End the processes this agent started, then leave the run. Idempotent."""
+        self.resume_paused()
         with self._launcher_lock:
             self._launcher.stop_all()
         declared, self._declared = self._declared, []
@@ -98,6 +105,17 @@ class HostAgent:
             self.coordinator_present.clear()
             log.warning("faultplane host agent %s: coordinator gone (its processes stay; "
                         "their agents revert their faults)", self.name)
+            self.resume_paused()
+
+    def resume_paused(self) -> None:
+        """SIGCONT every process paused through this agent (its coordinator is gone)."""
+        with self._paused_lock:
+            paused, self._paused = sorted(self._paused), set()
+        for pid in paused:
+            with contextlib.suppress(psutil.Error):
+                psutil.Process(pid).send_signal(signal.SIGCONT)
+                log.warning("faultplane host agent %s: resumed pid %d (paused by a "
+                            "coordinator that is gone)", self.name, pid)
 
     # ------------------------------------------------------------------ commands
     def _serve(self, query: Any) -> None:
@@ -163,6 +181,11 @@ class HostAgent:
             psutil.Process(pid).send_signal(sig)
         except psutil.NoSuchProcess:
             return {"ok": False, "gone": True, "error": f"no process {pid} on {self.name}"}
+        with self._paused_lock:
+            if sig == signal.SIGSTOP:
+                self._paused.add(pid)
+            elif sig in (signal.SIGCONT, signal.SIGKILL):
+                self._paused.discard(pid)
         return {}
 
     def process_state(self, pid: int) -> dict[str, Any]:
@@ -179,7 +202,8 @@ class HostAgent:
             return {"alive": False, "exited_at": time.time(), "returncode": None}
         if status == psutil.STATUS_ZOMBIE and run is None:
             return {"alive": False, "exited_at": time.time(), "returncode": None}
-        return {"alive": True, "status": status, "create_time": created, "cmdline": cmdline}
+        return {"alive": True, "status": status, "create_time": created, "cmdline": cmdline,
+                "threads_stopped": threads_stopped(pid)}
 
 
 # ---------------------------------------------------------------------- command line

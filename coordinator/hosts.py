@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import signal
 import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -226,6 +227,22 @@ class RemoteProcess(psutil.Process):
     @contextlib.contextmanager
     def oneshot(self) -> Iterator[None]:
         yield
+
+    def stop(self, timeout: float) -> bool:
+        """SIGSTOP it and wait until every thread of it is stopped (its host agent reads
+        its threads there, and continues it if this coordinator goes); False if they were
+        not within ``timeout``. NoSuchProcess if it is gone."""
+        self.send_signal(signal.SIGSTOP)
+        deadline = time.monotonic() + timeout
+        while True:
+            state = self.state()
+            if not state.get("alive"):
+                raise psutil.NoSuchProcess(self.remote_pid)
+            if state.get("threads_stopped"):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(EXIT_POLL_S)
 
     def wait_for_exit(self, timeout: float) -> tuple[float, int | None] | None:
         """(exit time on the coordinator's clock, return code if known), None if it is

@@ -215,9 +215,31 @@ def between_hosts(coord: faultplane.Coordinator, args: argparse.Namespace) -> di
             "ok": True}
 
 
-SCENARIOS: dict[str, Scenario] = {"between_hosts": between_hosts, "mutual_tls": mutual_tls,
+def remote_pause(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """pause_node of a node on robot1: stopped there (every thread), continued at exit."""
+    out = Path(args.listener_file)
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    talker = coord.spawn([sys.executable, str(NODES / "talker.py"), "--rate", "100"],
+                         host="robot1")
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)])
+    coord.wait_for(["/talker", "/listener"], timeout=60)
+    wait(lambda: len(received(out)) >= 10, 30, "10 messages at the listener")
+    process = coord.hosts.process("robot1", talker.pid)
+    with faultplane.pause_node("/talker") as paused:
+        status_paused = process.status()
+        threads_stopped = process.state()["threads_stopped"]
+        before = len(received(out))
+    wait(lambda: len(received(out)) >= before + 20, 15, "messages after the resume")
+    return {"pid": paused.pid, "talker_pid": talker.pid, "status_paused": status_paused,
+            "threads_stopped": threads_stopped,
+            "status_after": process.status(), "resumed": paused.resumed_at is not None,
+            "ok": True}
+
+
+SCENARIOS: dict[str, Scenario] = {
     "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
-    "through_router": through_router,
+    "through_router": through_router, "mutual_tls": mutual_tls,
+    "between_hosts": between_hosts, "remote_pause": remote_pause,
 }
 
 

@@ -7,6 +7,7 @@ and the limits.
 from __future__ import annotations
 
 import logging
+import socket
 import time
 from types import TracebackType
 
@@ -16,6 +17,7 @@ from faultplane_agent.protocol import FaultSpec
 
 from ..coordinator import Coordinator
 from ..events import AgentLost, Event, NodePause, NodeResume
+from ..hosts import RemoteProcess
 from ..interrupts import run_to_completion
 from ..names import validate_node_name
 from ..processes import HostProcess, continue_process, describe_state, stop_process
@@ -82,9 +84,13 @@ class PauseNodeBlock(NodeProcessBlock):
         coord = self.enter_once()
         host = self.locate(coord, "the pause")
         handle = self.handle
+        # A pid names a process of one host: only this host's agents can be that one.
+        here = socket.gethostname()
         handle.agent_id = host.agent_id or next(
-            (a.agent_id for a in coord.agents() if a.pid == host.pid), None)
-        if not coord.launcher.guard_pause(host.pid):
+            (a.agent_id for a in coord.agents()
+             if a.pid == host.pid and host.host is None and a.host in ("", here)), None)
+        # Another host's process: its host agent continues it if this process dies.
+        if host.host is None and not coord.launcher.guard_pause(host.pid):
             raise RuntimeError(f"node {self.name}: no guardian process to resume pid "
                                f"{host.pid} if this test process dies: not paused")
         self._host = host
@@ -106,7 +112,10 @@ class PauseNodeBlock(NodeProcessBlock):
 
     def _stop(self, host: HostProcess) -> None:
         try:
-            stopped = stop_process(host.process, STOP_TIMEOUT_S)
+            if isinstance(host.process, RemoteProcess):  # its threads are read there
+                stopped = host.process.stop(STOP_TIMEOUT_S)
+            else:
+                stopped = stop_process(host.process, STOP_TIMEOUT_S)
         except psutil.NoSuchProcess as exc:
             raise LookupError(f"node {self.name}: pid {host.pid} exited before it could be "
                               "paused") from exc
@@ -138,7 +147,7 @@ class PauseNodeBlock(NodeProcessBlock):
             if continued and handle.paused_at is not None:  # not after a failed entry
                 handle.resumed_at = time.time()
                 log.info("faultplane: resumed pid %d (%s)", host.pid, self.name)
-            if coord.started:  # else its stop released the guardian (which resumed it)
+            if coord.started and host.host is None:  # else the stop released the guardian
                 coord.launcher.end_pause(host.pid)
             if handle.agent_id is not None:
                 self._resync(coord, handle.agent_id, continued)

@@ -250,3 +250,14 @@ def test_a_drop_narrowed_to_one_hosts_nodes_cuts_that_host_only(
     assert result["robot1_nodes"] == ["/talker_robot1"]
     assert result["robot1_during"] == 0
     assert int(result["robot2_during"]) >= 10  # type: ignore[call-overload]
+
+
+def test_pause_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: Path) -> None:
+    out = tmp_path / "listener.txt"
+    scenario, session_file = start_scenario(rig, tmp_path, "remote_pause",
+                                            "--listener-file", str(out))
+    host_agent(rig, "robot1", session_file, tmp_path)
+    result = finish(scenario, tmp_path)
+    assert result["pid"] == result["talker_pid"]
+    assert result["status_paused"] == "stopped" and result["threads_stopped"] is True
+    assert result["status_after"] != "stopped" and result["resumed"] is True
