@@ -236,7 +236,18 @@ def remote_pause(coord: faultplane.Coordinator, args: argparse.Namespace) -> dic
             "ok": True}
 
 
-SCENARIOS: dict[str, Scenario] = {
+def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """pause_node of robot1's talker, then wait for the test to SIGKILL this process."""
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    talker = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1")
+    coord.wait_for(["/talker"], timeout=60)
+    with faultplane.pause_node("/talker"):
+        (Path(args.dir) / "paused").write_text(str(talker.pid))
+        wait(lambda: False, 120, "the test to kill this coordinator")
+    return {"ok": False}
+
+
+SCENARIOS: dict[str, Scenario] = {"pause_and_die": pause_and_die,
     "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
     "through_router": through_router, "mutual_tls": mutual_tls,
     "between_hosts": between_hosts, "remote_pause": remote_pause,

@@ -7,6 +7,8 @@ Run with ``pytest -m multihost --run-multihost tests/system/test_multihost.py`` 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import time
 from collections.abc import Iterator
@@ -261,3 +263,22 @@ def test_pause_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: P
     assert result["pid"] == result["talker_pid"]
     assert result["status_paused"] == "stopped" and result["threads_stopped"] is True
     assert result["status_after"] != "stopped" and result["resumed"] is True
+
+
+def test_a_remote_pause_is_continued_by_its_host_agent_when_the_coordinator_dies(
+        rig: Rig, tmp_path: Path) -> None:
+    scenario, session_file = start_scenario(rig, tmp_path, "pause_and_die")
+    host_agent(rig, "robot1", session_file, tmp_path)
+    paused = tmp_path / "paused"
+    wait_until(lambda: paused.exists() or scenario.poll() is not None, START_S,
+               "the talker on robot1 paused")
+    assert scenario.poll() is None, (tmp_path / "scenario.log").read_text()[-4000:]
+    pid = paused.read_text()
+
+    def state() -> str:
+        return rig["robot1"].run(["ps", "-o", "stat=", "-p", pid]).stdout.strip()
+
+    assert state().startswith("T"), state()
+    os.killpg(scenario.pid, signal.SIGKILL)  # the coordinator, without its teardown
+    wait_until(lambda: state() and not state().startswith("T"), 10,
+               "robot1's host agent to continue the talker its dead coordinator paused")
