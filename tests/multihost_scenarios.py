@@ -247,7 +247,40 @@ def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> di
     return {"ok": False}
 
 
-SCENARIOS: dict[str, Scenario] = {"pause_and_die": pause_and_die,
+def split_robot(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """The example robot across two hosts: the lidar driver (respawned) and odometry on
+    robot1, the controller and the watchdog here on base; two of its requirements."""
+    from examples.robot.graph import DRIVER, RobotProbe, robot_graph
+
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    for process in robot_graph():
+        on_robot = process.name in ("lidar_driver", "odometry")
+        coord.spawn(process.argv, name=process.name, respawn=process.respawn,
+                    respawn_delay=process.respawn_delay,
+                    **({"host": "robot1"} if on_robot else {}))
+    agents = coord.wait_for(["/lidar_driver", "/odometry", "/controller", "/safety_watchdog"],
+                            timeout=90)
+    probe = RobotProbe(coord)
+    try:
+        if not probe.wait_moving(30):
+            raise AssertionError("the split robot never started driving")
+        with faultplane.drop_messages("/scan", 1.0):
+            stop_after_drop = probe.time_to_stop(time.monotonic(), timeout=2.0)
+        probe.wait_moving(30)
+        with faultplane.kill_node(DRIVER, expect_respawn=True) as killed:
+            stop_after_kill = probe.time_to_stop(time.monotonic(), timeout=2.0)
+            probe.wait(lambda: killed.respawned_at is not None, timeout=15)
+            assert killed.respawned_at is not None, "the driver never came back"
+            back = time.monotonic() - (time.time() - killed.respawned_at)
+            recovery = probe.time_to_move(back, timeout=5.0)
+    finally:
+        probe.close()
+    return {"hosts": {n: a.host for a in agents for n in a.nodes},
+            "stop_after_drop": stop_after_drop, "stop_after_kill": stop_after_kill,
+            "recovery": recovery, "evidence": killed.respawn_evidence, "ok": True}
+
+
+SCENARIOS: dict[str, Scenario] = {"split_robot": split_robot, "pause_and_die": pause_and_die,
     "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
     "through_router": through_router, "mutual_tls": mutual_tls,
     "between_hosts": between_hosts, "remote_pause": remote_pause,
