@@ -43,13 +43,13 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
 
 
 def start_scenario(rig: Rig, tmp_path: Path, scenario: str, *extra: str,
-                   router: tuple[str, str] | None = None
+                   router: tuple[str, str] | None = None, protocol: str = "tcp"
                    ) -> tuple[subprocess.Popen[bytes], Path]:
     """The coordinator's scenario on "base" (listening there, or dialing ``router``: a
     (host, endpoint), the router started there); returns it and its session file."""
     log = tmp_path / "scenario.log"
     where = (["--router", router[1]] if router is not None
-             else ["--listen", rig["base"].endpoint(COORDINATOR_PORT)])
+             else ["--listen", rig["base"].endpoint(COORDINATOR_PORT, protocol)])
     proc = rig["base"].popen([PYTHON, "-m", "tests.multihost_scenarios", scenario,
                               "--dir", str(tmp_path), *where, *extra],
                              env=shell_env(), log=log)
@@ -217,14 +217,9 @@ def test_mutual_tls_across_the_hosts(rig: Rig, tmp_path: Path) -> None:
     certs = make_test_certs(certs_dir, addresses=(rig["base"].address,))
     out = tmp_path / "listener.txt"
     endpoint = rig["base"].endpoint(COORDINATOR_PORT, "tls")
-    log = tmp_path / "scenario.log"
-    scenario = rig["base"].popen([PYTHON, "-m", "tests.multihost_scenarios", "mutual_tls",
-                                  "--dir", str(tmp_path), "--listen", endpoint,
-                                  "--tls-dir", str(certs_dir), "--listener-file", str(out)],
-                                 env=shell_env(), log=log)
-    session_file = tmp_path / "run" / "session.json"
-    wait_until(lambda: session_file.exists() or scenario.poll() is not None, 60,
-               "the coordinator's session.json on base")
+    scenario, session_file = start_scenario(rig, tmp_path, "mutual_tls", "--tls-dir",
+                                            str(certs_dir), "--listener-file", str(out),
+                                            protocol="tls")
     host_agent(rig, "robot1", session_file, tmp_path)
     rogue = tmp_path / "rogue-tls.json"
     rogue.write_text(json.dumps({"root_ca_certificate": str(certs["ca"]),
