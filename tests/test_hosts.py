@@ -53,3 +53,43 @@ def test_host_command_mistakes_are_one_line(tmp_path: Path) -> None:
         assert result.returncode == 2, (argv, result.stderr)
         assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, \
             result.stderr
+
+
+def test_a_host_agent_executes_its_commands_and_refuses_malformed_ones(tmp_path: Path) -> None:
+    import os
+    import signal
+    import sys
+
+    from faultplane.host_agent import HostAgent
+    from faultplane_agent import protocol
+
+    agent = HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
+                      name="here", child_env=dict(os.environ), graph_env={},
+                      log_dir=tmp_path)
+    try:
+        with pytest.raises(TypeError, match="argv must be a non-empty list"):
+            agent.execute(protocol.CMD_SPAWN, {"argv": "true"})
+        with pytest.raises(TypeError, match="env must be an object of strings"):
+            agent.execute(protocol.CMD_SPAWN, {"argv": ["true"], "env": {"A": 1}})
+        with pytest.raises(ValueError, match="unknown host command"):
+            agent.execute("format_disk", {})
+        started = agent.execute(protocol.CMD_SPAWN, {
+            "argv": [sys.executable, "-c", "import time; time.sleep(60)"], "agent": False})
+        pid = int(started["pid"])
+        state = agent.process_state(pid)
+        assert state["alive"] is True and state["threads_stopped"] is False
+        assert agent.execute(protocol.CMD_SIGNAL, {"pid": pid, "signal": signal.SIGKILL}) == {}
+
+        def ended() -> dict[str, object] | None:
+            now = agent.process_state(pid)
+            return now if not now["alive"] else None
+        from tests.helpers import wait_until
+        final = wait_until(ended, 10, "the spawned process to end")
+        assert final["returncode"] == -signal.SIGKILL  # reaped by its launcher: known
+        gone = agent.execute(protocol.CMD_SIGNAL, {"pid": pid, "signal": signal.SIGTERM})
+        assert gone["gone"] is True
+    finally:
+        agent.close()
+    with pytest.raises(ValueError, match="invalid host name"):
+        HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
+                  name="no/slash", child_env={}, graph_env={}, log_dir=tmp_path)
