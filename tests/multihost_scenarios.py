@@ -240,7 +240,10 @@ def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> di
     """pause_node of robot1's talker, then wait for the test to SIGKILL this process."""
     wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
     talker = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1")
-    coord.wait_for(["/talker"], timeout=60)
+    # Not paused: its agent stays connected (a stopped process's is lost after its lease).
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out",
+                 str(Path(args.dir) / "heard.txt")], host="robot1")
+    coord.wait_for(["/talker", "/listener"], timeout=60)
     with faultplane.pause_node("/talker"):
         (Path(args.dir) / "paused").write_text(str(talker.pid))
         wait(lambda: False, 120, "the test to kill this coordinator")

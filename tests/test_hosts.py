@@ -93,3 +93,33 @@ def test_a_host_agent_executes_its_commands_and_refuses_malformed_ones(tmp_path:
     with pytest.raises(ValueError, match="invalid host name"):
         HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
                   name="no/slash", child_env={}, graph_env={}, log_dir=tmp_path)
+
+
+def test_agent_timestamps_are_put_on_the_coordinators_clock(tmp_path: Path) -> None:
+    """An agent event's time (the agent's clock) is shifted by that agent's offset."""
+    from faultplane.control import AgentInfo, ControlPlane
+    from faultplane.events import Event
+    from faultplane_agent import protocol
+
+    secret = b"k" * 32
+    plane = ControlPlane("sid", secret, "tcp/127.0.0.1:9", auth_file=str(tmp_path / "auth"))
+    ahead = AgentInfo("7-ab")
+    ahead.note_clock(100.0, 100.002, 102.001)  # its clock is 2 s ahead, within 1 ms
+    plane._agents["7-ab"] = ahead
+    seen: list[Event] = []
+    plane.events.subscribe(seen.append)
+
+    class Sample:
+        def __init__(self, body: dict[str, object]) -> None:
+            self.payload = self
+            self._data = protocol.sign(secret, "sid", protocol.MSG_EVENT, body)
+
+        def to_bytes(self) -> bytes:
+            return self._data
+
+    plane._event_sample(Sample({"event": "mutator_error", "agent": "7-ab", "pid": 7,
+                                "time": 1000.0}))
+    plane._event_sample(Sample({"event": "mutator_error", "agent": "8-cd", "pid": 8,
+                                "time": 1000.0}))  # offset unknown: as it came
+    assert [round(e.time, 6) for e in seen] == [998.0, 1000.0]
+    assert plane.to_coordinator_time("7-ab", 50.0) == pytest.approx(48.0)

@@ -274,6 +274,14 @@ def test_a_remote_pause_is_continued_by_its_host_agent_when_the_coordinator_dies
         return rig["robot1"].run(["ps", "-o", "stat=", "-p", pid]).stdout.strip()
 
     assert state().startswith("T"), state()
+    # `faultplane status` from a third host shows every agent's host.
+    status = rig["robot2"].run([FAULTPLANE, "status", "--json", "--session-file",
+                                str(session_file)], timeout=60)
+    assert status.returncode == 0, status.stderr
+    assert {a["host"] for a in json.loads(status.stdout)["agents"]} == {"robot1"}
+    table = rig["robot2"].run([FAULTPLANE, "status", "--session-file", str(session_file)],
+                              timeout=60)
+    assert "robot1" in table.stdout and "/listener" in table.stdout, table.stdout
     os.killpg(scenario.pid, signal.SIGKILL)  # the coordinator, without its teardown
     wait_until(lambda: state() and not state().startswith("T"), 10,
                "robot1's host agent to continue the talker its dead coordinator paused")
