@@ -191,28 +191,28 @@ def tls_settings(directory: Path) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def between_hosts(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
-    """robot1 and robot2 both publish /chatter to a listener on base: a drop narrowed to
-    robot1's nodes cuts robot1's traffic only."""
+    """robot1 and robot2 (its host agent named "rover") both publish /chatter to a
+    listener on base: a drop narrowed to robot1's nodes cuts robot1's traffic only."""
     out = Path(args.listener_file)
-    for host in ("robot1", "robot2"):
+    for host in ("robot1", "rover"):
         wait(lambda h=host: h in coord.hosts.names(), 60, f"the host agent of {host}")
         coord.spawn([sys.executable, str(NODES / "talker.py"), "--prefix", host, "--name",
                      f"talker_{host}"], host=host)
     coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)])
-    coord.wait_for(["/talker_robot1", "/talker_robot2", "/listener"], timeout=60)
+    coord.wait_for(["/talker_robot1", "/talker_rover", "/listener"], timeout=60)
 
     def count(prefix: str) -> int:
         return sum(1 for data in received(out) if data.startswith(prefix + ":"))
-    wait(lambda: count("robot1") >= 10 and count("robot2") >= 10, 30,
+    wait(lambda: count("robot1") >= 10 and count("rover") >= 10, 30,
          "messages from both hosts at base")
     robot1 = coord.hosts.nodes("robot1")
     with faultplane.drop_messages("/chatter", 1.0, nodes=robot1) as cut:
         wait(lambda: cut.read_counters().dropped >= 5, 10, "5 drops")
-        before = (count("robot1"), count("robot2"))
+        before = (count("robot1"), count("rover"))
         wait(lambda: cut.read_counters().dropped >= 25, 10, "25 drops")
-        during = (count("robot1") - before[0], count("robot2") - before[1])
-    return {"robot1_nodes": robot1, "robot1_during": during[0], "robot2_during": during[1],
-            "ok": True}
+        during = (count("robot1") - before[0], count("rover") - before[1])
+    return {"robot1_nodes": robot1, "rover_nodes": coord.hosts.nodes("rover"),
+            "robot1_during": during[0], "rover_during": during[1], "ok": True}
 
 
 def remote_pause(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:

@@ -242,11 +242,12 @@ def test_a_drop_narrowed_to_one_hosts_nodes_cuts_that_host_only(
     scenario, session_file = start_scenario(rig, tmp_path, "between_hosts",
                                             "--listener-file", str(out))
     host_agent(rig, "robot1", session_file, tmp_path)
-    host_agent(rig, "robot2", session_file, tmp_path)
+    host_agent(rig, "robot2", session_file, tmp_path, "--name", "rover")
     result = finish(scenario, tmp_path)
     assert result["robot1_nodes"] == ["/talker_robot1"]
+    assert result["rover_nodes"] == ["/talker_rover"]  # --name: its processes' agents too
     assert result["robot1_during"] == 0
-    assert int(result["robot2_during"]) >= 10  # type: ignore[call-overload]
+    assert int(result["rover_during"]) >= 10  # type: ignore[call-overload]
 
 
 def test_pause_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: Path) -> None:
