@@ -206,13 +206,21 @@ def between_hosts(coord: faultplane.Coordinator, args: argparse.Namespace) -> di
     wait(lambda: count("robot1") >= 10 and count("rover") >= 10, 30,
          "messages from both hosts at base")
     robot1 = coord.hosts.nodes("robot1")
+    pid = next(a.pid for a in coord.agents() if "/talker_robot1" in a.nodes)
+    try:
+        with faultplane.drop_messages("/chatter", 1.0, pids=[pid]):
+            pids_refused = ""
+    except ValueError as exc:
+        pids_refused = str(exc)
     with faultplane.drop_messages("/chatter", 1.0, nodes=robot1) as cut:
         wait(lambda: cut.read_counters().dropped >= 5, 10, "5 drops")
         before = (count("robot1"), count("rover"))
         wait(lambda: cut.read_counters().dropped >= 25, 10, "25 drops")
         during = (count("robot1") - before[0], count("rover") - before[1])
     return {"robot1_nodes": robot1, "rover_nodes": coord.hosts.nodes("rover"),
-            "robot1_during": during[0], "rover_during": during[1], "ok": True}
+            "robot1_during": during[0], "rover_during": during[1],
+            "pids_refused": pids_refused, "installed_after": coord.installed_faults(),
+            "ok": True}
 
 
 def remote_pause(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:

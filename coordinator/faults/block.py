@@ -171,6 +171,7 @@ class FaultBlock(RunBlock):
     def __enter__(self) -> FaultHandle:
         coord = self.enter_once()
         self.check_target(coord)
+        self._check_pids_on_one_host(coord)
         self._check_limits(coord)
         # From here on the fault exists somewhere. Entry is a transaction: every way out
         # but the return (a refusal, a missing ack, KeyboardInterrupt, SystemExit, a test
@@ -186,6 +187,17 @@ class FaultBlock(RunBlock):
         except BaseException:
             self._roll_back(coord)
             raise
+
+    def _check_pids_on_one_host(self, coord: Coordinator) -> None:
+        """ValueError for ``pids=`` while agents are on several hosts: each host numbers
+        its own processes, so a pid would name a process on every one of them."""
+        if not self.spec.target_pids:
+            return
+        hosts = sorted({a.host for a in coord.agents() if a.host})
+        if len(hosts) > 1:
+            raise ValueError(f"pids= names processes by one host's numbering, and the run's "
+                             f"agents are on several hosts ({', '.join(hosts)}): narrow "
+                             f"with nodes= instead (coord.hosts.nodes(host))")
 
     def check_target(self, coord: Coordinator) -> None:
         """At entry: the fault's target exists (a topic here; a kind on services overrides)."""

@@ -248,6 +248,9 @@ def test_a_drop_narrowed_to_one_hosts_nodes_cuts_that_host_only(
     assert result["rover_nodes"] == ["/talker_rover"]  # --name: its processes' agents too
     assert result["robot1_during"] == 0
     assert int(result["rover_during"]) >= 10  # type: ignore[call-overload]
+    # pids= across hosts would name a process on every host: refused, nothing installed.
+    assert "agents are on several hosts (base, robot1, rover)" in str(result["pids_refused"])
+    assert all(ids == [] for ids in result["installed_after"].values())  # type: ignore[union-attr]
 
 
 def test_pause_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: Path) -> None:
