@@ -1,4 +1,4 @@
-"""pytest configuration of faultplane's own tests (the soak switch)."""
+"""pytest configuration of faultplane's own tests (the soak and multihost switches)."""
 
 from __future__ import annotations
 
