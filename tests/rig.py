@@ -154,11 +154,20 @@ class Host:
         for proc in reversed(self.processes):
             _end(proc)
         if self.init is not None:
-            if self.init_pid:
-                # PID 1 of the host: the kernel then kills every process left there.
+            # unshare --kill-child SIGKILLs the host's PID 1 when it ends, and the kernel
+            # then kills every process left there.
+            _end(self.init)
+            if self.init_pid and _is_init(self.init_pid):  # in case unshare could not
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(self.init_pid, signal.SIGKILL)
-            _end(self.init)
+
+
+def _is_init(pid: int) -> bool:
+    """Whether ``pid`` is still a host's init (not a pid reused since it ended)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes() == b"sleep\0infinity\0"
+    except OSError:
+        return False
 
 
 def _end(proc: subprocess.Popen[bytes]) -> None:
