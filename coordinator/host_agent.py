@@ -199,6 +199,11 @@ class HostAgent:
             with proc.oneshot():
                 status, created, cmdline = proc.status(), proc.create_time(), proc.cmdline()
         except psutil.NoSuchProcess:
+            # A child reaped by its supervisor a moment before it recorded the end: wait
+            # for the record (its return code), briefly.
+            if child is not None and run is not None and child.wait_run_end(run, 2.0):
+                return {"alive": False, "exited_at": run.ended_at,
+                        "returncode": run.returncode}
             return {"alive": False, "exited_at": time.time(), "returncode": None}
         if status == psutil.STATUS_ZOMBIE and run is None:
             return {"alive": False, "exited_at": time.time(), "returncode": None}
