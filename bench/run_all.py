@@ -43,6 +43,7 @@ BENCHMARKS = [
     ("capture", "bench_capture.py"),
     ("watch", "bench_watch.py"),
     ("report", "bench_report.py"),
+    ("multihost", "bench_multihost.py"),
     ("scale", "bench_scale.py"),
 ]
 TIMEOUT_S = {"quick": 300, "full": 900}

@@ -20,6 +20,7 @@ from typing import Any
 from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import (
     ChannelWorkers,
+    connect_auth,
     listen_auth,
     one_worker_runtime,
     peer_config,
@@ -34,6 +35,8 @@ FaultSetProvider = Callable[[], tuple[list[dict[str, Any]], dict[str, str]]]
 # How long a fault-set request waits for its agent's liveliness token to reach us: the
 # fault set is read only once the agent is known, so the installs sent after it name it.
 FAULT_SET_JOIN_WAIT_S = 1.0
+# How long a coordinator with a router waits for it at its start.
+ROUTER_WAIT_MS = 30000
 
 
 @dataclass
@@ -58,6 +61,24 @@ class AgentInfo:
     services: list[dict[str, Any]] = field(default_factory=list)
     # Action servers and clients (``role``: "server" or "client"; ``action``: the name).
     actions: list[dict[str, Any]] = field(default_factory=list)
+    # The agent's clock minus the coordinator's (seconds), within ``clock_uncertainty``:
+    # from the timestamps of its replies (see :meth:`note_clock`); None until measured.
+    clock_offset: float | None = None
+    clock_uncertainty: float = float("inf")
+
+    def note_clock(self, sent: float, received: float, replied: float) -> None:
+        """One round trip: a request sent at ``sent`` and answered at ``received`` (our
+        clock) by a reply the agent signed at ``replied`` (its clock). The reply was
+        signed within the round trip: its midpoint is within half of it. The tightest
+        round trip so far is kept."""
+        half = max(0.0, received - sent) / 2
+        if half < self.clock_uncertainty:
+            self.clock_offset = replied - (sent + half)
+            self.clock_uncertainty = half
+
+    def to_coordinator_time(self, agent_time: float) -> float:
+        """A ``time.time()`` of the agent's process, on the coordinator's clock."""
+        return agent_time - (self.clock_offset or 0.0)
 
     def update(self, body: dict[str, Any]) -> None:
         self.pid = int(body.get("pid", self.pid))
@@ -98,9 +119,12 @@ class ControlPlane:
     """The coordinator's Zenoh session and everything that runs on it."""
 
     def __init__(self, session_id: str, secret: bytes, listen: str, *, auth_file: str,
-                 tls: dict[str, Any] | None = None, events: EventBus | None = None) -> None:
+                 tls: dict[str, Any] | None = None, events: EventBus | None = None,
+                 router: str | None = None) -> None:
         """``auth_file``: the Zenoh user/password dictionary (``zenoh_link.auth_dictionary``);
-        ``events``: where agent joins, losses and agent events go."""
+        ``events``: where agent joins, losses and agent events go; ``router``: dial that
+        Zenoh router (``faultplane router``) instead of listening on ``listen``."""
+        self.router = router
         self.session_id = session_id
         self.events = events if events is not None else EventBus()
         self.listen = listen
@@ -124,9 +148,26 @@ class ControlPlane:
         import zenoh
 
         sid = self.session_id
+        if self.router is not None:  # agents meet us there: the router authenticates
+            config = peer_config(connect=[self.router], tls=self._tls,
+                                 auth=connect_auth(self._secret))
+            # A router forwards between a client and its peers, not between two peers
+            # that are not linked: the coordinator is its client (and waits for it).
+            config.insert_json5("mode", '"client"')
+            config.insert_json5("connect/timeout_ms", str(ROUTER_WAIT_MS))
+            config.insert_json5("connect/exit_on_failure", "true")
+        else:
+            config = peer_config(listen=[self.listen], tls=self._tls,
+                                 auth=listen_auth(self._auth_file))
         with one_worker_runtime():
-            self._session = session = zenoh.open(peer_config(
-                listen=[self.listen], tls=self._tls, auth=listen_auth(self._auth_file)))
+            try:
+                self._session = session = zenoh.open(config)
+            except Exception as exc:
+                if self.router is None:
+                    raise
+                raise RuntimeError(f"no router answered at {self.router} within "
+                                   f"{ROUTER_WAIT_MS / 1000:.0f} s (start `faultplane router` "
+                                   f"with the run's zenoh-auth): {exc}") from exc
         fifo = zenoh.handlers.FifoChannel
         tokens = session.liveliness().declare_subscriber(
             protocol.agent_tokens_selector(sid), fifo(1024), history=True)
@@ -220,13 +261,17 @@ class ControlPlane:
         session = self._session
         if session is None:
             return
+        sent = time.time()
         replies = session.get(protocol.agent_state_key(self.session_id, agent_id),
                               zenoh.handlers.FifoChannel(4), timeout=5.0)
         for reply in replies:
             if reply.ok is not None:
-                self._accept_state(agent_id, reply.ok.payload.to_bytes(), joined=True)
+                self._accept_state(agent_id, reply.ok.payload.to_bytes(), joined=True,
+                                   sent=sent)
 
-    def _accept_state(self, agent_id: str, payload: bytes, joined: bool = False) -> None:
+    def _accept_state(self, agent_id: str, payload: bytes, joined: bool = False,
+                      sent: float | None = None) -> None:
+        received = time.time()
         try:
             env = protocol.verify(self._secret, self.session_id, payload, max_age_s=None)
         except protocol.ProtocolError as exc:
@@ -240,6 +285,8 @@ class ControlPlane:
                 return
             first = not info.has_state
             info.update(env.body)
+            if sent is not None:  # the answer to our query: a clock sample
+                info.note_clock(sent, received, env.ts)
             self._cond.notify_all()
         if first:
             self.events.emit(AgentJoined(agent=agent_id, pid=info.pid, nodes=info.nodes))
@@ -258,7 +305,19 @@ class ControlPlane:
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator rejected an event: %s", exc)
             return
-        self.events.emit(agent_event(env.body))
+        body = env.body
+        when = body.get("time")
+        if isinstance(when, int | float) and not isinstance(when, bool):
+            body = dict(body, time=self.to_coordinator_time(str(body.get("agent", "")),
+                                                            float(when)))
+        self.events.emit(agent_event(body))
+
+    def to_coordinator_time(self, agent_id: str, agent_time: float) -> float:
+        """A time an agent stamped (its clock), on the coordinator's clock (as it is when
+        its offset is unknown)."""
+        with self._cond:
+            info = self._agents.get(agent_id) or self._lost.get(agent_id)
+        return agent_time if info is None else info.to_coordinator_time(agent_time)
 
     def _verified_query(self, query: Any, what: str) -> protocol.Envelope | None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -323,7 +382,7 @@ class ControlPlane:
 
         deadline = time.monotonic() + timeout
         acks: dict[str, dict[str, Any]] = {}
-        sent: set[str] = set()  # ids of this call's commands: the acks must answer one
+        sent: dict[str, float] = {}  # this call's command ids (acks answer one): send time
         selector = protocol.agent_command_key(self.session_id, "*")
         with self._cond:
             paused = set(self._paused)
@@ -346,7 +405,7 @@ class ControlPlane:
             first = False
             for key, recipients in targets:
                 msg_id = protocol.new_message_id()
-                sent.add(msg_id)
+                sent[msg_id] = time.time()
                 payload = protocol.sign(self._secret, self.session_id, kind, body,
                                         msg_id=msg_id, to=recipients)
                 replies = session.get(key, zenoh.handlers.FifoChannel(1024), payload=payload,
@@ -369,7 +428,7 @@ class ControlPlane:
                     # that does not name it (it gets the fault set when it joins).
                     if agent in expected:
                         acks[agent] = env.body
-                        self._note_ack(agent, env.body)
+                        self._note_ack(agent, env.body, sent.get(env.re or ""), env.ts)
             pending = expected - set(acks) - self._lost_now(expected)
             if pending:
                 # Do not spin: an agent that is still connecting gets a moment.
@@ -382,15 +441,61 @@ class ControlPlane:
         """:meth:`command` to every agent known now, waiting for each."""
         return self.command(kind, body, self.agent_ids(), timeout)
 
-    def _note_ack(self, agent_id: str, body: dict[str, Any]) -> None:
+    def _note_ack(self, agent_id: str, body: dict[str, Any], sent: float | None = None,
+                  replied: float = 0.0) -> None:
         # An ack of a change carries the agent's faults: agents publish no state after
         # a command (that publication cost every agent and the coordinator as much again).
-        if "faults" in body:
-            with self._cond:
-                info = self._agents.get(agent_id)
-                if info is not None:
-                    info.update_faults(body)
+        received = time.time()
+        with self._cond:
+            info = self._agents.get(agent_id)
+            if info is None:
+                return
+            if "faults" in body:
+                info.update_faults(body)
+            if sent is not None:
+                info.note_clock(sent, received, replied)
 
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:
             return {a for a in expected if a not in self._agents}
+
+    # ------------------------------------------------------------------ requests
+    def request(self, key: str, kind: str, body: dict[str, Any], *, to: list[str],
+                timeout: float) -> list[protocol.Envelope]:
+        """One signed query of ``kind`` to ``key`` naming ``to``; the verified replies
+        that answer it (none if nobody serves ``key`` now: a get then returns at once).
+        Used for the host agents (coordinator/hosts.py)."""
+        import zenoh
+
+        session = self._session
+        if session is None:
+            raise RuntimeError("the coordinator's control plane is closed")
+        msg_id = protocol.new_message_id()
+        payload = protocol.sign(self._secret, self.session_id, kind, body, msg_id=msg_id, to=to)
+        replies = session.get(key, zenoh.handlers.FifoChannel(64), payload=payload,
+                              target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE,
+                              timeout=max(0.05, timeout))
+        answers = []
+        for reply in replies:
+            sample = reply.ok if reply.ok is not None else reply.err
+            if sample is None:
+                continue
+            try:
+                answers.append(protocol.verify(self._secret, self.session_id,
+                                               sample.payload.to_bytes(), max_age_s=None,
+                                               reply_to={msg_id}))
+            except protocol.ProtocolError as exc:
+                log.warning("faultplane coordinator rejected a reply to %s: %s", kind, exc)
+        return answers
+
+    def live_tokens(self, selector: str, timeout: float = 2.0) -> list[str]:
+        """The keys of the liveliness tokens matching ``selector`` now."""
+        session = self._session
+        if session is None:
+            return []
+        import zenoh
+
+        replies = session.liveliness().get(selector, zenoh.handlers.FifoChannel(64),
+                                           timeout=timeout)
+        return [str(r.ok.key_expr) for r in replies if r.ok is not None]

@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, overload
 
 import faultplane_agent
 from faultplane_agent import native as native_layer
@@ -36,6 +36,7 @@ from .errors import ChildExitedError
 from .events import Event, EventBus, Listener
 from .fault_set import FaultSet
 from .graph import GraphView, poll_graph
+from .hosts import Hosts, RemoteChild
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
 from .native_relay import NativeRelay, relay_environment
@@ -213,6 +214,10 @@ class Coordinator:
             written to ``<run_dir>/tls.json`` and handed to children as
             ``FAULTPLANE_TLS_CONFIG``.
         ack_timeout: bound in seconds of each install/removal barrier.
+        router: a Zenoh router's endpoint (``faultplane router``): the coordinator dials
+            it instead of listening, and it is the endpoint agents are given (the router
+            must accept the run's password: start it with the run's session file). Not
+            with ``listen``.
     """
 
     def __init__(self, *, listen: str | None = None, domain_id: int | None = None,
@@ -220,7 +225,7 @@ class Coordinator:
                  in_process_agent: bool = True, transport: str = "udp",
                  ack_timeout: float = 10.0, discovery_range: str = "LOCALHOST",
                  tls: dict[str, Any] | None = None,
-                 agent_tls: dict[str, Any] | None = None) -> None:
+                 agent_tls: dict[str, Any] | None = None, router: str | None = None) -> None:
         for name, value in (("tls", tls), ("agent_tls", agent_tls)):
             if value is not None and not isinstance(value, dict):
                 raise TypeError(f"{name} must be a dict of transport.link.tls settings")
@@ -235,6 +240,14 @@ class Coordinator:
         self.discovery_range = discovery_range
         if not ack_timeout > 0:
             raise ValueError(f"ack_timeout must be > 0, got {ack_timeout!r}")
+        if router is not None:
+            from faultplane_agent.zenoh_link import check_endpoint
+
+            check_endpoint(router, what="router endpoint")
+            if listen is not None:
+                raise ValueError("router and listen exclude each other: with a router the "
+                                 "coordinator dials it and listens nowhere")
+        self.router = router
         self._requested_listen = listen
         self._requested_domain = domain_id
         self._requested_run_dir = Path(run_dir) if run_dir is not None else None
@@ -250,6 +263,7 @@ class Coordinator:
         self._launcher: Launcher | None = None
         self._relay: NativeRelay | None = None  # started with the first native child
         self._relay_lock = threading.Lock()
+        self._hosts: Hosts | None = None
         self._domain: _DomainReservation | None = None
         self._run_environment: dict[str, str] = {}
         self._fault_set: FaultSet | None = None
@@ -329,16 +343,17 @@ class Coordinator:
         last_error: Exception | None = None
         for _ in range(5):  # a free port can be taken between probing and listening
             scheme = "tls" if self.tls else "tcp"
-            listen = self._requested_listen or f"{scheme}/127.0.0.1:{_free_loopback_port()}"
+            listen = (self.router or self._requested_listen
+                      or f"{scheme}/127.0.0.1:{_free_loopback_port()}")
             control = ControlPlane(self.session_id, self._secret, listen,
                                    auth_file=str(self.auth_file), tls=self.tls,
-                                   events=self.events)
+                                   events=self.events, router=self.router)
             try:
                 control.start()
             except Exception as exc:
                 last_error = exc
                 control.close()
-                if self._requested_listen:
+                if self._requested_listen or self.router:
                     break
                 continue
             self._control, self.endpoint = control, listen
@@ -400,6 +415,8 @@ class Coordinator:
                 log.exception("faultplane: closing %r at stop failed", close)
 
     def _end_children(self) -> None:
+        if self._hosts is not None:
+            self._hosts.stop_children()
         if self._launcher is not None:
             self._launcher.stop_all()
 
@@ -541,10 +558,23 @@ class Coordinator:
             return self._relay
 
     # ------------------------------------------------------------------ processes
+    @overload
+    def spawn(self, argv: Sequence[str], *, name: str | None = ..., respawn: bool = ...,
+              respawn_delay: float = ..., agent: bool = ..., native: bool = ...,
+              env: Mapping[str, str] | None = ..., inherit_env: bool = ...,
+              cwd: str | os.PathLike[str] | None = ..., host: None = ...) -> ChildProcess: ...
+
+    @overload
+    def spawn(self, argv: Sequence[str], *, name: str | None = ..., respawn: bool = ...,
+              respawn_delay: float = ..., agent: bool = ..., native: bool = ...,
+              env: Mapping[str, str] | None = ..., inherit_env: bool = ...,
+              cwd: str | os.PathLike[str] | None = ..., host: str) -> RemoteChild: ...
+
     def spawn(self, argv: Sequence[str], *, name: str | None = None, respawn: bool = False,
               respawn_delay: float = 1.0, agent: bool = True, native: bool = False,
               env: Mapping[str, str] | None = None, inherit_env: bool = True,
-              cwd: str | os.PathLike[str] | None = None) -> ChildProcess:
+              cwd: str | os.PathLike[str] | None = None,
+              host: str | None = None) -> ChildProcess | RemoteChild:
         """Start ``argv`` as a child of this run (with an agent unless ``agent=False``).
 
         ``env`` adds to (or overrides) this process's environment; with
@@ -555,6 +585,12 @@ class Coordinator:
         ``respawn_delay`` seconds after each exit, like launch_ros ``Node(respawn=True)``;
         every run gets an agent and the active faults. With ``native=True`` the child runs
         on rmw_faultplane (:meth:`env`): any executable on rcl, a C or C++ node too.
+
+        ``host``: start it on that host instead, through its host agent (``faultplane
+        host``, see docs/integration.md): with the run's environment there (``env`` adds
+        to the host agent's; ``inherit_env`` does not apply), ended at the stop; returns a
+        :class:`~faultplane.hosts.RemoteChild`. :class:`~faultplane.hosts.HostUnavailable`
+        if no host agent of that name answers within 10 s.
         """
         self._require_started()
         assert self._launcher is not None
@@ -562,6 +598,11 @@ class Coordinator:
             raise TypeError(f"env must be a mapping of str to str, got {type(env).__name__}")
         if not isinstance(inherit_env, bool):
             raise TypeError(f"inherit_env must be a bool, got {type(inherit_env).__name__}")
+        if host is not None:
+            protocol.check_host_name(host)
+            return self.hosts.spawn(host, argv, name=name, respawn=respawn,
+                                    respawn_delay=respawn_delay, agent=agent, env=env,
+                                    cwd=None if cwd is None else os.fspath(cwd))
         base = {**os.environ, **(env or {})} if inherit_env else dict(env or {})
         return self._launcher.spawn(argv, self.env(base, agent=agent, native=native),
                                     name=name, respawn=respawn, respawn_delay=respawn_delay,
@@ -570,6 +611,14 @@ class Coordinator:
     def children(self) -> list[ChildProcess]:
         """Every child this coordinator started (with their runs)."""
         return self._launcher.children() if self._launcher is not None else []
+
+    @property
+    def hosts(self) -> Hosts:
+        """The run's host agents (``faultplane host`` on other machines)."""
+        self._require_started()
+        if self._hosts is None:
+            self._hosts = Hosts(self.control)
+        return self._hosts
 
     @property
     def launcher(self) -> Launcher:
@@ -767,7 +816,9 @@ class Coordinator:
                         "services": a.services,
                         "faults": [status.installed_fault(f, acks.get(a.agent_id))
                                    for f in a.faults],
-                        "in_process": a.in_process} for a in agents],
+                        "in_process": a.in_process, "clock_offset": a.clock_offset,
+                        "clock_uncertainty": (a.clock_uncertainty if a.clock_offset is not None
+                                              else None)} for a in agents],
             "children": [{"name": c.name, "pid": c.pid, "running": c.is_running(),
                           "restarts": c.restarts, "log": str(c.log_path)}
                          for c in self.children()],

@@ -1,4 +1,4 @@
-"""pytest configuration of faultplane's own tests (the soak switch, the shim switch).
+"""pytest configuration of faultplane's own tests (the soak, multihost and shim switches).
 
 ``FAULTPLANE_TEST_ON_SHIM=1`` puts every child a coordinator starts on rmw_faultplane as
 well, forwarding only (the Python agents keep their work): .ci/run's transparency step
@@ -40,12 +40,20 @@ def children_on_the_shim(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--run-soak", action="store_true", help="also run the long soak tests")
+    parser.addoption("--run-multihost", action="store_true",
+                     help="also run the multi-host rig tests (root: network namespaces)")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not config.getoption("--run-multihost"):
+        multihost = pytest.mark.skip(reason="multihost rig test: run with --run-multihost")
+        for item in items:
+            if item.get_closest_marker("multihost") is not None:
+                item.add_marker(multihost)
     if config.getoption("--run-soak"):
         return
     skip = pytest.mark.skip(reason="soak test: run with --run-soak")
     for item in items:
         if "soak" in item.keywords:
             item.add_marker(skip)
+
