@@ -4,9 +4,10 @@ Starts the four robot processes (lidar driver, odometry, controller, safety watc
 runs each safety requirement with its fault while recording everything to one MCAP file,
 and ends with two tables: the requirements (expected, observed, pass/fail, time to
 reaction) and the effect of each topic fault on /scan (rate before, during: over the whole
-block, from its entry barrier to its exit, after). The watches of /cmd_vel and /scan are
-``faultplane.watch``es; the verdicts are ``faultplane.reaction`` / ``recovery``, recorded
-on the MCAP file's timeline.
+block, from its entry barrier to its exit, after), then writes the run's HTML report
+(``faultplane.report.render_report``) next to the MCAP file and prints both paths. The
+watches of /cmd_vel and /scan are ``faultplane.watch``es; the verdicts are
+``faultplane.reaction`` / ``recovery``, recorded on the MCAP file's timeline.
 
     python examples/demo.py            # exit status 0 when every requirement passed
 """
@@ -36,6 +37,7 @@ from faultplane import (
     corrupt_topic,
     delay_messages,
     drop_messages,
+    jump_clock,
     kill_node,
     launch,
     mcap_capture,
@@ -43,6 +45,7 @@ from faultplane import (
     recovery,
     watch,
 )
+from faultplane.report import ReportError, render_report
 
 # After a respawn, DDS discovery of the new driver by the controller and the watchdog
 # takes 1-2 s on a loaded 2-core machine: the requirement allows 3 s.
@@ -151,6 +154,15 @@ def dock_step() -> Outcome:
                    passed, outcome[1] if outcome else None)
 
 
+def clock_step(robot: Robot) -> Outcome:
+    # Scans stamped 2 s in the past are stale to the watchdog, whatever their arrival.
+    with jump_clock(DRIVER, -2.0) as behind:
+        observed, passed, reaction_s = stops_within(0.5)(robot, behind)
+    return Outcome("stops within 500 ms when the lidar's clock falls 2 s behind",
+                   "jump_clock /lidar_driver -2 s", "stop ≤ 500 ms", observed, passed,
+                   reaction_s)
+
+
 def campaign(robot: Robot) -> list[tuple[str, Callable[[], Outcome]]]:
     return [
         ("drives when all is well", lambda: Outcome(
@@ -170,11 +182,12 @@ def campaign(robot: Robot) -> list[tuple[str, Callable[[], Outcome]]]:
             "moving ≥ 90 % of 3 s", lambda: drop_messages("/scan", 0.3, seed=7),
             keeps_moving)),
         ("driver killed", lambda: kill_step(robot)),
+        ("lidar clock behind", lambda: clock_step(robot)),
         ("dock silent", dock_step),
     ]
 
 
-def render(console: Console, outcomes: list[Outcome], mcap: Path) -> None:
+def render(console: Console, outcomes: list[Outcome], mcap: Path, report: Path | None) -> None:
     table = Table(title="safety requirements under faults")
     for column in ("requirement", "fault", "expected", "observed", "result", "reaction"):
         table.add_column(column)
@@ -192,6 +205,8 @@ def render(console: Console, outcomes: list[Outcome], mcap: Path) -> None:
             effects.add_row(o.fault, *(f"{r:.1f}" for r in o.scan_rates), o.counters)
     console.print(effects)
     console.print(f"MCAP recording of the run: [bold]{mcap}[/bold]")
+    if report is not None:
+        console.print(f"report of the run (open it in a browser): [bold]{report}[/bold]")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -223,8 +238,13 @@ def main(argv: list[str] | None = None) -> int:
                     with contextlib.suppress(TimeoutError):
                         cmd_vel.first(moving, after=time.time(), timeout=10)
                     progress.advance(task)
-    render(console, outcomes, mcap)
-    return 0 if all(o.passed for o in outcomes) else 1
+    try:
+        report: Path | None = render_report(mcap, run_dir / "report.html")
+    except ReportError as exc:
+        console.print(f"[red]no report: {exc}[/red]")
+        report = None
+    render(console, outcomes, mcap, report)
+    return 0 if all(o.passed for o in outcomes) and report is not None else 1
 
 
 if __name__ == "__main__":
