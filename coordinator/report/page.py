@@ -97,7 +97,11 @@ def _faults_section(run: RunData) -> str:
     kinds = [b.kind for b in run.bands]
     rows = []
     for b in run.bands:
-        counters = ", ".join(f"{k} {v}" for k, v in b.counters.items()) or \
+        # The counters that moved (every kind's names are listed, most stay 0); seen last.
+        moved = [(k, v) for k, v in b.counters.items() if v and k != "seen"]
+        if b.counters:
+            moved.append(("seen", b.counters.get("seen", 0)))
+        counters = ", ".join(f"{k} {v}" for k, v in moved) or \
             ("(still installed at the end)" if b.open_at_end else "-")
         rows.append([
             f'<span class="swatch" style="background:{kind_colour(b.kind, kinds)}"></span>'
