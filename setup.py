@@ -54,14 +54,19 @@ class BuildNative(build_ext):
             return os.path.join(*fullname.split("."))[: -len(LIBRARY)] + LIBRARY + ".so"
         return str(super().get_ext_filename(fullname))
 
-    def build_extension(self, ext: Extension) -> None:
-        prefix = find_prefix()
-        if prefix is None:
+    def run(self) -> None:
+        if find_prefix() is None:
             print(f"warning: faultplane: no rmw headers in {', '.join(map(str, ros_prefixes()))}"
                   f": {LIBRARY} not built (native processes cannot be faulted until "
                   f"`pip install -e .` runs again with the ROS wheels installed)",
                   file=sys.stderr)
-            return
+            # Nothing built, so nothing for an (editable) install to copy.
+            self.extensions = []
+        super().run()
+
+    def build_extension(self, ext: Extension) -> None:
+        prefix = find_prefix()
+        assert prefix is not None  # run() leaves no extension to build without it
         generated = Path(self.build_temp) / "generated"
         subprocess.run([sys.executable, str(NATIVE / "generate_forwarding.py"),
                         str(prefix / "include"), str(prefix / "lib" / "librmw.so"),
