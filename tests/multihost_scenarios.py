@@ -261,7 +261,7 @@ def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> di
 def split_robot(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
     """The example robot across two hosts: the lidar driver (respawned) and odometry on
     robot1, the controller and the watchdog here on base; two of its requirements."""
-    from examples.robot.graph import DRIVER, RobotProbe, robot_graph
+    from examples.robot.graph import DRIVER, moving, robot_graph, stopped
 
     wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
     for process in robot_graph():
@@ -271,21 +271,15 @@ def split_robot(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict
                     **({"host": "robot1"} if on_robot else {}))
     agents = coord.wait_for(["/lidar_driver", "/odometry", "/controller", "/safety_watchdog"],
                             timeout=90)
-    probe = RobotProbe(coord)
-    try:
-        if not probe.wait_moving(30):
-            raise AssertionError("the split robot never started driving")
-        with faultplane.drop_messages("/scan", 1.0):
-            stop_after_drop = probe.time_to_stop(time.monotonic(), timeout=2.0)
-        probe.wait_moving(30)
+    with faultplane.watch("/cmd_vel") as cmd_vel:
+        cmd_vel.first(moving, timeout=30)
+        with faultplane.drop_messages("/scan", 1.0) as lost:
+            stop_after_drop = faultplane.reaction(cmd_vel, stopped, to=lost, within=2.0)
+        cmd_vel.first(moving, after=time.time(), timeout=30)
         with faultplane.kill_node(DRIVER, expect_respawn=True) as killed:
-            stop_after_kill = probe.time_to_stop(time.monotonic(), timeout=2.0)
-            probe.wait(lambda: killed.respawned_at is not None, timeout=15)
-            assert killed.respawned_at is not None, "the driver never came back"
-            back = time.monotonic() - (time.time() - killed.respawned_at)
-            recovery = probe.time_to_move(back, timeout=5.0)
-    finally:
-        probe.close()
+            stop_after_kill = faultplane.reaction(cmd_vel, stopped, to=killed, within=2.0)
+        assert killed.respawned_at is not None, "the driver never came back"
+        recovery = faultplane.recovery(cmd_vel, moving, after=killed, within=5.0)
     return {"hosts": {n: a.host for a in agents for n in a.nodes},
             "stop_after_drop": stop_after_drop, "stop_after_kill": stop_after_kill,
             "recovery": recovery, "evidence": killed.respawn_evidence, "ok": True}

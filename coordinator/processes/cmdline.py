@@ -12,15 +12,9 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from ..graph import fully_qualified
 from ..names import validate_node_name
-
-#CROSS_CMDLINE
-
-if TYPE_CHECKING:
-    pass
 
 log = logging.getLogger("faultplane.kill")
 
