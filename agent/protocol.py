@@ -381,6 +381,7 @@ CMD_SIGNAL = "signal"            # a signal to a process of the host
 CMD_PROCESS = "process"          # a process's state (alive, status, create time, exit)
 CMD_STOP_CHILDREN = "stop_children"  # end what this run started on the host
 CMD_CLOCK = "clock"              # the host's time.time(), for the clock offset
+CMD_FIND_NODE = "find_node"      # the host's processes whose command line names a node
 # agent -> coordinator
 MSG_ACK = "ack"
 MSG_STATE = "state"

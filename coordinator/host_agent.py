@@ -5,8 +5,10 @@ secret, TLS when the session file names settings; every command signed and addre
 this host) and does on its host what the coordinator does on its own: starts processes
 with the run's environment (``Coordinator.spawn(argv, host=...)``), respawns them, signals
 them and reports their state with psutil (``kill_node``, ``pause_node`` on a node of this
-host), ends them when the coordinator stops or when this agent exits, and answers clock
-probes (the host's offset from the coordinator's clock).
+host), scans this host's processes for a node without an agent (the coordinator's psutil
+scan, :func:`~.processes.lookup.scan_processes`, run here), ends them when the
+coordinator stops or when this agent exits, and answers clock probes (the host's offset
+from the coordinator's clock).
 
 A lost coordinator link does not end the processes (a cut link comes back; the node
 agents revert their faults on their own); the coordinator's ``stop_children`` does, as
@@ -33,6 +35,8 @@ from faultplane_agent import protocol
 from faultplane_agent.zenoh_link import ChannelWorkers, connect_auth, peer_config
 
 from .launcher import ChildProcess, Launcher
+from .names import validate_node_name
+from .processes.lookup import process_domain_value, scan_processes
 from .processes.stops import threads_stopped
 
 log = logging.getLogger("faultplane.host_agent")
@@ -55,6 +59,8 @@ class HostAgent:
         self._child_env = dict(child_env, **{protocol.ENV_HOST_NAME: self.name})
         plain = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE_")}
         self._graph_env = dict(plain, **graph_env, **{protocol.ENV_HOST_NAME: self.name})
+        # The run's ROS domain, as this host's nodes get it: what a scan for a node matches.
+        self.domain_id = process_domain_value(self._graph_env.get("ROS_DOMAIN_ID")) or 0
         self.log_dir = log_dir or Path(tempfile.mkdtemp(prefix=f"faultplane-host-{name}-"))
         self._launcher = Launcher(self.log_dir)
         self._launcher_lock = threading.Lock()
@@ -153,6 +159,8 @@ class HostAgent:
             return {}
         if kind == protocol.CMD_CLOCK:
             return {}  # the reply's ``time`` is the answer
+        if kind == protocol.CMD_FIND_NODE:
+            return self.find_node(body)
         raise ValueError(f"unknown host command {kind!r}")
 
     def _spawn(self, body: dict[str, Any]) -> dict[str, Any]:
@@ -171,6 +179,31 @@ class HostAgent:
                                          respawn_delay=float(body.get("respawn_delay", 1.0)),
                                          cwd=body.get("cwd"), agent=agent)
         return {"pid": child.pid, "name": child.name, "log": str(child.log_path)}
+
+    def find_node(self, body: dict[str, Any]) -> dict[str, Any]:
+        """This host's live processes whose command line names node ``name`` (in the run's
+        domain, without ``exclude``; ``created_after``: a ``time.time()`` of this host),
+        with the names their command lines give them: the coordinator's own psutil scan,
+        for a node without an agent on this host."""
+        name = validate_node_name(body.get("name"))
+        exclude = body.get("exclude") or []
+        if not (isinstance(exclude, list) and all(
+                isinstance(p, int) and not isinstance(p, bool) for p in exclude)):
+            raise TypeError("exclude must be a list of pids")
+        created_after = body.get("created_after")
+        if created_after is not None and (isinstance(created_after, bool)
+                                          or not isinstance(created_after, int | float)):
+            raise TypeError("created_after must be a time.time() or null")
+        same = body.get("same_cmdline")
+        if same is not None and not (isinstance(same, list)
+                                     and all(isinstance(a, str) for a in same)):
+            raise TypeError("same_cmdline must be a list of strings or null")
+        hits = scan_processes(name, self.domain_id, exclude=exclude,
+                              created_after=created_after, same_cmdline=same)
+        return {"processes": [
+            {"pid": hit.process.pid, "create_time": hit.create_time, "cmdline": hit.cmdline,
+             "explicit": sorted(hit.names.explicit), "implicit": sorted(hit.names.implicit)}
+            for hit in hits]}
 
     def _child(self, pid: int) -> ChildProcess | None:
         with self._launcher_lock:

@@ -5,7 +5,8 @@ see coordinator/host_agent.py for what each does there), retrying while the host
 not connected yet, and measures each host's clock offset. :class:`RemoteChild` is a process
 a host agent started for ``Coordinator.spawn(argv, host=...)``; :class:`RemoteProcess` is
 a process of another host as ``kill_node`` and ``pause_node`` act on it: the psutil calls
-they make, answered by that host's agent (with psutil there).
+they make, answered by that host's agent (with psutil there); :meth:`Hosts.find_node` is
+the psutil scan for a node without an agent, run there.
 
 Clocks: a host agent stamps every reply with its ``time.time()``; :meth:`Hosts.clock`
 takes the reply of the shortest round trip of a few probes, and its offset (host clock
@@ -20,15 +21,18 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import psutil
 
 from faultplane_agent import protocol
 
 from .control import ControlPlane
+
+if TYPE_CHECKING:
+    from .processes.lookup import CmdlineMatch
 
 log = logging.getLogger("faultplane.hosts")
 
@@ -149,6 +153,34 @@ class Hosts:
             raise RuntimeError(f"host {host} could not start {argv[0]}: {reply.get('error')}")
         return RemoteChild(self, host, str(reply["name"]), int(reply["pid"]), list(argv),
                            str(reply.get("log", "")))
+
+    def find_node(self, host: str, name: str, *, exclude: Iterable[int] = (),
+                  created_after: float | None = None,
+                  same_cmdline: Sequence[str] | None = None) -> list[CmdlineMatch]:
+        """``scan_processes`` on ``host``, by its host agent: the live processes there whose
+        command line names node ``name`` (in the run's domain; ``exclude``: pids of that
+        host). ``created_after`` and the hits' ``create_time`` are on the coordinator's
+        clock; each hit's ``process`` is a :class:`RemoteProcess`."""
+        # Imported here: the processes package imports this module (HostUnavailable).
+        from .processes.cmdline import CmdlineNames
+        from .processes.lookup import CmdlineMatch
+
+        clock = self.clock(host) if created_after is not None else None
+        reply = self.command(host, protocol.CMD_FIND_NODE, {
+            "name": name, "exclude": sorted(exclude),
+            "created_after": None if clock is None or created_after is None
+            else created_after + clock.offset,
+            "same_cmdline": None if same_cmdline is None else list(same_cmdline)})
+        if not reply.get("ok"):
+            raise RuntimeError(f"host {host} could not look for node {name}: "
+                               f"{reply.get('error')}")
+        clock = clock or self.clock(host)
+        return [CmdlineMatch(self.process(host, int(hit["pid"])),
+                             clock.to_coordinator(float(hit["create_time"])),
+                             [str(a) for a in hit["cmdline"]],
+                             CmdlineNames(frozenset(hit["explicit"]),
+                                          frozenset(hit["implicit"])))
+                for hit in reply.get("processes", [])]
 
     def process(self, host: str, pid: int) -> RemoteProcess:
         return RemoteProcess(self, host, pid)

@@ -244,6 +244,45 @@ def remote_pause(coord: faultplane.Coordinator, args: argparse.Namespace) -> dic
             "ok": True}
 
 
+def remote_without_agent(coord: faultplane.Coordinator,
+                         args: argparse.Namespace) -> dict[str, Any]:
+    """A talker without an agent on robot1 (respawned by its host agent), found there by
+    the host agent's psutil scan: pause_node silences it at base's listener and resumes it
+    at exit; kill_node sees its respawn through that scan and the graph."""
+    out = Path(args.listener_file)
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    talker = coord.spawn([sys.executable, str(NODES / "talker.py"), "--stamp"],
+                         host="robot1", agent=False, respawn=True, respawn_delay=0.5)
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)])
+    coord.wait_for(["/listener"], timeout=60)
+    coord.wait_for_graph(["/talker"], timeout=60)
+    wait(lambda: len(received(out)) >= 10, 30, "10 messages at the listener")
+
+    def published_after(ns: int) -> list[str]:  # data is "<n>:<publish ns>"
+        return [d for d in received(out) if int(d.split(":")[1]) > ns]
+
+    with faultplane.pause_node("/talker") as paused:
+        assert paused.paused_at is not None
+        paused_ns = int(paused.paused_at * 1e9)
+        quiet_until = time.monotonic() + 1.0  # a window: silence has no event to wait for
+        wait(lambda: published_after(paused_ns) or time.monotonic() > quiet_until, 5,
+             "the silence window at the listener")
+        during_pause = len(published_after(paused_ns))
+        status_paused = coord.hosts.process("robot1", talker.pid).status()
+    wait(lambda: len(published_after(paused_ns)) >= 10, 15, "messages after the resume")
+    with faultplane.kill_node("/talker", signal.SIGKILL, expect_respawn=True,
+                              respawn_timeout=30) as killed:
+        pass
+    return {"talker_pid": talker.pid, "paused_pid": paused.pid, "paused_host_source":
+            paused.source, "during_pause": during_pause, "status_paused": status_paused,
+            "resumed": paused.resumed_at is not None, "killed_pid": killed.pid,
+            "source": killed.source, "returncode": killed.returncode,
+            "respawned": killed.respawned, "respawned_pid": killed.respawned_pid,
+            "evidence": killed.respawn_evidence, "visibility": killed.respawn_visibility,
+            "respawn_started_at": killed.respawn_started_at, "exited_at": killed.exited_at,
+            "latency": killed.respawn_latency, "ok": True}
+
+
 def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
     """pause_node of robot1's talker, then wait for the test to SIGKILL this process."""
     wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
@@ -295,6 +334,7 @@ SCENARIOS: dict[str, Scenario] = {"split_robot": split_robot, "pause_and_die": p
     "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
     "through_router": through_router, "mutual_tls": mutual_tls,
     "between_hosts": between_hosts, "remote_pause": remote_pause,
+    "remote_without_agent": remote_without_agent,
 }
 
 

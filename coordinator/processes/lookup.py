@@ -1,10 +1,10 @@
-"""Node -> the one live process of this host that hosts it (agents, children, psutil).
+"""Node -> the one live process that hosts it (agents, children, psutil, host agents).
 
 :func:`find_node_process` tries the agent registry first, then the coordinator's
 children, then a psutil scan of this host's processes (same ROS domain) whose command line
-names the node. More than one live process is an :class:`AmbiguousNodeError`, never a
-guess. :func:`graph_pids` reads which processes the ROS graph lists a node in (Fast DDS
-GIDs).
+names the node, then that scan on the other hosts (their host agents). More than one
+live process is an :class:`AmbiguousNodeError`, never a guess. :func:`graph_pids` reads
+which processes the ROS graph lists a node in (Fast DDS GIDs).
 """
 
 from __future__ import annotations
@@ -116,9 +116,14 @@ def _cmdline(proc: psutil.Process) -> list[str]:
 def process_domain(proc: psutil.Process) -> int | None:
     """The ROS_DOMAIN_ID ``proc`` runs in (0 if unset), None if its environment is unreadable."""
     try:
-        value = proc.environ().get("ROS_DOMAIN_ID", "").strip()
+        return process_domain_value(proc.environ().get("ROS_DOMAIN_ID"))
     except psutil.Error:
         return None
+
+
+def process_domain_value(value: str | None) -> int | None:
+    """The domain a ROS_DOMAIN_ID value means (0 if unset or empty), None if it is no number."""
+    value = (value or "").strip()
     if not value:
         return 0
     try:
@@ -176,10 +181,13 @@ def scan_processes(name: str, domain_id: int, *, exclude: Iterable[int] = (),
 
 
 def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
-    """The live process on this host that hosts node ``name``, or None if none does.
+    """The live process that hosts node ``name``, or None if none does.
 
-    Sources, in this order: the agent registry (an agent reports its process's nodes),
-    the coordinator's children, a psutil scan of this host (see :func:`scan_processes`).
+    Sources, in this order: the agent registry (an agent reports its process's nodes; one
+    on another host is reached through that host's agent), the coordinator's children, a
+    psutil scan of this host (see :func:`scan_processes`), and, when this host has no
+    candidate, the same scan on every host whose host agent is connected
+    (``Hosts.find_node``: ``HostProcess.host`` says which).
     Every source is consulted, so that two live processes hosting the name are an
     :class:`AmbiguousNodeError` listing both, not a guess; the first source that names a
     pid is the one reported. Command lines that name the node explicitly (``__node:=``)
@@ -187,8 +195,8 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
     Processes with an agent are judged by the agent's report alone.
 
     Raises RuntimeError if the node lives in this very process (the test process; without
-    an in-process agent the graph's GIDs tell, see :func:`graph_pids`) or only on another
-    host (it cannot be signalled from here).
+    an in-process agent the graph's GIDs tell, see :func:`graph_pids`) or only in an
+    agent's process on another host without a host agent (it cannot be signalled).
     """
     validate_node_name(name)
     me = os.getpid()
@@ -203,6 +211,8 @@ def find_node_process(coord: Coordinator, name: str) -> HostProcess | None:
             source="cmdline" if table is explicit else "executable", cmdline=hit.cmdline,
             nodes=sorted(hit.names.explicit or hit.names.implicit), process=hit.process,
             child=coord.launcher.child_by_pid(hit.process.pid)))
+    if not any(c.host is None for table in (explicit, implicit) for c in table.values()):
+        _from_host_agents(coord, name, explicit, implicit)
     for table in (explicit, implicit):
         if table:
             return _only_candidate(name, table, me)
@@ -260,6 +270,23 @@ def remote_host_process(coord: Coordinator, agent: AgentInfo) -> HostProcess:
                        agent_id=agent.agent_id, host=agent.host)
 
 
+def _from_host_agents(coord: Coordinator, name: str, explicit: dict[int, HostProcess],
+                      implicit: dict[int, HostProcess]) -> None:
+    """Add the processes of other hosts whose command line names ``name``: each connected
+    host agent's psutil scan there, without the pids of that host's agents (their reports
+    are the truth about them)."""
+    agents = coord.agents()
+    for host in coord.hosts.names():
+        agent_pids = [a.pid for a in agents if a.host == host]
+        for hit in coord.hosts.find_node(host, name, exclude=agent_pids):
+            table = explicit if name in hit.names.explicit else implicit
+            table[-len(table) - 1] = HostProcess(  # keys below 0: not this host's pids
+                pid=hit.process.pid, create_time=hit.create_time,
+                source="cmdline" if table is explicit else "executable",
+                cmdline=hit.cmdline, nodes=sorted(hit.names.explicit or hit.names.implicit),
+                process=hit.process, host=host)
+
+
 def _from_children(coord: Coordinator, name: str, explicit: dict[int, HostProcess],
                    implicit: dict[int, HostProcess], skip: set[int]) -> None:
     """Add the running children whose command line names ``name`` (not in ``skip``)."""
@@ -282,10 +309,12 @@ def _from_children(coord: Coordinator, name: str, explicit: dict[int, HostProces
 def _only_candidate(name: str, table: dict[int, HostProcess], me: int) -> HostProcess:
     """The one process of ``table`` hosting ``name``: AmbiguousNodeError for several,
     RuntimeError if it is this process."""
-    # Wrappers repeat a command line; an agent's report is never a wrapper's.
-    # (Keys below 0 are other hosts' processes: not this host's pids.)
+    # Wrappers repeat a command line; an agent's report is never a wrapper's, and a host
+    # agent's scan has left out its host's wrappers. (Keys below 0 are other hosts'
+    # processes: not this host's pids.)
     kept = set(drop_ancestors([pid for pid in table if pid > 0], parent_of))
-    candidates = [c for pid, c in table.items() if pid in kept or c.source == "agent"]
+    candidates = [c for pid, c in table.items()
+                  if pid in kept or c.source == "agent" or c.host is not None]
     if len(candidates) > 1:
         raise AmbiguousNodeError(
             f"node {name} maps to {len(candidates)} live processes, refusing to guess: "

@@ -1,6 +1,7 @@
 """After a kill: watching for a new process hosting the same node (:class:`RespawnWatch`).
 
-Evidence is a new agent, a new run of a spawned child, or a psutil hit. The ROS graph is
+Evidence is a new agent, a new run of a spawned child, or a psutil hit (on another host:
+a new agent there, or, for a node without one, its host agent's psutil scan). The ROS graph is
 never evidence of life (a SIGKILLed node stays listed for about 20 s, the DDS participant
 lease); it only confirms that the node is visible again when the new process has no
 agent: the node's Fast DDS GIDs name the new process (:func:`~.lookup.graph_pids`), or,
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from ..graph import fully_qualified
+from ..hosts import HostUnavailable
 from .cmdline import node_names_from_cmdline
 from .lookup import HostProcess, create_time_of, graph_pids, live_process, scan_processes
 
@@ -76,8 +78,9 @@ class RespawnWatch:
     """After a kill, watch for a new live process (new pid) hosting the same node.
 
     Polls the agent registry, the coordinator's children and the ROS graph every
-    ``POLL_PERIOD_S`` and scans this host's processes every ``SCAN_PERIOD_S`` (a
-    :meth:`wake` call polls at once). ``on_respawn`` is called when a new process is
+    ``POLL_PERIOD_S`` and scans the killed process's host every ``SCAN_PERIOD_S`` (this
+    host's processes; another host's through its host agent, when the killed process had
+    no agent) (a :meth:`wake` call polls at once). ``on_respawn`` is called when a new process is
     found, ``on_visible`` when the node is visible again; polling stops then.
     """
 
@@ -182,9 +185,9 @@ class RespawnWatch:
             agent = _agent_of(self._coord, pid, self._host)
             if agent is not None:  # its agent's report is the truth
                 return "agent" if self.name in agent.nodes else None
-            if self._host is not None:
-                return None  # the GIDs carry pids of this host's numbering
-            pids = graph_pids(self._coord).get(self.name)
+            # Another host's pid: GIDs of every host carry their own host's pids, so only
+            # the count of the name on the graph can tell.
+            pids = graph_pids(self._coord).get(self.name) if self._host is None else None
             if pids is not None:
                 return "graph" if pid & 0xFFFF in pids else None
         return "graph" if self._new_on_graph() else None
@@ -213,8 +216,36 @@ class RespawnWatch:
         killed = self._killed
         now = time.time()
         by_agent = self._find_agent(now)
-        if by_agent is not None or self._host is not None:
-            return by_agent  # this host's children and processes are not that host's
+        if by_agent is not None:
+            return by_agent
+        if self._host is None:
+            by_child = self._find_child(now)
+            if by_child is not None:
+                return by_child
+        elif killed.agent_id is not None:
+            return None  # its new process has an agent too: that agent is the evidence
+        if not scan:
+            return None
+        # Newer than the killed process too: a supervisor started just before it (a
+        # watchdog whose command line names the node) is within the slack of the kill.
+        created_after = max(self._killed_at - CREATE_TIME_SLACK_S, killed.create_time)
+        same_cmdline = killed.cmdline or None
+        if self._host is None:
+            hits = scan_processes(self.name, self._coord.domain_id, exclude={killed.pid},
+                                  created_after=created_after, same_cmdline=same_cmdline)
+        else:  # that host's processes, scanned there by its host agent
+            hits = self._coord.hosts.find_node(self._host, self.name, exclude={killed.pid},
+                                               created_after=created_after,
+                                               same_cmdline=same_cmdline)
+        for hit in sorted(hits, key=lambda h: h.create_time):
+            if (self.name in hit.names.explicit or hit.cmdline == killed.cmdline
+                    or killed.source == "executable"):
+                return Respawn(hit.process.pid, hit.create_time, now, "psutil")
+        return None
+
+    def _find_child(self, now: float) -> Respawn | None:
+        """A new run of the killed child, or of a child whose command line names the node."""
+        killed = self._killed
         for child in self._coord.children():
             related = child is killed.child or self.name in node_names_from_cmdline(
                 child.argv).explicit
@@ -226,18 +257,6 @@ class RespawnWatch:
                 if child is not killed.child and run.started_at < self._killed_at:
                     continue
                 return Respawn(run.pid, run.started_at, now, "child")
-        if not scan:
-            return None
-        # Newer than the killed process too: a supervisor started just before it (a
-        # watchdog whose command line names the node) is within the slack of the kill.
-        hits = scan_processes(self.name, self._coord.domain_id, exclude={killed.pid},
-                              created_after=max(self._killed_at - CREATE_TIME_SLACK_S,
-                                                killed.create_time),
-                              same_cmdline=killed.cmdline or None)
-        for hit in sorted(hits, key=lambda h: h.create_time):
-            if (self.name in hit.names.explicit or hit.cmdline == killed.cmdline
-                    or killed.source == "executable"):
-                return Respawn(hit.process.pid, hit.create_time, now, "psutil")
         return None
 
     def _find_agent(self, now: float) -> Respawn | None:
@@ -254,18 +273,23 @@ class RespawnWatch:
         return None
 
     def _alive(self, pid: int) -> bool:
-        if self._host is not None:
-            return _agent_of(self._coord, pid, self._host) is not None
-        return live_process(pid) is not None
+        if self._host is None:
+            return live_process(pid) is not None
+        if _agent_of(self._coord, pid, self._host) is not None:
+            return True
+        try:  # no agent (yet): its host agent tells
+            return self._coord.hosts.process(self._host, pid).is_running()
+        except HostUnavailable:
+            return True  # cannot tell now: keep what was found
 
     def alive_and_listed(self) -> bool:
         """The new process is alive, the graph lists the node, and nothing can tell more.
 
         Nothing can: the process has no agent, and the graph cannot say which process
-        hosts the node (see :func:`graph_pids`).
+        hosts the node (see :func:`graph_pids`; never for another host's process).
         """
         respawn = self.respawn
         return (respawn is not None and respawn.pid is not None
                 and self._alive(respawn.pid) and bool(self.on_graph)
                 and _agent_of(self._coord, respawn.pid, self._host) is None
-                and self.name not in graph_pids(self._coord))
+                and (self._host is not None or self.name not in graph_pids(self._coord)))

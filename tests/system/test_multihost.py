@@ -264,6 +264,28 @@ def test_pause_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: P
     assert result["status_after"] != "stopped" and result["resumed"] is True
 
 
+def test_pause_and_kill_node_of_a_node_without_an_agent_on_another_host(
+        rig: Rig, tmp_path: Path) -> None:
+    """A talker with agent=False on robot1: found by robot1's host agent's scan, paused
+    (silent at base's listener) and killed from base, its respawn seen there."""
+    out = tmp_path / "listener.txt"
+    scenario, session_file = start_scenario(rig, tmp_path, "remote_without_agent",
+                                            "--listener-file", str(out))
+    host_agent(rig, "robot1", session_file, tmp_path)
+    result = finish(scenario, tmp_path)
+    assert result["paused_pid"] == result["talker_pid"] == result["killed_pid"]
+    assert result["paused_host_source"] == result["source"] == "executable"  # python talker.py
+    assert result["status_paused"] == "stopped" and result["during_pause"] == 0, result
+    assert result["resumed"] is True
+    assert result["returncode"] == -9  # reaped by robot1's host agent's launcher
+    assert result["respawned"] is True and result["evidence"] == "psutil", result
+    assert result["visibility"] == "graph", result
+    assert result["respawned_pid"] not in (None, result["killed_pid"])
+    assert float(result["respawn_started_at"]) >= float(  # type: ignore[arg-type]
+        result["exited_at"]) - 0.5  # type: ignore[arg-type]  # the watch's create-time slack
+    assert result["latency"] is not None and float(result["latency"]) > 0  # type: ignore[arg-type]
+
+
 def test_a_remote_pause_is_continued_by_its_host_agent_when_the_coordinator_dies(
         rig: Rig, tmp_path: Path) -> None:
     scenario, session_file = start_scenario(rig, tmp_path, "pause_and_die")
