@@ -123,3 +123,47 @@ def test_agent_timestamps_are_put_on_the_coordinators_clock(tmp_path: Path) -> N
                                 "time": 1000.0}))  # offset unknown: as it came
     assert [round(e.time, 6) for e in seen] == [998.0, 1000.0]
     assert plane.to_coordinator_time("7-ab", 50.0) == pytest.approx(48.0)
+
+
+def test_a_host_agent_scans_its_host_for_a_node_and_refuses_malformed_scans(
+        tmp_path: Path) -> None:
+    """CMD_FIND_NODE: the coordinator's psutil scan, run by the host agent (in the run's
+    domain, without the pids it is told to leave out)."""
+    import sys
+    import time
+
+    from faultplane.host_agent import HostAgent
+    from faultplane_agent import protocol
+
+    agent = HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
+                      name="here", child_env={}, graph_env={"ROS_DOMAIN_ID": "77"},
+                      log_dir=tmp_path)
+    argv = [sys.executable, "-c", "import time; time.sleep(60)", "--ros-args", "-r",
+            "__node:=scanned"]
+    try:
+        assert agent.domain_id == 77
+        for body, error, message in [
+            ({"name": "no slash"}, ValueError, "node"),
+            ({"name": "/scanned", "exclude": "7"}, TypeError, "exclude must be a list"),
+            ({"name": "/scanned", "created_after": "now"}, TypeError, "created_after"),
+            ({"name": "/scanned", "same_cmdline": "x"}, TypeError, "same_cmdline"),
+        ]:
+            with pytest.raises(error, match=message):
+                agent.execute(protocol.CMD_FIND_NODE, body)
+        before = time.time() - 1.0
+        pid = int(agent.execute(protocol.CMD_SPAWN, {"argv": argv, "agent": False})["pid"])
+        found = agent.execute(protocol.CMD_FIND_NODE, {"name": "/scanned"})["processes"]
+        assert [(p["pid"], p["cmdline"], p["explicit"]) for p in found] == [
+            (pid, argv, ["/scanned"])]
+        assert found[0]["create_time"] >= before
+        assert agent.execute(protocol.CMD_FIND_NODE, {"name": "/scanned", "exclude": [pid]}
+                             ) == {"processes": []}
+        assert agent.execute(protocol.CMD_FIND_NODE, {"name": "/scanned", "created_after":
+                                                      time.time() + 60}) == {"processes": []}
+        other = HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
+                          name="there", child_env={}, graph_env={"ROS_DOMAIN_ID": "78"},
+                          log_dir=tmp_path)  # another run's domain: not its node
+        assert other.find_node({"name": "/scanned"}) == {"processes": []}
+        other.close()
+    finally:
+        agent.close()
