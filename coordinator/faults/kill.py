@@ -342,8 +342,9 @@ def kill_node(name: str, signal: int = signal.SIGTERM,
             for its process to be found (default 5.0 s).
 
     Entry finds the node on the ROS graph (else LookupError listing the visible nodes),
-    finds its one process on this host (agent registry, spawned children, psutil scan;
-    two candidates are an AmbiguousNodeError, a LookupError), signals it and waits for
+    finds its one process (agent registry, spawned children, psutil scan of this host,
+    then of the hosts whose host agent is connected; two candidates are an
+    AmbiguousNodeError, a LookupError), signals it and waits for
     its exit. If the process hosts several nodes (a component container), the whole
     process is signalled (``handle.whole_process``). Kill, exit and respawn are events
     on the coordinator's timeline (``node_kill``, ``node_exit``, ``node_respawn``).

@@ -1,11 +1,11 @@
 """What ``kill_node`` and ``pause_node`` share: finding the one process that hosts a node.
 
 :class:`NodeProcessBlock` (a :class:`RunBlock`) waits for the node on the ROS graph, then
-for its one live process on this host (:func:`find_node_process`), and fills the
-:class:`NodeProcessHandle` fields both handles have. The errors are the same for both
-blocks: LookupError (not on the graph, no process hosts it, or the process is gone), an
-:class:`AmbiguousNodeError` (a LookupError) for two candidates, RuntimeError for the test
-process itself or another host.
+for its one live process (:func:`find_node_process`: this host's, or another's through
+its host agent), and fills the :class:`NodeProcessHandle` fields both handles have. The
+errors are the same for both blocks: LookupError (not on the graph, no process hosts it,
+or the process is gone), an :class:`AmbiguousNodeError` (a LookupError) for two
+candidates, RuntimeError for the test process itself or a host without a host agent.
 """
 
 from __future__ import annotations
@@ -131,8 +131,9 @@ class NodeProcessBlock(RunBlock):
                 agents = "; ".join(f"pid {a.pid} {a.nodes}" for a in coord.agents()) or "none"
                 raise LookupError(
                     f"node {self.name} is on the ROS graph but no live process of this host "
-                    "hosts it (no agent reports it, no child or command line names it; a "
-                    "killed node stays listed for about 20 s). Agents: " + agents)
+                    "or of a connected host agent's host hosts it (no agent reports it, no "
+                    "child or command line names it; a killed node stays listed for about "
+                    "20 s). Agents: " + agents)
             time.sleep(0.1)
 
     def emit(self, coord: Coordinator, event: Event) -> None:

@@ -5,10 +5,11 @@ This is the process side of :func:`faultplane.kill_node` and :func:`faultplane.p
 - :func:`node_names_from_cmdline` reads the node names a command line gives its process
   (``--ros-args -r __node:=NAME``, ``--remap``, node-specific ``old:__node:=NAME``,
   ``__ns:=``, the legacy bare ``__node:=``, and the executable name as a last resort).
-- :func:`find_node_process` maps a fully-qualified node name to the one live process on
-  this host that hosts it: the agent registry first, then the coordinator's children,
-  then a psutil scan of this host's processes (same ROS domain) whose command line names
-  the node. More than one live process is an :class:`AmbiguousNodeError`, never a guess.
+- :func:`find_node_process` maps a fully-qualified node name to the one live process
+  that hosts it: the agent registry first, then the coordinator's children, then a
+  psutil scan of this host's processes (same ROS domain) whose command line names the
+  node, then (no candidate here) the same scan on the host agents' hosts. More than one
+  live process is an :class:`AmbiguousNodeError`, never a guess.
 - :func:`wait_for_exit` waits for that process to exit (the coordinator's children are
   reaped by the launcher's supervisor; the test's own children are never reaped, so their
   owner keeps their exit status; foreign processes are polled with psutil, a zombie counts
