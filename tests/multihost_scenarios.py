@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import faultplane
+from faultplane.processes import AmbiguousNodeError
 from tests.helpers import NODES, received
 
 Scenario = Callable[[faultplane.Coordinator, argparse.Namespace], dict[str, Any]]
@@ -273,8 +274,18 @@ def remote_without_agent(coord: faultplane.Coordinator,
     with faultplane.kill_node("/talker", signal.SIGKILL, expect_respawn=True,
                               respawn_timeout=30) as killed:
         pass
-    return {"talker_pid": talker.pid, "paused_pid": paused.pid, "paused_host_source":
-            paused.source, "during_pause": during_pause, "status_paused": status_paused,
+    # A second one on robot2: two live processes host the name, on two hosts.
+    wait(lambda: "robot2" in coord.hosts.names(), 60, "the host agent of robot2")
+    coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot2", agent=False)
+    wait(lambda: coord.hosts.find_node("robot2", "/talker"), 30, "the talker on robot2")
+    try:
+        with faultplane.kill_node("/talker"):
+            ambiguous: dict[str, Any] = {}
+    except AmbiguousNodeError as exc:
+        ambiguous = {"error": str(exc), "hosts": sorted(str(c.host) for c in exc.candidates)}
+    return {"ambiguous": ambiguous, "talker_pid": talker.pid, "paused_pid": paused.pid,
+            "paused_host_source": paused.source, "during_pause": during_pause,
+            "status_paused": status_paused,
             "resumed": paused.resumed_at is not None, "killed_pid": killed.pid,
             "source": killed.source, "returncode": killed.returncode,
             "respawned": killed.respawned, "respawned_pid": killed.respawned_pid,

@@ -267,12 +267,17 @@ def test_pause_node_on_another_host_through_its_host_agent(rig: Rig, tmp_path: P
 def test_pause_and_kill_node_of_a_node_without_an_agent_on_another_host(
         rig: Rig, tmp_path: Path) -> None:
     """A talker with agent=False on robot1: found by robot1's host agent's scan, paused
-    (silent at base's listener) and killed from base, its respawn seen there."""
+    (silent at base's listener) and killed from base, its respawn seen there; with a
+    second one on robot2, the name is ambiguous."""
     out = tmp_path / "listener.txt"
     scenario, session_file = start_scenario(rig, tmp_path, "remote_without_agent",
                                             "--listener-file", str(out))
     host_agent(rig, "robot1", session_file, tmp_path)
+    host_agent(rig, "robot2", session_file, tmp_path)
     result = finish(scenario, tmp_path)
+    ambiguous = result["ambiguous"]
+    assert ambiguous["hosts"] == ["robot1", "robot2"], ambiguous  # type: ignore[index]
+    assert "on robot1" in ambiguous["error"] and "on robot2" in ambiguous["error"]  # type: ignore[index]
     assert result["paused_pid"] == result["talker_pid"] == result["killed_pid"]
     assert result["paused_host_source"] == result["source"] == "executable"  # python talker.py
     assert result["status_paused"] == "stopped" and result["during_pause"] == 0, result
