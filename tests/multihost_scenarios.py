@@ -295,13 +295,16 @@ def remote_without_agent(coord: faultplane.Coordinator,
 
 
 def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
-    """pause_node of robot1's talker, then wait for the test to SIGKILL this process."""
+    """pause_node of robot1's talker (with an agent, or without: ``--talker-without-agent``),
+    then wait for the test to SIGKILL this process."""
     wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
-    talker = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1")
+    talker = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1",
+                         agent=not args.talker_without_agent)
     # Not paused: its agent stays connected (a stopped process's is lost after its lease).
     coord.spawn([sys.executable, str(NODES / "listener.py"), "--out",
                  str(Path(args.dir) / "heard.txt")], host="robot1")
-    coord.wait_for(["/talker", "/listener"], timeout=60)
+    coord.wait_for(["/listener"], timeout=60)
+    coord.wait_for_graph(["/talker"], timeout=60)
     with faultplane.pause_node("/talker"):
         (Path(args.dir) / "paused").write_text(str(talker.pid))
         wait(lambda: False, 120, "the test to kill this coordinator")
@@ -357,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--router", default=None)
     parser.add_argument("--listener-file", default="")
     parser.add_argument("--tls-dir", default=None)
+    parser.add_argument("--talker-without-agent", action="store_true")
     args = parser.parse_args(argv)
     directory = Path(args.dir)
     tls, agent_tls = tls_settings(Path(args.tls_dir)) if args.tls_dir else (None, None)

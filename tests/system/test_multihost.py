@@ -291,9 +291,11 @@ def test_pause_and_kill_node_of_a_node_without_an_agent_on_another_host(
     assert result["latency"] is not None and float(result["latency"]) > 0  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("talker_agent", [True, False], ids=["agent", "no_agent"])
 def test_a_remote_pause_is_continued_by_its_host_agent_when_the_coordinator_dies(
-        rig: Rig, tmp_path: Path) -> None:
-    scenario, session_file = start_scenario(rig, tmp_path, "pause_and_die")
+        rig: Rig, tmp_path: Path, talker_agent: bool) -> None:
+    scenario, session_file = start_scenario(
+        rig, tmp_path, "pause_and_die", *([] if talker_agent else ["--talker-without-agent"]))
     host_agent(rig, "robot1", session_file, tmp_path)
     paused = tmp_path / "paused"
     wait_until(lambda: paused.exists() or scenario.poll() is not None, START_S,
