@@ -1,13 +1,13 @@
 """After a kill: watching for a new process hosting the same node (:class:`RespawnWatch`).
 
 Evidence is a new agent, a new run of a spawned child, or a psutil hit (on another host:
-a new agent there, or, for a node without one, its host agent's psutil scan). The ROS graph is
-never evidence of life (a SIGKILLed node stays listed for about 20 s, the DDS participant
-lease); it only confirms that the node is visible again when the new process has no
-agent: the node's Fast DDS GIDs name the new process (:func:`~.lookup.graph_pids`), or,
-when they cannot tell, the graph lists one more instance of the name than the fewest seen
-since the exit. A new process whose agent (or GIDs) says it hosts other nodes is not the
-node back.
+a new agent there, or, for a node without one, that host agent's psutil scan). The ROS
+graph is never evidence of life (a SIGKILLed node stays listed for about 20 s, the DDS
+participant lease); it only confirms that the node is visible again when the new process
+has no agent: the node's Fast DDS GIDs name the new process (:func:`~.lookup.graph_pids`;
+this host's processes only), or, when they cannot tell, the graph lists one more instance
+of the name than the fewest seen since the exit. A new process whose agent (or GIDs) says
+it hosts other nodes is not the node back.
 """
 
 from __future__ import annotations
@@ -79,9 +79,10 @@ class RespawnWatch:
 
     Polls the agent registry, the coordinator's children and the ROS graph every
     ``POLL_PERIOD_S`` and scans the killed process's host every ``SCAN_PERIOD_S`` (this
-    host's processes; another host's through its host agent, when the killed process had
-    no agent) (a :meth:`wake` call polls at once). ``on_respawn`` is called when a new process is
-    found, ``on_visible`` when the node is visible again; polling stops then.
+    host's processes, or, for another host's process without an agent, that host's,
+    through its host agent); a :meth:`wake` call polls at once. ``on_respawn`` is called
+    when a new process is found, ``on_visible`` when the node is visible again; polling
+    stops then.
     """
 
     def __init__(self, coord: Coordinator, name: str, killed: HostProcess, killed_at: float,
