@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import faultplane
+from faultplane.processes import AmbiguousNodeError
 from tests.helpers import NODES, received
 
 Scenario = Callable[[faultplane.Coordinator, argparse.Namespace], dict[str, Any]]
@@ -244,14 +245,66 @@ def remote_pause(coord: faultplane.Coordinator, args: argparse.Namespace) -> dic
             "ok": True}
 
 
-def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
-    """pause_node of robot1's talker, then wait for the test to SIGKILL this process."""
+def remote_without_agent(coord: faultplane.Coordinator,
+                         args: argparse.Namespace) -> dict[str, Any]:
+    """A talker without an agent on robot1 (respawned by its host agent), found there by
+    the host agent's psutil scan: pause_node silences it at base's listener and resumes it
+    at exit; kill_node sees its respawn through that scan and the graph."""
+    out = Path(args.listener_file)
     wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
-    talker = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1")
+    talker = coord.spawn([sys.executable, str(NODES / "talker.py"), "--stamp"],
+                         host="robot1", agent=False, respawn=True, respawn_delay=0.5)
+    coord.spawn([sys.executable, str(NODES / "listener.py"), "--out", str(out)])
+    coord.wait_for(["/listener"], timeout=60)
+    coord.wait_for_graph(["/talker"], timeout=60)
+    wait(lambda: len(received(out)) >= 10, 30, "10 messages at the listener")
+
+    def published_after(ns: int) -> list[str]:  # data is "<n>:<publish ns>"
+        return [d for d in received(out) if int(d.split(":")[1]) > ns]
+
+    with faultplane.pause_node("/talker") as paused:
+        assert paused.paused_at is not None
+        paused_ns = int(paused.paused_at * 1e9)
+        quiet_until = time.monotonic() + 1.0  # a window: silence has no event to wait for
+        wait(lambda: published_after(paused_ns) or time.monotonic() > quiet_until, 5,
+             "the silence window at the listener")
+        during_pause = len(published_after(paused_ns))
+        status_paused = coord.hosts.process("robot1", talker.pid).status()
+    wait(lambda: len(published_after(paused_ns)) >= 10, 15, "messages after the resume")
+    with faultplane.kill_node("/talker", signal.SIGKILL, expect_respawn=True,
+                              respawn_timeout=30) as killed:
+        pass
+    # A second one on robot2: two live processes host the name, on two hosts.
+    wait(lambda: "robot2" in coord.hosts.names(), 60, "the host agent of robot2")
+    coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot2", agent=False)
+    wait(lambda: coord.hosts.find_node("robot2", "/talker"), 30, "the talker on robot2")
+    try:
+        with faultplane.kill_node("/talker"):
+            ambiguous: dict[str, Any] = {}
+    except AmbiguousNodeError as exc:
+        ambiguous = {"error": str(exc), "hosts": sorted(str(c.host) for c in exc.candidates)}
+    return {"ambiguous": ambiguous, "talker_pid": talker.pid, "paused_pid": paused.pid,
+            "paused_host_source": paused.source, "during_pause": during_pause,
+            "status_paused": status_paused,
+            "resumed": paused.resumed_at is not None, "killed_pid": killed.pid,
+            "source": killed.source, "returncode": killed.returncode,
+            "respawned": killed.respawned, "respawned_pid": killed.respawned_pid,
+            "evidence": killed.respawn_evidence, "visibility": killed.respawn_visibility,
+            "respawn_started_at": killed.respawn_started_at, "exited_at": killed.exited_at,
+            "latency": killed.respawn_latency, "ok": True}
+
+
+def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
+    """pause_node of robot1's talker (with an agent, or without: ``--talker-without-agent``),
+    then wait for the test to SIGKILL this process."""
+    wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
+    talker = coord.spawn([sys.executable, str(NODES / "talker.py")], host="robot1",
+                         agent=not args.talker_without_agent)
     # Not paused: its agent stays connected (a stopped process's is lost after its lease).
     coord.spawn([sys.executable, str(NODES / "listener.py"), "--out",
                  str(Path(args.dir) / "heard.txt")], host="robot1")
-    coord.wait_for(["/talker", "/listener"], timeout=60)
+    coord.wait_for(["/listener"], timeout=60)
+    coord.wait_for_graph(["/talker"], timeout=60)
     with faultplane.pause_node("/talker"):
         (Path(args.dir) / "paused").write_text(str(talker.pid))
         wait(lambda: False, 120, "the test to kill this coordinator")
@@ -289,6 +342,7 @@ SCENARIOS: dict[str, Scenario] = {"split_robot": split_robot, "pause_and_die": p
     "topic_faults": topic_faults, "remote_processes": remote_processes, "link_cut": link_cut,
     "through_router": through_router, "mutual_tls": mutual_tls,
     "between_hosts": between_hosts, "remote_pause": remote_pause,
+    "remote_without_agent": remote_without_agent,
 }
 
 
@@ -300,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--router", default=None)
     parser.add_argument("--listener-file", default="")
     parser.add_argument("--tls-dir", default=None)
+    parser.add_argument("--talker-without-agent", action="store_true")
     args = parser.parse_args(argv)
     directory = Path(args.dir)
     tls, agent_tls = tls_settings(Path(args.tls_dir)) if args.tls_dir else (None, None)
