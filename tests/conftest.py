@@ -40,20 +40,24 @@ def children_on_the_shim(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--run-soak", action="store_true", help="also run the long soak tests")
+    parser.addoption("--run-native", action="store_true",
+                     help="also run the native layer's tests (rmw_faultplane, C nodes)")
     parser.addoption("--run-multihost", action="store_true",
                      help="also run the multi-host rig tests (root: network namespaces)")
 
 
+# Suites with a .ci/run step of their own: marker -> (option, what they are).
+OPT_IN_SUITES = {"multihost": ("--run-multihost", "multihost rig test"),
+                 "soak": ("--run-soak", "soak test"),
+                 "native": ("--run-native", "native layer test")}
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if not config.getoption("--run-multihost"):
-        multihost = pytest.mark.skip(reason="multihost rig test: run with --run-multihost")
+    for marker, (option, what) in OPT_IN_SUITES.items():
+        if config.getoption(option):
+            continue
+        skip = pytest.mark.skip(reason=f"{what}: run with {option}")
         for item in items:
-            if item.get_closest_marker("multihost") is not None:
-                item.add_marker(multihost)
-    if config.getoption("--run-soak"):
-        return
-    skip = pytest.mark.skip(reason="soak test: run with --run-soak")
-    for item in items:
-        if "soak" in item.keywords:
-            item.add_marker(skip)
+            if item.get_closest_marker(marker) is not None:
+                item.add_marker(skip)
 
