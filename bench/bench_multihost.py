@@ -1,4 +1,4 @@
-"""13. Several hosts: activation over three hosts against one, and the clock offset's accuracy.
+"""18. Several hosts: activation over three hosts against one, and the clock offset's accuracy.
 
 In the multi-host rig (tests/rig.py: network namespaces on a bridge, so root): the
 coordinator on "base", and four idle agent processes (one publisher each on the faulted
@@ -92,7 +92,7 @@ def outside(args: argparse.Namespace) -> None:
     from tests.helpers import FAULTPLANE, PYTHON, shell_env
     from tests.rig import Rig, RigUnavailable, unavailable_reason
 
-    report = Report("multihost", "13. Several hosts", quick=args.quick)
+    report = Report("multihost", "18. Several hosts", quick=args.quick)
     reason = unavailable_reason()
     if reason is not None:
         report.note(f"not run: {reason}")
