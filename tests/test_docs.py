@@ -308,10 +308,12 @@ def test_shell_block_runs(block: Block, request: pytest.FixtureRequest) -> None:
         f"{result.stderr[-3000:]}")
 
 
-def test_readme_test_command_is_what_ci_runs() -> None:
-    readme = (ROOT / "README.md").read_text()
-    ci = (ROOT / ".ci" / "run").read_text()
+def test_readme_commands_are_what_ci_runs() -> None:
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
     sh_blocks = [b.code.strip() for b in blocks(ROOT / "README.md") if b.language == "sh"]
     test_command = next(c for c in sh_blocks if "pytest" in c)
-    assert test_command in ci.splitlines(), "README's test command differs from .ci/run"
-    assert "examples/demo.py" in readme
+    assert test_command in ci, "README's test command differs from .ci/run"
+    demo_command = next(c for c in sh_blocks if "examples/demo.py" in c)
+    # After the test command's bootstrap, the demo step runs the rest of the command.
+    assert demo_command.removeprefix(BOOTSTRAP).lstrip() in ci, (
+        "README's demo command is not a .ci/run step")

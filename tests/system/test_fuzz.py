@@ -42,7 +42,8 @@ from faultplane.faults.block import FaultBlock, FaultHandle
 from tests.helpers import PYTHON, node_script, wait_until
 from tests.system.test_reliability import Stream, assert_nothing_installed, marker, start_streams
 
-pytestmark = pytest.mark.system
+# Long and randomized: it runs in the soak step (.ci/run), beside the load test.
+pytestmark = [pytest.mark.system, pytest.mark.soak]
 
 if sys.platform != "linux":  # pragma: no cover
     pytest.skip("faultplane's system tests need Linux", allow_module_level=True)

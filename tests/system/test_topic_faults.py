@@ -424,14 +424,18 @@ def test_placement_moves_when_a_publisher_without_agent_appears(
     with drop_messages("/chatter", 1.0) as handle:
         assert handle.placement == "publisher"
         faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
-                          "intruder", "--prefix", "x"], agent=False)
+                          "intruder", "--prefix", "x", "--stamp"], agent=False)
         # fault_moved comes after the subscribers acknowledged the move (placement, before).
-        wait_until(lambda: any(e.get("event") == "fault_moved" for e in handle.events), 30,
-                   "the fault to move to the subscribers once a bare publisher appeared")
+        moved = wait_until(
+            lambda: next((e for e in handle.events if e.get("event") == "fault_moved"), None),
+            30, "the fault to move to the subscribers once a bare publisher appeared")
         assert handle.placement == "subscriber"
-        moved = len(received(graph.outs[0]))
-        # From now on the intruder's messages are dropped at the (agent-equipped) listener.
+        moved_ns = int(float(moved["time"]) * 1e9)
+        # From then on the intruder's messages are dropped at the (agent-equipped) listener;
+        # one published before the move may still be on its way (the move counts from it).
         wait_until(lambda: handle.read_counters().dropped >= 50, 30, "50 drops at the subscribers")
-        assert [d for d in received(graph.outs[0])[moved:] if d.startswith("x:")] == []
+        after_move = [d for d in received(graph.outs[0])
+                      if d.startswith("x:") and int(d.split(":")[2]) > moved_ns]
+        assert after_move == [], "intruder messages published after the move got through"
     assert any(e.get("event") == "fault_moved" and e.get("placement") == "subscriber"
                for e in handle.events)
