@@ -1,8 +1,9 @@
 """pytest configuration of faultplane's own tests (the soak, multihost and shim switches).
 
 ``FAULTPLANE_TEST_ON_SHIM=1`` puts every child a coordinator starts on rmw_faultplane as
-well, forwarding only (the Python agents keep their work): .ci/run's transparency step
-runs the system tests so, and they must pass as they do without it.
+well, forwarding only (the Python agents keep their work): the transparency run,
+``FAULTPLANE_TEST_ON_SHIM=1 pytest tests/system``, must pass as the system tests do
+without it (not a .ci/run step until it has been run end to end).
 """
 
 from __future__ import annotations
