@@ -195,7 +195,12 @@ def test_reorder_at_subscriber_placement_agrees_between_subscribers(
     with reorder_messages("/chatter", 0.2, seed=3, hold=3) as handle:
         assert handle.placement == "subscriber"
         graph.run()
-        graph.settle()  # all delivered but what is still held: that waits for the exit
+        # Every message reached the reorder at both subscribers (all delivered but what
+        # is still held: that waits for the exit). A count that merely stopped growing
+        # can be a late message, which the exit's drain then overtakes.
+        wait_until(lambda: handle.read_counters().seen >= 2 * count, 60,
+                   f"the reorder to see all {count} messages at both subscribers "
+                   f"(seen {handle.counters.seen})")
     first, second = graph.settle(expected=count)
     assert first == second, "the subscribers disagree on the order"
     got = numbers(graph.outs[0])
