@@ -9,7 +9,7 @@ from faultplane_agent import rules
 from ..coordinator import Coordinator
 from ..names import validate_action_name
 from .action_block import ActionFaultBlock
-from .arguments import finite_number, targets
+from .arguments import finite_number
 
 
 def abort_goals(action: str, after_ms: float, *,
@@ -45,6 +45,5 @@ def abort_goals(action: str, after_ms: float, *,
     validate_action_name(action)
     params = {"after_ms": finite_number("after_ms", after_ms)}
     rules.check_params("abort_goals", params)
-    node_list, pid_list = targets(nodes, pids)
     return ActionFaultBlock("abort_goals", action, params, coordinator=coordinator,
-                            nodes=node_list, pids=pid_list)
+                            nodes=nodes, pids=pids)

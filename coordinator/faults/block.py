@@ -14,6 +14,7 @@ import logging
 import secrets
 import threading
 import time
+from collections.abc import Iterable
 from types import TracebackType
 from typing import Any
 
@@ -28,6 +29,7 @@ from ..events import MutatorError as MutatorErrorEvent
 from ..fault_set import Installed
 from ..graph import poll_graph
 from ..interrupts import run_to_completion
+from .arguments import targets
 from .counters import FaultCounters
 
 log = logging.getLogger("faultplane.faults")
@@ -194,13 +196,14 @@ class FaultBlock(RunBlock):
     mutator_function = "corrupt_topic"
 
     def __init__(self, kind: str, topic: str, params: dict[str, Any], *,
-                 coordinator: Coordinator | None, nodes: list[str] | None,
-                 pids: list[int] | None, mutator_blob: str | None = None) -> None:
+                 coordinator: Coordinator | None, nodes: Iterable[str] | None = None,
+                 pids: Iterable[int] | None = None, mutator_blob: str | None = None) -> None:
         super().__init__(coordinator)
         self.kind = kind
+        node_list, pid_list = targets(nodes, pids)  # the narrowing keywords every kind takes
         self.spec = protocol.FaultSpec(
             fault_id=secrets.token_hex(8), kind=kind, topic=topic, params=params,
-            target_nodes=list(nodes or []), target_pids=list(pids or []))
+            target_nodes=node_list or [], target_pids=pid_list or [])
         self.mutator_blob = mutator_blob
         self.handle = FaultHandle(self)
         self._errors: list[dict[str, Any]] = []

@@ -14,7 +14,6 @@ from faultplane_agent.rules import ON_ERROR_DROP
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import targets
 from .block import FaultBlock
 
 _INSTALLED_ROOTS = tuple(os.path.realpath(p) for p in {
@@ -83,7 +82,6 @@ def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
     """
     validate_topic_name(topic)
     params, blob = corrupt_params("corrupt", mutator, on_error)
-    node_list, pid_list = targets(nodes, pids)
     return FaultBlock("corrupt", topic, params,
-                      coordinator=coordinator, nodes=node_list, pids=pid_list,
+                      coordinator=coordinator, nodes=nodes, pids=pids,
                       mutator_blob=blob)

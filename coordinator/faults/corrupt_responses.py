@@ -9,7 +9,6 @@ from faultplane_agent.rules import ON_ERROR_DROP
 
 from ..coordinator import Coordinator
 from ..names import validate_service_name
-from .arguments import targets
 from .corrupt import corrupt_params
 from .service_block import ServiceFaultBlock
 
@@ -36,7 +35,6 @@ def corrupt_responses(service: str, mutator: Callable[[Any], Any], *,
     """
     validate_service_name(service)
     params, blob = corrupt_params("corrupt_responses", mutator, on_error)
-    node_list, pid_list = targets(nodes, pids)
     return CorruptResponsesBlock("corrupt_responses", service, params,
-                                 coordinator=coordinator, nodes=node_list, pids=pid_list,
+                                 coordinator=coordinator, nodes=nodes, pids=pids,
                                  mutator_blob=blob)

@@ -12,7 +12,7 @@ from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import finite_number, number_or_schedule, targets
+from .arguments import finite_number, number_or_schedule
 from .block import FaultBlock
 
 
@@ -61,6 +61,5 @@ def delay_messages(topic: str, ms: float | Schedule, jitter_ms: int = 0, *,
     """
     validate_topic_name(topic)
     params = delay_params("delay", ms, jitter_ms, max_drain_ms)
-    node_list, pid_list = targets(nodes, pids)
-    return DelayBlock("delay", topic, params, coordinator=coordinator, nodes=node_list,
-                      pids=pid_list)
+    return DelayBlock("delay", topic, params, coordinator=coordinator, nodes=nodes,
+                      pids=pids)

@@ -8,7 +8,7 @@ from faultplane_agent.rules import DEFAULT_MAX_DRAIN_MS
 
 from ..coordinator import Coordinator
 from ..names import validate_service_name
-from .arguments import finite_number, targets
+from .arguments import finite_number
 from .delay import DelayBlock, delay_params
 from .service_block import ServiceFaultBlock
 
@@ -37,6 +37,5 @@ def delay_responses(service: str, ms: int, jitter_ms: int = 0, *,
     validate_service_name(service)
     finite_number("ms", ms)  # a response's delay takes no schedule
     params = delay_params("delay_responses", ms, jitter_ms, max_drain_ms)
-    node_list, pid_list = targets(nodes, pids)
     return DelayResponsesBlock("delay_responses", service, params, coordinator=coordinator,
-                               nodes=node_list, pids=pid_list)
+                               nodes=nodes, pids=pids)

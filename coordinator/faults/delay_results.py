@@ -9,7 +9,7 @@ from faultplane_agent.rules import DEFAULT_MAX_DRAIN_MS
 from ..coordinator import Coordinator
 from ..names import validate_action_name
 from .action_block import ActionFaultBlock
-from .arguments import finite_number, targets
+from .arguments import finite_number
 from .delay import DelayBlock, delay_params
 
 
@@ -41,6 +41,5 @@ def delay_results(action: str, ms: int, jitter_ms: int = 0, *,
     validate_action_name(action)
     finite_number("ms", ms)  # a result's delay takes no schedule
     params = delay_params("delay_results", ms, jitter_ms, max_drain_ms)
-    node_list, pid_list = targets(nodes, pids)
     return DelayResultsBlock("delay_results", action, params, coordinator=coordinator,
-                             nodes=node_list, pids=pid_list)
+                             nodes=nodes, pids=pids)

@@ -8,7 +8,7 @@ from faultplane_agent import rules
 from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
-from .arguments import finite_number, targets
+from .arguments import finite_number
 from .seeded import SeededBlock, seeded_params
 
 
@@ -46,6 +46,5 @@ def drop_messages(topic: str, rate: float | Schedule, seed: int | None = None, *
     if burst_value != 1.0:  # independent loss has the parameters it always had
         params["burst"] = burst_value
     rules.check_params("drop", params)
-    node_list, pid_list = targets(nodes, pids)
     return SeededBlock("drop", topic, params,
-                       coordinator=coordinator, nodes=node_list, pids=pid_list)
+                       coordinator=coordinator, nodes=nodes, pids=pids)

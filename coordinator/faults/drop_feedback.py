@@ -9,7 +9,6 @@ from faultplane_agent import rules
 from ..coordinator import Coordinator
 from ..names import validate_action_name
 from .action_block import ActionFaultBlock
-from .arguments import targets
 from .seeded import SeededBlock, rate_and_seed
 
 
@@ -34,6 +33,5 @@ def drop_feedback(action: str, rate: float, seed: int | None = None, *,
     validate_action_name(action)
     params = rate_and_seed(rate, seed)
     rules.check_params("drop_feedback", params)
-    node_list, pid_list = targets(nodes, pids)
     return DropFeedbackBlock("drop_feedback", action, params, coordinator=coordinator,
-                             nodes=node_list, pids=pid_list)
+                             nodes=nodes, pids=pids)

@@ -8,7 +8,6 @@ from faultplane_agent import rules
 
 from ..coordinator import Coordinator
 from ..names import validate_service_name
-from .arguments import targets
 from .seeded import SeededBlock, rate_and_seed
 from .service_block import ServiceFaultBlock
 
@@ -45,6 +44,5 @@ def drop_requests(service: str, rate: float, seed: int | None = None, *,
     validate_service_name(service)
     params = rate_and_seed(rate, seed)
     rules.check_params("drop_requests", params)
-    node_list, pid_list = targets(nodes, pids)
     return DropRequestsBlock("drop_requests", service, params, coordinator=coordinator,
-                             nodes=node_list, pids=pid_list)
+                             nodes=nodes, pids=pids)

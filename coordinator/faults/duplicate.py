@@ -7,7 +7,6 @@ from collections.abc import Iterable
 from faultplane_agent import rules
 
 from ..coordinator import Coordinator
-from .arguments import targets
 from .seeded import SeededBlock, seeded_params
 
 
@@ -33,6 +32,5 @@ def duplicate_messages(topic: str, rate: float, seed: int | None = None, *,
     """
     params = seeded_params(topic, rate, seed)
     rules.check_params("duplicate", params)
-    node_list, pid_list = targets(nodes, pids)
     return SeededBlock("duplicate", topic, params,
-                       coordinator=coordinator, nodes=node_list, pids=pid_list)
+                       coordinator=coordinator, nodes=nodes, pids=pids)

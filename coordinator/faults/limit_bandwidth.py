@@ -10,7 +10,7 @@ from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import number_or_schedule, optional_int, targets
+from .arguments import number_or_schedule, optional_int
 from .block import FaultBlock
 
 
@@ -36,6 +36,5 @@ def limit_bandwidth(topic: str, bytes_per_s: float | Schedule, *,
     params = {"bytes_per_s": number_or_schedule("bytes_per_s", bytes_per_s),
               "queue": DEFAULT_BANDWIDTH_QUEUE if queue_value is None else queue_value}
     rules.check_params("limit_bandwidth", params)
-    node_list, pid_list = targets(nodes, pids)
     return FaultBlock("limit_bandwidth", topic, params, coordinator=coordinator,
-                      nodes=node_list, pids=pid_list)
+                      nodes=nodes, pids=pids)

@@ -9,7 +9,7 @@ from faultplane_agent.schedules import Schedule
 
 from ..coordinator import Coordinator
 from ..names import validate_topic_name
-from .arguments import number_or_schedule, targets
+from .arguments import number_or_schedule
 from .block import FaultBlock
 
 
@@ -33,6 +33,5 @@ def limit_rate(topic: str, hz: float | Schedule, *, nodes: Iterable[str] | None 
     validate_topic_name(topic)
     params = {"hz": number_or_schedule("hz", hz)}
     rules.check_params("limit_rate", params)
-    node_list, pid_list = targets(nodes, pids)
-    return FaultBlock("limit_rate", topic, params, coordinator=coordinator, nodes=node_list,
-                      pids=pid_list)
+    return FaultBlock("limit_rate", topic, params, coordinator=coordinator, nodes=nodes,
+                      pids=pids)

@@ -9,7 +9,6 @@ from faultplane_agent import rules
 from ..coordinator import Coordinator
 from ..names import validate_action_name
 from .action_block import ActionFaultBlock
-from .arguments import targets
 from .seeded import SeededBlock, rate_and_seed
 
 
@@ -47,6 +46,5 @@ def reject_goals(action: str, rate: float, seed: int | None = None, *,
     validate_action_name(action)
     params = rate_and_seed(rate, seed)
     rules.check_params("reject_goals", params)
-    node_list, pid_list = targets(nodes, pids)
     return RejectGoalsBlock("reject_goals", action, params, coordinator=coordinator,
-                            nodes=node_list, pids=pid_list)
+                            nodes=nodes, pids=pids)

@@ -8,7 +8,6 @@ from faultplane_agent import rules
 
 from ..coordinator import Coordinator
 from ..names import validate_node_name
-from .arguments import targets
 from .node_fault_block import NodeFaultBlock
 
 DEFAULT_REASON = "rejected by faultplane (reject_parameters)"
@@ -62,6 +61,5 @@ def reject_parameters(node: str, names: Iterable[str] | None = None,
         raise TypeError(f"reason must be a str, got {type(reason).__name__}")
     params = {"names": _names(names), "reason": reason}
     rules.check_params("reject_parameters", params)
-    _, pid_list = targets(None, pids)
     return NodeFaultBlock("reject_parameters", node, params, [node],
-                          coordinator=coordinator, pids=pid_list)
+                          coordinator=coordinator, pids=pids)

@@ -7,7 +7,6 @@ from collections.abc import Iterable
 from faultplane_agent import rules
 
 from ..coordinator import Coordinator
-from .arguments import targets
 from .seeded import SeededBlock, seeded_params
 
 
@@ -36,6 +35,5 @@ def reorder_messages(topic: str, rate: float, seed: int | None = None, *, hold: 
         raise TypeError(f"hold must be an int, got {type(hold).__name__}")
     params["hold"] = hold
     rules.check_params("reorder", params)
-    node_list, pid_list = targets(nodes, pids)
     return SeededBlock("reorder", topic, params,
-                       coordinator=coordinator, nodes=node_list, pids=pid_list)
+                       coordinator=coordinator, nodes=nodes, pids=pids)

@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from faultplane_agent import rules
 
 from ..coordinator import Coordinator
-from .arguments import finite_number, targets
+from .arguments import finite_number
 from .node_fault_block import NodeFaultBlock, node_list
 
 # The label of every clock fault (not a ROS name: it never collides with a topic's).
@@ -51,9 +51,8 @@ def skew_clock(nodes: str | Iterable[str], offset_s: float = 0.0, rate: float = 
     params = {"offset_s": finite_number("offset_s", offset_s),
               "rate": finite_number("rate", rate)}
     rules.check_params("skew_clock", params)
-    _, pid_list = targets(None, pids)
     return NodeFaultBlock("skew_clock", CLOCK_LABEL, params, node_names,
-                          coordinator=coordinator, pids=pid_list)
+                          coordinator=coordinator, pids=pids)
 
 
 def jump_clock(nodes: str | Iterable[str], offset_s: float, *,
