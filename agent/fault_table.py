@@ -30,7 +30,13 @@ from .registry import Registry, SubscriptionEntry
 from .schedules import SCHEDULE_ORIGIN
 from .service_chain import ServiceChain
 from .service_chain import attach as attach_service
-from .topic_chain import EventSink, InstalledFault, TopicChain, wrap_subscription
+from .topic_chain import (
+    EventSink,
+    InstalledFault,
+    PublisherPlan,
+    TopicChain,
+    wrap_subscription,
+)
 
 # The chain of each kind of endpoint (``KindRules.endpoint``).
 CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": ServiceChain,
@@ -266,9 +272,10 @@ class FaultTable:
 
     def _attach_publishers(self, chain: TopicChain, active: bool) -> None:
         for entry in self._registry.publishers(chain.topic):
+            current = entry.interceptor
             if active:
-                entry.interceptor = chain
-            elif entry.interceptor is chain:
+                entry.interceptor = chain.plan_for(entry)  # the chain's faults, resolved anew
+            elif isinstance(current, PublisherPlan) and current.chain is chain:
                 entry.interceptor = None
 
     def _attach_subscriptions(self, chain: TopicChain, active: bool) -> None:

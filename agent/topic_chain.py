@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+import sys
 import threading
 import weakref
 from collections import deque
@@ -35,6 +36,12 @@ from .registry import PublisherEntry, SubscriptionEntry
 from .rules import COUNTER_NAMES
 
 log = logging.getLogger("faultplane.agent.chain")
+
+# Whether a straight-line bytecode sequence without calls runs without a thread switch:
+# CPython 3.11+ with the GIL checks for a switch only at calls and backward jumps (a
+# free-threaded build does not hold it, so counts take the chain's lock there).
+COUNTS_UNDER_GIL = (sys.implementation.name == "cpython" and sys.version_info >= (3, 11)
+                    and getattr(sys, "_is_gil_enabled", lambda: True)())
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -156,35 +163,67 @@ class TopicChain:
                 if f.spec.kind == fault.spec.kind and f.here and f is not fault]
 
     # -- counting (the stages' only way to change a fault's counters)
-    def count(self, fault: InstalledFault, *names: str) -> bool:
-        """Count one event per name of ``fault``, under one lock; False once it is removed."""
+    #
+    # Without a lock where CPython makes it atomic (``COUNTS_UNDER_GIL``): from the
+    # ``removed`` check to the last increment there is no call and no backward jump, the
+    # only places where CPython (3.11+, with the GIL) switches threads, so a count and a
+    # removal (``mark_removed``) are ordered as with a lock: the counters taken at the
+    # removal are final. Keep these bodies straight-line (tests/test_counting.py checks).
+    def _count_unlocked(self, fault: InstalledFault, name: str, second: str | None = None,
+                        *more: str) -> bool:
+        if more:  # three names or more (nested duplicates): a loop, so under the lock
+            return self._count_locked(fault, name, second, *more)
+        if fault.removed:
+            return False
+        counters = fault.counters
+        counters[name] += 1
+        if second is not None:
+            counters[second] += 1
+        return True
+
+    def _count_locked(self, fault: InstalledFault, name: str, second: str | None = None,
+                      *more: str) -> bool:
+        names = (name,) if second is None else (name, second, *more)
         # acquire/release, not ``with``: a third of the cost on this per-message path.
         self._acquire()
         try:
             if fault.removed:
                 return False
             counters = fault.counters
-            for name in names:
-                counters[name] += 1
+            for each in names:
+                counters[each] += 1
             return True
         finally:
             self._release()
 
-    def count_choice(self, fault: InstalledFault, chosen: object, name: str) -> bool:
-        """One ``seen`` of ``fault``, and one ``name`` if ``chosen``: whether the chosen
-        action is to be taken (False when not chosen, or once ``fault`` is removed)."""
+    def _count_choice_unlocked(self, fault: InstalledFault, chosen: object, name: str) -> bool:
+        if fault.removed:
+            return False
+        counters = fault.counters
+        counters["seen"] += 1
+        if chosen:
+            counters[name] += 1
+            return True
+        return False
+
+    def _count_choice_locked(self, fault: InstalledFault, chosen: object, name: str) -> bool:
         self._acquire()
         try:
-            if fault.removed:
-                return False
-            counters = fault.counters
-            counters["seen"] += 1
-            if chosen:
-                counters[name] += 1
-                return True
-            return False
+            return self._count_choice_unlocked(fault, chosen, name)
         finally:
             self._release()
+
+    if COUNTS_UNDER_GIL:
+        count = _count_unlocked
+        count_choice = _count_choice_unlocked
+    else:
+        count = _count_locked
+        count_choice = _count_choice_locked
+    count.__doc__ = ("Count one event per name of ``fault`` (one to three and more names); "
+                     "False once it is removed.")
+    count_choice.__doc__ = ("One ``seen`` of ``fault``, and one ``name`` if ``chosen``: whether "
+                            "the chosen action is to be taken (False when not chosen, or once "
+                            "``fault`` is removed).")
 
     def count_each(self, faults: Iterable[InstalledFault], name: str) -> None:
         for f in faults:
@@ -225,6 +264,19 @@ class TopicChain:
         return tuple(s for s in stages if s[0].order > stage.order)
 
     # -- at a publisher
+    def plan_for(self, entry: PublisherEntry) -> PublisherPlan:
+        """What ``entry``'s publishes run through until the next rebuild (its interceptor)."""
+        node = entry.node
+        planned = []
+        last = None
+        for stage, faults, narrowed in self.stages:
+            applicable = tuple(f for f in faults if f.applies_to(node)) if narrowed else faults
+            if applicable:
+                planned.append((stage, applicable))
+                last = stage
+        return PublisherPlan(self, tuple((stage, faults, stage.holds and stage is not last)
+                                         for stage, faults in planned))
+
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None], stages: StageList | None = None) -> None:
         """Run ``msg`` through ``stages`` (default: the chain's), then publish it.
@@ -236,7 +288,7 @@ class TopicChain:
         for stage, faults, narrowed in stages:
             applicable = [f for f in faults if f.applies_to(entry.node)] if narrowed else faults
             if applicable:
-                onward = (self._publish_onward(stage, entry, seq, publish)
+                onward = (self.publish_onward(stage, entry, seq, publish)
                           if stage.holds and stage is not stages[-1][0] else publish)
                 msg = stage.on_publish(self, applicable, entry, seq, msg, onward)
                 if msg is CONSUMED:
@@ -252,8 +304,10 @@ class TopicChain:
             return
         publish(msg)
 
-    def _publish_onward(self, stage: Stage, entry: PublisherEntry, seq: int,
-                        publish: Callable[[Any], None]) -> Callable[[Any], None]:
+    def publish_onward(self, stage: Stage, entry: PublisherEntry, seq: int,
+                       publish: Callable[[Any], None]) -> Callable[[Any], None]:
+        """What a holding ``stage`` publishes a held message with: the stages after it,
+        then ``publish``."""
         return lambda held: self.pass_on(stage, entry, seq, held, publish)
 
     def pass_on(self, stage: Stage, entry: PublisherEntry, seq: int, msg: Any,
@@ -300,6 +354,42 @@ class TopicChain:
     def _receive_onward(self, stage: Stage, key: tuple[int, int], deliver: Deliver,
                         defer: Defer, msg_type: Any) -> Deliver:
         return lambda held: self.pass_on_received(stage, key, held, deliver, defer, msg_type)
+
+
+class PublisherPlan:
+    """One publisher's view of a topic chain, resolved once per rebuild of the chain (per
+    revision of the fault table): the stages with the faults that apply to its node
+    (``nodes=`` checked here, not per message), and whether each passes held messages
+    on. It is the publisher's ``interceptor`` while the chain is attached."""
+
+    __slots__ = ("chain", "stages")
+
+    def __init__(self, chain: TopicChain,
+                 stages: tuple[tuple[Stage, tuple[InstalledFault, ...], bool], ...]) -> None:
+        self.chain = chain
+        # (stage, its faults that apply to this publisher, whether it holds messages that
+        # go through stages after it).
+        self.stages = stages
+
+    def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
+                   publish: Callable[[Any], None]) -> None:
+        """``TopicChain.on_publish`` with this publisher's stages (the same outcome)."""
+        chain = self.chain
+        for stage, faults, onward in self.stages:
+            msg = stage.on_publish(chain, faults, entry, seq, msg,
+                                   chain.publish_onward(stage, entry, seq, publish)
+                                   if onward else publish)
+            if msg is CONSUMED:
+                return
+            if type(msg) is Several:
+                rest = chain.stages_after(stage)
+                for item, _ in msg.items:
+                    chain.on_publish(entry, seq, item, publish, rest)
+                return
+        if chain.line.draining:
+            chain.on_publish(entry, seq, msg, publish, ())  # queues it behind the backlog
+            return
+        publish(msg)
 
 
 def in_order(results: list[Any]) -> Any:
