@@ -12,7 +12,6 @@ serializing.
 
 from __future__ import annotations
 
-import functools
 import importlib
 from collections.abc import Callable
 from typing import Any
@@ -125,22 +124,103 @@ def _walker_for_class(cls: type) -> Walk:
     return walk
 
 
-def _payload_walker(cls: type) -> Walk:
-    """The whole payload's size: a fixed-size type's is padded to 4 bytes (as rmw does)."""
-    walk = _payloads.get(cls)
-    if walk is None:
-        body = _walker_for_class(cls)
-        if _fixed_size(cls):
-            def walk(msg: Any, offset: int) -> int:
-                return _align(body(msg, offset) + ENCAPSULATION, 4)
+class _SizerSource:
+    """The source of one type's size function: its fields' walk unrolled, the offset
+    kept as a constant while every field so far has a fixed size (then in ``o``)."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.static: int | None = 0  # the offset while it is known, else None (in ``o``)
+        self.env: dict[str, Any] = {}
+        self._names = 0
+
+    def _local(self, prefix: str) -> str:
+        self._names += 1
+        return f"{prefix}{self._names}"
+
+    def advance(self, align: int, size: int) -> None:
+        """A value of a fixed ``size`` at the next multiple of ``align``."""
+        if self.static is not None:
+            self.static = _align(self.static, align) + size
         else:
-            def walk(msg: Any, offset: int) -> int:
-                return body(msg, offset) + ENCAPSULATION
-        _payloads[cls] = walk
-    return walk
+            self.lines.append(f"o += (-o % {align}) + {size}" if align > 1 else f"o += {size}")
+
+    def dynamic(self) -> None:
+        """From here on the offset depends on the message: it lives in ``o``."""
+        if self.static is not None:
+            self.lines.append(f"o = {self.static}")
+            self.static = None
+
+    def message(self, cls: type, access: str) -> None:
+        names = [n.lstrip("_") for n in cls.__slots__ if n != "_check_fields"]  # type: ignore[attr-defined]
+        slots = cls.SLOT_TYPES  # type: ignore[attr-defined]
+        if not names:  # an empty structure is serialized as one uint8
+            self.advance(1, 1)
+        for name, slot in zip(names, slots, strict=True):
+            if not name.isidentifier():
+                raise Unsupported(name)
+            self.field(f"{access}.{name}", access, name, slot)
+
+    def field(self, value: str, parent: str, name: str, slot: Any) -> None:
+        kind = type(slot).__name__
+        if kind == "BasicType":
+            size = _PRIMITIVE_SIZES.get(slot.typename)
+            if size is None:
+                raise Unsupported(slot.typename)
+            self.advance(min(size, 8), size)
+        elif kind in ("UnboundedString", "BoundedString"):
+            self.dynamic()
+            self.lines += [f"v = {value}",
+                           "o += (-o % 4) + 5 + (len(v) if v.isascii() else len(v.encode()))"]
+        elif kind == "NamespacedType":
+            nested = self._local("m")
+            self.lines.append(f"{nested} = {value}")
+            self.message(_message_class(slot), nested)
+        elif kind in ("UnboundedSequence", "BoundedSequence", "Array"):
+            inner = slot.value_type
+            primitive = (type(inner).__name__ == "BasicType"
+                         and inner.typename in _PRIMITIVE_SIZES)
+            length = getattr(slot, "size", None) if kind == "Array" else None
+            if primitive and isinstance(length, int):
+                size = _PRIMITIVE_SIZES[inner.typename]
+                self.advance(min(size, 8), size * length)
+            elif primitive:
+                size = _PRIMITIVE_SIZES[inner.typename]
+                self.dynamic()
+                self.lines += [f"o += (-o % 4) + 4 + (-(o + (-o % 4) + 4) % {min(size, 8)})"
+                               f" + {size} * len({value})"]
+            else:  # strings or messages in a sequence: the generic walk of each element
+                walk = self._local("walk")
+                self.env[walk] = _field(name, slot)
+                self.dynamic()
+                self.lines.append(f"o = {walk}({parent}, o)")
+        else:
+            raise Unsupported(kind)
+
+    def function(self, fixed: bool) -> Callable[[Any], int]:
+        """The size function (a fixed-size type's payload is padded to 4 bytes)."""
+        if self.static is not None:
+            total = self.static + ENCAPSULATION
+            self.lines.append(f"return {_align(total, 4) if fixed else total}")
+        elif fixed:
+            self.lines += [f"o += {ENCAPSULATION}", "return o + (-o % 4)"]
+        else:
+            self.lines.append(f"return o + {ENCAPSULATION}")
+        source = "def size(msg):\n" + "".join(f"    {line}\n" for line in self.lines)
+        namespace = dict(self.env)
+        exec(compile(source, "<cdr_size>", "exec"), namespace)  # identifiers and ints only
+        sizer: Callable[[Any], int] = namespace["size"]
+        return sizer
 
 
-_payloads: dict[type, Walk] = {}
+def _compiled_sizer(cls: type) -> Callable[[Any], int]:
+    """``cls``'s size function, generated once: one frame per message, the fixed part of
+    the layout folded into constants (a String: one length and an addition)."""
+    source = _SizerSource()
+    source.message(cls, "msg")
+    return source.function(_fixed_size(cls))
+
+
 _sizers: dict[type, Callable[[Any], int]] = {}
 
 
@@ -150,18 +230,13 @@ def _serialized_length(msg: Any) -> int:
     return len(serialize_message(msg))
 
 
-def _from_start(walk: Walk, msg: Any) -> int:
-    return walk(msg, 0)
-
-
 def cdr_size(msg: Any) -> int:
     """The length of ``serialize_message(msg)`` (serializing only for unsupported types)."""
     sizer = _sizers.get(type(msg))
     if sizer is None:
         try:
-            walk = _payload_walker(type(msg))
-            walk(msg, 0)  # a nested type it cannot size shows on the first message
-            sizer = functools.partial(_from_start, walk)
+            sizer = _compiled_sizer(type(msg))
+            sizer(msg)  # a nested type it cannot size shows on the first message
         except (Unsupported, AttributeError, ImportError, TypeError, ValueError):
             sizer = _serialized_length  # e.g. a wide string: serialize, from now on at once
         _sizers[type(msg)] = sizer

@@ -9,9 +9,12 @@ agent had before and after it, so the phases are told apart in the node process 
 Reported per fault: wall µs per ``publish`` call (on the publishing thread) and process
 CPU µs per message (every thread of the node process: a delay's release runs on the
 scheduler thread), each as added over the bare publish. A stage's own cost is the hooked
-time minus the bare publishes that still happen per message (``publishes``: ``1 - rate``
-for a drop, ``1 + rate`` for a duplicate, 1 otherwise), and its ratio to the bare
-publish of the same rounds.
+time minus the bare publishes that still happen per message, and its ratio to the bare
+publish of the same rounds. The publishes per message are the phase's counters (``(seen -
+dropped - overflowed + duplicated) / seen``: what was published of what the fault saw),
+the nominal ``1 - rate`` / ``1 + rate`` only if a phase has no counters. The hooked time
+includes the hook's own idle cost (the ``none`` phase), so the stage is not measured
+smaller than it is.
 
 Targets: drop decision ≤ 2 µs per message; each stage of issue 16 (burst loss,
 duplicate, reorder) and the drop decision <= 0.3 x the bare publish.
@@ -24,7 +27,7 @@ import statistics
 from collections.abc import Callable
 from typing import Any
 
-from graphs import probe_fault_rounds
+from graphs import probe_fault_rounds, publishes_per_message
 from report import Report
 
 from faultplane import (
@@ -53,7 +56,8 @@ PHASES: dict[str, Callable[[], Any] | None] = {
     "corrupt": lambda: corrupt_topic(TOPIC, _identity),
     "delay 0": lambda: delay_messages(TOPIC, 0),
 }
-# The real publishes per message a fault leaves (the rest of the hooked time is its own).
+# The real publishes per message a fault leaves (the rest of the hooked time is its own),
+# nominal: the phases' counters give the measured ones.
 PUBLISHES = {"drop 0.0": 1.0, "drop 0.5": 0.5, "drop 1.0": 0.0, "drop 0.5 burst 4": 0.5,
              "duplicate 0.1": 1.1}
 # The stages whose own cost is held to 0.3 x the bare publish (issue 16).
@@ -82,7 +86,7 @@ def main() -> None:
         hooked = statistics.median(r["hooked_us"] for r in rs)
         added = statistics.median(r["hooked_us"] - r["bare_us"] for r in rs)
         cpu_added = statistics.median(r["hooked_cpu_us"] - r["bare_cpu_us"] for r in rs)
-        publishes = PUBLISHES.get(phase, 1.0)
+        publishes = publishes_per_message(counters.get(phase, {}), PUBLISHES.get(phase, 1.0))
         stage = statistics.median(r["hooked_us"] - publishes * r["bare_us"] for r in rs)
         ratio = statistics.median((r["hooked_us"] - publishes * r["bare_us"]) / r["bare_us"]
                                   for r in rs)

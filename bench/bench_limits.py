@@ -38,6 +38,7 @@ from graphs import (
     bench_node,
     example_node,
     probe_fault_rounds,
+    publishes_per_message,
     wait_for_agents,
     wait_until,
 )
@@ -65,9 +66,7 @@ def measure_cost(report: Report, quick: bool) -> None:
             continue
         # A limited message costs the decision but no publish: the stage's own cost is
         # the hooked time less the bare publishes that still happen (as for drop).
-        c = counters.get(phase, {})
-        lost = c.get("dropped", 0) + c.get("overflowed", 0)
-        passed = 1.0 - lost / c["seen"] if c.get("seen") else 1.0
+        passed = publishes_per_message(counters.get(phase, {}))
         bare = statistics.median(r["bare_us"] for r in rs)
         added = statistics.median(r["hooked_us"] - passed * r["bare_us"] for r in rs)
         ratio = statistics.median((r["hooked_us"] - passed * r["bare_us"]) / r["bare_us"]
@@ -171,11 +170,14 @@ def measure_bandwidth(report: Report, quick: bool) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--cost-only", action="store_true",
+                        help="only the per-message cost (not the accuracy runs)")
     args = parser.parse_args()
     report = Report("limits", "12. limit_rate and limit_bandwidth", quick=args.quick)
     measure_cost(report, args.quick)
-    measure_rate(report, args.quick)
-    measure_bandwidth(report, args.quick)
+    if not args.cost_only:
+        measure_rate(report, args.quick)
+        measure_bandwidth(report, args.quick)
     report.save()
 
 

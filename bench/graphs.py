@@ -136,6 +136,16 @@ def probe_fault_rounds(phases: Mapping[str, Callable[[], Any] | None], topic: st
     return rounds, counters
 
 
+def publishes_per_message(counters: Mapping[str, int], nominal: float = 1.0) -> float:
+    """What a fault published per message it saw, from its counters (``nominal`` when it
+    saw none): the bare publishes its stage's cost is measured net of."""
+    seen = counters.get("seen", 0)
+    if not seen:
+        return nominal
+    lost = counters.get("dropped", 0) + counters.get("overflowed", 0)
+    return (seen - lost + counters.get("duplicated", 0)) / seen
+
+
 def served_phase_samples(phases: Mapping[str, Callable[[], Any] | None], placement: str,
                          server_pid: int, read: Callable[[int, int], list[float]],
                          cycles: int, phase_s: float

@@ -1,7 +1,9 @@
 """limit_bandwidth: messages pass at most at ``bytes_per_s`` of serialized (CDR) size.
 
-The size is computed from the message's fields (``faultplane_agent.cdr_size``), not by
-serializing it, which would cost about as much as the publish.
+The size is computed from the message's fields (``faultplane_agent.cdr_size``: one
+generated function per type), not by serializing it, which would cost about as much as
+the publish (and serializing to publish the bytes costs more than the publish: 2.5 µs to
+serialize a small String, 1.4 µs to publish the bytes, against 2.7 µs for the publish).
 
 Each publisher (at a subscription: each subscription) is a link that is busy for
 ``size / bytes_per_s`` after a message starts through it. A message that finds the
@@ -54,11 +56,14 @@ class BandwidthLimit:
         self._rate = None if bytes_per_s.scheduled else bytes_per_s.now()
         self.links: dict[Hashable, Link] = {}
         self.lock = threading.Lock()
+        # Bound acquire/release rather than ``with``: a third of the cost per message.
+        self._acquire, self._release = self.lock.acquire, self.lock.release
 
     def reserve(self, stream: Hashable, size: int, now: float) -> tuple[Link, float] | None:
         """Take ``stream``'s link for ``size`` bytes: the link and how long the message
         waits (0: it goes now); None if it would wait and the FIFO is full."""
-        with self.lock:
+        self._acquire()
+        try:
             link = self.links.get(stream)
             if link is None:
                 link = self.links[stream] = Link(DelayLine(self.topic))
@@ -74,6 +79,8 @@ class BandwidthLimit:
             link.free_at = start + busy_s
             # Behind a message due but not released yet: the line keeps the order.
             return link, (start - now) or 1e-9
+        finally:
+            self._release()
 
     def flush(self) -> int:
         """Release every queued message now (the block's exit); how many."""

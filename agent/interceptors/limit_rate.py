@@ -36,20 +36,26 @@ class RateBucket:
         # A constant rate's period, computed once (None: read the schedule each time).
         self._period = None if hz.scheduled else 1.0 / hz.now()
         self._due: dict[Hashable, float] = {}
-        self._lock = threading.Lock()
+        lock = threading.Lock()
+        # Bound acquire/release rather than ``with``: a third of the cost per message.
+        self._acquire, self._release = lock.acquire, lock.release
 
     def admits(self, stream: Hashable, now: float) -> bool:
         """Whether ``stream``'s message at ``now`` passes (it then takes the token)."""
         period = self._period or 1.0 / self.hz.now()
-        with self._lock:
+        self._acquire()
+        try:
             due = self._due.get(stream)
             if due is None:
                 self._due[stream] = now + period
                 return True
             if now < due:
                 return False
-            self._due[stream] = max(due, now - FORGIVEN_PERIODS * period) + period
+            forgiven = now - FORGIVEN_PERIODS * period
+            self._due[stream] = (due if due > forgiven else forgiven) + period
             return True
+        finally:
+            self._release()
 
 
 class LimitRateStage(BaseStage):

@@ -69,6 +69,9 @@ class Reorderer:
         self._lock = threading.Lock()
         self._lines: dict[object, HeldLine] = {}
         self._closed = False
+        # Messages held on every line (changed under the lock, read without it): while
+        # 0, a message the choice passes has nothing to release behind it.
+        self.held_count = 0
 
     def line(self, owner: object) -> HeldLine:
         found = self._lines.get(owner)
@@ -87,6 +90,7 @@ class Reorderer:
                 return False
             held.due = line.passed + self.hold
             line.held.append(held)
+            self.held_count += 1
             return True
 
     def passing(self, line: HeldLine) -> list[Held]:
@@ -98,6 +102,7 @@ class Reorderer:
             due = []
             while line.held and line.held[0].due <= line.passed:
                 due.append(line.held.popleft())
+            self.held_count -= len(due)
             return due
 
     def release_all(self) -> list[Held]:
@@ -106,6 +111,7 @@ class Reorderer:
             self._closed = True
             held = [h for line in self._lines.values() for h in line.held]
             self._lines.clear()
+            self.held_count = 0
             return held
 
 
@@ -158,11 +164,15 @@ class ReorderStage(BaseStage):
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
         identity = entry.identity
-        if len(faults) == 1:  # the usual case: a message that is not chosen, nothing held
-            state: Reorderer = faults[0].state
-            if not state.line(entry).held and not state.choice.chooses_published(identity, seq):
-                chain.count(faults[0], "seen")
+        if len(faults) == 1 and not faults[0].state.choice.chooses_published(identity, seq):
+            # The usual case: one fault, a message it does not choose (``_pass`` without
+            # a held snapshot, straight through).
+            fault = faults[0]
+            state: Reorderer = fault.state
+            if not chain.count(fault, "seen") or not state.held_count:
                 return msg
+            due = state.passing(state.line(entry))
+            return Several([(msg, None), *((h.msg, None) for h in due)]) if due else msg
         items: list[Item] = [(msg, seq, None)]
         for f in faults:
             state = f.state
