@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import inspect
 import logging
-import sys
 import threading
 import weakref
 from collections import deque
@@ -28,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from . import interceptors
+from .atomic import STRAIGHT_LINE_ATOMIC
 from .interceptors import CONSUMED, Defer, Deliver, Several, Stage
 from .interceptors.corrupt import copy_message
 from .interceptors.delay import DelayLine, release_safely
@@ -37,11 +37,8 @@ from .rules import COUNTER_NAMES
 
 log = logging.getLogger("faultplane.agent.chain")
 
-# Whether a straight-line bytecode sequence without calls runs without a thread switch:
-# CPython 3.11+ with the GIL checks for a switch only at calls and backward jumps (a
-# free-threaded build does not hold it, so counts take the chain's lock there).
-COUNTS_UNDER_GIL = (sys.implementation.name == "cpython" and sys.version_info >= (3, 11)
-                    and getattr(sys, "_is_gil_enabled", lambda: True)())
+# Counts without the chain's lock where a straight-line run of bytecode is atomic.
+COUNTS_UNDER_GIL = STRAIGHT_LINE_ATOMIC
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -164,7 +161,7 @@ class TopicChain:
 
     # -- counting (the stages' only way to change a fault's counters)
     #
-    # Without a lock where CPython makes it atomic (``COUNTS_UNDER_GIL``): from the
+    # Without a lock where CPython makes it atomic (``faultplane_agent.atomic``): from the
     # ``removed`` check to the last increment there is no call and no backward jump, the
     # only places where CPython (3.11+, with the GIL) switches threads, so a count and a
     # removal (``mark_removed``) are ordered as with a lock: the counters taken at the
@@ -383,8 +380,12 @@ class PublisherPlan:
                 return
             if type(msg) is Several:
                 rest = chain.stages_after(stage)
-                for item, _ in msg.items:
-                    chain.on_publish(entry, seq, item, publish, rest)
+                if rest or chain.line.draining:
+                    for item, _ in msg.items:
+                        chain.on_publish(entry, seq, item, publish, rest)
+                else:  # the last stage (a duplicate, a reorder's release): out in order
+                    for item, _ in msg.items:
+                        publish(item)
                 return
         if chain.line.draining:
             chain.on_publish(entry, seq, msg, publish, ())  # queues it behind the backlog

@@ -1,5 +1,7 @@
 """The chain's counting without a lock (``TopicChain.count``): why it stays exact.
 
+(And limit_rate's bucket, changed the same way: ``faultplane_agent.atomic``.)
+
 Under CPython's GIL (3.11+) a thread switch happens only at a call or a backward jump,
 so the counting bodies keep the ``removed`` check and the increments in one
 straight-line run of bytecode without either; this checks the bytecode, and that counts
@@ -11,9 +13,12 @@ from __future__ import annotations
 import dis
 import threading
 import weakref
+from collections.abc import Callable
+from typing import Any
 
 from faultplane_agent import topic_chain
 from faultplane_agent.interceptors import stage_for
+from faultplane_agent.interceptors.limit_rate import RateBucket
 from faultplane_agent.protocol import FaultSpec
 from faultplane_agent.registry import PublisherEntry
 from faultplane_agent.topic_chain import InstalledFault, TopicChain
@@ -28,16 +33,34 @@ def _drop_fault() -> InstalledFault:
     return InstalledFault(spec, state=stage_for("drop").build(spec, None))
 
 
+def _switch_points_after(body: Any, start: Callable[[dis.Instruction], bool],
+                         end: Callable[[dis.Instruction], bool] = lambda i: False) -> list[str]:
+    """The switch points in ``body`` from the first instruction ``start`` matches to the
+    first ``end`` matches after it."""
+    ops = list(dis.get_instructions(body))
+    first = next(n for n, i in enumerate(ops) if start(i))
+    run = []
+    for instruction in ops[first:]:
+        if end(instruction):
+            break
+        run.append(instruction.opname)
+    return [op for op in run if op.startswith(SWITCH_POINTS)]
+
+
 def test_the_unlocked_counts_have_no_switch_point_after_the_removed_check() -> None:
     assert topic_chain.COUNTS_UNDER_GIL, "this CPython should count without the lock"
     for body in (TopicChain._count_unlocked, TopicChain._count_choice_unlocked):
-        ops = [i.opname for i in dis.get_instructions(body)]
-        checked = next(n for n, i in enumerate(dis.get_instructions(body))
-                       if i.opname == "LOAD_ATTR" and i.argval == "removed")
-        after = ops[checked:]
-        assert not [op for op in after if op.startswith(SWITCH_POINTS)], (
-            f"{body.__name__} may switch threads between its removed check and its "
-            f"increments: {after}")
+        found = _switch_points_after(
+            body, lambda i: i.opname == "LOAD_ATTR" and i.argval == "removed")
+        assert not found, (f"{body.__name__} may switch threads between its removed check "
+                           f"and its increments: {found}")
+
+
+def test_a_rate_bucket_reads_and_writes_a_due_time_without_a_switch_point() -> None:
+    found = _switch_points_after(
+        RateBucket.admits, lambda i: i.opname == "CONTAINS_OP",
+        lambda i: i.opname == "LOAD_METHOD" and i.argval == "_acquire")
+    assert not found, f"RateBucket.admits may switch threads inside its unlocked run: {found}"
 
 
 class _Publisher:

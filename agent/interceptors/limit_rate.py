@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Hashable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from ..atomic import STRAIGHT_LINE_ATOMIC
 from ..schedules import ScheduledValue
 from . import CONSUMED, BaseStage, Defer, Deliver, register
 
@@ -43,16 +44,26 @@ class RateBucket:
     def admits(self, stream: Hashable, now: float) -> bool:
         """Whether ``stream``'s message at ``now`` passes (it then takes the token)."""
         period = self._period or 1.0 / self.hz.now()
-        self._acquire()
-        try:
-            due = self._due.get(stream)
-            if due is None:
-                self._due[stream] = now + period
-                return True
+        dues = self._due
+        if STRAIGHT_LINE_ATOMIC and stream in dues:
+            # From the read of the due time to its write no call and no backward jump:
+            # no other thread in between (``faultplane_agent.atomic``), so no lock.
+            due = dues[stream]
             if now < due:
                 return False
             forgiven = now - FORGIVEN_PERIODS * period
-            self._due[stream] = (due if due > forgiven else forgiven) + period
+            dues[stream] = (due if due > forgiven else forgiven) + period
+            return True
+        self._acquire()
+        try:
+            found = dues.get(stream)
+            if found is None:
+                dues[stream] = now + period
+                return True
+            if now < found:
+                return False
+            forgiven = now - FORGIVEN_PERIODS * period
+            dues[stream] = (found if found > forgiven else forgiven) + period
             return True
         finally:
             self._release()
