@@ -13,6 +13,10 @@ stages. At a publisher, a mutator gets a copy of the message (the node may reuse
 object) and a held message is a serialized snapshot. At a subscription, a message
 published before the fault was installed here passes unfaulted, as it did at a
 publisher (a latched sample a late joiner receives, messages in flight at entry).
+
+At a publisher, what its publishes run through is the chain's ``PublisherPlan`` for it
+(its interceptor): the stages and the faults that apply to its node, made when the chain
+is attached (at every install and removal), so ``nodes=`` is not checked per message.
 """
 
 from __future__ import annotations
@@ -57,8 +61,10 @@ class InstalledFault:
     since_ns: int = 0
     overflow_warned: bool = False
     # Set (under the chain's lock) when the fault is uninstalled: a publish that read
-    # the chain's stages before then no longer applies it, so the counters taken at
-    # removal are final and no message is faulted after the removal's ack.
+    # the chain's stages (or its publisher's plan) before then no longer applies it, as
+    # every count checks it with its increments in one atomic run (``TopicChain.count``),
+    # so the counters taken at removal are final and no message is faulted after the
+    # removal's ack.
     removed: bool = False
 
     def applies_to(self, node: str) -> bool:
