@@ -2,8 +2,9 @@
 
 In one process with an in-process agent (a Coordinator's), a std_msgs/String publisher
 without subscribers is faulted with each kind in turn. For each, the whole
-``TopicChain.on_publish`` is timed with a publish that does nothing (the chain's own
-cost, without rcl's), and so are its parts, each alone (``timeit``, best of 5 runs).
+``PublisherPlan.on_publish`` (the publisher's view of the topic's chain, what its hook
+calls) is timed with a publish that does nothing (the chain's own cost, without rcl's),
+and so are its parts, each alone (``timeit``, best of 5 runs).
 Then a pyinstrument profile of a publish loop under each fault goes to
 ``bench/results/hot_path_<fault>.txt`` (the call tree, for docs/performance.md; skipped
 when pyinstrument is not installed).
@@ -108,20 +109,22 @@ def main() -> None:
                     fault = chain.faults[0]
                     seq = iter(range(10**9))
 
-                    def whole(chain: Any = chain, seq: Any = seq) -> None:
-                        chain.on_publish(entry, next(seq), msg, nothing)
+                    plan = entry.interceptor  # the publisher's PublisherPlan: what the hook runs
+
+                    def whole(plan: Any = plan, seq: Any = seq) -> None:
+                        plan.on_publish(entry, next(seq), msg, nothing)
 
                     pause = 0.01 if "delay" in label else 0.0
-                    rows.append([f"{label}: TopicChain.on_publish, no-op publish",
+                    rows.append([f"{label}: PublisherPlan.on_publish, no-op publish",
                                  best_us(whole, number, pause)])
                     rows.append([f"  {label}: hooked publish, real", best_us(
                         lambda: pub.publish(msg), number, pause)])
-                    rows.append(["  count (lock + counter)",
+                    rows.append(["  count (no lock under the GIL)",
                                  best_us(lambda f=fault, c=chain: c.count(f, "seen"), number)])
                     rows.append(["  applies_to(node)", best_us(
                         lambda f=fault: f.applies_to(entry.node), number)])
                     if fault.spec.kind in ("drop", "duplicate"):
-                        rows.append(["  entry.identity (f-string per call)",
+                        rows.append(["  entry.identity (an attribute)",
                                      best_us(lambda: entry.identity, number)])
                         ident = entry.identity
                         rows.append(["  SeededChoice.chooses_published", best_us(

@@ -46,11 +46,12 @@ class DuplicateStage(BaseStage):
         identity = entry.identity
         copies = 1
         for f in faults:
-            chosen = f.state.chooses_published(identity, seq) == 1
-            if chosen or copies > 1:
-                copies = _copies(chain, f, chosen, copies)
-            else:  # the usual case, without a call
-                chain.count(f, "seen")
+            chosen = f.state.chooses_published(identity, seq)
+            if copies == 1:  # the usual case: one count, as a drop's
+                if chain.count_choice(f, chosen, "duplicated"):
+                    copies = 2
+            else:
+                copies = _copies(chain, f, chosen == 1, copies)
         return msg if copies == 1 else Several([(msg, None)] * copies)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
