@@ -22,6 +22,7 @@ from faultplane_agent.interceptors.limit_rate import RateBucket
 from faultplane_agent.protocol import FaultSpec
 from faultplane_agent.registry import PublisherEntry
 from faultplane_agent.topic_chain import InstalledFault, TopicChain
+from tests.helpers import wait_until
 
 # Where CPython may switch threads (3.11 and 3.12 opcode names).
 SWITCH_POINTS = ("CALL", "JUMP_BACKWARD")
@@ -92,8 +93,8 @@ def test_counts_from_many_threads_are_exact_and_final_at_the_removal() -> None:
     for thread in threads:
         thread.start()
     go.set()
-    while sum(map(len, published)) < 20_000:
-        pass
+    wait_until(lambda: sum(map(len, published)) >= 20_000, 60,
+               "20000 messages published by four threads", interval=0.001)
     chain.mark_removed(fault)
     at_removal = dict(fault.counters)
     stop.set()
