@@ -5,9 +5,12 @@ String costs about as much as publishing it. This walks the message's fields as
 ``rosidl`` describes them (``SLOT_TYPES``) with the XCDR1 rules rmw uses: a 4-byte
 encapsulation header, each primitive aligned to its size (at most 8) from the end of the
 header, a string as a uint32 length + its UTF-8 bytes + NUL, a sequence as a uint32
-count + its elements. Checked against ``rclpy.serialization.serialize_message`` by the
-tests; a type it does not describe (wide strings, long double) falls back to
-serializing.
+count + its elements. Per type, the walk is generated once as one Python function
+(``_SizerSource``): the fields unrolled, the offsets of the fixed-size part folded into
+constants, the generic walk only for sequences of strings or messages (a String: one
+call, 0.2 µs against 0.4 µs for the walk of closures). Checked against
+``rclpy.serialization.serialize_message`` by the tests; a type it does not describe (wide
+strings, long double) falls back to serializing.
 """
 
 from __future__ import annotations
