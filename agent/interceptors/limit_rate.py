@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Hashable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from ..atomic import STRAIGHT_LINE_ATOMIC
 from ..schedules import ScheduledValue
 from . import CONSUMED, BaseStage, Defer, Deliver, register
 
@@ -36,20 +37,36 @@ class RateBucket:
         # A constant rate's period, computed once (None: read the schedule each time).
         self._period = None if hz.scheduled else 1.0 / hz.now()
         self._due: dict[Hashable, float] = {}
-        self._lock = threading.Lock()
+        lock = threading.Lock()
+        # Bound acquire/release rather than ``with``: a third of the cost per message.
+        self._acquire, self._release = lock.acquire, lock.release
 
     def admits(self, stream: Hashable, now: float) -> bool:
         """Whether ``stream``'s message at ``now`` passes (it then takes the token)."""
         period = self._period or 1.0 / self.hz.now()
-        with self._lock:
-            due = self._due.get(stream)
-            if due is None:
-                self._due[stream] = now + period
-                return True
+        dues = self._due
+        if STRAIGHT_LINE_ATOMIC and stream in dues:
+            # From the read of the due time to its write no call and no backward jump:
+            # no other thread in between (``faultplane_agent.atomic``), so no lock.
+            due = dues[stream]
             if now < due:
                 return False
-            self._due[stream] = max(due, now - FORGIVEN_PERIODS * period) + period
+            forgiven = now - FORGIVEN_PERIODS * period
+            dues[stream] = (due if due > forgiven else forgiven) + period
             return True
+        self._acquire()
+        try:
+            found = dues.get(stream)
+            if found is None:
+                dues[stream] = now + period
+                return True
+            if now < found:
+                return False
+            forgiven = now - FORGIVEN_PERIODS * period
+            dues[stream] = (found if found > forgiven else forgiven) + period
+            return True
+        finally:
+            self._release()
 
 
 class LimitRateStage(BaseStage):
