@@ -31,7 +31,8 @@ import socket
 import struct
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -69,31 +70,79 @@ def _argv_of(pid: int) -> list[str]:
     return [part.decode(errors="replace") for part in raw.split(b"\0") if part]
 
 
-def native_kind(spec: FaultSpec) -> str | None:
-    """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
-    no bursts; at the publisher or the subscriber) or a delay (fixed ms and jitter, at the
-    publisher)."""
-    placements = ("publisher", "subscriber") if spec.kind == "drop" else ("publisher",)
-    if spec.kind not in ("drop", "delay") or spec.placement not in placements:
+# The counters the shim reports per fault, in its order (fp_faults.c, describe).
+SHIM_COUNTERS = ("seen", "dropped", "delayed", "overflowed", "duplicated", "reordered")
+
+
+def _seeded(params: dict[str, Any]) -> str:
+    return f"{int(params['seed'])} {int(params.get('salt', 0))}"
+
+
+def _drop_words(spec: FaultSpec) -> str:
+    params, received = spec.params, spec.placement == "subscriber"
+    rate, burst = float(params["rate"]), float(params.get("burst", 1.0))
+    if burst == 1.0:
+        return f"{'droprx' if received else 'drop'} {spec.topic} {rate!r} {_seeded(params)}"
+    return (f"{'burstrx' if received else 'burst'} {spec.topic} {rate!r} {burst!r} "
+            f"{_seeded(params)}")
+
+
+def _delay_words(spec: FaultSpec) -> str:
+    params = spec.params
+    return (f"delay {spec.topic} {float(params['ms'])!r} "
+            f"{float(params.get('jitter_ms', 0.0))!r}")
+
+
+def _duplicate_words(spec: FaultSpec) -> str:
+    return f"duplicate {spec.topic} {float(spec.params['rate'])!r} {_seeded(spec.params)}"
+
+
+def _reorder_words(spec: FaultSpec) -> str:
+    params = spec.params
+    return (f"reorder {spec.topic} {float(params['rate'])!r} {int(params['hold'])} "
+            f"{_seeded(params)}")
+
+
+@dataclass(frozen=True)
+class ShimKind:
+    """How the shim applies one fault kind: where, the parameter a schedule would vary
+    (the shim runs none yet), how many may be open on a topic, and the words of its
+    install line after the fault id (control.c)."""
+
+    placements: tuple[str, ...]
+    scheduled: str
+    words: Callable[[FaultSpec], str]
+    per_topic: int = 0  # 0: as many as the rulebook allows
+
+
+# The kinds the shim applies; any other fails the block entry on a native process. A new
+# native kind adds its row here and its row in native/src/kinds.c.
+SHIM_KINDS: dict[str, ShimKind] = {
+    "drop": ShimKind(("publisher", "subscriber"), "rate", _drop_words),
+    "delay": ShimKind(("publisher",), "ms", _delay_words),
+    "duplicate": ShimKind(("publisher",), "rate", _duplicate_words),
+    # A message one reorder holds is not seen by a second (reorder.c): one per topic.
+    "reorder": ShimKind(("publisher",), "rate", _reorder_words, per_topic=1),
+}
+
+
+def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None:
+    """Why the shim cannot apply ``spec`` here (``others``: the faults open on its topic
+    at its placement), or None when it can."""
+    kind = SHIM_KINDS.get(spec.kind)
+    if kind is None or spec.placement not in kind.placements:
         return f"{spec.kind} at the {spec.placement}"
-    scheduled = "rate" if spec.kind == "drop" else "ms"
-    if ScheduledValue(spec.params, scheduled).scheduled:
+    if ScheduledValue(spec.params, kind.scheduled).scheduled:
         return f"{spec.kind} with a schedule"
-    if float(spec.params.get("burst", 1.0)) != 1.0:
-        return "drop with bursts"
+    if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
+        return f"more than {kind.per_topic} {spec.kind} on a topic"
     return None
 
 
 def shim_install(spec: FaultSpec) -> str:
     """The shim's line for a fault it can apply (see control.c)."""
     nodes = ",".join(spec.target_nodes) or "*"
-    params = spec.params
-    if spec.kind == "drop":
-        kind = "drop" if spec.placement == "publisher" else "droprx"
-        return (f"install {spec.fault_id} {kind} {spec.topic} {float(params['rate'])!r} "
-                f"{int(params['seed'])} {int(params.get('salt', 0))} {nodes}")
-    return (f"install {spec.fault_id} delay {spec.topic} {float(params['ms'])!r} "
-            f"{float(params.get('jitter_ms', 0.0))!r} {nodes}")
+    return f"install {spec.fault_id} {SHIM_KINDS[spec.kind].words(spec)} {nodes}"
 
 
 class NativeProcess:
@@ -260,7 +309,7 @@ class NativeProcess:
             return dict(self._matches(current), status="already_installed")
         rules.validate(spec, same_topic)
         if self._acts_here(spec):
-            unsupported = native_kind(spec)
+            unsupported = native_kind(spec, same_topic)
             if unsupported is None:
                 self.request(shim_install(spec))
                 with self._lock:
@@ -299,8 +348,7 @@ class NativeProcess:
         counters: dict[str, dict[str, int]] = {}
         for word in words:
             fault_id, *numbers = word.split(":")
-            counted = dict(zip(("seen", "dropped", "delayed", "overflowed"),
-                               map(int, numbers), strict=True))
+            counted = dict(zip(SHIM_COUNTERS, map(int, numbers), strict=True))
             counters[fault_id] = dict(self._zero_counters(), **counted)
         return counters
 

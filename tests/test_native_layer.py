@@ -10,7 +10,7 @@ from collections.abc import Iterator
 import pytest
 
 from faultplane_agent import native
-from faultplane_agent.seeded import SeededChoice
+from faultplane_agent.seeded import RECEIVED, BurstChoice, SeededChoice
 from tests.native import require_native_layer
 
 
@@ -19,6 +19,14 @@ def exported_rmw_functions(library: str) -> set[str]:
                          capture_output=True, text=True).stdout
     return {fields[2] for fields in map(str.split, out.splitlines())
             if len(fields) == 3 and fields[1] == "T" and fields[2].startswith("rmw_")}
+
+
+class FpBurst(ctypes.Structure):
+    """native/src/fp_burst.h's struct fp_burst."""
+
+    _fields_ = [("threshold", ctypes.c_uint64), ("enter", ctypes.c_uint64),
+                ("stay", ctypes.c_uint64), ("all", ctypes.c_int), ("enter_all", ctypes.c_int),
+                ("stay_all", ctypes.c_int)]
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +45,11 @@ def shim() -> Iterator[ctypes.CDLL]:
     library.fp_chooses_received.restype = ctypes.c_int
     library.fp_chooses_received.argtypes = [ctypes.c_uint64, ctypes.c_int64, ctypes.c_uint64,
                                             ctypes.c_uint64, ctypes.c_int]
+    library.fp_burst_init.restype = None
+    library.fp_burst_init.argtypes = [ctypes.POINTER(FpBurst), ctypes.c_double, ctypes.c_double]
+    library.fp_burst_chooses.restype = ctypes.c_int
+    library.fp_burst_chooses.argtypes = [ctypes.POINTER(FpBurst), ctypes.c_uint64,
+                                         ctypes.c_uint64]
     yield library
 
 
@@ -89,3 +102,30 @@ def test_the_native_drop_at_a_subscriber_chooses_as_the_python_one(
         stamp, seq = rng.randrange(0, 2**62), rng.randrange(0, 2**40)
         assert shim.fp_chooses_received(base, stamp, seq, bound, all_.value) == \
             python.chooses_received(stamp, seq), (stamp, seq)
+
+
+@pytest.mark.parametrize(("rate", "burst", "seed", "topic", "salt", "identity"), [
+    (0.3, 4.0, 7, "/chatter", 0, "/talker#0"),
+    (0.05, 20.0, 0, "/scan", 3, "/ns/lidar#1"),
+    (0.5, 1.0, 9, "/chatter", 0, "/talker#0"),  # 1.0: independent, SeededChoice's choices
+    (0.9, 1000.0, -5, "/a/b", 12, "/n#0"),
+    (1.0, 3.0, 42, "/chatter", 0, "/talker#0"),
+    (0.0, 3.0, 42, "/chatter", 0, "/talker#0"),
+    (0.2, 2.5, 11, "/chatter", 0, RECEIVED),  # at a subscriber: the chain under "rx"
+])
+def test_the_native_burst_drop_chooses_the_same_messages_as_the_python_one(
+        shim: ctypes.CDLL, rate: float, burst: float, seed: int, topic: str, salt: int,
+        identity: str) -> None:
+    count = 5000  # several of Python's blocks: the chain's state carries across them
+    python = BurstChoice(rate, burst, seed, topic, salt)
+    expected = [python.chooses_published(identity, seq) for seq in range(1, count + 1)]
+    chain = FpBurst()
+    shim.fp_burst_init(ctypes.byref(chain), rate, burst)
+    ok = ctypes.c_int(0)
+    base = shim.fp_identity_base(seed, topic.encode(), salt, b"", identity.encode(),
+                                 ctypes.byref(ok))
+    # Asked out of order and from the middle: the C chain keeps no state.
+    order = list(range(1, count + 1))
+    random.Random(seed).shuffle(order)
+    chosen = {seq: shim.fp_burst_chooses(ctypes.byref(chain), base, seq) for seq in order}
+    assert [chosen[seq] for seq in range(1, count + 1)] == expected

@@ -14,8 +14,10 @@
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
+ *   install <req> <id> <kind> <topic> <values>   (the kinds of fp_kinds.h's table: burst,
+ *           <nodes|*>                              burstrx, duplicate, reorder)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
- *                                                  <overflowed> ...]
+ *                                                  <overflowed>:<duplicated>:<reordered> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
  *
@@ -38,6 +40,8 @@
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
+#include "fp_kinds.h"
+#include "fp_parse.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -155,26 +159,12 @@ static int is_node_list(const char * s)
 
 static int parse_ll(const char * s, long long * out)
 {
-  char * end = NULL;
-  errno = 0;
-  long long v = strtoll(s, &end, 10);
-  if (errno != 0 || end == s || *end != '\0') {
-    return 0;
-  }
-  *out = v;
-  return 1;
+  return fp_parse_integer(s, out);
 }
 
 static int parse_rate(const char * s, double * out)
 {
-  char * end = NULL;
-  errno = 0;
-  double v = strtod(s, &end);
-  if (errno != 0 || end == s || *end != '\0' || !isfinite(v) || v < 0.0 || v > 1.0) {
-    return 0;
-  }
-  *out = v;
-  return 1;
+  return fp_parse_number(s, 0.0, 1.0, out);
 }
 
 #define MAX_WORDS 12
@@ -204,14 +194,25 @@ static void fail_safe(const char * why)
 
 static int parse_ms(const char * s, double * out)
 {
-  char * end = NULL;
-  errno = 0;
-  double v = strtod(s, &end);
-  if (errno != 0 || end == s || *end != '\0' || !isfinite(v) || v < 0.0 || v > 60000.0) {
-    return 0;
+  return fp_parse_number(s, 0.0, 60000.0, out);
+}
+
+/* install <req> <id> <kind> <topic> <values...> <nodes>, for a kind of fp_kinds.h's table */
+static const char * install_listed(const struct fp_control_kind * kind, char ** w, int n)
+{
+  if (n != 6 + kind->values) {
+    return kind->usage;
   }
-  *out = v;
-  return 1;
+  if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    return "bad fault id";
+  }
+  if (!is_ros_name(w[4])) {
+    return "bad topic name";
+  }
+  if (!is_node_list(w[n - 1])) {
+    return "bad node list";
+  }
+  return kind->install(w[2], w[4], w + 5, w[n - 1]);
 }
 
 /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes>
@@ -223,6 +224,10 @@ static const char * install(char ** w, int n)
   int received = n > 3 && strcmp(w[3], "droprx") == 0;
   int drop = n > 3 && (strcmp(w[3], "drop") == 0 || received);
   int delay = n > 3 && strcmp(w[3], "delay") == 0;
+  const struct fp_control_kind * listed = n > 3 ? fp_find_control_kind(w[3]) : NULL;
+  if (listed != NULL) {
+    return install_listed(listed, w, n);
+  }
   if (n > 3 && !drop && !delay) {
     return "rmw_faultplane has no fault kind";
   }

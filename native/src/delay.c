@@ -18,6 +18,7 @@
 #include "fp_delay.h"
 #include "fp_faults.h"
 #include "fp_forward.h"
+#include "fp_serialized.h"
 
 #define FP_MAX_IN_FLIGHT 1024
 
@@ -38,9 +39,7 @@ static uint64_t rng_state;
 
 static void discard(rmw_serialized_message_t * message)
 {
-  if (rmw_serialized_message_fini(message) != RMW_RET_OK) {
-    rcutils_reset_error();  /* a buffer we allocated: nothing else to do */
-  }
+  fp_serialized_discard(message);
 }
 
 static double monotonic_now(void)
@@ -144,27 +143,12 @@ int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, cons
     return 1;  /* dropped: the line is full */
   }
   struct held * h = calloc(1, sizeof *h);
-  rcutils_allocator_t allocator = rcutils_get_default_allocator();
-  if (h == NULL || rmw_serialized_message_init(&h->message, 0, &allocator) != RMW_RET_OK) {
+  if (h == NULL ||
+    fp_serialized_copy(&h->message, type_support, ros_message, serialized) != RMW_RET_OK)
+  {
     pthread_mutex_unlock(&queue_lock);
     free(h);
-    return 0;  /* no memory: unfaulted rather than lost */
-  }
-  rmw_ret_t ret;
-  if (serialized != NULL) {
-    ret = rmw_serialized_message_resize(&h->message, serialized->buffer_length);
-    if (ret == RMW_RET_OK) {
-      memcpy(h->message.buffer, serialized->buffer, serialized->buffer_length);
-      h->message.buffer_length = serialized->buffer_length;
-    }
-  } else {
-    ret = fp_real.rmw_serialize(ros_message, type_support, &h->message);
-  }
-  if (ret != RMW_RET_OK) {
-    pthread_mutex_unlock(&queue_lock);
-    discard(&h->message);
-    free(h);
-    return 0;
+    return 0;  /* no memory, or not serializable: unfaulted rather than lost */
   }
   h->publisher = publisher;
   snprintf(h->topic, sizeof h->topic, "%s", topic);

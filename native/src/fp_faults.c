@@ -62,7 +62,7 @@ static int fits(const char * id, const char * topic, const char * nodes, int all
 
 /* Installs proto (its kind's fields set) as fault id on topic, in id's slot or a new one;
  * 0, or -1 when the table is full or a name does not fit. */
-static int install_slot(struct fp_fault * proto, const char * id, const char * topic,
+int fp_install_fault(struct fp_fault * proto, const char * id, const char * topic,
   const char * nodes)
 {
   int all_nodes = nodes == NULL || strcmp(nodes, "*") == 0;
@@ -76,11 +76,16 @@ static int install_slot(struct fp_fault * proto, const char * id, const char * t
   }
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = claim(id);
+  struct fp_fault replaced = {.kind = FP_KIND_NONE};
   if (slot != NULL) {
+    replaced = *slot;  /* a fault of the same id, replaced: its held messages go on */
     proto->serial = next_serial++;
     *slot = *proto;
   }
   pthread_mutex_unlock(&table_lock);
+  if (replaced.kind != FP_KIND_NONE) {
+    fp_fault_removed(&replaced);
+  }
   return slot != NULL ? 0 : -1;
 }
 
@@ -88,7 +93,7 @@ int fp_install_delay(const char * id, const char * topic, double ms, double jitt
   const char * nodes)
 {
   struct fp_fault f = {.kind = FP_KIND_DELAY, .ms = ms, .jitter_ms = jitter_ms};
-  return install_slot(&f, id, topic, nodes);
+  return fp_install_fault(&f, id, topic, nodes);
 }
 
 double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double))
@@ -122,7 +127,7 @@ void fp_delay_counted(const char * topic, const char * node, int held)
   pthread_mutex_unlock(&table_lock);
 }
 
-static int64_t wall_ns(void)
+int64_t fp_wall_ns(void)
 {
   struct timespec now;
   clock_gettime(CLOCK_REALTIME, &now);
@@ -134,10 +139,10 @@ int fp_install_drop_received(const char * id, const char * topic, double rate,
 {
   int ok = 0;
   struct fp_fault f = {.kind = FP_KIND_DROP_RECEIVED, .seed = seed, .salt = salt,
-    .since_ns = wall_ns()};
+    .since_ns = fp_wall_ns()};
   f.base_received = fp_identity_base(seed, topic, salt, "", "rx", &ok);
   f.threshold = fp_threshold(rate, &f.all);
-  return ok ? install_slot(&f, id, topic, nodes) : -1;
+  return ok ? fp_install_fault(&f, id, topic, nodes) : -1;
 }
 
 int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
@@ -153,8 +158,12 @@ int fp_drop_received(const char * topic, const char * node, int64_t source_times
       continue;
     }
     f->seen += 1;
-    if (fp_chooses_received(f->base_received, source_timestamp, publication_seq, f->threshold,
-      f->all))
+    int chosen = f->bursty && publication_seq > 0 ?
+      /* BurstChoice.chooses_received: the chain over the publication numbers */
+      fp_burst_chooses(&f->chain, f->base_received, publication_seq) :
+      fp_chooses_received(f->base_received, source_timestamp, publication_seq, f->threshold,
+        f->all);
+    if (chosen)
     {
       f->dropped += 1;
       dropped = 1;
@@ -170,42 +179,52 @@ int fp_install_drop(const char * id, const char * topic, double rate, long long 
 {
   struct fp_fault f = {.kind = FP_KIND_DROP, .seed = seed, .salt = salt};
   f.threshold = fp_threshold(rate, &f.all);
-  return install_slot(&f, id, topic, nodes);
+  return fp_install_fault(&f, id, topic, nodes);
 }
 
 static int describe(const struct fp_fault * f, char * out, size_t size)
 {
-  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu", f->id, (unsigned long long)f->seen,
-           (unsigned long long)f->dropped, (unsigned long long)f->delayed,
-           (unsigned long long)f->overflowed);
+  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu:%llu:%llu", f->id,
+           (unsigned long long)f->seen, (unsigned long long)f->dropped,
+           (unsigned long long)f->delayed, (unsigned long long)f->overflowed,
+           (unsigned long long)f->duplicated, (unsigned long long)f->reordered);
 }
 
 int fp_remove_fault(const char * id, char * counters, size_t size)
 {
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = find(id);
+  struct fp_fault last;
   counters[0] = '\0';
   if (slot != NULL) {
     describe(slot, counters, size);
+    last = *slot;
     slot->kind = FP_KIND_NONE;
     atomic_fetch_sub(&active, 1);
   }
   pthread_mutex_unlock(&table_lock);
+  if (slot != NULL) {
+    fp_fault_removed(&last);
+  }
   return slot != NULL;
 }
 
 int fp_clear_faults(void)
 {
   int removed = 0;
+  static struct fp_fault gone[FP_MAX_FAULTS];  /* only the control thread clears */
   pthread_mutex_lock(&table_lock);
   for (int i = 0; i < FP_MAX_FAULTS; ++i) {
     if (table[i].kind != FP_KIND_NONE) {
+      gone[removed++] = table[i];
       table[i].kind = FP_KIND_NONE;
-      ++removed;
     }
   }
   atomic_store(&active, 0);
   pthread_mutex_unlock(&table_lock);
+  for (int i = 0; i < removed; ++i) {
+    fp_fault_removed(&gone[i]);
+  }
   return removed;
 }
 
@@ -247,15 +266,14 @@ int fp_drop_decision(const char * topic, const char * node, const char * identit
     if (f->kind != FP_KIND_DROP || strcmp(f->topic, topic) != 0 || !applies_to(f, node)) {
       continue;
     }
-    if (serials[i] != f->serial) {
-      int ok = 0;
-      bases[i] = fp_identity_base(f->seed, f->topic, f->salt, "", identity, &ok);
-      serials[i] = ok ? f->serial : 0;
-    }
+    int ok = 0;
+    uint64_t base = fp_publisher_base(f, i, "", identity, bases, serials, &ok);
     f->seen += 1;
     /* As drop_if_any: the first fault that chooses a message drops (and counts) it; the
      * faults after it do not see it. */
-    if (fp_chooses(bases[i], seq, f->threshold, f->all)) {
+    if (f->bursty ? fp_burst_chooses(&f->chain, base, seq) :
+      fp_chooses(base, seq, f->threshold, f->all))
+    {
       f->dropped += 1;
       dropped = 1;
       break;
@@ -263,4 +281,30 @@ int fp_drop_decision(const char * topic, const char * node, const char * identit
   }
   pthread_mutex_unlock(&table_lock);
   return dropped;
+}
+
+int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
+  int (*visit)(struct fp_fault * fault, int slot, void * context), void * context)
+{
+  int result = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS && result == 0; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind == kind && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      result = visit(f, i, context);
+    }
+  }
+  pthread_mutex_unlock(&table_lock);
+  return result;
+}
+
+uint64_t fp_publisher_base(const struct fp_fault * fault, int slot, const char * stream,
+  const char * identity, uint64_t * bases, uint64_t * serials, int * ok)
+{
+  *ok = 1;
+  if (serials[slot] != fault->serial) {
+    bases[slot] = fp_identity_base(fault->seed, fault->topic, fault->salt, stream, identity, ok);
+    serials[slot] = *ok ? fault->serial : 0;
+  }
+  return bases[slot];
 }

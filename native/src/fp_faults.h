@@ -10,7 +10,10 @@
 #define FP_NAME_SIZE 256
 #define FP_NODES_SIZE 1024
 
-enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3 };
+#include "fp_burst.h"
+
+enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
+  FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5 };
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -28,10 +31,15 @@ struct fp_fault {
   int64_t since_ns;        /* drop at a subscriber: installed at (wall time) */
   double ms;         /* delay: the hold, and its jitter (ms ± jitter_ms / 2) */
   double jitter_ms;
+  struct fp_burst chain;  /* drop with bursts (burst.c) */
+  int bursty;
+  int hold;  /* reorder: how many messages a held one waits behind */
   uint64_t seen;
   uint64_t dropped;
   uint64_t delayed;
   uint64_t overflowed;
+  uint64_t duplicated;
+  uint64_t reordered;
 };
 
 /* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
@@ -66,7 +74,32 @@ int fp_remove_fault(const char * id, char * counters, size_t size);
 /* Removes every fault (the fail-safe); the number removed. */
 int fp_clear_faults(void);
 
-/* Writes "id:seen:dropped:delayed:overflowed" of every installed fault, space-separated, into out (size
+/* Installs proto (its kind and its kind's fields set) as fault id on topic, in id's slot
+ * or a new one: the install of every kind (a kind's own file fills in proto). 0, or -1
+ * when the table is full or a name does not fit. */
+int fp_install_fault(struct fp_fault * proto, const char * id, const char * topic,
+  const char * nodes);
+
+/* Calls visit(fault, slot, context) under the table's lock for each installed fault of
+ * kind on topic that applies to node, in slot order, until visit returns nonzero (that
+ * value is returned; 0 otherwise). A kind's stage reads and counts its faults so. */
+int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
+  int (*visit)(struct fp_fault * fault, int slot, void * context), void * context);
+
+/* The base of a publisher's draws for fault (in slot) and stream ("" for drop), cached
+ * in bases/serials (FP_MAX_FAULTS each, the publisher's); under the table's lock. 0 and
+ * *ok 0 if the key does not fit. */
+uint64_t fp_publisher_base(const struct fp_fault * fault, int slot, const char * stream,
+  const char * identity, uint64_t * bases, uint64_t * serials, int * ok);
+
+/* The wall clock (ns): a subscriber-placed fault passes what was published before it. */
+int64_t fp_wall_ns(void);
+
+/* Called (without the table's lock) with the last state of every fault removed, one by
+ * one or by the fail-safe: a kind that holds messages releases them (reorder.c). */
+void fp_fault_removed(const struct fp_fault * fault);
+
+/* Writes "id:seen:dropped:delayed:overflowed:duplicated:reordered" of every installed fault, space-separated, into out (size
  * bytes); the number of bytes written (what fits). */
 size_t fp_describe_counters(char * out, size_t size);
 

@@ -9,7 +9,10 @@
 
 #include "fp_control.h"
 #include "fp_delay.h"
+#include "fp_duplicate.h"
 #include "fp_faults.h"
+#include "fp_forward.h"
+#include "fp_reorder.h"
 #include "fp_shim.h"
 
 /* One publisher or subscription. */
@@ -105,6 +108,7 @@ void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 {
   remove_entry(&publishers, "pub", publisher);
+  fp_reorder_forget(publisher);
   fp_delay_forget(publisher);
 }
 
@@ -119,6 +123,46 @@ void fp_subscription_destroyed(const rmw_subscription_t * subscription)
   remove_entry(&subscriptions, "sub", subscription);
 }
 
+/* A message the stages passed, to the middleware now. */
+static void publish_now(const rmw_publisher_t * publisher, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
+{
+  if (serialized != NULL) {
+    (void)fp_real.rmw_publish_serialized_message(publisher, serialized, NULL);
+  } else {
+    (void)fp_real.rmw_publish(publisher, ros_message, NULL);
+  }
+}
+
+/* The stages after reorder: delay, else the middleware now. */
+static void publish_onward(const void * ros_message, const rmw_serialized_message_t * serialized,
+  void * context)
+{
+  const struct fp_endpoint * entry = context;
+  if (!fp_delay_publish(entry->handle, entry->topic, entry->node, entry->type_support,
+    ros_message, serialized))
+  {
+    publish_now(entry->handle, ros_message, serialized);
+  }
+}
+
+/* One copy of message seq through the stages after duplicate: FP_CONSUMED when reorder
+ * or delay took it, FP_PASS to publish it now. A line still holding messages (its delay
+ * just removed) is asked too, so nothing overtakes them. */
+static int after_duplicate(struct fp_endpoint * entry, uint64_t seq, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
+{
+  if (fp_active_faults() > 0 &&
+    fp_reorder_publish(entry->handle, entry->topic, entry->node, entry->identity, seq,
+    entry->bases, entry->serials, entry->type_support, ros_message, serialized,
+    publish_onward, entry))
+  {
+    return FP_CONSUMED;
+  }
+  return fp_delay_publish(entry->handle, entry->topic, entry->node, entry->type_support,
+           ros_message, serialized) ? FP_CONSUMED : FP_PASS;
+}
+
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
@@ -131,17 +175,22 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   if (entry != NULL) {
     /* Every publish is numbered, faulted or not: the seeded choices key on it. */
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
-    /* drop, then delay: the Python agent's chain order. A line still holding messages
-     * (its delay just removed) is asked too, so nothing overtakes them. */
+    /* drop, duplicate, reorder, delay: the Python agent's chain order. */
     if (fp_active_faults() > 0 &&
       fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
       entry->serials))
     {
       verdict = FP_CONSUMED;
-    } else if (fp_delay_publish(publisher, entry->topic, entry->node, entry->type_support,
-      ros_message, serialized))
-    {
-      verdict = FP_CONSUMED;
+    } else {
+      int copies = fp_active_faults() > 0 ?
+        fp_duplicate_copies(entry->topic, entry->node, entry->identity, seq, entry->bases,
+          entry->serials) : 1;
+      for (int extra = 1; extra < copies; ++extra) {
+        if (after_duplicate(entry, seq, ros_message, serialized) == FP_PASS) {
+          publish_now(publisher, ros_message, serialized);
+        }
+      }
+      verdict = after_duplicate(entry, seq, ros_message, serialized);
     }
   }
   pthread_rwlock_unlock(&endpoints_lock);

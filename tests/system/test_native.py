@@ -22,9 +22,9 @@ from faultplane import (
     NodeProcess,
     delay_messages,
     drop_messages,
-    duplicate_messages,
     kill_node,
     launch,
+    limit_bandwidth,
     pause_node,
 )
 from faultplane_agent import native
@@ -345,8 +345,8 @@ def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
     faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
                      native=True)
     wait_for_publisher(faultplane, "/talker", "/chatter")
-    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply duplicate"):
-        with duplicate_messages("/chatter", 0.5):
+    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply limit_bandwidth"):
+        with limit_bandwidth("/chatter", 1000):
             pass
     (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []

@@ -1,0 +1,34 @@
+/* The fault kinds a control line installs by table (kinds.c): the native half of the
+ * recipe "a fault kind is looked up". A kind's file (burst.c, duplicate.c, reorder.c)
+ * holds its install function, its stage and its row in the table; control.c checks
+ * what every install line shares (id, topic, nodes, the word count) and hands the
+ * kind's own values on:
+ *
+ *   install <req> <id> <kind> <topic> <value> ... <nodes|*>
+ */
+#ifndef FP_KINDS_H_
+#define FP_KINDS_H_
+
+struct fp_control_kind {
+  const char * name;   /* the line's kind word */
+  int values;          /* the words between the topic and the node list */
+  const char * usage;  /* the refusal of a line with another number of words */
+  /* Installs fault id: NULL, or why not (a value out of its bounds, the table full). */
+  const char * (*install)(const char * id, const char * topic, char ** values,
+    const char * nodes);
+};
+
+/* The kind a control line names, or NULL. */
+const struct fp_control_kind * fp_find_control_kind(const char * name);
+
+/* The kinds' install functions (each in its kind's file). */
+const char * fp_burst_install(const char * id, const char * topic, char ** values,
+  const char * nodes);
+const char * fp_burst_received_install(const char * id, const char * topic, char ** values,
+  const char * nodes);
+const char * fp_duplicate_install(const char * id, const char * topic, char ** values,
+  const char * nodes);
+const char * fp_reorder_install(const char * id, const char * topic, char ** values,
+  const char * nodes);
+
+#endif  /* FP_KINDS_H_ */

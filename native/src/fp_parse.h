@@ -1,0 +1,12 @@
+/* The numbers of a control line (control.c and the kinds' install functions): the whole
+ * word, nothing around it. */
+#ifndef FP_PARSE_H_
+#define FP_PARSE_H_
+
+/* 1 and *out if s is a finite number in [low, high]; 0 otherwise. */
+int fp_parse_number(const char * s, double low, double high, double * out);
+
+/* 1 and *out if s is a decimal integer that fits a long long; 0 otherwise. */
+int fp_parse_integer(const char * s, long long * out);
+
+#endif  /* FP_PARSE_H_ */

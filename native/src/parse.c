@@ -1,0 +1,30 @@
+/* See fp_parse.h. */
+#include "fp_parse.h"
+
+#include <errno.h>
+#include <math.h>
+#include <stdlib.h>
+
+int fp_parse_number(const char * s, double low, double high, double * out)
+{
+  char * end = NULL;
+  errno = 0;
+  double v = strtod(s, &end);
+  if (errno != 0 || end == s || *end != '\0' || !isfinite(v) || v < low || v > high) {
+    return 0;
+  }
+  *out = v;
+  return 1;
+}
+
+int fp_parse_integer(const char * s, long long * out)
+{
+  char * end = NULL;
+  errno = 0;
+  long long v = strtoll(s, &end, 10);
+  if (errno != 0 || end == s || *end != '\0') {
+    return 0;
+  }
+  *out = v;
+  return 1;
+}

@@ -1,0 +1,233 @@
+/* reorder in a native process, as faultplane_agent.interceptors.reorder at a publisher: a
+ * seeded choice (the stream "reorder") of a publisher's messages is held, serialized,
+ * until hold further messages of that publisher have passed the fault, and is passed on
+ * right after the one that completed the count; messages the fault holds do not count.
+ * At the fault's removal (or the fail-safe) everything held is published at once, in
+ * order. One line per (fault, publisher); a line holds at most MAX_HELD messages, past
+ * that a chosen message passes in place, counted overflowed. A message held by one
+ * reorder fault is not seen by the ones after it on the topic; the relay applies one
+ * reorder per topic here (nested ones stay with the Python agents). */
+#include "fp_reorder.h"
+
+#include <pthread.h>
+#include <stdlib.h>
+
+#include "fp_forward.h"
+#include "fp_kinds.h"
+#include "fp_parse.h"
+#include "fp_seeded.h"
+#include "fp_serialized.h"
+
+#define MAX_HELD 1024  /* the Python agent's reorder.MAX_HELD */
+
+struct held {
+  uint64_t due;  /* passed on once its line's passed count reaches it */
+  rmw_serialized_message_t message;
+  struct held * next;
+};
+
+struct line {
+  uint64_t fault_serial;
+  const rmw_publisher_t * publisher;
+  uint64_t passed;
+  int count;
+  struct held * head;
+  struct held * tail;
+  struct line * next;
+};
+
+/* Every line of the process; a publisher's own thread reads and changes its lines, the
+ * control thread releases a removed fault's. */
+static struct line * lines;
+static pthread_mutex_t lines_lock = PTHREAD_MUTEX_INITIALIZER;
+
+static struct line * line_of(uint64_t fault_serial, const rmw_publisher_t * publisher,
+  int create)
+{
+  for (struct line * l = lines; l != NULL; l = l->next) {
+    if (l->fault_serial == fault_serial && l->publisher == publisher) {
+      return l;
+    }
+  }
+  struct line * l = create ? calloc(1, sizeof *l) : NULL;
+  if (l != NULL) {
+    l->fault_serial = fault_serial;
+    l->publisher = publisher;
+    l->next = lines;
+    lines = l;
+  }
+  return l;
+}
+
+struct passing {
+  const rmw_publisher_t * publisher;
+  const char * identity;
+  uint64_t seq;
+  uint64_t * bases;
+  uint64_t * serials;
+  const rosidl_message_type_support_t * type_support;
+  const void * ros_message;
+  const rmw_serialized_message_t * serialized;
+  struct held * due;  /* released by this message, in order */
+  struct held * due_tail;
+};
+
+/* Holds the message on line (counted); 0 if the line is full or it cannot be copied. */
+static int hold_back(struct line * line, const struct fp_fault * fault, struct passing * p)
+{
+  struct held * h = line->count < MAX_HELD ? calloc(1, sizeof *h) : NULL;
+  if (h == NULL ||
+    fp_serialized_copy(&h->message, p->type_support, p->ros_message, p->serialized) !=
+    RMW_RET_OK)
+  {
+    free(h);
+    return 0;
+  }
+  h->due = line->passed + (uint64_t)fault->hold;
+  if (line->tail != NULL) {
+    line->tail->next = h;
+  } else {
+    line->head = h;
+  }
+  line->tail = h;
+  line->count += 1;
+  return 1;
+}
+
+/* One reorder fault (under the table's lock): 1 once the message is held (the faults
+ * after it do not see it). */
+static int visit(struct fp_fault * fault, int slot, void * context)
+{
+  struct passing * p = context;
+  int ok = 0;
+  uint64_t base = fp_publisher_base(fault, slot, "reorder", p->identity, p->bases, p->serials,
+      &ok);
+  int chosen = fp_chooses(base, p->seq, fault->threshold, fault->all);
+  pthread_mutex_lock(&lines_lock);
+  struct line * line = line_of(fault->serial, p->publisher, chosen);
+  fault->seen += 1;
+  if (chosen && line != NULL && hold_back(line, fault, p)) {
+    fault->reordered += 1;
+    pthread_mutex_unlock(&lines_lock);
+    return 1;
+  }
+  if (chosen) {
+    fault->overflowed += 1;
+  }
+  if (line != NULL && line->head != NULL) {
+    line->passed += 1;
+    while (line->head != NULL && line->head->due <= line->passed) {
+      struct held * h = line->head;
+      line->head = h->next;
+      line->tail = line->head != NULL ? line->tail : NULL;
+      line->count -= 1;
+      h->next = NULL;
+      if (p->due_tail != NULL) {
+        p->due_tail->next = h;
+      } else {
+        p->due = h;
+      }
+      p->due_tail = h;
+    }
+  }
+  pthread_mutex_unlock(&lines_lock);
+  return 0;
+}
+
+int fp_reorder_publish(const rmw_publisher_t * publisher, const char * topic, const char * node,
+  const char * identity, uint64_t seq, uint64_t * bases, uint64_t * serials,
+  const rosidl_message_type_support_t * type_support, const void * ros_message,
+  const rmw_serialized_message_t * serialized, fp_pass_on pass_on, void * context)
+{
+  struct passing p = {publisher, identity, seq, bases, serials, type_support, ros_message,
+    serialized, NULL, NULL};
+  if (fp_each_fault(FP_KIND_REORDER, topic, node, visit, &p)) {
+    return 1;  /* held */
+  }
+  if (p.due == NULL) {
+    return 0;
+  }
+  pass_on(ros_message, serialized, context);
+  while (p.due != NULL) {
+    struct held * h = p.due;
+    p.due = h->next;
+    pass_on(NULL, &h->message, context);
+    fp_serialized_discard(&h->message);
+    free(h);
+  }
+  return 1;
+}
+
+/* Unlinks and returns the lines matching (under lines_lock). */
+static struct line * take_lines(uint64_t fault_serial, const rmw_publisher_t * publisher)
+{
+  struct line * taken = NULL;
+  for (struct line ** at = &lines; *at != NULL; ) {
+    struct line * l = *at;
+    if ((publisher == NULL && l->fault_serial == fault_serial) || l->publisher == publisher) {
+      *at = l->next;
+      l->next = taken;
+      taken = l;
+    } else {
+      at = &l->next;
+    }
+  }
+  return taken;
+}
+
+/* Frees lines, publishing what they hold first if publish (under lines_lock, so a
+ * publisher's destruction, which takes it, waits). */
+static void end_lines(struct line * taken, int publish)
+{
+  while (taken != NULL) {
+    struct line * l = taken;
+    taken = l->next;
+    while (l->head != NULL) {
+      struct held * h = l->head;
+      l->head = h->next;
+      if (publish) {
+        (void)fp_real.rmw_publish_serialized_message(l->publisher, &h->message, NULL);
+      }
+      fp_serialized_discard(&h->message);
+      free(h);
+    }
+    free(l);
+  }
+}
+
+void fp_reorder_removed(const struct fp_fault * fault)
+{
+  if (fault->kind != FP_KIND_REORDER) {
+    return;
+  }
+  pthread_mutex_lock(&lines_lock);
+  end_lines(take_lines(fault->serial, NULL), 1);
+  pthread_mutex_unlock(&lines_lock);
+}
+
+void fp_reorder_forget(const rmw_publisher_t * publisher)
+{
+  pthread_mutex_lock(&lines_lock);
+  end_lines(take_lines(0, publisher), 0);
+  pthread_mutex_unlock(&lines_lock);
+}
+
+/* values: <rate> <hold> <seed> <salt>; hold's bounds are the rulebook's (rules.MAX_HOLD). */
+const char * fp_reorder_install(const char * id, const char * topic, char ** values,
+  const char * nodes)
+{
+  double rate = 0.0;
+  long long hold = 0, seed = 0, salt = 0;
+  if (!fp_parse_number(values[0], 0.0, 1.0, &rate)) {
+    return "rate must be a number in [0, 1]";
+  }
+  if (!fp_parse_integer(values[1], &hold) || hold < 1 || hold > 1000) {
+    return "hold must be an integer in [1, 1000]";
+  }
+  if (!fp_parse_integer(values[2], &seed) || !fp_parse_integer(values[3], &salt)) {
+    return "seed and salt must be integers";
+  }
+  struct fp_fault f = {.kind = FP_KIND_REORDER, .seed = seed, .salt = salt, .hold = (int)hold};
+  f.threshold = fp_threshold(rate, &f.all);
+  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+}

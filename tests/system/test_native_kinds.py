@@ -1,0 +1,154 @@
+"""The traffic faults in native processes: bursts, duplicates and reorders at a publisher on
+rmw_faultplane, counted exactly from the sequence numbers an unmodified subscriber hears.
+
+Every publisher here is on the shim (a C talker, or an rclpy one with native=True), or
+for parity the same rclpy talker under the Python agent: the same seed must give the same
+stream at the listener, whichever side made the decisions.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from faultplane import (
+    Coordinator,
+    FaultInstallError,
+    drop_messages,
+    duplicate_messages,
+    reorder_messages,
+)
+from faultplane_agent.seeded import BurstChoice, SeededChoice
+from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.native import c_node
+from tests.system.test_native import build_dir, heard_past, wait_for_publisher
+
+pytestmark = [pytest.mark.system, pytest.mark.native]
+
+__all__ = ["build_dir"]  # the fixture, shared with test_native
+
+IDENTITY = "/talker#0"  # the talker's node and its first publisher on the topic
+
+# (publisher, listener): C -> Python, Python on the shim -> C, C -> C, and the Python
+# agent's own publisher (the reference the native ones must match) -> C.
+EDGES = [("c", "python"), ("rclpy_shim", "c"), ("c", "c"), ("rclpy_agent", "c")]
+
+
+def start_talker(coord: Coordinator, build_dir: Path, publisher: str) -> None:
+    """A talker ``/talker`` on ``/chatter`` that publishes 1, 2, ... once a subscriber is
+    matched (every 5 ms)."""
+    if publisher == "c":
+        coord.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1"],
+                    native=True)
+    else:
+        coord.spawn([PYTHON, node_script("talker.py"), "--rate", "200",
+                     "--wait-subscribers", "1"], native=publisher == "rclpy_shim")
+    wait_for_publisher(coord, "/talker", "/chatter")
+
+
+def start_listener(coord: Coordinator, build_dir: Path, listener: str, out: Path) -> None:
+    if listener == "c":
+        coord.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                    native=True)
+    else:
+        coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+
+
+def heard(out: Path) -> list[int]:
+    return [int(h) for h in received(out)]
+
+
+@pytest.mark.parametrize(("publisher", "listener"), EDGES)
+def test_a_native_burst_drop_takes_the_sequence_numbers_the_python_one_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str,
+        listener: str) -> None:
+    count, rate, burst, seed = 300, 0.3, 5.0, 11
+    choice = BurstChoice(rate, burst, seed, "/chatter")
+    expected = [seq for seq in range(1, count + 1)
+                if not choice.chooses_published(IDENTITY, seq)]
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher)
+    with drop_messages("/chatter", rate, seed=seed, burst=burst) as fault:
+        assert fault.placement == "publisher"
+        start_listener(faultplane, build_dir, listener, out)
+        got = heard_past(out, count)
+        counters = fault.read_counters()
+    assert got == expected
+    assert counters.seen > count and counters.dropped >= count - len(expected)
+
+
+@pytest.mark.parametrize(("publisher", "listener"), EDGES)
+def test_a_native_duplicate_publishes_the_chosen_messages_twice_as_python_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str,
+        listener: str) -> None:
+    count, rate, seed = 300, 0.2, 5
+    choice = SeededChoice(rate, seed, "/chatter", stream="duplicate")
+    expected = [seq for seq in range(1, count + 1)
+                for _ in range(1 + choice.chooses_published(IDENTITY, seq))]
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher)
+    with duplicate_messages("/chatter", rate, seed=seed) as fault:
+        assert fault.placement == "publisher"
+        start_listener(faultplane, build_dir, listener, out)
+        got = heard_past(out, count)
+        counters = fault.read_counters()
+    assert got == expected
+    assert counters.duplicated >= len(expected) - count > 0
+    assert counters.seen > count
+
+
+def reordered(choice: SeededChoice, hold: int, count: int) -> list[int]:
+    """The order reorder (interceptors/reorder.py, at a publisher) passes 1..count in: a
+    chosen message waits until ``hold`` unchosen ones passed, then follows the last."""
+    order: list[int] = []
+    held: list[tuple[int, int]] = []  # (due, seq)
+    passed = 0
+    for seq in range(1, count + 1):
+        if choice.chooses_published(IDENTITY, seq):
+            held.append((passed + hold, seq))
+            continue
+        order.append(seq)
+        if held:
+            passed += 1
+            while held and held[0][0] <= passed:
+                order.append(held.pop(0)[1])
+    return order
+
+
+@pytest.mark.parametrize(("publisher", "listener"), EDGES)
+def test_a_native_reorder_holds_the_chosen_messages_behind_the_next_ones_as_python_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str,
+        listener: str) -> None:
+    count, rate, hold, seed = 300, 0.2, 3, 9
+    choice = SeededChoice(rate, seed, "/chatter", stream="reorder")
+    expected = [seq for seq in reordered(choice, hold, count + 2 * hold + 50) if seq <= count]
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher)
+    with reorder_messages("/chatter", rate, seed=seed, hold=hold) as fault:
+        assert fault.placement == "publisher"
+        start_listener(faultplane, build_dir, listener, out)
+        wait_until(lambda: set(range(1, count + 1)) <= set(heard(out)), 30,
+                   f"every message up to {count}, held ones too (have {len(heard(out))})")
+        counters = fault.read_counters()
+        last_in_block = max(heard(out))
+    assert [seq for seq in heard(out) if seq <= count] == expected
+    assert counters.reordered >= count - sum(1 for s in range(1, count + 1)
+                                             if not choice.chooses_published(IDENTITY, s))
+    # What the fault still held at its exit is published then: nothing is lost.
+    wait_until(lambda: set(range(1, last_in_block + 1)) <= set(heard(out)), 30,
+               f"the messages held at the exit (missing "
+               f"{sorted(set(range(1, last_in_block + 1)) - set(heard(out)))[:10]})")
+
+
+def test_a_second_reorder_on_a_native_topic_fails_the_block_and_installs_nothing(
+        faultplane: Coordinator, build_dir: Path) -> None:
+    start_talker(faultplane, build_dir, "c")
+    with reorder_messages("/chatter", 0.2, seed=1) as first:
+        with pytest.raises(FaultInstallError,
+                           match="rmw_faultplane cannot apply more than 1 reorder on a topic"):
+            with reorder_messages("/chatter", 0.2, seed=2):
+                pass
+        (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+        assert [f["fault_id"] for f in agent.faults] == [first.fault_id]
+    assert faultplane.active_faults() == []
