@@ -103,6 +103,10 @@ def _reorder_words(spec: FaultSpec) -> str:
             f"{_seeded(params)}")
 
 
+def _limit_rate_words(spec: FaultSpec) -> str:
+    return f"limit_rate {spec.topic} {float(spec.params['hz'])!r}"
+
+
 @dataclass(frozen=True)
 class ShimKind:
     """How the shim applies one fault kind: where, the parameter a schedule would vary
@@ -123,6 +127,7 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "duplicate": ShimKind(("publisher",), "rate", _duplicate_words),
     # A message one reorder holds is not seen by a second (reorder.c): one per topic.
     "reorder": ShimKind(("publisher",), "rate", _reorder_words, per_topic=1),
+    "limit_rate": ShimKind(("publisher",), "hz", _limit_rate_words),
 }
 
 

@@ -301,10 +301,23 @@ int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
 uint64_t fp_publisher_base(const struct fp_fault * fault, int slot, const char * stream,
   const char * identity, uint64_t * bases, uint64_t * serials, int * ok)
 {
+  int fresh = 0;
+  uint64_t * word = fp_publisher_word(fault, slot, bases, serials, &fresh);
   *ok = 1;
-  if (serials[slot] != fault->serial) {
-    bases[slot] = fp_identity_base(fault->seed, fault->topic, fault->salt, stream, identity, ok);
+  if (fresh) {
+    *word = fp_identity_base(fault->seed, fault->topic, fault->salt, stream, identity, ok);
     serials[slot] = *ok ? fault->serial : 0;
   }
-  return bases[slot];
+  return *word;
+}
+
+uint64_t * fp_publisher_word(const struct fp_fault * fault, int slot, uint64_t * bases,
+  uint64_t * serials, int * fresh)
+{
+  *fresh = serials[slot] != fault->serial;
+  if (*fresh) {
+    bases[slot] = 0;
+    serials[slot] = fault->serial;
+  }
+  return &bases[slot];
 }

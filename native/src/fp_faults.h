@@ -13,7 +13,7 @@
 #include "fp_burst.h"
 
 enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
-  FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5 };
+  FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5, FP_KIND_LIMIT_RATE = 6 };
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -34,6 +34,7 @@ struct fp_fault {
   struct fp_burst chain;  /* drop with bursts (burst.c) */
   int bursty;
   int hold;  /* reorder: how many messages a held one waits behind */
+  double hz;  /* limit_rate */
   uint64_t seen;
   uint64_t dropped;
   uint64_t delayed;
@@ -86,9 +87,15 @@ int fp_install_fault(struct fp_fault * proto, const char * id, const char * topi
 int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
   int (*visit)(struct fp_fault * fault, int slot, void * context), void * context);
 
+/* A publisher's word for the fault in slot: bases/serials (FP_MAX_FAULTS each, the
+ * publisher's) hold one word per slot, a seeded kind's draw base or limit_rate's next due
+ * time, reset to 0 (*fresh 1) when the slot's fault is not the one it was kept for.
+ * Under the table's lock. */
+uint64_t * fp_publisher_word(const struct fp_fault * fault, int slot, uint64_t * bases,
+  uint64_t * serials, int * fresh);
+
 /* The base of a publisher's draws for fault (in slot) and stream ("" for drop), cached
- * in bases/serials (FP_MAX_FAULTS each, the publisher's); under the table's lock. 0 and
- * *ok 0 if the key does not fit. */
+ * as its word (fp_publisher_word). 0 and *ok 0 if the key does not fit. */
 uint64_t fp_publisher_base(const struct fp_fault * fault, int slot, const char * stream,
   const char * identity, uint64_t * bases, uint64_t * serials, int * ok);
 

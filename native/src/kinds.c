@@ -15,6 +15,7 @@ static const struct fp_control_kind kinds[] = {
     fp_duplicate_install},
   {"reorder", 4, "install reorder takes <topic> <rate> <hold> <seed> <salt> <nodes>",
     fp_reorder_install},
+  {"limit_rate", 1, "install limit_rate takes <topic> <hz> <nodes>", fp_limit_rate_install},
 };
 
 const struct fp_control_kind * fp_find_control_kind(const char * name)

@@ -12,6 +12,7 @@
 #include "fp_duplicate.h"
 #include "fp_faults.h"
 #include "fp_forward.h"
+#include "fp_limit_rate.h"
 #include "fp_reorder.h"
 #include "fp_shim.h"
 
@@ -25,7 +26,7 @@ struct fp_endpoint {
   const rosidl_message_type_support_t * type_support;
   int index;
   atomic_uint_fast64_t seq;
-  uint64_t bases[FP_MAX_FAULTS];  /* a publisher's draw keys, per fault slot */
+  uint64_t bases[FP_MAX_FAULTS];  /* a publisher's word per fault slot (fp_publisher_word) */
   uint64_t serials[FP_MAX_FAULTS];
   struct fp_endpoint * next;
 };
@@ -175,10 +176,11 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   if (entry != NULL) {
     /* Every publish is numbered, faulted or not: the seeded choices key on it. */
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
-    /* drop, duplicate, reorder, delay: the Python agent's chain order. */
+    /* drop, limit_rate, duplicate, reorder, delay: the Python agent's chain order. */
     if (fp_active_faults() > 0 &&
-      fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
-      entry->serials))
+      (fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
+      entry->serials) ||
+      fp_limit_rate_drops(entry->topic, entry->node, entry->bases, entry->serials)))
     {
       verdict = FP_CONSUMED;
     } else {

@@ -8,6 +8,7 @@ stream at the listener, whichever side made the decisions.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,7 @@ from faultplane import (
     FaultInstallError,
     drop_messages,
     duplicate_messages,
+    limit_rate,
     reorder_messages,
 )
 from faultplane_agent.seeded import BurstChoice, SeededChoice
@@ -35,15 +37,17 @@ IDENTITY = "/talker#0"  # the talker's node and its first publisher on the topic
 EDGES = [("c", "python"), ("rclpy_shim", "c"), ("c", "c"), ("rclpy_agent", "c")]
 
 
-def start_talker(coord: Coordinator, build_dir: Path, publisher: str) -> None:
+def start_talker(coord: Coordinator, build_dir: Path, publisher: str, *,
+                 stamp: bool = False) -> None:
     """A talker ``/talker`` on ``/chatter`` that publishes 1, 2, ... once a subscriber is
-    matched (every 5 ms)."""
+    matched (every 5 ms); with ``stamp``, each as ``<n>:<publish time ns>``."""
     if publisher == "c":
-        coord.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1"],
-                    native=True)
+        coord.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1",
+                     *(["stamp"] if stamp else [])], native=True)
     else:
         coord.spawn([PYTHON, node_script("talker.py"), "--rate", "200",
-                     "--wait-subscribers", "1"], native=publisher == "rclpy_shim")
+                     "--wait-subscribers", "1", *(["--stamp"] if stamp else [])],
+                    native=publisher == "rclpy_shim")
     wait_for_publisher(coord, "/talker", "/chatter")
 
 
@@ -152,3 +156,32 @@ def test_a_second_reorder_on_a_native_topic_fails_the_block_and_installs_nothing
         (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
         assert [f["fault_id"] for f in agent.faults] == [first.fault_id]
     assert faultplane.active_faults() == []
+
+
+@pytest.mark.parametrize(("publisher", "listener"), EDGES)
+def test_a_native_limit_rate_passes_hz_messages_a_second_of_each_publisher(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str,
+        listener: str) -> None:
+    hz, wanted = 20.0, 40  # the talker publishes at 200 Hz: 9 of 10 are dropped
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher, stamp=True)
+    with limit_rate("/chatter", hz) as fault:
+        assert fault.placement == "publisher"
+        start_listener(faultplane, build_dir, listener, out)
+        wait_until(lambda: len(received(out)) >= wanted, 30,
+                   f"{wanted} messages through the limit (have {len(received(out))})")
+        counters = fault.read_counters()
+    passed = [tuple(map(int, data.split(":"))) for data in received(out)[:wanted]]
+    seqs, stamps_s = [seq for seq, _ in passed], [ns / 1e9 for _, ns in passed]
+    assert seqs == sorted(set(seqs)), "duplicated or reordered"
+    # A pass forgives half a period: passed messages are at least 1 / (2 hz) apart
+    # (2 ms: the talker's stamp is read before the shim's clock), and n of them span at
+    # least (n - 1.5) / hz, so the long-run rate is at most hz.
+    gaps = [b - a for a, b in itertools.pairwise(stamps_s)]
+    assert min(gaps) >= 1 / (2 * hz) - 0.002, gaps
+    span = stamps_s[-1] - stamps_s[0]
+    assert span >= (wanted - 1.5) / hz - 0.002, span
+    assert span <= (wanted - 1) / hz * 2, f"{span:.2f} s: far below {hz} Hz"  # a stalled talker
+    skipped = seqs[-1] - seqs[0] + 1 - wanted
+    assert counters.dropped >= skipped > 0
+    assert counters.seen >= counters.dropped + wanted
