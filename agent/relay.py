@@ -107,16 +107,24 @@ def _limit_rate_words(spec: FaultSpec) -> str:
     return f"limit_rate {spec.topic} {float(spec.params['hz'])!r}"
 
 
+def _limit_bandwidth_words(spec: FaultSpec) -> str:
+    params = spec.params
+    return (f"limit_bandwidth {spec.topic} {float(params['bytes_per_s'])!r} "
+            f"{int(params.get('queue', rules.DEFAULT_BANDWIDTH_QUEUE))}")
+
+
 @dataclass(frozen=True)
 class ShimKind:
     """How the shim applies one fault kind: where, the parameter a schedule would vary
-    (the shim runs none yet), how many may be open on a topic, and the words of its
-    install line after the fault id (control.c)."""
+    (the shim runs none yet), the words of its install line after the fault id
+    (control.c), how many may be open on a topic and the kinds it cannot share a topic
+    with here."""
 
     placements: tuple[str, ...]
     scheduled: str
     words: Callable[[FaultSpec], str]
     per_topic: int = 0  # 0: as many as the rulebook allows
+    apart_from: tuple[str, ...] = ()
 
 
 # The kinds the shim applies; any other fails the block entry on a native process. A new
@@ -125,9 +133,14 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "drop": ShimKind(("publisher", "subscriber"), "rate", _drop_words),
     "delay": ShimKind(("publisher",), "ms", _delay_words),
     "duplicate": ShimKind(("publisher",), "rate", _duplicate_words),
-    # A message one reorder holds is not seen by a second (reorder.c): one per topic.
-    "reorder": ShimKind(("publisher",), "rate", _reorder_words, per_topic=1),
+    # A message one reorder holds is not seen by a second (reorder.c): one per topic; a
+    # message limit_bandwidth queues waits on the delay line, past reorder (its stage
+    # comes first in the chain), so the two do not share a topic here.
+    "reorder": ShimKind(("publisher",), "rate", _reorder_words, per_topic=1,
+                        apart_from=("limit_bandwidth",)),
     "limit_rate": ShimKind(("publisher",), "hz", _limit_rate_words),
+    "limit_bandwidth": ShimKind(("publisher",), "bytes_per_s", _limit_bandwidth_words,
+                                apart_from=("reorder",)),
 }
 
 
@@ -139,8 +152,12 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
         return f"{spec.kind} at the {spec.placement}"
     if ScheduledValue(spec.params, kind.scheduled).scheduled:
         return f"{spec.kind} with a schedule"
+    others = list(others)
     if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
         return f"more than {kind.per_topic} {spec.kind} on a topic"
+    beside = sorted({o.kind for o in others if o.kind in kind.apart_from})
+    if beside:
+        return f"{spec.kind} beside {', '.join(beside)} on a topic"
     return None
 
 

@@ -24,6 +24,7 @@
 
 struct held {
   const rmw_publisher_t * publisher;
+  uint64_t owner;  /* the serial of the fault ahead of delay that held it (0: none) */
   char topic[FP_NAME_SIZE];
   double due;  /* CLOCK_MONOTONIC seconds */
   rmw_serialized_message_t message;
@@ -128,19 +129,41 @@ int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, cons
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
+  return fp_delay_publish_after(publisher, topic, node, type_support, ros_message, serialized,
+           0.0, 0) != FP_DELAY_PASSED;
+}
+
+/* Inserts h by due time, after every message due at the same time or earlier. */
+static void insert(struct held * h)
+{
+  struct held ** at = &queue_head;
+  while (*at != NULL && (*at)->due <= h->due) {
+    at = &(*at)->next;
+  }
+  h->next = *at;
+  *at = h;
+}
+
+int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic,
+  const char * node, const rosidl_message_type_support_t * type_support,
+  const void * ros_message, const rmw_serialized_message_t * serialized, double wait_ms,
+  uint64_t owner)
+{
   pthread_once(&scheduler_once, start_scheduler);
   pthread_mutex_lock(&queue_lock);
   double hold_ms = fp_delay_hold_ms(topic, node, draw_locked);
   int count = 0;
   struct held * last = last_of(topic, &count);
-  if (hold_ms < 0.0 && last == NULL) {
+  if (hold_ms < 0.0 && wait_ms <= 0.0 && last == NULL) {
     pthread_mutex_unlock(&queue_lock);
-    return 0;  /* not delayed, nothing held before it: publish now */
+    return FP_DELAY_PASSED;  /* not delayed, nothing held before it: publish now */
   }
   if (count >= FP_MAX_IN_FLIGHT) {
     pthread_mutex_unlock(&queue_lock);
-    fp_delay_counted(topic, node, 0);
-    return 1;  /* dropped: the line is full */
+    if (hold_ms >= 0.0) {
+      fp_delay_counted(topic, node, 0);
+    }
+    return FP_DELAY_FULL;  /* dropped: the line is full */
   }
   struct held * h = calloc(1, sizeof *h);
   if (h == NULL ||
@@ -148,28 +171,25 @@ int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, cons
   {
     pthread_mutex_unlock(&queue_lock);
     free(h);
-    return 0;  /* no memory, or not serializable: unfaulted rather than lost */
+    return FP_DELAY_PASSED;  /* no memory, or not serializable: unfaulted rather than lost */
   }
   h->publisher = publisher;
+  h->owner = owner;
   snprintf(h->topic, sizeof h->topic, "%s", topic);
   double now = monotonic_now();
-  h->due = now + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
+  /* A wait ahead of delay (a link's serialization) comes before its hold. */
+  h->due = now + (wait_ms > 0.0 ? wait_ms / 1000.0 : 0.0) +
+    (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
   if (last != NULL && last->due > h->due) {
     h->due = last->due;  /* FIFO on the topic: never before the one held before it */
   }
-  /* Insert by due time, after every message due at the same time or earlier. */
-  struct held ** at = &queue_head;
-  while (*at != NULL && (*at)->due <= h->due) {
-    at = &(*at)->next;
-  }
-  h->next = *at;
-  *at = h;
+  insert(h);
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
   if (hold_ms >= 0.0) {
     fp_delay_counted(topic, node, 1);
   }
-  return 1;
+  return FP_DELAY_HELD;
 }
 
 void fp_delay_forget(const rmw_publisher_t * publisher)
@@ -198,5 +218,52 @@ void fp_delay_release_all(void)
   if (queue_head != NULL) {
     pthread_cond_signal(&queue_cond);
   }
+  pthread_mutex_unlock(&queue_lock);
+}
+
+void fp_delay_release_owner(uint64_t owner)
+{
+  pthread_mutex_lock(&queue_lock);
+  double now = monotonic_now();
+  struct held * moved = NULL;
+  /* Due now, but never before the message held before it on its topic (FIFO); moved
+   * out and inserted again, in order, by their new due times. */
+  for (struct held ** at = &queue_head; *at != NULL; ) {
+    struct held * h = *at;
+    if (h->owner != owner) {
+      at = &h->next;
+      continue;
+    }
+    double floor = now;
+    for (struct held * before = queue_head; before != h; before = before->next) {
+      if (strcmp(before->topic, h->topic) == 0 && before->due > floor) {
+        floor = before->due;
+      }
+    }
+    for (struct held * before = moved; before != NULL; before = before->next) {
+      if (strcmp(before->topic, h->topic) == 0 && before->due > floor) {
+        floor = before->due;
+      }
+    }
+    h->due = floor < h->due ? floor : h->due;
+    h->owner = 0;
+    *at = h->next;
+    h->next = moved;
+    moved = h;
+  }
+  /* moved is in reverse order: insert the earliest first so that equal dues keep FIFO. */
+  struct held * in_order = NULL;
+  while (moved != NULL) {
+    struct held * h = moved;
+    moved = h->next;
+    h->next = in_order;
+    in_order = h;
+  }
+  while (in_order != NULL) {
+    struct held * h = in_order;
+    in_order = h->next;
+    insert(h);
+  }
+  pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
 }

@@ -2,6 +2,8 @@
 #ifndef FP_DELAY_H_
 #define FP_DELAY_H_
 
+#include <stdint.h>
+
 #include <rmw/rmw.h>
 
 /* 1 when the message was taken (held, or dropped on a full line), 0 to publish it now.
@@ -9,6 +11,22 @@
 int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, const char * node,
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized);
+
+#define FP_DELAY_PASSED 0  /* publish it now */
+#define FP_DELAY_HELD 1
+#define FP_DELAY_FULL 2    /* dropped: the topic's line is full */
+
+/* As fp_delay_publish, for a message a stage ahead of delay (limit_bandwidth) holds
+ * wait_ms before delay's own hold, tagged owner (that fault's serial, for
+ * fp_delay_release_owner). */
+int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic,
+  const char * node, const rosidl_message_type_support_t * type_support,
+  const void * ros_message, const rmw_serialized_message_t * serialized, double wait_ms,
+  uint64_t owner);
+
+/* The messages owner's fault holds are due now (its exit), in order on each topic; the
+ * delays they also wait for are given up with it. */
+void fp_delay_release_owner(uint64_t owner);
 
 /* Discards what publisher has held (it is being destroyed). */
 void fp_delay_forget(const rmw_publisher_t * publisher);

@@ -13,7 +13,8 @@
 #include "fp_burst.h"
 
 enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
-  FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5, FP_KIND_LIMIT_RATE = 6 };
+  FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5, FP_KIND_LIMIT_RATE = 6,
+  FP_KIND_LIMIT_BANDWIDTH = 7 };
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -35,6 +36,8 @@ struct fp_fault {
   int bursty;
   int hold;  /* reorder: how many messages a held one waits behind */
   double hz;  /* limit_rate */
+  double bytes_per_s;  /* limit_bandwidth, and its FIFO's bound */
+  int queue;
   uint64_t seen;
   uint64_t dropped;
   uint64_t delayed;

@@ -1,5 +1,6 @@
 /* The fault kinds a control line installs by table (kinds.c): the native half of the
- * recipe "a fault kind is looked up". A kind's file (burst.c, duplicate.c, reorder.c, limit_rate.c)
+ * recipe "a fault kind is looked up". A kind's file (burst.c, duplicate.c, reorder.c, limit_rate.c,
+ * limit_bandwidth.c)
  * holds its install function, its stage and its row in the table; control.c checks
  * what every install line shares (id, topic, nodes, the word count) and hands the
  * kind's own values on:
@@ -32,5 +33,7 @@ const char * fp_reorder_install(const char * id, const char * topic, char ** val
   const char * nodes);
 const char * fp_limit_rate_install(const char * id, const char * topic, char ** values,
   const char * nodes);
+const char * fp_limit_bandwidth_install(const char * id, const char * topic,
+  char ** values, const char * nodes);
 
 #endif  /* FP_KINDS_H_ */

@@ -4,6 +4,7 @@
 #include <string.h>
 
 #include "fp_faults.h"
+#include "fp_limit_bandwidth.h"
 #include "fp_reorder.h"
 
 static const struct fp_control_kind kinds[] = {
@@ -16,6 +17,8 @@ static const struct fp_control_kind kinds[] = {
   {"reorder", 4, "install reorder takes <topic> <rate> <hold> <seed> <salt> <nodes>",
     fp_reorder_install},
   {"limit_rate", 1, "install limit_rate takes <topic> <hz> <nodes>", fp_limit_rate_install},
+  {"limit_bandwidth", 2, "install limit_bandwidth takes <topic> <bytes_per_s> <queue> <nodes>",
+    fp_limit_bandwidth_install},
 };
 
 const struct fp_control_kind * fp_find_control_kind(const char * name)
@@ -31,6 +34,7 @@ const struct fp_control_kind * fp_find_control_kind(const char * name)
 /* The kinds that hold messages, told when a fault goes (each checks its kind). */
 static void (*const removed_hooks[])(const struct fp_fault * fault) = {
   fp_reorder_removed,
+  fp_limit_bandwidth_removed,
 };
 
 void fp_fault_removed(const struct fp_fault * fault)

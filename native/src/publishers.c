@@ -12,6 +12,7 @@
 #include "fp_duplicate.h"
 #include "fp_faults.h"
 #include "fp_forward.h"
+#include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
 #include "fp_reorder.h"
 #include "fp_shim.h"
@@ -110,6 +111,7 @@ void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 {
   remove_entry(&publishers, "pub", publisher);
   fp_reorder_forget(publisher);
+  fp_limit_bandwidth_forget(publisher);
   fp_delay_forget(publisher);
 }
 
@@ -147,12 +149,18 @@ static void publish_onward(const void * ros_message, const rmw_serialized_messag
   }
 }
 
-/* One copy of message seq through the stages after duplicate: FP_CONSUMED when reorder
- * or delay took it, FP_PASS to publish it now. A line still holding messages (its delay
- * just removed) is asked too, so nothing overtakes them. */
+/* One copy of message seq through the stages after duplicate: FP_CONSUMED when
+ * limit_bandwidth, reorder or delay took it, FP_PASS to publish it now. A line still
+ * holding messages (its delay just removed) is asked too, so nothing overtakes them. */
 static int after_duplicate(struct fp_endpoint * entry, uint64_t seq, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
+  if (fp_active_faults() > 0 &&
+    fp_limit_bandwidth_publish(entry->handle, entry->topic, entry->node, entry->type_support,
+    ros_message, serialized) == FP_LINK_TAKEN)
+  {
+    return FP_CONSUMED;
+  }
   if (fp_active_faults() > 0 &&
     fp_reorder_publish(entry->handle, entry->topic, entry->node, entry->identity, seq,
     entry->bases, entry->serials, entry->type_support, ros_message, serialized,

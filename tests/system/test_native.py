@@ -24,8 +24,8 @@ from faultplane import (
     drop_messages,
     kill_node,
     launch,
-    limit_bandwidth,
     pause_node,
+    ramp,
 )
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
@@ -345,8 +345,9 @@ def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
     faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
                      native=True)
     wait_for_publisher(faultplane, "/talker", "/chatter")
-    with pytest.raises(FaultInstallError, match="rmw_faultplane cannot apply limit_bandwidth"):
-        with limit_bandwidth("/chatter", 1000):
+    with pytest.raises(FaultInstallError,
+                       match="rmw_faultplane cannot apply delay with a schedule"):
+        with delay_messages("/chatter", ramp(10.0, 100.0, over_s=5.0)):
             pass
     (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []

@@ -18,9 +18,11 @@ from faultplane import (
     FaultInstallError,
     drop_messages,
     duplicate_messages,
+    limit_bandwidth,
     limit_rate,
     reorder_messages,
 )
+from faultplane.faults.block import FaultBlock
 from faultplane_agent.seeded import BurstChoice, SeededChoice
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node
@@ -145,16 +147,25 @@ def test_a_native_reorder_holds_the_chosen_messages_behind_the_next_ones_as_pyth
                f"{sorted(set(range(1, last_in_block + 1)) - set(heard(out)))[:10]})")
 
 
-def test_a_second_reorder_on_a_native_topic_fails_the_block_and_installs_nothing(
-        faultplane: Coordinator, build_dir: Path) -> None:
+@pytest.mark.parametrize(("first", "second", "says"), [
+    ("reorder", "reorder", "more than 1 reorder on a topic"),
+    ("reorder", "limit_bandwidth", "limit_bandwidth beside reorder on a topic"),
+    ("limit_bandwidth", "reorder", "reorder beside limit_bandwidth on a topic"),
+])
+def test_a_combination_the_shim_does_not_apply_fails_the_block_and_installs_nothing(
+        faultplane: Coordinator, build_dir: Path, first: str, second: str, says: str) -> None:
+    def block(kind: str) -> FaultBlock:
+        if kind == "reorder":
+            return reorder_messages("/chatter", 0.2, seed=1)
+        return limit_bandwidth("/chatter", 1000.0)
+
     start_talker(faultplane, build_dir, "c")
-    with reorder_messages("/chatter", 0.2, seed=1) as first:
-        with pytest.raises(FaultInstallError,
-                           match="rmw_faultplane cannot apply more than 1 reorder on a topic"):
-            with reorder_messages("/chatter", 0.2, seed=2):
+    with block(first) as opened:
+        with pytest.raises(FaultInstallError, match=f"rmw_faultplane cannot apply {says}"):
+            with block(second):
                 pass
         (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
-        assert [f["fault_id"] for f in agent.faults] == [first.fault_id]
+        assert [f["fault_id"] for f in agent.faults] == [opened.fault_id]
     assert faultplane.active_faults() == []
 
 
@@ -185,3 +196,49 @@ def test_a_native_limit_rate_passes_hz_messages_a_second_of_each_publisher(
     skipped = seqs[-1] - seqs[0] + 1 - wanted
     assert counters.dropped >= skipped > 0
     assert counters.seen >= counters.dropped + wanted
+
+
+def consecutive_tail(seqs: list[int], count: int) -> bool:
+    tail = seqs[-count:]
+    return len(tail) == count and tail == list(range(tail[0], tail[0] + count))
+
+
+def arrivals(out: Path) -> list[tuple[int, float]]:
+    """(sequence number, receive time s) of each message a listener recorded."""
+    return [(int(data), int(ns) / 1e9) for data, ns in
+            (line.split() for line in out.read_text().splitlines() if line.strip())]
+
+
+@pytest.mark.parametrize(("publisher", "listener"), EDGES)
+def test_a_native_limit_bandwidth_paces_queues_in_order_and_overflows_counted(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str,
+        listener: str) -> None:
+    # "123" as a std_msgs/String is 12 bytes of CDR (4 of header, 4 of length, 4 of
+    # characters and NUL): a 240 B/s link passes one every 50 ms; the talker offers one
+    # every 5 ms, so the queue of 8 fills and the rest overflow.
+    bytes_per_s, queue, wanted = 240.0, 8, 30
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher)
+    with limit_bandwidth("/chatter", bytes_per_s, queue=queue) as fault:
+        assert fault.placement == "publisher"
+        start_listener(faultplane, build_dir, listener, out)
+        wait_until(lambda: len(received(out)) >= wanted, 30,
+                   f"{wanted} messages through the link (have {len(received(out))})")
+        in_block = arrivals(out)
+    # Unfaulted after the exit: once the last 50 heard are consecutive, everything the
+    # limit ever saw is behind them.
+    wait_until(lambda: consecutive_tail(heard(out), 50), 30,
+               "50 consecutive messages once the limit is gone")
+    seqs = heard(out)
+    assert seqs == sorted(set(seqs)), "duplicated or reordered"
+    # Paced: 1- to 3-digit numbers are 10 to 12 bytes, 42 to 50 ms on the link (the first
+    # passes at once, and a loaded machine may stall the talker, not speed the link).
+    steady = [t for seq, t in in_block if seq >= 100][:wanted]
+    if len(steady) >= 5:
+        mean_gap = (steady[-1] - steady[0]) / (len(steady) - 1)
+        assert mean_gap >= 10 / bytes_per_s * 0.9, f"{mean_gap * 1000:.1f} ms apart"
+    # Every publish up to well past the exit either arrived (at once, or queued and let
+    # go in order, the last at the exit) or overflowed the queue: counted exactly.
+    missing = set(range(1, seqs[-1] + 1)) - set(seqs)
+    assert len(missing) == fault.counters.overflowed > 0
+    assert fault.counters.delayed > 0

@@ -1,0 +1,177 @@
+/* limit_bandwidth in a native process, as faultplane_agent.interceptors.limit_bandwidth
+ * at a publisher: each (fault, publisher) is a link busy for size / bytes_per_s after a
+ * message starts through it (size: the message's serialized, CDR, length). A message
+ * that finds it free passes at once; one that finds it busy waits, in order, in a FIFO
+ * of at most queue messages (beyond which it is dropped, overflowed). The FIFO is the
+ * process's delay line (delay.c): a waiting message is held until its start, then a
+ * delay on the topic holds it further. At the fault's exit what still waits goes out at
+ * once. The link keeps the start times of its waiting messages, to count them. */
+#include "fp_limit_bandwidth.h"
+
+#include <pthread.h>
+#include <stdlib.h>
+#include <time.h>
+
+#include "fp_delay.h"
+#include "fp_kinds.h"
+#include "fp_parse.h"
+#include "fp_serialized.h"
+
+#define MAX_QUEUE 1024        /* rules.MAX_BANDWIDTH_QUEUE */
+#define MAX_BYTES_PER_S 10e9  /* rules.MAX_BYTES_PER_S */
+
+struct link {
+  uint64_t fault_serial;
+  const rmw_publisher_t * publisher;
+  double free_at;              /* monotonic seconds */
+  double starts[MAX_QUEUE];    /* the waiting messages' start times, a ring */
+  int first;
+  int waiting;
+  struct link * next;
+};
+
+static struct link * links;
+static pthread_mutex_t links_lock = PTHREAD_MUTEX_INITIALIZER;
+
+static double monotonic_now(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_MONOTONIC, &now);
+  return (double)now.tv_sec + (double)now.tv_nsec / 1e9;
+}
+
+static struct link * link_of(uint64_t fault_serial, const rmw_publisher_t * publisher)
+{
+  for (struct link * l = links; l != NULL; l = l->next) {
+    if (l->fault_serial == fault_serial && l->publisher == publisher) {
+      return l;
+    }
+  }
+  struct link * l = calloc(1, sizeof *l);
+  if (l != NULL) {
+    l->fault_serial = fault_serial;
+    l->publisher = publisher;
+    l->next = links;
+    links = l;
+  }
+  return l;
+}
+
+struct reservation {
+  const rmw_publisher_t * publisher;
+  size_t size;
+  double now;
+  double wait_s;       /* out: how long the message waits (0: it goes now) */
+  uint64_t serial;     /* out: the fault's, the held message's owner */
+  int overflowed;      /* out */
+};
+
+/* BandwidthLimit.reserve (under the table's lock); one limit per topic (rules.KINDS). */
+static int visit(struct fp_fault * fault, int slot, void * context)
+{
+  (void)slot;
+  struct reservation * r = context;
+  pthread_mutex_lock(&links_lock);
+  struct link * l = link_of(fault->serial, r->publisher);
+  if (l == NULL) {
+    pthread_mutex_unlock(&links_lock);
+    return 1;  /* no memory: unfaulted */
+  }
+  while (l->waiting > 0 && l->starts[l->first] <= r->now) {  /* started since: gone on */
+    l->first = (l->first + 1) % MAX_QUEUE;
+    l->waiting -= 1;
+  }
+  double busy_s = (double)r->size / fault->bytes_per_s;
+  r->serial = fault->serial;
+  fault->seen += 1;
+  if (l->free_at <= r->now && l->waiting == 0) {
+    l->free_at = r->now + busy_s;
+  } else if (l->waiting >= fault->queue) {
+    fault->overflowed += 1;
+    r->overflowed = 1;
+  } else {
+    double start = l->free_at > r->now ? l->free_at : r->now;
+    l->free_at = start + busy_s;
+    l->starts[(l->first + l->waiting) % MAX_QUEUE] = start;
+    l->waiting += 1;
+    fault->delayed += 1;
+    r->wait_s = start > r->now ? start - r->now : 1e-9;  /* behind one due, not yet out */
+  }
+  pthread_mutex_unlock(&links_lock);
+  return 1;
+}
+
+int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * topic,
+  const char * node, const rosidl_message_type_support_t * type_support,
+  const void * ros_message, const rmw_serialized_message_t * serialized)
+{
+  rmw_serialized_message_t own;
+  size_t size = 0;
+  int copied = 0;
+  if (serialized != NULL) {
+    size = serialized->buffer_length;
+  } else if (fp_serialized_copy(&own, type_support, ros_message, NULL) == RMW_RET_OK) {
+    size = own.buffer_length;
+    copied = 1;
+  }
+  struct reservation r = {publisher, size, monotonic_now(), 0.0, 0, 0};
+  int verdict = FP_LINK_FREE;
+  if (fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, visit, &r) && r.overflowed) {
+    verdict = FP_LINK_TAKEN;
+  } else if (r.wait_s > 0.0) {
+    /* Held serialized (the copy made for its size), through the delay line. */
+    (void)fp_delay_publish_after(publisher, topic, node, type_support,
+      copied ? NULL : ros_message, copied ? &own : serialized, r.wait_s * 1000.0, r.serial);
+    verdict = FP_LINK_TAKEN;
+  }
+  if (copied) {
+    fp_serialized_discard(&own);
+  }
+  return verdict;
+}
+
+static void end_links(uint64_t fault_serial, const rmw_publisher_t * publisher)
+{
+  pthread_mutex_lock(&links_lock);
+  for (struct link ** at = &links; *at != NULL; ) {
+    struct link * l = *at;
+    if (publisher != NULL ? l->publisher == publisher : l->fault_serial == fault_serial) {
+      *at = l->next;
+      free(l);
+    } else {
+      at = &l->next;
+    }
+  }
+  pthread_mutex_unlock(&links_lock);
+}
+
+void fp_limit_bandwidth_removed(const struct fp_fault * fault)
+{
+  if (fault->kind != FP_KIND_LIMIT_BANDWIDTH) {
+    return;
+  }
+  end_links(fault->serial, NULL);
+  fp_delay_release_owner(fault->serial);
+}
+
+void fp_limit_bandwidth_forget(const rmw_publisher_t * publisher)
+{
+  end_links(0, publisher);
+}
+
+/* values: <bytes_per_s> <queue>, the rulebook's bounds */
+const char * fp_limit_bandwidth_install(const char * id, const char * topic, char ** values,
+  const char * nodes)
+{
+  double bytes_per_s = 0.0;
+  long long queue = 0;
+  if (!fp_parse_number(values[0], 0.0, MAX_BYTES_PER_S, &bytes_per_s) || bytes_per_s == 0.0) {
+    return "bytes_per_s must be a number in (0, 1e10]";
+  }
+  if (!fp_parse_integer(values[1], &queue) || queue < 0 || queue > MAX_QUEUE) {
+    return "queue must be an integer in [0, 1024]";
+  }
+  struct fp_fault f = {.kind = FP_KIND_LIMIT_BANDWIDTH, .bytes_per_s = bytes_per_s,
+    .queue = (int)queue};
+  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+}
