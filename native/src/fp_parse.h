@@ -3,7 +3,7 @@
 #ifndef FP_PARSE_H_
 #define FP_PARSE_H_
 
-/* 1 and *out if s is a finite number in [low, high]; 0 otherwise. */
+/* 1 and *out if s is a finite decimal number in [low, high]; 0 otherwise. */
 int fp_parse_number(const char * s, double low, double high, double * out);
 
 /* 1 and *out if s is a decimal integer that fits a long long; 0 otherwise. */

@@ -4,9 +4,20 @@
 #include <errno.h>
 #include <math.h>
 #include <stdlib.h>
+#include <string.h>
+
+/* Decimal digits, a point, an exponent and signs only: the relay writes repr()s; strtod
+ * alone would take hexadecimal, "inf" and "nan" too. */
+static int decimal(const char * s)
+{
+  return s[0] != '\0' && strspn(s, "0123456789.eE+-") == strlen(s);
+}
 
 int fp_parse_number(const char * s, double low, double high, double * out)
 {
+  if (!decimal(s)) {
+    return 0;
+  }
   char * end = NULL;
   errno = 0;
   double v = strtod(s, &end);

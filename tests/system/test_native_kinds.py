@@ -9,7 +9,9 @@ stream at the listener, whichever side made the decisions.
 from __future__ import annotations
 
 import itertools
+import random
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -24,13 +26,19 @@ from faultplane import (
 )
 from faultplane.faults.block import FaultBlock
 from faultplane_agent.seeded import BurstChoice, SeededChoice
+from tests.fake_relay import FakeRelay
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node
-from tests.system.test_native import build_dir, heard_past, wait_for_publisher
+from tests.system.test_native import (
+    build_dir,
+    heard_past,
+    shim_on_fake_relay,
+    wait_for_publisher,
+)
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
 
-__all__ = ["build_dir"]  # the fixture, shared with test_native
+__all__ = ["build_dir", "shim_on_fake_relay"]  # the fixtures, shared with test_native
 
 IDENTITY = "/talker#0"  # the talker's node and its first publisher on the topic
 
@@ -242,3 +250,86 @@ def test_a_native_limit_bandwidth_paces_queues_in_order_and_overflows_counted(
     missing = set(range(1, seqs[-1] + 1)) - set(seqs)
     assert len(missing) == fault.counters.overflowed > 0
     assert fault.counters.delayed > 0
+
+
+# The kinds' install lines (control.c, kinds.c), well formed.
+WELL_FORMED = {
+    "burst": "install {req} {id} burst /chatter 0.3 4.0 7 0 *",
+    "burstrx": "install {req} {id} burstrx /chatter 0.3 4.0 7 0 /listener",
+    "duplicate": "install {req} {id} duplicate /chatter 0.2 7 0 *",
+    "reorder": "install {req} {id} reorder /chatter 0.2 3 7 0 *",
+    "limit_rate": "install {req} {id} limit_rate /chatter 20.0 *",
+    "limit_bandwidth": "install {req} {id} limit_bandwidth /chatter 240.0 8 *",
+}
+
+MALFORMED_KINDS = [
+    ("install r1 f1 burst /chatter 0.3 4.0 7 *",
+     "err install burst takes <topic> <rate> <burst> <seed> <salt> <nodes>"),
+    ("install r2 f1 burst /chatter 1.5 4.0 7 0 *", "err rate must be a number in [0, 1]"),
+    ("install r3 f1 burst /chatter 0.3 0.5 7 0 *", "err burst must be a number in [1, 1000]"),
+    ("install r4 f1 burstrx /chatter 0.3 1001 7 0 *",
+     "err burst must be a number in [1, 1000]"),
+    ("install r5 f1 burst /chatter 0.3 nan 7 0 *", "err burst must be a number in [1, 1000]"),
+    ("install r6 f1 duplicate /chatter 0.2 7x 0 *", "err seed and salt must be integers"),
+    ("install r7 f1 duplicate /chatter 0.2 7 0 0 *",
+     "err install duplicate takes <topic> <rate> <seed> <salt> <nodes>"),
+    ("install r8 f1 reorder /chatter 0.2 0 7 0 *", "err hold must be an integer in [1, 1000]"),
+    ("install r9 f1 reorder /chatter 0.2 1001 7 0 *",
+     "err hold must be an integer in [1, 1000]"),
+    ("install r10 f1 reorder /chatter 0.2 1.5 7 0 *",
+     "err hold must be an integer in [1, 1000]"),
+    ("install r11 f1 limit_rate /chatter 0 *", "err hz must be a number in (0, 100000]"),
+    ("install r12 f1 limit_rate /chatter inf *", "err hz must be a number in (0, 100000]"),
+    ("install r13 f1 limit_rate /chatter 100001 *", "err hz must be a number in (0, 100000]"),
+    ("install r14 f1 limit_bandwidth /chatter 0 8 *",
+     "err bytes_per_s must be a number in (0, 1e10]"),
+    ("install r15 f1 limit_bandwidth /chatter 240 1025 *",
+     "err queue must be an integer in [0, 1024]"),
+    ("install r16 f1 limit_bandwidth /chatter 240 -1 *",
+     "err queue must be an integer in [0, 1024]"),
+    ("install r17 f1 limit_bandwidth chatter 240 8 *", "err bad topic name"),
+    ("install r18 f$ limit_rate /chatter 20 *", "err bad fault id"),
+    ("install r19 f1 duplicate /chatter 0.2 7 0 /a,,/b", "err bad node list"),
+    ("install r20 f1 limit_rate /chatter 20", "err install limit_rate takes <topic> <hz> <nodes>"),
+    # Decimal only: strtod alone would read hexadecimal (the relay writes repr()s).
+    ("install r21 f1 burst /chatter 0x0.8 4.0 7 0 *", "err rate must be a number in [0, 1]"),
+    ("install r22 f1 drop /chatter 0x0.8 7 0 *", "err rate must be a number in [0, 1]"),
+]
+
+
+def broken(line: str, rng: random.Random) -> str:
+    """``line`` made invalid: a word gone, one more, or a value (id, topic, number, node
+    list) replaced by one its position refuses."""
+    words = line.split(" ")
+    how = rng.randrange(3)
+    if how == 0:
+        del words[rng.randrange(2, len(words))]
+    elif how == 1:
+        words.insert(rng.randrange(2, len(words) + 1), rng.choice(["1", "x", "/t", "*"]))
+    else:
+        at = rng.choice([2, 4, *range(5, len(words))])
+        junk = {2: "f$", 4: "no_slash", len(words) - 1: "/a,,/b"}
+        words[at] = junk.get(at, rng.choice(["nan", "1e999", "0x1", "-", "1.0.0", "", "9" * 30]))
+    return " ".join(words)
+
+
+def test_the_shim_refuses_malformed_lines_of_the_new_kinds_and_installs_nothing(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    for line, answer in MALFORMED_KINDS:
+        assert relay.ask(line) == answer, line
+    rng = random.Random(16)
+    for n in range(600):  # every kind's line, broken at random: refused, nothing installed
+        line = broken(rng.choice(list(WELL_FORMED.values())).format(req=f"q{n}", id="f9"), rng)
+        answer = relay.ask(line)
+        assert answer.startswith("err "), (line, answer)
+    assert relay.ask("counters r30") == "ok "
+    # Well formed, each installs, is counted, and is removed with its seven counters.
+    for n, (kind, line) in enumerate(WELL_FORMED.items()):
+        assert relay.ask(line.format(req=f"w{n}", id=f"k{n}")) == "ok", kind
+    wait_until(lambda: len(received(out)) >= 10, 30, "the talker to publish through them")
+    for n, kind in enumerate(WELL_FORMED):
+        fault_id, *numbers = relay.ask(f"remove d{n} k{n}").split(" ", 1)[1].split(":")
+        assert fault_id == f"k{n}" and len(numbers) == 6, (kind, numbers)
+    assert relay.ask("counters r31") == "ok "
+    assert talker.poll() is None
