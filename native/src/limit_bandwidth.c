@@ -101,10 +101,19 @@ static int visit(struct fp_fault * fault, int slot, void * context)
   return 1;
 }
 
+static int applies(struct fp_fault * fault, int slot, void * context)
+{
+  (void)fault; (void)slot; (void)context;
+  return 1;
+}
+
 int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * topic,
   const char * node, const rosidl_message_type_support_t * type_support,
   const void * ros_message, const rmw_serialized_message_t * serialized)
 {
+  if (!fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, applies, NULL)) {
+    return FP_LINK_FREE;  /* no limit here: not serialized for a size nobody reads */
+  }
   rmw_serialized_message_t own;
   size_t size = 0;
   int copied = 0;
