@@ -333,3 +333,35 @@ def test_the_shim_refuses_malformed_lines_of_the_new_kinds_and_installs_nothing(
         assert fault_id == f"k{n}" and len(numbers) == 6, (kind, numbers)
     assert relay.ask("counters r31") == "ok "
     assert talker.poll() is None
+
+
+def test_a_burst_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    c_out, py_out = tmp_path / "c.txt", tmp_path / "py.txt"
+    start_listener(faultplane, build_dir, "c", c_out)
+    start_listener(faultplane, build_dir, "python", py_out)
+    faultplane.wait_for(["/listener"])
+    # A publisher outside faultplane: the drop is placed at every subscriber with an agent
+    # (the chain runs over the publication sequence numbers both subscribers see).
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
+                      "--wait-subscribers", "2"], agent=False)
+    faultplane.wait_for_graph(["/talker"])
+    wait_until(lambda: faultplane.graph.publishers("/chatter"), 30,
+               "the outside talker's publisher on the graph")
+    with drop_messages("/chatter", 0.4, seed=3, burst=4.0) as fault:
+        assert fault.placement == "subscriber"
+        # Messages published before the installation pass: look well after it.
+        first = max((h for out in (py_out, c_out) for h in heard(out)), default=0) + 20
+        last = first + 150
+        for out in (py_out, c_out):
+            heard_past(out, last)
+        counters = fault.read_counters()
+    in_c = [h for h in heard(c_out) if first <= h <= last]
+    in_py = [h for h in heard(py_out) if first <= h <= last]
+    assert in_c == in_py, "the C and the Python subscriber saw different streams"
+    lost = sorted(set(range(first, last + 1)) - set(in_c))
+    runs = sum(1 for a, b in itertools.pairwise([-2, *lost]) if b != a + 1)
+    assert 20 < len(lost) < 110, f"{len(lost)} of 151 lost at 0.4"
+    # Mean run burst / (1 - rate) = 6.7 (independent loss: 1.7).
+    assert len(lost) / runs > 2.5, f"{len(lost)} lost in {runs} runs: not bursty"
+    assert counters.dropped >= 2 * len(lost)  # both subscriber processes counted
