@@ -74,43 +74,47 @@ def _argv_of(pid: int) -> list[str]:
 SHIM_COUNTERS = ("seen", "dropped", "delayed", "overflowed", "duplicated", "reordered")
 
 
-def _seeded(params: dict[str, Any]) -> str:
-    return f"{int(params['seed'])} {int(params.get('salt', 0))}"
+def _line(word: str, spec: FaultSpec, *values: object) -> str:
+    """``<word> <topic> <values...>``: numbers as the shim parses them (repr of a float,
+    an int's digits)."""
+    return " ".join([word, spec.topic, *(repr(v) if isinstance(v, float) else str(v)
+                                         for v in values)])
+
+
+def _seeded(params: dict[str, Any]) -> tuple[int, int]:
+    return int(params["seed"]), int(params.get("salt", 0))
 
 
 def _drop_words(spec: FaultSpec) -> str:
     params, received = spec.params, spec.placement == "subscriber"
     rate, burst = float(params["rate"]), float(params.get("burst", 1.0))
     if burst == 1.0:
-        return f"{'droprx' if received else 'drop'} {spec.topic} {rate!r} {_seeded(params)}"
-    return (f"{'burstrx' if received else 'burst'} {spec.topic} {rate!r} {burst!r} "
-            f"{_seeded(params)}")
+        return _line("droprx" if received else "drop", spec, rate, *_seeded(params))
+    return _line("burstrx" if received else "burst", spec, rate, burst, *_seeded(params))
 
 
 def _delay_words(spec: FaultSpec) -> str:
-    params = spec.params
-    return (f"delay {spec.topic} {float(params['ms'])!r} "
-            f"{float(params.get('jitter_ms', 0.0))!r}")
+    p = spec.params
+    return _line("delay", spec, float(p["ms"]), float(p.get("jitter_ms", 0.0)))
 
 
 def _duplicate_words(spec: FaultSpec) -> str:
-    return f"duplicate {spec.topic} {float(spec.params['rate'])!r} {_seeded(spec.params)}"
+    return _line("duplicate", spec, float(spec.params["rate"]), *_seeded(spec.params))
 
 
 def _reorder_words(spec: FaultSpec) -> str:
-    params = spec.params
-    return (f"reorder {spec.topic} {float(params['rate'])!r} {int(params['hold'])} "
-            f"{_seeded(params)}")
+    p = spec.params
+    return _line("reorder", spec, float(p["rate"]), int(p["hold"]), *_seeded(p))
 
 
 def _limit_rate_words(spec: FaultSpec) -> str:
-    return f"limit_rate {spec.topic} {float(spec.params['hz'])!r}"
+    return _line("limit_rate", spec, float(spec.params["hz"]))
 
 
 def _limit_bandwidth_words(spec: FaultSpec) -> str:
-    params = spec.params
-    return (f"limit_bandwidth {spec.topic} {float(params['bytes_per_s'])!r} "
-            f"{int(params.get('queue', rules.DEFAULT_BANDWIDTH_QUEUE))}")
+    p = spec.params
+    return _line("limit_bandwidth", spec, float(p["bytes_per_s"]),
+                 int(p.get("queue", rules.DEFAULT_BANDWIDTH_QUEUE)))
 
 
 @dataclass(frozen=True)

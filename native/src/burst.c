@@ -2,11 +2,6 @@
  * BurstChoice's (IEEE doubles round alike in C and Python). */
 #include "fp_burst.h"
 
-#include <stddef.h>
-
-#include "fp_faults.h"
-#include "fp_kinds.h"
-#include "fp_parse.h"
 #include "fp_seeded.h"
 
 void fp_burst_init(struct fp_burst * chain, double rate, double burst)
@@ -34,49 +29,4 @@ int fp_burst_chooses(const struct fp_burst * chain, uint64_t base, uint64_t seq)
     }
   }
   return 0;  /* there is no message 0 */
-}
-
-/* ------------------------------------------------------------------ install (fp_kinds.h) */
-
-/* values: <rate> <burst> <seed> <salt>; the bounds are the rulebook's (rules.MAX_BURST). */
-static const char * install(const char * id, const char * topic, char ** values,
-  const char * nodes, int received)
-{
-  double rate = 0.0, burst = 1.0;
-  long long seed = 0, salt = 0;
-  if (!fp_parse_number(values[0], 0.0, 1.0, &rate)) {
-    return "rate must be a number in [0, 1]";
-  }
-  if (!fp_parse_number(values[1], 1.0, 1000.0, &burst)) {
-    return "burst must be a number in [1, 1000]";
-  }
-  if (!fp_parse_integer(values[2], &seed) || !fp_parse_integer(values[3], &salt)) {
-    return "seed and salt must be integers";
-  }
-  struct fp_fault f = {.kind = received ? FP_KIND_DROP_RECEIVED : FP_KIND_DROP, .seed = seed,
-    .salt = salt, .bursty = 1};
-  fp_burst_init(&f.chain, rate, burst);
-  f.threshold = f.chain.threshold;
-  f.all = f.chain.all;
-  if (received) {
-    int ok = 0;
-    f.since_ns = fp_wall_ns();
-    f.base_received = fp_identity_base(seed, topic, salt, "", "rx", &ok);
-    if (!ok) {
-      return "the fault's key is too long";
-    }
-  }
-  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
-}
-
-const char * fp_burst_install(const char * id, const char * topic, char ** values,
-  const char * nodes)
-{
-  return install(id, topic, values, nodes, 0);
-}
-
-const char * fp_burst_received_install(const char * id, const char * topic, char ** values,
-  const char * nodes)
-{
-  return install(id, topic, values, nodes, 1);
 }

@@ -14,8 +14,9 @@
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
- *   install <req> <id> <kind> <topic> <values>   (the kinds of fp_kinds.h's table: burst,
- *           <nodes|*>                              burstrx, duplicate, reorder)
+ *   install <req> <id> <kind> <topic> <values>   (every kind is a row of kinds.c: burst,
+ *           <nodes|*>                              burstrx, duplicate, reorder, limit_rate,
+ *                                                  limit_bandwidth, and the three above)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed>:<duplicated>:<reordered> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
@@ -25,7 +26,6 @@
  * (its pings stop: it hangs), every fault is removed at once. */
 #define _GNU_SOURCE
 #include <errno.h>
-#include <math.h>
 #include <poll.h>
 #include <pthread.h>
 #include <stdarg.h>
@@ -41,7 +41,6 @@
 #include "fp_delay.h"
 #include "fp_faults.h"
 #include "fp_kinds.h"
-#include "fp_parse.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -157,16 +156,6 @@ static int is_node_list(const char * s)
   return count > 0 && s[strlen(s) - 1] != ',' && strstr(s, ",,") == NULL;
 }
 
-static int parse_ll(const char * s, long long * out)
-{
-  return fp_parse_integer(s, out);
-}
-
-static int parse_rate(const char * s, double * out)
-{
-  return fp_parse_number(s, 0.0, 1.0, out);
-}
-
 #define MAX_WORDS 12
 
 /* Splits line at single spaces into at most MAX_WORDS words; -1 if there are more. */
@@ -192,12 +181,7 @@ static void fail_safe(const char * why)
   }
 }
 
-static int parse_ms(const char * s, double * out)
-{
-  return fp_parse_number(s, 0.0, 60000.0, out);
-}
-
-/* install <req> <id> <kind> <topic> <values...> <nodes>, for a kind of fp_kinds.h's table */
+/* The checks every install line shares, then the kind's own (its values). */
 static const char * install_listed(const struct fp_control_kind * kind, char ** w, int n)
 {
   if (n != 6 + kind->values) {
@@ -212,52 +196,18 @@ static const char * install_listed(const struct fp_control_kind * kind, char ** 
   if (!is_node_list(w[n - 1])) {
     return "bad node list";
   }
-  return kind->install(w[2], w[4], w + 5, w[n - 1]);
+  return kind->install(w[2], w[4], w + 5, w[n - 1], kind->variant);
 }
 
-/* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes>
- * install <req> <id> delay <topic> <ms> <jitter_ms> <nodes> */
+/* install <req> <id> <kind> <topic> <values...> <nodes>: a kind of fp_kinds.h's table */
 static const char * install(char ** w, int n)
 {
-  double rate = 0.0, ms = 0.0, jitter = 0.0;
-  long long seed = 0, salt = 0;
-  int received = n > 3 && strcmp(w[3], "droprx") == 0;
-  int drop = n > 3 && (strcmp(w[3], "drop") == 0 || received);
-  int delay = n > 3 && strcmp(w[3], "delay") == 0;
-  const struct fp_control_kind * listed = n > 3 ? fp_find_control_kind(w[3]) : NULL;
-  if (listed != NULL) {
-    return install_listed(listed, w, n);
+  const struct fp_control_kind * kind = n > 3 ? fp_find_control_kind(w[3]) : NULL;
+  if (kind == NULL) {
+    return n > 3 ? "rmw_faultplane has no fault kind" :
+           "install takes <id> <kind> <topic> <values> <nodes>";
   }
-  if (n > 3 && !drop && !delay) {
-    return "rmw_faultplane has no fault kind";
-  }
-  if (n != (drop ? 9 : 8)) {
-    return drop ? "install drop takes 8 arguments" : "install delay takes 7 arguments";
-  }
-  if (!is_token(w[2], FP_ID_SIZE - 1)) {
-    return "bad fault id";
-  }
-  if (!is_ros_name(w[4])) {
-    return "bad topic name";
-  }
-  if (!is_node_list(w[n - 1])) {
-    return "bad node list";
-  }
-  if (drop) {
-    if (!parse_rate(w[5], &rate)) {
-      return "rate must be a number in [0, 1]";
-    }
-    if (!parse_ll(w[6], &seed) || !parse_ll(w[7], &salt)) {
-      return "seed and salt must be integers";
-    }
-    int ret = received ? fp_install_drop_received(w[2], w[4], rate, seed, salt, w[8]) :
-      fp_install_drop(w[2], w[4], rate, seed, salt, w[8]);
-    return ret == 0 ? NULL : "fault table full";
-  }
-  if (!parse_ms(w[5], &ms) || !parse_ms(w[6], &jitter) || jitter > 2 * ms) {
-    return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
-  }
-  return fp_install_delay(w[2], w[4], ms, jitter, w[7]) == 0 ? NULL : "fault table full";
+  return install_listed(kind, w, n);
 }
 
 static void handle_line(char * line)

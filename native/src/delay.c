@@ -18,6 +18,8 @@
 #include "fp_delay.h"
 #include "fp_faults.h"
 #include "fp_forward.h"
+#include "fp_kinds.h"
+#include "fp_parse.h"
 #include "fp_serialized.h"
 
 #define FP_MAX_IN_FLIGHT 1024
@@ -266,4 +268,18 @@ void fp_delay_release_owner(uint64_t owner)
   }
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
+}
+
+/* values: <ms> <jitter_ms>, each in [0, 60000], the jitter at most twice the hold */
+const char * fp_delay_install(const char * id, const char * topic, char ** values,
+  const char * nodes, int variant)
+{
+  (void)variant;
+  double ms = 0.0, jitter = 0.0;
+  if (!fp_parse_number(values[0], 0.0, 60000.0, &ms) ||
+    !fp_parse_number(values[1], 0.0, 60000.0, &jitter) || jitter > 2 * ms)
+  {
+    return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
+  }
+  return fp_install_delay(id, topic, ms, jitter, nodes) == 0 ? NULL : "fault table full";
 }

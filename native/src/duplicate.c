@@ -47,15 +47,14 @@ int fp_duplicate_copies(const char * topic, const char * node, const char * iden
 
 /* values: <rate> <seed> <salt> */
 const char * fp_duplicate_install(const char * id, const char * topic, char ** values,
-  const char * nodes)
+  const char * nodes, int variant)
 {
+  (void)variant;
   double rate = 0.0;
   long long seed = 0, salt = 0;
-  if (!fp_parse_number(values[0], 0.0, 1.0, &rate)) {
-    return "rate must be a number in [0, 1]";
-  }
-  if (!fp_parse_integer(values[1], &seed) || !fp_parse_integer(values[2], &salt)) {
-    return "seed and salt must be integers";
+  const char * refused = fp_parse_choice(values[0], values[1], values[2], &rate, &seed, &salt);
+  if (refused != NULL) {
+    return refused;
   }
   struct fp_fault f = {.kind = FP_KIND_DUPLICATE, .seed = seed, .salt = salt};
   f.threshold = fp_threshold(rate, &f.all);

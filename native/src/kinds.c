@@ -8,17 +8,20 @@
 #include "fp_reorder.h"
 
 static const struct fp_control_kind kinds[] = {
+  {"drop", 3, "install drop takes 8 arguments", fp_drop_install, 0},
+  {"droprx", 3, "install droprx takes 8 arguments", fp_drop_install, FP_DROP_RECEIVED},
+  {"delay", 2, "install delay takes 7 arguments", fp_delay_install, 0},
   {"burst", 4, "install burst takes <topic> <rate> <burst> <seed> <salt> <nodes>",
-    fp_burst_install},
+    fp_drop_install, FP_DROP_BURSTY},
   {"burstrx", 4, "install burstrx takes <topic> <rate> <burst> <seed> <salt> <nodes>",
-    fp_burst_received_install},
+    fp_drop_install, FP_DROP_BURSTY | FP_DROP_RECEIVED},
   {"duplicate", 3, "install duplicate takes <topic> <rate> <seed> <salt> <nodes>",
-    fp_duplicate_install},
+    fp_duplicate_install, 0},
   {"reorder", 4, "install reorder takes <topic> <rate> <hold> <seed> <salt> <nodes>",
-    fp_reorder_install},
-  {"limit_rate", 1, "install limit_rate takes <topic> <hz> <nodes>", fp_limit_rate_install},
+    fp_reorder_install, 0},
+  {"limit_rate", 1, "install limit_rate takes <topic> <hz> <nodes>", fp_limit_rate_install, 0},
   {"limit_bandwidth", 2, "install limit_bandwidth takes <topic> <bytes_per_s> <queue> <nodes>",
-    fp_limit_bandwidth_install},
+    fp_limit_bandwidth_install, 0},
 };
 
 const struct fp_control_kind * fp_find_control_kind(const char * name)

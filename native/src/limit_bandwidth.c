@@ -13,6 +13,7 @@
 #include <time.h>
 
 #include "fp_delay.h"
+#include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_serialized.h"
@@ -21,16 +22,14 @@
 #define MAX_BYTES_PER_S 10e9  /* rules.MAX_BYTES_PER_S */
 
 struct link {
-  uint64_t fault_serial;
-  const rmw_publisher_t * publisher;
+  struct fp_keyed key;         /* (fault, publisher) */
   double free_at;              /* monotonic seconds */
   double starts[MAX_QUEUE];    /* the waiting messages' start times, a ring */
   int first;
   int waiting;
-  struct link * next;
 };
 
-static struct link * links;
+static struct fp_keyed * links;  /* struct link */
 static pthread_mutex_t links_lock = PTHREAD_MUTEX_INITIALIZER;
 
 static double monotonic_now(void)
@@ -38,23 +37,6 @@ static double monotonic_now(void)
   struct timespec now;
   clock_gettime(CLOCK_MONOTONIC, &now);
   return (double)now.tv_sec + (double)now.tv_nsec / 1e9;
-}
-
-static struct link * link_of(uint64_t fault_serial, const rmw_publisher_t * publisher)
-{
-  for (struct link * l = links; l != NULL; l = l->next) {
-    if (l->fault_serial == fault_serial && l->publisher == publisher) {
-      return l;
-    }
-  }
-  struct link * l = calloc(1, sizeof *l);
-  if (l != NULL) {
-    l->fault_serial = fault_serial;
-    l->publisher = publisher;
-    l->next = links;
-    links = l;
-  }
-  return l;
 }
 
 struct reservation {
@@ -72,7 +54,7 @@ static int visit(struct fp_fault * fault, int slot, void * context)
   (void)slot;
   struct reservation * r = context;
   pthread_mutex_lock(&links_lock);
-  struct link * l = link_of(fault->serial, r->publisher);
+  struct link * l = fp_keyed_find(&links, fault->serial, r->publisher, sizeof *l, 1);
   if (l == NULL) {
     pthread_mutex_unlock(&links_lock);
     return 1;  /* no memory: unfaulted */
@@ -142,16 +124,13 @@ int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * t
 static void end_links(uint64_t fault_serial, const rmw_publisher_t * publisher)
 {
   pthread_mutex_lock(&links_lock);
-  for (struct link ** at = &links; *at != NULL; ) {
-    struct link * l = *at;
-    if (publisher != NULL ? l->publisher == publisher : l->fault_serial == fault_serial) {
-      *at = l->next;
-      free(l);
-    } else {
-      at = &l->next;
-    }
-  }
+  struct fp_keyed * taken = fp_keyed_take(&links, fault_serial, publisher);
   pthread_mutex_unlock(&links_lock);
+  while (taken != NULL) {
+    struct fp_keyed * gone = taken;
+    taken = taken->next;
+    free(gone);
+  }
 }
 
 void fp_limit_bandwidth_removed(const struct fp_fault * fault)
@@ -170,8 +149,9 @@ void fp_limit_bandwidth_forget(const rmw_publisher_t * publisher)
 
 /* values: <bytes_per_s> <queue>, the rulebook's bounds */
 const char * fp_limit_bandwidth_install(const char * id, const char * topic, char ** values,
-  const char * nodes)
+  const char * nodes, int variant)
 {
+  (void)variant;
   double bytes_per_s = 0.0;
   long long queue = 0;
   if (!fp_parse_number(values[0], 0.0, MAX_BYTES_PER_S, &bytes_per_s) || bytes_per_s == 0.0) {

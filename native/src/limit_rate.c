@@ -59,8 +59,9 @@ int fp_limit_rate_drops(const char * topic, const char * node, uint64_t * bases,
 
 /* values: <hz>, in (0, rules.MAX_RATE_HZ] */
 const char * fp_limit_rate_install(const char * id, const char * topic, char ** values,
-  const char * nodes)
+  const char * nodes, int variant)
 {
+  (void)variant;
   double hz = 0.0;
   if (!fp_parse_number(values[0], 0.0, MAX_RATE_HZ, &hz) || hz == 0.0) {
     return "hz must be a number in (0, 100000]";

@@ -39,3 +39,15 @@ int fp_parse_integer(const char * s, long long * out)
   *out = v;
   return 1;
 }
+
+const char * fp_parse_choice(const char * rate_word, const char * seed_word,
+  const char * salt_word, double * rate, long long * seed, long long * salt)
+{
+  if (!fp_parse_number(rate_word, 0.0, 1.0, rate)) {
+    return "rate must be a number in [0, 1]";
+  }
+  if (!fp_parse_integer(seed_word, seed) || !fp_parse_integer(salt_word, salt)) {
+    return "seed and salt must be integers";
+  }
+  return NULL;
+}

@@ -13,6 +13,7 @@
 #include <stdlib.h>
 
 #include "fp_forward.h"
+#include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_seeded.h"
@@ -27,37 +28,17 @@ struct held {
 };
 
 struct line {
-  uint64_t fault_serial;
-  const rmw_publisher_t * publisher;
+  struct fp_keyed key;  /* (fault, publisher) */
   uint64_t passed;
   int count;
   struct held * head;
   struct held * tail;
-  struct line * next;
 };
 
-/* Every line of the process; a publisher's own thread reads and changes its lines, the
- * control thread releases a removed fault's. */
-static struct line * lines;
+/* Every line of the process (struct line); a publisher's own thread reads and changes
+ * its lines, the control thread releases a removed fault's. */
+static struct fp_keyed * lines;
 static pthread_mutex_t lines_lock = PTHREAD_MUTEX_INITIALIZER;
-
-static struct line * line_of(uint64_t fault_serial, const rmw_publisher_t * publisher,
-  int create)
-{
-  for (struct line * l = lines; l != NULL; l = l->next) {
-    if (l->fault_serial == fault_serial && l->publisher == publisher) {
-      return l;
-    }
-  }
-  struct line * l = create ? calloc(1, sizeof *l) : NULL;
-  if (l != NULL) {
-    l->fault_serial = fault_serial;
-    l->publisher = publisher;
-    l->next = lines;
-    lines = l;
-  }
-  return l;
-}
 
 struct passing {
   const rmw_publisher_t * publisher;
@@ -104,7 +85,8 @@ static int visit(struct fp_fault * fault, int slot, void * context)
       &ok);
   int chosen = fp_chooses(base, p->seq, fault->threshold, fault->all);
   pthread_mutex_lock(&lines_lock);
-  struct line * line = line_of(fault->serial, p->publisher, chosen);
+  struct line * line = fp_keyed_find(&lines, fault->serial, p->publisher, sizeof *line,
+      chosen);
   fault->seen += 1;
   if (chosen && line != NULL && hold_back(line, fault, p)) {
     fault->reordered += 1;
@@ -158,35 +140,18 @@ int fp_reorder_publish(const rmw_publisher_t * publisher, const char * topic, co
   return 1;
 }
 
-/* Unlinks and returns the lines matching (under lines_lock). */
-static struct line * take_lines(uint64_t fault_serial, const rmw_publisher_t * publisher)
-{
-  struct line * taken = NULL;
-  for (struct line ** at = &lines; *at != NULL; ) {
-    struct line * l = *at;
-    if ((publisher == NULL && l->fault_serial == fault_serial) || l->publisher == publisher) {
-      *at = l->next;
-      l->next = taken;
-      taken = l;
-    } else {
-      at = &l->next;
-    }
-  }
-  return taken;
-}
-
 /* Frees lines, publishing what they hold first if publish (under lines_lock, so a
  * publisher's destruction, which takes it, waits). */
-static void end_lines(struct line * taken, int publish)
+static void end_lines(struct fp_keyed * taken, int publish)
 {
   while (taken != NULL) {
-    struct line * l = taken;
-    taken = l->next;
+    struct line * l = (struct line *)taken;
+    taken = taken->next;
     while (l->head != NULL) {
       struct held * h = l->head;
       l->head = h->next;
       if (publish) {
-        (void)fp_real.rmw_publish_serialized_message(l->publisher, &h->message, NULL);
+        (void)fp_real.rmw_publish_serialized_message(l->key.publisher, &h->message, NULL);
       }
       fp_serialized_discard(&h->message);
       free(h);
@@ -201,31 +166,30 @@ void fp_reorder_removed(const struct fp_fault * fault)
     return;
   }
   pthread_mutex_lock(&lines_lock);
-  end_lines(take_lines(fault->serial, NULL), 1);
+  end_lines(fp_keyed_take(&lines, fault->serial, NULL), 1);
   pthread_mutex_unlock(&lines_lock);
 }
 
 void fp_reorder_forget(const rmw_publisher_t * publisher)
 {
   pthread_mutex_lock(&lines_lock);
-  end_lines(take_lines(0, publisher), 0);
+  end_lines(fp_keyed_take(&lines, 0, publisher), 0);
   pthread_mutex_unlock(&lines_lock);
 }
 
 /* values: <rate> <hold> <seed> <salt>; hold's bounds are the rulebook's (rules.MAX_HOLD). */
 const char * fp_reorder_install(const char * id, const char * topic, char ** values,
-  const char * nodes)
+  const char * nodes, int variant)
 {
+  (void)variant;
   double rate = 0.0;
   long long hold = 0, seed = 0, salt = 0;
-  if (!fp_parse_number(values[0], 0.0, 1.0, &rate)) {
-    return "rate must be a number in [0, 1]";
+  const char * refused = fp_parse_choice(values[0], values[2], values[3], &rate, &seed, &salt);
+  if (refused != NULL) {
+    return refused;
   }
   if (!fp_parse_integer(values[1], &hold) || hold < 1 || hold > 1000) {
     return "hold must be an integer in [1, 1000]";
-  }
-  if (!fp_parse_integer(values[2], &seed) || !fp_parse_integer(values[3], &salt)) {
-    return "seed and salt must be integers";
   }
   struct fp_fault f = {.kind = FP_KIND_REORDER, .seed = seed, .salt = salt, .hold = (int)hold};
   f.threshold = fp_threshold(rate, &f.all);
