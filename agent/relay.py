@@ -48,6 +48,8 @@ PING_INTERVAL_S = 0.2
 # How long a command waits for the shim's answer.
 SHIM_TIMEOUT_S = 2.0
 MAX_LINE = 2048
+# The kind the shim counts "cut" (in the slot of its line's "dropped").
+PARTITION = "partition"
 
 
 class ShimError(RuntimeError):
@@ -72,7 +74,9 @@ def _argv_of(pid: int) -> list[str]:
 def native_kind(spec: FaultSpec) -> str | None:
     """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
     no bursts; at the publisher or the subscriber) or a delay (fixed ms and jitter, at the
-    publisher)."""
+    publisher), or a partition (at the subscriptions of its receiving nodes)."""
+    if spec.kind == PARTITION:
+        return None
     placements = ("publisher", "subscriber") if spec.kind == "drop" else ("publisher",)
     if spec.kind not in ("drop", "delay") or spec.placement not in placements:
         return f"{spec.kind} at the {spec.placement}"
@@ -86,6 +90,9 @@ def native_kind(spec: FaultSpec) -> str | None:
 
 def shim_install(spec: FaultSpec) -> str:
     """The shim's line for a fault it can apply (see control.c)."""
+    if spec.kind == PARTITION:
+        return (f"install {spec.fault_id} partition {spec.params['direction']} "
+                f"{','.join(spec.params['side_a'])} {','.join(spec.params['side_b'])}")
     nodes = ",".join(spec.target_nodes) or "*"
     params = spec.params
     if spec.kind == "drop":
@@ -100,12 +107,14 @@ class NativeProcess:
     """One shim's connection, and the agent it is on Zenoh."""
 
     def __init__(self, conn: socket.socket, pid: int, endpoint: str, session_id: str,
-                 secret: bytes, on_gone: Callable[[NativeProcess], None]) -> None:
+                 secret: bytes, on_gone: Callable[[NativeProcess], None],
+                 on_nodes: Callable[[NativeProcess], None] | None = None) -> None:
         self.pid = pid
         self.conn = conn
         self.agent_id = protocol.new_agent_id(pid)
         self.argv = _argv_of(pid)
         self._on_gone = on_gone
+        self._on_nodes = on_nodes
         self._lock = threading.Lock()
         self._write_lock = threading.Lock()
         self.nodes: list[str] = []
@@ -199,6 +208,8 @@ class NativeProcess:
                 elif words[2] in self.nodes:
                     self.nodes.remove(words[2])
             self.session.mark_state_dirty()
+            if self._on_nodes is not None:
+                self._on_nodes(self)
         elif kind in self.endpoints and len(words) == 6 and words[5].isdigit():
             _, sign, node, topic, type_name, index = words
             key = (node, topic, int(index))
@@ -224,6 +235,14 @@ class NativeProcess:
         else:
             log.warning("native process %d sent an unknown line %r", self.pid,
                         " ".join(words)[:80])
+
+    def peer_line(self, gone: bool = False) -> str:
+        """What the other shims of this host are told of this process: its pid and nodes
+        (a partition maps a publisher's GID, which carries the pid, to its node with it
+        while the ROS graph does not list the node yet: native/src/partition.c)."""
+        with self._lock:
+            nodes = ",".join(self.nodes) or "*"
+        return f"peer {self.pid} {'-' if gone else nodes}"
 
     def close(self) -> None:
         self.session.close()
@@ -286,8 +305,8 @@ class NativeProcess:
             return {"fault_id": fault_id, "status": "absent", **self.describe()}
         counters = self._zero_counters()
         if in_shim:
-            counters.update(self._parse_counters(self.request(f"remove {fault_id}")).get(
-                fault_id, {}))
+            counters.update(self._parse_counters(self.request(f"remove {fault_id}"),
+                                                 spec).get(fault_id, {}))
         return {"fault_id": fault_id, "status": "removed", "counters": counters,
                 "released": 0, "drain_s": 0.0, **self.describe()}
 
@@ -295,11 +314,17 @@ class NativeProcess:
     def _zero_counters() -> dict[str, int]:
         return dict.fromkeys(rules.COUNTER_NAMES, 0)
 
-    def _parse_counters(self, words: list[str]) -> dict[str, dict[str, int]]:
+    def _parse_counters(self, words: list[str],
+                        removed: FaultSpec | None = None) -> dict[str, dict[str, int]]:
+        """The shim's counters (``removed``: the fault just removed, no longer listed)."""
         counters: dict[str, dict[str, int]] = {}
+        with self._lock:
+            specs = [*self.faults.values(), *([removed] if removed else [])]
+        partitions = {s.fault_id for s in specs if s.kind == PARTITION}
         for word in words:
             fault_id, *numbers = word.split(":")
-            counted = dict(zip(("seen", "dropped", "delayed", "overflowed"),
+            second = "cut" if fault_id in partitions else "dropped"
+            counted = dict(zip(("seen", second, "delayed", "overflowed"),
                                map(int, numbers), strict=True))
             counters[fault_id] = dict(self._zero_counters(), **counted)
         return counters
@@ -311,6 +336,9 @@ class NativeProcess:
         return {fid: from_shim.get(fid, self._zero_counters()) for fid in ids}
 
     def _matches(self, spec: FaultSpec) -> dict[str, Any]:
+        if spec.kind == PARTITION:  # the receiving nodes here: the shim cuts at them
+            with self._lock:
+                return {"cut_nodes": sum(1 for n in self.nodes if n in spec.target_nodes)}
         count = self._endpoint_count(spec) if self._acts_here(spec) else 0
         if spec.placement == "publisher":
             return {"publishers": count, "subscriptions": 0}
@@ -433,15 +461,27 @@ class Relay:
             conn.close()
             return
         process = NativeProcess(conn, pid, self._endpoint, self._session_id, self._secret,
-                                self._gone)
+                                self._gone, self._tell_peers)
         with self._lock:
+            others = list(self._processes)
             self._processes.append(process)
+        for other in others:
+            process.send(other.peer_line())
         process.start(rest)
 
     def _gone(self, process: NativeProcess) -> None:
         with self._lock:
             if process in self._processes:
                 self._processes.remove(process)
+        self._tell_peers(process, gone=True)
+
+    def _tell_peers(self, process: NativeProcess, gone: bool = False) -> None:
+        """Every other shim hears ``process``'s nodes (or that it is gone)."""
+        line = process.peer_line(gone)
+        with self._lock:
+            others = [p for p in self._processes if p is not process]
+        for other in others:
+            other.send(line)
 
     def _ping(self) -> None:
         while not self._stopped.wait(PING_INTERVAL_S):

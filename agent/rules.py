@@ -24,7 +24,9 @@ COUNTER_NAMES = ("seen", "dropped", "mutated", "delayed", "overflowed", "errors"
                  # reject_goals / reject_parameters: goals or parameters refused;
                  # abort_goals: goals ended; reject_parameters: parameters let through;
                  # skew_clock: clock readings transformed, jump callbacks fired.
-                 "rejected", "aborted", "passed", "skewed", "jumps")
+                 "rejected", "aborted", "passed", "skewed", "jumps",
+                 # partition: messages cut between its sides.
+                 "cut")
 
 # delay_messages: the most a topic may be held (nested delays add), and its exit's drain.
 MAX_TOTAL_DELAY_MS = 60_000
@@ -214,6 +216,43 @@ def _check_clocks_apart(spec: FaultSpec, open_skews: list[FaultSpec]) -> None:
                                   f"open skew_clock/jump_clock block: one at a time per node")
 
 
+# partition(direction=): which way its edges are cut.
+PARTITION_DIRECTIONS = ("both", "a_to_b", "b_to_a")
+# partition: the most nodes on one side (the shim's line carries each side's names).
+MAX_PARTITION_SIDE = 32
+
+
+def _check_partition_side(params: Mapping[str, Any], name: str) -> list[str]:
+    side = params.get(name)
+    if not isinstance(side, list) or not side or not all(
+            isinstance(n, str) and n.startswith("/") for n in side):
+        raise ValueError(f"{name} must be a non-empty list of fully-qualified node names, "
+                         f"got {side!r:.120}")
+    if len(side) > MAX_PARTITION_SIDE:
+        raise ValueError(f"{name} names {len(side)} nodes: at most {MAX_PARTITION_SIDE}")
+    return side
+
+
+def _check_partition(params: Mapping[str, Any]) -> None:
+    side_a = _check_partition_side(params, "side_a")
+    side_b = _check_partition_side(params, "side_b")
+    both = sorted(set(side_a) & set(side_b))
+    if both:
+        raise ValueError(f"{', '.join(both)} on both sides of the partition: a node is on "
+                         f"one side")
+    direction = params.get("direction")
+    if direction not in PARTITION_DIRECTIONS:
+        raise ValueError(f"direction must be one of "
+                         f"{', '.join(map(repr, PARTITION_DIRECTIONS))}, got {direction!r}")
+
+
+def partition_receivers(params: Mapping[str, Any]) -> list[str]:
+    """The nodes whose subscriptions a partition cuts at: the side(s) it cuts into."""
+    direction = params["direction"]
+    return [*(params["side_b"] if direction in ("both", "a_to_b") else []),
+            *(params["side_a"] if direction in ("both", "b_to_a") else [])]
+
+
 @dataclass(frozen=True)
 class KindRules:
     """What the rulebook knows of one fault kind.
@@ -262,6 +301,8 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
               endpoint="node"),
     KindRules("skew_clock", max_per_topic=8, check_params=_check_skew_clock,
               check_topic=_check_clocks_apart, endpoint="node"),
+    # Between nodes: the topic edges from one set of nodes to another, cut.
+    KindRules("partition", max_per_topic=8, check_params=_check_partition, endpoint="node"),
 )}
 
 # Where a fault on each kind of endpoint can sit (``FaultSpec.placement``).

@@ -45,6 +45,7 @@ from .faults.kill import NodeKilledHandle, kill_node
 from .faults.limit_bandwidth import limit_bandwidth
 from .faults.limit_rate import limit_rate
 from .faults.node_fault_block import NodeFaultHandle
+from .faults.partition import PartitionHandle, partition
 from .faults.pause import NodePausedHandle, pause_node
 from .faults.reject_goals import reject_goals
 from .faults.reject_parameters import reject_parameters
@@ -75,6 +76,7 @@ __all__ = [
     "NodeKilledHandle",
     "NodePausedHandle",
     "NodeProcess",
+    "PartitionHandle",
     "ProcessRun",
     "Ramp",
     "RemoteMutatorError",
@@ -107,6 +109,7 @@ __all__ = [
     "limit_bandwidth",
     "limit_rate",
     "mcap_capture",
+    "partition",
     "pause_node",
     "ramp",
     "reaction",

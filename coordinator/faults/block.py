@@ -220,6 +220,7 @@ class FaultBlock(RunBlock):
         try:
             self.listen()
             installed = coord.fault_set.install(self.spec, self.mutator_blob)
+            self.check_installed(coord, installed)
             if any(schedules.is_schedule(v) for v in self.spec.params.values()):
                 # Schedules count from the barrier's return, the same instant everywhere.
                 coord.fault_set.start_schedules(self.spec, installed.at)
@@ -239,6 +240,10 @@ class FaultBlock(RunBlock):
             raise ValueError(f"pids= names processes by one host's numbering, and the run's "
                              f"agents are on several hosts ({', '.join(hosts)}): narrow "
                              f"with nodes= instead (coord.hosts.nodes(host))")
+
+    def check_installed(self, coord: Coordinator, installed: Installed) -> None:
+        """At entry, after the install barrier: raise (FaultInstallError) if what the
+        acks say makes the fault unable to act; the entry then rolls it back."""
 
     def check_target(self, coord: Coordinator) -> None:
         """At entry: the fault's target exists (a topic here; a kind on services overrides)."""

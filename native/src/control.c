@@ -9,11 +9,13 @@
  *
  *   relay -> shim                                shim -> relay
  *   ping | synced                                hello <pid>
+ *   peer <pid> <nodes|*|-> (a process on the shim on this host: its nodes, none yet, gone)
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
+ *   install <req> <id> partition <both|a_to_b|b_to_a> <side_a nodes> <side_b nodes>
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
@@ -38,6 +40,7 @@
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
+#include "fp_partition.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -195,7 +198,7 @@ static int split(char * line, char ** words)
 
 static void fail_safe(const char * why)
 {
-  int removed = fp_clear_faults();
+  int removed = fp_clear_faults() + fp_partition_clear();
   fp_delay_release_all();
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
@@ -214,6 +217,26 @@ static int parse_ms(const char * s, double * out)
   return 1;
 }
 
+/* install <req> <id> partition <direction> <side_a> <side_b> */
+static const char * install_partition(char ** w, int n)
+{
+  if (n != 7) {
+    return "install partition takes 6 arguments";
+  }
+  if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    return "bad fault id";
+  }
+  if (strcmp(w[4], "both") != 0 && strcmp(w[4], "a_to_b") != 0 && strcmp(w[4], "b_to_a") != 0) {
+    return "direction must be both, a_to_b or b_to_a";
+  }
+  if (strcmp(w[5], "*") == 0 || strcmp(w[6], "*") == 0 || !is_node_list(w[5]) ||
+    !is_node_list(w[6]))
+  {
+    return "bad node list";
+  }
+  return fp_partition_install(w[2], w[4], w[5], w[6]) == 0 ? NULL : "partition table full";
+}
+
 /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes>
  * install <req> <id> delay <topic> <ms> <jitter_ms> <nodes> */
 static const char * install(char ** w, int n)
@@ -223,6 +246,9 @@ static const char * install(char ** w, int n)
   int received = n > 3 && strcmp(w[3], "droprx") == 0;
   int drop = n > 3 && (strcmp(w[3], "drop") == 0 || received);
   int delay = n > 3 && strcmp(w[3], "delay") == 0;
+  if (n > 3 && strcmp(w[3], "partition") == 0) {
+    return install_partition(w, n);
+  }
   if (n > 3 && !drop && !delay) {
     return "rmw_faultplane has no fault kind";
   }
@@ -272,6 +298,18 @@ static void handle_line(char * line)
     pthread_mutex_unlock(&sync_lock);
     return;
   }
+  if (strcmp(w[0], "peer") == 0) {
+    long long pid = 0;
+    int gone = n == 3 && strcmp(w[2], "-") == 0;
+    int none = n == 3 && strcmp(w[2], "*") == 0;
+    if (n != 3 || !parse_ll(w[1], &pid) || pid <= 0 || pid > 0x7fffffff ||
+      !(gone || none || is_node_list(w[2])) ||
+      fp_partition_peer((long)pid, gone ? NULL : none ? "" : w[2]) != 0)
+    {
+      say("refused a peer line");
+    }
+    return;
+  }
   if (n < 2 || !is_token(w[1], 32)) {
     say("refused a control line without a request id");
     return;
@@ -285,11 +323,14 @@ static void handle_line(char * line)
     }
   } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
     char counters[256];
-    fp_remove_fault(w[2], counters, sizeof counters);
+    if (!fp_remove_fault(w[2], counters, sizeof counters)) {
+      fp_partition_remove(w[2], counters, sizeof counters);
+    }
     send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "counters") == 0 && n == 2) {
     char counters[LINE_MAX_BYTES - 64];
     fp_describe_counters(counters, sizeof counters);
+    fp_partition_describe(counters, sizeof counters);
     send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "clear") == 0 && n == 2) {
     fail_safe("the coordinator is gone");  /* the relay's fail-safe: its token went */

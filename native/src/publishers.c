@@ -10,11 +10,13 @@
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
+#include "fp_partition.h"
 #include "fp_shim.h"
 
 /* One publisher or subscription. */
 struct fp_endpoint {
   const void * handle;
+  const rmw_node_t * rmw_node;  /* a subscription's node: partitions ask its graph */
   char node[FP_NAME_SIZE];
   char topic[FP_NAME_SIZE];
   char type[FP_NAME_SIZE];
@@ -61,6 +63,7 @@ static void add(struct fp_endpoint ** list, const char * what, const void * hand
     return;  /* the endpoint works, unfaulted */
   }
   entry->handle = handle;
+  entry->rmw_node = node;
   fp_node_name(node, entry->node, sizeof entry->node);
   snprintf(entry->topic, sizeof entry->topic, "%s", topic);
   type_name(type_support, entry->type, sizeof entry->type);
@@ -150,19 +153,30 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
 
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)
 {
-  if (fp_active_faults() == 0) {
+  if (fp_active_faults() == 0 && fp_partition_active() == 0) {
     return 0;
   }
   int dropped = 0;
+  const rmw_node_t * node = NULL;
+  char node_name[FP_NAME_SIZE] = "";
+  char topic[FP_NAME_SIZE] = "";
   pthread_rwlock_rdlock(&endpoints_lock);
   struct fp_endpoint * entry = subscriptions;
   while (entry != NULL && entry->handle != subscription) {
     entry = entry->next;
   }
   if (entry != NULL) {
-    dropped = fp_drop_received(entry->topic, entry->node, info->source_timestamp,
-        info->publication_sequence_number);
+    node = entry->rmw_node;
+    memcpy(node_name, entry->node, sizeof node_name);
+    memcpy(topic, entry->topic, sizeof topic);
   }
   pthread_rwlock_unlock(&endpoints_lock);
+  /* Outside the registry's lock: a partition may wait for the graph. A partition first
+   * (the link), then the drops at the subscriber. */
+  if (node != NULL) {
+    dropped = fp_partition_cuts(node, node_name, topic, &info->publisher_gid) ||
+      fp_drop_received(topic, node_name, info->source_timestamp,
+        info->publication_sequence_number);
+  }
   return dropped;
 }

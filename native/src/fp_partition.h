@@ -1,0 +1,37 @@
+/* Partitions (partition.c): the topic edges from the nodes of one side to the nodes of
+ * the other are cut at the subscriber, by the publisher GID of each message taken. */
+#ifndef FP_PARTITION_H_
+#define FP_PARTITION_H_
+
+#include <stddef.h>
+
+#include <rmw/rmw.h>
+
+/* Installs (or replaces, same id) a partition between side_a and side_b (comma-separated
+ * fully-qualified node names) cutting direction "both", "a_to_b" or "b_to_a"; 0, or -1
+ * when the table is full or an argument does not fit. */
+int fp_partition_install(const char * id, const char * direction, const char * side_a,
+  const char * side_b);
+
+/* Removes partition id; 1 if it was installed. Its last counters go to counters, in
+ * fp_describe_counters's form ("id:seen:cut:0:0"). */
+int fp_partition_remove(const char * id, char * counters, size_t size);
+/* Removes every partition (the fail-safe); the number removed. */
+int fp_partition_clear(void);
+/* Appends "id:seen:cut:0:0" of every partition to out (size bytes; after a space when out
+ * is not empty); the length of out. */
+size_t fp_partition_describe(char * out, size_t size);
+/* The number of installed partitions (the take path's fast test). */
+int fp_partition_active(void);
+
+/* The relay's word: process pid on rmw_faultplane (this host) hosts nodes ("/a,/b"; ""
+ * none yet); NULL: it is gone. 0, or -1 when the table is full. */
+int fp_partition_peer(long pid, const char * nodes);
+
+/* 1 if a message that node_name's subscription on topic took from the publisher gid
+ * crosses an installed partition (it is counted "cut"). node: the subscription's node,
+ * for the graph queries that map a GID to its node. */
+int fp_partition_cuts(const rmw_node_t * node, const char * node_name, const char * topic,
+  const rmw_gid_t * gid);
+
+#endif  /* FP_PARTITION_H_ */
