@@ -108,13 +108,15 @@ class NativeProcess:
 
     def __init__(self, conn: socket.socket, pid: int, endpoint: str, session_id: str,
                  secret: bytes, on_gone: Callable[[NativeProcess], None],
-                 on_nodes: Callable[[NativeProcess], None] | None = None) -> None:
+                 on_nodes: Callable[[NativeProcess], None] = lambda process: None,
+                 on_host: Callable[[str], None] = lambda line: None) -> None:
         self.pid = pid
         self.conn = conn
         self.agent_id = protocol.new_agent_id(pid)
         self.argv = _argv_of(pid)
         self._on_gone = on_gone
         self._on_nodes = on_nodes
+        self._on_host = on_host
         self._lock = threading.Lock()
         self._write_lock = threading.Lock()
         self.nodes: list[str] = []
@@ -208,8 +210,7 @@ class NativeProcess:
                 elif words[2] in self.nodes:
                     self.nodes.remove(words[2])
             self.session.mark_state_dirty()
-            if self._on_nodes is not None:
-                self._on_nodes(self)
+            self._on_nodes(self)
         elif kind in self.endpoints and len(words) == 6 and words[5].isdigit():
             _, sign, node, topic, type_name, index = words
             key = (node, topic, int(index))
@@ -220,6 +221,8 @@ class NativeProcess:
                 else:
                     self.endpoints[kind].pop(key, None)
             self.session.mark_state_dirty()
+        elif kind == "host" and len(words) == 3 and all(w.isdigit() for w in words[1:]):
+            self._on_host(" ".join(words))
         elif kind == "cleared":
             # The shim's fail-safe ran (this relay was silent past its lease): what it held
             # is gone; fetch the active set again, as a Python agent does on reconnecting.
@@ -418,6 +421,7 @@ class Relay:
         self._lock = threading.Lock()
         self._stopped = threading.Event()
         self._listener: socket.socket | None = None
+        self._host_line = ""
 
     def serve(self) -> None:
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -461,12 +465,13 @@ class Relay:
             conn.close()
             return
         process = NativeProcess(conn, pid, self._endpoint, self._session_id, self._secret,
-                                self._gone, self._tell_peers)
+                                self._gone, self._tell_peers, self._tell_host)
         with self._lock:
             others = list(self._processes)
             self._processes.append(process)
-        for other in others:
-            process.send(other.peer_line())
+            host_line = self._host_line
+        for line in [*([host_line] if host_line else []), *(o.peer_line() for o in others)]:
+            process.send(line)
         process.start(rest)
 
     def _gone(self, process: NativeProcess) -> None:
@@ -474,6 +479,16 @@ class Relay:
             if process in self._processes:
                 self._processes.remove(process)
         self._tell_peers(process, gone=True)
+
+    def _tell_host(self, line: str) -> None:
+        """Every shim hears this host's id in Fast DDS GIDs (``host <b2> <b3>``), which a
+        shim with a publisher found: its peers' pids in GIDs are told apart from other
+        hosts' with it."""
+        with self._lock:
+            self._host_line = line
+            processes = list(self._processes)
+        for process in processes:
+            process.send(line)
 
     def _tell_peers(self, process: NativeProcess, gone: bool = False) -> None:
         """Every other shim hears ``process``'s nodes (or that it is gone)."""

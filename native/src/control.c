@@ -10,6 +10,7 @@
  *   relay -> shim                                shim -> relay
  *   ping | synced                                hello <pid>
  *   peer <pid> <nodes|*|-> (a process on the shim on this host: its nodes, none yet, gone)
+ *   host <b2> <b3> (this host's id in Fast DDS GIDs)   host <b2> <b3>
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
@@ -88,6 +89,11 @@ static void send_line(const char * fmt, ...)
     done += (size_t)w;
   }
   pthread_mutex_unlock(&write_lock);
+}
+
+void fp_control_host(unsigned first, unsigned second)
+{
+  send_line("host %u %u", first, second);
 }
 
 void fp_control_node(char sign, const char * name)
@@ -296,6 +302,17 @@ static void handle_line(char * line)
     synced = 1;
     pthread_cond_broadcast(&sync_cond);
     pthread_mutex_unlock(&sync_lock);
+    return;
+  }
+  if (strcmp(w[0], "host") == 0) {
+    long long first = -1, second = -1;
+    if (n == 3 && parse_ll(w[1], &first) && parse_ll(w[2], &second) && first >= 0 &&
+      first <= 255 && second >= 0 && second <= 255)
+    {
+      fp_partition_host((unsigned)first, (unsigned)second);
+    } else {
+      say("refused a host line");
+    }
     return;
   }
   if (strcmp(w[0], "peer") == 0) {

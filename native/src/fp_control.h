@@ -14,4 +14,8 @@ void fp_control_node(char sign, const char * name);
 void fp_control_endpoint(const char * what, char sign, const char * node, const char * topic,
   const char * type, int index);
 
+/* This host's id in Fast DDS GIDs (bytes 2-3), told to the relay, which tells the other
+ * shims of the host (partitions: fp_partition.h). */
+void fp_control_host(unsigned first, unsigned second);
+
 #endif  /* FP_CONTROL_H_ */

@@ -28,6 +28,11 @@ int fp_partition_active(void);
  * none yet); NULL: it is gone. 0, or -1 when the table is full. */
 int fp_partition_peer(long pid, const char * nodes);
 
+/* This host's id in Fast DDS GIDs (bytes 2-3), as the relay told. */
+void fp_partition_host(unsigned first, unsigned second);
+/* A publisher of this process: the first one tells this host's id (and the relay). */
+void fp_partition_publisher_created(const rmw_publisher_t * publisher);
+
 /* 1 if a message that node_name's subscription on topic took from the publisher gid
  * crosses an installed partition (it is counted "cut"). node: the subscription's node,
  * for the graph queries that map a GID to its node. */

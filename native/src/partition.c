@@ -26,6 +26,7 @@
 #include <rmw/error_handling.h>
 #include <rmw/topic_endpoint_info_array.h>
 
+#include "fp_control.h"
 #include "fp_faults.h"
 #include "fp_forward.h"
 
@@ -229,8 +230,24 @@ static struct gid_node * cache_slot(const uint8_t * gid)
   return entry;
 }
 
-/* Asks the graph for topic's publishers and caches their nodes. */
-static void learn_publishers(const rmw_node_t * node, const char * topic)
+/* "/ns/name" of an endpoint's node; 0 while the graph does not know it. */
+static int endpoint_node(const rmw_topic_endpoint_info_t * info, char * out, size_t size)
+{
+  if (info->node_name == NULL || strcmp(info->node_name, UNKNOWN_NODE_NAME) == 0) {
+    return 0;  /* its participant is known, its nodes not yet */
+  }
+  const char * ns = info->node_namespace != NULL ? info->node_namespace : "/";
+  size_t len = strlen(ns);
+  snprintf(out, size, "%s%s%s", ns, (len > 0 && ns[len - 1] == '/') ? "" : "/",
+    info->node_name);
+  return 1;
+}
+
+/* Asks the graph for topic's publishers; learn(info, name, context) for each whose node
+ * it knows, under the lock. */
+static void each_publisher(const rmw_node_t * node, const char * topic,
+  void (*learn)(const rmw_topic_endpoint_info_t *, const char *, const void *),
+  const void * context)
 {
   rcutils_allocator_t allocator = rcutils_get_default_allocator();
   rmw_topic_endpoint_info_array_t infos = rmw_get_zero_initialized_topic_endpoint_info_array();
@@ -240,21 +257,53 @@ static void learn_publishers(const rmw_node_t * node, const char * topic)
     rmw_reset_error();
     return;
   }
+  char name[FP_NAME_SIZE];
   pthread_mutex_lock(&lock);
   for (size_t i = 0; i < infos.size; ++i) {
-    const rmw_topic_endpoint_info_t * info = &infos.info_array[i];
-    if (info->node_name == NULL || strcmp(info->node_name, UNKNOWN_NODE_NAME) == 0) {
-      continue;  /* its participant is known, its node not yet: ask again */
+    if (endpoint_node(&infos.info_array[i], name, sizeof name)) {
+      learn(&infos.info_array[i], name, context);
     }
-    const char * ns = info->node_namespace != NULL ? info->node_namespace : "/";
-    size_t len = strlen(ns);
-    struct gid_node * entry = cache_slot(info->endpoint_gid);
-    snprintf(entry->node, sizeof entry->node, "%s%s%s", ns,
-      (len > 0 && ns[len - 1] == '/') ? "" : "/", info->node_name);
   }
   pthread_mutex_unlock(&lock);
   if (rmw_topic_endpoint_info_array_fini(&infos, &allocator) != RMW_RET_OK) {
     rmw_reset_error();
+  }
+}
+
+static void cache_node(const rmw_topic_endpoint_info_t * info, const char * name,
+  const void * context)
+{
+  (void)context;
+  struct gid_node * entry = cache_slot(info->endpoint_gid);
+  snprintf(entry->node, sizeof entry->node, "%s", name);
+}
+
+/* This host's id in Fast DDS GUID prefixes (bytes 2-3): a pid in a GID of another host
+ * is another host's process. From this process's first publisher, or the relay's word
+ * (another process on the shim here had one). */
+static uint8_t own_host[2];
+static int own_host_known;
+
+void fp_partition_host(unsigned first, unsigned second)
+{
+  pthread_mutex_lock(&lock);
+  own_host[0] = (uint8_t)first;
+  own_host[1] = (uint8_t)second;
+  own_host_known = 1;
+  pthread_mutex_unlock(&lock);
+}
+
+void fp_partition_publisher_created(const rmw_publisher_t * publisher)
+{
+  static atomic_int told;
+  rmw_gid_t gid;
+  if (atomic_load(&told) || fp_real.rmw_get_gid_for_publisher(publisher, &gid) != RMW_RET_OK) {
+    rmw_reset_error();
+    return;
+  }
+  if (gid.data[0] == 0x01 && gid.data[1] == 0x0f && atomic_exchange(&told, 1) == 0) {
+    fp_partition_host(gid.data[2], gid.data[3]);
+    fp_control_host(gid.data[2], gid.data[3]);
   }
 }
 
@@ -287,8 +336,10 @@ int fp_partition_peer(long pid, const char * nodes)
  * the lock): 1, or 0 when no single peer, or a peer of several nodes, matches. */
 static int peer_node(const uint8_t * gid, char * out, size_t size)
 {
-  if (gid[0] != 0x01 || gid[1] != 0x0f) {
-    return 0;  /* not eProsima's */
+  if (gid[0] != 0x01 || gid[1] != 0x0f || !own_host_known || gid[2] != own_host[0] ||
+    gid[3] != own_host[1])
+  {
+    return 0;  /* not eProsima's, or of another host (or this one's id not known yet) */
   }
   long low = (long)gid[4] | ((long)gid[5] << 8);
   const struct peer * found = NULL;
@@ -330,7 +381,7 @@ static int publisher_node(const rmw_node_t * node, const char * topic, const uin
     if (!retry) {
       return 0;
     }
-    learn_publishers(node, topic);
+    each_publisher(node, topic, cache_node, NULL);
     pthread_mutex_lock(&lock);
     entry = cached(gid);
     known = entry != NULL && entry->node[0] != '\0';

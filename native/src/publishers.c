@@ -103,6 +103,7 @@ void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * 
   const rosidl_message_type_support_t * type_support)
 {
   add(&publishers, "pub", publisher, node, publisher->topic_name, type_support);
+  fp_partition_publisher_created(publisher);
 }
 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
