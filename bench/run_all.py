@@ -30,6 +30,7 @@ BENCHMARKS = [
     ("fault_cost", "bench_fault_cost.py"),
     ("delay", "bench_delay.py"),
     ("native", "bench_native.py"),
+    ("partition", "bench_partition.py"),
     ("services", "bench_services.py"),
     ("actions", "bench_actions.py"),
     ("params_clock", "bench_params_clock.py"),

@@ -6,11 +6,15 @@ from __future__ import annotations
 import contextlib
 import queue
 import socket
+import subprocess
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from faultplane_agent import native
 
 
 class FakeRelay:
@@ -91,3 +95,20 @@ class FakeRelay:
                 conn.shutdown(socket.SHUT_RDWR)
             conn.close()
         self.listener.close()
+
+
+@contextlib.contextmanager
+def shim_on(relay: FakeRelay, argv: list[str],
+            env: dict[str, str]) -> Iterator[subprocess.Popen[bytes]]:
+    """A process started on the shim (``env``: a native child's, without an agent) whose
+    relay is ``relay``: connected and synced; killed, and the relay closed, after."""
+    env = dict(env, **{native.ENV_SOCKET: str(relay.path)})
+    child = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE)
+    try:
+        assert relay.accept() == f"hello {child.pid}"
+        relay.send(b"synced\n")
+        yield child
+    finally:
+        child.kill()
+        child.wait(10)
+        relay.close()

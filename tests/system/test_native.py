@@ -30,7 +30,7 @@ from faultplane import (
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
 from tests.detached import detached_processes
-from tests.fake_relay import FakeRelay
+from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
 from tests.native import c_node, require_native_layer
 
@@ -161,18 +161,9 @@ def shim_on_fake_relay(faultplane: Coordinator, build_dir: Path,
     out = tmp_path / "heard.txt"
     faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
                      native=True, agent=False)
-    env = faultplane.env(native=True, agent=False)
-    env[native.ENV_SOCKET] = str(relay.path)
-    talker = subprocess.Popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
-                               "1"], env=env, stderr=subprocess.PIPE)
-    try:
-        assert relay.accept() == f"hello {talker.pid}"
-        relay.send(b"synced\n")
+    with shim_on(relay, [c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1"],
+                 faultplane.env(native=True, agent=False)) as talker:
         yield relay, out, talker
-    finally:
-        talker.kill()
-        talker.wait(10)
-        relay.close()
 
 
 MALFORMED = [

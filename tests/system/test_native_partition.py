@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import signal
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,9 +17,8 @@ from faultplane import (
     kill_node,
     partition,
 )
-from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
-from tests.fake_relay import FakeRelay
+from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node, require_native_layer
 
@@ -224,21 +222,12 @@ def listener_on_fake_relay(faultplane: Coordinator, build_dir: Path,
     """A C listener /lb whose relay is the test, and a C talker /ta off the control path."""
     relay = FakeRelay(tmp_path / "relay.sock")
     out = tmp_path / "heard.txt"
-    env = faultplane.env(native=True, agent=False)
-    env[native.ENV_SOCKET] = str(relay.path)
-    listener = subprocess.Popen([c_node("listener", build_dir), "lb", "/chatter", str(out)],
-                                env=env, stderr=subprocess.PIPE)
-    try:
-        assert relay.accept() == f"hello {listener.pid}"
-        relay.send(b"synced\n")
+    with shim_on(relay, [c_node("listener", build_dir), "lb", "/chatter", str(out)],
+                 faultplane.env(native=True, agent=False)) as listener:
         faultplane.spawn([c_node("talker", build_dir), "ta", "/chatter", "0", "10"],
                          native=True, agent=False)
         wait_until(lambda: len(received(out)) >= 5, 60, "/lb hearing /ta")
         yield relay, out, listener
-    finally:
-        listener.kill()
-        listener.wait(10)
-        relay.close()
 
 
 MALFORMED_PARTITIONS = [
