@@ -249,6 +249,9 @@ def test_the_shim_cuts_a_partition_it_is_handed_and_refuses_malformed_ones(
     relay, out, listener = listener_on_fake_relay
     for line, answer in MALFORMED_PARTITIONS:
         assert relay.ask(line) == answer, line
+    # The relay's unanswered lines (no request id): malformed ones are refused, said.
+    relay.send(b"peer 0 /ta\npeer x /ta\npeer 12 ta\npeer 12\nhost 256 1\nhost 1\n"
+               b"peer 99999999999 /ta\nhost -1 2\n")
     assert relay.ask("counters r9") == "ok "
     assert relay.ask("install r10 p1 partition a_to_b /ta /lb") == "ok"
     installed = time.time()
@@ -270,4 +273,6 @@ def test_the_shim_cuts_a_partition_it_is_handed_and_refuses_malformed_ones(
                "/lb hearing /ta after the relay went")
     listener.kill()
     _, err = listener.communicate(timeout=10)
-    assert err.decode().count("the relay is gone: removed 1 fault(s) (fail-safe)") == 1, err
+    said = err.decode()
+    assert said.count("the relay is gone: removed 1 fault(s) (fail-safe)") == 1, said
+    assert said.count("refused a peer line") == 5 and said.count("refused a host line") == 3, said
