@@ -113,7 +113,8 @@ def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
         "drop_requests", "corrupt_responses", "delay_responses"]
     assert [s.kind for s in interceptors.action_stages()] == [
         "drop_feedback", "reject_goals", "abort_goals", "delay_results"]
-    assert [s.kind for s in interceptors.node_stages()] == ["reject_parameters", "skew_clock"]
+    assert [s.kind for s in interceptors.node_stages()] == [
+        "reject_parameters", "skew_clock", "partition"]
     # A stage sits on the endpoint its rulebook entry names.
     assert all(s.endpoint == rules.endpoint_of(s.kind) for s in every)
     with pytest.raises(ValueError, match="unknown fault kind"):
