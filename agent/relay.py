@@ -16,6 +16,11 @@ whose ``hello`` names another pid than the kernel's. The shims revert their faul
 the relay goes (end of file) or stops pinging (a lease), and the relay tells them to when
 the coordinator goes (its token), so every path of the Python agents' fail-safe holds.
 
+For partitions (native/src/partition.c) every shim is also told the nodes of the host's
+other native processes by pid (``peer``) and the host's id in Fast DDS GIDs (``host``,
+which a shim with a publisher finds): a new publisher's GID carries its pid before the
+ROS graph knows its node.
+
 Run by the coordinator: ``python -m faultplane_agent.relay --socket PATH`` with the
 run's ``FAULTPLANE_ENDPOINT``, ``FAULTPLANE_SESSION`` and ``FAULTPLANE_SECRET_FILE``.
 """
