@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,10 +28,15 @@ from report import Report
 from faultplane import Coordinator, partition
 from faultplane_agent import native
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+C_NODES = Path(__file__).resolve().parent.parent / "native" / "nodes"
 
-from tests.native import c_node  # noqa: E402
+
+def c_node(name: str, build: Path) -> str:
+    """The C test node ``name`` (native/nodes), compiled into ``build`` once."""
+    output = build / name
+    if not output.exists():
+        native.compile_c_node(C_NODES / f"{name}.c", output, ("std_msgs",))
+    return str(output)
 
 
 def arrivals(path: Path) -> list[float]:
