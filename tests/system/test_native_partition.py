@@ -155,16 +155,21 @@ def test_a_node_respawned_on_a_side_during_the_partition_is_cut(
     assert counters.cut > 0
 
 
+def number(data: str) -> int:
+    return int(data.split(":")[-1])
+
+
 def test_a_partition_composes_with_drop_messages(faultplane: Coordinator, build_dir: Path,
                                                 tmp_path: Path) -> None:
     count, seed = 300, 11
     outs = {name: tmp_path / f"{name[1:]}.txt" for name in ("/la", "/lb", "/x")}
     # Both talkers wait for the three listeners; the last one joins inside the blocks, so
     # every message is published under both faults (the drop sits at the publishers).
-    faultplane.spawn([c_node("talker", build_dir), "ta", "/chatter", str(count), "5", "3"],
+    # They go on past ``count`` (an exited talker's counters could not be read).
+    faultplane.spawn([c_node("talker", build_dir), "ta", "/chatter", "0", "5", "3"],
                      native=True)
     faultplane.spawn([PYTHON, node_script("talker.py"), "--name", "tb", "--prefix", "b",
-                      "--rate", "200", "--count", str(count), "--wait-subscribers", "3"])
+                      "--rate", "200", "--wait-subscribers", "3"])
     for name in ("/la", "/lb"):
         faultplane.spawn([c_node("listener", build_dir), name[1:], "/chatter",
                           str(outs[name])], native=True)
@@ -175,24 +180,33 @@ def test_a_partition_composes_with_drop_messages(faultplane: Coordinator, build_
     kept_a = [str(n) for n in range(1, count + 1) if not choice.chooses_published("/ta#0", n)]
     kept_b = [f"b:{n}" for n in range(1, count + 1)
               if not choice.chooses_published("/tb#0", n)]
+
+    def first(name: str, talker: str) -> list[str]:
+        """What ``name`` heard of ``talker``'s first ``count`` messages."""
+        return [d for d in received(outs[name]) if source(d) == talker and number(d) <= count]
+
+    def past(name: str, talker: str) -> bool:
+        return any(source(d) == talker and number(d) > count for d in received(outs[name]))
+
     with partition(["/ta", "/la"], ["/lb", "/tb"], direction="a_to_b") as cut, \
             drop_messages("/chatter", 0.5, seed=seed) as drop:
         assert drop.placement == "publisher"
         faultplane.spawn([PYTHON, node_script("listener.py"), "--name", "x", "--out",
                           str(outs["/x"])])
-        for name, out in outs.items():
-            wait_until(lambda out=out: kept_b[-1] in received(out), 60,
-                       f"{name} hearing /tb's last kept message {kept_b[-1]}")
-            if name != "/lb":
-                wait_until(lambda out=out: kept_a[-1] in received(out), 60,
-                           f"{name} hearing /ta's last kept message {kept_a[-1]}")
+        for name in outs:
+            for talker in ("/ta", "/tb") if name != "/lb" else ("/tb",):
+                wait_until(lambda name=name, talker=talker: past(name, talker), 60,
+                           f"{name} hearing {talker} past its message {count}")
         cut_counters, drop_counters = cut.read_counters(), drop.read_counters()
+        closing = time.time()
     for name in ("/la", "/x"):
-        assert [d for d in received(outs[name]) if source(d) == "/ta"] == kept_a, name
-        assert [d for d in received(outs[name]) if source(d) == "/tb"] == kept_b, name
-    assert received(outs["/lb"]) == kept_b  # /ta's survivors of the drop are cut
-    assert cut_counters.cut == len(kept_a)
-    assert drop_counters.dropped == 2 * count - len(kept_a) - len(kept_b)
+        assert first(name, "/ta") == kept_a, name
+        assert first(name, "/tb") == kept_b, name
+    assert first("/lb", "/tb") == kept_b
+    # /ta's survivors of the drop are cut (it published nothing before the blocks).
+    assert not any(source(d) == "/ta" for d, at in arrivals(outs["/lb"]) if at < closing)
+    assert cut_counters.cut >= len(kept_a)
+    assert drop_counters.dropped >= 2 * count - len(kept_a) - len(kept_b)
 
 
 def test_a_receiving_node_on_the_python_agent_fails_the_entry_and_nothing_stays(
