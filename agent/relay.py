@@ -16,6 +16,11 @@ whose ``hello`` names another pid than the kernel's. The shims revert their faul
 the relay goes (end of file) or stops pinging (a lease), and the relay tells them to when
 the coordinator goes (its token), so every path of the Python agents' fail-safe holds.
 
+For partitions (native/src/partition.c) every shim is also told the nodes of the host's
+other native processes by pid (``peer``) and the host's id in Fast DDS GIDs (``host``,
+which a shim with a publisher finds): a new publisher's GID carries its pid before the
+ROS graph knows its node.
+
 Run by the coordinator: ``python -m faultplane_agent.relay --socket PATH`` with the
 run's ``FAULTPLANE_ENDPOINT``, ``FAULTPLANE_SESSION`` and ``FAULTPLANE_SECRET_FILE``.
 """
@@ -49,6 +54,8 @@ PING_INTERVAL_S = 0.2
 # How long a command waits for the shim's answer.
 SHIM_TIMEOUT_S = 2.0
 MAX_LINE = 2048
+# The kind the shim counts "cut" (in the slot of its line's "dropped").
+PARTITION = "partition"
 
 
 class ShimError(RuntimeError):
@@ -72,6 +79,8 @@ def _argv_of(pid: int) -> list[str]:
 
 # The counters the shim reports per fault, in its order (fp_faults.c, describe).
 SHIM_COUNTERS = ("seen", "dropped", "delayed", "overflowed", "duplicated", "reordered")
+# A partition's counters, in the same form (partition.c): ``cut`` where a drop counts.
+PARTITION_COUNTERS = ("seen", "cut", "delayed", "overflowed", "duplicated", "reordered")
 
 
 def _line(word: str, spec: FaultSpec, *values: object) -> str:
@@ -151,6 +160,8 @@ SHIM_KINDS: dict[str, ShimKind] = {
 def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None:
     """Why the shim cannot apply ``spec`` here (``others``: the faults open on its topic
     at its placement), or None when it can."""
+    if spec.kind == PARTITION:  # at the subscriptions of its receiving nodes
+        return None
     kind = SHIM_KINDS.get(spec.kind)
     if kind is None or spec.placement not in kind.placements:
         return f"{spec.kind} at the {spec.placement}"
@@ -167,6 +178,9 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
 
 def shim_install(spec: FaultSpec) -> str:
     """The shim's line for a fault it can apply (see control.c)."""
+    if spec.kind == PARTITION:
+        return (f"install {spec.fault_id} partition {spec.params['direction']} "
+                f"{','.join(spec.params['side_a'])} {','.join(spec.params['side_b'])}")
     nodes = ",".join(spec.target_nodes) or "*"
     return f"install {spec.fault_id} {SHIM_KINDS[spec.kind].words(spec)} {nodes}"
 
@@ -175,12 +189,16 @@ class NativeProcess:
     """One shim's connection, and the agent it is on Zenoh."""
 
     def __init__(self, conn: socket.socket, pid: int, endpoint: str, session_id: str,
-                 secret: bytes, on_gone: Callable[[NativeProcess], None]) -> None:
+                 secret: bytes, on_gone: Callable[[NativeProcess], None],
+                 on_nodes: Callable[[NativeProcess], None] = lambda process: None,
+                 on_host: Callable[[str], None] = lambda line: None) -> None:
         self.pid = pid
         self.conn = conn
         self.agent_id = protocol.new_agent_id(pid)
         self.argv = _argv_of(pid)
         self._on_gone = on_gone
+        self._on_nodes = on_nodes
+        self._on_host = on_host
         self._lock = threading.Lock()
         self._write_lock = threading.Lock()
         self.nodes: list[str] = []
@@ -274,6 +292,7 @@ class NativeProcess:
                 elif words[2] in self.nodes:
                     self.nodes.remove(words[2])
             self.session.mark_state_dirty()
+            self._on_nodes(self)
         elif kind in self.endpoints and len(words) == 6 and words[5].isdigit():
             _, sign, node, topic, type_name, index = words
             key = (node, topic, int(index))
@@ -284,6 +303,8 @@ class NativeProcess:
                 else:
                     self.endpoints[kind].pop(key, None)
             self.session.mark_state_dirty()
+        elif kind == "host" and len(words) == 3 and all(w.isdigit() for w in words[1:]):
+            self._on_host(" ".join(words))
         elif kind == "cleared":
             # The shim's fail-safe ran (this relay was silent past its lease): what it held
             # is gone; fetch the active set again, as a Python agent does on reconnecting.
@@ -299,6 +320,14 @@ class NativeProcess:
         else:
             log.warning("native process %d sent an unknown line %r", self.pid,
                         " ".join(words)[:80])
+
+    def peer_line(self, gone: bool = False) -> str:
+        """What the other shims of this host are told of this process: its pid and nodes
+        (a partition maps a publisher's GID, which carries the pid, to its node with it
+        while the ROS graph does not list the node yet: native/src/partition.c)."""
+        with self._lock:
+            nodes = ",".join(self.nodes) or "*"
+        return f"peer {self.pid} {'-' if gone else nodes}"
 
     def close(self) -> None:
         self.session.close()
@@ -361,8 +390,8 @@ class NativeProcess:
             return {"fault_id": fault_id, "status": "absent", **self.describe()}
         counters = self._zero_counters()
         if in_shim:
-            counters.update(self._parse_counters(self.request(f"remove {fault_id}")).get(
-                fault_id, {}))
+            counters.update(self._parse_counters(self.request(f"remove {fault_id}"),
+                                                 spec).get(fault_id, {}))
         return {"fault_id": fault_id, "status": "removed", "counters": counters,
                 "released": 0, "drain_s": 0.0, **self.describe()}
 
@@ -370,11 +399,17 @@ class NativeProcess:
     def _zero_counters() -> dict[str, int]:
         return dict.fromkeys(rules.COUNTER_NAMES, 0)
 
-    def _parse_counters(self, words: list[str]) -> dict[str, dict[str, int]]:
+    def _parse_counters(self, words: list[str],
+                        removed: FaultSpec | None = None) -> dict[str, dict[str, int]]:
+        """The shim's counters (``removed``: the fault just removed, no longer listed)."""
         counters: dict[str, dict[str, int]] = {}
+        with self._lock:
+            specs = [*self.faults.values(), *([removed] if removed else [])]
+        partitions = {s.fault_id for s in specs if s.kind == PARTITION}
         for word in words:
             fault_id, *numbers = word.split(":")
-            counted = dict(zip(SHIM_COUNTERS, map(int, numbers), strict=True))
+            names = SHIM_COUNTERS if fault_id not in partitions else PARTITION_COUNTERS
+            counted = dict(zip(names, map(int, numbers), strict=True))
             counters[fault_id] = dict(self._zero_counters(), **counted)
         return counters
 
@@ -385,6 +420,9 @@ class NativeProcess:
         return {fid: from_shim.get(fid, self._zero_counters()) for fid in ids}
 
     def _matches(self, spec: FaultSpec) -> dict[str, Any]:
+        if spec.kind == PARTITION:  # the receiving nodes here: the shim cuts at them
+            with self._lock:
+                return {"cut_nodes": sum(1 for n in self.nodes if n in spec.target_nodes)}
         count = self._endpoint_count(spec) if self._acts_here(spec) else 0
         if spec.placement == "publisher":
             return {"publishers": count, "subscriptions": 0}
@@ -464,6 +502,7 @@ class Relay:
         self._lock = threading.Lock()
         self._stopped = threading.Event()
         self._listener: socket.socket | None = None
+        self._host_line = ""
 
     def serve(self) -> None:
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -507,15 +546,38 @@ class Relay:
             conn.close()
             return
         process = NativeProcess(conn, pid, self._endpoint, self._session_id, self._secret,
-                                self._gone)
+                                self._gone, self._tell_peers, self._tell_host)
         with self._lock:
+            others = list(self._processes)
             self._processes.append(process)
+            host_line = self._host_line
+        for line in [*([host_line] if host_line else []), *(o.peer_line() for o in others)]:
+            process.send(line)
         process.start(rest)
 
     def _gone(self, process: NativeProcess) -> None:
         with self._lock:
             if process in self._processes:
                 self._processes.remove(process)
+        self._tell_peers(process, gone=True)
+
+    def _tell_host(self, line: str) -> None:
+        """Every shim hears this host's id in Fast DDS GIDs (``host <b2> <b3>``), which a
+        shim with a publisher found: its peers' pids in GIDs are told apart from other
+        hosts' with it."""
+        with self._lock:
+            self._host_line = line
+            processes = list(self._processes)
+        for process in processes:
+            process.send(line)
+
+    def _tell_peers(self, process: NativeProcess, gone: bool = False) -> None:
+        """Every other shim hears ``process``'s nodes (or that it is gone)."""
+        line = process.peer_line(gone)
+        with self._lock:
+            others = [p for p in self._processes if p is not process]
+        for other in others:
+            other.send(line)
 
     def _ping(self) -> None:
         while not self._stopped.wait(PING_INTERVAL_S):

@@ -9,6 +9,8 @@
  *
  *   relay -> shim                                shim -> relay
  *   ping | synced                                hello <pid>
+ *   peer <pid> <nodes|*|-> (a process on the shim on this host: its nodes, none yet, gone)
+ *   host <b2> <b3> (this host's id in Fast DDS GIDs)   host <b2> <b3>
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
@@ -17,6 +19,7 @@
  *   install <req> <id> <kind> <topic> <values>   (every kind is a row of kinds.c: burst,
  *           <nodes|*>                              burstrx, duplicate, reorder, limit_rate,
  *                                                  limit_bandwidth, and the three above)
+ *   install <req> <id> partition <both|a_to_b|b_to_a> <side_a nodes> <side_b nodes>
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed>:<duplicated>:<reordered> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
@@ -41,6 +44,7 @@
 #include "fp_delay.h"
 #include "fp_faults.h"
 #include "fp_kinds.h"
+#include "fp_partition.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -88,6 +92,11 @@ static void send_line(const char * fmt, ...)
     done += (size_t)w;
   }
   pthread_mutex_unlock(&write_lock);
+}
+
+void fp_control_host(unsigned first, unsigned second)
+{
+  send_line("host %u %u", first, second);
 }
 
 void fp_control_node(char sign, const char * name)
@@ -174,7 +183,7 @@ static int split(char * line, char ** words)
 
 static void fail_safe(const char * why)
 {
-  int removed = fp_clear_faults();
+  int removed = fp_clear_faults() + fp_partition_clear();
   fp_delay_release_all();
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
@@ -199,9 +208,33 @@ static const char * install_listed(const struct fp_control_kind * kind, char ** 
   return kind->install(w[2], w[4], w + 5, w[n - 1], kind->variant);
 }
 
-/* install <req> <id> <kind> <topic> <values...> <nodes>: a kind of fp_kinds.h's table */
+/* install <req> <id> partition <direction> <side_a> <side_b> */
+static const char * install_partition(char ** w, int n)
+{
+  if (n != 7) {
+    return "install partition takes 6 arguments";
+  }
+  if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    return "bad fault id";
+  }
+  if (strcmp(w[4], "both") != 0 && strcmp(w[4], "a_to_b") != 0 && strcmp(w[4], "b_to_a") != 0) {
+    return "direction must be both, a_to_b or b_to_a";
+  }
+  if (strcmp(w[5], "*") == 0 || strcmp(w[6], "*") == 0 || !is_node_list(w[5]) ||
+    !is_node_list(w[6]))
+  {
+    return "bad node list";
+  }
+  return fp_partition_install(w[2], w[4], w[5], w[6]) == 0 ? NULL : "partition table full";
+}
+
+/* install <req> <id> <kind> <topic> <values...> <nodes>: a kind of fp_kinds.h's table, or a
+ * partition (its sides instead of a topic) */
 static const char * install(char ** w, int n)
 {
+  if (n > 3 && strcmp(w[3], "partition") == 0) {
+    return install_partition(w, n);
+  }
   const struct fp_control_kind * kind = n > 3 ? fp_find_control_kind(w[3]) : NULL;
   if (kind == NULL) {
     return n > 3 ? "rmw_faultplane has no fault kind" :
@@ -227,6 +260,29 @@ static void handle_line(char * line)
     pthread_mutex_unlock(&sync_lock);
     return;
   }
+  if (strcmp(w[0], "host") == 0) {
+    long long first = -1, second = -1;
+    if (n == 3 && parse_ll(w[1], &first) && parse_ll(w[2], &second) && first >= 0 &&
+      first <= 255 && second >= 0 && second <= 255)
+    {
+      fp_partition_host((unsigned)first, (unsigned)second);
+    } else {
+      say("refused a host line");
+    }
+    return;
+  }
+  if (strcmp(w[0], "peer") == 0) {
+    long long pid = 0;
+    int gone = n == 3 && strcmp(w[2], "-") == 0;
+    int none = n == 3 && strcmp(w[2], "*") == 0;
+    if (n != 3 || !parse_ll(w[1], &pid) || pid <= 0 || pid > 0x7fffffff ||
+      !(gone || none || is_node_list(w[2])) ||
+      fp_partition_peer((long)pid, gone ? NULL : none ? "" : w[2]) != 0)
+    {
+      say("refused a peer line");
+    }
+    return;
+  }
   if (n < 2 || !is_token(w[1], 32)) {
     say("refused a control line without a request id");
     return;
@@ -240,11 +296,14 @@ static void handle_line(char * line)
     }
   } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
     char counters[256];
-    fp_remove_fault(w[2], counters, sizeof counters);
+    if (!fp_remove_fault(w[2], counters, sizeof counters)) {
+      fp_partition_remove(w[2], counters, sizeof counters);
+    }
     send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "counters") == 0 && n == 2) {
     char counters[LINE_MAX_BYTES - 64];
     fp_describe_counters(counters, sizeof counters);
+    fp_partition_describe(counters, sizeof counters);
     send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "clear") == 0 && n == 2) {
     fail_safe("the coordinator is gone");  /* the relay's fail-safe: its token went */

@@ -14,12 +14,14 @@
 #include "fp_forward.h"
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
+#include "fp_partition.h"
 #include "fp_reorder.h"
 #include "fp_shim.h"
 
 /* One publisher or subscription. */
 struct fp_endpoint {
   const void * handle;
+  const rmw_node_t * rmw_node;  /* a subscription's node: partitions ask its graph */
   char node[FP_NAME_SIZE];
   char topic[FP_NAME_SIZE];
   char type[FP_NAME_SIZE];
@@ -66,6 +68,7 @@ static void add(struct fp_endpoint ** list, const char * what, const void * hand
     return;  /* the endpoint works, unfaulted */
   }
   entry->handle = handle;
+  entry->rmw_node = node;
   fp_node_name(node, entry->node, sizeof entry->node);
   snprintf(entry->topic, sizeof entry->topic, "%s", topic);
   type_name(type_support, entry->type, sizeof entry->type);
@@ -105,6 +108,7 @@ void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * 
   const rosidl_message_type_support_t * type_support)
 {
   add(&publishers, "pub", publisher, node, publisher->topic_name, type_support);
+  fp_partition_publisher_created(publisher);
 }
 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
@@ -209,19 +213,30 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
 
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)
 {
-  if (fp_active_faults() == 0) {
+  if (fp_active_faults() == 0 && fp_partition_active() == 0) {
     return 0;
   }
   int dropped = 0;
+  const rmw_node_t * node = NULL;
+  char node_name[FP_NAME_SIZE] = "";
+  char topic[FP_NAME_SIZE] = "";
   pthread_rwlock_rdlock(&endpoints_lock);
   struct fp_endpoint * entry = subscriptions;
   while (entry != NULL && entry->handle != subscription) {
     entry = entry->next;
   }
   if (entry != NULL) {
-    dropped = fp_drop_received(entry->topic, entry->node, info->source_timestamp,
-        info->publication_sequence_number);
+    node = entry->rmw_node;
+    memcpy(node_name, entry->node, sizeof node_name);
+    memcpy(topic, entry->topic, sizeof topic);
   }
   pthread_rwlock_unlock(&endpoints_lock);
+  /* Outside the registry's lock: a partition may wait for the graph. A partition first
+   * (the link), then the drops at the subscriber. */
+  if (node != NULL) {
+    dropped = fp_partition_cuts(node, node_name, topic, &info->publisher_gid) ||
+      fp_drop_received(topic, node_name, info->source_timestamp,
+        info->publication_sequence_number);
+  }
   return dropped;
 }
