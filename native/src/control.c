@@ -44,6 +44,7 @@
 #include "fp_delay.h"
 #include "fp_faults.h"
 #include "fp_kinds.h"
+#include "fp_parse.h"
 #include "fp_partition.h"
 
 #define LINE_MAX_BYTES 2048
@@ -262,8 +263,8 @@ static void handle_line(char * line)
   }
   if (strcmp(w[0], "host") == 0) {
     long long first = -1, second = -1;
-    if (n == 3 && parse_ll(w[1], &first) && parse_ll(w[2], &second) && first >= 0 &&
-      first <= 255 && second >= 0 && second <= 255)
+    if (n == 3 && fp_parse_integer(w[1], &first) && fp_parse_integer(w[2], &second) &&
+      first >= 0 && first <= 255 && second >= 0 && second <= 255)
     {
       fp_partition_host((unsigned)first, (unsigned)second);
     } else {
@@ -275,7 +276,7 @@ static void handle_line(char * line)
     long long pid = 0;
     int gone = n == 3 && strcmp(w[2], "-") == 0;
     int none = n == 3 && strcmp(w[2], "*") == 0;
-    if (n != 3 || !parse_ll(w[1], &pid) || pid <= 0 || pid > 0x7fffffff ||
+    if (n != 3 || !fp_parse_integer(w[1], &pid) || pid <= 0 || pid > 0x7fffffff ||
       !(gone || none || is_node_list(w[2])) ||
       fp_partition_peer((long)pid, gone ? NULL : none ? "" : w[2]) != 0)
     {
