@@ -35,7 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from . import protocol, rules
+from . import field_edits, protocol, rules
 from .protocol import FaultSpec
 from .schedules import ScheduledValue
 from .session import AgentSession
@@ -69,13 +69,20 @@ def _argv_of(pid: int) -> list[str]:
     return [part.decode(errors="replace") for part in raw.split(b"\0") if part]
 
 
+# The kinds the shim applies, and where (see control.c).
+NATIVE_PLACEMENTS = {"drop": ("publisher", "subscriber"), "delay": ("publisher",),
+                     "corrupt_fields": ("publisher",)}
+
+
 def native_kind(spec: FaultSpec) -> str | None:
     """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
-    no bursts; at the publisher or the subscriber) or a delay (fixed ms and jitter, at the
-    publisher)."""
-    placements = ("publisher", "subscriber") if spec.kind == "drop" else ("publisher",)
-    if spec.kind not in ("drop", "delay") or spec.placement not in placements:
+    no bursts; at the publisher or the subscriber), a delay (fixed ms and jitter, at the
+    publisher) or field edits (at the publisher)."""
+    if spec.placement not in NATIVE_PLACEMENTS.get(spec.kind, ()):
         return f"{spec.kind} at the {spec.placement}"
+    if spec.kind == "corrupt_fields":
+        too_long = len(shim_install(spec)) > MAX_LINE - 64
+        return "field edits longer than a control line" if too_long else None
     scheduled = "rate" if spec.kind == "drop" else "ms"
     if ScheduledValue(spec.params, scheduled).scheduled:
         return f"{spec.kind} with a schedule"
@@ -88,6 +95,9 @@ def shim_install(spec: FaultSpec) -> str:
     """The shim's line for a fault it can apply (see control.c)."""
     nodes = ",".join(spec.target_nodes) or "*"
     params = spec.params
+    if spec.kind == "corrupt_fields":
+        return (f"install {spec.fault_id} fields {spec.topic} {int(params['seed'])} {nodes} "
+                f"{field_edits.shim_word(params['fields'])}")
     if spec.kind == "drop":
         kind = "drop" if spec.placement == "publisher" else "droprx"
         return (f"install {spec.fault_id} {kind} {spec.topic} {float(params['rate'])!r} "
@@ -299,7 +309,7 @@ class NativeProcess:
         counters: dict[str, dict[str, int]] = {}
         for word in words:
             fault_id, *numbers = word.split(":")
-            counted = dict(zip(("seen", "dropped", "delayed", "overflowed"),
+            counted = dict(zip(("seen", "dropped", "delayed", "overflowed", "mutated"),
                                map(int, numbers), strict=True))
             counters[fault_id] = dict(self._zero_counters(), **counted)
         return counters

@@ -127,6 +127,16 @@ def _check_corrupt(params: Mapping[str, Any]) -> None:
                          f"got {on_error!r}")
 
 
+def _check_corrupt_fields(params: Mapping[str, Any]) -> None:
+    from .field_edits import check_wire  # pure: no rclpy
+
+    _check_corrupt(params)
+    check_wire(params.get("fields"))
+    seed = params.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+
+
 def _check_delay(params: Mapping[str, Any]) -> None:
     ms_values = _scheduled(params, "ms")
     jitter = _number(params, "jitter_ms", 0)
@@ -238,6 +248,8 @@ class KindRules:
 KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
     KindRules("drop", max_per_topic=8, check_params=_check_drop),
     KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt),
+    # corrupt_topic(fields=): declarative edits, applied by Python agents and the shim.
+    KindRules("corrupt_fields", max_per_topic=4, check_params=_check_corrupt_fields),
     KindRules("delay", max_per_topic=8, check_params=_check_delay,
               check_topic=_check_delays_on_topic),
     KindRules("duplicate", max_per_topic=4, check_params=_check_seeded),

@@ -32,6 +32,7 @@ from .faults.abort_goals import abort_goals
 from .faults.action_block import ActionFaultHandle, UnknownActionError
 from .faults.block import FaultHandle, UnknownTopicError
 from .faults.corrupt import corrupt_topic
+from .faults.corrupt_fields import NAN, noise
 from .faults.corrupt_responses import corrupt_responses
 from .faults.counters import FaultCounters
 from .faults.delay import delay_messages
@@ -58,6 +59,7 @@ from .names import validate_node_name, validate_service_name, validate_topic_nam
 from .topic_watch import Sample, TopicWatch, watch
 
 __all__ = [
+    "NAN",
     "ActionFaultHandle",
     "AgentInfo",
     "AssertionTimeout",
@@ -107,6 +109,7 @@ __all__ = [
     "limit_bandwidth",
     "limit_rate",
     "mcap_capture",
+    "noise",
     "pause_node",
     "ramp",
     "reaction",

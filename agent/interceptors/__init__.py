@@ -2,15 +2,16 @@
 
 A stage is what one fault kind does to the messages of a topic chain
 (``faultplane_agent.topic_chain``): the chain runs its stages in ``order`` (drop 10,
-limit_rate 15, corrupt 20, duplicate 23, limit_bandwidth 25, reorder 26, delay 30: a
-dropped message is never mutated, duplicated or held; both copies of a duplicate carry the
-same corruption and are reordered and delayed as two messages), giving each the faults
-of its kind that apply to the message. A stage returns the message to pass on, ``Several``
-messages to pass on in order (a duplicate, a held message released after the current
-one), or ``CONSUMED`` when it dropped it, refused it or took it over (a held message is
-released by the stage itself, through ``TopicChain.pass_on`` / ``pass_on_received``, or
-the ``publish`` / ``deliver`` it was given: for a stage that ``holds``, that sends the
-message on through the stages after it).
+limit_rate 15, corrupt 20, corrupt_fields 21, duplicate 23, limit_bandwidth 25, reorder
+26, delay 30: a dropped message is never mutated, duplicated or held; both copies of a
+duplicate carry the same corruption and are reordered and delayed as two messages),
+giving each the faults of its kind that apply to the message. A stage returns the
+message to pass on, ``Several`` messages to pass on in order (a duplicate, a held
+message released after the current one), or ``CONSUMED`` when it dropped it, refused
+it or took it over (a held message is released by the stage itself, through
+``TopicChain.pass_on`` / ``pass_on_received``, or the ``publish`` / ``deliver`` it was
+given: for a stage that ``holds``, that sends the message on through the stages after
+it).
 
 The chain and the fault table look kinds up here; they never name one. A new kind is a
 module in this package that calls :func:`register` at import, plus its import at the
@@ -260,6 +261,7 @@ def node_stages() -> tuple[NodeStage, ...]:
 from . import (  # noqa: E402
     abort_goals,
     corrupt,
+    corrupt_fields,
     corrupt_responses,
     delay,
     delay_responses,
@@ -293,6 +295,7 @@ __all__ = [
     "abort_goals",
     "action_stages",
     "corrupt",
+    "corrupt_fields",
     "corrupt_responses",
     "delay",
     "delay_responses",

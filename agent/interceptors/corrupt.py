@@ -104,8 +104,17 @@ class CorruptStage(BaseStage):
     kind: ClassVar[str] = "corrupt"
     order: ClassVar[int] = 20
 
-    def build(self, spec: FaultSpec, mutator_blob: str | None) -> Corruptor:
+    def build(self, spec: FaultSpec, mutator_blob: str | None) -> Any:
         return build_corruptor(mutator_blob)
+
+    def published_key(self, identity: str, seq: int) -> Callable[[Any], int] | None:
+        """How a fault's state keys a published message, for states that take a key
+        (None: a mutator takes none)."""
+        return None
+
+    def received_key(self, key: tuple[int, int]) -> Callable[[Any], int] | None:
+        """As :meth:`published_key`, for a message received with ``key``."""
+        return None
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
@@ -117,7 +126,7 @@ class CorruptStage(BaseStage):
                 msg = deserialize_message(msg, publisher.msg_type)
         else:  # the node may reuse this object: the mutator must not edit it
             msg = copy_message(msg)
-        return corrupt_all(chain, faults, msg)
+        return corrupt_all(chain, faults, msg, self.published_key(entry.identity, seq))
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,
@@ -126,7 +135,8 @@ class CorruptStage(BaseStage):
         if raw:
             from rclpy.serialization import deserialize_message
             msg = deserialize_message(msg, msg_type)
-        msg = corrupt_all(chain, faults, msg)  # this callback's own object: no copy needed
+        # this callback's own object: no copy needed
+        msg = corrupt_all(chain, faults, msg, self.received_key(key))
         if msg is CONSUMED:
             return CONSUMED
         if raw:
@@ -142,21 +152,28 @@ def build_corruptor(mutator_blob: str | None) -> Corruptor:
     return Corruptor(load_mutator(mutator_blob))
 
 
-def corrupt_all(chain: TopicChain, faults: Sequence[InstalledFault], msg: Any) -> Any:
-    """``msg`` through each fault's mutator in turn (counted); ``CONSUMED`` if one failed."""
+def corrupt_all(chain: TopicChain, faults: Sequence[InstalledFault], msg: Any,
+                message_key: Callable[[Any], int] | None = None) -> Any:
+    """``msg`` through each fault's mutator in turn (counted); ``CONSUMED`` if one failed.
+
+    ``message_key``: for a state whose ``apply`` takes the message's seeded key too (a
+    field edit's noise), that key from the fault's state."""
     for f in faults:
         chain.count(f, "seen")
-        msg = corrupt_one(chain, f, msg)
+        msg = corrupt_one(chain, f, msg, message_key)
         if msg is CONSUMED:
             return CONSUMED
     return msg
 
 
-def corrupt_one(chain: TopicChain, fault: InstalledFault, msg: Any) -> Any:
+def corrupt_one(chain: TopicChain, fault: InstalledFault, msg: Any,
+                message_key: Callable[[Any], int] | None = None) -> Any:
     """The mutated message; ``CONSUMED`` if the mutator failed (unless it must raise)."""
     if not chain.count(fault, "mutated"):  # removed since this message came in
         return msg
     try:
+        if message_key is not None:
+            return fault.state.apply(msg, message_key(fault.state))
         return fault.state.apply(msg)
     except Exception as exc:
         errors = chain.move_count(fault, "mutated", "errors")

@@ -6,7 +6,7 @@ import base64
 import os
 import sys
 import sysconfig
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from faultplane_agent import rules
@@ -16,6 +16,7 @@ from ..coordinator import Coordinator
 from ..names import validate_topic_name
 from .arguments import targets
 from .block import FaultBlock
+from .corrupt_fields import fields_block
 
 _INSTALLED_ROOTS = tuple(os.path.realpath(p) for p in {
     sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"],
@@ -56,11 +57,22 @@ def corrupt_params(kind: str, mutator: Callable[[Any], Any],
     return params, _ship(mutator)
 
 
-def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
+def corrupt_topic(topic: str, mutator: Callable[[Any], Any] | None = None, *,
+                  fields: Mapping[str, Any] | None = None, seed: int | None = None,
                   on_error: str = ON_ERROR_DROP,
                   nodes: Iterable[str] | None = None, pids: Iterable[int] | None = None,
                   coordinator: Coordinator | None = None) -> FaultBlock:
-    """Apply ``mutator`` to every message on ``topic``, between publisher and subscribers.
+    """Apply ``mutator``, or the declarative edits ``fields``, to every message on
+    ``topic``, between publisher and subscribers (exactly one of the two).
+
+    ``fields`` maps a dotted field path (``"header.frame_id"``, ``"pose.position.x"``;
+    an array or sequence of numbers: every element) to ``faultplane.NAN``,
+    ``faultplane.noise(sigma=, mean=0.0)`` (a gaussian draw added, from ``seed``:
+    random if None, on ``handle.seed``), or a number, string or bool replacing it. The
+    edits are data, so native processes (rmw_faultplane) apply them too; the paths and
+    values are checked against the topic's type at entry (ValueError naming the bad
+    one, nothing installed). ``on_error`` applies to a node whose message type lacks a
+    path. ``seed`` is for ``fields`` only.
 
     The mutator receives a deserialised copy of the message (the node's own object is
     never touched, even when the node reuses it) and must return a message of the same
@@ -77,13 +89,21 @@ def corrupt_topic(topic: str, mutator: Callable[[Any], Any], *,
     / ``.check()`` after the error reached the coordinator, and at the latest at block
     exit (once per block).
 
-    Raises TypeError (not callable, not picklable), ValueError (bad topic, unknown
-    ``on_error``), FaultLimitError (more than 4 corrupt blocks) at entry, nothing
+    Raises TypeError (not callable, not picklable; both or neither of mutator and
+    fields), ValueError (bad topic, unknown ``on_error``, a bad field path or value),
+    FaultLimitError (more than 4 corrupt blocks of either form) at entry, nothing
     installed.
     """
     validate_topic_name(topic)
-    params, blob = corrupt_params("corrupt", mutator, on_error)
     node_list, pid_list = targets(nodes, pids)
+    if fields is not None and mutator is None:
+        return fields_block(topic, fields, seed, on_error, nodes=node_list, pids=pid_list,
+                            coordinator=coordinator)
+    if mutator is None or fields is not None:
+        raise TypeError("corrupt_topic takes exactly one of mutator and fields=")
+    if seed is not None:
+        raise TypeError("seed= is for fields= (a mutator draws its own randomness)")
+    params, blob = corrupt_params("corrupt", mutator, on_error)
     return FaultBlock("corrupt", topic, params,
                       coordinator=coordinator, nodes=node_list, pids=pid_list,
                       mutator_blob=blob)
