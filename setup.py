@@ -24,7 +24,7 @@ NATIVE = HERE / "native"
 LIBRARY = "librmw_faultplane"
 # Header directories of the ROS packages the shim includes (<prefix>/include/<pkg>).
 HEADER_PACKAGES = ("rmw", "rcutils", "rosidl_runtime_c", "rosidl_typesupport_interface",
-                   "rosidl_dynamic_typesupport")
+                   "rosidl_dynamic_typesupport", "rosidl_typesupport_introspection_c")
 WARNINGS = ["-Wall", "-Wextra", "-Werror"]
 # FAULTPLANE_NATIVE_SANITIZE=1 builds the shim under AddressSanitizer and
 # UndefinedBehaviorSanitizer (.ci/run's native step; faultplane_agent.native preloads
@@ -94,7 +94,7 @@ setup(
     ext_modules=[Extension(
         f"faultplane_agent.native.{LIBRARY}",
         sources=native_sources(),
-        libraries=["rmw", "rcutils", "dl", "pthread", "m"],
+        libraries=["rmw", "rcutils", "rosidl_runtime_c", "dl", "pthread", "m"],
         extra_compile_args=[*WARNINGS, "-std=gnu11", "-fvisibility=hidden", "-O2"],
     )],
     cmdclass={"build_ext": BuildNative},

@@ -108,7 +108,8 @@ def test_every_rulebook_kind_has_an_agent_stage_and_back() -> None:
              *interceptors.action_stages(), *interceptors.node_stages()]
     assert {s.kind for s in every} == set(rules.KINDS)
     assert [s.kind for s in interceptors.stages()] == [
-        "drop", "limit_rate", "corrupt", "duplicate", "limit_bandwidth", "reorder", "delay"]
+        "drop", "limit_rate", "corrupt", "corrupt_fields", "duplicate", "limit_bandwidth",
+        "reorder", "delay"]
     assert [s.kind for s in interceptors.service_stages()] == [
         "drop_requests", "corrupt_responses", "delay_responses"]
     assert [s.kind for s in interceptors.action_stages()] == [

@@ -14,8 +14,9 @@
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
+ *   install <req> <id> fields <topic> <seed> <nodes|*> <edits> (corrupt_fields, fields.c)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
- *                                                  <overflowed> ...]
+ *                                                  <overflowed>:<mutated> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
  *
@@ -38,6 +39,8 @@
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
+#include "fp_fields.h"
+#include "fp_shim.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -214,10 +217,46 @@ static int parse_ms(const char * s, double * out)
   return 1;
 }
 
+/* install <req> <id> fields <topic> <seed> <nodes> <edits> (corrupt_fields; fields.c
+ * parses the edits); checked against the type of this process's publishers of topic. */
+static const char * install_fields(char ** w, int n)
+{
+  static char why[320];
+  struct fp_field_edits edits;
+  long long seed = 0;
+  if (n != 8) {
+    return "install fields takes 7 arguments";
+  }
+  if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    return "bad fault id";
+  }
+  if (!is_ros_name(w[4])) {
+    return "bad topic name";
+  }
+  if (!parse_ll(w[5], &seed)) {
+    return "seed must be an integer";
+  }
+  if (!is_node_list(w[6])) {
+    return "bad node list";
+  }
+  if (fp_fields_parse(w[7], &edits) != 0) {
+    return "bad field edits";
+  }
+  char reason[256];
+  if (fp_publishers_check_fields(w[4], &edits, reason, sizeof reason) != 0) {
+    snprintf(why, sizeof why, "%s", reason);
+    return why;
+  }
+  return fp_install_fields(w[2], w[4], seed, w[6], &edits) == 0 ? NULL : "fault table full";
+}
+
 /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes>
  * install <req> <id> delay <topic> <ms> <jitter_ms> <nodes> */
 static const char * install(char ** w, int n)
 {
+  if (n > 3 && strcmp(w[3], "fields") == 0) {
+    return install_fields(w, n);
+  }
   double rate = 0.0, ms = 0.0, jitter = 0.0;
   long long seed = 0, salt = 0;
   int received = n > 3 && strcmp(w[3], "droprx") == 0;

@@ -5,10 +5,15 @@
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
+#include "fp_fields.h"
 #include "fp_seeded.h"
+
+/* The noise draws' stream (field_edits.STREAM). */
+#define FIELDS_STREAM "corrupt_fields"
 
 static struct fp_fault table[FP_MAX_FAULTS];
 static pthread_mutex_t table_lock = PTHREAD_MUTEX_INITIALIZER;
@@ -77,11 +82,54 @@ static int install_slot(struct fp_fault * proto, const char * id, const char * t
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = claim(id);
   if (slot != NULL) {
+    if (slot->kind != FP_KIND_NONE) {
+      free(slot->fields);  /* replaced */
+    }
     proto->serial = next_serial++;
     *slot = *proto;
   }
   pthread_mutex_unlock(&table_lock);
   return slot != NULL ? 0 : -1;
+}
+
+int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
+  const struct fp_field_edits * edits)
+{
+  struct fp_fault f = {.kind = FP_KIND_FIELDS, .seed = seed};
+  f.fields = malloc(sizeof *f.fields);
+  if (f.fields == NULL) {
+    return -1;
+  }
+  *f.fields = *edits;
+  int ret = install_slot(&f, id, topic, nodes);
+  if (ret != 0) {
+    free(f.fields);
+  }
+  return ret;
+}
+
+size_t fp_fields_applying(const char * topic, const char * node, const char * identity,
+  uint64_t seq, struct fp_field_edits * out, uint64_t * keys)
+{
+  size_t count = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS && count < FP_MAX_FIELD_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != FP_KIND_FIELDS || strcmp(f->topic, topic) != 0 || !applies_to(f, node)) {
+      continue;
+    }
+    int ok = 0;
+    uint64_t base = fp_identity_base(f->seed, f->topic, 0, FIELDS_STREAM, identity, &ok);
+    if (!ok) {
+      continue;
+    }
+    out[count] = *f->fields;
+    keys[count++] = fp_mix64(base ^ seq);
+    f->seen += 1;
+    f->mutated += 1;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return count;
 }
 
 int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
@@ -175,9 +223,9 @@ int fp_install_drop(const char * id, const char * topic, double rate, long long 
 
 static int describe(const struct fp_fault * f, char * out, size_t size)
 {
-  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu", f->id, (unsigned long long)f->seen,
+  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu:%llu", f->id, (unsigned long long)f->seen,
            (unsigned long long)f->dropped, (unsigned long long)f->delayed,
-           (unsigned long long)f->overflowed);
+           (unsigned long long)f->overflowed, (unsigned long long)f->mutated);
 }
 
 int fp_remove_fault(const char * id, char * counters, size_t size)
@@ -188,6 +236,8 @@ int fp_remove_fault(const char * id, char * counters, size_t size)
   if (slot != NULL) {
     describe(slot, counters, size);
     slot->kind = FP_KIND_NONE;
+    free(slot->fields);
+    slot->fields = NULL;
     atomic_fetch_sub(&active, 1);
   }
   pthread_mutex_unlock(&table_lock);
@@ -201,6 +251,8 @@ int fp_clear_faults(void)
   for (int i = 0; i < FP_MAX_FAULTS; ++i) {
     if (table[i].kind != FP_KIND_NONE) {
       table[i].kind = FP_KIND_NONE;
+      free(table[i].fields);
+      table[i].fields = NULL;
       ++removed;
     }
   }

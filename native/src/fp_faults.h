@@ -10,7 +10,12 @@
 #define FP_NAME_SIZE 256
 #define FP_NODES_SIZE 1024
 
-enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3 };
+enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
+  FP_KIND_FIELDS = 4 };
+
+/* corrupt_fields: at most this many on one topic (the rulebook's max_per_topic). */
+#define FP_MAX_FIELD_FAULTS 4
+struct fp_field_edits;
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -32,6 +37,8 @@ struct fp_fault {
   uint64_t dropped;
   uint64_t delayed;
   uint64_t overflowed;
+  struct fp_field_edits * fields;  /* corrupt_fields: its edits (owned) */
+  uint64_t mutated;
 };
 
 /* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
@@ -60,13 +67,24 @@ int fp_install_delay(const char * id, const char * topic, double ms, double jitt
 double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double));
 void fp_delay_counted(const char * topic, const char * node, int held);
 
+/* Installs (or replaces) field edits (corrupt_fields) of topic's messages at this
+ * process's publishers, their noise drawn from seed; as fp_install_drop otherwise. */
+int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
+  const struct fp_field_edits * edits);
+
+/* Copies the edits of the field faults on topic that apply to node into out (at most
+ * FP_MAX_FIELD_FAULTS), each with its message key for publisher identity's message seq in
+ * keys (counted seen and mutated); the number copied. */
+size_t fp_fields_applying(const char * topic, const char * node, const char * identity,
+  uint64_t seq, struct fp_field_edits * out, uint64_t * keys);
+
 /* Removes a fault; 1 if it was installed. Its last counters go to counters (as
  * fp_describe_counters writes them). */
 int fp_remove_fault(const char * id, char * counters, size_t size);
 /* Removes every fault (the fail-safe); the number removed. */
 int fp_clear_faults(void);
 
-/* Writes "id:seen:dropped:delayed:overflowed" of every installed fault, space-separated, into out (size
+/* Writes "id:seen:dropped:delayed:overflowed:mutated" of every installed fault, space-separated, into out (size
  * bytes); the number of bytes written (what fits). */
 size_t fp_describe_counters(char * out, size_t size);
 

@@ -27,6 +27,12 @@ void fp_node_name(const rmw_node_t * node, char * out, size_t size);
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized);
 
+/* 0 if the edits fit the type of every publisher of topic in this process; else -1 with
+ * the reason in why (corrupt_fields' install). */
+struct fp_field_edits;
+int fp_publishers_check_fields(const char * topic, const struct fp_field_edits * edits,
+  char * why, size_t size);
+
 /* 1 if the message subscription just took (info) is dropped by an installed fault. */
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info);
 

@@ -10,6 +10,8 @@
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
+#include "fp_fields.h"
+#include "fp_forward.h"
 #include "fp_shim.h"
 
 /* One publisher or subscription. */
@@ -138,10 +140,21 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
       entry->serials))
     {
       verdict = FP_CONSUMED;
-    } else if (fp_delay_publish(publisher, entry->topic, entry->node, entry->type_support,
-      ros_message, serialized))
-    {
-      verdict = FP_CONSUMED;
+    } else {
+      /* corrupt_fields (the chain's order: after drop, before delay): an edited copy is
+       * published (or held) in place of the node's message. */
+      void * edited = fp_active_faults() > 0 ?
+        fp_fields_edited_copy(entry->topic, entry->node, entry->identity, seq,
+        entry->type_support, ros_message, serialized) : NULL;
+      if (fp_delay_publish(publisher, entry->topic, entry->node, entry->type_support,
+        edited != NULL ? edited : ros_message, edited != NULL ? NULL : serialized))
+      {
+        verdict = FP_CONSUMED;
+      } else if (edited != NULL) {
+        (void)fp_real.rmw_publish(publisher, edited, NULL);
+        verdict = FP_CONSUMED;
+      }
+      fp_fields_release(entry->type_support, edited);
     }
   }
   pthread_rwlock_unlock(&endpoints_lock);
@@ -165,4 +178,18 @@ int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message
   }
   pthread_rwlock_unlock(&endpoints_lock);
   return dropped;
+}
+
+int fp_publishers_check_fields(const char * topic, const struct fp_field_edits * edits,
+  char * why, size_t size)
+{
+  int ret = 0;
+  pthread_rwlock_rdlock(&endpoints_lock);
+  for (struct fp_endpoint * p = publishers; p != NULL && ret == 0; p = p->next) {
+    if (strcmp(p->topic, topic) == 0) {
+      ret = fp_fields_check_type(edits, p->type_support, why, size);
+    }
+  }
+  pthread_rwlock_unlock(&endpoints_lock);
+  return ret;
 }
