@@ -1,0 +1,119 @@
+"""corrupt_topic(fields=...) in native processes: the shim's edits (native/src/fields.c)
+on a C LaserScan publisher, seen by C and rclpy listeners, and the noise draw both sides
+share."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from faultplane import NAN, Coordinator, FaultInstallError, corrupt_topic, noise
+from tests.helpers import PYTHON, node_script, wait_until
+from tests.native import c_node, require_native_layer
+from tests.scans import c_ranges, edited_ranges, python_ranges, scans
+
+pytestmark = [pytest.mark.system, pytest.mark.native]
+
+SCAN_NODES = node_script("scan_nodes.py")
+
+
+@pytest.fixture(scope="module")
+def build_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    require_native_layer()
+    return tmp_path_factory.mktemp("c_nodes")
+
+
+def wait_for_publisher(coord: Coordinator, node: str, topic: str) -> None:
+    coord.wait_for([node])
+    wait_until(lambda: any(p["topic"] == topic for a in coord.agents() if node in a.nodes
+                           for p in a.publishers), 30, f"{node}'s publisher on {topic}")
+
+
+def c_scan_graph(coord: Coordinator, build_dir: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A C scan_talker (/lidar) on the shim, a C and an rclpy listener; their files."""
+    c_out, py_out = tmp_path / "c_scans.txt", tmp_path / "py_scans.txt"
+    coord.spawn([c_node("scan_listener", build_dir), "c_scan_listener", "/scan", str(c_out)],
+                native=True)
+    coord.spawn([PYTHON, SCAN_NODES, "listener", "py_scan_listener", "/scan", str(py_out)])
+    coord.spawn([c_node("scan_talker", build_dir), "lidar", "/scan", "10", "2"], native=True)
+    wait_for_publisher(coord, "/lidar", "/scan")
+    wait_until(lambda: scans(c_out) and scans(py_out), 30, "a first scan at both listeners")
+    return c_out, py_out
+
+
+def test_a_c_publisher_s_field_edits_reach_c_and_python_listeners(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    outs = c_scan_graph(faultplane, build_dir, tmp_path)
+    fields = {"ranges": NAN, "header.frame_id": "wrong", "range_max": 7}
+    with corrupt_topic("/scan", fields=fields) as fault:
+        assert fault.placement == "publisher"
+        for out in outs:
+            wait_until(lambda out=out: sum(s.frame_id == "wrong" for s in scans(out)) >= 10,
+                       30, f"10 edited scans in {out.name}")
+        assert fault.read_counters().mutated >= 10
+    for out in outs:
+        edited = [s for s in scans(out) if s.frame_id == "wrong"]
+        assert all(np.isnan(s.ranges).all() and s.range_max == 7.0 for s in edited)
+        assert all(s.range_max == 30.0 and not np.isnan(s.ranges).any()
+                   for s in scans(out) if s.frame_id != "wrong"), out.name
+
+
+def test_native_noise_is_the_python_agent_s_draw_with_its_statistics(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    outs = c_scan_graph(faultplane, build_dir, tmp_path)
+    with corrupt_topic("/scan", fields={"ranges": noise(sigma=0.5, mean=0.25),
+                                        "range_max": 9.5}, seed=1234) as fault:
+        for out in outs:
+            wait_until(lambda out=out: sum(s.range_max == 9.5 for s in scans(out)) >= 4,
+                       30, f"4 scans with noise in {out.name}")
+        wire = fault.params["fields"]
+    for out in outs:
+        edited = [s for s in scans(out) if s.range_max == 9.5]
+        for scan in edited:  # the very values the Python agent's editor gives
+            seq = int(scan.frame_id)
+            expected = edited_ranges(wire, 1234, "/scan", "/lidar#0", seq, c_ranges(seq))
+            assert np.array_equal(scan.ranges, expected), f"{out.name} scan {seq}"
+        deltas = np.concatenate([s.ranges.astype(np.float64) - c_ranges(int(s.frame_id))
+                                 for s in edited])
+        assert deltas.size >= 1000
+        assert abs(deltas.mean() - 0.25) < 0.05 and abs(deltas.std() - 0.5) < 0.05, (
+            out.name, deltas.mean(), deltas.std())
+
+
+def test_an_rclpy_publisher_s_field_edits_reach_a_c_listener(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "c_scans.txt"
+    faultplane.spawn([c_node("scan_listener", build_dir), "c_scan_listener", "/scan",
+                      str(out)], native=True)
+    faultplane.spawn([PYTHON, SCAN_NODES, "talker", "lidar", "/scan", "10"])
+    wait_for_publisher(faultplane, "/lidar", "/scan")
+    wait_until(lambda: scans(out), 30, "a first scan at the C listener")
+    with corrupt_topic("/scan", fields={"ranges": noise(sigma=0.5), "range_max": 9.5},
+                       seed=99) as fault:
+        wait_until(lambda: sum(s.range_max == 9.5 for s in scans(out)) >= 3, 30,
+                   "3 scans with noise")
+        wire = fault.params["fields"]
+    for scan in (s for s in scans(out) if s.range_max == 9.5):
+        seq = int(scan.frame_id)
+        assert np.array_equal(scan.ranges, edited_ranges(wire, 99, "/scan", "/lidar#0", seq,
+                                                         python_ranges(seq)))
+
+
+def test_the_shim_refuses_a_path_its_publisher_s_type_lacks(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # The coordinator checks the graph's type first; the shim checks again on install
+    # against its own publishers: here the coordinator's check is skipped (no such type
+    # importable), so the shim's refusal is what the entry meets.
+    faultplane.spawn([c_node("scan_talker", build_dir), "lidar", "/scan", "10"], native=True)
+    wait_for_publisher(faultplane, "/lidar", "/scan")
+    from faultplane.faults import corrupt_fields
+
+    block = corrupt_topic("/scan", fields={"range_maximum": 1.0})
+    assert isinstance(block, corrupt_fields.FieldsBlock)
+    block.check_target = lambda coord: None  # type: ignore[method-assign]
+    with pytest.raises(FaultInstallError, match="has no field range_maximum"):
+        with block:
+            pass
+    assert faultplane.active_faults() == []
