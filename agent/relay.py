@@ -74,6 +74,11 @@ NATIVE_PLACEMENTS = {"drop": ("publisher", "subscriber"), "delay": ("publisher",
                      "corrupt_fields": ("publisher",)}
 
 
+# What the coordinator's placement is told (AgentInfo.publisher_kinds): a topic with
+# another kind open (a Python mutator) is faulted at its Python subscribers instead.
+PUBLISHER_KINDS = sorted(k for k, where in NATIVE_PLACEMENTS.items() if "publisher" in where)
+
+
 def native_kind(spec: FaultSpec) -> str | None:
     """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
     no bursts; at the publisher or the subscriber), a delay (fixed ms and jitter, at the
@@ -342,7 +347,8 @@ class NativeProcess:
                 "services": [],
             }
         body.update({"agent": self.agent_id, "pid": self.pid, "host": socket.gethostname(),
-                     "argv": self.argv, "in_process": False, "native": True})
+                     "argv": self.argv, "in_process": False, "native": True,
+                     "publisher_kinds": PUBLISHER_KINDS})
         body.update(self.describe())
         return body
 

@@ -65,6 +65,13 @@ class AgentInfo:
     # from the timestamps of its replies (see :meth:`note_clock`); None until measured.
     clock_offset: float | None = None
     clock_uncertainty: float = float("inf")
+    # The fault kinds it applies at its publishers (a native process: the shim's); None:
+    # every kind (a Python agent).
+    publisher_kinds: list[str] | None = None
+
+    def applies_at_publishers(self, kinds: set[str]) -> bool:
+        """True if it applies every one of ``kinds`` at its publishers."""
+        return self.publisher_kinds is None or kinds <= set(self.publisher_kinds)
 
     def note_clock(self, sent: float, received: float, replied: float) -> None:
         """One round trip: a request sent at ``sent`` and answered at ``received`` (our
@@ -93,6 +100,8 @@ class AgentInfo:
         self.came_up = self.came_up or bool(self.nodes)
         self.services = list(body.get("services", []))
         self.actions = list(body.get("actions", []))
+        kinds = body.get("publisher_kinds")
+        self.publisher_kinds = [str(k) for k in kinds] if isinstance(kinds, list) else None
 
     def update_faults(self, body: dict[str, Any]) -> None:
         """Take the faults ``body`` (a state or a command's ack) describes, unless this

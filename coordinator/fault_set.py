@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -140,12 +140,14 @@ class FaultSet:
         """True once the placement watch runs (from the first install until close)."""
         return self._watch is not None
 
-    def placement(self, topic: str, endpoint: str = "topic", current: str | None = None) -> str:
+    def placement(self, topic: str, endpoint: str = "topic", current: str | None = None,
+                  kinds: Iterable[str] = ()) -> str:
         """Where the faults on ``topic`` (a service's name for ``endpoint="service"``)
         belong now (:func:`placement_for`, :func:`service_placement_for` on the live
         graph). With ``current`` (a move's question), a graph that lists no publisher
         (server) of it keeps ``current``: a discovery glitch, or every publisher gone, is
-        no reason to move (a move uninstalls the faults where they act)."""
+        no reason to move (a move uninstalls the faults where they act). ``kinds``: those
+        open on the topic (a publisher whose agent cannot apply one is not covered)."""
         only = rules.PLACEMENTS[endpoint]
         if len(only) == 1:  # a fault on nodes sits where its nodes are: nothing to decide
             return only[0]
@@ -159,7 +161,7 @@ class FaultSet:
         publishers = self._graph.publishers(topic)
         if current is not None and not publishers:
             return current
-        return placement_for(topic, publishers, agents)
+        return placement_for(topic, publishers, agents, kinds)
 
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:
@@ -200,7 +202,9 @@ class FaultSet:
         with self._lock:
             if self._closed:
                 raise RuntimeError("the coordinator is stopped")
-            spec.placement = self.placement(spec.topic, rules.endpoint_of(spec.kind))
+            on_topic = {s.kind for s, _ in self._active.values() if s.topic == spec.topic}
+            spec.placement = self.placement(spec.topic, rules.endpoint_of(spec.kind),
+                                            kinds=on_topic | {spec.kind})
             spec.entered_ns = time.time_ns()
             self._active[spec.fault_id] = (spec, mutator_blob)
             if self._watch is None:
@@ -299,7 +303,8 @@ class FaultSet:
                 endpoint = rules.endpoint_of(spec.kind)
                 by_topic.setdefault((spec.topic, endpoint), []).append((spec, blob))
         for (topic, endpoint), entries in by_topic.items():
-            wanted = self.placement(topic, endpoint, current=entries[0][0].placement)
+            wanted = self.placement(topic, endpoint, current=entries[0][0].placement,
+                                    kinds={s.kind for s, _ in entries})
             moved = [(s, b) for s, b in entries if s.placement != wanted]
             if moved:
                 log.info("faultplane: moving %d fault(s) on %s to the %ss", len(moved),

@@ -168,6 +168,16 @@ def test_placement_ignores_an_agents_publishers_on_other_topics() -> None:
                          [agent("1-a", "/talker", topic="/other")]) == "subscriber"
 
 
+def test_a_publisher_whose_agent_cannot_apply_an_open_kind_is_not_covered() -> None:
+    native = agent("1-a", "/lidar")
+    native.publisher_kinds = ["corrupt_fields", "delay", "drop"]
+    assert placement_for(TOPIC, [publisher("/lidar")], [native], {"drop"}) == "publisher"
+    assert placement_for(TOPIC, [publisher("/lidar")], [native],
+                         {"drop", "corrupt"}) == "subscriber"
+    assert placement_for(TOPIC, [publisher("/talker")], [agent("2-b", "/talker")],
+                         {"corrupt"}) == "publisher"  # a Python agent applies every kind
+
+
 def test_placement_without_graph_publishers_is_publisher() -> None:
     assert placement_for(TOPIC, [], []) == "publisher"
 

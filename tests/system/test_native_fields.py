@@ -117,3 +117,35 @@ def test_the_shim_refuses_a_path_its_publisher_s_type_lacks(
         with block:
             pass
     assert faultplane.active_faults() == []
+
+
+def _tag(scan: object) -> object:
+    scan.header.frame_id = "mutated"  # type: ignore[attr-defined]
+    return scan
+
+
+def test_a_python_mutator_on_a_native_publisher_moves_to_the_python_subscribers(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # The shim cannot run Python: a topic with a mutator is faulted at its Python
+    # subscribers, as before the shim, and its field edits (which the shim applies) come
+    # back to the publisher when the mutator's block ends.
+    out = tmp_path / "py_scans.txt"
+    faultplane.spawn([PYTHON, SCAN_NODES, "listener", "py_scan_listener", "/scan", str(out)])
+    faultplane.spawn([c_node("scan_talker", build_dir), "lidar", "/scan", "10", "1"],
+                     native=True)
+    wait_for_publisher(faultplane, "/lidar", "/scan")
+    wait_until(lambda: scans(out), 30, "a first scan")
+    with corrupt_topic("/scan", fields={"range_max": 9.5}) as edits:
+        assert edits.placement == "publisher"
+        with corrupt_topic("/scan", _tag) as mutator:
+            assert mutator.placement == "subscriber"
+            wait_until(lambda: edits.placement == "subscriber", 10,
+                       "the field edits to move to the subscribers too")
+            wait_until(lambda: sum(s.frame_id == "mutated" and s.range_max == 9.5
+                                   for s in scans(out)) >= 5, 30,
+                       "5 scans both mutated and edited at the Python listener")
+        wait_until(lambda: edits.placement == "publisher", 10,
+                   "the field edits back at the native publisher")
+        before = len(scans(out))
+        wait_until(lambda: sum(s.range_max == 9.5 for s in scans(out)[before:]) >= 5, 30,
+                   "5 scans edited by the shim again")
