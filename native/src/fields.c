@@ -5,6 +5,7 @@
 
 #include <errno.h>
 #include <math.h>
+#include <stdatomic.h>
 #include <stdbool.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -413,6 +414,12 @@ void * fp_fields_edited_copy(const char * topic, const char * node, const char *
     NULL;
   for (size_t i = 0; copy != NULL && i < count; ++i) {
     if (apply(members, copy, &edits[i], keys[i]) != 0) {
+      /* A publisher created after the install, of a type the paths do not fit. */
+      static atomic_int said;
+      if (atomic_exchange(&said, 1) == 0) {
+        fprintf(stderr, "rmw_faultplane: field edits on %s do not fit the type of a "
+          "publisher of %s: its messages pass unedited\n", topic, node);
+      }
       fp_fields_release(type_support, copy);
       copy = NULL;
     }

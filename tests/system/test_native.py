@@ -203,6 +203,33 @@ MALFORMED = [
     ("bogus r17", "err unknown command bogus (2 words)"),
 ]
 
+# corrupt_fields (fields.c): the edits' grammar, then the type of the process's publisher
+# (asked once it publishes).
+MALFORMED_FIELDS = [
+    ("install r27 f3 fields /chatter 1 * data=nan",
+     "err field data (type id 16): the edit does not fit its type"),
+    ("install r28 f3 fields /chatter 1 * nodata=nan",
+     "err field path nodata: std_msgs__msg/String has no field nodata"),
+    ("install r29 f3 fields /chatter 1 * data.x=nan", "err field path data.x: data is not "
+     "a message"),
+    ("install r30 f3 fields /chatter 1 * data=s:zz", "err bad field edits"),
+    ("install r31 f3 fields /chatter 1 * data=s:7a,data=s:7a", "err bad field edits"),
+    ("install r32 f3 fields /chatter x * data=nan", "err seed must be an integer"),
+    ("install r33 f3 fields /chatter 1 *", "err install fields takes 7 arguments"),
+    ("install r34 f3 fields /chatter 1 * Data=nan", "err bad field edits"),
+    ("install r35 f3 fields /chatter 1 * data=noise:-1:0", "err bad field edits"),
+    ("install r36 f3 fields /chatter 1 * data=s:00", "err bad field edits"),
+    ("install r37 f3 fields /chatter 1 * data=", "err bad field edits"),
+    ("install r38 f3 fields /chatter 1 * data=s:7a,", "err bad field edits"),
+    ("install r39 f3 fields /chatter 1 * a..b=nan", "err bad field edits"),
+    ("install r40 f3 fields /chatter 1 * data=i:1x", "err bad field edits"),
+    ("install r41 f3 fields /chatter 1 * data=b:2", "err bad field edits"),
+    ("install r42 f3 fields /chatter 1 * data=f:inf", "err bad field edits"),
+    ("install r43 f3 fields /chatter 1 * " + ",".join(f"f{i}=nan" for i in range(17)),
+     "err bad field edits"),
+    ("install r44 f3 fields /chatter 1 * " + "a" * 300 + "=nan", "err bad field edits"),
+]
+
 
 def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
         shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
@@ -215,8 +242,20 @@ def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
     for _ in range(300):  # random lines: nothing of them may install a fault
         relay.send(bytes(rng.randrange(1, 256) for _ in range(rng.randrange(0, 200)))
                    .replace(b"\n", b" ") + b"\n")
+    for n in range(300):  # random edit lists: none may install
+        edits = bytes(rng.randrange(33, 127) for _ in range(rng.randrange(0, 120))).decode()
+        assert relay.ask(f"install q{n} f9 fields /chatter 1 * {edits}").startswith("err"), \
+            edits
     assert relay.ask("counters r18") == "ok "
     wait_until(lambda: len(received(out)) >= 20, 30, "the talker to publish unfaulted")
+    for line, answer in MALFORMED_FIELDS:
+        assert relay.ask(line) == answer, line
+    assert relay.ask("counters r47") == "ok "
+    # Field edits C -> C: the String's data replaced, counted as mutated.
+    assert relay.ask(f"install r45 f4 fields /chatter 5 * data=s:{'wrong'.encode().hex()}") \
+        == "ok"
+    wait_until(lambda: "wrong" in received(out), 10, "an edited message at the C listener")
+    assert int(relay.ask("remove r46 f4").split(" ", 1)[1].split(":")[5]) > 0
     # A well-formed one is installed, counted, and removed with its final counters.
     assert relay.ask("install r19 f1 drop /chatter 1.0 3 0 *") == "ok"
     wait_until(lambda: relay.ask("counters r20").split(":")[1] > "0", 10, "counted publishes")
