@@ -71,7 +71,7 @@ def _argv_of(pid: int) -> list[str]:
 
 # The kinds the shim applies, and where (see control.c).
 NATIVE_PLACEMENTS = {"drop": ("publisher", "subscriber"), "delay": ("publisher",),
-                     "corrupt_fields": ("publisher",)}
+                     "corrupt_fields": ("publisher", "subscriber")}
 
 
 # What the coordinator's placement is told (AgentInfo.publisher_kinds): a topic with
@@ -82,7 +82,7 @@ PUBLISHER_KINDS = sorted(k for k, where in NATIVE_PLACEMENTS.items() if "publish
 def native_kind(spec: FaultSpec) -> str | None:
     """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
     no bursts; at the publisher or the subscriber), a delay (fixed ms and jitter, at the
-    publisher) or field edits (at the publisher)."""
+    publisher) or field edits (at the publisher or the subscriber)."""
     if spec.placement not in NATIVE_PLACEMENTS.get(spec.kind, ()):
         return f"{spec.kind} at the {spec.placement}"
     if spec.kind == "corrupt_fields":
@@ -101,7 +101,8 @@ def shim_install(spec: FaultSpec) -> str:
     nodes = ",".join(spec.target_nodes) or "*"
     params = spec.params
     if spec.kind == "corrupt_fields":
-        return (f"install {spec.fault_id} fields {spec.topic} {int(params['seed'])} {nodes} "
+        kind = "fields" if spec.placement == "publisher" else "fieldsrx"
+        return (f"install {spec.fault_id} {kind} {spec.topic} {int(params['seed'])} {nodes} "
                 f"{field_edits.shim_word(params['fields'])}")
     if spec.kind == "drop":
         kind = "drop" if spec.placement == "publisher" else "droprx"

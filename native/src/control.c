@@ -15,6 +15,7 @@
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
  *   install <req> <id> fields <topic> <seed> <nodes|*> <edits> (corrupt_fields, fields.c)
+ *   install <req> <id> fieldsrx ... (as fields: at this process's subscriptions)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed>:<mutated> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
@@ -217,8 +218,9 @@ static int parse_ms(const char * s, double * out)
   return 1;
 }
 
-/* install <req> <id> fields <topic> <seed> <nodes> <edits> (corrupt_fields; fields.c
- * parses the edits); checked against the type of this process's publishers of topic. */
+/* install <req> <id> fields|fieldsrx <topic> <seed> <nodes> <edits> (corrupt_fields at the
+ * publishers or the subscriptions; fields.c parses the edits); checked against the type
+ * of this process's endpoints on topic. */
 static const char * install_fields(char ** w, int n)
 {
   static char why[320];
@@ -247,14 +249,16 @@ static const char * install_fields(char ** w, int n)
     snprintf(why, sizeof why, "%s", reason);
     return why;
   }
-  return fp_install_fields(w[2], w[4], seed, w[6], &edits) == 0 ? NULL : "fault table full";
+  int received = strcmp(w[3], "fieldsrx") == 0;
+  return fp_install_fields(w[2], w[4], seed, w[6], &edits, received) == 0 ? NULL :
+    "fault table full";
 }
 
 /* install <req> <id> drop <topic> <rate> <seed> <salt> <nodes>
  * install <req> <id> delay <topic> <ms> <jitter_ms> <nodes> */
 static const char * install(char ** w, int n)
 {
-  if (n > 3 && strcmp(w[3], "fields") == 0) {
+  if (n > 3 && (strcmp(w[3], "fields") == 0 || strcmp(w[3], "fieldsrx") == 0)) {
     return install_fields(w, n);
   }
   double rate = 0.0, ms = 0.0, jitter = 0.0;

@@ -399,30 +399,67 @@ static void * copy_of(const members_t * members,
   return copy;
 }
 
-void * fp_fields_edited_copy(const char * topic, const char * node, const char * identity,
-  uint64_t seq, const rosidl_message_type_support_t * type_support, const void * ros_message,
-  const rmw_serialized_message_t * serialized)
+/* Applies each fault's edits to message in turn; -1 (said once) if a path does not fit. */
+static int apply_all(const members_t * members, void * message, const char * topic,
+  const char * node, const struct fp_field_edits * edits, const uint64_t * keys, size_t count)
+{
+  for (size_t i = 0; i < count; ++i) {
+    if (apply(members, message, &edits[i], keys[i]) != 0) {
+      /* An endpoint created after the install, of a type the paths do not fit. */
+      static atomic_int said;
+      if (atomic_exchange(&said, 1) == 0) {
+        fprintf(stderr, "rmw_faultplane: field edits on %s do not fit the type of %s's "
+          "endpoint: its messages pass unedited\n", topic, node);
+      }
+      return -1;
+    }
+  }
+  return 0;
+}
+
+void * fp_fields_edited_copy(const char * topic, const char * node,
+  const struct fp_message_key * key, const rosidl_message_type_support_t * type_support,
+  const void * ros_message, const rmw_serialized_message_t * serialized)
 {
   struct fp_field_edits edits[FP_MAX_FIELD_FAULTS];
   uint64_t keys[FP_MAX_FIELD_FAULTS];
-  size_t count = fp_fields_applying(topic, node, identity, seq, edits, keys);
+  size_t count = fp_fields_applying(topic, node, key, edits, keys);
   if (count == 0) {
     return NULL;
   }
   const members_t * members = members_of(type_support);
   void * copy = members != NULL ? copy_of(members, type_support, ros_message, serialized) :
     NULL;
-  for (size_t i = 0; copy != NULL && i < count; ++i) {
-    if (apply(members, copy, &edits[i], keys[i]) != 0) {
-      /* A publisher created after the install, of a type the paths do not fit. */
-      static atomic_int said;
-      if (atomic_exchange(&said, 1) == 0) {
-        fprintf(stderr, "rmw_faultplane: field edits on %s do not fit the type of a "
-          "publisher of %s: its messages pass unedited\n", topic, node);
-      }
-      fp_fields_release(type_support, copy);
-      copy = NULL;
-    }
+  if (copy != NULL && apply_all(members, copy, topic, node, edits, keys, count) != 0) {
+    fp_fields_release(type_support, copy);
+    copy = NULL;
   }
   return copy;
+}
+
+void fp_fields_edit_taken(const char * topic, const char * node,
+  const struct fp_message_key * key, const rosidl_message_type_support_t * type_support,
+  void * ros_message, rmw_serialized_message_t * serialized)
+{
+  if (ros_message == NULL && serialized == NULL) {
+    return;
+  }
+  struct fp_field_edits edits[FP_MAX_FIELD_FAULTS];
+  uint64_t keys[FP_MAX_FIELD_FAULTS];
+  size_t count = fp_fields_applying(topic, node, key, edits, keys);
+  const members_t * members = count > 0 ? members_of(type_support) : NULL;
+  if (members == NULL) {
+    return;
+  }
+  if (ros_message != NULL) {  /* the caller's own message: edited in place */
+    (void)apply_all(members, ros_message, topic, node, edits, keys, count);
+    return;
+  }
+  void * copy = copy_of(members, type_support, NULL, serialized);
+  if (copy != NULL && apply_all(members, copy, topic, node, edits, keys, count) == 0 &&
+    fp_real.rmw_serialize(copy, type_support, serialized) != RMW_RET_OK)
+  {
+    rcutils_reset_error();  /* the caller keeps the message as it came */
+  }
+  fp_fields_release(type_support, copy);
 }

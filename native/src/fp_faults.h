@@ -11,7 +11,7 @@
 #define FP_NODES_SIZE 1024
 
 enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
-  FP_KIND_FIELDS = 4 };
+  FP_KIND_FIELDS = 4, FP_KIND_FIELDS_RECEIVED = 5 };
 
 /* corrupt_fields: at most this many on one topic (the rulebook's max_per_topic). */
 #define FP_MAX_FIELD_FAULTS 4
@@ -68,15 +68,27 @@ double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(do
 void fp_delay_counted(const char * topic, const char * node, int held);
 
 /* Installs (or replaces) field edits (corrupt_fields) of topic's messages at this
- * process's publishers, their noise drawn from seed; as fp_install_drop otherwise. */
+ * process's publishers (received: at its subscriptions, the subscriber placement), their
+ * noise drawn from seed; as fp_install_drop otherwise. */
 int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
-  const struct fp_field_edits * edits);
+  const struct fp_field_edits * edits, int received);
 
-/* Copies the edits of the field faults on topic that apply to node into out (at most
- * FP_MAX_FIELD_FAULTS), each with its message key for publisher identity's message seq in
- * keys (counted seen and mutated); the number copied. */
-size_t fp_fields_applying(const char * topic, const char * node, const char * identity,
-  uint64_t seq, struct fp_field_edits * out, uint64_t * keys);
+/* The message a field fault's draws are keyed on: at a publisher (received 0) message seq
+ * of publisher identity; at a subscription (received 1) what every subscriber sees of it,
+ * its source timestamp and publication sequence number (seq). */
+struct fp_message_key {
+  int received;
+  const char * identity;
+  uint64_t seq;
+  int64_t source_timestamp;
+};
+
+/* Copies the edits of the field faults on topic that apply to node, at key's side, into
+ * out (at most FP_MAX_FIELD_FAULTS), each with its message key in keys (counted seen and
+ * mutated); the number copied. A received message published before a fault's
+ * installation passes it. */
+size_t fp_fields_applying(const char * topic, const char * node,
+  const struct fp_message_key * key, struct fp_field_edits * out, uint64_t * keys);
 
 /* Removes a fault; 1 if it was installed. Its last counters go to counters (as
  * fp_describe_counters writes them). */

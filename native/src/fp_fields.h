@@ -43,13 +43,20 @@ int fp_fields_parse(const char * word, struct fp_field_edits * out);
 int fp_fields_check_type(const struct fp_field_edits * edits,
   const rosidl_message_type_support_t * type_support, char * why, size_t size);
 
-/* The message publisher entry's node publishes in place of ros_message (or serialized):
- * a copy with the edits of topic's field faults that apply to node, keyed by the
- * publisher's identity and seq; NULL when none apply (or the copy failed: published as
- * it is). Release it with fp_fields_release. */
-void * fp_fields_edited_copy(const char * topic, const char * node, const char * identity,
-  uint64_t seq, const rosidl_message_type_support_t * type_support, const void * ros_message,
-  const rmw_serialized_message_t * serialized);
+struct fp_message_key;
+
+/* The message node publishes in place of ros_message (or serialized): a copy with the
+ * edits of topic's field faults that apply to node, keyed by key (the publisher's identity
+ * and seq); NULL when none apply (or the copy failed: published as it is). Release it with
+ * fp_fields_release (NULL: nothing). */
+void * fp_fields_edited_copy(const char * topic, const char * node,
+  const struct fp_message_key * key, const rosidl_message_type_support_t * type_support,
+  const void * ros_message, const rmw_serialized_message_t * serialized);
+/* The subscriber placement: a message node's subscription just took (typed, edited in
+ * place, or serialized, rewritten), edited by the field faults received on topic. */
+void fp_fields_edit_taken(const char * topic, const char * node,
+  const struct fp_message_key * key, const rosidl_message_type_support_t * type_support,
+  void * ros_message, rmw_serialized_message_t * serialized);
 void fp_fields_release(const rosidl_message_type_support_t * type_support, void * message);
 
 /* The standard normal draw of element index of the path hashed path_hash, in the message

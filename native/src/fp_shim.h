@@ -27,7 +27,12 @@ void fp_node_name(const rmw_node_t * node, char * out, size_t size);
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized);
 
-/* 0 if the edits fit the type of every publisher of topic in this process; else -1 with
+/* The subscriber placement's field edits on a message subscription just took and kept
+ * (ros_message typed, or serialized; either may be NULL). */
+void fp_intercept_taken(const rmw_subscription_t * subscription, void * ros_message,
+  rmw_serialized_message_t * serialized, const rmw_message_info_t * info);
+
+/* 0 if the edits fit the type of every endpoint of topic in this process; else -1 with
  * the reason in why (corrupt_fields' install). */
 struct fp_field_edits;
 int fp_publishers_check_fields(const char * topic, const struct fp_field_edits * edits,

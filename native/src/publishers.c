@@ -144,7 +144,8 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
       /* corrupt_fields (the chain's order: after drop, before delay): an edited copy is
        * published (or held) in place of the node's message. */
       void * edited = fp_active_faults() > 0 ?
-        fp_fields_edited_copy(entry->topic, entry->node, entry->identity, seq,
+        fp_fields_edited_copy(entry->topic, entry->node,
+        &(struct fp_message_key){.identity = entry->identity, .seq = seq},
         entry->type_support, ros_message, serialized) : NULL;
       if (fp_delay_publish(publisher, entry->topic, entry->node, entry->type_support,
         edited != NULL ? edited : ros_message, edited != NULL ? NULL : serialized))
@@ -180,14 +181,37 @@ int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message
   return dropped;
 }
 
+void fp_intercept_taken(const rmw_subscription_t * subscription, void * ros_message,
+  rmw_serialized_message_t * serialized, const rmw_message_info_t * info)
+{
+  if (fp_active_faults() == 0) {
+    return;
+  }
+  pthread_rwlock_rdlock(&endpoints_lock);
+  struct fp_endpoint * entry = subscriptions;
+  while (entry != NULL && entry->handle != subscription) {
+    entry = entry->next;
+  }
+  if (entry != NULL) {
+    struct fp_message_key key = {.received = 1, .seq = info->publication_sequence_number,
+      .source_timestamp = info->source_timestamp};
+    fp_fields_edit_taken(entry->topic, entry->node, &key, entry->type_support, ros_message,
+      serialized);
+  }
+  pthread_rwlock_unlock(&endpoints_lock);
+}
+
 int fp_publishers_check_fields(const char * topic, const struct fp_field_edits * edits,
   char * why, size_t size)
 {
   int ret = 0;
   pthread_rwlock_rdlock(&endpoints_lock);
-  for (struct fp_endpoint * p = publishers; p != NULL && ret == 0; p = p->next) {
-    if (strcmp(p->topic, topic) == 0) {
-      ret = fp_fields_check_type(edits, p->type_support, why, size);
+  for (int side = 0; side < 2; ++side) {
+    struct fp_endpoint * p = side == 0 ? publishers : subscriptions;
+    for (; p != NULL && ret == 0; p = p->next) {
+      if (strcmp(p->topic, topic) == 0) {
+        ret = fp_fields_check_type(edits, p->type_support, why, size);
+      }
     }
   }
   pthread_rwlock_unlock(&endpoints_lock);

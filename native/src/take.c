@@ -10,12 +10,17 @@
 
 #define FP_EXPORT __attribute__((visibility("default")))
 
-/* Takes with info until a message survives the faults, or none is left. */
-#define TAKE_UNTIL_KEPT(call) \
+/* Takes with info until a message survives the faults, or none is left; the kept one
+ * gets the field edits at the subscriber (message typed, or serialized; NULL: neither). */
+#define TAKE_UNTIL_KEPT(call, message, serialized) \
   do { \
     for (;;) { \
       rmw_ret_t ret = (call); \
-      if (ret != RMW_RET_OK || !*taken || !fp_intercept_take(subscription, info)) { \
+      if (ret != RMW_RET_OK || !*taken) { \
+        return ret; \
+      } \
+      if (!fp_intercept_take(subscription, info)) { \
+        fp_intercept_taken(subscription, (message), (serialized), info); \
         return ret; \
       } \
       *taken = false; \
@@ -31,7 +36,7 @@ FP_EXPORT rmw_ret_t rmw_take_with_info(
   }
   rmw_message_info_t * info = message_info;
   TAKE_UNTIL_KEPT(fp_real.rmw_take_with_info(subscription, ros_message, taken, info,
-    allocation));
+    allocation), ros_message, NULL);
 }
 
 FP_EXPORT rmw_ret_t rmw_take(
@@ -44,7 +49,7 @@ FP_EXPORT rmw_ret_t rmw_take(
   rmw_message_info_t local = rmw_get_zero_initialized_message_info();
   rmw_message_info_t * info = &local;
   TAKE_UNTIL_KEPT(fp_real.rmw_take_with_info(subscription, ros_message, taken, info,
-    allocation));
+    allocation), ros_message, NULL);
 }
 
 FP_EXPORT rmw_ret_t rmw_take_serialized_message_with_info(
@@ -56,7 +61,7 @@ FP_EXPORT rmw_ret_t rmw_take_serialized_message_with_info(
   }
   rmw_message_info_t * info = message_info;
   TAKE_UNTIL_KEPT(fp_real.rmw_take_serialized_message_with_info(subscription,
-    serialized_message, taken, info, allocation));
+    serialized_message, taken, info, allocation), NULL, serialized_message);
 }
 
 FP_EXPORT rmw_ret_t rmw_take_serialized_message(
@@ -69,7 +74,7 @@ FP_EXPORT rmw_ret_t rmw_take_serialized_message(
   rmw_message_info_t local = rmw_get_zero_initialized_message_info();
   rmw_message_info_t * info = &local;
   TAKE_UNTIL_KEPT(fp_real.rmw_take_serialized_message_with_info(subscription,
-    serialized_message, taken, info, allocation));
+    serialized_message, taken, info, allocation), NULL, serialized_message);
 }
 
 FP_EXPORT rmw_ret_t rmw_take_dynamic_message_with_info(
@@ -82,7 +87,7 @@ FP_EXPORT rmw_ret_t rmw_take_dynamic_message_with_info(
   }
   rmw_message_info_t * info = message_info;
   TAKE_UNTIL_KEPT(fp_real.rmw_take_dynamic_message_with_info(subscription, dynamic_message,
-    taken, info, allocation));
+    taken, info, allocation), NULL, NULL);
 }
 
 FP_EXPORT rmw_ret_t rmw_take_dynamic_message(
@@ -96,7 +101,7 @@ FP_EXPORT rmw_ret_t rmw_take_dynamic_message(
   rmw_message_info_t local = rmw_get_zero_initialized_message_info();
   rmw_message_info_t * info = &local;
   TAKE_UNTIL_KEPT(fp_real.rmw_take_dynamic_message_with_info(subscription, dynamic_message,
-    taken, info, allocation));
+    taken, info, allocation), NULL, NULL);
 }
 
 FP_EXPORT rmw_ret_t rmw_take_sequence(
@@ -125,6 +130,8 @@ FP_EXPORT rmw_ret_t rmw_take_sequence(
       message_info_sequence->data[kept] = message_info_sequence->data[i];
       message_info_sequence->data[i] = info;
     }
+    fp_intercept_taken(subscription, message_sequence->data[kept], NULL,
+      &message_info_sequence->data[kept]);
     ++kept;
   }
   *taken = kept;

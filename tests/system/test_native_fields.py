@@ -149,3 +149,35 @@ def test_a_python_mutator_on_a_native_publisher_moves_to_the_python_subscribers(
         before = len(scans(out))
         wait_until(lambda: sum(s.range_max == 9.5 for s in scans(out)[before:]) >= 5, 30,
                    "5 scans edited by the shim again")
+
+
+def test_at_the_subscribers_c_and_python_listeners_get_the_same_noise(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # A publisher without an agent puts the faults at the subscriptions: each listener
+    # edits what it takes, keyed on what every subscriber sees of a message (its source
+    # timestamp and publication number), so the C and the Python listener agree.
+    c_out, py_out = tmp_path / "c_scans.txt", tmp_path / "py_scans.txt"
+    faultplane.spawn([c_node("scan_listener", build_dir), "c_scan_listener", "/scan",
+                      str(c_out)], native=True)
+    faultplane.spawn([PYTHON, SCAN_NODES, "listener", "py_scan_listener", "/scan",
+                      str(py_out)])
+    faultplane.spawn([PYTHON, SCAN_NODES, "talker", "bare_lidar", "/scan", "10"],
+                     agent=False)
+    faultplane.wait_for(["/c_scan_listener", "/py_scan_listener"])
+    wait_until(lambda: scans(c_out) and scans(py_out), 30, "a first scan at both listeners")
+    wait_until(lambda: any(p["node"] == "/bare_lidar"
+                           for p in faultplane.graph.publishers("/scan")), 30,
+               "the coordinator's graph to list the publisher without an agent")
+    with corrupt_topic("/scan", fields={"ranges": noise(sigma=0.5), "range_max": 9.5},
+                       seed=5) as fault:
+        assert fault.placement == "subscriber"
+        for out in (c_out, py_out):
+            wait_until(lambda out=out: sum(s.range_max == 9.5 for s in scans(out)) >= 4,
+                       30, f"4 scans with noise in {out.name}")
+    in_c = {s.frame_id: s for s in scans(c_out) if s.range_max == 9.5}
+    in_py = {s.frame_id: s for s in scans(py_out) if s.range_max == 9.5}
+    both = sorted(set(in_c) & set(in_py), key=int)
+    assert len(both) >= 3, (sorted(in_c), sorted(in_py))
+    for frame in both:
+        assert np.array_equal(in_c[frame].ranges, in_py[frame].ranges), f"scan {frame}"
+        assert not np.array_equal(in_c[frame].ranges, python_ranges(int(frame)))
