@@ -252,7 +252,7 @@ def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
         assert relay.ask(line) == answer, line
     assert relay.ask("counters r47") == "ok "
     # Field edits C -> C: the String's data replaced, counted as mutated.
-    assert relay.ask(f"install r45 f4 fields /chatter 5 * data=s:{'wrong'.encode().hex()}") \
+    assert relay.ask(f"install r45 f4 fields /chatter 5 * data=s:{b'wrong'.hex()}") \
         == "ok"
     wait_until(lambda: "wrong" in received(out), 10, "an edited message at the C listener")
     assert int(relay.ask("remove r46 f4").split(" ", 1)[1].split(":")[5]) > 0
