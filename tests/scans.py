@@ -3,6 +3,7 @@ the values the Python agent's editor gives a scan (the reference both sides must
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,3 +56,19 @@ def edited_ranges(fields: list[dict[str, object]], seed: int, topic: str, identi
     scan.ranges = [float(r) for r in ranges]
     editor.apply(scan, editor.published_key(identity, seq))
     return np.array(scan.ranges, dtype=np.float32)
+
+
+def check_noise(edited: list[Scan], wire: list[dict[str, object]], seed: int, identity: str,
+                original: Callable[[int], np.ndarray], mean: float, sigma: float) -> None:
+    """Each scan's ranges are exactly what the Python agent's editor gives message
+    ``frame_id`` of ``identity`` on /scan; over them all (at least 1000 values) the noise
+    has ``mean`` and ``sigma`` within 0.05 (about 4 standard errors)."""
+    for scan in edited:
+        seq = int(scan.frame_id)
+        expected = edited_ranges(wire, seed, "/scan", identity, seq, original(seq))
+        assert np.array_equal(scan.ranges, expected), f"scan {seq}: not the seeded draw"
+    deltas = np.concatenate([s.ranges.astype(np.float64) - original(int(s.frame_id))
+                             for s in edited])
+    assert deltas.size >= 1000, deltas.size
+    assert abs(deltas.mean() - mean) < 0.05 and abs(deltas.std() - sigma) < 0.05, (
+        deltas.mean(), deltas.std())

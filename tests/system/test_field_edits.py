@@ -10,7 +10,7 @@ import pytest
 
 from faultplane import NAN, Coordinator, corrupt_topic, noise
 from tests.helpers import PYTHON, node_script, wait_until
-from tests.scans import edited_ranges, python_ranges, scans
+from tests.scans import check_noise, python_ranges, scans
 
 pytestmark = pytest.mark.system
 
@@ -49,16 +49,8 @@ def test_field_noise_at_an_rclpy_publisher_is_the_defined_draw(
         wait_until(lambda: sum(s.range_max == 9.5 for s in scans(out)) >= 4, 30,
                    "4 scans with noise")
         wire = fault.params["fields"]
-    edited = [s for s in scans(out) if s.range_max == 9.5]
-    for scan in edited:
-        seq = int(scan.frame_id)
-        expected = edited_ranges(wire, 1234, "/scan", "/lidar#0", seq, python_ranges(seq))
-        assert np.array_equal(scan.ranges, expected), f"scan {seq}: not the seeded draw"
-    deltas = np.concatenate([s.ranges.astype(np.float64) - python_ranges(int(s.frame_id))
-                             for s in edited])
-    assert deltas.size >= 1000
-    assert abs(deltas.mean() - 0.25) < 0.05 and abs(deltas.std() - 0.5) < 0.05, (
-        deltas.mean(), deltas.std())
+    check_noise([s for s in scans(out) if s.range_max == 9.5], wire, 1234, "/lidar#0",
+                python_ranges, mean=0.25, sigma=0.5)
 
 
 BAD_FIELDS: list[tuple[dict[str, object], type[Exception], str]] = [

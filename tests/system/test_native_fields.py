@@ -12,7 +12,7 @@ import pytest
 from faultplane import NAN, Coordinator, FaultInstallError, corrupt_topic, noise
 from tests.helpers import PYTHON, node_script, wait_until
 from tests.native import c_node, require_native_layer
-from tests.scans import c_ranges, edited_ranges, python_ranges, scans
+from tests.scans import c_ranges, check_noise, edited_ranges, python_ranges, scans
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
 
@@ -69,17 +69,9 @@ def test_native_noise_is_the_python_agent_s_draw_with_its_statistics(
             wait_until(lambda out=out: sum(s.range_max == 9.5 for s in scans(out)) >= 4,
                        30, f"4 scans with noise in {out.name}")
         wire = fault.params["fields"]
-    for out in outs:
-        edited = [s for s in scans(out) if s.range_max == 9.5]
-        for scan in edited:  # the very values the Python agent's editor gives
-            seq = int(scan.frame_id)
-            expected = edited_ranges(wire, 1234, "/scan", "/lidar#0", seq, c_ranges(seq))
-            assert np.array_equal(scan.ranges, expected), f"{out.name} scan {seq}"
-        deltas = np.concatenate([s.ranges.astype(np.float64) - c_ranges(int(s.frame_id))
-                                 for s in edited])
-        assert deltas.size >= 1000
-        assert abs(deltas.mean() - 0.25) < 0.05 and abs(deltas.std() - 0.5) < 0.05, (
-            out.name, deltas.mean(), deltas.std())
+    for out in outs:  # the very values the Python agent's editor gives
+        check_noise([s for s in scans(out) if s.range_max == 9.5], wire, 1234, "/lidar#0",
+                    c_ranges, mean=0.25, sigma=0.5)
 
 
 def test_an_rclpy_publisher_s_field_edits_reach_a_c_listener(
