@@ -30,6 +30,7 @@ BENCHMARKS = [
     ("fault_cost", "bench_fault_cost.py"),
     ("delay", "bench_delay.py"),
     ("native", "bench_native.py"),
+    ("fields", "bench_fields.py"),
     ("services", "bench_services.py"),
     ("actions", "bench_actions.py"),
     ("params_clock", "bench_params_clock.py"),
