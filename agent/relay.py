@@ -74,11 +74,6 @@ NATIVE_PLACEMENTS = {"drop": ("publisher", "subscriber"), "delay": ("publisher",
                      "corrupt_fields": ("publisher", "subscriber")}
 
 
-# What the coordinator's placement is told (AgentInfo.publisher_kinds): a topic with
-# another kind open (a Python mutator) is faulted at its Python subscribers instead.
-PUBLISHER_KINDS = sorted(k for k, where in NATIVE_PLACEMENTS.items() if "publisher" in where)
-
-
 def native_kind(spec: FaultSpec) -> str | None:
     """Why the shim cannot apply ``spec`` here, or None when it can: a drop (a fixed rate,
     no bursts; at the publisher or the subscriber), a delay (fixed ms and jitter, at the
@@ -349,7 +344,7 @@ class NativeProcess:
             }
         body.update({"agent": self.agent_id, "pid": self.pid, "host": socket.gethostname(),
                      "argv": self.argv, "in_process": False, "native": True,
-                     "publisher_kinds": PUBLISHER_KINDS})
+                     "runs_python": False})
         body.update(self.describe())
         return body
 

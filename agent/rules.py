@@ -235,7 +235,8 @@ class KindRules:
     service's name), ``"action"`` (action servers or clients; ``topic`` is the
     action's name) or ``"node"`` (the node objects of ``target_nodes``; the spec's
     ``topic`` is a label: the node's name, ``clock``). Both sides route on it, never on
-    the kind's name.
+    the kind's name. ``runs_python``: its faults run the test's Python code (a mutator),
+    which a native process cannot.
     """
 
     kind: str
@@ -243,11 +244,14 @@ class KindRules:
     check_params: Callable[[Mapping[str, Any]], None]
     check_topic: Callable[[FaultSpec, list[FaultSpec]], None] | None = None
     endpoint: str = "topic"
+    # Its faults run the test's Python code (a mutator): only an agent with Python (not a
+    # native process) applies them, so placement looks past the others' endpoints.
+    runs_python: bool = False
 
 
 KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
     KindRules("drop", max_per_topic=8, check_params=_check_drop),
-    KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt),
+    KindRules("corrupt", max_per_topic=4, check_params=_check_corrupt, runs_python=True),
     # corrupt_topic(fields=): declarative edits, applied by Python agents and the shim.
     KindRules("corrupt_fields", max_per_topic=4, check_params=_check_corrupt_fields),
     KindRules("delay", max_per_topic=8, check_params=_check_delay,
@@ -262,7 +266,7 @@ KINDS: dict[str, KindRules] = {rules.kind: rules for rules in (
     KindRules("delay_responses", max_per_topic=8, check_params=_check_delay,
               check_topic=_check_delays_on_topic, endpoint="service"),
     KindRules("corrupt_responses", max_per_topic=4, check_params=_check_corrupt,
-              endpoint="service"),
+              endpoint="service", runs_python=True),
     # On actions: goals rejected or aborted, feedback dropped, results held.
     KindRules("reject_goals", max_per_topic=8, check_params=_check_seeded, endpoint="action"),
     KindRules("abort_goals", max_per_topic=4, check_params=_check_abort, endpoint="action"),

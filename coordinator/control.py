@@ -13,11 +13,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from faultplane_agent import protocol
+from faultplane_agent import protocol, rules
 from faultplane_agent.zenoh_link import (
     ChannelWorkers,
     connect_auth,
@@ -65,13 +65,12 @@ class AgentInfo:
     # from the timestamps of its replies (see :meth:`note_clock`); None until measured.
     clock_offset: float | None = None
     clock_uncertainty: float = float("inf")
-    # The fault kinds it applies at its publishers (a native process: the shim's); None:
-    # every kind (a Python agent).
-    publisher_kinds: list[str] | None = None
+    # False for a native process (rmw_faultplane): it cannot run a Python mutator.
+    runs_python: bool = True
 
-    def applies_at_publishers(self, kinds: set[str]) -> bool:
-        """True if it applies every one of ``kinds`` at its publishers."""
-        return self.publisher_kinds is None or kinds <= set(self.publisher_kinds)
+    def applies(self, kinds: Iterable[str]) -> bool:
+        """True unless one of ``kinds`` runs Python code (a mutator) and it cannot."""
+        return self.runs_python or not any(rules.rules_for(k).runs_python for k in kinds)
 
     def note_clock(self, sent: float, received: float, replied: float) -> None:
         """One round trip: a request sent at ``sent`` and answered at ``received`` (our
@@ -100,8 +99,7 @@ class AgentInfo:
         self.came_up = self.came_up or bool(self.nodes)
         self.services = list(body.get("services", []))
         self.actions = list(body.get("actions", []))
-        kinds = body.get("publisher_kinds")
-        self.publisher_kinds = [str(k) for k in kinds] if isinstance(kinds, list) else None
+        self.runs_python = bool(body.get("runs_python", True))
 
     def update_faults(self, body: dict[str, Any]) -> None:
         """Take the faults ``body`` (a state or a command's ack) describes, unless this

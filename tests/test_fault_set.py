@@ -170,7 +170,7 @@ def test_placement_ignores_an_agents_publishers_on_other_topics() -> None:
 
 def test_a_publisher_whose_agent_cannot_apply_an_open_kind_is_not_covered() -> None:
     native = agent("1-a", "/lidar")
-    native.publisher_kinds = ["corrupt_fields", "delay", "drop"]
+    native.runs_python = False
     assert placement_for(TOPIC, [publisher("/lidar")], [native], {"drop"}) == "publisher"
     assert placement_for(TOPIC, [publisher("/lidar")], [native],
                          {"drop", "corrupt"}) == "subscriber"

@@ -39,14 +39,14 @@ def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
 
     ``graph_publishers``: the ROS graph's publishers of the topic (``node`` each);
     ``agents``: those whose publishers count as covered (see :func:`covering_agents`);
-    ``kinds``: the kinds open on the topic: an agent that does not apply one of them at
-    its publishers (a native process and a Python mutator) covers none of them.
+    ``kinds``: the kinds open on the topic: an agent that cannot apply one of them (a
+    native process and a Python mutator, ``AgentInfo.applies``) covers no publisher.
     """
     graph = Counter(p["node"] for p in graph_publishers)
     announced: Counter[str] = Counter()
     needed = set(kinds)
     for agent in agents:
-        if not agent.applies_at_publishers(needed):
+        if not agent.applies(needed):
             continue
         for pub in agent.publishers:
             if pub.get("topic") == topic:
