@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from .seeded import RECEIVED, SeededChoice, mix64
+from .seeded import RECEIVED, SeededChoice, mix64, uniforms
 
 OPS = ("nan", "set", "noise")
 # The stream of the noise draws (seeded.SeededChoice's), apart from every other kind's.
@@ -234,8 +234,22 @@ def gaussian(message_key: int, path: str, index: int) -> float:
     salt = message_key ^ path_hash(path)
     h1 = mix64(salt ^ (2 * index))
     h2 = mix64(salt ^ (2 * index + 1))
-    u1 = ((h1 >> 11) + 1) * _INV_2_53
-    u2 = (h2 >> 11) * _INV_2_53
+    return _box_muller(((h1 >> 11) + 1) * _INV_2_53, (h2 >> 11) * _INV_2_53)
+
+
+def gaussians(message_key: int, hashed_path: int, count: int) -> list[float]:
+    """:func:`gaussian` of elements ``0 .. count - 1`` at once: the hashing with numpy
+    (``seeded.uniforms``), the logarithm and cosine with ``math`` (the C library's, as
+    in C: numpy's own may differ in the last bit)."""
+    import numpy as np
+
+    draws = uniforms(message_key ^ hashed_path, 0, 2 * count)
+    u1 = ((draws[0::2] >> np.uint64(11)).astype(np.float64) + 1.0) * _INV_2_53
+    u2 = (draws[1::2] >> np.uint64(11)).astype(np.float64) * _INV_2_53
+    return [_box_muller(a, b) for a, b in zip(u1.tolist(), u2.tolist(), strict=True)]
+
+
+def _box_muller(u1: float, u2: float) -> float:
     return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
 
 
@@ -271,24 +285,24 @@ class FieldEditor:
 
 
 def _edited(current: Any, edit: Mapping[str, Any], message_key: int) -> Any:
-    op, path = edit["op"], str(edit["path"])
-    if isinstance(current, str | bytes | bool | int | float):
-        return _edited_value(current, op, edit, message_key, path, 0)
-    values = [_edited_value(v, op, edit, message_key, path, i) for i, v in enumerate(current)]
+    scalar = isinstance(current, str | bytes | bool | int | float)
+    values = [current] if scalar else list(current)
+    op = edit["op"]
+    if op == "nan":
+        new: list[Any] = [math.nan] * len(values)
+    elif op == "set":
+        value = edit["value"]
+        is_float = bool(values) and isinstance(values[0], float)
+        new = [float(value) if is_float else value] * len(values)
+    else:  # (value + mean) + sigma * z, in double, as fields.c
+        mean, sigma = float(edit["mean"]), float(edit["sigma"])
+        draws = gaussians(message_key, path_hash(str(edit["path"])), len(values))
+        new = [(float(v) + mean) + sigma * z for v, z in zip(values, draws, strict=True)]
+    if scalar:
+        return new[0]
     if isinstance(current, array.array):
-        return array.array(current.typecode, values)
+        return array.array(current.typecode, new)
     if type(current).__module__ == "numpy":
         import numpy as np
-        return np.array(values, dtype=current.dtype)
-    return values
-
-
-def _edited_value(value: Any, op: str, edit: Mapping[str, Any], message_key: int, path: str,
-                  index: int) -> Any:
-    if op == "nan":
-        return math.nan
-    if op == "set":
-        new = edit["value"]
-        return float(new) if isinstance(value, float) else new
-    return (float(value) + float(edit["mean"])) + float(edit["sigma"]) * gaussian(
-        message_key, path, index)
+        return np.array(new, dtype=current.dtype)
+    return new
