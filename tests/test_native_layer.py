@@ -89,3 +89,16 @@ def test_the_native_drop_at_a_subscriber_chooses_as_the_python_one(
         stamp, seq = rng.randrange(0, 2**62), rng.randrange(0, 2**40)
         assert shim.fp_chooses_received(base, stamp, seq, bound, all_.value) == \
             python.chooses_received(stamp, seq), (stamp, seq)
+
+
+def test_the_native_noise_draw_is_the_python_one_bit_for_bit(shim: ctypes.CDLL) -> None:
+    from faultplane_agent import field_edits
+
+    shim.fp_fields_gaussian.restype = ctypes.c_double
+    shim.fp_fields_gaussian.argtypes = [ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint64]
+    rng = random.Random(18)
+    for _ in range(2000):
+        key, path = rng.getrandbits(64), rng.choice(["ranges", "pose.position.x", "a_b.c1"])
+        index = rng.randrange(0, 100_000)
+        assert shim.fp_fields_gaussian(key, field_edits.path_hash(path), index) == \
+            field_edits.gaussian(key, path, index), (key, path, index)
