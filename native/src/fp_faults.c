@@ -46,13 +46,6 @@ static int applies_to(const struct fp_fault * f, const char * node)
   return strstr(f->nodes, needle) != NULL;
 }
 
-static int64_t wall_ns(void)
-{
-  struct timespec now;
-  clock_gettime(CLOCK_REALTIME, &now);
-  return (int64_t)now.tv_sec * 1000000000LL + now.tv_nsec;
-}
-
 /* The slot for id, taken or new (under the lock); NULL if the table is full. */
 static struct fp_fault * claim(const char * id)
 {
@@ -99,61 +92,6 @@ static int install_slot(struct fp_fault * proto, const char * id, const char * t
   return slot != NULL ? 0 : -1;
 }
 
-int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
-  const struct fp_field_edits * edits, int received)
-{
-  struct fp_fault f = {.kind = received ? FP_KIND_FIELDS_RECEIVED : FP_KIND_FIELDS,
-    .seed = seed, .since_ns = wall_ns()};
-  int ok = 0;
-  f.base_received = fp_identity_base(seed, topic, 0, FIELDS_STREAM, "rx", &ok);
-  f.fields = malloc(sizeof *f.fields);
-  if (f.fields == NULL || !ok) {
-    free(f.fields);
-    return -1;
-  }
-  *f.fields = *edits;
-  int ret = install_slot(&f, id, topic, nodes);
-  if (ret != 0) {
-    free(f.fields);
-  }
-  return ret;
-}
-
-size_t fp_fields_applying(const char * topic, const char * node,
-  const struct fp_message_key * key, struct fp_field_edits * out, uint64_t * keys)
-{
-  size_t count = 0;
-  enum fp_kind kind = key->received ? FP_KIND_FIELDS_RECEIVED : FP_KIND_FIELDS;
-  pthread_mutex_lock(&table_lock);
-  for (int i = 0; i < FP_MAX_FAULTS && count < FP_MAX_FIELD_FAULTS; ++i) {
-    struct fp_fault * f = &table[i];
-    if (f->kind != kind || strcmp(f->topic, topic) != 0 || !applies_to(f, node) ||
-      (key->received && key->source_timestamp > 0 && key->source_timestamp < f->since_ns))
-    {
-      continue;
-    }
-    int ok = 1;
-    uint64_t message;
-    if (key->received) {  /* seeded.SeededChoice.chooses_received's draw */
-      message = fp_mix64(fp_mix64(f->base_received ^ (uint64_t)key->source_timestamp) ^
-        key->seq);
-    } else {
-      message = fp_mix64(fp_identity_base(f->seed, f->topic, 0, FIELDS_STREAM, key->identity,
-        &ok) ^ key->seq);
-    }
-    if (!ok) {
-      continue;
-    }
-    out[count] = *f->fields;
-    keys[count++] = message;
-    f->seen += 1;
-    f->mutated += 1;
-  }
-  pthread_mutex_unlock(&table_lock);
-  return count;
-}
-
-
 int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
   const char * nodes)
 {
@@ -190,6 +128,13 @@ void fp_delay_counted(const char * topic, const char * node, int held)
     }
   }
   pthread_mutex_unlock(&table_lock);
+}
+
+static int64_t wall_ns(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_REALTIME, &now);
+  return (int64_t)now.tv_sec * 1000000000LL + now.tv_nsec;
 }
 
 int fp_install_drop_received(const char * id, const char * topic, double rate,
@@ -330,4 +275,58 @@ int fp_drop_decision(const char * topic, const char * node, const char * identit
   }
   pthread_mutex_unlock(&table_lock);
   return dropped;
+}
+
+int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
+  const struct fp_field_edits * edits, int received)
+{
+  struct fp_fault f = {.kind = received ? FP_KIND_FIELDS_RECEIVED : FP_KIND_FIELDS,
+    .seed = seed, .since_ns = wall_ns()};
+  int ok = 0;
+  f.base_received = fp_identity_base(seed, topic, 0, FIELDS_STREAM, "rx", &ok);
+  f.fields = malloc(sizeof *f.fields);
+  if (f.fields == NULL || !ok) {
+    free(f.fields);
+    return -1;
+  }
+  *f.fields = *edits;
+  int ret = install_slot(&f, id, topic, nodes);
+  if (ret != 0) {
+    free(f.fields);
+  }
+  return ret;
+}
+
+size_t fp_fields_applying(const char * topic, const char * node,
+  const struct fp_message_key * key, struct fp_field_edits * out, uint64_t * keys)
+{
+  size_t count = 0;
+  enum fp_kind kind = key->received ? FP_KIND_FIELDS_RECEIVED : FP_KIND_FIELDS;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS && count < FP_MAX_FIELD_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != kind || strcmp(f->topic, topic) != 0 || !applies_to(f, node) ||
+      (key->received && key->source_timestamp > 0 && key->source_timestamp < f->since_ns))
+    {
+      continue;
+    }
+    int ok = 1;
+    uint64_t message;
+    if (key->received) {  /* seeded.SeededChoice.chooses_received's draw */
+      message = fp_mix64(fp_mix64(f->base_received ^ (uint64_t)key->source_timestamp) ^
+        key->seq);
+    } else {
+      message = fp_mix64(fp_identity_base(f->seed, f->topic, 0, FIELDS_STREAM, key->identity,
+        &ok) ^ key->seq);
+    }
+    if (!ok) {
+      continue;
+    }
+    out[count] = *f->fields;
+    keys[count++] = message;
+    f->seen += 1;
+    f->mutated += 1;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return count;
 }
