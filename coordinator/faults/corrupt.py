@@ -99,8 +99,11 @@ def corrupt_topic(topic: str, mutator: Callable[[Any], Any] | None = None, *,
     if fields is not None and mutator is None:
         return fields_block(topic, fields, seed, on_error, nodes=node_list, pids=pid_list,
                             coordinator=coordinator)
-    if mutator is None or fields is not None:
+    if fields is not None:
         raise TypeError("corrupt_topic takes exactly one of mutator and fields=")
+    if mutator is None:
+        raise TypeError("mutator must be callable, got NoneType (or give fields= for "
+                        "declarative edits)")
     if seed is not None:
         raise TypeError("seed= is for fields= (a mutator draws its own randomness)")
     params, blob = corrupt_params("corrupt", mutator, on_error)

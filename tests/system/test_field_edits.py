@@ -79,7 +79,7 @@ def test_a_bad_field_path_or_value_is_refused_at_entry_and_installs_nothing(
 
 
 def test_corrupt_topic_takes_exactly_one_of_mutator_and_fields() -> None:
-    with pytest.raises(TypeError, match="exactly one of mutator and fields"):
+    with pytest.raises(TypeError, match="mutator must be callable, got NoneType"):
         corrupt_topic("/scan")
     with pytest.raises(TypeError, match="exactly one of mutator and fields"):
         corrupt_topic("/scan", lambda m: m, fields={"ranges": NAN})
