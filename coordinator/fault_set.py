@@ -161,7 +161,10 @@ class FaultSet:
         publishers = self._graph.publishers(topic)
         if current is not None and not publishers:
             return current
-        return placement_for(topic, publishers, agents, kinds)
+        # A publisher whose agent cannot apply a kind open here (a native process, a
+        # Python mutator) is not covered: the faults sit at the subscriptions.
+        able = [a for a in agents if a.applies(kinds)]
+        return placement_for(topic, publishers, able)
 
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:

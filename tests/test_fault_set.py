@@ -168,14 +168,16 @@ def test_placement_ignores_an_agents_publishers_on_other_topics() -> None:
                          [agent("1-a", "/talker", topic="/other")]) == "subscriber"
 
 
-def test_a_publisher_whose_agent_cannot_apply_an_open_kind_is_not_covered() -> None:
-    native = agent("1-a", "/lidar")
+def test_a_publisher_whose_agent_cannot_apply_an_open_kind_is_not_covered(rig: Rig) -> None:
+    native = agent("3-c", "/lidar")
     native.runs_python = False
-    assert placement_for(TOPIC, [publisher("/lidar")], [native], {"drop"}) == "publisher"
-    assert placement_for(TOPIC, [publisher("/lidar")], [native],
-                         {"drop", "corrupt"}) == "subscriber"
-    assert placement_for(TOPIC, [publisher("/talker")], [agent("2-b", "/talker")],
-                         {"corrupt"}) == "publisher"  # a Python agent applies every kind
+    assert native.applies({"drop", "delay", "corrupt_fields"})
+    assert not native.applies({"drop", "corrupt"})  # a mutator runs Python
+    assert agent("2-b", "/talker").applies({"corrupt"})  # a Python agent: every kind
+    rig.control.connected.append(native)
+    rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/lidar")]
+    assert rig.faults.placement(TOPIC, kinds={"drop"}) == "publisher"
+    assert rig.faults.placement(TOPIC, kinds={"drop", "corrupt"}) == "subscriber"
 
 
 def test_placement_without_graph_publishers_is_publisher() -> None:

@@ -34,20 +34,15 @@ LOST_AGENT_GRACE_S = 3.0
 
 
 def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
-                  agents: Iterable[AgentInfo], kinds: Iterable[str] = ()) -> str:
+                  agents: Iterable[AgentInfo]) -> str:
     """``publisher`` when every graph publisher of ``topic`` has an agent, else ``subscriber``.
 
     ``graph_publishers``: the ROS graph's publishers of the topic (``node`` each);
-    ``agents``: those whose publishers count as covered (see :func:`covering_agents`);
-    ``kinds``: the kinds open on the topic: an agent that cannot apply one of them (a
-    native process and a Python mutator, ``AgentInfo.applies``) covers no publisher.
+    ``agents``: those whose publishers count as covered (see :func:`covering_agents`).
     """
     graph = Counter(p["node"] for p in graph_publishers)
     announced: Counter[str] = Counter()
-    needed = set(kinds)
     for agent in agents:
-        if not agent.applies(needed):
-            continue
         for pub in agent.publishers:
             if pub.get("topic") == topic:
                 announced[pub["node"]] += 1
