@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from . import protocol, rules
+from . import field_edits, protocol, rules
 from .protocol import FaultSpec
 from .schedules import ScheduledValue
 from .session import AgentSession
@@ -78,9 +78,11 @@ def _argv_of(pid: int) -> list[str]:
 
 
 # The counters the shim reports per fault, in its order (fp_faults.c, describe).
-SHIM_COUNTERS = ("seen", "dropped", "delayed", "overflowed", "duplicated", "reordered")
+SHIM_COUNTERS = ("seen", "dropped", "delayed", "overflowed", "duplicated", "reordered",
+                 "mutated")
 # A partition's counters, in the same form (partition.c): ``cut`` where a drop counts.
-PARTITION_COUNTERS = ("seen", "cut", "delayed", "overflowed", "duplicated", "reordered")
+PARTITION_COUNTERS = ("seen", "cut", "delayed", "overflowed", "duplicated", "reordered",
+                      "mutated")
 
 
 def _line(word: str, spec: FaultSpec, *values: object) -> str:
@@ -120,6 +122,12 @@ def _limit_rate_words(spec: FaultSpec) -> str:
     return _line("limit_rate", spec, float(spec.params["hz"]))
 
 
+def _fields_words(spec: FaultSpec) -> str:
+    # Its own form (control.c): the nodes come before the edits, which end the line.
+    return _line("fields" if spec.placement == "publisher" else "fieldsrx", spec,
+                 int(spec.params["seed"]))
+
+
 def _limit_bandwidth_words(spec: FaultSpec) -> str:
     p = spec.params
     return _line("limit_bandwidth", spec, float(p["bytes_per_s"]),
@@ -154,6 +162,7 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "limit_rate": ShimKind(("publisher",), "hz", _limit_rate_words),
     "limit_bandwidth": ShimKind(("publisher",), "bytes_per_s", _limit_bandwidth_words,
                                 apart_from=("reorder",)),
+    "corrupt_fields": ShimKind(("publisher", "subscriber"), "", _fields_words),
 }
 
 
@@ -165,7 +174,9 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
     kind = SHIM_KINDS.get(spec.kind)
     if kind is None or spec.placement not in kind.placements:
         return f"{spec.kind} at the {spec.placement}"
-    if ScheduledValue(spec.params, kind.scheduled).scheduled:
+    if spec.kind == "corrupt_fields" and len(shim_install(spec)) > MAX_LINE - 64:
+        return "field edits longer than a control line"
+    if kind.scheduled and ScheduledValue(spec.params, kind.scheduled).scheduled:
         return f"{spec.kind} with a schedule"
     others = list(others)
     if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
@@ -182,7 +193,10 @@ def shim_install(spec: FaultSpec) -> str:
         return (f"install {spec.fault_id} partition {spec.params['direction']} "
                 f"{','.join(spec.params['side_a'])} {','.join(spec.params['side_b'])}")
     nodes = ",".join(spec.target_nodes) or "*"
-    return f"install {spec.fault_id} {SHIM_KINDS[spec.kind].words(spec)} {nodes}"
+    line = f"install {spec.fault_id} {SHIM_KINDS[spec.kind].words(spec)} {nodes}"
+    if spec.kind == "corrupt_fields":  # the edits end the line
+        return f"{line} {field_edits.shim_word(spec.params['fields'])}"
+    return line
 
 
 class NativeProcess:
@@ -444,7 +458,8 @@ class NativeProcess:
                 "services": [],
             }
         body.update({"agent": self.agent_id, "pid": self.pid, "host": socket.gethostname(),
-                     "argv": self.argv, "in_process": False, "native": True})
+                     "argv": self.argv, "in_process": False, "native": True,
+                     "runs_python": False})
         body.update(self.describe())
         return body
 

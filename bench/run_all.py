@@ -31,6 +31,7 @@ BENCHMARKS = [
     ("delay", "bench_delay.py"),
     ("native", "bench_native.py"),
     ("partition", "bench_partition.py"),
+    ("fields", "bench_fields.py"),
     ("services", "bench_services.py"),
     ("actions", "bench_actions.py"),
     ("params_clock", "bench_params_clock.py"),

@@ -129,3 +129,16 @@ def test_the_native_burst_drop_chooses_the_same_messages_as_the_python_one(
     random.Random(seed).shuffle(order)
     chosen = {seq: shim.fp_burst_chooses(ctypes.byref(chain), base, seq) for seq in order}
     assert [chosen[seq] for seq in range(1, count + 1)] == expected
+
+
+def test_the_native_noise_draw_is_the_python_one_bit_for_bit(shim: ctypes.CDLL) -> None:
+    from faultplane_agent import field_edits
+
+    shim.fp_fields_gaussian.restype = ctypes.c_double
+    shim.fp_fields_gaussian.argtypes = [ctypes.c_uint64, ctypes.c_uint64, ctypes.c_uint64]
+    rng = random.Random(18)
+    for _ in range(2000):
+        key, path = rng.getrandbits(64), rng.choice(["ranges", "pose.position.x", "a_b.c1"])
+        index = rng.randrange(0, 100_000)
+        assert shim.fp_fields_gaussian(key, field_edits.path_hash(path), index) == \
+            field_edits.gaussian(key, path, index), (key, path, index)

@@ -20,8 +20,10 @@
  *           <nodes|*>                              burstrx, duplicate, reorder, limit_rate,
  *                                                  limit_bandwidth, and the three above)
  *   install <req> <id> partition <both|a_to_b|b_to_a> <side_a nodes> <side_b nodes>
+ *   install <req> <id> fields <topic> <seed> <nodes|*> <edits> (corrupt_fields, fields.c)
+ *   install <req> <id> fieldsrx ... (as fields: at this process's subscriptions)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
- *                                                  <overflowed>:<duplicated>:<reordered> ...]
+ *                                                  <overflowed>:<duplicated>:<reordered>:<mutated> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
  *
@@ -43,9 +45,11 @@
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
+#include "fp_fields.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_partition.h"
+#include "fp_shim.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -209,6 +213,42 @@ static const char * install_listed(const struct fp_control_kind * kind, char ** 
   return kind->install(w[2], w[4], w + 5, w[n - 1], kind->variant);
 }
 
+/* install <req> <id> fields|fieldsrx <topic> <seed> <nodes> <edits> (corrupt_fields at the
+ * publishers or the subscriptions; fields.c parses the edits); checked against the type
+ * of this process's endpoints on topic. */
+static const char * install_fields(char ** w, int n)
+{
+  static char why[320];
+  struct fp_field_edits edits;
+  long long seed = 0;
+  if (n != 8) {
+    return "install fields takes 7 arguments";
+  }
+  if (!is_token(w[2], FP_ID_SIZE - 1)) {
+    return "bad fault id";
+  }
+  if (!is_ros_name(w[4])) {
+    return "bad topic name";
+  }
+  if (!fp_parse_integer(w[5], &seed)) {
+    return "seed must be an integer";
+  }
+  if (!is_node_list(w[6])) {
+    return "bad node list";
+  }
+  if (fp_fields_parse(w[7], &edits) != 0) {
+    return "bad field edits";
+  }
+  char reason[256];
+  if (fp_publishers_check_fields(w[4], &edits, reason, sizeof reason) != 0) {
+    snprintf(why, sizeof why, "%s", reason);
+    return why;
+  }
+  int received = strcmp(w[3], "fieldsrx") == 0;
+  return fp_install_fields(w[2], w[4], seed, w[6], &edits, received) == 0 ? NULL :
+    "fault table full";
+}
+
 /* install <req> <id> partition <direction> <side_a> <side_b> */
 static const char * install_partition(char ** w, int n)
 {
@@ -230,11 +270,14 @@ static const char * install_partition(char ** w, int n)
 }
 
 /* install <req> <id> <kind> <topic> <values...> <nodes>: a kind of fp_kinds.h's table, or a
- * partition (its sides instead of a topic) */
+ * partition (its sides instead of a topic), or field edits (their own form) */
 static const char * install(char ** w, int n)
 {
   if (n > 3 && strcmp(w[3], "partition") == 0) {
     return install_partition(w, n);
+  }
+  if (n > 3 && (strcmp(w[3], "fields") == 0 || strcmp(w[3], "fieldsrx") == 0)) {
+    return install_fields(w, n);
   }
   const struct fp_control_kind * kind = n > 3 ? fp_find_control_kind(w[3]) : NULL;
   if (kind == NULL) {

@@ -5,10 +5,15 @@
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
+#include "fp_fields.h"
 #include "fp_seeded.h"
+
+/* The noise draws' stream (field_edits.STREAM). */
+#define FIELDS_STREAM "corrupt_fields"
 
 static struct fp_fault table[FP_MAX_FAULTS];
 static pthread_mutex_t table_lock = PTHREAD_MUTEX_INITIALIZER;
@@ -85,6 +90,7 @@ int fp_install_fault(struct fp_fault * proto, const char * id, const char * topi
   pthread_mutex_unlock(&table_lock);
   if (replaced.kind != FP_KIND_NONE) {
     fp_fault_removed(&replaced);
+    free(replaced.fields);  /* its edits are owned by the slot it left */
   }
   return slot != NULL ? 0 : -1;
 }
@@ -184,10 +190,11 @@ int fp_install_drop(const char * id, const char * topic, double rate, long long 
 
 static int describe(const struct fp_fault * f, char * out, size_t size)
 {
-  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu:%llu:%llu", f->id,
+  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu:%llu:%llu:%llu", f->id,
            (unsigned long long)f->seen, (unsigned long long)f->dropped,
            (unsigned long long)f->delayed, (unsigned long long)f->overflowed,
-           (unsigned long long)f->duplicated, (unsigned long long)f->reordered);
+           (unsigned long long)f->duplicated, (unsigned long long)f->reordered,
+           (unsigned long long)f->mutated);
 }
 
 int fp_remove_fault(const char * id, char * counters, size_t size)
@@ -200,6 +207,8 @@ int fp_remove_fault(const char * id, char * counters, size_t size)
     describe(slot, counters, size);
     last = *slot;
     slot->kind = FP_KIND_NONE;
+    free(slot->fields);
+    slot->fields = NULL;
     atomic_fetch_sub(&active, 1);
   }
   pthread_mutex_unlock(&table_lock);
@@ -218,6 +227,8 @@ int fp_clear_faults(void)
     if (table[i].kind != FP_KIND_NONE) {
       gone[removed++] = table[i];
       table[i].kind = FP_KIND_NONE;
+      free(table[i].fields);
+      table[i].fields = NULL;
     }
   }
   atomic_store(&active, 0);
@@ -320,4 +331,58 @@ uint64_t * fp_publisher_word(const struct fp_fault * fault, int slot, uint64_t *
     serials[slot] = fault->serial;
   }
   return &bases[slot];
+}
+
+int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
+  const struct fp_field_edits * edits, int received)
+{
+  struct fp_fault f = {.kind = received ? FP_KIND_FIELDS_RECEIVED : FP_KIND_FIELDS,
+    .seed = seed, .since_ns = fp_wall_ns()};
+  int ok = 0;
+  f.base_received = fp_identity_base(seed, topic, 0, FIELDS_STREAM, "rx", &ok);
+  f.fields = malloc(sizeof *f.fields);
+  if (f.fields == NULL || !ok) {
+    free(f.fields);
+    return -1;
+  }
+  *f.fields = *edits;
+  int ret = fp_install_fault(&f, id, topic, nodes);
+  if (ret != 0) {
+    free(f.fields);
+  }
+  return ret;
+}
+
+size_t fp_fields_applying(const char * topic, const char * node,
+  const struct fp_message_key * key, struct fp_field_edits * out, uint64_t * keys)
+{
+  size_t count = 0;
+  enum fp_kind kind = key->received ? FP_KIND_FIELDS_RECEIVED : FP_KIND_FIELDS;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS && count < FP_MAX_FIELD_FAULTS; ++i) {
+    struct fp_fault * f = &table[i];
+    if (f->kind != kind || strcmp(f->topic, topic) != 0 || !applies_to(f, node) ||
+      (key->received && key->source_timestamp > 0 && key->source_timestamp < f->since_ns))
+    {
+      continue;
+    }
+    int ok = 1;
+    uint64_t message;
+    if (key->received) {  /* seeded.SeededChoice.chooses_received's draw */
+      message = fp_mix64(fp_mix64(f->base_received ^ (uint64_t)key->source_timestamp) ^
+        key->seq);
+    } else {
+      message = fp_mix64(fp_identity_base(f->seed, f->topic, 0, FIELDS_STREAM, key->identity,
+        &ok) ^ key->seq);
+    }
+    if (!ok) {
+      continue;
+    }
+    out[count] = *f->fields;
+    keys[count++] = message;
+    f->seen += 1;
+    f->mutated += 1;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return count;
 }

@@ -14,7 +14,11 @@
 
 enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
   FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5, FP_KIND_LIMIT_RATE = 6,
-  FP_KIND_LIMIT_BANDWIDTH = 7 };
+  FP_KIND_LIMIT_BANDWIDTH = 7, FP_KIND_FIELDS = 8, FP_KIND_FIELDS_RECEIVED = 9 };
+
+/* corrupt_fields: at most this many on one topic (the rulebook's max_per_topic). */
+#define FP_MAX_FIELD_FAULTS 4
+struct fp_field_edits;
 
 /* One installed fault. serial: unique per install, so a publisher's cached base (the
  * seeded draw's key) is never that of an earlier fault in the same slot. */
@@ -44,6 +48,8 @@ struct fp_fault {
   uint64_t overflowed;
   uint64_t duplicated;
   uint64_t reordered;
+  struct fp_field_edits * fields;  /* corrupt_fields: its edits (owned) */
+  uint64_t mutated;
 };
 
 /* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
@@ -71,6 +77,29 @@ int fp_install_delay(const char * id, const char * topic, double ms, double jitt
  * tried; -1 when no delay applies. Call fp_delay_counted after the hold. */
 double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(double));
 void fp_delay_counted(const char * topic, const char * node, int held);
+
+/* Installs (or replaces) field edits (corrupt_fields) of topic's messages at this
+ * process's publishers (received: at its subscriptions, the subscriber placement), their
+ * noise drawn from seed; as fp_install_drop otherwise. */
+int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
+  const struct fp_field_edits * edits, int received);
+
+/* The message a field fault's draws are keyed on: at a publisher (received 0) message seq
+ * of publisher identity; at a subscription (received 1) what every subscriber sees of it,
+ * its source timestamp and publication sequence number (seq). */
+struct fp_message_key {
+  int received;
+  const char * identity;
+  uint64_t seq;
+  int64_t source_timestamp;
+};
+
+/* Copies the edits of the field faults on topic that apply to node, at key's side, into
+ * out (at most FP_MAX_FIELD_FAULTS), each with its message key in keys (counted seen and
+ * mutated); the number copied. A received message published before a fault's
+ * installation passes it. */
+size_t fp_fields_applying(const char * topic, const char * node,
+  const struct fp_message_key * key, struct fp_field_edits * out, uint64_t * keys);
 
 /* Removes a fault; 1 if it was installed. Its last counters go to counters (as
  * fp_describe_counters writes them). */
@@ -109,7 +138,7 @@ int64_t fp_wall_ns(void);
  * one or by the fail-safe: a kind that holds messages releases them (reorder.c). */
 void fp_fault_removed(const struct fp_fault * fault);
 
-/* Writes "id:seen:dropped:delayed:overflowed:duplicated:reordered" of every installed fault, space-separated, into out (size
+/* Writes "id:seen:dropped:delayed:overflowed:duplicated:reordered:mutated" of every installed fault, space-separated, into out (size
  * bytes); the number of bytes written (what fits). */
 size_t fp_describe_counters(char * out, size_t size);
 

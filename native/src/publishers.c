@@ -11,6 +11,7 @@
 #include "fp_delay.h"
 #include "fp_duplicate.h"
 #include "fp_faults.h"
+#include "fp_fields.h"
 #include "fp_forward.h"
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
@@ -188,7 +189,8 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   if (entry != NULL) {
     /* Every publish is numbered, faulted or not: the seeded choices key on it. */
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
-    /* drop, limit_rate, duplicate, reorder, delay: the Python agent's chain order. */
+    /* drop, limit_rate, fields, duplicate, limit_bandwidth, reorder, delay: the Python
+     * agent's chain order. */
     if (fp_active_faults() > 0 &&
       (fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
       entry->serials) ||
@@ -196,15 +198,28 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
     {
       verdict = FP_CONSUMED;
     } else {
+      /* corrupt_fields (after drop and limit_rate, before duplicate): an edited copy goes
+       * on in place of the node's message. */
+      void * edited = fp_active_faults() > 0 ?
+        fp_fields_edited_copy(entry->topic, entry->node,
+        &(struct fp_message_key){.identity = entry->identity, .seq = seq},
+        entry->type_support, ros_message, serialized) : NULL;
+      const void * message = edited != NULL ? edited : ros_message;
+      const rmw_serialized_message_t * bytes = edited != NULL ? NULL : serialized;
       int copies = fp_active_faults() > 0 ?
         fp_duplicate_copies(entry->topic, entry->node, entry->identity, seq, entry->bases,
           entry->serials) : 1;
       for (int extra = 1; extra < copies; ++extra) {
-        if (after_duplicate(entry, seq, ros_message, serialized) == FP_PASS) {
-          publish_now(publisher, ros_message, serialized);
+        if (after_duplicate(entry, seq, message, bytes) == FP_PASS) {
+          publish_now(publisher, message, bytes);
         }
       }
-      verdict = after_duplicate(entry, seq, ros_message, serialized);
+      verdict = after_duplicate(entry, seq, message, bytes);
+      if (verdict == FP_PASS && edited != NULL) {
+        publish_now(publisher, edited, NULL);
+        verdict = FP_CONSUMED;
+      }
+      fp_fields_release(entry->type_support, edited);
     }
   }
   pthread_rwlock_unlock(&endpoints_lock);
@@ -239,4 +254,41 @@ int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message
         info->publication_sequence_number);
   }
   return dropped;
+}
+
+void fp_intercept_taken(const rmw_subscription_t * subscription, void * ros_message,
+  rmw_serialized_message_t * serialized, const rmw_message_info_t * info)
+{
+  if (fp_active_faults() == 0) {
+    return;
+  }
+  pthread_rwlock_rdlock(&endpoints_lock);
+  struct fp_endpoint * entry = subscriptions;
+  while (entry != NULL && entry->handle != subscription) {
+    entry = entry->next;
+  }
+  if (entry != NULL) {
+    struct fp_message_key key = {.received = 1, .seq = info->publication_sequence_number,
+      .source_timestamp = info->source_timestamp};
+    fp_fields_edit_taken(entry->topic, entry->node, &key, entry->type_support, ros_message,
+      serialized);
+  }
+  pthread_rwlock_unlock(&endpoints_lock);
+}
+
+int fp_publishers_check_fields(const char * topic, const struct fp_field_edits * edits,
+  char * why, size_t size)
+{
+  int ret = 0;
+  pthread_rwlock_rdlock(&endpoints_lock);
+  for (int side = 0; side < 2; ++side) {
+    struct fp_endpoint * p = side == 0 ? publishers : subscriptions;
+    for (; p != NULL && ret == 0; p = p->next) {
+      if (strcmp(p->topic, topic) == 0) {
+        ret = fp_fields_check_type(edits, p->type_support, why, size);
+      }
+    }
+  }
+  pthread_rwlock_unlock(&endpoints_lock);
+  return ret;
 }

@@ -330,7 +330,7 @@ def test_the_shim_refuses_malformed_lines_of_the_new_kinds_and_installs_nothing(
     wait_until(lambda: len(received(out)) >= 10, 30, "the talker to publish through them")
     for n, kind in enumerate(WELL_FORMED):
         fault_id, *numbers = relay.ask(f"remove d{n} k{n}").split(" ", 1)[1].split(":")
-        assert fault_id == f"k{n}" and len(numbers) == 6, (kind, numbers)
+        assert fault_id == f"k{n}" and len(numbers) == 7, (kind, numbers)
     assert relay.ask("counters r31") == "ok "
     assert talker.poll() is None
 
