@@ -14,11 +14,11 @@ int fp_partition_install(const char * id, const char * direction, const char * s
   const char * side_b);
 
 /* Removes partition id; 1 if it was installed. Its last counters go to counters, in
- * fp_describe_counters's form ("id:seen:cut:0:0:0:0"). */
+ * fp_describe_counters's form ("id:seen:cut:0:0:0:0:0"). */
 int fp_partition_remove(const char * id, char * counters, size_t size);
 /* Removes every partition (the fail-safe); the number removed. */
 int fp_partition_clear(void);
-/* Appends "id:seen:cut:0:0:0:0" of every partition to out (size bytes; after a space when out
+/* Appends "id:seen:cut:0:0:0:0:0" of every partition to out (size bytes; after a space when out
  * is not empty); the length of out. */
 size_t fp_partition_describe(char * out, size_t size);
 /* The number of installed partitions (the take path's fast test). */

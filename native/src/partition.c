@@ -146,7 +146,7 @@ int fp_partition_install(const char * id, const char * direction, const char * s
 
 static int describe(const struct partition * p, char * out, size_t size)
 {
-  return snprintf(out, size, "%s:%llu:%llu:0:0:0:0", p->id, (unsigned long long)p->seen,
+  return snprintf(out, size, "%s:%llu:%llu:0:0:0:0:0", p->id, (unsigned long long)p->seen,
            (unsigned long long)p->cut);
 }
 
