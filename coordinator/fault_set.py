@@ -17,7 +17,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -30,6 +31,7 @@ from .faults.counters import FaultCounters
 from .faults.placement import (
     PlacementWatch,
     action_placement_for,
+    covered_by_count,
     covering_agents,
     placement_for,
     service_placement_for,
@@ -68,6 +70,8 @@ class GraphPublishers(Protocol):
     is asked only for faults on services)."""
 
     def publishers(self, topic: str) -> list[dict[str, Any]]: ...
+
+    def publisher_count(self, topic: str) -> int: ...
 
     def service_servers(self, service: str) -> list[dict[str, Any]]: ...
 
@@ -118,6 +122,8 @@ class FaultSet:
         self._active: dict[str, tuple[protocol.FaultSpec, str | None]] = {}
         # Per fault: the agents that answered its install (a rollback waits only for them).
         self._answered: dict[str, set[str]] = {}
+        # Per topic: the publishers per node the graph listed at its last full read.
+        self._publishers_seen: dict[str, Counter[str]] = {}
         self._start_watch = start_watch
         self._watch: Watch | None = None
         self._closed = False
@@ -143,20 +149,34 @@ class FaultSet:
     def placement(self, topic: str, endpoint: str = "topic", current: str | None = None) -> str:
         """Where the faults on ``topic`` (a service's name for ``endpoint="service"``)
         belong now (:func:`placement_for`, :func:`service_placement_for` on the live
-        graph). With ``current`` (a move's question), a graph that lists no publisher
-        (server) of it keeps ``current``: a discovery glitch, or every publisher gone, is
+        graph; a topic's publishers are asked for only when their count is not the one
+        the agents announce and the graph listed before, :func:`covered_by_count`). With
+        ``current`` (a move's question), a graph that lists no publisher (server) of it
+        keeps ``current``: a discovery glitch, or every publisher gone, is
         no reason to move (a move uninstalls the faults where they act)."""
         only = rules.PLACEMENTS[endpoint]
         if len(only) == 1:  # a fault on nodes sits where its nodes are: nothing to decide
             return only[0]
-        agents = covering_agents(self._control.agents(), self._control.lost_agents().values())
+        connected = self._control.agents()
+        agents = covering_agents(connected, self._control.lost_agents().values())
         if endpoint in _SERVED_PLACEMENTS:
             servers_of, placement_for_servers = _SERVED_PLACEMENTS[endpoint]
             servers = servers_of(self._graph, topic)
             if current is not None and not servers:
                 return current
             return placement_for_servers(topic, servers, agents)
+        count = self._graph.publisher_count(topic)
+        if current is not None and count == 0:
+            return current
+        with self._lock:
+            seen: Mapping[str, int] = self._publishers_seen.get(topic, {})
+        # Connected agents only: a lost one's publisher may have left the graph already,
+        # and a publisher without an agent that took its place would keep the count.
+        if covered_by_count(topic, count, seen, connected):
+            return "publisher"
         publishers = self._graph.publishers(topic)
+        with self._lock:
+            self._publishers_seen[topic] = Counter(p["node"] for p in publishers)
         if current is not None and not publishers:
             return current
         return placement_for(topic, publishers, agents)
@@ -362,6 +382,7 @@ class FaultSet:
             self._closed = True
             self._active.clear()
             self._answered.clear()
+            self._publishers_seen.clear()
             watch, self._watch = self._watch, None
         if watch is not None:
             watch.stop()

@@ -95,6 +95,11 @@ class GraphView:
                  "type": i.topic_type, "gid": bytes(i.endpoint_gid).hex()}
                 for i in infos if not i.node_name.startswith("_faultplane")]
 
+    def publisher_count(self, topic: str) -> int:
+        """How many publishers of ``topic`` the graph lists, faultplane's own included
+        (no endpoint objects built: a fraction of :meth:`publishers`' cost)."""
+        return int(self._node.count_publishers(topic))
+
     def subscriptions(self, topic: str) -> list[dict[str, Any]]:
         infos = self._node.get_subscriptions_info_by_topic(topic)
         return [{"node": fully_qualified(i.node_name, i.node_namespace),

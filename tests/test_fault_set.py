@@ -6,6 +6,7 @@ is not a thread here: the test calls ``check_placement`` itself.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,7 +17,12 @@ from faultplane.control import AgentInfo, CommandResult
 from faultplane.errors import BarrierTimeout, FaultInstallError
 from faultplane.events import Event
 from faultplane.fault_set import FaultSet
-from faultplane.faults.placement import LOST_AGENT_GRACE_S, covering_agents, placement_for
+from faultplane.faults.placement import (
+    LOST_AGENT_GRACE_S,
+    covered_by_count,
+    covering_agents,
+    placement_for,
+)
 from faultplane_agent import protocol
 
 TOPIC = "/chatter"
@@ -99,9 +105,14 @@ def silent_install(kind: str, body: dict[str, Any]) -> dict[str, Any] | None:
 @dataclass
 class FakeGraph:
     by_topic: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    endpoint_reads: list[str] = field(default_factory=list)  # publishers() calls, by topic
 
     def publishers(self, topic: str) -> list[dict[str, Any]]:
+        self.endpoint_reads.append(topic)
         return list(self.by_topic.get(topic, []))
+
+    def publisher_count(self, topic: str) -> int:
+        return len(self.by_topic.get(topic, []))
 
 
 class FakeWatch:
@@ -170,6 +181,19 @@ def test_placement_ignores_an_agents_publishers_on_other_topics() -> None:
 
 def test_placement_without_graph_publishers_is_publisher() -> None:
     assert placement_for(TOPIC, [], []) == "publisher"
+
+
+def test_covered_by_count_needs_the_announced_count_and_every_announced_one_listed() -> None:
+    agents = [agent("1-a", "/talker", "/talker"), agent("2-b", "/other", topic="/other")]
+    listed = {"/talker": 2}
+    assert covered_by_count(TOPIC, 2, listed, agents)
+    assert not covered_by_count(TOPIC, 3, listed, agents), "a publisher without an agent"
+    assert not covered_by_count(TOPIC, 1, listed, agents), "one fewer in the graph"
+    # As many as announced, but one announced was never listed (another host, not
+    # discovered yet): the second one counted may be a publisher without an agent.
+    assert not covered_by_count(TOPIC, 2, {"/talker": 1, "/bare": 1}, agents)
+    assert not covered_by_count(TOPIC, 2, {}, agents)
+    assert covered_by_count(TOPIC, 0, {}, [])
 
 
 def test_recently_lost_agents_still_cover_their_publishers() -> None:
@@ -292,6 +316,41 @@ def test_a_bare_publisher_moves_the_fault_with_a_newer_generation(rig: Rig) -> N
     # Its removal carries the generation of the move.
     rig.faults.remove(fault)
     assert rig.control.of_kind(protocol.CMD_REMOVE)[-1].body["generation"] == 1
+
+
+def test_the_graph_is_asked_for_publishers_only_when_the_counts_change(rig: Rig) -> None:
+    # Once the graph listed every announced publisher, the same count needs no endpoint
+    # read (rclpy builds an object with its QoS per publisher, most of an entry).
+    rig.control.connected = [agent("1-a", "/talker"), agent("2-b")]
+    fault = spec()
+    rig.faults.install(fault)
+    assert fault.placement == "publisher" and rig.graph.endpoint_reads == [TOPIC]
+    rig.faults.check_placement()
+    rig.faults.remove(fault)
+    rig.faults.install(spec("f2"))
+    assert rig.graph.endpoint_reads == [TOPIC], "the count did not change"
+    # One publisher more than announced: the graph is asked who it is, and it moves.
+    rig.graph.by_topic[TOPIC].append(publisher("/bare"))
+    rig.faults.check_placement()
+    assert rig.graph.endpoint_reads == [TOPIC, TOPIC]
+    assert rig.faults.active()[0].placement == "subscriber"
+
+
+def test_a_bare_publisher_in_the_place_of_a_lost_agents_is_not_covered_by_count(
+        rig: Rig) -> None:
+    # The count is the same as at the last read, but the agent that announced the
+    # publisher then is lost (still covering for a moment) and its publisher gone from
+    # the graph: the publisher counted now is one without an agent.
+    rig.control.connected = [agent("1-a", "/talker"), agent("2-b")]
+    rig.faults.install(spec())
+    rig.faults.remove(rig.faults.active()[0])
+    lost = rig.control.connected.pop(0)
+    lost.lost_at = time.monotonic()
+    rig.control.lost = {lost.agent_id: lost}
+    rig.graph.by_topic[TOPIC] = [publisher("/bare")]
+    fault = spec("f2")
+    rig.faults.install(fault)
+    assert fault.placement == "subscriber"
 
 
 def test_a_graph_listing_no_publisher_moves_nothing(rig: Rig) -> None:

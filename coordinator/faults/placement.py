@@ -6,6 +6,9 @@ every subscriber sees the same degraded stream, agent or not. Otherwise they sit
 agent-equipped subscription and covered publishers pass through, so each message is still
 faulted exactly once (drop decisions are keyed on what every subscriber sees alike).
 
+The decision first compares counts (:func:`covered_by_count`) and asks the graph for the
+topic's publishers only when they differ.
+
 ``PlacementWatch`` re-decides while faults are open (every ``PERIOD_S``, through the
 fault set's ``check_placement``): a publisher without an agent that appears mid-block
 moves the topic's faults to the subscriptions. The window: messages of such a publisher
@@ -33,6 +36,16 @@ PERIOD_S = 0.1
 LOST_AGENT_GRACE_S = 3.0
 
 
+def announced_publishers(topic: str, agents: Iterable[AgentInfo]) -> Counter[str]:
+    """How many publishers of ``topic`` the ``agents`` announce, per node."""
+    announced: Counter[str] = Counter()
+    for agent in agents:
+        for pub in agent.publishers:
+            if pub.get("topic") == topic:
+                announced[pub["node"]] += 1
+    return announced
+
+
 def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
                   agents: Iterable[AgentInfo]) -> str:
     """``publisher`` when every graph publisher of ``topic`` has an agent, else ``subscriber``.
@@ -41,13 +54,27 @@ def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
     ``agents``: those whose publishers count as covered (see :func:`covering_agents`).
     """
     graph = Counter(p["node"] for p in graph_publishers)
-    announced: Counter[str] = Counter()
-    for agent in agents:
-        for pub in agent.publishers:
-            if pub.get("topic") == topic:
-                announced[pub["node"]] += 1
+    announced = announced_publishers(topic, agents)
     uncovered = [node for node, count in graph.items() if announced[node] < count]
     return "subscriber" if uncovered else "publisher"
+
+
+def covered_by_count(topic: str, graph_count: int, seen: Mapping[str, int],
+                     agents: Iterable[AgentInfo]) -> bool:
+    """True when :func:`placement_for` is ``publisher`` without asking the graph who each
+    publisher is (rclpy builds an endpoint object with its QoS for each, about 70 µs on a
+    loaded machine: most of an entry at 16 agents).
+
+    ``graph_count``: how many publishers of ``topic`` the graph counts now; ``seen``:
+    how many it listed per node at its last full read. Covered when the graph counts as
+    many as the agents announce and every announced one was listed (an agent's publisher
+    on a host the graph does not see, or not discovered yet, is not): the graph has no
+    other. Otherwise (a publisher without an agent, a count that changed) the caller
+    asks the graph and keeps its answer as the new ``seen``.
+    """
+    announced = announced_publishers(topic, agents)
+    return (graph_count == sum(announced.values())
+            and all(seen.get(node, 0) >= count for node, count in announced.items()))
 
 
 def service_placement_for(service: str, graph_servers: Iterable[Mapping[str, Any]],

@@ -439,3 +439,22 @@ def test_placement_moves_when_a_publisher_without_agent_appears(
         assert after_move == [], "intruder messages published after the move got through"
     assert any(e.get("event") == "fault_moved" and e.get("placement") == "subscriber"
                for e in handle.events)
+
+
+def test_a_publisher_without_agent_that_appears_between_blocks_is_faulted_at_the_next(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    # The placement asks the graph who the topic's publishers are only when their count
+    # is not what it saw before (fault_set.py, covered_by_count): the first block reads
+    # them, the second must still notice the bare publisher that came between.
+    graph = Graph(faultplane, tmp_path, listeners=1, count=100000, rate=100)
+    graph.start_file.touch()
+    with drop_messages("/chatter", 1.0) as first:
+        assert first.placement == "publisher"
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
+                      "intruder", "--prefix", "x"], agent=False)
+    wait_until(lambda: len(faultplane.graph.publishers("/chatter")) >= 2, 30,
+               "the bare publisher on the graph")
+    with drop_messages("/chatter", 1.0) as second:
+        assert second.placement == "subscriber"
+        wait_until(lambda: second.read_counters().dropped >= 20, 30,
+                   "20 drops at the subscriber")
