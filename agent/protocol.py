@@ -6,9 +6,9 @@ space, the signed envelope every message travels in, and the fault description.
 
 Everything on the wire is JSON inside a signed envelope::
 
-    {"env": {"v": 2, "sid": ..., "id": ..., "ts": ..., "kind": ..., "body": {...},
+    {"env": {"v": 3, "sid": ..., "id": ..., "ts": ..., "kind": ..., "body": {...},
              "to": [agent ids], "re": "<id of the message answered>"},
-     "sig": hex(HMAC-SHA256(secret, canonical_json(env)))}
+     "sig": hex(keyed BLAKE2b-256 of canonical_json(env), key secret)}
 
 ``to`` (commands) names the agents a command is for, ``re`` (replies) the message a
 reply answers: a command captured on the wire is refused by every agent it did not name
@@ -39,7 +39,8 @@ except ImportError:  # an interpreter without it gets no agent (the bootstrap sa
     orjson = None  # type: ignore[assignment]
 
 # 2: commands name their recipients (``to``), replies the message they answer (``re``).
-PROTOCOL_VERSION = 2
+# 3: signatures are keyed BLAKE2b-256 instead of HMAC-SHA256.
+PROTOCOL_VERSION = 3
 
 # Environment handed to a child: the agent does nothing unless ENV_SESSION and
 # ENV_ENDPOINT are both set.
@@ -208,9 +209,19 @@ def _canonical(obj: Any) -> bytes:
     return orjson.dumps(obj, option=orjson.OPT_SORT_KEYS)
 
 
-def _mac(secret: bytes, data: bytes) -> str:
-    # hmac.digest: the one-shot C path, a fifth of hmac.new(...).hexdigest()'s cost.
-    return hmac.digest(secret, data, "sha256").hex()
+def _mac_digest(secret: bytes, data: bytes) -> bytes:
+    # Keyed BLAKE2b (RFC 7693: its keyed mode is a MAC; CPython's own C, no OpenSSL): an
+    # agent verifies each command moments after waking up, when HMAC-SHA256 through
+    # OpenSSL costs about 100 µs of cold CPU and this about 30 (docs/performance.md, 4.).
+    # Its key is at most 64 bytes: a longer secret is hashed to one.
+    key = secret if len(secret) <= 64 else hashlib.blake2b(secret).digest()
+    return hashlib.blake2b(data, key=key, digest_size=32).digest()
+
+
+def mac(secret: bytes, data: bytes) -> str:
+    """The signature of ``data`` under ``secret`` (hex keyed BLAKE2b-256), as envelopes
+    carry it in ``sig``."""
+    return _mac_digest(secret, data).hex()
 
 
 def _loads(payload: bytes) -> Any:
@@ -282,7 +293,7 @@ def sign(secret: bytes, session_id: str, kind: str, body: dict[str, Any],
         env["to"] = sorted(to)
     if re is not None:
         env["re"] = re
-    return _canonical({"env": env, "sig": _mac(secret, _canonical(env))})
+    return _canonical({"env": env, "sig": mac(secret, _canonical(env))})
 
 
 def verify(secret: bytes, session_id: str, payload: bytes, *,
@@ -305,11 +316,13 @@ def verify(secret: bytes, session_id: str, payload: bytes, *,
         raise ProtocolError(f"malformed message: {exc}") from None
     if not isinstance(env, dict) or not isinstance(sig, str):
         raise ProtocolError("malformed message: envelope or signature of wrong type")
-    if not hmac.compare_digest(_mac(secret, _canonical(env)), sig):
+    # Before the signature (a refusal trusts nothing): a party of another faultplane
+    # version signs differently, and is told so rather than "bad signature".
+    if env.get("v") != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}")
+    if not hmac.compare_digest(mac(secret, _canonical(env)), sig):
         raise ProtocolError("bad signature")
     msg_id = str(env.get("id", ""))  # genuine from here on: refusals may name it
-    if env.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}", msg_id)
     if env.get("sid") != session_id:
         raise ProtocolError(f"message for another session {env.get('sid')!r}", msg_id)
     ts = float(env.get("ts", 0.0))
@@ -339,15 +352,15 @@ def verify(secret: bytes, session_id: str, payload: bytes, *,
 
 # A binary message (a tapped ROS message: raw CDR that JSON would bloat), signed too:
 # magic, 4-byte big-endian header length, canonical JSON header (with the session id),
-# the data, then HMAC-SHA256(secret, everything before it).
-FRAME_MAGIC = b"FPF1"
+# the data, then the keyed BLAKE2b-256 of everything before it (:func:`mac`'s, raw).
+FRAME_MAGIC = b"FPF2"  # 2: keyed BLAKE2b-256 (1: HMAC-SHA256)
 
 
 def sign_frame(secret: bytes, session_id: str, header: dict[str, Any], data: bytes) -> bytes:
     """Serialise and sign a binary frame for ``session_id``."""
     head = _canonical(dict(header, sid=session_id))
     body = b"".join((FRAME_MAGIC, len(head).to_bytes(4, "big"), head, data))
-    return body + hmac.new(secret, body, hashlib.sha256).digest()
+    return body + _mac_digest(secret, body)
 
 
 def verify_frame(secret: bytes, session_id: str, payload: bytes) -> tuple[dict[str, Any], bytes]:
@@ -355,7 +368,7 @@ def verify_frame(secret: bytes, session_id: str, payload: bytes) -> tuple[dict[s
     if len(payload) < 40 or payload[:4] != FRAME_MAGIC:
         raise ProtocolError("malformed frame")
     body, sig = payload[:-32], payload[-32:]
-    if not hmac.compare_digest(hmac.new(secret, body, hashlib.sha256).digest(), sig):
+    if not hmac.compare_digest(_mac_digest(secret, body), sig):
         raise ProtocolError("bad frame signature")
     size = int.from_bytes(body[4:8], "big")
     try:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import time
 
@@ -27,6 +29,31 @@ def test_tampered_messages_are_refused(mangle, reason) -> None:  # type: ignore[
     payload = protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {"x": 1})
     with pytest.raises(protocol.ProtocolError, match=reason):
         protocol.verify(SECRET, "s1", mangle(payload))
+
+
+def test_signatures_are_keyed_blake2b_of_the_canonical_envelope() -> None:
+    # Not HMAC-SHA256: an agent verifies a command moments after waking up, where
+    # OpenSSL's HMAC costs about three times as much CPU (docs/performance.md, 4.).
+    outer = json.loads(protocol.sign(SECRET, "s1", protocol.CMD_INSTALL, {"x": 1}))
+    canonical = json.dumps(outer["env"], sort_keys=True, separators=(",", ":")).encode()
+    assert outer["sig"] == hashlib.blake2b(canonical, key=SECRET, digest_size=32).hexdigest()
+    frame = protocol.sign_frame(SECRET, "s1", {"n": 1}, b"data")
+    assert frame[-32:] == hashlib.blake2b(frame[:-32], key=SECRET, digest_size=32).digest()
+    long_secret = b"s" * 100  # beyond BLAKE2b's 64-byte key: hashed to one
+    payload = protocol.sign(long_secret, "s1", protocol.CMD_INSTALL, {"x": 1})
+    assert protocol.verify(long_secret, "s1", payload).body == {"x": 1}
+
+
+def test_another_protocol_version_is_named_before_its_signature_is_checked() -> None:
+    # A party of another faultplane version (version 2 signed with HMAC-SHA256) is told
+    # why, not "bad signature".
+    env = {"v": 2, "sid": "s1", "id": "m1", "ts": time.time(), "kind": "install",
+           "body": {}}
+    canonical = json.dumps(env, sort_keys=True, separators=(",", ":")).encode()
+    sig = hmac.new(SECRET, canonical, hashlib.sha256).hexdigest()
+    payload = json.dumps({"env": env, "sig": sig}).encode()
+    with pytest.raises(protocol.ProtocolError, match="unsupported protocol version 2"):
+        protocol.verify(SECRET, "s1", payload)
 
 
 def test_other_secret_other_session_stale_and_replay_are_refused() -> None:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import hashlib
-import hmac
 import json
 import logging
 import os
@@ -61,7 +59,7 @@ def pickle_bomb(path: Path) -> str:
 def _sign_raw(secret: bytes, env: dict[str, Any]) -> bytes:
     """Sign an arbitrary envelope (e.g. one with another protocol version)."""
     canonical = json.dumps(env, sort_keys=True, separators=(",", ":")).encode()
-    sig = hmac.new(secret, canonical, hashlib.sha256).hexdigest()
+    sig = protocol.mac(secret, canonical)
     return json.dumps({"env": env, "sig": sig}).encode()
 
 
