@@ -1070,6 +1070,9 @@ def test_placement_move_racing_a_block_exit_leaves_nothing_behind(
         return "subscriber"
 
     monkeypatch.setattr(fault_set, "placement_for", slow_decision)
+    # The decision reads the graph's publishers (and calls placement_for) only when the
+    # counts disagree (covered_by_count): make them disagree for the racing watch.
+    monkeypatch.setattr(fault_set, "covered_by_count", lambda *args: False)
     racer = threading.Thread(target=faultplane.fault_set.check_placement, name="racing-watch")
     racer.start()
     try:
