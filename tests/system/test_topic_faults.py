@@ -417,14 +417,25 @@ class _nested:
             block.__exit__(None, None, None)
 
 
+def running_graph(coord: Coordinator, tmp: Path) -> Graph:
+    """An equipped talker publishing (endlessly, 100 Hz) to one listener."""
+    graph = Graph(coord, tmp, listeners=1, count=100000, rate=100)
+    graph.start_file.touch()
+    return graph
+
+
+def spawn_intruder(coord: Coordinator) -> None:
+    """A talker without an agent on /chatter (prefix ``x``, stamped)."""
+    coord.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name", "intruder",
+                 "--prefix", "x", "--stamp"], agent=False)
+
+
 def test_placement_moves_when_a_publisher_without_agent_appears(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    graph = Graph(faultplane, tmp_path, listeners=1, count=100000, rate=100)
-    graph.start_file.touch()
+    graph = running_graph(faultplane, tmp_path)
     with drop_messages("/chatter", 1.0) as handle:
         assert handle.placement == "publisher"
-        faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
-                          "intruder", "--prefix", "x", "--stamp"], agent=False)
+        spawn_intruder(faultplane)
         # fault_moved comes after the subscribers acknowledged the move (placement, before).
         moved = wait_until(
             lambda: next((e for e in handle.events if e.get("event") == "fault_moved"), None),
@@ -446,12 +457,10 @@ def test_a_publisher_without_agent_that_appears_between_blocks_is_faulted_at_the
     # The placement asks the graph who the topic's publishers are only when their count
     # is not what it saw before (fault_set.py, covered_by_count): the first block reads
     # them, the second must still notice the bare publisher that came between.
-    graph = Graph(faultplane, tmp_path, listeners=1, count=100000, rate=100)
-    graph.start_file.touch()
+    running_graph(faultplane, tmp_path)
     with drop_messages("/chatter", 1.0) as first:
         assert first.placement == "publisher"
-    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
-                      "intruder", "--prefix", "x"], agent=False)
+    spawn_intruder(faultplane)
     wait_until(lambda: len(faultplane.graph.publishers("/chatter")) >= 2, 30,
                "the bare publisher on the graph")
     with drop_messages("/chatter", 1.0) as second:
