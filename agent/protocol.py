@@ -316,11 +316,13 @@ def verify(secret: bytes, session_id: str, payload: bytes, *,
         raise ProtocolError(f"malformed message: {exc}") from None
     if not isinstance(env, dict) or not isinstance(sig, str):
         raise ProtocolError("malformed message: envelope or signature of wrong type")
-    # Before the signature (a refusal trusts nothing): a party of another faultplane
-    # version signs differently, and is told so rather than "bad signature".
+    signed = hmac.compare_digest(mac(secret, _canonical(env)), sig)
+    # Before "bad signature": a party of another faultplane version may sign differently,
+    # and is told why. The refusal names the message only if its signature holds.
     if env.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}")
-    if not hmac.compare_digest(mac(secret, _canonical(env)), sig):
+        raise ProtocolError(f"unsupported protocol version {env.get('v')!r}",
+                            str(env.get("id", "")) if signed else None)
+    if not signed:
         raise ProtocolError("bad signature")
     msg_id = str(env.get("id", ""))  # genuine from here on: refusals may name it
     if env.get("sid") != session_id:

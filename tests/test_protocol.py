@@ -52,8 +52,15 @@ def test_another_protocol_version_is_named_before_its_signature_is_checked() -> 
     canonical = json.dumps(env, sort_keys=True, separators=(",", ":")).encode()
     sig = hmac.new(SECRET, canonical, hashlib.sha256).hexdigest()
     payload = json.dumps({"env": env, "sig": sig}).encode()
-    with pytest.raises(protocol.ProtocolError, match="unsupported protocol version 2"):
+    with pytest.raises(protocol.ProtocolError, match="unsupported protocol version 2") as info:
         protocol.verify(SECRET, "s1", payload)
+    assert info.value.msg_id is None, "its signature does not hold: nothing to name"
+    # Signed as this version signs, another version's refusal names the message.
+    sig = protocol.mac(SECRET, canonical)
+    payload = json.dumps({"env": env, "sig": sig}).encode()
+    with pytest.raises(protocol.ProtocolError, match="unsupported protocol version") as info:
+        protocol.verify(SECRET, "s1", payload)
+    assert info.value.msg_id == "m1"
 
 
 def test_other_secret_other_session_stale_and_replay_are_refused() -> None:
