@@ -273,8 +273,9 @@ COORDINATOR_PROCESS = textwrap.dedent("""
 """)
 
 
+@pytest.mark.parametrize("publisher", ["c", "rclpy"])
 def test_a_coordinator_sigkill_reverts_the_native_processes_faults(
-        build_dir: Path, tmp_path: Path) -> None:
+        build_dir: Path, tmp_path: Path, publisher: str) -> None:
     run_dir, logs, out = tmp_path / "run", tmp_path / "logs", tmp_path / "heard.txt"
     logs.mkdir()
     script = tmp_path / "coordinator_process.py"
@@ -287,8 +288,10 @@ def test_a_coordinator_sigkill_reverts_the_native_processes_faults(
         listener_env = {k: v for k, v in env.items() if k != native.ENV_SOCKET}
         detached.popen([c_node("listener", build_dir), "listener", "/chatter", str(out)],
                        "listener", listener_env)  # on the shim, outside the run's control
-        talker = detached.popen([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
-                                 "1"], "talker", env)
+        argv = ([c_node("talker", build_dir), "talker", "/chatter", "0", "5", "1"]
+                if publisher == "c" else  # an rclpy node on the shim, without an agent
+                [PYTHON, node_script("talker.py"), "--rate", "200", "--wait-subscribers", "1"])
+        talker = detached.popen(argv, "talker", env)
         wait_until((run_dir / "dropping").exists, 60, "the drop to hold 50 messages back")
         before = [int(h) for h in received(out)]
         killed_ns = time.time_ns()
@@ -385,53 +388,75 @@ def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
 
 def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    c_out, py_out = tmp_path / "c.txt", tmp_path / "py.txt"
+    c_out, py_out, shim_py_out = tmp_path / "c.txt", tmp_path / "py.txt", tmp_path / "sp.txt"
     faultplane.spawn([c_node("listener", build_dir), "c_listener", "/chatter", str(c_out)],
                      native=True)
     faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(py_out)])
-    faultplane.wait_for(["/c_listener", "/listener"])
+    # An rclpy subscriber on the shim, without a Python agent: the shim drops for it.
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--name", "shim_listener",
+                      "--out", str(shim_py_out)], native=True)
+    faultplane.wait_for(["/c_listener", "/listener", "/shim_listener"])
     # A publisher outside faultplane: the drop is placed at every subscriber with an agent.
     faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
-                      "--wait-subscribers", "2"], agent=False)
+                      "--wait-subscribers", "3"], agent=False)
     faultplane.wait_for_graph(["/talker"])
     wait_until(lambda: faultplane.graph.publishers("/chatter"), 30,
                "the outside talker's publisher on the graph")
+    outs = (py_out, c_out, shim_py_out)
     with drop_messages("/chatter", 0.5, seed=3) as fault:
         assert fault.placement == "subscriber"
         # Messages published before the installation pass: look well after it.
-        first = max((int(h) for out in (py_out, c_out) for h in received(out)), default=0) + 20
+        first = max((int(h) for out in outs for h in received(out)), default=0) + 20
         last = first + 100
-        for out in (py_out, c_out):
+        for out in outs:
             heard_past(out, last)
         counters = fault.read_counters()
-    in_c = [h for h in map(int, received(c_out)) if first <= h <= last]
-    in_py = [h for h in map(int, received(py_out)) if first <= h <= last]
+    in_c, in_py, in_shim_py = ([h for h in map(int, received(out)) if first <= h <= last]
+                               for out in (c_out, py_out, shim_py_out))
     assert in_c == in_py, "the C and the Python subscriber saw different streams"
+    assert in_shim_py == in_py, "the rclpy subscriber on the shim saw a different stream"
     assert 20 < len(in_c) < 81, f"{len(in_c)} of 101 survived a drop of 0.5"
     native_counts = [c for pid, c in counters.per_process.items()
                      if pid != faultplane.children()[-1].pid and c["seen"]]
-    assert len(native_counts) == 2, counters.per_process  # both subscriber processes
+    assert len(native_counts) == 3, counters.per_process  # every subscriber process
 
 
+@pytest.mark.parametrize("publisher", ["c", "rclpy"])
 def test_kill_node_and_pause_node_find_a_native_process_through_its_agent(
-        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
     out = tmp_path / "heard.txt"
     faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
-    talker = faultplane.spawn([c_node("talker", build_dir), "c_talker", "/chatter", "0", "5",
-                               "1"], native=True, respawn=True, respawn_delay=0.2)
-    wait_for_publisher(faultplane, "/c_talker", "/chatter")
-    wait_until(lambda: received(out), 30, "the C talker's messages")
-    with pause_node("/c_talker") as paused:
+    argv = ([c_node("talker", build_dir), "n_talker", "/chatter", "0", "5", "1", "stamp"]
+            if publisher == "c" else
+            [PYTHON, node_script("talker.py"), "--name", "n_talker", "--rate", "200",
+             "--stamp", "--wait-subscribers", "1"])
+    talker = faultplane.spawn(argv, native=True, respawn=True, respawn_delay=0.2)
+    wait_for_publisher(faultplane, "/n_talker", "/chatter")
+    wait_until(lambda: received(out), 30, "the native talker's messages")
+    assert maps_the_shim(talker.pid)
+    with pause_node("/n_talker") as paused:
         assert paused.pid == talker.pid and paused.source == "agent"
+        assert psutil.Process(talker.pid).status() == psutil.STATUS_STOPPED
         with drop_messages("/chatter", 1.0):  # opened while it is paused: installed after
             pass
+        still_paused_at = time.time()  # the exit's SIGCONT comes after this
+    assert paused.paused_at is not None
+    heard_before_resume = len(received(out))
+    wait_until(lambda: len(received(out)) > heard_before_resume + 10, 30,
+               "the same talker's messages after the resume")
+    stamps_s = [int(data.split(":")[1]) / 1e9 for data in received(out)]
+    during = [t for t in stamps_s if paused.paused_at < t < still_paused_at]
+    assert during == [], f"{len(during)} message(s) published during the pause"
     first_pid = talker.pid
-    with kill_node("/c_talker", expect_respawn=True) as killed:
+    with kill_node("/n_talker", expect_respawn=True) as killed:
         assert killed.pid == first_pid and killed.source == "agent"
-    assert killed.returncode == -signal.SIGTERM and killed.respawned
-    wait_for_publisher(faultplane, "/c_talker", "/chatter")
-    (agent,) = [a for a in faultplane.agents() if "/c_talker" in a.nodes]
+    # rclpy handles SIGTERM and exits 0; the C talker does not handle it.
+    assert killed.returncode == (-signal.SIGTERM if publisher == "c" else 0)
+    assert killed.respawned
+    wait_for_publisher(faultplane, "/n_talker", "/chatter")
+    (agent,) = [a for a in faultplane.agents() if "/n_talker" in a.nodes]
     assert agent.pid == killed.respawned_pid != first_pid
+    assert maps_the_shim(agent.pid)
 
 
 # Records each LaserScan as "<header.frame_id> <receive ns> <ranges> <first range>".
