@@ -10,10 +10,29 @@ processes started alternately (ABAB):
   numbering and the drop decision, without the middleware's write (an upper bound of
   the decision's cost).
 
+Then, in the same run:
+
+- delay lateness at 1 kHz: a C talker on the shim publishes a stamped String every
+  1 ms under ``delay_messages(ms=100)`` (the shim's scheduler thread), a C listener on
+  the shim records the arrivals; lateness is the arrival minus (stamp + 100 ms), so it
+  includes the DDS delivery on loopback (an upper bound on the scheduler's), raw and net
+  of the machine's stalls (``nodes/stall_probe.py``, as ``bench_delay.py``);
+- activation on a mixed graph: the entry/exit barrier of ``drop_messages`` on 8 Python
+  agents and 8 native processes (C talkers on the shim) against 16 Python agents
+  (``bench_activation.py``'s measurement), in one run: the ratio of the medians;
+- Python nodes on the shim against the Python hook: ``nodes/publish_probe.py`` (String,
+  no subscriber) in an rclpy process on the shim without an agent (the shim numbers and
+  decides) and in one with the agent (its hook), ABAB, idle and under a drop of 1.0 on
+  the probe's topic; a plain rclpy process (neither) is the baseline.
+
 Targets: idle cost at most 1 % of a bare publish; the drop decision at most 0.3 µs,
 read off as the whole drop path (rcl's checks, the numbering, the decision: an upper
 bound on the decision). The probe exits inside the drop block: the block reports its
-agent lost, as it should.
+agent lost, as it should. Delay p99 lateness at 1 kHz, net of the machine's stalls, at
+most 1 ms; the mixed graph within the bounds of 16 Python agents: its entry and exit
+medians at most those of 16 Python agents in the same run (ratio ≤ 1), and section 4's
+bounds (5 ms median, 20 ms p99). ``--sections publish,delay,python,activation`` runs
+some of them.
 """
 
 from __future__ import annotations
@@ -24,15 +43,23 @@ import os
 import statistics
 import subprocess
 import tempfile
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-from graphs import wait_until
-from report import Report
+from bench_activation import TOPIC as ACTIVATION_TOPIC
+from bench_activation import EchoPeer, Step, measure
+from bench_delay import StallProbe, overlap
+from graphs import PYTHON, ROOT, bench_node, spawn_idle_nodes, wait_for_agents, wait_until
+from report import Report, summarize
 
-from faultplane import Coordinator, drop_messages
+from faultplane import ChildProcess, Coordinator, delay_messages, drop_messages
 from faultplane_agent import native
 
 BENCH = Path(__file__).resolve().parent
+C_NODES = ROOT / "native" / "nodes"
+DELAY_MS = 100
 
 
 def bare_environment(coord: Coordinator) -> dict[str, str]:
@@ -62,13 +89,199 @@ def probe(argv: list[str], env: dict[str, str]) -> list[float]:
     return figures(done.stdout)
 
 
+def stop(child: ChildProcess) -> None:
+    """End one child of the run (SIGTERM, then wait for it)."""
+    child.process.terminate()
+    child.wait(30)
+
+
+def announced(coord: Coordinator, topic: str, count: int = 1) -> bool:
+    return sum(p["topic"] == topic for a in coord.agents() for p in a.publishers) >= count
+
+
+def delay_lateness(coord: Coordinator, tmp: Path, seconds: float) -> dict[str, Any]:
+    """A C talker on the shim at 1 kHz under a 100 ms delay, a C listener on the shim:
+    lateness (ms) of each arrival past its stamp + 100 ms, raw and net of stalls."""
+    talker = str(native.compile_c_node(C_NODES / "talker.c", tmp / "talker"))
+    listener = str(native.compile_c_node(C_NODES / "listener.c", tmp / "listener"))
+    topic, out = "/bench_native_delay", tmp / "delayed.txt"
+    sink = coord.spawn([listener, "delay_listener", topic, str(out)], native=True,
+                       agent=False)
+    source = coord.spawn([talker, "delay_talker", topic, "0", "1", "1", "stamp"],
+                         native=True)
+    coord.wait_for(["/delay_talker"], 60)
+    wait_until(lambda: announced(coord, topic), 60, "the delayed talker's publisher")
+    wait_until(lambda: out.exists() and len(out.read_text().splitlines()) > 100, 60,
+               "the listener's first (undelayed) messages")
+    stall_probe = StallProbe(str(tmp))
+    with delay_messages(topic, DELAY_MS) as fault:
+        installed = time.time()
+        time.sleep(seconds + DELAY_MS / 1000)  # a paced window of delayed messages
+        removing = time.time()
+        counters = fault.read_counters()
+    machine = stall_probe.finish()
+    stop(source)
+    stop(sink)
+    realtime_minus_monotonic = time.time() - time.monotonic()
+    raw, net = [], []
+    for line in out.read_text().splitlines():
+        data, received_ns = line.split()
+        stamp_s = int(data.split(":")[1]) / 1e9
+        # Published after the install's barrier returned, due before its removal began.
+        if not installed + 0.05 < stamp_s < removing - DELAY_MS / 1000 - 0.05:
+            continue
+        late_ms = (int(received_ns) / 1e9 - stamp_s) * 1000 - DELAY_MS
+        due = stamp_s + DELAY_MS / 1000 - realtime_minus_monotonic
+        raw.append(late_ms)
+        stalled_ms = overlap(machine["stalls"], due, due + max(late_ms, 0) / 1000) * 1000
+        net.append(max(0.0, late_ms - stalled_ms))
+    if len(raw) < seconds * 500:
+        raise RuntimeError(f"only {len(raw)} delayed messages in {seconds} s at 1 kHz")
+    return {"raw_ms": raw, "net_ms": net, "rate_hz": len(raw) / (removing - installed - 0.2
+                                                                 - DELAY_MS / 1000),
+            "delayed": counters.delayed, "stalls": len(machine["stalls"]),
+            "overshoot_ms": machine["overshoot_ms"]}
+
+
+def activation(echo: EchoPeer, python: int, natives: int, reps: int, tmp: Path) -> Step:
+    """The barrier of ``drop_messages`` on ``python`` idle Python agents and ``natives``
+    C talkers on the shim, each with a publisher on the topic (bench_activation's)."""
+    talker = str(native.compile_c_node(C_NODES / "talker.c", tmp / "talker"))
+    step = Step(python + natives)
+    with Coordinator(in_process_agent=False) as coord:
+        spawn_idle_nodes(coord, python, topic=ACTIVATION_TOPIC)
+        for i in range(natives):
+            coord.spawn([talker, f"native{i}", ACTIVATION_TOPIC, "0", "1000"], native=True)
+        names = [f"/idle{i}" for i in range(python)] + [f"/native{i}" for i in range(natives)]
+        wait_for_agents(coord, names, ACTIVATION_TOPIC, 120 + 5 * step.agents)
+        time.sleep(2)  # past the discovery burst of the new processes
+        measure(coord, echo, step, reps)
+    return step
+
+
+def python_publish(coord: Coordinator, tmp: Path, mode: str, drop: bool, blocks: int,
+                   scale: float, run: int) -> float:
+    """Median µs per publish of a small String (no subscriber) in an rclpy process:
+    ``plain`` (neither agent nor shim), ``hook`` (the agent's hook) or ``shim`` (on
+    rmw_faultplane without an agent); with ``drop``, under a drop of 1.0 on its topic."""
+    prefix, out, start = f"/pyprobe{run}", tmp / f"pyprobe{run}.json", tmp / f"start{run}"
+    argv = [PYTHON, bench_node("publish_probe.py"), "--out", str(out), "--blocks",
+            str(blocks), "--scale", str(scale), "--configs", "string_alone", "--prefix",
+            prefix, "--start-file", str(start)]
+    child = coord.spawn(argv, name=f"pyprobe-{mode}", agent=mode != "plain",
+                        native=mode == "shim")
+    topic = f"{prefix}/string_alone"
+    if drop:
+        coord.wait_for(["/publish_probe"], 60)
+        wait_until(lambda: announced(coord, topic), 60, f"the {mode} probe's publisher")
+        with drop_messages(topic, 1.0):
+            start.write_text("1")
+            code = child.wait(300)
+    else:
+        start.write_text("1")
+        code = child.wait(300)
+    if code != 0:
+        raise RuntimeError(f"publish_probe ({mode}) exited {code}: {child.log_tail(20)}")
+    timed = json.loads(out.read_text())["results"]["string_alone"]
+    return statistics.median(timed["hooked" if mode == "hook" else "bare"])
+
+
+def report_delay(report: Report, quick: bool) -> None:
+    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
+        result = delay_lateness(coord, Path(tmp), 3.0 if quick else 20.0)
+    raw, net = summarize(result.pop("raw_ms")), summarize(result.pop("net_ms"))
+    report.table(f"delay {DELAY_MS} ms in a native process at 1 kHz: lateness (ms, arrival "
+                 "- stamp - delay; includes the DDS delivery on loopback)",
+                 ["", "n", "p50", "p99", "max"],
+                 [["raw", raw["n"], raw["p50"], raw["p99"], raw["max"]],
+                  ["net of the machine's stalls", net["n"], net["p50"], net["p99"],
+                   net["max"]]])
+    report.note(f"delay: {result['rate_hz']:.0f} Hz published, {result['stalls']} machine "
+                f"stalls over 2 ms during the run")
+    report.data.update(delay=result | {"raw_ms": raw, "net_ms": net})
+    report.target("native delay p99 lateness at 1 kHz, net of stalls", net["p99"], 1.0, "ms")
+
+
+def report_activation(report: Report, quick: bool) -> None:
+    reps = 20 if quick else 60
+    echo = EchoPeer()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            mixed = activation(echo, 8, 8, reps, Path(tmp))
+            python = activation(echo, 16, 0, reps, Path(tmp))
+    finally:
+        echo.close()
+    rows = []
+    for label, step in (("8 Python + 8 native", mixed), ("16 Python", python)):
+        en, ex = summarize(step.entry_ms), summarize(step.exit_ms)
+        rows.append([label, en["n"], en["p50"], en["p99"], ex["p50"], ex["p99"]])
+        report.data.setdefault("activation", {})[label] = {"entry_ms": en, "exit_ms": ex}
+    report.table("activation barrier of drop_messages (ms), 16 agents",
+                 ["graph", "samples", "entry p50", "entry p99", "exit p50", "exit p99"], rows)
+    mixed_entry, mixed_exit = summarize(mixed.entry_ms), summarize(mixed.exit_ms)
+    for what, mixed_ms, python_ms in (
+            ("entry", mixed_entry["p50"], summarize(python.entry_ms)["p50"]),
+            ("exit", mixed_exit["p50"], summarize(python.exit_ms)["p50"])):
+        report.target(f"8 Python + 8 native: {what} median / 16 Python's", mixed_ms / python_ms,
+                      1.0, "", note="the mixed graph within the bounds of 16 Python agents")
+    report.target("8 Python + 8 native: entry median", mixed_entry["p50"], 5.0, "ms")
+    report.target("8 Python + 8 native: entry p99", mixed_entry["p99"], 20.0, "ms")
+    report.target("8 Python + 8 native: exit median", mixed_exit["p50"], 5.0, "ms")
+    report.target("8 Python + 8 native: exit p99", mixed_exit["p99"], 20.0, "ms")
+
+
+def report_python_nodes(report: Report, quick: bool) -> None:
+    pairs, blocks, scale = (2, 8, 0.5) if quick else (6, 20, 1.0)
+    modes = ("plain", "hook", "shim")
+    idle: dict[str, list[float]] = {m: [] for m in modes}
+    dropping: dict[str, list[float]] = {m: [] for m in modes if m != "plain"}
+    run = 0
+    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
+        for i in range(pairs):
+            for mode in modes if i % 2 == 0 else modes[::-1]:
+                idle[mode].append(python_publish(coord, Path(tmp), mode, False, blocks, scale,
+                                                 run := run + 1))
+                if mode in dropping:
+                    dropping[mode].append(python_publish(coord, Path(tmp), mode, True, blocks,
+                                                         scale, run := run + 1))
+            report.note(f"Python nodes: pair {i + 1}/{pairs} done")
+    med = {m: statistics.median(v) for m, v in idle.items()}
+    med_drop = {m: statistics.median(v) for m, v in dropping.items()}
+    report.table("rclpy publish of a small String, no subscriber (µs, median of the "
+                 f"per-process medians, {pairs} processes each)",
+                 ["configuration", "idle", "vs plain", "drop 1.0"],
+                 [["plain rclpy (no agent, no shim)", med["plain"], "-", "-"],
+                  ["Python agent's hook", med["hook"], f"{med['hook'] - med['plain']:+.2f}",
+                   med_drop["hook"]],
+                  ["on the shim, no agent", med["shim"], f"{med['shim'] - med['plain']:+.2f}",
+                   med_drop["shim"]]])
+    cheaper_idle = "shim" if med["shim"] < med["hook"] else "hook"
+    cheaper_drop = "shim" if med_drop["shim"] < med_drop["hook"] else "hook"
+    report.note(f"cheaper idle: {cheaper_idle}; cheaper under a drop: {cheaper_drop}")
+    report.data.update(python_nodes={"idle_us": idle, "drop_us": dropping, "medians": med,
+                                     "drop_medians": med_drop})
+
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--sections", default=",".join(SECTIONS),
+                        help="which of them to run (comma-separated; all by default)")
     args = parser.parse_args()
-    pairs, blocks, size = (2, 10, 2000) if args.quick else (6, 30, 5000)
-    report = Report("native", "15. rmw_faultplane: publish cost in a native process",
+    sections = args.sections.split(",")
+    report = Report("native", "15. rmw_faultplane: native processes and rclpy on the shim",
                     quick=args.quick)
+    if "publish" in sections:
+        report_publish_cost(report, args.quick)
+    for name, section in SECTIONS.items():
+        if name != "publish" and name in sections:
+            section(report, args.quick)
+    report.save()
+
+
+def report_publish_cost(report: Report, quick: bool) -> None:
+    pairs, blocks, size = (2, 10, 2000) if quick else (6, 30, 5000)
     samples: dict[str, list[float]] = {"bare": [], "shim": [], "drop": []}
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         exe = str(native.compile_c_node(BENCH / "nodes" / "native_publish_probe.c",
@@ -106,8 +319,11 @@ def main() -> None:
     report.target("idle cost per publish on the shim (vs bare)", added_pct, 1.0, "%")
     report.target("drop decision (bound: the whole drop path per publish)",
                   medians["drop"] / 1000.0, 0.3, "µs")
-    report.save()
 
+
+SECTIONS: dict[str, Callable[[Report, bool], None]] = {
+    "publish": report_publish_cost, "delay": report_delay, "python": report_python_nodes,
+    "activation": report_activation}
 
 if __name__ == "__main__":
     main()

@@ -47,6 +47,8 @@ BENCHMARKS = [
     ("scale", "bench_scale.py"),
 ]
 TIMEOUT_S = {"quick": 300, "full": 900}
+# Benchmarks that start two graphs of 16 processes (native: its activation section).
+LONGER_TIMEOUT_S = {"native": {"quick": 600, "full": 1800}}
 
 
 def run(name: str, script: str, quick: bool, log: object) -> tuple[str, float]:
@@ -57,7 +59,7 @@ def run(name: str, script: str, quick: bool, log: object) -> tuple[str, float]:
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=env, cwd=BENCH.parent)
     assert proc.stdout is not None
-    deadline = started + TIMEOUT_S["quick" if quick else "full"]
+    deadline = started + LONGER_TIMEOUT_S.get(name, TIMEOUT_S)["quick" if quick else "full"]
     status = "ok"
     for line in proc.stdout:
         sys.stdout.write(line)

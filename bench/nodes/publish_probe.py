@@ -2,6 +2,7 @@
 each on a topic without subscribers and on one with a subscriber in another process.
 
 Usage: publish_probe.py --out F [--blocks 20] [--scale 1.0] [--seconds 3] [--prefix /probe]
+                        [--configs string_alone,...] [--start-file S]
 Topics: <prefix>/string_alone, <prefix>/string_sub, <prefix>/cloud_alone, <prefix>/cloud_sub
 (the ``_sub`` ones wait for one matched subscription).
 
@@ -14,12 +15,17 @@ Topics: <prefix>/string_alone, <prefix>/string_sub, <prefix>/cloud_alone, <prefi
 With an agent in this process, both are done through the agent's hook and through the
 class's ``publish`` on the same publisher (blocks in ABBA order; paced calls alternate
 one by one), so the hook's own cost is measured within one process.
+``--configs`` times only those configurations; ``--start-file`` waits for S to exist
+before timing (so a fault can be opened on the probe's announced publishers first).
+On rmw_faultplane without an agent (``spawn(..., native=True)``) only "bare" is timed:
+the class's ``publish``, through the shim.
 Writes JSON: {"agent": bool, "results": {config: {"hooked": [us...], "bare": [us...]}}}
 (per block for ``_alone``, per call for ``_sub``).
 """
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -56,13 +62,16 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0, help="block sizes multiplier")
     parser.add_argument("--seconds", type=float, default=3.0, help="per paced configuration")
     parser.add_argument("--prefix", default="/probe")
+    parser.add_argument("--configs", default=",".join(CONFIGS))
+    parser.add_argument("--start-file")
     args = parser.parse_args(argv[1:])
+    configs = [c for c in CONFIGS if c in args.configs.split(",")]
     rclpy.init(args=sys.argv)
     node = Node("publish_probe")
     msgs = {"string": String(data="faultplane benchmark message"), "cloud": cloud()}
     types = {"string": String, "cloud": PointCloud2}
     pubs = {}
-    for config in CONFIGS:
+    for config in configs:
         kind = config.split("_")[0]
         pubs[config] = node.create_publisher(types[kind], f"{args.prefix}/{config}", 10)
 
@@ -73,8 +82,10 @@ def main() -> None:
         agent.synced.wait(10)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and not all(
-            pubs[c].get_subscription_count() >= 1 for c in PACED_HZ):
+            pubs[c].get_subscription_count() >= 1 for c in PACED_HZ if c in pubs):
         time.sleep(0.05)
+    while args.start_file and not os.path.exists(args.start_file):
+        time.sleep(0.01)
     variants = {}
     for config, pub in pubs.items():
         bare = type(pub).publish.__get__(pub)
@@ -83,15 +94,15 @@ def main() -> None:
             raise SystemExit(f"{config}: the agent did not hook publish")
         variants[config] = [("bare", bare)] + ([("hooked", hooked)] if hooked else [])
 
-    results = {c: {name: [] for name, _ in variants[c]} for c in CONFIGS}
+    results = {c: {name: [] for name, _ in variants[c]} for c in configs}
     sizes = {c: max(50, int(n * args.scale)) for c, n in BLOCK.items()}
-    for config in CONFIGS:  # warm-up
+    for config in configs:  # warm-up
         msg = msgs[config.split("_")[0]]
         for _, fn in variants[config]:
             for _ in range(sizes.get(config, 100) // 2):
                 fn(msg)
     for block in range(args.blocks):
-        for config in BLOCK:
+        for config in (c for c in BLOCK if c in pubs):
             msg = msgs[config.split("_")[0]]
             order = variants[config] if block % 2 == 0 else variants[config][::-1]
             n = sizes[config]
@@ -101,6 +112,8 @@ def main() -> None:
                     fn(msg)
                 results[config][name].append((time.perf_counter_ns() - t0) / n / 1000.0)
     for config, hz in PACED_HZ.items():
+        if config not in pubs:
+            continue
         msg = msgs[config.split("_")[0]]
         fns = variants[config]
         calls = int(hz * args.seconds)
