@@ -358,6 +358,8 @@ SHIFTY = textwrap.dedent("""
     runs.write_text(str(n))
     rclpy.init()
     node = rclpy.create_node(base if n == 1 else f"{base}_v2")
+    # Says it spins: rclpy can miss a SIGTERM that comes before its executor waits.
+    node.create_timer(0.05, pathlib.Path(f"{runs}.spinning").touch)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -383,6 +385,8 @@ def test_a_respawn_that_hosts_another_node_is_not_the_node_back(
         faultplane.wait_for(["/driver", "/pilot"], timeout=30)
     else:
         faultplane.wait_for_graph(["/driver", "/pilot"], timeout=30)
+    for base in ("driver", "pilot"):
+        wait_until((tmp_path / f"{base}.runs.spinning").exists, 30, f"/{base} to spin")
     first = children["driver"].pid
     with pytest.raises(AssertionError, match="did not come back") as info, kill_node(
             "/driver", sig, expect_respawn=True, respawn_timeout=3) as handle:
