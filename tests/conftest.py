@@ -2,8 +2,8 @@
 
 ``FAULTPLANE_TEST_ON_SHIM=1`` puts every child a coordinator starts on rmw_faultplane as
 well, forwarding only (the Python agents keep their work): the transparency run,
-``FAULTPLANE_TEST_ON_SHIM=1 pytest tests/system``, must pass as the system tests do
-without it (not a .ci/run step until it has been run end to end).
+``FAULTPLANE_TEST_ON_SHIM=1 pytest tests/system``, passes as the system tests do
+without it; it is .ci/run's step 6.
 """
 
 from __future__ import annotations
