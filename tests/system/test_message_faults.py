@@ -205,10 +205,14 @@ def test_reorder_at_subscriber_placement_agrees_between_subscribers(
     assert first == second, "the subscribers disagree on the order"
     got = numbers(graph.outs[0])
     assert sorted(got) == list(range(1, count + 1)), "a message was lost or repeated"
-    late = {n for i, n in enumerate(got) if n < max(got[:i], default=0)}
-    assert expected_order(count, late, 3)[0] == got
-    # Held messages with nothing after them are not late: at most the exit's.
     per_subscriber, at_exit = handle.counters.reordered // 2, handle.counters.drained // 2
+    # The exit's drain comes last, in held order; a drained message after every other one
+    # (the last message held) is not late, but held all the same.
+    drained = got[len(got) - at_exit:]
+    assert drained == sorted(drained), drained
+    late = {n for i, n in enumerate(got) if n < max(got[:i], default=0)}
+    assert expected_order(count, late | set(drained), 3)[0] == got
+    # Held messages with nothing after them are not late: at most the exit's.
     assert per_subscriber - at_exit <= len(late) <= per_subscriber
     assert binomial(per_subscriber, count, 0.2)
 
