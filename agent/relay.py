@@ -199,6 +199,22 @@ def shim_install(spec: FaultSpec) -> str:
     return line
 
 
+def shim_counters(words: Iterable[str], partitions: set[str]) -> dict[str, dict[str, int]]:
+    """The counters of the shim's ``id:seen:...`` words (fp_faults.c, partition.c), by fault
+    id (``partitions``: the ids of partitions, whose second number is ``cut``). A word of
+    another form is a ShimError naming it: a shim and a relay of different builds."""
+    counters: dict[str, dict[str, int]] = {}
+    for word in words:
+        fault_id, *numbers = word.split(":")
+        names = PARTITION_COUNTERS if fault_id in partitions else SHIM_COUNTERS
+        if len(numbers) != len(names) or not all(n.isdigit() for n in numbers):
+            raise ShimError(f"the shim's counters {word!r} are not {len(names)} numbers "
+                            f"({':'.join(names)}): a shim of another build than the "
+                            f"relay's (rebuild: pip install -e .)")
+        counters[fault_id] = dict(zip(names, map(int, numbers), strict=True))
+    return counters
+
+
 class NativeProcess:
     """One shim's connection, and the agent it is on Zenoh."""
 
@@ -416,16 +432,11 @@ class NativeProcess:
     def _parse_counters(self, words: list[str],
                         removed: FaultSpec | None = None) -> dict[str, dict[str, int]]:
         """The shim's counters (``removed``: the fault just removed, no longer listed)."""
-        counters: dict[str, dict[str, int]] = {}
         with self._lock:
             specs = [*self.faults.values(), *([removed] if removed else [])]
         partitions = {s.fault_id for s in specs if s.kind == PARTITION}
-        for word in words:
-            fault_id, *numbers = word.split(":")
-            names = SHIM_COUNTERS if fault_id not in partitions else PARTITION_COUNTERS
-            counted = dict(zip(names, map(int, numbers), strict=True))
-            counters[fault_id] = dict(self._zero_counters(), **counted)
-        return counters
+        return {fault_id: dict(self._zero_counters(), **counted)
+                for fault_id, counted in shim_counters(words, partitions).items()}
 
     def counters(self) -> dict[str, dict[str, int]]:
         with self._lock:

@@ -142,3 +142,17 @@ def test_the_native_noise_draw_is_the_python_one_bit_for_bit(shim: ctypes.CDLL) 
         index = rng.randrange(0, 100_000)
         assert shim.fp_fields_gaussian(key, field_edits.path_hash(path), index) == \
             field_edits.gaussian(key, path, index), (key, path, index)
+
+
+def test_the_relay_reads_the_shims_counter_words_and_names_one_of_another_form() -> None:
+    from faultplane_agent.relay import ShimError, shim_counters
+
+    read = shim_counters(["f1:10:3:0:0:2:0:0", "p1:7:4:0:0:0:0:0"], {"p1"})
+    assert read["f1"] == {"seen": 10, "dropped": 3, "delayed": 0, "overflowed": 0,
+                          "duplicated": 2, "reordered": 0, "mutated": 0}
+    assert read["p1"]["cut"] == 4 and "dropped" not in read["p1"]
+    assert shim_counters([], set()) == {}
+    # A shim built before a counter was added (six numbers) is named, never read as zeros.
+    for word in ("f1:10:3:0:0:2:0", "f1:10:3:0:0:2:0:0:9", "f1:10:x:0:0:2:0:0"):
+        with pytest.raises(ShimError, match="another build"):
+            shim_counters([word], set())
