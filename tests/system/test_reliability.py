@@ -333,6 +333,7 @@ class _Churn:
         return sum(getattr(h.counters, counter) for h, _ in self.closed if h.kind == kind)
 
 
+@pytest.mark.soak  # 60 s of churn: .ci/run's soak step, keeping the default run within 15 min
 def test_multithreaded_publisher_under_churning_faults(
         faultplane: Coordinator, tmp_path: Path, record_property: pytest.RecordProperty) -> None:
     """Plain threads and a MultiThreadedExecutor publish while faults come and go, 60 s."""
