@@ -43,7 +43,7 @@ from typing import Any
 
 from . import field_edits, protocol, rules
 from .protocol import FaultSpec
-from .schedules import ScheduledValue
+from .schedules import SCHEDULE_ORIGIN, Ramp, Steps, finite_number, from_wire, is_schedule
 from .session import AgentSession
 
 log = logging.getLogger("faultplane.agent.relay")
@@ -92,13 +92,57 @@ def _line(word: str, spec: FaultSpec, *values: object) -> str:
                                          for v in values)])
 
 
+# The points of one ``steps`` line to the shim (fp_schedule.h): at most about 50 bytes
+# each, so a chunk stays well inside a control line.
+STEPS_PER_LINE = 32
+
+
+def _number(value: float) -> str:
+    return repr(float(value))
+
+
+def _value(spec: FaultSpec, name: str) -> str:
+    """Parameter ``name``'s word on the shim's line (fp_schedule.h): a number, a ramp, or
+    ``steps:<count>`` (its points go before the install: ``schedule_lines``)."""
+    value = spec.params[name]
+    if not is_schedule(value):
+        return _number(value)
+    schedule = from_wire(value)
+    if isinstance(schedule, Ramp):
+        return ":".join(["ramp", *map(_number, (schedule.start, schedule.end,
+                                                  schedule.over_s))])
+    return f"steps:{len(schedule.points)}"
+
+
+def schedule_lines(spec: FaultSpec) -> list[str]:
+    """The ``steps`` lines that go before ``spec``'s install (none without steps): its
+    points in chunks, in order (fp_schedule.h)."""
+    kind = SHIM_KINDS.get(spec.kind)
+    value = spec.params.get(kind.scheduled) if kind is not None and kind.scheduled else None
+    if not is_schedule(value):
+        return []
+    schedule = from_wire(value)  # type: ignore[arg-type]
+    if not isinstance(schedule, Steps):
+        return []
+    points, count = schedule.points, len(schedule.points)
+    return [f"steps {spec.fault_id} {first} {count} " +
+            ",".join(f"{_number(t)}:{_number(v)}" for t, v in points[first:first + STEPS_PER_LINE])
+            for first in range(0, count, STEPS_PER_LINE)]
+
+
+def start_line(fault_id: str, origin: float) -> str:
+    """The shim's ``start``: fault ``fault_id``'s schedule counts from wall time
+    ``origin`` (s), in ns as the shim's clock reads it."""
+    return f"start {fault_id} {round(origin * 1e9)}"
+
+
 def _seeded(params: dict[str, Any]) -> tuple[int, int]:
     return int(params["seed"]), int(params.get("salt", 0))
 
 
 def _drop_words(spec: FaultSpec) -> str:
     params, received = spec.params, spec.placement == "subscriber"
-    rate, burst = float(params["rate"]), float(params.get("burst", 1.0))
+    rate, burst = _value(spec, "rate"), float(params.get("burst", 1.0))
     if burst == 1.0:
         return _line("droprx" if received else "drop", spec, rate, *_seeded(params))
     return _line("burstrx" if received else "burst", spec, rate, burst, *_seeded(params))
@@ -106,20 +150,20 @@ def _drop_words(spec: FaultSpec) -> str:
 
 def _delay_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("delay", spec, float(p["ms"]), float(p.get("jitter_ms", 0.0)))
+    return _line("delay", spec, _value(spec, "ms"), float(p.get("jitter_ms", 0.0)))
 
 
 def _duplicate_words(spec: FaultSpec) -> str:
-    return _line("duplicate", spec, float(spec.params["rate"]), *_seeded(spec.params))
+    return _line("duplicate", spec, _value(spec, "rate"), *_seeded(spec.params))
 
 
 def _reorder_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("reorder", spec, float(p["rate"]), int(p["hold"]), *_seeded(p))
+    return _line("reorder", spec, _value(spec, "rate"), int(p["hold"]), *_seeded(p))
 
 
 def _limit_rate_words(spec: FaultSpec) -> str:
-    return _line("limit_rate", spec, float(spec.params["hz"]))
+    return _line("limit_rate", spec, _value(spec, "hz"))
 
 
 def _fields_words(spec: FaultSpec) -> str:
@@ -130,16 +174,16 @@ def _fields_words(spec: FaultSpec) -> str:
 
 def _limit_bandwidth_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("limit_bandwidth", spec, float(p["bytes_per_s"]),
+    return _line("limit_bandwidth", spec, _value(spec, "bytes_per_s"),
                  int(p.get("queue", rules.DEFAULT_BANDWIDTH_QUEUE)))
 
 
 @dataclass(frozen=True)
 class ShimKind:
-    """How the shim applies one fault kind: where, the parameter a schedule would vary
-    (the shim runs none yet), the words of its install line after the fault id
-    (control.c), how many may be open on a topic and the kinds it cannot share a topic
-    with here."""
+    """How the shim applies one fault kind: where, the parameter a schedule may vary
+    (its word on the line: ``_value``; steps' points: ``schedule_lines``), the words of
+    its install line after the fault id (control.c), how many may be open on a topic and
+    the kinds it cannot share a topic with here."""
 
     placements: tuple[str, ...]
     scheduled: str
@@ -176,8 +220,6 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
         return f"{spec.kind} at the {spec.placement}"
     if spec.kind == "corrupt_fields" and len(shim_install(spec)) > MAX_LINE - 64:
         return "field edits longer than a control line"
-    if kind.scheduled and ScheduledValue(spec.params, kind.scheduled).scheduled:
-        return f"{spec.kind} with a schedule"
     others = list(others)
     if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
         return f"more than {kind.per_topic} {spec.kind} on a topic"
@@ -248,8 +290,7 @@ class NativeProcess:
             protocol.CMD_REMOVE: self._remove,
             protocol.CMD_COUNTERS: lambda body: {"counters": self.counters()},
             protocol.CMD_TAP: lambda body: {"tapped": False},
-            protocol.CMD_START_SCHEDULE: lambda body: {"fault_id": str(body["fault_id"]),
-                                                       "status": "started"},
+            protocol.CMD_START_SCHEDULE: self._start_schedule,
         }
 
     def start(self, first: bytes) -> None:
@@ -396,9 +437,14 @@ class NativeProcess:
         if self._acts_here(spec):
             unsupported = native_kind(spec, same_topic)
             if unsupported is None:
+                for line in schedule_lines(spec):
+                    self.request(line)
                 self.request(shim_install(spec))
                 with self._lock:
                     self.in_shim.add(spec.fault_id)
+                origin = spec.params.get(SCHEDULE_ORIGIN)
+                if origin is not None:  # a (re)sync after the entry: counting already
+                    self.request(start_line(spec.fault_id, float(origin)))
             elif self._endpoint_count(spec):
                 raise ShimError(f"rmw_faultplane cannot apply {unsupported} yet "
                                 f"(native process {self.pid})")
@@ -406,6 +452,22 @@ class NativeProcess:
             self.faults[spec.fault_id] = spec
             self.revision += 1
         return dict(self._matches(spec), status="installed", **self.describe())
+
+    def _start_schedule(self, body: dict[str, Any]) -> dict[str, Any]:
+        """As the Python agent's: the fault's schedule counts from ``origin``, the wall
+        time the entry's barrier returned; the shim is told it (``start``)."""
+        fault_id = str(body["fault_id"])
+        origin = finite_number("schedule origin", body.get("origin"))
+        with self._lock:
+            spec = self.faults.get(fault_id)
+            if spec is not None:
+                spec.params[SCHEDULE_ORIGIN] = origin
+            in_shim = fault_id in self.in_shim
+        if spec is None:
+            return {"fault_id": fault_id, "status": "absent"}
+        if in_shim:
+            self.request(start_line(fault_id, origin))
+        return {"fault_id": fault_id, "status": "started"}
 
     def _remove(self, body: dict[str, Any]) -> dict[str, Any]:
         fault_id, generation = str(body["fault_id"]), int(body.get("generation", 0))

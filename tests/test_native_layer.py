@@ -10,6 +10,7 @@ from collections.abc import Iterator
 import pytest
 
 from faultplane_agent import native
+from faultplane_agent.schedules import MAX_STEPS, Ramp, Steps, ramp, steps
 from faultplane_agent.seeded import RECEIVED, BurstChoice, SeededChoice
 from tests.native import require_native_layer
 
@@ -156,3 +157,65 @@ def test_the_relay_reads_the_shims_counter_words_and_names_one_of_another_form()
     for word in ("f1:10:3:0:0:2:0", "f1:10:3:0:0:2:0:0:9", "f1:10:x:0:0:2:0:0"):
         with pytest.raises(ShimError, match="another build"):
             shim_counters([word], set())
+
+
+class FpSchedule(ctypes.Structure):
+    """native/src/fp_schedule.h's struct fp_schedule."""
+
+    _fields_ = [("ramp", ctypes.c_int), ("start", ctypes.c_double), ("end", ctypes.c_double),
+                ("over_s", ctypes.c_double), ("count", ctypes.c_int),
+                ("times", ctypes.c_double * MAX_STEPS), ("values", ctypes.c_double * MAX_STEPS)]
+
+
+def c_schedule(schedule: Ramp | Steps) -> FpSchedule:
+    c = FpSchedule()
+    if isinstance(schedule, Ramp):
+        c.ramp, c.start, c.end, c.over_s = 1, schedule.start, schedule.end, schedule.over_s
+    else:
+        c.count = len(schedule.points)
+        for i, (t_s, value) in enumerate(schedule.points):
+            c.times[i], c.values[i] = t_s, value
+    return c
+
+
+def test_the_native_schedule_is_in_force_with_the_python_value_at_every_instant(
+        shim: ctypes.CDLL) -> None:
+    shim.fp_schedule_at.restype = ctypes.c_double
+    shim.fp_schedule_at.argtypes = [ctypes.POINTER(FpSchedule), ctypes.c_double]
+    rng = random.Random(18)
+    for n in range(300):
+        if n % 2:
+            schedule: Ramp | Steps = ramp(rng.uniform(0, 100), rng.uniform(0, 100),
+                                          rng.uniform(0.01, 30))
+            instants = [0.0, schedule.over_s, -1.0]
+        else:
+            times = sorted({round(rng.uniform(0, 60), rng.choice([0, 1, 3, 9]))
+                            for _ in range(rng.randrange(1, MAX_STEPS + 1))})
+            schedule = steps([(t, rng.uniform(0, 1)) for t in times])
+            instants = [*times, *(t - 1e-9 for t in times), *(t + 1e-9 for t in times)]
+        instants += [rng.uniform(-1, 70) for _ in range(200)]
+        c = c_schedule(schedule)
+        for t_s in instants:
+            assert shim.fp_schedule_at(ctypes.byref(c), t_s) == schedule.at(t_s), (schedule, t_s)
+
+
+def test_the_relay_writes_a_schedule_as_the_shim_reads_it() -> None:
+    from faultplane_agent.protocol import FaultSpec
+    from faultplane_agent.relay import MAX_LINE, schedule_lines, shim_install, start_line
+
+    points = [(i * 0.05, (i % 7) / 7) for i in range(MAX_STEPS)]
+    spec = FaultSpec(fault_id="f1", kind="drop", topic="/chatter",
+                     params={"rate": steps(points).to_wire(), "seed": 3, "salt": 4})
+    lines = schedule_lines(spec)
+    assert shim_install(spec) == "install f1 drop /chatter steps:1000 3 4 *"
+    assert all(len(line) < MAX_LINE - 64 for line in lines)
+    read: list[tuple[float, float]] = []
+    for line in lines:  # steps <id> <first> <count> <t:v,...>, in order
+        word, fault_id, first, count, pairs = line.split(" ")
+        assert (word, fault_id, int(first), int(count)) == ("steps", "f1", len(read), 1000)
+        read += [(float(t), float(v)) for t, v in (p.split(":") for p in pairs.split(","))]
+    assert read == points
+    spec.params["rate"] = ramp(0.0, 1.0, 2.5).to_wire()
+    assert schedule_lines(spec) == []
+    assert shim_install(spec) == "install f1 drop /chatter ramp:0.0:1.0:2.5 3 4 *"
+    assert start_line("f1", 1765940000.123456789) == "start f1 1765940000123456768"

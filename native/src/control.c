@@ -22,6 +22,10 @@
  *   install <req> <id> partition <both|a_to_b|b_to_a> <side_a nodes> <side_b nodes>
  *   install <req> <id> fields <topic> <seed> <nodes|*> <edits> (corrupt_fields, fields.c)
  *   install <req> <id> fieldsrx ... (as fields: at this process's subscriptions)
+ *   steps <req> <id> <first> <count> <t:v,...> (a schedule's points, before its install;
+ *           a value word may be a number, ramp:<start>:<end>:<over_s> or steps:<count>:
+ *           fp_schedule.h)
+ *   start <req> <id> <origin_ns> (its schedule counts from then: the entry's barrier)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed>:<duplicated>:<reordered>:<mutated> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
@@ -49,6 +53,7 @@
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_partition.h"
+#include "fp_schedule.h"
 #include "fp_shim.h"
 
 #define LINE_MAX_BYTES 2048
@@ -189,6 +194,7 @@ static int split(char * line, char ** words)
 static void fail_safe(const char * why)
 {
   int removed = fp_clear_faults() + fp_partition_clear();
+  fp_schedule_forget_all();
   fp_delay_release_all();
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
@@ -287,6 +293,16 @@ static const char * install(char ** w, int n)
   return install_listed(kind, w, n);
 }
 
+/* The ack of request req: ok, or err and the refusal. */
+static void answer(const char * req, const char * refused)
+{
+  if (refused == NULL) {
+    send_line("ack %s ok", req);
+  } else {
+    send_line("ack %s err %s", req, refused);
+  }
+}
+
 static void handle_line(char * line)
 {
   char * w[MAX_WORDS];
@@ -333,17 +349,28 @@ static void handle_line(char * line)
   }
   if (strcmp(w[0], "install") == 0) {
     const char * refused = install(w, n);
-    if (refused == NULL) {
-      send_line("ack %s ok", w[1]);
-    } else {
-      send_line("ack %s err %s", w[1], refused);
+    if (n > 2) {
+      fp_schedule_forget(w[2]);  /* whatever the install did, its assembly is done */
     }
+    answer(w[1], refused);
   } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
     char counters[256];
     if (!fp_remove_fault(w[2], counters, sizeof counters)) {
       fp_partition_remove(w[2], counters, sizeof counters);
     }
     send_line("ack %s ok %s", w[1], counters);
+  } else if (strcmp(w[0], "steps") == 0) {
+    const char * refused = n > 2 && is_token(w[2], FP_ID_SIZE - 1) ?
+      fp_schedule_chunk(w + 2, n - 2) : "bad fault id";
+    answer(w[1], refused);
+  } else if (strcmp(w[0], "start") == 0 && n == 4 && is_token(w[2], FP_ID_SIZE - 1)) {
+    long long origin_ns = 0;
+    if (!fp_parse_integer(w[3], &origin_ns) || origin_ns <= 0) {
+      send_line("ack %s err start takes <id> <origin_ns>, a positive integer", w[1]);
+    } else {
+      fp_start_schedule(w[2], origin_ns);
+      send_line("ack %s ok", w[1]);
+    }
   } else if (strcmp(w[0], "counters") == 0 && n == 2) {
     char counters[LINE_MAX_BYTES - 64];
     fp_describe_counters(counters, sizeof counters);

@@ -20,6 +20,7 @@
 #include "fp_forward.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_schedule.h"
 #include "fp_serialized.h"
 
 #define FP_MAX_IN_FLIGHT 1024
@@ -270,16 +271,31 @@ void fp_delay_release_owner(uint64_t owner)
   pthread_mutex_unlock(&queue_lock);
 }
 
+static void set_ms(struct fp_fault * fault, double ms)
+{
+  fault->ms = ms;
+}
+
 /* values: <ms> <jitter_ms>, each in [0, 60000], the jitter at most twice the hold */
 const char * fp_delay_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
   (void)variant;
+  static const char bounds[] =
+    "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
   double ms = 0.0, jitter = 0.0;
-  if (!fp_parse_number(values[0], 0.0, 60000.0, &ms) ||
-    !fp_parse_number(values[1], 0.0, 60000.0, &jitter) || jitter > 2 * ms)
-  {
-    return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
+  struct fp_schedule * schedule = NULL;
+  if (!fp_parse_number(values[1], 0.0, 60000.0, &jitter)) {
+    return bounds;
   }
-  return fp_install_delay(id, topic, ms, jitter, nodes) == 0 ? NULL : "fault table full";
+  const char * refused = fp_parse_value(id, values[0], 0.0, 60000.0, 0, bounds, &ms, &schedule);
+  if (refused != NULL) {
+    return refused;
+  }
+  if (jitter > 2 * (schedule != NULL ? fp_schedule_lowest(schedule) : ms)) {
+    free(schedule);
+    return bounds;  /* the hold would go below 0 at the schedule's lowest (rules) */
+  }
+  return fp_follow_schedule(fp_install_delay(id, topic, ms, jitter, nodes), id, schedule,
+    set_ms);
 }

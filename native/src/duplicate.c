@@ -9,6 +9,7 @@
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_schedule.h"
 #include "fp_seeded.h"
 
 #define MAX_COPIES 1024
@@ -52,11 +53,13 @@ const char * fp_duplicate_install(const char * id, const char * topic, char ** v
   (void)variant;
   double rate = 0.0;
   long long seed = 0, salt = 0;
-  const char * refused = fp_parse_choice(values[0], values[1], values[2], &rate, &seed, &salt);
+  struct fp_schedule * schedule = NULL;
+  const char * refused = fp_parse_scheduled_choice(id, values[0], values[1], values[2], &rate,
+      &schedule, &seed, &salt);
   if (refused != NULL) {
     return refused;
   }
   struct fp_fault f = {.kind = FP_KIND_DUPLICATE, .seed = seed, .salt = salt};
-  f.threshold = fp_threshold(rate, &f.all);
-  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+  fp_set_rate(&f, rate);
+  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
 }

@@ -36,6 +36,24 @@ static struct fp_fault * find(const char * id)
   return NULL;
 }
 
+/* What a slot owns, freed when its fault goes. */
+static void release(struct fp_fault * f)
+{
+  free(f->fields);
+  f->fields = NULL;
+  free(f->schedule);
+  f->schedule = NULL;
+}
+
+/* A scheduled fault's value now (under the lock): as ScheduledValue.now(). */
+static void follow(struct fp_fault * f)
+{
+  if (f->schedule != NULL) {
+    double t_s = f->origin_ns == 0 ? 0.0 : (double)(fp_wall_ns() - f->origin_ns) / 1e9;
+    f->set_value(f, fp_schedule_at(f->schedule, t_s));
+  }
+}
+
 static int applies_to(const struct fp_fault * f, const char * node)
 {
   if (f->nodes[0] == '\0') {
@@ -90,9 +108,44 @@ int fp_install_fault(struct fp_fault * proto, const char * id, const char * topi
   pthread_mutex_unlock(&table_lock);
   if (replaced.kind != FP_KIND_NONE) {
     fp_fault_removed(&replaced);
-    free(replaced.fields);  /* its edits are owned by the slot it left */
+    release(&replaced);  /* its edits and schedule are owned by the slot it left */
   }
   return slot != NULL ? 0 : -1;
+}
+
+const char * fp_follow_schedule(int installed, const char * id, struct fp_schedule * schedule,
+  void (*set_value)(struct fp_fault * fault, double value))
+{
+  struct fp_fault * f = NULL;
+  if (installed == 0 && schedule != NULL) {
+    pthread_mutex_lock(&table_lock);
+    f = find(id);
+    if (f != NULL) {
+      f->set_value = set_value;
+      f->schedule = schedule;
+    }
+    pthread_mutex_unlock(&table_lock);
+  }
+  if (f == NULL) {
+    free(schedule);
+  }
+  return installed == 0 ? NULL : "fault table full";
+}
+
+void fp_set_rate(struct fp_fault * fault, double rate)
+{
+  fault->threshold = fp_threshold(rate, &fault->all);
+}
+
+int fp_start_schedule(const char * id, int64_t origin_ns)
+{
+  pthread_mutex_lock(&table_lock);
+  struct fp_fault * f = find(id);
+  if (f != NULL) {
+    f->origin_ns = origin_ns;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return f != NULL;
 }
 
 int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
@@ -109,6 +162,7 @@ double fp_delay_hold_ms(const char * topic, const char * node, double (*draw)(do
   for (int i = 0; i < FP_MAX_FAULTS; ++i) {
     struct fp_fault * f = &table[i];
     if (f->kind == FP_KIND_DELAY && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      follow(f);
       total = (total < 0.0 ? 0.0 : total) + f->ms + (f->jitter_ms > 0.0 ? draw(f->jitter_ms) : 0.0);
       f->seen += 1;
     }
@@ -163,6 +217,7 @@ int fp_drop_received(const char * topic, const char * node, int64_t source_times
     {
       continue;
     }
+    follow(f);
     f->seen += 1;
     int chosen = f->bursty && publication_seq > 0 ?
       /* BurstChoice.chooses_received: the chain over the publication numbers */
@@ -207,8 +262,7 @@ int fp_remove_fault(const char * id, char * counters, size_t size)
     describe(slot, counters, size);
     last = *slot;
     slot->kind = FP_KIND_NONE;
-    free(slot->fields);
-    slot->fields = NULL;
+    release(slot);
     atomic_fetch_sub(&active, 1);
   }
   pthread_mutex_unlock(&table_lock);
@@ -227,8 +281,7 @@ int fp_clear_faults(void)
     if (table[i].kind != FP_KIND_NONE) {
       gone[removed++] = table[i];
       table[i].kind = FP_KIND_NONE;
-      free(table[i].fields);
-      table[i].fields = NULL;
+      release(&table[i]);
     }
   }
   atomic_store(&active, 0);
@@ -279,6 +332,7 @@ int fp_drop_decision(const char * topic, const char * node, const char * identit
     }
     int ok = 0;
     uint64_t base = fp_publisher_base(f, i, "", identity, bases, serials, &ok);
+    follow(f);
     f->seen += 1;
     /* As drop_if_any: the first fault that chooses a message drops (and counts) it; the
      * faults after it do not see it. */
@@ -302,6 +356,7 @@ int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
   for (int i = 0; i < FP_MAX_FAULTS && result == 0; ++i) {
     struct fp_fault * f = &table[i];
     if (f->kind == kind && strcmp(f->topic, topic) == 0 && applies_to(f, node)) {
+      follow(f);
       result = visit(f, i, context);
     }
   }

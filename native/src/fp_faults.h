@@ -11,6 +11,7 @@
 #define FP_NODES_SIZE 1024
 
 #include "fp_burst.h"
+#include "fp_schedule.h"
 
 enum fp_kind { FP_KIND_NONE = 0, FP_KIND_DROP = 1, FP_KIND_DELAY = 2, FP_KIND_DROP_RECEIVED = 3,
   FP_KIND_DUPLICATE = 4, FP_KIND_REORDER = 5, FP_KIND_LIMIT_RATE = 6,
@@ -50,6 +51,11 @@ struct fp_fault {
   uint64_t reordered;
   struct fp_field_edits * fields;  /* corrupt_fields: its edits (owned) */
   uint64_t mutated;
+  /* A scheduled value (fp_schedule.h; owned): set_value puts the value in force into the
+   * kind's field before each use, counted from origin_ns (wall time; 0: not started). */
+  struct fp_schedule * schedule;
+  void (*set_value)(struct fp_fault * fault, double value);
+  int64_t origin_ns;
 };
 
 /* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
@@ -112,6 +118,19 @@ int fp_clear_faults(void);
  * when the table is full or a name does not fit. */
 int fp_install_fault(struct fp_fault * proto, const char * id, const char * topic,
   const char * nodes);
+
+/* The end of a kind's install: installed is fp_install_fault's result. NULL once fault id
+ * follows schedule (NULL: a constant) through set_value, or "fault table full"; schedule
+ * is the fault's, or freed. */
+const char * fp_follow_schedule(int installed, const char * id, struct fp_schedule * schedule,
+  void (*set_value)(struct fp_fault * fault, double value));
+
+/* A seeded kind's set_value: the rate's threshold (drop, duplicate, reorder). */
+void fp_set_rate(struct fp_fault * fault, double rate);
+
+/* Fault id's schedule counts from wall time origin_ns (the relay's "start" line, the
+ * coordinator's entry barrier); 1 if id is installed. */
+int fp_start_schedule(const char * id, int64_t origin_ns);
 
 /* Calls visit(fault, slot, context) under the table's lock for each installed fault of
  * kind on topic that applies to node, in slot order, until visit returns nonzero (that

@@ -16,6 +16,7 @@
 #include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_schedule.h"
 #include "fp_serialized.h"
 
 #define MAX_QUEUE 1024        /* rules.MAX_BANDWIDTH_QUEUE */
@@ -147,6 +148,11 @@ void fp_limit_bandwidth_forget(const rmw_publisher_t * publisher)
   end_links(0, publisher);
 }
 
+static void set_bytes_per_s(struct fp_fault * fault, double bytes_per_s)
+{
+  fault->bytes_per_s = bytes_per_s;
+}
+
 /* values: <bytes_per_s> <queue>, the rulebook's bounds */
 const char * fp_limit_bandwidth_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
@@ -154,13 +160,17 @@ const char * fp_limit_bandwidth_install(const char * id, const char * topic, cha
   (void)variant;
   double bytes_per_s = 0.0;
   long long queue = 0;
-  if (!fp_parse_number(values[0], 0.0, MAX_BYTES_PER_S, &bytes_per_s) || bytes_per_s == 0.0) {
-    return "bytes_per_s must be a number in (0, 1e10]";
-  }
   if (!fp_parse_integer(values[1], &queue) || queue < 0 || queue > MAX_QUEUE) {
     return "queue must be an integer in [0, 1024]";
   }
+  struct fp_schedule * schedule = NULL;
+  const char * refused = fp_parse_value(id, values[0], 0.0, MAX_BYTES_PER_S, 1,
+      "bytes_per_s must be a number in (0, 1e10]", &bytes_per_s, &schedule);
+  if (refused != NULL) {
+    return refused;
+  }
   struct fp_fault f = {.kind = FP_KIND_LIMIT_BANDWIDTH, .bytes_per_s = bytes_per_s,
     .queue = (int)queue};
-  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule,
+    set_bytes_per_s);
 }

@@ -11,6 +11,7 @@
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_schedule.h"
 
 #define FORGIVEN_PERIODS 0.5  /* the Python stage's FORGIVEN_PERIODS */
 #define MAX_RATE_HZ 100000.0  /* rules.MAX_RATE_HZ */
@@ -57,15 +58,23 @@ int fp_limit_rate_drops(const char * topic, const char * node, uint64_t * bases,
   return fp_each_fault(FP_KIND_LIMIT_RATE, topic, node, visit, &b);
 }
 
+static void set_hz(struct fp_fault * fault, double hz)
+{
+  fault->hz = hz;
+}
+
 /* values: <hz>, in (0, rules.MAX_RATE_HZ] */
 const char * fp_limit_rate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
   (void)variant;
   double hz = 0.0;
-  if (!fp_parse_number(values[0], 0.0, MAX_RATE_HZ, &hz) || hz == 0.0) {
-    return "hz must be a number in (0, 100000]";
+  struct fp_schedule * schedule = NULL;
+  const char * refused = fp_parse_value(id, values[0], 0.0, MAX_RATE_HZ, 1,
+      "hz must be a number in (0, 100000]", &hz, &schedule);
+  if (refused != NULL) {
+    return refused;
   }
   struct fp_fault f = {.kind = FP_KIND_LIMIT_RATE, .hz = hz};
-  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, set_hz);
 }

@@ -16,6 +16,7 @@
 #include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_schedule.h"
 #include "fp_seeded.h"
 #include "fp_serialized.h"
 
@@ -184,14 +185,16 @@ const char * fp_reorder_install(const char * id, const char * topic, char ** val
   (void)variant;
   double rate = 0.0;
   long long hold = 0, seed = 0, salt = 0;
-  const char * refused = fp_parse_choice(values[0], values[2], values[3], &rate, &seed, &salt);
-  if (refused != NULL) {
-    return refused;
-  }
   if (!fp_parse_integer(values[1], &hold) || hold < 1 || hold > 1000) {
     return "hold must be an integer in [1, 1000]";
   }
+  struct fp_schedule * schedule = NULL;
+  const char * refused = fp_parse_scheduled_choice(id, values[0], values[2], values[3], &rate,
+      &schedule, &seed, &salt);
+  if (refused != NULL) {
+    return refused;
+  }
   struct fp_fault f = {.kind = FP_KIND_REORDER, .seed = seed, .salt = salt, .hold = (int)hold};
-  f.threshold = fp_threshold(rate, &f.all);
-  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+  fp_set_rate(&f, rate);
+  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
 }

@@ -374,15 +374,23 @@ def test_faultplane_run_native_puts_any_executable_under_the_run(
 
 
 def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
-        faultplane: Coordinator, build_dir: Path) -> None:
-    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # A publisher without an agent puts the delay at the subscribers: a C listener's shim
+    # delays only at a publisher.
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "50"], agent=False)
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
                      native=True)
-    wait_for_publisher(faultplane, "/talker", "/chatter")
+    wait_until(lambda: any(s["topic"] == "/chatter" for a in faultplane.agents()
+                           if "/listener" in a.nodes for s in a.subscriptions), 30,
+               "the C listener's subscription on /chatter")
+    faultplane.wait_for_graph(["/talker"])  # its publisher has no agent
+    wait_until(lambda: received(out), 30, "the C listener to hear the talker")
     with pytest.raises(FaultInstallError,
-                       match="rmw_faultplane cannot apply delay with a schedule"):
+                       match="rmw_faultplane cannot apply delay at the subscriber"):
         with delay_messages("/chatter", ramp(10.0, 100.0, over_s=5.0)):
             pass
-    (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+    (agent,) = [a for a in faultplane.agents() if "/listener" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []
 
 

@@ -260,6 +260,9 @@ WELL_FORMED = {
     "reorder": "install {req} {id} reorder /chatter 0.2 3 7 0 *",
     "limit_rate": "install {req} {id} limit_rate /chatter 20.0 *",
     "limit_bandwidth": "install {req} {id} limit_bandwidth /chatter 240.0 8 *",
+    # A value word may be a ramp (fp_schedule.h; steps: test_native_schedules.py).
+    "limit_rate ramp": "install {req} {id} limit_rate /chatter ramp:20.0:200.0:1.5 *",
+    "delay ramp": "install {req} {id} delay /chatter ramp:1.0:5.0:2.0 2.0 *",
 }
 
 MALFORMED_KINDS = [
