@@ -243,13 +243,31 @@ int fp_install_drop(const char * id, const char * topic, double rate, long long 
   return fp_install_fault(&f, id, topic, nodes);
 }
 
-static int describe(const struct fp_fault * f, char * out, size_t size)
+int fp_append_counters(char * out, size_t size, size_t * used, const char * id,
+  const uint64_t values[FP_COUNTERS])
 {
-  return snprintf(out, size, "%s:%llu:%llu:%llu:%llu:%llu:%llu:%llu", f->id,
-           (unsigned long long)f->seen, (unsigned long long)f->dropped,
-           (unsigned long long)f->delayed, (unsigned long long)f->overflowed,
-           (unsigned long long)f->duplicated, (unsigned long long)f->reordered,
-           (unsigned long long)f->mutated);
+  size_t at = *used;
+  if (at >= size) {
+    return 0;
+  }
+  int n = snprintf(out + at, size - at, "%s%s:%llu:%llu:%llu:%llu:%llu:%llu:%llu",
+      at > 0 ? " " : "", id, (unsigned long long)values[0], (unsigned long long)values[1],
+      (unsigned long long)values[2], (unsigned long long)values[3],
+      (unsigned long long)values[4], (unsigned long long)values[5],
+      (unsigned long long)values[6]);
+  if (n < 0 || (size_t)n >= size - at) {
+    out[at] = '\0';
+    return 0;
+  }
+  *used = at + (size_t)n;
+  return 1;
+}
+
+static int describe(const struct fp_fault * f, char * out, size_t size, size_t * used)
+{
+  const uint64_t values[FP_COUNTERS] = {f->seen, f->dropped, f->delayed, f->overflowed,
+    f->duplicated, f->reordered, f->mutated};
+  return fp_append_counters(out, size, used, f->id, values);
 }
 
 int fp_remove_fault(const char * id, char * counters, size_t size)
@@ -257,9 +275,10 @@ int fp_remove_fault(const char * id, char * counters, size_t size)
   pthread_mutex_lock(&table_lock);
   struct fp_fault * slot = find(id);
   struct fp_fault last;
+  size_t used = 0;
   counters[0] = '\0';
   if (slot != NULL) {
-    describe(slot, counters, size);
+    describe(slot, counters, size, &used);
     last = *slot;
     slot->kind = FP_KIND_NONE;
     release(slot);
@@ -303,18 +322,9 @@ size_t fp_describe_counters(char * out, size_t size)
   out[0] = '\0';
   pthread_mutex_lock(&table_lock);
   for (int i = 0; i < FP_MAX_FAULTS; ++i) {
-    if (table[i].kind == FP_KIND_NONE) {
-      continue;
-    }
-    if (used > 0 && used + 1 < size) {
-      out[used++] = ' ';
-    }
-    int n = describe(&table[i], out + used, size - used);
-    if (n < 0 || (size_t)n >= size - used) {
-      out[used] = '\0';
+    if (table[i].kind != FP_KIND_NONE && !describe(&table[i], out, size, &used)) {
       break;
     }
-    used += (size_t)n;
   }
   pthread_mutex_unlock(&table_lock);
   return used;

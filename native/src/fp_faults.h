@@ -161,6 +161,15 @@ void fp_fault_removed(const struct fp_fault * fault);
  * bytes); the number of bytes written (what fits). */
 size_t fp_describe_counters(char * out, size_t size);
 
+/* The counters of one fault on the control line, in relay.SHIM_COUNTERS's order. */
+#define FP_COUNTERS 7
+/* Appends "id:v0:...:v6" to out (size bytes, NUL-terminated, *used of them taken), after a
+ * space unless it is the first; 1 and *used moved on, or 0 (out as it was) if it does not
+ * fit. Every table's counters are written so (faults, partitions). */
+__attribute__((visibility("default"))) int fp_append_counters(char * out, size_t size,
+  size_t * used, const char * id,
+  const uint64_t values[FP_COUNTERS]);
+
 /* 1 if message seq of publisher identity (of node) on topic is dropped by an installed fault
  * (counted once, by the first fault that chooses it). bases/serials: the publisher's
  * cache of its draw keys, FP_MAX_FAULTS each. */

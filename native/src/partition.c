@@ -144,18 +144,20 @@ int fp_partition_install(const char * id, const char * direction, const char * s
   return slot != NULL ? 0 : -1;
 }
 
-static int describe(const struct partition * p, char * out, size_t size)
+/* A partition's counters in the fault table's form: "cut" where a drop counts. */
+static int describe(const struct partition * p, char * out, size_t size, size_t * used)
 {
-  return snprintf(out, size, "%s:%llu:%llu:0:0:0:0:0", p->id, (unsigned long long)p->seen,
-           (unsigned long long)p->cut);
+  const uint64_t values[FP_COUNTERS] = {p->seen, p->cut};
+  return fp_append_counters(out, size, used, p->id, values);
 }
 
 int fp_partition_remove(const char * id, char * counters, size_t size)
 {
+  size_t used = 0;
   pthread_mutex_lock(&lock);
   struct partition * p = find(id);
   if (p != NULL) {
-    describe(p, counters, size);
+    describe(p, counters, size, &used);
     p->used = 0;
     atomic_fetch_sub(&active, 1);
   }
@@ -181,19 +183,9 @@ size_t fp_partition_describe(char * out, size_t size)
   size_t used = strlen(out);
   pthread_mutex_lock(&lock);
   for (int i = 0; i < FP_MAX_PARTITIONS; ++i) {
-    if (!table[i].used) {
-      continue;
-    }
-    if (used > 0 && used + 1 < size) {
-      out[used++] = ' ';
-      out[used] = '\0';
-    }
-    int n = describe(&table[i], out + used, size - used);
-    if (n < 0 || (size_t)n >= size - used) {
-      out[used] = '\0';
+    if (table[i].used && !describe(&table[i], out, size, &used)) {
       break;
     }
-    used += (size_t)n;
   }
   pthread_mutex_unlock(&lock);
   return used;

@@ -256,6 +256,34 @@ def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
     assert talker.poll() is None
 
 
+def test_a_full_fault_table_and_partitions_answer_counters_the_relay_reads(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    from faultplane_agent.relay import shim_counters
+
+    relay, out, talker = shim_on_fake_relay
+    drops = [f"{n:040x}" for n in range(48)]  # 40-character ids: past one line
+    for n, fault_id in enumerate(drops):
+        assert relay.ask(f"install d{n} {fault_id} drop /chatter 0.0 3 0 *") == "ok"
+    for side in ("a", "b"):
+        assert relay.ask(f"install p{side} part{side} partition both /{side} /x") == "ok"
+    wait_until(lambda: len(received(out)) >= 5, 30, "the talker to publish through them")
+    # More counters than a control line holds: the words that fit, each of the one form
+    # (fp_append_counters: faults and partitions alike), never a dangling separator.
+    answer = relay.ask("counters c1")
+    assert answer.startswith("ok ") and not answer.endswith(" "), answer[-40:]
+    read = shim_counters(answer[3:].split(" "), {"parta", "partb"})
+    assert 20 <= len(read) < len(drops) and set(read) <= set(drops), sorted(read)
+    assert all(c["seen"] > 0 for c in read.values())
+    for n, fault_id in enumerate(drops):
+        assert relay.ask(f"remove r{n} {fault_id}").startswith(f"ok {fault_id}:")
+    answer = relay.ask("counters c2")
+    assert shim_counters(answer[3:].split(" "), {"parta", "partb"}) == {
+        f"part{side}": {"seen": 0, "cut": 0, "delayed": 0, "overflowed": 0, "duplicated": 0,
+                        "reordered": 0, "mutated": 0} for side in ("a", "b")}
+    assert relay.ask("remove r1 parta") == "ok parta:0:0:0:0:0:0:0"
+    assert talker.poll() is None
+
+
 def test_the_shim_reverts_its_faults_when_the_relay_goes(
         shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
     relay, out, talker = shim_on_fake_relay
