@@ -11,6 +11,7 @@ shim passed.
 from __future__ import annotations
 
 import random
+import time
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +62,7 @@ def test_a_steps_drop_rate_in_a_c_talker_changes_at_the_instants_python_counts_f
         wait_until(lambda: fault.read_counters().dropped >= 100 + 0.5 * 100, 30,
                    "the steps' drops")
         counters = fault.read_counters()
+        leaving = time.time() - origin  # the removal starts after this: all pass again
     heard = {seq: t - origin for seq, t in stamped(out) if t >= origin}
     first = min(heard)
     # Rate 0 for the first second: every message published then is heard.
@@ -74,7 +76,8 @@ def test_a_steps_drop_rate_in_a_c_talker_changes_at_the_instants_python_counts_f
     kept = [seq for seq in span if not choice.chooses_published(IDENTITY, seq)]
     assert middle == kept, "the 0.5 step dropped other messages than Python's choice"
     # Rate 1.0 from 2 s: nothing published after it is heard.
-    late = sorted(t for t in heard.values() if t > 2.0 + EDGE_S)
+    assert leaving > 2.5, f"left {leaving:.2f} s in: the last step not observed"
+    late = sorted(t for t in heard.values() if 2.0 + EDGE_S < t < leaving)
     assert late == [], f"{len(late)} heard after the step to 1.0 (first at {late[:1]} s)"
     assert counters.dropped > 0 and counters.seen > counters.dropped
 
