@@ -10,19 +10,13 @@
 #include <stdlib.h>
 #include <time.h>
 
-#include <rcl/rcl.h>
-#include <rcutils/error_handling.h>
 #include <rosidl_runtime_c/primitives_sequence_functions.h>
 #include <rosidl_runtime_c/string_functions.h>
 #include <sensor_msgs/msg/laser_scan.h>
 
-#define BEAMS 360
+#include "rcl_node.h"
 
-static int fail(const char * what)
-{
-  fprintf(stderr, "scan_talker: %s: %s\n", what, rcutils_get_error_string().str);
-  return 1;
-}
+#define BEAMS 360
 
 int main(int argc, char ** argv)
 {
@@ -32,40 +26,20 @@ int main(int argc, char ** argv)
   }
   long period_ms = strtol(argv[3], NULL, 10);
   size_t subscribers = argc == 5 ? (size_t)strtoul(argv[4], NULL, 10) : 0;
-  rcl_init_options_t options = rcl_get_zero_initialized_init_options();
-  rcl_context_t context = rcl_get_zero_initialized_context();
-  rcl_node_t node = rcl_get_zero_initialized_node();
-  rcl_node_options_t node_options = rcl_node_get_default_options();
-  rcl_publisher_t publisher = rcl_get_zero_initialized_publisher();
-  rcl_publisher_options_t publisher_options = rcl_publisher_get_default_options();
-  publisher_options.qos.depth = 1000;
-  if (rcl_init_options_init(&options, rcl_get_default_allocator()) != RCL_RET_OK) {
-    return fail("rcl_init_options_init");
-  }
-  if (rcl_init(argc, (const char * const *)argv, &options, &context) != RCL_RET_OK ||
-    rcl_node_init(&node, argv[1], "", &context, &node_options) != RCL_RET_OK ||
-    rcl_publisher_init(&publisher, &node,
-    ROSIDL_GET_MSG_TYPE_SUPPORT(sensor_msgs, msg, LaserScan), argv[2],
-    &publisher_options) != RCL_RET_OK)
+  struct c_node n;
+  rcl_publisher_t publisher;
+  if (c_node_start(&n, "scan_talker", argc, argv, argv[1]) != 0 ||
+    c_node_publisher(&n, &publisher, ROSIDL_GET_MSG_TYPE_SUPPORT(sensor_msgs, msg, LaserScan),
+    argv[2]) != 0 || c_node_wait_for_subscribers(&n, &publisher, subscribers) != 0)
   {
-    return fail("rcl init");
-  }
-  struct timespec poll = {0, 10000000L};
-  for (size_t matched = 0; matched < subscribers; nanosleep(&poll, NULL)) {
-    if (rcl_publisher_get_subscription_count(&publisher, &matched) != RCL_RET_OK) {
-      return fail("rcl_publisher_get_subscription_count");
-    }
-  }
-  if (subscribers > 0) {
-    struct timespec settle = {0, 300000000L};  /* the reader matches this writer too */
-    nanosleep(&settle, NULL);
+    return 1;
   }
   sensor_msgs__msg__LaserScan scan;
   sensor_msgs__msg__LaserScan__init(&scan);
   if (!rosidl_runtime_c__float__Sequence__init(&scan.ranges, BEAMS) ||
     !rosidl_runtime_c__float__Sequence__init(&scan.intensities, BEAMS))
   {
-    return fail("sequence init");
+    return c_node_fail(&n, "sequence init");
   }
   scan.angle_min = -3.14159f;
   scan.angle_max = 3.14159f;
@@ -82,7 +56,7 @@ int main(int argc, char ** argv)
       scan.intensities.data[b] = (float)b;
     }
     if (rcl_publish(&publisher, &scan, NULL) != RCL_RET_OK) {
-      return fail("rcl_publish");
+      return c_node_fail(&n, "rcl_publish");
     }
     nanosleep(&period, NULL);
   }

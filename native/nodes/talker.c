@@ -11,16 +11,10 @@
 #include <string.h>
 #include <time.h>
 
-#include <rcl/rcl.h>
-#include <rcutils/error_handling.h>
 #include <std_msgs/msg/string.h>
 #include <rosidl_runtime_c/string_functions.h>
 
-static int fail(const char * what)
-{
-  fprintf(stderr, "talker: %s: %s\n", what, rcutils_get_error_string().str);
-  return 1;
-}
+#include "rcl_node.h"
 
 int main(int argc, char ** argv)
 {
@@ -32,39 +26,13 @@ int main(int argc, char ** argv)
   long period_ms = strtol(argv[4], NULL, 10);
   size_t subscribers = argc >= 6 ? (size_t)strtoul(argv[5], NULL, 10) : 0;
   int stamp = argc == 7 && strcmp(argv[6], "stamp") == 0;
-  rcl_allocator_t allocator = rcl_get_default_allocator();
-  rcl_init_options_t options = rcl_get_zero_initialized_init_options();
-  if (rcl_init_options_init(&options, allocator) != RCL_RET_OK) {
-    return fail("rcl_init_options_init");
-  }
-  rcl_context_t context = rcl_get_zero_initialized_context();
-  if (rcl_init(argc, (const char * const *)argv, &options, &context) != RCL_RET_OK) {
-    return fail("rcl_init");
-  }
-  rcl_node_t node = rcl_get_zero_initialized_node();
-  rcl_node_options_t node_options = rcl_node_get_default_options();
-  if (rcl_node_init(&node, argv[1], "", &context, &node_options) != RCL_RET_OK) {
-    return fail("rcl_node_init");
-  }
-  rcl_publisher_t publisher = rcl_get_zero_initialized_publisher();
-  rcl_publisher_options_t publisher_options = rcl_publisher_get_default_options();
-  publisher_options.qos.depth = 1000;  /* as examples/nodes/talker.py */
-  if (rcl_publisher_init(&publisher, &node, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
-    argv[2], &publisher_options) != RCL_RET_OK)
+  struct c_node n;
+  rcl_publisher_t publisher;
+  if (c_node_start(&n, "talker", argc, argv, argv[1]) != 0 ||
+    c_node_publisher(&n, &publisher, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
+    argv[2]) != 0 || c_node_wait_for_subscribers(&n, &publisher, subscribers) != 0)
   {
-    return fail("rcl_publisher_init");
-  }
-  struct timespec poll = {0, 10000000L};
-  for (size_t matched = 0; matched < subscribers; nanosleep(&poll, NULL)) {
-    if (rcl_publisher_get_subscription_count(&publisher, &matched) != RCL_RET_OK) {
-      return fail("rcl_publisher_get_subscription_count");
-    }
-  }
-  if (subscribers > 0) {
-    /* This side matched the reader; give the reader the time to match this writer, or it
-     * may discard the first messages (volatile durability). */
-    struct timespec settle = {0, 300000000L};
-    nanosleep(&settle, NULL);
+    return 1;
   }
   std_msgs__msg__String msg;
   std_msgs__msg__String__init(&msg);
@@ -81,13 +49,13 @@ int main(int argc, char ** argv)
     }
     rosidl_runtime_c__String__assign(&msg.data, text);
     if (rcl_publish(&publisher, &msg, NULL) != RCL_RET_OK) {
-      return fail("rcl_publish");
+      return c_node_fail(&n, "rcl_publish");
     }
     nanosleep(&period, NULL);
   }
   std_msgs__msg__String__fini(&msg);
-  int failed = rcl_publisher_fini(&publisher, &node) != RCL_RET_OK;
-  failed |= rcl_node_fini(&node) != RCL_RET_OK;
-  failed |= rcl_shutdown(&context) != RCL_RET_OK;
-  return failed;
+  if (rcl_publisher_fini(&publisher, &n.node) != RCL_RET_OK) {
+    return c_node_fail(&n, "rcl_publisher_fini");
+  }
+  return c_node_stop(&n);
 }
