@@ -32,6 +32,13 @@ Then, in the same run:
   decides) and in one with the agent (its hook), ABAB, idle and under a drop of 1.0 on
   the probe's topic; a plain rclpy process (neither) is the baseline.
 
+The idle cost is measured in ONE process (two processes' medians differ by more than the
+cost at any load): ``nodes/native_idle_probe.c`` on the shim, its relay connected and no
+fault, times blocks of ``rmw_publish`` through the shim against blocks straight to the
+delegate's own ``rmw_publish`` (dlsym in the delegate library) on the same publisher,
+ABBA; the cost is the median of the paired differences over the median delegate block.
+The process rows above stay for the stages' ratios.
+
 Targets: idle cost at most 1 % of a bare publish; the drop decision at most 0.3 µs,
 read off as the whole drop path (rcl's checks, the numbering, the decision: an upper
 bound on the decision). The probe exits inside the drop block: the block reports its
@@ -360,11 +367,44 @@ def report_publish_cost(report: Report, quick: bool) -> None:
                  [["bare (no shim)", medians["bare"], "-"],
                   ["shim, relay connected, no fault", medians["shim"], f"{added_pct:+.2f} %"],
                   *([ROWS[k], medians[k], f"{vs_bare(k):+.1f} %"] for k in FAULTED)])
+    idle = idle_cost(quick)
+    report.table("idle cost in one process on the shim: rmw_publish through the shim vs "
+                 f"the delegate's own, ABBA blocks of {idle['size']} on one publisher "
+                 f"({idle['pairs']} pairs)",
+                 ["path", "ns/publish (median)"],
+                 [["delegate's rmw_publish (bare)", idle["delegate_median"]],
+                  ["the shim's rmw_publish (idle, relay connected)", idle["shim_median"]],
+                  ["difference (median of the pairs)", idle["difference_median"]]])
     report.data.update(samples=samples, medians=medians, pairs=pairs, blocks=blocks,
-                       size=size, load=os.getloadavg())
-    report.target("idle cost per publish on the shim (vs bare)", added_pct, 1.0, "%")
+                       size=size, load=os.getloadavg(), idle=idle)
+    report.note(f"bare vs shim in two processes (noise at load): {added_pct:+.2f} %")
+    report.target("idle cost per publish on the shim (vs a bare rmw_publish, one process)",
+                  idle["cost_pct"], 1.0, "%")
     report.target("drop decision (bound: the whole drop path per publish)",
                   medians["drop"] / 1000.0, 0.3, "µs")
+
+
+def idle_cost(quick: bool) -> dict[str, Any]:
+    """The idle shim's cost per publish measured in one process
+    (``nodes/native_idle_probe.c``): the median of the paired differences (shim block
+    minus the delegate's block beside it) over the median delegate block, in %."""
+    pairs, size = (40, 2000) if quick else (200, 5000)
+    with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
+        exe = str(native.compile_c_node(BENCH / "nodes" / "native_idle_probe.c",
+                                        Path(tmp) / "idle_probe"))
+        child = coord.spawn([exe, "idle_probe", "/bench_native_idle", str(pairs), str(size)],
+                            native=True)  # the relay connects it: an agent, no fault
+        if child.wait(600) != 0:
+            raise RuntimeError(f"idle probe failed: {child.log_tail(20)}")
+        output = child.log_path.read_text()
+    line = next(x for x in reversed(output.splitlines()) if x.startswith('{"shim_ns"'))
+    figures: dict[str, list[float]] = json.loads(line)
+    shim, delegate = figures["shim_ns"], figures["delegate_ns"]
+    difference = statistics.median(a - b for a, b in zip(shim, delegate, strict=True))
+    delegate_median = statistics.median(delegate)
+    return {"pairs": pairs, "size": size, "shim_ns": shim, "delegate_ns": delegate,
+            "shim_median": statistics.median(shim), "delegate_median": delegate_median,
+            "difference_median": difference, "cost_pct": 100 * difference / delegate_median}
 
 
 SECTIONS: dict[str, Callable[[Report, bool], None]] = {
