@@ -7,6 +7,7 @@
  * gone, so removing a delay never reorders; the fail-safe releases the backlog at once. */
 #define _GNU_SOURCE
 #include <pthread.h>
+#include <stdatomic.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -36,6 +37,9 @@ struct held {
 
 /* Every held message of the process, by due time (FIFO among equal ones). */
 static struct held * queue_head;
+/* How many messages the line holds (changed under queue_lock; read without it by the
+ * publish path's idle test, fp_delay_holding). */
+static atomic_int holding;
 static pthread_mutex_t queue_lock = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t queue_cond;
 static pthread_once_t scheduler_once = PTHREAD_ONCE_INIT;
@@ -92,6 +96,7 @@ static void * run_scheduler(void * arg)
     (void)fp_real.rmw_publish_serialized_message(due->publisher, &due->message, NULL);
     discard(&due->message);
     free(due);
+    atomic_fetch_sub(&holding, 1);
   }
   return NULL;
 }
@@ -187,12 +192,18 @@ int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic
     h->due = last->due;  /* FIFO on the topic: never before the one held before it */
   }
   insert(h);
+  atomic_fetch_add(&holding, 1);
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
   if (hold_ms >= 0.0) {
     fp_delay_counted(topic, node, 1);
   }
   return FP_DELAY_HELD;
+}
+
+int fp_delay_holding(void)
+{
+  return atomic_load_explicit(&holding, memory_order_relaxed) > 0;
 }
 
 void fp_delay_forget(const rmw_publisher_t * publisher)
@@ -204,6 +215,7 @@ void fp_delay_forget(const rmw_publisher_t * publisher)
       *at = gone->next;
       discard(&gone->message);
       free(gone);
+      atomic_fetch_sub(&holding, 1);
     } else {
       at = &(*at)->next;
     }

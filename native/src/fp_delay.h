@@ -31,6 +31,9 @@ void fp_delay_release_owner(uint64_t owner);
 /* Discards what publisher has held (it is being destroyed). */
 void fp_delay_forget(const rmw_publisher_t * publisher);
 
+/* 1 while the line holds a message (a publish must queue behind it on its topic). */
+int fp_delay_holding(void);
+
 /* Makes every held message due now, in order (the fail-safe). */
 void fp_delay_release_all(void);
 

@@ -191,7 +191,9 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
     /* drop, limit_rate, fields, duplicate, limit_bandwidth, reorder, delay: the Python
      * agent's chain order. */
-    if (fp_active_faults() > 0 &&
+    if (fp_active_faults() == 0 && !fp_delay_holding()) {
+      /* idle: nothing decides, and no held message to queue behind (a delay removed) */
+    } else if (fp_active_faults() > 0 &&
       (fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
       entry->serials) ||
       fp_limit_rate_drops(entry->topic, entry->node, entry->bases, entry->serials)))

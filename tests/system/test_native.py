@@ -453,6 +453,28 @@ def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
     assert counters.delayed >= 60 and counters.seen >= counters.delayed
 
 
+def test_a_native_delay_left_with_messages_held_lets_none_overtake_them(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # At the exit some 20 messages are still held (200 ms at a 10 ms period); what the
+    # talker publishes next, with no fault left, must queue behind them (the idle fast
+    # path of the publish, too), or the listener hears it first.
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "10", "1"],
+                     native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                     native=True)
+    wait_until(lambda: len(received(out)) >= 5, 30, "the C listener to hear the talker")
+    with delay_messages("/chatter", 200):
+        wait_until(lambda: len(received(out)) >= 30, 30, "delayed messages at the listener")
+        held_from = len(received(out))
+    wait_until(lambda: len(received(out)) >= held_from + 60, 30,
+               "60 messages past the exit")
+    seqs = [int(h) for h in received(out)]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), \
+        f"lost or reordered around the exit: {seqs[held_from - 5:held_from + 30]}"
+
+
 def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
     c_out, py_out, shim_py_out = tmp_path / "c.txt", tmp_path / "py.txt", tmp_path / "sp.txt"
