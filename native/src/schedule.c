@@ -97,7 +97,7 @@ static int add_points(struct assembly * a, char * points)
       return 0;
     }
     *colon = '\0';
-    if (!fp_parse_number(pair, 0.0, 1e12, &t_s) || !fp_parse_number(colon + 1, -1e300, 1e300,
+    if (!fp_parse_number(pair, 0.0, 1e300, &t_s) || !fp_parse_number(colon + 1, -1e300, 1e300,
       &value) || (a->filled > 0 && t_s <= s->times[a->filled - 1]))
     {
       return 0;
@@ -173,7 +173,7 @@ static const char * parse_ramp(const char * word, struct fp_schedule * s)
   }
   if (n != 3 || !fp_parse_number(parts[0], -1e300, 1e300, &s->start) ||
     !fp_parse_number(parts[1], -1e300, 1e300, &s->end) ||
-    !fp_parse_number(parts[2], 0.0, 1e12, &s->over_s) || s->over_s <= 0.0)
+    !fp_parse_number(parts[2], 0.0, 1e300, &s->over_s) || s->over_s <= 0.0)
   {
     return "ramp takes ramp:<start>:<end>:<over_s>, over_s > 0";
   }
