@@ -20,7 +20,8 @@ import pytest
 from faultplane import Coordinator, drop_messages, limit_rate, ramp, steps
 from faultplane_agent.seeded import SeededChoice
 from tests.fake_relay import FakeRelay
-from tests.helpers import received, wait_until
+from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.native import c_node
 from tests.system.test_native import build_dir, shim_on_fake_relay
 from tests.system.test_native_kinds import IDENTITY, start_listener, start_talker
 
@@ -80,6 +81,30 @@ def test_a_steps_drop_rate_in_a_c_talker_changes_at_the_instants_python_counts_f
     late = sorted(t for t in heard.values() if 2.0 + EDGE_S < t < leaving)
     assert late == [], f"{len(late)} heard after the step to 1.0 (first at {late[:1]} s)"
     assert counters.dropped > 0 and counters.seen > counters.dropped
+
+
+def test_a_steps_drop_at_a_c_subscriber_changes_at_the_step(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # A publisher without an agent: the drop sits at the subscribers, the C listener's
+    # shim (droprx), which reads the step in force when it takes a message.
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                     native=True)
+    faultplane.wait_for(["/listener"])
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "200", "--stamp"],
+                     agent=False)
+    faultplane.wait_for_graph(["/talker"])
+    wait_until(lambda: len(received(out)) >= 10, 30, "the C listener to hear the talker")
+    with drop_messages("/chatter", steps([(0.0, 0.0), (1.0, 1.0)]), seed=2) as fault:
+        origin = fault.entered_at
+        assert origin is not None and fault.placement == "subscriber"
+        wait_until(lambda: time.time() > origin + 2.0, 10, "two seconds into the block")
+        wait_until(lambda: fault.read_counters().dropped >= 100, 30, "the step's drops")
+        leaving = time.time() - origin
+    heard = sorted(t - origin for _, t in stamped(out) if t >= origin)
+    before = [t for t in heard if t < 1.0 - EDGE_S]
+    assert len(before) >= 50, f"only {len(before)} heard at rate 0"
+    assert not [t for t in heard if 1.0 + EDGE_S < t < leaving], "heard after the step to 1.0"
 
 
 def test_a_ramp_of_limit_rate_in_a_c_talker_passes_the_rate_in_force(
