@@ -7,6 +7,7 @@
  * gone, so removing a delay never reorders; the fail-safe releases the backlog at once. */
 #define _GNU_SOURCE
 #include <pthread.h>
+#include <stdatomic.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -20,6 +21,7 @@
 #include "fp_forward.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_schedule.h"
 #include "fp_serialized.h"
 
 #define FP_MAX_IN_FLIGHT 1024
@@ -35,6 +37,9 @@ struct held {
 
 /* Every held message of the process, by due time (FIFO among equal ones). */
 static struct held * queue_head;
+/* How many messages the line holds (changed under queue_lock; read without it by the
+ * publish path's idle test, fp_delay_holding). */
+static atomic_int holding;
 static pthread_mutex_t queue_lock = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t queue_cond;
 static pthread_once_t scheduler_once = PTHREAD_ONCE_INIT;
@@ -91,6 +96,7 @@ static void * run_scheduler(void * arg)
     (void)fp_real.rmw_publish_serialized_message(due->publisher, &due->message, NULL);
     discard(&due->message);
     free(due);
+    atomic_fetch_sub(&holding, 1);
   }
   return NULL;
 }
@@ -186,12 +192,18 @@ int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic
     h->due = last->due;  /* FIFO on the topic: never before the one held before it */
   }
   insert(h);
+  atomic_fetch_add(&holding, 1);
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
   if (hold_ms >= 0.0) {
     fp_delay_counted(topic, node, 1);
   }
   return FP_DELAY_HELD;
+}
+
+int fp_delay_holding(void)
+{
+  return atomic_load_explicit(&holding, memory_order_relaxed) > 0;
 }
 
 void fp_delay_forget(const rmw_publisher_t * publisher)
@@ -203,6 +215,7 @@ void fp_delay_forget(const rmw_publisher_t * publisher)
       *at = gone->next;
       discard(&gone->message);
       free(gone);
+      atomic_fetch_sub(&holding, 1);
     } else {
       at = &(*at)->next;
     }
@@ -270,16 +283,31 @@ void fp_delay_release_owner(uint64_t owner)
   pthread_mutex_unlock(&queue_lock);
 }
 
+static void set_ms(struct fp_fault * fault, double ms)
+{
+  fault->ms = ms;
+}
+
 /* values: <ms> <jitter_ms>, each in [0, 60000], the jitter at most twice the hold */
 const char * fp_delay_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
   (void)variant;
+  static const char bounds[] =
+    "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
   double ms = 0.0, jitter = 0.0;
-  if (!fp_parse_number(values[0], 0.0, 60000.0, &ms) ||
-    !fp_parse_number(values[1], 0.0, 60000.0, &jitter) || jitter > 2 * ms)
-  {
-    return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
+  struct fp_schedule * schedule = NULL;
+  if (!fp_parse_number(values[1], 0.0, 60000.0, &jitter)) {
+    return bounds;
   }
-  return fp_install_delay(id, topic, ms, jitter, nodes) == 0 ? NULL : "fault table full";
+  const char * refused = fp_parse_value(id, values[0], 0.0, 60000.0, 0, bounds, &ms, &schedule);
+  if (refused != NULL) {
+    return refused;
+  }
+  if (jitter > 2 * (schedule != NULL ? fp_schedule_lowest(schedule) : ms)) {
+    free(schedule);
+    return bounds;  /* the hold would go below 0 at the schedule's lowest (rules) */
+  }
+  return fp_follow_schedule(fp_install_delay(id, topic, ms, jitter, nodes), id, schedule,
+    set_ms);
 }

@@ -256,6 +256,34 @@ def test_the_shim_refuses_malformed_control_lines_and_installs_nothing(
     assert talker.poll() is None
 
 
+def test_a_full_fault_table_and_partitions_answer_counters_the_relay_reads(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    from faultplane_agent.relay import shim_counters
+
+    relay, out, talker = shim_on_fake_relay
+    drops = [f"{n:040x}" for n in range(48)]  # 40-character ids: past one line
+    for n, fault_id in enumerate(drops):
+        assert relay.ask(f"install d{n} {fault_id} drop /chatter 0.0 3 0 *") == "ok"
+    for side in ("a", "b"):
+        assert relay.ask(f"install p{side} part{side} partition both /{side} /x") == "ok"
+    wait_until(lambda: len(received(out)) >= 5, 30, "the talker to publish through them")
+    # More counters than a control line holds: the words that fit, each of the one form
+    # (fp_append_counters: faults and partitions alike), never a dangling separator.
+    answer = relay.ask("counters c1")
+    assert answer.startswith("ok ") and not answer.endswith(" "), answer[-40:]
+    read = shim_counters(answer[3:].split(" "), {"parta", "partb"})
+    assert 20 <= len(read) < len(drops) and set(read) <= set(drops), sorted(read)
+    assert all(c["seen"] > 0 for c in read.values())
+    for n, fault_id in enumerate(drops):
+        assert relay.ask(f"remove r{n} {fault_id}").startswith(f"ok {fault_id}:")
+    answer = relay.ask("counters c2")
+    assert shim_counters(answer[3:].split(" "), {"parta", "partb"}) == {
+        f"part{side}": {"seen": 0, "cut": 0, "delayed": 0, "overflowed": 0, "duplicated": 0,
+                        "reordered": 0, "mutated": 0} for side in ("a", "b")}
+    assert relay.ask("remove r1 parta") == "ok parta:0:0:0:0:0:0:0"
+    assert talker.poll() is None
+
+
 def test_the_shim_reverts_its_faults_when_the_relay_goes(
         shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
     relay, out, talker = shim_on_fake_relay
@@ -374,15 +402,23 @@ def test_faultplane_run_native_puts_any_executable_under_the_run(
 
 
 def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
-        faultplane: Coordinator, build_dir: Path) -> None:
-    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5"],
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # A publisher without an agent puts the delay at the subscribers: a C listener's shim
+    # delays only at a publisher.
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "50"], agent=False)
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
                      native=True)
-    wait_for_publisher(faultplane, "/talker", "/chatter")
+    wait_until(lambda: any(s["topic"] == "/chatter" for a in faultplane.agents()
+                           if "/listener" in a.nodes for s in a.subscriptions), 30,
+               "the C listener's subscription on /chatter")
+    faultplane.wait_for_graph(["/talker"])  # its publisher has no agent
+    wait_until(lambda: received(out), 30, "the C listener to hear the talker")
     with pytest.raises(FaultInstallError,
-                       match="rmw_faultplane cannot apply delay with a schedule"):
+                       match="rmw_faultplane cannot apply delay at the subscriber"):
         with delay_messages("/chatter", ramp(10.0, 100.0, over_s=5.0)):
             pass
-    (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
+    (agent,) = [a for a in faultplane.agents() if "/listener" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []
 
 
@@ -415,6 +451,28 @@ def test_a_native_delay_holds_with_jitter_in_order_and_loses_nothing(
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "lost or reordered"
     assert min(latencies_ms) >= 150 - 5, latencies_ms  # 200 - 100/2, a clock's slack
     assert counters.delayed >= 60 and counters.seen >= counters.delayed
+
+
+def test_a_native_delay_left_with_messages_held_lets_none_overtake_them(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # At the exit some 20 messages are still held (200 ms at a 10 ms period); what the
+    # talker publishes next, with no fault left, must queue behind them (the idle fast
+    # path of the publish, too), or the listener hears it first.
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "10", "1"],
+                     native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                     native=True)
+    wait_until(lambda: len(received(out)) >= 5, 30, "the C listener to hear the talker")
+    with delay_messages("/chatter", 200):
+        wait_until(lambda: len(received(out)) >= 30, 30, "delayed messages at the listener")
+        held_from = len(received(out))
+    wait_until(lambda: len(received(out)) >= held_from + 60, 30,
+               "60 messages past the exit")
+    seqs = [int(h) for h in received(out)]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), \
+        f"lost or reordered around the exit: {seqs[held_from - 5:held_from + 30]}"
 
 
 def test_a_drop_at_the_subscribers_is_the_same_in_c_and_python_subscribers(
