@@ -21,6 +21,9 @@ other native processes by pid (``peer``) and the host's id in Fast DDS GIDs (``h
 which a shim with a publisher finds): a new publisher's GID carries its pid before the
 ROS graph knows its node.
 
+A capture's published stream (``include_published=True``) comes from each shim on a
+channel of its own, which ``relay_tap.NativeTap`` forwards as a Python agent's tap frames.
+
 Run by the coordinator: ``python -m faultplane_agent.relay --socket PATH`` with the
 run's ``FAULTPLANE_ENDPOINT``, ``FAULTPLANE_SESSION`` and ``FAULTPLANE_SECRET_FILE``.
 """
@@ -43,6 +46,7 @@ from typing import Any
 
 from . import field_edits, protocol, rules
 from .protocol import FaultSpec
+from .relay_tap import NativeTap
 from .schedules import ScheduledValue
 from .session import AgentSession
 
@@ -243,11 +247,12 @@ class NativeProcess:
         self.session = AgentSession(endpoint, session_id, secret, self.agent_id,
                                     on_command=self.handle_command, state=self.state,
                                     on_coordinator=self.coordinator_changed, pid=pid)
+        self.tap = NativeTap(self.session, secret, pid, self.request)
         self._commands: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
             protocol.CMD_INSTALL: self._install,
             protocol.CMD_REMOVE: self._remove,
             protocol.CMD_COUNTERS: lambda body: {"counters": self.counters()},
-            protocol.CMD_TAP: lambda body: {"tapped": False},
+            protocol.CMD_TAP: self.tap.command,
             protocol.CMD_START_SCHEDULE: lambda body: {"fault_id": str(body["fault_id"]),
                                                        "status": "started"},
         }
@@ -360,6 +365,7 @@ class NativeProcess:
         return f"peer {self.pid} {'-' if gone else nodes}"
 
     def close(self) -> None:
+        self.tap.close()
         self.session.close()
         with contextlib.suppress(OSError):
             self.conn.close()
@@ -476,6 +482,7 @@ class NativeProcess:
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:
+            self.tap.clear()  # the shim's clear turns its tap off too
             with self._lock:
                 self.faults.clear()
                 self.in_shim.clear()
@@ -567,6 +574,9 @@ class Relay:
             first = b""
         conn.settimeout(None)
         hello, _, rest = first.partition(b"\n")
+        if hello.split() == [b"tap", str(pid).encode()]:
+            self._admit_tap(conn, pid, rest)
+            return
         if hello.split() != [b"hello", str(pid).encode()]:
             log.warning("relay refused pid %d: it did not say hello as itself", pid)
             conn.close()
@@ -580,6 +590,16 @@ class Relay:
         for line in [*([host_line] if host_line else []), *(o.peer_line() for o in others)]:
             process.send(line)
         process.start(rest)
+
+    def _admit_tap(self, conn: socket.socket, pid: int, rest: bytes) -> None:
+        """A shim's tap channel (relay_tap.py): for the process connected as that pid."""
+        with self._lock:
+            process = next((p for p in self._processes if p.pid == pid), None)
+        if process is None:
+            log.warning("relay refused a tap channel from pid %d: no such native process", pid)
+            conn.close()
+            return
+        process.tap.attach(conn, rest)
 
     def _gone(self, process: NativeProcess) -> None:
         with self._lock:

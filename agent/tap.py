@@ -19,6 +19,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
 
 from . import protocol
@@ -28,6 +29,15 @@ from .registry import PublisherEntry
 log = logging.getLogger("faultplane.agent.tap")
 
 _STOP = object()
+
+
+def wanted_topics(taps: Iterable[frozenset[str] | None]) -> frozenset[str] | None:
+    """The topics a process's open taps want (each: its topics, None for every topic):
+    None when one wants every topic. Python agents and the native relay both use it."""
+    values = list(taps)
+    if any(v is None for v in values):
+        return None
+    return frozenset().union(*[v for v in values if v is not None])
 
 
 class Tap:
@@ -96,8 +106,7 @@ class Tap:
             self._wanted = frozenset()
             self._hooks.tap = None
             return
-        self._wanted = None if any(v is None for v in values) else frozenset().union(
-            *[v for v in values if v is not None])
+        self._wanted = wanted_topics(values)
         self._hooks.tap = self.on_publish
 
     # ------------------------------------------------------------------ publish path

@@ -599,7 +599,8 @@ EVENT_DESCRIPTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
         f"published-stream tap {'on' if e.get('enable') else 'off'}: "
         f"{len(e.get('agents') or [])} agent(s)"
         + (f", missing {e['missing']}" if e.get("missing") else "")
-        + (f", refused {e['refused']}" if e.get("refused") else "")),
+        + (f", refused {e['refused']}" if e.get("refused") else "")
+        + (f", dropped {e['dropped']}" if e.get("dropped") else "")),
     "capture_warning": lambda e: f"warning: {e.get('topic')}: {e.get('error')}",
     "capture_stopped": lambda e: (
         "capture stopped" + (f" by {e['exception']}" if e.get("exception") else "")),

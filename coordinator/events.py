@@ -345,6 +345,9 @@ class CaptureTap(Event):
     agents: list[str]
     missing: list[str]
     refused: list[str]
+    # At the disable: agent -> tapped messages it could not queue (a native process's
+    # bounded tap queue; Python agents never drop).
+    dropped: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, kw_only=True)

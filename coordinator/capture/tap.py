@@ -78,12 +78,19 @@ class TapReceiver:
         result = coord.control.command(protocol.CMD_TAP, self._body(enable), agents,
                                        coord.ack_timeout)
         refused = sorted(a for a, ack in result.acks.items() if not ack.get("ok", False))
+        dropped = {a: int(ack["dropped"]) for a, ack in result.acks.items()
+                   if int(ack.get("dropped", 0)) > 0}
         self._record(CaptureTap(enable=enable,
                                 agents=sorted(a for a in result.acks if a not in refused),
-                                missing=sorted(result.missing), refused=refused))
+                                missing=sorted(result.missing), refused=refused,
+                                dropped=dropped))
         if enable and (refused or result.missing):
             log.warning("faultplane capture: no published stream from agents %s",
                         ", ".join(refused + sorted(result.missing)))
+        if dropped:
+            log.warning("faultplane capture: the published stream misses messages the tap "
+                        "could not queue: %s", ", ".join(f"{n} of agent {a}"
+                                                        for a, n in sorted(dropped.items())))
 
     def _join(self, agent_id: str) -> None:
         if self._stop.is_set() or not self._coord.started:

@@ -26,6 +26,8 @@
  *                                                  <overflowed>:<duplicated>:<reordered>:<mutated> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
+ *   tap <req> <*|-|/a,/b> (the published stream   ack <req> ok <sent> <dropped>
+ *           on, off: mcap_capture, tap.c)        (the frames go on a channel of their own)
  *
  * Fail-safe: when the relay goes (end of file) or is silent for longer than the lease
  * (its pings stop: it hangs), every fault is removed at once. */
@@ -50,6 +52,7 @@
 #include "fp_parse.h"
 #include "fp_partition.h"
 #include "fp_shim.h"
+#include "fp_tap.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -190,6 +193,8 @@ static void fail_safe(const char * why)
 {
   int removed = fp_clear_faults() + fp_partition_clear();
   fp_delay_release_all();
+  unsigned long long sent, dropped;
+  (void)fp_tap_set("-", &sent, &dropped);  /* as a Python agent clears its taps */
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
   }
@@ -349,6 +354,19 @@ static void handle_line(char * line)
     fp_describe_counters(counters, sizeof counters);
     fp_partition_describe(counters, sizeof counters);
     send_line("ack %s ok %s", w[1], counters);
+  } else if (strcmp(w[0], "tap") == 0 && n == 3) {
+    /* tap <req> <*|-|topics>: the published stream on (every topic, these) or off (tap.c) */
+    unsigned long long sent = 0, dropped = 0;
+    const char * refused = strcmp(w[2], "-") == 0 || strcmp(w[2], "*") == 0 ||
+      (is_node_list(w[2]) && strchr(w[2], '~') == NULL) ? NULL : "bad topic list";
+    if (refused == NULL) {
+      refused = fp_tap_set(w[2], &sent, &dropped);
+    }
+    if (refused == NULL) {
+      send_line("ack %s ok %llu %llu", w[1], sent, dropped);
+    } else {
+      send_line("ack %s err %s", w[1], refused);
+    }
   } else if (strcmp(w[0], "clear") == 0 && n == 2) {
     fail_safe("the coordinator is gone");  /* the relay's fail-safe: its token went */
     send_line("ack %s ok", w[1]);
