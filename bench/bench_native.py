@@ -15,7 +15,13 @@ processes started alternately (ABAB):
   copied or held), limit_rate at its top rate (the bucket; most messages dropped at this
   publish rate), limit_bandwidth at 10 GB/s (the link, after serializing the message
   for its length; all pass). Each row's ratio to bare is its per-message cost beside a
-  bare publish.
+  bare publish;
+- shim, under ``mcap_capture`` of the probe's topic: without the published stream (a
+  recording subscriber: the middleware's write to it) and with ``include_published=True``
+  (also the tap, native/src/tap.c: the message serialized into the tap's queue, sent to
+  the relay by its thread; back to back, the queue overflows and the rest are counted
+  dropped, after the serialization): the tap's cost per publish is the difference of the
+  two rows.
 
 Then, in the same run:
 
@@ -52,6 +58,7 @@ import subprocess
 import tempfile
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -69,14 +76,15 @@ from faultplane import (
     duplicate_messages,
     limit_bandwidth,
     limit_rate,
+    mcap_capture,
     reorder_messages,
 )
-from faultplane.faults.block import FaultBlock
 from faultplane_agent import native
 
 BENCH = Path(__file__).resolve().parent
 C_NODES = ROOT / "native" / "nodes"
 DELAY_MS = 100
+CAPTURES = Path(tempfile.gettempdir()) / "faultplane-bench-native"
 
 
 def bare_environment(coord: Coordinator) -> dict[str, str]:
@@ -107,13 +115,16 @@ def probe(argv: list[str], env: dict[str, str]) -> list[float]:
 
 
 # The faulted configurations: the fault each runs under (on the probe's topic).
-FAULTED: dict[str, Callable[[str], FaultBlock]] = {
+FAULTED: dict[str, Callable[[str], AbstractContextManager[Any]]] = {
     "drop": lambda topic: drop_messages(topic, 1.0),
     "burst": lambda topic: drop_messages(topic, 0.5, seed=1, burst=4.0),
     "duplicate": lambda topic: duplicate_messages(topic, 0.0, seed=1),
     "reorder": lambda topic: reorder_messages(topic, 0.0, seed=1),
     "limit_rate": lambda topic: limit_rate(topic, 100_000.0),
     "limit_bandwidth": lambda topic: limit_bandwidth(topic, 10e9),
+    "capture": lambda topic: mcap_capture(CAPTURES / "capture.mcap", topics=[topic]),
+    "tap": lambda topic: mcap_capture(CAPTURES / "tap.mcap", topics=[topic],
+                                      include_published=True),
 }
 ROWS = {
     "drop": "shim, drop 1.0 (no middleware write)",
@@ -122,11 +133,14 @@ ROWS = {
     "reorder": "shim, reorder 0.0 (decision only)",
     "limit_rate": "shim, limit_rate 100 kHz (bucket; most dropped)",
     "limit_bandwidth": "shim, limit_bandwidth 10 GB/s (serialized for its size)",
+    "capture": "shim, mcap_capture (one recording subscriber)",
+    "tap": "shim, mcap_capture include_published (+ the tap: serialized, queued)",
 }
 
 
 def faulted(coord: Coordinator, exe: str, start: Path, name: str,
-            block: Callable[[str], FaultBlock], blocks: int, size: int) -> list[float]:
+            block: Callable[[str], AbstractContextManager[Any]], blocks: int,
+            size: int) -> list[float]:
     """The probe's figures publishing under ``block`` (the probe waits for ``start``,
     written once the fault is installed, and exits inside the block)."""
     topic = f"/bench_native_{name}"

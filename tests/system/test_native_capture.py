@@ -12,7 +12,7 @@ import pytest
 from faultplane import Coordinator, drop_messages, mcap_capture
 from faultplane.capture import PUBLISHED_PREFIX
 from faultplane_agent.seeded import SeededChoice
-from tests.fake_relay import FakeRelay
+from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node, require_native_layer
 from tests.system.test_capture import of_kind, read_mcap
@@ -153,3 +153,44 @@ def test_the_shim_taps_on_a_channel_of_its_own_and_refuses_malformed_tap_lines(
     assert relay.ask("counters r10") == "ok "
     channel.close()
     assert talker.poll() is None
+
+
+def tap_counts(relay: FakeRelay, req: str, topics: str) -> tuple[int, int]:
+    """(sent, dropped): the shim's answer to ``tap <req> <topics>``."""
+    ok, sent, dropped = relay.ask(f"tap {req} {topics}").split(" ")
+    assert ok == "ok", (ok, sent, dropped)
+    return int(sent), int(dropped)
+
+
+def test_a_full_tap_queue_drops_and_counts_and_never_blocks_publish(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    relay = FakeRelay(tmp_path / "relay.sock")
+    out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                     native=True, agent=False)
+    with shim_on(relay, [c_node("talker", build_dir), "talker", "/chatter", "0", "1"],
+                 faultplane.env(native=True, agent=False)) as talker:
+        # A relay that never reads the tap channel: its socket fills, then the queue.
+        assert tap_counts(relay, "r1", "*")[1] == 0
+        requests = iter(range(10**6))
+        wait_until(lambda: tap_counts(relay, f"q{next(requests)}", "*")[1] > 0, 60,
+                   "the tap to drop a message past its full queue")
+        heard = len(received(out))
+        wait_until(lambda: len(received(out)) > heard + 50, 30,
+                   "the talker to go on publishing while the tap drops")
+        sent, dropped = tap_counts(relay, "r2", "-")  # the drain gives up after 1 s
+        assert dropped > 0 and sent > 0, (sent, dropped)
+        # The relay reads the channel, then closes it: the shim sees it gone, and a
+        # later tap opens a new one.
+        relay.listener.settimeout(10)
+        channel, _ = relay.listener.accept()
+        assert channel.makefile("rb").readline() == f"tap {talker.pid}\n".encode()
+        channel.close()
+        wait_until(lambda: tap_counts(relay, f"p{next(requests)}", "-")[1] > dropped, 30,
+                   "the frame the closed channel refused, counted dropped")
+        assert tap_counts(relay, "r3", "/chatter")[0] >= sent
+        again, _ = relay.listener.accept()
+        assert again.makefile("rb").readline() == f"tap {talker.pid}\n".encode()
+        assert relay.ask("counters r4") == "ok "
+        assert talker.poll() is None
+        again.close()
