@@ -4,6 +4,7 @@
 #ifndef FP_TAP_H_
 #define FP_TAP_H_
 
+#include <stdatomic.h>
 #include <stdint.h>
 
 #include <rmw/rmw.h>
@@ -21,8 +22,16 @@
 const char * fp_tap_set(const char * topics, unsigned long long * sent,
   unsigned long long * dropped);
 
-/* The publish path's hook: queues a serialized copy of the message if its topic is
- * tapped. Exactly one of ros_message and serialized is given. */
+/* Whether any topic is tapped: the publish path's one check (inline: a relaxed load,
+ * what an untapped publish pays). */
+extern atomic_int fp_tap_on;
+static inline int fp_tapping(void)
+{
+  return atomic_load_explicit(&fp_tap_on, memory_order_relaxed);
+}
+
+/* The publish path's hook, while fp_tapping(): queues a serialized copy of the message
+ * if its topic is tapped. Exactly one of ros_message and serialized is given. */
 void fp_tap_publish(const char * topic, const char * type, const char * identity, uint64_t seq,
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized);

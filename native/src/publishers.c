@@ -191,8 +191,10 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
     /* Every publish is numbered, faulted or not: the seeded choices key on it. */
     uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
     /* The published stream a capture records: as the node published it, before any fault. */
-    fp_tap_publish(entry->topic, entry->type, entry->identity, seq, entry->type_support,
-      ros_message, serialized);
+    if (fp_tapping()) {
+      fp_tap_publish(entry->topic, entry->type, entry->identity, seq, entry->type_support,
+        ros_message, serialized);
+    }
     /* drop, limit_rate, fields, duplicate, limit_bandwidth, reorder, delay: the Python
      * agent's chain order. */
     if (fp_active_faults() > 0 &&

@@ -36,7 +36,7 @@ struct frame {
   struct frame * next;
 };
 
-static atomic_int tapping;  /* the publish path's one check while no capture taps */
+atomic_int fp_tap_on;  /* fp_tapping(): the publish path's one check */
 static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t queued_cond = PTHREAD_COND_INITIALIZER;  /* a frame for the sender */
 static pthread_cond_t idle_cond = PTHREAD_COND_INITIALIZER;    /* the queue emptied */
@@ -166,7 +166,7 @@ static void after_fork_in_child(void)
   /* The sender thread did not survive the fork, nor did anyone holding the lock: a
    * forked child taps nothing (an exec'd one starts afresh). */
   pthread_mutex_init(&lock, NULL);
-  atomic_store(&tapping, 0);
+  atomic_store(&fp_tap_on, 0);
   head = tail = NULL;
   queued_messages = queued_bytes = 0;
   writing = 0;
@@ -207,7 +207,7 @@ const char * fp_tap_set(const char * topics, unsigned long long * sent,
   const char * refused = NULL;
   pthread_mutex_lock(&lock);
   if (strcmp(topics, "-") == 0) {
-    atomic_store(&tapping, 0);
+    atomic_store(&fp_tap_on, 0);
     wanted[0] = '\0';
     drain();  /* what was published before the tap went off goes out before the ack */
   } else {
@@ -225,7 +225,7 @@ const char * fp_tap_set(const char * topics, unsigned long long * sent,
     }
     if (refused == NULL) {
       snprintf(wanted, sizeof wanted, "%s", topics);
-      atomic_store(&tapping, 1);
+      atomic_store(&fp_tap_on, 1);
     }
   }
   *sent = sent_frames;
@@ -238,13 +238,14 @@ void fp_tap_publish(const char * topic, const char * type, const char * identity
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
-  if (atomic_load_explicit(&tapping, memory_order_relaxed) == 0) {
-    return;
-  }
   struct timespec now;
   clock_gettime(CLOCK_REALTIME, &now);
   pthread_mutex_lock(&lock);
-  int wants = atomic_load(&tapping) && wanted_topic(topic);
+  int wants = atomic_load(&fp_tap_on) && wanted_topic(topic);
+  if (wants && queued_messages >= FP_TAP_QUEUE_MESSAGES) {
+    ++dropped_messages;  /* full: not even serialized */
+    wants = 0;
+  }
   pthread_mutex_unlock(&lock);
   if (!wants) {
     return;
