@@ -24,8 +24,7 @@ import time
 from collections.abc import Callable
 from typing import Any, BinaryIO
 
-from . import protocol
-from .tap import wanted_topics
+from .tap import put_tap_frame, wanted_topics
 
 log = logging.getLogger("faultplane.agent.relay")
 
@@ -207,16 +206,7 @@ class NativeTap:
         return header, data
 
     def _forward(self, header: dict[str, Any], data: bytes) -> None:
-        import zenoh
-
-        session = self._session.zenoh_session
-        if session is None or self._session.dormant:
+        if self._session.zenoh_session is None or self._session.dormant:
             return
         header["n"] = next(self._frames)
-        key = protocol.agent_tap_key(self._session.session_id, self._session.agent_id)
-        try:
-            session.put(key, protocol.sign_frame(self._secret, self._session.session_id,
-                                                 header, data),
-                        congestion_control=zenoh.CongestionControl.BLOCK)
-        except Exception:
-            log.debug("faultplane: tap frame not sent", exc_info=True)
+        put_tap_frame(self._session, self._secret, header, data)

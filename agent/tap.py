@@ -40,6 +40,23 @@ def wanted_topics(taps: Iterable[frozenset[str] | None]) -> frozenset[str] | Non
     return frozenset().union(*[v for v in values if v is not None])
 
 
+def put_tap_frame(agent_session: Any, secret: bytes, header: dict[str, Any],
+                  data: bytes) -> None:
+    """Send one tapped message to the coordinator: a signed frame on the agent's tap key,
+    with blocking congestion control (lossless: a slow coordinator slows the sending
+    thread, never the publisher). Python agents and the native relay both send so."""
+    import zenoh
+
+    session_id = agent_session.session_id
+    key = protocol.agent_tap_key(session_id, agent_session.agent_id)
+    try:
+        agent_session.zenoh_session.put(
+            key, protocol.sign_frame(secret, session_id, header, data),
+            congestion_control=zenoh.CongestionControl.BLOCK)
+    except Exception:
+        log.debug("faultplane: tap frame not sent", exc_info=True)
+
+
 class Tap:
     """The taps of one agent (several captures may tap at once, by tap id)."""
 
@@ -131,9 +148,6 @@ class Tap:
 
     # ------------------------------------------------------------------ sending
     def _send_loop(self) -> None:
-        import zenoh
-
-        key = protocol.agent_tap_key(self._session.session_id, self._session.agent_id)
         pid = os.getpid()
         while True:
             item = self._queue.get()
@@ -146,12 +160,7 @@ class Tap:
             header = {"agent": self._session.agent_id, "pid": pid, "n": next(self._frames),
                       "topic": topic, "type": type_name, "publisher": publisher, "seq": seq,
                       "time_ns": stamp}
-            try:
-                session.put(key, protocol.sign_frame(self._secret, self._session.session_id,
-                                                     header, data),
-                            congestion_control=zenoh.CongestionControl.BLOCK)
-            except Exception:
-                log.debug("faultplane: tap frame not sent", exc_info=True)
+            put_tap_frame(self._session, self._secret, header, data)
 
     def _drain(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout

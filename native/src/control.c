@@ -475,13 +475,7 @@ static void start(void)
   /* As the Python agent's startup gate: the process's first messages wait (a bounded
    * time) until the active faults are installed. */
   struct timespec deadline;
-  clock_gettime(CLOCK_REALTIME, &deadline);
-  deadline.tv_sec += SYNC_WAIT_MS / 1000;
-  deadline.tv_nsec += (SYNC_WAIT_MS % 1000) * 1000000L;
-  if (deadline.tv_nsec >= 1000000000L) {
-    deadline.tv_sec += 1;
-    deadline.tv_nsec -= 1000000000L;
-  }
+  fp_deadline_after_ms(SYNC_WAIT_MS, &deadline);
   pthread_mutex_lock(&sync_lock);
   while (!synced) {
     if (pthread_cond_timedwait(&sync_cond, &sync_lock, &deadline) == ETIMEDOUT) {
@@ -490,6 +484,17 @@ static void start(void)
     }
   }
   pthread_mutex_unlock(&sync_lock);
+}
+
+void fp_deadline_after_ms(long ms, struct timespec * out)
+{
+  clock_gettime(CLOCK_REALTIME, out);
+  out->tv_sec += ms / 1000;
+  out->tv_nsec += (ms % 1000) * 1000000L;
+  if (out->tv_nsec >= 1000000000L) {
+    out->tv_sec += 1;
+    out->tv_nsec -= 1000000000L;
+  }
 }
 
 void fp_control_start(void)

@@ -18,4 +18,9 @@ void fp_control_endpoint(const char * what, char sign, const char * node, const 
  * shims of the host (partitions: fp_partition.h). */
 void fp_control_host(unsigned first, unsigned second);
 
+/* The CLOCK_REALTIME instant ms from now, for pthread_cond_timedwait (the control path's
+ * bounded waits: the startup sync, the tap's drain). */
+struct timespec;
+void fp_deadline_after_ms(long ms, struct timespec * out);
+
 #endif  /* FP_CONTROL_H_ */

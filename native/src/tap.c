@@ -185,13 +185,7 @@ static void register_fork_handler(void)
 static void drain(void)
 {
   struct timespec deadline;
-  clock_gettime(CLOCK_REALTIME, &deadline);
-  deadline.tv_sec += FP_TAP_DRAIN_MS / 1000;
-  deadline.tv_nsec += (FP_TAP_DRAIN_MS % 1000) * 1000000L;
-  if (deadline.tv_nsec >= 1000000000L) {
-    deadline.tv_sec += 1;
-    deadline.tv_nsec -= 1000000000L;
-  }
+  fp_deadline_after_ms(FP_TAP_DRAIN_MS, &deadline);
   while ((head != NULL || writing) && sender_started) {
     if (pthread_cond_timedwait(&idle_cond, &lock, &deadline) == ETIMEDOUT) {
       break;

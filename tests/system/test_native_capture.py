@@ -122,8 +122,8 @@ MALFORMED_TAPS = [
 def test_the_shim_taps_on_a_channel_of_its_own_and_refuses_malformed_tap_lines(
         shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
     relay, _, talker = shim_on_fake_relay
-    for line, answer in MALFORMED_TAPS:
-        assert relay.ask(line) == answer, line
+    answers = {line: relay.ask(line) for line, _ in MALFORMED_TAPS}
+    assert answers == dict(MALFORMED_TAPS)
     rng = random.Random(18)
     for n in range(300):  # random topic words: refused, or a valid list acked
         word = "".join(rng.choice("/ab_,~;-x") for _ in range(rng.randrange(1, 12)))
