@@ -108,12 +108,14 @@ class NativeTap:
                 self._taps = previous
                 self._wanted = wanted_topics(previous.values())
             raise
-        answer: dict[str, Any] = {"tap_id": tap_id, "taps": len(self._taps)}
-        if enable:
-            self._dropped_at[tap_id] = dropped
-        else:
+        with self._lock:
+            answer: dict[str, Any] = {"tap_id": tap_id, "taps": len(self._taps)}
+            if enable:
+                self._dropped_at[tap_id] = dropped
+            else:
+                answer["dropped"] = dropped - self._dropped_at.pop(tap_id, dropped)
+        if not enable:
             self._wait_forwarded(sent)  # what was published before the ack goes out before it
-            answer["dropped"] = dropped - self._dropped_at.pop(tap_id, dropped)
         return answer
 
     @staticmethod

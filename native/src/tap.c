@@ -12,6 +12,7 @@
  * tapped and is counted dropped, which the relay reports when the tap goes off. */
 #define _GNU_SOURCE
 #include <errno.h>
+#include <poll.h>
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
@@ -133,6 +134,13 @@ static void * sender(void * arg)
   return NULL;
 }
 
+/* 1 if the relay closed the channel (it never writes on it: readable is its end). */
+static int channel_closed(int fd)
+{
+  struct pollfd pfd = {fd, POLLIN | POLLRDHUP, 0};
+  return poll(&pfd, 1, 0) > 0;
+}
+
 /* With the lock held: the tap channel to the relay's socket, and its hello. */
 static const char * open_channel(void)
 {
@@ -205,6 +213,10 @@ const char * fp_tap_set(const char * topics, unsigned long long * sent,
     wanted[0] = '\0';
     drain();  /* what was published before the tap went off goes out before the ack */
   } else {
+    if (channel_fd >= 0 && channel_closed(channel_fd) && !writing) {
+      close(channel_fd);  /* a relay that closed it (it refused a frame): a new one */
+      channel_fd = -1;
+    }
     if (channel_fd < 0) {
       refused = open_channel();
     }

@@ -151,7 +151,18 @@ def test_the_shim_taps_on_a_channel_of_its_own_and_refuses_malformed_tap_lines(
     numbers = [int(words[3]) for words, _ in frames]
     assert numbers == list(range(numbers[0], numbers[0] + sent))
     assert relay.ask("counters r10") == "ok "
+    # A relay that closed the channel (it refused a frame) gets a new one at the next tap.
+    stream.close()
     channel.close()
+    assert relay.ask("tap r11 /chatter").split(" ")[0] == "ok"
+    again, _ = relay.listener.accept()
+    again.settimeout(10)
+    stream = again.makefile("rb")
+    assert stream.readline() == f"tap {talker.pid}\n".encode()
+    words, _ = read_frame(stream)
+    assert words[0] == "/chatter" and int(words[3]) > numbers[-1]
+    assert relay.ask("tap r12 -").split(" ")[0] == "ok"
+    again.close()
     assert talker.poll() is None
 
 
