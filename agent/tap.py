@@ -19,6 +19,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
 
 from . import protocol
@@ -28,6 +29,32 @@ from .registry import PublisherEntry
 log = logging.getLogger("faultplane.agent.tap")
 
 _STOP = object()
+
+
+def wanted_topics(taps: Iterable[frozenset[str] | None]) -> frozenset[str] | None:
+    """The topics a process's open taps want (each: its topics, None for every topic):
+    None when one wants every topic. Python agents and the native relay both use it."""
+    values = list(taps)
+    if any(v is None for v in values):
+        return None
+    return frozenset().union(*[v for v in values if v is not None])
+
+
+def put_tap_frame(agent_session: Any, secret: bytes, header: dict[str, Any],
+                  data: bytes) -> None:
+    """Send one tapped message to the coordinator: a signed frame on the agent's tap key,
+    with blocking congestion control (lossless: a slow coordinator slows the sending
+    thread, never the publisher). Python agents and the native relay both send so."""
+    import zenoh
+
+    session_id = agent_session.session_id
+    key = protocol.agent_tap_key(session_id, agent_session.agent_id)
+    try:
+        agent_session.zenoh_session.put(
+            key, protocol.sign_frame(secret, session_id, header, data),
+            congestion_control=zenoh.CongestionControl.BLOCK)
+    except Exception:
+        log.debug("faultplane: tap frame not sent", exc_info=True)
 
 
 class Tap:
@@ -96,8 +123,7 @@ class Tap:
             self._wanted = frozenset()
             self._hooks.tap = None
             return
-        self._wanted = None if any(v is None for v in values) else frozenset().union(
-            *[v for v in values if v is not None])
+        self._wanted = wanted_topics(values)
         self._hooks.tap = self.on_publish
 
     # ------------------------------------------------------------------ publish path
@@ -122,9 +148,6 @@ class Tap:
 
     # ------------------------------------------------------------------ sending
     def _send_loop(self) -> None:
-        import zenoh
-
-        key = protocol.agent_tap_key(self._session.session_id, self._session.agent_id)
         pid = os.getpid()
         while True:
             item = self._queue.get()
@@ -137,12 +160,7 @@ class Tap:
             header = {"agent": self._session.agent_id, "pid": pid, "n": next(self._frames),
                       "topic": topic, "type": type_name, "publisher": publisher, "seq": seq,
                       "time_ns": stamp}
-            try:
-                session.put(key, protocol.sign_frame(self._secret, self._session.session_id,
-                                                     header, data),
-                            congestion_control=zenoh.CongestionControl.BLOCK)
-            except Exception:
-                log.debug("faultplane: tap frame not sent", exc_info=True)
+            put_tap_frame(self._session, self._secret, header, data)
 
     def _drain(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout

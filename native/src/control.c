@@ -30,6 +30,8 @@
  *                                                  <overflowed>:<duplicated>:<reordered>:<mutated> ...]
  *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
  *                                                cleared <reason>
+ *   tap <req> <*|-|/a,/b> (the published stream   ack <req> ok <sent> <dropped>
+ *           on, off: mcap_capture, tap.c)        (the frames go on a channel of their own)
  *
  * Fail-safe: when the relay goes (end of file) or is silent for longer than the lease
  * (its pings stop: it hangs), every fault is removed at once. */
@@ -55,6 +57,7 @@
 #include "fp_partition.h"
 #include "fp_schedule.h"
 #include "fp_shim.h"
+#include "fp_tap.h"
 
 #define LINE_MAX_BYTES 2048
 #define LEASE_MS 1000
@@ -196,6 +199,8 @@ static void fail_safe(const char * why)
   int removed = fp_clear_faults() + fp_partition_clear();
   fp_schedule_forget_all();
   fp_delay_release_all();
+  unsigned long long sent, dropped;
+  (void)fp_tap_set("-", &sent, &dropped);  /* as a Python agent clears its taps */
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
   }
@@ -376,6 +381,19 @@ static void handle_line(char * line)
     fp_describe_counters(counters, sizeof counters);
     fp_partition_describe(counters, sizeof counters);
     send_line("ack %s ok %s", w[1], counters);
+  } else if (strcmp(w[0], "tap") == 0 && n == 3) {
+    /* tap <req> <*|-|topics>: the published stream on (every topic, these) or off (tap.c) */
+    unsigned long long sent = 0, dropped = 0;
+    const char * refused = strcmp(w[2], "-") == 0 || strcmp(w[2], "*") == 0 ||
+      (is_node_list(w[2]) && strchr(w[2], '~') == NULL) ? NULL : "bad topic list";
+    if (refused == NULL) {
+      refused = fp_tap_set(w[2], &sent, &dropped);
+    }
+    if (refused == NULL) {
+      send_line("ack %s ok %llu %llu", w[1], sent, dropped);
+    } else {
+      send_line("ack %s err %s", w[1], refused);
+    }
   } else if (strcmp(w[0], "clear") == 0 && n == 2) {
     fail_safe("the coordinator is gone");  /* the relay's fail-safe: its token went */
     send_line("ack %s ok", w[1]);
@@ -484,13 +502,7 @@ static void start(void)
   /* As the Python agent's startup gate: the process's first messages wait (a bounded
    * time) until the active faults are installed. */
   struct timespec deadline;
-  clock_gettime(CLOCK_REALTIME, &deadline);
-  deadline.tv_sec += SYNC_WAIT_MS / 1000;
-  deadline.tv_nsec += (SYNC_WAIT_MS % 1000) * 1000000L;
-  if (deadline.tv_nsec >= 1000000000L) {
-    deadline.tv_sec += 1;
-    deadline.tv_nsec -= 1000000000L;
-  }
+  fp_deadline_after_ms(SYNC_WAIT_MS, &deadline);
   pthread_mutex_lock(&sync_lock);
   while (!synced) {
     if (pthread_cond_timedwait(&sync_cond, &sync_lock, &deadline) == ETIMEDOUT) {
@@ -499,6 +511,17 @@ static void start(void)
     }
   }
   pthread_mutex_unlock(&sync_lock);
+}
+
+void fp_deadline_after_ms(long ms, struct timespec * out)
+{
+  clock_gettime(CLOCK_REALTIME, out);
+  out->tv_sec += ms / 1000;
+  out->tv_nsec += (ms % 1000) * 1000000L;
+  if (out->tv_nsec >= 1000000000L) {
+    out->tv_sec += 1;
+    out->tv_nsec -= 1000000000L;
+  }
 }
 
 void fp_control_start(void)
