@@ -134,6 +134,15 @@ def _limit_bandwidth_words(spec: FaultSpec) -> str:
                  int(p.get("queue", rules.DEFAULT_BANDWIDTH_QUEUE)))
 
 
+def _drop_requests_words(spec: FaultSpec) -> str:
+    return _line("drop_requests", spec, float(spec.params["rate"]), *_seeded(spec.params))
+
+
+def _delay_responses_words(spec: FaultSpec) -> str:
+    p = spec.params
+    return _line("delay_responses", spec, float(p["ms"]), float(p.get("jitter_ms", 0.0)))
+
+
 @dataclass(frozen=True)
 class ShimKind:
     """How the shim applies one fault kind: where, the parameter a schedule would vary
@@ -163,7 +172,16 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "limit_bandwidth": ShimKind(("publisher",), "bytes_per_s", _limit_bandwidth_words,
                                 apart_from=("reorder",)),
     "corrupt_fields": ShimKind(("publisher", "subscriber"), "", _fields_words),
+    # The service kinds (native/src/services.c), at the servers: a service fault takes no
+    # schedule.
+    "drop_requests": ShimKind(("server",), "", _drop_requests_words),
+    "delay_responses": ShimKind(("server",), "", _delay_responses_words),
 }
+
+# The shim's endpoint words (its "pub|sub|srv|cli <+|-> ..." lines) by placement.
+ENDPOINT_WORDS = {"publisher": "pub", "subscriber": "sub", "server": "srv", "client": "cli"}
+# The role of a service endpoint word in an agent's state.
+SERVICE_ROLES = {"srv": "server", "cli": "client"}
 
 
 def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None:
@@ -232,8 +250,9 @@ class NativeProcess:
         self._lock = threading.Lock()
         self._write_lock = threading.Lock()
         self.nodes: list[str] = []
+        # pub, sub, srv, cli: the shim's endpoints ("topic" holds a service's name)
         self.endpoints: dict[str, dict[tuple[str, str, int], dict[str, Any]]] = {
-            "pub": {}, "sub": {}}
+            word: {} for word in ENDPOINT_WORDS.values()}
         self.faults: dict[str, FaultSpec] = {}
         self.in_shim: set[str] = set()  # the faults the shim holds (the others act nowhere here)
         self.removed: dict[str, int] = {}
@@ -375,7 +394,7 @@ class NativeProcess:
         return not spec.target_pids or self.pid in spec.target_pids
 
     def _endpoint_count(self, spec: FaultSpec) -> int:
-        kind = {"publisher": "pub", "subscriber": "sub"}.get(spec.placement)
+        kind = ENDPOINT_WORDS.get(spec.placement)
         if kind is None:
             return 0
         with self._lock:
@@ -449,6 +468,8 @@ class NativeProcess:
             with self._lock:
                 return {"cut_nodes": sum(1 for n in self.nodes if n in spec.target_nodes)}
         count = self._endpoint_count(spec) if self._acts_here(spec) else 0
+        if spec.placement in SERVICE_ROLES.values():  # as the Python agent's: servers, clients
+            return {f"{spec.placement}s": count}
         if spec.placement == "publisher":
             return {"publishers": count, "subscriptions": 0}
         return {"publishers": 0, "subscriptions": count}
@@ -466,7 +487,10 @@ class NativeProcess:
                 "nodes": sorted(self.nodes),
                 "publishers": sorted(self.endpoints["pub"].values(), key=repr),
                 "subscriptions": sorted(self.endpoints["sub"].values(), key=repr),
-                "services": [],
+                "services": sorted(({"node": e["node"], "service": e["topic"],
+                                     "type": e["type"], "index": e["index"], "role": role}
+                                    for word, role in SERVICE_ROLES.items()
+                                    for e in self.endpoints[word].values()), key=repr),
             }
         body.update({"agent": self.agent_id, "pid": self.pid, "host": socket.gethostname(),
                      "argv": self.argv, "in_process": False, "native": True,

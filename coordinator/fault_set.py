@@ -166,7 +166,9 @@ class FaultSet:
             servers = servers_of(self._graph, topic)
             if current is not None and not servers:
                 return current
-            return placement_for_servers(topic, servers, agents)
+            # A server whose agent cannot apply a kind open here (a native process, a
+            # Python mutator) is not covered: the faults sit at the clients.
+            return placement_for_servers(topic, servers, [a for a in agents if a.applies(kinds)])
         count = self._graph.publisher_count(topic)
         if current is not None and count == 0:
             return current

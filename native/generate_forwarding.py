@@ -19,7 +19,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-# Written by hand in src/shim.c (the data path and the endpoints it needs to know).
+# Written by hand in src/shim.c, take.c and services.c (the data path and the endpoints
+# it needs to know).
 INTERCEPTED = frozenset({
     "rmw_create_publisher", "rmw_destroy_publisher", "rmw_publish",
     "rmw_publish_serialized_message", "rmw_create_subscription",
@@ -30,6 +31,9 @@ INTERCEPTED = frozenset({
     "rmw_take", "rmw_take_with_info", "rmw_take_serialized_message",
     "rmw_take_serialized_message_with_info", "rmw_take_dynamic_message",
     "rmw_take_dynamic_message_with_info", "rmw_take_sequence",
+    # services.c: servers and clients, and their request and response calls
+    "rmw_create_service", "rmw_destroy_service", "rmw_create_client", "rmw_destroy_client",
+    "rmw_take_request", "rmw_send_response", "rmw_take_response", "rmw_send_request",
 })
 
 _COMMENTS = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)

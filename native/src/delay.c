@@ -25,7 +25,11 @@
 #define FP_MAX_IN_FLIGHT 1024
 
 struct held {
-  const rmw_publisher_t * publisher;
+  const rmw_publisher_t * publisher;  /* NULL for a held call (fp_delay_call_after) */
+  const void * endpoint;              /* a held call's endpoint (its service) */
+  void (*release)(void * context);    /* a held call: run when due, or */
+  void (*drop)(void * context);       /* when its endpoint goes */
+  void * context;
   uint64_t owner;  /* the serial of the fault ahead of delay that held it (0: none) */
   char topic[FP_NAME_SIZE];
   double due;  /* CLOCK_MONOTONIC seconds */
@@ -86,10 +90,14 @@ static void * run_scheduler(void * arg)
     }
     struct held * due = queue_head;
     queue_head = due->next;
-    /* Published under the lock: a publisher's destruction (fp_delay_forget) waits for
-     * it, so a held message never outlives its publisher. */
-    (void)fp_real.rmw_publish_serialized_message(due->publisher, &due->message, NULL);
-    discard(&due->message);
+    /* Published (or called) under the lock: a publisher's destruction (fp_delay_forget,
+     * fp_delay_forget_endpoint) waits for it, so nothing held outlives its endpoint. */
+    if (due->release != NULL) {
+      due->release(due->context);
+    } else {
+      (void)fp_real.rmw_publish_serialized_message(due->publisher, &due->message, NULL);
+      discard(&due->message);
+    }
     free(due);
   }
   return NULL;
@@ -274,12 +282,59 @@ void fp_delay_release_owner(uint64_t owner)
 const char * fp_delay_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double ms = 0.0, jitter = 0.0;
   if (!fp_parse_number(values[0], 0.0, 60000.0, &ms) ||
     !fp_parse_number(values[1], 0.0, 60000.0, &jitter) || jitter > 2 * ms)
   {
     return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
   }
+  if (variant == FP_DELAY_RESPONSES) {  /* delay_responses: topic is the service */
+    struct fp_fault f = {.kind = FP_KIND_DELAY_RESPONSES, .ms = ms, .jitter_ms = jitter};
+    return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+  }
   return fp_install_delay(id, topic, ms, jitter, nodes) == 0 ? NULL : "fault table full";
+}
+
+int fp_delay_call_after(const void * endpoint, const char * line, double ms, double jitter_ms,
+  void (*release)(void * context), void (*drop)(void * context), void * context)
+{
+  pthread_once(&scheduler_once, start_scheduler);
+  pthread_mutex_lock(&queue_lock);
+  int count = 0;
+  struct held * last = last_of(line, &count);
+  struct held * h = count < FP_MAX_IN_FLIGHT ? calloc(1, sizeof *h) : NULL;
+  if (h == NULL) {
+    pthread_mutex_unlock(&queue_lock);
+    return FP_DELAY_FULL;
+  }
+  h->endpoint = endpoint;
+  h->release = release;
+  h->drop = drop;
+  h->context = context;
+  snprintf(h->topic, sizeof h->topic, "%s", line);
+  double hold_ms = ms + (jitter_ms > 0.0 ? jitter_draw(jitter_ms) : 0.0);
+  h->due = monotonic_now() + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
+  if (last != NULL && last->due > h->due) {
+    h->due = last->due;  /* FIFO on the line */
+  }
+  insert(h);
+  pthread_cond_signal(&queue_cond);
+  pthread_mutex_unlock(&queue_lock);
+  return FP_DELAY_HELD;
+}
+
+void fp_delay_forget_endpoint(const void * endpoint)
+{
+  pthread_mutex_lock(&queue_lock);
+  for (struct held ** at = &queue_head; *at != NULL; ) {
+    if ((*at)->release != NULL && (*at)->endpoint == endpoint) {
+      struct held * gone = *at;
+      *at = gone->next;
+      gone->drop(gone->context);
+      free(gone);
+    } else {
+      at = &(*at)->next;
+    }
+  }
+  pthread_mutex_unlock(&queue_lock);
 }

@@ -399,6 +399,13 @@ static void * copy_of(const members_t * members,
   return copy;
 }
 
+void * fp_message_copy(const rosidl_message_type_support_t * type_support,
+  const void * ros_message)
+{
+  const members_t * members = members_of(type_support);
+  return members != NULL ? copy_of(members, type_support, ros_message, NULL) : NULL;
+}
+
 /* Applies each fault's edits to message in turn; -1 (said once) if a path does not fit. */
 static int apply_all(const members_t * members, void * message, const char * topic,
   const char * node, const struct fp_field_edits * edits, const uint64_t * keys, size_t count)

@@ -28,6 +28,17 @@ int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic
  * delays they also wait for are given up with it. */
 void fp_delay_release_owner(uint64_t owner);
 
+/* Holds a call for ms ± jitter_ms / 2 on line's FIFO (a service's responses:
+ * delay_responses.c): release(context) runs from the scheduler thread when it is due
+ * (under the line's lock, so fp_delay_forget_endpoint waits for it), drop(context) if
+ * endpoint goes first. FP_DELAY_HELD, or FP_DELAY_FULL (the line holds
+ * FP_MAX_IN_FLIGHT: nothing was held, the caller keeps context). */
+int fp_delay_call_after(const void * endpoint, const char * line, double ms, double jitter_ms,
+  void (*release)(void * context), void (*drop)(void * context), void * context);
+
+/* Drops the calls endpoint has held (it is being destroyed). */
+void fp_delay_forget_endpoint(const void * endpoint);
+
 /* Discards what publisher has held (it is being destroyed). */
 void fp_delay_forget(const rmw_publisher_t * publisher);
 

@@ -59,6 +59,12 @@ void fp_fields_edit_taken(const char * topic, const char * node,
   void * ros_message, rmw_serialized_message_t * serialized);
 void fp_fields_release(const rosidl_message_type_support_t * type_support, void * message);
 
+/* A fresh copy of ros_message (of type_support's type: serialized and deserialized, the
+ * copy walk of the field edits) for a stage that keeps a typed message (delay_responses);
+ * NULL if it cannot be made. Release it with fp_fields_release. */
+void * fp_message_copy(const rosidl_message_type_support_t * type_support,
+  const void * ros_message);
+
 /* The standard normal draw of element index of the path hashed path_hash, in the message
  * keyed message_key (field_edits.gaussian, bit for bit). */
 __attribute__((visibility("default"))) double fp_fields_gaussian(uint64_t message_key,

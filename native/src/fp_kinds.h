@@ -1,6 +1,6 @@
 /* The fault kinds a control line installs by table (kinds.c): the native half of the
  * recipe "a fault kind is looked up". A kind's file (drop.c, delay.c, duplicate.c, reorder.c, limit_rate.c,
- * limit_bandwidth.c)
+ * limit_bandwidth.c; the service kinds: drop_requests.c, delay.c's delay_responses)
  * holds its install function (drop's, with bursts too: drop.c), its stage and its row in the table; control.c checks
  * what every install line shares (id, topic, nodes, the word count) and hands the
  * kind's own values on:
@@ -24,6 +24,8 @@ struct fp_control_kind {
 /* drop's variants (drop.c): at the subscribers, with bursts. */
 #define FP_DROP_RECEIVED 1
 #define FP_DROP_BURSTY 2
+/* delay's variant (delay.c): delay_responses, the responses of a service's servers here. */
+#define FP_DELAY_RESPONSES 1
 
 /* The kind a control line names, or NULL. */
 const struct fp_control_kind * fp_find_control_kind(const char * name);
@@ -40,6 +42,8 @@ const char * fp_reorder_install(const char * id, const char * topic, char ** val
 const char * fp_limit_rate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant);
 const char * fp_limit_bandwidth_install(const char * id, const char * topic, char ** values,
+  const char * nodes, int variant);
+const char * fp_drop_requests_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant);
 
 #endif  /* FP_KINDS_H_ */

@@ -39,4 +39,19 @@ void fp_partition_publisher_created(const rmw_publisher_t * publisher);
 int fp_partition_cuts(const rmw_node_t * node, const char * node_name, const char * topic,
   const rmw_gid_t * gid);
 
+/* As fp_partition_cuts, for a request node_name's server took (services.c): its client is
+ * the one whose reply reader is reader_guid (rmw_fastrtps puts that GUID in the request's
+ * header), a subscription of reader_topic, the DDS topic the graph lists
+ * ("rr/<service>Reply"). */
+int fp_partition_cuts_client(const rmw_node_t * node, const char * node_name,
+  const char * reader_topic, const uint8_t * reader_guid);
+
+/* 1 if a call node_name took from one of writer_topic's publishers (a client's response:
+ * the servers' "rr/<service>Reply" writers) crosses an installed partition from every
+ * one of them (counted "cut"): the response header does not name its server's writer
+ * (rmw_fastrtps leaves it unset), so a client's response is cut when all the service's
+ * servers are across. */
+int fp_partition_cuts_from_all(const rmw_node_t * node, const char * node_name,
+  const char * writer_topic);
+
 #endif  /* FP_PARTITION_H_ */

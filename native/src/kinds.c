@@ -22,6 +22,11 @@ static const struct fp_control_kind kinds[] = {
   {"limit_rate", 1, "install limit_rate takes <topic> <hz> <nodes>", fp_limit_rate_install, 0},
   {"limit_bandwidth", 2, "install limit_bandwidth takes <topic> <bytes_per_s> <queue> <nodes>",
     fp_limit_bandwidth_install, 0},
+  /* the service kinds: <topic> is the service's name */
+  {"drop_requests", 3, "install drop_requests takes <service> <rate> <seed> <salt> <nodes>",
+    fp_drop_requests_install, 0},
+  {"delay_responses", 2, "install delay_responses takes <service> <ms> <jitter_ms> <nodes>",
+    fp_delay_install, FP_DELAY_RESPONSES},
 };
 
 const struct fp_control_kind * fp_find_control_kind(const char * name)

@@ -243,15 +243,25 @@ static int endpoint_node(const rmw_topic_endpoint_info_t * info, char * out, siz
   return 1;
 }
 
-/* Asks the graph for topic's publishers; learn(info, name, context) for each whose node
- * it knows, under the lock. */
-static void each_publisher(const rmw_node_t * node, const char * topic,
+/* What the graph is asked for: a ROS topic's publishers, or a DDS topic's (a service's
+ * "rr/<service>Reply" writers) publishers or subscriptions (its clients' reply readers,
+ * whose GUID a request's header carries). */
+#define GRAPH_DDS_TOPIC 1
+#define GRAPH_READERS 2
+
+/* Asks the graph for topic's endpoints (query: GRAPH_ flags; 0 a ROS topic's publishers);
+ * learn(info, name, context) for each whose node it knows, under the lock. */
+static int peer_node(const uint8_t * gid, char * out, size_t size);
+
+static void each_publisher(const rmw_node_t * node, const char * topic, int query,
   void (*learn)(const rmw_topic_endpoint_info_t *, const char *, const void *),
   const void * context)
 {
   rcutils_allocator_t allocator = rcutils_get_default_allocator();
   rmw_topic_endpoint_info_array_t infos = rmw_get_zero_initialized_topic_endpoint_info_array();
-  if (fp_real.rmw_get_publishers_info_by_topic(node, &allocator, topic, false, &infos) !=
+  if (((query & GRAPH_READERS) ? fp_real.rmw_get_subscriptions_info_by_topic :
+    fp_real.rmw_get_publishers_info_by_topic)(node, &allocator, topic,
+    (query & GRAPH_DDS_TOPIC) != 0, &infos) !=
     RMW_RET_OK)
   {
     rmw_reset_error();
@@ -260,7 +270,10 @@ static void each_publisher(const rmw_node_t * node, const char * topic,
   char name[FP_NAME_SIZE];
   pthread_mutex_lock(&lock);
   for (size_t i = 0; i < infos.size; ++i) {
-    if (endpoint_node(&infos.info_array[i], name, sizeof name)) {
+    /* a node the graph does not name yet: the relay's word, by the GID's pid */
+    if (endpoint_node(&infos.info_array[i], name, sizeof name) ||
+      peer_node(infos.info_array[i].endpoint_gid, name, sizeof name))
+    {
       learn(&infos.info_array[i], name, context);
     }
   }
@@ -361,8 +374,8 @@ static int peer_node(const uint8_t * gid, char * out, size_t size)
 
 /* The node of publisher gid on topic into out (size bytes): 1, or 0 if the graph does not
  * list it (after waiting RESOLVE_WAIT_MS for a GID never asked about before). */
-static int publisher_node(const rmw_node_t * node, const char * topic, const uint8_t * gid,
-  char * out, size_t size)
+static int publisher_node(const rmw_node_t * node, const char * topic, int query,
+  const uint8_t * gid, char * out, size_t size)
 {
   for (int waited = 0;; waited += RESOLVE_POLL_MS) {
     pthread_mutex_lock(&lock);
@@ -381,7 +394,7 @@ static int publisher_node(const rmw_node_t * node, const char * topic, const uin
     if (!retry) {
       return 0;
     }
-    each_publisher(node, topic, cache_node, NULL);
+    each_publisher(node, topic, query, cache_node, NULL);
     pthread_mutex_lock(&lock);
     entry = cached(gid);
     known = entry != NULL && entry->node[0] != '\0';
@@ -404,8 +417,23 @@ static int publisher_node(const rmw_node_t * node, const char * topic, const uin
   }
 }
 
+static int cuts(const rmw_node_t * node, const char * node_name, const char * topic,
+  int query, const uint8_t * gid);
+
 int fp_partition_cuts(const rmw_node_t * node, const char * node_name, const char * topic,
   const rmw_gid_t * gid)
+{
+  return cuts(node, node_name, topic, 0, gid->data);
+}
+
+int fp_partition_cuts_client(const rmw_node_t * node, const char * node_name,
+  const char * reader_topic, const uint8_t * reader_guid)
+{
+  return cuts(node, node_name, reader_topic, GRAPH_DDS_TOPIC | GRAPH_READERS, reader_guid);
+}
+
+static int cuts(const rmw_node_t * node, const char * node_name, const char * topic,
+  int query, const uint8_t * gid)
 {
   if (fp_partition_active() == 0) {
     return 0;
@@ -420,10 +448,11 @@ int fp_partition_cuts(const rmw_node_t * node, const char * node_name, const cha
     return 0;
   }
   char publisher[FP_NAME_SIZE];
-  int resolved = publisher_node(node, topic, gid->data, publisher, sizeof publisher);
+  int resolved = publisher_node(node, topic, query, gid, publisher, sizeof publisher);
   if (!resolved && atomic_exchange(&said_unresolved, 1) == 0) {
-    fprintf(stderr, "rmw_faultplane: partition: a publisher of %.200s is not on this "
-      "process's ROS graph: its messages pass until it is\n", topic);
+    fprintf(stderr, "rmw_faultplane: partition: a %s of %.200s is not on this "
+      "process's ROS graph: its messages pass until it is\n",
+      (query & GRAPH_READERS) ? "client" : "publisher", topic);
   }
   int cut = 0;
   pthread_mutex_lock(&lock);
@@ -435,6 +464,86 @@ int fp_partition_cuts(const rmw_node_t * node, const char * node_name, const cha
     p->seen += 1;
     /* As drop_if_any: the first partition that cuts a message counts it. */
     if (!cut && resolved && crosses(p, node_name, publisher)) {
+      p->cut += 1;
+      cut = 1;
+    }
+  }
+  pthread_mutex_unlock(&lock);
+  return cut;
+}
+
+/* ------------------------------------------------------------------ a service's servers */
+
+#define MAX_WRITERS 16
+
+struct writer_nodes {
+  size_t count;
+  int overflowed;
+  char node[MAX_WRITERS][FP_NAME_SIZE];
+};
+
+static void collect_node(const rmw_topic_endpoint_info_t * info, const char * name,
+  const void * context)
+{
+  (void)info;
+  struct writer_nodes * nodes = (struct writer_nodes *)context;
+  if (nodes->count == MAX_WRITERS) {
+    nodes->overflowed = 1;
+    return;
+  }
+  snprintf(nodes->node[nodes->count++], FP_NAME_SIZE, "%s", name);
+}
+
+/* Whether a call from every node of writers to subscriber crosses p (at least one). */
+static int all_cross(const struct partition * p, const char * subscriber,
+  const struct writer_nodes * writers)
+{
+  for (size_t i = 0; i < writers->count; ++i) {
+    if (!crosses(p, subscriber, writers->node[i])) {
+      return 0;
+    }
+  }
+  return writers->count > 0 && !writers->overflowed;
+}
+
+int fp_partition_cuts_from_all(const rmw_node_t * node, const char * node_name,
+  const char * writer_topic)
+{
+  if (fp_partition_active() == 0) {
+    return 0;
+  }
+  int receiving = 0;
+  pthread_mutex_lock(&lock);
+  for (int i = 0; i < FP_MAX_PARTITIONS && !receiving; ++i) {
+    receiving = table[i].used && receives(&table[i], node_name);
+  }
+  pthread_mutex_unlock(&lock);
+  if (!receiving) {
+    return 0;
+  }
+  /* Asked at every take while a partition receives here: a server that joins counts. A
+   * graph that lists no server's node yet (its node information lags its endpoints) is
+   * asked again, for RESOLVE_WAIT_MS at most. */
+  struct writer_nodes writers = {0};
+  for (int waited = 0; writers.count == 0 && waited <= RESOLVE_WAIT_MS;
+    waited += RESOLVE_POLL_MS)
+  {
+    if (waited > 0) {
+      struct timespec poll = {0, RESOLVE_POLL_MS * 1000000L};
+      nanosleep(&poll, NULL);
+    }
+    writers = (struct writer_nodes){0};
+    each_publisher(node, writer_topic, GRAPH_DDS_TOPIC, collect_node, &writers);
+  }
+  int cut = 0;
+  pthread_mutex_lock(&lock);
+  for (int i = 0; i < FP_MAX_PARTITIONS; ++i) {
+    struct partition * p = &table[i];
+    if (!p->used || !receives(p, node_name)) {
+      continue;
+    }
+    p->seen += 1;
+    if (!cut && all_cross(p, node_name, &writers)) {  /* as drop_if_any: counted once */
       p->cut += 1;
       cut = 1;
     }

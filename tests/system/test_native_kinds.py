@@ -260,9 +260,22 @@ WELL_FORMED = {
     "reorder": "install {req} {id} reorder /chatter 0.2 3 7 0 *",
     "limit_rate": "install {req} {id} limit_rate /chatter 20.0 *",
     "limit_bandwidth": "install {req} {id} limit_bandwidth /chatter 240.0 8 *",
+    # the service kinds (native/src/services.c): the topic is the service's name
+    "drop_requests": "install {req} {id} drop_requests /svc 0.3 7 0 *",
+    "delay_responses": "install {req} {id} delay_responses /svc 50.0 10.0 /server",
 }
 
 MALFORMED_KINDS = [
+    ("install s1 f1 drop_requests /svc 0.3 7 *",
+     "err install drop_requests takes <service> <rate> <seed> <salt> <nodes>"),
+    ("install s2 f1 drop_requests /svc 1.5 7 0 *", "err rate must be a number in [0, 1]"),
+    ("install s3 f1 drop_requests svc 0.3 7 0 *", "err bad topic name"),
+    ("install s4 f1 delay_responses /svc 50 *",
+     "err install delay_responses takes <service> <ms> <jitter_ms> <nodes>"),
+    ("install s5 f1 delay_responses /svc 50 101 *",
+     "err ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms"),
+    ("install s6 f1 delay_responses /svc 60001 0 *",
+     "err ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms"),
     ("install r1 f1 burst /chatter 0.3 4.0 7 *",
      "err install burst takes <topic> <rate> <burst> <seed> <salt> <nodes>"),
     ("install r2 f1 burst /chatter 1.5 4.0 7 0 *", "err rate must be a number in [0, 1]"),

@@ -1,0 +1,132 @@
+/* A C service client on rcl (test_msgs/srv/BasicTypes), for faultplane's native tests:
+ * examples/nodes/service_client.py's batch mode in C.
+ *
+ *   service_client NODE SERVICE OUT COUNT DEADLINE_MS START_FILE
+ *
+ * Waits for a server, writes OUT.ready; once START_FILE exists sends requests 1..COUNT
+ * (int32_value n, the other fields their defaults, as the Python client's) all at once,
+ * takes responses until each came or DEADLINE_MS passed, and writes one line per request
+ * "<SERVICE> <n> ok <latency ms> <int32_value>|<string_value>" or "<SERVICE> <n> lost",
+ * then OUT.done. Then waits to be killed. */
+#include <stdlib.h>
+#include <string.h>
+#include <unistd.h>
+
+#include <rcl/graph.h>
+
+#include <test_msgs/srv/basic_types.h>
+
+#include "rcl_node.h"
+
+#define MAX_REQUESTS 4096
+
+int main(int argc, char ** argv)
+{
+  if (argc != 7) {
+    fprintf(stderr, "usage: service_client NODE SERVICE OUT COUNT DEADLINE_MS START_FILE\n");
+    return 2;
+  }
+  long count = strtol(argv[4], NULL, 10);
+  double deadline_ms = strtod(argv[5], NULL);
+  if (count < 1 || count > MAX_REQUESTS) {
+    fprintf(stderr, "service_client: COUNT must be in [1, %d]\n", MAX_REQUESTS);
+    return 2;
+  }
+  rcl_context_t context;
+  rcl_node_t node;
+  if (rcl_node_start("service_client", argc, argv, argv[1], &context, &node) != 0) {
+    return 1;
+  }
+  rcl_client_t client = rcl_get_zero_initialized_client();
+  rcl_client_options_t options = rcl_client_get_default_options();
+  options.qos.depth = 1000;
+  if (rcl_client_init(&client, &node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
+    argv[2], &options) != RCL_RET_OK)
+  {
+    return rcl_node_fail("service_client", "rcl_client_init");
+  }
+  struct timespec poll = {0, 10000000L};
+  for (bool available = false; !available; nanosleep(&poll, NULL)) {
+    if (rcl_service_server_is_available(&node, &client, &available) != RCL_RET_OK) {
+      return rcl_node_fail("service_client", "rcl_service_server_is_available");
+    }
+  }
+  char path[4096];
+  snprintf(path, sizeof path, "%s.ready", argv[3]);
+  FILE * ready = fopen(path, "w");
+  if (ready != NULL) {
+    fclose(ready);
+  }
+  while (access(argv[6], F_OK) != 0) {
+    nanosleep(&poll, NULL);
+  }
+  static int64_t sequence[MAX_REQUESTS + 1];
+  static double sent_at[MAX_REQUESTS + 1], latency[MAX_REQUESTS + 1];
+  static char field[MAX_REQUESTS + 1][300];
+  test_msgs__srv__BasicTypes_Request request;
+  test_msgs__srv__BasicTypes_Response response;
+  /* zeroed first: rosidl's init sets only the fields with defaults (Python zeroes all) */
+  memset(&request, 0, sizeof request);
+  memset(&response, 0, sizeof response);
+  test_msgs__srv__BasicTypes_Request__init(&request);
+  test_msgs__srv__BasicTypes_Response__init(&response);
+  for (long n = 1; n <= count; ++n) {
+    request.int32_value = (int32_t)n;
+    sent_at[n] = rcl_node_monotonic_ms();
+    latency[n] = -1.0;
+    if (rcl_send_request(&client, &request, &sequence[n]) != RCL_RET_OK) {
+      return rcl_node_fail("service_client", "rcl_send_request");
+    }
+  }
+  rcl_wait_set_t wait_set = rcl_get_zero_initialized_wait_set();
+  if (rcl_wait_set_init(&wait_set, 0, 0, 0, 1, 0, 0, &context,
+    rcl_get_default_allocator()) != RCL_RET_OK)
+  {
+    return rcl_node_fail("service_client", "rcl_wait_set_init");
+  }
+  double deadline = rcl_node_monotonic_ms() + deadline_ms;
+  long answered = 0;
+  while (answered < count && rcl_node_monotonic_ms() < deadline) {
+    if (rcl_wait_set_clear(&wait_set) != RCL_RET_OK ||
+      rcl_wait_set_add_client(&wait_set, &client, NULL) != RCL_RET_OK)
+    {
+      return rcl_node_fail("service_client", "rcl_wait_set");
+    }
+    rcl_ret_t ret = rcl_wait(&wait_set, RCL_MS_TO_NS(10));
+    if (ret != RCL_RET_OK && ret != RCL_RET_TIMEOUT) {
+      return rcl_node_fail("service_client", "rcl_wait");
+    }
+    rmw_request_id_t header;
+    while (rcl_take_response(&client, &header, &response) == RCL_RET_OK) {
+      for (long n = 1; n <= count; ++n) {
+        if (sequence[n] == header.sequence_number && latency[n] < 0.0) {
+          latency[n] = rcl_node_monotonic_ms() - sent_at[n];
+          snprintf(field[n], sizeof field[n], "%d|%s", (int)response.int32_value,
+            response.string_value.data);
+          ++answered;
+        }
+      }
+    }
+  }
+  FILE * out = fopen(argv[3], "w");
+  if (out == NULL) {
+    perror(argv[3]);
+    return 2;
+  }
+  for (long n = 1; n <= count; ++n) {
+    if (latency[n] >= 0.0) {
+      fprintf(out, "%s %ld ok %.3f %s\n", argv[2], n, latency[n], field[n]);
+    } else {
+      fprintf(out, "%s %ld lost\n", argv[2], n);
+    }
+  }
+  fclose(out);
+  snprintf(path, sizeof path, "%s.done", argv[3]);
+  FILE * done = fopen(path, "w");
+  if (done != NULL) {
+    fclose(done);
+  }
+  for (;;) {
+    pause();
+  }
+}

@@ -1,0 +1,224 @@
+"""Services in native processes: drop_requests and delay_responses at C servers (and rclpy
+servers on rmw_faultplane), partitions that cut service edges.
+
+The C server and client (native/nodes/service_server.c, service_client.c) are
+examples/nodes/service_server.py's "basic" server and service_client.py's batch mode in C,
+on test_msgs/srv/BasicTypes: the same request numbers, outcome lines and call records, so
+test_service_faults.py's ServiceGraph reads them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from faultplane import (
+    Coordinator,
+    FaultInstallError,
+    corrupt_responses,
+    delay_responses,
+    drop_requests,
+    partition,
+)
+from tests.helpers import PYTHON, node_script, wait_until
+from tests.native import c_node, require_native_layer
+from tests.system.test_reliability import assert_nothing_installed
+from tests.system.test_service_faults import Outcome, expected_drops
+
+pytestmark = [pytest.mark.system, pytest.mark.native]
+
+
+@pytest.fixture(scope="module")
+def build_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    require_native_layer()
+    return tmp_path_factory.mktemp("c_nodes")
+
+
+def announced(coord: Coordinator, service: str, role: str, node: str) -> bool:
+    return any(s["service"] == service and s["role"] == role and s["node"] == node
+               for a in coord.agents() for s in a.services)
+
+
+def c_server(coord: Coordinator, build_dir: Path, tmp: Path, name: str, service: str) -> Path:
+    """A C server on the shim, announced by its agent (the relay); its call records."""
+    calls = tmp / f"{name}_calls.txt"
+    coord.spawn([c_node("service_server", build_dir), name, service, str(calls)], native=True)
+    wait_until(lambda: announced(coord, service, "server", f"/{name}")
+               and bool(coord.graph.service_servers(service)), 60,
+               f"/{name} serving {service} on the graph and in its agent")
+    return calls
+
+
+def py_server(coord: Coordinator, tmp: Path, name: str, service: str, *,
+              native: bool) -> Path:
+    calls = tmp / f"{name}_calls.txt"
+    coord.spawn([PYTHON, node_script("service_server.py"), "--type", "basic", "--name", name,
+                 "--out", str(calls), "--service", service], native=native)
+    wait_until(lambda: announced(coord, service, "server", f"/{name}")
+               and bool(coord.graph.service_servers(service)), 60,
+               f"/{name} serving {service} on the graph and in its agent")
+    return calls
+
+
+def py_client(coord: Coordinator, tmp: Path, name: str, service: str, count: int,
+              deadline_s: float, *, native: bool = False) -> tuple[Path, Path]:
+    out, start = tmp / f"{name}.txt", tmp / f"{name}.go"
+    coord.spawn([PYTHON, node_script("service_client.py"), "--type", "basic", "--name", name,
+                 "--out", str(out), "--count", str(count), "--deadline-s", str(deadline_s),
+                 "--start-file", str(start), "--service", service], native=native)
+    wait_until(Path(f"{out}.ready").exists, 60, f"/{name} to see its server")
+    return start, out
+
+
+def c_client(coord: Coordinator, build_dir: Path, tmp: Path, name: str, service: str,
+             count: int, deadline_s: float) -> tuple[Path, Path]:
+    out, start = tmp / f"{name}.txt", tmp / f"{name}.go"
+    coord.spawn([c_node("service_client", build_dir), name, service, str(out), str(count),
+                 str(int(deadline_s * 1000)), str(start)], native=True)
+    wait_until(Path(f"{out}.ready").exists, 60, f"/{name} to see its server")
+    return start, out
+
+
+def run(start: Path, out: Path, timeout: float = 60.0) -> list[Outcome]:
+    start.touch()
+    wait_until(Path(f"{out}.done").exists, timeout,
+               f"{out.name}: every response or its deadline")
+    return [Outcome(line) for line in out.read_text().splitlines()]
+
+
+def served(calls: Path) -> list[int]:
+    if not calls.exists():
+        return []
+    return sorted(int(line.split(" ")[1]) for line in calls.read_text().splitlines())
+
+
+def lost(outcomes: list[Outcome]) -> set[int]:
+    return {o.n for o in outcomes if not o.ok}
+
+
+def test_drop_requests_at_a_c_server_drops_the_requests_the_python_agent_drops(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """Parity: the seeded decisions at a C server are expected_drops's, the Python
+    agent's (test_service_faults pins those at an rclpy server): the same key (the
+    request's repr, written from the C introspection type support) and sequence numbers."""
+    count, rate, seed = 200, 0.3, 11
+    calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/drop_svc")
+    start, out = py_client(faultplane, tmp_path, "client", "/drop_svc", count, 4.0)
+    with drop_requests("/drop_svc", rate, seed=seed) as fault:
+        assert fault.placement == "server"
+        outcomes = run(start, out)
+    dropped = lost(outcomes)
+    assert dropped == expected_drops("/drop_svc", rate, seed, count)
+    assert 0 < len(dropped) < count
+    # A dropped request never reached the C server's loop; every other one did, once.
+    assert served(calls) == sorted(set(range(1, count + 1)) - dropped)
+    counters = fault.counters.total
+    assert (counters["seen"], counters["dropped"]) == (count, len(dropped)), counters
+    assert all(o.field == f"{o.n}|/drop_svc:{o.n}" for o in outcomes if o.ok)
+
+
+def test_drop_requests_at_an_rclpy_server_on_the_shim_with_a_c_client(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """An rclpy server on rmw_faultplane (no Python agent) drops in the shim what the
+    Python agent would; the C client's calls are numbered as the Python client's."""
+    count, rate, seed = 120, 0.4, 5
+    calls = py_server(faultplane, tmp_path, "py_server", "/shim_svc", native=True)
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/shim_svc", count, 4.0)
+    with drop_requests("/shim_svc", rate, seed=seed) as fault:
+        assert fault.placement == "server"
+        outcomes = run(start, out)
+    dropped = lost(outcomes)
+    assert dropped == expected_drops("/shim_svc", rate, seed, count)
+    assert served(calls) == sorted(set(range(1, count + 1)) - dropped)
+    assert fault.counters.total["dropped"] == len(dropped)
+    # Once the block is gone, every request is answered again.
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client2", "/shim_svc", 10, 4.0)
+    assert not lost(run(start, out))
+
+
+def test_delay_responses_at_a_c_server_holds_every_response_and_loses_none(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    count, ms, jitter = 20, 300.0, 100.0
+    calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/slow_svc")
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/slow_svc", count, 5.0)
+    with delay_responses("/slow_svc", ms, jitter_ms=jitter) as fault:
+        assert fault.placement == "server"
+        outcomes = run(start, out)
+    assert all(o.ok for o in outcomes), [o.n for o in outcomes if not o.ok]
+    # Held at least ms - jitter/2 each; the server answered every request at once.
+    latencies = [o.latency_ms for o in outcomes if o.latency_ms is not None]
+    assert min(latencies) >= ms - jitter / 2, latencies
+    assert served(calls) == list(range(1, count + 1))
+    assert all(o.field == f"{o.n}|/slow_svc:{o.n}" for o in outcomes)
+    counters = fault.counters.total
+    assert (counters["seen"], counters["delayed"], counters["overflowed"]) == (count, count, 0)
+    # Gone with the block: a new batch is answered without the hold.
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client2", "/slow_svc", 5, 5.0)
+    after = run(start, out)
+    assert all(o.ok for o in after)
+    assert max(o.latency_ms or 0.0 for o in after) < ms - jitter / 2
+
+
+def test_corrupt_responses_on_a_c_server_runs_at_the_python_clients(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """A Python mutator cannot run in a native server: the placement looks past it, to the
+    clients (as a topic's placement looks past a native publisher)."""
+    c_server(faultplane, build_dir, tmp_path, "c_server", "/edit_svc")
+    start, out = py_client(faultplane, tmp_path, "client", "/edit_svc", 5, 5.0)
+
+    def negated(response):  # type: ignore[no-untyped-def]
+        response.int32_value = -response.int32_value
+        return response
+
+    with corrupt_responses("/edit_svc", negated) as fault:
+        assert fault.placement == "client"
+        outcomes = run(start, out)
+    assert [o.field for o in outcomes] == [f"{-n}|/edit_svc:{n}" for n in range(1, 6)]
+    assert fault.counters.total["mutated"] == 5
+
+
+def test_a_service_kind_the_shim_cannot_apply_at_a_native_client_fails_the_block(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """A server without an agent puts drop_requests at the clients; the shim drops at
+    servers only: the entry fails naming it, and nothing stays installed."""
+    faultplane.spawn([PYTHON, node_script("service_server.py"), "--type", "basic", "--name",
+                      "bare_server", "--service", "/bare_svc"], agent=False)
+    c_client(faultplane, build_dir, tmp_path, "c_client", "/bare_svc", 1, 1.0)
+    wait_until(lambda: announced(faultplane, "/bare_svc", "client", "/c_client"), 60,
+               "/c_client announced by its agent")
+    with pytest.raises(FaultInstallError, match="drop_requests at the client"):
+        with drop_requests("/bare_svc", 0.5, seed=1):
+            pass
+    assert_nothing_installed(faultplane)
+
+
+SIDE_A = ["/c_far"]
+SIDE_B = ["/c_server", "/c_near"]
+
+
+@pytest.mark.parametrize("direction", ["both", "a_to_b", "b_to_a"])
+def test_a_partition_cuts_a_service_edge_across_it_and_keeps_one_on_the_same_side(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, direction: str) -> None:
+    """/c_far (side a) calls the C server (side b) across the partition: its requests are
+    cut at the server (a to b: the request's header names the client's reply reader), or
+    the responses at /c_far (b to a); /c_near, on the server's side, is answered
+    throughout."""
+    count = 10
+    calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/part_svc")
+    far = c_client(faultplane, build_dir, tmp_path, "c_far", "/part_svc", count, 2.0)
+    near = c_client(faultplane, build_dir, tmp_path, "c_near", "/part_svc", count, 2.0)
+    with partition(SIDE_A, SIDE_B, direction=direction) as cut:
+        far_outcomes, near_outcomes = run(*far), run(*near)
+    assert lost(far_outcomes) == set(range(1, count + 1))
+    assert not lost(near_outcomes)
+    # Requests cut at the server never reached it; responses cut at the client did.
+    requests_cut = direction in ("both", "a_to_b")
+    assert served(calls) == sorted([*range(1, count + 1)] * (1 if requests_cut else 2))
+    assert cut.counters.cut == count
+    cutting = {pid for pid, row in cut.counters.per_process.items() if row["cut"] > 0}
+    receiver = "/c_server" if requests_cut else "/c_far"
+    assert cutting == {a.pid for a in faultplane.agents() if receiver in a.nodes}
+    # Gone with the block: /c_far is answered again.
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_far2", "/part_svc", 3, 5.0)
+    assert not lost(run(start, out))
