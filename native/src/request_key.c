@@ -136,8 +136,9 @@ static void put_float(struct text * t, double x)
   }
 }
 
-/* One character of a quoted repr: the escapes CPython writes. */
-static void put_escaped(struct text * t, unsigned char c, char quote)
+/* One character of a quoted repr: the escapes CPython writes (in bytes, every byte past
+ * ASCII too). */
+static void put_escaped(struct text * t, unsigned char c, char quote, int in_bytes)
 {
   if (c == '\\' || c == (unsigned char)quote) {
     char escaped[2] = {'\\', (char)c};
@@ -148,7 +149,7 @@ static void put_escaped(struct text * t, unsigned char c, char quote)
     put(t, "\\n");
   } else if (c == '\r') {
     put(t, "\\r");
-  } else if (c < 0x20 || c == 0x7f) {
+  } else if (c < 0x20 || c == 0x7f || (in_bytes && c > 0x7f)) {
     putf(t, "\\x%02x", c);
   } else {
     put_bytes(t, (const char *)&c, 1);
@@ -175,7 +176,7 @@ static void put_string(struct text * t, const rosidl_runtime_c__String * s)
       putf(t, "\\x%02x", (unsigned char)data[++i]);
       continue;
     }
-    put_escaped(t, c, quote);
+    put_escaped(t, c, quote, 0);
   }
   put_bytes(t, &quote, 1);
 }
@@ -185,7 +186,7 @@ static void put_byte(struct text * t, unsigned char c)
   char quote = c == '\'' ? '"' : '\'';
   put(t, "b");
   put_bytes(t, &quote, 1);
-  put_escaped(t, c, quote);
+  put_escaped(t, c, quote, 1);
   put_bytes(t, &quote, 1);
 }
 

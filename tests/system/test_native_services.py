@@ -9,7 +9,11 @@ test_service_faults.py's ServiceGraph reads them.
 
 from __future__ import annotations
 
+import ctypes
+import math
+import struct
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -21,6 +25,7 @@ from faultplane import (
     drop_requests,
     partition,
 )
+from faultplane_agent import native
 from tests.helpers import PYTHON, node_script, wait_until
 from tests.native import c_node, require_native_layer
 from tests.system.test_reliability import assert_nothing_installed
@@ -222,3 +227,70 @@ def test_a_partition_cuts_a_service_edge_across_it_and_keeps_one_on_the_same_sid
     # Gone with the block: /c_far is answered again.
     start, out = c_client(faultplane, build_dir, tmp_path, "c_far2", "/part_svc", 3, 5.0)
     assert not lost(run(start, out))
+
+
+class CString(ctypes.Structure):
+    _fields_ = [("data", ctypes.c_char_p), ("size", ctypes.c_size_t),
+                ("capacity", ctypes.c_size_t)]
+
+
+class CBasicTypesRequest(ctypes.Structure):
+    """test_msgs__srv__BasicTypes_Request, as rosidl_generator_c lays it out."""
+
+    _fields_ = [("bool_value", ctypes.c_bool), ("byte_value", ctypes.c_uint8),
+                ("char_value", ctypes.c_uint8), ("float32_value", ctypes.c_float),
+                ("float64_value", ctypes.c_double), ("int8_value", ctypes.c_int8),
+                ("uint8_value", ctypes.c_uint8), ("int16_value", ctypes.c_int16),
+                ("uint16_value", ctypes.c_uint16), ("int32_value", ctypes.c_int32),
+                ("uint32_value", ctypes.c_uint32), ("int64_value", ctypes.c_int64),
+                ("uint64_value", ctypes.c_uint64), ("string_value", CString)]
+
+
+def as_float32(value: float) -> float:
+    """What an rclpy server sees of a float32 field: the C float, widened."""
+    return float(struct.unpack("f", struct.pack("f", value))[0])
+
+
+REPR_CASES: list[dict[str, Any]] = [
+    {},
+    {"bool_value": True, "byte_value": b"'", "char_value": 255, "int8_value": -128,
+     "uint8_value": 255, "int16_value": -32768, "uint16_value": 65535,
+     "int32_value": -2**31, "uint32_value": 2**32 - 1, "int64_value": -2**63,
+     "uint64_value": 2**64 - 1},
+    *({"float64_value": x, "float32_value": as_float32(x)}
+      for x in (-0.0, 1.0, 0.1, 1e-5, 1e-4, 1.5e-7, 1e15, 1e16, 123456789.123, 1.5e300,
+                5e-324, 2.5, -3.75e-3, math.inf, -math.inf, math.nan, 1 / 3)),
+    *({"byte_value": bytes([b])} for b in (0, 9, 10, 13, 34, 39, 65, 92, 127, 200)),
+    *({"string_value": text} for text in ("", "a'b", 'a"b', "a'\"b", "t\tn\nr\r\\",
+                                          "\x01\x1f\x7f", "é ü 日本", "\xa0\xad\x85",
+                                          "/drop_svc:7")),
+]
+
+
+def test_the_shims_request_repr_is_rclpys(tmp_path: Path) -> None:
+    """drop_requests' key at a native server is the digest of the request's repr: the
+    shim writes it from the C introspection type support as rosidl_generator_py's
+    __repr__ does (floats shortest, strings quoted and escaped as CPython's)."""
+    require_native_layer()
+    from test_msgs.srv import BasicTypes
+
+    shim = ctypes.CDLL(str(native.library_path()))
+    shim.fp_request_repr.restype = ctypes.c_int
+    shim.fp_request_repr.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
+                                     ctypes.c_size_t]
+    support = ctypes.CDLL(str(native.ros_prefix() / "lib" /
+                              "libtest_msgs__rosidl_typesupport_c.so"))
+    handle = support.rosidl_typesupport_c__get_message_type_support_handle__test_msgs__srv__BasicTypes_Request  # noqa: E501
+    handle.restype = ctypes.c_void_p
+    type_support = handle()
+    for fields in REPR_CASES:
+        expected = repr(BasicTypes.Request(**fields))
+        c_fields = dict(fields)
+        text = c_fields.pop("string_value", "").encode()
+        c_fields["byte_value"] = c_fields.get("byte_value", b"\x00")[0]
+        request = CBasicTypesRequest(**c_fields,
+                                     string_value=CString(text, len(text), len(text) + 1))
+        out = ctypes.create_string_buffer(4096)
+        length = shim.fp_request_repr(type_support, ctypes.byref(request), out, len(out))
+        assert length >= 0, fields
+        assert out.value.decode() == expected, fields
