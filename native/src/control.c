@@ -13,12 +13,15 @@
  *   host <b2> <b3> (this host's id in Fast DDS GIDs)   host <b2> <b3>
  *   install <req> <id> drop <topic> <rate>       node <+|-> <name>
  *           <seed> <salt> <nodes|*>              pub|sub <+|-> <node> <topic> <type> <index>
+ *                                                srv|cli <+|-> <node> <service> <type> <index>
  *   install <req> <id> droprx ... (as drop: at this process's subscriptions)
  *   install <req> <id> delay <topic> <ms>
  *           <jitter_ms> <nodes|*>
  *   install <req> <id> <kind> <topic> <values>   (every kind is a row of kinds.c: burst,
  *           <nodes|*>                              burstrx, duplicate, reorder, limit_rate,
- *                                                  limit_bandwidth, and the three above)
+ *                                                  limit_bandwidth, and the three above;
+ *                                                  drop_requests and delay_responses,
+ *                                                  whose topic is a service's name)
  *   install <req> <id> partition <both|a_to_b|b_to_a> <side_a nodes> <side_b nodes>
  *   install <req> <id> fields <topic> <seed> <nodes|*> <edits> (corrupt_fields, fields.c)
  *   install <req> <id> fieldsrx ... (as fields: at this process's subscriptions)
