@@ -135,7 +135,8 @@ def _limit_bandwidth_words(spec: FaultSpec) -> str:
 
 
 def _drop_requests_words(spec: FaultSpec) -> str:
-    return _line("drop_requests", spec, float(spec.params["rate"]), *_seeded(spec.params))
+    word = "drop_requests" if spec.placement == "server" else "drop_requests_sent"
+    return _line(word, spec, float(spec.params["rate"]), *_seeded(spec.params))
 
 
 def _delay_responses_words(spec: FaultSpec) -> str:
@@ -172,9 +173,9 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "limit_bandwidth": ShimKind(("publisher",), "bytes_per_s", _limit_bandwidth_words,
                                 apart_from=("reorder",)),
     "corrupt_fields": ShimKind(("publisher", "subscriber"), "", _fields_words),
-    # The service kinds (native/src/services.c), at the servers: a service fault takes no
-    # schedule.
-    "drop_requests": ShimKind(("server",), "", _drop_requests_words),
+    # The service kinds (native/src/services.c): a service fault takes no schedule; a
+    # response is held at a server only (a client's take cannot give it back later).
+    "drop_requests": ShimKind(("server", "client"), "", _drop_requests_words),
     "delay_responses": ShimKind(("server",), "", _delay_responses_words),
 }
 

@@ -1,4 +1,5 @@
-/* drop_requests at a native server: the Python stage's decision
+/* drop_requests at a native server (or, placed at the clients, at a native client before
+ * it sends: the request never leaves, its call never completes): the Python stage's decision
  * (SeededChoice.chooses_key), keyed on the same call key (fp_request_key.h: the digest of
  * the request's repr) and the request's sequence number, so a seed drops the same
  * requests whether the server is rclpy or C. */
@@ -16,7 +17,6 @@
 const char * fp_drop_requests_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   static char refusal[400];  /* only the control thread installs */
   double rate = 0.0;
   long long seed = 0, salt = 0;
@@ -29,7 +29,8 @@ const char * fp_drop_requests_install(const char * id, const char * topic, char 
     snprintf(refusal, sizeof refusal, "drop_requests on %.60s: %.300s", topic, why);
     return refusal;
   }
-  struct fp_fault f = {.kind = FP_KIND_DROP_REQUESTS, .seed = seed, .salt = salt};
+  struct fp_fault f = {.kind = variant == FP_DROP_REQUESTS_SENT ? FP_KIND_DROP_REQUESTS_SENT :
+    FP_KIND_DROP_REQUESTS, .seed = seed, .salt = salt};
   f.threshold = fp_threshold(rate, &f.all);
   return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
 }
@@ -62,5 +63,6 @@ static int chooses(struct fp_fault * fault, int slot, void * context)
 int fp_drop_requests_chooses(const struct fp_call * call)
 {
   struct keyed_call context = {.call = call};
-  return fp_each_fault(FP_KIND_DROP_REQUESTS, call->service, call->node, chooses, &context);
+  return fp_each_fault(call->sent ? FP_KIND_DROP_REQUESTS_SENT : FP_KIND_DROP_REQUESTS,
+    call->service, call->node, chooses, &context);
 }

@@ -24,6 +24,8 @@ struct fp_control_kind {
 /* drop's variants (drop.c): at the subscribers, with bursts. */
 #define FP_DROP_RECEIVED 1
 #define FP_DROP_BURSTY 2
+/* drop_requests' variant (drop_requests.c): at this process's clients, before they send. */
+#define FP_DROP_REQUESTS_SENT 1
 /* delay's variant (delay.c): delay_responses, the responses of a service's servers here. */
 #define FP_DELAY_RESPONSES 1
 

@@ -16,6 +16,7 @@ struct fp_call {
   const rosidl_message_type_support_t * request_type;
   const void * request;
   int64_t seq;           /* the request's sequence number (a client: its calls from 1) */
+  int sent;              /* 1 at a client (before it sends), 0 at a server (taken) */
 };
 
 /* drop_requests (drop_requests.c): 1 if a fault drops the call (counted once, by the

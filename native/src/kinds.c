@@ -25,6 +25,9 @@ static const struct fp_control_kind kinds[] = {
   /* the service kinds: <topic> is the service's name */
   {"drop_requests", 3, "install drop_requests takes <service> <rate> <seed> <salt> <nodes>",
     fp_drop_requests_install, 0},
+  {"drop_requests_sent", 3,
+    "install drop_requests_sent takes <service> <rate> <seed> <salt> <nodes>",
+    fp_drop_requests_install, FP_DROP_REQUESTS_SENT},
   {"delay_responses", 2, "install delay_responses takes <service> <ms> <jitter_ms> <nodes>",
     fp_delay_install, FP_DELAY_RESPONSES},
 };

@@ -13,7 +13,9 @@
  * - rmw_take_response (a client): a partition cuts the response when every server of
  *   the service (the "rr/<service>Reply" publishers on the graph) is across it: the
  *   response header does not name its server;
- * - rmw_send_request (a client): forwarded, its calls numbered. */
+ * - rmw_send_request (a client): its calls numbered from 1 (the key of the Python
+ *   agent's client-side decisions), drop_requests placed at the clients: a dropped
+ *   request is not sent. */
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
@@ -281,7 +283,18 @@ FP_EXPORT rmw_ret_t rmw_send_request(const rmw_client_t * client, const void * r
     return RMW_RET_ERROR;
   }
   struct endpoint_copy at;
-  (void)lookup(client, &at, 1);  /* numbered, faulted or not, as the Python agent's calls */
+  /* numbered, faulted or not, as the Python agent's calls */
+  if (lookup(client, &at, 1) && fp_active_faults() > 0 && at.type_support != NULL) {
+    struct fp_call call = {.service = at.service, .node = at.node,
+      .request_type = at.type_support->request_typesupport, .request = ros_request,
+      .seq = at.call, .sent = 1};
+    if (fp_drop_requests_chooses(&call)) {
+      /* Never sent: a number no response carries (the middleware's count from 1), so
+       * the caller's future never completes. */
+      *sequence_id = -at.call;
+      return RMW_RET_OK;
+    }
+  }
   return fp_real.rmw_send_request(client, ros_request, sequence_id);
 }
 

@@ -262,6 +262,7 @@ WELL_FORMED = {
     "limit_bandwidth": "install {req} {id} limit_bandwidth /chatter 240.0 8 *",
     # the service kinds (native/src/services.c): the topic is the service's name
     "drop_requests": "install {req} {id} drop_requests /svc 0.3 7 0 *",
+    "drop_requests_sent": "install {req} {id} drop_requests_sent /svc 0.3 7 0 /client",
     "delay_responses": "install {req} {id} delay_responses /svc 50.0 10.0 /server",
 }
 

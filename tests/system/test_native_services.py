@@ -183,17 +183,45 @@ def test_corrupt_responses_on_a_c_server_runs_at_the_python_clients(
     assert fault.counters.total["mutated"] == 5
 
 
+def bare_server(coord: Coordinator, tmp: Path, service: str) -> Path:
+    """A Python server without an agent: the service faults sit at the clients."""
+    calls = tmp / "bare_calls.txt"
+    coord.spawn([PYTHON, node_script("service_server.py"), "--type", "basic", "--name",
+                 "bare_server", "--service", service, "--out", str(calls)], agent=False)
+    wait_until(lambda: bool(coord.graph.service_servers(service)), 60,
+               f"{service}'s server on the graph")
+    return calls
+
+
+def test_drop_requests_at_a_c_client_drops_the_calls_the_python_agent_drops(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """Placed at the clients (the server has no agent): the C client's calls are numbered
+    from 1 as the Python agent's client numbers them, a dropped request is never sent."""
+    count, rate, seed = 120, 0.3, 11
+    calls = bare_server(faultplane, tmp_path, "/bare_svc")
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/bare_svc", count, 3.0)
+    wait_until(lambda: announced(faultplane, "/bare_svc", "client", "/c_client"), 60,
+               "/c_client announced by its agent")
+    with drop_requests("/bare_svc", rate, seed=seed) as fault:
+        assert fault.placement == "client"
+        outcomes = run(start, out)
+    dropped = lost(outcomes)
+    assert dropped == expected_drops("/bare_svc", rate, seed, count)
+    assert served(calls) == sorted(set(range(1, count + 1)) - dropped)
+    counters = fault.counters.total
+    assert (counters["seen"], counters["dropped"]) == (count, len(dropped)), counters
+
+
 def test_a_service_kind_the_shim_cannot_apply_at_a_native_client_fails_the_block(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    """A server without an agent puts drop_requests at the clients; the shim drops at
-    servers only: the entry fails naming it, and nothing stays installed."""
-    faultplane.spawn([PYTHON, node_script("service_server.py"), "--type", "basic", "--name",
-                      "bare_server", "--service", "/bare_svc"], agent=False)
+    """A server without an agent puts delay_responses at the clients; the shim holds
+    responses at servers only: the entry fails naming it, and nothing stays installed."""
+    bare_server(faultplane, tmp_path, "/bare_svc")
     c_client(faultplane, build_dir, tmp_path, "c_client", "/bare_svc", 1, 1.0)
     wait_until(lambda: announced(faultplane, "/bare_svc", "client", "/c_client"), 60,
                "/c_client announced by its agent")
-    with pytest.raises(FaultInstallError, match="drop_requests at the client"):
-        with drop_requests("/bare_svc", 0.5, seed=1):
+    with pytest.raises(FaultInstallError, match="delay_responses at the client"):
+        with delay_responses("/bare_svc", 100):
             pass
     assert_nothing_installed(faultplane)
 
