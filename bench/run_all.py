@@ -30,6 +30,7 @@ BENCHMARKS = [
     ("fault_cost", "bench_fault_cost.py"),
     ("delay", "bench_delay.py"),
     ("native", "bench_native.py"),
+    ("native_services", "bench_native_services.py"),
     ("partition", "bench_partition.py"),
     ("fields", "bench_fields.py"),
     ("services", "bench_services.py"),

@@ -178,6 +178,11 @@ int fp_fields_parse(const char * word, struct fp_field_edits * out)
 
 static const members_t * members_of(const rosidl_message_type_support_t * type_support)
 {
+  return fp_message_members(type_support);
+}
+
+const void * fp_message_members(const rosidl_message_type_support_t * type_support)
+{
   if (type_support == NULL) {
     return NULL;
   }

@@ -59,6 +59,10 @@ void fp_fields_edit_taken(const char * topic, const char * node,
   void * ros_message, rmw_serialized_message_t * serialized);
 void fp_fields_release(const rosidl_message_type_support_t * type_support, void * message);
 
+/* The rosidl_typesupport_introspection_c__MessageMembers of type_support's type, or NULL
+ * (no C introspection support). */
+const void * fp_message_members(const rosidl_message_type_support_t * type_support);
+
 /* A fresh copy of ros_message (of type_support's type: serialized and deserialized, the
  * copy walk of the field edits) for a stage that keeps a typed message (delay_responses);
  * NULL if it cannot be made. Release it with fp_fields_release. */

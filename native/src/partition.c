@@ -420,6 +420,52 @@ static int publisher_node(const rmw_node_t * node, const char * topic, int query
 static int cuts(const rmw_node_t * node, const char * node_name, const char * topic,
   int query, const uint8_t * gid);
 
+/* Whether a partition receives at node_name (a take there is to be decided). */
+static int receiving_here(const char * node_name)
+{
+  if (fp_partition_active() == 0) {
+    return 0;
+  }
+  int receiving = 0;
+  pthread_mutex_lock(&lock);
+  for (int i = 0; i < FP_MAX_PARTITIONS && !receiving; ++i) {
+    receiving = table[i].used && receives(&table[i], node_name);
+  }
+  pthread_mutex_unlock(&lock);
+  return receiving;
+}
+
+/* Counts a take at node_name seen by every partition receiving there, and cut by the
+ * first whose across(p, node_name, context) holds (as drop_if_any: counted once); 1 if
+ * cut. */
+static int count_cut(const char * node_name,
+  int (*across)(const struct partition * p, const char * subscriber, const void * context),
+  const void * context)
+{
+  int cut = 0;
+  pthread_mutex_lock(&lock);
+  for (int i = 0; i < FP_MAX_PARTITIONS; ++i) {
+    struct partition * p = &table[i];
+    if (!p->used || !receives(p, node_name)) {
+      continue;
+    }
+    p->seen += 1;
+    if (!cut && across(p, node_name, context)) {
+      p->cut += 1;
+      cut = 1;
+    }
+  }
+  pthread_mutex_unlock(&lock);
+  return cut;
+}
+
+/* across for a take from one publisher (context: its node, NULL if not resolved). */
+static int across_from(const struct partition * p, const char * subscriber,
+  const void * context)
+{
+  return context != NULL && crosses(p, subscriber, context);
+}
+
 int fp_partition_cuts(const rmw_node_t * node, const char * node_name, const char * topic,
   const rmw_gid_t * gid)
 {
@@ -435,16 +481,7 @@ int fp_partition_cuts_client(const rmw_node_t * node, const char * node_name,
 static int cuts(const rmw_node_t * node, const char * node_name, const char * topic,
   int query, const uint8_t * gid)
 {
-  if (fp_partition_active() == 0) {
-    return 0;
-  }
-  int receiving = 0;
-  pthread_mutex_lock(&lock);
-  for (int i = 0; i < FP_MAX_PARTITIONS && !receiving; ++i) {
-    receiving = table[i].used && receives(&table[i], node_name);
-  }
-  pthread_mutex_unlock(&lock);
-  if (!receiving) {
+  if (!receiving_here(node_name)) {
     return 0;
   }
   char publisher[FP_NAME_SIZE];
@@ -454,22 +491,7 @@ static int cuts(const rmw_node_t * node, const char * node_name, const char * to
       "process's ROS graph: its messages pass until it is\n",
       (query & GRAPH_READERS) ? "client" : "publisher", topic);
   }
-  int cut = 0;
-  pthread_mutex_lock(&lock);
-  for (int i = 0; i < FP_MAX_PARTITIONS; ++i) {
-    struct partition * p = &table[i];
-    if (!p->used || !receives(p, node_name)) {
-      continue;
-    }
-    p->seen += 1;
-    /* As drop_if_any: the first partition that cuts a message counts it. */
-    if (!cut && resolved && crosses(p, node_name, publisher)) {
-      p->cut += 1;
-      cut = 1;
-    }
-  }
-  pthread_mutex_unlock(&lock);
-  return cut;
+  return count_cut(node_name, across_from, resolved ? publisher : NULL);
 }
 
 /* ------------------------------------------------------------------ a service's servers */
@@ -494,10 +516,11 @@ static void collect_node(const rmw_topic_endpoint_info_t * info, const char * na
   snprintf(nodes->node[nodes->count++], FP_NAME_SIZE, "%s", name);
 }
 
-/* Whether a call from every node of writers to subscriber crosses p (at least one). */
-static int all_cross(const struct partition * p, const char * subscriber,
-  const struct writer_nodes * writers)
+/* Whether a call from every node of writers (context) to subscriber crosses p (at least
+ * one). */
+static int all_cross(const struct partition * p, const char * subscriber, const void * context)
 {
+  const struct writer_nodes * writers = context;
   for (size_t i = 0; i < writers->count; ++i) {
     if (!crosses(p, subscriber, writers->node[i])) {
       return 0;
@@ -509,16 +532,7 @@ static int all_cross(const struct partition * p, const char * subscriber,
 int fp_partition_cuts_from_all(const rmw_node_t * node, const char * node_name,
   const char * writer_topic)
 {
-  if (fp_partition_active() == 0) {
-    return 0;
-  }
-  int receiving = 0;
-  pthread_mutex_lock(&lock);
-  for (int i = 0; i < FP_MAX_PARTITIONS && !receiving; ++i) {
-    receiving = table[i].used && receives(&table[i], node_name);
-  }
-  pthread_mutex_unlock(&lock);
-  if (!receiving) {
+  if (!receiving_here(node_name)) {
     return 0;
   }
   /* Asked at every take while a partition receives here: a server that joins counts. A
@@ -535,19 +549,5 @@ int fp_partition_cuts_from_all(const rmw_node_t * node, const char * node_name,
     writers = (struct writer_nodes){0};
     each_publisher(node, writer_topic, GRAPH_DDS_TOPIC, collect_node, &writers);
   }
-  int cut = 0;
-  pthread_mutex_lock(&lock);
-  for (int i = 0; i < FP_MAX_PARTITIONS; ++i) {
-    struct partition * p = &table[i];
-    if (!p->used || !receives(p, node_name)) {
-      continue;
-    }
-    p->seen += 1;
-    if (!cut && all_cross(p, node_name, &writers)) {  /* as drop_if_any: counted once */
-      p->cut += 1;
-      cut = 1;
-    }
-  }
-  pthread_mutex_unlock(&lock);
-  return cut;
+  return count_cut(node_name, all_cross, &writers);
 }

@@ -12,18 +12,15 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include <rcutils/error_handling.h>
 #include <rosidl_runtime_c/string.h>
 #include <rosidl_typesupport_introspection_c/field_types.h>
 #include <rosidl_typesupport_introspection_c/message_introspection.h>
 
+#include "fp_fields.h"
 #include "fp_seeded.h"
 
 typedef rosidl_typesupport_introspection_c__MessageMembers members_t;
 typedef rosidl_typesupport_introspection_c__MessageMember member_t;
-
-/* The identifier by name (as fields.c): the shim does not link the introspection library. */
-#define INTROSPECTION "rosidl_typesupport_introspection_c"
 
 /* Past this a request is not keyed (its drop decision passes it). */
 #define MAX_REPR 65536
@@ -192,16 +189,7 @@ static void put_byte(struct text * t, unsigned char c)
 
 static const members_t * members_of(const rosidl_message_type_support_t * type_support)
 {
-  if (type_support == NULL) {
-    return NULL;
-  }
-  const rosidl_message_type_support_t * introspection =
-    get_message_typesupport_handle(type_support, INTROSPECTION);
-  if (introspection == NULL) {
-    rcutils_reset_error();
-    return NULL;
-  }
-  return (const members_t *)introspection->data;
+  return fp_message_members(type_support);
 }
 
 /* The reason a member cannot be written, or NULL. */
