@@ -16,9 +16,7 @@
 static void record(const void * message, void * out)
 {
   const std_msgs__msg__String * msg = message;
-  struct timespec now;
-  clock_gettime(CLOCK_REALTIME, &now);
-  fprintf(out, "%s %lld\n", msg->data.data, (long long)now.tv_sec * 1000000000LL + now.tv_nsec);
+  fprintf(out, "%s %lld\n", msg->data.data, c_node_wall_ns());
 }
 
 int main(int argc, char ** argv)

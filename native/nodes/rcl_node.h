@@ -129,6 +129,21 @@ static inline int c_node_take_forever(struct c_node * n, rcl_subscription_t * su
   }
 }
 
+/* The wall clock in ns (what the records' timestamps are) and a monotonic clock in ms. */
+static inline long long c_node_wall_ns(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_REALTIME, &now);
+  return (long long)now.tv_sec * 1000000000LL + now.tv_nsec;
+}
+
+static inline double c_node_monotonic_ms(void)
+{
+  struct timespec now;
+  clock_gettime(CLOCK_MONOTONIC, &now);
+  return (double)now.tv_sec * 1e3 + (double)now.tv_nsec / 1e6;
+}
+
 /* The node and rcl shut down (after the node's own publishers and subscriptions). */
 static inline int c_node_stop(struct c_node * n)
 {

@@ -40,10 +40,7 @@ int main(int argc, char ** argv)
   struct timespec period = {period_ms / 1000, (period_ms % 1000) * 1000000L};
   for (long i = 1; count == 0 || i <= count; ++i) {
     if (stamp) {
-      struct timespec now;
-      clock_gettime(CLOCK_REALTIME, &now);
-      snprintf(text, sizeof text, "%ld:%lld", i,
-        (long long)now.tv_sec * 1000000000LL + now.tv_nsec);
+      snprintf(text, sizeof text, "%ld:%lld", i, c_node_wall_ns());
     } else {
       snprintf(text, sizeof text, "%ld", i);
     }

@@ -178,6 +178,11 @@ int fp_fields_parse(const char * word, struct fp_field_edits * out)
 
 static const members_t * members_of(const rosidl_message_type_support_t * type_support)
 {
+  return fp_message_members(type_support);
+}
+
+const void * fp_message_members(const rosidl_message_type_support_t * type_support)
+{
   if (type_support == NULL) {
     return NULL;
   }
@@ -397,6 +402,13 @@ static void * copy_of(const members_t * members,
     return NULL;
   }
   return copy;
+}
+
+void * fp_message_copy(const rosidl_message_type_support_t * type_support,
+  const void * ros_message)
+{
+  const members_t * members = members_of(type_support);
+  return members != NULL ? copy_of(members, type_support, ros_message, NULL) : NULL;
 }
 
 /* Applies each fault's edits to message in turn; -1 (said once) if a path does not fit. */
