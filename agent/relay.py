@@ -104,22 +104,29 @@ def _drop_words(spec: FaultSpec) -> str:
     return _line("burstrx" if received else "burst", spec, rate, burst, *_seeded(params))
 
 
+def _placed(word: str, spec: FaultSpec) -> str:
+    """A kind's line word at its placement: ``<kind>rx`` at the subscriptions (control.c's
+    rows of native/src/kinds.c)."""
+    return f"{word}rx" if spec.placement == "subscriber" else word
+
+
 def _delay_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("delay", spec, float(p["ms"]), float(p.get("jitter_ms", 0.0)))
+    return _line(_placed("delay", spec), spec, float(p["ms"]), float(p.get("jitter_ms", 0.0)))
 
 
 def _duplicate_words(spec: FaultSpec) -> str:
-    return _line("duplicate", spec, float(spec.params["rate"]), *_seeded(spec.params))
+    return _line(_placed("duplicate", spec), spec, float(spec.params["rate"]),
+                 *_seeded(spec.params))
 
 
 def _reorder_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("reorder", spec, float(p["rate"]), int(p["hold"]), *_seeded(p))
+    return _line(_placed("reorder", spec), spec, float(p["rate"]), int(p["hold"]), *_seeded(p))
 
 
 def _limit_rate_words(spec: FaultSpec) -> str:
-    return _line("limit_rate", spec, float(spec.params["hz"]))
+    return _line(_placed("limit_rate", spec), spec, float(spec.params["hz"]))
 
 
 def _fields_words(spec: FaultSpec) -> str:
@@ -130,7 +137,7 @@ def _fields_words(spec: FaultSpec) -> str:
 
 def _limit_bandwidth_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("limit_bandwidth", spec, float(p["bytes_per_s"]),
+    return _line(_placed("limit_bandwidth", spec), spec, float(p["bytes_per_s"]),
                  int(p.get("queue", rules.DEFAULT_BANDWIDTH_QUEUE)))
 
 
@@ -148,19 +155,20 @@ class ShimKind:
     apart_from: tuple[str, ...] = ()
 
 
+BOTH = ("publisher", "subscriber")
+
 # The kinds the shim applies; any other fails the block entry on a native process. A new
 # native kind adds its row here and its row in native/src/kinds.c.
 SHIM_KINDS: dict[str, ShimKind] = {
     "drop": ShimKind(("publisher", "subscriber"), "rate", _drop_words),
-    "delay": ShimKind(("publisher",), "ms", _delay_words),
-    "duplicate": ShimKind(("publisher",), "rate", _duplicate_words),
-    # A message one reorder holds is not seen by a second (reorder.c): one per topic; a
-    # message limit_bandwidth queues waits on the delay line, past reorder (its stage
-    # comes first in the chain), so the two do not share a topic here.
-    "reorder": ShimKind(("publisher",), "rate", _reorder_words, per_topic=1,
-                        apart_from=("limit_bandwidth",)),
-    "limit_rate": ShimKind(("publisher",), "hz", _limit_rate_words),
-    "limit_bandwidth": ShimKind(("publisher",), "bytes_per_s", _limit_bandwidth_words,
+    "delay": ShimKind(BOTH, "ms", _delay_words),
+    "duplicate": ShimKind(BOTH, "rate", _duplicate_words),
+    # Nested reorders compose (reorder.c, subscriber_chain.c). At a publisher a message
+    # limit_bandwidth queues waits on the delay line, past reorder (its stage comes first
+    # in the chain), so there the two do not share a topic; at the subscriptions they do.
+    "reorder": ShimKind(BOTH, "rate", _reorder_words, apart_from=("limit_bandwidth",)),
+    "limit_rate": ShimKind(BOTH, "hz", _limit_rate_words),
+    "limit_bandwidth": ShimKind(BOTH, "bytes_per_s", _limit_bandwidth_words,
                                 apart_from=("reorder",)),
     "corrupt_fields": ShimKind(("publisher", "subscriber"), "", _fields_words),
 }
@@ -179,6 +187,8 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
     if kind.scheduled and ScheduledValue(spec.params, kind.scheduled).scheduled:
         return f"{spec.kind} with a schedule"
     others = list(others)
+    if spec.placement == "subscriber":  # the subscriptions' chain composes them all
+        return None
     if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
         return f"more than {kind.per_topic} {spec.kind} on a topic"
     beside = sorted({o.kind for o in others if o.kind in kind.apart_from})

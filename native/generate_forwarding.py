@@ -30,6 +30,7 @@ INTERCEPTED = frozenset({
     "rmw_take", "rmw_take_with_info", "rmw_take_serialized_message",
     "rmw_take_serialized_message_with_info", "rmw_take_dynamic_message",
     "rmw_take_dynamic_message_with_info", "rmw_take_sequence",
+    "rmw_wait",  # wait.c: wakes a node for the messages held at its subscriptions
 })
 
 _COMMENTS = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)

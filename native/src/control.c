@@ -49,6 +49,7 @@
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_partition.h"
+#include "fp_received.h"
 #include "fp_shim.h"
 
 #define LINE_MAX_BYTES 2048
@@ -190,6 +191,7 @@ static void fail_safe(const char * why)
 {
   int removed = fp_clear_faults() + fp_partition_clear();
   fp_delay_release_all();
+  fp_rx_release_all();
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
   }

@@ -20,6 +20,7 @@
 #include "fp_forward.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 #include "fp_serialized.h"
 
 #define FP_MAX_IN_FLIGHT 1024
@@ -274,12 +275,18 @@ void fp_delay_release_owner(uint64_t owner)
 const char * fp_delay_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double ms = 0.0, jitter = 0.0;
   if (!fp_parse_number(values[0], 0.0, 60000.0, &ms) ||
     !fp_parse_number(values[1], 0.0, 60000.0, &jitter) || jitter > 2 * ms)
   {
     return "ms and jitter_ms must be numbers in [0, 60000], jitter_ms at most 2 * ms";
+  }
+  if (variant == FP_AT_SUBSCRIBERS) {
+    struct fp_fault f = {.kind = FP_KIND_DELAY, .ms = ms, .jitter_ms = jitter};
+    if (fp_received_fault(&f, FP_KIND_DELAY_RECEIVED, topic, "") != 0) {
+      return "the fault's key is too long";
+    }
+    return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
   }
   return fp_install_delay(id, topic, ms, jitter, nodes) == 0 ? NULL : "fault table full";
 }

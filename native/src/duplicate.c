@@ -9,11 +9,15 @@
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 #include "fp_seeded.h"
 
 #define MAX_COPIES 1024
 
 struct copies {
+  int64_t source_timestamp;  /* at a subscription (received): the message's key */
+  uint64_t publication_seq;
+  int received;
   const char * identity;
   uint64_t seq;
   uint64_t * bases;
@@ -24,11 +28,17 @@ struct copies {
 static int visit(struct fp_fault * fault, int slot, void * context)
 {
   struct copies * c = context;
+  if (c->received && fp_received_before(fault, c->source_timestamp)) {
+    return 0;
+  }
   int ok = 0;
-  uint64_t base = fp_publisher_base(fault, slot, "duplicate", c->identity, c->bases,
-      c->serials, &ok);
+  int chosen = c->received ?
+    fp_chooses_received(fault->base_received, c->source_timestamp, c->publication_seq,
+    fault->threshold, fault->all) :
+    fp_chooses(fp_publisher_base(fault, slot, "duplicate", c->identity, c->bases, c->serials,
+    &ok), c->seq, fault->threshold, fault->all);
   fault->seen += (uint64_t)c->copies;
-  if (fp_chooses(base, c->seq, fault->threshold, fault->all)) {
+  if (chosen) {
     fault->duplicated += (uint64_t)c->copies;
     /* The rulebook opens at most 4 duplicates on a topic (16 copies); the bound only
      * keeps a table filled past the rulebook (a forged line) from overflowing. */
@@ -40,8 +50,16 @@ static int visit(struct fp_fault * fault, int slot, void * context)
 int fp_duplicate_copies(const char * topic, const char * node, const char * identity,
   uint64_t seq, uint64_t * bases, uint64_t * serials)
 {
-  struct copies c = {identity, seq, bases, serials, 1};
+  struct copies c = {0, 0, 0, identity, seq, bases, serials, 1};
   fp_each_fault(FP_KIND_DUPLICATE, topic, node, visit, &c);
+  return c.copies;
+}
+
+int fp_duplicate_copies_received(const char * topic, const char * node,
+  int64_t source_timestamp, uint64_t publication_seq)
+{
+  struct copies c = {source_timestamp, publication_seq, 1, NULL, 0, NULL, NULL, 1};
+  fp_each_fault(FP_KIND_DUPLICATE_RECEIVED, topic, node, visit, &c);
   return c.copies;
 }
 
@@ -49,7 +67,6 @@ int fp_duplicate_copies(const char * topic, const char * node, const char * iden
 const char * fp_duplicate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double rate = 0.0;
   long long seed = 0, salt = 0;
   const char * refused = fp_parse_choice(values[0], values[1], values[2], &rate, &seed, &salt);
@@ -58,5 +75,10 @@ const char * fp_duplicate_install(const char * id, const char * topic, char ** v
   }
   struct fp_fault f = {.kind = FP_KIND_DUPLICATE, .seed = seed, .salt = salt};
   f.threshold = fp_threshold(rate, &f.all);
+  if (variant == FP_AT_SUBSCRIBERS &&
+    fp_received_fault(&f, FP_KIND_DUPLICATE_RECEIVED, topic, "duplicate") != 0)
+  {
+    return "the fault's key is too long";
+  }
   return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
 }

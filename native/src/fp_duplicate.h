@@ -11,4 +11,9 @@
 int fp_duplicate_copies(const char * topic, const char * node, const char * identity,
   uint64_t seq, uint64_t * bases, uint64_t * serials);
 
+/* As fp_duplicate_copies, at a subscription (the duplicate faults at the subscriptions):
+ * the choice keyed on the message's source timestamp and publication sequence number. */
+int fp_duplicate_copies_received(const char * topic, const char * node,
+  int64_t source_timestamp, uint64_t publication_seq);
+
 #endif  /* FP_DUPLICATE_H_ */

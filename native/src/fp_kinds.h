@@ -24,6 +24,8 @@ struct fp_control_kind {
 /* drop's variants (drop.c): at the subscribers, with bursts. */
 #define FP_DROP_RECEIVED 1
 #define FP_DROP_BURSTY 2
+/* The other kinds' variant at the subscriptions (subscriber_chain.c): "<kind>rx". */
+#define FP_AT_SUBSCRIBERS 1
 
 /* The kind a control line names, or NULL. */
 const struct fp_control_kind * fp_find_control_kind(const char * name);

@@ -10,4 +10,9 @@
 int fp_limit_rate_drops(const char * topic, const char * node, uint64_t * bases,
   uint64_t * serials);
 
+/* As fp_limit_rate_drops at a subscription (the limit_rate faults at the subscriptions):
+ * words/serials are the subscription's buckets. */
+int fp_limit_rate_drops_received(const char * topic, const char * node,
+  int64_t source_timestamp, uint64_t * words, uint64_t * serials);
+
 #endif  /* FP_LIMIT_RATE_H_ */

@@ -5,6 +5,7 @@
 
 #include "fp_faults.h"
 #include "fp_limit_bandwidth.h"
+#include "fp_received.h"
 #include "fp_reorder.h"
 
 static const struct fp_control_kind kinds[] = {
@@ -22,6 +23,17 @@ static const struct fp_control_kind kinds[] = {
   {"limit_rate", 1, "install limit_rate takes <topic> <hz> <nodes>", fp_limit_rate_install, 0},
   {"limit_bandwidth", 2, "install limit_bandwidth takes <topic> <bytes_per_s> <queue> <nodes>",
     fp_limit_bandwidth_install, 0},
+  /* at the subscriptions (subscriber placement: a publisher of the topic has no agent) */
+  {"delayrx", 2, "install delayrx takes 7 arguments", fp_delay_install, FP_AT_SUBSCRIBERS},
+  {"duplicaterx", 3, "install duplicaterx takes <topic> <rate> <seed> <salt> <nodes>",
+    fp_duplicate_install, FP_AT_SUBSCRIBERS},
+  {"reorderrx", 4, "install reorderrx takes <topic> <rate> <hold> <seed> <salt> <nodes>",
+    fp_reorder_install, FP_AT_SUBSCRIBERS},
+  {"limit_raterx", 1, "install limit_raterx takes <topic> <hz> <nodes>", fp_limit_rate_install,
+    FP_AT_SUBSCRIBERS},
+  {"limit_bandwidthrx", 2,
+    "install limit_bandwidthrx takes <topic> <bytes_per_s> <queue> <nodes>",
+    fp_limit_bandwidth_install, FP_AT_SUBSCRIBERS},
 };
 
 const struct fp_control_kind * fp_find_control_kind(const char * name)
@@ -38,6 +50,7 @@ const struct fp_control_kind * fp_find_control_kind(const char * name)
 static void (*const removed_hooks[])(const struct fp_fault * fault) = {
   fp_reorder_removed,
   fp_limit_bandwidth_removed,
+  fp_rx_removed,
 };
 
 void fp_fault_removed(const struct fp_fault * fault)

@@ -16,6 +16,7 @@
 #include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 #include "fp_serialized.h"
 
 #define MAX_QUEUE 1024        /* rules.MAX_BANDWIDTH_QUEUE */
@@ -40,8 +41,9 @@ static double monotonic_now(void)
 }
 
 struct reservation {
-  const rmw_publisher_t * publisher;
+  const void * stream;  /* the publisher, or the subscription (subscriber_chain.c) */
   size_t size;
+  int64_t source_timestamp;  /* at a subscription: a message older than the fault passes */
   double now;
   double wait_s;       /* out: how long the message waits (0: it goes now) */
   uint64_t serial;     /* out: the fault's, the held message's owner */
@@ -53,8 +55,11 @@ static int visit(struct fp_fault * fault, int slot, void * context)
 {
   (void)slot;
   struct reservation * r = context;
+  if (fp_received_before(fault, r->source_timestamp)) {
+    return 0;
+  }
   pthread_mutex_lock(&links_lock);
-  struct link * l = fp_keyed_find(&links, fault->serial, r->publisher, sizeof *l, 1);
+  struct link * l = fp_keyed_find(&links, fault->serial, r->stream, sizeof *l, 1);
   if (l == NULL) {
     pthread_mutex_unlock(&links_lock);
     return 1;  /* no memory: unfaulted */
@@ -89,6 +94,20 @@ static int applies(struct fp_fault * fault, int slot, void * context)
   return 1;
 }
 
+int fp_limit_bandwidth_reserve(enum fp_kind kind, const void * stream, const char * topic,
+  const char * node, size_t size, int64_t source_timestamp, double * wait_s,
+  uint64_t * serial)
+{
+  struct reservation r = {stream, size, source_timestamp, monotonic_now(), 0.0, 0, 0};
+  int verdict = FP_LINK_FREE;
+  if (fp_each_fault(kind, topic, node, visit, &r) && r.overflowed) {
+    verdict = FP_LINK_TAKEN;
+  }
+  *wait_s = r.wait_s;
+  *serial = r.serial;
+  return verdict;
+}
+
 int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * topic,
   const char * node, const rosidl_message_type_support_t * type_support,
   const void * ros_message, const rmw_serialized_message_t * serialized)
@@ -105,14 +124,14 @@ int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * t
     size = own.buffer_length;
     copied = 1;
   }
-  struct reservation r = {publisher, size, monotonic_now(), 0.0, 0, 0};
-  int verdict = FP_LINK_FREE;
-  if (fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, visit, &r) && r.overflowed) {
-    verdict = FP_LINK_TAKEN;
-  } else if (r.wait_s > 0.0) {
+  double wait_s = 0.0;
+  uint64_t serial = 0;
+  int verdict = fp_limit_bandwidth_reserve(FP_KIND_LIMIT_BANDWIDTH, publisher, topic, node,
+      size, 0, &wait_s, &serial);
+  if (verdict == FP_LINK_FREE && wait_s > 0.0) {
     /* Held serialized (the copy made for its size), through the delay line. */
     (void)fp_delay_publish_after(publisher, topic, node, type_support,
-      copied ? NULL : ros_message, copied ? &own : serialized, r.wait_s * 1000.0, r.serial);
+      copied ? NULL : ros_message, copied ? &own : serialized, wait_s * 1000.0, serial);
     verdict = FP_LINK_TAKEN;
   }
   if (copied) {
@@ -121,10 +140,10 @@ int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * t
   return verdict;
 }
 
-static void end_links(uint64_t fault_serial, const rmw_publisher_t * publisher)
+static void end_links(uint64_t fault_serial, const void * stream)
 {
   pthread_mutex_lock(&links_lock);
-  struct fp_keyed * taken = fp_keyed_take(&links, fault_serial, publisher);
+  struct fp_keyed * taken = fp_keyed_take(&links, fault_serial, stream);
   pthread_mutex_unlock(&links_lock);
   while (taken != NULL) {
     struct fp_keyed * gone = taken;
@@ -135,6 +154,9 @@ static void end_links(uint64_t fault_serial, const rmw_publisher_t * publisher)
 
 void fp_limit_bandwidth_removed(const struct fp_fault * fault)
 {
+  if (fault->kind == FP_KIND_LIMIT_BANDWIDTH_RECEIVED) {
+    end_links(fault->serial, NULL);  /* what waits at the subscriptions: fp_rx_removed */
+  }
   if (fault->kind != FP_KIND_LIMIT_BANDWIDTH) {
     return;
   }
@@ -142,16 +164,15 @@ void fp_limit_bandwidth_removed(const struct fp_fault * fault)
   fp_delay_release_owner(fault->serial);
 }
 
-void fp_limit_bandwidth_forget(const rmw_publisher_t * publisher)
+void fp_limit_bandwidth_forget(const void * stream)
 {
-  end_links(0, publisher);
+  end_links(0, stream);
 }
 
 /* values: <bytes_per_s> <queue>, the rulebook's bounds */
 const char * fp_limit_bandwidth_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double bytes_per_s = 0.0;
   long long queue = 0;
   if (!fp_parse_number(values[0], 0.0, MAX_BYTES_PER_S, &bytes_per_s) || bytes_per_s == 0.0) {
@@ -162,5 +183,10 @@ const char * fp_limit_bandwidth_install(const char * id, const char * topic, cha
   }
   struct fp_fault f = {.kind = FP_KIND_LIMIT_BANDWIDTH, .bytes_per_s = bytes_per_s,
     .queue = (int)queue};
+  if (variant == FP_AT_SUBSCRIBERS &&
+    fp_received_fault(&f, FP_KIND_LIMIT_BANDWIDTH_RECEIVED, topic, "") != 0)
+  {
+    return "the fault's key is too long";
+  }
   return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
 }

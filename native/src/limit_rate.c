@@ -11,11 +11,13 @@
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 
 #define FORGIVEN_PERIODS 0.5  /* the Python stage's FORGIVEN_PERIODS */
 #define MAX_RATE_HZ 100000.0  /* rules.MAX_RATE_HZ */
 
 struct buckets {
+  int64_t source_timestamp;  /* at a subscription: a message older than the fault passes */
   uint64_t * bases;
   uint64_t * serials;
   uint64_t now_ns;
@@ -32,6 +34,9 @@ static uint64_t monotonic_ns(void)
 static int visit(struct fp_fault * fault, int slot, void * context)
 {
   struct buckets * b = context;
+  if (fp_received_before(fault, b->source_timestamp)) {
+    return 0;
+  }
   int fresh = 0;
   uint64_t * due = fp_publisher_word(fault, slot, b->bases, b->serials, &fresh);
   uint64_t period = (uint64_t)(1e9 / fault->hz);
@@ -53,19 +58,30 @@ static int visit(struct fp_fault * fault, int slot, void * context)
 int fp_limit_rate_drops(const char * topic, const char * node, uint64_t * bases,
   uint64_t * serials)
 {
-  struct buckets b = {bases, serials, monotonic_ns()};
+  struct buckets b = {0, bases, serials, monotonic_ns()};
   return fp_each_fault(FP_KIND_LIMIT_RATE, topic, node, visit, &b);
+}
+
+int fp_limit_rate_drops_received(const char * topic, const char * node,
+  int64_t source_timestamp, uint64_t * words, uint64_t * serials)
+{
+  struct buckets b = {source_timestamp, words, serials, monotonic_ns()};
+  return fp_each_fault(FP_KIND_LIMIT_RATE_RECEIVED, topic, node, visit, &b);
 }
 
 /* values: <hz>, in (0, rules.MAX_RATE_HZ] */
 const char * fp_limit_rate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double hz = 0.0;
   if (!fp_parse_number(values[0], 0.0, MAX_RATE_HZ, &hz) || hz == 0.0) {
     return "hz must be a number in (0, 100000]";
   }
   struct fp_fault f = {.kind = FP_KIND_LIMIT_RATE, .hz = hz};
+  if (variant == FP_AT_SUBSCRIBERS &&
+    fp_received_fault(&f, FP_KIND_LIMIT_RATE_RECEIVED, topic, "") != 0)
+  {
+    return "the fault's key is too long";
+  }
   return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
 }

@@ -16,6 +16,7 @@
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
 #include "fp_partition.h"
+#include "fp_received.h"
 #include "fp_reorder.h"
 #include "fp_shim.h"
 
@@ -124,11 +125,15 @@ void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_
   const rosidl_message_type_support_t * type_support)
 {
   add(&subscriptions, "sub", subscription, node, subscription->topic_name, type_support);
+  char full[FP_NAME_SIZE];
+  fp_node_name(node, full, sizeof full);
+  fp_rx_created(subscription, full, type_support);
 }
 
 void fp_subscription_destroyed(const rmw_subscription_t * subscription)
 {
   remove_entry(&subscriptions, "sub", subscription);
+  fp_rx_destroyed(subscription);
 }
 
 /* A message the stages passed, to the middleware now. */
@@ -251,7 +256,8 @@ int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message
   if (node != NULL) {
     dropped = fp_partition_cuts(node, node_name, topic, &info->publisher_gid) ||
       fp_drop_received(topic, node_name, info->source_timestamp,
-        info->publication_sequence_number);
+        info->publication_sequence_number) ||
+      (fp_active_faults() > 0 && fp_rx_rate_limited(subscription, topic, node_name, info));
   }
   return dropped;
 }

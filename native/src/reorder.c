@@ -4,18 +4,21 @@
  * right after the one that completed the count; messages the fault holds do not count.
  * At the fault's removal (or the fail-safe) everything held is published at once, in
  * order. One line per (fault, publisher); a line holds at most MAX_HELD messages, past
- * that a chosen message passes in place, counted overflowed. A message held by one
- * reorder fault is not seen by the ones after it on the topic; the relay applies one
- * reorder per topic here (nested ones stay with the Python agents). */
+ * that a chosen message passes in place, counted overflowed. Nested reorders compose as
+ * the Python chain's: the faults are passed in slot order, a message held by one is not
+ * seen by the ones after it until it is released, and what one releases passes the
+ * next ones (each chooses on the message's own sequence number). */
 #include "fp_reorder.h"
 
 #include <pthread.h>
 #include <stdlib.h>
+#include <string.h>
 
 #include "fp_forward.h"
 #include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 #include "fp_seeded.h"
 #include "fp_serialized.h"
 
@@ -23,6 +26,7 @@
 
 struct held {
   uint64_t due;  /* passed on once its line's passed count reaches it */
+  uint64_t seq;  /* the publisher's number of the message (a later fault's choice) */
   rmw_serialized_message_t message;
   struct held * next;
 };
@@ -40,31 +44,29 @@ struct line {
 static struct fp_keyed * lines;
 static pthread_mutex_t lines_lock = PTHREAD_MUTEX_INITIALIZER;
 
+/* What passes the reorder faults, in order: the publisher's message (held NULL, borrowed)
+ * or messages an earlier reorder fault released (held, owned). */
+struct item {
+  struct held * held;
+  uint64_t seq;
+};
+
 struct passing {
   const rmw_publisher_t * publisher;
   const char * identity;
-  uint64_t seq;
   uint64_t * bases;
   uint64_t * serials;
   const rosidl_message_type_support_t * type_support;
   const void * ros_message;
   const rmw_serialized_message_t * serialized;
-  struct held * due;  /* released by this message, in order */
-  struct held * due_tail;
+  struct item items[MAX_HELD + 1];  /* what has passed the faults so far */
+  int count;
+  int reordered;  /* 1 once a fault held or released something */
 };
 
-/* Holds the message on line (counted); 0 if the line is full or it cannot be copied. */
-static int hold_back(struct line * line, const struct fp_fault * fault, struct passing * p)
+static void append(struct line * line, struct held * h)
 {
-  struct held * h = line->count < MAX_HELD ? calloc(1, sizeof *h) : NULL;
-  if (h == NULL ||
-    fp_serialized_copy(&h->message, p->type_support, p->ros_message, p->serialized) !=
-    RMW_RET_OK)
-  {
-    free(h);
-    return 0;
-  }
-  h->due = line->passed + (uint64_t)fault->hold;
+  h->next = NULL;
   if (line->tail != NULL) {
     line->tail->next = h;
   } else {
@@ -72,47 +74,78 @@ static int hold_back(struct line * line, const struct fp_fault * fault, struct p
   }
   line->tail = h;
   line->count += 1;
+}
+
+/* Holds item on line (counted by the caller); 0 if the line is full or it cannot be
+ * copied. */
+static int hold_back(struct line * line, const struct fp_fault * fault, struct passing * p,
+  struct item * item)
+{
+  struct held * h = item->held;
+  if (line->count >= MAX_HELD) {
+    return 0;
+  }
+  if (h == NULL) {  /* the publisher's own message: a serialized snapshot */
+    h = calloc(1, sizeof *h);
+    if (h == NULL ||
+      fp_serialized_copy(&h->message, p->type_support, p->ros_message, p->serialized) !=
+      RMW_RET_OK)
+    {
+      free(h);
+      return 0;
+    }
+    h->seq = item->seq;
+  }
+  h->due = line->passed + (uint64_t)fault->hold;
+  append(line, h);
   return 1;
 }
 
-/* One reorder fault (under the table's lock): 1 once the message is held (the faults
- * after it do not see it). */
+/* One reorder fault (under the table's lock): each item that has passed the faults
+ * before it passes this one, as ReorderStage.on_publish's _pass (a chosen one is held;
+ * an item that passes releases the held ones due right after it). */
 static int visit(struct fp_fault * fault, int slot, void * context)
 {
   struct passing * p = context;
   int ok = 0;
   uint64_t base = fp_publisher_base(fault, slot, "reorder", p->identity, p->bases, p->serials,
       &ok);
-  int chosen = fp_chooses(base, p->seq, fault->threshold, fault->all);
+  struct item out[MAX_HELD + 1];
+  int kept = 0;
   pthread_mutex_lock(&lines_lock);
-  struct line * line = fp_keyed_find(&lines, fault->serial, p->publisher, sizeof *line,
-      chosen);
-  fault->seen += 1;
-  if (chosen && line != NULL && hold_back(line, fault, p)) {
-    fault->reordered += 1;
-    pthread_mutex_unlock(&lines_lock);
-    return 1;
-  }
-  if (chosen) {
-    fault->overflowed += 1;
-  }
-  if (line != NULL && line->head != NULL) {
-    line->passed += 1;
-    while (line->head != NULL && line->head->due <= line->passed) {
-      struct held * h = line->head;
-      line->head = h->next;
-      line->tail = line->head != NULL ? line->tail : NULL;
-      line->count -= 1;
-      h->next = NULL;
-      if (p->due_tail != NULL) {
-        p->due_tail->next = h;
-      } else {
-        p->due = h;
+  for (int i = 0; i < p->count; ++i) {
+    struct item * item = &p->items[i];
+    int chosen = fp_chooses(base, item->seq, fault->threshold, fault->all);
+    struct line * line = fp_keyed_find(&lines, fault->serial, p->publisher, sizeof *line,
+        chosen);
+    fault->seen += 1;
+    if (chosen && line != NULL && hold_back(line, fault, p, item)) {
+      fault->reordered += 1;
+      p->reordered = 1;
+      continue;
+    }
+    if (chosen) {
+      fault->overflowed += 1;
+    }
+    if (kept <= MAX_HELD) {
+      out[kept++] = *item;
+    }
+    if (line != NULL && line->head != NULL) {
+      line->passed += 1;
+      while (line->head != NULL && line->head->due <= line->passed && kept <= MAX_HELD) {
+        struct held * h = line->head;
+        line->head = h->next;
+        line->tail = line->head != NULL ? line->tail : NULL;
+        line->count -= 1;
+        h->next = NULL;
+        out[kept++] = (struct item){h, h->seq};
+        p->reordered = 1;
       }
-      p->due_tail = h;
     }
   }
   pthread_mutex_unlock(&lines_lock);
+  memcpy(p->items, out, (size_t)kept * sizeof out[0]);
+  p->count = kept;
   return 0;
 }
 
@@ -121,18 +154,24 @@ int fp_reorder_publish(const rmw_publisher_t * publisher, const char * topic, co
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized, fp_pass_on pass_on, void * context)
 {
-  struct passing p = {publisher, identity, seq, bases, serials, type_support, ros_message,
-    serialized, NULL, NULL};
-  if (fp_each_fault(FP_KIND_REORDER, topic, node, visit, &p)) {
-    return 1;  /* held */
+  static _Thread_local struct passing p;  /* large: per publishing thread, not on its stack */
+  p = (struct passing){.publisher = publisher, .identity = identity, .bases = bases,
+    .serials = serials, .type_support = type_support, .ros_message = ros_message,
+    .serialized = serialized, .count = 1};
+  p.items[0] = (struct item){NULL, seq};
+  fp_each_fault(FP_KIND_REORDER, topic, node, visit, &p);
+  if (!p.reordered) {
+    return 0;  /* passed as it is */
   }
-  if (p.due == NULL) {
-    return 0;
-  }
-  pass_on(ros_message, serialized, context);
-  while (p.due != NULL) {
-    struct held * h = p.due;
-    p.due = h->next;
+  int count = p.count;
+  struct item items[MAX_HELD + 1];
+  memcpy(items, p.items, (size_t)count * sizeof items[0]);
+  for (int i = 0; i < count; ++i) {
+    struct held * h = items[i].held;
+    if (h == NULL) {
+      pass_on(ros_message, serialized, context);
+      continue;
+    }
     pass_on(NULL, &h->message, context);
     fp_serialized_discard(&h->message);
     free(h);
@@ -181,7 +220,6 @@ void fp_reorder_forget(const rmw_publisher_t * publisher)
 const char * fp_reorder_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double rate = 0.0;
   long long hold = 0, seed = 0, salt = 0;
   const char * refused = fp_parse_choice(values[0], values[2], values[3], &rate, &seed, &salt);
@@ -193,5 +231,10 @@ const char * fp_reorder_install(const char * id, const char * topic, char ** val
   }
   struct fp_fault f = {.kind = FP_KIND_REORDER, .seed = seed, .salt = salt, .hold = (int)hold};
   f.threshold = fp_threshold(rate, &f.all);
+  if (variant == FP_AT_SUBSCRIBERS &&
+    fp_received_fault(&f, FP_KIND_REORDER_RECEIVED, topic, "reorder") != 0)
+  {
+    return "the fault's key is too long";
+  }
   return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
 }

@@ -6,22 +6,32 @@
 #include <string.h>
 
 #include "fp_forward.h"
+#include "fp_received.h"
 #include "fp_shim.h"
 
 #define FP_EXPORT __attribute__((visibility("default")))
 
 /* Takes with info until a message survives the faults, or none is left; the kept one
- * gets the field edits at the subscriber (message typed, or serialized; NULL: neither). */
+ * gets the field edits at the subscriber (message typed, or serialized; NULL: neither).
+ * A message the holding kinds at the subscriber are given (fp_rx_admit) is handed out
+ * when it leaves them, first in line (fp_rx_serve), before anything newer is taken. */
 #define TAKE_UNTIL_KEPT(call, message, serialized) \
   do { \
     for (;;) { \
+      int served = fp_rx_serve(subscription, (message), (serialized), info); \
+      if (served != 0) { \
+        *taken = served > 0; \
+        return served > 0 ? RMW_RET_OK : RMW_RET_ERROR; \
+      } \
       rmw_ret_t ret = (call); \
       if (ret != RMW_RET_OK || !*taken) { \
         return ret; \
       } \
       if (!fp_intercept_take(subscription, info)) { \
         fp_intercept_taken(subscription, (message), (serialized), info); \
-        return ret; \
+        if (fp_rx_admit(subscription, (message), (serialized), info) == FP_PASS) { \
+          return ret; \
+        } \
       } \
       *taken = false; \
     } \
@@ -111,6 +121,28 @@ FP_EXPORT rmw_ret_t rmw_take_sequence(
 {
   if (fp_ensure_delegate() != 0) {
     return RMW_RET_ERROR;
+  }
+  if (fp_rx_holding() || fp_active_faults() > 0) {
+    /* One at a time, through the holding kinds at the subscriber (and what they hold
+     * first), so a sequence gets what single takes would. */
+    *taken = 0;
+    for (size_t i = 0; i < count && i < message_sequence->capacity &&
+      i < message_info_sequence->capacity; ++i)
+    {
+      bool one = false;
+      rmw_ret_t ret = rmw_take_with_info(subscription, message_sequence->data[i], &one,
+          &message_info_sequence->data[i], allocation);
+      if (ret != RMW_RET_OK) {
+        return ret;
+      }
+      if (!one) {
+        break;
+      }
+      *taken += 1;
+    }
+    message_sequence->size = *taken;
+    message_info_sequence->size = *taken;
+    return RMW_RET_OK;
   }
   rmw_ret_t ret = fp_real.rmw_take_sequence(subscription, count, message_sequence,
       message_info_sequence, taken, allocation);

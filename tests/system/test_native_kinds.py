@@ -155,8 +155,52 @@ def test_a_native_reorder_holds_the_chosen_messages_behind_the_next_ones_as_pyth
                f"{sorted(set(range(1, last_in_block + 1)) - set(heard(out)))[:10]})")
 
 
+def nested_reordered(faults: list[tuple[SeededChoice, int]], count: int) -> list[int]:
+    """The order nested reorders (at a publisher, in the chain's order) pass 1..count in:
+    each message, and what each fault releases, passes the faults after it."""
+    lines: list[tuple[list[tuple[int, int]], list[int]]] = [([], [0]) for _ in faults]
+    order: list[int] = []
+    for seq in range(1, count + 1):
+        items = [seq]
+        for (choice, hold), (held, passed) in zip(faults, lines, strict=True):
+            out: list[int] = []
+            for item in items:
+                if choice.chooses_published(IDENTITY, item):
+                    held.append((passed[0] + hold, item))
+                    continue
+                out.append(item)
+                if held:
+                    passed[0] += 1
+                    while held and held[0][0] <= passed[0]:
+                        out.append(held.pop(0)[1])
+            items = out
+        order += items
+    return order
+
+
+@pytest.mark.parametrize(("publisher", "listener"), [("c", "c"), ("rclpy_shim", "python"),
+                                                   ("rclpy_agent", "c")])
+def test_nested_native_reorders_compose_as_the_python_chain_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str,
+        listener: str) -> None:
+    count = 300
+    # The inner block's salt is 1: one reorder was open on the topic at its entry.
+    faults = [(SeededChoice(0.2, 9, "/chatter", stream="reorder"), 3),
+              (SeededChoice(0.3, 4, "/chatter", salt=1, stream="reorder"), 2)]
+    expected = [seq for seq in nested_reordered(faults, count + 100) if seq <= count]
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher)
+    with reorder_messages("/chatter", 0.2, seed=9, hold=3) as outer, \
+            reorder_messages("/chatter", 0.3, seed=4, hold=2) as inner:
+        assert outer.placement == inner.placement == "publisher"
+        start_listener(faultplane, build_dir, listener, out)
+        wait_until(lambda: set(range(1, count + 1)) <= set(heard(out)), 30,
+                   f"every message up to {count} (have {len(heard(out))})")
+    assert [seq for seq in heard(out) if seq <= count] == expected
+    assert expected != [seq for seq in nested_reordered(faults[:1], count + 100) if seq <= count]
+
+
 @pytest.mark.parametrize(("first", "second", "says"), [
-    ("reorder", "reorder", "more than 1 reorder on a topic"),
     ("reorder", "limit_bandwidth", "limit_bandwidth beside reorder on a topic"),
     ("limit_bandwidth", "reorder", "reorder beside limit_bandwidth on a topic"),
 ])
@@ -260,6 +304,12 @@ WELL_FORMED = {
     "reorder": "install {req} {id} reorder /chatter 0.2 3 7 0 *",
     "limit_rate": "install {req} {id} limit_rate /chatter 20.0 *",
     "limit_bandwidth": "install {req} {id} limit_bandwidth /chatter 240.0 8 *",
+    # at the subscriptions (subscriber_chain.c)
+    "delayrx": "install {req} {id} delayrx /chatter 5.0 2.0 /listener",
+    "duplicaterx": "install {req} {id} duplicaterx /chatter 0.2 7 0 *",
+    "reorderrx": "install {req} {id} reorderrx /chatter 0.2 3 7 0 *",
+    "limit_raterx": "install {req} {id} limit_raterx /chatter 20.0 *",
+    "limit_bandwidthrx": "install {req} {id} limit_bandwidthrx /chatter 240.0 8 *",
 }
 
 MALFORMED_KINDS = [
