@@ -104,6 +104,16 @@ def test_a_duplicate_at_native_subscribers_hands_the_chosen_messages_out_twice(
     assert counters.duplicated >= 3 * twice  # each of the three subscribers counted
 
 
+def reordered_once(in_block: dict[str, list[int]], first: int, last: int) -> None:
+    """The three subscribers heard the window in one order: each message once, some out
+    of order."""
+    assert in_block["c"] == in_block["agent"], "C and Python subscribers reordered differently"
+    assert in_block["shim"] == in_block["agent"], "rclpy on the shim reordered differently"
+    got = in_block["c"]
+    assert sorted(got) == list(range(first, last + 1)), "lost or duplicated"
+    assert got != sorted(got), "nothing reordered"
+
+
 def test_nested_reorders_at_native_subscribers_compose_as_the_python_chain(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
     outs = start_subscribers(faultplane, build_dir, tmp_path)
@@ -115,11 +125,7 @@ def test_nested_reorders_at_native_subscribers_compose_as_the_python_chain(
         wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
         in_block = {name: window(out, first, last) for name, out in outs.items()}
         counters = outer.read_counters(), inner.read_counters()
-    assert in_block["c"] == in_block["agent"], "C and Python subscribers reordered differently"
-    assert in_block["shim"] == in_block["agent"], "rclpy on the shim reordered differently"
-    got = in_block["c"]
-    assert sorted(got) == list(range(first, last + 1)), "lost or duplicated"
-    assert got != sorted(got), "nothing reordered"
+    reordered_once(in_block, first, last)
     assert all(c.reordered > 0 for c in counters)
     # What the faults still held at the exit goes out then: nothing is lost.
     top = max(max(seqs(out)) for out in outs.values())
@@ -130,10 +136,11 @@ def test_nested_reorders_at_native_subscribers_compose_as_the_python_chain(
 
 def test_reorder_beside_limit_bandwidth_at_native_subscribers_composes(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    outs = start_subscribers(faultplane, build_dir, tmp_path, rate=50.0)
-    # ~11 B a message at 2000 B/s: 5.5 ms on the link, well under the talker's 20 ms, so
-    # nothing overflows; a held message passes after the next two.
-    with limit_bandwidth("/chatter", 2000.0, queue=16) as link, \
+    outs = start_subscribers(faultplane, build_dir, tmp_path)
+    # ~11 B a message at 1000 B/s: 11 ms on the link, offered every 10 ms: a backlog
+    # builds (a queue long enough that nothing overflows), and what leaves the link
+    # passes the reorder, a held message after the next two.
+    with limit_bandwidth("/chatter", 1000.0, queue=500) as link, \
             reorder_messages("/chatter", 0.3, seed=8, hold=2) as reorder:
         assert link.placement == reorder.placement == "subscriber"
         first = heard_from(outs)
@@ -141,11 +148,9 @@ def test_reorder_beside_limit_bandwidth_at_native_subscribers_composes(
         wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
         in_block = {name: window(out, first, last) for name, out in outs.items()}
         counters = link.read_counters(), reorder.read_counters()
-    assert in_block["c"] == in_block["agent"], "C and Python subscribers differ"
-    assert in_block["shim"] == in_block["agent"], "rclpy on the shim differs"
-    assert sorted(in_block["c"]) == list(range(first, last + 1)), "lost or duplicated"
-    assert in_block["c"] != sorted(in_block["c"]), "nothing reordered"
-    assert counters[0].overflowed == 0 and counters[1].reordered > 0
+    reordered_once(in_block, first, last)
+    assert counters[0].overflowed == 0 and counters[0].delayed > 0
+    assert counters[1].reordered > 0
 
 
 def latencies(out: Path, first: int, last: int) -> list[tuple[int, float]]:
