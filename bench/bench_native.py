@@ -24,6 +24,9 @@ Then, in the same run:
   the shim records the arrivals; lateness is the arrival minus (stamp + 100 ms), so it
   includes the DDS delivery on loopback (an upper bound on the scheduler's), raw and net
   of the machine's stalls (``nodes/stall_probe.py``, as ``bench_delay.py``);
+- the same delay at a native subscriber (``delay_rx``): the talker has no agent, so the
+  delay is held at the C listener's subscription (``native/src/subscriber_chain.c``)
+  and handed out when the shim's ``rmw_wait`` wakes the listener at its due time;
 - activation on a mixed graph: the entry/exit barrier of ``drop_messages`` on 8 Python
   agents and 8 native processes (C talkers on the shim) against 16 Python agents
   (``bench_activation.py``'s measurement), in one run: the ratio of the medians;
@@ -38,7 +41,7 @@ bound on the decision). The probe exits inside the drop block: the block reports
 agent lost, as it should. Delay p99 lateness at 1 kHz, net of the machine's stalls, at
 most 1 ms; the mixed graph within the bounds of 16 Python agents: its entry and exit
 medians at most those of 16 Python agents in the same run (ratio ≤ 1), and section 4's
-bounds (5 ms median, 20 ms p99). ``--sections publish,delay,python,activation`` runs
+bounds (5 ms median, 20 ms p99). ``--sections publish,delay,delay_rx,python,activation`` runs
 some of them.
 """
 
@@ -152,18 +155,25 @@ def announced(coord: Coordinator, topic: str, count: int = 1) -> bool:
     return sum(p["topic"] == topic for a in coord.agents() for p in a.publishers) >= count
 
 
-def delay_lateness(coord: Coordinator, tmp: Path, seconds: float) -> dict[str, Any]:
+def delay_lateness(coord: Coordinator, tmp: Path, seconds: float,
+                   at_subscriber: bool = False) -> dict[str, Any]:
     """A C talker on the shim at 1 kHz under a 100 ms delay, a C listener on the shim:
-    lateness (ms) of each arrival past its stamp + 100 ms, raw and net of stalls."""
+    lateness (ms) of each arrival past its stamp + 100 ms, raw and net of stalls. With
+    ``at_subscriber`` the talker has no agent (the shim only forwards), so the delay is
+    held at the listener's subscription and handed out when its rmw_wait wakes."""
     talker = str(native.compile_c_node(C_NODES / "talker.c", tmp / "talker"))
     listener = str(native.compile_c_node(C_NODES / "listener.c", tmp / "listener"))
-    topic, out = "/bench_native_delay", tmp / "delayed.txt"
+    topic, out = f"/bench_native_delay{'_rx' if at_subscriber else ''}", tmp / "delayed.txt"
     sink = coord.spawn([listener, "delay_listener", topic, str(out)], native=True,
-                       agent=False)
+                       agent=at_subscriber)
     source = coord.spawn([talker, "delay_talker", topic, "0", "1", "1", "stamp"],
-                         native=True)
-    coord.wait_for(["/delay_talker"], 60)
-    wait_until(lambda: announced(coord, topic), 60, "the delayed talker's publisher")
+                         native=True, agent=not at_subscriber)
+    if at_subscriber:
+        coord.wait_for(["/delay_listener"], 60)
+        wait_until(lambda: coord.graph.publishers(topic), 60, "the delayed talker's publisher")
+    else:
+        coord.wait_for(["/delay_talker"], 60)
+        wait_until(lambda: announced(coord, topic), 60, "the delayed talker's publisher")
     wait_until(lambda: out.exists() and len(out.read_text().splitlines()) > 100, 60,
                "the listener's first (undelayed) messages")
     stall_probe = StallProbe(str(tmp))
@@ -239,11 +249,12 @@ def python_publish(coord: Coordinator, tmp: Path, mode: str, drop: bool, blocks:
     return statistics.median(timed["hooked" if mode == "hook" else "bare"])
 
 
-def report_delay(report: Report, quick: bool) -> None:
+def report_delay(report: Report, quick: bool, at_subscriber: bool = False) -> None:
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
-        result = delay_lateness(coord, Path(tmp), 3.0 if quick else 20.0)
+        result = delay_lateness(coord, Path(tmp), 3.0 if quick else 20.0, at_subscriber)
     raw, net = summarize(result.pop("raw_ms")), summarize(result.pop("net_ms"))
-    report.table(f"delay {DELAY_MS} ms in a native process at 1 kHz: lateness (ms, arrival "
+    where = "at a native subscriber" if at_subscriber else "in a native process"
+    report.table(f"delay {DELAY_MS} ms {where} at 1 kHz: lateness (ms, arrival "
                  "- stamp - delay; includes the DDS delivery on loopback)",
                  ["", "n", "p50", "p99", "max"],
                  [["raw", raw["n"], raw["p50"], raw["p99"], raw["max"]],
@@ -251,8 +262,14 @@ def report_delay(report: Report, quick: bool) -> None:
                    net["max"]]])
     report.note(f"delay: {result['rate_hz']:.0f} Hz published, {result['stalls']} machine "
                 f"stalls over 2 ms during the run")
-    report.data.update(delay=result | {"raw_ms": raw, "net_ms": net})
-    report.target("native delay p99 lateness at 1 kHz, net of stalls", net["p99"], 1.0, "ms")
+    report.data["delay_rx" if at_subscriber else "delay"] = result | {"raw_ms": raw,
+                                                                       "net_ms": net}
+    report.target(f"native delay {where}: p99 lateness at 1 kHz, net of stalls", net["p99"],
+                  1.0, "ms")
+
+
+def report_delay_at_subscriber(report: Report, quick: bool) -> None:
+    report_delay(report, quick, at_subscriber=True)
 
 
 def report_activation(report: Report, quick: bool) -> None:
@@ -368,7 +385,8 @@ def report_publish_cost(report: Report, quick: bool) -> None:
 
 
 SECTIONS: dict[str, Callable[[Report, bool], None]] = {
-    "publish": report_publish_cost, "delay": report_delay, "python": report_python_nodes,
+    "publish": report_publish_cost, "delay": report_delay,
+    "delay_rx": report_delay_at_subscriber, "python": report_python_nodes,
     "activation": report_activation}
 
 if __name__ == "__main__":
