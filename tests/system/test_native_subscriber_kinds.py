@@ -38,9 +38,10 @@ LISTENERS = ("c", "shim", "agent")
 
 
 def start_subscribers(coord: Coordinator, build_dir: Path, tmp: Path, *,
-                      stamp: bool = False, rate: float = 100.0) -> dict[str, Path]:
+                      stamp: bool = False, rate: float = 100.0,
+                      talker: tuple[str, ...] = ()) -> dict[str, Path]:
     """The three listeners, then the outside talker (1, 2, ... at ``rate`` once all three
-    are matched); each listener's record by name."""
+    are matched; ``talker``: its further arguments); each listener's record by name."""
     outs = {name: tmp / f"{name}.txt" for name in LISTENERS}
     coord.spawn([c_node("listener", build_dir), "c_listener", "/chatter", str(outs["c"])],
                 native=True)
@@ -50,7 +51,7 @@ def start_subscribers(coord: Coordinator, build_dir: Path, tmp: Path, *,
                  str(outs["agent"])])
     coord.wait_for(["/c_listener", "/shim_listener", "/agent_listener"])
     coord.spawn([PYTHON, node_script("talker.py"), "--rate", str(rate), "--wait-subscribers",
-                 "3", *(["--stamp"] if stamp else [])], agent=False)
+                 "3", *(["--stamp"] if stamp else []), *talker], agent=False)
     wait_until(lambda: coord.graph.publishers("/chatter"), 30,
                "the outside talker's publisher on the graph")
     return outs
@@ -246,3 +247,21 @@ def test_messages_held_at_a_native_subscriber_go_out_once_in_order_after_the_exi
         got = seqs(out)
         assert got == sorted(set(got)), f"{name}: duplicated or reordered"
     assert block.counters.delayed > 0
+
+
+def test_the_last_messages_held_at_a_native_subscriber_come_out_with_no_traffic_after(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # The talker publishes 30 messages and stops: nothing arrives after the last ones,
+    # so only the shim's rmw_wait (its timeout shortened to their due time) wakes the
+    # listeners for them.
+    ms, count, start = 300.0, 30, tmp_path / "start"
+    outs = start_subscribers(faultplane, build_dir, tmp_path, stamp=True,
+                             talker=("--count", str(count), "--start-file", str(start)))
+    with delay_messages("/chatter", ms) as fault:
+        assert fault.placement == "subscriber"
+        start.write_text("1")
+        wait_for_all(outs, set(range(1, count + 1)), "the delayed messages, the last too")
+    for name, out in outs.items():
+        got = latencies(out, 1, count)
+        assert [seq for seq, _ in got] == list(range(1, count + 1)), name
+        assert min(lat for _, lat in got) >= ms / 1000 - 0.002, name
