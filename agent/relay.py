@@ -159,22 +159,28 @@ def _drop_words(spec: FaultSpec) -> str:
     return _line("burstrx" if received else "burst", spec, rate, burst, *_seeded(params))
 
 
+def _placed(word: str, spec: FaultSpec) -> str:
+    """A kind's line word at its placement: ``<kind>rx`` at the subscriptions (control.c's
+    rows of native/src/kinds.c)."""
+    return f"{word}rx" if spec.placement == "subscriber" else word
+
+
 def _delay_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("delay", spec, _value(spec, "ms"), float(p.get("jitter_ms", 0.0)))
+    return _line(_placed("delay", spec), spec, _value(spec, "ms"), float(p.get("jitter_ms", 0.0)))
 
 
 def _duplicate_words(spec: FaultSpec) -> str:
-    return _line("duplicate", spec, _value(spec, "rate"), *_seeded(spec.params))
+    return _line(_placed("duplicate", spec), spec, _value(spec, "rate"), *_seeded(spec.params))
 
 
 def _reorder_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("reorder", spec, _value(spec, "rate"), int(p["hold"]), *_seeded(p))
+    return _line(_placed("reorder", spec), spec, _value(spec, "rate"), int(p["hold"]), *_seeded(p))
 
 
 def _limit_rate_words(spec: FaultSpec) -> str:
-    return _line("limit_rate", spec, _value(spec, "hz"))
+    return _line(_placed("limit_rate", spec), spec, _value(spec, "hz"))
 
 
 def _fields_words(spec: FaultSpec) -> str:
@@ -185,18 +191,18 @@ def _fields_words(spec: FaultSpec) -> str:
 
 def _limit_bandwidth_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("limit_bandwidth", spec, _value(spec, "bytes_per_s"),
+    return _line(_placed("limit_bandwidth", spec), spec, _value(spec, "bytes_per_s"),
                  int(p.get("queue", rules.DEFAULT_BANDWIDTH_QUEUE)))
 
 
 def _drop_requests_words(spec: FaultSpec) -> str:
     word = "drop_requests" if spec.placement == "server" else "drop_requests_sent"
-    return _line(word, spec, float(spec.params["rate"]), *_seeded(spec.params))
+    return _line(word, spec, _value(spec, "rate"), *_seeded(spec.params))
 
 
 def _delay_responses_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("delay_responses", spec, float(p["ms"]), float(p.get("jitter_ms", 0.0)))
+    return _line("delay_responses", spec, _value(spec, "ms"), float(p.get("jitter_ms", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -213,25 +219,26 @@ class ShimKind:
     apart_from: tuple[str, ...] = ()
 
 
+BOTH = ("publisher", "subscriber")
+
 # The kinds the shim applies; any other fails the block entry on a native process. A new
 # native kind adds its row here and its row in native/src/kinds.c.
 SHIM_KINDS: dict[str, ShimKind] = {
     "drop": ShimKind(("publisher", "subscriber"), "rate", _drop_words),
-    "delay": ShimKind(("publisher",), "ms", _delay_words),
-    "duplicate": ShimKind(("publisher",), "rate", _duplicate_words),
-    # A message one reorder holds is not seen by a second (reorder.c): one per topic; a
-    # message limit_bandwidth queues waits on the delay line, past reorder (its stage
-    # comes first in the chain), so the two do not share a topic here.
-    "reorder": ShimKind(("publisher",), "rate", _reorder_words, per_topic=1,
-                        apart_from=("limit_bandwidth",)),
-    "limit_rate": ShimKind(("publisher",), "hz", _limit_rate_words),
-    "limit_bandwidth": ShimKind(("publisher",), "bytes_per_s", _limit_bandwidth_words,
+    "delay": ShimKind(BOTH, "ms", _delay_words),
+    "duplicate": ShimKind(BOTH, "rate", _duplicate_words),
+    # Nested reorders compose (reorder.c, subscriber_chain.c). At a publisher a message
+    # limit_bandwidth queues waits on the delay line, past reorder (its stage comes first
+    # in the chain), so there the two do not share a topic; at the subscriptions they do.
+    "reorder": ShimKind(BOTH, "rate", _reorder_words, apart_from=("limit_bandwidth",)),
+    "limit_rate": ShimKind(BOTH, "hz", _limit_rate_words),
+    "limit_bandwidth": ShimKind(BOTH, "bytes_per_s", _limit_bandwidth_words,
                                 apart_from=("reorder",)),
     "corrupt_fields": ShimKind(("publisher", "subscriber"), "", _fields_words),
-    # The service kinds (native/src/services.c): a service fault takes no schedule; a
+    # The service kinds (native/src/services.c), schedules as the topic kinds'; a
     # response is held at a server only (a client's take cannot give it back later).
-    "drop_requests": ShimKind(("server", "client"), "", _drop_requests_words),
-    "delay_responses": ShimKind(("server",), "", _delay_responses_words),
+    "drop_requests": ShimKind(("server", "client"), "rate", _drop_requests_words),
+    "delay_responses": ShimKind(("server",), "ms", _delay_responses_words),
 }
 
 # The shim's endpoint words (its "pub|sub|srv|cli <+|-> ..." lines) by placement.
@@ -251,6 +258,8 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
     if spec.kind == "corrupt_fields" and len(shim_install(spec)) > MAX_LINE - 64:
         return "field edits longer than a control line"
     others = list(others)
+    if spec.placement == "subscriber":  # the subscriptions' chain composes them all
+        return None
     if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
         return f"more than {kind.per_topic} {spec.kind} on a topic"
     beside = sorted({o.kind for o in others if o.kind in kind.apart_from})

@@ -34,6 +34,7 @@ INTERCEPTED = frozenset({
     # services.c: servers and clients, and their request and response calls
     "rmw_create_service", "rmw_destroy_service", "rmw_create_client", "rmw_destroy_client",
     "rmw_take_request", "rmw_send_response", "rmw_take_response", "rmw_send_request",
+    "rmw_wait",  # wait.c: wakes a node for the messages held at its subscriptions
 })
 
 _COMMENTS = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)

@@ -59,6 +59,7 @@
 #include "fp_parse.h"
 #include "fp_partition.h"
 #include "fp_schedule.h"
+#include "fp_received.h"
 #include "fp_shim.h"
 #include "fp_tap.h"
 
@@ -204,6 +205,7 @@ static void fail_safe(const char * why)
   fp_delay_release_all();
   unsigned long long sent, dropped;
   (void)fp_tap_set("-", &sent, &dropped);  /* as a Python agent clears its taps */
+  fp_rx_release_all();
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
   }

@@ -4,11 +4,13 @@
  * the request's repr) and the request's sequence number, so a seed drops the same
  * requests whether the server is rclpy or C. */
 #include <stdio.h>
+#include <stdlib.h>
 
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_request_key.h"
+#include "fp_schedule.h"
 #include "fp_seeded.h"
 #include "fp_services.h"
 
@@ -20,19 +22,22 @@ const char * fp_drop_requests_install(const char * id, const char * topic, char 
   static char refusal[400];  /* only the control thread installs */
   double rate = 0.0;
   long long seed = 0, salt = 0;
-  const char * refused = fp_parse_choice(values[0], values[1], values[2], &rate, &seed, &salt);
+  struct fp_schedule * schedule = NULL;
+  const char * refused = fp_parse_scheduled_choice(id, values[0], values[1], values[2], &rate,
+      &schedule, &seed, &salt);
   if (refused != NULL) {
     return refused;
   }
   char why[256];
   if (fp_services_check_keyable(topic, why, sizeof why) != 0) {
+    free(schedule);
     snprintf(refusal, sizeof refusal, "drop_requests on %.60s: %.300s", topic, why);
     return refusal;
   }
   struct fp_fault f = {.kind = variant == FP_DROP_REQUESTS_SENT ? FP_KIND_DROP_REQUESTS_SENT :
     FP_KIND_DROP_REQUESTS, .seed = seed, .salt = salt};
-  f.threshold = fp_threshold(rate, &f.all);
-  return fp_install_fault(&f, id, topic, nodes) == 0 ? NULL : "fault table full";
+  fp_set_rate(&f, rate);
+  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
 }
 
 struct keyed_call {

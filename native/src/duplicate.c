@@ -5,16 +5,21 @@
 #include "fp_duplicate.h"
 
 #include <stddef.h>
+#include <stdlib.h>
 
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 #include "fp_schedule.h"
 #include "fp_seeded.h"
 
 #define MAX_COPIES 1024
 
 struct copies {
+  int64_t source_timestamp;  /* at a subscription (received): the message's key */
+  uint64_t publication_seq;
+  int received;
   const char * identity;
   uint64_t seq;
   uint64_t * bases;
@@ -25,11 +30,17 @@ struct copies {
 static int visit(struct fp_fault * fault, int slot, void * context)
 {
   struct copies * c = context;
+  if (c->received && fp_received_before(fault, c->source_timestamp)) {
+    return 0;
+  }
   int ok = 0;
-  uint64_t base = fp_publisher_base(fault, slot, "duplicate", c->identity, c->bases,
-      c->serials, &ok);
+  int chosen = c->received ?
+    fp_chooses_received(fault->base_received, c->source_timestamp, c->publication_seq,
+    fault->threshold, fault->all) :
+    fp_chooses(fp_publisher_base(fault, slot, "duplicate", c->identity, c->bases, c->serials,
+    &ok), c->seq, fault->threshold, fault->all);
   fault->seen += (uint64_t)c->copies;
-  if (fp_chooses(base, c->seq, fault->threshold, fault->all)) {
+  if (chosen) {
     fault->duplicated += (uint64_t)c->copies;
     /* The rulebook opens at most 4 duplicates on a topic (16 copies); the bound only
      * keeps a table filled past the rulebook (a forged line) from overflowing. */
@@ -41,8 +52,16 @@ static int visit(struct fp_fault * fault, int slot, void * context)
 int fp_duplicate_copies(const char * topic, const char * node, const char * identity,
   uint64_t seq, uint64_t * bases, uint64_t * serials)
 {
-  struct copies c = {identity, seq, bases, serials, 1};
+  struct copies c = {0, 0, 0, identity, seq, bases, serials, 1};
   fp_each_fault(FP_KIND_DUPLICATE, topic, node, visit, &c);
+  return c.copies;
+}
+
+int fp_duplicate_copies_received(const char * topic, const char * node,
+  int64_t source_timestamp, uint64_t publication_seq)
+{
+  struct copies c = {source_timestamp, publication_seq, 1, NULL, 0, NULL, NULL, 1};
+  fp_each_fault(FP_KIND_DUPLICATE_RECEIVED, topic, node, visit, &c);
   return c.copies;
 }
 
@@ -50,7 +69,6 @@ int fp_duplicate_copies(const char * topic, const char * node, const char * iden
 const char * fp_duplicate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double rate = 0.0;
   long long seed = 0, salt = 0;
   struct fp_schedule * schedule = NULL;
@@ -61,5 +79,11 @@ const char * fp_duplicate_install(const char * id, const char * topic, char ** v
   }
   struct fp_fault f = {.kind = FP_KIND_DUPLICATE, .seed = seed, .salt = salt};
   fp_set_rate(&f, rate);
+  if (variant == FP_AT_SUBSCRIBERS &&
+    fp_received_fault(&f, FP_KIND_DUPLICATE_RECEIVED, topic, "duplicate") != 0)
+  {
+    free(schedule);
+    return "the fault's key is too long";
+  }
   return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
 }

@@ -27,7 +27,9 @@ struct fp_control_kind {
 /* drop_requests' variant (drop_requests.c): at this process's clients, before they send. */
 #define FP_DROP_REQUESTS_SENT 1
 /* delay's variant (delay.c): delay_responses, the responses of a service's servers here. */
-#define FP_DELAY_RESPONSES 1
+#define FP_DELAY_RESPONSES 2  /* delay's variant 1 is FP_AT_SUBSCRIBERS */
+/* The other kinds' variant at the subscriptions (subscriber_chain.c): "<kind>rx". */
+#define FP_AT_SUBSCRIBERS 1
 
 /* The kind a control line names, or NULL. */
 const struct fp_control_kind * fp_find_control_kind(const char * name);

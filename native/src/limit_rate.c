@@ -6,17 +6,20 @@
 #include "fp_limit_rate.h"
 
 #include <stddef.h>
+#include <stdlib.h>
 #include <time.h>
 
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_received.h"
 #include "fp_schedule.h"
 
 #define FORGIVEN_PERIODS 0.5  /* the Python stage's FORGIVEN_PERIODS */
 #define MAX_RATE_HZ 100000.0  /* rules.MAX_RATE_HZ */
 
 struct buckets {
+  int64_t source_timestamp;  /* at a subscription: a message older than the fault passes */
   uint64_t * bases;
   uint64_t * serials;
   uint64_t now_ns;
@@ -33,6 +36,9 @@ static uint64_t monotonic_ns(void)
 static int visit(struct fp_fault * fault, int slot, void * context)
 {
   struct buckets * b = context;
+  if (fp_received_before(fault, b->source_timestamp)) {
+    return 0;
+  }
   int fresh = 0;
   uint64_t * due = fp_publisher_word(fault, slot, b->bases, b->serials, &fresh);
   uint64_t period = (uint64_t)(1e9 / fault->hz);
@@ -54,7 +60,7 @@ static int visit(struct fp_fault * fault, int slot, void * context)
 int fp_limit_rate_drops(const char * topic, const char * node, uint64_t * bases,
   uint64_t * serials)
 {
-  struct buckets b = {bases, serials, monotonic_ns()};
+  struct buckets b = {0, bases, serials, monotonic_ns()};
   return fp_each_fault(FP_KIND_LIMIT_RATE, topic, node, visit, &b);
 }
 
@@ -63,11 +69,17 @@ static void set_hz(struct fp_fault * fault, double hz)
   fault->hz = hz;
 }
 
+int fp_limit_rate_drops_received(const char * topic, const char * node,
+  int64_t source_timestamp, uint64_t * words, uint64_t * serials)
+{
+  struct buckets b = {source_timestamp, words, serials, monotonic_ns()};
+  return fp_each_fault(FP_KIND_LIMIT_RATE_RECEIVED, topic, node, visit, &b);
+}
+
 /* values: <hz>, in (0, rules.MAX_RATE_HZ] */
 const char * fp_limit_rate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  (void)variant;
   double hz = 0.0;
   struct fp_schedule * schedule = NULL;
   const char * refused = fp_parse_value(id, values[0], 0.0, MAX_RATE_HZ, 1,
@@ -76,5 +88,11 @@ const char * fp_limit_rate_install(const char * id, const char * topic, char ** 
     return refused;
   }
   struct fp_fault f = {.kind = FP_KIND_LIMIT_RATE, .hz = hz};
+  if (variant == FP_AT_SUBSCRIBERS &&
+    fp_received_fault(&f, FP_KIND_LIMIT_RATE_RECEIVED, topic, "") != 0)
+  {
+    free(schedule);
+    return "the fault's key is too long";
+  }
   return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, set_hz);
 }

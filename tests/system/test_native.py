@@ -26,6 +26,7 @@ from faultplane import (
     launch,
     pause_node,
     ramp,
+    skew_clock,
 )
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
@@ -403,20 +404,15 @@ def test_faultplane_run_native_puts_any_executable_under_the_run(
 
 def test_a_kind_the_shim_cannot_apply_fails_the_block_and_installs_nothing(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    # A publisher without an agent puts the delay at the subscribers: a C listener's shim
-    # delays only at a publisher.
-    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "50"], agent=False)
+    # A node's ROS clock is rclpy's (skew_clock patches it): a C node's is not the shim's.
     out = tmp_path / "heard.txt"
     faultplane.spawn([c_node("listener", build_dir), "listener", "/chatter", str(out)],
                      native=True)
-    wait_until(lambda: any(s["topic"] == "/chatter" for a in faultplane.agents()
-                           if "/listener" in a.nodes for s in a.subscriptions), 30,
-               "the C listener's subscription on /chatter")
-    faultplane.wait_for_graph(["/talker"])  # its publisher has no agent
-    wait_until(lambda: received(out), 30, "the C listener to hear the talker")
+    wait_until(lambda: any("/listener" in a.nodes for a in faultplane.agents()), 30,
+               "the C listener's agent")
     with pytest.raises(FaultInstallError,
-                       match="rmw_faultplane cannot apply delay at the subscriber"):
-        with delay_messages("/chatter", ramp(10.0, 100.0, over_s=5.0)):
+                       match="rmw_faultplane cannot apply skew_clock at the node"):
+        with skew_clock("/listener", offset_s=5.0):
             pass
     (agent,) = [a for a in faultplane.agents() if "/listener" in a.nodes]
     assert agent.faults == [] and faultplane.active_faults() == []
