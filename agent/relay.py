@@ -458,6 +458,11 @@ class NativeProcess:
         return not spec.target_pids or self.pid in spec.target_pids
 
     def _endpoint_count(self, spec: FaultSpec) -> int:
+        """How many of this process's endpoints ``spec`` acts on (for a fault on nodes:
+        how many of its nodes it names)."""
+        if rules.endpoint_of(spec.kind) == "node":
+            with self._lock:
+                return sum(1 for n in self.nodes if n in spec.target_nodes)
         kind = ENDPOINT_WORDS.get(spec.placement)
         if kind is None:
             return 0

@@ -25,7 +25,6 @@ from faultplane import (
     kill_node,
     launch,
     pause_node,
-    ramp,
     skew_clock,
 )
 from faultplane_agent import native
