@@ -32,22 +32,22 @@ int main(int argc, char ** argv)
     fprintf(stderr, "service_client: COUNT must be in [1, %d]\n", MAX_REQUESTS);
     return 2;
   }
-  struct c_node n;
-  if (c_node_start(&n, "service_client", argc, argv, argv[1]) != 0) {
+  struct c_node cn;
+  if (c_node_start(&cn, "service_client", argc, argv, argv[1]) != 0) {
     return 1;
   }
   rcl_client_t client = rcl_get_zero_initialized_client();
   rcl_client_options_t options = rcl_client_get_default_options();
   options.qos.depth = 1000;
-  if (rcl_client_init(&client, &n.node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
+  if (rcl_client_init(&client, &cn.node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
     argv[2], &options) != RCL_RET_OK)
   {
-    return c_node_fail(&n, "rcl_client_init");
+    return c_node_fail(&cn, "rcl_client_init");
   }
   struct timespec poll = {0, 10000000L};
   for (bool available = false; !available; nanosleep(&poll, NULL)) {
-    if (rcl_service_server_is_available(&n.node, &client, &available) != RCL_RET_OK) {
-      return c_node_fail(&n, "rcl_service_server_is_available");
+    if (rcl_service_server_is_available(&cn.node, &client, &available) != RCL_RET_OK) {
+      return c_node_fail(&cn, "rcl_service_server_is_available");
     }
   }
   char path[4096];
@@ -74,14 +74,14 @@ int main(int argc, char ** argv)
     sent_at[n] = c_node_monotonic_ms();
     latency[n] = -1.0;
     if (rcl_send_request(&client, &request, &sequence[n]) != RCL_RET_OK) {
-      return c_node_fail(&n, "rcl_send_request");
+      return c_node_fail(&cn, "rcl_send_request");
     }
   }
   rcl_wait_set_t wait_set = rcl_get_zero_initialized_wait_set();
-  if (rcl_wait_set_init(&wait_set, 0, 0, 0, 1, 0, 0, &n.context,
+  if (rcl_wait_set_init(&wait_set, 0, 0, 0, 1, 0, 0, &cn.context,
     rcl_get_default_allocator()) != RCL_RET_OK)
   {
-    return c_node_fail(&n, "rcl_wait_set_init");
+    return c_node_fail(&cn, "rcl_wait_set_init");
   }
   double deadline = c_node_monotonic_ms() + deadline_ms;
   long answered = 0;
@@ -89,11 +89,11 @@ int main(int argc, char ** argv)
     if (rcl_wait_set_clear(&wait_set) != RCL_RET_OK ||
       rcl_wait_set_add_client(&wait_set, &client, NULL) != RCL_RET_OK)
     {
-      return c_node_fail(&n, "rcl_wait_set");
+      return c_node_fail(&cn, "rcl_wait_set");
     }
     rcl_ret_t ret = rcl_wait(&wait_set, RCL_MS_TO_NS(10));
     if (ret != RCL_RET_OK && ret != RCL_RET_TIMEOUT) {
-      return c_node_fail(&n, "rcl_wait");
+      return c_node_fail(&cn, "rcl_wait");
     }
     rmw_request_id_t header;
     while (rcl_take_response(&client, &header, &response) == RCL_RET_OK) {

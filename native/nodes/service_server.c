@@ -26,23 +26,23 @@ int main(int argc, char ** argv)
     return 2;
   }
   setvbuf(out, NULL, _IOLBF, 0);
-  struct c_node n;
-  if (c_node_start(&n, "service_server", argc, argv, argv[1]) != 0) {
+  struct c_node cn;
+  if (c_node_start(&cn, "service_server", argc, argv, argv[1]) != 0) {
     return 1;
   }
   rcl_service_t service = rcl_get_zero_initialized_service();
   rcl_service_options_t options = rcl_service_get_default_options();
   options.qos.depth = 1000;  /* as the Python server: a batch client sends all at once */
-  if (rcl_service_init(&service, &n.node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
+  if (rcl_service_init(&service, &cn.node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
     argv[2], &options) != RCL_RET_OK)
   {
-    return c_node_fail(&n, "rcl_service_init");
+    return c_node_fail(&cn, "rcl_service_init");
   }
   rcl_wait_set_t wait_set = rcl_get_zero_initialized_wait_set();
-  if (rcl_wait_set_init(&wait_set, 0, 0, 0, 0, 1, 0, &n.context,
+  if (rcl_wait_set_init(&wait_set, 0, 0, 0, 0, 1, 0, &cn.context,
     rcl_get_default_allocator()) != RCL_RET_OK)
   {
-    return c_node_fail(&n, "rcl_wait_set_init");
+    return c_node_fail(&cn, "rcl_wait_set_init");
   }
   test_msgs__srv__BasicTypes_Request request;
   test_msgs__srv__BasicTypes_Response response;
@@ -56,14 +56,14 @@ int main(int argc, char ** argv)
     if (rcl_wait_set_clear(&wait_set) != RCL_RET_OK ||
       rcl_wait_set_add_service(&wait_set, &service, NULL) != RCL_RET_OK)
     {
-      return c_node_fail(&n, "rcl_wait_set");
+      return c_node_fail(&cn, "rcl_wait_set");
     }
     rcl_ret_t ret = rcl_wait(&wait_set, RCL_MS_TO_NS(1000));
     if (ret == RCL_RET_TIMEOUT) {
       continue;
     }
     if (ret != RCL_RET_OK) {
-      return c_node_fail(&n, "rcl_wait");
+      return c_node_fail(&cn, "rcl_wait");
     }
     rmw_request_id_t header;
     while (rcl_take_request(&service, &header, &request) == RCL_RET_OK) {
@@ -72,7 +72,7 @@ int main(int argc, char ** argv)
       snprintf(text, sizeof text, "%s:%d", argv[2], (int)request.int32_value);
       rosidl_runtime_c__String__assign(&response.string_value, text);
       if (rcl_send_response(&service, &header, &response) != RCL_RET_OK) {
-        return c_node_fail(&n, "rcl_send_response");
+        return c_node_fail(&cn, "rcl_send_response");
       }
     }
   }
