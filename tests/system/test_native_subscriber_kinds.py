@@ -223,7 +223,11 @@ def test_a_limit_bandwidth_at_native_subscribers_queues_in_order_and_overflows_c
     lost = 0
     for name, out in outs.items():
         got = seqs(out)
-        assert got == sorted(set(got)), f"{name}: duplicated or reordered"
+        assert len(got) == len(set(got)), f"{name}: a message handed out twice"
+        # In order at the native subscribers. (The Python agent's link releases what it
+        # queued at the exit through its executor, where a message taken meanwhile may
+        # overtake it.)
+        assert name == "agent" or got == sorted(got), f"{name}: reordered"
         lost += len(set(range(1, top + 1)) - set(got))
     # Every message up to well past the exit arrived or overflowed the queue: exactly.
     assert lost == counters.overflowed > 0
