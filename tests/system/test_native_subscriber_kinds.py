@@ -105,6 +105,15 @@ def test_a_duplicate_at_native_subscribers_hands_the_chosen_messages_out_twice(
     assert counters.duplicated >= 3 * twice  # each of the three subscribers counted
 
 
+def heard_window(outs: dict[str, Path], size: int) -> tuple[int, int, dict[str, list[int]]]:
+    """A window of ``size + 1`` messages published inside the block, once every listener
+    heard all of it: (first, last, what each heard of it, in its order)."""
+    first = heard_from(outs)
+    last = first + size
+    wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
+    return first, last, {name: window(out, first, last) for name, out in outs.items()}
+
+
 def reordered_once(in_block: dict[str, list[int]], first: int, last: int) -> None:
     """The three subscribers heard the window in one order: each message once, some out
     of order."""
@@ -121,10 +130,7 @@ def test_nested_reorders_at_native_subscribers_compose_as_the_python_chain(
     with reorder_messages("/chatter", 0.2, seed=5, hold=3) as outer, \
             reorder_messages("/chatter", 0.3, seed=6, hold=2) as inner:
         assert outer.placement == inner.placement == "subscriber"
-        first = heard_from(outs)
-        last = first + 150
-        wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
-        in_block = {name: window(out, first, last) for name, out in outs.items()}
+        first, last, in_block = heard_window(outs, 150)
         counters = outer.read_counters(), inner.read_counters()
     reordered_once(in_block, first, last)
     assert all(c.reordered > 0 for c in counters)
@@ -144,10 +150,7 @@ def test_reorder_beside_limit_bandwidth_at_native_subscribers_composes(
     with limit_bandwidth("/chatter", 1000.0, queue=500) as link, \
             reorder_messages("/chatter", 0.3, seed=8, hold=2) as reorder:
         assert link.placement == reorder.placement == "subscriber"
-        first = heard_from(outs)
-        last = first + 80
-        wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
-        in_block = {name: window(out, first, last) for name, out in outs.items()}
+        first, last, in_block = heard_window(outs, 80)
         counters = link.read_counters(), reorder.read_counters()
     reordered_once(in_block, first, last)
     assert counters[0].overflowed == 0 and counters[0].delayed > 0
