@@ -12,6 +12,7 @@ come from the sequence numbers they recorded.
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from functools import partial
 from pathlib import Path
@@ -26,6 +27,7 @@ from faultplane import (
     limit_rate,
     reorder_messages,
 )
+from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node
 from tests.system.test_native import build_dir
@@ -272,3 +274,34 @@ def test_the_last_messages_held_at_a_native_subscriber_come_out_with_no_traffic_
         got = latencies(out, 1, count)
         assert [seq for seq, _ in got] == list(range(1, count + 1)), name
         assert min(lat for _, lat in got) >= ms / 1000 - 0.002, name
+
+
+def test_the_fail_safe_hands_out_at_once_what_a_native_subscriber_holds(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # A C listener whose relay is the test, an outside talker: a 10 s delay holds what
+    # the listener takes; the fail-safe (the relay's clear) hands it all out at once,
+    # in order, each message once.
+    relay, out = FakeRelay(tmp_path / "relay.sock"), tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
+                      "--wait-subscribers", "1"], agent=False)
+    with shim_on(relay, [c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                 faultplane.env(native=True, agent=False)) as listener:
+        wait_until(lambda: len(received(out)) >= 5, 30, "the listener's first messages")
+        assert relay.ask("install r1 d1 delayrx /chatter 10000.0 0.0 *") == "ok"
+
+        def held() -> int:
+            return int(relay.ask("counters r2").split(":")[3])  # d1's "delayed"
+
+        wait_until(lambda: held() >= 30, 30, "30 messages held at the subscription")
+        before = max(int(h) for h in received(out))
+        cleared = time.time_ns()
+        assert relay.ask("clear r3") == "ok"
+        wait_until(lambda: max(int(h) for h in received(out)) > before + 30, 5,
+                   "the held messages, well before their 10 s were up")
+        assert listener.poll() is None
+    lines = [line.split() for line in out.read_text().splitlines()]
+    got = [int(seq) for seq, _ in lines]
+    assert got == sorted(set(got)), "duplicated or reordered"
+    assert got == list(range(got[0], got[-1] + 1)), "a held message lost"
+    released = [int(ns) for seq, ns in lines if int(seq) > before]
+    assert min(released) >= cleared
