@@ -12,6 +12,7 @@ come from the sequence numbers they recorded.
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from functools import partial
 from pathlib import Path
@@ -26,6 +27,7 @@ from faultplane import (
     limit_rate,
     reorder_messages,
 )
+from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node
 from tests.system.test_native import build_dir
@@ -105,6 +107,15 @@ def test_a_duplicate_at_native_subscribers_hands_the_chosen_messages_out_twice(
     assert counters.duplicated >= 3 * twice  # each of the three subscribers counted
 
 
+def heard_window(outs: dict[str, Path], size: int) -> tuple[int, int, dict[str, list[int]]]:
+    """A window of ``size + 1`` messages published inside the block, once every listener
+    heard all of it: (first, last, what each heard of it, in its order)."""
+    first = heard_from(outs)
+    last = first + size
+    wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
+    return first, last, {name: window(out, first, last) for name, out in outs.items()}
+
+
 def reordered_once(in_block: dict[str, list[int]], first: int, last: int) -> None:
     """The three subscribers heard the window in one order: each message once, some out
     of order."""
@@ -121,10 +132,7 @@ def test_nested_reorders_at_native_subscribers_compose_as_the_python_chain(
     with reorder_messages("/chatter", 0.2, seed=5, hold=3) as outer, \
             reorder_messages("/chatter", 0.3, seed=6, hold=2) as inner:
         assert outer.placement == inner.placement == "subscriber"
-        first = heard_from(outs)
-        last = first + 150
-        wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
-        in_block = {name: window(out, first, last) for name, out in outs.items()}
+        first, last, in_block = heard_window(outs, 150)
         counters = outer.read_counters(), inner.read_counters()
     reordered_once(in_block, first, last)
     assert all(c.reordered > 0 for c in counters)
@@ -144,10 +152,7 @@ def test_reorder_beside_limit_bandwidth_at_native_subscribers_composes(
     with limit_bandwidth("/chatter", 1000.0, queue=500) as link, \
             reorder_messages("/chatter", 0.3, seed=8, hold=2) as reorder:
         assert link.placement == reorder.placement == "subscriber"
-        first = heard_from(outs)
-        last = first + 80
-        wait_for_all(outs, set(range(first, last + 1)), "every message of the window")
-        in_block = {name: window(out, first, last) for name, out in outs.items()}
+        first, last, in_block = heard_window(outs, 80)
         counters = link.read_counters(), reorder.read_counters()
     reordered_once(in_block, first, last)
     assert counters[0].overflowed == 0 and counters[0].delayed > 0
@@ -223,7 +228,11 @@ def test_a_limit_bandwidth_at_native_subscribers_queues_in_order_and_overflows_c
     lost = 0
     for name, out in outs.items():
         got = seqs(out)
-        assert got == sorted(set(got)), f"{name}: duplicated or reordered"
+        assert len(got) == len(set(got)), f"{name}: a message handed out twice"
+        # In order at the native subscribers. (The Python agent's link releases what it
+        # queued at the exit through its executor, where a message taken meanwhile may
+        # overtake it.)
+        assert name == "agent" or got == sorted(got), f"{name}: reordered"
         lost += len(set(range(1, top + 1)) - set(got))
     # Every message up to well past the exit arrived or overflowed the queue: exactly.
     assert lost == counters.overflowed > 0
@@ -265,3 +274,34 @@ def test_the_last_messages_held_at_a_native_subscriber_come_out_with_no_traffic_
         got = latencies(out, 1, count)
         assert [seq for seq, _ in got] == list(range(1, count + 1)), name
         assert min(lat for _, lat in got) >= ms / 1000 - 0.002, name
+
+
+def test_the_fail_safe_hands_out_at_once_what_a_native_subscriber_holds(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # A C listener whose relay is the test, an outside talker: a 10 s delay holds what
+    # the listener takes; the fail-safe (the relay's clear) hands it all out at once,
+    # in order, each message once.
+    relay, out = FakeRelay(tmp_path / "relay.sock"), tmp_path / "heard.txt"
+    faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "100",
+                      "--wait-subscribers", "1"], agent=False)
+    with shim_on(relay, [c_node("listener", build_dir), "listener", "/chatter", str(out)],
+                 faultplane.env(native=True, agent=False)) as listener:
+        wait_until(lambda: len(received(out)) >= 5, 30, "the listener's first messages")
+        assert relay.ask("install r1 d1 delayrx /chatter 10000.0 0.0 *") == "ok"
+
+        def held() -> int:
+            return int(relay.ask("counters r2").split(":")[3])  # d1's "delayed"
+
+        wait_until(lambda: held() >= 30, 30, "30 messages held at the subscription")
+        before = max(int(h) for h in received(out))
+        cleared = time.time_ns()
+        assert relay.ask("clear r3") == "ok"
+        wait_until(lambda: max(int(h) for h in received(out)) > before + 30, 5,
+                   "the held messages, well before their 10 s were up")
+        assert listener.poll() is None
+    lines = [line.split() for line in out.read_text().splitlines()]
+    got = [int(seq) for seq, _ in lines]
+    assert got == sorted(set(got)), "duplicated or reordered"
+    assert got == list(range(got[0], got[-1] + 1)), "a held message lost"
+    released = [int(ns) for seq, ns in lines if int(seq) > before]
+    assert min(released) >= cleared
