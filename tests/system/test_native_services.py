@@ -26,6 +26,7 @@ from faultplane import (
     partition,
 )
 from faultplane_agent import native
+from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import PYTHON, node_script, wait_until
 from tests.native import c_node, require_native_layer
 from tests.system.test_reliability import assert_nothing_installed
@@ -322,3 +323,38 @@ def test_the_shims_request_repr_is_rclpys(tmp_path: Path) -> None:
         length = shim.fp_request_repr(type_support, ctypes.byref(request), out, len(out))
         assert length >= 0, fields
         assert out.value.decode() == expected, fields
+
+
+ARRAYS_SERVER = """
+import rclpy
+from rclpy.node import Node
+from test_msgs.srv import Arrays, BasicTypes
+rclpy.init()
+node = Node("arr_server")
+node.create_service(Arrays, "/arr_svc", lambda request, response: response)
+node.create_service(BasicTypes, "/basic_svc", lambda request, response: response)
+rclpy.spin(node)
+"""
+
+
+def test_drop_requests_on_a_request_type_the_shim_cannot_key_is_refused(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """The key is the request's repr; the shim writes it for scalar fields and nested
+    messages: a request type with arrays is refused at install, naming the field, and
+    nothing is installed; a keyable service of the same process installs."""
+    require_native_layer()
+    relay = FakeRelay(tmp_path / "relay.sock")
+    with shim_on(relay, [PYTHON, "-c", ARRAYS_SERVER],
+                 faultplane.env(native=True, agent=False)):
+        lines: list[str] = []
+        wait_until(lambda: (lines.append(relay.next_line(30)) or
+                            "srv + /arr_server /basic_svc test_msgs/srv/BasicTypes 0" in lines),
+                   60, "the shim announcing both servers")
+        assert "srv + /arr_server /arr_svc test_msgs/srv/Arrays 0" in lines
+        answer = relay.ask("install r1 f1 drop_requests /arr_svc 0.5 1 0 *")
+        assert answer.startswith("err drop_requests on /arr_svc: the shim cannot key requests "
+                                 "of test_msgs__srv__Arrays_Request: its field "), answer
+        assert answer.endswith("is an array or sequence"), answer
+        assert relay.ask("counters r2") == "ok "
+        assert relay.ask("install r3 f2 drop_requests /basic_svc 0.5 1 0 *") == "ok"
+        assert relay.ask("counters r4") == "ok f2:0:0:0:0:0:0:0"
