@@ -194,15 +194,22 @@ def bare_server(coord: Coordinator, tmp: Path, service: str) -> Path:
     return calls
 
 
-def test_drop_requests_at_a_c_client_drops_the_calls_the_python_agent_drops(
-        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    """Placed at the clients (the server has no agent): the C client's calls are numbered
-    from 1 as the Python agent's client numbers them, a dropped request is never sent."""
+@pytest.mark.parametrize("client", ["c", "rclpy"])
+def test_drop_requests_at_a_native_client_drops_the_calls_the_python_agent_drops(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, client: str) -> None:
+    """Placed at the clients (the server has no agent): a native client's calls (C, or
+    rclpy on the shim) are numbered from 1 as the Python agent's client numbers them, a
+    dropped request is never sent."""
     count, rate, seed = 120, 0.3, 11
     calls = bare_server(faultplane, tmp_path, "/bare_svc")
-    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/bare_svc", count, 3.0)
-    wait_until(lambda: announced(faultplane, "/bare_svc", "client", "/c_client"), 60,
-               "/c_client announced by its agent")
+    if client == "c":
+        start, out = c_client(faultplane, build_dir, tmp_path, "n_client", "/bare_svc",
+                              count, 3.0)
+    else:
+        start, out = py_client(faultplane, tmp_path, "n_client", "/bare_svc", count, 3.0,
+                               native=True)
+    wait_until(lambda: announced(faultplane, "/bare_svc", "client", "/n_client"), 60,
+               "/n_client announced by its agent")
     with drop_requests("/bare_svc", rate, seed=seed) as fault:
         assert fault.placement == "client"
         outcomes = run(start, out)
