@@ -545,12 +545,17 @@ class NativeProcess:
             specs = [*self.faults.values(), *([removed] if removed else [])]
         partitions = {s.fault_id for s in specs if s.kind == PARTITION}
         return {fault_id: dict(self._zero_counters(), **counted)
-                for fault_id, counted in shim_counters(words, partitions).items()}
+                for fault_id, counted in shim_counters([w for w in words if w],
+                                                       partitions).items()}
 
     def counters(self) -> dict[str, dict[str, int]]:
         with self._lock:
-            ids, in_shim = list(self.faults), bool(self.in_shim)
+            ids, in_shim = list(self.faults), set(self.in_shim)
         from_shim = self._parse_counters(self.request("counters")) if in_shim else {}
+        # One control line holds about 20 faults' counters: the rest are asked one by one,
+        # never reported as zeros.
+        for fault_id in sorted(in_shim & set(ids) - set(from_shim)):
+            from_shim.update(self._parse_counters(self.request(f"counters {fault_id}")))
         return {fid: from_shim.get(fid, self._zero_counters()) for fid in ids}
 
     def _matches(self, spec: FaultSpec) -> dict[str, Any]:

@@ -31,7 +31,8 @@
  *   start <req> <id> <origin_ns> (its schedule counts from then: the entry's barrier)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed>:<duplicated>:<reordered>:<mutated> ...]
- *   counters <req> | clear <req> (fail-safe)     ack <req> err <reason>
+ *   counters <req> [<id>] | clear <req>          ack <req> err <reason>
+ *           (every fault's counters that fit the line, or one fault's; clear: fail-safe)
  *                                                cleared <reason>
  *   tap <req> <*|-|/a,/b> (the published stream   ack <req> ok <sent> <dropped>
  *           on, off: mcap_capture, tap.c)        (the frames go on a channel of their own)
@@ -385,6 +386,13 @@ static void handle_line(char * line)
     char counters[LINE_MAX_BYTES - 64];
     fp_describe_counters(counters, sizeof counters);
     fp_partition_describe(counters, sizeof counters);
+    send_line("ack %s ok %s", w[1], counters);
+  } else if (strcmp(w[0], "counters") == 0 && n == 3) {
+    /* one fault's: the relay asks for those a full line left out */
+    char counters[256];
+    if (!fp_fault_counters(w[2], counters, sizeof counters)) {
+      fp_partition_counters(w[2], counters, sizeof counters);
+    }
     send_line("ack %s ok %s", w[1], counters);
   } else if (strcmp(w[0], "tap") == 0 && n == 3) {
     /* tap <req> <*|-|topics>: the published stream on (every topic, these) or off (tap.c) */

@@ -330,6 +330,19 @@ size_t fp_describe_counters(char * out, size_t size)
   return used;
 }
 
+int fp_fault_counters(const char * id, char * out, size_t size)
+{
+  size_t used = 0;
+  out[0] = '\0';
+  pthread_mutex_lock(&table_lock);
+  const struct fp_fault * f = find(id);
+  if (f != NULL) {
+    describe(f, out, size, &used);
+  }
+  pthread_mutex_unlock(&table_lock);
+  return f != NULL;
+}
+
 int fp_drop_decision(const char * topic, const char * node, const char * identity, uint64_t seq,
   uint64_t * bases, uint64_t * serials)
 {

@@ -164,6 +164,8 @@ void fp_fault_removed(const struct fp_fault * fault);
 /* Writes "id:seen:dropped:delayed:overflowed:duplicated:reordered:mutated" of every installed fault, space-separated, into out (size
  * bytes); the number of bytes written (what fits). */
 size_t fp_describe_counters(char * out, size_t size);
+/* One fault's counter word into out ("" if no such fault): 1 if it is in the table. */
+int fp_fault_counters(const char * id, char * out, size_t size);
 
 /* The counters of one fault on the control line, in relay.SHIM_COUNTERS's order. */
 #define FP_COUNTERS 7

@@ -21,6 +21,8 @@ int fp_partition_clear(void);
 /* Appends "id:seen:cut:0:0:0:0:0" of every partition to out (size bytes; after a space when out
  * is not empty); the length of out. */
 size_t fp_partition_describe(char * out, size_t size);
+/* One partition's counter word into out ("" if no such partition): 1 if there is one. */
+int fp_partition_counters(const char * id, char * out, size_t size);
 /* The number of installed partitions (the take path's fast test). */
 int fp_partition_active(void);
 

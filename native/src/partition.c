@@ -191,6 +191,19 @@ size_t fp_partition_describe(char * out, size_t size)
   return used;
 }
 
+int fp_partition_counters(const char * id, char * out, size_t size)
+{
+  size_t used = 0;
+  out[0] = '\0';
+  pthread_mutex_lock(&lock);
+  const struct partition * p = find(id);
+  if (p != NULL) {
+    describe(p, out, size, &used);
+  }
+  pthread_mutex_unlock(&lock);
+  return p != NULL;
+}
+
 int fp_partition_active(void)
 {
   return atomic_load_explicit(&active, memory_order_relaxed);

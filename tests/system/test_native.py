@@ -274,6 +274,13 @@ def test_a_full_fault_table_and_partitions_answer_counters_the_relay_reads(
     read = shim_counters(answer[3:].split(" "), {"parta", "partb"})
     assert 20 <= len(read) < len(drops) and set(read) <= set(drops), sorted(read)
     assert all(c["seen"] > 0 for c in read.values())
+    # Those the line left out, one by one (what the relay's counters() asks next).
+    for fault_id in [*sorted(set(drops) - set(read)), "parta"]:
+        answer = relay.ask(f"counters c3 {fault_id}")
+        (word,) = answer[3:].split(" ")
+        (counted,) = shim_counters([word], {"parta", "partb"}).values()
+        assert word.startswith(f"{fault_id}:") and (fault_id == "parta" or counted["seen"] > 0)
+    assert relay.ask("counters c4 nosuchfault").strip() == "ok"  # no word: no such fault
     for n, fault_id in enumerate(drops):
         assert relay.ask(f"remove r{n} {fault_id}").startswith(f"ok {fault_id}:")
     answer = relay.ask("counters c2")
