@@ -193,8 +193,7 @@ static void fail_safe(const char * why)
 {
   int removed = fp_clear_faults() + fp_partition_clear();
   fp_delay_release_all();
-  unsigned long long sent, dropped;
-  (void)fp_tap_set("-", &sent, &dropped);  /* as a Python agent clears its taps */
+  fp_tap_off();  /* as a Python agent clears its taps */
   if (removed > 0) {
     say("%s: removed %d fault(s) (fail-safe)", why, removed);
   }

@@ -22,6 +22,10 @@
 const char * fp_tap_set(const char * topics, unsigned long long * sent,
   unsigned long long * dropped);
 
+/* The fail-safe's: the tap off at once, without waiting for what is queued (the relay
+ * or the coordinator is gone). */
+void fp_tap_off(void);
+
 /* Whether any topic is tapped: the publish path's one check (inline: a relaxed load,
  * what an untapped publish pays). */
 extern atomic_int fp_tap_on;

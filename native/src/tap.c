@@ -201,6 +201,14 @@ static void drain(void)
   }
 }
 
+void fp_tap_off(void)
+{
+  pthread_mutex_lock(&lock);
+  atomic_store(&fp_tap_on, 0);
+  wanted[0] = '\0';
+  pthread_mutex_unlock(&lock);
+}
+
 const char * fp_tap_set(const char * topics, unsigned long long * sent,
   unsigned long long * dropped)
 {

@@ -3,6 +3,7 @@ faultplane_agent.relay_tap): a C talker's undegraded stream beside the degraded 
 
 from __future__ import annotations
 
+import contextlib
 import random
 from pathlib import Path
 from typing import Any
@@ -205,3 +206,29 @@ def test_a_full_tap_queue_drops_and_counts_and_never_blocks_publish(
         assert relay.ask("counters r4") == "ok "
         assert talker.poll() is None
         again.close()
+
+
+def test_the_shims_fail_safe_turns_its_tap_off(
+        shim_on_fake_relay: tuple[FakeRelay, Path, Any]) -> None:
+    relay, out, talker = shim_on_fake_relay
+    assert tap_counts(relay, "r1", "*") == (0, 0)
+    relay.listener.settimeout(10)
+    channel, _ = relay.listener.accept()
+    stream = channel.makefile("rb")
+    assert stream.readline() == f"tap {talker.pid}\n".encode()
+    read_frame(stream)  # tapping
+    relay.pinging.clear()  # a hung relay: the lease runs out, the fail-safe runs
+    wait_until(lambda: relay.next_line(timeout=10) == "cleared lease", 15,
+               "the shim's fail-safe (cleared lease)")
+    heard = len(received(out))
+    wait_until(lambda: len(received(out)) > heard + 20, 30, "20 more messages published")
+    latest = int(received(out)[-1])
+    # What the channel holds: the frames tapped until the fail-safe, none since.
+    channel.settimeout(1.0)
+    last = 0
+    with contextlib.suppress(TimeoutError):
+        while last < latest:  # a tap left on reaches it; an off one runs dry (timeout)
+            last = int(read_frame(stream)[0][3])
+    assert last < latest - 10, f"frame {last} tapped after the fail-safe (at {latest})"
+    stream.close()
+    channel.close()
