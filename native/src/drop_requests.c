@@ -3,6 +3,7 @@
  * (SeededChoice.chooses_key), keyed on the same call key (fp_request_key.h: the digest of
  * the request's repr) and the request's sequence number, so a seed drops the same
  * requests whether the server is rclpy or C. */
+#include <stdatomic.h>
 #include <stdio.h>
 
 #include "fp_faults.h"
@@ -47,6 +48,12 @@ static int chooses(struct fp_fault * fault, int slot, void * context)
   struct keyed_call * c = context;
   if (c->keyed == 0) {  /* once per call, and only when a fault applies */
     c->keyed = fp_request_key(c->call->request_type, c->call->request, c->key) == 0 ? 1 : -1;
+    static atomic_int said;
+    if (c->keyed < 0 && atomic_exchange(&said, 1) == 0) {
+      /* an endpoint created after the install, of a type the install would refuse */
+      fprintf(stderr, "rmw_faultplane: drop_requests on %.200s: a request of a type the "
+        "shim cannot key (arrays, sequences, wstrings): such requests pass\n", fault->topic);
+    }
   }
   fault->seen += 1;
   int ok = 0;
