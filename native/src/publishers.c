@@ -13,6 +13,7 @@
 #include "fp_faults.h"
 #include "fp_fields.h"
 #include "fp_forward.h"
+#include "fp_handle_index.h"
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
 #include "fp_partition.h"
@@ -40,6 +41,9 @@ struct fp_endpoint {
 static struct fp_endpoint * publishers;
 static struct fp_endpoint * subscriptions;
 static pthread_rwlock_t endpoints_lock = PTHREAD_RWLOCK_INITIALIZER;
+/* The publishers again, for the publish path's lookup without the lock (written under
+ * it): an idle publish pays no lock (docs/performance.md, section 15). */
+static struct fp_handle_index publisher_index;
 
 void fp_node_name(const rmw_node_t * node, char * out, size_t size)
 {
@@ -62,8 +66,8 @@ static void type_name(const rosidl_message_type_support_t * type_support, char *
   }
 }
 
-static void add(struct fp_endpoint ** list, const char * what, const void * handle,
-  const rmw_node_t * node, const char * topic,
+static void add(struct fp_endpoint ** list, struct fp_handle_index * index, const char * what,
+  const void * handle, const rmw_node_t * node, const char * topic,
   const rosidl_message_type_support_t * type_support)
 {
   struct fp_endpoint * entry = calloc(1, sizeof *entry);
@@ -77,6 +81,11 @@ static void add(struct fp_endpoint ** list, const char * what, const void * hand
   type_name(type_support, entry->type, sizeof entry->type);
   entry->type_support = type_support;
   pthread_rwlock_wrlock(&endpoints_lock);
+  if (index != NULL && fp_handle_index_put(index, handle, entry) != 0) {
+    pthread_rwlock_unlock(&endpoints_lock);
+    free(entry);
+    return;  /* the endpoint works, unfaulted */
+  }
   for (struct fp_endpoint * p = *list; p != NULL; p = p->next) {
     if (strcmp(p->node, entry->node) == 0 && strcmp(p->topic, entry->topic) == 0) {
       ++entry->index;
@@ -89,10 +98,14 @@ static void add(struct fp_endpoint ** list, const char * what, const void * hand
   fp_control_endpoint(what, '+', entry->node, entry->topic, entry->type, entry->index);
 }
 
-static void remove_entry(struct fp_endpoint ** list, const char * what, const void * handle)
+static void remove_entry(struct fp_endpoint ** list, struct fp_handle_index * index,
+  const char * what, const void * handle)
 {
   struct fp_endpoint * gone = NULL;
   pthread_rwlock_wrlock(&endpoints_lock);
+  if (index != NULL) {
+    fp_handle_index_remove(index, handle);
+  }
   for (struct fp_endpoint ** p = list; *p != NULL; p = &(*p)->next) {
     if ((*p)->handle == handle) {
       gone = *p;
@@ -110,13 +123,14 @@ static void remove_entry(struct fp_endpoint ** list, const char * what, const vo
 void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * node,
   const rosidl_message_type_support_t * type_support)
 {
-  add(&publishers, "pub", publisher, node, publisher->topic_name, type_support);
+  add(&publishers, &publisher_index, "pub", publisher, node, publisher->topic_name,
+    type_support);
   fp_partition_publisher_created(publisher);
 }
 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 {
-  remove_entry(&publishers, "pub", publisher);
+  remove_entry(&publishers, &publisher_index, "pub", publisher);
   fp_reorder_forget(publisher);
   fp_limit_bandwidth_forget(publisher);
   fp_delay_forget(publisher);
@@ -125,7 +139,7 @@ void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_node_t * node,
   const rosidl_message_type_support_t * type_support)
 {
-  add(&subscriptions, "sub", subscription, node, subscription->topic_name, type_support);
+  add(&subscriptions, NULL, "sub", subscription, node, subscription->topic_name, type_support);
   char full[FP_NAME_SIZE];
   fp_node_name(node, full, sizeof full);
   fp_rx_created(subscription, full, type_support);
@@ -133,7 +147,7 @@ void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_
 
 void fp_subscription_destroyed(const rmw_subscription_t * subscription)
 {
-  remove_entry(&subscriptions, "sub", subscription);
+  remove_entry(&subscriptions, NULL, "sub", subscription);
   fp_rx_destroyed(subscription);
 }
 
@@ -183,58 +197,71 @@ static int after_duplicate(struct fp_endpoint * entry, uint64_t seq, const void 
            ros_message, serialized) ? FP_CONSUMED : FP_PASS;
 }
 
-int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
+/* The stages of a publish numbered seq (its publisher's entry), under the endpoints' read
+ * lock: FP_CONSUMED or FP_PASS, as fp_intercept_publish. */
+static int run_stages(struct fp_endpoint * entry, uint64_t seq, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
   int verdict = FP_PASS;
-  pthread_rwlock_rdlock(&endpoints_lock);
-  struct fp_endpoint * entry = publishers;
-  while (entry != NULL && entry->handle != publisher) {
-    entry = entry->next;
+  /* The published stream a capture records: as the node published it, before any fault. */
+  if (fp_tapping()) {
+    fp_tap_publish(entry->topic, entry->type, entry->identity, seq, entry->type_support,
+      ros_message, serialized);
   }
-  if (entry != NULL) {
-    /* Every publish is numbered, faulted or not: the seeded choices key on it. */
-    uint64_t seq = atomic_fetch_add(&entry->seq, 1) + 1;
-    /* The published stream a capture records: as the node published it, before any fault. */
-    if (fp_tapping()) {
-      fp_tap_publish(entry->topic, entry->type, entry->identity, seq, entry->type_support,
-        ros_message, serialized);
+  /* drop, limit_rate, fields, duplicate, limit_bandwidth, reorder, delay: the Python
+   * agent's chain order. */
+  if (fp_active_faults() == 0 && !fp_delay_holding()) {
+    /* nothing decides, and no held message to queue behind (a delay removed) */
+  } else if (fp_active_faults() > 0 &&
+    (fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
+    entry->serials) ||
+    fp_limit_rate_drops(entry->topic, entry->node, entry->bases, entry->serials)))
+  {
+    verdict = FP_CONSUMED;
+  } else {
+    /* corrupt_fields (after drop and limit_rate, before duplicate): an edited copy goes
+     * on in place of the node's message. */
+    void * edited = fp_active_faults() > 0 ?
+      fp_fields_edited_copy(entry->topic, entry->node,
+      &(struct fp_message_key){.identity = entry->identity, .seq = seq},
+      entry->type_support, ros_message, serialized) : NULL;
+    const void * message = edited != NULL ? edited : ros_message;
+    const rmw_serialized_message_t * bytes = edited != NULL ? NULL : serialized;
+    int copies = fp_active_faults() > 0 ?
+      fp_duplicate_copies(entry->topic, entry->node, entry->identity, seq, entry->bases,
+        entry->serials) : 1;
+    for (int extra = 1; extra < copies; ++extra) {
+      if (after_duplicate(entry, seq, message, bytes) == FP_PASS) {
+        publish_now(entry->handle, message, bytes);
+      }
     }
-    /* drop, limit_rate, fields, duplicate, limit_bandwidth, reorder, delay: the Python
-     * agent's chain order. */
-    if (fp_active_faults() == 0 && !fp_delay_holding()) {
-      /* idle: nothing decides, and no held message to queue behind (a delay removed) */
-    } else if (fp_active_faults() > 0 &&
-      (fp_drop_decision(entry->topic, entry->node, entry->identity, seq, entry->bases,
-      entry->serials) ||
-      fp_limit_rate_drops(entry->topic, entry->node, entry->bases, entry->serials)))
-    {
+    verdict = after_duplicate(entry, seq, message, bytes);
+    if (verdict == FP_PASS && edited != NULL) {
+      publish_now(entry->handle, edited, NULL);
       verdict = FP_CONSUMED;
-    } else {
-      /* corrupt_fields (after drop and limit_rate, before duplicate): an edited copy goes
-       * on in place of the node's message. */
-      void * edited = fp_active_faults() > 0 ?
-        fp_fields_edited_copy(entry->topic, entry->node,
-        &(struct fp_message_key){.identity = entry->identity, .seq = seq},
-        entry->type_support, ros_message, serialized) : NULL;
-      const void * message = edited != NULL ? edited : ros_message;
-      const rmw_serialized_message_t * bytes = edited != NULL ? NULL : serialized;
-      int copies = fp_active_faults() > 0 ?
-        fp_duplicate_copies(entry->topic, entry->node, entry->identity, seq, entry->bases,
-          entry->serials) : 1;
-      for (int extra = 1; extra < copies; ++extra) {
-        if (after_duplicate(entry, seq, message, bytes) == FP_PASS) {
-          publish_now(publisher, message, bytes);
-        }
-      }
-      verdict = after_duplicate(entry, seq, message, bytes);
-      if (verdict == FP_PASS && edited != NULL) {
-        publish_now(publisher, edited, NULL);
-        verdict = FP_CONSUMED;
-      }
-      fp_fields_release(entry->type_support, edited);
     }
+    fp_fields_release(entry->type_support, edited);
   }
+  return verdict;
+}
+
+int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
+{
+  /* Without the lock: publisher is live while it publishes (rmw forbids destroying it
+   * meanwhile), so its entry is too (fp_handle_index.h). */
+  struct fp_endpoint * entry = fp_handle_index_find(&publisher_index, publisher);
+  if (entry == NULL) {
+    return FP_PASS;
+  }
+  /* Every publish is numbered, faulted or not: the seeded choices key on it. Relaxed:
+   * the count only has to be exact, each number given once. */
+  uint64_t seq = atomic_fetch_add_explicit(&entry->seq, 1, memory_order_relaxed) + 1;
+  if (!fp_tapping() && fp_active_faults() == 0 && !fp_delay_holding()) {
+    return FP_PASS;  /* idle: one atomic add and three relaxed loads */
+  }
+  pthread_rwlock_rdlock(&endpoints_lock);
+  int verdict = run_stages(entry, seq, ros_message, serialized);
   pthread_rwlock_unlock(&endpoints_lock);
   return verdict;
 }

@@ -153,6 +153,26 @@ def test_a_native_drop_takes_the_sequence_numbers_the_python_one_does(
     assert faulted == {child.pid}, fault.counters.per_process
 
 
+def test_concurrent_publishes_on_one_native_publisher_are_each_numbered_once(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # The shim numbers publishes without the registry's lock: threads publishing on one
+    # publisher at once must still give each number exactly once, so a seeded drop takes
+    # exactly the numbers the Python agent's choice takes.
+    threads, count, seed = 4, 5000, 11
+    total = threads * count
+    choice = SeededChoice(0.5, seed, "/chatter")
+    expected = sum(choice.chooses_published("/talker#0", seq) for seq in range(1, total + 1))
+    go, done = tmp_path / "go", tmp_path / "done"
+    faultplane.spawn([c_node("threaded_talker", build_dir), "talker", "/chatter",
+                      str(threads), str(count), str(go), str(done)], native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    with drop_messages("/chatter", 0.5, seed=seed) as fault:
+        go.touch()
+        wait_until(done.exists, 60, f"the threaded talker's {total} publishes ({done.name})")
+        counters = fault.read_counters()
+    assert (counters.seen, counters.dropped) == (total, expected)
+
+
 @pytest.fixture
 def shim_on_fake_relay(faultplane: Coordinator, build_dir: Path,
                        tmp_path: Path) -> Iterator[tuple[FakeRelay, Path, Any]]:
