@@ -41,12 +41,16 @@ Then, in the same run:
   decides) and in one with the agent (its hook), ABAB, idle and under a drop of 1.0 on
   the probe's topic; a plain rclpy process (neither) is the baseline.
 
-The idle cost is measured in ONE process (two processes' medians differ by more than the
-cost at any load): ``nodes/native_idle_probe.c`` on the shim, its relay connected and no
-fault, times blocks of ``rmw_publish`` through the shim against blocks straight to the
-delegate's own ``rmw_publish`` (dlsym in the delegate library) on the same publisher,
-ABBA; the cost is the median of the paired differences over the median delegate block.
-The process rows above stay for the stages' ratios.
+The idle cost (section ``idle``) is measured in ONE process (two processes' medians
+differ by more than the cost at any load): ``nodes/native_idle_probe.c`` on the shim, its
+relay connected and no fault, times blocks of ``rmw_publish`` through the shim against
+blocks straight to the delegate's own ``rmw_publish`` (dlsym in the delegate library) on
+the same publisher, ABBA; the cost is the median of the paired differences over the
+median delegate block. Beside it, ``nodes/native_idle_parts.c`` (no ROS) times the
+primitives an idle publish could be made of (an uncontended rwlock read lock and unlock,
+an atomic add, a relaxed load, pthread_once's fast path, a list walk, a probe of the
+lock-free handle index): the floor under the figure. The process rows above stay for the
+stages' ratios.
 
 Targets: idle cost at most 1 % of a bare publish; the drop decision at most 0.3 µs,
 read off as the whole drop path (rcl's checks, the numbering, the decision: an upper
@@ -54,8 +58,8 @@ bound on the decision). The probe exits inside the drop block: the block reports
 agent lost, as it should. Delay p99 lateness at 1 kHz, net of the machine's stalls, at
 most 1 ms; the mixed graph within the bounds of 16 Python agents: its entry and exit
 medians at most those of 16 Python agents in the same run (ratio ≤ 1), and section 4's
-bounds (5 ms median, 20 ms p99). ``--sections publish,delay,delay_rx,python,activation`` runs
-some of them.
+bounds (5 ms median, 20 ms p99). ``--sections publish,idle,delay,delay_rx,python,activation``
+runs some of them.
 """
 
 from __future__ import annotations
@@ -398,6 +402,16 @@ def report_publish_cost(report: Report, quick: bool) -> None:
                  [["bare (no shim)", medians["bare"], "-"],
                   ["shim, relay connected, no fault", medians["shim"], f"{added_pct:+.2f} %"],
                   *([ROWS[k], medians[k], f"{vs_bare(k):+.1f} %"] for k in FAULTED)])
+    report.data.update(samples=samples, medians=medians, pairs=pairs, blocks=blocks,
+                       size=size, load=os.getloadavg())
+    report.note(f"bare vs shim in two processes (noise at load): {added_pct:+.2f} %")
+    report.target("drop decision (bound: the whole drop path per publish)",
+                  medians["drop"] / 1000.0, 0.3, "µs")
+
+
+def report_idle_cost(report: Report, quick: bool) -> None:
+    """The idle cost in one process (``idle_cost``) and, beside it, what the parts of an
+    idle publish cost on this machine (``idle_parts``): the floor the target meets."""
     idle = idle_cost(quick)
     report.table("idle cost in one process on the shim: rmw_publish through the shim vs "
                  f"the delegate's own, ABBA blocks of {idle['size']} on one publisher "
@@ -406,13 +420,28 @@ def report_publish_cost(report: Report, quick: bool) -> None:
                  [["delegate's rmw_publish (bare)", idle["delegate_median"]],
                   ["the shim's rmw_publish (idle, relay connected)", idle["shim_median"]],
                   ["difference (median of the pairs)", idle["difference_median"]]])
-    report.data.update(samples=samples, medians=medians, pairs=pairs, blocks=blocks,
-                       size=size, load=os.getloadavg(), idle=idle)
-    report.note(f"bare vs shim in two processes (noise at load): {added_pct:+.2f} %")
+    parts = idle_parts(quick)
+    report.table("the parts of a publish's idle path, alone (nodes/native_idle_parts.c: "
+                 "ns per operation, less an empty loop)", ["part", "ns"],
+                 [[name, ns] for name, ns in parts.items() if name != "empty_loop"])
+    report.data.update(idle=idle, idle_parts=parts, idle_load=os.getloadavg())
     report.target("idle cost per publish on the shim (vs a bare rmw_publish, one process)",
                   idle["cost_pct"], 1.0, "%")
-    report.target("drop decision (bound: the whole drop path per publish)",
-                  medians["drop"] / 1000.0, 0.3, "µs")
+
+
+def idle_parts(quick: bool) -> dict[str, float]:
+    """``nodes/native_idle_parts.c`` (no ROS: compiled alone, -O2 as the shim): the
+    primitives of the idle path, each the median of its rounds."""
+    rounds, iterations = (11, 1_000_000) if quick else (31, 5_000_000)
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = Path(tmp) / "idle_parts"
+        subprocess.run(["cc", "-O2", "-std=gnu11", "-Wall", "-Wextra", "-Werror", "-pthread",
+                        "-o", str(exe), str(BENCH / "nodes" / "native_idle_parts.c")],
+                       check=True, capture_output=True, text=True)
+        done = subprocess.run([str(exe), str(rounds), str(iterations)], check=True,
+                              capture_output=True, text=True, timeout=600)
+    parts: dict[str, float] = json.loads(done.stdout)
+    return parts
 
 
 def idle_cost(quick: bool) -> dict[str, Any]:
@@ -439,7 +468,7 @@ def idle_cost(quick: bool) -> dict[str, Any]:
 
 
 SECTIONS: dict[str, Callable[[Report, bool], None]] = {
-    "publish": report_publish_cost, "delay": report_delay,
+    "publish": report_publish_cost, "idle": report_idle_cost, "delay": report_delay,
     "delay_rx": report_delay_at_subscriber, "python": report_python_nodes,
     "activation": report_activation}
 
