@@ -23,7 +23,8 @@ void fp_node_name(const rmw_node_t * node, char * out, size_t size);
 
 /* Numbers the publish and runs the publisher's topic faults: FP_CONSUMED when a fault
  * took the message (dropped, or held for later), FP_PASS to publish it now. Exactly one
- * of ros_message and serialized is given. */
+ * of ros_message and serialized is given. An idle publish (no fault, no tap, nothing
+ * held) takes no lock: the publisher is found in a lock-free index (fp_handle_index.h). */
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized);
 
