@@ -105,18 +105,27 @@ class WrappedSubscription:
         runs it: a message taken under the wrapper (with its info) may run after the
         swap. A one-argument original is therefore first given a bridge that takes
         either form, and restored itself from the node's executor (where no take of the
-        subscription is half done); ``now`` (a forked child) restores at once.
+        subscription is half done); ``now`` (a forked child) restores at once. While
+        released messages wait for the executor (a removed delay's drain), the bridge
+        queues what it takes behind them, so no newer message overtakes one of them.
         """
         subscription = self.ref()
         if subscription is None:
             return
-        original = self.original
-        if now or self.deferred is None or takes_message_info(original):
+        original, deferred = self.original, self.deferred
+        with_info = takes_message_info(original)
+        if now or deferred is None or (with_info and not deferred.pending):
             subscription.callback = original
             return
+        # Messages released but not delivered yet (a delay's drain) go first: what the
+        # bridge takes meanwhile queues behind them (not for a coroutine: as before).
+        queues = not inspect.iscoroutinefunction(original)
 
         def bridge(msg: Any, info: Any = None) -> Any:
-            return original(msg)
+            if queues and deferred.pending:
+                deferred(lambda: original(msg, info) if with_info else original(msg))
+                return None
+            return original(msg, info) if with_info else original(msg)
 
         bridge.__signature__ = _WITH_INFO  # type: ignore[attr-defined]
         bridge.faultplane_original = original  # type: ignore[attr-defined]
@@ -352,6 +361,10 @@ class TopicChain:
             self.line.hold(0.0, 0.0, release_safely(
                 lambda _m: defer(lambda: deliver(behind)), None, self.topic))
             return None
+        if defer.pending:  # behind released messages the executor has not delivered yet
+            last = msg
+            defer(lambda: deliver(last))
+            return None
         return deliver(msg)
 
     def _receive_onward(self, stage: Stage, key: tuple[int, int], deliver: Deliver,
@@ -421,11 +434,21 @@ class Deferred:
 
     def __init__(self, node: Any) -> None:
         self._ready: deque[Callable[[], None]] = deque()
+        # Deferred and not yet run to the end (the one running counts: with a
+        # multi-threaded executor a take may happen meanwhile).
+        self._outstanding = 0
+        self._count_lock = threading.Lock()
         self._guard = node.create_guard_condition(self._drain)
 
     def __call__(self, fn: Callable[[], None]) -> None:
+        with self._count_lock:
+            self._outstanding += 1
         self._ready.append(fn)
         self._guard.trigger()
+
+    @property
+    def pending(self) -> bool:
+        return self._outstanding > 0
 
     def _drain(self) -> None:
         while self._ready:
@@ -434,6 +457,9 @@ class Deferred:
                 fn()
             except Exception:
                 log.exception("faultplane: a delayed subscription callback failed")
+            finally:
+                with self._count_lock:
+                    self._outstanding -= 1
 
 
 class _DeferTo:
@@ -448,6 +474,10 @@ class _DeferTo:
             self._deferred(fn)
         else:
             fn()
+
+    @property
+    def pending(self) -> bool:
+        return self._deferred is not None and self._deferred.pending
 
 
 def takes_message_info(callback: Any) -> bool:

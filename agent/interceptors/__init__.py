@@ -58,6 +58,12 @@ class Defer(Protocol):
 
     def __call__(self, fn: Callable[[], None]) -> None: ...
 
+    @property
+    def pending(self) -> bool:
+        """Whether callables deferred earlier have not all run yet: a message taken now
+        goes behind them (a released message is never overtaken by a newer one)."""
+        ...
+
 
 class Several:
     """What a stage returns to pass on more than one message, in this order.

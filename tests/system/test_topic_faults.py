@@ -184,6 +184,33 @@ def test_delay_with_jitter_is_late_ordered_and_loses_nothing(
     print("latency histogram (ms bucket: count):", histogram)
 
 
+def test_no_message_overtakes_the_ones_a_subscriber_side_delay_releases_at_its_exit(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    # The talker has no agent: the delays sit at the listeners. Each exit drains what they
+    # hold through their executors while newer messages keep coming; none may go first.
+    count = 1200
+    graph = Graph(faultplane, tmp_path, listeners=2, count=count, rate=400,
+                  talker_agent=False)
+    graph.start_file.touch()
+    for cycle in range(3):
+        floor = 150 + 350 * cycle
+        wait_until(lambda floor=floor: all(len(received(o)) >= floor for o in graph.outs),
+                   30, f"{floor} messages at each listener before delay {cycle + 1}")
+        with delay_messages("/chatter", 60, jitter_ms=40):
+            held_from = max(len(received(o)) for o in graph.outs)
+            wait_until(lambda held_from=held_from: all(
+                len(received(o)) >= held_from + 40 for o in graph.outs), 30,
+                f"40 delayed messages at each listener in delay {cycle + 1}")
+    wait_until(graph.done_file.exists, 60, "the talker to publish all messages")
+    for out in graph.outs:
+        wait_until(lambda out=out: len(received(out)) >= count, 30,
+                   f"all {count} messages in {out.name}")
+        heard = [int(line.split(":")[0]) for line in received(out)]
+        assert heard == list(range(1, count + 1)), (
+            f"{out.name}: lost or out of order at "
+            f"{next(i for i, n in enumerate(heard, 1) if n != i)}")
+
+
 def _histogram(values: list[float], width_ms: float) -> dict[str, int]:
     buckets: dict[str, int] = {}
     for v in values:
