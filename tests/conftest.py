@@ -45,12 +45,16 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                      help="also run the native layer's tests (rmw_faultplane, C nodes)")
     parser.addoption("--run-multihost", action="store_true",
                      help="also run the multi-host rig tests (root: network namespaces)")
+    parser.addoption("--run-docs", action="store_true",
+                     help="also run every python block of the README and docs/")
 
 
 # Suites with a .ci/run step of their own: marker -> (option, what they are).
 OPT_IN_SUITES = {"multihost": ("--run-multihost", "multihost rig test"),
                  "soak": ("--run-soak", "soak test"),
-                 "native": ("--run-native", "native layer test")}
+                 "native": ("--run-native", "native layer test"),
+                 # 64 blocks, each in a fresh interpreter with its own run: 4 minutes.
+                 "docs": ("--run-docs", "docs example")}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -196,6 +196,7 @@ RUNNER = textwrap.dedent("""
 
 
 @pytest.mark.system
+@pytest.mark.docs
 @pytest.mark.parametrize("block", _runnable("python"), ids=lambda b: b.where)
 def test_python_block_runs_in_a_fresh_interpreter(block: Block) -> None:
     setup, teardown = _special(block.doc, "setup"), _special(block.doc, "teardown")
