@@ -145,7 +145,10 @@ def test_drop_requests_at_an_rclpy_server_on_the_shim_with_a_c_client(
 
 def test_delay_responses_at_a_c_server_holds_every_response_and_loses_none(
         faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    count, ms, jitter = 20, 300.0, 100.0
+    # A hold well above what discovery and a loaded machine add to a call (a first
+    # response can wait hundreds of ms for the reply writer's match), so the batch after
+    # the block tells the hold's absence apart.
+    count, ms, jitter = 20, 1000.0, 200.0
     calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/slow_svc")
     start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/slow_svc", count, 5.0)
     with delay_responses("/slow_svc", ms, jitter_ms=jitter) as fault:
