@@ -23,7 +23,9 @@ COORDINATOR_PROCESS = textwrap.dedent("""
     (run / "ready").write_text("1")
     coord.wait_for(json.loads(sys.argv[2]), timeout=60)
     eval(sys.argv[3], vars(faultplane)).__enter__()
-    (run / "installed").write_text(str(time.time_ns()))
+    # Written whole, then renamed: the test reads it as soon as it exists.
+    (run / "installed.part").write_text(str(time.time_ns()))
+    (run / "installed.part").replace(run / "installed")
     threading.Event().wait()
 """)
 

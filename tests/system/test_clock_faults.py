@@ -212,7 +212,9 @@ COORDINATOR_PROCESS = textwrap.dedent("""
     (run / "ready").write_text("1")
     coord.wait_for(["/fs_clock"], timeout=60)
     skew_clock("/fs_clock", offset_s=30.0).__enter__()
-    (run / "installed").write_text(str(time.time_ns()))
+    # Written whole, then renamed: the test reads it as soon as it exists.
+    (run / "installed.part").write_text(str(time.time_ns()))
+    (run / "installed.part").replace(run / "installed")
     threading.Event().wait()
 """)
 

@@ -169,7 +169,9 @@ COORDINATOR_PROCESS = textwrap.dedent("""
     (run / "ready").write_text("1")
     coord.wait_for(["/fs_param_node"], timeout=60)
     reject_parameters("/fs_param_node", ["max_speed"], reason="fs").__enter__()
-    (run / "installed").write_text(str(time.time_ns()))
+    # Written whole, then renamed: the test reads it as soon as it exists.
+    (run / "installed.part").write_text(str(time.time_ns()))
+    (run / "installed.part").replace(run / "installed")
     threading.Event().wait()
 """)
 

@@ -490,7 +490,9 @@ COORDINATOR_PROCESS = textwrap.dedent("""
     for block in (drop_messages("/cs_drop", 1.0), delay_messages("/cs_delay", 3000),
                   corrupt_topic("/cs_corrupt", mark)):
         block.__enter__()
-    (run / "installed").write_text(str(time.time_ns()))
+    # Written whole, then renamed: the test reads it as soon as it exists.
+    (run / "installed.part").write_text(str(time.time_ns()))
+    (run / "installed.part").replace(run / "installed")
     threading.Event().wait()
 """)
 
