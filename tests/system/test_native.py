@@ -561,8 +561,9 @@ def test_kill_node_and_pause_node_find_a_native_process_through_its_agent(
     first_pid = talker.pid
     with kill_node("/n_talker", expect_respawn=True) as killed:
         assert killed.pid == first_pid and killed.source == "agent"
-    # rclpy handles SIGTERM and exits 0; the C talker does not handle it.
-    assert killed.returncode == (-signal.SIGTERM if publisher == "c" else 0)
+    # The C talker does not handle SIGTERM. rclpy does: its example exits 0 from spin, or
+    # 1 when the signal lands in the 200 Hz timer's publish (the context just shut down).
+    assert killed.returncode in ((-signal.SIGTERM,) if publisher == "c" else (0, 1))
     assert killed.respawned
     wait_for_publisher(faultplane, "/n_talker", "/chatter")
     (agent,) = [a for a in faultplane.agents() if "/n_talker" in a.nodes]
