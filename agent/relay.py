@@ -209,14 +209,12 @@ def _delay_responses_words(spec: FaultSpec) -> str:
 class ShimKind:
     """How the shim applies one fault kind: where, the parameter a schedule may vary
     (its word on the line: ``_value``; steps' points: ``schedule_lines``), the words of
-    its install line after the fault id (control.c), how many may be open on a topic and
-    the kinds it cannot share a topic with here."""
+    its install line after the fault id (control.c) and how many may be open on a topic."""
 
     placements: tuple[str, ...]
     scheduled: str
     words: Callable[[FaultSpec], str]
     per_topic: int = 0  # 0: as many as the rulebook allows
-    apart_from: tuple[str, ...] = ()
 
 
 BOTH = ("publisher", "subscriber")
@@ -227,13 +225,11 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "drop": ShimKind(("publisher", "subscriber"), "rate", _drop_words),
     "delay": ShimKind(BOTH, "ms", _delay_words),
     "duplicate": ShimKind(BOTH, "rate", _duplicate_words),
-    # Nested reorders compose (reorder.c, subscriber_chain.c). At a publisher a message
-    # limit_bandwidth queues waits on the delay line, past reorder (its stage comes first
-    # in the chain), so there the two do not share a topic; at the subscriptions they do.
-    "reorder": ShimKind(BOTH, "rate", _reorder_words, apart_from=("limit_bandwidth",)),
+    # Nested reorders compose (reorder.c, subscriber_chain.c), and with limit_bandwidth:
+    # what a publisher's link lets go passes reorder then delay (limit_bandwidth.c).
+    "reorder": ShimKind(BOTH, "rate", _reorder_words),
     "limit_rate": ShimKind(BOTH, "hz", _limit_rate_words),
-    "limit_bandwidth": ShimKind(BOTH, "bytes_per_s", _limit_bandwidth_words,
-                                apart_from=("reorder",)),
+    "limit_bandwidth": ShimKind(BOTH, "bytes_per_s", _limit_bandwidth_words),
     "corrupt_fields": ShimKind(("publisher", "subscriber"), "", _fields_words),
     # The service kinds (native/src/services.c), schedules as the topic kinds'; a
     # response is held at a server only (a client's take cannot give it back later).
@@ -262,9 +258,6 @@ def native_kind(spec: FaultSpec, others: Iterable[FaultSpec] = ()) -> str | None
         return None
     if kind.per_topic and sum(1 for o in others if o.kind == spec.kind) >= kind.per_topic:
         return f"more than {kind.per_topic} {spec.kind} on a topic"
-    beside = sorted({o.kind for o in others if o.kind in kind.apart_from})
-    if beside:
-        return f"{spec.kind} beside {', '.join(beside)} on a topic"
     return None
 
 

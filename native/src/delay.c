@@ -33,7 +33,7 @@ struct held {
   void (*release)(void * context);    /* a held call: run when due, or */
   void (*drop)(void * context);       /* when its endpoint goes */
   void * context;
-  uint64_t owner;  /* the serial of the fault ahead of delay that held it (0: none) */
+  uint64_t owner;  /* a held call's: the fault ahead of delay that held it (0: none) */
   char topic[FP_NAME_SIZE];
   double due;  /* CLOCK_MONOTONIC seconds */
   rmw_serialized_message_t message;
@@ -142,14 +142,6 @@ static double draw_locked(double jitter_ms)
   return jitter_draw(jitter_ms);
 }
 
-int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, const char * node,
-  const rosidl_message_type_support_t * type_support, const void * ros_message,
-  const rmw_serialized_message_t * serialized)
-{
-  return fp_delay_publish_after(publisher, topic, node, type_support, ros_message, serialized,
-           0.0, 0) != FP_DELAY_PASSED;
-}
-
 /* Inserts h by due time, after every message due at the same time or earlier. */
 static void insert(struct held * h)
 {
@@ -161,53 +153,70 @@ static void insert(struct held * h)
   *at = h;
 }
 
-int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic,
+/* fp_delay_publish's work, under queue_lock; *counted: 1 held, 0 overflowed, -1 no delay
+ * counts it (fp_delay_counted, which the caller runs). */
+static int publish_locked(const rmw_publisher_t * publisher, const char * topic,
   const char * node, const rosidl_message_type_support_t * type_support,
-  const void * ros_message, const rmw_serialized_message_t * serialized, double wait_ms,
-  uint64_t owner)
+  const void * ros_message, const rmw_serialized_message_t * serialized, int * counted)
 {
-  pthread_once(&scheduler_once, start_scheduler);
-  pthread_mutex_lock(&queue_lock);
   double hold_ms = fp_delay_hold_ms(topic, node, draw_locked);
   int count = 0;
   struct held * last = last_of(topic, &count);
-  if (hold_ms < 0.0 && wait_ms <= 0.0 && last == NULL) {
-    pthread_mutex_unlock(&queue_lock);
+  *counted = -1;
+  if (hold_ms < 0.0 && last == NULL) {
     return FP_DELAY_PASSED;  /* not delayed, nothing held before it: publish now */
   }
   if (count >= FP_MAX_IN_FLIGHT) {
-    pthread_mutex_unlock(&queue_lock);
-    if (hold_ms >= 0.0) {
-      fp_delay_counted(topic, node, 0);
-    }
+    *counted = hold_ms >= 0.0 ? 0 : -1;
     return FP_DELAY_FULL;  /* dropped: the line is full */
   }
   struct held * h = calloc(1, sizeof *h);
   if (h == NULL ||
     fp_serialized_copy(&h->message, type_support, ros_message, serialized) != RMW_RET_OK)
   {
-    pthread_mutex_unlock(&queue_lock);
     free(h);
     return FP_DELAY_PASSED;  /* no memory, or not serializable: unfaulted rather than lost */
   }
   h->publisher = publisher;
-  h->owner = owner;
   snprintf(h->topic, sizeof h->topic, "%s", topic);
-  double now = monotonic_now();
-  /* A wait ahead of delay (a link's serialization) comes before its hold. */
-  h->due = now + (wait_ms > 0.0 ? wait_ms / 1000.0 : 0.0) +
-    (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
+  h->due = monotonic_now() + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
   if (last != NULL && last->due > h->due) {
     h->due = last->due;  /* FIFO on the topic: never before the one held before it */
   }
   insert(h);
   atomic_fetch_add(&holding, 1);
   pthread_cond_signal(&queue_cond);
-  pthread_mutex_unlock(&queue_lock);
-  if (hold_ms >= 0.0) {
-    fp_delay_counted(topic, node, 1);
-  }
+  *counted = hold_ms >= 0.0 ? 1 : -1;
   return FP_DELAY_HELD;
+}
+
+int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, const char * node,
+  const rosidl_message_type_support_t * type_support, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
+{
+  pthread_once(&scheduler_once, start_scheduler);
+  int counted = -1;
+  pthread_mutex_lock(&queue_lock);
+  int verdict = publish_locked(publisher, topic, node, type_support, ros_message, serialized,
+      &counted);
+  pthread_mutex_unlock(&queue_lock);
+  if (counted >= 0) {
+    fp_delay_counted(topic, node, counted);
+  }
+  return verdict != FP_DELAY_PASSED;
+}
+
+int fp_delay_publish_in_release(const rmw_publisher_t * publisher, const char * topic,
+  const char * node, const rosidl_message_type_support_t * type_support,
+  const rmw_serialized_message_t * serialized)
+{
+  int counted = -1;
+  int verdict = publish_locked(publisher, topic, node, type_support, NULL, serialized,
+      &counted);
+  if (counted >= 0) {
+    fp_delay_counted(topic, node, counted);  /* the table's lock after queue_lock, as above */
+  }
+  return verdict != FP_DELAY_PASSED;
 }
 
 int fp_delay_holding(void)
@@ -332,32 +341,66 @@ const char * fp_delay_install(const char * id, const char * topic, char ** value
     set_ms);
 }
 
-int fp_delay_call_after(const void * endpoint, const char * line, double ms, double jitter_ms,
-  void (*release)(void * context), void (*drop)(void * context), void * context)
+/* Holds a call on line for hold_ms, after what the line holds (under queue_lock). */
+static int call_after_locked(const void * endpoint, const char * line, double hold_ms,
+  uint64_t owner, void (*release)(void * context), void (*drop)(void * context),
+  void * context)
 {
-  pthread_once(&scheduler_once, start_scheduler);
-  pthread_mutex_lock(&queue_lock);
   int count = 0;
   struct held * last = last_of(line, &count);
   struct held * h = count < FP_MAX_IN_FLIGHT ? calloc(1, sizeof *h) : NULL;
   if (h == NULL) {
-    pthread_mutex_unlock(&queue_lock);
     return FP_DELAY_FULL;
   }
   h->endpoint = endpoint;
   h->release = release;
   h->drop = drop;
   h->context = context;
+  h->owner = owner;
   snprintf(h->topic, sizeof h->topic, "%s", line);
-  double hold_ms = ms + (jitter_ms > 0.0 ? jitter_draw(jitter_ms) : 0.0);
   h->due = monotonic_now() + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
   if (last != NULL && last->due > h->due) {
     h->due = last->due;  /* FIFO on the line */
   }
   insert(h);
+  /* Counted as a held message is (the scheduler's release takes one off for each). */
+  atomic_fetch_add(&holding, 1);
   pthread_cond_signal(&queue_cond);
-  pthread_mutex_unlock(&queue_lock);
   return FP_DELAY_HELD;
+}
+
+int fp_delay_call_after(const void * endpoint, const char * line, double ms, double jitter_ms,
+  void (*release)(void * context), void (*drop)(void * context), void * context)
+{
+  pthread_once(&scheduler_once, start_scheduler);
+  pthread_mutex_lock(&queue_lock);
+  double hold_ms = ms + (jitter_ms > 0.0 ? jitter_draw(jitter_ms) : 0.0);
+  int verdict = call_after_locked(endpoint, line, hold_ms, 0, release, drop, context);
+  pthread_mutex_unlock(&queue_lock);
+  return verdict;
+}
+
+int fp_delay_call_owned(const void * endpoint, const char * line, double wait_ms,
+  uint64_t owner, void (*release)(void * context), void (*drop)(void * context),
+  void * context)
+{
+  pthread_once(&scheduler_once, start_scheduler);
+  pthread_mutex_lock(&queue_lock);
+  int verdict = call_after_locked(endpoint, line, wait_ms, owner, release, drop, context);
+  pthread_mutex_unlock(&queue_lock);
+  return verdict;
+}
+
+int fp_delay_line_holds(const char * line)
+{
+  if (!fp_delay_holding()) {
+    return 0;
+  }
+  int count = 0;
+  pthread_mutex_lock(&queue_lock);
+  (void)last_of(line, &count);
+  pthread_mutex_unlock(&queue_lock);
+  return count > 0;
 }
 
 void fp_delay_forget_endpoint(const void * endpoint)
@@ -369,6 +412,7 @@ void fp_delay_forget_endpoint(const void * endpoint)
       *at = gone->next;
       gone->drop(gone->context);
       free(gone);
+      atomic_fetch_sub(&holding, 1);
     } else {
       at = &(*at)->next;
     }

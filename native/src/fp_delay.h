@@ -16,16 +16,7 @@ int fp_delay_publish(const rmw_publisher_t * publisher, const char * topic, cons
 #define FP_DELAY_HELD 1
 #define FP_DELAY_FULL 2    /* dropped: the topic's line is full */
 
-/* As fp_delay_publish, for a message a stage ahead of delay (limit_bandwidth) holds
- * wait_ms before delay's own hold, tagged owner (that fault's serial, for
- * fp_delay_release_owner). */
-int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic,
-  const char * node, const rosidl_message_type_support_t * type_support,
-  const void * ros_message, const rmw_serialized_message_t * serialized, double wait_ms,
-  uint64_t owner);
-
-/* The messages owner's fault holds are due now (its exit), in order on each topic; the
- * delays they also wait for are given up with it. */
+/* The calls owner's fault holds are due now (its exit), in order on each line. */
 void fp_delay_release_owner(uint64_t owner);
 
 /* Holds a call for ms ± jitter_ms / 2 on line's FIFO (a service's responses:
@@ -35,6 +26,23 @@ void fp_delay_release_owner(uint64_t owner);
  * FP_MAX_IN_FLIGHT: nothing was held, the caller keeps context). */
 int fp_delay_call_after(const void * endpoint, const char * line, double ms, double jitter_ms,
   void (*release)(void * context), void (*drop)(void * context), void * context);
+
+/* As fp_delay_call_after, for a call a stage ahead of delay holds wait_ms on line, tagged
+ * owner (that fault's serial, for fp_delay_release_owner): a message limit_bandwidth
+ * queues at a publisher, released through the stages after it (limit_bandwidth.c). */
+int fp_delay_call_owned(const void * endpoint, const char * line, double wait_ms,
+  uint64_t owner, void (*release)(void * context), void (*drop)(void * context),
+  void * context);
+
+/* 1 while line holds a call (one released now has finished its release: the scheduler
+ * runs it under the line's lock). */
+int fp_delay_line_holds(const char * line);
+
+/* fp_delay_publish for a held call's release (the scheduler thread, under the line's
+ * lock: a release must not take it again): the serialized message through delay. */
+int fp_delay_publish_in_release(const rmw_publisher_t * publisher, const char * topic,
+  const char * node, const rosidl_message_type_support_t * type_support,
+  const rmw_serialized_message_t * serialized);
 
 /* Drops the calls endpoint has held (it is being destroyed). */
 void fp_delay_forget_endpoint(const void * endpoint);

@@ -2,13 +2,17 @@
  * at a publisher: each (fault, publisher) is a link busy for size / bytes_per_s after a
  * message starts through it (size: the message's serialized, CDR, length). A message
  * that finds it free passes at once; one that finds it busy waits, in order, in a FIFO
- * of at most queue messages (beyond which it is dropped, overflowed). The FIFO is the
- * process's delay line (delay.c): a waiting message is held until its start, then a
- * delay on the topic holds it further. At the fault's exit what still waits goes out at
- * once. The link keeps the start times of its waiting messages, to count them. */
+ * of at most queue messages (beyond which it is dropped, overflowed). The FIFO is a line
+ * of the process's delay scheduler (delay.c), one per publisher: a waiting message is
+ * held there until its start, then goes on through the stages after this one (reorder,
+ * then delay, which may hold it further), from the scheduler thread, as the Python
+ * chain's release does; a message that finds the link free while its line still holds
+ * one goes behind it. At the fault's exit what still waits goes on at once. The link
+ * keeps the start times of its waiting messages, to count them. */
 #include "fp_limit_bandwidth.h"
 
 #include <pthread.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <time.h>
 
@@ -109,36 +113,79 @@ int fp_limit_bandwidth_reserve(enum fp_kind kind, const void * stream, const cha
   return verdict;
 }
 
-int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * topic,
-  const char * node, const rosidl_message_type_support_t * type_support,
-  const void * ros_message, const rmw_serialized_message_t * serialized)
+/* A message queued for a publisher's link, on the delay scheduler's line of the link. */
+struct link_call {
+  rmw_serialized_message_t message;
+  uint64_t seq;
+  fp_link_onward onward;
+  void * context;
+};
+
+static void link_call_drop(void * context)
 {
-  if (!fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, applies, NULL)) {
-    return FP_LINK_FREE;  /* no limit here: not serialized for a size nobody reads */
+  struct link_call * call = context;
+  fp_serialized_discard(&call->message);
+  free(call);
+}
+
+/* The link frees for it (the scheduler thread, under the line's lock): on through the
+ * stages after limit_bandwidth, in the line's order. */
+static void link_call_release(void * context)
+{
+  struct link_call * call = context;
+  call->onward(&call->message, call->seq, call->context);
+  link_call_drop(call);
+}
+
+static int count_overflowed(struct fp_fault * fault, int slot, void * context)
+{
+  (void)slot; (void)context;
+  fault->overflowed += 1;
+  return 1;
+}
+
+int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * topic,
+  const char * node, const char * identity, uint64_t seq,
+  const rosidl_message_type_support_t * type_support, const void * ros_message,
+  const rmw_serialized_message_t * serialized, fp_link_onward onward, void * context)
+{
+  /* The publisher's link line: "link:<identity> <topic>" (no topic has a space). */
+  char line[FP_NAME_SIZE];
+  snprintf(line, sizeof line, "link:%s %s", identity, topic);
+  int limited = fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, applies, NULL);
+  /* With no limit, a message still goes behind what the link holds (its exit released
+   * it, and the scheduler is letting it go): nothing overtakes. */
+  if (!limited && !fp_delay_line_holds(line)) {
+    return FP_LINK_FREE;  /* not serialized for a size nobody reads */
   }
-  rmw_serialized_message_t own;
-  size_t size = 0;
-  int copied = 0;
-  if (serialized != NULL) {
-    size = serialized->buffer_length;
-  } else if (fp_serialized_copy(&own, type_support, ros_message, NULL) == RMW_RET_OK) {
-    size = own.buffer_length;
-    copied = 1;
+  struct link_call * call = calloc(1, sizeof *call);
+  if (call == NULL ||
+    fp_serialized_copy(&call->message, type_support, ros_message, serialized) != RMW_RET_OK)
+  {
+    free(call);
+    return FP_LINK_FREE;  /* no memory, or not serializable: unfaulted rather than lost */
   }
   double wait_s = 0.0;
   uint64_t serial = 0;
-  int verdict = fp_limit_bandwidth_reserve(FP_KIND_LIMIT_BANDWIDTH, publisher, topic, node,
-      size, 0, &wait_s, &serial);
-  if (verdict == FP_LINK_FREE && wait_s > 0.0) {
-    /* Held serialized (the copy made for its size), through the delay line. */
-    (void)fp_delay_publish_after(publisher, topic, node, type_support,
-      copied ? NULL : ros_message, copied ? &own : serialized, wait_s * 1000.0, serial);
-    verdict = FP_LINK_TAKEN;
+  int verdict = limited ? fp_limit_bandwidth_reserve(FP_KIND_LIMIT_BANDWIDTH, publisher, topic,
+      node, call->message.buffer_length, 0, &wait_s, &serial) : FP_LINK_FREE;
+  if (verdict == FP_LINK_FREE && wait_s <= 0.0 && !fp_delay_line_holds(line)) {
+    link_call_drop(call);
+    return FP_LINK_FREE;  /* the link free and nothing queued for it: on now */
   }
-  if (copied) {
-    fp_serialized_discard(&own);
+  if (verdict == FP_LINK_FREE) {
+    /* Queued (behind one not yet let go, if its wait is 0): let go at its start, from
+     * the scheduler thread, through the stages after this one (reorder, delay). */
+    *call = (struct link_call){call->message, seq, onward, context};
+    if (fp_delay_call_owned(publisher, line, wait_s * 1000.0, serial, link_call_release,
+      link_call_drop, call) == FP_DELAY_HELD)
+    {
+      return FP_LINK_TAKEN;
+    }
+    fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, count_overflowed, NULL);
   }
-  return verdict;
+  link_call_drop(call);
+  return FP_LINK_TAKEN;
 }
 
 static void end_links(uint64_t fault_serial, const void * stream)
@@ -162,7 +209,7 @@ void fp_limit_bandwidth_removed(const struct fp_fault * fault)
     return;
   }
   end_links(fault->serial, NULL);
-  fp_delay_release_owner(fault->serial);
+  fp_delay_release_owner(fault->serial);  /* its links' lines: on through the stages now */
 }
 
 void fp_limit_bandwidth_forget(const void * stream)

@@ -130,6 +130,7 @@ void fp_publisher_created(const rmw_publisher_t * publisher, const rmw_node_t * 
 
 void fp_publisher_destroyed(const rmw_publisher_t * publisher)
 {
+  fp_delay_forget_endpoint(publisher);  /* its link's calls (after_link) use its entry */
   remove_entry(&publishers, &publisher_index, "pub", publisher);
   fp_reorder_forget(publisher);
   fp_limit_bandwidth_forget(publisher);
@@ -174,15 +175,44 @@ static void publish_onward(const void * ros_message, const rmw_serialized_messag
   }
 }
 
+/* The stages after reorder for a message a link let go (the delay scheduler's thread,
+ * under its line's lock): delay, else the middleware now. */
+static void publish_onward_released(const void * ros_message,
+  const rmw_serialized_message_t * serialized, void * context)
+{
+  (void)ros_message;  /* a released message is serialized */
+  const struct fp_endpoint * entry = context;
+  if (!fp_delay_publish_in_release(entry->handle, entry->topic, entry->node,
+    entry->type_support, serialized))
+  {
+    publish_now(entry->handle, NULL, serialized);
+  }
+}
+
+/* The stages after limit_bandwidth for message seq its link let go: reorder, delay (as
+ * the Python chain's release; entry outlives it: fp_publisher_destroyed drops the
+ * link's calls before the entry goes). */
+static void after_link(const rmw_serialized_message_t * message, uint64_t seq, void * context)
+{
+  struct fp_endpoint * entry = context;
+  if (fp_active_faults() == 0 ||
+    !fp_reorder_publish(entry->handle, entry->topic, entry->node, entry->identity, seq,
+    entry->bases, entry->serials, entry->type_support, NULL, message,
+    publish_onward_released, entry))
+  {
+    publish_onward_released(NULL, message, entry);
+  }
+}
+
 /* One copy of message seq through the stages after duplicate: FP_CONSUMED when
  * limit_bandwidth, reorder or delay took it, FP_PASS to publish it now. A line still
  * holding messages (its delay just removed) is asked too, so nothing overtakes them. */
 static int after_duplicate(struct fp_endpoint * entry, uint64_t seq, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
-  if (fp_active_faults() > 0 &&
-    fp_limit_bandwidth_publish(entry->handle, entry->topic, entry->node, entry->type_support,
-    ros_message, serialized) == FP_LINK_TAKEN)
+  if ((fp_active_faults() > 0 || fp_delay_holding()) &&
+    fp_limit_bandwidth_publish(entry->handle, entry->topic, entry->node, entry->identity, seq,
+    entry->type_support, ros_message, serialized, after_link, entry) == FP_LINK_TAKEN)
   {
     return FP_CONSUMED;
   }

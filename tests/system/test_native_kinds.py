@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import random
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -17,14 +18,12 @@ import pytest
 
 from faultplane import (
     Coordinator,
-    FaultInstallError,
     drop_messages,
     duplicate_messages,
     limit_bandwidth,
     limit_rate,
     reorder_messages,
 )
-from faultplane.faults.block import FaultBlock
 from faultplane_agent.seeded import BurstChoice, SeededChoice
 from tests.fake_relay import FakeRelay
 from tests.helpers import PYTHON, node_script, received, wait_until
@@ -112,13 +111,15 @@ def test_a_native_duplicate_publishes_the_chosen_messages_twice_as_python_does(
     assert counters.seen > count
 
 
-def reordered(choice: SeededChoice, hold: int, count: int) -> list[int]:
-    """The order reorder (interceptors/reorder.py, at a publisher) passes 1..count in: a
-    chosen message waits until ``hold`` unchosen ones passed, then follows the last."""
+def reordered(choice: SeededChoice, hold: int, count: int,
+              seqs: Iterable[int] | None = None) -> list[int]:
+    """The order reorder (interceptors/reorder.py, at a publisher) passes 1..count (or
+    ``seqs``, in their order) in: a chosen message waits until ``hold`` unchosen ones
+    passed, then follows the last."""
     order: list[int] = []
     held: list[tuple[int, int]] = []  # (due, seq)
     passed = 0
-    for seq in range(1, count + 1):
+    for seq in range(1, count + 1) if seqs is None else seqs:
         if choice.chooses_published(IDENTITY, seq):
             held.append((passed + hold, seq))
             continue
@@ -200,25 +201,42 @@ def test_nested_native_reorders_compose_as_the_python_chain_does(
     assert expected != [seq for seq in nested_reordered(faults[:1], count + 100) if seq <= count]
 
 
-@pytest.mark.parametrize(("first", "second", "says"), [
-    ("reorder", "limit_bandwidth", "limit_bandwidth beside reorder on a topic"),
-    ("limit_bandwidth", "reorder", "reorder beside limit_bandwidth on a topic"),
-])
-def test_a_combination_the_shim_does_not_apply_fails_the_block_and_installs_nothing(
-        faultplane: Coordinator, build_dir: Path, first: str, second: str, says: str) -> None:
-    def block(kind: str) -> FaultBlock:
-        if kind == "reorder":
-            return reorder_messages("/chatter", 0.2, seed=1)
-        return limit_bandwidth("/chatter", 1000.0)
-
+@pytest.mark.parametrize("listener", ["python", "c"])
+def test_a_native_limit_bandwidth_and_reorder_compose_as_the_python_chain_does(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, listener: str) -> None:
+    # What the link lets go (from the delay scheduler's thread) and what the talker's own
+    # thread passes once the link is gone both go through reorder's lines, in order:
+    # the heard stream is reorder's over the messages the link did not overflow.
+    bytes_per_s, queue, wanted = 240.0, 8, 30  # one 12-byte message every 50 ms
+    rate, hold, seed = 0.3, 2, 9
+    choice = SeededChoice(rate, seed, "/chatter", stream="reorder")
+    out = tmp_path / "heard.txt"
     start_talker(faultplane, build_dir, "c")
-    with block(first) as opened:
-        with pytest.raises(FaultInstallError, match=f"rmw_faultplane cannot apply {says}"):
-            with block(second):
-                pass
-        (agent,) = [a for a in faultplane.agents() if "/talker" in a.nodes]
-        assert [f["fault_id"] for f in agent.faults] == [opened.fault_id]
-    assert faultplane.active_faults() == []
+    with reorder_messages("/chatter", rate, seed=seed, hold=hold) as reorder:
+        with limit_bandwidth("/chatter", bytes_per_s, queue=queue) as limit:
+            assert limit.placement == reorder.placement == "publisher"
+            start_listener(faultplane, build_dir, listener, out)
+            wait_until(lambda: len(received(out)) >= wanted, 30,
+                       f"{wanted} messages through the link (have {len(received(out))})")
+        # The link's exit let its queue go through reorder while the talker goes on.
+        wait_until(lambda: len(received(out)) >= wanted + 100, 30,
+                   f"100 messages past the link's exit (have {len(received(out))})")
+        in_block = heard(out)
+    wait_until(lambda: consecutive_tail(heard(out), 50), 30,
+               "50 consecutive messages once both faults are gone")
+    seqs = heard(out)
+    passed = sorted(seqs)
+    assert len(passed) == len(set(passed)), "a message was published twice"
+    missing = set(range(1, passed[-1] + 1)) - set(passed)
+    assert len(missing) == limit.counters.overflowed > 0, "lost beyond the link's overflow"
+    assert limit.counters.delayed > 0
+    # Reorder saw the first ``seen`` messages the link passed (in order), held exactly
+    # the chosen ones among them, and everything heard in its block is in its order.
+    entered = passed[:reorder.counters.seen]
+    assert reorder.counters.reordered == sum(
+        1 for seq in entered if choice.chooses_published(IDENTITY, seq)) > 0
+    assert in_block == reordered(choice, hold, 0, passed)[:len(in_block)]
+    assert in_block != sorted(in_block), "nothing reordered"
 
 
 @pytest.mark.parametrize(("publisher", "listener"), EDGES)
