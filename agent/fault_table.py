@@ -44,8 +44,7 @@ CHAIN_TYPES: dict[str, type[TopicChain]] = {"topic": TopicChain, "service": Serv
 
 log = logging.getLogger("faultplane.agent.chain")
 
-# How much longer than its max_drain_ms a delay's removal waits for the drain to end.
-DRAIN_SLACK_S = 1.0
+DRAIN_SLACK_S = rules.DRAIN_SLACK_S
 
 
 class FaultTable:

@@ -39,6 +39,7 @@ import socket
 import struct
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -202,7 +203,8 @@ def _drop_requests_words(spec: FaultSpec) -> str:
 
 def _delay_responses_words(spec: FaultSpec) -> str:
     p = spec.params
-    return _line("delay_responses", spec, _value(spec, "ms"), float(p.get("jitter_ms", 0.0)))
+    return _line("delay_responses", spec, _value(spec, "ms"), float(p.get("jitter_ms", 0.0)),
+                 float(rules.max_drain_s(p) * 1000.0))
 
 
 @dataclass(frozen=True)
@@ -236,6 +238,9 @@ SHIM_KINDS: dict[str, ShimKind] = {
     "drop_requests": ShimKind(("server", "client"), "rate", _drop_requests_words),
     "delay_responses": ShimKind(("server",), "ms", _delay_responses_words),
 }
+
+# The word a removal's ack adds when it drained a service's held responses (control.c).
+DRAINED_WORD = "+drained:"
 
 # The shim's endpoint words (its "pub|sub|srv|cli <+|-> ..." lines) by placement.
 ENDPOINT_WORDS = {"publisher": "pub", "subscriber": "sub", "server": "srv", "client": "cli"}
@@ -521,11 +526,34 @@ class NativeProcess:
         if spec is None:
             return {"fault_id": fault_id, "status": "absent", **self.describe()}
         counters = self._zero_counters()
+        released, drain_s = 0, 0.0
         if in_shim:
-            counters.update(self._parse_counters(self.request(f"remove {fault_id}"),
+            words = self.request(f"remove {fault_id}")
+            drained = [w for w in words if w.startswith(DRAINED_WORD)]
+            counters.update(self._parse_counters([w for w in words if w not in drained],
                                                  spec).get(fault_id, {}))
+            if drained:  # delay_responses' held responses, on the drain's pace
+                released = int(drained[0][len(DRAINED_WORD):])
+                drain_s = self._wait_responses_drained(spec)
+                counters["drained"] = released
         return {"fault_id": fault_id, "status": "removed", "counters": counters,
-                "released": 0, "drain_s": 0.0, **self.describe()}
+                "released": released, "drain_s": drain_s, **self.describe()}
+
+    def _wait_responses_drained(self, spec: FaultSpec) -> float:
+        """As the Python agent's removal of a delay: the shim drains the service's held
+        responses within max_drain_ms (delay_responses.c); wait for the last, at most
+        max_drain_ms + rules.DRAIN_SLACK_S; how long it took."""
+        started = time.monotonic()
+        deadline = started + rules.max_drain_s(spec.params) + rules.DRAIN_SLACK_S
+        held = int(self.request(f"held {spec.topic}")[0])
+        while held and time.monotonic() < deadline:
+            time.sleep(0.005)  # the shim's drain is a few ms to max_drain_ms long
+            held = int(self.request(f"held {spec.topic}")[0])
+        if held:
+            log.warning("faultplane: %s still held %d responses %.1f s after its "
+                        "delay_responses was removed (native process %d)", spec.topic, held,
+                        time.monotonic() - started, self.pid)
+        return round(time.monotonic() - started, 4)
 
     @staticmethod
     def _zero_counters() -> dict[str, int]:

@@ -34,6 +34,8 @@ MAX_TOTAL_DELAY_MS = 60_000
 # of ``delay_messages(max_drain_ms=)``); the upper limit keeps it under the exit barrier.
 DEFAULT_MAX_DRAIN_MS = 2_000
 MAX_DRAIN_LIMIT_MS = 5_000
+# How much longer than its max_drain_ms a delay's removal waits for the drain to end.
+DRAIN_SLACK_S = 1.0
 
 # corrupt_topic(on_error=): a failing mutator's message is not published (the node goes
 # on), or the exception propagates in the node's publish()/callback.

@@ -31,6 +31,8 @@
  *   start <req> <id> <origin_ns> (its schedule counts from then: the entry's barrier)
  *   remove <req> <id>                            ack <req> ok [<id>:<seen>:<dropped>:<delayed>:
  *                                                  <overflowed>:<duplicated>:<reordered>:<mutated> ...]
+ *                                                  [+drained:<n>] (delay_responses' drain)
+ *   held <req> <service> (its held responses)    ack <req> ok <count>
  *   counters <req> [<id>] | clear <req>          ack <req> err <reason>
  *           (every fault's counters that fit the line, or one fault's; clear: fail-safe)
  *                                                cleared <reason>
@@ -54,6 +56,7 @@
 
 #include "fp_control.h"
 #include "fp_delay.h"
+#include "fp_delay_responses.h"
 #include "fp_faults.h"
 #include "fp_fields.h"
 #include "fp_kinds.h"
@@ -365,10 +368,16 @@ static void handle_line(char * line)
     answer(w[1], refused);
   } else if (strcmp(w[0], "remove") == 0 && n == 3 && is_token(w[2], FP_ID_SIZE - 1)) {
     char counters[256];
+    (void)fp_delay_responses_take_drained();  /* a fail-safe's, left over */
     if (!fp_remove_fault(w[2], counters, sizeof counters)) {
       fp_partition_remove(w[2], counters, sizeof counters);
     }
-    send_line("ack %s ok %s", w[1], counters);
+    int drained = fp_delay_responses_take_drained();
+    if (drained > 0) {  /* "+": no fault id starts so */
+      send_line("ack %s ok %s +drained:%d", w[1], counters, drained);
+    } else {
+      send_line("ack %s ok %s", w[1], counters);
+    }
   } else if (strcmp(w[0], "steps") == 0) {
     const char * refused = n > 2 && is_token(w[2], FP_ID_SIZE - 1) ?
       fp_schedule_chunk(w + 2, n - 2) : "bad fault id";
@@ -393,6 +402,14 @@ static void handle_line(char * line)
       fp_partition_counters(w[2], counters, sizeof counters);
     }
     send_line("ack %s ok %s", w[1], counters);
+  } else if (strcmp(w[0], "held") == 0 && n == 3) {
+    /* held <req> <service>: the responses its line still holds (a delay_responses'
+     * removal drains them; the relay waits for 0) */
+    if (is_ros_name(w[2])) {
+      send_line("ack %s ok %d", w[1], fp_delay_responses_held(w[2]));
+    } else {
+      send_line("ack %s err bad service name", w[1]);
+    }
   } else if (strcmp(w[0], "tap") == 0 && n == 3) {
     /* tap <req> <*|-|topics>: the published stream on (every topic, these) or off (tap.c) */
     unsigned long long sent = 0, dropped = 0;

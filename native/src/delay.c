@@ -36,6 +36,7 @@ struct held {
   uint64_t owner;  /* a held call's: the fault ahead of delay that held it (0: none) */
   char topic[FP_NAME_SIZE];
   double due;  /* CLOCK_MONOTONIC seconds */
+  double held_at;  /* a held call's: when it was held (its line's drain paces by it) */
   rmw_serialized_message_t message;
   struct held * next;
 };
@@ -306,7 +307,8 @@ static void set_ms(struct fp_fault * fault, double ms)
   fault->ms = ms;
 }
 
-/* values: <ms> <jitter_ms>, each in [0, 60000], the jitter at most twice the hold */
+/* values: <ms> <jitter_ms>, each in [0, 60000], the jitter at most twice the hold; for
+ * delay_responses then <max_drain_ms>, in [0, 5000] */
 const char * fp_delay_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
@@ -326,7 +328,13 @@ const char * fp_delay_install(const char * id, const char * topic, char ** value
     return bounds;  /* the hold would go below 0 at the schedule's lowest (rules) */
   }
   if (variant == FP_DELAY_RESPONSES) {  /* delay_responses: topic is the service */
-    struct fp_fault f = {.kind = FP_KIND_DELAY_RESPONSES, .ms = ms, .jitter_ms = jitter};
+    double max_drain_ms = 0.0;
+    if (!fp_parse_number(values[2], 0.0, 5000.0, &max_drain_ms)) {  /* rules' bounds */
+      free(schedule);
+      return "max_drain_ms must be a number in [0, 5000]";
+    }
+    struct fp_fault f = {.kind = FP_KIND_DELAY_RESPONSES, .ms = ms, .jitter_ms = jitter,
+      .max_drain_ms = max_drain_ms};
     return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, set_ms);
   }
   if (variant == FP_AT_SUBSCRIBERS) {
@@ -358,7 +366,8 @@ static int call_after_locked(const void * endpoint, const char * line, double ho
   h->context = context;
   h->owner = owner;
   snprintf(h->topic, sizeof h->topic, "%s", line);
-  h->due = monotonic_now() + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
+  h->held_at = monotonic_now();
+  h->due = h->held_at + (hold_ms > 0.0 ? hold_ms / 1000.0 : 0.0);
   if (last != NULL && last->due > h->due) {
     h->due = last->due;  /* FIFO on the line */
   }
@@ -400,7 +409,59 @@ int fp_delay_line_holds(const char * line)
   pthread_mutex_lock(&queue_lock);
   (void)last_of(line, &count);
   pthread_mutex_unlock(&queue_lock);
-  return count > 0;
+  return count;
+}
+
+/* The drain's speed-up, as interceptors/delay.py's _speed: at least 2, enough to shed a
+ * backlog of backlog_s within max_drain_s. */
+static double drain_speed(double backlog_s, double max_drain_s)
+{
+  double speed = 1.0 + backlog_s / max_drain_s;
+  return speed > 2.0 ? speed : 2.0;
+}
+
+int fp_delay_drain_line(const char * line, double max_drain_ms)
+{
+  pthread_mutex_lock(&queue_lock);
+  double now = monotonic_now();
+  double first_held = now;
+  int count = 0;
+  for (struct held * h = queue_head; h != NULL; h = h->next) {
+    if (h->release != NULL && strcmp(h->topic, line) == 0) {
+      first_held = h->held_at < first_held ? h->held_at : first_held;
+      ++count;
+    }
+  }
+  double speed = max_drain_ms > 0.0 ? drain_speed(now - first_held, max_drain_ms / 1000.0) : 0.0;
+  struct held * moved = NULL;
+  for (struct held ** at = &queue_head; *at != NULL; ) {
+    struct held * h = *at;
+    if (h->release == NULL || strcmp(h->topic, line) != 0) {
+      at = &h->next;
+      continue;
+    }
+    /* Its place on the pace (DelayLine.close), never later than it was due. */
+    double paced = speed > 0.0 ? now + (h->held_at - first_held) / speed : now;
+    h->due = paced < h->due ? paced : h->due;
+    *at = h->next;
+    h->next = moved;
+    moved = h;
+  }
+  struct held * in_order = NULL;  /* moved is reversed: the earliest held goes in first */
+  while (moved != NULL) {
+    struct held * h = moved;
+    moved = h->next;
+    h->next = in_order;
+    in_order = h;
+  }
+  while (in_order != NULL) {
+    struct held * h = in_order;
+    in_order = h->next;
+    insert(h);
+  }
+  pthread_cond_signal(&queue_cond);
+  pthread_mutex_unlock(&queue_lock);
+  return count;
 }
 
 void fp_delay_forget_endpoint(const void * endpoint)

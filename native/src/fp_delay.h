@@ -34,9 +34,14 @@ int fp_delay_call_owned(const void * endpoint, const char * line, double wait_ms
   uint64_t owner, void (*release)(void * context), void (*drop)(void * context),
   void * context);
 
-/* 1 while line holds a call (one released now has finished its release: the scheduler
- * runs it under the line's lock). */
+/* How many calls line holds (one released has finished its release: the scheduler runs
+ * it under the line's lock). */
 int fp_delay_line_holds(const char * line);
+
+/* line's calls are let go on a pace that ends within max_drain_ms (0: all now), each
+ * never later than it was due, as interceptors/delay.py's DelayLine.close; how many it
+ * held. */
+int fp_delay_drain_line(const char * line, double max_drain_ms);
 
 /* fp_delay_publish for a held call's release (the scheduler thread, under the line's
  * lock: a release must not take it again): the serialized message through delay. */

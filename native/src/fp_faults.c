@@ -371,6 +371,17 @@ int fp_drop_decision(const char * topic, const char * node, const char * identit
   return dropped;
 }
 
+int fp_kind_open(enum fp_kind kind, const char * topic)
+{
+  int open = 0;
+  pthread_mutex_lock(&table_lock);
+  for (int i = 0; i < FP_MAX_FAULTS && !open; ++i) {
+    open = table[i].kind == kind && strcmp(table[i].topic, topic) == 0;
+  }
+  pthread_mutex_unlock(&table_lock);
+  return open;
+}
+
 int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
   int (*visit)(struct fp_fault * fault, int slot, void * context), void * context)
 {

@@ -41,6 +41,7 @@ struct fp_fault {
   int64_t since_ns;        /* drop at a subscriber: installed at (wall time) */
   double ms;         /* delay: the hold, and its jitter (ms ± jitter_ms / 2) */
   double jitter_ms;
+  double max_drain_ms;  /* delay_responses: its exit's drain ends within it */
   struct fp_burst chain;  /* drop with bursts (burst.c) */
   int bursty;
   int hold;  /* reorder: how many messages a held one waits behind */
@@ -139,6 +140,9 @@ int fp_start_schedule(const char * id, int64_t origin_ns);
 /* Calls visit(fault, slot, context) under the table's lock for each installed fault of
  * kind on topic that applies to node, in slot order, until visit returns nonzero (that
  * value is returned; 0 otherwise). A kind's stage reads and counts its faults so. */
+/* 1 if a fault of kind is installed on topic, for any node. */
+int fp_kind_open(enum fp_kind kind, const char * topic);
+
 int fp_each_fault(enum fp_kind kind, const char * topic, const char * node,
   int (*visit)(struct fp_fault * fault, int slot, void * context), void * context);
 

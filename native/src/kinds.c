@@ -3,6 +3,7 @@
 
 #include <string.h>
 
+#include "fp_delay_responses.h"
 #include "fp_faults.h"
 #include "fp_limit_bandwidth.h"
 #include "fp_received.h"
@@ -29,7 +30,8 @@ static const struct fp_control_kind kinds[] = {
   {"drop_requests_sent", 3,
     "install drop_requests_sent takes <service> <rate> <seed> <salt> <nodes>",
     fp_drop_requests_install, FP_DROP_REQUESTS_SENT},
-  {"delay_responses", 2, "install delay_responses takes <service> <ms> <jitter_ms> <nodes>",
+  {"delay_responses", 3,
+    "install delay_responses takes <service> <ms> <jitter_ms> <max_drain_ms> <nodes>",
     fp_delay_install, FP_DELAY_RESPONSES},
   /* at the subscriptions (subscriber placement: a publisher of the topic has no agent) */
   {"delayrx", 2, "install delayrx takes 7 arguments", fp_delay_install, FP_AT_SUBSCRIBERS},
@@ -59,6 +61,7 @@ static void (*const removed_hooks[])(const struct fp_fault * fault) = {
   fp_reorder_removed,
   fp_limit_bandwidth_removed,
   fp_rx_removed,
+  fp_delay_responses_removed,
 };
 
 void fp_fault_removed(const struct fp_fault * fault)

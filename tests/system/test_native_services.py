@@ -12,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import math
 import struct
+import time
 from pathlib import Path
 from typing import Any
 
@@ -167,6 +168,31 @@ def test_delay_responses_at_a_c_server_holds_every_response_and_loses_none(
     after = run(start, out)
     assert all(o.ok for o in after)
     assert max(o.latency_ms or 0.0 for o in after) < ms - jitter / 2
+
+
+def test_a_delay_responses_exit_at_a_c_server_drains_the_held_responses_within_max_drain_ms(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # Held 8 s, far past the block: its exit sends them on the drain's pace (within
+    # max_drain_ms) and returns once they are out, as a Python server's exit does.
+    count, ms, max_drain_ms = 10, 8000.0, 500
+    calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/drain_svc")
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/drain_svc", count,
+                          30.0)
+    with delay_responses("/drain_svc", ms, max_drain_ms=max_drain_ms) as fault:
+        start.touch()
+        wait_until(lambda: served(calls) == list(range(1, count + 1)), 30,
+                   f"the server to answer all {count} requests (have {served(calls)})")
+        wait_until(lambda: fault.read_counters().total["delayed"] == count, 30,
+                   f"all {count} responses held")
+        exit_started = time.monotonic()
+    exit_s = time.monotonic() - exit_started
+    outcomes = run(start, out, timeout=30.0)
+    assert all(o.ok for o in outcomes), [o.n for o in outcomes if not o.ok]
+    latencies = [o.latency_ms or 0.0 for o in outcomes]
+    assert max(latencies) < ms / 2, f"sent at their hold, not at the exit: {latencies}"
+    assert fault.counters.total["drained"] == count
+    assert exit_s < max_drain_ms / 1000.0 + 1.0 + 2.0, f"the exit took {exit_s:.2f} s"
+    assert fault.counters.drain_s <= max_drain_ms / 1000.0 + 1.0
 
 
 def test_corrupt_responses_on_a_c_server_runs_at_the_python_clients(
