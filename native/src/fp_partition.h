@@ -52,8 +52,15 @@ int fp_partition_cuts_client(const rmw_node_t * node, const char * node_name,
  * the servers' "rr/<service>Reply" writers) crosses an installed partition from every
  * one of them (counted "cut"): the response header does not name its server's writer
  * (rmw_fastrtps leaves it unset), so a client's response is cut when all the service's
- * servers are across. */
+ * servers are across; a server on the shim cuts its own (fp_partition_cuts_response). */
 int fp_partition_cuts_from_all(const rmw_node_t * node, const char * node_name,
   const char * writer_topic);
+
+/* 1 if the response node_name's server sends to the client whose reply reader is
+ * reader_guid (the request's header, as fp_partition_cuts_client; reader_topic
+ * "rr/<service>Reply") crosses an installed partition (counted seen and "cut"): cut
+ * where it is sent, since the client's take cannot tell which server answered. */
+int fp_partition_cuts_response(const rmw_node_t * node, const char * node_name,
+  const char * reader_topic, const uint8_t * reader_guid);
 
 #endif  /* FP_PARTITION_H_ */

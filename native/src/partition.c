@@ -556,3 +556,50 @@ int fp_partition_cuts_from_all(const rmw_node_t * node, const char * node_name,
   }
   return count_cut(node_name, all_cross, &writers);
 }
+
+/* ------------------------------------------------------------------ a server's responses */
+
+/* Whether sender's calls go into a side p cuts. */
+static int sends_across(const struct partition * p, const char * sender)
+{
+  return ((p->cuts & CUT_A_TO_B) && member(p->side_a, sender)) ||
+         ((p->cuts & CUT_B_TO_A) && member(p->side_b, sender));
+}
+
+int fp_partition_cuts_response(const rmw_node_t * node, const char * node_name,
+  const char * reader_topic, const uint8_t * reader_guid)
+{
+  int sending = 0;
+  pthread_mutex_lock(&lock);
+  for (int i = 0; i < FP_MAX_PARTITIONS && !sending; ++i) {
+    sending = table[i].used && sends_across(&table[i], node_name);
+  }
+  pthread_mutex_unlock(&lock);
+  if (!sending) {
+    return 0;
+  }
+  char client[FP_NAME_SIZE];
+  if (!publisher_node(node, reader_topic, GRAPH_DDS_TOPIC | GRAPH_READERS, reader_guid, client,
+    sizeof client))
+  {
+    if (atomic_exchange(&said_unresolved, 1) == 0) {
+      fprintf(stderr, "rmw_faultplane: partition: a client of %.200s is not on this "
+        "process's ROS graph: its responses pass until it is\n", reader_topic);
+    }
+    return 0;
+  }
+  /* Counted where it is cut (the client never takes it): seen and cut, by the first
+   * partition it crosses. */
+  int cut = 0;
+  pthread_mutex_lock(&lock);
+  for (int i = 0; i < FP_MAX_PARTITIONS && !cut; ++i) {
+    struct partition * p = &table[i];
+    if (p->used && crosses(p, client, node_name)) {
+      p->seen += 1;
+      p->cut += 1;
+      cut = 1;
+    }
+  }
+  pthread_mutex_unlock(&lock);
+  return cut;
+}

@@ -8,8 +8,10 @@
  *   subscription of "rr/<service>Reply" on the graph), then drop_requests; a request cut or dropped is
  *   taken and the next one taken in its place, so it never reaches the server's callback
  *   and its client times out;
- * - rmw_send_response (a server): delay_responses holds the response, sent later from the
- *   delay thread;
+ * - rmw_send_response (a server): a partition cuts a response to a client across it
+ *   (the request header's reply reader, mapped to the client's node), so with servers
+ *   on both sides the client hears the one on its own side; then delay_responses holds
+ *   the response, sent later from the delay thread;
  * - rmw_take_response (a client): a partition cuts the response when every server of
  *   the service (the "rr/<service>Reply" publishers on the graph) is across it: the
  *   response header does not name its server;
@@ -234,6 +236,19 @@ FP_EXPORT rmw_ret_t rmw_take_request(const rmw_service_t * service,
   }
 }
 
+/* 1 if a partition cuts the response service sends for request_header's call: its
+ * client (the request's reply reader) is across from the server's node. */
+static int response_cut(const rmw_service_t * service, const rmw_request_id_t * request_header)
+{
+  struct endpoint_copy at;
+  char readers[FP_NAME_SIZE + 16];
+  if (!lookup(service, &at, 0)) {
+    return 0;
+  }
+  writer_topic("rr", at.service, "Reply", readers, sizeof readers);
+  return fp_partition_cuts_response(at.rmw_node, at.node, readers, request_header->writer_guid);
+}
+
 FP_EXPORT rmw_ret_t rmw_send_response(const rmw_service_t * service,
   rmw_request_id_t * request_header, void * ros_response)
 {
@@ -241,6 +256,9 @@ FP_EXPORT rmw_ret_t rmw_send_response(const rmw_service_t * service,
     return RMW_RET_ERROR;
   }
   struct endpoint_copy at;
+  if (fp_partition_active() > 0 && response_cut(service, request_header)) {
+    return RMW_RET_OK;  /* never sent: its client is across (its call times out) */
+  }
   if (fp_active_faults() > 0 && lookup(service, &at, 0) && at.type_support != NULL &&
     fp_delay_responses_hold(service, at.node, at.type_support->response_typesupport,
     request_header, ros_response))

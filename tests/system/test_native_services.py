@@ -272,8 +272,8 @@ def test_a_partition_cuts_a_service_edge_across_it_and_keeps_one_on_the_same_sid
         faultplane: Coordinator, build_dir: Path, tmp_path: Path, direction: str) -> None:
     """/c_far (side a) calls the C server (side b) across the partition: its requests are
     cut at the server (a to b: the request's header names the client's reply reader), or
-    the responses at /c_far (b to a); /c_near, on the server's side, is answered
-    throughout."""
+    its responses (b to a: where the server sends them, the header naming the client
+    too); /c_near, on the server's side, is answered throughout."""
     count = 10
     calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/part_svc")
     far = c_client(faultplane, build_dir, tmp_path, "c_far", "/part_svc", count, 2.0)
@@ -287,11 +287,37 @@ def test_a_partition_cuts_a_service_edge_across_it_and_keeps_one_on_the_same_sid
     assert served(calls) == sorted([*range(1, count + 1)] * (1 if requests_cut else 2))
     assert cut.counters.cut == count
     cutting = {pid for pid, row in cut.counters.per_process.items() if row["cut"] > 0}
-    receiver = "/c_server" if requests_cut else "/c_far"
-    assert cutting == {a.pid for a in faultplane.agents() if receiver in a.nodes}
+    assert cutting == {a.pid for a in faultplane.agents() if "/c_server" in a.nodes}
     # Gone with the block: /c_far is answered again.
     start, out = c_client(faultplane, build_dir, tmp_path, "c_far2", "/part_svc", 3, 5.0)
     assert not lost(run(start, out))
+
+
+def test_a_partition_with_a_server_on_each_side_cuts_the_far_servers_responses(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """One client, a server on each side of a one-way cut (a to b): the request reaches
+    both (b to a is open), the far server's response is cut where it sends it (the
+    client's take cannot tell the two servers' responses apart), and the near server's,
+    held 400 ms so the two are told apart by latency, answers every call."""
+    count, hold_ms = 10, 400.0
+    far_calls = c_server(faultplane, build_dir, tmp_path, "c_far_server", "/both_svc")
+    near_calls = c_server(faultplane, build_dir, tmp_path, "c_near_server", "/both_svc")
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/both_svc", count,
+                          10.0)
+    with delay_responses("/both_svc", hold_ms, nodes=["/c_near_server"]), \
+            partition(["/c_far_server"], ["/c_client", "/c_near_server"],
+                      direction="a_to_b") as cut:
+        outcomes = run(start, out)
+        wait_until(lambda: served(far_calls) == list(range(1, count + 1)), 10,
+                   f"the far server to take every request (has {served(far_calls)})")
+    assert not lost(outcomes)
+    assert served(near_calls) == list(range(1, count + 1))
+    # Every call answered by the near server only: the far one answers at once.
+    latencies = [o.latency_ms or 0.0 for o in outcomes]
+    assert min(latencies) >= hold_ms, f"a far server's response got across: {latencies}"
+    assert cut.counters.cut == count
+    cutting = {pid for pid, row in cut.counters.per_process.items() if row["cut"] > 0}
+    assert cutting == {a.pid for a in faultplane.agents() if "/c_far_server" in a.nodes}
 
 
 class CString(ctypes.Structure):
