@@ -15,12 +15,13 @@ C_NODES = ROOT / "native" / "nodes"
 # The message packages each C node uses (their C type support is linked).
 LIBRARIES = {"scan_talker": ("sensor_msgs", "std_msgs", "builtin_interfaces"),
              "scan_listener": ("sensor_msgs", "std_msgs", "builtin_interfaces"),
-             "service_server": ("test_msgs",), "service_client": ("test_msgs",)}
+             "service_server": ("test_msgs",), "service_client": ("test_msgs",),
+             "talking_server": ("test_msgs", "std_msgs")}
 
 
 def c_node(name: str, build_dir: Path) -> str:
     """The path of C node ``name`` (``talker``, ``listener``, ``scan_talker``,
-    ``scan_listener``, ``service_server``, ``service_client``), compiled
+    ``scan_listener``, ``service_server``, ``service_client``, ``talking_server``), compiled
     into ``build_dir``."""
     output = build_dir / name
     if not output.exists():

@@ -255,6 +255,25 @@ void fp_delay_release_all(void)
   pthread_mutex_unlock(&queue_lock);
 }
 
+/* Inserts again, by their new due times, the held messages taken out of the queue onto
+ * moved (last taken first): the earliest taken goes in first, so equal dues keep FIFO
+ * (under queue_lock). */
+static void insert_moved(struct held * moved)
+{
+  struct held * in_order = NULL;
+  while (moved != NULL) {
+    struct held * h = moved;
+    moved = h->next;
+    h->next = in_order;
+    in_order = h;
+  }
+  while (in_order != NULL) {
+    struct held * h = in_order;
+    in_order = h->next;
+    insert(h);
+  }
+}
+
 void fp_delay_release_owner(uint64_t owner)
 {
   pthread_mutex_lock(&queue_lock);
@@ -285,19 +304,7 @@ void fp_delay_release_owner(uint64_t owner)
     h->next = moved;
     moved = h;
   }
-  /* moved is in reverse order: insert the earliest first so that equal dues keep FIFO. */
-  struct held * in_order = NULL;
-  while (moved != NULL) {
-    struct held * h = moved;
-    moved = h->next;
-    h->next = in_order;
-    in_order = h;
-  }
-  while (in_order != NULL) {
-    struct held * h = in_order;
-    in_order = h->next;
-    insert(h);
-  }
+  insert_moved(moved);
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
 }
@@ -447,18 +454,7 @@ int fp_delay_drain_line(const char * line, double max_drain_ms)
     h->next = moved;
     moved = h;
   }
-  struct held * in_order = NULL;  /* moved is reversed: the earliest held goes in first */
-  while (moved != NULL) {
-    struct held * h = moved;
-    moved = h->next;
-    h->next = in_order;
-    in_order = h;
-  }
-  while (in_order != NULL) {
-    struct held * h = in_order;
-    in_order = h->next;
-    insert(h);
-  }
+  insert_moved(moved);
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
   return count;

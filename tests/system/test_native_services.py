@@ -10,6 +10,7 @@ test_service_faults.py's ServiceGraph reads them.
 from __future__ import annotations
 
 import ctypes
+import itertools
 import math
 import struct
 import time
@@ -22,13 +23,14 @@ from faultplane import (
     Coordinator,
     FaultInstallError,
     corrupt_responses,
+    delay_messages,
     delay_responses,
     drop_requests,
     partition,
 )
 from faultplane_agent import native
 from tests.fake_relay import FakeRelay, shim_on
-from tests.helpers import PYTHON, node_script, wait_until
+from tests.helpers import PYTHON, node_script, received, wait_until
 from tests.native import c_node, require_native_layer
 from tests.system.test_reliability import assert_nothing_installed
 from tests.system.test_service_faults import Outcome, expected_drops
@@ -193,6 +195,39 @@ def test_a_delay_responses_exit_at_a_c_server_drains_the_held_responses_within_m
     assert fault.counters.total["drained"] == count
     assert exit_s < max_drain_ms / 1000.0 + 1.0 + 2.0, f"the exit took {exit_s:.2f} s"
     assert fault.counters.drain_s <= max_drain_ms / 1000.0 + 1.0
+
+
+def test_held_responses_do_not_let_a_topic_overtake_its_delay_line_in_the_same_process(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # One process publishes /ts_chatter and serves /ts_svc. The responses the delay
+    # thread holds and sends must count on its line as held messages do: each once took
+    # the count one below zero, so after a topic delay's exit the publish path's idle
+    # test saw nothing held and new messages went before the held backlog.
+    heard_out = tmp_path / "heard.txt"
+    faultplane.spawn([c_node("talking_server", build_dir), "talking_server", "/ts_chatter",
+                      "/ts_svc", "5"], native=True)
+    wait_until(lambda: announced(faultplane, "/ts_svc", "server", "/talking_server"), 60,
+               "/talking_server serving /ts_svc in its agent")
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--topic", "/ts_chatter",
+                      "--out", str(heard_out)])
+    wait_until(lambda: len(received(heard_out)) >= 10, 60, "/ts_chatter heard")
+    # More responses than the topic's backlog below (so that count stayed at or under
+    # zero all through the backlog).
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/ts_svc", 100, 10.0)
+    with delay_responses("/ts_svc", 20.0) as responses:
+        assert not lost(run(start, out))
+    assert responses.counters.total["delayed"] == 100
+    with delay_messages("/ts_chatter", 200.0) as delay:
+        assert delay.placement == "publisher"
+        held_from = len(received(heard_out))
+        wait_until(lambda: len(received(heard_out)) >= held_from + 20, 30,
+                   "messages through the delay")
+    # Past the exit: the held backlog, then the new ones behind it.
+    wait_until(lambda: len(received(heard_out)) >= held_from + 200, 30,
+               "200 messages past the delay's exit")
+    seqs = [int(data) for data in received(heard_out)]
+    overtaken = [(a, b) for a, b in itertools.pairwise(seqs) if b < a]
+    assert not overtaken, f"newer messages went before held ones: {overtaken[:5]}"
 
 
 def test_corrupt_responses_on_a_c_server_runs_at_the_python_clients(
