@@ -7,6 +7,11 @@ forwarding table is generated from the rmw headers it is compiled against, it is
 ``faultplane_agent/native/``. Without the rmw headers (the first ``pip install`` of a
 fresh environment, before the ROS wheels are in) it is skipped with a warning;
 tools/bootstrap.sh builds it once they are installed.
+
+It also builds ``faultplane_agent._fastpath`` (native/fastpath/), a CPython extension
+holding a publisher's plan of the common stages in C (``faultplane_agent.fast_plan``);
+it needs no ROS headers. Where it cannot be built (no compiler), the install goes on
+without it and the agent runs the same stages in Python.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from setuptools.command.build_ext import build_ext
 HERE = Path(__file__).resolve().parent
 NATIVE = HERE / "native"
 LIBRARY = "librmw_faultplane"
+FASTPATH = "faultplane_agent._fastpath"
 # Header directories of the ROS packages the shim includes (<prefix>/include/<pkg>).
 HEADER_PACKAGES = ("rmw", "rcutils", "rosidl_runtime_c", "rosidl_typesupport_interface",
                    "rosidl_dynamic_typesupport", "rosidl_typesupport_introspection_c")
@@ -55,16 +61,23 @@ class BuildNative(build_ext):
         return str(super().get_ext_filename(fullname))
 
     def run(self) -> None:
-        if find_prefix() is None:
+        if find_prefix() is None and any(e.name.endswith(LIBRARY) for e in self.extensions):
             print(f"warning: faultplane: no rmw headers in {', '.join(map(str, ros_prefixes()))}"
                   f": {LIBRARY} not built (native processes cannot be faulted until "
                   f"`pip install -e .` runs again with the ROS wheels installed)",
                   file=sys.stderr)
-            # Nothing built, so nothing for an (editable) install to copy.
-            self.extensions = []
+            # Not built, so nothing of it for an (editable) install to copy.
+            self.extensions = [e for e in self.extensions if not e.name.endswith(LIBRARY)]
         super().run()
 
     def build_extension(self, ext: Extension) -> None:
+        if ext.name == FASTPATH:
+            try:
+                super().build_extension(ext)
+            except Exception as error:  # the agent's Python path stands in
+                print(f"warning: faultplane: {FASTPATH} not built ({error}): the agent runs "
+                      f"its stages in Python", file=sys.stderr)
+            return
         prefix = find_prefix()
         assert prefix is not None  # run() leaves no extension to build without it
         generated = Path(self.build_temp) / "generated"
@@ -92,6 +105,13 @@ def native_sources() -> list[str]:
 # Warnings are errors; every symbol is hidden but the rmw API and the fp_* test hooks.
 setup(
     ext_modules=[Extension(
+        FASTPATH,
+        sources=["native/fastpath/fastpath.c", "native/src/fp_seeded.c"],
+        include_dirs=["native/src"],
+        # its fp_* calls bind here, not to the shim's copies when both are loaded
+        extra_link_args=["-Wl,-Bsymbolic"],
+        extra_compile_args=[*WARNINGS, "-std=gnu11", "-fvisibility=hidden", "-O2"],
+    ), Extension(
         f"faultplane_agent.native.{LIBRARY}",
         sources=native_sources(),
         libraries=["rmw", "rcutils", "rosidl_runtime_c", "dl", "pthread", "m"],

@@ -33,8 +33,8 @@ from .service_chain import attach as attach_service
 from .topic_chain import (
     EventSink,
     InstalledFault,
-    PublisherPlan,
     TopicChain,
+    is_plan_of,
     wrap_subscription,
 )
 
@@ -275,7 +275,7 @@ class FaultTable:
             current = entry.interceptor
             if active:
                 entry.interceptor = chain.plan_for(entry)  # the chain's faults, resolved anew
-            elif isinstance(current, PublisherPlan) and current.chain is chain:
+            elif is_plan_of(current, chain):
                 entry.interceptor = None
 
     def _attach_subscriptions(self, chain: TopicChain, active: bool) -> None:

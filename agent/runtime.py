@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from . import patches, protocol
+from . import fast_plan, patches, protocol
 from .action_routing import ActionRouting
 from .fault_table import FaultTable
 from .publish_hook import PublishHooks, StartupGate, attach_publisher, detach_publisher
@@ -74,6 +74,7 @@ class Agent(ActionRouting):
 
     def start(self) -> None:
         patches.install(self)
+        log.info("faultplane agent: publisher plans on the %s path", fast_plan.DESCRIPTION)
         self.session.start()
         os.register_at_fork(after_in_child=self._after_fork_in_child)
 
@@ -216,6 +217,7 @@ class Agent(ActionRouting):
             "host": os.environ.get(protocol.ENV_HOST_NAME) or socket.gethostname(),
             "argv": list(sys.argv),
             "in_process": self.in_process,
+            "fastpath": fast_plan.PATH,
         })
         snap.update(self.faults.describe())
         return snap

@@ -121,6 +121,10 @@ class SeededChoice:
                 return bits[seq & _IN_BLOCK]
         return self._block_of(identity, seq >> BLOCK_BITS)[seq & _IN_BLOCK]
 
+    def fast_form(self, identity: str) -> tuple[int, ...] | None:
+        """This choice at publisher ``identity`` as the C plan holds it: (base, threshold)."""
+        return (self.identity_base(identity), self._threshold)
+
     def chooses_key(self, key: str, seq: int) -> bool:
         """A one-off decision for (``key``, ``seq``), nothing cached: for keys that seldom
         repeat (a service request's digest), where a cache per key would only grow."""
@@ -183,6 +187,10 @@ class BurstChoice(SeededChoice):
         self.burst = burst
         self._enter = threshold(rate / burst)
         self._stay = threshold(rate + (1.0 - rate) * (1.0 - 1.0 / burst))
+
+    def fast_form(self, identity: str) -> tuple[int, ...] | None:
+        """(base, threshold, entry threshold, staying threshold): the chain in C."""
+        return (self.identity_base(identity), self._threshold, self._enter, self._stay)
 
     def chooses_received(self, source_timestamp_ns: int, publication_seq: int) -> bool:
         """At a subscriber the chain runs over the publication sequence numbers.
@@ -250,6 +258,9 @@ class ScheduledChoice(SeededChoice):
 
     def chooses_published(self, identity: str, seq: int) -> int:
         return int(mix64(self.identity_base(identity) ^ seq) < threshold(self._rate.now()))
+
+    def fast_form(self, identity: str) -> tuple[int, ...] | None:
+        return None  # the threshold changes with time: decided in Python
 
     def chooses_received(self, source_timestamp_ns: int, publication_seq: int) -> bool:
         bound = threshold(self._rate.now())

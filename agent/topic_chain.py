@@ -17,6 +17,7 @@ publisher (a latched sample a late joiner receives, messages in flight at entry)
 At a publisher, what its publishes run through is the chain's ``PublisherPlan`` for it
 (its interceptor): the stages and the faults that apply to its node, made when the chain
 is attached (at every install and removal), so ``nodes=`` is not checked per message.
+Its leading common stages may run in C (``faultplane_agent.fast_plan``).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from . import interceptors
+from . import fast_plan, interceptors
 from .atomic import STRAIGHT_LINE_ATOMIC
 from .interceptors import CONSUMED, Defer, Deliver, Several, Stage
 from .interceptors.corrupt import copy_message
@@ -276,8 +277,9 @@ class TopicChain:
         return tuple(s for s in stages if s[0].order > stage.order)
 
     # -- at a publisher
-    def plan_for(self, entry: PublisherEntry) -> PublisherPlan:
-        """What ``entry``'s publishes run through until the next rebuild (its interceptor)."""
+    def plan_for(self, entry: PublisherEntry) -> Any:
+        """What ``entry``'s publishes run through until the next rebuild (its interceptor):
+        a ``PublisherPlan``, or a C plan of its leading stages (``fast_plan``)."""
         node = entry.node
         planned = []
         last = None
@@ -286,8 +288,8 @@ class TopicChain:
             if applicable:
                 planned.append((stage, applicable))
                 last = stage
-        return PublisherPlan(self, tuple((stage, faults, stage.holds and stage is not last)
-                                         for stage, faults in planned))
+        return fast_plan.plan(self, entry, tuple((stage, faults, stage.holds and stage is not last)
+                                                 for stage, faults in planned), PublisherPlan)
 
     def on_publish(self, entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None], stages: StageList | None = None) -> None:
@@ -410,6 +412,12 @@ class PublisherPlan:
             chain.on_publish(entry, seq, msg, publish, ())  # queues it behind the backlog
             return
         publish(msg)
+
+
+def is_plan_of(interceptor: Any, chain: TopicChain) -> bool:
+    """Whether ``interceptor`` (a publisher's) is a plan of ``chain`` (in Python or in C)."""
+    return (isinstance(interceptor, (PublisherPlan, *fast_plan.PLAN_TYPES))
+            and getattr(interceptor, "chain", None) is chain)
 
 
 def in_order(results: list[Any]) -> Any:

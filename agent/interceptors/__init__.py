@@ -42,6 +42,11 @@ if TYPE_CHECKING:
     from ..service_chain import ServiceChain
     from ..topic_chain import InstalledFault, TopicChain
 
+# A stage's per-publisher decision as the C plan holds it (``Stage.fast_form``):
+# ("drop" | "duplicate", fault, base, threshold[, enter, stay]) or
+# ("limit_rate", fault, due times, stream, period, forgiven); see native/fastpath/.
+FastForm = tuple[Any, ...]
+
 # What a stage returns for a message that goes no further.
 CONSUMED: Any = object()
 
@@ -163,6 +168,10 @@ class Stage(StageLifecycle, Protocol):
                    msg_type: Any) -> Any:
         """At a subscription (``key``: source timestamp, publication sequence number)."""
 
+    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
+        """What ``fault`` decides at ``entry``'s publishes, as the C plan's typed state
+        (``faultplane_agent.fast_plan``), or None: the stage runs in Python."""
+
 
 class BaseStage:
     """Defaults for a stage that keeps no state of its own in the chain."""
@@ -176,6 +185,9 @@ class BaseStage:
     def removed(self, chain: TopicChain, fault: InstalledFault,
                 remaining: Sequence[InstalledFault]) -> int:
         return 0
+
+    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
+        return None
 
 
 class BaseServiceStage(BaseStage):

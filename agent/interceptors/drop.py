@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..seeded import SeededChoice, choice_for
-from . import CONSUMED, BaseStage, Defer, Deliver, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
@@ -41,6 +41,10 @@ class DropStage(BaseStage):
             if chain.count_choice(f, f.state.chooses_published(identity, seq), "dropped"):
                 return CONSUMED
         return msg
+
+    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
+        draws = fault.state.fast_form(entry.identity)
+        return None if draws is None else ("drop", fault, *draws)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..atomic import STRAIGHT_LINE_ATOMIC
 from ..schedules import ScheduledValue
-from . import CONSUMED, BaseStage, Defer, Deliver, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
@@ -40,6 +40,13 @@ class RateBucket:
         lock = threading.Lock()
         # Bound acquire/release rather than ``with``: a third of the cost per message.
         self._acquire, self._release = lock.acquire, lock.release
+
+    def fast_form(self, stream: Hashable) -> tuple[Any, ...] | None:
+        """(due times, ``stream``, period, forgiven lateness): ``admits`` for ``stream`` in
+        C, on these due times; None for a schedule (read per message in Python)."""
+        if self._period is None:
+            return None
+        return (self._due, stream, self._period, FORGIVEN_PERIODS * self._period)
 
     def admits(self, stream: Hashable, now: float) -> bool:
         """Whether ``stream``'s message at ``now`` passes (it then takes the token)."""
@@ -88,6 +95,10 @@ class LimitRateStage(BaseStage):
             elif chain.count(f, "seen", "dropped"):
                 return CONSUMED
         return msg
+
+    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
+        bucket = fault.state.fast_form(entry.identity)
+        return None if bucket is None else ("limit_rate", fault, *bucket)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

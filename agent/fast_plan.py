@@ -1,0 +1,90 @@
+"""A publisher's plan with its leading common stages in C (``faultplane_agent._fastpath``).
+
+A publisher's plan (``topic_chain.PublisherPlan``) runs its stages in Python. Where the
+extension is built and CPython has the GIL (``faultplane_agent.atomic``), the plan's
+leading stages that can say what they decide in typed state (``Stage.fast_form``: drop,
+burst loss and duplicate at a constant rate, ``limit_rate`` at a constant ``hz``) are
+decided and counted in C instead, which then publishes what is left through the Python
+plan of the stages after them (or the real publish): the same choices (the same seeded
+draws, ``native/src/fp_seeded.c``), counts and removal semantics, at a fraction of the
+calls. Anything else (a schedule, a holding stage in front, a stage without a form)
+stays on the Python plan.
+
+``PATH`` says which path this process uses ("c" or "python"); the agent's state reports
+it. ``FAULTPLANE_FASTPATH=0`` in the environment forces the Python path (the parity
+tests compare both).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+from .atomic import STRAIGHT_LINE_ATOMIC
+
+if TYPE_CHECKING:
+    from .interceptors import Stage
+    from .registry import PublisherEntry
+    from .topic_chain import InstalledFault, TopicChain
+
+ENV_FASTPATH = "FAULTPLANE_FASTPATH"
+
+# (stage, its faults that apply to the publisher, whether it passes held messages on).
+PlannedStages = tuple[tuple["Stage", tuple["InstalledFault", ...], bool], ...]
+MakePlan = Callable[["TopicChain", PlannedStages], Any]
+
+
+def _load() -> tuple[ModuleType | None, str]:
+    if os.environ.get(ENV_FASTPATH, "1") == "0":
+        return None, f"python ({ENV_FASTPATH}=0)"
+    if not STRAIGHT_LINE_ATOMIC:
+        return None, "python (no GIL: the C counts rely on it)"
+    try:
+        from . import _fastpath  # type: ignore[attr-defined]
+    except ImportError as error:
+        return None, f"python (faultplane_agent._fastpath not built: {error})"
+    return _fastpath, "c"
+
+
+_fastpath, DESCRIPTION = _load()
+PATH: str = "c" if _fastpath is not None else "python"
+"""The per-message path of this process's publisher plans: "c" or "python"
+(``DESCRIPTION`` says why)."""
+
+
+def plan(chain: TopicChain, entry: PublisherEntry, stages: PlannedStages,
+         make_plan: MakePlan) -> Any:
+    """``entry``'s interceptor for ``stages``: a C plan of their leading stages with a form
+    (and ``make_plan``'s for the rest), else ``make_plan(chain, stages)``."""
+    if _fastpath is None:
+        return make_plan(chain, stages)
+    forms: list[tuple[Any, ...]] = []
+    taken = 0
+    for stage, faults, onward in stages:
+        if onward:
+            break
+        stage_forms = [stage.fast_form(f, entry) for f in faults]
+        if any(form is None for form in stage_forms):
+            break
+        forms.extend(form for form in stage_forms if form is not None)
+        taken += 1
+    if not taken:
+        return make_plan(chain, stages)
+    rest = stages[taken:]
+    on_rest = make_plan(chain, rest).on_publish if rest else None
+    return _fastpath.Plan(chain, forms, on_rest, chain.line, _behind_backlog(chain),
+                          stages[:taken])
+
+
+def _behind_backlog(chain: TopicChain) -> Callable[[PublisherEntry, int, Any, Any], None]:
+    """What a C plan without later stages publishes with while ``chain``'s line drains a
+    removed delay's backlog: the chain queues the message behind it."""
+    def behind(entry: PublisherEntry, seq: int, msg: Any, publish: Any) -> None:
+        chain.on_publish(entry, seq, msg, publish, ())
+    return behind
+
+
+# The C plan's type, when there is one (``topic_chain.is_plan_of`` checks by it).
+PLAN_TYPES: tuple[type, ...] = (_fastpath.Plan,) if _fastpath is not None else ()

@@ -1,0 +1,214 @@
+"""The C plan of a publisher's common stages (``faultplane_agent.fast_plan``), in-process.
+
+Each check runs the same fault on the same publisher sequence through the C plan and
+through the Python ``PublisherPlan``, and compares what was published and counted.
+(tests/system/test_fast_plan_parity.py compares both paths with real processes.)
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import weakref
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from faultplane_agent import fast_plan
+from faultplane_agent.interceptors import stage_for
+from faultplane_agent.protocol import FaultSpec
+from faultplane_agent.registry import PublisherEntry
+from faultplane_agent.topic_chain import InstalledFault, PublisherPlan, TopicChain, is_plan_of
+
+pytestmark = pytest.mark.skipif(fast_plan.PATH != "c",
+                                reason=f"publisher plans run in Python here: "
+                                       f"{fast_plan.DESCRIPTION}")
+
+
+class _Publisher:
+    """Stands in for an rclpy publisher (only its weak reference is taken)."""
+
+
+_PUBLISHER = _Publisher()
+
+
+def _fault(kind: str, fault_id: str, **params: Any) -> InstalledFault:
+    spec = FaultSpec(fault_id=fault_id, kind=kind, topic="/t", params=params)
+    return InstalledFault(spec, state=stage_for(kind).build(spec, None))
+
+
+def _chain(*faults: InstalledFault) -> TopicChain:
+    chain = TopicChain("/t", "publisher", events=lambda event: None)
+    chain.faults.extend(faults)
+    chain.rebuild()
+    return chain
+
+
+def _entry(index: int = 0) -> PublisherEntry:
+    return PublisherEntry(node="/n", topic="/t", type="std_msgs/msg/String", index=index,
+                          ref=weakref.ref(_PUBLISHER))
+
+
+def _python_plan(chain: TopicChain, entry: PublisherEntry) -> PublisherPlan:
+    """The Python plan of ``chain`` (no stage here holds, no fault names nodes)."""
+    return PublisherPlan(chain, tuple((stage, faults, False) for stage, faults, _ in chain.stages))
+
+
+def _run(plan: Any, entry: PublisherEntry, count: int) -> list[int]:
+    out: list[int] = []
+    for seq in range(1, count + 1):
+        plan.on_publish(entry, seq, seq, out.append)
+    return out
+
+
+Make = Callable[[], list[InstalledFault]]
+
+CASES: dict[str, Make] = {
+    "drop": lambda: [_fault("drop", "a", rate=0.3, seed=7, salt=0)],
+    "drop everything": lambda: [_fault("drop", "a", rate=1.0, seed=7, salt=0)],
+    "drop nothing": lambda: [_fault("drop", "a", rate=0.0, seed=7, salt=0)],
+    "two drops": lambda: [_fault("drop", "a", rate=0.2, seed=7, salt=0),
+                          _fault("drop", "b", rate=0.4, seed=8, salt=1)],
+    "burst": lambda: [_fault("drop", "a", rate=0.3, seed=3, salt=0, burst=4.0)],
+    "long bursts": lambda: [_fault("drop", "a", rate=0.05, seed=3, salt=2, burst=50.0)],
+    "duplicate": lambda: [_fault("duplicate", "a", rate=0.25, seed=5, salt=0)],
+    "nested duplicates": lambda: [_fault("duplicate", "a", rate=0.5, seed=5, salt=0),
+                                  _fault("duplicate", "b", rate=0.5, seed=6, salt=0)],
+    "drop then duplicate": lambda: [_fault("drop", "a", rate=0.3, seed=1, salt=0),
+                                    _fault("duplicate", "b", rate=0.3, seed=1, salt=0)],
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_the_c_plan_publishes_and_counts_as_the_python_plan(case: str) -> None:
+    results = []
+    for make_plan in (lambda c, e: c.plan_for(e), _python_plan):
+        faults = CASES[case]()
+        chain = _chain(*faults)
+        entry = _entry()
+        plan = make_plan(chain, entry)
+        results.append((type(plan).__name__, _run(plan, entry, 5000),
+                        [dict(f.counters) for f in faults]))
+    (c_type, c_out, c_counts), (py_type, py_out, py_counts) = results
+    assert (c_type, py_type) == ("Plan", "PublisherPlan")
+    assert c_out == py_out, f"{case}: the C plan published other messages"
+    assert c_counts == py_counts, f"{case}: the C plan counted otherwise"
+
+
+def test_a_burst_decided_out_of_order_is_the_python_choice() -> None:
+    """A multi-threaded publisher's numbers reach the plan out of order: the cached state
+    of the latest message must not leak into an earlier one's."""
+    fault = _fault("drop", "a", rate=0.3, seed=9, salt=0, burst=6.0)
+    chain = _chain(fault)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    order = [s for block in range(0, 3000, 7) for s in reversed(range(block + 1, block + 8))]
+    out: list[int] = []
+    for seq in order:
+        plan.on_publish(entry, seq, seq, out.append)
+    expected = [s for s in order if not fault.state.chooses_published(entry.identity, s)]
+    assert out == expected
+
+
+def test_limit_rate_admits_one_per_period_and_counts_the_rest() -> None:
+    fault = _fault("limit_rate", "r", hz=0.001)  # one message, then none for 1000 s
+    chain = _chain(fault)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    assert type(plan).__name__ == "Plan"
+    assert _run(plan, entry, 100) == [1]
+    assert (fault.counters["seen"], fault.counters["dropped"]) == (100, 99)
+    # The bucket is the fault's: a plan rebuilt at another install keeps its due time.
+    assert _run(chain.plan_for(entry), entry, 10) == []
+    fast = _fault("limit_rate", "f", hz=1e12)
+    chain = _chain(fast)
+    assert _run(chain.plan_for(entry), entry, 100) == list(range(1, 101))
+    assert (fast.counters["seen"], fast.counters["dropped"]) == (100, 0)
+
+
+def test_a_removed_fault_is_neither_applied_nor_counted() -> None:
+    fault = _fault("drop", "a", rate=1.0, seed=1, salt=0)
+    chain = _chain(fault)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    assert _run(plan, entry, 10) == []
+    chain.mark_removed(fault)
+    counted = dict(fault.counters)
+    assert _run(plan, entry, 10) == list(range(1, 11))
+    assert fault.counters == counted
+
+
+def test_later_stages_run_in_python_behind_the_c_ones() -> None:
+    drop = _fault("drop", "a", rate=0.5, seed=1, salt=0)
+    rate = _fault("drop", "s", rate={"schedule": "steps", "points": [[0.0, 0.5]]}, seed=2,
+                  salt=0)
+    chain = _chain(drop, rate)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    # Both are drop faults: a scheduled one has no form, so the whole drop stage stays in
+    # Python (one stage is never split).
+    assert isinstance(plan, PublisherPlan)
+    dup = _fault("duplicate", "d", rate=0.5, seed=1, salt=0)
+    corrupt_free = _chain(_fault("drop", "a", rate=0.5, seed=1, salt=0), dup)
+    plan = corrupt_free.plan_for(entry)
+    assert [s.kind for s, _, _ in plan.stages] == ["drop", "duplicate"] and plan.rest is None
+
+
+def test_a_plan_without_later_stages_queues_behind_a_draining_line() -> None:
+    fault = _fault("drop", "a", rate=0.0, seed=1, salt=0)
+    chain = _chain(fault)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    behind: list[int] = []
+    chain.line.draining = True
+    try:
+        original = chain.on_publish
+        chain.on_publish = (  # type: ignore[method-assign]
+            lambda e, s, m, p, stages=None: behind.append(m))
+        out = _run(plan, entry, 3)
+    finally:
+        chain.line.draining = False
+        chain.on_publish = original  # type: ignore[method-assign]
+    assert (out, behind) == ([], [1, 2, 3])
+
+
+def test_the_fault_table_knows_a_c_plan_as_the_chains() -> None:
+    chain = _chain(_fault("drop", "a", rate=0.5, seed=1, salt=0))
+    plan = chain.plan_for(_entry())
+    assert is_plan_of(plan, chain)
+    assert not is_plan_of(plan, _chain(_fault("drop", "b", rate=0.5, seed=1, salt=0)))
+
+
+def test_counts_from_many_threads_through_one_c_plan_are_exact() -> None:
+    fault = _fault("duplicate", "a", rate=0.5, seed=4, salt=0)
+    chain = _chain(fault)
+    entries = [_entry(i) for i in range(4)]
+    plans = [chain.plan_for(entry) for entry in entries]
+    outs: list[list[int]] = [[] for _ in entries]
+
+    def publish(i: int) -> None:
+        for seq in range(1, 20_001):
+            plans[i].on_publish(entries[i], seq, seq, outs[i].append)
+
+    threads = [threading.Thread(target=publish, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    chosen = sum(fault.state.chooses_published(e.identity, s)
+                 for e in entries for s in range(1, 20_001))
+    assert fault.counters["seen"] == 80_000
+    assert fault.counters["duplicated"] == chosen
+    assert sum(map(len, outs)) == 80_000 + chosen
+
+
+def test_the_python_path_is_forced_by_the_environment() -> None:
+    code = ("from faultplane_agent import fast_plan; "
+            "print(fast_plan.PATH, fast_plan.DESCRIPTION)")
+    env = dict(os.environ, **{fast_plan.ENV_FASTPATH: "0"})
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=60, check=True).stdout
+    assert out.startswith("python "), out
