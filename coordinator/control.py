@@ -67,6 +67,9 @@ class AgentInfo:
     clock_uncertainty: float = float("inf")
     # False for a native process (rmw_faultplane): it cannot run a Python mutator.
     runs_python: bool = True
+    # Where its publisher plans run: "c" (faultplane_agent._fastpath) or "python"; ""
+    # when it does not say (a native process, an older agent).
+    fastpath: str = ""
 
     def applies(self, kinds: Iterable[str]) -> bool:
         """True unless one of ``kinds`` runs Python code (a mutator) and it cannot."""
@@ -100,6 +103,7 @@ class AgentInfo:
         self.services = list(body.get("services", []))
         self.actions = list(body.get("actions", []))
         self.runs_python = bool(body.get("runs_python", True))
+        self.fastpath = str(body.get("fastpath", ""))
 
     def update_faults(self, body: dict[str, Any]) -> None:
         """Take the faults ``body`` (a state or a command's ack) describes, unless this

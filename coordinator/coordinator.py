@@ -816,7 +816,8 @@ class Coordinator:
                         "services": a.services,
                         "faults": [status.installed_fault(f, acks.get(a.agent_id))
                                    for f in a.faults],
-                        "in_process": a.in_process, "clock_offset": a.clock_offset,
+                        "in_process": a.in_process, "fastpath": a.fastpath,
+                        "clock_offset": a.clock_offset,
                         "clock_uncertainty": (a.clock_uncertainty if a.clock_offset is not None
                                               else None)} for a in agents],
             "children": [{"name": c.name, "pid": c.pid, "running": c.is_running(),

@@ -1,0 +1,138 @@
+"""The C plan of the common stages against the Python one, with real processes.
+
+In each test one publisher's agent runs its plans in C (``faultplane_agent._fastpath``)
+and another's in Python (``FAULTPLANE_FASTPATH=0``), under the same faults: both must
+give exactly the choices their seeds give (the Python path's, ``faultplane_agent.seeded``)
+and count them exactly, single- and multi-threaded, at subscribers with and without an
+agent. (tests/test_fast_plan.py compares the two plans in-process, message by message.)
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from faultplane import Coordinator, drop_messages, duplicate_messages, limit_rate
+from faultplane_agent import fast_plan
+from faultplane_agent.seeded import BurstChoice, SeededChoice
+from tests.helpers import PYTHON, node_script, received, wait_until
+
+pytestmark = [pytest.mark.system,
+              pytest.mark.skipif(fast_plan.PATH != "c",
+                                 reason=f"no C path here: {fast_plan.DESCRIPTION}")]
+
+# The environment of each path's publisher process.
+PATHS = {"c": {}, "python": {fast_plan.ENV_FASTPATH: "0"}}
+COUNT = 2000
+
+
+def _fastpath_of(coord: Coordinator, node: str) -> str:
+    found = [a.fastpath for a in coord.agents() if node in a.nodes]
+    assert len(found) == 1, f"one agent hosts {node}: {found}"
+    return found[0]
+
+
+def test_both_paths_drop_limit_and_duplicate_as_the_seeds_choose(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """Burst loss, a rate limit and duplicates on two single-threaded talkers, one per path."""
+    topic = "/parity"
+    outs = {"agent": tmp_path / "listener.txt", "bare": tmp_path / "bare.txt"}
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(outs["agent"]),
+                      "--topic", topic, "--name", "parity_listener"])
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(outs["bare"]),
+                      "--topic", topic, "--name", "parity_bare_listener"], agent=False)
+    starts, dones = {}, {}
+    for path, env in PATHS.items():
+        starts[path], dones[path] = tmp_path / f"{path}.go", tmp_path / f"{path}.done"
+        faultplane.spawn([PYTHON, node_script("talker.py"), "--rate", "500", "--count",
+                          str(COUNT), "--topic", topic, "--name", f"{path}_talker",
+                          "--prefix", path, "--start-file", str(starts[path]),
+                          "--done-file", str(dones[path]), "--wait-subscribers", "2"], env=env)
+    faultplane.wait_for(["/parity_listener", "/c_talker", "/python_talker"], 60)
+    faultplane.wait_for_graph(["/parity_bare_listener"], 60)
+    wait_until(lambda: len(faultplane.graph.subscriptions(topic)) >= 2
+               and len(faultplane.graph.publishers(topic)) >= 2, 30, "discovery of /parity")
+    wait_until(lambda: all(_fastpath_of(faultplane, f"/{p}_talker") for p in PATHS), 30,
+               "both talkers' agents to report their path")
+    assert {p: _fastpath_of(faultplane, f"/{p}_talker") for p in PATHS} == \
+        {"c": "c", "python": "python"}
+    with drop_messages(topic, 0.3, seed=21, burst=3.0) as drop, \
+            limit_rate(topic, 300) as rate, \
+            duplicate_messages(topic, 0.2, seed=22) as duplicate:
+        for start in starts.values():
+            start.touch()
+        for done in dones.values():
+            wait_until(done.exists, 60, f"{done.name}: the talker to publish {COUNT}")
+        expected_total = duplicate.read_counters().seen + duplicate.read_counters().duplicated
+        for out in outs.values():
+            wait_until(lambda out=out: len(received(out)) >= expected_total, 30,
+                       f"{expected_total} messages in {out.name}")
+    drops = BurstChoice(0.3, 3.0, 21, topic)
+    copies = SeededChoice(0.2, 22, topic, stream="duplicate")
+    kept = {path: {n for n in range(1, COUNT + 1)
+                   if not drops.chooses_published(f"/{path}_talker#0", n)} for path in PATHS}
+    for out in outs.values():
+        got = Counter(received(out))
+        for path in PATHS:
+            identity = f"/{path}_talker#0"
+            mine = {int(d.split(":")[1]): n for d, n in got.items() if d.startswith(f"{path}:")}
+            # What the rate limit passed depends on time; every one of those is a message
+            # the seed keeps, delivered twice exactly when the seed duplicates it.
+            assert set(mine) <= kept[path], f"{path}: a message the seed drops arrived"
+            wrong = {n: times for n, times in mine.items()
+                     if times != (2 if copies.chooses_published(identity, n) else 1)}
+            assert not wrong, f"{path}: duplicated otherwise than the seed chooses: {wrong}"
+            assert len(mine) < len(kept[path]), f"{path}: the rate limit dropped nothing"
+    kept_total = sum(map(len, kept.values()))
+    assert drop.counters.seen == 2 * COUNT
+    assert drop.counters.dropped == 2 * COUNT - kept_total
+    assert rate.counters.seen == kept_total
+    assert duplicate.counters.seen == rate.counters.seen - rate.counters.dropped
+    for out in outs.values():
+        assert len(received(out)) == duplicate.counters.seen + duplicate.counters.duplicated
+
+
+@pytest.mark.parametrize("path", sorted(PATHS))
+def test_a_multithreaded_publisher_gets_its_seeds_choices_on_each_path(
+        faultplane: Coordinator, tmp_path: Path, path: str) -> None:
+    """Burst loss then duplicates on a publisher shared by 5 threads."""
+    topic, name = f"/mt_{path}", f"mt_{path}_talker"
+    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
+                      "--name", f"mt_{path}_listener"])
+    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
+                      "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
+                      str(go), "--stop-file", str(stop), "--done-file", str(done),
+                      "--wait-subscribers", "1"], env=PATHS[path])
+    faultplane.wait_for([f"/mt_{path}_listener", f"/{name}"], 60)
+    wait_until(lambda: faultplane.graph.subscriptions(topic)
+               and faultplane.graph.publishers(topic), 30, f"discovery of {topic}")
+    wait_until(lambda: _fastpath_of(faultplane, f"/{name}"), 30, "the talker's path")
+    assert _fastpath_of(faultplane, f"/{name}") == path
+    with drop_messages(topic, 0.3, seed=11, burst=3.0) as drop, \
+            duplicate_messages(topic, 0.1, seed=12) as duplicate:
+        go.touch()
+        wait_until(lambda: len(received(out)) >= 2000, 60, f"2000 messages on {topic}")
+        stop.touch()
+        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
+                                       "the multi-threaded talker's report"))
+    assert report["errors"] == [], report
+    published = sum(report["published"].values())
+    identity = f"/{name}#0"
+    drops = BurstChoice(0.3, 3.0, 11, topic)
+    copies = SeededChoice(0.1, 12, topic, stream="duplicate")
+    kept = [n for n in range(1, published + 1) if not drops.chooses_published(identity, n)]
+    doubled = {n for n in kept if copies.chooses_published(identity, n)}
+    assert drop.counters.seen == published
+    assert drop.counters.dropped == published - len(kept)
+    assert duplicate.counters.seen == len(kept)
+    assert duplicate.counters.duplicated == len(doubled)
+    expected = len(kept) + len(doubled)
+    wait_until(lambda: len(received(out)) >= expected, 30,
+               f"{expected} messages on {topic} (have {len(received(out))}; published "
+               f"{published}, kept {len(kept)}, counters {drop.counters}, {duplicate.counters})")
+    got = Counter(received(out))
+    assert sum(got.values()) == expected and max(got.values()) <= 2
