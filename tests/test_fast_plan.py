@@ -23,9 +23,14 @@ from faultplane_agent.protocol import FaultSpec
 from faultplane_agent.registry import PublisherEntry
 from faultplane_agent.topic_chain import InstalledFault, PublisherPlan, TopicChain, is_plan_of
 
-pytestmark = pytest.mark.skipif(fast_plan.PATH != "c",
-                                reason=f"publisher plans run in Python here: "
-                                       f"{fast_plan.DESCRIPTION}")
+# Only a forced Python path or a CPython without the GIL skips: a missing build fails.
+pytestmark = pytest.mark.skipif(
+    fast_plan.PATH != "c" and not fast_plan.DESCRIPTION.startswith("python (faultplane_agent"),
+    reason=f"publisher plans run in Python here: {fast_plan.DESCRIPTION}")
+
+
+def test_the_extension_is_built() -> None:
+    assert fast_plan.PATH == "c", fast_plan.DESCRIPTION
 
 
 class _Publisher:
@@ -79,6 +84,14 @@ CASES: dict[str, Make] = {
                                   _fault("duplicate", "b", rate=0.5, seed=6, salt=0)],
     "drop then duplicate": lambda: [_fault("drop", "a", rate=0.3, seed=1, salt=0),
                                     _fault("duplicate", "b", rate=0.3, seed=1, salt=0)],
+    "reorder": lambda: [_fault("reorder", "a", rate=0.2, seed=3, salt=0, hold=2)],
+    "reorder everything": lambda: [_fault("reorder", "a", rate=1.0, seed=3, salt=0, hold=1)],
+    "two reorders": lambda: [_fault("reorder", "a", rate=0.2, seed=3, salt=0, hold=2),
+                             _fault("reorder", "b", rate=0.1, seed=4, salt=0, hold=1)],
+    "drop, duplicate, reorder": lambda: [
+        _fault("drop", "a", rate=0.3, seed=1, salt=0, burst=2.0),
+        _fault("duplicate", "b", rate=0.3, seed=1, salt=0),
+        _fault("reorder", "c", rate=0.2, seed=1, salt=0, hold=3)],
 }
 
 
@@ -93,7 +106,8 @@ def test_the_c_plan_publishes_and_counts_as_the_python_plan(case: str) -> None:
         results.append((type(plan).__name__, _run(plan, entry, 5000),
                         [dict(f.counters) for f in faults]))
     (c_type, c_out, c_counts), (py_type, py_out, py_counts) = results
-    assert (c_type, py_type) == ("Plan", "PublisherPlan")
+    assert (c_type, py_type) == ("Plan" if case != "two reorders" else "PublisherPlan",
+                                 "PublisherPlan")
     assert c_out == py_out, f"{case}: the C plan published other messages"
     assert c_counts == py_counts, f"{case}: the C plan counted otherwise"
 
@@ -155,6 +169,16 @@ def test_later_stages_run_in_python_behind_the_c_ones() -> None:
     corrupt_free = _chain(_fault("drop", "a", rate=0.5, seed=1, salt=0), dup)
     plan = corrupt_free.plan_for(entry)
     assert [s.kind for s, _, _ in plan.stages] == ["drop", "duplicate"] and plan.rest is None
+
+
+def test_a_delay_after_the_c_stages_runs_in_python() -> None:
+    """Delay holds on the chain's line (its stage holds): it, and what follows, is Python."""
+    chain = _chain(_fault("drop", "a", rate=0.5, seed=1, salt=0),
+                   _fault("reorder", "b", rate=0.5, seed=1, salt=0, hold=1),
+                   _fault("delay", "c", ms=10.0, jitter_ms=0.0))
+    plan = chain.plan_for(_entry())
+    assert [s.kind for s, _, _ in plan.stages] == ["drop", "reorder"]
+    assert plan.rest is not None
 
 
 def test_a_plan_without_later_stages_queues_behind_a_draining_line() -> None:

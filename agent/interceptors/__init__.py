@@ -44,7 +44,8 @@ if TYPE_CHECKING:
 
 # A stage's per-publisher decision as the C plan holds it (``Stage.fast_form``):
 # ("drop" | "duplicate", fault, base, threshold[, enter, stay]) or
-# ("limit_rate", fault, due times, stream, period, forgiven); see native/fastpath/.
+# ("limit_rate", fault, due times, stream, period, forgiven), ("reorder", fault, base,
+# threshold, reorderer); see native/fastpath/fastpath.c.
 FastForm = tuple[Any, ...]
 
 # What a stage returns for a message that goes no further.
@@ -168,9 +169,11 @@ class Stage(StageLifecycle, Protocol):
                    msg_type: Any) -> Any:
         """At a subscription (``key``: source timestamp, publication sequence number)."""
 
-    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
-        """What ``fault`` decides at ``entry``'s publishes, as the C plan's typed state
-        (``faultplane_agent.fast_plan``), or None: the stage runs in Python."""
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        """What ``faults`` (the stage's at ``entry``) decide at its publishes, one form
+        each, as the C plan's typed state (``faultplane_agent.fast_plan``), or None: the
+        stage runs in Python."""
 
 
 class BaseStage:
@@ -186,8 +189,22 @@ class BaseStage:
                 remaining: Sequence[InstalledFault]) -> int:
         return 0
 
-    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
         return None
+
+
+def fast_forms_of(kind: str, faults: Sequence[InstalledFault], identity: Any,
+                  ) -> list[FastForm] | None:
+    """``(kind, fault, *fault.state.fast_form(identity))`` for each of ``faults``, or None
+    if one of their states has no form (a schedule)."""
+    forms = []
+    for fault in faults:
+        state_form = fault.state.fast_form(identity)
+        if state_form is None:
+            return None
+        forms.append((kind, fault, *state_form))
+    return forms
 
 
 class BaseServiceStage(BaseStage):

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..seeded import SeededChoice, choice_for
-from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, fast_forms_of, register
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
@@ -42,9 +42,9 @@ class DropStage(BaseStage):
                 return CONSUMED
         return msg
 
-    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
-        draws = fault.state.fast_form(entry.identity)
-        return None if draws is None else ("drop", fault, *draws)
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        return fast_forms_of(self.kind, faults, entry.identity)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

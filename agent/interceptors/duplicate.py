@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..seeded import SeededChoice, choice_for
-from . import BaseStage, Defer, Deliver, FastForm, Several, register
+from . import BaseStage, Defer, Deliver, FastForm, Several, fast_forms_of, register
 from .corrupt import copy_message
 
 if TYPE_CHECKING:
@@ -54,9 +54,9 @@ class DuplicateStage(BaseStage):
                 copies = _copies(chain, f, chosen == 1, copies)
         return msg if copies == 1 else Several([(msg, None)] * copies)
 
-    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
-        draws = fault.state.fast_form(entry.identity)
-        return None if draws is None else ("duplicate", fault, *draws)
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        return fast_forms_of(self.kind, faults, entry.identity)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..atomic import STRAIGHT_LINE_ATOMIC
 from ..schedules import ScheduledValue
-from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, fast_forms_of, register
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
@@ -96,9 +96,9 @@ class LimitRateStage(BaseStage):
                 return CONSUMED
         return msg
 
-    def fast_form(self, fault: InstalledFault, entry: PublisherEntry) -> FastForm | None:
-        bucket = fault.state.fast_form(entry.identity)
-        return None if bucket is None else ("limit_rate", fault, *bucket)
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        return fast_forms_of(self.kind, faults, entry.identity)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

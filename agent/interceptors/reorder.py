@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..seeded import SeededChoice, choice_for
-from . import CONSUMED, BaseStage, Defer, Deliver, Several, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, Several, register
 from .corrupt import copy_message
 
 if TYPE_CHECKING:
@@ -159,6 +159,18 @@ class ReorderStage(BaseStage):
                                                            h.defer, h.msg_type))
         fault.counters["drained"] = len(held)
         return len(held)
+
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        """One fault: C passes the message it does not choose while nothing is held (the
+        quick case of ``on_publish``) and hands any other to this stage."""
+        if len(faults) != 1:
+            return None
+        state: Reorderer = faults[0].state
+        draws = state.choice.fast_form(entry.identity)
+        if draws is None or len(draws) != 2:  # a schedule, or not independent choices
+            return None
+        return [("reorder", faults[0], *draws, state)]
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,

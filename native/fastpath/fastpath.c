@@ -2,9 +2,11 @@
  *
  * A Plan is what a publisher's publish hook hands each message to (its interceptor,
  * faultplane_agent.fast_plan builds it): the leading drop (independent or burst),
- * limit_rate and duplicate faults of the publisher's plan, each decided and counted here
- * with typed state, then the message published (once, twice per duplicate that chose it,
- * or not at all) through the plan of the stages after them (Python), or the real publish.
+ * limit_rate, duplicate and reorder faults of the publisher's plan, each decided and
+ * counted here with typed state, then the message published (once, twice per duplicate
+ * that chose it, or not at all) through the plan of the stages after them (Python), or
+ * the real publish. A reorder decides here only the message it passes straight through
+ * (not chosen, nothing held): any other it hands to the Python plan from that fault on.
  *
  * The decisions are those of faultplane_agent.seeded and the stages, bit for bit: the
  * draws are fp_seeded.c's (the native shim's twin of seeded.py), the thresholds and
@@ -24,7 +26,7 @@
 
 #include "fp_seeded.h"
 
-enum op_kind { OP_DROP = 1, OP_LIMIT_RATE = 2, OP_DUPLICATE = 3 };
+enum op_kind { OP_DROP = 1, OP_LIMIT_RATE = 2, OP_DUPLICATE = 3, OP_REORDER = 4 };
 
 typedef struct {
   int kind;
@@ -44,6 +46,8 @@ typedef struct {
   PyObject * stream;     /* limit_rate: this publisher's key in dues */
   double period;
   double forgiven;       /* FORGIVEN_PERIODS * period, as the Python side computes it */
+  PyObject * holder;     /* reorder: the Reorderer (its ``held_count``) */
+  PyObject * tail;       /* on_publish of the Python plan from this fault on */
 } fp_op;
 
 typedef struct {
@@ -62,6 +66,7 @@ static PyObject * str_draining;
 static PyObject * str_seen;
 static PyObject * str_dropped;
 static PyObject * str_duplicated;
+static PyObject * str_held_count;
 
 /* counters[name] += by; -1 with an exception set on failure. */
 static int add_count(PyObject * counters, PyObject * name, long by)
@@ -181,10 +186,12 @@ static int rate_admits(fp_op * op, double now)
   return rc < 0 ? -1 : 1;
 }
 
-/* The copies of the message that leave the fast stages (0: consumed), -1 on error. */
-static long decide(Plan * self, uint64_t seq)
+/* The copies of the message that leave the fast stages (0: consumed), -1 on error.
+ * *handoff: the op whose Python tail takes the copies on from it (-1: none). */
+static long decide(Plan * self, uint64_t seq, Py_ssize_t * handoff)
 {
   long copies = 1;
+  *handoff = -1;
   double now = -1.0;
   for (Py_ssize_t i = 0; i < self->n_ops; ++i) {
     fp_op * op = &self->ops[i];
@@ -194,6 +201,30 @@ static long decide(Plan * self, uint64_t seq)
       case OP_DUPLICATE:
         chosen = op->burst ? burst_chooses(op, seq) :
           fp_chooses(op->base, seq, op->threshold, op->all_);
+        break;
+      case OP_REORDER:
+        /* Only the usual case here: not chosen, and nothing held behind which it would
+         * release messages; else the reorder stage runs in Python from this fault on. */
+        if (fp_chooses(op->base, seq, op->threshold, op->all_)) {
+          *handoff = i;
+          return copies;
+        }
+        {
+          PyObject * held = PyObject_GetAttr(op->holder, str_held_count);
+          if (held == NULL) {
+            return -1;
+          }
+          int holding = PyObject_IsTrue(held);
+          Py_DECREF(held);
+          if (holding < 0) {
+            return -1;
+          }
+          if (holding) {
+            *handoff = i;
+            return copies;
+          }
+        }
+        chosen = 0;
         break;
       case OP_LIMIT_RATE:
         if (now < 0.0) {
@@ -215,6 +246,12 @@ static long decide(Plan * self, uint64_t seq)
     }
     if (removed) {
       continue;  /* as count_choice's False: the fault no longer applies */
+    }
+    if (op->kind == OP_REORDER) {  /* passed straight through: seen, each copy */
+      if (add_count(op->counters, str_seen, copies) < 0) {
+        return -1;
+      }
+      continue;
     }
     if (op->kind == OP_DUPLICATE) {
       /* duplicate's _copies: every copy that reaches it is seen, each duplicated if chosen */
@@ -253,9 +290,20 @@ static PyObject * Plan_on_publish(Plan * self, PyObject * const * args, Py_ssize
   if (seq == (unsigned long long)-1 && PyErr_Occurred()) {
     return NULL;
   }
-  long copies = decide(self, (uint64_t)seq);
+  Py_ssize_t handoff;
+  long copies = decide(self, (uint64_t)seq, &handoff);
   if (copies < 0) {
     return NULL;
+  }
+  if (handoff >= 0) {
+    for (long i = 0; i < copies; ++i) {
+      PyObject * r = PyObject_Vectorcall(self->ops[handoff].tail, args, 4, NULL);
+      if (r == NULL) {
+        return NULL;
+      }
+      Py_DECREF(r);
+    }
+    Py_RETURN_NONE;
   }
   PyObject * publish = args[3];
   if (self->rest == Py_None) {
@@ -331,6 +379,8 @@ static void clear_ops(Plan * self)
     Py_CLEAR(self->ops[i].counters);
     Py_CLEAR(self->ops[i].dues);
     Py_CLEAR(self->ops[i].stream);
+    Py_CLEAR(self->ops[i].holder);
+    Py_CLEAR(self->ops[i].tail);
   }
   PyMem_Free(self->ops);
   self->ops = NULL;
@@ -339,17 +389,38 @@ static void clear_ops(Plan * self)
 
 /* One op from its form: ("drop" | "duplicate", fault, base, threshold), the same with
  * (..., enter, stay) for a burst choice, ("limit_rate", fault, dues, stream, period,
- * forgiven). */
-static int parse_op(PyObject * form, fp_op * op)
+ * forgiven), ("reorder", fault, base, threshold, reorderer); and tail, the on_publish of
+ * the Python plan from this fault on (what a reorder hands a message it holds or
+ * releases behind to). */
+static int parse_op(PyObject * form, PyObject * tail, fp_op * op)
 {
   if (!PyTuple_Check(form) || PyTuple_GET_SIZE(form) < 2) {
     PyErr_SetString(PyExc_TypeError, "faultplane fast plan: a form is a tuple (kind, fault, ...)");
     return -1;
   }
+  if (!PyCallable_Check(tail)) {
+    PyErr_SetString(PyExc_TypeError, "faultplane fast plan: a tail is callable");
+    return -1;
+  }
   PyObject * kind = PyTuple_GET_ITEM(form, 0);
   Py_ssize_t size = PyTuple_GET_SIZE(form);
   PyObject * fault = PyTuple_GET_ITEM(form, 1);
-  if (PyUnicode_Check(kind) && PyUnicode_CompareWithASCIIString(kind, "limit_rate") == 0) {
+  op->tail = Py_NewRef(tail);
+  if (PyUnicode_Check(kind) && PyUnicode_CompareWithASCIIString(kind, "reorder") == 0) {
+    int unused = 0;
+    if (size != 5) {
+      PyErr_SetString(PyExc_TypeError,
+                      "faultplane fast plan: (\"reorder\", fault, base, threshold, reorderer)");
+      return -1;
+    }
+    op->kind = OP_REORDER;
+    if (read_u64(PyTuple_GET_ITEM(form, 2), &op->base, &unused) < 0 ||
+        read_u64(PyTuple_GET_ITEM(form, 3), &op->threshold, &op->all_) < 0) {
+      return -1;
+    }
+    op->holder = Py_NewRef(PyTuple_GET_ITEM(form, 4));
+  } else if (PyUnicode_Check(kind) &&
+             PyUnicode_CompareWithASCIIString(kind, "limit_rate") == 0) {
     if (size != 6 || !PyDict_Check(PyTuple_GET_ITEM(form, 2))) {
       PyErr_SetString(PyExc_TypeError,
                       "faultplane fast plan: (\"limit_rate\", fault, dues, stream, period, forgiven)");
@@ -403,14 +474,26 @@ static int parse_op(PyObject * form, fp_op * op)
 
 static int Plan_init(Plan * self, PyObject * args, PyObject * kwds)
 {
-  static char * keywords[] = {"chain", "forms", "rest", "line", "behind", "stages", NULL};
-  PyObject * chain, * forms, * rest, * line, * behind, * stages;
-  if (!PyArg_ParseTupleAndKeywords(args, kwds, "OOOOOO", keywords, &chain, &forms, &rest,
-                                   &line, &behind, &stages)) {
+  static char * keywords[] = {"chain", "forms", "tails", "rest", "line", "behind", "stages",
+                              NULL};
+  PyObject * chain, * forms, * tails, * rest, * line, * behind, * stages;
+  if (!PyArg_ParseTupleAndKeywords(args, kwds, "OOOOOOO", keywords, &chain, &forms, &tails,
+                                   &rest, &line, &behind, &stages)) {
     return -1;
   }
   PyObject * seq = PySequence_Fast(forms, "faultplane fast plan: forms is a sequence");
   if (seq == NULL) {
+    return -1;
+  }
+  PyObject * tail_seq = PySequence_Fast(tails, "faultplane fast plan: tails is a sequence");
+  if (tail_seq == NULL) {
+    Py_DECREF(seq);
+    return -1;
+  }
+  if (PySequence_Fast_GET_SIZE(tail_seq) != PySequence_Fast_GET_SIZE(seq)) {
+    Py_DECREF(seq);
+    Py_DECREF(tail_seq);
+    PyErr_SetString(PyExc_ValueError, "faultplane fast plan: one tail per form");
     return -1;
   }
   clear_ops(self);
@@ -418,17 +501,21 @@ static int Plan_init(Plan * self, PyObject * args, PyObject * kwds)
   self->ops = PyMem_Calloc((size_t)(n > 0 ? n : 1), sizeof(fp_op));
   if (self->ops == NULL) {
     Py_DECREF(seq);
+    Py_DECREF(tail_seq);
     PyErr_NoMemory();
     return -1;
   }
   for (Py_ssize_t i = 0; i < n; ++i) {
     self->n_ops = i + 1;
-    if (parse_op(PySequence_Fast_GET_ITEM(seq, i), &self->ops[i]) < 0) {
+    if (parse_op(PySequence_Fast_GET_ITEM(seq, i), PySequence_Fast_GET_ITEM(tail_seq, i),
+                 &self->ops[i]) < 0) {
       Py_DECREF(seq);
+      Py_DECREF(tail_seq);
       return -1;
     }
   }
   Py_DECREF(seq);
+  Py_DECREF(tail_seq);
   if (rest != Py_None && !PyCallable_Check(rest)) {
     PyErr_SetString(PyExc_TypeError, "faultplane fast plan: rest is callable or None");
     return -1;
@@ -452,6 +539,8 @@ static int Plan_traverse(Plan * self, visitproc visit, void * arg)
     Py_VISIT(self->ops[i].counters);
     Py_VISIT(self->ops[i].dues);
     Py_VISIT(self->ops[i].stream);
+    Py_VISIT(self->ops[i].holder);
+    Py_VISIT(self->ops[i].tail);
   }
   Py_VISIT(self->chain);
   Py_VISIT(self->rest);
@@ -547,8 +636,9 @@ PyMODINIT_FUNC PyInit__fastpath(void)
   str_seen = PyUnicode_InternFromString("seen");
   str_dropped = PyUnicode_InternFromString("dropped");
   str_duplicated = PyUnicode_InternFromString("duplicated");
+  str_held_count = PyUnicode_InternFromString("held_count");
   if (str_removed == NULL || str_draining == NULL || str_seen == NULL || str_dropped == NULL ||
-      str_duplicated == NULL) {
+      str_duplicated == NULL || str_held_count == NULL) {
     return NULL;
   }
   if (PyType_Ready(&PlanType) < 0) {
