@@ -2,8 +2,9 @@
 
 In one process with an in-process agent (a Coordinator's), a std_msgs/String publisher
 without subscribers is faulted with each kind in turn. For each, the whole
-``PublisherPlan.on_publish`` (the publisher's view of the topic's chain, what its hook
-calls) is timed with a publish that does nothing (the chain's own cost, without rcl's),
+``on_publish`` of the publisher's plan (its view of the topic's chain, what its hook
+calls: in C where ``faultplane_agent.fast_plan`` made it so, ``FAULTPLANE_FASTPATH=0``
+for the Python one) is timed with a publish that does nothing (the chain's own cost, without rcl's),
 and so are its parts, each alone (``timeit``, best of 5 runs).
 Then a pyinstrument profile of a publish loop under each fault goes to
 ``bench/results/hot_path_<fault>.txt`` (the call tree, for docs/performance.md; skipped
@@ -109,13 +110,13 @@ def main() -> None:
                     fault = chain.faults[0]
                     seq = iter(range(10**9))
 
-                    plan = entry.interceptor  # the publisher's PublisherPlan: what the hook runs
+                    plan = entry.interceptor  # the publisher's plan (C or Python)
 
                     def whole(plan: Any = plan, seq: Any = seq) -> None:
                         plan.on_publish(entry, next(seq), msg, nothing)
 
                     pause = 0.01 if "delay" in label else 0.0
-                    rows.append([f"{label}: PublisherPlan.on_publish, no-op publish",
+                    rows.append([f"{label}: the plan's on_publish, no-op publish",
                                  best_us(whole, number, pause)])
                     rows.append([f"  {label}: hooked publish, real", best_us(
                         lambda: pub.publish(msg), number, pause)])
