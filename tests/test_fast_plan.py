@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import textwrap
 import threading
 import weakref
 from collections.abc import Callable
@@ -236,3 +237,29 @@ def test_the_python_path_is_forced_by_the_environment() -> None:
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, timeout=60, check=True).stdout
     assert out.startswith("python "), out
+
+
+def test_without_the_extension_publishers_get_the_python_plan() -> None:
+    """An install where the extension could not be built runs the same stages in Python."""
+    code = textwrap.dedent("""
+        import sys, weakref
+        sys.modules["faultplane_agent._fastpath"] = None  # its import now fails
+        from faultplane_agent import fast_plan
+        from faultplane_agent.interceptors import stage_for
+        from faultplane_agent.protocol import FaultSpec
+        from faultplane_agent.registry import PublisherEntry
+        from faultplane_agent.topic_chain import InstalledFault, PublisherPlan, TopicChain
+        spec = FaultSpec(fault_id="a", kind="drop", topic="/t",
+                         params={"rate": 0.5, "seed": 1, "salt": 0})
+        chain = TopicChain("/t", "publisher", events=lambda event: None)
+        chain.faults.append(InstalledFault(spec, state=stage_for("drop").build(spec, None)))
+        chain.rebuild()
+        entry = PublisherEntry(node="/n", topic="/t", type="std_msgs/msg/String", index=0,
+                               ref=weakref.ref(chain))
+        print(fast_plan.PATH, type(chain.plan_for(entry)) is PublisherPlan)
+        print(fast_plan.DESCRIPTION)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.splitlines()
+    assert out[0] == "python True", out
+    assert "_fastpath not built" in out[1], out
