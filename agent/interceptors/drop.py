@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..seeded import SeededChoice, choice_for
-from . import CONSUMED, BaseStage, Defer, Deliver, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, fast_forms_of, register
 
 if TYPE_CHECKING:
     from ..protocol import FaultSpec
@@ -41,6 +41,10 @@ class DropStage(BaseStage):
             if chain.count_choice(f, f.state.chooses_published(identity, seq), "dropped"):
                 return CONSUMED
         return msg
+
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        return fast_forms_of(self.kind, faults, entry.identity)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..seeded import SeededChoice, choice_for
-from . import BaseStage, Defer, Deliver, Several, register
+from . import BaseStage, Defer, Deliver, FastForm, Several, fast_forms_of, register
 from .corrupt import copy_message
 
 if TYPE_CHECKING:
@@ -53,6 +53,10 @@ class DuplicateStage(BaseStage):
             else:
                 copies = _copies(chain, f, chosen == 1, copies)
         return msg if copies == 1 else Several([(msg, None)] * copies)
+
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        return fast_forms_of(self.kind, faults, entry.identity)
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    key: tuple[int, int], msg: Any, deliver: Deliver, defer: Defer,

@@ -1,0 +1,109 @@
+"""A publisher's plan with its leading common stages in C (``faultplane_agent._fastpath``).
+
+A publisher's plan (``topic_chain.PublisherPlan``) runs its stages in Python. Where the
+extension is built and CPython has the GIL (``faultplane_agent.atomic``), the plan's
+leading stages that can say what they decide in typed state (``Stage.fast_forms``: drop,
+burst loss and duplicate at a constant rate, ``limit_rate`` at a constant ``hz``, a
+single reorder's message that passes straight through) are decided and counted in C
+instead, which then publishes what is left through the Python plan of the stages after
+them (or the real publish): the same choices (the same seeded draws,
+``native/src/fp_seeded.c``), counts and removal semantics, at a fraction of the calls.
+A message the C side does not decide to the end (one a reorder holds, or releases held
+ones behind) goes on through the Python plan from that fault. Anything else (a schedule,
+a holding stage in front, a stage without forms) stays on the Python plan.
+
+``PATH`` says which path this process uses ("c" or "python"); the agent's state reports
+it. ``FAULTPLANE_FASTPATH=0`` in the environment forces the Python path (the parity
+tests compare both).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+from .atomic import STRAIGHT_LINE_ATOMIC
+
+if TYPE_CHECKING:
+    from .interceptors import Stage
+    from .registry import PublisherEntry
+    from .topic_chain import InstalledFault, TopicChain
+
+ENV_FASTPATH = "FAULTPLANE_FASTPATH"
+
+# (stage, its faults that apply to the publisher, whether it passes held messages on).
+PlannedStages = tuple[tuple["Stage", tuple["InstalledFault", ...], bool], ...]
+MakePlan = Callable[["TopicChain", PlannedStages], Any]
+
+
+def _load() -> tuple[ModuleType | None, str]:
+    if os.environ.get(ENV_FASTPATH, "1") == "0":
+        return None, f"python ({ENV_FASTPATH}=0)"
+    if not STRAIGHT_LINE_ATOMIC:
+        return None, "python (no GIL: the C counts rely on it)"
+    try:
+        from . import _fastpath  # type: ignore[attr-defined]
+    except ImportError as error:
+        return None, f"python (faultplane_agent._fastpath not built: {error})"
+    return _fastpath, "c"
+
+
+_fastpath, DESCRIPTION = _load()
+PATH: str = "c" if _fastpath is not None else "python"
+"""The per-message path of this process's publisher plans: "c" or "python"
+(``DESCRIPTION`` says why)."""
+
+
+def plan(chain: TopicChain, entry: PublisherEntry, stages: PlannedStages,
+         make_plan: MakePlan) -> Any:
+    """``entry``'s interceptor for ``stages``: a C plan of their leading stages with a form
+    (and ``make_plan``'s for the rest), else ``make_plan(chain, stages)``."""
+    if _fastpath is None:
+        return make_plan(chain, stages)
+    forms: list[tuple[Any, ...]] = []
+    tails: list[Any] = []
+    taken = 0
+    for number, (stage, faults, onward) in enumerate(stages):
+        stage_forms = None if onward else stage.fast_forms(faults, entry)
+        if stage_forms is None:
+            break
+        forms.extend(stage_forms)
+        # What takes a message on from each fault, when C leaves it to Python there.
+        tails.extend(_Tail(chain, ((stage, faults[n:], onward), *stages[number + 1:]), make_plan)
+                     for n in range(len(faults)))
+        taken += 1
+    if not taken:
+        return make_plan(chain, stages)
+    rest = stages[taken:]
+    on_rest = make_plan(chain, rest).on_publish if rest else None
+    return _fastpath.Plan(chain, forms, tails, on_rest, chain.line, _behind_backlog(chain),
+                          stages[:taken])
+
+
+class _Tail:
+    """The Python plan of ``stages`` (from one fault of a stage on), made on first use."""
+
+    __slots__ = ("chain", "make_plan", "plan", "stages")
+
+    def __init__(self, chain: TopicChain, stages: PlannedStages, make_plan: MakePlan) -> None:
+        self.chain, self.stages, self.make_plan = chain, stages, make_plan
+        self.plan: Any = None
+
+    def __call__(self, entry: PublisherEntry, seq: int, msg: Any, publish: Any) -> None:
+        if self.plan is None:
+            self.plan = self.make_plan(self.chain, self.stages)
+        self.plan.on_publish(entry, seq, msg, publish)
+
+
+def _behind_backlog(chain: TopicChain) -> Callable[[PublisherEntry, int, Any, Any], None]:
+    """What a C plan without later stages publishes with while ``chain``'s line drains a
+    removed delay's backlog: the chain queues the message behind it."""
+    def behind(entry: PublisherEntry, seq: int, msg: Any, publish: Any) -> None:
+        chain.on_publish(entry, seq, msg, publish, ())
+    return behind
+
+
+# The C plan's type, when there is one (``topic_chain.is_plan_of`` checks by it).
+PLAN_TYPES: tuple[type, ...] = (_fastpath.Plan,) if _fastpath is not None else ()
