@@ -70,10 +70,18 @@ def test_limit_rate_at_a_subscriber_placement_limits_each_subscription(
         graph.settle(expected=1)
     outs = graph.settle()
     assert sum(len(o) for o in outs) == 2 * count - handle.counters.dropped
-    for got in outs:
+    for got, out in zip(outs, graph.outs, strict=True):
         stamps = stamps_s(got)
         rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-        assert 0.85 * hz <= rate <= 1.05 * hz, f"a subscription got {rate:.2f} Hz"
+        assert rate <= 1.05 * hz, f"a subscription got {rate:.2f} Hz"
+        # At least 85 % of hz while the subscription ran: the bucket decides as messages
+        # arrive, so a stall of the listener's process (S s) loses S * hz passes. Each gap
+        # between receives counts at most two periods: a stall costs one period at most,
+        # a limiter passing at half the rate still fails.
+        gaps = [min(b - a, 2 / hz) for a, b in itertools.pairwise(receive_times_s(out))]
+        running_rate = len(gaps) / sum(gaps)
+        assert running_rate >= 0.85 * hz, \
+            f"a subscription got {running_rate:.2f} Hz between its stalls"
 
 
 def test_limit_bandwidth_paces_bytes_queues_in_order_and_counts_overflow_exactly(
