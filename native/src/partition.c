@@ -11,8 +11,8 @@
  * lag by seconds). So the take also asks the relay's word: the nodes of every process on
  * rmw_faultplane on this host, by pid ("peer" lines, fp_partition_peer), and Fast DDS
  * writes the low 16 bits of its process id into bytes 4-5 of every GUID prefix. A GID
- * neither knows makes the take wait, a bounded time (RESOLVE_WAIT_MS); still unknown, its
- * messages pass, said once on stderr. One mutex over the tables; the graph is asked
+ * neither knows makes its takes wait, until RESOLVE_WAIT_MS after its first take; still
+ * unknown, its messages pass, said once on stderr. One mutex over the tables; the graph is asked
  * without it. */
 #include "fp_partition.h"
 
@@ -32,7 +32,7 @@
 
 #define FP_MAX_PARTITIONS 16
 #define GID_CACHE_SIZE 512
-#define RESOLVE_WAIT_MS 500
+#define RESOLVE_WAIT_MS 2000
 #define RESOLVE_POLL_MS 5
 /* A GID the graph did not list: asked again at most this often (its takes pass meanwhile). */
 #define UNKNOWN_RETRY_MS 100
@@ -58,6 +58,7 @@ struct gid_node {
   uint8_t gid[RMW_GID_STORAGE_SIZE];
   char node[FP_NAME_SIZE];   /* "" while the graph does not list the GID */
   int64_t retry_at_ms;       /* unknown GIDs: when to ask the graph again */
+  int64_t first_seen_ms;     /* when a take first asked about it */
 };
 
 /* A process on rmw_faultplane on this host and its nodes, as the relay told. */
@@ -231,6 +232,7 @@ static struct gid_node * cache_slot(const uint8_t * gid)
     memset(entry, 0, sizeof *entry);
     entry->used = 1;
     memcpy(entry->gid, gid, RMW_GID_STORAGE_SIZE);
+    entry->first_seen_ms = monotonic_ms();
   }
   return entry;
 }
@@ -378,11 +380,11 @@ static int peer_node(const uint8_t * gid, char * out, size_t size)
 }
 
 /* The node of publisher gid on topic into out (size bytes): 1, or 0 if the graph does not
- * list it (after waiting RESOLVE_WAIT_MS for a GID never asked about before). */
+ * list it (waiting for it until RESOLVE_WAIT_MS after the GID's first take). */
 static int publisher_node(const rmw_node_t * node, const char * topic, int query,
   const uint8_t * gid, char * out, size_t size)
 {
-  for (int waited = 0;; waited += RESOLVE_POLL_MS) {
+  for (;;) {
     pthread_mutex_lock(&lock);
     struct gid_node * entry = cached(gid);
     int known = entry != NULL && entry->node[0] != '\0';
@@ -407,8 +409,10 @@ static int publisher_node(const rmw_node_t * node, const char * topic, int query
       snprintf(out, size, "%s", entry->node);
     } else if ((known = peer_node(gid, out, size)) != 0) {
       /* the relay's word (the graph has not caught up yet) */
-    } else if (entry != NULL || waited >= RESOLVE_WAIT_MS) {
-      /* asked before, or waited long enough: pass, ask again later */
+    } else if (monotonic_ms() - cache_slot(gid)->first_seen_ms >= RESOLVE_WAIT_MS) {
+      /* unknown for RESOLVE_WAIT_MS since its first take: pass, ask again later. Every
+       * take of it waits until then, not only the first (a respawned node's messages
+       * would cross the cut while the relay's word is on its way). */
       cache_slot(gid)->retry_at_ms = monotonic_ms() + UNKNOWN_RETRY_MS;
       pthread_mutex_unlock(&lock);
       return 0;
