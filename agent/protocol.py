@@ -59,6 +59,11 @@ ENV_STARTUP_GATE = "FAULTPLANE_STARTUP_GATE_S"
 # The host name an agent reports (default socket.gethostname()): what ``faultplane host
 # --name`` gives the processes it starts, so that they and it name the same host.
 ENV_HOST_NAME = "FAULTPLANE_HOST_NAME"
+# The coordinator's local command socket (a Unix stream socket in its 0700 run
+# directory): an agent on the same host takes its commands there once it has joined.
+ENV_COMMAND_SOCKET = "FAULTPLANE_COMMAND_SOCKET"
+# "0": no local command socket (the coordinator opens none, an agent connects to none).
+ENV_LOCAL_COMMANDS = "FAULTPLANE_LOCAL_COMMANDS"
 
 # Commands older (or further in the future) than this are rejected as stale.
 MAX_COMMAND_AGE_S = 30.0
@@ -380,6 +385,55 @@ def verify_frame(secret: bytes, session_id: str, payload: bytes) -> tuple[dict[s
     if not isinstance(header, dict) or header.get("sid") != session_id:
         raise ProtocolError("frame for another session")
     return header, body[8 + size:]
+
+
+# --------------------------------------------------------------------------- local frames
+
+# The local command socket's framing: a 4-byte big-endian length, then one JSON object
+# (orjson). Nothing is signed there: the kernel authenticates the peer (SO_PEERCRED on
+# the coordinator's side, the socket's owner and directory mode on the agent's).
+LOCAL_FRAME_MAX = 64 * 1024 * 1024  # a command carrying a mutator can be large
+
+
+def encode_local_frame(message: dict[str, Any]) -> bytes:
+    """One frame of the local command socket."""
+    data = orjson.dumps(message)
+    return len(data).to_bytes(4, "big") + data
+
+
+class LocalFrameReader:
+    """Cuts a byte stream from the local command socket into its messages (a frame may
+    arrive in pieces; a partial one waits for the rest)."""
+
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+
+    def feed(self, data: bytes) -> list[dict[str, Any]]:
+        """The messages completed by ``data``; ProtocolError for a frame that is not one
+        (too large, not a JSON object): the stream cannot be trusted after it."""
+        self._buffer += data
+        messages = []
+        while len(self._buffer) >= 4:
+            size = int.from_bytes(self._buffer[:4], "big")
+            if size > LOCAL_FRAME_MAX:
+                raise ProtocolError(f"local frame of {size} bytes (at most {LOCAL_FRAME_MAX})")
+            if len(self._buffer) < 4 + size:
+                break
+            raw = bytes(self._buffer[4:4 + size])
+            del self._buffer[:4 + size]
+            try:
+                message = _loads(raw)
+            except ValueError as exc:
+                raise ProtocolError(f"malformed local frame: {exc}") from None
+            if not isinstance(message, dict):
+                raise ProtocolError("malformed local frame: not an object")
+            messages.append(message)
+        return messages
+
+    @property
+    def partial(self) -> bool:
+        """Whether a frame was begun and not finished."""
+        return bool(self._buffer)
 
 
 # --------------------------------------------------------------------------- kinds

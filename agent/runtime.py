@@ -18,6 +18,7 @@ from typing import Any
 from . import patches, protocol
 from .action_routing import ActionRouting
 from .fault_table import FaultTable
+from .local_commands import LocalCommandClient
 from .publish_hook import PublishHooks, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry, ServiceEntry
 from .service_chain import ServiceChain
@@ -71,15 +72,21 @@ class Agent(ActionRouting):
         }
         self.synced = threading.Event()
         self.gate = StartupGate(self.synced, time.monotonic() + startup_gate_s())
+        self.local_commands = local_command_client(session_id, self.agent_id,
+                                                   self.session.run_local_command)
 
     def start(self) -> None:
         patches.install(self)
         self.session.start()
+        if self.local_commands is not None:
+            self.local_commands.start()
         os.register_at_fork(after_in_child=self._after_fork_in_child)
 
     def stop(self) -> None:
         self.faults.clear()
         self.tap.stop()
+        if self.local_commands is not None:
+            self.local_commands.close()
         self.session.close()
         patches.uninstall()
 
@@ -88,6 +95,8 @@ class Agent(ActionRouting):
         # No locks here: threads that held them did not survive the fork.
         patches.forget_observer_in_forked_child()
         self.faults.forget_in_forked_child()
+        if self.local_commands is not None:
+            self.local_commands.forget_in_forked_child()
 
     # ------------------------------------------------------------------ rclpy observer
     def node_created(self, node: Any) -> None:
@@ -188,6 +197,8 @@ class Agent(ActionRouting):
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:
+            if self.local_commands is not None:
+                self.local_commands.coordinator_present(False)
             self.tap.clear()
             removed = self.faults.clear()
             if removed:
@@ -207,6 +218,8 @@ class Agent(ActionRouting):
             self.synced.set()
             self.faults.release_gate(self.gate)
             patches.open_startup_gate()
+            if self.local_commands is not None:  # joined: commands may come locally
+                self.local_commands.coordinator_present(True)
 
     def state(self) -> dict[str, Any]:
         snap = self.registry.snapshot()
@@ -279,6 +292,17 @@ def missing_dependencies() -> list[str]:
         if not found:
             missing.append(name)
     return missing
+
+
+def local_command_client(session_id: str, agent_id: str,
+                         handle: Callable[[protocol.Envelope], dict[str, Any] | None],
+                         ) -> LocalCommandClient | None:
+    """The client of the coordinator's local command socket, if the environment names
+    one and ``FAULTPLANE_LOCAL_COMMANDS`` is not ``0``."""
+    path = os.environ.get(protocol.ENV_COMMAND_SOCKET)
+    if not path or os.environ.get(protocol.ENV_LOCAL_COMMANDS, "1").strip() == "0":
+        return None
+    return LocalCommandClient(path, session_id, agent_id, handle)
 
 
 def startup_gate_s() -> float:

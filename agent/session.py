@@ -154,6 +154,25 @@ class AgentSession:
                 {"agent": self.agent_id, "ok": False, "error": f"rejected: {exc}"},
                 re=exc.msg_id)))
             return
+        query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
+                    protocol.sign(self._secret, self.session_id, protocol.MSG_ACK,
+                                  self._execute(env), re=env.id))
+
+    def run_local_command(self, env: protocol.Envelope) -> dict[str, Any] | None:
+        """A command from the coordinator's local socket (``local_commands.py``: the
+        kernel vouched for the sender, nothing is signed): the same handler as a Zenoh
+        command's, with its addressing and replay checks; the ack body, or None for a
+        replay (not answered, as over Zenoh)."""
+        if self.agent_id not in (env.to or ()):
+            log.warning("faultplane agent rejected a local command: not addressed to it")
+            return {"agent": self.agent_id, "pid": self.pid, "ok": False,
+                    "error": "rejected: not addressed to this agent"}
+        if not self._replay.check_and_remember(env.id, env.ts):
+            log.warning("faultplane agent rejected a local command: replayed %s", env.id)
+            return None
+        return self._execute(env)
+
+    def _execute(self, env: protocol.Envelope) -> dict[str, Any]:
         try:
             body = self._on_command(env)
             body.setdefault("ok", True)
@@ -161,9 +180,7 @@ class AgentSession:
             log.warning("faultplane agent could not execute %s: %s", env.kind, exc)
             body = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
         body.update(agent=self.agent_id, pid=self.pid)
-        query.reply(protocol.agent_command_key(self.session_id, self.agent_id),
-                    protocol.sign(self._secret, self.session_id, protocol.MSG_ACK, body,
-                                  re=env.id))
+        return body
 
     def _serve_state(self, query: Any) -> None:
         query.reply(protocol.agent_state_key(self.session_id, self.agent_id),

@@ -27,6 +27,7 @@ from faultplane_agent.zenoh_link import (
 )
 
 from .events import AgentJoined, AgentLost, EventBus, agent_event
+from .local_commands import LocalBatch, LocalCommands, routes
 
 log = logging.getLogger("faultplane.control")
 
@@ -127,11 +128,15 @@ class ControlPlane:
 
     def __init__(self, session_id: str, secret: bytes, listen: str, *, auth_file: str,
                  tls: dict[str, Any] | None = None, events: EventBus | None = None,
-                 router: str | None = None) -> None:
+                 router: str | None = None,
+                 local_commands: LocalCommands | None = None) -> None:
         """``auth_file``: the Zenoh user/password dictionary (``zenoh_link.auth_dictionary``);
         ``events``: where agent joins, losses and agent events go; ``router``: dial that
-        Zenoh router (``faultplane router``) instead of listening on ``listen``."""
+        Zenoh router (``faultplane router``) instead of listening on ``listen``;
+        ``local_commands``: the socket this host's agents take their commands on (started
+        and closed with the plane), or None for Zenoh only."""
         self.router = router
+        self.local_commands = local_commands
         self.session_id = session_id
         self.events = events if events is not None else EventBus()
         self.listen = listen
@@ -155,6 +160,13 @@ class ControlPlane:
         import zenoh
 
         sid = self.session_id
+        if self.local_commands is not None:
+            try:
+                self.local_commands.start()
+            except OSError as exc:  # e.g. a run directory whose path is too long for it
+                log.warning("faultplane coordinator: no local command socket at %s (%s): "
+                            "commands go over Zenoh", self.local_commands.path, exc)
+                self.local_commands = None
         if self.router is not None:  # agents meet us there: the router authenticates
             config = peer_config(connect=[self.router], tls=self._tls,
                                  auth=connect_auth(self._secret))
@@ -196,6 +208,8 @@ class ControlPlane:
         session, self._session = self._session, None
         declared, self._declared = self._declared, []
         self._workers.close(declared, session)
+        if self.local_commands is not None:
+            self.local_commands.close()
         with self._cond:
             self._cond.notify_all()
 
@@ -396,53 +410,105 @@ class ControlPlane:
         expected, also_to = set(expected) - paused, (also_to or set()) - paused
         pending = set(expected)
         first = bool(expected or also_to)
-        while first or (pending and deadline > time.monotonic()):
-            session = self._session
-            if session is None:
-                raise RuntimeError("the coordinator is closed")
-            remaining = deadline - time.monotonic()
-            recipients = pending | also_to if first else pending
-            # Each by its own key: after some answered, for a single one (the others would
-            # refuse it), and while one is paused (a wildcard would wait for its reply).
-            if paused or len(recipients) == 1 or (acks and not first):
-                targets = [(protocol.agent_command_key(self.session_id, a), {a})
-                           for a in sorted(recipients)]
-            else:
-                targets = [(selector, recipients)]
-            first = False
-            for key, recipients in targets:
-                msg_id = protocol.new_message_id()
-                sent[msg_id] = time.time()
-                payload = protocol.sign(self._secret, self.session_id, kind, body,
-                                        msg_id=msg_id, to=recipients)
-                replies = session.get(key, zenoh.handlers.FifoChannel(1024), payload=payload,
-                                      target=zenoh.QueryTarget.ALL,
-                                      consolidation=zenoh.ConsolidationMode.NONE,
-                                      timeout=max(0.05, min(remaining, 2.0)))
-                for reply in replies:
-                    sample = reply.ok if reply.ok is not None else reply.err
-                    if sample is None:
-                        continue
-                    try:
-                        env = protocol.verify(self._secret, self.session_id,
-                                              sample.payload.to_bytes(), max_age_s=None,
-                                              reply_to=sent)
-                    except protocol.ProtocolError as exc:
-                        log.warning("faultplane coordinator rejected an ack: %s", exc)
-                        continue
-                    agent = str(env.body.get("agent", ""))
-                    # Not expected: e.g. an agent that joined since, refusing a command
-                    # that does not name it (it gets the fault set when it joins).
-                    if agent in expected:
-                        acks[agent] = env.body
-                        self._note_ack(agent, env.body, sent.get(env.re or ""), env.ts)
-            pending = expected - set(acks) - self._lost_now(expected)
-            if pending:
-                # Do not spin: an agent that is still connecting gets a moment.
-                self._closed.wait(min(0.02, max(0.0, deadline - time.monotonic())))
+        local = self.local_commands.open_batch() if self.local_commands is not None else None
+        try:
+            while first or (pending and deadline > time.monotonic()):
+                session = self._session
+                if session is None:
+                    raise RuntimeError("the coordinator is closed")
+                remaining = deadline - time.monotonic()
+                recipients = pending | also_to if first else pending
+                over_zenoh = self._send_local(local, kind, body, recipients, sent)
+                # Each by its own key: after some answered, for a single one (the others
+                # would refuse it), while one is paused (a wildcard would wait for its
+                # reply), and beside local connections (a wildcard would reach them too).
+                if (paused or len(over_zenoh) == 1 or (acks and not first)
+                        or (local is not None and self._has_local_connections())):
+                    targets = [(protocol.agent_command_key(self.session_id, a), {a})
+                               for a in sorted(over_zenoh)]
+                else:
+                    targets = [(selector, over_zenoh)] if over_zenoh else []
+                first = False
+                for key, named in targets:
+                    msg_id = protocol.new_message_id()
+                    sent[msg_id] = time.time()
+                    payload = protocol.sign(self._secret, self.session_id, kind, body,
+                                            msg_id=msg_id, to=named)
+                    replies = session.get(key, zenoh.handlers.FifoChannel(1024),
+                                          payload=payload, target=zenoh.QueryTarget.ALL,
+                                          consolidation=zenoh.ConsolidationMode.NONE,
+                                          timeout=max(0.05, min(remaining, 2.0)))
+                    for reply in replies:
+                        self._take_zenoh_ack(reply, expected, acks, sent)
+                if local is not None:
+                    local.wait(max(0.0, min(deadline - time.monotonic(), 2.0)))
+                    self._take_local_acks(local, expected, acks, sent)
+                pending = expected - set(acks) - self._lost_now(expected)
+                if pending:
+                    # Do not spin: an agent that is still connecting gets a moment.
+                    self._closed.wait(min(0.02, max(0.0, deadline - time.monotonic())))
+        finally:
+            if local is not None:
+                local.close()
         lost = self._lost_now(expected)
         missing = expected - set(acks) - lost
         return CommandResult(acks=acks, missing=missing, lost=lost)
+
+    def _has_local_connections(self) -> bool:
+        return self.local_commands is not None and self.local_commands.has_connections()
+
+    def _send_local(self, local: LocalBatch | None, kind: str, body: dict[str, Any],
+                    recipients: set[str], sent: dict[str, float]) -> set[str]:
+        """Send the command to each of ``recipients`` with a live local connection (whose
+        peer is the pid the agent announced) and not already waiting for it there; the
+        rest, for Zenoh."""
+        if local is None:
+            return set(recipients)
+        waiting = local.waiting_for()
+        with self._cond:
+            announced = [(a, self._agents[a].pid) for a in sorted(recipients)
+                         if a in self._agents and a not in waiting]
+        connections = routes(self.local_commands, announced)
+        if connections:
+            msg_id = protocol.new_message_id()
+            sent[msg_id] = time.time()
+            local.send(connections, {"id": msg_id, "ts": sent[msg_id], "kind": kind,
+                                     "body": body, "to": sorted(recipients)})
+        return set(recipients) - set(connections) - waiting
+
+    def _take_zenoh_ack(self, reply: Any, expected: set[str], acks: dict[str, dict[str, Any]],
+                        sent: dict[str, float]) -> None:
+        sample = reply.ok if reply.ok is not None else reply.err
+        if sample is None:
+            return
+        try:
+            env = protocol.verify(self._secret, self.session_id, sample.payload.to_bytes(),
+                                  max_age_s=None, reply_to=sent)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane coordinator rejected an ack: %s", exc)
+            return
+        self._take_ack(str(env.body.get("agent", "")), env.body, env.re, env.ts,
+                       expected, acks, sent)
+
+    def _take_local_acks(self, local: LocalBatch, expected: set[str],
+                         acks: dict[str, dict[str, Any]], sent: dict[str, float]) -> None:
+        answered, broken = local.take()
+        for agent, message in answered:
+            body, re, ts = message.get("body"), message.get("re"), message.get("ts")
+            if isinstance(body, dict) and isinstance(re, str) and isinstance(ts, int | float):
+                self._take_ack(agent, body, re, float(ts), expected, acks, sent)
+        if broken:
+            log.info("faultplane coordinator: local connection of %s closed during a "
+                     "command: asking over Zenoh", ", ".join(sorted(broken)))
+
+    def _take_ack(self, agent: str, body: dict[str, Any], re: str | None, replied: float,
+                  expected: set[str], acks: dict[str, dict[str, Any]],
+                  sent: dict[str, float]) -> None:
+        # Not expected: e.g. an agent that joined since, refusing a command that does not
+        # name it (it gets the fault set when it joins).
+        if agent in expected and re in sent:
+            acks[agent] = body
+            self._note_ack(agent, body, sent.get(re or ""), replied)
 
     def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult:
         """:meth:`command` to every agent known now, waiting for each."""

@@ -39,6 +39,8 @@ from .graph import GraphView, poll_graph
 from .hosts import Hosts, RemoteChild
 from .interrupts import run_to_completion
 from .launcher import ChildProcess, Launcher
+from .local_commands import LocalCommands
+from .local_commands import enabled as local_commands_enabled
 from .native_relay import NativeRelay, relay_environment
 
 log = logging.getLogger("faultplane.coordinator")
@@ -345,9 +347,12 @@ class Coordinator:
             scheme = "tls" if self.tls else "tcp"
             listen = (self.router or self._requested_listen
                       or f"{scheme}/127.0.0.1:{_free_loopback_port()}")
+            local = (LocalCommands(self.run_dir, self.session_id)
+                     if local_commands_enabled() else None)
             control = ControlPlane(self.session_id, self._secret, listen,
                                    auth_file=str(self.auth_file), tls=self.tls,
-                                   events=self.events, router=self.router)
+                                   events=self.events, router=self.router,
+                                   local_commands=local)
             try:
                 control.start()
             except Exception as exc:
@@ -515,7 +520,8 @@ class Coordinator:
             raise TypeError(f"native must be a bool, got {type(native).__name__}")
         env = dict(os.environ if base is None else base)
         for key in (protocol.ENV_ENDPOINT, protocol.ENV_SESSION, protocol.ENV_SECRET,
-                    protocol.ENV_SECRET_FILE, protocol.ENV_TLS_CONFIG):
+                    protocol.ENV_SECRET_FILE, protocol.ENV_TLS_CONFIG,
+                    protocol.ENV_COMMAND_SOCKET):
             env.pop(key, None)
         env.update(self._ros_environment())
         # The ROS wheels re-exec Python with LD_LIBRARY_PATH and mark the child; a child
@@ -540,6 +546,8 @@ class Coordinator:
             env.update(runtime_environment(env))
             if self.tls_file is not None:
                 env[protocol.ENV_TLS_CONFIG] = str(self.tls_file)
+            if self.control.local_commands is not None:
+                env[protocol.ENV_COMMAND_SOCKET] = str(self.control.local_commands.path)
         elif path:
             env["PYTHONPATH"] = os.pathsep.join(path)
         else:

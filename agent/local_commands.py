@@ -1,0 +1,200 @@
+"""The agent's side of the coordinator's local command socket (same host only).
+
+Once the agent has joined over Zenoh (the coordinator's token seen, the fault set
+fetched), it connects to the socket the coordinator announced in
+``FAULTPLANE_COMMAND_SOCKET``, after checking that the socket and its directory are its
+own user's (the directory not open to others) and that the process listening is of its
+uid. Then one thread blocks on the socket and runs each command through the same handler
+the Zenoh queryable calls (:meth:`AgentSession.run_local_command`), answering on the same
+connection. Nothing is signed there: the kernel authenticated both ends.
+
+The connection is a faster path, not the link: the coordinator's liveliness token stays
+the fail-safe's trigger (a coordinator that dies closes both at once). A connection that
+ends while the coordinator is alive is made again; a forked child never uses its
+parent's (see :meth:`LocalCommandClient.forget_in_forked_child`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import socket
+import stat
+import struct
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from . import protocol
+
+log = logging.getLogger("faultplane.agent.local_commands")
+
+LocalHandler = Callable[[protocol.Envelope], "dict[str, Any] | None"]
+
+# Between attempts to connect while the coordinator is there.
+RETRY_S = 0.5
+_UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
+
+
+class LocalCommandError(OSError):
+    """The socket is not one this agent may trust (owner, mode, listener's uid)."""
+
+
+def check_socket(path: str, uid: int) -> None:
+    """Refuse a socket that another user could have put there or could read."""
+    directory = os.path.dirname(path) or "."
+    info = os.stat(directory)
+    if info.st_uid != uid or info.st_mode & 0o077:
+        raise LocalCommandError(f"{directory} is not a private directory of uid {uid} "
+                                f"(owner {info.st_uid}, mode {stat.filemode(info.st_mode)})")
+    info = os.lstat(path)
+    if not stat.S_ISSOCK(info.st_mode) or info.st_uid != uid:
+        raise LocalCommandError(f"{path} is not a socket of uid {uid}")
+
+
+class LocalCommandClient:
+    """One agent's connection to its coordinator's local command socket."""
+
+    def __init__(self, path: str, session_id: str, agent_id: str, handle: LocalHandler) -> None:
+        self.path = path
+        self.session_id = session_id
+        self.agent_id = agent_id
+        self._handle = handle
+        self._present = threading.Event()  # the coordinator's token is there
+        self._closed = threading.Event()
+        self._dormant = False
+        self._lock = threading.Lock()
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self.connections = 0  # how many times it connected (for tests)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="faultplane-agent-local",
+                                        daemon=True)
+        self._thread.start()
+
+    def coordinator_present(self, present: bool) -> None:
+        """The coordinator's token came (connect) or went (drop the connection)."""
+        if self._dormant:
+            return
+        if present:
+            self._present.set()
+            return
+        self._present.clear()
+        self._shut()
+
+    def close(self) -> None:
+        if self._dormant or self._closed.is_set():
+            return
+        self._closed.set()
+        self._present.set()
+        self._shut()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(2.0)
+
+    def forget_in_forked_child(self) -> None:
+        # The parent's connection is the parent's: the child closes its copy of the
+        # descriptor (the parent's stays open) and never reads from or writes to it.
+        # No locks here: threads that held them did not survive the fork.
+        self._dormant = True
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    # ------------------------------------------------------------------ the thread
+    def _run(self) -> None:
+        while not self._closed.is_set():
+            self._present.wait()
+            if self._closed.is_set():
+                return
+            try:
+                sock = self._connect()
+            except OSError as exc:
+                log.debug("agent %s: no local command socket (%s)", self.agent_id, exc)
+                self._closed.wait(RETRY_S)
+                continue
+            try:
+                self._serve(sock)
+            finally:
+                self._shut()
+            self._closed.wait(RETRY_S)  # then again, if the coordinator is still there
+
+    def _connect(self) -> socket.socket:
+        uid = os.getuid()
+        check_socket(self.path, uid)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.settimeout(5.0)
+            sock.connect(self.path)
+            _pid, peer_uid, _gid = _UCRED.unpack(sock.getsockopt(
+                socket.SOL_SOCKET, socket.SO_PEERCRED, _UCRED.size))
+            if peer_uid != uid:
+                raise LocalCommandError(f"the process listening on {self.path} is of "
+                                        f"uid {peer_uid}")
+            sock.sendall(protocol.encode_local_frame(
+                {"hello": 1, "sid": self.session_id, "agent": self.agent_id,
+                 "pid": os.getpid()}))
+            sock.settimeout(None)
+        except BaseException:
+            sock.close()
+            raise
+        with self._lock:
+            if self._closed.is_set() or not self._present.is_set():
+                sock.close()
+                raise LocalCommandError("the coordinator went while connecting")
+            self._sock = sock
+        self.connections += 1
+        log.debug("agent %s connected to the local command socket", self.agent_id)
+        return sock
+
+    def _serve(self, sock: socket.socket) -> None:
+        reader = protocol.LocalFrameReader()
+        while not self._closed.is_set() and not self._dormant:
+            try:
+                data = sock.recv(65536)
+            except OSError:
+                return
+            if not data:
+                if reader.partial:
+                    log.warning("agent %s: the local command socket closed within a frame",
+                                self.agent_id)
+                return
+            try:
+                messages = reader.feed(data)
+            except protocol.ProtocolError as exc:
+                log.warning("agent %s: local command socket: %s", self.agent_id, exc)
+                return
+            for message in messages:
+                ack = self._run_command(message)
+                if ack is None:
+                    continue
+                try:
+                    sock.sendall(protocol.encode_local_frame(ack))
+                except OSError:
+                    return
+
+    def _run_command(self, message: dict[str, Any]) -> dict[str, Any] | None:
+        msg_id, kind, body = message.get("id"), message.get("kind"), message.get("body")
+        ts, to = message.get("ts"), message.get("to")
+        if not (isinstance(msg_id, str) and isinstance(kind, str) and isinstance(body, dict)
+                and isinstance(ts, int | float) and isinstance(to, list)):
+            log.warning("agent %s: malformed local command", self.agent_id)
+            return None
+        env = protocol.Envelope(sid=self.session_id, id=msg_id, ts=float(ts), kind=kind,
+                                body=body, to=tuple(str(a) for a in to))
+        answer = self._handle(env)
+        if answer is None:
+            return None
+        return {"re": msg_id, "ts": time.time(), "body": answer}
+
+    def _shut(self) -> None:
+        with self._lock:
+            sock = self._sock
+            self._sock = None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()

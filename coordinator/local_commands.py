@@ -1,0 +1,376 @@
+"""The coordinator's local command socket: commands to the agents on this host.
+
+A Unix stream socket in the run directory (0700, the user's). An agent of this host
+connects once it has joined over Zenoh and says who it is (``hello``: session, agent id,
+pid); the kernel says who is really there (``SO_PEERCRED``). A connection from another
+uid is closed at once; one whose claimed pid is not the peer's is closed after its
+hello. The control plane routes a command to an agent here only while the agent's
+announced pid (its state over Zenoh) is the connection's peer pid, so a process of the
+same uid that connects naming another agent is never sent anything and changes nothing
+(docs/security.md). Frames are :func:`protocol.encode_local_frame`'s; nothing on this
+socket is signed.
+
+One thread serves the socket: accepts, hellos and acks. An ack goes to the
+:class:`LocalBatch` of the command it answers (``re``); a connection that closes wakes
+the batches still waiting for its agent, so the control plane retries those over Zenoh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import selectors
+import socket
+import struct
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from faultplane_agent import protocol
+
+log = logging.getLogger("faultplane.local_commands")
+
+SOCKET_NAME = "commands.sock"
+# A send that cannot complete in this time (an agent that stopped reading): the
+# connection is dropped and the command goes over Zenoh.
+SEND_TIMEOUT_S = 1.0
+# A connection must say hello within this time, and there are at most this many.
+HELLO_TIMEOUT_S = 5.0
+MAX_CONNECTIONS = 4096
+_UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
+
+
+def enabled(environ: dict[str, str] | os._Environ[str] | None = None) -> bool:
+    """Whether local commands are on (``FAULTPLANE_LOCAL_COMMANDS`` is not ``0``)."""
+    env = os.environ if environ is None else environ
+    return env.get(protocol.ENV_LOCAL_COMMANDS, "1").strip() != "0"
+
+
+def peer_credentials(sock: socket.socket) -> tuple[int, int]:
+    """The (pid, uid) of the process at the other end of a Unix socket (the kernel's)."""
+    pid, uid, _gid = _UCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                   _UCRED.size))
+    return pid, uid
+
+
+class LocalConnection:
+    """One accepted connection; ``agent_id`` and ``peer_pid`` once its hello was valid."""
+
+    def __init__(self, sock: socket.socket, peer_pid: int) -> None:
+        self.sock = sock
+        self.peer_pid = peer_pid
+        self.agent_id = ""
+        self.accepted_at = time.monotonic()
+        self.reader = protocol.LocalFrameReader()
+        self.send_lock = threading.Lock()
+        self.open = True
+
+
+class LocalBatch:
+    """The local part of one :meth:`ControlPlane.command` call: what was sent to whom,
+    and the acks and broken connections since."""
+
+    def __init__(self, owner: LocalCommands) -> None:
+        self._owner = owner
+        self._cond = owner.cond
+        # Sent, neither answered nor broken yet: agent id -> the connection it went on.
+        self.awaiting: dict[str, LocalConnection] = {}
+        self._acks: list[tuple[str, dict[str, Any]]] = []
+        self._broken: set[str] = set()
+        self._ids: set[str] = set()
+
+    def send(self, connections: dict[str, LocalConnection], message: dict[str, Any]) -> None:
+        """Send ``message`` (its ``id`` answered by the acks) on each connection; an agent
+        whose send fails is reported broken at once."""
+        frame = protocol.encode_local_frame(message)
+        with self._cond:
+            self._ids.add(str(message["id"]))
+            self._owner.batches[str(message["id"])] = self
+            self.awaiting.update(connections)
+        for connection in connections.values():
+            if not self._owner.send_frame(connection, frame):
+                with self._cond:
+                    self.note_broken(connection)
+
+    def waiting_for(self) -> set[str]:
+        """The agents sent to that have neither answered nor broken."""
+        with self._cond:
+            return set(self.awaiting)
+
+    def note_ack(self, connection: LocalConnection, message: dict[str, Any]) -> None:
+        # Under the owner's condition.
+        if self.awaiting.get(connection.agent_id) is connection:
+            del self.awaiting[connection.agent_id]
+            self._acks.append((connection.agent_id, message))
+            if not self.awaiting:
+                self._cond.notify_all()
+
+    def note_broken(self, connection: LocalConnection) -> None:
+        # Under the owner's condition.
+        if self.awaiting.get(connection.agent_id) is connection:
+            del self.awaiting[connection.agent_id]
+            self._broken.add(connection.agent_id)
+            self._cond.notify_all()
+
+    def wait(self, timeout: float) -> None:
+        """Until every agent sent to answered, or one's connection broke, or the timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self.awaiting and not self._broken:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return
+                self._cond.wait(remaining)
+
+    def take(self) -> tuple[list[tuple[str, dict[str, Any]]], set[str]]:
+        """The acks and broken agents since the last take."""
+        with self._cond:
+            acks, self._acks = self._acks, []
+            broken, self._broken = self._broken, set()
+            return acks, broken
+
+    def close(self) -> None:
+        with self._cond:
+            for msg_id in self._ids:
+                self._owner.batches.pop(msg_id, None)
+
+
+class LocalCommands:
+    """The listener and its connections, by agent id."""
+
+    def __init__(self, directory: Path, session_id: str) -> None:
+        self.path = directory / SOCKET_NAME
+        self.session_id = session_id
+        self.cond = threading.Condition()
+        self.batches: dict[str, LocalBatch] = {}  # command id -> the batch waiting for it
+        self._connections: dict[str, list[LocalConnection]] = {}  # agent id -> said hello
+        self._strangers: list[LocalConnection] = []  # no hello yet
+        self._sent: dict[str, int] = {}  # agent id -> commands sent locally
+        self._listener: socket.socket | None = None
+        self._selector = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._thread: threading.Thread | None = None
+        self._closed = threading.Event()
+        self._uid = os.getuid()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        listener.bind(str(self.path))
+        os.chmod(self.path, 0o600)
+        listener.listen(256)
+        listener.setblocking(False)
+        self._listener = listener
+        self._selector.register(listener, selectors.EVENT_READ, None)
+        self._selector.register(self._wake_r, selectors.EVENT_READ, None)
+        self._thread = threading.Thread(target=self._serve, name="faultplane-local-commands",
+                                        daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._wake_w.send(b"x")
+        if self._thread is not None:
+            self._thread.join(2.0)
+        with self.cond:
+            connections = [c for cs in self._connections.values() for c in cs]
+            connections += self._strangers
+            self._connections.clear()
+            self._strangers.clear()
+        for connection in connections:
+            self._drop(connection)
+            self._shut(connection)
+        if self._listener is not None:
+            self._listener.close()
+        self._wake_r.close()
+        self._wake_w.close()
+        self._selector.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+    # ------------------------------------------------------------------ routing
+    def route(self, agent_id: str, announced_pid: int) -> LocalConnection | None:
+        """The open connection of ``agent_id`` whose peer is its announced pid, if any."""
+        if announced_pid <= 0:
+            return None
+        with self.cond:
+            for connection in self._connections.get(agent_id, ()):
+                if connection.open and connection.peer_pid == announced_pid:
+                    return connection
+        return None
+
+    def has_connections(self) -> bool:
+        with self.cond:
+            return bool(self._connections)
+
+    def open_batch(self) -> LocalBatch:
+        return LocalBatch(self)
+
+    def commands_sent(self, agent_id: str) -> int:
+        """How many commands went to ``agent_id`` over this socket (for tests and benches)."""
+        with self.cond:
+            return self._sent.get(agent_id, 0)
+
+    def connected_agents(self) -> set[str]:
+        """The agents with an open connection (routed only if the pid matches)."""
+        with self.cond:
+            return {a for a, cs in self._connections.items() if any(c.open for c in cs)}
+
+    def send_frame(self, connection: LocalConnection, frame: bytes) -> bool:
+        """Write one frame; False (and the connection dropped) if it could not be."""
+        try:
+            with connection.send_lock:
+                connection.sock.sendall(frame)
+        except OSError as exc:
+            log.warning("faultplane coordinator: local command to %s failed (%s): over "
+                        "Zenoh instead", connection.agent_id, exc)
+            self._drop(connection)
+            return False
+        with self.cond:
+            self._sent[connection.agent_id] = self._sent.get(connection.agent_id, 0) + 1
+        return True
+
+    # ------------------------------------------------------------------ the thread
+    def _serve(self) -> None:
+        while not self._closed.is_set():
+            try:
+                ready = self._selector.select(timeout=1.0)
+            except (OSError, ValueError):
+                return
+            for key, _ in ready:
+                if key.fileobj is self._listener:
+                    self._accept()
+                elif key.fileobj is self._wake_r:
+                    return
+                else:
+                    self._receive(key.data)
+            self._expire_silent()
+
+    def _accept(self) -> None:
+        assert self._listener is not None
+        try:
+            sock, _ = self._listener.accept()
+        except OSError:
+            return
+        try:
+            pid, uid = peer_credentials(sock)
+        except OSError:
+            sock.close()
+            return
+        with self.cond:
+            count = len(self._strangers) + sum(len(c) for c in self._connections.values())
+        if uid != self._uid or count >= MAX_CONNECTIONS:
+            log.warning("faultplane coordinator refused a local connection from pid %d "
+                        "(uid %d%s)", pid, uid, "" if uid != self._uid else ", too many")
+            sock.close()
+            return
+        sock.settimeout(SEND_TIMEOUT_S)
+        connection = LocalConnection(sock, pid)
+        with self.cond:
+            self._strangers.append(connection)
+        self._selector.register(sock, selectors.EVENT_READ, connection)
+
+    def _receive(self, connection: LocalConnection) -> None:
+        try:
+            data = connection.sock.recv(65536)
+        except (TimeoutError, BlockingIOError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._drop(connection)
+            self._shut(connection)
+            return
+        try:
+            messages = connection.reader.feed(data)
+        except protocol.ProtocolError as exc:
+            log.warning("faultplane coordinator: local connection of pid %d: %s",
+                        connection.peer_pid, exc)
+            messages = []
+        else:
+            if all(self._take(connection, m) for m in messages):
+                return
+        self._drop(connection)
+        self._shut(connection)
+
+    def _take(self, connection: LocalConnection, message: dict[str, Any]) -> bool:
+        """One message of a connection; False if the connection must end."""
+        if not connection.agent_id:
+            return self._hello(connection, message)
+        self._ack(connection, message)
+        return True
+
+    def _hello(self, connection: LocalConnection, message: dict[str, Any]) -> bool:
+        agent_id = message.get("agent")
+        if (message.get("hello") != 1 or message.get("sid") != self.session_id
+                or not isinstance(agent_id, str) or not agent_id
+                or message.get("pid") != connection.peer_pid):
+            log.warning("faultplane coordinator refused a local connection from pid %d: "
+                        "its hello does not match it", connection.peer_pid)
+            return False
+        connection.agent_id = agent_id
+        with self.cond:
+            if connection in self._strangers:
+                self._strangers.remove(connection)
+            self._connections.setdefault(agent_id, []).append(connection)
+        log.debug("agent %s (pid %d) connected locally", agent_id, connection.peer_pid)
+        return True
+
+    def _ack(self, connection: LocalConnection, message: dict[str, Any]) -> None:
+        with self.cond:
+            batch = self.batches.get(str(message.get("re", "")))
+            if batch is not None:
+                batch.note_ack(connection, message)
+
+    def _expire_silent(self) -> None:
+        # A connection that never says hello is not kept.
+        now = time.monotonic()
+        with self.cond:
+            silent = [c for c in self._strangers if now - c.accepted_at > HELLO_TIMEOUT_S]
+        for connection in silent:
+            self._drop(connection)
+            self._shut(connection)
+
+    def _drop(self, connection: LocalConnection) -> None:
+        """Route nothing more to ``connection`` and wake the batches waiting on it; its
+        socket is shut (the serving thread then closes it)."""
+        with self.cond:
+            if not connection.open:
+                return
+            connection.open = False
+            if connection in self._strangers:
+                self._strangers.remove(connection)
+            listed = self._connections.get(connection.agent_id, [])
+            if connection in listed:
+                listed.remove(connection)
+                if not listed:
+                    del self._connections[connection.agent_id]
+            for batch in set(self.batches.values()):
+                batch.note_broken(connection)
+        with contextlib.suppress(OSError):
+            connection.sock.shutdown(socket.SHUT_RDWR)
+
+    def _shut(self, connection: LocalConnection) -> None:
+        # Only from the serving thread (or after it ended): it owns the selector.
+        with contextlib.suppress(KeyError, ValueError, OSError):
+            self._selector.unregister(connection.sock)
+        with contextlib.suppress(OSError):
+            connection.sock.close()
+
+
+def routes(local: LocalCommands | None, announced: Iterable[tuple[str, int]]
+           ) -> dict[str, LocalConnection]:
+    """The agents of ``announced`` (agent id, announced pid) reachable locally now."""
+    if local is None:
+        return {}
+    found = {}
+    for agent_id, pid in announced:
+        connection = local.route(agent_id, pid)
+        if connection is not None:
+            found[agent_id] = connection
+    return found
