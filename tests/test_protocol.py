@@ -136,3 +136,25 @@ def test_host_names_are_key_chunks() -> None:
     for bad in ("", "a/b", "robot*", "two words", 3):
         with pytest.raises(ValueError, match="invalid host name"):
             protocol.check_host_name(bad)
+
+
+def test_local_frames_are_cut_from_a_stream_in_any_pieces() -> None:
+    frames = [protocol.encode_local_frame({"n": i, "body": {"x": "y" * i}}) for i in range(5)]
+    stream = b"".join(frames)
+    reader = protocol.LocalFrameReader()
+    got = []
+    for i in range(0, len(stream), 3):  # three bytes at a time: every frame in pieces
+        got += reader.feed(stream[i:i + 3])
+    assert [m["n"] for m in got] == list(range(5))
+    assert not reader.partial
+    assert reader.feed(frames[0][:5]) == [] and reader.partial
+
+
+@pytest.mark.parametrize("raw, reason", [
+    ((protocol.LOCAL_FRAME_MAX + 1).to_bytes(4, "big"), "local frame of"),
+    (b"\x00\x00\x00\x03}}}", "malformed local frame"),
+    (b"\x00\x00\x00\x02[]", "not an object"),
+])
+def test_bad_local_frames_are_refused(raw: bytes, reason: str) -> None:
+    with pytest.raises(protocol.ProtocolError, match=reason):
+        protocol.LocalFrameReader().feed(raw)

@@ -1,0 +1,90 @@
+"""The local command socket's routing and batches, in one process (no agents): a client
+socket of this test stands for an agent whose announced pid is this process's."""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from faultplane.local_commands import LocalCommands
+from faultplane_agent import protocol
+from tests.helpers import wait_until
+
+
+@pytest.fixture
+def local(tmp_path: Path) -> Iterator[LocalCommands]:
+    directory = tmp_path / "run"
+    directory.mkdir(mode=0o700)
+    commands = LocalCommands(directory, "sid")
+    commands.start()
+    try:
+        yield commands
+    finally:
+        commands.close()
+
+
+def connect(local: LocalCommands, agent: str, pid: int | None = None) -> socket.socket:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.connect(str(local.path))
+    sock.sendall(protocol.encode_local_frame(
+        {"hello": 1, "sid": "sid", "agent": agent, "pid": os.getpid() if pid is None else pid}))
+    return sock
+
+
+def read_message(sock: socket.socket) -> dict[str, object]:
+    reader = protocol.LocalFrameReader()
+    sock.settimeout(5.0)
+    while True:
+        got = reader.feed(sock.recv(65536))
+        if got:
+            return got[0]
+
+
+def test_a_command_and_its_ack_go_through_a_batch(local: LocalCommands) -> None:
+    assert os.stat(local.path).st_mode & 0o777 == 0o600
+    agent = connect(local, "a1")
+    wait_until(lambda: local.route("a1", os.getpid()), 5, "the connection routed")
+    assert local.route("a1", os.getpid() + 1) is None  # another announced pid: not routed
+    batch = local.open_batch()
+    connection = local.route("a1", os.getpid())
+    assert connection is not None
+    batch.send({"a1": connection}, {"id": "m1", "ts": 1.0, "kind": "install", "body": {},
+                                    "to": ["a1"]})
+    command = read_message(agent)
+    assert command["id"] == "m1" and command["to"] == ["a1"]
+    agent.sendall(protocol.encode_local_frame({"re": "other", "ts": 2.0, "body": {}}))
+    agent.sendall(protocol.encode_local_frame({"re": "m1", "ts": 2.0, "body": {"ok": True}}))
+    batch.wait(5.0)
+    acks, broken = batch.take()
+    assert acks == [("a1", {"re": "m1", "ts": 2.0, "body": {"ok": True}})] and not broken
+    assert local.commands_sent("a1") == 1
+    batch.close()
+    agent.close()
+
+
+def test_a_closed_connection_wakes_its_batch_as_broken(local: LocalCommands) -> None:
+    agent = connect(local, "a2")
+    wait_until(lambda: local.route("a2", os.getpid()), 5, "the connection routed")
+    connection = local.route("a2", os.getpid())
+    assert connection is not None
+    batch = local.open_batch()
+    batch.send({"a2": connection}, {"id": "m2", "ts": 1.0, "kind": "remove", "body": {},
+                                    "to": ["a2"]})
+    read_message(agent)
+    agent.sendall(b"\x00\x00\x00\x10{\"re\"")  # half an ack, then gone
+    agent.close()
+    batch.wait(5.0)
+    assert batch.take() == ([], {"a2"})
+    assert local.route("a2", os.getpid()) is None
+    batch.close()
+
+
+def test_a_hello_that_lies_about_its_pid_is_closed(local: LocalCommands) -> None:
+    liar = connect(local, "a3", pid=1)
+    liar.settimeout(5.0)
+    assert liar.recv(1) == b""
+    assert "a3" not in local.connected_agents()
