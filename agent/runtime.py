@@ -298,10 +298,13 @@ def local_command_client(session_id: str, agent_id: str,
                          handle: Callable[[protocol.Envelope], dict[str, Any] | None],
                          ) -> LocalCommandClient | None:
     """The client of the coordinator's local command socket, if the environment names
-    one and ``FAULTPLANE_LOCAL_COMMANDS`` is not ``0``."""
+    one, ``FAULTPLANE_LOCAL_COMMANDS`` is not ``0`` and the process is of this host (its
+    ``FAULTPLANE_HOST_NAME``, if set, is this host's name)."""
     path = os.environ.get(protocol.ENV_COMMAND_SOCKET)
     if not path or os.environ.get(protocol.ENV_LOCAL_COMMANDS, "1").strip() == "0":
         return None
+    if os.environ.get(protocol.ENV_HOST_NAME, socket.gethostname()) != socket.gethostname():
+        return None  # started by a host agent as another host's process: Zenoh only
     return LocalCommandClient(path, session_id, agent_id, handle)
 
 

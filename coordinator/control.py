@@ -11,6 +11,7 @@ fault set to agents that (re)connect.
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -154,6 +155,7 @@ class ControlPlane:
         self._status: Callable[[], dict[str, Any]] = lambda: {}
         self._replay = protocol.ReplayGuard()
         self._paused: set[str] = set()  # agents whose process pause_node stopped
+        self._host_name = socket.gethostname()  # agents of another host: never local
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -467,7 +469,8 @@ class ControlPlane:
         waiting = local.waiting_for()
         with self._cond:
             announced = [(a, self._agents[a].pid) for a in sorted(recipients)
-                         if a in self._agents and a not in waiting]
+                         if a in self._agents and a not in waiting
+                         and self._agents[a].host == self._host_name]
         connections = routes(self.local_commands, announced)
         if connections:
             msg_id = protocol.new_message_id()
