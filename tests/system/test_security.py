@@ -257,7 +257,15 @@ def _assert_flowing(s: Stream, prefix: str, t_ns: int, count: int = 20) -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{prefix}: gaps in {seqs}"
 
 
-def test_two_concurrent_runs_cannot_drive_each_other(tmp_path: Path) -> None:
+@pytest.fixture
+def commands_over_zenoh(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every command signed on Zenoh (no local command socket, for the coordinators and
+    agents started from now on): what the tests that capture commands on the wire need."""
+    monkeypatch.setenv(protocol.ENV_LOCAL_COMMANDS, "0")
+
+
+def test_two_concurrent_runs_cannot_drive_each_other(commands_over_zenoh: None,
+                                                     tmp_path: Path) -> None:
     """Run two's real commands, and commands for run one signed with run two's secret."""
     import zenoh
 
@@ -603,7 +611,7 @@ def _get(session: Any, key: str, payload: bytes | None = None) -> list[tuple[boo
 
 
 def test_a_captured_install_replayed_into_an_agent_that_joined_later_is_refused(
-        faultplane: Coordinator, tmp_path: Path) -> None:
+        commands_over_zenoh: None, faultplane: Coordinator, tmp_path: Path) -> None:
     """Second layer: a party with transport access captures an install and replays it.
 
     Every command names its recipients: the agents that got it refuse the replay as
@@ -665,14 +673,18 @@ def test_a_captured_install_replayed_into_an_agent_that_joined_later_is_refused(
     assert "rejected a command: not addressed to this agent" in late.log_tail(50)
 
 
+@pytest.mark.parametrize("local_commands", ["0", "1"], ids=["zenoh", "local"])
 def test_an_agent_joining_as_a_block_opens_gets_the_fault_its_install_did_not_name(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, local_commands: str) -> None:
     """The race the recipients list opens, closed: the install names only known agents.
 
     The joining agent's token is held back at the coordinator while its fault-set request
-    is in and a block enters: the install does not name it (it refuses it), and the fault
-    set it gets, read only once its token is in, has the fault.
+    is in and a block enters: the install does not name it (over Zenoh's wildcard it
+    reaches it and it refuses it; with the known agents on the local command socket, it
+    goes to each by itself and never reaches it), and the fault set it gets, read only
+    once its token is in, has the fault.
     """
+    monkeypatch.setenv(protocol.ENV_LOCAL_COMMANDS, local_commands)
     from faultplane.control import ControlPlane
 
     hold_tokens, release = threading.Event(), threading.Event()
@@ -697,6 +709,11 @@ def test_an_agent_joining_as_a_block_opens_gets_the_fault_its_install_did_not_na
     with Coordinator(in_process_agent=False) as coord:
         s = Stream(coord, tmp_path, "joining")
         start_streams(coord, s)
+        local = coord.control.local_commands
+        if local is not None:  # the known agents take the install locally
+            known = coord.control.agent_ids()
+            wait_until(lambda: known <= local.connected_agents(), 30,
+                       "the known agents on the local command socket")
         hold_tokens.set()
         # A listener: a new publisher would make the placement watch move the fault (a
         # new install, naming every agent known by then), which would hide the race.
@@ -713,7 +730,8 @@ def test_an_agent_joining_as_a_block_opens_gets_the_fault_its_install_did_not_na
                 assert late_agent not in {a["agent"] for a in handle.agents}
                 assert coord.installed_faults()[late_agent] == [handle.fault_id]
                 assert (handle.placement, handle._block.spec.generation) == ("publisher", 0)
-            assert "rejected a command: not addressed to this agent" in late.log_tail(50)
+            refused = "rejected a command: not addressed to this agent" in late.log_tail(50)
+            assert refused == (local_commands == "0"), late.log_tail(50)
         finally:
             release.set()
         assert_nothing_installed(coord)
