@@ -54,13 +54,20 @@ def stream_agents(coord: Coordinator, stream: Stream) -> set[str]:
     return {agent_of(coord, p.pid) for p in [stream.talker, *stream.listeners]}
 
 
+def connected_stream(coord: Coordinator, tmp_path: Path, name: str
+                     ) -> tuple[Stream, set[str], str]:
+    """A stream whose agents are all on the local socket: it, its agents, the talker's."""
+    s = Stream(coord, tmp_path, name)
+    start_streams(coord, s)
+    agents = stream_agents(coord, s)
+    wait_connected(coord, agents)
+    return s, agents, agent_of(coord, s.talker.pid)
+
+
 def test_same_host_agents_take_the_barrier_commands_over_the_local_socket(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    s = Stream(faultplane, tmp_path, "loc")
-    start_streams(faultplane, s)
-    agents = stream_agents(faultplane, s)
+    s, agents, _ = connected_stream(faultplane, tmp_path, "loc")
     assert faultplane.env()[protocol.ENV_COMMAND_SOCKET] == str(local_of(faultplane).path)
-    wait_connected(faultplane, agents)
     counts = [sent_counts(faultplane, agents)]
     with drop_messages(s.topic, 1.0, seed=3) as fault:
         counts.append(sent_counts(faultplane, agents))  # the install
@@ -109,11 +116,7 @@ def _closed_by_peer(sock: socket.socket, timeout: float) -> bool:
 
 def test_a_stranger_on_the_local_socket_is_refused_and_changes_nothing(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    s = Stream(faultplane, tmp_path, "strl")
-    start_streams(faultplane, s)
-    agents = stream_agents(faultplane, s)
-    talker = agent_of(faultplane, s.talker.pid)
-    wait_connected(faultplane, agents)
+    s, agents, talker = connected_stream(faultplane, tmp_path, "strl")
     path, sid = str(local_of(faultplane).path), faultplane.session_id
 
     # Same uid, another pid: a hello naming the talker's agent with the talker's pid is
@@ -185,11 +188,7 @@ def test_another_uid_cannot_reach_the_local_socket(faultplane: Coordinator) -> N
 
 def test_a_connection_that_breaks_mid_barrier_is_retried_over_zenoh(
         faultplane: Coordinator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    s = Stream(faultplane, tmp_path, "brk")
-    start_streams(faultplane, s)
-    agents = stream_agents(faultplane, s)
-    talker = agent_of(faultplane, s.talker.pid)
-    wait_connected(faultplane, agents)
+    s, agents, talker = connected_stream(faultplane, tmp_path, "brk")
     local = local_of(faultplane)
     send_frame = local.send_frame
     broken: list[str] = []
@@ -220,11 +219,7 @@ def test_a_connection_that_breaks_mid_barrier_is_retried_over_zenoh(
 
 def test_an_agent_killed_mid_command_is_reported_lost(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    s = Stream(faultplane, tmp_path, "kil")
-    start_streams(faultplane, s)
-    agents = stream_agents(faultplane, s)
-    talker = agent_of(faultplane, s.talker.pid)
-    wait_connected(faultplane, agents)
+    s, _, talker = connected_stream(faultplane, tmp_path, "kil")
     local = local_of(faultplane)
     with drop_messages(s.topic, 1.0, seed=3):
         # Stopped (not by pause_node: the coordinator does not know), then killed while
