@@ -195,11 +195,12 @@ class LocalCommands:
 
     # ------------------------------------------------------------------ routing
     def route(self, agent_id: str, announced_pid: int) -> LocalConnection | None:
-        """The open connection of ``agent_id`` whose peer is its announced pid, if any."""
+        """The open connection of ``agent_id`` whose peer is its announced pid, if any
+        (the newest: an agent that connected again speaks on its latest one)."""
         if announced_pid <= 0:
             return None
         with self.cond:
-            for connection in self._connections.get(agent_id, ()):
+            for connection in reversed(self._connections.get(agent_id, ())):
                 if connection.open and connection.peer_pid == announced_pid:
                     return connection
         return None

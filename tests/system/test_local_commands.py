@@ -293,4 +293,12 @@ def test_a_forked_child_does_not_use_its_parents_local_connection(
     assert agent in local.connected_agents()
     assert child not in {a.pid for a in faultplane.agents()}
     assert_nothing_installed(faultplane)
+    # The parent dies, the child lives on: the connection ends with the parent (the
+    # child closed its copy of the descriptor), so nothing is routed to a dead end.
+    try:
+        os.kill(forker.pid, signal.SIGKILL)
+        wait_until(lambda: agent not in local.connected_agents(), 10,
+                   "the dead parent's connection closed although its child lives")
+    finally:
+        os.kill(child, signal.SIGKILL)
 
