@@ -119,7 +119,8 @@ class Connection:
 
     endpoint: str
     session: str
-    agent_env: dict[str, str]  # the secret's variable; FAULTPLANE_TLS_CONFIG for TLS
+    # The secret's variable; FAULTPLANE_TLS_CONFIG for TLS; FAULTPLANE_COMMAND_SOCKET.
+    agent_env: dict[str, str]
     graph_env: dict[str, str] = field(default_factory=dict)  # session.json's environment
     native_socket: str | None = None  # the relay of native processes (session.json)
 
@@ -153,6 +154,7 @@ def _connection(args: argparse.Namespace) -> Connection:
     tls_config = None
     graph_env: dict[str, str] = {}
     native_socket = os.environ.get(native_layer.ENV_SOCKET) or None
+    command_socket = os.environ.get(protocol.ENV_COMMAND_SOCKET) or None
     if args.session_file:
         data = _read_session_file(args.session_file)
         if endpoint is None and data.get("endpoint") is not None:
@@ -163,6 +165,8 @@ def _connection(args: argparse.Namespace) -> Connection:
         graph_env = _graph_env(data, args.session_file)
         if isinstance(data.get("native_socket"), str):
             native_socket = data["native_socket"]
+        if isinstance(data.get("command_socket"), str):
+            command_socket = data["command_socket"]
     tls_config = tls_config or os.environ.get(protocol.ENV_TLS_CONFIG)
     if endpoint is None and os.environ.get(protocol.ENV_ENDPOINT):
         endpoint, endpoint_from = os.environ[protocol.ENV_ENDPOINT], protocol.ENV_ENDPOINT
@@ -176,8 +180,10 @@ def _connection(args: argparse.Namespace) -> Connection:
         raise UsageError(f"{endpoint_from}: {exc}") from None
     if not session or not isinstance(session, str):
         raise UsageError(f"no session id: pass --session or set {protocol.ENV_SESSION}")
-    return Connection(endpoint, session, _agent_env(secret_file, tls_config), graph_env,
-                      native_socket)
+    agent_env = _agent_env(secret_file, tls_config)
+    if command_socket:  # this host's agents take their commands there (local_commands.py)
+        agent_env[protocol.ENV_COMMAND_SOCKET] = command_socket
+    return Connection(endpoint, session, agent_env, graph_env, native_socket)
 
 
 def _agent_env(secret_file: str | None, tls_config: str | None) -> dict[str, str]:

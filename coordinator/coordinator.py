@@ -493,7 +493,8 @@ class Coordinator:
         discovery range, transports, and this process's middleware settings if set);
         ``faultplane run`` exports it, so a node started from another shell joins the
         graph and not domain 0. ``native_socket`` is the relay's socket once native
-        processes have one (``faultplane run --native``), else None.
+        processes have one (``faultplane run --native``), else None; ``command_socket``
+        the local command socket (``FAULTPLANE_COMMAND_SOCKET``), None when it is off.
         """
         self._require_started()
         environment = {k: os.environ[k] for k in INHERITED_GRAPH_VARIABLES if k in os.environ}
@@ -503,6 +504,8 @@ class Coordinator:
                 "tls_config": str(self.tls_file) if self.tls_file else None,
                 "native_socket": (str(self._relay.socket_path) if self._relay is not None
                                   else None),
+                "command_socket": (str(self.control.local_commands.path)
+                                   if self.control.local_commands is not None else None),
                 "environment": environment}
 
     def env(self, base: Mapping[str, str] | None = None, *, agent: bool = True,

@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import socket
+import subprocess
 import sys
 import textwrap
 import threading
@@ -23,7 +24,7 @@ import pytest
 from faultplane import Coordinator, drop_messages
 from faultplane.local_commands import LocalCommands, LocalConnection
 from faultplane_agent import protocol
-from tests.helpers import PYTHON, wait_until
+from tests.helpers import FAULTPLANE, PYTHON, node_script, shell_env, wait_until
 from tests.system.test_reliability import Stream, agent_of, assert_nothing_installed, start_streams
 
 pytestmark = pytest.mark.system
@@ -302,3 +303,26 @@ def test_a_forked_child_does_not_use_its_parents_local_connection(
     finally:
         os.kill(child, signal.SIGKILL)
 
+
+
+def test_a_process_started_by_faultplane_run_takes_its_commands_locally(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    session_file = faultplane.run_dir / "session.json"
+    assert json.loads(session_file.read_text())["command_socket"] == str(
+        local_of(faultplane).path)
+    proc = subprocess.Popen([FAULTPLANE, "run", "--session-file", str(session_file), "--",
+                             PYTHON, node_script("talker.py"), "--name", "local_run_talker",
+                             "--topic", "/local_run"], env=shell_env())
+    try:
+        faultplane.wait_for(["/local_run_talker"], timeout=30)
+        agent = agent_of(faultplane, proc.pid)
+        wait_connected(faultplane, {agent})
+        wait_until(lambda: faultplane.graph.publishers("/local_run"), 30,
+                   "the run talker's publisher on the graph")
+        sent = local_of(faultplane).commands_sent(agent)
+        with drop_messages("/local_run", 1.0) as fault:
+            assert fault.fault_id in faultplane.installed_faults()[agent]
+        assert local_of(faultplane).commands_sent(agent) == sent + 3
+    finally:
+        proc.terminate()
+        proc.wait(30)
