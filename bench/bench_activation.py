@@ -155,6 +155,10 @@ def main() -> None:
     report = Report("activation", "4. Fault activation latency", quick=args.quick)
     steps: list[Step] = []
     with Coordinator(in_process_agent=False) as coord:
+        # FAULTPLANE_LOCAL_COMMANDS=0: every command over Zenoh (the A/B of the third step).
+        report.note("commands: " + ("the local command socket for this host's agents"
+                                    if coord.control.local_commands is not None
+                                    else "Zenoh only (FAULTPLANE_LOCAL_COMMANDS=0)"))
         echo = EchoPeer()
         try:
             have = 0
