@@ -25,12 +25,10 @@ int main(int argc, char ** argv)
     fprintf(stderr, "usage: listener NODE TOPIC OUT\n");
     return 2;
   }
-  FILE * out = fopen(argv[3], "a");
+  FILE * out = c_node_open_record(argv[3], "a");
   if (out == NULL) {
-    perror(argv[3]);
     return 2;
   }
-  setvbuf(out, NULL, _IOLBF, 0);
   struct c_node n;
   rcl_subscription_t subscription;
   if (c_node_start(&n, "listener", argc, argv, argv[1]) != 0 ||

@@ -129,6 +129,21 @@ static inline int c_node_take_forever(struct c_node * n, rcl_subscription_t * su
   }
 }
 
+/* path opened for the node's records (mode: fopen's, "a" for lines appended as they come,
+ * "w" for a file written whole at the end), line-buffered with room for a line of 64 KiB:
+ * each record line reaches the file whole once written (tests read it while the node
+ * runs); NULL once perror said why. */
+static inline FILE * c_node_open_record(const char * path, const char * mode)
+{
+  FILE * out = fopen(path, mode);
+  if (out == NULL) {
+    perror(path);
+    return NULL;
+  }
+  setvbuf(out, NULL, _IOLBF, 1 << 16);
+  return out;
+}
+
 /* The wall clock in ns (what the records' timestamps are) and a monotonic clock in ms. */
 static inline long long c_node_wall_ns(void)
 {

@@ -20,7 +20,6 @@ static void record(const void * message, void * out)
     fprintf(out, " %.9g", (double)scan->ranges.data[b]);
   }
   fputc('\n', out);
-  fflush(out);  /* one whole line at a time: the test reads complete scans */
 }
 
 int main(int argc, char ** argv)
@@ -29,12 +28,10 @@ int main(int argc, char ** argv)
     fprintf(stderr, "usage: scan_listener NODE TOPIC OUT\n");
     return 2;
   }
-  FILE * out = fopen(argv[3], "a");
+  FILE * out = c_node_open_record(argv[3], "a");
   if (out == NULL) {
-    perror(argv[3]);
     return 2;
   }
-  setvbuf(out, NULL, _IOFBF, 1 << 16);
   struct c_node n;
   rcl_subscription_t subscription;
   if (c_node_start(&n, "scan_listener", argc, argv, argv[1]) != 0 ||

@@ -107,9 +107,8 @@ int main(int argc, char ** argv)
       }
     }
   }
-  FILE * out = fopen(argv[3], "w");
+  FILE * out = c_node_open_record(argv[3], "w");
   if (out == NULL) {
-    perror(argv[3]);
     return 2;
   }
   for (long n = 1; n <= count; ++n) {

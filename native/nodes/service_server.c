@@ -20,12 +20,10 @@ int main(int argc, char ** argv)
     fprintf(stderr, "usage: service_server NODE SERVICE OUT\n");
     return 2;
   }
-  FILE * out = fopen(argv[3], "a");
+  FILE * out = c_node_open_record(argv[3], "a");
   if (out == NULL) {
-    perror(argv[3]);
     return 2;
   }
-  setvbuf(out, NULL, _IOLBF, 0);
   struct c_node cn;
   if (c_node_start(&cn, "service_server", argc, argv, argv[1]) != 0) {
     return 1;

@@ -7,7 +7,6 @@
 #include "fp_faults.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
-#include "fp_schedule.h"
 #include "fp_seeded.h"
 
 /* values: <rate> [<burst>] <seed> <salt>; burst's bounds are the rulebook's
@@ -18,7 +17,6 @@ const char * fp_drop_install(const char * id, const char * topic, char ** values
   int bursty = (variant & FP_DROP_BURSTY) != 0, received = (variant & FP_DROP_RECEIVED) != 0;
   double rate = 0.0, burst = 1.0;
   long long seed = 0, salt = 0;
-  struct fp_schedule * schedule = NULL;
   if (bursty) {  /* the Gilbert chain's odds follow from one long-run rate (rules) */
     const char * refused = fp_parse_choice(values[0], values[2], values[3], &rate, &seed,
         &salt);
@@ -29,14 +27,10 @@ const char * fp_drop_install(const char * id, const char * topic, char ** values
       return "burst must be a number in [1, 1000]";
     }
   } else {
-    const char * refused = fp_parse_scheduled_choice(id, values[0], values[1], values[2],
-        &rate, &schedule, &seed, &salt);
-    if (refused != NULL) {
-      return refused;
-    }
-    int ret = received ? fp_install_drop_received(id, topic, rate, seed, salt, nodes) :
-      fp_install_drop(id, topic, rate, seed, salt, nodes);
-    return fp_follow_schedule(ret, id, schedule, fp_set_rate);
+    struct fp_fault f = {.kind = FP_KIND_DROP};
+    return fp_install_seeded(&f, id, topic, nodes,
+             (struct fp_seeded_words){values[0], values[1], values[2]},
+             received ? FP_KIND_DROP_RECEIVED : FP_KIND_NONE, "", NULL);
   }
   struct fp_fault f = {.kind = received ? FP_KIND_DROP_RECEIVED : FP_KIND_DROP, .seed = seed,
     .salt = salt, .bursty = 1};

@@ -9,36 +9,33 @@
 
 #include "fp_faults.h"
 #include "fp_kinds.h"
-#include "fp_parse.h"
 #include "fp_request_key.h"
-#include "fp_schedule.h"
 #include "fp_seeded.h"
 #include "fp_services.h"
+
+/* fp_install_seeded's check: a refusal if a server or client of service here has a
+ * request type the shim cannot key. */
+static const char * check_keyable(const char * service)
+{
+  static char refusal[400];  /* only the control thread installs */
+  char why[256];
+  if (fp_services_check_keyable(service, why, sizeof why) == 0) {
+    return NULL;
+  }
+  snprintf(refusal, sizeof refusal, "drop_requests on %.60s: %.300s", service, why);
+  return refusal;
+}
 
 /* values: <rate> <seed> <salt>; refused if a server or client of the service here has a
  * request type the shim cannot key. */
 const char * fp_drop_requests_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  static char refusal[400];  /* only the control thread installs */
-  double rate = 0.0;
-  long long seed = 0, salt = 0;
-  struct fp_schedule * schedule = NULL;
-  const char * refused = fp_parse_scheduled_choice(id, values[0], values[1], values[2], &rate,
-      &schedule, &seed, &salt);
-  if (refused != NULL) {
-    return refused;
-  }
-  char why[256];
-  if (fp_services_check_keyable(topic, why, sizeof why) != 0) {
-    free(schedule);
-    snprintf(refusal, sizeof refusal, "drop_requests on %.60s: %.300s", topic, why);
-    return refusal;
-  }
   struct fp_fault f = {.kind = variant == FP_DROP_REQUESTS_SENT ? FP_KIND_DROP_REQUESTS_SENT :
-    FP_KIND_DROP_REQUESTS, .seed = seed, .salt = salt};
-  fp_set_rate(&f, rate);
-  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
+    FP_KIND_DROP_REQUESTS};
+  return fp_install_seeded(&f, id, topic, nodes,
+           (struct fp_seeded_words){values[0], values[1], values[2]}, FP_KIND_NONE, "",
+           check_keyable);
 }
 
 struct keyed_call {

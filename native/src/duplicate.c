@@ -5,13 +5,10 @@
 #include "fp_duplicate.h"
 
 #include <stddef.h>
-#include <stdlib.h>
 
 #include "fp_faults.h"
 #include "fp_kinds.h"
-#include "fp_parse.h"
 #include "fp_received.h"
-#include "fp_schedule.h"
 #include "fp_seeded.h"
 
 #define MAX_COPIES 1024
@@ -69,21 +66,9 @@ int fp_duplicate_copies_received(const char * topic, const char * node,
 const char * fp_duplicate_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  double rate = 0.0;
-  long long seed = 0, salt = 0;
-  struct fp_schedule * schedule = NULL;
-  const char * refused = fp_parse_scheduled_choice(id, values[0], values[1], values[2], &rate,
-      &schedule, &seed, &salt);
-  if (refused != NULL) {
-    return refused;
-  }
-  struct fp_fault f = {.kind = FP_KIND_DUPLICATE, .seed = seed, .salt = salt};
-  fp_set_rate(&f, rate);
-  if (variant == FP_AT_SUBSCRIBERS &&
-    fp_received_fault(&f, FP_KIND_DUPLICATE_RECEIVED, topic, "duplicate") != 0)
-  {
-    free(schedule);
-    return "the fault's key is too long";
-  }
-  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
+  struct fp_fault f = {.kind = FP_KIND_DUPLICATE};
+  return fp_install_seeded(&f, id, topic, nodes,
+           (struct fp_seeded_words){values[0], values[1], values[2]},
+           variant == FP_AT_SUBSCRIBERS ? FP_KIND_DUPLICATE_RECEIVED : FP_KIND_NONE,
+           "duplicate", NULL);
 }

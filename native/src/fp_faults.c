@@ -10,6 +10,7 @@
 #include <time.h>
 
 #include "fp_fields.h"
+#include "fp_received.h"
 #include "fp_seeded.h"
 
 /* The noise draws' stream (field_edits.STREAM). */
@@ -137,6 +138,31 @@ void fp_set_rate(struct fp_fault * fault, double rate)
   fault->threshold = fp_threshold(rate, &fault->all);
 }
 
+const char * fp_install_seeded(struct fp_fault * proto, const char * id, const char * topic,
+  const char * nodes, struct fp_seeded_words words, enum fp_kind received_kind,
+  const char * stream, const char * (*check)(const char * topic))
+{
+  double rate = 0.0;
+  struct fp_schedule * schedule = NULL;
+  const char * refused = fp_parse_scheduled_choice(id, words.rate, words.seed, words.salt,
+      &rate, &schedule, &proto->seed, &proto->salt);
+  if (refused == NULL && check != NULL) {
+    refused = check(topic);
+  }
+  if (refused == NULL && received_kind != FP_KIND_NONE &&
+    fp_received_fault(proto, received_kind, topic, stream) != 0)
+  {
+    refused = "the fault's key is too long";
+  }
+  if (refused != NULL) {
+    free(schedule);
+    return refused;
+  }
+  fp_set_rate(proto, rate);
+  return fp_follow_schedule(fp_install_fault(proto, id, topic, nodes), id, schedule,
+           fp_set_rate);
+}
+
 int fp_start_schedule(const char * id, int64_t origin_ns)
 {
   pthread_mutex_lock(&table_lock);
@@ -194,17 +220,6 @@ int64_t fp_wall_ns(void)
   return (int64_t)now.tv_sec * 1000000000LL + now.tv_nsec;
 }
 
-int fp_install_drop_received(const char * id, const char * topic, double rate,
-  long long seed, long long salt, const char * nodes)
-{
-  int ok = 0;
-  struct fp_fault f = {.kind = FP_KIND_DROP_RECEIVED, .seed = seed, .salt = salt,
-    .since_ns = fp_wall_ns()};
-  f.base_received = fp_identity_base(seed, topic, salt, "", "rx", &ok);
-  f.threshold = fp_threshold(rate, &f.all);
-  return ok ? fp_install_fault(&f, id, topic, nodes) : -1;
-}
-
 int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
   uint64_t publication_seq)
 {
@@ -233,14 +248,6 @@ int fp_drop_received(const char * topic, const char * node, int64_t source_times
   }
   pthread_mutex_unlock(&table_lock);
   return dropped;
-}
-
-int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
-  long long salt, const char * nodes)
-{
-  struct fp_fault f = {.kind = FP_KIND_DROP, .seed = seed, .salt = salt};
-  f.threshold = fp_threshold(rate, &f.all);
-  return fp_install_fault(&f, id, topic, nodes);
 }
 
 int fp_append_counters(char * out, size_t size, size_t * used, const char * id,

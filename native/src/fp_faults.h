@@ -62,23 +62,15 @@ struct fp_fault {
   int64_t origin_ns;
 };
 
-/* Installs (or replaces, same id) a drop of topic's messages at rate; 0, or -1 when the
- * table is full or an argument does not fit. nodes: comma-separated fully-qualified node
- * names the fault applies to, NULL or "*" for every node. */
-int fp_install_drop(const char * id, const char * topic, double rate, long long seed,
-  long long salt, const char * nodes);
-/* Installs (or replaces) a drop at this process's subscriptions (the subscriber
- * placement): as fp_install_drop, decided on what every subscriber sees of a message. */
-int fp_install_drop_received(const char * id, const char * topic, double rate,
-  long long seed, long long salt, const char * nodes);
-
 /* 1 if a message taken by node on topic (its source timestamp and publication sequence
  * number) is dropped; a message published before a fault's installation passes it. */
 int fp_drop_received(const char * topic, const char * node, int64_t source_timestamp,
   uint64_t publication_seq);
 
-/* Installs (or replaces) a delay of topic's messages by ms ± jitter_ms / 2 (nested
- * delays add); as fp_install_drop otherwise. */
+/* Installs (or replaces, same id) a delay of topic's messages by ms ± jitter_ms / 2
+ * (nested delays add); 0, or -1 when the table is full or an argument does not fit.
+ * nodes: comma-separated fully-qualified node names the fault applies to, NULL or "*"
+ * for every node. */
 int fp_install_delay(const char * id, const char * topic, double ms, double jitter_ms,
   const char * nodes);
 
@@ -90,7 +82,7 @@ void fp_delay_counted(const char * topic, const char * node, int held);
 
 /* Installs (or replaces) field edits (corrupt_fields) of topic's messages at this
  * process's publishers (received: at its subscriptions, the subscriber placement), their
- * noise drawn from seed; as fp_install_drop otherwise. */
+ * noise drawn from seed; as fp_install_delay otherwise. */
 int fp_install_fields(const char * id, const char * topic, long long seed, const char * nodes,
   const struct fp_field_edits * edits, int received);
 
@@ -131,6 +123,24 @@ const char * fp_follow_schedule(int installed, const char * id, struct fp_schedu
 
 /* A seeded kind's set_value: the rate's threshold (drop, duplicate, reorder). */
 void fp_set_rate(struct fp_fault * fault, double rate);
+
+/* A seeded choice's words on a control line (fp_parse_scheduled_choice's): the rate (a
+ * number or a schedule), the seed and the salt. */
+struct fp_seeded_words {
+  const char * rate;
+  const char * seed;
+  const char * salt;
+};
+
+/* The install of a seeded kind (drop, duplicate, reorder, drop_requests): words parsed
+ * into proto (its kind and the kind's own fields set by the caller), made the subscriber
+ * placement's received_kind with stream's draws (fp_received_fault) unless received_kind
+ * is FP_KIND_NONE, then installed as fault id, its rate following its schedule. check
+ * (NULL: none) may refuse the fault once its words parsed: its refusal is returned. NULL,
+ * or the refusal (nothing installed). */
+const char * fp_install_seeded(struct fp_fault * proto, const char * id, const char * topic,
+  const char * nodes, struct fp_seeded_words words, enum fp_kind received_kind,
+  const char * stream, const char * (*check)(const char * topic));
 
 /* Fault id's schedule counts from wall time origin_ns (the relay's "start" line, the
  * coordinator's entry barrier); 1 if id is installed. */

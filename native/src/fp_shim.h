@@ -3,6 +3,7 @@
 #define FP_SHIM_H_
 
 #include <rmw/rmw.h>
+#include <rosidl_runtime_c/type_description/type_description__struct.h>
 
 #define FP_PASS 0
 #define FP_CONSUMED 1
@@ -20,6 +21,15 @@ void fp_subscription_created(const rmw_subscription_t * subscription, const rmw_
 void fp_subscription_destroyed(const rmw_subscription_t * subscription);
 /* "/ns/name" of a node. */
 void fp_node_name(const rmw_node_t * node, char * out, size_t size);
+/* A type's name from its description ("std_msgs/msg/String", "std_srvs/srv/SetBool"): a
+ * message's or a service's (their get_type_description_func); "" if it has none. */
+void fp_type_name(const rosidl_runtime_c__type_description__TypeDescription * description,
+  char * out, size_t size);
+/* A message's or a service's type support's description, or NULL (a macro: the two type
+ * supports are different structs with the same member). */
+#define FP_TYPE_DESCRIPTION(type_support) \
+  ((type_support) != NULL && (type_support)->get_type_description_func != NULL ? \
+  (type_support)->get_type_description_func(type_support) : NULL)
 
 /* Numbers the publish and runs the publisher's topic faults: FP_CONSUMED when a fault
  * took the message (dropped, or held for later), FP_PASS to publish it now. Exactly one

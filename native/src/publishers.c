@@ -5,8 +5,6 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include <rosidl_runtime_c/type_description/type_description__struct.h>
-
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_duplicate.h"
@@ -52,17 +50,12 @@ void fp_node_name(const rmw_node_t * node, char * out, size_t size)
   snprintf(out, size, "%s%s%s", ns, (len > 0 && ns[len - 1] == '/') ? "" : "/", node->name);
 }
 
-/* "std_msgs/msg/String", from the type's description (rosidl, Jazzy); "" if it has none. */
-static void type_name(const rosidl_message_type_support_t * type_support, char * out,
-  size_t size)
+void fp_type_name(const rosidl_runtime_c__type_description__TypeDescription * description,
+  char * out, size_t size)
 {
   out[0] = '\0';
-  if (type_support != NULL && type_support->get_type_description_func != NULL) {
-    const rosidl_runtime_c__type_description__TypeDescription * description =
-      type_support->get_type_description_func(type_support);
-    if (description != NULL && description->type_description.type_name.data != NULL) {
-      snprintf(out, size, "%s", description->type_description.type_name.data);
-    }
+  if (description != NULL && description->type_description.type_name.data != NULL) {
+    snprintf(out, size, "%s", description->type_description.type_name.data);
   }
 }
 
@@ -78,7 +71,7 @@ static void add(struct fp_endpoint ** list, struct fp_handle_index * index, cons
   entry->rmw_node = node;
   fp_node_name(node, entry->node, sizeof entry->node);
   snprintf(entry->topic, sizeof entry->topic, "%s", topic);
-  type_name(type_support, entry->type, sizeof entry->type);
+  fp_type_name(FP_TYPE_DESCRIPTION(type_support), entry->type, sizeof entry->type);
   entry->type_support = type_support;
   pthread_rwlock_wrlock(&endpoints_lock);
   if (index != NULL && fp_handle_index_put(index, handle, entry) != 0) {

@@ -221,24 +221,13 @@ void fp_reorder_forget(const rmw_publisher_t * publisher)
 const char * fp_reorder_install(const char * id, const char * topic, char ** values,
   const char * nodes, int variant)
 {
-  double rate = 0.0;
-  long long hold = 0, seed = 0, salt = 0;
+  long long hold = 0;
   if (!fp_parse_integer(values[1], &hold) || hold < 1 || hold > 1000) {
     return "hold must be an integer in [1, 1000]";
   }
-  struct fp_schedule * schedule = NULL;
-  const char * refused = fp_parse_scheduled_choice(id, values[0], values[2], values[3], &rate,
-      &schedule, &seed, &salt);
-  if (refused != NULL) {
-    return refused;
-  }
-  struct fp_fault f = {.kind = FP_KIND_REORDER, .seed = seed, .salt = salt, .hold = (int)hold};
-  fp_set_rate(&f, rate);
-  if (variant == FP_AT_SUBSCRIBERS &&
-    fp_received_fault(&f, FP_KIND_REORDER_RECEIVED, topic, "reorder") != 0)
-  {
-    free(schedule);
-    return "the fault's key is too long";
-  }
-  return fp_follow_schedule(fp_install_fault(&f, id, topic, nodes), id, schedule, fp_set_rate);
+  struct fp_fault f = {.kind = FP_KIND_REORDER, .hold = (int)hold};
+  return fp_install_seeded(&f, id, topic, nodes,
+           (struct fp_seeded_words){values[0], values[2], values[3]},
+           variant == FP_AT_SUBSCRIBERS ? FP_KIND_REORDER_RECEIVED : FP_KIND_NONE, "reorder",
+           NULL);
 }

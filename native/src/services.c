@@ -22,8 +22,6 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include <rosidl_runtime_c/type_description/type_description__struct.h>
-
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_faults.h"
@@ -56,20 +54,6 @@ static const char * role_word(int server)
   return server ? "srv" : "cli";
 }
 
-/* "std_srvs/srv/SetBool", from the type's description; "" if it has none. */
-static void type_name(const rosidl_service_type_support_t * type_support, char * out,
-  size_t size)
-{
-  out[0] = '\0';
-  if (type_support != NULL && type_support->get_type_description_func != NULL) {
-    const rosidl_runtime_c__type_description__TypeDescription * description =
-      type_support->get_type_description_func(type_support);
-    if (description != NULL && description->type_description.type_name.data != NULL) {
-      snprintf(out, size, "%s", description->type_description.type_name.data);
-    }
-  }
-}
-
 static void add(const void * handle, int server, const rmw_node_t * node,
   const char * service, const rosidl_service_type_support_t * type_support)
 {
@@ -83,7 +67,7 @@ static void add(const void * handle, int server, const rmw_node_t * node,
   entry->type_support = type_support;
   fp_node_name(node, entry->node, sizeof entry->node);
   snprintf(entry->service, sizeof entry->service, "%s", service);
-  type_name(type_support, entry->type, sizeof entry->type);
+  fp_type_name(FP_TYPE_DESCRIPTION(type_support), entry->type, sizeof entry->type);
   pthread_rwlock_wrlock(&endpoints_lock);
   for (struct fp_service_endpoint * p = endpoints; p != NULL; p = p->next) {
     if (p->server == server && strcmp(p->node, entry->node) == 0 &&
