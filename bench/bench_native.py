@@ -46,20 +46,23 @@ differ by more than the cost at any load): ``nodes/native_idle_probe.c`` on the 
 relay connected and no fault, times blocks of ``rmw_publish`` through the shim against
 blocks straight to the delegate's own ``rmw_publish`` (dlsym in the delegate library) on
 the same publisher, ABBA; the cost is the median of the paired differences over the
-median delegate block. Beside it, ``nodes/native_idle_parts.c`` (no ROS) times the
+median delegate block. It runs twice in the run: with no subscriber (the middleware's
+cheapest write) and with one matched subscriber in another process (a C listener without
+the shim: the message goes somewhere, the case users have), the two denominators side by
+side. Beside it, ``nodes/native_idle_parts.c`` (no ROS) times the
 primitives an idle publish could be made of (an uncontended rwlock read lock and unlock,
 an atomic add, a relaxed load, pthread_once's fast path, a list walk, a probe of the
 lock-free handle index): the floor under the figure. The process rows above stay for the
 stages' ratios.
 
-Targets: idle cost at most 1 % of a bare publish; the drop decision at most 0.3 µs,
-read off as the whole drop path (rcl's checks, the numbering, the decision: an upper
-bound on the decision). The probe exits inside the drop block: the block reports its
-agent lost, as it should. Delay p99 lateness at 1 kHz, net of the machine's stalls, at
-most 1 ms; the mixed graph within the bounds of 16 Python agents: its entry and exit
-medians at most those of 16 Python agents in the same run (ratio ≤ 1), and section 4's
-bounds (5 ms median, 20 ms p99). ``--sections publish,idle,delay,delay_rx,python,activation``
-runs some of them.
+Targets: idle cost at most 1 % of a bare publish (with and without a subscriber); the drop
+decision at most 0.3 µs, read off as the whole drop path (rcl's checks, the numbering, the
+decision: an upper bound on the decision). The probe exits inside the drop block: the
+block reports its agent lost, as it should. Delay p99 lateness at 1 kHz, net of the
+machine's stalls, at most 1 ms; the mixed graph within the bounds of 16 Python agents: its
+entry and exit medians at most those of 16 Python agents in the same run (ratio ≤ 1), and
+section 4's bounds (5 ms median, 20 ms p99). ``--sections
+publish,idle,delay,delay_rx,python,activation`` runs some of them.
 """
 
 from __future__ import annotations
@@ -80,7 +83,7 @@ from bench_activation import TOPIC as ACTIVATION_TOPIC
 from bench_activation import EchoPeer, Step, measure
 from bench_delay import StallProbe, overlap
 from graphs import PYTHON, ROOT, bench_node, spawn_idle_nodes, wait_for_agents, wait_until
-from report import Report, summarize
+from report import Report, median_interval, summarize
 
 from faultplane import (
     ChildProcess,
@@ -410,23 +413,48 @@ def report_publish_cost(report: Report, quick: bool) -> None:
 
 
 def report_idle_cost(report: Report, quick: bool) -> None:
-    """The idle cost in one process (``idle_cost``) and, beside it, what the parts of an
-    idle publish cost on this machine (``idle_parts``): the floor the target meets."""
-    idle = idle_cost(quick)
+    """The idle cost in one process (``idle_cost``), with no subscriber and with one
+    matched subscriber in another process (the message goes somewhere: the case users
+    have), and, beside it, what the parts of an idle publish cost on this machine
+    (``idle_parts``): the floor the target meets."""
+    alone = idle_cost(quick, subscribers=0)
+    matched = idle_cost(quick, subscribers=1)
     report.table("idle cost in one process on the shim: rmw_publish through the shim vs "
-                 f"the delegate's own, ABBA blocks of {idle['size']} on one publisher "
-                 f"({idle['pairs']} pairs)",
-                 ["path", "ns/publish (median)"],
-                 [["delegate's rmw_publish (bare)", idle["delegate_median"]],
-                  ["the shim's rmw_publish (idle, relay connected)", idle["shim_median"]],
-                  ["difference (median of the pairs)", idle["difference_median"]]])
+                 f"the delegate's own, ABBA blocks of {alone['size']} on one publisher "
+                 f"({alone['pairs']} pairs each), without and with a subscriber",
+                 ["path", "no subscriber: ns/publish", "one subscriber: ns/publish"],
+                 [["delegate's rmw_publish (bare)", alone["delegate_median"],
+                   matched["delegate_median"]],
+                  ["the shim's rmw_publish (idle, relay connected)", alone["shim_median"],
+                   matched["shim_median"]],
+                  ["difference (median of the pairs)", alone["difference_median"],
+                   matched["difference_median"]],
+                  ["difference, 95 % interval of the median",
+                   interval(alone["difference_interval"]),
+                   interval(matched["difference_interval"])],
+                  ["cost, % of the bare publish", alone["cost_pct"], matched["cost_pct"]],
+                  ["cost, 95 % interval", interval(alone["cost_interval_pct"]),
+                   interval(matched["cost_interval_pct"])]])
+    # The idle path does the same work whether the message goes anywhere or not: its cost
+    # measured alone (precise) over the subscribed publish (the realistic denominator).
+    alone_over_matched = 100 * alone["difference_median"] / matched["delegate_median"]
+    report.note("the idle path's cost without a subscriber over the bare publish with one: "
+                f"{alone_over_matched:.3f} %")
     parts = idle_parts(quick)
     report.table("the parts of a publish's idle path, alone (nodes/native_idle_parts.c: "
                  "ns per operation, less an empty loop)", ["part", "ns"],
                  [[name, ns] for name, ns in parts.items() if name != "empty_loop"])
-    report.data.update(idle=idle, idle_parts=parts, idle_load=os.getloadavg())
+    report.data.update(idle=alone, idle_subscribed=matched, idle_parts=parts,
+                       idle_alone_over_subscribed_pct=alone_over_matched,
+                       idle_load=os.getloadavg())
     report.target("idle cost per publish on the shim (vs a bare rmw_publish, one process)",
-                  idle["cost_pct"], 1.0, "%")
+                  alone["cost_pct"], 1.0, "%")
+    report.target("idle cost per publish on the shim, one subscriber (vs a bare "
+                  "rmw_publish to it, one process)", matched["cost_pct"], 1.0, "%")
+
+
+def interval(bounds: tuple[float, float]) -> str:
+    return f"[{bounds[0]:.2f}, {bounds[1]:.2f}]"
 
 
 def idle_parts(quick: bool) -> dict[str, float]:
@@ -444,15 +472,24 @@ def idle_parts(quick: bool) -> dict[str, float]:
     return parts
 
 
-def idle_cost(quick: bool) -> dict[str, Any]:
+def idle_cost(quick: bool, subscribers: int) -> dict[str, Any]:
     """The idle shim's cost per publish measured in one process
-    (``nodes/native_idle_probe.c``): the median of the paired differences (shim block
-    minus the delegate's block beside it) over the median delegate block, in %."""
+    (``nodes/native_idle_probe.c``), once ``subscribers`` C listeners (``subscribers``
+    processes without the shim, recording to /dev/null) are matched: the median of the
+    paired differences (shim block minus the delegate's block beside it) over the median
+    delegate block, in %."""
     pairs, size = (40, 2000) if quick else (200, 5000)
+    topic = f"/bench_native_idle{subscribers}"
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         exe = str(native.compile_c_node(BENCH / "nodes" / "native_idle_probe.c",
                                         Path(tmp) / "idle_probe"))
-        child = coord.spawn([exe, "idle_probe", "/bench_native_idle", str(pairs), str(size)],
+        if subscribers:
+            listener = str(native.compile_c_node(C_NODES / "listener.c", Path(tmp) / "listener"))
+            for i in range(subscribers):
+                coord.spawn([listener, f"idle_listener{i}", topic, os.devnull], agent=False,
+                            env=bare_environment(coord))
+        child = coord.spawn([exe, "idle_probe", topic, str(pairs), str(size),
+                             str(subscribers)],
                             native=True)  # the relay connects it: an agent, no fault
         if child.wait(600) != 0:
             raise RuntimeError(f"idle probe failed: {child.log_tail(20)}")
@@ -460,11 +497,15 @@ def idle_cost(quick: bool) -> dict[str, Any]:
     line = next(x for x in reversed(output.splitlines()) if x.startswith('{"shim_ns"'))
     figures: dict[str, list[float]] = json.loads(line)
     shim, delegate = figures["shim_ns"], figures["delegate_ns"]
-    difference = statistics.median(a - b for a, b in zip(shim, delegate, strict=True))
+    differences = [a - b for a, b in zip(shim, delegate, strict=True)]
+    difference = statistics.median(differences)
     delegate_median = statistics.median(delegate)
-    return {"pairs": pairs, "size": size, "shim_ns": shim, "delegate_ns": delegate,
-            "shim_median": statistics.median(shim), "delegate_median": delegate_median,
-            "difference_median": difference, "cost_pct": 100 * difference / delegate_median}
+    low, high = median_interval(differences)
+    return {"pairs": pairs, "size": size, "subscribers": subscribers, "shim_ns": shim,
+            "delegate_ns": delegate, "shim_median": statistics.median(shim),
+            "delegate_median": delegate_median, "difference_median": difference,
+            "difference_interval": (low, high), "cost_pct": 100 * difference / delegate_median,
+            "cost_interval_pct": (100 * low / delegate_median, 100 * high / delegate_median)}
 
 
 SECTIONS: dict[str, Callable[[Report, bool], None]] = {

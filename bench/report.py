@@ -56,6 +56,18 @@ def summarize(values: Sequence[float]) -> dict[str, float]:
             "mean": sum(vals) / len(vals)}
 
 
+def median_interval(values: Sequence[float]) -> tuple[float, float]:
+    """A distribution-free 95 % confidence interval of the median of ``values``: the order
+    statistics at ranks n/2 ∓ 0.98·√n (the binomial's normal approximation)."""
+    vals = sorted(float(v) for v in values)
+    if not vals:
+        return math.nan, math.nan
+    half = 0.98 * math.sqrt(len(vals))
+    low = max(0, math.floor(len(vals) / 2 - half))
+    high = min(len(vals) - 1, math.ceil(len(vals) / 2 + half) - 1)
+    return vals[low], vals[high]
+
+
 def fmt(value: float | int | None, digits: int = 3) -> str:
     """A number for a table: ``digits`` significant-ish decimals, '-' for None/NaN."""
     if value is None or (isinstance(value, float) and math.isnan(value)):

@@ -1,8 +1,9 @@
 /* The idle shim's cost per publish, in ONE process on rmw_faultplane, for bench_native.py.
  *
- *   native_idle_probe NODE TOPIC PAIRS BLOCK_SIZE
+ *   native_idle_probe NODE TOPIC PAIRS BLOCK_SIZE [SUBSCRIBERS]
  *
- * On one publisher (a small std_msgs/String, no subscriber) it times blocks of
+ * On one publisher (a small std_msgs/String; once SUBSCRIBERS subscriptions, in other
+ * processes, are matched: none by default) it times blocks of
  * BLOCK_SIZE rmw_publish calls through the shim (the process's rmw_publish: the
  * preloaded shim's, what rcl_publish calls) and blocks straight to the delegate's own
  * rmw_publish (dlsym in the delegate library, FAULTPLANE_RMW_DELEGATE), alternately
@@ -48,16 +49,17 @@ static double block_ns(publish_fn publish, const rmw_publisher_t * publisher,
 
 int main(int argc, char ** argv)
 {
-  if (argc != 5) {
-    fprintf(stderr, "usage: native_idle_probe NODE TOPIC PAIRS BLOCK_SIZE\n");
+  if (argc != 5 && argc != 6) {
+    fprintf(stderr, "usage: native_idle_probe NODE TOPIC PAIRS BLOCK_SIZE [SUBSCRIBERS]\n");
     return 2;
   }
   long pairs = strtol(argv[3], NULL, 10), size = strtol(argv[4], NULL, 10);
+  size_t subscribers = argc == 6 ? (size_t)strtoul(argv[5], NULL, 10) : 0;
   struct c_node n;
   rcl_publisher_t publisher;
   if (c_node_start(&n, "native_idle_probe", argc, argv, argv[1]) != 0 ||
     c_node_publisher(&n, &publisher, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
-    argv[2]) != 0)
+    argv[2]) != 0 || c_node_wait_for_subscribers(&n, &publisher, subscribers) != 0)
   {
     return 1;
   }
