@@ -21,23 +21,8 @@ static void record(const void * message, void * out)
 
 int main(int argc, char ** argv)
 {
-  if (argc != 4) {
-    fprintf(stderr, "usage: listener NODE TOPIC OUT\n");
-    return 2;
-  }
-  FILE * out = c_node_open_record(argv[3], "a");
-  if (out == NULL) {
-    return 2;
-  }
-  struct c_node n;
-  rcl_subscription_t subscription;
-  if (c_node_start(&n, "listener", argc, argv, argv[1]) != 0 ||
-    c_node_subscription(&n, &subscription, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
-    argv[2]) != 0)
-  {
-    return 1;
-  }
   std_msgs__msg__String msg;
   std_msgs__msg__String__init(&msg);
-  return c_node_take_forever(&n, &subscription, &msg, record, out);
+  return c_node_listen("listener", argc, argv, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
+           &msg, record);
 }

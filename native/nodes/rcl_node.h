@@ -1,7 +1,7 @@
 /* What faultplane's C test nodes share (talker.c, listener.c, scan_talker.c,
  * scan_listener.c, and any new one): rcl started with one node, a publisher or a
- * subscription with the examples' depth, the wait for matched subscribers, and the take
- * loop. Header only: compile_c_node builds each node from its one source file.
+ * subscription with the examples' depth, the wait for matched subscribers, the take
+ * loop, a listener's whole life and the record files. Header only: compile_c_node builds each node from its one source file.
  *
  *   struct c_node n;
  *   if (c_node_start(&n, "talker", argc, argv, argv[1]) != 0) return 1;
@@ -142,6 +142,32 @@ static inline FILE * c_node_open_record(const char * path, const char * mode)
   }
   setvbuf(out, NULL, _IOLBF, 1 << 16);
   return out;
+}
+
+/* A listener's life (argv: PROGRAM NODE TOPIC OUT): OUT opened for its records, node NODE
+ * subscribed to TOPIC, every message taken into message (initialised, of type_support's
+ * type) and handed to on_message with OUT, until an error. 2 for a bad usage or OUT, 1
+ * for rcl's errors. */
+static inline int c_node_listen(const char * program, int argc, char ** argv,
+  const rosidl_message_type_support_t * type_support, void * message,
+  void (*on_message)(const void * message, void * out))
+{
+  if (argc != 4) {
+    fprintf(stderr, "usage: %s NODE TOPIC OUT\n", program);
+    return 2;
+  }
+  FILE * out = c_node_open_record(argv[3], "a");
+  if (out == NULL) {
+    return 2;
+  }
+  struct c_node n;
+  rcl_subscription_t subscription;
+  if (c_node_start(&n, program, argc, argv, argv[1]) != 0 ||
+    c_node_subscription(&n, &subscription, type_support, argv[2]) != 0)
+  {
+    return 1;
+  }
+  return c_node_take_forever(&n, &subscription, message, on_message, out);
 }
 
 /* The wall clock in ns (what the records' timestamps are) and a monotonic clock in ms. */

@@ -24,23 +24,8 @@ static void record(const void * message, void * out)
 
 int main(int argc, char ** argv)
 {
-  if (argc != 4) {
-    fprintf(stderr, "usage: scan_listener NODE TOPIC OUT\n");
-    return 2;
-  }
-  FILE * out = c_node_open_record(argv[3], "a");
-  if (out == NULL) {
-    return 2;
-  }
-  struct c_node n;
-  rcl_subscription_t subscription;
-  if (c_node_start(&n, "scan_listener", argc, argv, argv[1]) != 0 ||
-    c_node_subscription(&n, &subscription,
-    ROSIDL_GET_MSG_TYPE_SUPPORT(sensor_msgs, msg, LaserScan), argv[2]) != 0)
-  {
-    return 1;
-  }
   sensor_msgs__msg__LaserScan scan;
   sensor_msgs__msg__LaserScan__init(&scan);
-  return c_node_take_forever(&n, &subscription, &scan, record, out);
+  return c_node_listen("scan_listener", argc, argv,
+           ROSIDL_GET_MSG_TYPE_SUPPORT(sensor_msgs, msg, LaserScan), &scan, record);
 }
