@@ -21,6 +21,7 @@
 #include "fp_forward.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_publish_work.h"
 #include "fp_received.h"
 #include "fp_schedule.h"
 #include "fp_serialized.h"
@@ -43,7 +44,7 @@ struct held {
 /* Every held message of the process, by due time (FIFO among equal ones). */
 static struct held * queue_head;
 /* How many messages the line holds (changed under queue_lock; read without it by the
- * publish path's idle test, fp_delay_holding). */
+ * publish path's stages, fp_delay_holding; its idle test reads fp_publish_work). */
 static atomic_int holding;
 static pthread_mutex_t queue_lock = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t queue_cond;
@@ -106,6 +107,7 @@ static void * run_scheduler(void * arg)
     }
     free(due);
     atomic_fetch_sub(&holding, 1);
+    fp_publish_work_add(-1);
   }
   return NULL;
 }
@@ -202,6 +204,7 @@ int fp_delay_publish_after(const rmw_publisher_t * publisher, const char * topic
   }
   insert(h);
   atomic_fetch_add(&holding, 1);
+  fp_publish_work_add(1);
   pthread_cond_signal(&queue_cond);
   pthread_mutex_unlock(&queue_lock);
   if (hold_ms >= 0.0) {
@@ -225,6 +228,8 @@ void fp_delay_forget(const rmw_publisher_t * publisher)
       discard(&gone->message);
       free(gone);
       atomic_fetch_sub(&holding, 1);
+      fp_publish_work_add(-1);
+    fp_publish_work_add(-1);
     } else {
       at = &(*at)->next;
     }

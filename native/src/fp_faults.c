@@ -10,6 +10,7 @@
 #include <time.h>
 
 #include "fp_fields.h"
+#include "fp_publish_work.h"
 #include "fp_received.h"
 #include "fp_seeded.h"
 
@@ -19,6 +20,7 @@
 static struct fp_fault table[FP_MAX_FAULTS];
 static pthread_mutex_t table_lock = PTHREAD_MUTEX_INITIALIZER;
 static atomic_int active;
+atomic_int fp_publish_work;  /* fp_publish_work.h */
 static uint64_t next_serial = 1;
 
 static void copy_name(char * to, const char * from, size_t size)
@@ -73,6 +75,7 @@ static struct fp_fault * claim(const char * id)
     if (table[i].kind == FP_KIND_NONE) {
       slot = &table[i];
       atomic_fetch_add(&active, 1);
+      fp_publish_work_add(1);
     }
   }
   return slot;
@@ -290,6 +293,7 @@ int fp_remove_fault(const char * id, char * counters, size_t size)
     slot->kind = FP_KIND_NONE;
     release(slot);
     atomic_fetch_sub(&active, 1);
+    fp_publish_work_add(-1);
   }
   pthread_mutex_unlock(&table_lock);
   if (slot != NULL) {
@@ -310,7 +314,7 @@ int fp_clear_faults(void)
       release(&table[i]);
     }
   }
-  atomic_store(&active, 0);
+  fp_publish_work_add(-atomic_exchange(&active, 0));
   pthread_mutex_unlock(&table_lock);
   for (int i = 0; i < removed; ++i) {
     fp_fault_removed(&gone[i]);

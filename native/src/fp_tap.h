@@ -26,8 +26,9 @@ const char * fp_tap_set(const char * topics, unsigned long long * sent,
  * or the coordinator is gone). */
 void fp_tap_off(void);
 
-/* Whether any topic is tapped: the publish path's one check (inline: a relaxed load,
- * what an untapped publish pays). */
+/* Whether any topic is tapped (inline: a relaxed load), asked by a publish that is not
+ * idle; the idle test itself is fp_publish_work (fp_publish_work.h), which counts the
+ * tap. */
 extern atomic_int fp_tap_on;
 static inline int fp_tapping(void)
 {

@@ -15,6 +15,7 @@
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
 #include "fp_partition.h"
+#include "fp_publish_work.h"
 #include "fp_received.h"
 #include "fp_reorder.h"
 #include "fp_shim.h"
@@ -238,6 +239,17 @@ static int run_stages(struct fp_endpoint * entry, uint64_t seq, const void * ros
   return verdict;
 }
 
+/* A publish that is not idle: its stages, under the endpoints' read lock. Out of line, so
+ * the idle path saves no registers and sets up no frame. */
+static __attribute__((noinline)) int publish_busy(struct fp_endpoint * entry, uint64_t seq,
+  const void * ros_message, const rmw_serialized_message_t * serialized)
+{
+  pthread_rwlock_rdlock(&endpoints_lock);
+  int verdict = run_stages(entry, seq, ros_message, serialized);
+  pthread_rwlock_unlock(&endpoints_lock);
+  return verdict;
+}
+
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
@@ -250,13 +262,10 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   /* Every publish is numbered, faulted or not: the seeded choices key on it. Relaxed:
    * the count only has to be exact, each number given once. */
   uint64_t seq = atomic_fetch_add_explicit(&entry->seq, 1, memory_order_relaxed) + 1;
-  if (!fp_tapping() && fp_active_faults() == 0 && !fp_delay_holding()) {
-    return FP_PASS;  /* idle: one atomic add and three relaxed loads */
+  if (fp_publish_idle()) {
+    return FP_PASS;  /* idle: one atomic add and one relaxed load */
   }
-  pthread_rwlock_rdlock(&endpoints_lock);
-  int verdict = run_stages(entry, seq, ros_message, serialized);
-  pthread_rwlock_unlock(&endpoints_lock);
-  return verdict;
+  return publish_busy(entry, seq, ros_message, serialized);
 }
 
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)

@@ -12,6 +12,7 @@
 #define _GNU_SOURCE
 #include <dlfcn.h>
 #include <pthread.h>
+#include <stdatomic.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -28,6 +29,7 @@
 static pthread_once_t delegate_once = PTHREAD_ONCE_INIT;
 static char delegate_error[512];
 static int delegate_failed;
+static atomic_int delegate_loaded;  /* 1 once fp_real is filled (never again 0) */
 
 static int valid_delegate_name(const char * name)
 {
@@ -88,9 +90,12 @@ static void load_delegate(void)
   }
   _Static_assert(sizeof(struct fp_delegate) == sizeof slots, "fp_delegate: one pointer per slot");
   memcpy(&fp_real, slots, sizeof slots);
+  atomic_store_explicit(&delegate_loaded, 1, memory_order_release);
 }
 
-int fp_ensure_delegate(void)
+/* The first calls: the delegate loaded once, or its error set (kept out of line, so the
+ * loaded check below is inlined into every rmw function of this file). */
+static __attribute__((noinline)) int load_delegate_once(void)
 {
   pthread_once(&delegate_once, load_delegate);
   if (delegate_failed) {
@@ -100,6 +105,16 @@ int fp_ensure_delegate(void)
     return -1;
   }
   return 0;
+}
+
+int fp_ensure_delegate(void)
+{
+  /* Loaded: every call after the first pays one load, not a call to pthread_once (the
+   * idle publish's cost, docs/performance.md section 15). Acquire: fp_real is seen whole. */
+  if (atomic_load_explicit(&delegate_loaded, memory_order_acquire)) {
+    return 0;
+  }
+  return load_delegate_once();
 }
 
 void fp_say_delegate_error(void)

@@ -25,6 +25,7 @@
 
 #include "fp_control.h"
 #include "fp_faults.h"
+#include "fp_publish_work.h"
 #include "fp_serialized.h"
 #include "fp_tap.h"
 
@@ -37,7 +38,7 @@ struct frame {
   struct frame * next;
 };
 
-atomic_int fp_tap_on;  /* fp_tapping(): the publish path's one check */
+atomic_int fp_tap_on;  /* fp_tapping(); changed by set_tap_on only */
 static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t queued_cond = PTHREAD_COND_INITIALIZER;  /* a frame for the sender */
 static pthread_cond_t idle_cond = PTHREAD_COND_INITIALIZER;    /* the queue emptied */
@@ -169,12 +170,20 @@ static const char * open_channel(void)
   return NULL;
 }
 
+/* The tap on or off, counted once in the publish path's idle word (fp_publish_work.h). */
+static void set_tap_on(int on)
+{
+  if (atomic_exchange(&fp_tap_on, on) != on) {
+    fp_publish_work_add(on ? 1 : -1);
+  }
+}
+
 static void after_fork_in_child(void)
 {
   /* The sender thread did not survive the fork, nor did anyone holding the lock: a
    * forked child taps nothing (an exec'd one starts afresh). */
   pthread_mutex_init(&lock, NULL);
-  atomic_store(&fp_tap_on, 0);
+  set_tap_on(0);
   head = tail = NULL;
   queued_messages = queued_bytes = 0;
   writing = 0;
@@ -204,7 +213,7 @@ static void drain(void)
 void fp_tap_off(void)
 {
   pthread_mutex_lock(&lock);
-  atomic_store(&fp_tap_on, 0);
+  set_tap_on(0);
   wanted[0] = '\0';
   pthread_mutex_unlock(&lock);
 }
@@ -217,7 +226,7 @@ const char * fp_tap_set(const char * topics, unsigned long long * sent,
   const char * refused = NULL;
   pthread_mutex_lock(&lock);
   if (strcmp(topics, "-") == 0) {
-    atomic_store(&fp_tap_on, 0);
+    set_tap_on(0);
     wanted[0] = '\0';
     drain();  /* what was published before the tap went off goes out before the ack */
   } else {
@@ -239,7 +248,7 @@ const char * fp_tap_set(const char * topics, unsigned long long * sent,
     }
     if (refused == NULL) {
       snprintf(wanted, sizeof wanted, "%s", topics);
-      atomic_store(&fp_tap_on, 1);
+      set_tap_on(1);
     }
   }
   *sent = sent_frames;
