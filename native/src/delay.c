@@ -21,6 +21,7 @@
 #include "fp_forward.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
+#include "fp_publish_work.h"
 #include "fp_received.h"
 #include "fp_schedule.h"
 #include "fp_serialized.h"
@@ -44,8 +45,16 @@ struct held {
 /* Every held message of the process, by due time (FIFO among equal ones). */
 static struct held * queue_head;
 /* How many messages the line holds (changed under queue_lock; read without it by the
- * publish path's idle test, fp_delay_holding). */
+ * publish path's stages, fp_delay_holding; its idle test reads fp_publish_work). */
 static atomic_int holding;
+
+/* Every change of holding goes here: the publish path's idle word counts the same. */
+static void count_held(int n)
+{
+  atomic_fetch_add(&holding, n);
+  fp_publish_work_add(n);
+}
+
 static pthread_mutex_t queue_lock = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t queue_cond;
 static pthread_once_t scheduler_once = PTHREAD_ONCE_INIT;
@@ -106,7 +115,7 @@ static void * run_scheduler(void * arg)
       discard(&due->message);
     }
     free(due);
-    atomic_fetch_sub(&holding, 1);
+    count_held(-1);
   }
   return NULL;
 }
@@ -185,7 +194,7 @@ static int publish_locked(const rmw_publisher_t * publisher, const char * topic,
     h->due = last->due;  /* FIFO on the topic: never before the one held before it */
   }
   insert(h);
-  atomic_fetch_add(&holding, 1);
+  count_held(1);
   pthread_cond_signal(&queue_cond);
   *counted = hold_ms >= 0.0 ? 1 : -1;
   return FP_DELAY_HELD;
@@ -234,7 +243,7 @@ void fp_delay_forget(const rmw_publisher_t * publisher)
       *at = gone->next;
       discard(&gone->message);
       free(gone);
-      atomic_fetch_sub(&holding, 1);
+      count_held(-1);
     } else {
       at = &(*at)->next;
     }
@@ -380,7 +389,7 @@ static int call_after_locked(const void * endpoint, const char * line, double ho
   }
   insert(h);
   /* Counted as a held message is (the scheduler's release takes one off for each). */
-  atomic_fetch_add(&holding, 1);
+  count_held(1);
   pthread_cond_signal(&queue_cond);
   return FP_DELAY_HELD;
 }
@@ -469,7 +478,7 @@ void fp_delay_forget_endpoint(const void * endpoint)
       *at = gone->next;
       gone->drop(gone->context);
       free(gone);
-      atomic_fetch_sub(&holding, 1);
+      count_held(-1);
     } else {
       at = &(*at)->next;
     }

@@ -5,8 +5,6 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include <rosidl_runtime_c/type_description/type_description__struct.h>
-
 #include "fp_control.h"
 #include "fp_delay.h"
 #include "fp_duplicate.h"
@@ -17,6 +15,7 @@
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
 #include "fp_partition.h"
+#include "fp_publish_work.h"
 #include "fp_received.h"
 #include "fp_reorder.h"
 #include "fp_shim.h"
@@ -52,17 +51,12 @@ void fp_node_name(const rmw_node_t * node, char * out, size_t size)
   snprintf(out, size, "%s%s%s", ns, (len > 0 && ns[len - 1] == '/') ? "" : "/", node->name);
 }
 
-/* "std_msgs/msg/String", from the type's description (rosidl, Jazzy); "" if it has none. */
-static void type_name(const rosidl_message_type_support_t * type_support, char * out,
-  size_t size)
+void fp_type_name(const rosidl_runtime_c__type_description__TypeDescription * description,
+  char * out, size_t size)
 {
   out[0] = '\0';
-  if (type_support != NULL && type_support->get_type_description_func != NULL) {
-    const rosidl_runtime_c__type_description__TypeDescription * description =
-      type_support->get_type_description_func(type_support);
-    if (description != NULL && description->type_description.type_name.data != NULL) {
-      snprintf(out, size, "%s", description->type_description.type_name.data);
-    }
+  if (description != NULL && description->type_description.type_name.data != NULL) {
+    snprintf(out, size, "%s", description->type_description.type_name.data);
   }
 }
 
@@ -78,7 +72,7 @@ static void add(struct fp_endpoint ** list, struct fp_handle_index * index, cons
   entry->rmw_node = node;
   fp_node_name(node, entry->node, sizeof entry->node);
   snprintf(entry->topic, sizeof entry->topic, "%s", topic);
-  type_name(type_support, entry->type, sizeof entry->type);
+  fp_type_name(FP_TYPE_DESCRIPTION(type_support), entry->type, sizeof entry->type);
   entry->type_support = type_support;
   pthread_rwlock_wrlock(&endpoints_lock);
   if (index != NULL && fp_handle_index_put(index, handle, entry) != 0) {
@@ -275,6 +269,17 @@ static int run_stages(struct fp_endpoint * entry, uint64_t seq, const void * ros
   return verdict;
 }
 
+/* A publish that is not idle: its stages, under the endpoints' read lock. Out of line, so
+ * the idle path saves no registers and sets up no frame. */
+static __attribute__((noinline)) int publish_busy(struct fp_endpoint * entry, uint64_t seq,
+  const void * ros_message, const rmw_serialized_message_t * serialized)
+{
+  pthread_rwlock_rdlock(&endpoints_lock);
+  int verdict = run_stages(entry, seq, ros_message, serialized);
+  pthread_rwlock_unlock(&endpoints_lock);
+  return verdict;
+}
+
 int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
   const rmw_serialized_message_t * serialized)
 {
@@ -287,13 +292,10 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   /* Every publish is numbered, faulted or not: the seeded choices key on it. Relaxed:
    * the count only has to be exact, each number given once. */
   uint64_t seq = atomic_fetch_add_explicit(&entry->seq, 1, memory_order_relaxed) + 1;
-  if (!fp_tapping() && fp_active_faults() == 0 && !fp_delay_holding()) {
-    return FP_PASS;  /* idle: one atomic add and three relaxed loads */
+  if (fp_publish_idle()) {
+    return FP_PASS;  /* idle: one atomic add and one relaxed load */
   }
-  pthread_rwlock_rdlock(&endpoints_lock);
-  int verdict = run_stages(entry, seq, ros_message, serialized);
-  pthread_rwlock_unlock(&endpoints_lock);
-  return verdict;
+  return publish_busy(entry, seq, ros_message, serialized);
 }
 
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)
