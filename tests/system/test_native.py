@@ -664,3 +664,44 @@ def test_a_delegate_missing_an_rmw_function_is_one_clear_error_at_init(
     assert done.returncode == 1, done
     assert done.stderr.count("rmw_faultplane: the rmw delegate librmw_fake.so has no ") == 1
     assert "not an rmw implementation of this ROS version" in done.stderr
+
+
+CHURNING_PUBLISHERS = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import rclpy
+    from std_msgs.msg import String
+    go, done = Path(sys.argv[1]), Path(sys.argv[2])
+    rclpy.init()
+    node = rclpy.create_node("churn")
+    first = node.create_publisher(String, "/churn", 10)
+    second = node.create_publisher(String, "/churn", 10)
+    while not go.exists():
+        time.sleep(0.01)
+    first.publish(String(data="first"))
+    node.destroy_publisher(first)        # with its message still held by the delay
+    for i in range(10):
+        second.publish(String(data=f"second {i}"))
+    done.write_text("published")
+    while True:
+        time.sleep(1)
+""")
+
+
+def test_a_publisher_destroyed_with_held_messages_leaves_its_sibling_delayed(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    # The held count and the publish path's idle word must fall together when a destroyed
+    # publisher's held messages are discarded: a word left at zero while a delay is open
+    # lets every other publish of the process skip the stages.
+    script, go, done = tmp_path / "churn.py", tmp_path / "go", tmp_path / "done"
+    script.write_text(CHURNING_PUBLISHERS)
+    faultplane.spawn([PYTHON, str(script), str(go), str(done)], native=True)
+    wait_for_publisher(faultplane, "/churn", "/churn")
+    with delay_messages("/churn", 3000) as fault:
+        go.write_text("go")
+        wait_until(done.exists, 30, "the churning node's publishes")
+        deadline = time.monotonic() + 10
+        while (counted := fault.read_counters()).delayed < 11 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert counted.delayed == 11, ("the delay did not hold the destroyed publisher's "
+                                       f"message and its sibling's 10: {counted.total}")
