@@ -65,6 +65,9 @@ def test_limit_rate_at_a_subscriber_placement_limits_each_subscription(
     with limit_rate("/chatter", hz) as handle:
         assert handle.placement == "subscriber"
         graph.run()
+        # Counted at the subscriptions: the talker being done is not their last take.
+        wait_until(lambda: handle.read_counters().seen >= 2 * count, 30,
+                   f"each subscription to see all {count} messages")
         counters = handle.read_counters()
         assert counters.seen == 2 * count, "each subscription sees every message"
         graph.settle(expected=1)
@@ -264,6 +267,9 @@ def test_limit_bandwidth_at_a_subscriber_placement_is_a_link_per_subscription(
     with limit_bandwidth("/chatter", 60.0 * size, queue=queue) as handle:
         assert handle.placement == "subscriber"
         graph.run()
+        # Counted at the subscriptions: the talker being done is not their last take.
+        wait_until(lambda: handle.read_counters().seen >= 2 * count, 30,
+                   f"each subscription to see all {count} messages")
         counters = handle.read_counters()
         assert counters.seen == 2 * count, "each subscription sees every message"
         wait_until(lambda: sum(len(received(o)) for o in graph.outs)
