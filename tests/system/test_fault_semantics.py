@@ -146,7 +146,11 @@ def test_pids_narrow_each_fault_at_subscriber_placement(faultplane: Coordinator,
     assert handles[1].placement == "subscriber"
     wait_until(lambda: lines[1].published_between("x", end, time.time_ns() + 10**12), 30,
                "messages published after the block")
-    assert lines[0].published_between("x", start, end) == [], "the first listener got some"
+    # A message published inside the block but taken after the drop's removal passes (at
+    # subscriber placement nothing is faulted after the removal's ack): only those taken
+    # before the exit began must be gone (CI: one published 5 ms before the exit got through).
+    taken_inside = [r for r in lines[0].published_between("x", start, end) if r[3] < end]
+    assert taken_inside == [], "the first listener got some while the drop was open"
     seqs = [r[1] for r in lines[1].published_between("x", start, end)]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), (
         "the second listener lost messages to a drop narrowed to the first's pid")
