@@ -21,6 +21,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import tarfile
 import textwrap
 from pathlib import Path
 
@@ -51,6 +52,28 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
                    capture_output=True, timeout=300)
     (built,) = (work / "dist").glob("faultplane-*.whl")
     return built
+
+
+def test_the_sdist_carries_the_native_sources_and_headers(tmp_path: Path) -> None:
+    # From a copy of the tracked tree (the sdist's egg-info and build files stay there),
+    # offline: setuptools' own sdist command, no build isolation.
+    tree = tmp_path / "faultplane"
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                             check=True, timeout=60).stdout.split()
+    for name in tracked:
+        (tree / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / name, tree / name, follow_symlinks=False)
+    subprocess.run([PYTHON, "setup.py", "-q", "sdist", "-d", str(tmp_path / "dist")],
+                   cwd=tree, check=True, capture_output=True, timeout=300)
+    (sdist,) = (tmp_path / "dist").glob("faultplane-*.tar.gz")
+    with tarfile.open(sdist) as archive:
+        top = archive.getnames()[0].split("/")[0]
+        carried = {name.removeprefix(top + "/") for name in archive.getnames()}
+    # Everything the shim's and the fast path's builds read, and the C test nodes.
+    needed = {name for name in tracked if name.startswith("native/")} | {"setup.py"}
+    assert any(name.endswith(".h") for name in needed)
+    assert not needed - carried, f"not in the sdist: {sorted(needed - carried)}"
+    assert not {name for name in carried if name.endswith((".so", ".o"))}, "built files"
 
 
 def sourced_ros(root: Path) -> dict[str, str]:
