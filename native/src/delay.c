@@ -229,6 +229,14 @@ int fp_delay_publish_in_release(const rmw_publisher_t * publisher, const char * 
   return verdict != FP_DELAY_PASSED;
 }
 
+void fp_delay_locked(void (*work)(void * context), void * context)
+{
+  pthread_once(&scheduler_once, start_scheduler);
+  pthread_mutex_lock(&queue_lock);
+  work(context);
+  pthread_mutex_unlock(&queue_lock);
+}
+
 int fp_delay_holding(void)
 {
   return atomic_load_explicit(&holding, memory_order_relaxed) > 0;

@@ -49,6 +49,11 @@ int fp_delay_publish_in_release(const rmw_publisher_t * publisher, const char * 
   const char * node, const rosidl_message_type_support_t * type_support,
   const rmw_serialized_message_t * serialized);
 
+/* Runs work(context) under the line's lock, as a release runs (it may call
+ * fp_delay_publish_in_release): what it holds goes in before any publish after it and
+ * no release runs meanwhile (reorder.c's exit). */
+void fp_delay_locked(void (*work)(void * context), void * context);
+
 /* Drops the calls endpoint has held (it is being destroyed). */
 void fp_delay_forget_endpoint(const void * endpoint);
 

@@ -2,8 +2,12 @@
  * seeded choice (the stream "reorder") of a publisher's messages is held, serialized,
  * until hold further messages of that publisher have passed the fault, and is passed on
  * right after the one that completed the count; messages the fault holds do not count.
- * At the fault's removal (or the fail-safe) everything held is published at once, in
- * order. One line per (fault, publisher); a line holds at most MAX_HELD messages, past
+ * At the fault's removal (or the fail-safe) everything held goes on at once, in order,
+ * through the stage after reorder (delay: it may hold them further), as the Python
+ * chain's ReorderStage.removed passes them on. The removal's control thread does so under
+ * delay's lock, so no publish after it overtakes them; a publish between the fault's
+ * leaving the table and that hand-over finds its publisher's lines orphaned and passes
+ * them on first itself. One line per (fault, publisher); a line holds at most MAX_HELD messages, past
  * that a chosen message passes in place, counted overflowed. Nested reorders compose as
  * the Python chain's: the faults are passed in slot order, a message held by one is not
  * seen by the ones after it until it is released, and what one releases passes the
@@ -11,6 +15,8 @@
 #include "fp_reorder.h"
 
 #include <pthread.h>
+#include <stdatomic.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -19,6 +25,7 @@
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_received.h"
+#include "fp_delay.h"
 #include "fp_schedule.h"
 #include "fp_seeded.h"
 #include "fp_serialized.h"
@@ -34,6 +41,10 @@ struct held {
 
 struct line {
   struct fp_keyed key;  /* (fault, publisher) */
+  /* what its exit passes its messages on to delay with (set by its first hold) */
+  char topic[FP_NAME_SIZE];
+  char node[FP_NAME_SIZE];
+  const rosidl_message_type_support_t * type_support;
   uint64_t passed;
   int count;
   struct held * head;
@@ -44,6 +55,7 @@ struct line {
  * its lines, the control thread releases a removed fault's. */
 static struct fp_keyed * lines;
 static pthread_mutex_t lines_lock = PTHREAD_MUTEX_INITIALIZER;
+static atomic_int lines_holding;  /* lines that held a message: a publish looks for orphans */
 
 /* What passes the reorder faults, in order: the publisher's message (held NULL, borrowed)
  * or messages an earlier reorder fault released (held, owned). */
@@ -54,6 +66,8 @@ struct item {
 
 struct passing {
   const rmw_publisher_t * publisher;
+  const char * topic;
+  const char * node;
   const char * identity;
   uint64_t * bases;
   uint64_t * serials;
@@ -63,6 +77,8 @@ struct passing {
   struct item items[MAX_HELD + 1];  /* what has passed the faults so far */
   int count;
   int reordered;  /* 1 once a fault held or released something */
+  uint64_t visited[FP_MAX_FAULTS];  /* the serials of the faults it passed */
+  int visited_count;
 };
 
 static void append(struct line * line, struct held * h)
@@ -98,6 +114,12 @@ static int hold_back(struct line * line, const struct fp_fault * fault, struct p
     h->seq = item->seq;
   }
   h->due = line->passed + (uint64_t)fault->hold;
+  if (line->type_support == NULL) {
+    snprintf(line->topic, sizeof line->topic, "%s", p->topic);
+    snprintf(line->node, sizeof line->node, "%s", p->node);
+    line->type_support = p->type_support;
+    atomic_fetch_add(&lines_holding, 1);
+  }
   append(line, h);
   return 1;
 }
@@ -113,6 +135,9 @@ static int visit(struct fp_fault * fault, int slot, void * context)
       &ok);
   struct item out[MAX_HELD + 1];
   int kept = 0;
+  if (p->visited_count < FP_MAX_FAULTS) {
+    p->visited[p->visited_count++] = fault->serial;
+  }
   pthread_mutex_lock(&lines_lock);
   for (int i = 0; i < p->count; ++i) {
     struct item * item = &p->items[i];
@@ -150,17 +175,23 @@ static int visit(struct fp_fault * fault, int slot, void * context)
   return 0;
 }
 
+static void pass_orphans(const struct passing * p, fp_pass_on pass_on, void * context);
+
 int fp_reorder_publish(const rmw_publisher_t * publisher, const char * topic, const char * node,
   const char * identity, uint64_t seq, uint64_t * bases, uint64_t * serials,
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized, fp_pass_on pass_on, void * context)
 {
   static _Thread_local struct passing p;  /* large: per publishing thread, not on its stack */
-  p = (struct passing){.publisher = publisher, .identity = identity, .bases = bases,
+  p = (struct passing){.publisher = publisher, .topic = topic, .node = node,
+    .identity = identity, .bases = bases,
     .serials = serials, .type_support = type_support, .ros_message = ros_message,
     .serialized = serialized, .count = 1};
   p.items[0] = (struct item){NULL, seq};
   fp_each_fault(FP_KIND_REORDER, topic, node, visit, &p);
+  if (atomic_load(&lines_holding) > 0) {
+    pass_orphans(&p, pass_on, context);
+  }
   if (!p.reordered) {
     return 0;  /* passed as it is */
   }
@@ -180,9 +211,13 @@ int fp_reorder_publish(const rmw_publisher_t * publisher, const char * topic, co
   return 1;
 }
 
-/* Frees lines, publishing what they hold first if publish (under lines_lock, so a
- * publisher's destruction, which takes it, waits). */
-static void end_lines(struct fp_keyed * taken, int publish)
+/* How end_lines passes a line's held message on (NULL: discarded). */
+typedef void (*held_onward)(const struct line * line, const rmw_serialized_message_t * message,
+  fp_pass_on pass_on, void * context);
+
+/* Frees lines (taken off the list), passing what they hold on first, in order. */
+static void end_lines(struct fp_keyed * taken, held_onward onward, fp_pass_on pass_on,
+  void * context)
 {
   while (taken != NULL) {
     struct line * l = (struct line *)taken;
@@ -190,31 +225,94 @@ static void end_lines(struct fp_keyed * taken, int publish)
     while (l->head != NULL) {
       struct held * h = l->head;
       l->head = h->next;
-      if (publish) {
-        (void)fp_real.rmw_publish_serialized_message(l->key.publisher, &h->message, NULL);
+      if (onward != NULL) {
+        onward(l, &h->message, pass_on, context);
       }
       fp_serialized_discard(&h->message);
       free(h);
+    }
+    if (l->type_support != NULL) {
+      atomic_fetch_sub(&lines_holding, 1);
     }
     free(l);
   }
 }
 
+static int visited(const struct passing * p, uint64_t serial)
+{
+  for (int i = 0; i < p->visited_count; ++i) {
+    if (p->visited[i] == serial) {
+      return 1;
+    }
+  }
+  return 0;
+}
+
+/* A publishing thread's: through its own stages after reorder. */
+static void through_pass_on(const struct line * line, const rmw_serialized_message_t * message,
+  fp_pass_on pass_on, void * context)
+{
+  (void)line;
+  pass_on(NULL, message, context);
+}
+
+/* The publisher's lines whose fault left the table before the exit took them (the fault
+ * is gone, its removal not run yet) go on before its message, in the list's order. */
+static void pass_orphans(const struct passing * p, fp_pass_on pass_on, void * context)
+{
+  struct fp_keyed * taken = NULL;
+  struct fp_keyed ** last = &taken;
+  pthread_mutex_lock(&lines_lock);
+  for (struct fp_keyed ** at = &lines; *at != NULL; ) {
+    struct fp_keyed * k = *at;
+    if (k->publisher == p->publisher && !visited(p, k->fault_serial)) {
+      *at = k->next;
+      k->next = NULL;
+      *last = k;
+      last = &k->next;
+    } else {
+      at = &k->next;
+    }
+  }
+  pthread_mutex_unlock(&lines_lock);
+  end_lines(taken, through_pass_on, pass_on, context);
+}
+
+/* The exit's (under delay's lock): through delay, else to the middleware now. */
+static void through_delay(const struct line * line, const rmw_serialized_message_t * message,
+  fp_pass_on pass_on, void * context)
+{
+  (void)pass_on; (void)context;
+  if (!fp_delay_publish_in_release(line->key.publisher, line->topic, line->node,
+    line->type_support, message))
+  {
+    (void)fp_real.rmw_publish_serialized_message(line->key.publisher, message, NULL);
+  }
+}
+
+/* Under delay's lock, so a publisher's destruction (fp_delay_forget) waits for it. */
+static void exit_lines(void * context)
+{
+  const struct fp_fault * fault = context;
+  pthread_mutex_lock(&lines_lock);
+  struct fp_keyed * taken = fp_keyed_take(&lines, fault->serial, NULL);
+  pthread_mutex_unlock(&lines_lock);
+  end_lines(taken, through_delay, NULL, NULL);
+}
+
 void fp_reorder_removed(const struct fp_fault * fault)
 {
-  if (fault->kind != FP_KIND_REORDER) {
-    return;
+  if (fault->kind == FP_KIND_REORDER) {
+    fp_delay_locked(exit_lines, (void *)fault);
   }
-  pthread_mutex_lock(&lines_lock);
-  end_lines(fp_keyed_take(&lines, fault->serial, NULL), 1);
-  pthread_mutex_unlock(&lines_lock);
 }
 
 void fp_reorder_forget(const rmw_publisher_t * publisher)
 {
   pthread_mutex_lock(&lines_lock);
-  end_lines(fp_keyed_take(&lines, 0, publisher), 0);
+  struct fp_keyed * taken = fp_keyed_take(&lines, 0, publisher);
   pthread_mutex_unlock(&lines_lock);
+  end_lines(taken, NULL, NULL, NULL);
 }
 
 /* values: <rate> <hold> <seed> <salt>; hold's bounds are the rulebook's (rules.MAX_HOLD). */

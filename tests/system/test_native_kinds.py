@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import random
+import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ import pytest
 
 from faultplane import (
     Coordinator,
+    delay_messages,
     drop_messages,
     duplicate_messages,
     limit_bandwidth,
@@ -154,6 +156,36 @@ def test_a_native_reorder_holds_the_chosen_messages_behind_the_next_ones_as_pyth
     wait_until(lambda: set(range(1, last_in_block + 1)) <= set(heard(out)), 30,
                f"the messages held at the exit (missing "
                f"{sorted(set(range(1, last_in_block + 1)) - set(heard(out)))[:10]})")
+
+
+@pytest.mark.parametrize("publisher", ["c", "rclpy_agent"])
+def test_what_a_native_reorder_holds_at_its_exit_still_passes_the_delay_after_it(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
+    # reorder (every message chosen, none passing: all held until the exit) inside a
+    # 1 s delay: what the reorder lets go at its exit passes the delay after it, as in
+    # the Python chain, so nothing arrives in the second after the exit.
+    ms, held_wanted = 1000, 300  # 1.5 s of the talker: past the delay of those before
+    out = tmp_path / "heard.txt"
+    start_talker(faultplane, build_dir, publisher)
+    start_listener(faultplane, build_dir, "c", out)
+    wait_until(lambda: len(received(out)) >= 10, 30, "10 messages before the faults")
+    with delay_messages("/chatter", ms) as delay:
+        with reorder_messages("/chatter", 1.0, seed=3, hold=1000) as reorder:
+            assert reorder.placement == delay.placement == "publisher"
+            wait_until(lambda: reorder.read_counters().reordered >= held_wanted, 30,
+                       f"{held_wanted} messages held by the reorder")
+            exit_s = time.time_ns() / 1e9
+            heard_at_exit = len(received(out))
+        held = reorder.counters.reordered
+        wait_until(lambda: len(received(out)) >= heard_at_exit + held, 30,
+                   f"the {held} messages the reorder held (have "
+                   f"{len(received(out)) - heard_at_exit} since its exit)")
+    seqs = heard(out)
+    assert seqs == list(range(seqs[0], seqs[-1] + 1)), "lost, duplicated or reordered"
+    early = [(seq, round(t - exit_s, 3)) for seq, t in arrivals(out)
+             if exit_s <= t < exit_s + ms / 1000 * 0.8]
+    assert not early, f"heard within {ms} ms of the reorder's exit: {early[:10]}"
+    assert delay.counters.delayed >= held
 
 
 def nested_reordered(faults: list[tuple[SeededChoice, int]], count: int) -> list[int]:
