@@ -6,7 +6,8 @@
  * service goes, what its line holds is sent on a pace that ends within the fault's
  * max_drain_ms (the Python DelayLine.close); the relay waits for the line to empty
  * (held <req> <service>) before the removal's ack, as the Python agent's removal waits
- * for the drain. With another left, the held ones keep their times. Its install is
+ * for the drain. With another left, the held ones keep their times. A held response is
+ * checked against the partitions when it is sent, as a fresh one is. Its install is
  * delay's (delay.c, the FP_DELAY_RESPONSES variant). */
 #include <stdio.h>
 #include <stdlib.h>
@@ -67,7 +68,8 @@ static void forget(void * context)
 static void send_held(void * context)
 {
   struct held_response * held = context;
-  (void)fp_real.rmw_send_response(held->service, &held->header, held->response);
+  /* A partition opened while it was held cuts it now (services.c). */
+  (void)fp_service_send_response(held->service, &held->header, held->response);
   forget(held);
 }
 

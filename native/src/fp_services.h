@@ -33,4 +33,10 @@ int fp_delay_responses_hold(const rmw_service_t * service, const char * node,
   const rosidl_message_type_support_t * response_type, const rmw_request_id_t * header,
   const void * response);
 
+/* Sends a response service's server gave for request_header's call, unless a partition
+ * open now cuts it (its client across): a response delay_responses held is checked when
+ * it is sent, as a fresh one is. */
+rmw_ret_t fp_service_send_response(const rmw_service_t * service,
+  rmw_request_id_t * request_header, void * ros_response);
+
 #endif  /* FP_SERVICES_H_ */

@@ -233,6 +233,15 @@ static int response_cut(const rmw_service_t * service, const rmw_request_id_t * 
   return fp_partition_cuts_response(at.rmw_node, at.node, readers, request_header->writer_guid);
 }
 
+rmw_ret_t fp_service_send_response(const rmw_service_t * service,
+  rmw_request_id_t * request_header, void * ros_response)
+{
+  if (fp_partition_active() > 0 && response_cut(service, request_header)) {
+    return RMW_RET_OK;  /* never sent: its client is across (its call times out) */
+  }
+  return fp_real.rmw_send_response(service, request_header, ros_response);
+}
+
 FP_EXPORT rmw_ret_t rmw_send_response(const rmw_service_t * service,
   rmw_request_id_t * request_header, void * ros_response)
 {
@@ -241,13 +250,13 @@ FP_EXPORT rmw_ret_t rmw_send_response(const rmw_service_t * service,
   }
   struct endpoint_copy at;
   if (fp_partition_active() > 0 && response_cut(service, request_header)) {
-    return RMW_RET_OK;  /* never sent: its client is across (its call times out) */
+    return RMW_RET_OK;  /* not held either: cut before delay_responses, as counted */
   }
   if (fp_active_faults() > 0 && lookup(service, &at, 0) && at.type_support != NULL &&
     fp_delay_responses_hold(service, at.node, at.type_support->response_typesupport,
     request_header, ros_response))
   {
-    return RMW_RET_OK;
+    return RMW_RET_OK;  /* sent later by fp_service_send_response, checked again then */
   }
   return fp_real.rmw_send_response(service, request_header, ros_response);
 }

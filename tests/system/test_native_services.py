@@ -355,6 +355,34 @@ def test_a_partition_with_a_server_on_each_side_cuts_the_far_servers_responses(
     assert cutting == {a.pid for a in faultplane.agents() if "/c_far_server" in a.nodes}
 
 
+def test_a_response_held_before_a_partition_opens_is_cut_when_it_is_sent(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    """The C server holds every response 8 s (delay_responses); a partition cutting the
+    server off from its client opens while they are held: each is checked against it
+    when the delay thread sends it, as a fresh one is, so none gets across."""
+    count, hold_ms = 10, 8000.0
+    calls = c_server(faultplane, build_dir, tmp_path, "c_server", "/held_svc")
+    start, out = c_client(faultplane, build_dir, tmp_path, "c_far", "/held_svc", count, 12.0)
+    with delay_responses("/held_svc", hold_ms) as held:
+        start.touch()
+        sent = time.monotonic()
+        wait_until(lambda: served(calls) == list(range(1, count + 1))
+                   and held.read_counters().delayed == count, 10,
+                   f"the server to answer every call and each response held (served "
+                   f"{served(calls)}, held {held.counters.delayed})")
+        with partition(["/c_far"], ["/c_server"], direction="b_to_a") as cut:
+            # (the entry takes about 3 s on a loaded machine: well within the hold)
+            assert time.monotonic() - sent < hold_ms / 1000, "opened after the responses went"
+            wait_until(Path(f"{out}.done").exists, 30, "the client's deadline")
+    outcomes = [Outcome(line) for line in out.read_text().splitlines()]
+    assert lost(outcomes) == set(range(1, count + 1)), "a held response got across"
+    assert cut.counters.cut == count
+    # Cut where the server sends them (not left to the client's take, which cuts only
+    # when every server is across, and not at all in a client off the shim).
+    cutting = {pid for pid, row in cut.counters.per_process.items() if row["cut"] > 0}
+    assert cutting == {a.pid for a in faultplane.agents() if "/c_server" in a.nodes}
+
+
 class CString(ctypes.Structure):
     _fields_ = [("data", ctypes.c_char_p), ("size", ctypes.c_size_t),
                 ("capacity", ctypes.c_size_t)]
