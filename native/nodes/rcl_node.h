@@ -1,6 +1,7 @@
 /* What faultplane's C test nodes share (talker.c, listener.c, scan_talker.c,
- * scan_listener.c, and any new one): rcl started with one node, a publisher or a
- * subscription with the examples' depth, the wait for matched subscribers, the take
+ * scan_listener.c, the service nodes, and any new one): rcl started with one node, a
+ * publisher or a subscription with the examples' depth, a service (with its wait set) or
+ * a client, the wait for matched subscribers, the take
  * loop, a listener's whole life and the record files. Header only: compile_c_node builds each node from its one source file.
  *
  *   struct c_node n;
@@ -61,6 +62,43 @@ static inline int c_node_publisher(struct c_node * n, rcl_publisher_t * publishe
   options.qos.depth = C_NODE_DEPTH;
   if (rcl_publisher_init(publisher, &n->node, type_support, topic, &options) != RCL_RET_OK) {
     return c_node_fail(n, "rcl_publisher_init");
+  }
+  return 0;
+}
+
+/* A service's (and a client's) depth, as the Python server's: a batch client sends all
+ * its requests at once. */
+#define C_NODE_SERVICE_DEPTH 1000
+
+/* A server of name, and wait_set made for it alone (the servers' loops wait on it). */
+static inline int c_node_service(struct c_node * n, rcl_service_t * service,
+  const rosidl_service_type_support_t * type_support, const char * name,
+  rcl_wait_set_t * wait_set)
+{
+  *service = rcl_get_zero_initialized_service();
+  rcl_service_options_t options = rcl_service_get_default_options();
+  options.qos.depth = C_NODE_SERVICE_DEPTH;
+  if (rcl_service_init(service, &n->node, type_support, name, &options) != RCL_RET_OK) {
+    return c_node_fail(n, "rcl_service_init");
+  }
+  *wait_set = rcl_get_zero_initialized_wait_set();
+  if (rcl_wait_set_init(wait_set, 0, 0, 0, 0, 1, 0, &n->context,
+    rcl_get_default_allocator()) != RCL_RET_OK)
+  {
+    return c_node_fail(n, "rcl_wait_set_init");
+  }
+  return 0;
+}
+
+/* A client of name. */
+static inline int c_node_client(struct c_node * n, rcl_client_t * client,
+  const rosidl_service_type_support_t * type_support, const char * name)
+{
+  *client = rcl_get_zero_initialized_client();
+  rcl_client_options_t options = rcl_client_get_default_options();
+  options.qos.depth = C_NODE_SERVICE_DEPTH;
+  if (rcl_client_init(client, &n->node, type_support, name, &options) != RCL_RET_OK) {
+    return c_node_fail(n, "rcl_client_init");
   }
   return 0;
 }

@@ -14,8 +14,7 @@
 
 #include <rcl/graph.h>
 
-#include <test_msgs/srv/basic_types.h>
-
+#include "basic_types_service.h"
 #include "rcl_node.h"
 
 #define MAX_REQUESTS 4096
@@ -36,13 +35,11 @@ int main(int argc, char ** argv)
   if (c_node_start(&cn, "service_client", argc, argv, argv[1]) != 0) {
     return 1;
   }
-  rcl_client_t client = rcl_get_zero_initialized_client();
-  rcl_client_options_t options = rcl_client_get_default_options();
-  options.qos.depth = 1000;
-  if (rcl_client_init(&client, &cn.node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
-    argv[2], &options) != RCL_RET_OK)
+  rcl_client_t client;
+  if (c_node_client(&cn, &client, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
+    argv[2]) != 0)
   {
-    return c_node_fail(&cn, "rcl_client_init");
+    return 1;
   }
   struct timespec poll = {0, 10000000L};
   for (bool available = false; !available; nanosleep(&poll, NULL)) {
@@ -64,11 +61,7 @@ int main(int argc, char ** argv)
   static char field[MAX_REQUESTS + 1][300];
   test_msgs__srv__BasicTypes_Request request;
   test_msgs__srv__BasicTypes_Response response;
-  /* zeroed first: rosidl's init sets only the fields with defaults (Python zeroes all) */
-  memset(&request, 0, sizeof request);
-  memset(&response, 0, sizeof response);
-  test_msgs__srv__BasicTypes_Request__init(&request);
-  test_msgs__srv__BasicTypes_Response__init(&response);
+  basic_types_init(&request, &response);
   for (long n = 1; n <= count; ++n) {
     request.int32_value = (int32_t)n;
     sent_at[n] = c_node_monotonic_ms();

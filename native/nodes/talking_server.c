@@ -9,12 +9,11 @@
  * killed. */
 #include <stdio.h>
 #include <stdlib.h>
-#include <string.h>
 
 #include <rosidl_runtime_c/string_functions.h>
 #include <std_msgs/msg/string.h>
-#include <test_msgs/srv/basic_types.h>
 
+#include "basic_types_service.h"
 #include "rcl_node.h"
 
 int main(int argc, char ** argv)
@@ -26,38 +25,23 @@ int main(int argc, char ** argv)
   double period_ms = strtod(argv[4], NULL);
   struct c_node cn;
   rcl_publisher_t publisher;
+  rcl_service_t service;
+  rcl_wait_set_t wait_set;
   if (c_node_start(&cn, "talking_server", argc, argv, argv[1]) != 0 ||
     c_node_publisher(&cn, &publisher, ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, String),
-    argv[2]) != 0)
+    argv[2]) != 0 ||
+    c_node_service(&cn, &service, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
+    argv[3], &wait_set) != 0 ||
+    c_node_wait_for_subscribers(&cn, &publisher, 1) != 0)
   {
     return 1;
-  }
-  rcl_service_t service = rcl_get_zero_initialized_service();
-  rcl_service_options_t options = rcl_service_get_default_options();
-  options.qos.depth = 1000;
-  if (rcl_service_init(&service, &cn.node, ROSIDL_GET_SRV_TYPE_SUPPORT(test_msgs, srv, BasicTypes),
-    argv[3], &options) != RCL_RET_OK)
-  {
-    return c_node_fail(&cn, "rcl_service_init");
-  }
-  if (c_node_wait_for_subscribers(&cn, &publisher, 1) != 0) {
-    return 1;
-  }
-  rcl_wait_set_t wait_set = rcl_get_zero_initialized_wait_set();
-  if (rcl_wait_set_init(&wait_set, 0, 0, 0, 0, 1, 0, &cn.context,
-    rcl_get_default_allocator()) != RCL_RET_OK)
-  {
-    return c_node_fail(&cn, "rcl_wait_set_init");
   }
   std_msgs__msg__String msg;
   std_msgs__msg__String__init(&msg);
   test_msgs__srv__BasicTypes_Request request;
   test_msgs__srv__BasicTypes_Response response;
-  memset(&request, 0, sizeof request);  /* rosidl's init sets only the defaulted fields */
-  memset(&response, 0, sizeof response);
-  test_msgs__srv__BasicTypes_Request__init(&request);
-  test_msgs__srv__BasicTypes_Response__init(&response);
-  char text[300];
+  basic_types_init(&request, &response);
+  char text[32];
   double next_publish = c_node_monotonic_ms();
   for (long n = 1;;) {
     double now = c_node_monotonic_ms();
@@ -79,14 +63,8 @@ int main(int argc, char ** argv)
     if (ret != RCL_RET_OK && ret != RCL_RET_TIMEOUT) {
       return c_node_fail(&cn, "rcl_wait");
     }
-    rmw_request_id_t header;
-    while (rcl_take_request(&service, &header, &request) == RCL_RET_OK) {
-      response.int32_value = request.int32_value;
-      snprintf(text, sizeof text, "%s:%d", argv[3], (int)request.int32_value);
-      rosidl_runtime_c__String__assign(&response.string_value, text);
-      if (rcl_send_response(&service, &header, &response) != RCL_RET_OK) {
-        return c_node_fail(&cn, "rcl_send_response");
-      }
+    if (basic_types_answer(&cn, &service, argv[3], &request, &response, NULL, NULL) != 0) {
+      return 1;
     }
   }
 }
