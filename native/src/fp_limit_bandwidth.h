@@ -33,10 +33,15 @@ int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * t
  * subscription) at the limit_bandwidth faults of kind (at the publishers or at the
  * subscriptions) on topic for node: FP_LINK_TAKEN when the link's FIFO is full (counted
  * overflowed), else FP_LINK_FREE with *wait_s how long it waits for the link (0: it goes
- * now; counted delayed otherwise) and *serial the fault's. */
+ * now; counted delayed and waiting otherwise, until fp_limit_bandwidth_let_go) and
+ * *serial the fault's. */
 int fp_limit_bandwidth_reserve(enum fp_kind kind, const void * stream, const char * topic,
   const char * node, size_t size, int64_t source_timestamp, double * wait_s,
   uint64_t * serial);
+
+/* A message that waited for stream's link of the fault serial is let go (the link
+ * counts it waiting until then): its line's release, or at a subscription its FIFO's. */
+void fp_limit_bandwidth_let_go(uint64_t serial, const void * stream);
 
 /* A limit_bandwidth fault is gone: what waits for its links goes out at once. */
 void fp_limit_bandwidth_removed(const struct fp_fault * fault);

@@ -8,7 +8,9 @@
  * then delay, which may hold it further), from the scheduler thread, as the Python
  * chain's release does; a message that finds the link free while its line still holds
  * one goes behind it. At the fault's exit what still waits goes on at once. The link
- * keeps the start times of its waiting messages, to count them. */
+ * counts its waiting messages until they are let go (the Python DelayLine.in_flight),
+ * not until their start times: one due but not let go yet still waits, so a message
+ * behind it is counted delayed (and the queue bound counts it), as in the Python stage. */
 #include "fp_limit_bandwidth.h"
 
 #include <pthread.h>
@@ -28,11 +30,9 @@
 #define MAX_BYTES_PER_S 10e9  /* rules.MAX_BYTES_PER_S */
 
 struct link {
-  struct fp_keyed key;         /* (fault, publisher) */
-  double free_at;              /* monotonic seconds */
-  double starts[MAX_QUEUE];    /* the waiting messages' start times, a ring */
-  int first;
-  int waiting;
+  struct fp_keyed key;  /* (fault, publisher) */
+  double free_at;       /* monotonic seconds */
+  int waiting;          /* queued for it, not let go yet (fp_limit_bandwidth_let_go) */
 };
 
 static struct fp_keyed * links;  /* struct link */
@@ -69,10 +69,6 @@ static int visit(struct fp_fault * fault, int slot, void * context)
     pthread_mutex_unlock(&links_lock);
     return 1;  /* no memory: unfaulted */
   }
-  while (l->waiting > 0 && l->starts[l->first] <= r->now) {  /* started since: gone on */
-    l->first = (l->first + 1) % MAX_QUEUE;
-    l->waiting -= 1;
-  }
   double busy_s = (double)r->size / fault->bytes_per_s;
   r->serial = fault->serial;
   fault->seen += 1;
@@ -84,7 +80,6 @@ static int visit(struct fp_fault * fault, int slot, void * context)
   } else {
     double start = l->free_at > r->now ? l->free_at : r->now;
     l->free_at = start + busy_s;
-    l->starts[(l->first + l->waiting) % MAX_QUEUE] = start;
     l->waiting += 1;
     fault->delayed += 1;
     r->wait_s = start > r->now ? start - r->now : 1e-9;  /* behind one due, not yet out */
@@ -97,6 +92,16 @@ static int applies(struct fp_fault * fault, int slot, void * context)
 {
   (void)fault; (void)slot; (void)context;
   return 1;
+}
+
+void fp_limit_bandwidth_let_go(uint64_t serial, const void * stream)
+{
+  pthread_mutex_lock(&links_lock);
+  struct link * l = fp_keyed_find(&links, serial, stream, sizeof *l, 0);
+  if (l != NULL && l->waiting > 0) {
+    l->waiting -= 1;
+  }
+  pthread_mutex_unlock(&links_lock);
 }
 
 int fp_limit_bandwidth_reserve(enum fp_kind kind, const void * stream, const char * topic,
@@ -116,6 +121,8 @@ int fp_limit_bandwidth_reserve(enum fp_kind kind, const void * stream, const cha
 /* A message queued for a publisher's link, on the delay scheduler's line of the link. */
 struct link_call {
   rmw_serialized_message_t message;
+  const rmw_publisher_t * publisher;
+  uint64_t serial;  /* its link's fault (0: not counted waiting, the link was free) */
   uint64_t seq;
   fp_link_onward onward;
   void * context;
@@ -133,13 +140,21 @@ static void link_call_drop(void * context)
 static void link_call_release(void * context)
 {
   struct link_call * call = context;
+  if (call->serial != 0) {
+    fp_limit_bandwidth_let_go(call->serial, call->publisher);  /* as the line pops it */
+  }
   call->onward(&call->message, call->seq, call->context);
   link_call_drop(call);
 }
 
-static int count_overflowed(struct fp_fault * fault, int slot, void * context)
+/* The link's line was full: the message counted delayed overflowed instead. */
+static int count_full(struct fp_fault * fault, int slot, void * context)
 {
-  (void)slot; (void)context;
+  (void)slot;
+  const uint64_t * counted_delayed = context;
+  if (*counted_delayed != 0) {
+    fault->delayed -= 1;
+  }
   fault->overflowed += 1;
   return 1;
 }
@@ -176,13 +191,17 @@ int fp_limit_bandwidth_publish(const rmw_publisher_t * publisher, const char * t
   if (verdict == FP_LINK_FREE) {
     /* Queued (behind one not yet let go, if its wait is 0): let go at its start, from
      * the scheduler thread, through the stages after this one (reorder, delay). */
-    *call = (struct link_call){call->message, seq, onward, context};
+    uint64_t waiting_on = wait_s > 0.0 ? serial : 0;  /* reserve counted it waiting */
+    *call = (struct link_call){call->message, publisher, waiting_on, seq, onward, context};
     if (fp_delay_call_owned(publisher, line, wait_s * 1000.0, serial, link_call_release,
       link_call_drop, call) == FP_DELAY_HELD)
     {
       return FP_LINK_TAKEN;
     }
-    fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, count_overflowed, NULL);
+    if (waiting_on != 0) {
+      fp_limit_bandwidth_let_go(serial, publisher);
+    }
+    fp_each_fault(FP_KIND_LIMIT_BANDWIDTH, topic, node, count_full, &waiting_on);
   }
   link_call_drop(call);
   return FP_LINK_TAKEN;

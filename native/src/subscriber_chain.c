@@ -36,6 +36,7 @@ struct rx_msg {
   int64_t due_ns;        /* on the link's or the delay's line: monotonic, when it goes on */
   uint64_t reorder_due;  /* on a reorder line: its line's passed count that releases it */
   uint64_t owner;        /* on the link's line: the limit_bandwidth fault's serial */
+  int link_waiting;      /* the link counts it waiting (fp_limit_bandwidth_let_go) */
   struct rx_msg * next;
 };
 
@@ -352,6 +353,7 @@ static void to_link(struct rx_sub * s, struct rx_msg * m, int64_t now)
   }
   m->due_ns = now + (int64_t)(wait_s * 1e9);
   m->owner = serial;
+  m->link_waiting = wait_s > 0.0;
   if (s->link.tail != NULL && s->link.tail->due_ns > m->due_ns) {
     m->due_ns = s->link.tail->due_ns;
   }
@@ -362,7 +364,11 @@ static void to_link(struct rx_sub * s, struct rx_msg * m, int64_t now)
 static void advance(struct rx_sub * s, int64_t now)
 {
   while (s->link.head != NULL && s->link.head->due_ns <= now) {
-    after_link(s, pop(&s->link), now);
+    struct rx_msg * started = pop(&s->link);
+    if (started->link_waiting) {
+      fp_limit_bandwidth_let_go(started->owner, s->handle);
+    }
+    after_link(s, started, now);
   }
   while (s->delayed.head != NULL && s->delayed.head->due_ns <= now) {
     push(&s->ready, pop(&s->delayed));
