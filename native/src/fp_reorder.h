@@ -20,7 +20,8 @@ int fp_reorder_publish(const rmw_publisher_t * publisher, const char * topic, co
   const rosidl_message_type_support_t * type_support, const void * ros_message,
   const rmw_serialized_message_t * serialized, fp_pass_on pass_on, void * context);
 
-/* A reorder fault is gone: what it holds is published at once, in order per publisher. */
+/* A reorder fault is gone: what it holds goes on at once through delay (the stage after
+ * it), in order per publisher, before any later publish of that publisher. */
 void fp_reorder_removed(const struct fp_fault * fault);
 
 /* Discards what publisher has held (it is being destroyed). */
