@@ -7,8 +7,8 @@
  * chain's ReorderStage.removed passes them on. The removal's control thread does so under
  * delay's lock, so no publish after it overtakes them; a publish between the fault's
  * leaving the table and that hand-over finds its publisher's lines orphaned and passes
- * them on first itself. One line per (fault, publisher); a line holds at most MAX_HELD messages, past
- * that a chosen message passes in place, counted overflowed. Nested reorders compose as
+ * them on first itself. One line per (fault, publisher); a line holds at most MAX_HELD
+ * messages, past that a chosen message passes in place, counted overflowed. Nested reorders compose as
  * the Python chain's: the faults are passed in slot order, a message held by one is not
  * seen by the ones after it until it is released, and what one releases passes the
  * next ones (each chooses on the message's own sequence number). */
@@ -20,12 +20,12 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "fp_delay.h"
 #include "fp_forward.h"
 #include "fp_keyed.h"
 #include "fp_kinds.h"
 #include "fp_parse.h"
 #include "fp_received.h"
-#include "fp_delay.h"
 #include "fp_schedule.h"
 #include "fp_seeded.h"
 #include "fp_serialized.h"
