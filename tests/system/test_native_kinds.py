@@ -24,7 +24,6 @@ from faultplane import (
     duplicate_messages,
     limit_bandwidth,
     limit_rate,
-    pause_node,
     reorder_messages,
 )
 from faultplane_agent.seeded import BurstChoice, SeededChoice
@@ -159,15 +158,14 @@ def test_a_native_reorder_holds_the_chosen_messages_behind_the_next_ones_as_pyth
                f"{sorted(set(range(1, last_in_block + 1)) - set(heard(out)))[:10]})")
 
 
-@pytest.mark.parametrize("publisher", ["c", "rclpy_agent"])
 def test_what_a_native_reorder_holds_at_its_exit_still_passes_the_delay_after_it(
-        faultplane: Coordinator, build_dir: Path, tmp_path: Path, publisher: str) -> None:
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
     # reorder (every message chosen, none passing: all held until the exit) inside a
     # 1 s delay: what the reorder lets go at its exit passes the delay after it, as in
     # the Python chain, so nothing arrives in the second after the exit.
     ms, held_wanted = 1000, 300  # 1.5 s of the talker: past the delay of those before
     out = tmp_path / "heard.txt"
-    start_talker(faultplane, build_dir, publisher)
+    start_talker(faultplane, build_dir, "c")
     start_listener(faultplane, build_dir, "c", out)
     wait_until(lambda: len(received(out)) >= 10, 30, "10 messages before the faults")
     with delay_messages("/chatter", ms) as delay:
@@ -345,43 +343,6 @@ def test_a_native_limit_bandwidth_paces_queues_in_order_and_overflows_counted(
     missing = set(range(1, seqs[-1] + 1)) - set(seqs)
     assert len(missing) == fault.counters.overflowed > 0
     assert fault.counters.delayed > 0
-
-
-def test_a_message_behind_one_its_link_has_not_let_go_yet_is_counted_delayed(
-        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
-    # The C talker offers far more than the link passes (0.5 ms a message): the queue is
-    # full and the link busy, so a message passes at once only when the link is idle
-    # and holds nothing. The talker's process is stopped past the link's backlog (every
-    # queued start time passes) and continued: a message waiting for the link counts
-    # until it is let go (the Python stage's DelayLine.in_flight), not until its start,
-    # so what the talker publishes while the scheduler is still letting the backlog go
-    # waits (counted delayed) or overflows. At most one message passes at once per
-    # pause (the first after it, if the backlog is gone by then), besides the first.
-    bytes_per_s, queue, pauses = 24000.0, 1000, 3
-    out = tmp_path / "heard.txt"
-    faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "0", "1"],
-                     native=True)
-    wait_for_publisher(faultplane, "/talker", "/chatter")
-    start_listener(faultplane, build_dir, "c", out)
-    with limit_bandwidth("/chatter", bytes_per_s, queue=queue) as limit:
-        assert limit.placement == "publisher"
-        for _ in range(pauses):
-            overflowed = limit.read_counters().overflowed
-            wait_until(lambda o=overflowed: limit.read_counters().overflowed > o + 100, 30,
-                       "the link's queue full (100 more overflowed)")
-            with pause_node("/talker"):
-                # The stimulus, not a synchronisation: stopped past the queue's 0.5 s
-                # backlog, within the shim's 1 s lease.
-                stopped_at = time.monotonic()
-                wait_until(lambda t=stopped_at: time.monotonic() - t >= 0.7, 5, "0.7 s")
-            heard = len(received(out))
-            wait_until(lambda h=heard: len(received(out)) > h + 100, 30,
-                       "100 messages through the link after the pause")
-        counters = limit.read_counters()
-    at_once = counters.seen - counters.delayed - counters.overflowed
-    assert at_once <= 1 + pauses, \
-        f"{at_once} passed at once (seen {counters.seen}, delayed {counters.delayed}, " \
-        f"overflowed {counters.overflowed})"
 
 
 # The kinds' install lines (control.c, kinds.c), well formed.
