@@ -150,8 +150,15 @@ STEP_COLUMNS = ["agents", "samples", "entry p50", "entry p99", "entry max", "exi
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--sizes", type=int, nargs="+", metavar="N",
+                        help="the numbers of agents to measure, in increasing order "
+                             "(default 1 4 16 32; quick: 1 4 8)")
     args = parser.parse_args()
     sizes, reps = ([1, 4, 8], 20) if args.quick else ([1, 4, 16, 32], 60)
+    if args.sizes:
+        if args.sizes != sorted(set(args.sizes)) or args.sizes[0] < 1:
+            parser.error("--sizes: distinct positive numbers in increasing order")
+        sizes = args.sizes
     report = Report("activation", "4. Fault activation latency", quick=args.quick)
     steps: list[Step] = []
     with Coordinator(in_process_agent=False) as coord:
