@@ -32,8 +32,8 @@ from typing import Any
 from . import interceptors, rclpy_actions
 from .interceptors import CONSUMED, Abort, ActionStage, RequestKey
 from .registry import ActionEntry, Registry
-from .service_chain import ServiceChain, attach_entries, group_by_stage, request_key
-from .topic_chain import Deferred, EventSink, InstalledFault, TopicChain
+from .service_chain import ServiceChain, attach_entries, request_key
+from .topic_chain import Deferred, EventSink, InstalledFault, TopicChain, group_by_stage
 
 log = logging.getLogger("faultplane.agent.action_chain")
 

@@ -23,7 +23,7 @@ from typing import Any
 from . import interceptors
 from .interceptors import NodeStage
 from .registry import Registry
-from .topic_chain import EventSink, InstalledFault, TopicChain
+from .topic_chain import EventSink, InstalledFault, TopicChain, group_by_stage
 
 log = logging.getLogger("faultplane.agent.node_chain")
 
@@ -41,9 +41,7 @@ class NodeChain(TopicChain):
         self.state: dict[tuple[str, str], Any] = {}
 
     def rebuild(self) -> None:
-        grouped = ((stage, tuple(f for f in self.faults if f.spec.kind == stage.kind and f.here))
-                   for stage in interceptors.node_stages())
-        self.node_stages = tuple((stage, faults) for stage, faults in grouped if faults)
+        self.node_stages = group_by_stage(self.faults, interceptors.node_stages())
         self.stages = ()  # no topic stage runs here
 
     def attach(self, registry: Registry, active: bool) -> None:

@@ -24,12 +24,12 @@ import hashlib
 import logging
 import threading
 from collections.abc import Callable, Coroutine, Iterable
-from typing import Any, TypeVar
+from typing import Any
 
 from . import interceptors
-from .interceptors import CONSUMED, RequestKey, ServiceStage, StageLifecycle
+from .interceptors import CONSUMED, RequestKey, ServiceStage
 from .registry import Registry, ServiceEntry
-from .topic_chain import Deferred, EventSink, InstalledFault, TopicChain
+from .topic_chain import Deferred, EventSink, InstalledFault, TopicChain, group_by_stage
 
 log = logging.getLogger("faultplane.agent.service_chain")
 
@@ -46,16 +46,6 @@ def request_key(request: Any, seq: int) -> RequestKey:
     return f"request:{digest}", seq
 
 
-StageT = TypeVar("StageT", bound=StageLifecycle)
-
-
-def group_by_stage(faults: Iterable[InstalledFault], stages: Iterable[StageT]
-                   ) -> tuple[tuple[StageT, tuple[InstalledFault, ...]], ...]:
-    """Each of ``stages`` with its kind's faults that apply in this process (in order;
-    stages without any left out)."""
-    here = [f for f in faults if f.here]
-    grouped = ((stage, tuple(f for f in here if f.spec.kind == stage.kind)) for stage in stages)
-    return tuple((stage, found) for stage, found in grouped if found)
 
 
 async def _nothing() -> None:

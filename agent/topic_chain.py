@@ -29,11 +29,11 @@ import weakref
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from . import fast_plan, interceptors
 from .atomic import STRAIGHT_LINE_ATOMIC
-from .interceptors import CONSUMED, Defer, Deliver, Several, Stage
+from .interceptors import CONSUMED, Defer, Deliver, Several, Stage, StageLifecycle
 from .interceptors.corrupt import copy_message
 from .interceptors.delay import DelayLine, release_safely
 from .protocol import FaultSpec
@@ -44,6 +44,8 @@ log = logging.getLogger("faultplane.agent.chain")
 
 # Counts without the chain's lock where a straight-line run of bytecode is atomic.
 COUNTS_UNDER_GIL = STRAIGHT_LINE_ATOMIC
+
+StageT = TypeVar("StageT", bound=StageLifecycle)
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -82,6 +84,21 @@ class InstalledFault:
 
 # (stage, the faults of its kind applied here, whether some of them name nodes).
 StageList = tuple[tuple[Stage, tuple[InstalledFault, ...], bool], ...]
+
+
+def group_by_stage(faults: Iterable[InstalledFault], stages: Iterable[StageT]
+                   ) -> tuple[tuple[StageT, tuple[InstalledFault, ...]], ...]:
+    """Each of ``stages`` with its kind's faults that apply in this process (in order;
+    stages without any left out). One pass over the faults, not one per stage: a chain
+    is rebuilt on every install and removal."""
+    by_kind: dict[str, list[InstalledFault]] = {}
+    for fault in faults:
+        if fault.here:
+            by_kind.setdefault(fault.spec.kind, []).append(fault)
+    if not by_kind:
+        return ()
+    return tuple((stage, tuple(by_kind[stage.kind])) for stage in stages
+                 if stage.kind in by_kind)
 
 
 def _message_info_key(info: Any) -> tuple[int, int]:
@@ -163,10 +180,8 @@ class TopicChain:
         self.wrapped_subscriptions: dict[int, WrappedSubscription] = {}
 
     def rebuild(self) -> None:
-        grouped = ((stage, tuple(f for f in self.faults if f.spec.kind == stage.kind and f.here))
-                   for stage in interceptors.stages())
         stages = tuple((stage, faults, any(f.spec.target_nodes for f in faults))
-                       for stage, faults in grouped if faults)
+                       for stage, faults in group_by_stage(self.faults, interceptors.stages()))
         self._following = {s[0].order: stages[i + 1:] for i, s in enumerate(stages)}
         self.stages = stages
 

@@ -250,6 +250,9 @@ class BaseNodeStage(BaseStage):
 
 
 _stages: dict[str, StageLifecycle] = {}
+# Per endpoint, its stages in chain order: sorted once, not on every chain rebuild (an
+# install's and a removal's), and again after a registration.
+_ordered: dict[str, tuple[StageLifecycle, ...]] = {}
 
 
 def register(stage: StageLifecycle) -> StageLifecycle:
@@ -257,6 +260,7 @@ def register(stage: StageLifecycle) -> StageLifecycle:
     if stage.kind in _stages:
         raise ValueError(f"fault kind {stage.kind!r} is registered twice")
     _stages[stage.kind] = stage
+    _ordered.clear()
     return stage
 
 
@@ -268,28 +272,32 @@ def stage_for(kind: str) -> StageLifecycle:
     return found
 
 
-def _of_endpoint(endpoint: str) -> list[StageLifecycle]:
-    return sorted((s for s in _stages.values() if s.endpoint == endpoint), key=lambda s: s.order)
+def _of_endpoint(endpoint: str) -> tuple[StageLifecycle, ...]:
+    found = _ordered.get(endpoint)
+    if found is None:
+        found = _ordered[endpoint] = tuple(sorted(
+            (s for s in _stages.values() if s.endpoint == endpoint), key=lambda s: s.order))
+    return found
 
 
 def stages() -> tuple[Stage, ...]:
     """Every registered topic stage, in chain order."""
-    return tuple(cast("Stage", s) for s in _of_endpoint("topic"))
+    return cast("tuple[Stage, ...]", _of_endpoint("topic"))
 
 
 def service_stages() -> tuple[ServiceStage, ...]:
     """Every registered service stage, in chain order."""
-    return tuple(cast("ServiceStage", s) for s in _of_endpoint("service"))
+    return cast("tuple[ServiceStage, ...]", _of_endpoint("service"))
 
 
 def action_stages() -> tuple[ActionStage, ...]:
     """Every registered action stage, in chain order."""
-    return tuple(cast("ActionStage", s) for s in _of_endpoint("action"))
+    return cast("tuple[ActionStage, ...]", _of_endpoint("action"))
 
 
 def node_stages() -> tuple[NodeStage, ...]:
     """Every registered node stage, in order."""
-    return tuple(cast("NodeStage", s) for s in _of_endpoint("node"))
+    return cast("tuple[NodeStage, ...]", _of_endpoint("node"))
 
 
 # The built-in kinds (each registers itself).
