@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import select
 import selectors
 import socket
 import struct
@@ -197,12 +198,27 @@ class LocalCommands:
     def route(self, agent_id: str, announced_pid: int) -> LocalConnection | None:
         """The open connection of ``agent_id`` whose peer is its announced pid, if any
         (the newest: an agent that connected again speaks on its latest one)."""
+        with self.cond:
+            return self._route(agent_id, announced_pid)
+
+    def routes(self, announced: Iterable[tuple[str, int]]) -> dict[str, LocalConnection]:
+        """:meth:`route` for each (agent id, announced pid) of ``announced``: those
+        reachable here now (under one lock, not one per agent)."""
+        found = {}
+        with self.cond:
+            for agent_id, pid in announced:
+                connection = self._route(agent_id, pid)
+                if connection is not None:
+                    found[agent_id] = connection
+        return found
+
+    def _route(self, agent_id: str, announced_pid: int) -> LocalConnection | None:
+        # Under the condition.
         if announced_pid <= 0:
             return None
-        with self.cond:
-            for connection in reversed(self._connections.get(agent_id, ())):
-                if connection.open and connection.peer_pid == announced_pid:
-                    return connection
+        for connection in reversed(self._connections.get(agent_id, ())):
+            if connection.open and connection.peer_pid == announced_pid:
+                return connection
         return None
 
     def has_connections(self) -> bool:
@@ -226,7 +242,7 @@ class LocalCommands:
         """Write one frame; False (and the connection dropped) if it could not be."""
         try:
             with connection.send_lock:
-                connection.sock.sendall(frame)
+                send_all(connection.sock, frame, SEND_TIMEOUT_S)
         except OSError as exc:
             log.warning("faultplane coordinator: local command to %s failed (%s): over "
                         "Zenoh instead", connection.agent_id, exc)
@@ -270,7 +286,9 @@ class LocalCommands:
                         "(uid %d%s)", pid, uid, "" if uid != self._uid else ", too many")
             sock.close()
             return
-        sock.settimeout(SEND_TIMEOUT_S)
+        # Non-blocking: the selector says when to read, and a send waits only when the
+        # socket's buffer is full (``send_all``): one system call per frame, not two.
+        sock.setblocking(False)
         connection = LocalConnection(sock, pid)
         with self.cond:
             self._strangers.append(connection)
@@ -329,7 +347,9 @@ class LocalCommands:
                 batch.note_ack(connection, message)
 
     def _expire_silent(self) -> None:
-        # A connection that never says hello is not kept.
+        # A connection that never says hello is not kept. Only this thread adds strangers.
+        if not self._strangers:
+            return
         now = time.monotonic()
         with self.cond:
             silent = [c for c in self._strangers if now - c.accepted_at > HELLO_TIMEOUT_S]
@@ -367,11 +387,28 @@ class LocalCommands:
 def routes(local: LocalCommands | None, announced: Iterable[tuple[str, int]]
            ) -> dict[str, LocalConnection]:
     """The agents of ``announced`` (agent id, announced pid) reachable locally now."""
-    if local is None:
-        return {}
-    found = {}
-    for agent_id, pid in announced:
-        connection = local.route(agent_id, pid)
-        if connection is not None:
-            found[agent_id] = connection
-    return found
+    return {} if local is None else local.routes(announced)
+
+
+def send_all(sock: socket.socket, data: bytes, timeout: float) -> None:
+    """Write ``data`` on the non-blocking ``sock``: at once when its buffer has room (the
+    usual case), else waiting for room at most ``timeout`` s (TimeoutError then)."""
+    view = memoryview(data)
+    try:
+        sent = sock.send(view)
+    except BlockingIOError:
+        sent = 0
+    if sent == len(view):
+        return
+    deadline = time.monotonic() + timeout
+    poller = select.poll()
+    poller.register(sock, select.POLLOUT)
+    while sent < len(view):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise TimeoutError(f"no room to write on the socket within {timeout} s")
+        if poller.poll(remaining * 1000):
+            try:
+                sent += sock.send(view[sent:])
+            except BlockingIOError:
+                continue

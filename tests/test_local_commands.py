@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from faultplane.local_commands import LocalCommands
+from faultplane.local_commands import LocalCommands, send_all
 from faultplane_agent import protocol
 from tests.helpers import wait_until
 
@@ -88,3 +90,27 @@ def test_a_hello_that_lies_about_its_pid_is_closed(local: LocalCommands) -> None
     liar.settimeout(5.0)
     assert liar.recv(1) == b""
     assert "a3" not in local.connected_agents()
+
+
+def test_a_frame_larger_than_the_socket_buffer_is_written_whole_or_times_out() -> None:
+    # The coordinator's connections are non-blocking: a send waits for room only when
+    # the buffer is full, and gives up after its timeout (an agent that stopped reading).
+    writer, reader = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    with writer, reader:
+        writer.setblocking(False)
+        frame = bytes(range(256)) * 16384  # 4 MiB: many times a Unix socket's buffer
+        received = bytearray()
+
+        def drain() -> None:
+            while len(received) < len(frame):
+                received.extend(reader.recv(1 << 20))
+
+        draining = threading.Thread(target=drain)
+        draining.start()
+        send_all(writer, frame, timeout=30.0)
+        draining.join(30.0)
+        assert bytes(received) == frame
+        started = time.monotonic()
+        with pytest.raises(TimeoutError, match="no room to write"):
+            send_all(writer, frame, timeout=0.2)  # nobody reads any more
+        assert time.monotonic() - started < 5.0
