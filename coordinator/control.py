@@ -41,6 +41,12 @@ FAULT_SET_JOIN_WAIT_S = 1.0
 ROUTER_WAIT_MS = 30000
 
 
+def runs_python(kinds: Iterable[str]) -> bool:
+    """Whether one of ``kinds`` runs Python code (a mutator): only an agent that
+    ``runs_python`` applies it."""
+    return any(rules.rules_for(k).runs_python for k in kinds)
+
+
 @dataclass
 class AgentInfo:
     """One connected agent, as its latest state publication describes it."""
@@ -75,7 +81,7 @@ class AgentInfo:
 
     def applies(self, kinds: Iterable[str]) -> bool:
         """True unless one of ``kinds`` runs Python code (a mutator) and it cannot."""
-        return self.runs_python or not any(rules.rules_for(k).runs_python for k in kinds)
+        return self.runs_python or not runs_python(kinds)
 
     def note_clock(self, sent: float, received: float, replied: float) -> None:
         """One round trip: a request sent at ``sent`` and answered at ``received`` (our

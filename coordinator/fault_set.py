@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 from faultplane_agent import protocol, rules, schedules
 
-from .control import AgentInfo, CommandResult
+from .control import AgentInfo, CommandResult, runs_python
 from .errors import BarrierTimeout, FaultInstallError
 from .events import Event, FaultInstalled, FaultMoved, FaultRemoved
 from .faults.counters import FaultCounters
@@ -160,7 +160,12 @@ class FaultSet:
         if len(only) == 1:  # a fault on nodes sits where its nodes are: nothing to decide
             return only[0]
         connected = self._control.agents()
-        agents = covering_agents(connected, self._control.lost_agents().values())
+        # ``AgentInfo.applies``, with the kinds asked about once, not once per agent.
+        python = runs_python(kinds)
+
+        def able(agents: Iterable[AgentInfo]) -> list[AgentInfo]:
+            return [a for a in agents if a.runs_python or not python]
+
         if endpoint in _SERVED_PLACEMENTS:
             servers_of, placement_for_servers = _SERVED_PLACEMENTS[endpoint]
             servers = servers_of(self._graph, topic)
@@ -168,7 +173,7 @@ class FaultSet:
                 return current
             # A server whose agent cannot apply a kind open here (a native process, a
             # Python mutator) is not covered: the faults sit at the clients.
-            return placement_for_servers(topic, servers, [a for a in agents if a.applies(kinds)])
+            return placement_for_servers(topic, servers, able(self._covering(connected)))
         count = self._graph.publisher_count(topic)
         if current is not None and count == 0:
             return current
@@ -176,7 +181,7 @@ class FaultSet:
             seen: Mapping[str, int] = self._publishers_seen.get(topic, {})
         # Connected agents only: a lost one's publisher may have left the graph already,
         # and a publisher without an agent that took its place would keep the count.
-        if covered_by_count(topic, count, seen, [a for a in connected if a.applies(kinds)]):
+        if covered_by_count(topic, count, seen, able(connected)):
             return "publisher"
         publishers = self._graph.publishers(topic)
         with self._lock:
@@ -185,8 +190,11 @@ class FaultSet:
             return current
         # A publisher whose agent cannot apply a kind open here (a native process, a
         # Python mutator) is not covered: the faults sit at the subscriptions.
-        able = [a for a in agents if a.applies(kinds)]
-        return placement_for(topic, publishers, able)
+        return placement_for(topic, publishers, able(self._covering(connected)))
+
+    def _covering(self, connected: list[AgentInfo]) -> list[AgentInfo]:
+        """``connected`` and the agents lost within the grace period (``covering_agents``)."""
+        return covering_agents(connected, self._control.lost_agents().values())
 
     def broadcast(self, kind: str, body: dict[str, Any],
                   timeout: float | None = None) -> CommandResult:
