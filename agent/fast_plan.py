@@ -4,13 +4,14 @@ A publisher's plan (``topic_chain.PublisherPlan``) runs its stages in Python. Wh
 extension is built and CPython has the GIL (``faultplane_agent.atomic``), the plan's
 leading stages that can say what they decide in typed state (``Stage.fast_forms``: drop,
 burst loss and duplicate at a constant rate, ``limit_rate`` at a constant ``hz``, a
-single reorder's message that passes straight through) are decided and counted in C
-instead, which then publishes what is left through the Python plan of the stages after
-them (or the real publish): the same choices (the same seeded draws,
-``native/src/fp_seeded.c``), counts and removal semantics, at a fraction of the calls.
-A message the C side does not decide to the end (one a reorder holds, or releases held
-ones behind) goes on through the Python plan from that fault. Anything else (a schedule,
-a holding stage in front, a stage without forms) stays on the Python plan.
+single reorder, its held messages included) are decided and counted in C instead, which
+then publishes what is left through the Python plan of the stages after them (or the
+real publish): the same choices (the same seeded draws, ``native/src/fp_seeded.c``),
+counts and removal semantics, at a fraction of the calls. A reorder's chosen message is
+kept as the Python stage keeps it (a ``Held`` with a copy, made by the stage's
+``snapshot``) in the fault's C ``HeldQueue`` for this publisher, and released from C
+behind the ``hold``-th next message. Anything else (a schedule, a holding stage in
+front, a stage without forms) stays on the Python plan.
 
 ``PATH`` says which path this process uses ("c" or "python"); the agent's state reports
 it. ``FAULTPLANE_FASTPATH=0`` in the environment forces the Python path (the parity
@@ -63,38 +64,19 @@ def plan(chain: TopicChain, entry: PublisherEntry, stages: PlannedStages,
     if _fastpath is None:
         return make_plan(chain, stages)
     forms: list[tuple[Any, ...]] = []
-    tails: list[Any] = []
     taken = 0
-    for number, (stage, faults, onward) in enumerate(stages):
+    for stage, faults, onward in stages:
         stage_forms = None if onward else stage.fast_forms(faults, entry)
         if stage_forms is None:
             break
         forms.extend(stage_forms)
-        # What takes a message on from each fault, when C leaves it to Python there.
-        tails.extend(_Tail(chain, ((stage, faults[n:], onward), *stages[number + 1:]), make_plan)
-                     for n in range(len(faults)))
         taken += 1
     if not taken:
         return make_plan(chain, stages)
     rest = stages[taken:]
     on_rest = make_plan(chain, rest).on_publish if rest else None
-    return _fastpath.Plan(chain, forms, tails, on_rest, chain.line, _behind_backlog(chain),
+    return _fastpath.Plan(chain, forms, on_rest, chain.line, _behind_backlog(chain),
                           stages[:taken])
-
-
-class _Tail:
-    """The Python plan of ``stages`` (from one fault of a stage on), made on first use."""
-
-    __slots__ = ("chain", "make_plan", "plan", "stages")
-
-    def __init__(self, chain: TopicChain, stages: PlannedStages, make_plan: MakePlan) -> None:
-        self.chain, self.stages, self.make_plan = chain, stages, make_plan
-        self.plan: Any = None
-
-    def __call__(self, entry: PublisherEntry, seq: int, msg: Any, publish: Any) -> None:
-        if self.plan is None:
-            self.plan = self.make_plan(self.chain, self.stages)
-        self.plan.on_publish(entry, seq, msg, publish)
 
 
 def _behind_backlog(chain: TopicChain) -> Callable[[PublisherEntry, int, Any, Any], None]:
@@ -107,3 +89,8 @@ def _behind_backlog(chain: TopicChain) -> Callable[[PublisherEntry, int, Any, An
 
 # The C plan's type, when there is one (``topic_chain.is_plan_of`` checks by it).
 PLAN_TYPES: tuple[type, ...] = (_fastpath.Plan,) if _fastpath is not None else ()
+
+# The C line of a reorder's held messages, when there is one: the reorder stage keeps
+# every line in it on both paths, so a plan rebuilt from C to Python (or back) while
+# messages are held finds them (None: ``reorder.HeldLine``).
+HELD_QUEUE: type | None = _fastpath.HeldQueue if _fastpath is not None else None

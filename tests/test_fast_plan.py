@@ -263,3 +263,146 @@ def test_without_the_extension_publishers_get_the_python_plan() -> None:
                          timeout=60, check=True).stdout.splitlines()
     assert out[0] == "python True", out
     assert "_fastpath not built" in out[1], out
+
+
+# -- a reorder's held messages, held and released in C
+
+
+def _reorder(rate: float = 0.3, hold: int = 2, fault_id: str = "r") -> InstalledFault:
+    return _fault("reorder", fault_id, rate=rate, seed=11, salt=0, hold=hold)
+
+
+def test_a_reorder_holds_and_releases_in_c_as_the_python_plan() -> None:
+    """Every message goes out once, the chosen ones behind the ``hold`` next, and the
+    Python stage is never called on the C path."""
+    outs, counts = [], []
+    for make_plan in (lambda c, e: c.plan_for(e), _python_plan):
+        fault = _reorder()
+        chain = _chain(fault)
+        entry = _entry()
+        plan = make_plan(chain, entry)
+        if type(plan).__name__ == "Plan":
+            stage = type(stage_for("reorder"))
+            original = stage.on_publish
+            stage.on_publish = None  # type: ignore[assignment,method-assign]
+            try:
+                outs.append(_run(plan, entry, 3000))
+            finally:
+                stage.on_publish = original  # type: ignore[method-assign]
+        else:
+            outs.append(_run(plan, entry, 3000))
+        counts.append((dict(fault.counters), fault.state.held_count))
+    assert outs[0] == outs[1]
+    assert counts[0] == counts[1]
+    assert counts[0][0]["reordered"] > 800 and outs[0] != sorted(outs[0])
+
+
+class _Mutable:
+    """A message object its publisher changes after publishing it (deep-copied)."""
+
+    def __init__(self, value: int) -> None:
+        self.value = value
+
+
+def test_a_message_held_in_c_is_a_snapshot_of_the_published_object() -> None:
+    """The publisher reuses one object: what is released is each message as published."""
+    values = []
+    for make_plan in (lambda c, e: c.plan_for(e), _python_plan):
+        chain = _chain(_reorder(rate=0.3, hold=2))
+        entry = _entry()
+        plan = make_plan(chain, entry)
+        out: list[int] = []
+        message = _Mutable(0)
+
+        def publish(msg: _Mutable, out: list[int] = out) -> None:
+            out.append(msg.value)
+
+        for seq in range(1, 501):
+            message.value = seq
+            plan.on_publish(entry, seq, message, publish)
+        values.append(out)
+    assert values[0] == values[1]
+    assert sorted(values[0]) == sorted(set(values[0])), "a held message changed after"
+
+
+def test_the_removal_drains_what_the_c_plan_holds_in_order_once() -> None:
+    fault = _reorder(rate=0.8, hold=5)
+    chain = _chain(fault)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    out: list[int] = []
+    for seq in range(1, 201):
+        plan.on_publish(entry, seq, seq, out.append)
+    held = fault.state.held_count
+    assert held > 0
+    chain.mark_removed(fault)
+    counted = dict(fault.counters)
+    drained = stage_for("reorder").removed(chain, fault, [])
+    assert drained == held and fault.counters["drained"] == held
+    assert sorted(out) == list(range(1, 201)), "a held message lost or sent twice"
+    for seq in range(201, 211):  # after the removal: straight through, not counted
+        plan.on_publish(entry, seq, seq, out.append)
+    assert out[-10:] == list(range(201, 211))
+    assert {k: v for k, v in fault.counters.items() if k != "drained"} == \
+        {k: v for k, v in counted.items() if k != "drained"}
+
+
+def test_held_messages_survive_a_rebuild_from_the_c_plan_to_the_python_one() -> None:
+    """A second reorder makes the plan Python: what the C plan held is released there."""
+    first = _reorder(rate=0.5, hold=3)
+    chain = _chain(first)
+    entry = _entry()
+    out: list[int] = []
+    plan = chain.plan_for(entry)
+    for seq in range(1, 101):
+        plan.on_publish(entry, seq, seq, out.append)
+    assert type(plan).__name__ == "Plan" and first.state.held_count > 0
+    chain.faults.append(_reorder(rate=0.0, hold=1, fault_id="second"))
+    chain.rebuild()
+    plan = chain.plan_for(entry)
+    assert isinstance(plan, PublisherPlan)
+    for seq in range(101, 201):
+        plan.on_publish(entry, seq, seq, out.append)
+    assert first.state.held_count == 0
+    assert sorted(out) == list(range(1, 201))
+
+
+def test_a_reorder_in_c_releases_through_a_delay_after_it() -> None:
+    reorder = _reorder(rate=0.5, hold=1)
+    delay = _fault("delay", "d", ms=60_000.0, jitter_ms=0.0)
+    chain = _chain(reorder, delay)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    assert plan.rest is not None
+    out: list[int] = []
+    for seq in range(1, 101):
+        plan.on_publish(entry, seq, seq, out.append)
+    released = 100 - reorder.state.held_count
+    assert out == [] and delay.counters["delayed"] == released, \
+        "a message the reorder passed or released skipped the delay"
+    assert chain.line.flush() == released
+    assert len(out) == len(set(out)) == released
+
+
+def test_many_threads_through_one_c_reorder_send_every_message_once() -> None:
+    fault = _reorder(rate=0.3, hold=2)
+    chain = _chain(fault)
+    entries = [_entry(i) for i in range(4)]
+    plans = [chain.plan_for(entry) for entry in entries]
+    out: list[tuple[int, int]] = []
+
+    def publish(i: int) -> None:
+        for seq in range(1, 10_001):
+            plans[i].on_publish(entries[i], seq, (i, seq), out.append)
+
+    threads = [threading.Thread(target=publish, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    chain.mark_removed(fault)
+    stage_for("reorder").removed(chain, fault, [])
+    chosen = sum(fault.state.choice.chooses_published(e.identity, s)
+                 for e in entries for s in range(1, 10_001))
+    assert fault.counters["seen"] == 40_000 and fault.counters["reordered"] == chosen
+    assert sorted(out) == sorted((i, s) for i in range(4) for s in range(1, 10_001))

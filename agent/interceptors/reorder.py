@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from ..fast_plan import HELD_QUEUE
 from ..seeded import SeededChoice, choice_for
 from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, Several, register
 from .corrupt import copy_message
@@ -42,18 +43,43 @@ class Held:
     deliver: Deliver | None = None
     defer: Defer | None = None
     msg_type: Any = None
-    due: int = 0  # passed on once its line's ``passed`` reaches it
 
 
 class HeldLine:
-    """One owner's held messages, in order, and how many messages passed since."""
+    """One owner's held messages, in order, each with the count of passed messages at
+    which it is due (``_fastpath.HeldQueue`` is its twin in C, used where it is built)."""
 
     __slots__ = ("held", "passed")
 
     def __init__(self) -> None:
-        self.held: deque[Held] = deque()
+        self.held: deque[tuple[int, Held]] = deque()
         # Counted only while something is held: only differences matter.
         self.passed = 0
+
+    def __len__(self) -> int:
+        return len(self.held)
+
+    def hold(self, held: Held, hold: int) -> None:
+        self.held.append((self.passed + hold, held))
+
+    def passing(self) -> list[Held]:
+        """One message passed: the held ones due right after it, in order."""
+        if not self.held:
+            return []
+        self.passed += 1
+        due = []
+        while self.held and self.held[0][0] <= self.passed:
+            due.append(self.held.popleft()[1])
+        return due
+
+    def take_all(self) -> list[Held]:
+        held = [h for _, h in self.held]
+        self.held.clear()
+        return held
+
+
+# Every line of a reorder fault, on both paths (the C plan holds in it directly).
+NewLine: Callable[[], Any] = HELD_QUEUE if HELD_QUEUE is not None else HeldLine
 
 
 # What passes one fault: (message, its seq or key, its own delivery or None).
@@ -73,49 +99,56 @@ class Reorderer:
         # 0, a message the choice passes has nothing to release behind it.
         self.held_count = 0
 
-    def line(self, owner: object) -> HeldLine:
+    def line(self, owner: object) -> Any:
+        """``owner``'s line (a ``HeldLine`` or its C twin: the same methods)."""
         found = self._lines.get(owner)
         if found is None:
             with self._lock:
-                found = self._lines.setdefault(owner, HeldLine())
+                found = self._lines.setdefault(owner, NewLine())
         return found
 
-    def hold_back(self, chain: TopicChain, fault: InstalledFault, line: HeldLine,
+    def hold_back(self, chain: TopicChain, fault: InstalledFault, line: Any,
                   held: Held) -> bool:
         """Hold ``held`` (counted), unless the fault is going or the line is full."""
         with self._lock:
-            if self._closed or len(line.held) >= MAX_HELD:
+            if self._closed or len(line) >= MAX_HELD:
                 return False
             if not chain.count(fault, "seen", "reordered"):
                 return False
-            held.due = line.passed + self.hold
-            line.held.append(held)
+            line.hold(held, self.hold)
             self.held_count += 1
             return True
 
-    def passing(self, line: HeldLine) -> list[Held]:
+    def passing(self, line: Any) -> list[Held]:
         """A message passed ``line``'s owner: the held ones due right after it."""
-        if not line.held:  # nothing held (read without the lock: the usual case)
+        if not line:  # nothing held (read without the lock: the usual case)
             return []
         with self._lock:
-            line.passed += 1
-            due = []
-            while line.held and line.held[0].due <= line.passed:
-                due.append(line.held.popleft())
-            self.held_count -= len(due)
+            due: list[Held] = line.passing()
+            # Straight-line (``len`` first): the C plan changes it between bytecodes.
+            released = len(due)
+            self.held_count -= released
             return due
 
     def release_all(self) -> list[Held]:
         """Hold nothing more; everything held, in order per owner."""
         with self._lock:
             self._closed = True
-            held = [h for line in self._lines.values() for h in line.held]
+            held = [h for line in self._lines.values() for h in line.take_all()]
             self._lines.clear()
             self.held_count = 0
             return held
 
 
-def _pass(chain: TopicChain, fault: InstalledFault, line: HeldLine, item: Item,
+def _held_at_publisher(entry: PublisherEntry, seq: int, msg: Any,
+                       publish: Callable[[Any], None]) -> Held:
+    """What a publisher's chosen message is held as: a snapshot (publishers often reuse
+    and change one message object after publishing it)."""
+    return Held(msg if isinstance(msg, bytes) else copy_message(msg), seq=seq,
+                publish=publish, entry=entry)
+
+
+def _pass(chain: TopicChain, fault: InstalledFault, line: Any, item: Item,
           held: Held | None) -> list[Item]:
     """What leaves ``fault`` of ``item`` (``held``: its snapshot if chosen), in order."""
     state: Reorderer = fault.state
@@ -162,15 +195,20 @@ class ReorderStage(BaseStage):
 
     def fast_forms(self, faults: Sequence[InstalledFault],
                    entry: PublisherEntry) -> list[FastForm] | None:
-        """One fault: C passes the message it does not choose while nothing is held (the
-        quick case of ``on_publish``) and hands any other to this stage."""
+        """One fault: C decides, holds (in this publisher's line of the fault, a
+        ``Held`` made by ``snapshot`` as ``on_publish`` makes it) and releases."""
         if len(faults) != 1:
             return None
         state: Reorderer = faults[0].state
         draws = state.choice.fast_form(entry.identity)
-        if draws is None or len(draws) != 2:  # a schedule, or not independent choices
-            return None
-        return [("reorder", faults[0], *draws, state)]
+        line = state.line(entry)
+        if draws is None or len(draws) != 2 or isinstance(line, HeldLine):
+            return None  # a schedule, not independent choices, or no C line
+
+        def snapshot(seq: int, msg: Any, publish: Callable[[Any], None]) -> Held:
+            return _held_at_publisher(entry, seq, msg, publish)
+
+        return [("reorder", faults[0], *draws, state, line, state.hold, MAX_HELD, snapshot)]
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
@@ -193,9 +231,7 @@ class ReorderStage(BaseStage):
             for item in items:
                 held = None
                 if state.choice.chooses_published(identity, item[1]):
-                    # A snapshot: publishers often reuse and change one message object.
-                    data = item[0] if isinstance(item[0], bytes) else copy_message(item[0])
-                    held = Held(data, seq=item[1], publish=publish, entry=entry)
+                    held = _held_at_publisher(entry, item[1], item[0], publish)
                 out.extend(_pass(chain, f, line, item, held))
             items = out
         return _outcome(items)

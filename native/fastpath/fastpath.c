@@ -47,7 +47,10 @@ typedef struct {
   double period;
   double forgiven;       /* FORGIVEN_PERIODS * period, as the Python side computes it */
   PyObject * holder;     /* reorder: the Reorderer (its ``held_count``) */
-  PyObject * tail;       /* on_publish of the Python plan from this fault on */
+  PyObject * queue;      /* reorder: this publisher's HeldQueue of the fault */
+  PyObject * snapshot;   /* reorder: (msg, seq, publish) -> the Held kept for later */
+  uint64_t hold;         /* reorder: how many messages a held one waits behind */
+  Py_ssize_t max_held;   /* reorder: the most held per publisher (then it passes) */
 } fp_op;
 
 typedef struct {
@@ -67,6 +70,198 @@ static PyObject * str_seen;
 static PyObject * str_dropped;
 static PyObject * str_duplicated;
 static PyObject * str_held_count;
+static PyObject * str_msg;
+static PyObject * str_reordered;
+static PyObject * str_overflowed;
+
+/* A publisher's held messages of one reorder fault, in order, each with the count of
+ * passed messages at which it is due (reorder.HeldLine's twin; the Reorderer uses this
+ * type for every line, on both paths, when the extension is built). */
+typedef struct {
+  PyObject * item;
+  uint64_t due;
+} fp_held;
+
+typedef struct {
+  PyObject_HEAD
+  fp_held * items;     /* a ring of cap slots from head */
+  Py_ssize_t head;
+  Py_ssize_t len;
+  Py_ssize_t cap;
+  uint64_t passed;     /* messages passed while something was held (only differences) */
+} HeldQueue;
+
+static PyTypeObject HeldQueueType;
+
+static int queue_push(HeldQueue * q, PyObject * item, uint64_t hold)
+{
+  if (q->len == q->cap) {
+    Py_ssize_t cap = q->cap ? q->cap * 2 : 8;
+    fp_held * items = PyMem_Calloc((size_t)cap, sizeof(fp_held));
+    if (items == NULL) {
+      PyErr_NoMemory();
+      return -1;
+    }
+    for (Py_ssize_t i = 0; i < q->len; ++i) {
+      items[i] = q->items[(q->head + i) % q->cap];
+    }
+    PyMem_Free(q->items);
+    q->items = items;
+    q->head = 0;
+    q->cap = cap;
+  }
+  fp_held * slot = &q->items[(q->head + q->len) % q->cap];
+  slot->item = Py_NewRef(item);
+  slot->due = q->passed + hold;
+  q->len += 1;
+  return 0;
+}
+
+static PyObject * queue_pop(HeldQueue * q)  /* a new reference; len > 0 */
+{
+  PyObject * item = q->items[q->head].item;
+  q->items[q->head].item = NULL;
+  q->head = (q->head + 1) % q->cap;
+  q->len -= 1;
+  return item;
+}
+
+/* One message passed: the held ones due right after it (a new list; NULL on error).
+ * No Python code runs here. */
+static PyObject * queue_passing(HeldQueue * q)
+{
+  if (q->len == 0) {
+    return PyList_New(0);
+  }
+  q->passed += 1;
+  Py_ssize_t n = 0;
+  while (n < q->len && q->items[(q->head + n) % q->cap].due <= q->passed) {
+    ++n;
+  }
+  PyObject * due = PyList_New(n);
+  if (due == NULL) {
+    q->passed -= 1;
+    return NULL;
+  }
+  for (Py_ssize_t i = 0; i < n; ++i) {
+    PyList_SET_ITEM(due, i, queue_pop(q));
+  }
+  return due;
+}
+
+static PyObject * HeldQueue_hold(HeldQueue * self, PyObject * const * args, Py_ssize_t nargs)
+{
+  if (nargs != 2) {
+    PyErr_SetString(PyExc_TypeError, "hold(item, hold)");
+    return NULL;
+  }
+  unsigned long long hold = PyLong_AsUnsignedLongLong(args[1]);
+  if (hold == (unsigned long long)-1 && PyErr_Occurred()) {
+    return NULL;
+  }
+  if (queue_push(self, args[0], (uint64_t)hold) < 0) {
+    return NULL;
+  }
+  Py_RETURN_NONE;
+}
+
+static PyObject * HeldQueue_passing(HeldQueue * self, PyObject * unused)
+{
+  (void)unused;
+  return queue_passing(self);
+}
+
+static PyObject * HeldQueue_take_all(HeldQueue * self, PyObject * unused)
+{
+  (void)unused;
+  PyObject * all = PyList_New(self->len);
+  if (all == NULL) {
+    return NULL;
+  }
+  for (Py_ssize_t i = 0; self->len > 0; ++i) {
+    PyList_SET_ITEM(all, i, queue_pop(self));
+  }
+  return all;
+}
+
+static Py_ssize_t HeldQueue_length(HeldQueue * self)
+{
+  return self->len;
+}
+
+static int HeldQueue_traverse(HeldQueue * self, visitproc visit, void * arg)
+{
+  for (Py_ssize_t i = 0; i < self->len; ++i) {
+    Py_VISIT(self->items[(self->head + i) % self->cap].item);
+  }
+  return 0;
+}
+
+static int HeldQueue_clear(HeldQueue * self)
+{
+  while (self->len > 0) {
+    PyObject * item = queue_pop(self);
+    Py_DECREF(item);
+  }
+  return 0;
+}
+
+static void HeldQueue_dealloc(HeldQueue * self)
+{
+  PyObject_GC_UnTrack(self);
+  HeldQueue_clear(self);
+  PyMem_Free(self->items);
+  Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyMethodDef HeldQueue_methods[] = {
+  {"hold", (PyCFunction)(void (*)(void))HeldQueue_hold, METH_FASTCALL,
+   "hold(item, hold): keep item until hold more messages passed."},
+  {"passing", (PyCFunction)HeldQueue_passing, METH_NOARGS,
+   "passing(): one message passed; the held items due right after it, in order."},
+  {"take_all", (PyCFunction)HeldQueue_take_all, METH_NOARGS,
+   "take_all(): every held item, in order; none held after."},
+  {NULL, NULL, 0, NULL},
+};
+
+static PySequenceMethods HeldQueue_as_sequence = {
+  .sq_length = (lenfunc)HeldQueue_length,
+};
+
+static PyTypeObject HeldQueueType = {
+  PyVarObject_HEAD_INIT(NULL, 0)
+  .tp_name = "faultplane_agent._fastpath.HeldQueue",
+  .tp_doc = PyDoc_STR("One publisher's held messages of a reorder fault, in order."),
+  .tp_basicsize = sizeof(HeldQueue),
+  .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+  .tp_new = PyType_GenericNew,
+  .tp_dealloc = (destructor)HeldQueue_dealloc,
+  .tp_traverse = (traverseproc)HeldQueue_traverse,
+  .tp_clear = (inquiry)HeldQueue_clear,
+  .tp_methods = HeldQueue_methods,
+  .tp_as_sequence = &HeldQueue_as_sequence,
+};
+
+/* holder.held_count += by (no Python code runs: a plain instance attribute). */
+static int add_held_count(PyObject * holder, long by)
+{
+  PyObject * old = PyObject_GetAttr(holder, str_held_count);
+  if (old == NULL) {
+    return -1;
+  }
+  long value = PyLong_AsLong(old);
+  Py_DECREF(old);
+  if (value == -1 && PyErr_Occurred()) {
+    return -1;
+  }
+  PyObject * updated = PyLong_FromLong(value + by);
+  if (updated == NULL) {
+    return -1;
+  }
+  int rc = PyObject_SetAttr(holder, str_held_count, updated);
+  Py_DECREF(updated);
+  return rc;
+}
 
 /* counters[name] += by; -1 with an exception set on failure. */
 static int add_count(PyObject * counters, PyObject * name, long by)
@@ -186,12 +381,13 @@ static int rate_admits(fp_op * op, double now)
   return rc < 0 ? -1 : 1;
 }
 
-/* The copies of the message that leave the fast stages (0: consumed), -1 on error.
- * *handoff: the op whose Python tail takes the copies on from it (-1: none). */
-static long decide(Plan * self, uint64_t seq, Py_ssize_t * handoff)
+/* The copies of the message that leave the fast stages before a reorder (0: consumed),
+ * -1 on error. *reorder: the reorder op that takes each copy on (always the last op: the
+ * stages after it have no form), else -1. */
+static long decide(Plan * self, uint64_t seq, Py_ssize_t * reorder)
 {
   long copies = 1;
-  *handoff = -1;
+  *reorder = -1;
   double now = -1.0;
   for (Py_ssize_t i = 0; i < self->n_ops; ++i) {
     fp_op * op = &self->ops[i];
@@ -203,29 +399,8 @@ static long decide(Plan * self, uint64_t seq, Py_ssize_t * handoff)
           fp_chooses(op->base, seq, op->threshold, op->all_);
         break;
       case OP_REORDER:
-        /* Only the usual case here: not chosen, and nothing held behind which it would
-         * release messages; else the reorder stage runs in Python from this fault on. */
-        if (fp_chooses(op->base, seq, op->threshold, op->all_)) {
-          *handoff = i;
-          return copies;
-        }
-        {
-          PyObject * held = PyObject_GetAttr(op->holder, str_held_count);
-          if (held == NULL) {
-            return -1;
-          }
-          int holding = PyObject_IsTrue(held);
-          Py_DECREF(held);
-          if (holding < 0) {
-            return -1;
-          }
-          if (holding) {
-            *handoff = i;
-            return copies;
-          }
-        }
-        chosen = 0;
-        break;
+        *reorder = i;
+        return copies;
       case OP_LIMIT_RATE:
         if (now < 0.0) {
           now = monotonic_s();
@@ -246,12 +421,6 @@ static long decide(Plan * self, uint64_t seq, Py_ssize_t * handoff)
     }
     if (removed) {
       continue;  /* as count_choice's False: the fault no longer applies */
-    }
-    if (op->kind == OP_REORDER) {  /* passed straight through: seen, each copy */
-      if (add_count(op->counters, str_seen, copies) < 0) {
-        return -1;
-      }
-      continue;
     }
     if (op->kind == OP_DUPLICATE) {
       /* duplicate's _copies: every copy that reaches it is seen, each duplicated if chosen */
@@ -279,6 +448,99 @@ static long decide(Plan * self, uint64_t seq, Py_ssize_t * handoff)
   return copies;
 }
 
+/* msg on from the fast stages: through the later stages' plan, behind a draining delay's
+ * backlog, or published. 0, -1 on error. */
+static int emit(Plan * self, PyObject * const * args, PyObject * msg)
+{
+  PyObject * call[4] = {args[0], args[1], msg, args[3]};
+  PyObject * r;
+  if (self->rest != Py_None) {
+    r = PyObject_Vectorcall(self->rest, call, 4, NULL);
+  } else {
+    PyObject * draining = PyObject_GetAttr(self->line, str_draining);
+    if (draining == NULL) {
+      return -1;
+    }
+    int behind = PyObject_IsTrue(draining);
+    Py_DECREF(draining);
+    if (behind < 0) {
+      return -1;
+    }
+    r = behind ? PyObject_Vectorcall(self->behind, call, 4, NULL)  /* queued behind it */
+               : PyObject_Vectorcall(args[3], &msg, 1, NULL);
+  }
+  if (r == NULL) {
+    return -1;
+  }
+  Py_DECREF(r);
+  return 0;
+}
+
+/* One copy through the reorder op (ReorderStage.on_publish with one fault): a chosen one
+ * is held (its snapshot) unless the fault is removed or the line full; any other passes,
+ * then the held ones due behind it. From the removed check to the hold or the pop no
+ * Python code runs, so a removal's release_all sees every counted hold. 0, -1 on error. */
+static int reorder_one(Plan * self, fp_op * op, PyObject * const * args, uint64_t seq)
+{
+  HeldQueue * queue = (HeldQueue *)op->queue;
+  PyObject * held = NULL;
+  if (fp_chooses(op->base, seq, op->threshold, op->all_)) {
+    /* The snapshot first (Python code: a thread may switch), as the Python stage's. */
+    held = PyObject_Vectorcall(op->snapshot, &args[1], 3, NULL);
+    if (held == NULL) {
+      return -1;
+    }
+  }
+  int removed = is_removed(op->fault);
+  if (removed < 0) {
+    Py_XDECREF(held);
+    return -1;
+  }
+  if (removed) {
+    Py_XDECREF(held);
+    return emit(self, args, args[2]);  /* the fault no longer applies */
+  }
+  if (held != NULL && queue->len < op->max_held) {
+    int rc = add_count(op->counters, str_seen, 1);
+    rc = rc < 0 ? rc : add_count(op->counters, str_reordered, 1);
+    rc = rc < 0 ? rc : queue_push(queue, held, op->hold);
+    rc = rc < 0 ? rc : add_held_count(op->holder, 1);
+    Py_DECREF(held);
+    return rc;
+  }
+  int rc = add_count(op->counters, str_seen, 1);
+  if (held != NULL) {
+    Py_DECREF(held);
+    rc = rc < 0 ? rc : add_count(op->counters, str_overflowed, 1);
+  }
+  if (rc < 0) {
+    return -1;
+  }
+  PyObject * due = NULL;
+  if (queue->len > 0) {
+    due = queue_passing(queue);
+    if (due == NULL || add_held_count(op->holder, -PyList_GET_SIZE(due)) < 0) {
+      Py_XDECREF(due);
+      return -1;
+    }
+  }
+  rc = emit(self, args, args[2]);
+  for (Py_ssize_t i = 0; due != NULL && i < PyList_GET_SIZE(due); ++i) {
+    if (rc < 0) {
+      break;  /* an error: what is left is dropped with the list (logged by the caller) */
+    }
+    PyObject * msg = PyObject_GetAttr(PyList_GET_ITEM(due, i), str_msg);
+    if (msg == NULL) {
+      rc = -1;
+      break;
+    }
+    rc = emit(self, args, msg);
+    Py_DECREF(msg);
+  }
+  Py_XDECREF(due);
+  return rc;
+}
+
 /* on_publish(entry, seq, msg, publish): the interceptor's call from the publish hook. */
 static PyObject * Plan_on_publish(Plan * self, PyObject * const * args, Py_ssize_t nargs)
 {
@@ -290,57 +552,17 @@ static PyObject * Plan_on_publish(Plan * self, PyObject * const * args, Py_ssize
   if (seq == (unsigned long long)-1 && PyErr_Occurred()) {
     return NULL;
   }
-  Py_ssize_t handoff;
-  long copies = decide(self, (uint64_t)seq, &handoff);
+  Py_ssize_t reorder;
+  long copies = decide(self, (uint64_t)seq, &reorder);
   if (copies < 0) {
     return NULL;
   }
-  if (handoff >= 0) {
-    for (long i = 0; i < copies; ++i) {
-      PyObject * r = PyObject_Vectorcall(self->ops[handoff].tail, args, 4, NULL);
-      if (r == NULL) {
-        return NULL;
-      }
-      Py_DECREF(r);
-    }
-    Py_RETURN_NONE;
-  }
-  PyObject * publish = args[3];
-  if (self->rest == Py_None) {
-    PyObject * draining = PyObject_GetAttr(self->line, str_draining);
-    if (draining == NULL) {
-      return NULL;
-    }
-    int behind = PyObject_IsTrue(draining);
-    Py_DECREF(draining);
-    if (behind < 0) {
-      return NULL;
-    }
-    if (!behind) {
-      for (long i = 0; i < copies; ++i) {
-        PyObject * r = PyObject_Vectorcall(publish, &args[2], 1, NULL);
-        if (r == NULL) {
-          return NULL;
-        }
-        Py_DECREF(r);
-      }
-      Py_RETURN_NONE;
-    }
-    for (long i = 0; i < copies; ++i) {  /* queued behind the backlog a removed delay drains */
-      PyObject * r = PyObject_Vectorcall(self->behind, args, 4, NULL);
-      if (r == NULL) {
-        return NULL;
-      }
-      Py_DECREF(r);
-    }
-    Py_RETURN_NONE;
-  }
   for (long i = 0; i < copies; ++i) {
-    PyObject * r = PyObject_Vectorcall(self->rest, args, 4, NULL);
-    if (r == NULL) {
+    int rc = reorder >= 0 ? reorder_one(self, &self->ops[reorder], args, (uint64_t)seq)
+                          : emit(self, args, args[2]);
+    if (rc < 0) {
       return NULL;
     }
-    Py_DECREF(r);
   }
   Py_RETURN_NONE;
 }
@@ -380,7 +602,8 @@ static void clear_ops(Plan * self)
     Py_CLEAR(self->ops[i].dues);
     Py_CLEAR(self->ops[i].stream);
     Py_CLEAR(self->ops[i].holder);
-    Py_CLEAR(self->ops[i].tail);
+    Py_CLEAR(self->ops[i].queue);
+    Py_CLEAR(self->ops[i].snapshot);
   }
   PyMem_Free(self->ops);
   self->ops = NULL;
@@ -389,28 +612,24 @@ static void clear_ops(Plan * self)
 
 /* One op from its form: ("drop" | "duplicate", fault, base, threshold), the same with
  * (..., enter, stay) for a burst choice, ("limit_rate", fault, dues, stream, period,
- * forgiven), ("reorder", fault, base, threshold, reorderer); and tail, the on_publish of
- * the Python plan from this fault on (what a reorder hands a message it holds or
- * releases behind to). */
-static int parse_op(PyObject * form, PyObject * tail, fp_op * op)
+ * forgiven), ("reorder", fault, base, threshold, reorderer, queue, hold, max_held,
+ * snapshot). */
+static int parse_op(PyObject * form, fp_op * op)
 {
   if (!PyTuple_Check(form) || PyTuple_GET_SIZE(form) < 2) {
     PyErr_SetString(PyExc_TypeError, "faultplane fast plan: a form is a tuple (kind, fault, ...)");
     return -1;
   }
-  if (!PyCallable_Check(tail)) {
-    PyErr_SetString(PyExc_TypeError, "faultplane fast plan: a tail is callable");
-    return -1;
-  }
   PyObject * kind = PyTuple_GET_ITEM(form, 0);
   Py_ssize_t size = PyTuple_GET_SIZE(form);
   PyObject * fault = PyTuple_GET_ITEM(form, 1);
-  op->tail = Py_NewRef(tail);
   if (PyUnicode_Check(kind) && PyUnicode_CompareWithASCIIString(kind, "reorder") == 0) {
     int unused = 0;
-    if (size != 5) {
+    if (size != 9 || !PyObject_TypeCheck(PyTuple_GET_ITEM(form, 5), &HeldQueueType) ||
+        !PyCallable_Check(PyTuple_GET_ITEM(form, 8))) {
       PyErr_SetString(PyExc_TypeError,
-                      "faultplane fast plan: (\"reorder\", fault, base, threshold, reorderer)");
+                      "faultplane fast plan: (\"reorder\", fault, base, threshold, reorderer, "
+                      "queue, hold, max_held, snapshot)");
       return -1;
     }
     op->kind = OP_REORDER;
@@ -418,7 +637,16 @@ static int parse_op(PyObject * form, PyObject * tail, fp_op * op)
         read_u64(PyTuple_GET_ITEM(form, 3), &op->threshold, &op->all_) < 0) {
       return -1;
     }
+    unsigned long long hold = PyLong_AsUnsignedLongLong(PyTuple_GET_ITEM(form, 6));
+    Py_ssize_t max_held = PyLong_AsSsize_t(PyTuple_GET_ITEM(form, 7));
+    if (PyErr_Occurred()) {
+      return -1;
+    }
+    op->hold = (uint64_t)hold;
+    op->max_held = max_held;
     op->holder = Py_NewRef(PyTuple_GET_ITEM(form, 4));
+    op->queue = Py_NewRef(PyTuple_GET_ITEM(form, 5));
+    op->snapshot = Py_NewRef(PyTuple_GET_ITEM(form, 8));
   } else if (PyUnicode_Check(kind) &&
              PyUnicode_CompareWithASCIIString(kind, "limit_rate") == 0) {
     if (size != 6 || !PyDict_Check(PyTuple_GET_ITEM(form, 2))) {
@@ -474,26 +702,14 @@ static int parse_op(PyObject * form, PyObject * tail, fp_op * op)
 
 static int Plan_init(Plan * self, PyObject * args, PyObject * kwds)
 {
-  static char * keywords[] = {"chain", "forms", "tails", "rest", "line", "behind", "stages",
-                              NULL};
-  PyObject * chain, * forms, * tails, * rest, * line, * behind, * stages;
-  if (!PyArg_ParseTupleAndKeywords(args, kwds, "OOOOOOO", keywords, &chain, &forms, &tails,
-                                   &rest, &line, &behind, &stages)) {
+  static char * keywords[] = {"chain", "forms", "rest", "line", "behind", "stages", NULL};
+  PyObject * chain, * forms, * rest, * line, * behind, * stages;
+  if (!PyArg_ParseTupleAndKeywords(args, kwds, "OOOOOO", keywords, &chain, &forms, &rest,
+                                   &line, &behind, &stages)) {
     return -1;
   }
   PyObject * seq = PySequence_Fast(forms, "faultplane fast plan: forms is a sequence");
   if (seq == NULL) {
-    return -1;
-  }
-  PyObject * tail_seq = PySequence_Fast(tails, "faultplane fast plan: tails is a sequence");
-  if (tail_seq == NULL) {
-    Py_DECREF(seq);
-    return -1;
-  }
-  if (PySequence_Fast_GET_SIZE(tail_seq) != PySequence_Fast_GET_SIZE(seq)) {
-    Py_DECREF(seq);
-    Py_DECREF(tail_seq);
-    PyErr_SetString(PyExc_ValueError, "faultplane fast plan: one tail per form");
     return -1;
   }
   clear_ops(self);
@@ -501,21 +717,22 @@ static int Plan_init(Plan * self, PyObject * args, PyObject * kwds)
   self->ops = PyMem_Calloc((size_t)(n > 0 ? n : 1), sizeof(fp_op));
   if (self->ops == NULL) {
     Py_DECREF(seq);
-    Py_DECREF(tail_seq);
     PyErr_NoMemory();
     return -1;
   }
   for (Py_ssize_t i = 0; i < n; ++i) {
     self->n_ops = i + 1;
-    if (parse_op(PySequence_Fast_GET_ITEM(seq, i), PySequence_Fast_GET_ITEM(tail_seq, i),
-                 &self->ops[i]) < 0) {
+    if (parse_op(PySequence_Fast_GET_ITEM(seq, i), &self->ops[i]) < 0) {
       Py_DECREF(seq);
-      Py_DECREF(tail_seq);
+      return -1;
+    }
+    if (self->ops[i].kind == OP_REORDER && i != n - 1) {
+      Py_DECREF(seq);
+      PyErr_SetString(PyExc_ValueError, "faultplane fast plan: a reorder is the last form");
       return -1;
     }
   }
   Py_DECREF(seq);
-  Py_DECREF(tail_seq);
   if (rest != Py_None && !PyCallable_Check(rest)) {
     PyErr_SetString(PyExc_TypeError, "faultplane fast plan: rest is callable or None");
     return -1;
@@ -540,7 +757,8 @@ static int Plan_traverse(Plan * self, visitproc visit, void * arg)
     Py_VISIT(self->ops[i].dues);
     Py_VISIT(self->ops[i].stream);
     Py_VISIT(self->ops[i].holder);
-    Py_VISIT(self->ops[i].tail);
+    Py_VISIT(self->ops[i].queue);
+    Py_VISIT(self->ops[i].snapshot);
   }
   Py_VISIT(self->chain);
   Py_VISIT(self->rest);
@@ -637,18 +855,23 @@ PyMODINIT_FUNC PyInit__fastpath(void)
   str_dropped = PyUnicode_InternFromString("dropped");
   str_duplicated = PyUnicode_InternFromString("duplicated");
   str_held_count = PyUnicode_InternFromString("held_count");
+  str_msg = PyUnicode_InternFromString("msg");
+  str_reordered = PyUnicode_InternFromString("reordered");
+  str_overflowed = PyUnicode_InternFromString("overflowed");
   if (str_removed == NULL || str_draining == NULL || str_seen == NULL || str_dropped == NULL ||
-      str_duplicated == NULL || str_held_count == NULL) {
+      str_duplicated == NULL || str_held_count == NULL || str_msg == NULL ||
+      str_reordered == NULL || str_overflowed == NULL) {
     return NULL;
   }
-  if (PyType_Ready(&PlanType) < 0) {
+  if (PyType_Ready(&PlanType) < 0 || PyType_Ready(&HeldQueueType) < 0) {
     return NULL;
   }
   PyObject * module = PyModule_Create(&fastpath_module);
   if (module == NULL) {
     return NULL;
   }
-  if (PyModule_AddObjectRef(module, "Plan", (PyObject *)&PlanType) < 0) {
+  if (PyModule_AddObjectRef(module, "Plan", (PyObject *)&PlanType) < 0 ||
+      PyModule_AddObjectRef(module, "HeldQueue", (PyObject *)&HeldQueueType) < 0) {
     Py_DECREF(module);
     return NULL;
   }
