@@ -226,6 +226,33 @@ def _compiled_sizer(cls: type) -> Callable[[Any], int]:
 
 _sizers: dict[type, Callable[[Any], int]] = {}
 
+# A flat type's layout for the C plan (``faultplane_agent._fastpath``): per field, its
+# size if a primitive, its attribute name if a string.
+FlatLayout = tuple[int | str, ...]
+
+
+def flat_layout(cls: type) -> tuple[FlatLayout, bool] | None:
+    """``cls``'s fields as the C plan sizes them, and whether the type is fixed-size;
+    None unless every field is a primitive or a string (the C plan then calls
+    ``cdr_size``). The C walk is this module's (tests/test_fast_plan.py compares)."""
+    slots = getattr(cls, "SLOT_TYPES", None)
+    names = getattr(cls, "__slots__", None)
+    if slots is None or names is None:
+        return None
+    names = [n.lstrip("_") for n in names if n != "_check_fields"]
+    if not names or len(names) != len(slots):
+        return None  # an empty structure (one uint8): left to cdr_size
+    layout: list[int | str] = []
+    for name, slot in zip(names, slots, strict=True):
+        kind = type(slot).__name__
+        if kind == "BasicType" and slot.typename in _PRIMITIVE_SIZES:
+            layout.append(_PRIMITIVE_SIZES[slot.typename])
+        elif kind in ("UnboundedString", "BoundedString"):
+            layout.append(name)
+        else:
+            return None
+    return tuple(layout), all(isinstance(item, int) for item in layout)
+
 
 def _serialized_length(msg: Any) -> int:
     from rclpy.serialization import serialize_message

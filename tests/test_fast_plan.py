@@ -406,3 +406,77 @@ def test_many_threads_through_one_c_reorder_send_every_message_once() -> None:
                  for e in entries for s in range(1, 10_001))
     assert fault.counters["seen"] == 40_000 and fault.counters["reordered"] == chosen
     assert sorted(out) == sorted((i, s) for i in range(4) for s in range(1, 10_001))
+
+
+# -- limit_bandwidth: the size and the link's reservation in C
+
+
+def _bandwidth(bytes_per_s: float, queue: int = 8) -> InstalledFault:
+    return _fault("limit_bandwidth", "b", bytes_per_s=bytes_per_s, queue=queue)
+
+
+def _messages() -> list[Any]:
+    from geometry_msgs.msg import Vector3
+    from std_msgs.msg import Header, Int32, String
+
+    return [String(data="hello"), String(data="héllo wörld ✓"), String(data=""),
+            Int32(data=7), Vector3(x=1.0), Header(frame_id="map"), b"\x00\x01raw"]
+
+
+@pytest.mark.parametrize("index", range(7))
+def test_the_c_size_of_a_message_is_cdr_size(index: int) -> None:
+    """A rate of 1e-6 B/s makes the link busy for size * 1e6 s: the size C reserved."""
+    import time
+
+    from faultplane_agent.interceptors.limit_bandwidth import serialized_size
+
+    msg = _messages()[index]
+    fault = _bandwidth(1e-6)
+    chain = _chain(fault)
+    entry = _entry()
+    plan = chain.plan_for(entry)
+    assert type(plan).__name__ == "Plan"
+    out: list[Any] = []
+    plan.on_publish(entry, 1, msg, out.append)
+    link = fault.state.link(entry.identity)
+    reserved = (link.free_at - time.monotonic()) * 1e-6
+    assert out == [msg] and round(reserved) == serialized_size(msg), type(msg).__name__
+
+
+def test_limit_bandwidth_in_c_passes_queues_and_overflows_as_the_python_plan() -> None:
+    """1 B/s: the first message goes, ``queue`` wait on the link, the rest overflow; the
+    removal releases the waiting ones in order."""
+    from std_msgs.msg import String
+
+    results = []
+    for make_plan in (lambda c, e: c.plan_for(e), _python_plan):
+        fault = _bandwidth(1.0, queue=5)
+        chain = _chain(fault)
+        entry = _entry()
+        plan = make_plan(chain, entry)
+        out: list[str] = []
+        message = String()
+        for seq in range(1, 21):
+            message.data = f"m{seq}"  # one object, reused: the held ones are snapshots
+            plan.on_publish(entry, seq, message, lambda m, out=out: out.append(m.data))
+        chain.mark_removed(fault)
+        drained = stage_for("limit_bandwidth").removed(chain, fault, [])
+        results.append((type(plan).__name__, out, dict(fault.counters), drained))
+    (c_type, c_out, c_counts, c_drained), (_, py_out, py_counts, py_drained) = results
+    assert c_type == "Plan"
+    assert c_out == py_out == [f"m{s}" for s in range(1, 7)]
+    assert c_counts == py_counts and (c_drained, py_drained) == (5, 5)
+    assert (c_counts["seen"], c_counts["delayed"], c_counts["overflowed"]) == (20, 5, 14)
+
+
+def test_a_scheduled_bandwidth_stays_in_python() -> None:
+    fault = _fault("limit_bandwidth", "b", queue=4,
+                   bytes_per_s={"schedule": "steps", "points": [[0.0, 1e9]]})
+    assert isinstance(_chain(fault).plan_for(_entry()), PublisherPlan)
+
+
+def test_a_bandwidth_with_a_delay_after_it_stays_in_python_behind_the_c_stages() -> None:
+    chain = _chain(_fault("drop", "a", rate=0.5, seed=1, salt=0), _bandwidth(1e9),
+                   _fault("delay", "d", ms=10.0, jitter_ms=0.0))
+    plan = chain.plan_for(_entry())
+    assert [s.kind for s, _, _ in plan.stages] == ["drop"] and plan.rest is not None

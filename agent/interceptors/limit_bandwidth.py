@@ -24,10 +24,10 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from ..cdr_size import cdr_size
+from ..cdr_size import cdr_size, flat_layout
 from ..rules import DEFAULT_BANDWIDTH_QUEUE
 from ..schedules import ScheduledValue
-from . import CONSUMED, BaseStage, Defer, Deliver, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
 from .corrupt import copy_message
 from .delay import DelayLine, release_safely
 
@@ -59,14 +59,29 @@ class BandwidthLimit:
         # Bound acquire/release rather than ``with``: a third of the cost per message.
         self._acquire, self._release = self.lock.acquire, self.lock.release
 
+    @property
+    def rate(self) -> float | None:
+        """The constant ``bytes_per_s`` (None: a schedule)."""
+        return self._rate
+
+    def link(self, stream: Hashable) -> Link:
+        """``stream``'s link (made on first use)."""
+        with self.lock:
+            return self._link_locked(stream)
+
+    def _link_locked(self, stream: Hashable) -> Link:
+        link = self.links.get(stream)
+        if link is None:
+            link = self.links[stream] = Link(DelayLine(self.topic))
+        return link
+
     def reserve(self, stream: Hashable, size: int, now: float) -> tuple[Link, float] | None:
         """Take ``stream``'s link for ``size`` bytes: the link and how long the message
-        waits (0: it goes now); None if it would wait and the FIFO is full."""
+        waits (0: it goes now); None if it would wait and the FIFO is full. (The C plan,
+        ``_fastpath``, does the same under the same lock.)"""
         self._acquire()
         try:
-            link = self.links.get(stream)
-            if link is None:
-                link = self.links[stream] = Link(DelayLine(self.topic))
+            link = self._link_locked(stream)
             busy_s = size / (self._rate or self.bytes_per_s.now())
             free_at = link.free_at
             waiting = link.line.in_flight()
@@ -133,6 +148,25 @@ class LimitBandwidthStage(BaseStage):
             chain.count(fault, "seen", "delayed")
         else:
             chain.count(fault, "seen")
+
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        """A constant rate: C sizes the message (a flat type's layout, else
+        ``cdr_size``) and reserves the link under its lock; a message that waits is
+        handed to ``queue`` (this stage's snapshot and hold on the link's line)."""
+        fault = faults[0]
+        limit: BandwidthLimit = fault.state
+        if limit.rate is None:
+            return None
+
+        def hold(chain: TopicChain, msg: Any, link: Link, wait: float,
+                 publish: Callable[[Any], None]) -> None:
+            # A snapshot now, as on_publish's.
+            data = msg if isinstance(msg, bytes) else copy_message(msg)
+            self._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
+
+        return [("limit_bandwidth", fault, limit.lock, limit.link(entry.identity), limit.rate,
+                 limit.queue, flat_layout, serialized_size, hold)]
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,

@@ -26,7 +26,8 @@
 
 #include "fp_seeded.h"
 
-enum op_kind { OP_DROP = 1, OP_LIMIT_RATE = 2, OP_DUPLICATE = 3, OP_REORDER = 4 };
+enum op_kind { OP_DROP = 1, OP_LIMIT_RATE = 2, OP_DUPLICATE = 3, OP_REORDER = 4,
+               OP_BANDWIDTH = 5 };
 
 typedef struct {
   int kind;
@@ -51,6 +52,17 @@ typedef struct {
   PyObject * snapshot;   /* reorder: (msg, seq, publish) -> the Held kept for later */
   uint64_t hold;         /* reorder: how many messages a held one waits behind */
   Py_ssize_t max_held;   /* reorder: the most held per publisher (then it passes) */
+  PyObject * acquire;    /* limit_bandwidth: the BandwidthLimit's lock.acquire, release */
+  PyObject * release;
+  PyObject * link;       /* limit_bandwidth: this publisher's Link (free_at, line) */
+  double bytes_per_s;
+  long queue_max;        /* limit_bandwidth: the FIFO's length */
+  PyObject * layout_of;  /* cdr_size.flat_layout: type -> (layout, fixed) or None */
+  PyObject * sizer;      /* limit_bandwidth.serialized_size, for any other message */
+  PyObject * hold_fn;    /* (chain, msg, link, wait, publish): the stage's hold */
+  PyObject * sized_type; /* the type whose layout is cached (NULL: none yet) */
+  PyObject * layout;     /* its layout (a tuple), or None: the sizer sizes it */
+  int fixed;             /* its size is fixed (padded to 4) */
 } fp_op;
 
 typedef struct {
@@ -73,6 +85,10 @@ static PyObject * str_held_count;
 static PyObject * str_msg;
 static PyObject * str_reordered;
 static PyObject * str_overflowed;
+static PyObject * str_delayed;
+static PyObject * str_free_at;
+static PyObject * str_line;
+static PyObject * str_in_flight;
 
 /* A publisher's held messages of one reorder fault, in order, each with the count of
  * passed messages at which it is due (reorder.HeldLine's twin; the Reorderer uses this
@@ -381,9 +397,10 @@ static int rate_admits(fp_op * op, double now)
   return rc < 0 ? -1 : 1;
 }
 
-/* The copies of the message that leave the fast stages before a reorder (0: consumed),
- * -1 on error. *reorder: the reorder op that takes each copy on (always the last op: the
- * stages after it have no form), else -1. */
+/* The copies of the message that leave the fast stages before a reorder or a
+ * limit_bandwidth (0: consumed), -1 on error. *reorder: that op, which takes each copy
+ * on (always the last op: a reorder's later stages have no form, a limit_bandwidth has
+ * one only as the plan's last stage), else -1. */
 static long decide(Plan * self, uint64_t seq, Py_ssize_t * reorder)
 {
   long copies = 1;
@@ -399,6 +416,7 @@ static long decide(Plan * self, uint64_t seq, Py_ssize_t * reorder)
           fp_chooses(op->base, seq, op->threshold, op->all_);
         break;
       case OP_REORDER:
+      case OP_BANDWIDTH:
         *reorder = i;
         return copies;
       case OP_LIMIT_RATE:
@@ -541,6 +559,185 @@ static int reorder_one(Plan * self, fp_op * op, PyObject * const * args, uint64_
   return rc;
 }
 
+
+static Py_ssize_t align_up(Py_ssize_t offset, Py_ssize_t align)
+{
+  return offset + ((align - offset % align) % align);
+}
+
+/* cdr_size of a flat message (op->layout: per field a primitive's size or a string's
+ * attribute name); -1 with an error, -2 without one when a field is not a str (then the
+ * sizer sizes it). */
+static Py_ssize_t flat_size(fp_op * op, PyObject * msg)
+{
+  Py_ssize_t offset = 0;
+  Py_ssize_t n = PyTuple_GET_SIZE(op->layout);
+  for (Py_ssize_t i = 0; i < n; ++i) {
+    PyObject * item = PyTuple_GET_ITEM(op->layout, i);
+    if (PyLong_Check(item)) {
+      Py_ssize_t size = PyLong_AsSsize_t(item);
+      offset = align_up(offset, size < 8 ? size : 8) + size;
+      continue;
+    }
+    PyObject * value = PyObject_GetAttr(msg, item);
+    if (value == NULL) {
+      return -1;
+    }
+    if (!PyUnicode_CheckExact(value)) {
+      Py_DECREF(value);
+      return -2;
+    }
+    Py_ssize_t length;
+    if (PyUnicode_IS_ASCII(value)) {
+      length = PyUnicode_GET_LENGTH(value);
+    } else if (PyUnicode_AsUTF8AndSize(value, &length) == NULL) {
+      Py_DECREF(value);
+      return -1;
+    }
+    Py_DECREF(value);
+    offset = align_up(offset, 4) + 5 + length;
+  }
+  Py_ssize_t total = offset + 4;  /* the encapsulation header */
+  return op->fixed ? align_up(total, 4) : total;
+}
+
+/* limit_bandwidth.serialized_size(msg): in C for bytes and flat types; -1 on error. */
+static Py_ssize_t message_size(fp_op * op, PyObject * msg)
+{
+  if (PyBytes_Check(msg)) {
+    return PyBytes_GET_SIZE(msg);
+  }
+  if ((PyObject *)Py_TYPE(msg) != op->sized_type) {
+    PyObject * type = (PyObject *)Py_TYPE(msg);
+    PyObject * found = PyObject_Vectorcall(op->layout_of, &type, 1, NULL);
+    if (found == NULL) {
+      return -1;
+    }
+    Py_CLEAR(op->layout);
+    op->fixed = 0;
+    if (PyTuple_Check(found) && PyTuple_GET_SIZE(found) == 2 &&
+        PyTuple_Check(PyTuple_GET_ITEM(found, 0))) {
+      op->layout = Py_NewRef(PyTuple_GET_ITEM(found, 0));
+      op->fixed = PyObject_IsTrue(PyTuple_GET_ITEM(found, 1)) == 1;
+    } else {
+      op->layout = Py_NewRef(Py_None);
+    }
+    Py_DECREF(found);
+    Py_XSETREF(op->sized_type, Py_NewRef(type));
+  }
+  if (op->layout != Py_None) {
+    Py_ssize_t size = flat_size(op, msg);
+    if (size != -2) {
+      return size;
+    }
+  }
+  PyObject * size = PyObject_Vectorcall(op->sizer, &msg, 1, NULL);
+  if (size == NULL) {
+    return -1;
+  }
+  Py_ssize_t value = PyLong_AsSsize_t(size);
+  Py_DECREF(size);
+  return value == -1 && PyErr_Occurred() ? -1 : value;
+}
+
+/* BandwidthLimit.reserve under its lock: *wait 0 (goes now), > 0 (waits that long), or
+ * -1 (the FIFO is full). 0, -1 on error. */
+static int reserve_link(fp_op * op, Py_ssize_t size, double now, double * wait)
+{
+  PyObject * r = PyObject_Vectorcall(op->acquire, NULL, 0, NULL);
+  if (r == NULL) {
+    return -1;
+  }
+  Py_DECREF(r);
+  int rc = -1;
+  PyObject * free_obj = PyObject_GetAttr(op->link, str_free_at);
+  PyObject * line = free_obj ? PyObject_GetAttr(op->link, str_line) : NULL;
+  PyObject * waiting_obj = line ? PyObject_CallMethodNoArgs(line, str_in_flight) : NULL;
+  if (waiting_obj != NULL) {
+    double free_at = PyFloat_AsDouble(free_obj);
+    long waiting = PyLong_AsLong(waiting_obj);
+    double busy_s = (double)size / op->bytes_per_s;
+    double next = -1.0;
+    if (!PyErr_Occurred()) {
+      if (free_at <= now && !waiting) {
+        next = now + busy_s;
+        *wait = 0.0;
+      } else if (waiting >= op->queue_max) {
+        *wait = -1.0;
+      } else {
+        double start = free_at > now ? free_at : now;
+        next = start + busy_s;
+        *wait = start - now;
+        if (*wait == 0.0) {
+          *wait = 1e-9;  /* behind a message due but not released yet: the line keeps order */
+        }
+      }
+      rc = 0;
+      if (next >= 0.0) {
+        PyObject * value = PyFloat_FromDouble(next);
+        rc = value == NULL ? -1 : PyObject_SetAttr(op->link, str_free_at, value);
+        Py_XDECREF(value);
+      }
+    }
+  }
+  Py_XDECREF(free_obj);
+  Py_XDECREF(line);
+  Py_XDECREF(waiting_obj);
+  PyObject * type, * value, * trace;
+  PyErr_Fetch(&type, &value, &trace);  /* the lock is released whatever happened */
+  r = PyObject_Vectorcall(op->release, NULL, 0, NULL);
+  Py_XDECREF(r);
+  if (type != NULL) {
+    if (r == NULL) {
+      PyErr_Clear();
+    }
+    PyErr_Restore(type, value, trace);
+    return -1;
+  }
+  return r == NULL ? -1 : rc;
+}
+
+/* One copy through the limit_bandwidth op (LimitBandwidthStage.on_publish): it goes now,
+ * waits on the link's line (the stage's hold), or overflows. The counts as the Python
+ * stage's, each with its fault's removed check. 0, -1 on error. */
+static int bandwidth_one(Plan * self, fp_op * op, PyObject * const * args)
+{
+  PyObject * msg = args[2];
+  Py_ssize_t size = message_size(op, msg);
+  if (size < 0) {
+    return -1;
+  }
+  double wait = 0.0;
+  if (reserve_link(op, size, monotonic_s(), &wait) < 0) {
+    return -1;
+  }
+  if (wait > 0.0) {
+    PyObject * call[5] = {self->chain, msg, op->link, NULL, args[3]};
+    call[3] = PyFloat_FromDouble(wait);
+    if (call[3] == NULL) {
+      return -1;
+    }
+    PyObject * r = PyObject_Vectorcall(op->hold_fn, call, 5, NULL);
+    Py_DECREF(call[3]);
+    if (r == NULL) {
+      return -1;
+    }
+    Py_DECREF(r);
+    return 0;
+  }
+  int removed = is_removed(op->fault);
+  if (removed < 0) {
+    return -1;
+  }
+  if (!removed && add_count(op->counters, str_seen, 1) < 0) {
+    return -1;
+  }
+  if (wait < 0.0) {
+    return removed || add_count(op->counters, str_overflowed, 1) == 0 ? 0 : -1;
+  }
+  return emit(self, args, msg);
+}
+
 /* on_publish(entry, seq, msg, publish): the interceptor's call from the publish hook. */
 static PyObject * Plan_on_publish(Plan * self, PyObject * const * args, Py_ssize_t nargs)
 {
@@ -558,8 +755,9 @@ static PyObject * Plan_on_publish(Plan * self, PyObject * const * args, Py_ssize
     return NULL;
   }
   for (long i = 0; i < copies; ++i) {
-    int rc = reorder >= 0 ? reorder_one(self, &self->ops[reorder], args, (uint64_t)seq)
-                          : emit(self, args, args[2]);
+    int rc = reorder < 0 ? emit(self, args, args[2])
+      : self->ops[reorder].kind == OP_BANDWIDTH ? bandwidth_one(self, &self->ops[reorder], args)
+      : reorder_one(self, &self->ops[reorder], args, (uint64_t)seq);
     if (rc < 0) {
       return NULL;
     }
@@ -604,6 +802,14 @@ static void clear_ops(Plan * self)
     Py_CLEAR(self->ops[i].holder);
     Py_CLEAR(self->ops[i].queue);
     Py_CLEAR(self->ops[i].snapshot);
+    Py_CLEAR(self->ops[i].acquire);
+    Py_CLEAR(self->ops[i].release);
+    Py_CLEAR(self->ops[i].link);
+    Py_CLEAR(self->ops[i].layout_of);
+    Py_CLEAR(self->ops[i].sizer);
+    Py_CLEAR(self->ops[i].hold_fn);
+    Py_CLEAR(self->ops[i].sized_type);
+    Py_CLEAR(self->ops[i].layout);
   }
   PyMem_Free(self->ops);
   self->ops = NULL;
@@ -647,6 +853,36 @@ static int parse_op(PyObject * form, fp_op * op)
     op->holder = Py_NewRef(PyTuple_GET_ITEM(form, 4));
     op->queue = Py_NewRef(PyTuple_GET_ITEM(form, 5));
     op->snapshot = Py_NewRef(PyTuple_GET_ITEM(form, 8));
+  } else if (PyUnicode_Check(kind) &&
+             PyUnicode_CompareWithASCIIString(kind, "limit_bandwidth") == 0) {
+    if (size != 9 || !PyCallable_Check(PyTuple_GET_ITEM(form, 6)) ||
+        !PyCallable_Check(PyTuple_GET_ITEM(form, 7)) ||
+        !PyCallable_Check(PyTuple_GET_ITEM(form, 8))) {
+      PyErr_SetString(PyExc_TypeError,
+                      "faultplane fast plan: (\"limit_bandwidth\", fault, lock, link, "
+                      "bytes_per_s, queue, layout_of, sizer, hold)");
+      return -1;
+    }
+    op->kind = OP_BANDWIDTH;
+    op->bytes_per_s = PyFloat_AsDouble(PyTuple_GET_ITEM(form, 4));
+    op->queue_max = PyLong_AsLong(PyTuple_GET_ITEM(form, 5));
+    if (PyErr_Occurred()) {
+      return -1;
+    }
+    if (!(op->bytes_per_s > 0.0)) {
+      PyErr_SetString(PyExc_ValueError, "faultplane fast plan: bytes_per_s > 0");
+      return -1;
+    }
+    op->acquire = PyObject_GetAttrString(PyTuple_GET_ITEM(form, 2), "acquire");
+    op->release = op->acquire ? PyObject_GetAttrString(PyTuple_GET_ITEM(form, 2), "release")
+                              : NULL;
+    if (op->release == NULL) {
+      return -1;
+    }
+    op->link = Py_NewRef(PyTuple_GET_ITEM(form, 3));
+    op->layout_of = Py_NewRef(PyTuple_GET_ITEM(form, 6));
+    op->sizer = Py_NewRef(PyTuple_GET_ITEM(form, 7));
+    op->hold_fn = Py_NewRef(PyTuple_GET_ITEM(form, 8));
   } else if (PyUnicode_Check(kind) &&
              PyUnicode_CompareWithASCIIString(kind, "limit_rate") == 0) {
     if (size != 6 || !PyDict_Check(PyTuple_GET_ITEM(form, 2))) {
@@ -726,9 +962,10 @@ static int Plan_init(Plan * self, PyObject * args, PyObject * kwds)
       Py_DECREF(seq);
       return -1;
     }
-    if (self->ops[i].kind == OP_REORDER && i != n - 1) {
+    if ((self->ops[i].kind == OP_REORDER || self->ops[i].kind == OP_BANDWIDTH) && i != n - 1) {
       Py_DECREF(seq);
-      PyErr_SetString(PyExc_ValueError, "faultplane fast plan: a reorder is the last form");
+      PyErr_SetString(PyExc_ValueError,
+                      "faultplane fast plan: a reorder or limit_bandwidth is the last form");
       return -1;
     }
   }
@@ -759,6 +996,14 @@ static int Plan_traverse(Plan * self, visitproc visit, void * arg)
     Py_VISIT(self->ops[i].holder);
     Py_VISIT(self->ops[i].queue);
     Py_VISIT(self->ops[i].snapshot);
+    Py_VISIT(self->ops[i].acquire);
+    Py_VISIT(self->ops[i].release);
+    Py_VISIT(self->ops[i].link);
+    Py_VISIT(self->ops[i].layout_of);
+    Py_VISIT(self->ops[i].sizer);
+    Py_VISIT(self->ops[i].hold_fn);
+    Py_VISIT(self->ops[i].sized_type);
+    Py_VISIT(self->ops[i].layout);
   }
   Py_VISIT(self->chain);
   Py_VISIT(self->rest);
@@ -858,9 +1103,14 @@ PyMODINIT_FUNC PyInit__fastpath(void)
   str_msg = PyUnicode_InternFromString("msg");
   str_reordered = PyUnicode_InternFromString("reordered");
   str_overflowed = PyUnicode_InternFromString("overflowed");
+  str_delayed = PyUnicode_InternFromString("delayed");
+  str_free_at = PyUnicode_InternFromString("free_at");
+  str_line = PyUnicode_InternFromString("line");
+  str_in_flight = PyUnicode_InternFromString("in_flight");
   if (str_removed == NULL || str_draining == NULL || str_seen == NULL || str_dropped == NULL ||
       str_duplicated == NULL || str_held_count == NULL || str_msg == NULL ||
-      str_reordered == NULL || str_overflowed == NULL) {
+      str_reordered == NULL || str_overflowed == NULL || str_delayed == NULL ||
+      str_free_at == NULL || str_line == NULL || str_in_flight == NULL) {
     return NULL;
   }
   if (PyType_Ready(&PlanType) < 0 || PyType_Ready(&HeldQueueType) < 0) {
