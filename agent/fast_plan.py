@@ -94,3 +94,9 @@ PLAN_TYPES: tuple[type, ...] = (_fastpath.Plan,) if _fastpath is not None else (
 # every line in it on both paths, so a plan rebuilt from C to Python (or back) while
 # messages are held finds them (None: ``reorder.HeldLine``).
 HELD_QUEUE: type | None = _fastpath.HeldQueue if _fastpath is not None else None
+
+# limit_bandwidth's reservation of a link in C, when there is one: (link, waiting,
+# busy_s, now, queue) -> the wait (-1: the FIFO is full). The stage reserves through it
+# on both paths, so the C plan's reservations and the Python stage's never interleave.
+RESERVE_LINK: Callable[[Any, int, float, float, int], float] | None = (
+    _fastpath.reserve if _fastpath is not None else None)

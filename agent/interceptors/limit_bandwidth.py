@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from ..cdr_size import cdr_size, flat_layout
+from ..fast_plan import RESERVE_LINK
 from ..rules import DEFAULT_BANDWIDTH_QUEUE
 from ..schedules import ScheduledValue
 from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
@@ -66,8 +67,11 @@ class BandwidthLimit:
 
     def link(self, stream: Hashable) -> Link:
         """``stream``'s link (made on first use)."""
-        with self.lock:
-            return self._link_locked(stream)
+        link = self.links.get(stream)
+        if link is None:
+            with self.lock:
+                link = self._link_locked(stream)
+        return link
 
     def _link_locked(self, stream: Hashable) -> Link:
         link = self.links.get(stream)
@@ -77,8 +81,16 @@ class BandwidthLimit:
 
     def reserve(self, stream: Hashable, size: int, now: float) -> tuple[Link, float] | None:
         """Take ``stream``'s link for ``size`` bytes: the link and how long the message
-        waits (0: it goes now); None if it would wait and the FIFO is full. (The C plan,
-        ``_fastpath``, does the same under the same lock.)"""
+        waits (0: it goes now); None if it would wait and the FIFO is full.
+
+        Where the C plan is built, the link's free time is reserved by its C twin
+        (``fast_plan.RESERVE_LINK``, as the C plan reserves it: one step with no Python
+        code in it, so no lock), else under the lock here."""
+        if RESERVE_LINK is not None:
+            link = self.link(stream)
+            busy_s = size / (self._rate or self.bytes_per_s.now())
+            wait = RESERVE_LINK(link, link.line.in_flight(), busy_s, now, self.queue)
+            return None if wait < 0 else (link, wait)
         self._acquire()
         try:
             link = self._link_locked(stream)
@@ -165,8 +177,8 @@ class LimitBandwidthStage(BaseStage):
             data = msg if isinstance(msg, bytes) else copy_message(msg)
             self._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
 
-        return [("limit_bandwidth", fault, limit.lock, limit.link(entry.identity), limit.rate,
-                 limit.queue, flat_layout, serialized_size, hold)]
+        return [("limit_bandwidth", fault, limit.link(entry.identity), limit.rate, limit.queue,
+                 flat_layout, serialized_size, hold)]
 
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,

@@ -52,8 +52,6 @@ typedef struct {
   PyObject * snapshot;   /* reorder: (msg, seq, publish) -> the Held kept for later */
   uint64_t hold;         /* reorder: how many messages a held one waits behind */
   Py_ssize_t max_held;   /* reorder: the most held per publisher (then it passes) */
-  PyObject * acquire;    /* limit_bandwidth: the BandwidthLimit's lock.acquire, release */
-  PyObject * release;
   PyObject * link;       /* limit_bandwidth: this publisher's Link (free_at, line) */
   double bytes_per_s;
   long queue_max;        /* limit_bandwidth: the FIFO's length */
@@ -640,61 +638,72 @@ static Py_ssize_t message_size(fp_op * op, PyObject * msg)
   return value == -1 && PyErr_Occurred() ? -1 : value;
 }
 
-/* BandwidthLimit.reserve under its lock: *wait 0 (goes now), > 0 (waits that long), or
- * -1 (the FIFO is full). 0, -1 on error. */
+/* The link's reservation (BandwidthLimit.reserve, on both paths where this is built):
+ * *wait 0 (the message goes now), > 0 (it waits that long), -1 (the FIFO of queue_max is
+ * full). From reading free_at to writing it no Python code runs, so two reservations
+ * never interleave (no lock: ``waiting`` is read before, as the Python path reads it
+ * before a hold that comes after its lock). 0, -1 on error. */
+static int reserve_on(PyObject * link, long waiting, double busy_s, double now,
+                      long queue_max, double * wait)
+{
+  PyObject * free_obj = PyObject_GetAttr(link, str_free_at);
+  if (free_obj == NULL) {
+    return -1;
+  }
+  double free_at = PyFloat_AsDouble(free_obj);
+  Py_DECREF(free_obj);
+  if (free_at == -1.0 && PyErr_Occurred()) {
+    return -1;
+  }
+  double next;
+  if (free_at <= now && !waiting) {
+    next = now + busy_s;
+    *wait = 0.0;
+  } else if (waiting >= queue_max) {
+    *wait = -1.0;
+    return 0;
+  } else {
+    double start = free_at > now ? free_at : now;
+    next = start + busy_s;
+    *wait = start - now;
+    if (*wait == 0.0) {
+      *wait = 1e-9;  /* behind a message due but not released yet: the line keeps order */
+    }
+  }
+  PyObject * value = PyFloat_FromDouble(next);
+  if (value == NULL) {
+    return -1;
+  }
+  int rc = PyObject_SetAttr(link, str_free_at, value);
+  Py_DECREF(value);
+  return rc;
+}
+
+/* How many messages wait on the link's line (line.in_flight(): Python code). */
+static long link_waiting(PyObject * link)
+{
+  PyObject * line = PyObject_GetAttr(link, str_line);
+  if (line == NULL) {
+    return -1;
+  }
+  PyObject * waiting = PyObject_VectorcallMethod(str_in_flight, &line, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+  Py_DECREF(line);
+  if (waiting == NULL) {
+    return -1;
+  }
+  long n = PyLong_AsLong(waiting);
+  Py_DECREF(waiting);
+  return n;
+}
+
 static int reserve_link(fp_op * op, Py_ssize_t size, double now, double * wait)
 {
-  PyObject * r = PyObject_Vectorcall(op->acquire, NULL, 0, NULL);
-  if (r == NULL) {
+  long waiting = link_waiting(op->link);
+  if (waiting < 0) {
     return -1;
   }
-  Py_DECREF(r);
-  int rc = -1;
-  PyObject * free_obj = PyObject_GetAttr(op->link, str_free_at);
-  PyObject * line = free_obj ? PyObject_GetAttr(op->link, str_line) : NULL;
-  PyObject * waiting_obj = line ? PyObject_CallMethodNoArgs(line, str_in_flight) : NULL;
-  if (waiting_obj != NULL) {
-    double free_at = PyFloat_AsDouble(free_obj);
-    long waiting = PyLong_AsLong(waiting_obj);
-    double busy_s = (double)size / op->bytes_per_s;
-    double next = -1.0;
-    if (!PyErr_Occurred()) {
-      if (free_at <= now && !waiting) {
-        next = now + busy_s;
-        *wait = 0.0;
-      } else if (waiting >= op->queue_max) {
-        *wait = -1.0;
-      } else {
-        double start = free_at > now ? free_at : now;
-        next = start + busy_s;
-        *wait = start - now;
-        if (*wait == 0.0) {
-          *wait = 1e-9;  /* behind a message due but not released yet: the line keeps order */
-        }
-      }
-      rc = 0;
-      if (next >= 0.0) {
-        PyObject * value = PyFloat_FromDouble(next);
-        rc = value == NULL ? -1 : PyObject_SetAttr(op->link, str_free_at, value);
-        Py_XDECREF(value);
-      }
-    }
-  }
-  Py_XDECREF(free_obj);
-  Py_XDECREF(line);
-  Py_XDECREF(waiting_obj);
-  PyObject * type, * value, * trace;
-  PyErr_Fetch(&type, &value, &trace);  /* the lock is released whatever happened */
-  r = PyObject_Vectorcall(op->release, NULL, 0, NULL);
-  Py_XDECREF(r);
-  if (type != NULL) {
-    if (r == NULL) {
-      PyErr_Clear();
-    }
-    PyErr_Restore(type, value, trace);
-    return -1;
-  }
-  return r == NULL ? -1 : rc;
+  return reserve_on(op->link, waiting, (double)size / op->bytes_per_s, now, op->queue_max,
+                    wait);
 }
 
 /* One copy through the limit_bandwidth op (LimitBandwidthStage.on_publish): it goes now,
@@ -802,8 +811,6 @@ static void clear_ops(Plan * self)
     Py_CLEAR(self->ops[i].holder);
     Py_CLEAR(self->ops[i].queue);
     Py_CLEAR(self->ops[i].snapshot);
-    Py_CLEAR(self->ops[i].acquire);
-    Py_CLEAR(self->ops[i].release);
     Py_CLEAR(self->ops[i].link);
     Py_CLEAR(self->ops[i].layout_of);
     Py_CLEAR(self->ops[i].sizer);
@@ -855,17 +862,17 @@ static int parse_op(PyObject * form, fp_op * op)
     op->snapshot = Py_NewRef(PyTuple_GET_ITEM(form, 8));
   } else if (PyUnicode_Check(kind) &&
              PyUnicode_CompareWithASCIIString(kind, "limit_bandwidth") == 0) {
-    if (size != 9 || !PyCallable_Check(PyTuple_GET_ITEM(form, 6)) ||
-        !PyCallable_Check(PyTuple_GET_ITEM(form, 7)) ||
-        !PyCallable_Check(PyTuple_GET_ITEM(form, 8))) {
+    if (size != 8 || !PyCallable_Check(PyTuple_GET_ITEM(form, 5)) ||
+        !PyCallable_Check(PyTuple_GET_ITEM(form, 6)) ||
+        !PyCallable_Check(PyTuple_GET_ITEM(form, 7))) {
       PyErr_SetString(PyExc_TypeError,
-                      "faultplane fast plan: (\"limit_bandwidth\", fault, lock, link, "
+                      "faultplane fast plan: (\"limit_bandwidth\", fault, link, "
                       "bytes_per_s, queue, layout_of, sizer, hold)");
       return -1;
     }
     op->kind = OP_BANDWIDTH;
-    op->bytes_per_s = PyFloat_AsDouble(PyTuple_GET_ITEM(form, 4));
-    op->queue_max = PyLong_AsLong(PyTuple_GET_ITEM(form, 5));
+    op->bytes_per_s = PyFloat_AsDouble(PyTuple_GET_ITEM(form, 3));
+    op->queue_max = PyLong_AsLong(PyTuple_GET_ITEM(form, 4));
     if (PyErr_Occurred()) {
       return -1;
     }
@@ -873,16 +880,10 @@ static int parse_op(PyObject * form, fp_op * op)
       PyErr_SetString(PyExc_ValueError, "faultplane fast plan: bytes_per_s > 0");
       return -1;
     }
-    op->acquire = PyObject_GetAttrString(PyTuple_GET_ITEM(form, 2), "acquire");
-    op->release = op->acquire ? PyObject_GetAttrString(PyTuple_GET_ITEM(form, 2), "release")
-                              : NULL;
-    if (op->release == NULL) {
-      return -1;
-    }
-    op->link = Py_NewRef(PyTuple_GET_ITEM(form, 3));
-    op->layout_of = Py_NewRef(PyTuple_GET_ITEM(form, 6));
-    op->sizer = Py_NewRef(PyTuple_GET_ITEM(form, 7));
-    op->hold_fn = Py_NewRef(PyTuple_GET_ITEM(form, 8));
+    op->link = Py_NewRef(PyTuple_GET_ITEM(form, 2));
+    op->layout_of = Py_NewRef(PyTuple_GET_ITEM(form, 5));
+    op->sizer = Py_NewRef(PyTuple_GET_ITEM(form, 6));
+    op->hold_fn = Py_NewRef(PyTuple_GET_ITEM(form, 7));
   } else if (PyUnicode_Check(kind) &&
              PyUnicode_CompareWithASCIIString(kind, "limit_rate") == 0) {
     if (size != 6 || !PyDict_Check(PyTuple_GET_ITEM(form, 2))) {
@@ -996,8 +997,6 @@ static int Plan_traverse(Plan * self, visitproc visit, void * arg)
     Py_VISIT(self->ops[i].holder);
     Py_VISIT(self->ops[i].queue);
     Py_VISIT(self->ops[i].snapshot);
-    Py_VISIT(self->ops[i].acquire);
-    Py_VISIT(self->ops[i].release);
     Py_VISIT(self->ops[i].link);
     Py_VISIT(self->ops[i].layout_of);
     Py_VISIT(self->ops[i].sizer);
@@ -1061,6 +1060,28 @@ static PyTypeObject PlanType = {
   .tp_members = Plan_members,
 };
 
+/* reserve(link, waiting, busy_s, now, queue): reserve_on for the Python stage. */
+static PyObject * fastpath_reserve(PyObject * module, PyObject * const * args, Py_ssize_t nargs)
+{
+  (void)module;
+  if (nargs != 5) {
+    PyErr_SetString(PyExc_TypeError, "reserve(link, waiting, busy_s, now, queue)");
+    return NULL;
+  }
+  long waiting = PyLong_AsLong(args[1]);
+  double busy_s = PyFloat_AsDouble(args[2]);
+  double now = PyFloat_AsDouble(args[3]);
+  long queue_max = PyLong_AsLong(args[4]);
+  if (PyErr_Occurred()) {
+    return NULL;
+  }
+  double wait = 0.0;
+  if (reserve_on(args[0], waiting, busy_s, now, queue_max, &wait) < 0) {
+    return NULL;
+  }
+  return PyFloat_FromDouble(wait);
+}
+
 /* chooses(base, seq, threshold): fp_chooses, for the parity tests. */
 static PyObject * fastpath_chooses(PyObject * module, PyObject * const * args, Py_ssize_t nargs)
 {
@@ -1079,6 +1100,8 @@ static PyObject * fastpath_chooses(PyObject * module, PyObject * const * args, P
 }
 
 static PyMethodDef module_methods[] = {
+  {"reserve", (PyCFunction)(void (*)(void))fastpath_reserve, METH_FASTCALL,
+   "reserve(link, waiting, busy_s, now, queue): a limit_bandwidth link's wait (-1: full)."},
   {"chooses", (PyCFunction)(void (*)(void))fastpath_chooses, METH_FASTCALL,
    "chooses(base, seq, threshold): whether seeded.SeededChoice chooses message seq."},
   {NULL, NULL, 0, NULL},
