@@ -15,7 +15,14 @@ from pathlib import Path
 
 import pytest
 
-from faultplane import Coordinator, drop_messages, duplicate_messages, limit_rate
+from faultplane import (
+    Coordinator,
+    drop_messages,
+    duplicate_messages,
+    limit_bandwidth,
+    limit_rate,
+    reorder_messages,
+)
 from faultplane_agent import fast_plan
 from faultplane_agent.seeded import BurstChoice, SeededChoice
 from tests.helpers import PYTHON, node_script, received, wait_until
@@ -136,3 +143,103 @@ def test_a_multithreaded_publisher_gets_its_seeds_choices_on_each_path(
                f"{published}, kept {len(kept)}, counters {drop.counters}, {duplicate.counters})")
     got = Counter(received(out))
     assert sum(got.values()) == expected and max(got.values()) <= 2
+
+
+def _two_talkers(coord: Coordinator, tmp_path: Path, topic: str, count: int,
+                 rate: float) -> tuple[Path, dict[str, Path], dict[str, Path]]:
+    """A listener and one talker per path on ``topic``, discovered, each waiting for its
+    start file; (the listener's output, start files, done files)."""
+    out = tmp_path / "listener.txt"
+    name = topic.strip("/")
+    coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
+                 "--name", f"{name}_listener"])
+    starts, dones = {}, {}
+    for path, env in PATHS.items():
+        starts[path], dones[path] = tmp_path / f"{path}.go", tmp_path / f"{path}.done"
+        coord.spawn([PYTHON, node_script("talker.py"), "--rate", str(rate), "--count",
+                     str(count), "--topic", topic, "--name", f"{name}_{path}_talker",
+                     "--prefix", path, "--start-file", str(starts[path]),
+                     "--done-file", str(dones[path]), "--wait-subscribers", "1"], env=env)
+    coord.wait_for([f"/{name}_listener", *(f"/{name}_{p}_talker" for p in PATHS)], 60)
+    wait_until(lambda: coord.graph.subscriptions(topic)
+               and len(coord.graph.publishers(topic)) >= 2, 30, f"discovery of {topic}")
+    wait_until(lambda: all(_fastpath_of(coord, f"/{name}_{p}_talker") for p in PATHS), 30,
+               "both talkers' agents to report their path")
+    assert {p: _fastpath_of(coord, f"/{name}_{p}_talker") for p in PATHS} == \
+        {"c": "c", "python": "python"}
+    return out, starts, dones
+
+
+def _numbers(lines: list[str], path: str) -> list[int]:
+    return [int(d.split(":")[1]) for d in lines if d.startswith(f"{path}:")]
+
+
+def _reordered(choice: SeededChoice, identity: str, count: int, hold: int) -> list[int]:
+    """The order reorder_messages gives 1..count at one publisher (then the exit's drain)."""
+    order: list[int] = []
+    held: list[tuple[int, int]] = []  # (due, message)
+    passed = 0
+    for n in range(1, count + 1):
+        if choice.chooses_published(identity, n):
+            held.append((passed + hold, n))
+            continue
+        order.append(n)
+        if held:
+            passed += 1
+            while held and held[0][0] <= passed:
+                order.append(held.pop(0)[1])
+    return order + [n for _, n in held]
+
+
+def test_both_paths_reorder_as_the_seed_chooses(faultplane: Coordinator,
+                                                tmp_path: Path) -> None:
+    """Held messages (in C on one path) arrive right after the ``hold`` next ones, and the
+    exit drains the rest: every message once, in the seed's order."""
+    topic, count, hold = "/reorder_parity", 1500, 2
+    out, starts, dones = _two_talkers(faultplane, tmp_path, topic, count, 500)
+    with reorder_messages(topic, 0.15, seed=31, hold=hold) as reorder:
+        for start in starts.values():
+            start.touch()
+        for done in dones.values():
+            wait_until(done.exists, 60, f"{done.name}: the talker to publish {count}")
+    wait_until(lambda: len(received(out)) >= 2 * count, 30,
+               f"{2 * count} messages in {out.name} (have {len(received(out))}, counters "
+               f"{reorder.counters})")
+    choice = SeededChoice(0.15, 31, topic, stream="reorder")
+    chosen = 0
+    for path in PATHS:
+        identity = f"/reorder_parity_{path}_talker#0"
+        expected = _reordered(choice, identity, count, hold)
+        got = _numbers(received(out), path)
+        differs = next((i for i, (a, b) in enumerate(zip(got, expected, strict=False))
+                        if a != b), min(len(got), len(expected)))
+        assert got == expected, (f"{path}: not the seed's order from position {differs}: "
+                                 f"{got[differs:differs + 5]} for {expected[differs:differs + 5]}")
+        chosen += sum(choice.chooses_published(identity, n) for n in range(1, count + 1))
+    assert reorder.counters.seen == 2 * count and reorder.counters.reordered == chosen
+
+
+def test_both_paths_limit_bandwidth_in_order_and_count_every_message(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """A link of a third of the talkers' byte rate: some messages go at once, some wait
+    on the link (the FIFO), the rest overflow; what arrives is every message not
+    overflowed, in order, and the exit drains the FIFO."""
+    topic, count = "/bandwidth_parity", 800
+    out, starts, dones = _two_talkers(faultplane, tmp_path, topic, count, 400)
+    # A message "c:123" is 4 + 4 + 5 + 1 = 14 bytes: 400 Hz is 5.6 kB/s per talker.
+    with limit_bandwidth(topic, 2000, queue=16) as limit:
+        for start in starts.values():
+            start.touch()
+        for done in dones.values():
+            wait_until(done.exists, 60, f"{done.name}: the talker to publish {count}")
+    counters = limit.counters
+    expected = counters.seen - counters.overflowed
+    wait_until(lambda: len(received(out)) >= expected, 30,
+               f"{expected} messages in {out.name} (have {len(received(out))}, {counters})")
+    assert counters.seen == 2 * count
+    assert counters.delayed > 0 and counters.overflowed > 0, counters
+    assert len(received(out)) == expected
+    for path in PATHS:
+        got = _numbers(received(out), path)
+        assert got == sorted(set(got)), f"{path}: out of order or twice"
+        assert 0 < len(got) < count, f"{path}: {len(got)} of {count} arrived"
