@@ -49,6 +49,25 @@ def received(path: Path) -> list[str]:
     return [line.split(" ", 1)[0] for line in lines if line.strip()]
 
 
+def reordered(chooses: Callable[[int], bool], count: int, hold: int) -> list[int]:
+    """The order ``reorder_messages`` gives messages 1..count of one publisher, then the
+    exit's drain: a chosen one right after the ``hold`` next unchosen ones (the model
+    both plans are checked against; ``chooses``: the seed's choice of a number)."""
+    order: list[int] = []
+    held: list[tuple[int, int]] = []  # (due, number)
+    passed = 0
+    for n in range(1, count + 1):
+        if chooses(n):
+            held.append((passed + hold, n))
+            continue
+        order.append(n)
+        if held:
+            passed += 1
+            while held and held[0][0] <= passed:
+                order.append(held.pop(0)[1])
+    return order + [n for _, n in held]
+
+
 def shell_env() -> dict[str, str]:
     """The environment of a fresh shell: none of what a coordinator exports to its process."""
     return {k: v for k, v in os.environ.items()

@@ -19,10 +19,11 @@ from typing import Any
 import pytest
 
 from faultplane_agent import fast_plan
-from faultplane_agent.interceptors import stage_for
+from faultplane_agent.interceptors import reorder, stage_for
 from faultplane_agent.protocol import FaultSpec
 from faultplane_agent.registry import PublisherEntry
 from faultplane_agent.topic_chain import InstalledFault, PublisherPlan, TopicChain, is_plan_of
+from tests.helpers import reordered
 
 # Only a forced Python path or a CPython without the GIL skips: a missing build fails.
 pytestmark = pytest.mark.skipif(
@@ -59,7 +60,13 @@ def _entry(index: int = 0) -> PublisherEntry:
 
 
 def _python_plan(chain: TopicChain, entry: PublisherEntry) -> PublisherPlan:
-    """The Python plan of ``chain`` (no stage here holds, no fault names nodes)."""
+    """The Python plan of ``chain`` (no stage here holds, no fault names nodes), its
+    reorders' lines the Python ``HeldLine`` (not the C one every line is where it is
+    built), so that what the C side holds is compared with Python."""
+    for _, faults, _ in chain.stages:
+        for fault in faults:
+            if isinstance(fault.state, reorder.Reorderer):
+                fault.state.new_line = reorder.HeldLine
     return PublisherPlan(chain, tuple((stage, faults, False) for stage, faults, _ in chain.stages))
 
 
@@ -245,7 +252,7 @@ def test_without_the_extension_publishers_get_the_python_plan() -> None:
         import sys, weakref
         sys.modules["faultplane_agent._fastpath"] = None  # its import now fails
         from faultplane_agent import fast_plan
-        from faultplane_agent.interceptors import stage_for
+        from faultplane_agent.interceptors import reorder, stage_for
         from faultplane_agent.protocol import FaultSpec
         from faultplane_agent.registry import PublisherEntry
         from faultplane_agent.topic_chain import InstalledFault, PublisherPlan, TopicChain
@@ -295,6 +302,9 @@ def test_a_reorder_holds_and_releases_in_c_as_the_python_plan() -> None:
     assert outs[0] == outs[1]
     assert counts[0] == counts[1]
     assert counts[0][0]["reordered"] > 800 and outs[0] != sorted(outs[0])
+    choice = _reorder().state.choice
+    model = reordered(lambda n: choice.chooses_published(_entry().identity, n), 3000, 2)
+    assert outs[0] == model[:len(outs[0])] and len(outs[0]) + counts[0][1] == 3000
 
 
 class _Mutable:
@@ -417,13 +427,14 @@ def _bandwidth(bytes_per_s: float, queue: int = 8) -> InstalledFault:
 
 def _messages() -> list[Any]:
     from geometry_msgs.msg import Vector3
-    from std_msgs.msg import Header, Int32, String
+    from std_msgs.msg import Bool, Header, Int32, MultiArrayDimension, String
 
     return [String(data="hello"), String(data="héllo wörld ✓"), String(data=""),
-            Int32(data=7), Vector3(x=1.0), Header(frame_id="map"), b"\x00\x01raw"]
+            Int32(data=7), Vector3(x=1.0), Header(frame_id="map"), b"\x00\x01raw",
+            Bool(data=True), MultiArrayDimension(label="x", size=3, stride=3)]
 
 
-@pytest.mark.parametrize("index", range(7))
+@pytest.mark.parametrize("index", range(9))
 def test_the_c_size_of_a_message_is_cdr_size(index: int) -> None:
     """A rate of 1e-6 B/s makes the link busy for size * 1e6 s: the size C reserved."""
     import time

@@ -95,6 +95,8 @@ class Reorderer:
         self._lock = threading.Lock()
         self._lines: dict[object, HeldLine] = {}
         self._closed = False
+        # What a new line is (a test gives the Python path's its own: ``HeldLine``).
+        self.new_line: Callable[[], Any] = NewLine
         # Messages held on every line (changed under the lock, read without it): while
         # 0, a message the choice passes has nothing to release behind it.
         self.held_count = 0
@@ -104,7 +106,7 @@ class Reorderer:
         found = self._lines.get(owner)
         if found is None:
             with self._lock:
-                found = self._lines.setdefault(owner, NewLine())
+                found = self._lines.setdefault(owner, self.new_line())
         return found
 
     def hold_back(self, chain: TopicChain, fault: InstalledFault, line: Any,

@@ -25,7 +25,7 @@ from faultplane import (
 )
 from faultplane_agent import fast_plan
 from faultplane_agent.seeded import BurstChoice, SeededChoice
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import PYTHON, node_script, received, reordered, wait_until
 
 pytestmark = [pytest.mark.system,
               pytest.mark.skipif(fast_plan.PATH != "c",
@@ -174,23 +174,6 @@ def _numbers(lines: list[str], path: str) -> list[int]:
     return [int(d.split(":")[1]) for d in lines if d.startswith(f"{path}:")]
 
 
-def _reordered(choice: SeededChoice, identity: str, count: int, hold: int) -> list[int]:
-    """The order reorder_messages gives 1..count at one publisher (then the exit's drain)."""
-    order: list[int] = []
-    held: list[tuple[int, int]] = []  # (due, message)
-    passed = 0
-    for n in range(1, count + 1):
-        if choice.chooses_published(identity, n):
-            held.append((passed + hold, n))
-            continue
-        order.append(n)
-        if held:
-            passed += 1
-            while held and held[0][0] <= passed:
-                order.append(held.pop(0)[1])
-    return order + [n for _, n in held]
-
-
 def test_both_paths_reorder_as_the_seed_chooses(faultplane: Coordinator,
                                                 tmp_path: Path) -> None:
     """Held messages (in C on one path) arrive right after the ``hold`` next ones, and the
@@ -209,7 +192,8 @@ def test_both_paths_reorder_as_the_seed_chooses(faultplane: Coordinator,
     chosen = 0
     for path in PATHS:
         identity = f"/reorder_parity_{path}_talker#0"
-        expected = _reordered(choice, identity, count, hold)
+        expected = reordered(lambda n, i=identity: choice.chooses_published(i, n), count,
+                             hold)
         got = _numbers(received(out), path)
         differs = next((i for i, (a, b) in enumerate(zip(got, expected, strict=False))
                         if a != b), min(len(got), len(expected)))
