@@ -227,3 +227,41 @@ def test_both_paths_limit_bandwidth_in_order_and_count_every_message(
         got = _numbers(received(out), path)
         assert got == sorted(set(got)), f"{path}: out of order or twice"
         assert 0 < len(got) < count, f"{path}: {len(got)} of {count} arrived"
+
+
+@pytest.mark.parametrize("path", sorted(PATHS))
+def test_a_multithreaded_publisher_reorders_every_message_once(
+        faultplane: Coordinator, tmp_path: Path, path: str) -> None:
+    """A reorder on a publisher shared by 5 threads: every message arrives once (the
+    held ones included: the exit drains), counted exactly."""
+    topic, name = f"/mt_hold_{path}", f"mt_hold_{path}_talker"
+    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
+                      "--name", f"mt_hold_{path}_listener"])
+    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
+                      "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
+                      str(go), "--stop-file", str(stop), "--done-file", str(done),
+                      "--wait-subscribers", "1"], env=PATHS[path])
+    faultplane.wait_for([f"/mt_hold_{path}_listener", f"/{name}"], 60)
+    wait_until(lambda: faultplane.graph.subscriptions(topic)
+               and faultplane.graph.publishers(topic), 30, f"discovery of {topic}")
+    wait_until(lambda: _fastpath_of(faultplane, f"/{name}"), 30, "the talker's path")
+    assert _fastpath_of(faultplane, f"/{name}") == path
+    with reorder_messages(topic, 0.2, seed=41, hold=3) as reorder:
+        go.touch()
+        wait_until(lambda: len(received(out)) >= 1500, 60, f"1500 messages on {topic}")
+        stop.touch()
+        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
+                                       "the multi-threaded talker's report"))
+    assert report["errors"] == [], report
+    published = sum(report["published"].values())
+    identity = f"/{name}#0"
+    choice = SeededChoice(0.2, 41, topic, stream="reorder")
+    assert reorder.counters.seen == published
+    assert reorder.counters.reordered == sum(choice.chooses_published(identity, n)
+                                             for n in range(1, published + 1))
+    wait_until(lambda: len(received(out)) >= published, 30,
+               f"{published} messages on {topic} (have {len(received(out))}, "
+               f"{reorder.counters})")
+    got = Counter(received(out))
+    assert sum(got.values()) == published and max(got.values()) == 1
