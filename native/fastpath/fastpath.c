@@ -2,11 +2,15 @@
  *
  * A Plan is what a publisher's publish hook hands each message to (its interceptor,
  * faultplane_agent.fast_plan builds it): the leading drop (independent or burst),
- * limit_rate, duplicate and reorder faults of the publisher's plan, each decided and
- * counted here with typed state, then the message published (once, twice per duplicate
- * that chose it, or not at all) through the plan of the stages after them (Python), or
- * the real publish. A reorder decides here only the message it passes straight through
- * (not chosen, nothing held): any other it hands to the Python plan from that fault on.
+ * limit_rate, duplicate faults of the publisher's plan, then a single reorder or (as
+ * the plan's last stage) a limit_bandwidth at a constant rate, each decided and counted
+ * here with typed state, then the message published (once, twice per duplicate that
+ * chose it, or not at all) through the plan of the stages after them (Python), or the
+ * real publish. A reorder holds its chosen messages here (a HeldQueue per publisher and
+ * fault, the type of every reorder line when this is built: the Python stage uses it
+ * too) and releases them after the next ``hold``; a limit_bandwidth sizes a flat type's
+ * message and reserves the link here, and hands a message that must wait to the Python
+ * stage's hold (the link's line on the delay scheduler thread).
  *
  * The decisions are those of faultplane_agent.seeded and the stages, bit for bit: the
  * draws are fp_seeded.c's (the native shim's twin of seeded.py), the thresholds and
@@ -14,8 +18,9 @@
  * Python dicts, and a fault's ``removed`` is read with its counts: everything from the
  * first decision to the last count runs under the GIL with no Python code in between
  * (no thread switch), as the Python path's straight-line counts do, so the counters taken
- * at a removal are final. Only built for, and used on, a CPython with the GIL
- * (faultplane_agent.atomic.STRAIGHT_LINE_ATOMIC).
+ * at a removal are final (a reorder's snapshot is made before that run, its count and
+ * hold inside it, so a removal's drain finds every message counted as held). Only built
+ * for, and used on, a CPython with the GIL (faultplane_agent.atomic.STRAIGHT_LINE_ATOMIC).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -686,7 +691,7 @@ static long link_waiting(PyObject * link)
   if (line == NULL) {
     return -1;
   }
-  PyObject * waiting = PyObject_VectorcallMethod(str_in_flight, &line, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+  PyObject * waiting = PyObject_VectorcallMethod(str_in_flight, &line, 1, NULL);
   Py_DECREF(line);
   if (waiting == NULL) {
     return -1;
@@ -1048,7 +1053,8 @@ static PyMemberDef Plan_members[] = {
 static PyTypeObject PlanType = {
   PyVarObject_HEAD_INIT(NULL, 0)
   .tp_name = "faultplane_agent._fastpath.Plan",
-  .tp_doc = PyDoc_STR("A publisher's plan of its leading drop, limit_rate and duplicate faults."),
+  .tp_doc = PyDoc_STR("A publisher's plan of its leading drop, limit_rate, duplicate, reorder "
+                      "and limit_bandwidth faults."),
   .tp_basicsize = sizeof(Plan),
   .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
   .tp_new = PyType_GenericNew,
