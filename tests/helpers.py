@@ -9,7 +9,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -49,14 +49,16 @@ def received(path: Path) -> list[str]:
     return [line.split(" ", 1)[0] for line in lines if line.strip()]
 
 
-def reordered(chooses: Callable[[int], bool], count: int, hold: int) -> list[int]:
-    """The order ``reorder_messages`` gives messages 1..count of one publisher, then the
-    exit's drain: a chosen one right after the ``hold`` next unchosen ones (the model
-    both plans are checked against; ``chooses``: the seed's choice of a number)."""
+def reordered(chooses: Callable[[int], bool], numbers: Iterable[int], hold: int, *,
+              drained: bool = True) -> list[int]:
+    """The order ``reorder_messages`` (at a publisher) passes ``numbers`` in: a chosen one
+    waits until ``hold`` unchosen ones passed, then follows the last; ``drained``: then
+    what is still held, as the exit drains it (``chooses``: the seed's choice of a
+    number). The model both plans and the native layer are checked against."""
     order: list[int] = []
     held: list[tuple[int, int]] = []  # (due, number)
     passed = 0
-    for n in range(1, count + 1):
+    for n in numbers:
         if chooses(n):
             held.append((passed + hold, n))
             continue
@@ -65,7 +67,7 @@ def reordered(chooses: Callable[[int], bool], count: int, hold: int) -> list[int
             passed += 1
             while held and held[0][0] <= passed:
                 order.append(held.pop(0)[1])
-    return order + [n for _, n in held]
+    return order + [n for _, n in held] if drained else order
 
 
 def shell_env() -> dict[str, str]:

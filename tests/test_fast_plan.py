@@ -303,7 +303,8 @@ def test_a_reorder_holds_and_releases_in_c_as_the_python_plan() -> None:
     assert counts[0] == counts[1]
     assert counts[0][0]["reordered"] > 800 and outs[0] != sorted(outs[0])
     choice = _reorder().state.choice
-    model = reordered(lambda n: choice.chooses_published(_entry().identity, n), 3000, 2)
+    model = reordered(lambda n: choice.chooses_published(_entry().identity, n),
+                      range(1, 3001), 2)
     assert outs[0] == model[:len(outs[0])] and len(outs[0]) + counts[0][1] == 3000
 
 

@@ -102,32 +102,46 @@ def test_both_paths_drop_limit_and_duplicate_as_the_seeds_choose(
         assert len(received(out)) == duplicate.counters.seen + duplicate.counters.duplicated
 
 
+def _multithreaded_talker(coord: Coordinator, tmp_path: Path, topic: str, name: str,
+                          path: str) -> tuple[Path, Path, Path, Path]:
+    """A listener and a talker ``name`` publishing from 5 threads on ``path``, discovered
+    and waiting for its start file; (the listener's output, start, stop, done files)."""
+    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
+    coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
+                 "--name", f"{name}_listener"])
+    coord.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
+                 "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
+                 str(go), "--stop-file", str(stop), "--done-file", str(done),
+                 "--wait-subscribers", "1"], env=PATHS[path])
+    coord.wait_for([f"/{name}_listener", f"/{name}"], 60)
+    wait_until(lambda: coord.graph.subscriptions(topic) and coord.graph.publishers(topic),
+               30, f"discovery of {topic}")
+    wait_until(lambda: _fastpath_of(coord, f"/{name}"), 30, "the talker's path")
+    assert _fastpath_of(coord, f"/{name}") == path
+    return out, go, stop, done
+
+
+def _publish_from_threads(out: Path, go: Path, stop: Path, done: Path, at_least: int) -> int:
+    """Start the multi-threaded talker, stop it once ``out`` has ``at_least`` messages;
+    how many it published (without an error)."""
+    go.touch()
+    wait_until(lambda: len(received(out)) >= at_least, 60, f"{at_least} messages in {out}")
+    stop.touch()
+    report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
+                                   "the multi-threaded talker's report"))
+    assert report["errors"] == [], report
+    return sum(report["published"].values())
+
+
 @pytest.mark.parametrize("path", sorted(PATHS))
 def test_a_multithreaded_publisher_gets_its_seeds_choices_on_each_path(
         faultplane: Coordinator, tmp_path: Path, path: str) -> None:
     """Burst loss then duplicates on a publisher shared by 5 threads."""
     topic, name = f"/mt_{path}", f"mt_{path}_talker"
-    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
-    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
-                      "--name", f"mt_{path}_listener"])
-    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
-                      "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
-                      str(go), "--stop-file", str(stop), "--done-file", str(done),
-                      "--wait-subscribers", "1"], env=PATHS[path])
-    faultplane.wait_for([f"/mt_{path}_listener", f"/{name}"], 60)
-    wait_until(lambda: faultplane.graph.subscriptions(topic)
-               and faultplane.graph.publishers(topic), 30, f"discovery of {topic}")
-    wait_until(lambda: _fastpath_of(faultplane, f"/{name}"), 30, "the talker's path")
-    assert _fastpath_of(faultplane, f"/{name}") == path
+    out, go, stop, done = _multithreaded_talker(faultplane, tmp_path, topic, name, path)
     with drop_messages(topic, 0.3, seed=11, burst=3.0) as drop, \
             duplicate_messages(topic, 0.1, seed=12) as duplicate:
-        go.touch()
-        wait_until(lambda: len(received(out)) >= 2000, 60, f"2000 messages on {topic}")
-        stop.touch()
-        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
-                                       "the multi-threaded talker's report"))
-    assert report["errors"] == [], report
-    published = sum(report["published"].values())
+        published = _publish_from_threads(out, go, stop, done, 2000)
     identity = f"/{name}#0"
     drops = BurstChoice(0.3, 3.0, 11, topic)
     copies = SeededChoice(0.1, 12, topic, stream="duplicate")
@@ -192,8 +206,8 @@ def test_both_paths_reorder_as_the_seed_chooses(faultplane: Coordinator,
     chosen = 0
     for path in PATHS:
         identity = f"/reorder_parity_{path}_talker#0"
-        expected = reordered(lambda n, i=identity: choice.chooses_published(i, n), count,
-                             hold)
+        expected = reordered(lambda n, i=identity: choice.chooses_published(i, n),
+                             range(1, count + 1), hold)
         got = _numbers(received(out), path)
         differs = next((i for i, (a, b) in enumerate(zip(got, expected, strict=False))
                         if a != b), min(len(got), len(expected)))
@@ -235,26 +249,9 @@ def test_a_multithreaded_publisher_reorders_every_message_once(
     """A reorder on a publisher shared by 5 threads: every message arrives once (the
     held ones included: the exit drains), counted exactly."""
     topic, name = f"/mt_hold_{path}", f"mt_hold_{path}_talker"
-    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
-    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
-                      "--name", f"mt_hold_{path}_listener"])
-    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
-                      "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
-                      str(go), "--stop-file", str(stop), "--done-file", str(done),
-                      "--wait-subscribers", "1"], env=PATHS[path])
-    faultplane.wait_for([f"/mt_hold_{path}_listener", f"/{name}"], 60)
-    wait_until(lambda: faultplane.graph.subscriptions(topic)
-               and faultplane.graph.publishers(topic), 30, f"discovery of {topic}")
-    wait_until(lambda: _fastpath_of(faultplane, f"/{name}"), 30, "the talker's path")
-    assert _fastpath_of(faultplane, f"/{name}") == path
+    out, go, stop, done = _multithreaded_talker(faultplane, tmp_path, topic, name, path)
     with reorder_messages(topic, 0.2, seed=41, hold=3) as reorder:
-        go.touch()
-        wait_until(lambda: len(received(out)) >= 1500, 60, f"1500 messages on {topic}")
-        stop.touch()
-        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
-                                       "the multi-threaded talker's report"))
-    assert report["errors"] == [], report
-    published = sum(report["published"].values())
+        published = _publish_from_threads(out, go, stop, done, 1500)
     identity = f"/{name}#0"
     choice = SeededChoice(0.2, 41, topic, stream="reorder")
     assert reorder.counters.seen == published

@@ -26,7 +26,7 @@ from faultplane import (
 )
 from faultplane_agent.seeded import BurstChoice, SeededChoice
 from tests.fake_relay import FakeRelay
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import PYTHON, node_script, received, reordered, wait_until
 from tests.native import c_node
 from tests.system.test_native import (
     build_dir,
@@ -111,24 +111,12 @@ def test_a_native_duplicate_publishes_the_chosen_messages_twice_as_python_does(
     assert counters.seen > count
 
 
-def reordered(choice: SeededChoice, hold: int, count: int,
-              seqs: Iterable[int] | None = None) -> list[int]:
+def held_order(choice: SeededChoice, hold: int, count: int,
+                     seqs: Iterable[int] | None = None) -> list[int]:
     """The order reorder (interceptors/reorder.py, at a publisher) passes 1..count (or
-    ``seqs``, in their order) in: a chosen message waits until ``hold`` unchosen ones
-    passed, then follows the last."""
-    order: list[int] = []
-    held: list[tuple[int, int]] = []  # (due, seq)
-    passed = 0
-    for seq in range(1, count + 1) if seqs is None else seqs:
-        if choice.chooses_published(IDENTITY, seq):
-            held.append((passed + hold, seq))
-            continue
-        order.append(seq)
-        if held:
-            passed += 1
-            while held and held[0][0] <= passed:
-                order.append(held.pop(0)[1])
-    return order
+    ``seqs``, in their order) in, before the exit's drain (``helpers.reordered``)."""
+    return reordered(lambda seq: choice.chooses_published(IDENTITY, seq),
+                     range(1, count + 1) if seqs is None else seqs, hold, drained=False)
 
 
 @pytest.mark.parametrize(("publisher", "listener"), EDGES)
@@ -137,7 +125,7 @@ def test_a_native_reorder_holds_the_chosen_messages_behind_the_next_ones_as_pyth
         listener: str) -> None:
     count, rate, hold, seed = 300, 0.2, 3, 9
     choice = SeededChoice(rate, seed, "/chatter", stream="reorder")
-    expected = [seq for seq in reordered(choice, hold, count + 2 * hold + 50) if seq <= count]
+    expected = [seq for seq in held_order(choice, hold, count + 2 * hold + 50) if seq <= count]
     out = tmp_path / "heard.txt"
     start_talker(faultplane, build_dir, publisher)
     with reorder_messages("/chatter", rate, seed=seed, hold=hold) as fault:
@@ -235,7 +223,7 @@ def test_a_native_limit_bandwidth_and_reorder_compose_as_the_python_chain_does(
     entered = passed[:reorder.counters.seen]
     assert reorder.counters.reordered == sum(
         1 for seq in entered if choice.chooses_published(IDENTITY, seq)) > 0
-    assert in_block == reordered(choice, hold, 0, passed)[:len(in_block)]
+    assert in_block == held_order(choice, hold, 0, passed)[:len(in_block)]
     assert in_block != sorted(in_block), "nothing reordered"
 
 
