@@ -203,9 +203,11 @@ class ReorderStage(BaseStage):
             return None
         state: Reorderer = faults[0].state
         draws = state.choice.fast_form(entry.identity)
+        if draws is None or len(draws) != 2:  # a schedule, or not independent choices
+            return None
         line = state.line(entry)
-        if draws is None or len(draws) != 2 or isinstance(line, HeldLine):
-            return None  # a schedule, not independent choices, or no C line
+        if isinstance(line, HeldLine):  # the Python path's line (no C one here)
+            return None
 
         def snapshot(seq: int, msg: Any, publish: Callable[[Any], None]) -> Held:
             return _held_at_publisher(entry, seq, msg, publish)
