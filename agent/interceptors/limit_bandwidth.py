@@ -161,11 +161,18 @@ class LimitBandwidthStage(BaseStage):
         else:
             chain.count(fault, "seen")
 
+    @classmethod
+    def _hold_snapshot(cls, chain: TopicChain, fault: InstalledFault, link: Link, wait: float,
+                       msg: Any, publish: Callable[[Any], None]) -> None:
+        # A snapshot now, as a delay's: publishers often reuse one message object.
+        data = msg if isinstance(msg, bytes) else copy_message(msg)
+        cls._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
+
     def fast_forms(self, faults: Sequence[InstalledFault],
                    entry: PublisherEntry) -> list[FastForm] | None:
         """A constant rate: C sizes the message (a flat type's layout, else
-        ``cdr_size``) and reserves the link under its lock; a message that waits is
-        handed to ``queue`` (this stage's snapshot and hold on the link's line)."""
+        ``cdr_size``) and reserves the link (``RESERVE_LINK``'s step); a message that
+        waits is handed to ``hold`` (this stage's snapshot and hold on the link's line)."""
         fault = faults[0]
         limit: BandwidthLimit = fault.state
         if limit.rate is None:
@@ -173,9 +180,7 @@ class LimitBandwidthStage(BaseStage):
 
         def hold(chain: TopicChain, msg: Any, link: Link, wait: float,
                  publish: Callable[[Any], None]) -> None:
-            # A snapshot now, as on_publish's.
-            data = msg if isinstance(msg, bytes) else copy_message(msg)
-            self._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
+            self._hold_snapshot(chain, fault, link, wait, msg, publish)
 
         return [("limit_bandwidth", fault, limit.link(entry.identity), limit.rate, limit.queue,
                  flat_layout, serialized_size, hold)]
@@ -190,9 +195,7 @@ class LimitBandwidthStage(BaseStage):
         link, wait = reserved
         if not wait:
             return msg
-        # A snapshot now, as a delay's: publishers often reuse one message object.
-        data = msg if isinstance(msg, bytes) else copy_message(msg)
-        self._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
+        self._hold_snapshot(chain, fault, link, wait, msg, publish)
         return CONSUMED
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],
