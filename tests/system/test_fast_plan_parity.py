@@ -219,13 +219,14 @@ def test_both_paths_reorder_as_the_seed_chooses(faultplane: Coordinator,
 
 def test_both_paths_limit_bandwidth_in_order_and_count_every_message(
         faultplane: Coordinator, tmp_path: Path) -> None:
-    """A link of a third of the talkers' byte rate: some messages go at once, some wait
+    """A link of an eighth of a talker's byte rate: some messages go at once, some wait
     on the link (the FIFO), the rest overflow; what arrives is every message not
     overflowed, in order, and the exit drains the FIFO."""
     topic, count = "/bandwidth_parity", 800
     out, starts, dones = _two_talkers(faultplane, tmp_path, topic, count, 400)
-    # A message "c:123" is 4 + 4 + 5 + 1 = 14 bytes: 400 Hz is 5.6 kB/s per talker.
-    with limit_bandwidth(topic, 2000, queue=16) as limit:
+    # A message "c:123" is 4 + 4 + 5 + 1 = 14 bytes: 400 Hz is 5.6 kB/s per talker, and
+    # a loaded machine's talker that reaches only a fifth of it still overflows 700 B/s.
+    with limit_bandwidth(topic, 700, queue=16) as limit:
         for start in starts.values():
             start.touch()
         for done in dones.values():
