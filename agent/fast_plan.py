@@ -10,7 +10,9 @@ real publish): the same choices (the same seeded draws, ``native/src/fp_seeded.c
 counts and removal semantics, at a fraction of the calls. A reorder's chosen message is
 kept as the Python stage keeps it (a ``Held`` with a copy, made by the stage's
 ``snapshot``) in the fault's C ``HeldQueue`` for this publisher, and released from C
-behind the ``hold``-th next message. Anything else (a schedule, a holding stage in
+behind the ``hold``-th next message. A ``limit_bandwidth`` at a constant rate that is
+the plan's last stage is sized and reserved in C (``RESERVE_LINK``); a message that must
+wait goes to the stage's Python hold. Anything else (a schedule, a holding stage in
 front, a stage without forms) stays on the Python plan.
 
 ``PATH`` says which path this process uses ("c" or "python"); the agent's state reports
