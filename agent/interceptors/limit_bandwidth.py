@@ -24,10 +24,11 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from ..cdr_size import cdr_size
+from ..cdr_size import cdr_size, flat_layout
+from ..fast_plan import RESERVE_LINK
 from ..rules import DEFAULT_BANDWIDTH_QUEUE
 from ..schedules import ScheduledValue
-from . import CONSUMED, BaseStage, Defer, Deliver, register
+from . import CONSUMED, BaseStage, Defer, Deliver, FastForm, register
 from .corrupt import copy_message
 from .delay import DelayLine, release_safely
 
@@ -59,14 +60,40 @@ class BandwidthLimit:
         # Bound acquire/release rather than ``with``: a third of the cost per message.
         self._acquire, self._release = self.lock.acquire, self.lock.release
 
+    @property
+    def rate(self) -> float | None:
+        """The constant ``bytes_per_s`` (None: a schedule)."""
+        return self._rate
+
+    def link(self, stream: Hashable) -> Link:
+        """``stream``'s link (made on first use)."""
+        link = self.links.get(stream)
+        if link is None:
+            with self.lock:
+                link = self._link_locked(stream)
+        return link
+
+    def _link_locked(self, stream: Hashable) -> Link:
+        link = self.links.get(stream)
+        if link is None:
+            link = self.links[stream] = Link(DelayLine(self.topic))
+        return link
+
     def reserve(self, stream: Hashable, size: int, now: float) -> tuple[Link, float] | None:
         """Take ``stream``'s link for ``size`` bytes: the link and how long the message
-        waits (0: it goes now); None if it would wait and the FIFO is full."""
+        waits (0: it goes now); None if it would wait and the FIFO is full.
+
+        Where the C plan is built, the link's free time is reserved by its C twin
+        (``fast_plan.RESERVE_LINK``, as the C plan reserves it: one step with no Python
+        code in it, so no lock), else under the lock here."""
+        if RESERVE_LINK is not None:
+            link = self.link(stream)
+            busy_s = size / (self._rate or self.bytes_per_s.now())
+            wait = RESERVE_LINK(link, link.line.in_flight(), busy_s, now, self.queue)
+            return None if wait < 0 else (link, wait)
         self._acquire()
         try:
-            link = self.links.get(stream)
-            if link is None:
-                link = self.links[stream] = Link(DelayLine(self.topic))
+            link = self._link_locked(stream)
             busy_s = size / (self._rate or self.bytes_per_s.now())
             free_at = link.free_at
             waiting = link.line.in_flight()
@@ -134,6 +161,30 @@ class LimitBandwidthStage(BaseStage):
         else:
             chain.count(fault, "seen")
 
+    @classmethod
+    def _hold_snapshot(cls, chain: TopicChain, fault: InstalledFault, link: Link, wait: float,
+                       msg: Any, publish: Callable[[Any], None]) -> None:
+        # A snapshot now, as a delay's: publishers often reuse one message object.
+        data = msg if isinstance(msg, bytes) else copy_message(msg)
+        cls._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
+
+    def fast_forms(self, faults: Sequence[InstalledFault],
+                   entry: PublisherEntry) -> list[FastForm] | None:
+        """A constant rate: C sizes the message (a flat type's layout, else
+        ``cdr_size``) and reserves the link (``RESERVE_LINK``'s step); a message that
+        waits is handed to ``hold`` (this stage's snapshot and hold on the link's line)."""
+        fault = faults[0]
+        limit: BandwidthLimit = fault.state
+        if limit.rate is None:
+            return None
+
+        def hold(chain: TopicChain, msg: Any, link: Link, wait: float,
+                 publish: Callable[[Any], None]) -> None:
+            self._hold_snapshot(chain, fault, link, wait, msg, publish)
+
+        return [("limit_bandwidth", fault, limit.link(entry.identity), limit.rate, limit.queue,
+                 flat_layout, serialized_size, hold)]
+
     def on_publish(self, chain: TopicChain, faults: Sequence[InstalledFault],
                    entry: PublisherEntry, seq: int, msg: Any,
                    publish: Callable[[Any], None]) -> Any:
@@ -144,9 +195,7 @@ class LimitBandwidthStage(BaseStage):
         link, wait = reserved
         if not wait:
             return msg
-        # A snapshot now, as a delay's: publishers often reuse one message object.
-        data = msg if isinstance(msg, bytes) else copy_message(msg)
-        self._hold(chain, fault, link, wait, release_safely(publish, data, chain.topic))
+        self._hold_snapshot(chain, fault, link, wait, msg, publish)
         return CONSUMED
 
     def on_receive(self, chain: TopicChain, faults: Sequence[InstalledFault],

@@ -15,10 +15,17 @@ from pathlib import Path
 
 import pytest
 
-from faultplane import Coordinator, drop_messages, duplicate_messages, limit_rate
+from faultplane import (
+    Coordinator,
+    drop_messages,
+    duplicate_messages,
+    limit_bandwidth,
+    limit_rate,
+    reorder_messages,
+)
 from faultplane_agent import fast_plan
 from faultplane_agent.seeded import BurstChoice, SeededChoice
-from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.helpers import PYTHON, node_script, received, reordered, wait_until
 
 pytestmark = [pytest.mark.system,
               pytest.mark.skipif(fast_plan.PATH != "c",
@@ -95,32 +102,46 @@ def test_both_paths_drop_limit_and_duplicate_as_the_seeds_choose(
         assert len(received(out)) == duplicate.counters.seen + duplicate.counters.duplicated
 
 
+def _multithreaded_talker(coord: Coordinator, tmp_path: Path, topic: str, name: str,
+                          path: str) -> tuple[Path, Path, Path, Path]:
+    """A listener and a talker ``name`` publishing from 5 threads on ``path``, discovered
+    and waiting for its start file; (the listener's output, start, stop, done files)."""
+    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
+    coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
+                 "--name", f"{name}_listener"])
+    coord.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
+                 "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
+                 str(go), "--stop-file", str(stop), "--done-file", str(done),
+                 "--wait-subscribers", "1"], env=PATHS[path])
+    coord.wait_for([f"/{name}_listener", f"/{name}"], 60)
+    wait_until(lambda: coord.graph.subscriptions(topic) and coord.graph.publishers(topic),
+               30, f"discovery of {topic}")
+    wait_until(lambda: _fastpath_of(coord, f"/{name}"), 30, "the talker's path")
+    assert _fastpath_of(coord, f"/{name}") == path
+    return out, go, stop, done
+
+
+def _publish_from_threads(out: Path, go: Path, stop: Path, done: Path, at_least: int) -> int:
+    """Start the multi-threaded talker, stop it once ``out`` has ``at_least`` messages;
+    how many it published (without an error)."""
+    go.touch()
+    wait_until(lambda: len(received(out)) >= at_least, 60, f"{at_least} messages in {out}")
+    stop.touch()
+    report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
+                                   "the multi-threaded talker's report"))
+    assert report["errors"] == [], report
+    return sum(report["published"].values())
+
+
 @pytest.mark.parametrize("path", sorted(PATHS))
 def test_a_multithreaded_publisher_gets_its_seeds_choices_on_each_path(
         faultplane: Coordinator, tmp_path: Path, path: str) -> None:
     """Burst loss then duplicates on a publisher shared by 5 threads."""
     topic, name = f"/mt_{path}", f"mt_{path}_talker"
-    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
-    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
-                      "--name", f"mt_{path}_listener"])
-    faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", topic, "--name", name,
-                      "--threads", "3", "--timers", "2", "--rate", "200", "--start-file",
-                      str(go), "--stop-file", str(stop), "--done-file", str(done),
-                      "--wait-subscribers", "1"], env=PATHS[path])
-    faultplane.wait_for([f"/mt_{path}_listener", f"/{name}"], 60)
-    wait_until(lambda: faultplane.graph.subscriptions(topic)
-               and faultplane.graph.publishers(topic), 30, f"discovery of {topic}")
-    wait_until(lambda: _fastpath_of(faultplane, f"/{name}"), 30, "the talker's path")
-    assert _fastpath_of(faultplane, f"/{name}") == path
+    out, go, stop, done = _multithreaded_talker(faultplane, tmp_path, topic, name, path)
     with drop_messages(topic, 0.3, seed=11, burst=3.0) as drop, \
             duplicate_messages(topic, 0.1, seed=12) as duplicate:
-        go.touch()
-        wait_until(lambda: len(received(out)) >= 2000, 60, f"2000 messages on {topic}")
-        stop.touch()
-        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
-                                       "the multi-threaded talker's report"))
-    assert report["errors"] == [], report
-    published = sum(report["published"].values())
+        published = _publish_from_threads(out, go, stop, done, 2000)
     identity = f"/{name}#0"
     drops = BurstChoice(0.3, 3.0, 11, topic)
     copies = SeededChoice(0.1, 12, topic, stream="duplicate")
@@ -136,3 +157,109 @@ def test_a_multithreaded_publisher_gets_its_seeds_choices_on_each_path(
                f"{published}, kept {len(kept)}, counters {drop.counters}, {duplicate.counters})")
     got = Counter(received(out))
     assert sum(got.values()) == expected and max(got.values()) <= 2
+
+
+def _two_talkers(coord: Coordinator, tmp_path: Path, topic: str, count: int,
+                 rate: float) -> tuple[Path, dict[str, Path], dict[str, Path]]:
+    """A listener and one talker per path on ``topic``, discovered, each waiting for its
+    start file; (the listener's output, start files, done files)."""
+    out = tmp_path / "listener.txt"
+    name = topic.strip("/")
+    coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", topic,
+                 "--name", f"{name}_listener"])
+    starts, dones = {}, {}
+    for path, env in PATHS.items():
+        starts[path], dones[path] = tmp_path / f"{path}.go", tmp_path / f"{path}.done"
+        coord.spawn([PYTHON, node_script("talker.py"), "--rate", str(rate), "--count",
+                     str(count), "--topic", topic, "--name", f"{name}_{path}_talker",
+                     "--prefix", path, "--start-file", str(starts[path]),
+                     "--done-file", str(dones[path]), "--wait-subscribers", "1"], env=env)
+    coord.wait_for([f"/{name}_listener", *(f"/{name}_{p}_talker" for p in PATHS)], 60)
+    wait_until(lambda: coord.graph.subscriptions(topic)
+               and len(coord.graph.publishers(topic)) >= 2, 30, f"discovery of {topic}")
+    wait_until(lambda: all(_fastpath_of(coord, f"/{name}_{p}_talker") for p in PATHS), 30,
+               "both talkers' agents to report their path")
+    assert {p: _fastpath_of(coord, f"/{name}_{p}_talker") for p in PATHS} == \
+        {"c": "c", "python": "python"}
+    return out, starts, dones
+
+
+def _numbers(lines: list[str], path: str) -> list[int]:
+    return [int(d.split(":")[1]) for d in lines if d.startswith(f"{path}:")]
+
+
+def test_both_paths_reorder_as_the_seed_chooses(faultplane: Coordinator,
+                                                tmp_path: Path) -> None:
+    """Held messages (in C on one path) arrive right after the ``hold`` next ones, and the
+    exit drains the rest: every message once, in the seed's order."""
+    topic, count, hold = "/reorder_parity", 1500, 2
+    out, starts, dones = _two_talkers(faultplane, tmp_path, topic, count, 500)
+    with reorder_messages(topic, 0.15, seed=31, hold=hold) as reorder:
+        for start in starts.values():
+            start.touch()
+        for done in dones.values():
+            wait_until(done.exists, 60, f"{done.name}: the talker to publish {count}")
+    wait_until(lambda: len(received(out)) >= 2 * count, 30,
+               f"{2 * count} messages in {out.name} (have {len(received(out))}, counters "
+               f"{reorder.counters})")
+    choice = SeededChoice(0.15, 31, topic, stream="reorder")
+    chosen = 0
+    for path in PATHS:
+        identity = f"/reorder_parity_{path}_talker#0"
+        expected = reordered(lambda n, i=identity: choice.chooses_published(i, n),
+                             range(1, count + 1), hold)
+        got = _numbers(received(out), path)
+        differs = next((i for i, (a, b) in enumerate(zip(got, expected, strict=False))
+                        if a != b), min(len(got), len(expected)))
+        assert got == expected, (f"{path}: not the seed's order from position {differs}: "
+                                 f"{got[differs:differs + 5]} for {expected[differs:differs + 5]}")
+        chosen += sum(choice.chooses_published(identity, n) for n in range(1, count + 1))
+    assert reorder.counters.seen == 2 * count and reorder.counters.reordered == chosen
+
+
+def test_both_paths_limit_bandwidth_in_order_and_count_every_message(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    """A link of an eighth of a talker's byte rate: some messages go at once, some wait
+    on the link (the FIFO), the rest overflow; what arrives is every message not
+    overflowed, in order, and the exit drains the FIFO."""
+    topic, count = "/bandwidth_parity", 800
+    out, starts, dones = _two_talkers(faultplane, tmp_path, topic, count, 400)
+    # A message "c:123" is 4 + 4 + 5 + 1 = 14 bytes: 400 Hz is 5.6 kB/s per talker, and
+    # a loaded machine's talker that reaches only a fifth of it still overflows 700 B/s.
+    with limit_bandwidth(topic, 700, queue=16) as limit:
+        for start in starts.values():
+            start.touch()
+        for done in dones.values():
+            wait_until(done.exists, 60, f"{done.name}: the talker to publish {count}")
+    counters = limit.counters
+    expected = counters.seen - counters.overflowed
+    wait_until(lambda: len(received(out)) >= expected, 30,
+               f"{expected} messages in {out.name} (have {len(received(out))}, {counters})")
+    assert counters.seen == 2 * count
+    assert counters.delayed > 0 and counters.overflowed > 0, counters
+    assert len(received(out)) == expected
+    for path in PATHS:
+        got = _numbers(received(out), path)
+        assert got == sorted(set(got)), f"{path}: out of order or twice"
+        assert 0 < len(got) < count, f"{path}: {len(got)} of {count} arrived"
+
+
+@pytest.mark.parametrize("path", sorted(PATHS))
+def test_a_multithreaded_publisher_reorders_every_message_once(
+        faultplane: Coordinator, tmp_path: Path, path: str) -> None:
+    """A reorder on a publisher shared by 5 threads: every message arrives once (the
+    held ones included: the exit drains), counted exactly."""
+    topic, name = f"/mt_hold_{path}", f"mt_hold_{path}_talker"
+    out, go, stop, done = _multithreaded_talker(faultplane, tmp_path, topic, name, path)
+    with reorder_messages(topic, 0.2, seed=41, hold=3) as reorder:
+        published = _publish_from_threads(out, go, stop, done, 1500)
+    identity = f"/{name}#0"
+    choice = SeededChoice(0.2, 41, topic, stream="reorder")
+    assert reorder.counters.seen == published
+    assert reorder.counters.reordered == sum(choice.chooses_published(identity, n)
+                                             for n in range(1, published + 1))
+    wait_until(lambda: len(received(out)) >= published, 30,
+               f"{published} messages on {topic} (have {len(received(out))}, "
+               f"{reorder.counters})")
+    got = Counter(received(out))
+    assert sum(got.values()) == published and max(got.values()) == 1
