@@ -15,6 +15,7 @@
 #include "fp_limit_bandwidth.h"
 #include "fp_limit_rate.h"
 #include "fp_partition.h"
+#include "fp_publish_number.h"
 #include "fp_publish_work.h"
 #include "fp_received.h"
 #include "fp_reorder.h"
@@ -31,7 +32,7 @@ struct fp_endpoint {
   char identity[FP_NAME_SIZE + 16];
   const rosidl_message_type_support_t * type_support;
   int index;
-  atomic_uint_fast64_t seq;
+  struct fp_publish_number seq;  /* a publisher's publish numbers */
   uint64_t bases[FP_MAX_FAULTS];  /* a publisher's word per fault slot (fp_publisher_word) */
   uint64_t serials[FP_MAX_FAULTS];
   struct fp_endpoint * next;
@@ -74,6 +75,7 @@ static void add(struct fp_endpoint ** list, struct fp_handle_index * index, cons
   snprintf(entry->topic, sizeof entry->topic, "%s", topic);
   fp_type_name(FP_TYPE_DESCRIPTION(type_support), entry->type, sizeof entry->type);
   entry->type_support = type_support;
+  fp_publish_number_init(&entry->seq);
   pthread_rwlock_wrlock(&endpoints_lock);
   if (index != NULL && fp_handle_index_put(index, handle, entry) != 0) {
     pthread_rwlock_unlock(&endpoints_lock);
@@ -289,11 +291,11 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   if (entry == NULL) {
     return FP_PASS;
   }
-  /* Every publish is numbered, faulted or not: the seeded choices key on it. Relaxed:
-   * the count only has to be exact, each number given once. */
-  uint64_t seq = atomic_fetch_add_explicit(&entry->seq, 1, memory_order_relaxed) + 1;
+  /* Every publish is numbered, faulted or not: the seeded choices key on it. Each
+   * number once; the publisher's one thread takes it with no locked instruction. */
+  uint64_t seq = fp_publish_number_next(&entry->seq);
   if (fp_publish_idle()) {
-    return FP_PASS;  /* idle: one atomic add and one relaxed load */
+    return FP_PASS;  /* idle: the numbering and one relaxed load */
   }
   return publish_busy(entry, seq, ros_message, serialized);
 }
