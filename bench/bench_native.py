@@ -420,8 +420,9 @@ def report_idle_cost(report: Report, quick: bool) -> None:
     alone = idle_cost(quick, subscribers=0)
     matched = idle_cost(quick, subscribers=1)
     report.table("idle cost in one process on the shim: rmw_publish through the shim vs "
-                 f"the delegate's own, ABBA blocks of {alone['size']} on one publisher "
-                 f"({alone['pairs']} pairs each), without and with a subscriber",
+                 f"the delegate's own, alternating blocks of {alone['size']} on one "
+                 f"publisher ({alone['pairs']} pairs each, timing thread pinned to CPU "
+                 f"{alone['cpu']}), without and with a subscriber",
                  ["path", "no subscriber: ns/publish", "one subscriber: ns/publish"],
                  [["delegate's rmw_publish (bare)", alone["delegate_median"],
                    matched["delegate_median"]],
@@ -432,9 +433,16 @@ def report_idle_cost(report: Report, quick: bool) -> None:
                   ["difference, 95 % interval of the median",
                    interval(alone["difference_interval"]),
                    interval(matched["difference_interval"])],
-                  ["cost, % of the bare publish", alone["cost_pct"], matched["cost_pct"]],
+                  ["cost, % of the bare publish (median of the pairs' ratios)",
+                   alone["cost_pct"], matched["cost_pct"]],
                   ["cost, 95 % interval", interval(alone["cost_interval_pct"]),
-                   interval(matched["cost_interval_pct"])]])
+                   interval(matched["cost_interval_pct"])],
+                  ["resolution (half the interval), %", alone["resolution_pct"],
+                   matched["resolution_pct"]],
+                  ["A/A control (delegate vs delegate), %", alone["control_pct"],
+                   matched["control_pct"]],
+                  ["A/A control, 95 % interval", interval(alone["control_interval_pct"]),
+                   interval(matched["control_interval_pct"])]])
     # The idle path does the same work whether the message goes anywhere or not: its cost
     # measured alone (precise) over the subscribed publish (the realistic denominator).
     alone_over_matched = 100 * alone["difference_median"] / matched["delegate_median"]
@@ -478,11 +486,14 @@ def idle_parts(quick: bool) -> dict[str, float]:
 
 def idle_cost(quick: bool, subscribers: int) -> dict[str, Any]:
     """The idle shim's cost per publish measured in one process
-    (``nodes/native_idle_probe.c``), once ``subscribers`` C listeners (``subscribers``
-    processes without the shim, recording to /dev/null) are matched: the median of the
-    paired differences (shim block minus the delegate's block beside it) over the median
-    delegate block, in %."""
-    pairs, size = (40, 2000) if quick else (200, 5000)
+    (``nodes/native_idle_probe.c``, its timing thread pinned to one CPU), once
+    ``subscribers`` C listeners (processes without the shim, recording to /dev/null) are
+    matched. Each pair of blocks gives a ratio, (shim block - delegate block) / delegate
+    block; the cost is the median of the ratios, in %, with the 95 % interval of that
+    median (order statistics), whose half-width is the measurement's resolution. The A/A
+    control (a second delegate block in each pair) is summarised the same way: a median
+    off 0 by more than its interval would be a bias of the blocks' places."""
+    pairs, size = (400, 1000) if quick else (2000, 1000)
     topic = f"/bench_native_idle{subscribers}"
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         exe = str(native.compile_c_node(BENCH / "nodes" / "native_idle_probe.c",
@@ -495,21 +506,29 @@ def idle_cost(quick: bool, subscribers: int) -> dict[str, Any]:
         child = coord.spawn([exe, "idle_probe", topic, str(pairs), str(size),
                              str(subscribers)],
                             native=True)  # the relay connects it: an agent, no fault
-        if child.wait(600) != 0:
+        if child.wait(900) != 0:
             raise RuntimeError(f"idle probe failed: {child.log_tail(20)}")
         output = child.log_path.read_text()
     line = next(x for x in reversed(output.splitlines()) if x.startswith('{"shim_ns"'))
-    figures: dict[str, list[float]] = json.loads(line)
+    figures: dict[str, Any] = json.loads(line)
     shim, delegate = figures["shim_ns"], figures["delegate_ns"]
+    control = figures["control_ns"]
     differences = [a - b for a, b in zip(shim, delegate, strict=True)]
-    difference = statistics.median(differences)
-    delegate_median = statistics.median(delegate)
     low, high = median_interval(differences)
-    return {"pairs": pairs, "size": size, "subscribers": subscribers, "shim_ns": shim,
-            "delegate_ns": delegate, "shim_median": statistics.median(shim),
-            "delegate_median": delegate_median, "difference_median": difference,
-            "difference_interval": (low, high), "cost_pct": 100 * difference / delegate_median,
-            "cost_interval_pct": (100 * low / delegate_median, 100 * high / delegate_median)}
+    ratios = [100 * (a - b) / b for a, b in zip(shim, delegate, strict=True)]
+    control_ratios = [100 * (c - b) / b for c, b in zip(control, delegate, strict=True)]
+    cost_low, cost_high = median_interval(ratios)
+    control_low, control_high = median_interval(control_ratios)
+    return {"pairs": pairs, "size": size, "subscribers": subscribers, "cpu": figures["cpu"],
+            "shim_ns": shim, "delegate_ns": delegate, "control_ns": control,
+            "shim_median": statistics.median(shim),
+            "delegate_median": statistics.median(delegate),
+            "difference_median": statistics.median(differences),
+            "difference_interval": (low, high), "cost_pct": statistics.median(ratios),
+            "cost_interval_pct": (cost_low, cost_high),
+            "resolution_pct": (cost_high - cost_low) / 2,
+            "control_pct": statistics.median(control_ratios),
+            "control_interval_pct": (control_low, control_high)}
 
 
 SECTIONS: dict[str, Callable[[Report, bool], None]] = {

@@ -10,10 +10,16 @@
  * (ABBA: pair p is shim then delegate, p + 1 delegate then shim), so drift and the
  * machine's load fall on both alike. Same message, same handle (the shim hands rcl the
  * delegate's own publisher), same middleware write: the difference is everything the
- * shim does on an idle publish. Prints one JSON line {"shim_ns": [...], "delegate_ns":
- * [...]}, ns per publish per block. */
+ * shim does on an idle publish. Each pair has a third block, the delegate again (an A/A
+ * control: its difference to the delegate block is the measurement's own noise and any
+ * bias of a block's place), in the orders S D D' and D' D S alternately. The timing
+ * thread is pinned to the CPU it starts on (the middleware's threads are not), so a
+ * block is not moved between the cores mid-way. Prints one JSON line {"shim_ns": [...],
+ * "delegate_ns": [...], "control_ns": [...], "cpu": N}, ns per publish per block. */
 #define _GNU_SOURCE
 #include <dlfcn.h>
+#include <pthread.h>
+#include <sched.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -80,30 +86,43 @@ int main(int argc, char ** argv)
   std_msgs__msg__String msg;
   std_msgs__msg__String__init(&msg);
   rosidl_runtime_c__String__assign(&msg.data, "hello");
+  int cpu = sched_getcpu();
+  cpu_set_t one;
+  CPU_ZERO(&one);
+  CPU_SET(cpu, &one);
+  if (cpu < 0 || pthread_setaffinity_np(pthread_self(), sizeof one, &one) != 0) {
+    cpu = -1;  /* unpinned: the figures stand, a little noisier */
+  }
   block_ns(through_shim, handle, &msg, size);  /* warm both paths up */
   block_ns(straight, handle, &msg, size);
-  printf("{\"shim_ns\": [");
+  double * shim_ns = calloc((size_t)pairs, sizeof *shim_ns);
   double * delegate_ns = calloc((size_t)pairs, sizeof *delegate_ns);
-  for (long p = 0; p < pairs && delegate_ns != NULL; ++p) {
-    double shim_ns;
-    if (p % 2 == 0) {
-      shim_ns = block_ns(through_shim, handle, &msg, size);
-      delegate_ns[p] = block_ns(straight, handle, &msg, size);
-    } else {
-      delegate_ns[p] = block_ns(straight, handle, &msg, size);
-      shim_ns = block_ns(through_shim, handle, &msg, size);
-    }
-    if (shim_ns < 0 || delegate_ns[p] < 0) {
+  double * control_ns = calloc((size_t)pairs, sizeof *control_ns);
+  if (shim_ns == NULL || delegate_ns == NULL || control_ns == NULL) {
+    return c_node_fail(&n, "calloc");
+  }
+  for (long p = 0; p < pairs; ++p) {
+    double * first = p % 2 == 0 ? &shim_ns[p] : &control_ns[p];
+    double * last = p % 2 == 0 ? &control_ns[p] : &shim_ns[p];
+    *first = block_ns(first == &shim_ns[p] ? through_shim : straight, handle, &msg, size);
+    delegate_ns[p] = block_ns(straight, handle, &msg, size);
+    *last = block_ns(last == &shim_ns[p] ? through_shim : straight, handle, &msg, size);
+    if (shim_ns[p] < 0 || delegate_ns[p] < 0 || control_ns[p] < 0) {
       return c_node_fail(&n, "rmw_publish");
     }
-    printf("%s%.2f", p ? ", " : "", shim_ns);
   }
-  printf("], \"delegate_ns\": [");
-  for (long p = 0; p < pairs && delegate_ns != NULL; ++p) {
-    printf("%s%.2f", p ? ", " : "", delegate_ns[p]);
+  const char * names[] = {"shim_ns", "delegate_ns", "control_ns"};
+  double * columns[] = {shim_ns, delegate_ns, control_ns};
+  printf("{");
+  for (int c = 0; c < 3; ++c) {
+    printf("\"%s\": [", names[c]);
+    for (long p = 0; p < pairs; ++p) {
+      printf("%s%.2f", p ? ", " : "", columns[c][p]);
+    }
+    printf("], ");
+    free(columns[c]);
   }
-  printf("]}\n");
-  free(delegate_ns);
+  printf("\"cpu\": %d}\n", cpu);
   std_msgs__msg__String__fini(&msg);
   return 0;
 }

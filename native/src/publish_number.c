@@ -38,11 +38,10 @@ void fp_publish_number_init(struct fp_publish_number * number)
 static void switch_to_shared(struct fp_publish_number * number)
 {
   atomic_store(&number->mode, FP_NUMBER_SWITCHING);
-  if (membarrier(MEMBARRIER_CMD_PRIVATE_EXPEDITED) != 0) {
-    /* Registered, so not expected; a full fence here does not order the owner's side,
-     * but the wait below still sees an owner that marked itself before this point. */
-    atomic_thread_fence(memory_order_seq_cst);
-  }
+  /* Every running thread of the process passes a full fence before this returns (it
+   * does not fail once registered: membarrier(2)); after it, the owner either shows its
+   * mark below or sees the switch at its next look. */
+  (void)membarrier(MEMBARRIER_CMD_PRIVATE_EXPEDITED);
   while (atomic_load_explicit(&number->owner_numbering, memory_order_acquire) != 0) {
     sched_yield();  /* the owner is inside its few instructions (or preempted there) */
   }
