@@ -34,26 +34,36 @@ void fp_publish_number_init(struct fp_publish_number * number);
  * switching): claims an unowned count, switches an owned one to shared. */
 uint64_t fp_publish_number_slow(struct fp_publish_number * number);
 
-/* The next number (from 1). The owner's path: plain loads and stores, no fence. */
-static inline uint64_t fp_publish_number_next(struct fp_publish_number * number)
+/* The owner's path: 1 with *next the next number (from 1), plain loads and stores and
+ * no fence; 0 (nothing taken) when this thread does not own the count or it is being
+ * switched: fp_publish_number_slow then. Apart so a caller can keep the slow path out of
+ * line (the idle publish saves no registers). */
+static inline int fp_publish_number_owned(struct fp_publish_number * number, uint64_t * next)
 {
-  if (atomic_load_explicit(&number->owner, memory_order_relaxed) ==
+  if (atomic_load_explicit(&number->owner, memory_order_relaxed) !=
     __builtin_thread_pointer())
   {
-    atomic_store_explicit(&number->owner_numbering, 1, memory_order_relaxed);
-    /* A compiler barrier only: a switcher's membarrier makes it a full fence, so either
-     * the switcher sees the mark or this load sees the switch. */
-    atomic_signal_fence(memory_order_seq_cst);
-    if (atomic_load_explicit(&number->mode, memory_order_relaxed) == FP_NUMBER_OWNED) {
-      uint64_t next = atomic_load_explicit(&number->count, memory_order_relaxed) + 1;
-      atomic_store_explicit(&number->count, next, memory_order_relaxed);
-      /* Release: a switcher that sees the mark gone sees the count. */
-      atomic_store_explicit(&number->owner_numbering, 0, memory_order_release);
-      return next;
-    }
-    atomic_store_explicit(&number->owner_numbering, 0, memory_order_release);
+    return 0;
   }
-  return fp_publish_number_slow(number);
+  atomic_store_explicit(&number->owner_numbering, 1, memory_order_relaxed);
+  /* A compiler barrier only: a switcher's membarrier makes it a full fence, so either
+   * the switcher sees the mark or this load sees the switch. */
+  atomic_signal_fence(memory_order_seq_cst);
+  int owned = atomic_load_explicit(&number->mode, memory_order_relaxed) == FP_NUMBER_OWNED;
+  if (owned) {
+    *next = atomic_load_explicit(&number->count, memory_order_relaxed) + 1;
+    atomic_store_explicit(&number->count, *next, memory_order_relaxed);
+  }
+  /* Release: a switcher that sees the mark gone sees the count. */
+  atomic_store_explicit(&number->owner_numbering, 0, memory_order_release);
+  return owned;
+}
+
+/* The next number (from 1), each given once whichever thread asks. */
+static inline uint64_t fp_publish_number_next(struct fp_publish_number * number)
+{
+  uint64_t next;
+  return fp_publish_number_owned(number, &next) ? next : fp_publish_number_slow(number);
 }
 
 #endif  /* FP_PUBLISH_NUMBER_H_ */

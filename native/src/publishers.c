@@ -44,6 +44,17 @@ static pthread_rwlock_t endpoints_lock = PTHREAD_RWLOCK_INITIALIZER;
 /* The publishers again, for the publish path's lookup without the lock (written under
  * it): an idle publish pays no lock (docs/performance.md, section 15). */
 static struct fp_handle_index publisher_index;
+/* Each thread's last publisher whose count it owns, so its next publish skips the index:
+ * kept only while no publisher was destroyed since (a new one may reuse the address).
+ * Initial-exec: an fs-relative load, no __tls_get_addr (the shim is preloaded, or loaded
+ * early enough for the static TLS surplus). */
+struct publish_cache {
+  const void * handle;
+  struct fp_endpoint * entry;
+  unsigned gone;  /* publishers_gone when filled */
+};
+static __thread struct publish_cache last_owned __attribute__((tls_model("initial-exec")));
+static atomic_uint publishers_gone;  /* bumped before a publisher's entry is freed */
 
 void fp_node_name(const rmw_node_t * node, char * out, size_t size)
 {
@@ -108,6 +119,10 @@ static void remove_entry(struct fp_endpoint ** list, struct fp_handle_index * in
       *p = gone->next;
       break;
     }
+  }
+  if (gone != NULL && index != NULL) {
+    /* Before the free: a thread's cached entry for this handle is stale from here. */
+    atomic_fetch_add(&publishers_gone, 1);
   }
   pthread_rwlock_unlock(&endpoints_lock);
   if (gone != NULL) {
@@ -282,8 +297,11 @@ static __attribute__((noinline)) int publish_busy(struct fp_endpoint * entry, ui
   return verdict;
 }
 
-int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
-  const rmw_serialized_message_t * serialized)
+/* A publish whose publisher is not this thread's cached one (or no longer owned): the
+ * index, then the owner's numbering (caching the publisher if this thread owns its
+ * count) or the shared one. Out of line, as publish_busy. */
+static __attribute__((noinline)) int publish_uncached(const rmw_publisher_t * publisher,
+  const void * ros_message, const rmw_serialized_message_t * serialized)
 {
   /* Without the lock: publisher is live while it publishes (rmw forbids destroying it
    * meanwhile), so its entry is too (fp_handle_index.h). */
@@ -291,13 +309,39 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   if (entry == NULL) {
     return FP_PASS;
   }
-  /* Every publish is numbered, faulted or not: the seeded choices key on it. Each
-   * number once; the publisher's one thread takes it with no locked instruction. */
-  uint64_t seq = fp_publish_number_next(&entry->seq);
+  unsigned gone = atomic_load_explicit(&publishers_gone, memory_order_relaxed);
+  uint64_t seq;
+  if (fp_publish_number_owned(&entry->seq, &seq)) {
+    last_owned = (struct publish_cache){.handle = publisher, .entry = entry, .gone = gone};
+  } else {
+    if (last_owned.handle == publisher) {
+      last_owned.handle = NULL;  /* switched to shared: the cache would only miss */
+    }
+    seq = fp_publish_number_slow(&entry->seq);
+  }
   if (fp_publish_idle()) {
-    return FP_PASS;  /* idle: the numbering and one relaxed load */
+    return FP_PASS;
   }
   return publish_busy(entry, seq, ros_message, serialized);
+}
+
+int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
+{
+  /* Every publish is numbered, faulted or not: the seeded choices key on it. Each
+   * number once; the publisher's one thread takes it with no locked instruction
+   * (fp_publish_number.h), and finds it in its cache, without the index. */
+  uint64_t seq;
+  if (last_owned.handle != publisher ||
+    last_owned.gone != atomic_load_explicit(&publishers_gone, memory_order_relaxed) ||
+    !fp_publish_number_owned(&last_owned.entry->seq, &seq))
+  {
+    return publish_uncached(publisher, ros_message, serialized);
+  }
+  if (fp_publish_idle()) {
+    return FP_PASS;  /* idle: plain loads and stores, no call, no lock */
+  }
+  return publish_busy(last_owned.entry, seq, ros_message, serialized);
 }
 
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)
