@@ -34,17 +34,13 @@ void fp_publish_number_init(struct fp_publish_number * number);
  * switching): claims an unowned count, switches an owned one to shared. */
 uint64_t fp_publish_number_slow(struct fp_publish_number * number);
 
-/* The owner's path: 1 with *next the next number (from 1), plain loads and stores and
- * no fence; 0 (nothing taken) when this thread does not own the count or it is being
- * switched: fp_publish_number_slow then. Apart so a caller can keep the slow path out of
- * line (the idle publish saves no registers). */
-static inline int fp_publish_number_owned(struct fp_publish_number * number, uint64_t * next)
+/* The owner's path for a thread that owns the count (fp_publish_number_owned found it
+ * once: ownership never moves, only the mode does): 1 with *next the next number (from
+ * 1), plain loads and stores and no fence; 0 (nothing taken) once it is being switched
+ * or shared: fp_publish_number_slow then. */
+static inline int fp_publish_number_as_owner(struct fp_publish_number * number,
+  uint64_t * next)
 {
-  if (atomic_load_explicit(&number->owner, memory_order_relaxed) !=
-    __builtin_thread_pointer())
-  {
-    return 0;
-  }
   atomic_store_explicit(&number->owner_numbering, 1, memory_order_relaxed);
   /* A compiler barrier only: a switcher's membarrier makes it a full fence, so either
    * the switcher sees the mark or this load sees the switch. */
@@ -57,6 +53,14 @@ static inline int fp_publish_number_owned(struct fp_publish_number * number, uin
   /* Release: a switcher that sees the mark gone sees the count. */
   atomic_store_explicit(&number->owner_numbering, 0, memory_order_release);
   return owned;
+}
+
+/* As fp_publish_number_as_owner, for any thread: 0 too when this thread does not own
+ * the count. Apart from the slow path so a caller can keep that out of line. */
+static inline int fp_publish_number_owned(struct fp_publish_number * number, uint64_t * next)
+{
+  return atomic_load_explicit(&number->owner, memory_order_relaxed) ==
+         __builtin_thread_pointer() && fp_publish_number_as_owner(number, next);
 }
 
 /* The next number (from 1), each given once whichever thread asks. */

@@ -44,8 +44,9 @@ static pthread_rwlock_t endpoints_lock = PTHREAD_RWLOCK_INITIALIZER;
 /* The publishers again, for the publish path's lookup without the lock (written under
  * it): an idle publish pays no lock (docs/performance.md, section 15). */
 static struct fp_handle_index publisher_index;
-/* Each thread's last publisher whose count it owns, so its next publish skips the index:
- * kept only while no publisher was destroyed since (a new one may reuse the address).
+/* Each thread's last publisher whose count it owns, so its next publish skips the index
+ * and the owner test (a count's owner never changes): kept only while no publisher was
+ * destroyed since (a new one may reuse the address).
  * Initial-exec: an fs-relative load, no __tls_get_addr (the shim is preloaded, or loaded
  * early enough for the static TLS surplus). */
 struct publish_cache {
@@ -334,7 +335,7 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
   uint64_t seq;
   if (last_owned.handle != publisher ||
     last_owned.gone != atomic_load_explicit(&publishers_gone, memory_order_relaxed) ||
-    !fp_publish_number_owned(&last_owned.entry->seq, &seq))
+    !fp_publish_number_as_owner(&last_owned.entry->seq, &seq))
   {
     return publish_uncached(publisher, ros_message, serialized);
   }
