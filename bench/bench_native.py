@@ -41,12 +41,16 @@ Then, in the same run:
   decides) and in one with the agent (its hook), ABAB, idle and under a drop of 1.0 on
   the probe's topic; a plain rclpy process (neither) is the baseline.
 
-The idle cost (section ``idle``) is measured in ONE process (two processes' medians
-differ by more than the cost at any load): ``nodes/native_idle_probe.c`` on the shim, its
-relay connected and no fault, times blocks of ``rmw_publish`` through the shim against
-blocks straight to the delegate's own ``rmw_publish`` (dlsym in the delegate library) on
-the same publisher, ABBA; the cost is the median of the paired differences over the
-median delegate block. It runs twice in the run: with no subscriber (the middleware's
+The idle cost (section ``idle``) is measured within a process (a bare and a shim
+process's medians differ by more than the cost at any load): ``nodes/native_idle_probe.c``
+on the shim, its relay connected and no fault, its timing thread pinned, times blocks of
+``rmw_publish`` through the shim against blocks straight to the delegate's own
+``rmw_publish`` (dlsym in the delegate library) on the same publisher, and a second
+delegate block as an A/A control, in alternating orders; a process's cost is the median
+of its pairs' ratios (resolution: half that median's 95 % interval, about 0.05 to 0.1 %),
+and since processes differ by more (about ±0.3 %), several probe processes run one after
+the other and the figure is the median of their costs, with their range. It runs twice
+in the run: with no subscriber (the middleware's
 cheapest write) and with one matched subscriber in another process (a C listener without
 the shim: the message goes somewhere, the case users have), the two denominators side by
 side. Beside it, ``nodes/native_idle_parts.c`` (no ROS) times the
@@ -419,30 +423,33 @@ def report_idle_cost(report: Report, quick: bool) -> None:
     (``idle_parts``): the floor the target meets."""
     alone = idle_cost(quick, subscribers=0)
     matched = idle_cost(quick, subscribers=1)
-    report.table("idle cost in one process on the shim: rmw_publish through the shim vs "
-                 f"the delegate's own, alternating blocks of {alone['size']} on one "
-                 f"publisher ({alone['pairs']} pairs each, timing thread pinned to CPU "
-                 f"{alone['cpu']}), without and with a subscriber",
-                 ["path", "no subscriber: ns/publish", "one subscriber: ns/publish"],
-                 [["delegate's rmw_publish (bare)", alone["delegate_median"],
+    report.table("idle cost on the shim: rmw_publish through the shim vs the delegate's "
+                 f"own, alternating blocks of {alone['size']} on one publisher in one "
+                 "process (timing thread pinned), several processes, without and with a "
+                 "subscriber",
+                 ["", "no subscriber", "one subscriber"],
+                 [["processes x pairs", f"{alone['processes']} x {alone['pairs']}",
+                   f"{matched['processes']} x {matched['pairs']}"],
+                  ["delegate's rmw_publish (bare), ns", alone["delegate_median"],
                    matched["delegate_median"]],
-                  ["the shim's rmw_publish (idle, relay connected)", alone["shim_median"],
+                  ["the shim's rmw_publish (idle, relay connected), ns", alone["shim_median"],
                    matched["shim_median"]],
-                  ["difference (median of the pairs)", alone["difference_median"],
+                  ["difference (median of all pairs), ns", alone["difference_median"],
                    matched["difference_median"]],
-                  ["difference, 95 % interval of the median",
-                   interval(alone["difference_interval"]),
+                  ["difference, 95 % interval, ns", interval(alone["difference_interval"]),
                    interval(matched["difference_interval"])],
-                  ["cost, % of the bare publish (median of the pairs' ratios)",
+                  ["each process's cost, %", costs(alone), costs(matched)],
+                  ["cost, % of the bare publish (median of the processes)",
                    alone["cost_pct"], matched["cost_pct"]],
-                  ["cost, 95 % interval", interval(alone["cost_interval_pct"]),
-                   interval(matched["cost_interval_pct"])],
-                  ["resolution (half the interval), %", alone["resolution_pct"],
-                   matched["resolution_pct"]],
-                  ["A/A control (delegate vs delegate), %", alone["control_pct"],
-                   matched["control_pct"]],
-                  ["A/A control, 95 % interval", interval(alone["control_interval_pct"]),
-                   interval(matched["control_interval_pct"])]])
+                  ["cost, range over the processes, %", interval(alone["cost_range_pct"]),
+                   interval(matched["cost_range_pct"])],
+                  ["resolution in a process (half its 95 % interval), %",
+                   alone["resolution_pct"], matched["resolution_pct"]],
+                  ["A/A control (delegate vs delegate), median of the processes, %",
+                   alone["control_pct"], matched["control_pct"]],
+                  ["A/A control, range over the processes, %",
+                   interval(alone["control_range_pct"]),
+                   interval(matched["control_range_pct"])]])
     # The idle path does the same work whether the message goes anywhere or not: its cost
     # measured alone (precise) over the subscribed publish (the realistic denominator).
     alone_over_matched = 100 * alone["difference_median"] / matched["delegate_median"]
@@ -455,7 +462,8 @@ def report_idle_cost(report: Report, quick: bool) -> None:
     report.data.update(idle=alone, idle_subscribed=matched, idle_parts=parts,
                        idle_alone_over_subscribed_pct=alone_over_matched,
                        idle_load=os.getloadavg())
-    report.target("idle cost per publish on the shim (vs a bare rmw_publish, one process)",
+    report.target("idle cost per publish on the shim (vs a bare rmw_publish in the same "
+                  "process; median of the processes)",
                   alone["cost_pct"], 1.0, "%")
     # The paired difference with a subscriber is the direct check, but its interval spans
     # several % at this denominator's spread; the target reads the idle path's cost
@@ -469,6 +477,12 @@ def interval(bounds: tuple[float, float]) -> str:
     return f"[{bounds[0]:.2f}, {bounds[1]:.2f}]"
 
 
+def costs(result: dict[str, Any]) -> str:
+    """Each process's cost in % with its 95 % interval."""
+    return ", ".join(f"{r['cost_pct']:.2f} {interval(r['cost_interval_pct'])}"
+                     for r in result["runs"])
+
+
 def idle_parts(quick: bool) -> dict[str, float]:
     """``nodes/native_idle_parts.c`` (no ROS: compiled alone, -O2 as the shim): the
     primitives of the idle path, each the median of its rounds."""
@@ -476,7 +490,9 @@ def idle_parts(quick: bool) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         exe = Path(tmp) / "idle_parts"
         subprocess.run(["cc", "-O2", "-std=gnu11", "-Wall", "-Wextra", "-Werror", "-pthread",
-                        "-o", str(exe), str(BENCH / "nodes" / "native_idle_parts.c")],
+                        f"-I{ROOT / 'native' / 'src'}", "-o", str(exe),
+                        str(BENCH / "nodes" / "native_idle_parts.c"),
+                        str(ROOT / "native" / "src" / "publish_number.c")],
                        check=True, capture_output=True, text=True)
         done = subprocess.run([str(exe), str(rounds), str(iterations)], check=True,
                               capture_output=True, text=True, timeout=600)
@@ -485,16 +501,26 @@ def idle_parts(quick: bool) -> dict[str, float]:
 
 
 def idle_cost(quick: bool, subscribers: int) -> dict[str, Any]:
-    """The idle shim's cost per publish measured in one process
-    (``nodes/native_idle_probe.c``, its timing thread pinned to one CPU), once
-    ``subscribers`` C listeners (processes without the shim, recording to /dev/null) are
-    matched. Each pair of blocks gives a ratio, (shim block - delegate block) / delegate
-    block; the cost is the median of the ratios, in %, with the 95 % interval of that
-    median (order statistics), whose half-width is the measurement's resolution. The A/A
-    control (a second delegate block in each pair) is summarised the same way: a median
-    off 0 by more than its interval would be a bias of the blocks' places."""
-    pairs, size = (400, 1000) if quick else (2000, 1000)
+    """The idle shim's cost per publish measured in one process at a time
+    (``nodes/native_idle_probe.c``, its timing thread pinned to one CPU), in several
+    processes one after the other, once ``subscribers`` C listeners (processes without the
+    shim, recording to /dev/null) are matched.
+
+    In a process, each pair of blocks gives a ratio, (shim block - delegate block) /
+    delegate block; its cost is the median of the ratios, in %, with the 95 % interval of
+    that median (order statistics): the resolution within a process, about 0.05 to 0.1 %
+    without a subscriber. Processes differ by more than that (where the code and the
+    entries land in memory, which core, the machine's load): about ±0.3 % here, so the
+    figure is the median of the processes' costs, reported with their range. The A/A
+    control (a second delegate block in each pair) is summarised the same way: a median off
+    0 by more than its interval would be a bias of the blocks' places."""
+    if subscribers:  # a subscribed publish costs about 10 µs here: fewer pairs
+        processes, pairs = (2, 150) if quick else (3, 400)
+    else:
+        processes, pairs = (3, 400) if quick else (9, 2000)
+    size = 1000
     topic = f"/bench_native_idle{subscribers}"
+    runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp, Coordinator(in_process_agent=False) as coord:
         exe = str(native.compile_c_node(BENCH / "nodes" / "native_idle_probe.c",
                                         Path(tmp) / "idle_probe"))
@@ -503,30 +529,43 @@ def idle_cost(quick: bool, subscribers: int) -> dict[str, Any]:
             for i in range(subscribers):
                 coord.spawn([listener, f"idle_listener{i}", topic, os.devnull], agent=False,
                             env=bare_environment(coord))
-        child = coord.spawn([exe, "idle_probe", topic, str(pairs), str(size),
-                             str(subscribers)],
-                            native=True)  # the relay connects it: an agent, no fault
-        if child.wait(900) != 0:
-            raise RuntimeError(f"idle probe failed: {child.log_tail(20)}")
-        output = child.log_path.read_text()
+        for run in range(processes):
+            child = coord.spawn([exe, f"idle_probe{run}", topic, str(pairs), str(size),
+                                 str(subscribers)],
+                                native=True)  # the relay connects it: an agent, no fault
+            if child.wait(900) != 0:
+                raise RuntimeError(f"idle probe failed: {child.log_tail(20)}")
+            runs.append(probe_run(child.log_path.read_text()))
+    costs = [r["cost_pct"] for r in runs]
+    pooled = {k: [x for r in runs for x in r[k]] for k in ("shim_ns", "delegate_ns")}
+    differences = [a - b for a, b in zip(pooled["shim_ns"], pooled["delegate_ns"], strict=True)]
+    low, high = median_interval(differences)
+    return {"pairs": pairs, "size": size, "processes": processes, "subscribers": subscribers,
+            "runs": runs, "cpus": [r["cpu"] for r in runs],
+            "cost_pct": statistics.median(costs), "cost_range_pct": (min(costs), max(costs)),
+            "shim_median": statistics.median(pooled["shim_ns"]),
+            "delegate_median": statistics.median(pooled["delegate_ns"]),
+            "difference_median": statistics.median(differences),
+            "difference_interval": (low, high),
+            "resolution_pct": statistics.median(r["resolution_pct"] for r in runs),
+            "control_pct": statistics.median(r["control_pct"] for r in runs),
+            "control_range_pct": (min(r["control_pct"] for r in runs),
+                                  max(r["control_pct"] for r in runs))}
+
+
+def probe_run(output: str) -> dict[str, Any]:
+    """One idle probe process's figures and its cost (the median of its pairs' ratios,
+    with that median's 95 % interval) and its A/A control, in %."""
     line = next(x for x in reversed(output.splitlines()) if x.startswith('{"shim_ns"'))
     figures: dict[str, Any] = json.loads(line)
-    shim, delegate = figures["shim_ns"], figures["delegate_ns"]
-    control = figures["control_ns"]
-    differences = [a - b for a, b in zip(shim, delegate, strict=True)]
-    low, high = median_interval(differences)
+    shim, delegate, control = figures["shim_ns"], figures["delegate_ns"], figures["control_ns"]
     ratios = [100 * (a - b) / b for a, b in zip(shim, delegate, strict=True)]
     control_ratios = [100 * (c - b) / b for c, b in zip(control, delegate, strict=True)]
-    cost_low, cost_high = median_interval(ratios)
+    low, high = median_interval(ratios)
     control_low, control_high = median_interval(control_ratios)
-    return {"pairs": pairs, "size": size, "subscribers": subscribers, "cpu": figures["cpu"],
-            "shim_ns": shim, "delegate_ns": delegate, "control_ns": control,
-            "shim_median": statistics.median(shim),
-            "delegate_median": statistics.median(delegate),
-            "difference_median": statistics.median(differences),
-            "difference_interval": (low, high), "cost_pct": statistics.median(ratios),
-            "cost_interval_pct": (cost_low, cost_high),
-            "resolution_pct": (cost_high - cost_low) / 2,
+    return {"cpu": figures["cpu"], "shim_ns": shim, "delegate_ns": delegate,
+            "control_ns": control, "cost_pct": statistics.median(ratios),
+            "cost_interval_pct": (low, high), "resolution_pct": (high - low) / 2,
             "control_pct": statistics.median(control_ratios),
             "control_interval_pct": (control_low, control_high)}
 

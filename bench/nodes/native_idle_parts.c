@@ -7,14 +7,18 @@
  * an uncontended pthread rwlock read lock and unlock, an atomic_fetch_add on one counter
  * (the publish's numbering), a relaxed atomic load (a flag), the pthread_once fast path
  * (the delegate check), a walk of a linked list to its first and its eighth entry (the
- * registry's old lookup) and one probe of an open-addressing table keyed by a pointer
- * (its new one). Prints one JSON line {"part": ns per operation, ...}. */
+ * registry's old lookup), one probe of an open-addressing table keyed by a pointer
+ * (its new one) and the owner-thread numbering of a count this thread owns
+ * (native/src/fp_publish_number.h: the numbering since; compiled with
+ * native/src/publish_number.c). Prints one JSON line {"part": ns per operation, ...}. */
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <time.h>
+
+#include "fp_publish_number.h"
 
 struct node {
   const void * handle;
@@ -29,6 +33,7 @@ static struct node nodes[8];
 static struct node * _Atomic head;
 static _Atomic(const void *) table_keys[64];
 static void * _Atomic table_entries[64];
+static struct fp_publish_number owned;
 
 static void nothing(void) {}
 
@@ -81,6 +86,11 @@ static double time_part(int part, long iterations, const void * wanted)
           slot = (slot + 1) & 63;
         }
         acc += (uintptr_t)atomic_load_explicit(&table_entries[slot], memory_order_relaxed);
+        break;
+      }
+      case 7: {  /* the owner's numbering (the count claimed by this thread in main) */
+        uint64_t next = 0;
+        acc += (uintptr_t)fp_publish_number_as_owner(&owned, &next) + (uintptr_t)next;
         break;
       }
       default:
@@ -138,12 +148,14 @@ int main(int argc, char ** argv)
     atomic_store(&table_entries[slot], &nodes[i]);
     atomic_store(&table_keys[slot], &nodes[i]);
   }
+  fp_publish_number_init(&owned);
+  (void)fp_publish_number_next(&owned);  /* claimed by this thread (shared without membarrier) */
   static const char * names[] = {"empty_loop", "rwlock_rd_lock_unlock", "atomic_fetch_add",
     "relaxed_load", "pthread_once_done", "list_walk_first", "list_walk_eighth",
-    "table_probe"};
+    "table_probe", "owner_numbering"};
   double empty = median_ns(0, rounds, iterations, NULL);
   printf("{\"%s\": %.2f", names[0], empty);
-  for (int part = 1; part <= 7; ++part) {
+  for (int part = 1; part <= 8; ++part) {
     int timed = part <= 5 ? part : part - 1;  /* the walk is timed twice */
     const void * wanted = part == 5 ? (const void *)&nodes[7] : (const void *)&nodes[0];
     double ns = median_ns(timed, rounds, iterations, wanted) - empty;
