@@ -63,6 +63,12 @@ static inline int fp_publish_number_owned(struct fp_publish_number * number, uin
          __builtin_thread_pointer() && fp_publish_number_as_owner(number, next);
 }
 
+/* The thread pointer of the count's owner (fixed once claimed), or NULL. */
+static inline void * fp_publish_number_owner(struct fp_publish_number * number)
+{
+  return atomic_load_explicit(&number->owner, memory_order_relaxed);
+}
+
 /* The next number (from 1), each given once whichever thread asks. */
 static inline uint64_t fp_publish_number_next(struct fp_publish_number * number)
 {

@@ -44,18 +44,24 @@ static pthread_rwlock_t endpoints_lock = PTHREAD_RWLOCK_INITIALIZER;
 /* The publishers again, for the publish path's lookup without the lock (written under
  * it): an idle publish pays no lock (docs/performance.md, section 15). */
 static struct fp_handle_index publisher_index;
-/* Each thread's last publisher whose count it owns, so its next publish skips the index
- * and the owner test (a count's owner never changes): kept only while no publisher was
- * destroyed since (a new one may reuse the address).
- * Initial-exec: an fs-relative load, no __tls_get_addr (the shim is preloaded, or loaded
- * early enough for the static TLS surplus). */
-struct publish_cache {
-  const void * handle;
-  struct fp_endpoint * entry;
-  unsigned gone;  /* publishers_gone when filled */
+/* The publish path's first look, before the index: a direct-mapped table of FRONT_SLOTS
+ * handles (a fixed hash, one probe, no resize), written under the registry's write lock.
+ * A slot is taken only when free and freed only when its handle goes, so while a
+ * publisher is live (all the time it publishes) its slot, once it has one, holds its
+ * entry and nothing else: a lookup that sees its handle there reads its entry. A
+ * publisher whose slot was taken is found in the index. */
+#define FRONT_BITS 8
+struct front_slot {
+  _Alignas(32) _Atomic(const void *) handle;  /* a slot per half cache line */
+  void * _Atomic owner;  /* its count's owner (fp_publish_number.h), once it has one */
+  struct fp_endpoint * _Atomic entry;
 };
-static __thread struct publish_cache last_owned __attribute__((tls_model("initial-exec")));
-static atomic_uint publishers_gone;  /* bumped before a publisher's entry is freed */
+static struct front_slot front[1 << FRONT_BITS];
+
+static inline struct front_slot * front_slot(const void * handle)
+{
+  return &front[fp_handle_slot_of(handle, FRONT_BITS)];
+}
 
 void fp_node_name(const rmw_node_t * node, char * out, size_t size)
 {
@@ -94,6 +100,14 @@ static void add(struct fp_endpoint ** list, struct fp_handle_index * index, cons
     free(entry);
     return;  /* the endpoint works, unfaulted */
   }
+  struct front_slot * slot = front_slot(handle);
+  if (index != NULL &&
+    atomic_load_explicit(&slot->handle, memory_order_relaxed) == NULL)
+  {
+    atomic_store_explicit(&slot->entry, entry, memory_order_relaxed);
+    atomic_store_explicit(&slot->owner, NULL, memory_order_relaxed);
+    atomic_store_explicit(&slot->handle, handle, memory_order_release);  /* entry first */
+  }
   for (struct fp_endpoint * p = *list; p != NULL; p = p->next) {
     if (strcmp(p->node, entry->node) == 0 && strcmp(p->topic, entry->topic) == 0) {
       ++entry->index;
@@ -113,6 +127,10 @@ static void remove_entry(struct fp_endpoint ** list, struct fp_handle_index * in
   pthread_rwlock_wrlock(&endpoints_lock);
   if (index != NULL) {
     fp_handle_index_remove(index, handle);
+    struct front_slot * slot = front_slot(handle);
+    if (atomic_load_explicit(&slot->handle, memory_order_relaxed) == handle) {
+      atomic_store_explicit(&slot->handle, NULL, memory_order_relaxed);
+    }
   }
   for (struct fp_endpoint ** p = list; *p != NULL; p = &(*p)->next) {
     if ((*p)->handle == handle) {
@@ -120,10 +138,6 @@ static void remove_entry(struct fp_endpoint ** list, struct fp_handle_index * in
       *p = gone->next;
       break;
     }
-  }
-  if (gone != NULL && index != NULL) {
-    /* Before the free: a thread's cached entry for this handle is stale from here. */
-    atomic_fetch_add(&publishers_gone, 1);
   }
   pthread_rwlock_unlock(&endpoints_lock);
   if (gone != NULL) {
@@ -298,27 +312,34 @@ static __attribute__((noinline)) int publish_busy(struct fp_endpoint * entry, ui
   return verdict;
 }
 
-/* A publish whose publisher is not this thread's cached one (or no longer owned): the
- * index, then the owner's numbering (caching the publisher if this thread owns its
- * count) or the shared one. Out of line, as publish_busy. */
-static __attribute__((noinline)) int publish_uncached(const rmw_publisher_t * publisher,
-  const void * ros_message, const rmw_serialized_message_t * serialized)
+/* A publish the front table or the owner's numbering did not serve: the index (a
+ * publisher whose front slot another holds), then the owner's numbering or the shared
+ * one (claiming the count on a publisher's first publish). Out of line, as publish_busy,
+ * so the idle path saves no registers. */
+static __attribute__((noinline)) int publish_slow(const rmw_publisher_t * publisher,
+  struct fp_endpoint * entry, const void * ros_message,
+  const rmw_serialized_message_t * serialized)
 {
-  /* Without the lock: publisher is live while it publishes (rmw forbids destroying it
-   * meanwhile), so its entry is too (fp_handle_index.h). */
-  struct fp_endpoint * entry = fp_handle_index_find(&publisher_index, publisher);
   if (entry == NULL) {
-    return FP_PASS;
-  }
-  unsigned gone = atomic_load_explicit(&publishers_gone, memory_order_relaxed);
-  uint64_t seq;
-  if (fp_publish_number_owned(&entry->seq, &seq)) {
-    last_owned = (struct publish_cache){.handle = publisher, .entry = entry, .gone = gone};
-  } else {
-    if (last_owned.handle == publisher) {
-      last_owned.handle = NULL;  /* switched to shared: the cache would only miss */
+    /* Without the lock: publisher is live while it publishes (rmw forbids destroying
+     * it meanwhile), so its entry is too (fp_handle_index.h). */
+    entry = fp_handle_index_find(&publisher_index, publisher);
+    if (entry == NULL) {
+      return FP_PASS;
     }
+  }
+  uint64_t seq;
+  if (!fp_publish_number_owned(&entry->seq, &seq)) {
     seq = fp_publish_number_slow(&entry->seq);
+  }
+  void * me = __builtin_thread_pointer();
+  struct front_slot * slot = front_slot(publisher);
+  if (fp_publish_number_owner(&entry->seq) == me &&
+    atomic_load_explicit(&slot->handle, memory_order_relaxed) == publisher)
+  {
+    /* Only the owner writes its own thread pointer here: one who reads it owns the
+     * count (the slot is this publisher's until it goes). */
+    atomic_store_explicit(&slot->owner, me, memory_order_relaxed);
   }
   if (fp_publish_idle()) {
     return FP_PASS;
@@ -331,18 +352,22 @@ int fp_intercept_publish(const rmw_publisher_t * publisher, const void * ros_mes
 {
   /* Every publish is numbered, faulted or not: the seeded choices key on it. Each
    * number once; the publisher's one thread takes it with no locked instruction
-   * (fp_publish_number.h), and finds it in its cache, without the index. */
+   * (fp_publish_number.h), its entry found in the front table. */
+  struct front_slot * slot = front_slot(publisher);
+  if (atomic_load_explicit(&slot->handle, memory_order_acquire) != publisher) {
+    return publish_slow(publisher, NULL, ros_message, serialized);
+  }
+  struct fp_endpoint * entry = atomic_load_explicit(&slot->entry, memory_order_relaxed);
   uint64_t seq;
-  if (last_owned.handle != publisher ||
-    last_owned.gone != atomic_load_explicit(&publishers_gone, memory_order_relaxed) ||
-    !fp_publish_number_as_owner(&last_owned.entry->seq, &seq))
+  if (atomic_load_explicit(&slot->owner, memory_order_relaxed) != __builtin_thread_pointer() ||
+    !fp_publish_number_as_owner(&entry->seq, &seq))
   {
-    return publish_uncached(publisher, ros_message, serialized);
+    return publish_slow(publisher, entry, ros_message, serialized);
   }
   if (fp_publish_idle()) {
     return FP_PASS;  /* idle: plain loads and stores, no call, no lock */
   }
-  return publish_busy(last_owned.entry, seq, ros_message, serialized);
+  return publish_busy(entry, seq, ros_message, serialized);
 }
 
 int fp_intercept_take(const rmw_subscription_t * subscription, const rmw_message_info_t * info)
