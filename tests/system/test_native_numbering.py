@@ -20,14 +20,15 @@ pytestmark = [pytest.mark.system, pytest.mark.native]
 NATIVE_SRC = ROOT / "native" / "src"
 
 
-@pytest.mark.parametrize(("rounds", "threads"), [(10000, 2), (3000, 3)])
+@pytest.mark.parametrize(("rounds", "threads"), [(20000, 2), (5000, 3)])
 def test_owner_numbering_switched_mid_stream_gives_each_number_once(
         tmp_path: Path, rounds: int, threads: int) -> None:
     # native/tests/publish_number_stress.c: an owner numbering alone, the others
     # switching the count to shared while it numbers (and all starting at once), every
-    # round's numbers 1..total each given once. Without the switch's wait for the owner
-    # it fails in most runs, without its membarrier in every run (x86 lets the owner's
-    # mark and its look at the mode pass each other).
+    # round's numbers 1..total each given once. Without its membarrier it fails in every
+    # run (x86 lets the owner's mark and its look at the mode pass each other); without
+    # the switch's wait for the owner in most (the window is the owner's nanosecond
+    # between its look and its store, hit only while both threads run at once).
     require_native_layer()
     exe = tmp_path / "publish_number_stress"
     sanitize = list(native.SANITIZE_FLAGS) if native.sanitizing() else []
