@@ -44,12 +44,12 @@ static pthread_rwlock_t endpoints_lock = PTHREAD_RWLOCK_INITIALIZER;
 /* The publishers again, for the publish path's lookup without the lock (written under
  * it): an idle publish pays no lock (docs/performance.md, section 15). */
 static struct fp_handle_index publisher_index;
-/* The publish path's first look, before the index: a direct-mapped table of FRONT_SLOTS
- * handles (a fixed hash, one probe, no resize), written under the registry's write lock.
- * A slot is taken only when free and freed only when its handle goes, so while a
- * publisher is live (all the time it publishes) its slot, once it has one, holds its
- * entry and nothing else: a lookup that sees its handle there reads its entry. A
- * publisher whose slot was taken is found in the index. */
+/* The publish path's first look, before the index: a direct-mapped table of
+ * 2^FRONT_BITS handles (a fixed hash, one probe, no resize), written under the
+ * registry's write lock. A slot is taken only when free and freed only when its handle
+ * goes, so while a publisher is live (all the time it publishes) its slot, once it has
+ * one, holds its entry and nothing else: a lookup that sees its handle there reads its
+ * entry. A publisher whose slot was taken is found in the index. */
 #define FRONT_BITS 8
 struct front_slot {
   _Alignas(32) _Atomic(const void *) handle;  /* a slot per half cache line */
@@ -335,7 +335,8 @@ static __attribute__((noinline)) int publish_slow(const rmw_publisher_t * publis
   void * me = __builtin_thread_pointer();
   struct front_slot * slot = front_slot(publisher);
   if (fp_publish_number_owner(&entry->seq) == me &&
-    atomic_load_explicit(&slot->handle, memory_order_relaxed) == publisher)
+    atomic_load_explicit(&slot->handle, memory_order_relaxed) == publisher &&
+    atomic_load_explicit(&slot->owner, memory_order_relaxed) != me)
   {
     /* Only the owner writes its own thread pointer here: one who reads it owns the
      * count (the slot is this publisher's until it goes). */
