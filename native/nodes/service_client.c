@@ -1,9 +1,11 @@
 /* A C service client on rcl (test_msgs/srv/BasicTypes), for faultplane's native tests:
  * examples/nodes/service_client.py's batch mode in C.
  *
- *   service_client NODE SERVICE OUT COUNT DEADLINE_MS START_FILE
+ *   service_client NODE SERVICE OUT COUNT DEADLINE_MS START_FILE [SERVERS]
  *
- * Waits for a server, writes OUT.ready; once START_FILE exists sends requests 1..COUNT
+ * Waits for a server (and until its graph counts SERVERS servers of SERVICE, 1 by default:
+ * with two servers, a client that has matched only one sends its first requests to that
+ * one alone), writes OUT.ready; once START_FILE exists sends requests 1..COUNT
  * (int32_value n, the other fields their defaults, as the Python client's) all at once,
  * takes responses until each came or DEADLINE_MS passed, and writes one line per request
  * "<SERVICE> <n> ok <latency ms> <int32_value>|<string_value>" or "<SERVICE> <n> lost",
@@ -21,14 +23,20 @@
 
 int main(int argc, char ** argv)
 {
-  if (argc != 7) {
-    fprintf(stderr, "usage: service_client NODE SERVICE OUT COUNT DEADLINE_MS START_FILE\n");
+  if (argc != 7 && argc != 8) {
+    fprintf(stderr,
+      "usage: service_client NODE SERVICE OUT COUNT DEADLINE_MS START_FILE [SERVERS]\n");
     return 2;
   }
+  long servers = argc == 8 ? strtol(argv[7], NULL, 10) : 1;
   long count = strtol(argv[4], NULL, 10);
   double deadline_ms = strtod(argv[5], NULL);
   if (count < 1 || count > MAX_REQUESTS) {
     fprintf(stderr, "service_client: COUNT must be in [1, %d]\n", MAX_REQUESTS);
+    return 2;
+  }
+  if (servers < 1) {
+    fprintf(stderr, "service_client: SERVERS must be at least 1\n");
     return 2;
   }
   struct c_node cn;
@@ -45,6 +53,13 @@ int main(int argc, char ** argv)
   for (bool available = false; !available; nanosleep(&poll, NULL)) {
     if (rcl_service_server_is_available(&cn.node, &client, &available) != RCL_RET_OK) {
       return c_node_fail(&cn, "rcl_service_server_is_available");
+    }
+    size_t seen = 0;
+    if (available && servers > 1) {
+      if (rcl_count_services(&cn.node, argv[2], &seen) != RCL_RET_OK) {
+        return c_node_fail(&cn, "rcl_count_services");
+      }
+      available = seen >= (size_t)servers;
     }
   }
   char path[4096];

@@ -81,11 +81,12 @@ def py_client(coord: Coordinator, tmp: Path, name: str, service: str, count: int
 
 
 def c_client(coord: Coordinator, build_dir: Path, tmp: Path, name: str, service: str,
-             count: int, deadline_s: float) -> tuple[Path, Path]:
+             count: int, deadline_s: float, servers: int = 1) -> tuple[Path, Path]:
+    """A C client on the shim, ready once its own graph counts ``servers`` servers."""
     out, start = tmp / f"{name}.txt", tmp / f"{name}.go"
     coord.spawn([c_node("service_client", build_dir), name, service, str(out), str(count),
-                 str(int(deadline_s * 1000)), str(start)], native=True)
-    wait_until(Path(f"{out}.ready").exists, 60, f"/{name} to see its server")
+                 str(int(deadline_s * 1000)), str(start), str(servers)], native=True)
+    wait_until(Path(f"{out}.ready").exists, 60, f"/{name} to see its {servers} server(s)")
     return start, out
 
 
@@ -337,8 +338,9 @@ def test_a_partition_with_a_server_on_each_side_cuts_the_far_servers_responses(
     count, hold_ms = 10, 400.0
     far_calls = c_server(faultplane, build_dir, tmp_path, "c_far_server", "/both_svc")
     near_calls = c_server(faultplane, build_dir, tmp_path, "c_near_server", "/both_svc")
+    # (CI: a client that had matched only the near server sent the far one nothing)
     start, out = c_client(faultplane, build_dir, tmp_path, "c_client", "/both_svc", count,
-                          10.0)
+                          10.0, servers=2)
     with delay_responses("/both_svc", hold_ms, nodes=["/c_near_server"]), \
             partition(["/c_far_server"], ["/c_client", "/c_near_server"],
                       direction="a_to_b") as cut:
