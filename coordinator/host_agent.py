@@ -37,6 +37,7 @@ from faultplane_agent.zenoh_link import ChannelWorkers, connect_auth, peer_confi
 from .launcher import ChildProcess, Launcher
 from .names import validate_node_name
 from .processes.lookup import process_domain_value, scan_processes
+from .processes.start_times import wall_create_time
 from .processes.stops import threads_stopped
 
 log = logging.getLogger("faultplane.host_agent")
@@ -230,7 +231,8 @@ class HostAgent:
         try:
             proc = psutil.Process(pid)
             with proc.oneshot():
-                status, created, cmdline = proc.status(), proc.create_time(), proc.cmdline()
+                status, cmdline = proc.status(), proc.cmdline()
+                created = wall_create_time(proc, time.time())
         except psutil.NoSuchProcess:
             # A child reaped by its supervisor a moment before it recorded the end: wait
             # for the record (its return code), briefly.

@@ -28,6 +28,7 @@ import psutil
 
 from . import guardian
 from .events import EventBus, ProcessExited, ProcessStarted
+from .processes.start_times import boot_time_error
 
 log = logging.getLogger("faultplane.launcher")
 
@@ -389,13 +390,14 @@ def _signal_group(pid: int, sig: int) -> None:
 
 def _kill_group_leftovers(runs: dict[int, float]) -> None:
     leftovers = []
+    late = boot_time_error()  # create_time on time.time()'s clock (start_times.py)
     for proc in psutil.process_iter(["pid", "create_time"]):
         try:
             pgid = os.getpgid(proc.pid)
         except (ProcessLookupError, PermissionError):
             continue
         started = runs.get(pgid)
-        if started is not None and proc.info["create_time"] >= started - 1.0:
+        if started is not None and proc.info["create_time"] + late >= started - 1.0:
             leftovers.append(proc)
     for proc in leftovers:
         with contextlib.suppress(psutil.Error):

@@ -28,7 +28,8 @@ This is the process side of :func:`faultplane.kill_node` and :func:`faultplane.p
 
 The package's modules: ``cmdline`` (command-line parsing), ``lookup`` (node -> process,
 psutil scans, graph pids), ``exits`` (exit waiting), ``respawn`` (the respawn watch),
-``stops`` (stop and continue).
+``stops`` (stop and continue), ``start_times`` (a process's start on ``time.time()``'s
+clock).
 """
 
 from __future__ import annotations

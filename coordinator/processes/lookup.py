@@ -9,7 +9,6 @@ which processes the ROS graph lists a node in (Fast DDS GIDs).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import socket
@@ -22,6 +21,7 @@ import psutil
 from ..graph import fully_qualified
 from ..names import validate_node_name
 from .cmdline import CmdlineNames, node_names_from_cmdline
+from .start_times import boot_time_error, wall_create_time
 
 if TYPE_CHECKING:
     from ..control import AgentInfo
@@ -156,12 +156,14 @@ def scan_processes(name: str, domain_id: int, *, exclude: Iterable[int] = (),
     skip = {os.getpid(), *exclude}
     same = list(same_cmdline) if same_cmdline else None
     hits: dict[int, CmdlineMatch] = {}
+    late = boot_time_error()  # create_time on time.time()'s clock (start_times.py)
     for proc in psutil.process_iter(["create_time"]):
         if proc.pid in skip:
             continue
         created = proc.info.get("create_time")
         if created is None:
             continue
+        created += late
         if created_after is not None and created < created_after:
             continue
         argv = _cmdline(proc)
@@ -255,7 +257,7 @@ def _from_agents(coord: Coordinator, name: str,
         if proc is None:
             continue  # its token is about to go: the process is gone
         explicit.setdefault(agent.pid, HostProcess(
-            pid=agent.pid, create_time=create_time_of(proc, 0.0), source="agent",
+            pid=agent.pid, create_time=wall_create_time(proc, 0.0), source="agent",
             cmdline=_cmdline(proc) or list(agent.argv), nodes=list(agent.nodes),
             process=proc, child=coord.launcher.child_by_pid(agent.pid),
             agent_id=agent.agent_id))
@@ -301,7 +303,7 @@ def _from_children(coord: Coordinator, name: str, explicit: dict[int, HostProces
             continue
         table = explicit if name in names.explicit else implicit
         table.setdefault(child.pid, HostProcess(
-            pid=child.pid, create_time=create_time_of(proc, 0.0),
+            pid=child.pid, create_time=wall_create_time(proc, 0.0),
             source="child" if table is explicit else "executable", cmdline=list(child.argv),
             nodes=sorted(names.explicit or names.implicit), process=proc, child=child))
 
@@ -348,9 +350,3 @@ def graph_pids(coord: Coordinator) -> dict[str, set[int]]:
             name = fully_qualified(info.node_name, info.node_namespace)
             hosts.setdefault(name, set()).add(int.from_bytes(gid[4:6], "little"))
     return hosts
-
-
-def create_time_of(proc: psutil.Process, default: float) -> float:
-    with contextlib.suppress(psutil.Error):
-        return float(proc.create_time())
-    return default

@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING
 from ..graph import fully_qualified
 from ..hosts import HostUnavailable
 from .cmdline import node_names_from_cmdline
-from .lookup import HostProcess, create_time_of, graph_pids, live_process, scan_processes
+from .lookup import HostProcess, graph_pids, live_process, scan_processes
+from .start_times import wall_create_time
 
 if TYPE_CHECKING:
     from ..control import AgentInfo
@@ -35,8 +36,9 @@ log = logging.getLogger("faultplane.kill")
 # Respawn watch cadence (seconds): cheap checks (agents, children, graph) and psutil scans.
 POLL_PERIOD_S = 0.05
 SCAN_PERIOD_S = 0.25
-# A process created this long before the kill may still be its respawn (clock skew
-# between psutil's create_time, derived from the boot time, and time.time()).
+# A process created this long before the kill may still be its respawn (a supervisor's
+# child started within the kill's moment; start times are on time.time()'s clock to a
+# tick, start_times.py).
 CREATE_TIME_SLACK_S = 0.5
 
 
@@ -270,7 +272,7 @@ class RespawnWatch:
                     return Respawn(agent.pid, agent.joined_at, now, "agent")
                 proc = live_process(agent.pid)
                 if proc is not None:
-                    return Respawn(agent.pid, create_time_of(proc, now), now, "agent")
+                    return Respawn(agent.pid, wall_create_time(proc, now), now, "agent")
         return None
 
     def _alive(self, pid: int) -> bool:
