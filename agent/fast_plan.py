@@ -50,7 +50,17 @@ def _load() -> tuple[ModuleType | None, str]:
         from . import _fastpath  # type: ignore[attr-defined]
     except ImportError as error:
         return None, f"python (faultplane_agent._fastpath not built: {error})"
+    # A build older than this source (an editable install not rebuilt) lacks what the
+    # plan uses: the Python path then, not an AttributeError in every node's import.
+    missing = [name for name in REQUIRED_NAMES if not hasattr(_fastpath, name)]
+    if missing:
+        return None, (f"python (faultplane_agent._fastpath is older than its source, "
+                      f"missing {', '.join(missing)}: rebuild with pip install -e .)")
     return _fastpath, "c"
+
+
+# What this module takes from the extension.
+REQUIRED_NAMES = ("Plan", "HeldQueue", "reserve")
 
 
 _fastpath, DESCRIPTION = _load()

@@ -492,3 +492,23 @@ def test_a_bandwidth_with_a_delay_after_it_stays_in_python_behind_the_c_stages()
                    _fault("delay", "d", ms=10.0, jitter_ms=0.0))
     plan = chain.plan_for(_entry())
     assert [s.kind for s, _, _ in plan.stages] == ["drop"] and plan.rest is not None
+
+
+def test_an_extension_older_than_its_source_falls_back_to_python(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A stale editable build (no HeldQueue, no reserve) is the Python path, with the
+    reason, not an AttributeError in every importing process."""
+    import sys
+    import types
+
+    import faultplane_agent
+    from faultplane_agent import fast_plan
+
+    stale = types.ModuleType("faultplane_agent._fastpath")
+    stale.Plan = object  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "faultplane_agent._fastpath", stale)
+    monkeypatch.setattr(faultplane_agent, "_fastpath", stale, raising=False)
+    monkeypatch.delenv("FAULTPLANE_FASTPATH", raising=False)
+    module, description = fast_plan._load()
+    assert module is None
+    assert "missing HeldQueue, reserve" in description
