@@ -37,7 +37,7 @@ from faultplane_agent.zenoh_link import ChannelWorkers, connect_auth, peer_confi
 from .launcher import ChildProcess, Launcher
 from .names import validate_node_name
 from .processes.lookup import process_domain_value, scan_processes
-from .processes.start_times import wall_create_time
+from .processes.start_times import boot_time_error
 from .processes.stops import threads_stopped
 
 log = logging.getLogger("faultplane.host_agent")
@@ -231,8 +231,9 @@ class HostAgent:
         try:
             proc = psutil.Process(pid)
             with proc.oneshot():
+                # NoSuchProcess must still reach the handler below (the process is gone).
                 status, cmdline = proc.status(), proc.cmdline()
-                created = wall_create_time(proc, time.time())
+                created = proc.create_time() + boot_time_error()
         except psutil.NoSuchProcess:
             # A child reaped by its supervisor a moment before it recorded the end: wait
             # for the record (its return code), briefly.
