@@ -119,6 +119,31 @@ def test_delay_line_close_drains_the_backlog_paced_in_order() -> None:
     assert not line.hold(10_000, 0, make(41)) and released[-1][0] == 41
 
 
+def test_delay_line_close_of_an_overdue_backlog_does_not_hold_the_next_for_the_gap() -> None:
+    # A SIGSTOPped process resumes with its backlog overdue: the scheduler (shared by
+    # every line) is blocked here by another line's release instead, for a 1 s gap.
+    blocked, unblock = threading.Event(), threading.Event()
+    other = DelayLine("/other")
+    line = DelayLine("/t")
+    released: list[tuple[int, float]] = []
+    make = _recorder(released)
+    for i in range(5):
+        assert line.hold(50, 0, make(i))
+    assert other.hold(10, 0, lambda: (blocked.set(), unblock.wait(10)))
+    assert blocked.wait(5), "the scheduler never ran the blocking release"
+    frozen_until = time.monotonic() + 1.0
+    while time.monotonic() < frozen_until:  # the gap itself, not a synchronisation
+        time.sleep(0.05)
+    assert line.close(max_drain_s=2.0) == 5 and not released
+    held = time.monotonic()
+    assert line.hold(50, 0, make(5))
+    unblock.set()
+    assert line.wait_drained(5), f"only {len(released)} of 6 released"
+    assert [i for i, _ in released] == list(range(6))
+    # Behind the overdue five at once, not a pace over the 1 s gap (0.5 s at 2x).
+    assert released[5][1] - held < 0.25, released[5][1] - held
+
+
 def test_delay_line_drain_speeds_up_to_end_within_max_drain() -> None:
     line = DelayLine("/t")
     released: list[tuple[int, float]] = []

@@ -213,11 +213,14 @@ class DelayLine:
             now = time.monotonic()
             first_held = self._queue[0][1]
             speed = _speed(now - first_held, max_drain_s)
-            self._pace = (now, first_held, speed)
             # Each message moves to its place on the pace, never later than it was due.
             self._queue = deque((min(due, now + (held - first_held) / speed), held, release)
                                 for due, held, release in self._queue)
-            self._last_due = self._queue[-1][0]
+            # The next ones pace behind the last held one where it now goes: anchored at
+            # the first, a backlog already overdue (a process resumed from SIGSTOP) would
+            # make the next message wait out the stop's gap on the pace.
+            self._last_due, last_held, _ = self._queue[-1]
+            self._pace = (self._last_due, last_held, speed)
             self._drained.clear()
             self.draining = True
             dues = [due for due, _, _ in self._queue]
