@@ -47,6 +47,18 @@ log = logging.getLogger("faultplane.agent.chain")
 DRAIN_SLACK_S = rules.DRAIN_SLACK_S
 
 
+# Not carried to a fault's newer generation: what its removal still held is the exit's
+# figure alone (``drained``, set by the removal).
+_COUNTS_OF_ONE_INSTALL = frozenset({"drained"})
+
+
+def _carry_counts(old: InstalledFault, new: InstalledFault) -> None:
+    """``new`` (not attached yet) starts from what ``old`` (uninstalled: final) counted."""
+    for name, value in old.counters.items():
+        if name not in _COUNTS_OF_ONE_INSTALL:
+            new.counters[name] = new.counters.get(name, 0) + value
+
+
 class FaultTable:
     """Every fault installed in this process, keyed by fault id; idempotent operations.
 
@@ -92,6 +104,8 @@ class FaultTable:
             chain = self._chains.get(key)
             rules.validate(spec, [f.spec for f in chain.faults] if chain else [])
             fault = self._build(spec, mutator_blob)
+            if current is not None:  # moved: it goes on counting from what it counted
+                _carry_counts(current, fault)
             if chain is None:
                 chain_type = CHAIN_TYPES[rules.endpoint_of(spec.kind)]
                 chain = self._chains[key] = chain_type(

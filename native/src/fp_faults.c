@@ -108,6 +108,17 @@ int fp_install_fault(struct fp_fault * proto, const char * id, const char * topi
     replaced = *slot;  /* a fault of the same id, replaced: its held messages go on */
     proto->serial = next_serial++;
     *slot = *proto;
+    if (replaced.kind != FP_KIND_NONE) {
+      /* A newer generation (a placement move): the fault goes on counting from what it
+       * counted at its old place, as the Python agent's table does. */
+      slot->seen += replaced.seen;
+      slot->dropped += replaced.dropped;
+      slot->delayed += replaced.delayed;
+      slot->overflowed += replaced.overflowed;
+      slot->duplicated += replaced.duplicated;
+      slot->reordered += replaced.reordered;
+      slot->mutated += replaced.mutated;
+    }
   }
   pthread_mutex_unlock(&table_lock);
   if (replaced.kind != FP_KIND_NONE) {

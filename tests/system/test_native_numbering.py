@@ -2,17 +2,21 @@
 come from more than one thread (the owner-thread numbering of
 native/src/fp_publish_number.h switches to shared mid-stream). Threads publishing on one
 C publisher from the start, in a real process under a seeded drop:
-test_native.py::test_concurrent_publishes_on_one_native_publisher_are_each_numbered_once."""
+test_native.py::test_concurrent_publishes_on_one_native_publisher_are_each_numbered_once;
+an rclpy node's threads on the shim: the last test here."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 from pathlib import Path
 
 import pytest
 
+from faultplane import Coordinator, drop_messages
 from faultplane_agent import native
-from tests.helpers import ROOT
+from faultplane_agent.seeded import SeededChoice
+from tests.helpers import PYTHON, ROOT, node_script, received, wait_until
 from tests.native import require_native_layer
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
@@ -42,3 +46,43 @@ def test_owner_numbering_switched_mid_stream_gives_each_number_once(
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stdout.startswith(f"ok {rounds} "), done.stdout
 
+
+
+def test_an_rclpy_node_on_the_shim_publishing_from_five_threads_is_dropped_by_the_seed(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    # examples/nodes/mt_talker.py on the shim, without a Python agent: three threads and
+    # two timers on one publisher. Every publish is numbered once and seen once, and the
+    # seed drops exactly the numbers SeededChoice names, as for a C publisher.
+    require_native_layer()
+    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
+    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", "/mt",
+                      "--name", "mt_listener"])
+    talker = faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", "/mt",
+                               "--threads", "3", "--timers", "2", "--rate", "100",
+                               "--start-file", str(go), "--stop-file", str(stop),
+                               "--done-file", str(done), "--wait-subscribers", "1"],
+                              native=True, name="mt_talker")
+    faultplane.wait_for(["/mt_listener", "/mt_talker"], 60)
+    # Its relay announces the publisher a moment after the graph lists it: entered before
+    # that, the fault would sit at the listener first (a placement move).
+    wait_until(lambda: any(a.pid == talker.pid and any(p["topic"] == "/mt" for p in a.publishers)
+                           for a in faultplane.agents()), 30,
+               "the native talker's publisher announced by its relay")
+    with drop_messages("/mt", 0.3, seed=11) as drop:
+        assert drop.placement == "publisher"
+        go.touch()
+        wait_until(lambda: len(received(out)) >= 1000, 60, "1000 messages on /mt")
+        stop.touch()
+        report = json.loads(wait_until(lambda: done.exists() and done.read_text(), 30,
+                                       "the multi-threaded talker's report"))
+        counters = drop.read_counters()
+    assert report["errors"] == [] and report["in_flight"] == 0, report
+    published = sum(report["published"].values())
+    choice = SeededChoice(0.3, 11, "/mt")
+    dropped = sum(1 for n in range(1, published + 1)
+                  if choice.chooses_published("/mt_talker#0", n))
+    assert (counters.seen, counters.dropped) == (published, dropped), counters.per_process
+    wait_until(lambda: len(received(out)) >= published - dropped, 30,
+               f"{published - dropped} messages on /mt")
+    got = received(out)
+    assert len(got) == len(set(got)) == published - dropped

@@ -46,7 +46,7 @@ class Graph:
     def __init__(self, coord: Coordinator, tmp: Path, *, listeners: int = 2,
                  talker_agent: bool = True, rate: float = 500.0, count: int = COUNT,
                  topic: str = "/chatter", stamp: bool = False, prefix: str = "",
-                 name: str = "talker", bare_listeners: int = 0) -> None:
+                 name: str = "talker", bare_listeners: int = 0, native: bool = False) -> None:
         self.coord, self.tmp = coord, tmp
         self.start_file = tmp / f"{name}.go"
         self.done_file = tmp / f"{name}.done"
@@ -68,7 +68,8 @@ class Graph:
             argv.append("--stamp")
         if prefix:
             argv += ["--prefix", prefix]
-        self.talker = coord.spawn(argv, agent=talker_agent)
+        # native: the talker on rmw_faultplane, its agent the relay (no Python agent)
+        self.talker = coord.spawn(argv, agent=talker_agent, native=native)
         coord.wait_for(self.listener_names + ([f"/{name}"] if talker_agent else []), 60)
         coord.wait_for_graph(([] if talker_agent else [f"/{name}"]) + bare_names, 60)
         self.count = count
@@ -444,9 +445,9 @@ class _nested:
             block.__exit__(None, None, None)
 
 
-def running_graph(coord: Coordinator, tmp: Path) -> Graph:
+def running_graph(coord: Coordinator, tmp: Path, *, native: bool = False) -> Graph:
     """An equipped talker publishing (endlessly, 100 Hz) to one listener."""
-    graph = Graph(coord, tmp, listeners=1, count=100000, rate=100)
+    graph = Graph(coord, tmp, listeners=1, count=100000, rate=100, native=native)
     graph.start_file.touch()
     return graph
 
@@ -477,6 +478,38 @@ def test_placement_moves_when_a_publisher_without_agent_appears(
         assert after_move == [], "intruder messages published after the move got through"
     assert any(e.get("event") == "fault_moved" and e.get("placement") == "subscriber"
                for e in handle.events)
+
+
+@pytest.mark.parametrize("talker", ["python", pytest.param("native", marks=pytest.mark.native)])
+def test_a_moved_fault_keeps_what_it_counted_before_the_move(
+        faultplane: Coordinator, tmp_path: Path, talker: str) -> None:
+    # A move re-installs the fault (a newer generation) in every process: each one's
+    # counters go on from what it counted at the old place (the Python agent's table
+    # and the shim's alike), so the handle's totals cover the whole block.
+    graph = running_graph(faultplane, tmp_path, native=talker == "native")
+    pid = graph.talker.pid
+    wait_until(lambda: any(a.pid == pid and any(p["topic"] == "/chatter" for p in a.publishers)
+                           for a in faultplane.agents()), 30,
+               "the talker's agent to announce its /chatter publisher")
+    with drop_messages("/chatter", 1.0) as handle:
+        assert handle.placement == "publisher"
+        before = wait_until(lambda: (c := handle.read_counters()).dropped >= 50 and c, 30,
+                            "50 drops at the talker")
+        spawn_intruder(faultplane)
+        wait_until(lambda: any(e.get("event") == "fault_moved" for e in handle.events), 30,
+                   "the fault to move to the subscribers once a bare publisher appeared")
+        assert handle.placement == "subscriber"
+        after = wait_until(
+            lambda: (c := handle.read_counters()).dropped > c.per_process[pid]["dropped"] and c,
+            30, "drops at the listener after the move")
+    final = handle.counters
+    at_talker = before.per_process[pid]["dropped"]
+    for counters in (after, final):
+        assert counters.per_process[pid]["dropped"] >= at_talker, counters.per_process
+        assert counters.per_process[pid]["seen"] >= before.per_process[pid]["seen"]
+        assert counters.dropped >= before.dropped
+    # The listener's drops after the move add to the talker's from before it.
+    assert final.dropped == sum(row["dropped"] for row in final.per_process.values())
 
 
 def test_a_publisher_without_agent_that_appears_between_blocks_is_faulted_at_the_next(
