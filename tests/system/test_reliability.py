@@ -470,7 +470,10 @@ def test_agent_sigstopped_mid_block_is_lost_after_the_lease_and_cleans_up_on_res
                "max_latency_after_resume_ms": round(slowest, 1)}
     record_property("agent_sigstop", json.dumps(figures))
     print("hung agent:", figures)
-    assert slowest < 400, f"a message published after the resume was held {slowest:.0f} ms"
+    # One published in the moment between the SIGCONT and the agent's fail-safe clear
+    # may still get the delay it had at the stop (docs/kill_node.md, "Faults across a
+    # pause"); none is held longer (a drain paced over the stop's gap held one ~1 s).
+    assert slowest < 400 + 100, f"a message published after the resume was held {slowest:.0f} ms"
     assert_nothing_installed(faultplane)
     hung.assert_intact_after(time.time_ns(), max_latency_ms=200)
 
