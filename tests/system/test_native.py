@@ -33,6 +33,7 @@ from tests.detached import detached_processes
 from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
 from tests.native import c_node, require_native_layer
+from tests.system.test_topic_faults import check_a_moved_fault_keeps_its_counts
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
 
@@ -705,3 +706,11 @@ def test_a_publisher_destroyed_with_held_messages_leaves_its_sibling_delayed(
             time.sleep(0.05)
         assert counted.delayed == 11, ("the delay did not hold the destroyed publisher's "
                                        f"message and its sibling's 10: {counted.total}")
+
+
+def test_a_moved_fault_keeps_what_the_shim_counted_before_the_move(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    # test_topic_faults.py's with the talker on the shim: its install of the newer
+    # generation goes on from the old one's counters (fp_install_fault).
+    require_native_layer()
+    check_a_moved_fault_keeps_its_counts(faultplane, tmp_path, native=True)

@@ -480,13 +480,18 @@ def test_placement_moves_when_a_publisher_without_agent_appears(
                for e in handle.events)
 
 
-@pytest.mark.parametrize("talker", ["python", pytest.param("native", marks=pytest.mark.native)])
 def test_a_moved_fault_keeps_what_it_counted_before_the_move(
-        faultplane: Coordinator, tmp_path: Path, talker: str) -> None:
-    # A move re-installs the fault (a newer generation) in every process: each one's
-    # counters go on from what it counted at the old place (the Python agent's table
-    # and the shim's alike), so the handle's totals cover the whole block.
-    graph = running_graph(faultplane, tmp_path, native=talker == "native")
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    check_a_moved_fault_keeps_its_counts(faultplane, tmp_path, native=False)
+
+
+def check_a_moved_fault_keeps_its_counts(faultplane: Coordinator, tmp_path: Path, *,
+                                          native: bool) -> None:
+    """A move re-installs the fault (a newer generation) in every process: each one's
+    counters go on from what it counted at the old place (the Python agent's table and
+    the shim's alike, ``native``: the talker on the shim), so the handle's totals cover
+    the whole block."""
+    graph = running_graph(faultplane, tmp_path, native=native)
     pid = graph.talker.pid
     wait_until(lambda: any(a.pid == pid and any(p["topic"] == "/chatter" for p in a.publishers)
                            for a in faultplane.agents()), 30,
