@@ -104,17 +104,18 @@ def serving(queryable: Any, answer: Callable[[Any], None]) -> Iterator[None]:
         thread.join(5)
 
 
-def multithreaded_talker_graph(coord: Any, tmp_path: Path,
-                               rate: int) -> tuple[Path, Path, Path, Path]:
-    """A listener and ``examples/nodes/mt_talker.py`` (3 threads, 2 timers, at ``rate``)
-    on ``/mt``, discovered; the listener's output and the talker's go/stop/done files."""
+def multithreaded_talker_graph(coord: Any, tmp_path: Path, rate: int, *,
+                               native: bool = False) -> tuple[Path, Path, Path, Path]:
+    """A listener and ``examples/nodes/mt_talker.py`` (3 threads, 2 timers, at ``rate``;
+    ``native``: on the shim, without a Python agent) on ``/mt``, discovered; the
+    listener's output and the talker's go/stop/done files."""
     out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
     coord.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", "/mt",
                  "--name", "mt_listener"])
     coord.spawn([PYTHON, node_script("mt_talker.py"), "--topic", "/mt", "--threads", "3",
                  "--timers", "2", "--rate", str(rate), "--start-file", str(go),
                  "--stop-file", str(stop), "--done-file", str(done),
-                 "--wait-subscribers", "1"])
+                 "--wait-subscribers", "1"], native=native, name="mt_talker")
     coord.wait_for(["/mt_listener", "/mt_talker"], 60)
     wait_until(lambda: coord.graph.subscriptions("/mt") and coord.graph.publishers("/mt"), 30,
                "discovery of /mt")

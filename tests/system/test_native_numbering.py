@@ -16,7 +16,7 @@ import pytest
 from faultplane import Coordinator, drop_messages
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
-from tests.helpers import PYTHON, ROOT, node_script, received, wait_until
+from tests.helpers import ROOT, multithreaded_talker_graph, received, wait_until
 from tests.native import require_native_layer
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
@@ -54,18 +54,11 @@ def test_an_rclpy_node_on_the_shim_publishing_from_five_threads_is_dropped_by_th
     # two timers on one publisher. Every publish is numbered once and seen once, and the
     # seed drops exactly the numbers SeededChoice names, as for a C publisher.
     require_native_layer()
-    out, go, stop, done = (tmp_path / n for n in ("mt.txt", "mt.go", "mt.stop", "mt.done"))
-    faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out), "--topic", "/mt",
-                      "--name", "mt_listener"])
-    talker = faultplane.spawn([PYTHON, node_script("mt_talker.py"), "--topic", "/mt",
-                               "--threads", "3", "--timers", "2", "--rate", "100",
-                               "--start-file", str(go), "--stop-file", str(stop),
-                               "--done-file", str(done), "--wait-subscribers", "1"],
-                              native=True, name="mt_talker")
-    faultplane.wait_for(["/mt_listener", "/mt_talker"], 60)
+    out, go, stop, done = multithreaded_talker_graph(faultplane, tmp_path, 100, native=True)
     # Its relay announces the publisher a moment after the graph lists it: entered before
     # that, the fault would sit at the listener first (a placement move).
-    wait_until(lambda: any(a.pid == talker.pid and any(p["topic"] == "/mt" for p in a.publishers)
+    wait_until(lambda: any("/mt_talker" in a.nodes and any(p["topic"] == "/mt"
+                                                          for p in a.publishers)
                            for a in faultplane.agents()), 30,
                "the native talker's publisher announced by its relay")
     with drop_messages("/mt", 0.3, seed=11) as drop:
