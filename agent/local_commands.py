@@ -54,13 +54,31 @@ def check_socket(path: str, uid: int) -> None:
         raise LocalCommandError(f"{path} is not a socket of uid {uid}")
 
 
+def client_from_environment(session_id: str, agent_id: str, handle: LocalHandler,
+                            pid: int | None = None) -> LocalCommandClient | None:
+    """The client of the coordinator's local command socket, if the environment names
+    one (``FAULTPLANE_COMMAND_SOCKET``), ``FAULTPLANE_LOCAL_COMMANDS`` is not ``0`` and the
+    process is of this host (its ``FAULTPLANE_HOST_NAME``, if set, is this host's name).
+    ``pid``: the process the agent speaks for, when not this one (the relay's)."""
+    path = os.environ.get(protocol.ENV_COMMAND_SOCKET)
+    if not path or os.environ.get(protocol.ENV_LOCAL_COMMANDS, "1").strip() == "0":
+        return None
+    if os.environ.get(protocol.ENV_HOST_NAME, socket.gethostname()) != socket.gethostname():
+        return None  # started by a host agent as another host's process: Zenoh only
+    return LocalCommandClient(path, session_id, agent_id, handle, pid)
+
+
 class LocalCommandClient:
     """One agent's connection to its coordinator's local command socket."""
 
-    def __init__(self, path: str, session_id: str, agent_id: str, handle: LocalHandler) -> None:
+    def __init__(self, path: str, session_id: str, agent_id: str, handle: LocalHandler,
+                 pid: int | None = None) -> None:
         self.path = path
         self.session_id = session_id
         self.agent_id = agent_id
+        # The pid its hello names: this process's, or the native process a relay's
+        # connection speaks for (the coordinator lets only its relay do that).
+        self.pid = os.getpid() if pid is None else pid
         self._handle = handle
         self._present = threading.Event()  # the coordinator's token is there
         self._closed = threading.Event()
@@ -136,7 +154,7 @@ class LocalCommandClient:
                                         f"uid {peer_uid}")
             sock.sendall(protocol.encode_local_frame(
                 {"hello": 1, "sid": self.session_id, "agent": self.agent_id,
-                 "pid": os.getpid()}))
+                 "pid": self.pid}))
             sock.settimeout(None)
         except BaseException:
             sock.close()

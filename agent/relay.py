@@ -6,9 +6,11 @@ control.c). For each such process the relay opens an ``AgentSession`` under the
 process's own agent id, so to the coordinator a native process is an agent like any
 other: its nodes, endpoints, faults and counters are in ``agents()``, barriers count it,
 commands name it. The relay verifies every command (the session does, as for a Python
-agent), applies the rulebook, and hands the shim a simplified line form (see control.c);
-it keeps the shim's fault table's description (specs, generations, removals) so acks
-and states say what a Python agent's would.
+agent; on this host it also takes them on the coordinator's local command socket, one
+connection per native process, in that process's name), applies the rulebook, and
+hands the shim a simplified line form (see control.c); it keeps the shim's fault table's
+description (specs, generations, removals) so acks and states say what a Python agent's
+would.
 
 Only the run's user can reach the socket: it lives in the run directory (0700), is
 itself 0600, and a peer whose uid is not ours is refused (``SO_PEERCRED``), as is one
@@ -34,6 +36,7 @@ import argparse
 import contextlib
 import logging
 import os
+import queue
 import signal
 import socket
 import struct
@@ -46,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from . import field_edits, protocol, rules
+from .local_commands import client_from_environment
 from .protocol import FaultSpec
 from .relay_tap import NativeTap
 from .schedules import (
@@ -318,12 +322,18 @@ class NativeProcess:
         self.in_shim: set[str] = set()  # the faults the shim holds (the others act nowhere here)
         self.removed: dict[str, int] = {}
         self.revision = 0
-        self._pending: dict[str, tuple[threading.Event, list[str]]] = {}
+        # Request id -> where its answer goes (a C queue: cheaper to wait on and to wake
+        # than an Event, one of each per request).
+        self._pending: dict[str, queue.SimpleQueue[list[str]]] = {}
         self._next_request = 0
         self.session = AgentSession(endpoint, session_id, secret, self.agent_id,
                                     on_command=self.handle_command, state=self.state,
                                     on_coordinator=self.coordinator_changed, pid=pid)
         self.tap = NativeTap(self.session, secret, pid, self.request)
+        # Commands come on the coordinator's local command socket too, as a Python
+        # agent's do, once joined: one connection per native process, in its name.
+        self.local_commands = client_from_environment(session_id, self.agent_id,
+                                                      self.session.run_local_command, pid)
         self._commands: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
             protocol.CMD_INSTALL: self._install,
             protocol.CMD_REMOVE: self._remove,
@@ -336,6 +346,8 @@ class NativeProcess:
         threading.Thread(target=self._read, args=(first,), daemon=True,
                          name=f"faultplane-relay-{self.pid}").start()
         self.session.start()
+        if self.local_commands is not None:
+            self.local_commands.start()
 
     # ------------------------------------------------------------------ the shim's side
     def send(self, line: str) -> bool:
@@ -349,20 +361,21 @@ class NativeProcess:
 
     def request(self, words: str) -> list[str]:
         """Send a command to the shim and wait for its ``ok`` (its further words)."""
+        answers: queue.SimpleQueue[list[str]] = queue.SimpleQueue()
         with self._lock:
             self._next_request += 1
             req = f"r{self._next_request}"
-            done: tuple[threading.Event, list[str]] = (threading.Event(), [])
-            self._pending[req] = done
+            self._pending[req] = answers
+        command, _, rest = words.partition(" ")
         try:
-            command, _, rest = words.partition(" ")
-            if not self.send(f"{command} {req}{' ' + rest if rest else ''}") or \
-                    not done[0].wait(SHIM_TIMEOUT_S):
-                raise ShimError(f"the native process {self.pid} did not answer {command}")
+            if not self.send(f"{command} {req}{' ' + rest if rest else ''}"):
+                raise queue.Empty
+            answer = answers.get(timeout=SHIM_TIMEOUT_S)
+        except queue.Empty:
+            raise ShimError(f"the native process {self.pid} did not answer {command}") from None
         finally:
             with self._lock:
                 self._pending.pop(req, None)
-        answer = done[1]
         if not answer or answer[0] != "ok":
             raise ShimError(" ".join(answer[1:]) or "refused")
         return answer[1:]
@@ -393,8 +406,7 @@ class NativeProcess:
             with self._lock:
                 pending = self._pending.get(words[1])
             if pending is not None:
-                pending[1].extend(words[2:])
-                pending[0].set()
+                pending.put(words[2:])
         elif kind == "node" and len(words) == 3:
             with self._lock:
                 if words[1] == "+":
@@ -441,6 +453,8 @@ class NativeProcess:
 
     def close(self) -> None:
         self.tap.close()
+        if self.local_commands is not None:
+            self.local_commands.close()
         self.session.close()
         with contextlib.suppress(OSError):
             self.conn.close()
@@ -616,6 +630,8 @@ class NativeProcess:
 
     def coordinator_changed(self, alive: bool) -> None:
         if not alive:
+            if self.local_commands is not None:
+                self.local_commands.coordinator_present(False)
             self.tap.clear()  # the shim's clear turns its tap off too
             with self._lock:
                 self.faults.clear()
@@ -631,6 +647,8 @@ class NativeProcess:
         finally:
             self.session.mark_state_dirty()
             self.send("synced")
+            if self.local_commands is not None:  # joined: commands may come locally
+                self.local_commands.coordinator_present(True)
 
     def _resync(self) -> None:
         try:

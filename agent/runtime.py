@@ -18,7 +18,7 @@ from typing import Any
 from . import fast_plan, patches, protocol
 from .action_routing import ActionRouting
 from .fault_table import FaultTable
-from .local_commands import LocalCommandClient
+from .local_commands import client_from_environment
 from .publish_hook import PublishHooks, StartupGate, attach_publisher, detach_publisher
 from .registry import Registry, ServiceEntry
 from .service_chain import ServiceChain
@@ -72,8 +72,8 @@ class Agent(ActionRouting):
         }
         self.synced = threading.Event()
         self.gate = StartupGate(self.synced, time.monotonic() + startup_gate_s())
-        self.local_commands = local_command_client(session_id, self.agent_id,
-                                                   self.session.run_local_command)
+        self.local_commands = client_from_environment(session_id, self.agent_id,
+                                                      self.session.run_local_command)
 
     def start(self) -> None:
         patches.install(self)
@@ -294,20 +294,6 @@ def missing_dependencies() -> list[str]:
         if not found:
             missing.append(name)
     return missing
-
-
-def local_command_client(session_id: str, agent_id: str,
-                         handle: Callable[[protocol.Envelope], dict[str, Any] | None],
-                         ) -> LocalCommandClient | None:
-    """The client of the coordinator's local command socket, if the environment names
-    one, ``FAULTPLANE_LOCAL_COMMANDS`` is not ``0`` and the process is of this host (its
-    ``FAULTPLANE_HOST_NAME``, if set, is this host's name)."""
-    path = os.environ.get(protocol.ENV_COMMAND_SOCKET)
-    if not path or os.environ.get(protocol.ENV_LOCAL_COMMANDS, "1").strip() == "0":
-        return None
-    if os.environ.get(protocol.ENV_HOST_NAME, socket.gethostname()) != socket.gethostname():
-        return None  # started by a host agent as another host's process: Zenoh only
-    return LocalCommandClient(path, session_id, agent_id, handle)
 
 
 def startup_gate_s() -> float:

@@ -563,9 +563,14 @@ class Coordinator:
             if self._relay is None:
                 directory = self.run_dir / "native"
                 _private_directory(directory)
-                self._relay = NativeRelay(directory, self.launcher, lambda: relay_environment(
-                    self.env(agent=False), self.endpoint, self.session_id,
-                    str(self.secret_file), self.tls_file))
+                local = self.control.local_commands
+                self._relay = NativeRelay(
+                    directory, self.launcher,
+                    lambda: relay_environment(self.env(agent=False), self.endpoint,
+                                              self.session_id, str(self.secret_file),
+                                              self.tls_file,
+                                              local.path if local is not None else None),
+                    on_start=local.trust_relay if local is not None else lambda pid: None)
             return self._relay
 
     # ------------------------------------------------------------------ processes

@@ -4,11 +4,13 @@ A Unix stream socket in the run directory (0700, the user's). An agent of this h
 connects once it has joined over Zenoh and says who it is (``hello``: session, agent id,
 pid); the kernel says who is really there (``SO_PEERCRED``). A connection from another
 uid is closed at once; one whose claimed pid is not the peer's is closed after its
-hello. The control plane routes a command to an agent here only while the agent's
-announced pid (its state over Zenoh) is the connection's peer pid, so a process of the
-same uid that connects naming another agent is never sent anything and changes nothing
-(docs/security.md). Frames are :func:`protocol.encode_local_frame`'s; nothing on this
-socket is signed.
+hello, unless the peer is the run's relay (:meth:`LocalCommands.trust_relay`: the
+coordinator started it), which speaks for the native processes it serves, one connection
+each, naming each one's pid. The control plane routes a command to an agent here only
+while the agent's announced pid (its state over Zenoh) is the pid the connection speaks
+for, so a process of the same uid that connects naming another agent is never sent
+anything and changes nothing (docs/security.md). Frames are
+:func:`protocol.encode_local_frame`'s; nothing on this socket is signed.
 
 One thread serves the socket: accepts, hellos and acks. An ack goes to the
 :class:`LocalBatch` of the command it answers (``re``); a connection that closes wakes
@@ -58,11 +60,14 @@ def peer_credentials(sock: socket.socket) -> tuple[int, int]:
 
 
 class LocalConnection:
-    """One accepted connection; ``agent_id`` and ``peer_pid`` once its hello was valid."""
+    """One accepted connection: the kernel's ``peer_pid``; ``agent_id`` and ``pid`` (the
+    process it speaks for: the peer's, or a native process the relay serves) once its
+    hello was valid."""
 
     def __init__(self, sock: socket.socket, peer_pid: int) -> None:
         self.sock = sock
         self.peer_pid = peer_pid
+        self.pid = 0
         self.agent_id = ""
         self.accepted_at = time.monotonic()
         self.reader = protocol.LocalFrameReader()
@@ -156,6 +161,7 @@ class LocalCommands:
         self._thread: threading.Thread | None = None
         self._closed = threading.Event()
         self._uid = os.getuid()
+        self._relay_pid = 0  # the run's relay on this host, which speaks for others
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -194,9 +200,16 @@ class LocalCommands:
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
 
+    def trust_relay(self, pid: int) -> None:
+        """``pid`` is the run's relay (started by this coordinator, a new one replacing
+        the last): its connections may speak for other pids, the native processes it
+        serves (relay.py)."""
+        with self.cond:
+            self._relay_pid = pid
+
     # ------------------------------------------------------------------ routing
     def route(self, agent_id: str, announced_pid: int) -> LocalConnection | None:
-        """The open connection of ``agent_id`` whose peer is its announced pid, if any
+        """The open connection of ``agent_id`` that speaks for its announced pid, if any
         (the newest: an agent that connected again speaks on its latest one)."""
         with self.cond:
             return self._route(agent_id, announced_pid)
@@ -217,7 +230,7 @@ class LocalCommands:
         if announced_pid <= 0:
             return None
         for connection in reversed(self._connections.get(agent_id, ())):
-            if connection.open and connection.peer_pid == announced_pid:
+            if connection.open and connection.pid == announced_pid:
                 return connection
         return None
 
@@ -325,19 +338,23 @@ class LocalCommands:
         return True
 
     def _hello(self, connection: LocalConnection, message: dict[str, Any]) -> bool:
-        agent_id = message.get("agent")
+        agent_id, pid = message.get("agent"), message.get("pid")
+        with self.cond:
+            speaks_for_others = connection.peer_pid == self._relay_pid != 0
         if (message.get("hello") != 1 or message.get("sid") != self.session_id
                 or not isinstance(agent_id, str) or not agent_id
-                or message.get("pid") != connection.peer_pid):
+                or type(pid) is not int or pid <= 0
+                or (pid != connection.peer_pid and not speaks_for_others)):
             log.warning("faultplane coordinator refused a local connection from pid %d: "
                         "its hello does not match it", connection.peer_pid)
             return False
-        connection.agent_id = agent_id
+        connection.agent_id, connection.pid = agent_id, pid
         with self.cond:
             if connection in self._strangers:
                 self._strangers.remove(connection)
             self._connections.setdefault(agent_id, []).append(connection)
-        log.debug("agent %s (pid %d) connected locally", agent_id, connection.peer_pid)
+        log.debug("agent %s (pid %d, by pid %d) connected locally", agent_id, pid,
+                  connection.peer_pid)
         return True
 
     def _ack(self, connection: LocalConnection, message: dict[str, Any]) -> None:

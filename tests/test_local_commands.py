@@ -92,6 +92,29 @@ def test_a_hello_that_lies_about_its_pid_is_closed(local: LocalCommands) -> None
     assert "a3" not in local.connected_agents()
 
 
+def test_only_the_trusted_relay_speaks_for_another_pid(local: LocalCommands) -> None:
+    # This process stands for the relay: trusted, its hello may name a native pid, and
+    # the connection is routed for that pid only (never for the relay's own).
+    local.trust_relay(os.getpid())
+    native = connect(local, "n1", pid=424242)
+    wait_until(lambda: local.route("n1", 424242), 5, "the relay's connection routed")
+    assert local.route("n1", os.getpid()) is None
+    for bad in (0, -5, True, "424242"):  # not a pid: refused even from the relay
+        refused = connect(local, "n2", pid=bad)  # type: ignore[arg-type]
+        refused.settimeout(5.0)
+        assert refused.recv(1) == b"", bad
+        refused.close()
+    # A relay started since replaces it: this process may no longer speak for others,
+    # and its connection made before is still the one pid's only.
+    local.trust_relay(os.getpid() + 100000)
+    liar = connect(local, "n3", pid=424243)
+    liar.settimeout(5.0)
+    assert liar.recv(1) == b""
+    assert "n3" not in local.connected_agents() and "n2" not in local.connected_agents()
+    assert local.route("n1", 424242) is not None
+    native.close()
+
+
 def test_a_frame_larger_than_the_socket_buffer_is_written_whole_or_times_out() -> None:
     # The coordinator's connections are non-blocking: a send waits for room only when
     # the buffer is full, and gives up after its timeout (an agent that stopped reading).

@@ -6,6 +6,7 @@ import json
 import os
 import random
 import signal
+import socket
 import subprocess
 import textwrap
 import time
@@ -27,7 +28,7 @@ from faultplane import (
     pause_node,
     skew_clock,
 )
-from faultplane_agent import native
+from faultplane_agent import native, protocol
 from faultplane_agent.seeded import SeededChoice
 from tests.detached import detached_processes
 from tests.fake_relay import FakeRelay, shim_on
@@ -714,3 +715,39 @@ def test_a_moved_fault_keeps_what_the_shim_counted_before_the_move(
     # generation goes on from the old one's counters (fp_install_fault).
     require_native_layer()
     check_a_moved_fault_keeps_its_counts(faultplane, tmp_path, native=True)
+
+
+def test_a_native_process_takes_its_commands_on_the_local_socket_through_the_relay(
+        faultplane: Coordinator, build_dir: Path, tmp_path: Path) -> None:
+    # The relay holds one connection per native process on the coordinator's local
+    # command socket, in that process's name: the barrier's commands go there, as a
+    # Python agent's do; a stranger claiming the same agent and pid is refused.
+    out = tmp_path / "heard.txt"
+    talker = faultplane.spawn([c_node("talker", build_dir), "talker", "/chatter", "0", "5",
+                               "1"], native=True)
+    wait_for_publisher(faultplane, "/talker", "/chatter")
+    local = faultplane.control.local_commands
+    assert local is not None, "the coordinator opened no local command socket"
+    (agent,) = [a.agent_id for a in faultplane.agents() if a.pid == talker.pid]
+    wait_until(lambda: agent in local.connected_agents(), 30,
+               f"the relay's connection for {agent} on the local command socket")
+    stranger = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stranger.connect(str(local.path))
+    stranger.sendall(protocol.encode_local_frame(
+        {"hello": 1, "sid": faultplane.session_id, "agent": agent, "pid": talker.pid}))
+    stranger.settimeout(10.0)
+    assert stranger.recv(1) == b"", "a stranger's hello in the native agent's name was kept"
+    stranger.close()
+    sent = [local.commands_sent(agent)]
+    with drop_messages("/chatter", 1.0, seed=3) as fault:
+        sent.append(local.commands_sent(agent))  # the install
+        faultplane.spawn([PYTHON, node_script("listener.py"), "--out", str(out)])
+        deadline = time.monotonic() + 30
+        while (counted := fault.read_counters()).dropped < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert counted.dropped >= 20, f"the shim dropped too little: {counted.total}"
+        assert received(out) == [], "a message passed the drop of every message"
+        sent.append(local.commands_sent(agent))  # and the counters' reads
+    sent.append(local.commands_sent(agent))  # the removal (and the exit's counters)
+    assert sent[1] == sent[0] + 1 and sent[2] > sent[1] and sent[3] > sent[2], sent
+    heard_past(out, 0)  # and after the block, the talker is heard again
