@@ -298,6 +298,11 @@ def shim_counters(words: Iterable[str], partitions: set[str]) -> dict[str, dict[
     return counters
 
 
+def add_counts(counts: dict[str, int], more: dict[str, int]) -> dict[str, int]:
+    """``counts`` plus ``more``, name by name (a new dict)."""
+    return {**counts, **{name: counts.get(name, 0) + n for name, n in more.items()}}
+
+
 class NativeProcess:
     """One shim's connection, and the agent it is on Zenoh."""
 
@@ -320,6 +325,9 @@ class NativeProcess:
             word: {} for word in ENDPOINT_WORDS.values()}
         self.faults: dict[str, FaultSpec] = {}
         self.in_shim: set[str] = set()  # the faults the shim holds (the others act nowhere here)
+        # What the shim had counted for a fault a move took out of it (a newer generation
+        # that does not act in the shim): added to what it counts from now on.
+        self.carried: dict[str, dict[str, int]] = {}
         self.removed: dict[str, int] = {}
         self.revision = 0
         # Request id -> where its answer goes (a C queue: cheaper to wait on and to wake
@@ -343,13 +351,17 @@ class NativeProcess:
         }
 
     def start(self, first: bytes) -> None:
-        threading.Thread(target=self._read, args=(first,), daemon=True,
-                         name=f"faultplane-relay-{self.pid}").start()
+        self.read_shim(first)
         self.session.start()
         if self.local_commands is not None:
             self.local_commands.start()
 
     # ------------------------------------------------------------------ the shim's side
+    def read_shim(self, first: bytes) -> None:
+        """Read the shim's lines (``first``: what came after its hello) in a thread."""
+        threading.Thread(target=self._read, args=(first,), daemon=True,
+                         name=f"faultplane-relay-{self.pid}").start()
+
     def send(self, line: str) -> bool:
         data = (line + "\n").encode()
         with self._write_lock:
@@ -435,6 +447,7 @@ class NativeProcess:
             with self._lock:
                 for fault_id in self.in_shim:
                     self.faults.pop(fault_id, None)
+                    self.carried.pop(fault_id, None)
                 self.in_shim.clear()
                 self.revision += 1
             threading.Thread(target=self._resync, daemon=True,
@@ -493,9 +506,11 @@ class NativeProcess:
         if current is not None and current.generation >= spec.generation:
             return dict(self._matches(current), status="already_installed")
         rules.validate(spec, same_topic)
+        to_shim = False
         if self._acts_here(spec):
             unsupported = native_kind(spec, same_topic)
-            if unsupported is None:
+            to_shim = unsupported is None
+            if to_shim:
                 for line in schedule_lines(spec):
                     self.request(line)
                 self.request(shim_install(spec))
@@ -508,9 +523,33 @@ class NativeProcess:
                 raise ShimError(f"rmw_faultplane cannot apply {unsupported} yet "
                                 f"(native process {self.pid})")
         with self._lock:
+            old_in_shim = spec.fault_id in self.in_shim
+        if current is not None and old_in_shim and not to_shim:
+            # A move to where the shim does not act: its old install must not go on
+            # faulting beside the new placement; what it counted is kept.
+            self._take_out_of_shim(current)
+        with self._lock:
             self.faults[spec.fault_id] = spec
             self.revision += 1
         return dict(self._matches(spec), status="installed", **self.describe())
+
+    def _take_out_of_shim(self, spec: FaultSpec) -> None:
+        """Remove ``spec`` from the shim, keeping its counters in ``carried``."""
+        with self._lock:
+            self.in_shim.discard(spec.fault_id)
+        counted, _released = self._shim_remove(spec)
+        with self._lock:
+            self.carried[spec.fault_id] = add_counts(self.carried.get(spec.fault_id, {}),
+                                                     counted)
+
+    def _shim_remove(self, spec: FaultSpec) -> tuple[dict[str, int], int]:
+        """The shim's ``remove`` of ``spec``: its last counters, and how many held
+        responses it released (delay_responses' drain: ``+drained:``)."""
+        words = self.request(f"remove {spec.fault_id}")
+        drained = [w for w in words if w.startswith(DRAINED_WORD)]
+        counted = self._parse_counters([w for w in words if w not in drained],
+                                       spec).get(spec.fault_id, self._zero_counters())
+        return counted, int(drained[0][len(DRAINED_WORD):]) if drained else 0
 
     def _start_schedule(self, body: dict[str, Any]) -> dict[str, Any]:
         """As the Python agent's: the fault's schedule counts from ``origin``, the wall
@@ -535,19 +574,17 @@ class NativeProcess:
             spec = self.faults.pop(fault_id, None)
             in_shim = fault_id in self.in_shim
             self.in_shim.discard(fault_id)
+            carried = self.carried.pop(fault_id, {})
             if spec is not None:
                 self.revision += 1
         if spec is None:
             return {"fault_id": fault_id, "status": "absent", **self.describe()}
-        counters = self._zero_counters()
+        counters = add_counts(self._zero_counters(), carried)
         released, drain_s = 0, 0.0
         if in_shim:
-            words = self.request(f"remove {fault_id}")
-            drained = [w for w in words if w.startswith(DRAINED_WORD)]
-            counters.update(self._parse_counters([w for w in words if w not in drained],
-                                                 spec).get(fault_id, {}))
-            if drained:  # delay_responses' held responses, on the drain's pace
-                released = int(drained[0][len(DRAINED_WORD):])
+            counted, released = self._shim_remove(spec)
+            counters = add_counts(counters, counted)
+            if released:  # delay_responses' held responses, on the drain's pace
                 drain_s = self._wait_responses_drained(spec)
                 counters["drained"] = released
         return {"fault_id": fault_id, "status": "removed", "counters": counters,
@@ -591,7 +628,10 @@ class NativeProcess:
         # never reported as zeros.
         for fault_id in sorted(in_shim & set(ids) - set(from_shim)):
             from_shim.update(self._parse_counters(self.request(f"counters {fault_id}")))
-        return {fid: from_shim.get(fid, self._zero_counters()) for fid in ids}
+        with self._lock:
+            carried = {fid: dict(c) for fid, c in self.carried.items()}
+        return {fid: add_counts(from_shim.get(fid, self._zero_counters()),
+                                carried.get(fid, {})) for fid in ids}
 
     def _matches(self, spec: FaultSpec) -> dict[str, Any]:
         if spec.kind == PARTITION:  # the receiving nodes here: the shim cuts at them
@@ -636,6 +676,7 @@ class NativeProcess:
             with self._lock:
                 self.faults.clear()
                 self.in_shim.clear()
+                self.carried.clear()
                 self.revision += 1
             try:
                 self.request("clear")
