@@ -1,9 +1,9 @@
-"""pytest configuration of faultplane's own tests (the soak, multihost and shim switches).
+"""pytest configuration of faultplane's own tests (the opt-in suites and the shim switch).
 
 ``FAULTPLANE_TEST_ON_SHIM=1`` puts every child a coordinator starts on rmw_faultplane as
 well, forwarding only (the Python agents keep their work): the transparency run,
-``FAULTPLANE_TEST_ON_SHIM=1 pytest tests/system``, passes as the system tests do
-without it; it is .ci/run's step 6.
+``FAULTPLANE_TEST_ON_SHIM=1 pytest --run-reliability tests/system``, passes as the system
+tests do without it; it is .ci/run's step 7.
 """
 
 from __future__ import annotations
@@ -47,6 +47,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                      help="also run the multi-host rig tests (root: network namespaces)")
     parser.addoption("--run-docs", action="store_true",
                      help="also run every python block of the README and docs/")
+    parser.addoption("--run-reliability", action="store_true",
+                     help="also run the fail-safe and interruption tests "
+                          "(tests/system/test_reliability.py)")
 
 
 # Suites with a .ci/run step of their own: marker -> (option, what they are).
@@ -54,7 +57,9 @@ OPT_IN_SUITES = {"multihost": ("--run-multihost", "multihost rig test"),
                  "soak": ("--run-soak", "soak test"),
                  "native": ("--run-native", "native layer test"),
                  # 64 blocks, each in a fresh interpreter with its own run: 4 minutes.
-                 "docs": ("--run-docs", "docs example")}
+                 "docs": ("--run-docs", "docs example"),
+                 # 149 tests of interrupts, freezes and kills: about 5 minutes.
+                 "reliability": ("--run-reliability", "reliability test")}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -41,6 +41,9 @@ fi
 if [ ! -f agent/native/librmw_faultplane.so ]; then
     .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
 fi
+# Every node process imports the agent at start: its bytecode is compiled once here, so
+# that no process compiles it again (with PYTHONDONTWRITEBYTECODE set, each would).
+.venv/bin/python -m compileall -q agent coordinator >/dev/null
 
 # The reports' browser test (tests/system/test_report_run.py) renders pages in a real
 # headless Chromium: Debian's `chromium` package, installed here when apt-get can (as
