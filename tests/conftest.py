@@ -2,7 +2,7 @@
 
 ``FAULTPLANE_TEST_ON_SHIM=1`` puts every child a coordinator starts on rmw_faultplane as
 well, forwarding only (the Python agents keep their work): the transparency run,
-``FAULTPLANE_TEST_ON_SHIM=1 pytest --run-reliability tests/system``, passes as the system
+``FAULTPLANE_TEST_ON_SHIM=1 pytest --run-adversarial tests/system``, passes as the system
 tests do without it; it is .ci/run's step 7.
 """
 
@@ -47,9 +47,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                      help="also run the multi-host rig tests (root: network namespaces)")
     parser.addoption("--run-docs", action="store_true",
                      help="also run every python block of the README and docs/")
-    parser.addoption("--run-reliability", action="store_true",
-                     help="also run the fail-safe and interruption tests "
-                          "(tests/system/test_reliability.py)")
+    parser.addoption("--run-adversarial", action="store_true",
+                     help="also run the tests that try hardest to break a promise "
+                          "(tests/system/test_reliability.py, test_security.py)")
 
 
 # Suites with a .ci/run step of their own: marker -> (option, what they are).
@@ -58,11 +58,13 @@ OPT_IN_SUITES = {"multihost": ("--run-multihost", "multihost rig test"),
                  "native": ("--run-native", "native layer test"),
                  # 64 blocks, each in a fresh interpreter with its own run: 4 minutes.
                  "docs": ("--run-docs", "docs example"),
-                 # 149 tests of interrupts, freezes and kills: about 5 minutes.
-                 "reliability": ("--run-reliability", "reliability test")}
+                 # 165 tests of interrupts, freezes, kills and strangers: 2.5 minutes,
+                 # which the default run cannot spare under its 15.
+                 "adversarial": ("--run-adversarial", "adversarial test")}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # A test in several opt-in suites runs only when each of them is asked for.
     for marker, (option, what) in OPT_IN_SUITES.items():
         if config.getoption(option):
             continue

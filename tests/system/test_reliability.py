@@ -51,7 +51,7 @@ from faultplane_agent import protocol
 from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, received, wait_until
 
-pytestmark = [pytest.mark.system, pytest.mark.reliability]
+pytestmark = [pytest.mark.system, pytest.mark.adversarial]
 
 if sys.platform != "linux":  # pragma: no cover
     pytest.skip("faultplane's system tests need Linux", allow_module_level=True)

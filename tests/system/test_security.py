@@ -35,7 +35,7 @@ from tests.system.test_reliability import (
     stranger,
 )
 
-pytestmark = pytest.mark.system
+pytestmark = [pytest.mark.system, pytest.mark.adversarial]
 
 if sys.platform != "linux":  # pragma: no cover
     pytest.skip("faultplane's system tests need Linux", allow_module_level=True)
