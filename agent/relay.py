@@ -522,9 +522,7 @@ class NativeProcess:
             elif self._endpoint_count(spec):
                 raise ShimError(f"rmw_faultplane cannot apply {unsupported} yet "
                                 f"(native process {self.pid})")
-        with self._lock:
-            old_in_shim = spec.fault_id in self.in_shim
-        if current is not None and old_in_shim and not to_shim:
+        if current is not None and not to_shim:
             # A move to where the shim does not act: its old install must not go on
             # faulting beside the new placement; what it counted is kept.
             self._take_out_of_shim(current)
@@ -534,8 +532,11 @@ class NativeProcess:
         return dict(self._matches(spec), status="installed", **self.describe())
 
     def _take_out_of_shim(self, spec: FaultSpec) -> None:
-        """Remove ``spec`` from the shim, keeping its counters in ``carried``."""
+        """Remove ``spec`` from the shim, if it is there, keeping its counters in
+        ``carried``."""
         with self._lock:
+            if spec.fault_id not in self.in_shim:
+                return
             self.in_shim.discard(spec.fault_id)
         counted, _released = self._shim_remove(spec)
         with self._lock:

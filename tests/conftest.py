@@ -58,7 +58,7 @@ OPT_IN_SUITES = {"multihost": ("--run-multihost", "multihost rig test"),
                  "native": ("--run-native", "native layer test"),
                  # 64 blocks, each in a fresh interpreter with its own run: 4 minutes.
                  "docs": ("--run-docs", "docs example"),
-                 # 165 tests of interrupts, freezes, kills and strangers: 2.5 minutes,
+                 # 165 tests of interrupts, freezes, kills and strangers: about 2 minutes,
                  # which the default run cannot spare under its 15.
                  "adversarial": ("--run-adversarial", "adversarial test")}
 
