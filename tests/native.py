@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from faultplane_agent import native
-from tests.helpers import ROOT
+from tests.helpers import ROOT, wait_until
 
 C_NODES = ROOT / "native" / "nodes"
 
@@ -36,3 +37,15 @@ def require_native_layer() -> None:
         native.library_path()
     except native.NativeLayerError as exc:
         pytest.skip(str(exc))
+
+
+def wait_for_publisher(coord: Any, node: str, topic: str, count: int = 1) -> None:
+    """Until the agents hosting ``node`` report ``count`` of its publishers on ``topic``.
+
+    A node is up before its publishers, and a fault's placement is decided on the
+    publishers reported: with one of a node's two publishers reported, the graph's second
+    one has no agent and the fault goes to the subscribers."""
+    coord.wait_for([node])
+    wait_until(lambda: sum(p["topic"] == topic for a in coord.agents() if node in a.nodes
+                           for p in a.publishers) >= count, 30,
+               f"{count} publisher(s) of {node} on {topic} reported by its agent")

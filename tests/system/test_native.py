@@ -33,7 +33,7 @@ from faultplane_agent.seeded import SeededChoice
 from tests.detached import detached_processes
 from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
-from tests.native import c_node, require_native_layer
+from tests.native import c_node, require_native_layer, wait_for_publisher
 from tests.system.test_topic_faults import check_a_moved_fault_keeps_its_counts
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
@@ -110,14 +110,6 @@ def test_a_delegate_that_cannot_be_used_is_one_clear_error_at_init(
         assert code is not None and code > 0, f"exit {code}: {log}"  # an error, not a signal
         assert log.count("rmw_faultplane: ") == 1, log
         assert says in log, log
-
-
-def wait_for_publisher(coord: Coordinator, node: str, topic: str) -> None:
-    """Until the agent hosting ``node`` reports its publisher on ``topic`` (a node is up
-    before its publishers: a fault's placement is decided on the publishers reported)."""
-    coord.wait_for([node])
-    wait_until(lambda: any(p["topic"] == topic for a in coord.agents() if node in a.nodes
-                           for p in a.publishers), 30, f"{node}'s publisher on {topic}")
 
 
 def heard_past(path: Path, last: int, timeout: float = 30.0) -> list[int]:
@@ -698,8 +690,9 @@ def test_a_publisher_destroyed_with_held_messages_leaves_its_sibling_delayed(
     script, go, done = tmp_path / "churn.py", tmp_path / "go", tmp_path / "done"
     script.write_text(CHURNING_PUBLISHERS)
     faultplane.spawn([PYTHON, str(script), str(go), str(done)], native=True)
-    wait_for_publisher(faultplane, "/churn", "/churn")
+    wait_for_publisher(faultplane, "/churn", "/churn", count=2)
     with delay_messages("/churn", 3000) as fault:
+        assert fault.placement == "publisher", fault.placement
         go.write_text("go")
         wait_until(done.exists, 30, "the churning node's publishes")
         deadline = time.monotonic() + 10

@@ -15,9 +15,9 @@ from faultplane.capture import PUBLISHED_PREFIX
 from faultplane_agent.seeded import SeededChoice
 from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import PYTHON, node_script, received, wait_until
-from tests.native import c_node, require_native_layer
+from tests.native import c_node, require_native_layer, wait_for_publisher
 from tests.system.test_capture import of_kind, read_mcap
-from tests.system.test_native import shim_on_fake_relay, wait_for_publisher
+from tests.system.test_native import shim_on_fake_relay
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
 

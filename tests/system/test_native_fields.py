@@ -11,7 +11,7 @@ import pytest
 
 from faultplane import NAN, Coordinator, FaultInstallError, corrupt_topic, noise
 from tests.helpers import PYTHON, node_script, wait_until
-from tests.native import c_node, require_native_layer
+from tests.native import c_node, require_native_layer, wait_for_publisher
 from tests.scans import c_ranges, check_noise, edited_ranges, python_ranges, scans
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
@@ -23,12 +23,6 @@ SCAN_NODES = node_script("scan_nodes.py")
 def build_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     require_native_layer()
     return tmp_path_factory.mktemp("c_nodes")
-
-
-def wait_for_publisher(coord: Coordinator, node: str, topic: str) -> None:
-    coord.wait_for([node])
-    wait_until(lambda: any(p["topic"] == topic for a in coord.agents() if node in a.nodes
-                           for p in a.publishers), 30, f"{node}'s publisher on {topic}")
 
 
 def c_scan_graph(coord: Coordinator, build_dir: Path, tmp_path: Path) -> tuple[Path, Path]:

@@ -29,12 +29,11 @@ from faultplane import (
 from faultplane_agent.seeded import BurstChoice, SeededChoice
 from tests.fake_relay import FakeRelay
 from tests.helpers import PYTHON, node_script, received, reordered, wait_until
-from tests.native import c_node
+from tests.native import c_node, wait_for_publisher
 from tests.system.test_native import (
     build_dir,
     heard_past,
     shim_on_fake_relay,
-    wait_for_publisher,
 )
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
