@@ -288,7 +288,14 @@ class ControlPlane:
             self.events.emit(AgentLost(agent=agent_id, pid=info.pid, nodes=info.nodes,
                                        topics=sorted(info.topics())))
 
-    def _fetch_state(self, agent_id: str) -> None:
+    def refresh_states(self, agent_ids: Iterable[str], timeout: float) -> None:
+        """Ask each of ``agent_ids`` for its state now, and take the answers (each query
+        waits at most ``timeout`` s): what they announce, without waiting for their next
+        publication."""
+        for agent_id in sorted(agent_ids):
+            self._fetch_state(agent_id, timeout)
+
+    def _fetch_state(self, agent_id: str, timeout: float = 5.0) -> None:
         import zenoh
 
         session = self._session
@@ -296,7 +303,7 @@ class ControlPlane:
             return
         sent = time.time()
         replies = session.get(protocol.agent_state_key(self.session_id, agent_id),
-                              zenoh.handlers.FifoChannel(4), timeout=5.0)
+                              zenoh.handlers.FifoChannel(4), timeout=max(0.01, timeout))
         for reply in replies:
             if reply.ok is not None:
                 self._accept_state(agent_id, reply.ok.payload.to_bytes(), joined=True,

@@ -33,13 +33,20 @@ from .faults.placement import (
     action_placement_for,
     covered_by_count,
     covering_agents,
+    hosting_agents,
     placement_for,
     service_placement_for,
+    uncovered_nodes,
 )
 
 log = logging.getLogger("faultplane.fault_set")
 
 EventSink = Callable[[Event], None]
+
+# An install waits this long at most for a just-created publisher of a node with an agent
+# to be announced (see ``FaultSet._placement_once_announced``), asking every poll.
+ANNOUNCE_WAIT_S = 0.5
+ANNOUNCE_POLL_S = 0.05
 
 
 class FaultControl(Protocol):
@@ -55,6 +62,10 @@ class FaultControl(Protocol):
     def agents(self) -> list[AgentInfo]: ...
 
     def lost_agents(self) -> dict[str, AgentInfo]: ...
+
+    def refresh_states(self, agent_ids: Iterable[str], timeout: float) -> None: ...
+
+    def wait(self, predicate: Callable[[], bool], timeout: float) -> bool: ...
 
     def set_paused(self, agent_id: str, paused: bool) -> None: ...
 
@@ -173,7 +184,12 @@ class FaultSet:
                 return current
             # A server whose agent cannot apply a kind open here (a native process, a
             # Python mutator) is not covered: the faults sit at the clients.
-            return placement_for_servers(topic, servers, able(self._covering(connected)))
+            placement = placement_for_servers(topic, servers, able(self._covering(connected)))
+            if placement != only[0] and current is None:
+                return self._placement_once_announced(
+                    topic, {s["node"] for s in servers}, only[0], able,
+                    lambda agents: placement_for_servers(topic, servers, agents))
+            return placement
         count = self._graph.publisher_count(topic)
         if current is not None and count == 0:
             return current
@@ -190,7 +206,42 @@ class FaultSet:
             return current
         # A publisher whose agent cannot apply a kind open here (a native process, a
         # Python mutator) is not covered: the faults sit at the subscriptions.
-        return placement_for(topic, publishers, able(self._covering(connected)))
+        placement = placement_for(topic, publishers, able(self._covering(connected)))
+        if placement != only[0] and current is None:
+            return self._placement_once_announced(
+                topic, uncovered_nodes(topic, publishers, able(self._covering(connected))),
+                only[0], able, lambda agents: placement_for(topic, publishers, agents))
+        return placement
+
+    def _placement_once_announced(self, name: str, nodes: set[str], wanted: str,
+                                  able: Callable[[Iterable[AgentInfo]], list[AgentInfo]],
+                                  decide: Callable[[list[AgentInfo]], str]) -> str:
+        """An install's placement when an endpoint the graph lists (a publisher, a
+        server) is not covered: if each of the ``nodes`` in question is hosted by an
+        agent able to apply the faults, their endpoint was created a moment ago and its
+        announcement is on its way (the graph can list it first). Wait for it, at most
+        ``ANNOUNCE_WAIT_S``, asking those agents for their state, so that the placement
+        does not depend on that race: ``wanted`` once ``decide`` (on the agents then)
+        says so, else (a node without an agent, or past the wait) the other placement."""
+        deadline = time.monotonic() + ANNOUNCE_WAIT_S
+
+        def covering() -> list[AgentInfo]:
+            return able(self._covering(self._control.agents()))
+
+        placement = decide(covering())
+        while placement != wanted and (remaining := deadline - time.monotonic()) > 0:
+            hosts = hosting_agents(nodes, covering())
+            if hosts is None:
+                return placement
+            self._control.refresh_states({a.agent_id for a in hosts}, remaining)
+            self._control.wait(lambda: decide(covering()) == wanted,
+                               min(ANNOUNCE_POLL_S, max(0.0, deadline - time.monotonic())))
+            placement = decide(covering())
+        if placement != wanted:
+            log.info("faultplane: %s: an endpoint of a node with an agent is still not "
+                     "announced after %.1f s: the faults sit at the %s placement", name,
+                     ANNOUNCE_WAIT_S, placement)
+        return placement
 
     def _covering(self, connected: list[AgentInfo]) -> list[AgentInfo]:
         """``connected`` and the agents lost within the grace period (``covering_agents``)."""

@@ -7,7 +7,7 @@ is not a thread here: the test calls ``check_placement`` itself.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,6 +55,9 @@ class FakeControl:
         default_factory=dict)
     sent: list[Sent] = field(default_factory=list)
     paused: set[str] = field(default_factory=set)
+    # Called with the agent ids of each refresh_states (it may change ``connected``).
+    on_refresh: Callable[[set[str]], None] = lambda ids: None
+    refreshed: list[set[str]] = field(default_factory=list)
 
     def command(self, kind: str, body: dict[str, Any], expected: set[str], timeout: float, *,
                 also_to: set[str] | None = None) -> CommandResult:
@@ -78,6 +81,16 @@ class FakeControl:
 
     def lost_agents(self) -> dict[str, AgentInfo]:
         return dict(self.lost)
+
+    def refresh_states(self, agent_ids: Iterable[str], timeout: float) -> None:
+        self.refreshed.append(set(agent_ids))
+        self.on_refresh(set(agent_ids))
+
+    def wait(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        if predicate():
+            return True
+        time.sleep(timeout)  # no agent changes here but those on_refresh makes
+        return predicate()
 
     def set_paused(self, agent_id: str, paused: bool) -> None:
         self.paused = (self.paused | {agent_id}) if paused else (self.paused - {agent_id})
@@ -106,6 +119,7 @@ def silent_install(kind: str, body: dict[str, Any]) -> dict[str, Any] | None:
 class FakeGraph:
     by_topic: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
     endpoint_reads: list[str] = field(default_factory=list)  # publishers() calls, by topic
+    servers: dict[str, list[dict[str, Any]]] = field(default_factory=dict)  # by service
 
     def publishers(self, topic: str) -> list[dict[str, Any]]:
         self.endpoint_reads.append(topic)
@@ -113,6 +127,9 @@ class FakeGraph:
 
     def publisher_count(self, topic: str) -> int:
         return len(self.by_topic.get(topic, []))
+
+    def service_servers(self, service: str) -> list[dict[str, Any]]:
+        return list(self.servers.get(service, []))
 
 
 class FakeWatch:
@@ -189,6 +206,68 @@ def test_a_publisher_whose_agent_cannot_apply_an_open_kind_is_not_covered(rig: R
     rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/lidar")]
     assert rig.faults.placement(TOPIC, kinds={"drop"}) == "publisher"
     assert rig.faults.placement(TOPIC, kinds={"drop", "corrupt"}) == "subscriber"
+
+
+def test_an_install_waits_for_the_announcement_of_a_hosted_nodes_new_publisher(
+        rig: Rig) -> None:
+    # The graph lists /talker's second publisher before its agent announces it: the
+    # install asks that agent for its state rather than placing at the subscribers.
+    rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/talker")]
+
+    def announce(ids: set[str]) -> None:
+        if len(rig.control.refreshed) == 2:  # on the second ask
+            rig.control.connected[0] = agent("1-a", "/talker", "/talker")
+
+    rig.control.on_refresh = announce
+    rig.faults.install(spec())
+    assert rig.faults.active()[0].placement == "publisher"
+    assert rig.control.refreshed == [{"1-a"}, {"1-a"}]
+
+
+def test_an_install_does_not_wait_for_a_publisher_of_a_node_without_an_agent(
+        rig: Rig) -> None:
+    rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/bare")]
+    rig.faults.install(spec())
+    assert rig.faults.active()[0].placement == "subscriber"
+    assert rig.control.refreshed == []
+
+
+def test_an_install_waits_for_an_announcement_a_bounded_time(
+        rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A node of the agent's with a publisher it never announces (another process of the
+    # same name): the install places at the subscribers once the wait is over.
+    monkeypatch.setattr("faultplane.fault_set.ANNOUNCE_WAIT_S", 0.2)
+    rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/talker")]
+    started = time.monotonic()
+    rig.faults.install(spec())
+    assert rig.faults.active()[0].placement == "subscriber"
+    assert 0.2 <= time.monotonic() - started < 2.0
+    assert rig.control.refreshed and all(r == {"1-a"} for r in rig.control.refreshed)
+
+
+def test_a_service_fault_waits_for_the_announcement_of_a_hosted_nodes_new_server(
+        rig: Rig) -> None:
+    rig.control.connected.append(agent("3-c", "/server"))
+    rig.graph.servers["/add"] = [{"node": "/server"}]
+
+    def announce(ids: set[str]) -> None:
+        rig.control.connected[-1].services = [{"service": "/add", "role": "server",
+                                               "node": "/server"}]
+
+    rig.control.on_refresh = announce
+    assert rig.faults.placement("/add", "service", kinds={"drop_requests"}) == "server"
+    assert rig.control.refreshed == [{"3-c"}]
+    rig.graph.servers["/other"] = [{"node": "/elsewhere"}]  # no agent hosts it: no wait
+    assert rig.faults.placement("/other", "service", kinds={"drop_requests"}) == "client"
+    assert rig.control.refreshed == [{"3-c"}]
+
+
+def test_a_placement_move_does_not_wait_for_announcements(rig: Rig) -> None:
+    rig.faults.install(spec())
+    rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/talker")]
+    rig.faults.check_placement()
+    assert rig.faults.active()[0].placement == "subscriber"
+    assert rig.control.refreshed == []
 
 
 def test_placement_without_graph_publishers_is_publisher() -> None:

@@ -53,10 +53,27 @@ def placement_for(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
     ``graph_publishers``: the ROS graph's publishers of the topic (``node`` each);
     ``agents``: those whose publishers count as covered (see :func:`covering_agents`).
     """
+    return "subscriber" if uncovered_nodes(topic, graph_publishers, agents) else "publisher"
+
+
+def uncovered_nodes(topic: str, graph_publishers: Iterable[Mapping[str, Any]],
+                    agents: Iterable[AgentInfo]) -> set[str]:
+    """The nodes with more publishers of ``topic`` in the graph than ``agents`` announce."""
     graph = Counter(p["node"] for p in graph_publishers)
     announced = announced_publishers(topic, agents)
-    uncovered = [node for node, count in graph.items() if announced[node] < count]
-    return "subscriber" if uncovered else "publisher"
+    return {node for node, count in graph.items() if announced[node] < count}
+
+
+def hosting_agents(nodes: Iterable[str], agents: Iterable[AgentInfo]) -> list[AgentInfo] | None:
+    """The ``agents`` hosting ``nodes`` (each node in some agent's ``nodes``), or None if
+    some node has none: a publisher of a hosted node that the agents do not announce yet
+    was created a moment ago (an agent announces its publishers after its nodes)."""
+    wanted, hosts = set(nodes), []
+    for agent in agents:
+        if wanted.intersection(agent.nodes):
+            hosts.append(agent)
+    hosted = {node for agent in hosts for node in agent.nodes}
+    return hosts if wanted and wanted <= hosted else None
 
 
 def covered_by_count(topic: str, graph_count: int, seen: Mapping[str, int],

@@ -26,6 +26,7 @@ from faultplane import (
 )
 from faultplane_agent import protocol
 from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.native import require_native_layer
 
 pytestmark = pytest.mark.system
 
@@ -532,3 +533,44 @@ def test_a_publisher_without_agent_that_appears_between_blocks_is_faulted_at_the
         assert second.placement == "subscriber"
         wait_until(lambda: second.read_counters().dropped >= 20, 30,
                    "20 drops at the subscriber")
+
+
+GROWING_PUBLISHERS = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import rclpy
+    from std_msgs.msg import String
+    directory, count = Path(sys.argv[1]), int(sys.argv[2])
+    rclpy.init()
+    node = rclpy.create_node("grower")
+    kept = []
+    for i in range(count):
+        while not (directory / f"go{i}").exists():
+            time.sleep(0.005)
+        kept.append(node.create_publisher(String, f"/grow{i}", 10))
+    while True:
+        time.sleep(1)
+""")
+
+
+@pytest.mark.parametrize("native", [False, pytest.param(True, marks=pytest.mark.native)],
+                         ids=["python", "native"])
+def test_a_fault_entered_as_the_graph_lists_a_new_publisher_sits_at_the_publisher(
+        faultplane: Coordinator, tmp_path: Path, native: bool) -> None:
+    # The attacker's timing: the block is entered the moment the coordinator's graph
+    # lists a node's new publisher, before its agent may have announced it. The install
+    # waits for that announcement (FaultSet._placement_once_announced) rather than
+    # placing the fault at the subscribers (here: none, so nothing would be faulted).
+    if native:
+        require_native_layer()
+    count = 6
+    script = tmp_path / "grower.py"
+    script.write_text(GROWING_PUBLISHERS)
+    faultplane.spawn([PYTHON, str(script), str(tmp_path), str(count)], native=native)
+    faultplane.wait_for(["/grower"])
+    for i in range(count):
+        (tmp_path / f"go{i}").touch()
+        wait_until(lambda i=i: faultplane.graph.publisher_count(f"/grow{i}") >= 1, 30,
+                   f"the graph to list /grower's publisher on /grow{i}")
+        with drop_messages(f"/grow{i}", 1.0) as fault:
+            assert fault.placement == "publisher", (i, fault.placement)
