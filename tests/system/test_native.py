@@ -34,7 +34,10 @@ from tests.detached import detached_processes
 from tests.fake_relay import FakeRelay, shim_on
 from tests.helpers import FAULTPLANE, PYTHON, node_script, received, shell_env, wait_until
 from tests.native import c_node, require_native_layer, wait_for_publisher
-from tests.system.test_topic_faults import check_a_moved_fault_keeps_its_counts
+from tests.system.test_topic_faults import (
+    check_a_fault_entered_as_the_graph_lists_a_new_publisher,
+    check_a_moved_fault_keeps_its_counts,
+)
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
 
@@ -708,6 +711,14 @@ def test_a_moved_fault_keeps_what_the_shim_counted_before_the_move(
     # generation goes on from the old one's counters (fp_install_fault).
     require_native_layer()
     check_a_moved_fault_keeps_its_counts(faultplane, tmp_path, native=True)
+
+
+def test_a_fault_entered_as_the_graph_lists_a_new_native_publisher_sits_at_it(
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    # test_topic_faults.py's, the node on the shim: its relay announces each publisher.
+    require_native_layer()
+    check_a_fault_entered_as_the_graph_lists_a_new_publisher(faultplane, tmp_path,
+                                                              native=True)
 
 
 def test_a_native_process_takes_its_commands_on_the_local_socket_through_the_relay(

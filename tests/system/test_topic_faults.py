@@ -26,7 +26,6 @@ from faultplane import (
 )
 from faultplane_agent import protocol
 from tests.helpers import PYTHON, node_script, received, wait_until
-from tests.native import require_native_layer
 
 pytestmark = pytest.mark.system
 
@@ -553,16 +552,19 @@ GROWING_PUBLISHERS = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("native", [False, pytest.param(True, marks=pytest.mark.native)],
-                         ids=["python", "native"])
 def test_a_fault_entered_as_the_graph_lists_a_new_publisher_sits_at_the_publisher(
-        faultplane: Coordinator, tmp_path: Path, native: bool) -> None:
-    # The attacker's timing: the block is entered the moment the coordinator's graph
-    # lists a node's new publisher, before its agent may have announced it. The install
-    # waits for that announcement (FaultSet._placement_once_announced) rather than
-    # placing the fault at the subscribers (here: none, so nothing would be faulted).
-    if native:
-        require_native_layer()
+        faultplane: Coordinator, tmp_path: Path) -> None:
+    check_a_fault_entered_as_the_graph_lists_a_new_publisher(faultplane, tmp_path,
+                                                              native=False)
+
+
+def check_a_fault_entered_as_the_graph_lists_a_new_publisher(
+        faultplane: Coordinator, tmp_path: Path, *, native: bool) -> None:
+    """The attacker's timing: each block is entered the moment the coordinator's graph
+    lists a node's new publisher, before its agent (``native``: the relay) may have
+    announced it. The install waits for that announcement
+    (``FaultSet._placement_once_announced``) rather than placing the fault at the
+    subscribers (here: none, so nothing would be faulted)."""
     count = 6
     script = tmp_path / "grower.py"
     script.write_text(GROWING_PUBLISHERS)
