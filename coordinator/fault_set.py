@@ -206,11 +206,12 @@ class FaultSet:
             return current
         # A publisher whose agent cannot apply a kind open here (a native process, a
         # Python mutator) is not covered: the faults sit at the subscriptions.
-        placement = placement_for(topic, publishers, able(self._covering(connected)))
+        covering = able(self._covering(connected))
+        placement = placement_for(topic, publishers, covering)
         if placement != only[0] and current is None:
             return self._placement_once_announced(
-                topic, uncovered_nodes(topic, publishers, able(self._covering(connected))),
-                only[0], able, lambda agents: placement_for(topic, publishers, agents))
+                topic, uncovered_nodes(topic, publishers, covering), only[0], able,
+                lambda agents: placement_for(topic, publishers, agents))
         return placement
 
     def _placement_once_announced(self, name: str, nodes: set[str], wanted: str,

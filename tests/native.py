@@ -43,8 +43,9 @@ def wait_for_publisher(coord: Any, node: str, topic: str, count: int = 1) -> Non
     """Until the agents hosting ``node`` report ``count`` of its publishers on ``topic``.
 
     A node is up before its publishers, and a fault's placement is decided on the
-    publishers reported: with one of a node's two publishers reported, the graph's second
-    one has no agent and the fault goes to the subscribers."""
+    publishers reported: an install waits for a hosted node's unannounced publisher at
+    most 0.5 s (``FaultSet``), so a test that needs the publisher placement from the
+    first message waits for the announcement here, without that bound."""
     coord.wait_for([node])
     wait_until(lambda: sum(p["topic"] == topic for a in coord.agents() if node in a.nodes
                            for p in a.publishers) >= count, 30,

@@ -68,10 +68,8 @@ def hosting_agents(nodes: Iterable[str], agents: Iterable[AgentInfo]) -> list[Ag
     """The ``agents`` hosting ``nodes`` (each node in some agent's ``nodes``), or None if
     some node has none: a publisher of a hosted node that the agents do not announce yet
     was created a moment ago (an agent announces its publishers after its nodes)."""
-    wanted, hosts = set(nodes), []
-    for agent in agents:
-        if wanted.intersection(agent.nodes):
-            hosts.append(agent)
+    wanted = set(nodes)
+    hosts = [agent for agent in agents if wanted.intersection(agent.nodes)]
     hosted = {node for agent in hosts for node in agent.nodes}
     return hosts if wanted and wanted <= hosted else None
 
