@@ -59,7 +59,7 @@ OPT_IN_SUITES = {"multihost": ("--run-multihost", "multihost rig test"),
                  # 64 blocks, each in a fresh interpreter with its own run: 4 minutes.
                  "docs": ("--run-docs", "docs example"),
                  # 165 tests of interrupts, freezes, kills and strangers: about 2 minutes,
-                 # which the default run cannot spare under its 15.
+                 # one at a time (their bounds are timed; the default run has two workers).
                  "adversarial": ("--run-adversarial", "adversarial test")}
 
 

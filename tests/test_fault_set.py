@@ -262,6 +262,23 @@ def test_a_service_fault_waits_for_the_announcement_of_a_hosted_nodes_new_server
     assert rig.control.refreshed == [{"3-c"}]
 
 
+def test_an_interrupt_in_the_announcement_wait_installs_nothing(rig: Rig) -> None:
+    # Ctrl-C while the install waits for an announcement: nothing registered, nothing
+    # sent, and the caller's roll-back leaves no fault anywhere.
+    rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/talker")]
+
+    def interrupt(ids: set[str]) -> None:
+        raise KeyboardInterrupt
+
+    rig.control.on_refresh = interrupt
+    fault = spec()
+    with pytest.raises(KeyboardInterrupt):
+        rig.faults.install(fault)
+    assert rig.faults.active() == [] and rig.control.of_kind(protocol.CMD_INSTALL) == []
+    rig.faults.roll_back(fault)
+    assert rig.faults.active() == []
+
+
 def test_a_placement_move_does_not_wait_for_announcements(rig: Rig) -> None:
     rig.faults.install(spec())
     rig.graph.by_topic[TOPIC] = [publisher("/talker"), publisher("/talker")]

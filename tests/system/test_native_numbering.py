@@ -17,7 +17,7 @@ from faultplane import Coordinator, drop_messages
 from faultplane_agent import native
 from faultplane_agent.seeded import SeededChoice
 from tests.helpers import ROOT, multithreaded_talker_graph, received, wait_until
-from tests.native import require_native_layer
+from tests.native import require_native_layer, wait_for_publisher
 
 pytestmark = [pytest.mark.system, pytest.mark.native]
 
@@ -55,12 +55,9 @@ def test_an_rclpy_node_on_the_shim_publishing_from_five_threads_is_dropped_by_th
     # seed drops exactly the numbers SeededChoice names, as for a C publisher.
     require_native_layer()
     out, go, stop, done = multithreaded_talker_graph(faultplane, tmp_path, 100, native=True)
-    # Its relay announces the publisher a moment after the graph lists it: entered before
-    # that, the fault would sit at the listener first (a placement move).
-    wait_until(lambda: any("/mt_talker" in a.nodes and any(p["topic"] == "/mt"
-                                                          for p in a.publishers)
-                           for a in faultplane.agents()), 30,
-               "the native talker's publisher announced by its relay")
+    # Its relay announces the publisher a moment after the graph lists it (an install
+    # waits for that at most 0.5 s): announced first, the fault sits at it from the start.
+    wait_for_publisher(faultplane, "/mt_talker", "/mt")
     with drop_messages("/mt", 0.3, seed=11) as drop:
         assert drop.placement == "publisher"
         go.touch()
