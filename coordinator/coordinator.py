@@ -319,8 +319,11 @@ class Coordinator:
         self._shm_at_start = shm.snapshot()
         _private_directory(self.run_dir / "logs")
         # The children hold the domain lock too: what outlives us keeps the domain taken.
-        self._launcher = Launcher(self.run_dir / "logs", hold_fds=self._domain.descriptors(),
-                                  events=self.events)
+        # A SIGKILLed test process leaves no run directory (with its secret) behind
+        # either: its guardian removes it, as our stop would, unless it is kept.
+        self._launcher = Launcher(
+            self.run_dir / "logs", hold_fds=self._domain.descriptors(), events=self.events,
+            remove_after_crash=None if self._keep_run_dir else self.run_dir)
         self._open_control_plane()
         self._write_session_file()
         # The test process is a node process of this graph too: its rclpy contexts must

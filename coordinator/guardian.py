@@ -6,7 +6,9 @@ starts this guardian with its first child: a small process, in a session of its 
 reads the launcher's pipe. A clean stop writes ``release`` and the guardian exits. An
 end of file without it means the coordinator is gone: the guardian then ends the
 coordinator's processes as the launcher's teardown would (SIGINT, SIGTERM, SIGKILL with
-the same graces), removes the Fast DDS files their deaths left, and exits.
+the same graces), removes the Fast DDS files their deaths left and, as the stop would,
+the run directory (with its secret) when the coordinator was not keeping it
+(``--remove``), and exits.
 
 It also resumes what ``pause_node`` stopped: each pause is announced before its SIGSTOP
 (``pause <pid> <start>``) and withdrawn after its SIGCONT (``resume <pid>``). When the
@@ -32,6 +34,7 @@ import argparse
 import contextlib
 import importlib.util
 import os
+import shutil
 import signal
 import sys
 import time
@@ -144,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="faultplane-guardian")
     parser.add_argument("--mark", required=True, help="NAME=VALUE every child carries")
     parser.add_argument("--graces", required=True, help="SIGINT,SIGTERM,SIGKILL seconds")
+    parser.add_argument("--remove", help="the run directory to remove once they are gone")
     args = parser.parse_args(argv)
     mark = args.mark.encode()
     graces = [float(g) for g in args.graces.split(",")]
@@ -175,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"faultplane guardian: the coordinator is gone; ended {count} process(es)",
           file=sys.stderr, flush=True)
     _remove_zombie_shm(at_start)
+    if args.remove:
+        # Last: this guardian's own log is in it (an open file outlives its name).
+        shutil.rmtree(args.remove, ignore_errors=True)
     return 0
 
 

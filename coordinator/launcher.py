@@ -158,16 +158,19 @@ class Guardian:
     test process died) makes it end the children (see ``guardian.py``).
     """
 
-    def __init__(self, log_dir: Path, mark: str, hold_fds: Sequence[int]) -> None:
+    def __init__(self, log_dir: Path, mark: str, hold_fds: Sequence[int],
+                 remove_after_crash: Path | None = None) -> None:
         script = Path(guardian.__file__)
         graces = ",".join(str(g) for g in (SIGINT_GRACE_S, SIGTERM_GRACE_S, SIGKILL_GRACE_S))
+        remove = ["--remove", str(remove_after_crash)] if remove_after_crash else []
         # Without a mark of its own: if this process is an outer run's child, the outer
         # guardian ends this process but leaves this guardian to end our children.
         env = {k: v for k, v in os.environ.items() if k != ENV_LAUNCH}
         with _open_private_log(log_dir / "faultplane-guardian.log") as sink:
             # -S -E: no site (no agent, no ROS wheel re-exec), no PYTHON* variables.
             self._proc = subprocess.Popen(
-                [sys.executable, "-S", "-E", str(script), "--mark", mark, "--graces", graces],
+                [sys.executable, "-S", "-E", str(script), "--mark", mark, "--graces", graces,
+                 *remove],
                 stdin=subprocess.PIPE, stdout=sink, stderr=subprocess.STDOUT, env=env,
                 pass_fds=tuple(hold_fds), start_new_session=True)
         self._lock = threading.Lock()
@@ -227,8 +230,11 @@ class Launcher:
     """
 
     def __init__(self, log_dir: Path, *, hold_fds: Sequence[int] = (),
-                 events: EventBus | None = None) -> None:
+                 events: EventBus | None = None,
+                 remove_after_crash: Path | None = None) -> None:
         self.log_dir = log_dir
+        # Removed by the guardian once this process died and its children are gone.
+        self._remove_after_crash = remove_after_crash
         self.events = events if events is not None else EventBus()  # every (re)start, exit
         self._children: list[ChildProcess] = []
         self._lock = threading.Lock()
@@ -286,7 +292,8 @@ class Launcher:
         if self._guardian is None and not self._guardian_failed:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             try:
-                self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds)
+                self._guardian = Guardian(self.log_dir, self.mark, self._hold_fds,
+                                          self._remove_after_crash)
             except OSError:
                 self._guardian_failed = True
                 log.warning("faultplane: no guardian (children, and paused processes, "

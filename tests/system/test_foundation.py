@@ -439,7 +439,7 @@ KILLED_COORDINATOR = textwrap.dedent("""
     os.kill(phoenix.pid, 9)  # its second run: respawned children are guarded too
     assert phoenix.wait_for_run(2, 30)
     coord.wait_for(["/k_phoenix"], timeout=60)
-    out.write_text(json.dumps({"domain": coord.domain_id,
+    out.write_text(json.dumps({"domain": coord.domain_id, "run_dir": str(coord.run_dir),
                                "pids": [polite.pid, stubborn.pid, phoenix.pid]}))
     threading.Event().wait()
 """)
@@ -474,6 +474,8 @@ def test_children_die_with_a_sigkilled_test_process_and_hold_the_domain_until_th
         wait_until(released, 30, f"domain {domain} to be released")
         assert not freed_early, f"domain {domain} free while {freed_early[0]} still ran"
         assert all(_gone(pid) for pid in pids), "orphans of the SIGKILLed test process"
+        # The guardian holds the domain until it exits, after removing the run directory.
+        assert not Path(run["run_dir"]).exists(), "the run directory (with its secret) stayed"
     finally:
         _kill_leftovers(proc, out)
 
