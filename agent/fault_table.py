@@ -341,8 +341,8 @@ class FaultTable:
             role = spec.placement.removeprefix("action_")
             return {f"{spec.placement}s": sum(
                 1 for e in self._registry.actions(spec.topic, role) if fault.applies_to(e.node))}
-        pubs = [e for e in self._registry.publishers(spec.topic) if fault.applies_to(e.node)]
-        subs = [e for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node)]
         if spec.placement == "publisher":
-            return {"publishers": len(pubs), "subscriptions": 0}
-        return {"publishers": 0, "subscriptions": len(subs)}
+            return {"publishers": sum(1 for e in self._registry.publishers(spec.topic)
+                                      if fault.applies_to(e.node)), "subscriptions": 0}
+        return {"publishers": 0, "subscriptions": sum(
+            1 for e in self._registry.subscriptions(spec.topic) if fault.applies_to(e.node))}

@@ -23,7 +23,6 @@ import socket
 import stat
 import struct
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -190,11 +189,12 @@ class LocalCommandClient:
                 if ack is None:
                     continue
                 try:
-                    sock.sendall(protocol.encode_local_frame(ack))
+                    sock.sendall(ack)
                 except OSError:
                     return
 
-    def _run_command(self, message: dict[str, Any]) -> dict[str, Any] | None:
+    def _run_command(self, message: dict[str, Any]) -> bytes | None:
+        """The ack frame of one command (None: not answered)."""
         msg_id, kind, body = message.get("id"), message.get("kind"), message.get("body")
         ts, to = message.get("ts"), message.get("to")
         if not (isinstance(msg_id, str) and isinstance(kind, str) and isinstance(body, dict)
@@ -202,11 +202,11 @@ class LocalCommandClient:
             log.warning("agent %s: malformed local command", self.agent_id)
             return None
         env = protocol.Envelope(sid=self.session_id, id=msg_id, ts=float(ts), kind=kind,
-                                body=body, to=tuple(str(a) for a in to))
+                                body=body, to=tuple(map(str, to)))
         answer = self._handle(env)
         if answer is None:
             return None
-        return {"re": msg_id, "ts": time.time(), "body": answer}
+        return protocol.encode_local_ack(msg_id, answer)
 
     def _shut(self) -> None:
         with self._lock:

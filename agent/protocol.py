@@ -26,6 +26,7 @@ import hashlib
 import hmac
 import os
 import secrets
+import struct
 import threading
 import time
 from collections import OrderedDict
@@ -229,7 +230,7 @@ def mac(secret: bytes, data: bytes) -> str:
     return _mac_digest(secret, data).hex()
 
 
-def _loads(payload: bytes) -> Any:
+def _loads(payload: bytes | memoryview) -> Any:
     return orjson.loads(payload)
 
 
@@ -395,10 +396,53 @@ def verify_frame(secret: bytes, session_id: str, payload: bytes) -> tuple[dict[s
 LOCAL_FRAME_MAX = 64 * 1024 * 1024  # a command carrying a mutator can be large
 
 
+_LOCAL_LENGTH = struct.Struct(">I")
+# An ack's payload begins with its ``re`` (encode_local_ack), so the coordinator's socket
+# thread can route it to the waiting command without decoding it (the waiter decodes).
+_ACK_PREFIX = b'{"re":"'
+
+
 def encode_local_frame(message: dict[str, Any]) -> bytes:
     """One frame of the local command socket."""
     data = orjson.dumps(message)
-    return len(data).to_bytes(4, "big") + data
+    return _LOCAL_LENGTH.pack(len(data)) + data
+
+
+def encode_local_ack(re: str, body: dict[str, Any]) -> bytes:
+    """The frame of an ack answering command ``re``: its payload begins with ``re``
+    (:func:`local_ack_reference` reads it back without decoding the rest)."""
+    return encode_local_frame({"re": re, "ts": time.time(), "body": body})
+
+
+def local_ack_reference(payload: memoryview | bytes) -> str | None:
+    """The ``re`` an ack payload begins with, read without decoding it; None if it does
+    not begin so (then decode it, :func:`decode_local_frame`). Only a routing hint: the
+    decoded ack is checked again."""
+    if bytes(payload[:7]) != _ACK_PREFIX:
+        return None
+    end = bytes(payload[7:71]).find(b'"')
+    if end <= 0:
+        return None
+    try:
+        return bytes(payload[7:7 + end]).decode("ascii")
+    except UnicodeDecodeError:
+        return None
+
+
+def decode_local_frame(payload: memoryview | bytes) -> dict[str, Any]:
+    """One local frame's message; ProtocolError if it is not a JSON object."""
+    try:
+        message = _loads(payload)
+    except ValueError as exc:
+        raise ProtocolError(f"malformed local frame: {exc}") from None
+    if not isinstance(message, dict):
+        raise ProtocolError("malformed local frame: not an object")
+    return message
+
+
+def _check_local_size(size: int) -> None:
+    if size > LOCAL_FRAME_MAX:
+        raise ProtocolError(f"local frame of {size} bytes (at most {LOCAL_FRAME_MAX})")
 
 
 class LocalFrameReader:
@@ -411,24 +455,27 @@ class LocalFrameReader:
     def feed(self, data: bytes) -> list[dict[str, Any]]:
         """The messages completed by ``data``; ProtocolError for a frame that is not one
         (too large, not a JSON object): the stream cannot be trusted after it."""
+        return [decode_local_frame(raw) for raw in self.frames(data)]
+
+    def frames(self, data: bytes) -> list[memoryview | bytes]:
+        """The frames' payloads (not decoded) completed by ``data``; ProtocolError for a
+        frame too large. :func:`decode_local_frame` decodes one."""
+        if not self._buffer and len(data) >= 4:
+            # The usual case, one whole frame per read: no copy into the buffer.
+            size = _LOCAL_LENGTH.unpack_from(data)[0]
+            if size == len(data) - 4:
+                _check_local_size(size)
+                return [memoryview(data)[4:]]
         self._buffer += data
-        messages = []
+        frames: list[memoryview | bytes] = []
         while len(self._buffer) >= 4:
-            size = int.from_bytes(self._buffer[:4], "big")
-            if size > LOCAL_FRAME_MAX:
-                raise ProtocolError(f"local frame of {size} bytes (at most {LOCAL_FRAME_MAX})")
+            size = _LOCAL_LENGTH.unpack_from(self._buffer)[0]
+            _check_local_size(size)
             if len(self._buffer) < 4 + size:
                 break
-            raw = bytes(self._buffer[4:4 + size])
+            frames.append(bytes(self._buffer[4:4 + size]))
             del self._buffer[:4 + size]
-            try:
-                message = _loads(raw)
-            except ValueError as exc:
-                raise ProtocolError(f"malformed local frame: {exc}") from None
-            if not isinstance(message, dict):
-                raise ProtocolError("malformed local frame: not an object")
-            messages.append(message)
-        return messages
+        return frames
 
     @property
     def partial(self) -> bool:

@@ -84,7 +84,8 @@ class LocalBatch:
         self._cond = owner.cond
         # Sent, neither answered nor broken yet: agent id -> the connection it went on.
         self.awaiting: dict[str, LocalConnection] = {}
-        self._acks: list[tuple[str, dict[str, Any]]] = []
+        # Answered: the connection and its ack's payload, decoded by the waiter (take).
+        self._acks: list[tuple[LocalConnection, memoryview | bytes]] = []
         self._broken: set[str] = set()
         self._ids: set[str] = set()
 
@@ -96,9 +97,10 @@ class LocalBatch:
             self._ids.add(str(message["id"]))
             self._owner.batches[str(message["id"])] = self
             self.awaiting.update(connections)
-        for connection in connections.values():
-            if not self._owner.send_frame(connection, frame):
-                with self._cond:
+        failed = self._owner.send_frames(connections.values(), frame)
+        if failed:
+            with self._cond:
+                for connection in failed:
                     self.note_broken(connection)
 
     def waiting_for(self) -> set[str]:
@@ -106,11 +108,11 @@ class LocalBatch:
         with self._cond:
             return set(self.awaiting)
 
-    def note_ack(self, connection: LocalConnection, message: dict[str, Any]) -> None:
+    def note_ack(self, connection: LocalConnection, payload: memoryview | bytes) -> None:
         # Under the owner's condition.
         if self.awaiting.get(connection.agent_id) is connection:
             del self.awaiting[connection.agent_id]
-            self._acks.append((connection.agent_id, message))
+            self._acks.append((connection, payload))
             if not self.awaiting:
                 self._cond.notify_all()
 
@@ -132,11 +134,21 @@ class LocalBatch:
                 self._cond.wait(remaining)
 
     def take(self) -> tuple[list[tuple[str, dict[str, Any]]], set[str]]:
-        """The acks and broken agents since the last take."""
+        """The acks (decoded here, in the waiting thread: one warm loop, not a decode per
+        wake-up of the socket's thread) and broken agents since the last take. An ack
+        that does not decode ends its connection, as any malformed frame does."""
         with self._cond:
-            acks, self._acks = self._acks, []
+            taken, self._acks = self._acks, []
             broken, self._broken = self._broken, set()
-            return acks, broken
+        acks = []
+        for connection, payload in taken:
+            try:
+                acks.append((connection.agent_id, protocol.decode_local_frame(payload)))
+            except protocol.ProtocolError as exc:
+                log.warning("faultplane coordinator: local connection of pid %d: %s",
+                            connection.peer_pid, exc)
+                self._owner.drop(connection)
+        return acks, broken
 
     def close(self) -> None:
         with self._cond:
@@ -190,7 +202,7 @@ class LocalCommands:
             self._connections.clear()
             self._strangers.clear()
         for connection in connections:
-            self._drop(connection)
+            self.drop(connection)
             self._shut(connection)
         if self._listener is not None:
             self._listener.close()
@@ -251,19 +263,26 @@ class LocalCommands:
         with self.cond:
             return {a for a, cs in self._connections.items() if any(c.open for c in cs)}
 
-    def send_frame(self, connection: LocalConnection, frame: bytes) -> bool:
-        """Write one frame; False (and the connection dropped) if it could not be."""
-        try:
-            with connection.send_lock:
-                send_all(connection.sock, frame, SEND_TIMEOUT_S)
-        except OSError as exc:
-            log.warning("faultplane coordinator: local command to %s failed (%s): over "
-                        "Zenoh instead", connection.agent_id, exc)
-            self._drop(connection)
-            return False
-        with self.cond:
-            self._sent[connection.agent_id] = self._sent.get(connection.agent_id, 0) + 1
-        return True
+    def send_frames(self, connections: Iterable[LocalConnection],
+                    frame: bytes) -> list[LocalConnection]:
+        """Write ``frame`` on each of ``connections``; those it could not be written on
+        (each dropped)."""
+        sent, failed = [], []
+        for connection in connections:
+            try:
+                with connection.send_lock:
+                    send_all(connection.sock, frame, SEND_TIMEOUT_S)
+            except OSError as exc:
+                log.warning("faultplane coordinator: local command to %s failed (%s): over "
+                            "Zenoh instead", connection.agent_id, exc)
+                self.drop(connection)
+                failed.append(connection)
+            else:
+                sent.append(connection.agent_id)
+        with self.cond:  # once for the command, not once per send
+            for agent_id in sent:
+                self._sent[agent_id] = self._sent.get(agent_id, 0) + 1
+        return failed
 
     # ------------------------------------------------------------------ the thread
     def _serve(self) -> None:
@@ -315,26 +334,24 @@ class LocalCommands:
         except OSError:
             data = b""
         if not data:
-            self._drop(connection)
+            self.drop(connection)
             self._shut(connection)
             return
         try:
-            messages = connection.reader.feed(data)
+            if all(self._take(connection, f) for f in connection.reader.frames(data)):
+                return
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator: local connection of pid %d: %s",
                         connection.peer_pid, exc)
-            messages = []
-        else:
-            if all(self._take(connection, m) for m in messages):
-                return
-        self._drop(connection)
+        self.drop(connection)
         self._shut(connection)
 
-    def _take(self, connection: LocalConnection, message: dict[str, Any]) -> bool:
-        """One message of a connection; False if the connection must end."""
+    def _take(self, connection: LocalConnection, payload: memoryview | bytes) -> bool:
+        """One frame of a connection; False if the connection must end (ProtocolError
+        for a frame that does not decode)."""
         if not connection.agent_id:
-            return self._hello(connection, message)
-        self._ack(connection, message)
+            return self._hello(connection, protocol.decode_local_frame(payload))
+        self._ack(connection, payload)
         return True
 
     def _hello(self, connection: LocalConnection, message: dict[str, Any]) -> bool:
@@ -357,11 +374,16 @@ class LocalCommands:
                   connection.peer_pid)
         return True
 
-    def _ack(self, connection: LocalConnection, message: dict[str, Any]) -> None:
+    def _ack(self, connection: LocalConnection, payload: memoryview | bytes) -> None:
+        # Routed by the ``re`` the payload begins with (protocol.encode_local_ack); one
+        # that does not is decoded here (ProtocolError if it cannot be).
+        re = protocol.local_ack_reference(payload)
+        if re is None:
+            re = str(protocol.decode_local_frame(payload).get("re", ""))
         with self.cond:
-            batch = self.batches.get(str(message.get("re", "")))
+            batch = self.batches.get(re)
             if batch is not None:
-                batch.note_ack(connection, message)
+                batch.note_ack(connection, payload)
 
     def _expire_silent(self) -> None:
         # A connection that never says hello is not kept. Only this thread adds strangers.
@@ -371,12 +393,12 @@ class LocalCommands:
         with self.cond:
             silent = [c for c in self._strangers if now - c.accepted_at > HELLO_TIMEOUT_S]
         for connection in silent:
-            self._drop(connection)
+            self.drop(connection)
             self._shut(connection)
 
-    def _drop(self, connection: LocalConnection) -> None:
+    def drop(self, connection: LocalConnection) -> None:
         """Route nothing more to ``connection`` and wake the batches waiting on it; its
-        socket is shut (the serving thread then closes it)."""
+        socket is shut (the serving thread then closes it). Any thread."""
         with self.cond:
             if not connection.open:
                 return
@@ -410,13 +432,13 @@ def routes(local: LocalCommands | None, announced: Iterable[tuple[str, int]]
 def send_all(sock: socket.socket, data: bytes, timeout: float) -> None:
     """Write ``data`` on the non-blocking ``sock``: at once when its buffer has room (the
     usual case), else waiting for room at most ``timeout`` s (TimeoutError then)."""
-    view = memoryview(data)
     try:
-        sent = sock.send(view)
+        sent = sock.send(data)
     except BlockingIOError:
         sent = 0
-    if sent == len(view):
+    if sent == len(data):
         return
+    view = memoryview(data)
     deadline = time.monotonic() + timeout
     poller = select.poll()
     poller.register(sock, select.POLLOUT)

@@ -68,6 +68,37 @@ def test_a_command_and_its_ack_go_through_a_batch(local: LocalCommands) -> None:
     agent.close()
 
 
+def test_acks_are_routed_by_their_leading_re_and_decoded_by_the_waiter(
+        local: LocalCommands) -> None:
+    """The socket's thread routes an ack by the ``re`` it begins with, undecoded; one
+    that begins otherwise is decoded to be routed; the waiter decodes, and an ack that
+    does not decode ends its connection (the command then goes over Zenoh)."""
+    assert protocol.local_ack_reference(protocol.encode_local_ack("m9", {})[4:]) == "m9"
+    assert protocol.local_ack_reference(b'{"ts":1,"re":"m9"}') is None
+    assert protocol.local_ack_reference(b'{"re":"' + b"x" * 80) is None  # no end in sight
+    agents = {name: connect(local, name) for name in ("a5", "a6")}
+    wait_until(lambda: all(local.route(a, os.getpid()) for a in agents), 5,
+               "both connections routed")
+    connections = {a: local.route(a, os.getpid()) for a in agents}
+    batch = local.open_batch()
+    batch.send({a: c for a, c in connections.items() if c is not None},
+               {"id": "m5", "ts": 1.0, "kind": "install", "body": {}, "to": sorted(agents)})
+    for sock in agents.values():
+        read_message(sock)
+    agents["a5"].sendall(protocol.encode_local_frame({"ts": 2.0, "re": "m5", "body": {}}))
+    broken_ack = b'{"re":"m5",' + b"not json"
+    agents["a6"].sendall(len(broken_ack).to_bytes(4, "big") + broken_ack)
+    batch.wait(5.0)
+    acks, broken = batch.take()
+    assert acks == [("a5", {"ts": 2.0, "re": "m5", "body": {}})] and not broken
+    wait_until(lambda: local.route("a6", os.getpid()) is None, 5,
+               "the connection of the ack that does not decode dropped")
+    assert local.route("a5", os.getpid()) is not None
+    batch.close()
+    for sock in agents.values():
+        sock.close()
+
+
 def test_a_closed_connection_wakes_its_batch_as_broken(local: LocalCommands) -> None:
     agent = connect(local, "a2")
     wait_until(lambda: local.route("a2", os.getpid()), 5, "the connection routed")

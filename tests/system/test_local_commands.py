@@ -17,6 +17,7 @@ import sys
 import textwrap
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import pytest
@@ -191,19 +192,23 @@ def test_a_connection_that_breaks_mid_barrier_is_retried_over_zenoh(
         faultplane: Coordinator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     s, agents, talker = connected_stream(faultplane, tmp_path, "brk")
     local = local_of(faultplane)
-    send_frame = local.send_frame
+    send_frames = local.send_frames
     broken: list[str] = []
 
-    def half_then_break(connection: LocalConnection, frame: bytes) -> bool:
-        if connection.agent_id != talker or broken:
-            return send_frame(connection, frame)
-        # Half of the install reaches the talker's agent, then the connection ends.
-        connection.sock.sendall(frame[: len(frame) // 2])
-        connection.sock.shutdown(socket.SHUT_RDWR)
-        broken.append(connection.agent_id)
-        return True
+    def half_then_break(connections: Iterable[LocalConnection],
+                        frame: bytes) -> list[LocalConnection]:
+        rest = []
+        for connection in connections:
+            if connection.agent_id != talker or broken:
+                rest.append(connection)
+                continue
+            # Half of the install reaches the talker's agent, then the connection ends.
+            connection.sock.sendall(frame[: len(frame) // 2])
+            connection.sock.shutdown(socket.SHUT_RDWR)
+            broken.append(connection.agent_id)
+        return send_frames(rest, frame)
 
-    monkeypatch.setattr(local, "send_frame", half_then_break)
+    monkeypatch.setattr(local, "send_frames", half_then_break)
     started = time.monotonic()
     with drop_messages(s.topic, 1.0, seed=3) as fault:
         assert broken == [talker]
