@@ -513,10 +513,14 @@ class ControlPlane:
     def _take_local_acks(self, local: LocalBatch, expected: set[str],
                          acks: dict[str, dict[str, Any]], sent: dict[str, float]) -> None:
         answered, broken = local.take()
+        taken = []
         for agent, message in answered:
             body, re, ts = message.get("body"), message.get("re"), message.get("ts")
-            if isinstance(body, dict) and isinstance(re, str) and isinstance(ts, int | float):
-                self._take_ack(agent, body, re, float(ts), expected, acks, sent)
+            if (isinstance(body, dict) and isinstance(re, str) and isinstance(ts, int | float)
+                    and agent in expected and re in sent):
+                acks[agent] = body
+                taken.append((agent, body, sent[re], float(ts)))
+        self._note_acks(taken)  # under one lock for the batch
         if broken:
             log.info("faultplane coordinator: local connection of %s closed during a "
                      "command: asking over Zenoh", ", ".join(sorted(broken)))
@@ -528,25 +532,28 @@ class ControlPlane:
         # name it (it gets the fault set when it joins).
         if agent in expected and re in sent:
             acks[agent] = body
-            self._note_ack(agent, body, sent.get(re or ""), replied)
+            self._note_acks([(agent, body, sent.get(re or ""), replied)])
 
     def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult:
         """:meth:`command` to every agent known now, waiting for each."""
         return self.command(kind, body, self.agent_ids(), timeout)
 
-    def _note_ack(self, agent_id: str, body: dict[str, Any], sent: float | None = None,
-                  replied: float = 0.0) -> None:
+    def _note_acks(self, answered: Iterable[tuple[str, dict[str, Any], float | None, float]]
+                   ) -> None:
+        """Take what acks tell about their agents: each (agent, ack body, when its command
+        was sent, when the agent answered)."""
         # An ack of a change carries the agent's faults: agents publish no state after
         # a command (that publication cost every agent and the coordinator as much again).
         received = time.time()
         with self._cond:
-            info = self._agents.get(agent_id)
-            if info is None:
-                return
-            if "faults" in body:
-                info.update_faults(body)
-            if sent is not None:
-                info.note_clock(sent, received, replied)
+            for agent_id, body, sent, replied in answered:
+                info = self._agents.get(agent_id)
+                if info is None:
+                    continue
+                if "faults" in body:
+                    info.update_faults(body)
+                if sent is not None:
+                    info.note_clock(sent, received, replied)
 
     def _lost_now(self, expected: set[str]) -> set[str]:
         with self._cond:

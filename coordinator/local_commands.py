@@ -23,7 +23,6 @@ import contextlib
 import logging
 import os
 import select
-import selectors
 import socket
 import struct
 import threading
@@ -168,7 +167,10 @@ class LocalCommands:
         self._strangers: list[LocalConnection] = []  # no hello yet
         self._sent: dict[str, int] = {}  # agent id -> commands sent locally
         self._listener: socket.socket | None = None
-        self._selector = selectors.DefaultSelector()
+        # epoll itself, not ``selectors``: the thread wakes for each ack or two, and the
+        # wrapper's bookkeeping per wake-up cost a fifth of it. fd -> its connection.
+        self._epoll = select.epoll()
+        self._polled: dict[int, LocalConnection] = {}
         self._wake_r, self._wake_w = socket.socketpair()
         self._thread: threading.Thread | None = None
         self._closed = threading.Event()
@@ -183,8 +185,8 @@ class LocalCommands:
         listener.listen(256)
         listener.setblocking(False)
         self._listener = listener
-        self._selector.register(listener, selectors.EVENT_READ, None)
-        self._selector.register(self._wake_r, selectors.EVENT_READ, None)
+        self._epoll.register(listener.fileno(), select.EPOLLIN)
+        self._epoll.register(self._wake_r.fileno(), select.EPOLLIN)
         self._thread = threading.Thread(target=self._serve, name="faultplane-local-commands",
                                         daemon=True)
         self._thread.start()
@@ -208,7 +210,7 @@ class LocalCommands:
             self._listener.close()
         self._wake_r.close()
         self._wake_w.close()
-        self._selector.close()
+        self._epoll.close()
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
 
@@ -288,16 +290,19 @@ class LocalCommands:
     def _serve(self) -> None:
         while not self._closed.is_set():
             try:
-                ready = self._selector.select(timeout=1.0)
+                ready = self._epoll.poll(1.0)
+            except InterruptedError:
+                continue
             except (OSError, ValueError):
                 return
-            for key, _ in ready:
-                if key.fileobj is self._listener:
-                    self._accept()
-                elif key.fileobj is self._wake_r:
+            for fd, _ in ready:
+                connection = self._polled.get(fd)
+                if connection is not None:
+                    self._receive(connection)
+                elif fd == self._wake_r.fileno():
                     return
-                else:
-                    self._receive(key.data)
+                elif self._listener is not None and fd == self._listener.fileno():
+                    self._accept()
             self._expire_silent()
 
     def _accept(self) -> None:
@@ -324,7 +329,8 @@ class LocalCommands:
         connection = LocalConnection(sock, pid)
         with self.cond:
             self._strangers.append(connection)
-        self._selector.register(sock, selectors.EVENT_READ, connection)
+        self._polled[sock.fileno()] = connection
+        self._epoll.register(sock.fileno(), select.EPOLLIN)
 
     def _receive(self, connection: LocalConnection) -> None:
         try:
@@ -416,9 +422,13 @@ class LocalCommands:
             connection.sock.shutdown(socket.SHUT_RDWR)
 
     def _shut(self, connection: LocalConnection) -> None:
-        # Only from the serving thread (or after it ended): it owns the selector.
-        with contextlib.suppress(KeyError, ValueError, OSError):
-            self._selector.unregister(connection.sock)
+        # Only from the serving thread (or after it ended): it owns the epoll set. Out of
+        # it before the close, so a number the kernel gives again is not mistaken for it.
+        fd = connection.sock.fileno()
+        if fd >= 0 and self._polled.get(fd) is connection:
+            del self._polled[fd]
+            with contextlib.suppress(ValueError, OSError):
+                self._epoll.unregister(fd)
         with contextlib.suppress(OSError):
             connection.sock.close()
 

@@ -115,8 +115,9 @@ class DelayLine:
         # While easing or draining: (anchor due, anchor held-at, speed-up); a message
         # held at p is due no earlier than anchor_due + (p - anchor_held) / speed.
         self._pace: tuple[float, float, float] | None = None
-        self._drained = threading.Event()
-        self._drained.set()
+        # Made by close() when a drain begins (most lines never drain: one fewer object
+        # per install); None or set: nothing to wait for.
+        self._drained: threading.Event | None = None
         # True from close() until its backlog is out: messages must still queue behind it
         # (read without the lock on the publish path). ``on_drained`` runs at its end.
         self.draining = False
@@ -177,7 +178,8 @@ class DelayLine:
         self._pace = None  # nothing left to queue behind
         if not self._closed:
             return False
-        self._drained.set()
+        if self._drained is not None:
+            self._drained.set()
         ended, self.draining = self.draining, False
         return ended
 
@@ -221,7 +223,7 @@ class DelayLine:
             # make the next message wait out the stop's gap on the pace.
             self._last_due, last_held, _ = self._queue[-1]
             self._pace = (self._last_due, last_held, speed)
-            self._drained.clear()
+            self._drained = threading.Event()
             self.draining = True
             dues = [due for due, _, _ in self._queue]
         for due in dues:  # the earlier wake-ups; the old ones find nothing due
@@ -243,13 +245,15 @@ class DelayLine:
 
     def wait_drained(self, timeout: float) -> bool:
         """Wait until a closed line has released its backlog (True), at most ``timeout``."""
-        return self._drained.wait(timeout)
+        drained = self._drained
+        return drained is None or drained.wait(timeout)
 
     def reopen(self) -> None:
         """Hold messages again (a delay fault is installed on the topic)."""
         with self._lock:
             self._closed = False
-            self._drained.set()  # a drain under way is over: the new delay holds the rest
+            if self._drained is not None:  # a drain under way is over: the new delay
+                self._drained.set()  # holds the rest
             self.draining = False
 
 

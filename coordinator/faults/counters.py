@@ -37,8 +37,9 @@ class FaultCounters:
                 continue
             pid = int(ack.get("pid", 0))
             row = out.per_process.setdefault(pid, dict.fromkeys(COUNTER_NAMES, 0))
-            for name in COUNTER_NAMES:
-                value = int(counters.get(name, 0))
-                row[name] += value
-                out.total[name] += value
+            total = out.total
+            for name, value in counters.items():
+                if name in row:  # a counter this version does not know is left out
+                    row[name] += int(value)
+                    total[name] += int(value)
         return out
