@@ -205,11 +205,13 @@ class FaultTable:
 
     # ------------------------------------------------------------------ queries
     def describe(self) -> dict[str, Any]:
-        """``{"faults": [...], "faults_revision": n}``: every installed fault (its spec,
-        counters and matched endpoints), and the table's revision at that moment."""
+        """``{"faults": [...], "faults_revision": n}``: every installed fault (its spec
+        and matched endpoints), and the table's revision at that moment. No counters: a
+        state's would be as old as the state, and whoever needs them reads them live
+        (``CMD_COUNTERS``); leaving them out halves every install's ack."""
         with self._lock:
-            return {"faults": [dict(f.spec.to_wire(), counters=dict(f.counters),
-                                    **self._matches(f)) for f in self._faults.values()],
+            return {"faults": [dict(f.spec.to_wire(), **self._matches(f))
+                               for f in self._faults.values()],
                     "faults_revision": self._revision}
 
     def counters(self) -> dict[str, dict[str, int]]:

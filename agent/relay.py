@@ -648,8 +648,8 @@ class NativeProcess:
     def describe(self) -> dict[str, Any]:
         with self._lock:
             specs, revision = list(self.faults.values()), self.revision
-        return {"faults": [dict(s.to_wire(), counters=self._zero_counters(),
-                                **self._matches(s)) for s in specs],
+        # No counters, as a Python agent's (fault_table.FaultTable.describe).
+        return {"faults": [dict(s.to_wire(), **self._matches(s)) for s in specs],
                 "faults_revision": revision}
 
     def state(self) -> dict[str, Any]:
