@@ -98,11 +98,13 @@ def measure(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
                                f"{step.agents}")
         step.entry_ms.append((t1 - t0) * 1000)
         step.exit_ms.append((t2 - t1) * 1000)
-        time.sleep(gap_s)  # let the agents' state publications after the change pass
+        # Idle between pairs, as between a test's blocks. On this VM the idle itself
+        # makes the next command dearer (--gap-ms: the split, in docs/performance.md).
+        time.sleep(gap_s)
 
 
 def measure_with_cpu(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
-                     idle_s: float) -> None:
+                     idle_s: float, gap_s: float = 0.03) -> None:
     """:func:`measure`, plus the CPU the commands cost the agents and this process."""
     pids = [c.pid for c in coord.children() if c.is_running()]
     a0, c0 = cpu_seconds(pids), time.process_time()
@@ -110,7 +112,7 @@ def measure_with_cpu(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
     idle_agents, idle_coord = (cpu_seconds(pids) - a0) / idle_s, (
         time.process_time() - c0) / idle_s
     a0, c0, w0 = cpu_seconds(pids), time.process_time(), time.monotonic()
-    measure(coord, echo, step, reps)
+    measure(coord, echo, step, reps, gap_s)
     wall = time.monotonic() - w0
     commands = 2 * reps
     step.agent_cpu_ms = ((cpu_seconds(pids) - a0 - idle_agents * wall) / commands / step.agents
@@ -153,7 +155,11 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", metavar="N",
                         help="the numbers of agents to measure, in increasing order "
                              "(default 1 4 16 32; quick: 1 4 8)")
+    parser.add_argument("--gap-ms", type=float, default=30.0, metavar="MS",
+                        help="idle time between entry/exit pairs (default 30)")
     args = parser.parse_args()
+    if not 0 <= args.gap_ms <= 10_000:
+        parser.error("--gap-ms: 0 to 10000")
     sizes, reps = ([1, 4, 8], 20) if args.quick else ([1, 4, 16, 32], 60)
     if args.sizes:
         if args.sizes != sorted(set(args.sizes)) or args.sizes[0] < 1:
@@ -174,9 +180,11 @@ def main() -> None:
                 have = n
                 time.sleep(2)  # past the discovery burst of the new processes
                 step = Step(n)
-                measure_with_cpu(coord, echo, step, reps, idle_s=1.0 if args.quick else 2.0)
+                measure_with_cpu(coord, echo, step, reps, idle_s=1.0 if args.quick else 2.0,
+                                 gap_s=args.gap_ms / 1000)
                 steps.append(step)
-                report.note(f"{n} agents: up in {startup:.1f} s, {reps} samples")
+                report.note(f"{n} agents: up in {startup:.1f} s, {reps} samples, "
+                            f"{args.gap_ms:g} ms idle between pairs")
         finally:
             echo.close()
 
