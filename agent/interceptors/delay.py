@@ -223,7 +223,8 @@ class DelayLine:
             # make the next message wait out the stop's gap on the pace.
             self._last_due, last_held, _ = self._queue[-1]
             self._pace = (self._last_due, last_held, speed)
-            self._drained = threading.Event()
+            if self._drained is None or self._drained.is_set():  # else: a drain's waiters
+                self._drained = threading.Event()  # wait on for this one's end too
             self.draining = True
             dues = [due for due, _, _ in self._queue]
         for due in dues:  # the earlier wake-ups; the old ones find nothing due

@@ -143,7 +143,10 @@ def test_a_node_respawned_on_a_side_during_the_partition_is_cut(
         # The new process numbers from 1 again: its messages are those after the exit.
         wait_until(lambda: sum(1 for _, at in arrivals(same_side) if at > respawned_at) >= 20,
                    60, "/la hearing 20 of the respawned /ta")
-        counters = cut.read_counters()
+        # /lb may match the new /ta later than /la did: the cut is shown to act (not
+        # vacuous) once /lb's shim has cut some of it.
+        wait_until(lambda: cut.read_counters().cut > 0, 60,
+                   "/lb's shim cutting messages of the respawned /ta")
         closing = time.time()
     left = cut.left_at
     assert left is not None
@@ -152,7 +155,6 @@ def test_a_node_respawned_on_a_side_during_the_partition_is_cut(
     crossed = [d for d, at in arrivals(other_side) if entered + WRITE_SLACK_S < at < closing]
     assert crossed == [], (f"/lb heard the (respawned) /ta inside the partition: {crossed}; "
                            f"its log: {receiver.log_tail(20)}")
-    assert counters.cut > 0
 
 
 def number(data: str) -> int:
