@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import logging
 import os
+import shutil
 import signal
 import socket
 import tempfile
@@ -62,8 +63,12 @@ class HostAgent:
         self._graph_env = dict(plain, **graph_env, **{protocol.ENV_HOST_NAME: self.name})
         # The run's ROS domain, as this host's nodes get it: what a scan for a node matches.
         self.domain_id = process_domain_value(self._graph_env.get("ROS_DOMAIN_ID")) or 0
+        # A temporary directory is this agent's to remove once its children are gone (as
+        # the coordinator's run directory; its guardian removes it if this agent is
+        # killed); a given one is kept.
+        self._owns_log_dir = log_dir is None
         self.log_dir = log_dir or Path(tempfile.mkdtemp(prefix=f"faultplane-host-{name}-"))
-        self._launcher = Launcher(self.log_dir)
+        self._launcher = self._new_launcher()
         self._launcher_lock = threading.Lock()
         self._replay = protocol.ReplayGuard()
         self._workers = ChannelWorkers("faultplane-host")
@@ -101,6 +106,12 @@ class HostAgent:
         declared, self._declared = self._declared, []
         session, self._session = self._session, None
         self._workers.close(declared, session)
+        if self._owns_log_dir:
+            shutil.rmtree(self.log_dir, ignore_errors=True)
+
+    def _new_launcher(self) -> Launcher:
+        return Launcher(self.log_dir,
+                        remove_after_crash=self.log_dir if self._owns_log_dir else None)
 
     def _coordinator_sample(self, sample: Any) -> None:
         import zenoh
@@ -155,7 +166,7 @@ class HostAgent:
             return self.process_state(int(body["pid"]))
         if kind == protocol.CMD_STOP_CHILDREN:
             with self._launcher_lock:
-                old, self._launcher = self._launcher, Launcher(self.log_dir)
+                old, self._launcher = self._launcher, self._new_launcher()
             old.stop_all()
             return {}
         if kind == protocol.CMD_CLOCK:
@@ -257,6 +268,9 @@ def add_host_parser(add_parser: Any) -> None:
     cli.connection_arguments(host)
     host.add_argument("--name", help="the host's name in the run (default: the host name, "
                                      f"{socket.gethostname()!r} here)")
+    host.add_argument("--log-dir", type=Path,
+                      help="keep the logs of the processes it starts there (default: a "
+                           "temporary directory, removed when the host agent ends)")
     host.set_defaults(func=cmd_host)
 
 
@@ -275,10 +289,16 @@ def cmd_host(args: argparse.Namespace) -> int:
         raise cli.UsageError(f"cannot read the secret: {exc}") from None
     assert secret is not None
     tls = cli.read_tls_settings(connection.agent_env)
+    log_dir = args.log_dir
+    if log_dir is not None:
+        try:
+            log_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except OSError as exc:
+            raise cli.UsageError(f"--log-dir: {exc}") from None
     child_env = cli.run_environment(connection, dict(os.environ))
     agent = HostAgent(endpoint=connection.endpoint, session_id=connection.session,
                       secret=secret, name=name, child_env=child_env,
-                      graph_env=dict(connection.graph_env), tls=tls)
+                      graph_env=dict(connection.graph_env), tls=tls, log_dir=log_dir)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -47,6 +47,8 @@ def test_host_command_mistakes_are_one_line(tmp_path: Path) -> None:
         (["router", "--listen", "tcp/127.0.0.1:99999", "--auth-file", str(secret)],
          "not within 1..65535"),
         (["router", "--auth-file", str(secret)], "--listen"),
+        (["host", "--connect", "tcp/127.0.0.1:7447", "--session", "s", "--secret-file",
+          str(secret), "--log-dir", str(secret / "logs")], "--log-dir:"),
     ]
     for argv, message in cases:
         result = run(*argv)
@@ -93,6 +95,36 @@ def test_a_host_agent_executes_its_commands_and_refuses_malformed_ones(tmp_path:
     with pytest.raises(ValueError, match="invalid host name"):
         HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
                   name="no/slash", child_env={}, graph_env={}, log_dir=tmp_path)
+
+
+def test_a_host_agent_removes_its_temporary_log_directory_and_keeps_a_given_one(
+        tmp_path: Path) -> None:
+    """As the coordinator's run directory: a temporary one goes once the children it
+    started are gone (its logs with it), one given (``--log-dir``) stays."""
+    import os
+    import sys
+
+    from faultplane.host_agent import HostAgent
+    from faultplane_agent import protocol
+
+    def run_one(log_dir: Path | None) -> tuple[Path, Path]:
+        agent = HostAgent(endpoint="tcp/127.0.0.1:9", session_id="s", secret=b"x" * 32,
+                          name="here", child_env=dict(os.environ), graph_env={},
+                          log_dir=log_dir)
+        try:
+            started = agent.execute(protocol.CMD_SPAWN, {
+                "argv": [sys.executable, "-c", "print('up', flush=True)"], "agent": False})
+            log = Path(str(started["log"]))
+            assert log.parent == agent.log_dir or agent.log_dir in log.parents
+        finally:
+            agent.close()
+        return agent.log_dir, log
+
+    temporary, _ = run_one(None)
+    assert temporary.name.startswith("faultplane-host-here-")
+    assert not temporary.exists(), sorted(temporary.rglob("*"))
+    kept, log = run_one(tmp_path / "logs")
+    assert kept == tmp_path / "logs" and log.exists()
 
 
 def test_agent_timestamps_are_put_on_the_coordinators_clock(tmp_path: Path) -> None:
