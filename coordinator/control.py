@@ -507,8 +507,10 @@ class ControlPlane:
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator rejected an ack: %s", exc)
             return
-        self._take_ack(str(env.body.get("agent", "")), env.body, env.re, env.ts,
-                       expected, acks, sent)
+        taken = self._take_ack(str(env.body.get("agent", "")), env.body, env.re, env.ts,
+                               expected, acks, sent)
+        if taken is not None:
+            self._note_acks([taken])
 
     def _take_local_acks(self, local: LocalBatch, expected: set[str],
                          acks: dict[str, dict[str, Any]], sent: dict[str, float]) -> None:
@@ -516,10 +518,10 @@ class ControlPlane:
         taken = []
         for agent, message in answered:
             body, re, ts = message.get("body"), message.get("re"), message.get("ts")
-            if (isinstance(body, dict) and isinstance(re, str) and isinstance(ts, int | float)
-                    and agent in expected and re in sent):
-                acks[agent] = body
-                taken.append((agent, body, sent[re], float(ts)))
+            if isinstance(body, dict) and isinstance(re, str) and isinstance(ts, int | float):
+                accepted = self._take_ack(agent, body, re, float(ts), expected, acks, sent)
+                if accepted is not None:
+                    taken.append(accepted)
         self._note_acks(taken)  # under one lock for the batch
         if broken:
             log.info("faultplane coordinator: local connection of %s closed during a "
@@ -527,12 +529,17 @@ class ControlPlane:
 
     def _take_ack(self, agent: str, body: dict[str, Any], re: str | None, replied: float,
                   expected: set[str], acks: dict[str, dict[str, Any]],
-                  sent: dict[str, float]) -> None:
+                  sent: dict[str, float]
+                  ) -> tuple[str, dict[str, Any], float | None, float] | None:
+        """Count ``body`` in ``acks`` if it answers one of this call's commands (``sent``)
+        from an ``expected`` agent; what :meth:`_note_acks` takes from it (None: not
+        counted). The caller notes it, a batch's under one lock."""
         # Not expected: e.g. an agent that joined since, refusing a command that does not
         # name it (it gets the fault set when it joins).
         if agent in expected and re in sent:
             acks[agent] = body
-            self._note_acks([(agent, body, sent.get(re or ""), replied)])
+            return agent, body, sent.get(re or ""), replied
+        return None
 
     def broadcast(self, kind: str, body: dict[str, Any], timeout: float) -> CommandResult:
         """:meth:`command` to every agent known now, waiting for each."""
