@@ -9,9 +9,11 @@ fresh environment, before the ROS wheels are in) it is skipped with a warning;
 tools/bootstrap.sh builds it once they are installed.
 
 It also builds ``faultplane_agent._fastpath`` (native/fastpath/), a CPython extension
-holding a publisher's plan of the common stages in C (``faultplane_agent.fast_plan``);
-it needs no ROS headers. Where it cannot be built (no compiler), the install goes on
-without it and the agent runs the same stages in Python.
+holding a publisher's plan of the common stages in C (``faultplane_agent.fast_plan``),
+and ``faultplane_agent._local_io`` (native/local_io/), the agent's end of the local
+command socket in C (``faultplane_agent.local_commands``); they need no ROS headers.
+Where one cannot be built (no compiler), the install goes on without it and the agent
+runs the same code in Python.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ HERE = Path(__file__).resolve().parent
 NATIVE = HERE / "native"
 LIBRARY = "librmw_faultplane"
 FASTPATH = "faultplane_agent._fastpath"
+LOCAL_IO = "faultplane_agent._local_io"
+# Optional: without them the agent runs the same code in Python.
+OPTIONAL = (FASTPATH, LOCAL_IO)
 # Header directories of the ROS packages the shim includes (<prefix>/include/<pkg>).
 HEADER_PACKAGES = ("rmw", "rcutils", "rosidl_runtime_c", "rosidl_typesupport_interface",
                    "rosidl_dynamic_typesupport", "rosidl_typesupport_introspection_c")
@@ -71,12 +76,12 @@ class BuildNative(build_ext):
         super().run()
 
     def build_extension(self, ext: Extension) -> None:
-        if ext.name == FASTPATH:
+        if ext.name in OPTIONAL:
             try:
                 super().build_extension(ext)
             except Exception as error:  # the agent's Python path stands in
-                print(f"warning: faultplane: {FASTPATH} not built ({error}): the agent runs "
-                      f"its stages in Python", file=sys.stderr)
+                print(f"warning: faultplane: {ext.name} not built ({error}): the agent runs "
+                      f"its Python path instead", file=sys.stderr)
             return
         prefix = find_prefix()
         assert prefix is not None  # run() leaves no extension to build without it
@@ -110,6 +115,10 @@ setup(
         include_dirs=["native/src"],
         # its fp_* calls bind here, not to the shim's copies when both are loaded
         extra_link_args=["-Wl,-Bsymbolic"],
+        extra_compile_args=[*WARNINGS, "-std=gnu11", "-fvisibility=hidden", "-O2"],
+    ), Extension(
+        LOCAL_IO,
+        sources=["native/local_io/local_io.c"],
         extra_compile_args=[*WARNINGS, "-std=gnu11", "-fvisibility=hidden", "-O2"],
     ), Extension(
         f"faultplane_agent.native.{LIBRARY}",

@@ -6,7 +6,10 @@ fetched), it connects to the socket the coordinator announced in
 own user's (the directory not open to others) and that the process listening is of its
 uid. Then one thread blocks on the socket and runs each command through the same handler
 the Zenoh queryable calls (:meth:`AgentSession.run_local_command`), answering on the same
-connection. Nothing is signed there: the kernel authenticated both ends.
+connection. Nothing is signed there: the kernel authenticated both ends. The loop around
+the handler (recv, framing, decoding, the command's checks, the ack) is C when
+``faultplane_agent._local_io`` is built (``FAULTPLANE_LOCAL_IO=0``: Python, the same
+steps), since a command's cost is its code run cold (docs/performance.md).
 
 The connection is a faster path, not the link: the coordinator's liveliness token stays
 the fail-safe's trigger (a coordinator that dies closes both at once). A connection that
@@ -24,11 +27,29 @@ import stat
 import struct
 import threading
 from collections.abc import Callable
+from types import ModuleType
 from typing import Any
 
 from . import protocol
 
 log = logging.getLogger("faultplane.agent.local_commands")
+
+ENV_LOCAL_IO = "FAULTPLANE_LOCAL_IO"
+
+
+def _load_local_io() -> ModuleType | None:
+    if os.environ.get(ENV_LOCAL_IO, "1").strip() == "0":
+        return None
+    try:
+        from . import _local_io  # type: ignore[attr-defined]
+    except ImportError:  # not built (no compiler): the Python loop
+        return None
+    return _local_io if hasattr(_local_io, "serve") else None
+
+
+_local_io = _load_local_io()
+LOOP: str = "c" if _local_io is not None else "python"
+"""Which loop serves the connection in this process: "c" or "python"."""
 
 LocalHandler = Callable[[protocol.Envelope], "dict[str, Any] | None"]
 
@@ -71,7 +92,11 @@ class LocalCommandClient:
     """One agent's connection to its coordinator's local command socket."""
 
     def __init__(self, path: str, session_id: str, agent_id: str, handle: LocalHandler,
-                 pid: int | None = None) -> None:
+                 pid: int | None = None, *, loop: str | None = None) -> None:
+        """``loop``: "c" or "python" (default: :data:`LOOP`)."""
+        if loop not in (None, "c", "python") or (loop == "c" and _local_io is None):
+            raise ValueError(f"no {loop!r} loop here (this process has {LOOP!r})")
+        self.loop = LOOP if loop is None else loop
         self.path = path
         self.session_id = session_id
         self.agent_id = agent_id
@@ -84,6 +109,7 @@ class LocalCommandClient:
         self._dormant = False
         self._lock = threading.Lock()
         self._sock: socket.socket | None = None
+        self._loop_fd = -1  # the C loop's dup of the socket's descriptor, while it runs
         self._thread: threading.Thread | None = None
         self.connections = 0  # how many times it connected (for tests)
 
@@ -120,6 +146,10 @@ class LocalCommandClient:
         if sock is not None:
             with contextlib.suppress(OSError):
                 sock.close()
+        fd, self._loop_fd = self._loop_fd, -1  # the C loop's copy: its thread is gone
+        if fd >= 0:
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
@@ -168,6 +198,9 @@ class LocalCommandClient:
         return sock
 
     def _serve(self, sock: socket.socket) -> None:
+        if self.loop == "c":
+            self._serve_in_c(sock)
+            return
         reader = protocol.LocalFrameReader()
         while not self._closed.is_set() and not self._dormant:
             try:
@@ -193,20 +226,46 @@ class LocalCommandClient:
                 except OSError:
                     return
 
+    def _serve_in_c(self, sock: socket.socket) -> None:
+        # Its own descriptor: _shut's shutdown() ends its recv(), and _shut's close() of
+        # the socket cannot leave it reading a number the kernel gave to another file.
+        # A forked child closes it too (forget_in_forked_child), else it would hold the
+        # parent's connection open after the parent's death.
+        try:
+            fd = self._loop_fd = os.dup(sock.fileno())
+        except OSError:
+            return
+        try:
+            assert _local_io is not None
+            why = _local_io.serve(fd, protocol.local_loads, protocol.local_dumps,
+                                  self._on_command, self._malformed, protocol.LOCAL_FRAME_MAX)
+        finally:
+            self._loop_fd = -1
+            os.close(fd)
+        if why and not (self._closed.is_set() or self._dormant):
+            log.warning("agent %s: local command socket: %s", self.agent_id, why)
+
     def _run_command(self, message: dict[str, Any]) -> bytes | None:
         """The ack frame of one command (None: not answered)."""
         msg_id, kind, body = message.get("id"), message.get("kind"), message.get("body")
         ts, to = message.get("ts"), message.get("to")
         if not (isinstance(msg_id, str) and isinstance(kind, str) and isinstance(body, dict)
                 and isinstance(ts, int | float) and isinstance(to, list)):
-            log.warning("agent %s: malformed local command", self.agent_id)
+            self._malformed()
             return None
-        env = protocol.Envelope(sid=self.session_id, id=msg_id, ts=float(ts), kind=kind,
-                                body=body, to=tuple(map(str, to)))
-        answer = self._handle(env)
+        answer = self._on_command(msg_id, kind, body, float(ts), tuple(map(str, to)))
         if answer is None:
             return None
         return protocol.encode_local_ack(msg_id, answer)
+
+    def _on_command(self, msg_id: str, kind: str, body: dict[str, Any], ts: float,
+                    to: tuple[str, ...]) -> dict[str, Any] | None:
+        """One command's ack body (None: not answered); both loops call it."""
+        return self._handle(protocol.Envelope(sid=self.session_id, id=msg_id, ts=ts,
+                                              kind=kind, body=body, to=to))
+
+    def _malformed(self) -> None:
+        log.warning("agent %s: malformed local command", self.agent_id)
 
     def _shut(self) -> None:
         with self._lock:

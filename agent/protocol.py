@@ -30,7 +30,7 @@ import struct
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Container, Iterable
+from collections.abc import Callable, Container, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -402,9 +402,16 @@ _LOCAL_LENGTH = struct.Struct(">I")
 _ACK_PREFIX = b'{"re":"'
 
 
+# The local frames' codec. faultplane_agent._local_io (the agent's end of the socket in
+# C) is handed these and frames as the functions below do: a 4-byte big-endian length,
+# the JSON payload; an ack's {"re", "ts", "body"} in that order (tests/test_local_io.py).
+local_loads: Callable[[bytes | memoryview], Any] = orjson.loads
+local_dumps: Callable[[Any], bytes] = orjson.dumps
+
+
 def encode_local_frame(message: dict[str, Any]) -> bytes:
     """One frame of the local command socket."""
-    data = orjson.dumps(message)
+    data = local_dumps(message)
     return _LOCAL_LENGTH.pack(len(data)) + data
 
 
