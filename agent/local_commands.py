@@ -7,9 +7,9 @@ own user's (the directory not open to others) and that the process listening is 
 uid. Then one thread blocks on the socket and runs each command through the same handler
 the Zenoh queryable calls (:meth:`AgentSession.run_local_command`), answering on the same
 connection. Nothing is signed there: the kernel authenticated both ends. The loop around
-the handler (recv, framing, decoding, the command's checks, the ack) is C when
-``faultplane_agent._local_io`` is built (``FAULTPLANE_LOCAL_IO=0``: Python, the same
-steps), since a command's cost is its code run cold (docs/performance.md).
+the handler (recv, framing, decoding, the command's checks, the ack) is C where
+``faultplane_agent._local_io`` is built (:data:`protocol.LOCAL_IO`; else, or with
+``FAULTPLANE_LOCAL_IO=0``, Python: the same steps).
 
 The connection is a faster path, not the link: the coordinator's liveliness token stays
 the fail-safe's trigger (a coordinator that dies closes both at once). A connection that
@@ -27,28 +27,13 @@ import stat
 import struct
 import threading
 from collections.abc import Callable
-from types import ModuleType
 from typing import Any
 
 from . import protocol
 
 log = logging.getLogger("faultplane.agent.local_commands")
 
-ENV_LOCAL_IO = "FAULTPLANE_LOCAL_IO"
-
-
-def _load_local_io() -> ModuleType | None:
-    if os.environ.get(ENV_LOCAL_IO, "1").strip() == "0":
-        return None
-    try:
-        from . import _local_io  # type: ignore[attr-defined]
-    except ImportError:  # not built (no compiler): the Python loop
-        return None
-    return _local_io if hasattr(_local_io, "serve") else None
-
-
-_local_io = _load_local_io()
-LOOP: str = "c" if _local_io is not None else "python"
+LOOP: str = "c" if protocol.LOCAL_IO is not None else "python"
 """Which loop serves the connection in this process: "c" or "python"."""
 
 LocalHandler = Callable[[protocol.Envelope], "dict[str, Any] | None"]
@@ -94,7 +79,7 @@ class LocalCommandClient:
     def __init__(self, path: str, session_id: str, agent_id: str, handle: LocalHandler,
                  pid: int | None = None, *, loop: str | None = None) -> None:
         """``loop``: "c" or "python" (default: :data:`LOOP`)."""
-        if loop not in (None, "c", "python") or (loop == "c" and _local_io is None):
+        if loop not in (None, "c", "python") or (loop == "c" and protocol.LOCAL_IO is None):
             raise ValueError(f"no {loop!r} loop here (this process has {LOOP!r})")
         self.loop = LOOP if loop is None else loop
         self.path = path
@@ -236,8 +221,8 @@ class LocalCommandClient:
         except OSError:
             return
         try:
-            assert _local_io is not None
-            why = _local_io.serve(fd, protocol.local_loads, protocol.local_dumps,
+            assert protocol.LOCAL_IO is not None
+            why = protocol.LOCAL_IO.serve(fd, protocol.local_loads, protocol.local_dumps,
                                   self._on_command, self._malformed, protocol.LOCAL_FRAME_MAX)
         finally:
             self._loop_fd = -1

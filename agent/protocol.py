@@ -26,12 +26,14 @@ import hashlib
 import hmac
 import os
 import secrets
+import socket
 import struct
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Container, Iterable
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
 try:
@@ -65,6 +67,9 @@ ENV_HOST_NAME = "FAULTPLANE_HOST_NAME"
 ENV_COMMAND_SOCKET = "FAULTPLANE_COMMAND_SOCKET"
 # "0": no local command socket (the coordinator opens none, an agent connects to none).
 ENV_LOCAL_COMMANDS = "FAULTPLANE_LOCAL_COMMANDS"
+# "0": both ends of that socket read and write frames in Python, not in
+# faultplane_agent._local_io (C; the same frames, see LOCAL_IO).
+ENV_LOCAL_IO = "FAULTPLANE_LOCAL_IO"
 
 # Commands older (or further in the future) than this are rejected as stale.
 MAX_COMMAND_AGE_S = 30.0
@@ -402,11 +407,29 @@ _LOCAL_LENGTH = struct.Struct(">I")
 _ACK_PREFIX = b'{"re":"'
 
 
-# The local frames' codec. faultplane_agent._local_io (the agent's end of the socket in
-# C) is handed these and frames as the functions below do: a 4-byte big-endian length,
-# the JSON payload; an ack's {"re", "ts", "body"} in that order (tests/test_local_io.py).
+# The local frames' codec. faultplane_agent._local_io (the socket's ends in C) is handed
+# these and frames as the functions below do: a 4-byte big-endian length, the JSON
+# payload; an ack's {"re", "ts", "body"} in that order (tests/test_local_io.py).
 local_loads: Callable[[bytes | memoryview], Any] = orjson.loads
 local_dumps: Callable[[Any], bytes] = orjson.dumps
+
+
+def _load_local_io() -> ModuleType | None:
+    if os.environ.get(ENV_LOCAL_IO, "1").strip() == "0":
+        return None
+    try:
+        from . import _local_io  # type: ignore[attr-defined]
+    except ImportError:  # not built (no compiler): the Python code of the same steps
+        return None
+    # A build older than its source (an editable install not rebuilt): the Python path.
+    return _local_io if all(hasattr(_local_io, n) for n in ("serve", "receive")) else None
+
+
+LOCAL_IO: ModuleType | None = _load_local_io()
+"""``faultplane_agent._local_io``: the local command socket's loops in C (the agent's
+``serve``, the coordinator's ``receive``), since a command's cost on a small machine is
+its code run cold (docs/performance.md); None where it is not built or
+``FAULTPLANE_LOCAL_IO=0``, and the same steps run in Python."""
 
 
 def encode_local_frame(message: dict[str, Any]) -> bytes:
@@ -456,7 +479,12 @@ class LocalFrameReader:
     """Cuts a byte stream from the local command socket into its messages (a frame may
     arrive in pieces; a partial one waits for the rest)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, in_c: bool | None = None) -> None:
+        """``in_c``: whether :meth:`receive` reads in C (default: where
+        :data:`LOCAL_IO` is built; True where it is not is a ValueError)."""
+        if in_c and LOCAL_IO is None:
+            raise ValueError("faultplane_agent._local_io is not in use in this process")
+        self._local_io = LOCAL_IO if in_c is None or in_c else None
         self._buffer = bytearray()
 
     def feed(self, data: bytes) -> list[dict[str, Any]]:
@@ -483,6 +511,31 @@ class LocalFrameReader:
             frames.append(bytes(self._buffer[4:4 + size]))
             del self._buffer[:4 + size]
         return frames
+
+    def receive(self, sock: socket.socket) -> list[tuple[str | None, memoryview | bytes]] | None:
+        """One read of the non-blocking ``sock``: each frame it completes, with the ``re``
+        its payload begins with (:func:`local_ack_reference`: None for a hello, or an
+        ack to decode first); [] if nothing was there; None at the connection's end.
+        ProtocolError for a frame too large. In C where :data:`LOCAL_IO` is built."""
+        fd = sock.fileno()
+        if fd < 0:
+            return None
+        if self._local_io is not None:
+            try:
+                frames: list[tuple[str | None, memoryview | bytes]] | None = (
+                    self._local_io.receive(fd, self._buffer, LOCAL_FRAME_MAX))
+            except ValueError as exc:
+                raise ProtocolError(str(exc)) from None
+            return frames
+        try:
+            data = sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError:
+            return None
+        if not data:
+            return None
+        return [(local_ack_reference(f), f) for f in self.frames(data)]
 
     @property
     def partial(self) -> bool:

@@ -334,17 +334,8 @@ class LocalCommands:
 
     def _receive(self, connection: LocalConnection) -> None:
         try:
-            data = connection.sock.recv(65536)
-        except (TimeoutError, BlockingIOError):
-            return
-        except OSError:
-            data = b""
-        if not data:
-            self.drop(connection)
-            self._shut(connection)
-            return
-        try:
-            if all(self._take(connection, f) for f in connection.reader.frames(data)):
+            frames = connection.reader.receive(connection.sock)  # C where built
+            if frames is not None and (not frames or self._take(connection, frames)):
                 return
         except protocol.ProtocolError as exc:
             log.warning("faultplane coordinator: local connection of pid %d: %s",
@@ -352,12 +343,27 @@ class LocalCommands:
         self.drop(connection)
         self._shut(connection)
 
-    def _take(self, connection: LocalConnection, payload: memoryview | bytes) -> bool:
-        """One frame of a connection; False if the connection must end (ProtocolError
-        for a frame that does not decode)."""
-        if not connection.agent_id:
-            return self._hello(connection, protocol.decode_local_frame(payload))
-        self._ack(connection, payload)
+    def _take(self, connection: LocalConnection,
+              frames: list[tuple[str | None, memoryview | bytes]]) -> bool:
+        """A read's frames, each with the ``re`` an ack begins with
+        (protocol.encode_local_ack): the acks routed by it to their batches, under one
+        lock. False if the connection must end (ProtocolError for a frame that does not
+        decode)."""
+        acks = []
+        for re, payload in frames:
+            if not connection.agent_id:
+                if not self._hello(connection, protocol.decode_local_frame(payload)):
+                    return False
+                continue
+            if re is None:  # an ack that does not begin so: decoded here
+                re = str(protocol.decode_local_frame(payload).get("re", ""))
+            acks.append((re, payload))
+        if acks:
+            with self.cond:
+                for re, payload in acks:
+                    batch = self.batches.get(re)
+                    if batch is not None:
+                        batch.note_ack(connection, payload)
         return True
 
     def _hello(self, connection: LocalConnection, message: dict[str, Any]) -> bool:
@@ -379,17 +385,6 @@ class LocalCommands:
         log.debug("agent %s (pid %d, by pid %d) connected locally", agent_id, pid,
                   connection.peer_pid)
         return True
-
-    def _ack(self, connection: LocalConnection, payload: memoryview | bytes) -> None:
-        # Routed by the ``re`` the payload begins with (protocol.encode_local_ack); one
-        # that does not is decoded here (ProtocolError if it cannot be).
-        re = protocol.local_ack_reference(payload)
-        if re is None:
-            re = str(protocol.decode_local_frame(payload).get("re", ""))
-        with self.cond:
-            batch = self.batches.get(re)
-            if batch is not None:
-                batch.note_ack(connection, payload)
 
     def _expire_silent(self) -> None:
         # A connection that never says hello is not kept. Only this thread adds strangers.

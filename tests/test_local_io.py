@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import struct
 import threading
 from collections.abc import Iterator
@@ -184,3 +185,75 @@ def test_close_ends_a_loop_blocked_in_recv(local: LocalCommands,
     assert not any(t.is_alive() for t in serving), "the loop did not end at close"
     wait_until(lambda: local.route("a1", os.getpid()) is None, 10,
                "the connection gone at the coordinator")
+
+
+# --------------------------------------------------------------------------- the reader
+READERS = [False, True] if protocol.LOCAL_IO is not None else [False]
+
+
+@pytest.fixture(params=READERS, ids=lambda in_c: "c" if in_c else "python")
+def pair(request: pytest.FixtureRequest
+         ) -> Iterator[tuple[protocol.LocalFrameReader, socket.socket, socket.socket]]:
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    ours.setblocking(False)
+    try:
+        yield protocol.LocalFrameReader(in_c=request.param), ours, theirs
+    finally:
+        ours.close()
+        theirs.close()
+
+
+def read_until(reader: protocol.LocalFrameReader, sock: socket.socket, count: int
+               ) -> list[tuple[str | None, bytes]]:
+    frames: list[tuple[str | None, bytes]] = []
+
+    def more() -> bool:
+        got = reader.receive(sock)
+        assert got is not None, "the connection ended"
+        frames.extend((re, bytes(payload)) for re, payload in got)
+        return len(frames) >= count
+    wait_until(more, 10, f"{count} frames")
+    return frames
+
+
+def test_both_readers_cut_frames_and_read_the_ack_reference_alike(
+        pair: tuple[protocol.LocalFrameReader, socket.socket, socket.socket]) -> None:
+    reader, ours, theirs = pair
+    assert reader.receive(ours) == []  # nothing there yet
+    acks = [protocol.encode_local_ack("m1", {"ok": True}),
+            protocol.encode_local_frame({"hello": 1, "agent": "a1"}),
+            protocol.encode_local_frame({"ts": 1.0, "re": "m2"}),  # not led by its re
+            protocol.encode_local_ack("é" * 3, {}),  # not ASCII: decoded instead
+            protocol.encode_local_ack("x" * 70, {}),  # too long to be read ahead
+            protocol.encode_local_ack("m3", {"blob": "y" * 200_000})]
+    stream = b"".join(acks)
+    for cut in (1, 3, 50, 65_536, 150_000):  # pieces, and several frames in one read
+        theirs.sendall(stream[:cut])
+        stream = stream[cut:]
+    theirs.sendall(stream)
+    frames = read_until(reader, ours, len(acks))
+    assert [re for re, _ in frames] == ["m1", None, None, None, None, "m3"]
+    assert [payload for _, payload in frames] == [a[4:] for a in acks]
+    assert [re for re, _ in frames] == [protocol.local_ack_reference(a[4:]) for a in acks]
+    assert not reader.partial
+    theirs.close()
+    wait_until(lambda: reader.receive(ours) is None, 10, "the end of the connection")
+
+
+def test_both_readers_refuse_a_frame_too_large_and_keep_a_partial_one(
+        pair: tuple[protocol.LocalFrameReader, socket.socket, socket.socket]) -> None:
+    reader, ours, theirs = pair
+    frame = protocol.encode_local_ack("m1", {})
+    theirs.sendall(frame[:-1])
+    wait_until(lambda: reader.receive(ours) == [] and reader.partial, 10, "a partial frame")
+    theirs.sendall(frame[-1:] + struct.pack(">I", protocol.LOCAL_FRAME_MAX + 1))
+    with pytest.raises(protocol.ProtocolError, match="at most"):
+        wait_until(lambda: reader.receive(ours), 10, "the refusal")
+
+
+def test_a_reader_in_c_where_it_is_not_built_is_refused() -> None:
+    if protocol.LOCAL_IO is not None:
+        assert protocol.LocalFrameReader(in_c=True) is not None
+    else:
+        with pytest.raises(ValueError, match="not in use"):
+            protocol.LocalFrameReader(in_c=True)

@@ -323,7 +323,135 @@ out:
   return result;
 }
 
+/* The "re" an ack's payload begins with (protocol.local_ack_reference's rule), or None. */
+static PyObject * ack_reference(const char * payload, size_t size)
+{
+  static const char prefix[] = "{\"re\":\"";
+  const size_t skip = sizeof(prefix) - 1;
+  if (size < skip || memcmp(payload, prefix, skip) != 0) {
+    Py_RETURN_NONE;
+  }
+  size_t window = size - skip < 64 ? size - skip : 64;
+  const char * end = memchr(payload + skip, '"', window);
+  if (end == NULL || end == payload + skip) {
+    Py_RETURN_NONE;
+  }
+  for (const char * c = payload + skip; c < end; c++) {
+    if ((unsigned char)*c >= 0x80) {
+      Py_RETURN_NONE;
+    }
+  }
+  return PyUnicode_DecodeASCII(payload + skip, end - (payload + skip), NULL);
+}
+
+/* Append (reference, payload) for each whole frame of data[0:len] to frames; how many
+ * bytes they took, or -1 (an error set: a frame over frame_max is a ValueError). */
+static Py_ssize_t cut_frames(const char * data, size_t len, long long frame_max,
+                             PyObject * frames)
+{
+  size_t start = 0;
+  while (len - start >= 4) {
+    const unsigned char * head = (const unsigned char *)data + start;
+    uint32_t size = ((uint32_t)head[0] << 24) | ((uint32_t)head[1] << 16) |
+                    ((uint32_t)head[2] << 8) | (uint32_t)head[3];
+    if ((long long)size > frame_max) {
+      PyErr_Format(PyExc_ValueError, "local frame of %lu bytes (at most %lld)",
+                   (unsigned long)size, frame_max);
+      return -1;
+    }
+    if (len - start - 4 < size) {
+      break;
+    }
+    const char * payload = data + start + 4;
+    PyObject * reference = ack_reference(payload, size);
+    PyObject * bytes = reference ? PyBytes_FromStringAndSize(payload, size) : NULL;
+    PyObject * pair = bytes ? PyTuple_Pack(2, reference, bytes) : NULL;
+    Py_XDECREF(reference);
+    Py_XDECREF(bytes);
+    if (pair == NULL || PyList_Append(frames, pair) < 0) {
+      Py_XDECREF(pair);
+      return -1;
+    }
+    Py_DECREF(pair);
+    start += 4 + (size_t)size;
+  }
+  return (Py_ssize_t)start;
+}
+
+static PyObject * local_io_receive(PyObject * module, PyObject * const * args,
+                                   Py_ssize_t nargs)
+{
+  (void)module;
+  if (nargs != 3 || !PyByteArray_Check(args[1])) {
+    PyErr_SetString(PyExc_TypeError, "receive(fd, pending: bytearray, frame_max)");
+    return NULL;
+  }
+  long fd = PyLong_AsLong(args[0]);
+  long long frame_max = PyLong_AsLongLong(args[2]);
+  if (PyErr_Occurred()) {
+    return NULL;
+  }
+  if (fd < 0 || fd > INT32_MAX || frame_max < 0) {
+    PyErr_SetString(PyExc_ValueError, "receive: a negative fd or frame_max");
+    return NULL;
+  }
+  PyObject * pending = args[1];
+  char data[READ_SIZE];
+  ssize_t got;
+  do {
+    got = recv((int)fd, data, sizeof data, MSG_DONTWAIT);
+  } while (got < 0 && errno == EINTR);
+  if (got < 0 && (errno == EAGAIN || errno == EWOULDBLOCK)) {
+    return PyList_New(0);
+  }
+  if (got <= 0) {
+    Py_RETURN_NONE;  /* its end, or a reset */
+  }
+  PyObject * frames = PyList_New(0);
+  if (frames == NULL) {
+    return NULL;
+  }
+  Py_ssize_t held = PyByteArray_GET_SIZE(pending);
+  if (held == 0) {  /* the usual case: whole frames, read in place */
+    Py_ssize_t used = cut_frames(data, (size_t)got, frame_max, frames);
+    if (used < 0) {
+      Py_DECREF(frames);
+      return NULL;
+    }
+    if (used < got && PyByteArray_Resize(pending, got - used) == 0) {
+      memcpy(PyByteArray_AS_STRING(pending), data + used, (size_t)(got - used));
+    } else if (used < got) {
+      Py_DECREF(frames);
+      return NULL;
+    }
+    return frames;
+  }
+  if (PyByteArray_Resize(pending, held + got) < 0) {
+    Py_DECREF(frames);
+    return NULL;
+  }
+  char * buffer = PyByteArray_AS_STRING(pending);
+  memcpy(buffer + held, data, (size_t)got);
+  Py_ssize_t used = cut_frames(buffer, (size_t)(held + got), frame_max, frames);
+  if (used < 0) {
+    Py_DECREF(frames);
+    return NULL;
+  }
+  Py_ssize_t left = held + got - used;
+  memmove(buffer, buffer + used, (size_t)left);
+  if (PyByteArray_Resize(pending, left) < 0) {
+    Py_DECREF(frames);
+    return NULL;
+  }
+  return frames;
+}
+
 static PyMethodDef module_methods[] = {
+  {"receive", (PyCFunction)(void (*)(void))local_io_receive, METH_FASTCALL,
+   "receive(fd, pending, frame_max) -> list | None: one non-blocking read of fd: each "
+   "frame it completes (with the bytes kept in the bytearray pending) as (the ack's "
+   "leading re or None, its payload); [] if nothing was there, None at the connection's "
+   "end. ValueError for a frame over frame_max."},
   {"serve", (PyCFunction)(void (*)(void))local_io_serve, METH_FASTCALL,
    "serve(fd, loads, dumps, on_command, warn, frame_max) -> str: run the commands "
    "arriving on fd until its connection ends: '' at its end between frames or when it "
