@@ -410,8 +410,10 @@ _ACK_PREFIX = b'{"re":"'
 # The local frames' codec. faultplane_agent._local_io (the socket's ends in C) is handed
 # these and frames as the functions below do: a 4-byte big-endian length, the JSON
 # payload; an ack's {"re", "ts", "body"} in that order (tests/test_local_io.py).
-local_loads: Callable[[bytes | memoryview], Any] = orjson.loads
-local_dumps: Callable[[Any], bytes] = orjson.dumps
+# (Without orjson, a Python missing the agent's dependencies, they are None: no agent
+# runs there, and this module must still import to say so.)
+local_loads: Callable[[bytes | memoryview], Any] = orjson.loads if orjson else None  # type: ignore[assignment]
+local_dumps: Callable[[Any], bytes] = orjson.dumps if orjson else None  # type: ignore[assignment]
 
 
 def _load_local_io() -> ModuleType | None:

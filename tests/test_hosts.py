@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from faultplane import Coordinator
-from tests.helpers import FAULTPLANE, shell_env
+from tests.helpers import FAULTPLANE, shell_env, wait_until
 
 
 def test_router_and_listen_exclude_each_other() -> None:
@@ -85,7 +85,6 @@ def test_a_host_agent_executes_its_commands_and_refuses_malformed_ones(tmp_path:
         def ended() -> dict[str, object] | None:
             now = agent.process_state(pid)
             return now if not now["alive"] else None
-        from tests.helpers import wait_until
         final = wait_until(ended, 10, "the spawned process to end")
         assert final["returncode"] == -signal.SIGKILL  # reaped by its launcher: known
         gone = agent.execute(protocol.CMD_SIGNAL, {"pid": pid, "signal": signal.SIGTERM})
@@ -184,7 +183,10 @@ def test_a_host_agent_scans_its_host_for_a_node_and_refuses_malformed_scans(
                 agent.execute(protocol.CMD_FIND_NODE, body)
         before = time.time() - 1.0
         pid = int(agent.execute(protocol.CMD_SPAWN, {"argv": argv, "agent": False})["pid"])
-        found = agent.execute(protocol.CMD_FIND_NODE, {"name": "/scanned"})["processes"]
+        # Until the child has exec'd, its command line is still the forking parent's.
+        found = wait_until(lambda: agent.execute(protocol.CMD_FIND_NODE,
+                                                 {"name": "/scanned"})["processes"], 10,
+                           "the spawned process's command line naming /scanned")
         assert [(p["pid"], p["cmdline"], p["explicit"]) for p in found] == [
             (pid, argv, ["/scanned"])]
         assert found[0]["create_time"] >= before

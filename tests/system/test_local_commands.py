@@ -260,10 +260,12 @@ pid = os.fork()
 if pid == 0:
     # The parent's connection stays the parent's: the child's client is dormant.
     dormant = agent.local_commands is not None and agent.session.dormant
-    open(out + ".child", "w").write(json.dumps({"dormant": dormant}))
+    open(out + ".child.tmp", "w").write(json.dumps({"dormant": dormant}))
+    os.replace(out + ".child.tmp", out + ".child")  # whole when it appears
     time.sleep(60)
     os._exit(0)
-open(out, "w").write(json.dumps({"child": pid}))
+open(out + ".tmp", "w").write(json.dumps({"child": pid}))
+os.replace(out + ".tmp", out)  # whole when it appears: the test reads it then
 try:
     while True:
         rclpy.spin_once(node, timeout_sec=0.02)
