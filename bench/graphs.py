@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 import tempfile
 import time
@@ -87,15 +88,33 @@ def tree_memory(pids: list[int]) -> dict[str, float]:
 
 
 def cpu_seconds(pids: list[int]) -> float:
-    """Summed user+system CPU seconds of ``pids`` so far."""
+    """Summed CPU seconds of ``pids`` so far: each thread's run time in nanoseconds
+    (``/proc/<pid>/task/*/schedstat``), where readable. ``/proc/<pid>/stat``'s user and
+    system times (psutil's) come in 10 ms ticks, which at 0.3 ms a command made a run's
+    per-command figure move by ±10 %; a thread that ends between two readings takes its
+    time with it (the agents' threads live as long as their process)."""
     total = 0.0
     for pid in pids:
+        try:
+            tasks = os.listdir(f"/proc/{pid}/task")
+            total += sum(_thread_run_ns(pid, task) for task in tasks) / 1e9
+            continue
+        except OSError:
+            pass
         try:
             times = psutil.Process(pid).cpu_times()
         except psutil.Error:
             continue
         total += times.user + times.system
     return total
+
+
+def _thread_run_ns(pid: int, task: str) -> int:
+    try:
+        with open(f"/proc/{pid}/task/{task}/schedstat") as stat:
+            return int(stat.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0  # ended meanwhile
 
 
 def probe_fault_rounds(phases: Mapping[str, Callable[[], Any] | None], topic: str,
