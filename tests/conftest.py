@@ -10,11 +10,28 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import Any
 
 import pytest
 
+from faultplane.local_commands import LocalCommands
+
 ENV_TEST_ON_SHIM = "FAULTPLANE_TEST_ON_SHIM"
+
+
+@pytest.fixture
+def local(tmp_path: Path) -> Iterator[LocalCommands]:
+    """A coordinator's local command socket (session "sid") in a private directory of
+    ``tmp_path``, listening, without a coordinator around it."""
+    directory = tmp_path / "run"
+    directory.mkdir(mode=0o700)
+    commands = LocalCommands(directory, "sid")
+    commands.start()
+    try:
+        yield commands
+    finally:
+        commands.close()
 
 
 @pytest.fixture(autouse=True)

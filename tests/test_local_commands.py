@@ -7,26 +7,12 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
 from faultplane.local_commands import LocalCommands, send_all
 from faultplane_agent import protocol
 from tests.helpers import wait_until
-
-
-@pytest.fixture
-def local(tmp_path: Path) -> Iterator[LocalCommands]:
-    directory = tmp_path / "run"
-    directory.mkdir(mode=0o700)
-    commands = LocalCommands(directory, "sid")
-    commands.start()
-    try:
-        yield commands
-    finally:
-        commands.close()
 
 
 def connect(local: LocalCommands, agent: str, pid: int | None = None) -> socket.socket:

@@ -10,7 +10,6 @@ import socket
 import struct
 import threading
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -33,18 +32,6 @@ class Handler:
     def __call__(self, env: protocol.Envelope) -> dict[str, Any] | None:
         self.envelopes.append(env)
         return None if self.answer_none else {"ok": True, "kind": env.kind, "echo": env.body}
-
-
-@pytest.fixture
-def local(tmp_path: Path) -> Iterator[LocalCommands]:
-    directory = tmp_path / "run"
-    directory.mkdir(mode=0o700)
-    commands = LocalCommands(directory, "sid")
-    commands.start()
-    try:
-        yield commands
-    finally:
-        commands.close()
 
 
 @pytest.fixture(params=LOOPS)
