@@ -72,7 +72,7 @@ def send_and_take(local: LocalCommands, message: dict[str, Any]
 
 def test_the_loop_in_use_is_c_where_built() -> None:
     assert local_commands.LOOP in ("c", "python")
-    if os.environ.get("CI") and local_commands.ENV_LOCAL_IO not in os.environ:
+    if os.environ.get("CI") and protocol.ENV_LOCAL_IO not in os.environ:
         assert local_commands.LOOP == "c", "faultplane_agent._local_io was not built"
     with pytest.raises(ValueError, match="no 'fortran' loop"):
         LocalCommandClient("/nowhere", "sid", "a1", Handler(), loop="fortran")

@@ -32,7 +32,10 @@ class Shim:
     def _serve(self) -> None:
         buffer = b""
         while True:
-            chunk = self.sock.recv(4096)
+            try:
+                chunk = self.sock.recv(4096)
+            except OSError:  # the test closed its end meanwhile
+                return
             if not chunk:
                 return
             buffer += chunk
