@@ -223,6 +223,18 @@ def test_a_connection_that_breaks_mid_barrier_is_retried_over_zenoh(
     s.assert_intact_after(time.time_ns())
 
 
+def all_threads_stopped(pid: int) -> bool:
+    """Whether every thread of ``pid`` is in the stopped state (``T`` in its stat)."""
+    states = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/stat") as stat:
+                states.append(stat.read().rsplit(")", 1)[1].split()[0])
+        except OSError:
+            continue  # ended meanwhile
+    return bool(states) and all(state in ("T", "t") for state in states)
+
+
 def test_an_agent_killed_mid_command_is_reported_lost(
         faultplane: Coordinator, tmp_path: Path) -> None:
     s, _, talker = connected_stream(faultplane, tmp_path, "kil")
@@ -231,6 +243,9 @@ def test_an_agent_killed_mid_command_is_reported_lost(
         # Stopped (not by pause_node: the coordinator does not know), then killed while
         # the removal waits for its ack on the socket.
         os.kill(s.talker.pid, signal.SIGSTOP)
+        # Every thread stopped before the removal is sent (a signal is taken by each
+        # thread on its way back to user space: one still running could answer it).
+        wait_until(lambda: all_threads_stopped(s.talker.pid), 10, "the talker stopped")
         sent = local.commands_sent(talker)
         killer = threading.Thread(target=lambda: (
             wait_until(lambda: local.commands_sent(talker) > sent, 30,
