@@ -223,7 +223,8 @@ class LocalCommandClient:
         try:
             assert protocol.LOCAL_IO is not None
             why = protocol.LOCAL_IO.serve(fd, protocol.local_loads, protocol.local_dumps,
-                                  self._on_command, self._malformed, protocol.LOCAL_FRAME_MAX)
+                                          self._on_command, self._malformed,
+                                          protocol.LOCAL_FRAME_MAX)
         finally:
             self._loop_fd = -1
             os.close(fd)

@@ -34,6 +34,14 @@ static PyObject * str_re;
 
 #define READ_SIZE 65536
 
+/* A frame's length prefix: 4 bytes, big-endian (protocol._LOCAL_LENGTH). */
+static uint32_t frame_length(const char * head)
+{
+  const unsigned char * b = (const unsigned char *)head;
+  return ((uint32_t)b[0] << 24) | ((uint32_t)b[1] << 16) | ((uint32_t)b[2] << 8) |
+         (uint32_t)b[3];
+}
+
 typedef struct {
   char * data;
   size_t len;
@@ -279,9 +287,7 @@ static PyObject * local_io_serve(PyObject * module, PyObject * const * args, Py_
     buffer.len += (size_t)got;
     size_t start = 0;
     while (result == NULL && buffer.len - start >= 4) {
-      const unsigned char * head = (const unsigned char *)buffer.data + start;
-      uint32_t size = ((uint32_t)head[0] << 24) | ((uint32_t)head[1] << 16) |
-                      ((uint32_t)head[2] << 8) | (uint32_t)head[3];
+      uint32_t size = frame_length(buffer.data + start);
       if ((long long)size > frame_max) {
         result = PyUnicode_FromFormat("local frame of %lu bytes (at most %lld)",
                                       (unsigned long)size, frame_max);
@@ -351,9 +357,7 @@ static Py_ssize_t cut_frames(const char * data, size_t len, long long frame_max,
 {
   size_t start = 0;
   while (len - start >= 4) {
-    const unsigned char * head = (const unsigned char *)data + start;
-    uint32_t size = ((uint32_t)head[0] << 24) | ((uint32_t)head[1] << 16) |
-                    ((uint32_t)head[2] << 8) | (uint32_t)head[3];
+    uint32_t size = frame_length(data + start);
     if ((long long)size > frame_max) {
       PyErr_Format(PyExc_ValueError, "local frame of %lu bytes (at most %lld)",
                    (unsigned long)size, frame_max);
