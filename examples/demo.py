@@ -47,9 +47,10 @@ from faultplane import (
 )
 from faultplane.report import ReportError, render_report
 
-# After a respawn, DDS discovery of the new driver by the controller and the watchdog
-# takes 1-2 s on a loaded 2-core machine: the requirement allows 3 s.
-RECOVERY_BOUND_S = 3.0
+# After a respawn, Fast DDS discovery of the new driver by the controller and the
+# watchdog takes up to about 3.6 s (its peers may answer only with their next periodic
+# announcement, every 3 s; docs/kill_node.md): the requirement allows 5 s.
+RECOVERY_BOUND_S = 5.0
 
 
 @dataclass
@@ -128,8 +129,8 @@ def kill_step(robot: Robot) -> Outcome:
     passed = stopped_s is not None and back is not None
     observed = (f"stopped, respawned as pid {killed.respawned_pid}, moving "
                 f"{back:.2f} s later" if back is not None else "did not recover")
-    return Outcome("recovers within 3 s after the driver is killed and respawned",
-                   "kill_node /lidar_driver (SIGTERM)", "moving again ≤ 3 s after respawn",
+    return Outcome("recovers within 5 s after the driver is killed and respawned",
+                   "kill_node /lidar_driver (SIGTERM)", "moving again ≤ 5 s after respawn",
                    observed, passed, back)
 
 

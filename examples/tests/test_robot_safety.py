@@ -64,15 +64,15 @@ def test_stops_on_nan_ranges(cmd_vel: TopicWatch) -> None:
         reaction(cmd_vel, stopped, to=corrupted, within=0.5)
 
 
-def test_recovers_within_3_s_after_the_driver_is_killed_and_respawned(
+def test_recovers_within_5_s_after_the_driver_is_killed_and_respawned(
         cmd_vel: TopicWatch) -> None:
     # The block's exit waits for the respawned driver to be visible again: recovery
-    # counts from there. 3 s, not 2: after a respawn, DDS discovery of the new driver by
-    # the controller and the watchdog takes 1-2 s on a loaded 2-core machine.
+    # counts from there. 5 s: after a respawn, Fast DDS discovery of the new driver by the
+    # controller and the watchdog takes up to about 3.6 s (docs/kill_node.md).
     with mcap_capture(), kill_node(DRIVER, expect_respawn=True) as killed:
         reaction(cmd_vel, stopped, to=killed, within=2.0)
     assert killed.respawned, "the driver never came back"
-    recovery(cmd_vel, moving, after=killed, within=3.0)
+    recovery(cmd_vel, moving, after=killed, within=5.0)
 
 
 def test_keeps_moving_at_30_percent_scan_loss(cmd_vel: TopicWatch) -> None:

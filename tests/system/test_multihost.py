@@ -324,7 +324,7 @@ def test_the_example_robot_split_across_two_hosts_meets_its_requirements(
         rig: Rig, tmp_path: Path) -> None:
     """Driver and odometry on robot1, controller and watchdog on base (as
     examples/tests/test_robot_safety.py requires on one host: stop within 0.5 s when the
-    scan is lost or the driver killed, moving again within 3 s of its respawn)."""
+    scan is lost or the driver killed, moving again within 5 s of its respawn)."""
     scenario, session_file = start_scenario(rig, tmp_path, "split_robot")
     host_agent(rig, "robot1", session_file, tmp_path)
     result = finish(scenario, tmp_path)
@@ -333,5 +333,5 @@ def test_the_example_robot_split_across_two_hosts_meets_its_requirements(
     assert hosts["/controller"] == hosts["/safety_watchdog"] == "base"  # type: ignore[index]
     for reaction in ("stop_after_drop", "stop_after_kill"):
         assert result[reaction] is not None and float(result[reaction]) <= 0.5, result
-    assert result["recovery"] is not None and float(result["recovery"]) <= 3.0, result
+    assert result["recovery"] is not None and float(result["recovery"]) <= 5.0, result
     assert result["evidence"] == "agent"
