@@ -244,6 +244,7 @@ class Launcher:
         self._guardian: Guardian | None = None
         self._guardian_failed = False
         self._paused: set[int] = set()  # pids pause_node stopped and has not continued
+        self._warned_sigint_ignored = False
 
     def children(self) -> list[ChildProcess]:
         with self._lock:
@@ -328,6 +329,7 @@ class Launcher:
             header = f"--- faultplane: run {len(child.runs) + 1} of {child.argv!r}\n"
             logfile.write(header.encode())
             logfile.flush()
+            self._warn_if_sigint_ignored()
             popen = subprocess.Popen(child.argv, env=env, cwd=cwd, stdin=subprocess.DEVNULL,
                                      stdout=logfile, stderr=subprocess.STDOUT,
                                      start_new_session=True, pass_fds=self._hold_fds)
@@ -337,6 +339,19 @@ class Launcher:
             self._guardian.watch_group(popen.pid)
         child.begin_run(popen)
         self.events.emit(ProcessStarted(name=child.name, pid=popen.pid, run=len(child.runs)))
+
+    def _warn_if_sigint_ignored(self) -> None:
+        # An ignored signal stays ignored across exec: a child of a test run started as a
+        # background job of a non-interactive shell ignores Ctrl-C and the teardown's
+        # SIGINT unless it installs a handler of its own (rclpy does; rcl's C API, shell
+        # scripts and plain programs do not), and kill_node(..., SIGINT) misses it.
+        if not self._warned_sigint_ignored and signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+            self._warned_sigint_ignored = True
+            log.warning("faultplane: SIGINT is ignored in this process (a background job of a "
+                        "non-interactive shell?): its children inherit that, and those that "
+                        "install no SIGINT handler of their own (rclpy does; C nodes on rcl, "
+                        "scripts do not) miss Ctrl-C and SIGINT; the teardown falls back to "
+                        "SIGTERM after %g s", SIGINT_GRACE_S)
 
     def _supervise(self, child: ChildProcess, env: dict[str, str],
                    cwd: str | os.PathLike[str] | None) -> None:

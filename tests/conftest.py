@@ -9,6 +9,7 @@ tests do without it; it is .ci/run's step 7.
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,14 @@ def children_on_the_shim(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 
     monkeypatch.setattr(Coordinator, "env", env_on_the_shim)
     yield
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # The suite tests Ctrl-C: a run started with SIGINT ignored (a background job of a
+    # non-interactive shell) would pass that on to every process it starts, which then
+    # ignores the SIGINTs those tests send. Take Ctrl-C back for this process and them.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

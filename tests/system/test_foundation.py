@@ -166,6 +166,39 @@ def test_node_with_agent_exits_promptly_on_sigint_and_on_return(
     assert json.loads(out.read_text())["agent"]
 
 
+# A coordinator whose process ignores SIGINT (as a background job of a script would), and
+# two children that install no SIGINT handler of their own (rclpy would install one).
+SIGINT_IGNORED_COORDINATOR = textwrap.dedent("""
+    import logging, signal, sys, time
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stdout)
+    from faultplane import Coordinator
+    with Coordinator(in_process_agent=False) as coord:
+        sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+        first = coord.spawn(sleeper, name="deaf_one", agent=False)
+        coord.spawn(sleeper, name="deaf_two", agent=False)
+        ignored = 0
+        deadline = time.monotonic() + 30
+        while not ignored and time.monotonic() < deadline:
+            with open(f"/proc/{first.pid}/status") as status:
+                ignored = next(int(line.split()[1], 16) for line in status
+                               if line.startswith("SigIgn:")) & (1 << (signal.SIGINT - 1))
+            time.sleep(0.01)
+        print("child ignores SIGINT:", bool(ignored))
+""")
+
+
+def test_a_coordinator_that_ignores_sigint_warns_once_that_its_children_inherit_it(
+        tmp_path: Path) -> None:
+    script = tmp_path / "deaf.py"
+    script.write_text(SIGINT_IGNORED_COORDINATOR)
+    done = subprocess.run([PYTHON, str(script)], text=True, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, timeout=120)
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert "child ignores SIGINT: True" in done.stdout, done.stdout[-3000:]
+    assert done.stdout.count("SIGINT is ignored in this process") == 1, done.stdout[-3000:]
+
+
 def test_fork_after_agent_start_does_not_hang(faultplane: Coordinator, tmp_path: Path) -> None:
     script = tmp_path / "forker.py"
     out = tmp_path / "fork.json"
