@@ -216,6 +216,12 @@ def main() -> None:
         report.target("entry p99 at 16 agents", summarize(at16.entry_ms)["p99"], 20.0, "ms")
         report.target("exit median at 16 agents", summarize(at16.exit_ms)["p50"], 5.0, "ms")
         report.target("exit p99 at 16 agents", summarize(at16.exit_ms)["p99"], 20.0, "ms")
+        report.target("agent CPU per command at 16 agents", at16.agent_cpu_ms, 0.3, "ms")
+        report.target("coordinator CPU per command and agent at 16 agents",
+                      at16.coord_cpu_ms / 16, 0.1, "ms")
+    at32 = next((s for s in steps if s.agents == 32), None)
+    if at32 is not None:
+        report.target("entry median at 32 agents", summarize(at32.entry_ms)["p50"], 10.0, "ms")
     if growth:
         report.target(f"entry growth exponent, {growth[-1][0]} agents", growth[-1][2], 1.0, "")
         report.target(f"exit growth exponent, {growth[-1][0]} agents", growth[-1][4], 1.0, "")
