@@ -30,7 +30,15 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from examples.robot.graph import DRIVER, moving, moving_fraction, observe, robot_graph, stopped
+from examples.robot.graph import (
+    DRIVER,
+    RECOVERY_AFTER_RESPAWN_S,
+    moving,
+    moving_fraction,
+    observe,
+    robot_graph,
+    stopped,
+)
 from faultplane import (
     Coordinator,
     TopicWatch,
@@ -46,11 +54,6 @@ from faultplane import (
     watch,
 )
 from faultplane.report import ReportError, render_report
-
-# After a respawn, Fast DDS discovery of the new driver by the controller and the
-# watchdog takes up to about 3.6 s (its peers may answer only with their next periodic
-# announcement, every 3 s; docs/kill_node.md): the requirement allows 5 s.
-RECOVERY_BOUND_S = 5.0
 
 
 @dataclass
@@ -123,14 +126,15 @@ def kill_step(robot: Robot) -> Outcome:
             stopped_s = None
     try:
         back: float | None = recovery(robot.cmd_vel, moving, after=killed,
-                                      within=RECOVERY_BOUND_S)
+                                      within=RECOVERY_AFTER_RESPAWN_S)
     except AssertionError:
         back = None
     passed = stopped_s is not None and back is not None
     observed = (f"stopped, respawned as pid {killed.respawned_pid}, moving "
                 f"{back:.2f} s later" if back is not None else "did not recover")
-    return Outcome("recovers within 5 s after the driver is killed and respawned",
-                   "kill_node /lidar_driver (SIGTERM)", "moving again ≤ 5 s after respawn",
+    bound = f"{RECOVERY_AFTER_RESPAWN_S:g} s"
+    return Outcome(f"recovers within {bound} after the driver is killed and respawned",
+                   "kill_node /lidar_driver (SIGTERM)", f"moving again ≤ {bound} after respawn",
                    observed, passed, back)
 
 

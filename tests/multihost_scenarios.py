@@ -314,7 +314,13 @@ def pause_and_die(coord: faultplane.Coordinator, args: argparse.Namespace) -> di
 def split_robot(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict[str, Any]:
     """The example robot across two hosts: the lidar driver (respawned) and odometry on
     robot1, the controller and the watchdog here on base; two of its requirements."""
-    from examples.robot.graph import DRIVER, moving, robot_graph, stopped
+    from examples.robot.graph import (
+        DRIVER,
+        RECOVERY_AFTER_RESPAWN_S,
+        moving,
+        robot_graph,
+        stopped,
+    )
 
     wait(lambda: "robot1" in coord.hosts.names(), 60, "the host agent of robot1")
     for process in robot_graph():
@@ -332,7 +338,8 @@ def split_robot(coord: faultplane.Coordinator, args: argparse.Namespace) -> dict
         with faultplane.kill_node(DRIVER, expect_respawn=True) as killed:
             stop_after_kill = faultplane.reaction(cmd_vel, stopped, to=killed, within=2.0)
         assert killed.respawned_at is not None, "the driver never came back"
-        recovery = faultplane.recovery(cmd_vel, moving, after=killed, within=5.0)
+        recovery = faultplane.recovery(cmd_vel, moving, after=killed,
+                                       within=RECOVERY_AFTER_RESPAWN_S)
     return {"hosts": {n: a.host for a in agents for n in a.nodes},
             "stop_after_drop": stop_after_drop, "stop_after_kill": stop_after_kill,
             "recovery": recovery, "evidence": killed.respawn_evidence, "ok": True}

@@ -21,6 +21,12 @@ PY = sys.executable
 DRIVER = "/lidar_driver"
 NODES = [DRIVER, "/odometry", "/controller", "/safety_watchdog"]
 
+# The robot's requirement after a respawn of the driver: moving again within this many
+# seconds of the kill block's exit. Fast DDS discovery of the new driver by the controller
+# and the watchdog takes up to about 3.6 s here (its peers may answer only with their next
+# periodic announcement, every 3 s; docs/kill_node.md).
+RECOVERY_AFTER_RESPAWN_S = 5.0
+
 
 def robot_graph(obstacle: float = 1000.0, respawn_delay: float = 0.5) -> list[NodeProcess]:
     """The four processes of the robot; ``obstacle`` metres to the wall ahead."""

@@ -14,7 +14,15 @@ from collections.abc import Iterator
 
 import pytest
 
-from examples.robot.graph import DRIVER, moving, moving_fraction, observe, robot_graph, stopped
+from examples.robot.graph import (
+    DRIVER,
+    RECOVERY_AFTER_RESPAWN_S,
+    moving,
+    moving_fraction,
+    observe,
+    robot_graph,
+    stopped,
+)
 from faultplane import (
     Coordinator,
     TopicWatch,
@@ -67,12 +75,11 @@ def test_stops_on_nan_ranges(cmd_vel: TopicWatch) -> None:
 def test_recovers_within_5_s_after_the_driver_is_killed_and_respawned(
         cmd_vel: TopicWatch) -> None:
     # The block's exit waits for the respawned driver to be visible again: recovery
-    # counts from there. 5 s: after a respawn, Fast DDS discovery of the new driver by the
-    # controller and the watchdog takes up to about 3.6 s (docs/kill_node.md).
+    # counts from there (the bound's reason: RECOVERY_AFTER_RESPAWN_S).
     with mcap_capture(), kill_node(DRIVER, expect_respawn=True) as killed:
         reaction(cmd_vel, stopped, to=killed, within=2.0)
     assert killed.respawned, "the driver never came back"
-    recovery(cmd_vel, moving, after=killed, within=5.0)
+    recovery(cmd_vel, moving, after=killed, within=RECOVERY_AFTER_RESPAWN_S)
 
 
 def test_keeps_moving_at_30_percent_scan_loss(cmd_vel: TopicWatch) -> None:

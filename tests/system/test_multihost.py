@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from examples.robot.graph import RECOVERY_AFTER_RESPAWN_S
 from tests.helpers import (
     FAULTPLANE,
     PYTHON,
@@ -333,5 +334,6 @@ def test_the_example_robot_split_across_two_hosts_meets_its_requirements(
     assert hosts["/controller"] == hosts["/safety_watchdog"] == "base"  # type: ignore[index]
     for reaction in ("stop_after_drop", "stop_after_kill"):
         assert result[reaction] is not None and float(result[reaction]) <= 0.5, result
-    assert result["recovery"] is not None and float(result["recovery"]) <= 5.0, result
+    assert result["recovery"] is not None and \
+        float(result["recovery"]) <= RECOVERY_AFTER_RESPAWN_S, result
     assert result["evidence"] == "agent"
