@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 from typing import Any, cast
 
 import psutil
@@ -28,6 +29,7 @@ from faultplane.processes import (
     scan_processes,
     wait_for_exit,
 )
+from faultplane.processes import respawn as respawn_module
 
 PY = "/usr/bin/python3"
 
@@ -229,6 +231,56 @@ def test_the_graph_counts_instances_not_presence(before: list[list[tuple[str, st
     assert respawn is not None and respawn.pid is None and respawn.evidence == "graph"
     assert respawn.visibility == "graph" and respawn.visible_at is not None
     assert seen == [respawn, respawn] and watch.visible.is_set()
+
+
+class _CoordinatorWithAgents(_FakeCoordinator):
+    def __init__(self) -> None:
+        super().__init__()
+        self.agent_list: list[Any] = []
+
+    def agents(self) -> list[Any]:
+        return list(self.agent_list)
+
+
+def _remote_watch(coord: _FakeCoordinator, seen: list[Respawn]) -> RespawnWatch:
+    """The kill of another host's node that had an agent (its respawn should have one)."""
+    killed = HostProcess(pid=4242, create_time=0.0, source="agent", cmdline=["talker"],
+                         nodes=["/ghost"], process=cast(Any, None), host="robot1",
+                         agent_id="a-old")
+    return RespawnWatch(cast(Any, coord), "/ghost", killed, time.time(),
+                        on_respawn=seen.append, on_visible=seen.append)
+
+
+def test_a_new_graph_entry_waits_for_the_agent_a_killed_agent_process_comes_back_with() -> None:
+    """The new participant can reach the graph before its agent's report (CI saw
+    ``graph`` where ``agent`` was due): the agent, arriving within the grace, is the
+    evidence, with its pid."""
+    coord, seen = _CoordinatorWithAgents(), []
+    watch = _remote_watch(coord, seen)
+    coord.node.names = [("ghost", "/")]
+    assert watch.poll_once(scan=True) is None  # the stale entry
+    coord.node.names = [("ghost", "/")] * 2
+    assert watch.poll_once(scan=True) is None and seen == []  # within the grace
+    coord.agent_list = [SimpleNamespace(pid=4343, host="robot1", nodes=["/ghost"],
+                                        joined_at=time.time())]
+    respawn = watch.poll_once(scan=True)
+    assert respawn is not None and respawn.evidence == "agent" and respawn.pid == 4343
+    assert respawn.visibility == "agent" and watch.visible.is_set()
+
+
+def test_without_its_agent_the_new_graph_entry_counts_after_the_grace(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A respawn without the agent (restarted outside faultplane's environment) is still
+    seen: by the graph, once the grace is over."""
+    monkeypatch.setattr(respawn_module, "AGENT_GRACE_S", 0.0)
+    coord, seen = _CoordinatorWithAgents(), []
+    watch = _remote_watch(coord, seen)
+    coord.node.names = [("ghost", "/")]
+    assert watch.poll_once(scan=True) is None
+    coord.node.names = [("ghost", "/")] * 2
+    respawn = watch.poll_once(scan=True)
+    assert respawn is not None and respawn.pid is None and respawn.evidence == "graph"
+    assert respawn.visibility == "graph" and seen == [respawn, respawn]
 
 
 def test_the_guardian_resumes_a_paused_process_only_if_it_is_still_the_same() -> None:

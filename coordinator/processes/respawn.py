@@ -6,8 +6,10 @@ graph is never evidence of life (a SIGKILLed node stays listed for about 20 s, t
 participant lease); it only confirms that the node is visible again when the new process
 has no agent: the node's Fast DDS GIDs name the new process (:func:`~.lookup.graph_pids`;
 this host's processes only), or, when they cannot tell, the graph lists one more instance
-of the name than the fewest seen since the exit. A new process whose agent (or GIDs) says
-it hosts other nodes is not the node back.
+of the name than the fewest seen since the exit. That count alone is a respawn only when no
+process can be found; when the killed process had an agent it waits ``AGENT_GRACE_S`` for
+the new agent's report first. A new process whose agent (or GIDs) says it hosts other
+nodes is not the node back.
 """
 
 from __future__ import annotations
@@ -40,6 +42,10 @@ SCAN_PERIOD_S = 0.25
 # child started within the kill's moment; start times are on time.time()'s clock to a
 # tick, start_times.py).
 CREATE_TIME_SLACK_S = 0.5
+# A killed process with an agent is expected back with one: its new participant may reach
+# the graph before its agent's report does (the agent joins in the background, over
+# another network), so a graph-only respawn waits this long for that better evidence.
+AGENT_GRACE_S = 2.0
 
 
 def _on_host(agent: AgentInfo, host: str | None) -> bool:
@@ -61,8 +67,10 @@ class Respawn:
     ``evidence``: how the process was found (``agent``, ``child``, ``psutil``), or
     ``graph`` when no process of this host could be found but the ROS graph lists one more
     instance of the name than the fewest since the exit (a new participant: ``pid`` is
-    None). ``visibility``: what showed the node is back (``agent``: its agent reports the
-    node; ``graph``: that same graph rule), None while it is not confirmed.
+    None; when the killed process had an agent, only after ``AGENT_GRACE_S`` of that
+    without the new agent's report). ``visibility``: what showed the node is back
+    (``agent``: its agent reports the node; ``graph``: that same graph rule), None while
+    it is not confirmed.
     """
 
     pid: int | None
@@ -103,6 +111,7 @@ class RespawnWatch:
         self.respawn: Respawn | None = None
         self.fewest_on_graph: int | None = None
         self.on_graph: int | None = None
+        self._new_on_graph_since: float | None = None  # monotonic
         self._last_scan = 0.0
         self._thread: threading.Thread | None = None
 
@@ -150,7 +159,7 @@ class RespawnWatch:
                 respawn = None
             if respawn is None:
                 found = self._find(scan)
-                if found is None and scan and self._new_on_graph():
+                if found is None and scan and self._graph_evidence_due(now):
                     # No process of this host names it, but a new participant does.
                     stamp = time.time()
                     found = Respawn(None, stamp, stamp, "graph")
@@ -181,6 +190,15 @@ class RespawnWatch:
     def _new_on_graph(self) -> bool:
         return (self.on_graph is not None and self.fewest_on_graph is not None
                 and self.on_graph > self.fewest_on_graph)
+
+    def _graph_evidence_due(self, now: float) -> bool:
+        """A new graph instance, seen long enough when an agent's report is expected."""
+        if not self._new_on_graph():
+            self._new_on_graph_since = None
+            return False
+        if self._new_on_graph_since is None:
+            self._new_on_graph_since = now
+        return self._killed.agent_id is None or now - self._new_on_graph_since >= AGENT_GRACE_S
 
     def _visibility(self, pid: int | None) -> str | None:
         # "Visible again" means the named node in the new process, not the name anywhere.
