@@ -217,7 +217,8 @@ def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failur
         output.first(running, timeout=10)
         with mcap_capture(topics=[]) as cap:
             with drop_messages("/deadman/input", 1.0) as lost:
-                reaction(output, stopped, to=lost, within=1.0, requirement="SAF-1")
+                measured = reaction(output, stopped, to=lost, within=1.0,
+                                    requirement="SAF-1")
                 with pytest.raises(AssertionError) as failed:
                     reaction(output, lambda m: m.point.x > 5, to=lost, within=0.3,
                              describe="x above 5")
@@ -231,7 +232,14 @@ def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failur
     first, missed, back = verdicts
     assert first["fault_id"] == lost.fault_id and first["kind"] == "drop"
     assert first["topic"] == "/deadman/output" and first["predicate"] == "stopped"
-    assert first["requirement"] == "SAF-1" and 0.1 < first["seconds"] < 0.5
+    assert first["requirement"] == "SAF-1" and first["seconds"] == measured
+    # The node's truth, not a nominal 200 ms: its zero is stamped with the last input it
+    # got, and a loaded machine may stall that input (or the entry's barrier) on its own
+    # (CI once measured 0.7 ms). A zero already out at the entry is seen with the next.
+    assert lost.entered_at is not None
+    zero = output.first(stopped, after=lost.entered_at, timeout=0).message.header.stamp
+    truth = zero.sec + zero.nanosec * 1e-9 + 0.2 - lost.entered_at
+    assert truth - 0.002 <= measured <= max(truth, 0.0) + 0.05, (measured, truth)
     assert missed["seconds"] is None and missed["within"] == 0.3
     assert missed["predicate"] == "x above 5" and missed["requirement"] is None
     assert back["predicate"] == "running" and back["seconds"] < 5.0
