@@ -208,6 +208,22 @@ def test_reaction_to_an_input_drop_is_within_10_ms_of_the_truth(
     assert min(errors) >= -0.002, [round(e * 1000, 1) for e in errors]
 
 
+def assert_reaction_matches_the_nodes_truth(output: Any, block: Any, measured: float) -> None:
+    """A reaction of deadman.py's output (``--hold 0.2``) to ``block``, against the
+    node's truth rather than a nominal 200 ms: its first zero after the entry is stamped
+    with the last input it got, and a loaded machine may stall that input (or the entry
+    barrier) on its own (CI once measured 0.7 ms). A zero already out at the entry is
+    seen with the next message. Nothing arrived long after the entry: the input stopped.
+    """
+    assert block.entered_at is not None
+    zero = output.first(stopped, after=block.entered_at, timeout=0).message.header.stamp
+    last_input = zero.sec + zero.nanosec * 1e-9
+    truth = last_input + 0.2 - block.entered_at
+    assert truth - 0.002 <= measured <= max(truth, 0.0) + 0.05, (measured, truth)
+    assert last_input <= block.entered_at + 0.05, (
+        f"an input arrived {last_input - block.entered_at:.3f} s after the entry")
+
+
 def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failure(
         faultplane: Coordinator) -> None:
     faultplane.spawn([PYTHON, node_script("deadman.py"), "--hold", "0.2"])
@@ -233,13 +249,7 @@ def test_reaction_and_recovery_are_recorded_on_the_timeline_and_explain_a_failur
     assert first["fault_id"] == lost.fault_id and first["kind"] == "drop"
     assert first["topic"] == "/deadman/output" and first["predicate"] == "stopped"
     assert first["requirement"] == "SAF-1" and first["seconds"] == measured
-    # The node's truth, not a nominal 200 ms: its zero is stamped with the last input it
-    # got, and a loaded machine may stall that input (or the entry's barrier) on its own
-    # (CI once measured 0.7 ms). A zero already out at the entry is seen with the next.
-    assert lost.entered_at is not None
-    zero = output.first(stopped, after=lost.entered_at, timeout=0).message.header.stamp
-    truth = zero.sec + zero.nanosec * 1e-9 + 0.2 - lost.entered_at
-    assert truth - 0.002 <= measured <= max(truth, 0.0) + 0.05, (measured, truth)
+    assert_reaction_matches_the_nodes_truth(output, lost, measured)
     assert missed["seconds"] is None and missed["within"] == 0.3
     assert missed["predicate"] == "x above 5" and missed["requirement"] is None
     assert back["predicate"] == "running" and back["seconds"] < 5.0
@@ -265,10 +275,11 @@ def test_reaction_and_recovery_count_from_kill_node_and_pause_node_too(
             killed_s = reaction(output, stopped, to=killed, within=2.0)
         assert killed.entered_at == killed.exited_at and killed.left_at == killed.closed_at
         respawned_s = recovery(output, running, after=killed, within=10.0)
-    # The pause's barrier is every thread stopped: the input stops just before it.
-    assert 0.1 < paused_s < 0.3 and resumed_s < 1.0, (paused_s, resumed_s)
-    # The kill's barrier is the process's exit; the input stopped with its signal.
-    assert killed_s < 0.3 and respawned_s < 10.0, (killed_s, respawned_s)
+    # The pause's barrier is every thread stopped, the kill's the process's exit: the
+    # input stopped by then, and each reaction is the node's 200 ms from its last input.
+    assert_reaction_matches_the_nodes_truth(output, paused, paused_s)
+    assert_reaction_matches_the_nodes_truth(output, killed, killed_s)
+    assert resumed_s < 1.0 and respawned_s < 10.0, (resumed_s, respawned_s)
     verdicts = [(e["event"], e["kind"], e["fault_id"]) for e in cap.events
                 if e["event"] in ("reaction", "recovery")]
     assert verdicts == [("reaction", "pause_node", "/input"),
