@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import textwrap
 import time
 from collections.abc import Iterator
@@ -29,6 +28,7 @@ from faultplane import (
 )
 from faultplane.launcher import ChildProcess
 from faultplane.processes import AmbiguousNodeError
+from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, wait_until
 
 pytestmark = pytest.mark.system
@@ -250,21 +250,19 @@ def test_test_process_sigkilled_during_a_pause_the_guardian_resumes_the_node(
     run_dir = tmp_path / "run"
     script = tmp_path / "coordinator_process.py"
     script.write_text(COORDINATOR_PROCESS)
-    with open(tmp_path / "coordinator.log", "wb") as log:
-        coordinator = subprocess.Popen([PYTHON, str(script), str(run_dir)], stdout=log,
-                                       stderr=subprocess.STDOUT, start_new_session=True)
-    talker: subprocess.Popen[bytes] | None = None
-    try:
+    # Ended and reaped however the test ends, their Fast DDS files removed after (the
+    # coordinator, SIGKILLed, does not).
+    with detached_processes(tmp_path) as detached:
+        coordinator = detached.popen([PYTHON, str(script), str(run_dir)], "coordinator")
         wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
         session = json.loads((run_dir / "session.json").read_text())
         env = {k: v for k, v in os.environ.items() if not k.startswith("FAULTPLANE_")}
         env.update(ROS_DOMAIN_ID=str(session["domain_id"]),
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         # Not started by faultplane and without an agent: found by its command line.
-        talker = subprocess.Popen([PYTHON, node_script("talker.py"), "--topic", "/pg",
-                                   "--rate", "20", "--ros-args", "-r", "__node:=pg_talker"],
-                                  env=env,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        talker = detached.popen([PYTHON, node_script("talker.py"), "--topic", "/pg",
+                                 "--rate", "20", "--ros-args", "-r", "__node:=pg_talker"],
+                                "pg_talker", env)
         proc = psutil.Process(talker.pid)
         paused = run_dir / "paused"
         wait_until(lambda: paused.exists() or coordinator.poll() is not None, 60,
@@ -280,11 +278,6 @@ def test_test_process_sigkilled_during_a_pause_the_guardian_resumes_the_node(
         resumed_s = time.monotonic() - killed
         assert resumed_s <= 1.0, f"resumed {resumed_s:.2f} s after the SIGKILL"
         assert talker.poll() is None, "the guardian must resume, not end, a foreign process"
-    finally:
-        for proc_ in (coordinator, talker):
-            if proc_ is not None and proc_.poll() is None:
-                os.killpg(proc_.pid, signal.SIGKILL) if proc_ is coordinator else proc_.kill()
-                proc_.wait(10)
 
 
 def test_a_coordinator_stopped_inside_a_pause_continues_and_ends_the_node() -> None:

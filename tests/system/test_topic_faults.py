@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
@@ -14,7 +12,6 @@ from typing import Any
 
 import pytest
 
-import faultplane_agent
 from faultplane import (
     Coordinator,
     FaultInstallError,
@@ -25,7 +22,9 @@ from faultplane import (
     drop_messages,
 )
 from faultplane_agent import protocol
+from tests.detached import detached_processes
 from tests.helpers import PYTHON, node_script, received, wait_until
+from tests.system.test_reliability import session_env
 
 pytestmark = pytest.mark.system
 
@@ -387,24 +386,17 @@ def test_coordinator_sigkill_restores_the_stream(tmp_path: Path) -> None:
         (run / "installed").write_text("1")
         threading.Event().wait()
     """))
-    coordinator = subprocess.Popen([PYTHON, str(script)])
-    nodes: list[subprocess.Popen[bytes]] = []
     out = tmp_path / "fs.txt"
-    try:
+    # Ended and reaped however the test ends, their Fast DDS files removed after (no
+    # coordinator's teardown does it: it was SIGKILLed).
+    with detached_processes(tmp_path) as detached:
+        coordinator = detached.popen([PYTHON, str(script)], "coordinator")
         wait_until((run_dir / "ready").exists, 60, "the coordinator process to start")
-        session = json.loads((run_dir / "session.json").read_text())
-        env = dict(os.environ)
-        env.update({protocol.ENV_ENDPOINT: session["endpoint"],
-                    protocol.ENV_SESSION: session["session"],
-                    protocol.ENV_SECRET_FILE: session["secret_file"],
-                    "ROS_DOMAIN_ID": str(session["domain_id"]),
-                    "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-                    "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
-                    "PYTHONPATH": faultplane_agent.bootstrap_dir()})
-        nodes.append(subprocess.Popen([PYTHON, node_script("listener.py"), "--out", str(out),
-                                       "--name", "fs_listener"], env=env))
-        nodes.append(subprocess.Popen([PYTHON, node_script("talker.py"), "--rate", "100",
-                                       "--name", "fs_talker"], env=env))
+        env = session_env(run_dir)
+        detached.popen([PYTHON, node_script("listener.py"), "--out", str(out), "--name",
+                        "fs_listener"], "fs_listener", env)
+        detached.popen([PYTHON, node_script("talker.py"), "--rate", "100", "--name",
+                        "fs_talker"], "fs_talker", env)
         wait_until((run_dir / "installed").exists, 60, "the drop to be installed")
         before = len(received(out))
         coordinator.send_signal(signal.SIGKILL)
@@ -412,11 +404,6 @@ def test_coordinator_sigkill_restores_the_stream(tmp_path: Path) -> None:
         # The talker's agent sees the coordinator's token vanish and removes the drop.
         wait_until(lambda: len(received(out)) >= before + 20, 10,
                    "the stream to come back after the coordinator's SIGKILL")
-    finally:
-        for proc in [coordinator, *nodes]:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait(10)
 
 
 def _mark_mutator(msg):  # type: ignore[no-untyped-def]
