@@ -191,10 +191,7 @@ def test_reaction_to_an_input_drop_is_within_10_ms_of_the_truth(
         for _ in range(20):
             with drop_messages("/deadman/input", 1.0) as lost:
                 measured = reaction(output, stopped, to=lost, within=2.0)
-            assert lost.entered_at is not None
-            zero = output.first(stopped, after=lost.entered_at, timeout=0)
-            stamp = zero.message.header.stamp
-            truth = stamp.sec + stamp.nanosec * 1e-9 + 0.2 - lost.entered_at
+            truth = deadman_truth(output, lost)[0]
             errors.append(measured - truth)
             reactions.append(measured)
             recovery(output, running, after=lost, within=5.0)
@@ -208,17 +205,24 @@ def test_reaction_to_an_input_drop_is_within_10_ms_of_the_truth(
     assert min(errors) >= -0.002, [round(e * 1000, 1) for e in errors]
 
 
-def assert_reaction_matches_the_nodes_truth(output: Any, block: Any, measured: float) -> None:
-    """A reaction of deadman.py's output (``--hold 0.2``) to ``block``, against the
-    node's truth rather than a nominal 200 ms: its first zero after the entry is stamped
-    with the last input it got, and a loaded machine may stall that input (or the entry
-    barrier) on its own (CI once measured 0.7 ms). A zero already out at the entry is
-    seen with the next message. Nothing arrived long after the entry: the input stopped.
-    """
+def deadman_truth(output: Any, block: Any) -> tuple[float, float]:
+    """deadman.py's (``--hold 0.2``) own reaction to ``block``, and its last input: the
+    first zero after the entry is stamped with the arrival of the last input it got, and
+    goes out 200 ms after it."""
     assert block.entered_at is not None
     zero = output.first(stopped, after=block.entered_at, timeout=0).message.header.stamp
     last_input = zero.sec + zero.nanosec * 1e-9
-    truth = last_input + 0.2 - block.entered_at
+    return last_input + 0.2 - block.entered_at, last_input
+
+
+def assert_reaction_matches_the_nodes_truth(output: Any, block: Any, measured: float) -> None:
+    """A reaction of deadman.py's output to ``block``, against the node's truth
+    (:func:`deadman_truth`) rather than a nominal 200 ms: a loaded machine may stall the
+    input (or the entry barrier) on its own (CI once measured 0.7 ms). A zero already out
+    at the entry is seen with the next message. Nothing arrived long after the entry: the
+    input stopped.
+    """
+    truth, last_input = deadman_truth(output, block)
     assert truth - 0.002 <= measured <= max(truth, 0.0) + 0.05, (measured, truth)
     assert last_input <= block.entered_at + 0.05, (
         f"an input arrived {last_input - block.entered_at:.3f} s after the entry")
