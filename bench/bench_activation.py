@@ -6,7 +6,10 @@ removal), with 1, 4, 16 and 32 agent processes (idle nodes, one publisher each o
 faulted topic). The baseline, interleaved with the samples: one Zenoh query round trip on
 loopback to a peer in another process that answers at once (``nodes/zenoh_echo.py``).
 CPU is accounted too (every agent process, and this coordinator process, minus their
-idle CPU), since on 2 cores the barrier is bounded by the CPU it takes.
+idle CPU), since on 2 cores the barrier is bounded by the CPU it takes. Each step begins
+with ``--warmup`` pairs that are neither timed nor counted: a new agent's first commands
+import and build what the later ones reuse, and they are a run's, not each command's
+(their entries are kept as ``warmup_entry_ms``).
 
 Targets: median ≤ 5 ms and p99 ≤ 20 ms at 16 agents; cost growing at most linearly with
 the number of agents (doubling the agents from the second-largest to the largest step
@@ -47,6 +50,7 @@ class Step:
     agent_cpu_ms: float = math.nan  # per command (install or removal), per agent
     coord_cpu_ms: float = math.nan  # per command, in this process
     idle_cpu_pct: float = math.nan  # the whole idle graph, % of one core
+    warmup_entry_ms: list[float] = field(default_factory=list)  # not in the figures above
 
 
 class EchoPeer:
@@ -104,8 +108,13 @@ def measure(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
 
 
 def measure_with_cpu(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
-                     idle_s: float, gap_s: float = 0.03) -> None:
-    """:func:`measure`, plus the CPU the commands cost the agents and this process."""
+                     idle_s: float, gap_s: float = 0.03, warmup: int = 0) -> None:
+    """:func:`measure`, plus the CPU the commands cost the agents and this process;
+    after ``warmup`` pairs that are neither timed nor counted."""
+    if warmup:  # a new agent's first commands import and build what the later ones reuse
+        first = Step(step.agents)
+        measure(coord, echo, first, warmup, gap_s)
+        step.warmup_entry_ms = first.entry_ms
     pids = [c.pid for c in coord.children() if c.is_running()]
     a0, c0 = cpu_seconds(pids), time.process_time()
     time.sleep(idle_s)
@@ -157,9 +166,15 @@ def main() -> None:
                              "(default 1 4 16 32; quick: 1 4 8)")
     parser.add_argument("--gap-ms", type=float, default=30.0, metavar="MS",
                         help="idle time between entry/exit pairs (default 30)")
+    parser.add_argument("--warmup", type=int, default=10, metavar="PAIRS",
+                        help="entry/exit pairs run before each step's samples, neither "
+                             "timed nor counted in its CPU (default 10; their entries are "
+                             "in the results as warmup_entry_ms)")
     args = parser.parse_args()
     if not 0 <= args.gap_ms <= 10_000:
         parser.error("--gap-ms: 0 to 10000")
+    if not 0 <= args.warmup <= 1000:
+        parser.error("--warmup: 0 to 1000")
     sizes, reps = ([1, 4, 8], 20) if args.quick else ([1, 4, 16, 32], 60)
     if args.sizes:
         if args.sizes != sorted(set(args.sizes)) or args.sizes[0] < 1:
@@ -181,10 +196,13 @@ def main() -> None:
                 time.sleep(2)  # past the discovery burst of the new processes
                 step = Step(n)
                 measure_with_cpu(coord, echo, step, reps, idle_s=1.0 if args.quick else 2.0,
-                                 gap_s=args.gap_ms / 1000)
+                                 gap_s=args.gap_ms / 1000, warmup=args.warmup)
                 steps.append(step)
-                report.note(f"{n} agents: up in {startup:.1f} s, {reps} samples, "
-                            f"{args.gap_ms:g} ms idle between pairs")
+                first = (f", first entry {step.warmup_entry_ms[0]:.1f} ms"
+                         if step.warmup_entry_ms else "")
+                report.note(f"{n} agents: up in {startup:.1f} s, {args.warmup} warm-up pairs"
+                            f"{first}, then {reps} samples, {args.gap_ms:g} ms idle between "
+                            f"pairs")
         finally:
             echo.close()
 
@@ -209,7 +227,8 @@ def main() -> None:
                                "entry_samples": s.entry_ms, "exit_samples": s.exit_ms,
                                "rtt_samples": s.rtt_ms, "agent_cpu_ms_per_command": s.agent_cpu_ms,
                                "coordinator_cpu_ms_per_command": s.coord_cpu_ms,
-                               "idle_cpu_pct": s.idle_cpu_pct} for s in steps])
+                               "idle_cpu_pct": s.idle_cpu_pct,
+                               "warmup_entry_ms": s.warmup_entry_ms} for s in steps])
     at16 = next((s for s in steps if s.agents == 16), None)
     if at16 is not None:
         report.target("entry median at 16 agents", summarize(at16.entry_ms)["p50"], 5.0, "ms")

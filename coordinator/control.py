@@ -462,7 +462,9 @@ class ControlPlane:
                 if local is not None:
                     local.wait(max(0.0, min(deadline - time.monotonic(), 2.0)))
                     self._take_local_acks(local, expected, acks, sent)
-                pending = expected - set(acks) - self._lost_now(expected)
+                pending = expected - set(acks)
+                if pending:  # the lost ones are asked about only if someone did not answer
+                    pending -= self._lost_now(pending)
                 if pending:
                     # Do not spin: an agent that is still connecting gets a moment.
                     self._closed.wait(min(0.02, max(0.0, deadline - time.monotonic())))

@@ -303,7 +303,8 @@ class LocalCommands:
                     return
                 elif self._listener is not None and fd == self._listener.fileno():
                     self._accept()
-            self._expire_silent()
+            if self._strangers:  # (only this thread adds them)
+                self._expire_silent()
 
     def _accept(self) -> None:
         assert self._listener is not None
@@ -388,8 +389,6 @@ class LocalCommands:
 
     def _expire_silent(self) -> None:
         # A connection that never says hello is not kept. Only this thread adds strangers.
-        if not self._strangers:
-            return
         now = time.monotonic()
         with self.cond:
             silent = [c for c in self._strangers if now - c.accepted_at > HELLO_TIMEOUT_S]

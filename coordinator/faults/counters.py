@@ -37,9 +37,13 @@ class FaultCounters:
                 continue
             pid = int(ack.get("pid", 0))
             row = out.per_process.setdefault(pid, dict.fromkeys(COUNTER_NAMES, 0))
+            # The usual ack counted nothing: adding its zeros one by one was a tenth of
+            # a removal's coordinator CPU at 16 agents.
+            if not any(counters.values()):
+                continue
             total = out.total
             for name, value in counters.items():
-                if name in row:  # a counter this version does not know is left out
+                if value and name in row:  # a counter this version does not know is left out
                     row[name] += int(value)
                     total[name] += int(value)
         return out
