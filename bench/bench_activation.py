@@ -5,8 +5,10 @@ install), exit from the call of ``__exit__`` to its return (every agent acknowle
 removal), with 1, 4, 16 and 32 agent processes (idle nodes, one publisher each on the
 faulted topic). The baseline, interleaved with the samples: one Zenoh query round trip on
 loopback to a peer in another process that answers at once (``nodes/zenoh_echo.py``).
-CPU is accounted too (every agent process, and this coordinator process, minus their
-idle CPU), since on 2 cores the barrier is bounded by the CPU it takes. Each step begins
+CPU is accounted too (every agent process over the whole run of pairs, and this
+coordinator process over the blocks themselves, each minus its idle CPU; the
+coordinator's over the whole run, with the round trips, is shown beside it), since on 2
+cores the barrier is bounded by the CPU it takes. Each step begins
 with ``--warmup`` pairs that are neither timed nor counted: a new agent's first commands
 import and build what the later ones reuse, and they are a run's, not each command's
 (their entries are kept as ``warmup_entry_ms``).
@@ -48,7 +50,11 @@ class Step:
     exit_ms: list[float] = field(default_factory=list)
     rtt_ms: list[float] = field(default_factory=list)
     agent_cpu_ms: float = math.nan  # per command (install or removal), per agent
-    coord_cpu_ms: float = math.nan  # per command, in this process
+    coord_cpu_ms: float = math.nan  # per command, in this process, over the blocks
+    # ... and over the whole run of pairs (the round trips and the gaps too).
+    coord_window_cpu_ms: float = math.nan
+    span_cpu_s: float = 0.0  # this process's CPU within the blocks, and their time
+    span_s: float = 0.0
     idle_cpu_pct: float = math.nan  # the whole idle graph, % of one core
     warmup_entry_ms: list[float] = field(default_factory=list)  # not in the figures above
 
@@ -91,12 +97,17 @@ def measure(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
         rtt = echo.round_trip_ms()
         if rtt is not None:
             step.rtt_ms.append(rtt)
+        # The coordinator's CPU is counted over the block (its making, entry and exit):
+        # the round trip above is the probe's, not the command's.
+        span_cpu, span_t0 = time.process_time(), time.perf_counter()
         block = drop_messages(TOPIC, 0.5, seed=7, coordinator=coord)
         t0 = time.perf_counter()
         handle = block.__enter__()
         t1 = time.perf_counter()
         block.__exit__(None, None, None)
         t2 = time.perf_counter()
+        step.span_cpu_s += time.process_time() - span_cpu
+        step.span_s += t2 - span_t0
         if len(handle.agents) != step.agents:
             raise RuntimeError(f"{len(handle.agents)} agents acknowledged, expected "
                                f"{step.agents}")
@@ -126,7 +137,8 @@ def measure_with_cpu(coord: Coordinator, echo: EchoPeer, step: Step, reps: int,
     commands = 2 * reps
     step.agent_cpu_ms = ((cpu_seconds(pids) - a0 - idle_agents * wall) / commands / step.agents
                          * 1000)
-    step.coord_cpu_ms = (time.process_time() - c0 - idle_coord * wall) / commands * 1000
+    step.coord_window_cpu_ms = (time.process_time() - c0 - idle_coord * wall) / commands * 1000
+    step.coord_cpu_ms = (step.span_cpu_s - idle_coord * step.span_s) / commands * 1000
     step.idle_cpu_pct = idle_agents * 100
 
 
@@ -149,13 +161,14 @@ def step_rows(steps: list[Step]) -> list[list[Any]]:
         en, ex, rtt = summarize(s.entry_ms), summarize(s.exit_ms), summarize(s.rtt_ms)
         rows.append([s.agents, en["n"], en["p50"], en["p99"], en["max"], ex["p50"], ex["p99"],
                      ex["max"], rtt["p50"], rtt["p99"], en["p50"] / rtt["p50"], s.agent_cpu_ms,
-                     s.coord_cpu_ms, s.idle_cpu_pct])
+                     s.coord_cpu_ms, s.coord_window_cpu_ms, s.idle_cpu_pct])
     return rows
 
 
 STEP_COLUMNS = ["agents", "samples", "entry p50", "entry p99", "entry max", "exit p50",
                 "exit p99", "exit max", "zenoh RTT p50", "zenoh RTT p99", "entry / RTT",
-                "agent CPU ms/cmd", "coord CPU ms/cmd", "idle graph CPU %"]
+                "agent CPU ms/cmd", "coord CPU ms/cmd", "coord CPU ms/cmd, probe too",
+                "idle graph CPU %"]
 
 
 def main() -> None:
@@ -207,7 +220,8 @@ def main() -> None:
             echo.close()
 
     report.table("ms per barrier (entry: install acknowledged by every agent; exit: removal); "
-                 "CPU ms per command: per agent process, and in the coordinator",
+                 "CPU ms per command: per agent process, and in the coordinator (within the "
+                 "blocks; and over the whole run, its round trips too)",
                  STEP_COLUMNS, step_rows(steps))
     medians = [summarize(s.entry_ms)["p50"] for s in steps]
     exit_medians = [summarize(s.exit_ms)["p50"] for s in steps]
@@ -227,6 +241,8 @@ def main() -> None:
                                "entry_samples": s.entry_ms, "exit_samples": s.exit_ms,
                                "rtt_samples": s.rtt_ms, "agent_cpu_ms_per_command": s.agent_cpu_ms,
                                "coordinator_cpu_ms_per_command": s.coord_cpu_ms,
+                               "coordinator_cpu_ms_per_command_with_probe":
+                                   s.coord_window_cpu_ms,
                                "idle_cpu_pct": s.idle_cpu_pct,
                                "warmup_entry_ms": s.warmup_entry_ms} for s in steps])
     at16 = next((s for s in steps if s.agents == 16), None)
